@@ -1,0 +1,104 @@
+"""Timestamped samples exchanged between devices, tasks and recordings.
+
+Samples are small frozen dataclasses. ``t_ns`` is an integer nanosecond stamp of the monotonic clock (or of
+the simulated clock in lockstep), set where the sample was *taken* (packet arrival, image exposure), never
+where it is consumed. ``seq`` is the device's own sequence number (monotonic per stream). ``status`` tells
+a consumer whether it may act on the sample. Arrays inside samples are made read-only so that a sample
+handed to several consumers cannot be changed by one of them.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Status",
+    "JointState",
+    "JointCommand",
+    "WrenchSample",
+    "CameraFrame",
+    "frozen_array",
+]
+
+
+class Status(enum.IntEnum):
+    """Quality of a sample as the device reports it on its non-raising ``read``."""
+
+    OK = 0  # fresh and valid
+    STALE = 1  # the latest valid sample, but older than the stream's age limit: do not act on it
+    LOST = 2  # no sample yet, or the stream is gone (timeout, disconnect)
+    ERROR = 3  # the device reports a fault (status bits, error state); the values are not trusted
+
+
+def frozen_array(x, dtype=float) -> np.ndarray:
+    """Copy ``x`` into a new read-only array."""
+    a = np.array(x, dtype=dtype)
+    a.setflags(write=False)
+    return a
+
+
+_EMPTY = frozen_array(np.zeros(0))
+
+
+@dataclass(frozen=True, slots=True)
+class JointState:
+    """Measured joint positions [rad] and velocities [rad/s] of the arm."""
+
+    t_ns: int
+    seq: int
+    status: Status
+    q: np.ndarray
+    dq: np.ndarray = field(default_factory=lambda: _EMPTY)
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.OK
+
+
+@dataclass(frozen=True, slots=True)
+class JointCommand:
+    """Joint position set-point [rad] (and optional feed-forward velocity [rad/s]) for the arm's servo."""
+
+    t_ns: int
+    q: np.ndarray
+    dq: np.ndarray = field(default_factory=lambda: _EMPTY)
+
+
+@dataclass(frozen=True, slots=True)
+class WrenchSample:
+    """Raw wrench in the sensor frame: ``force`` [N] and ``torque`` [N·m], as the sensor reports it
+    (environment on the tool side of the sensor, bias not removed, tool weight included)."""
+
+    t_ns: int
+    seq: int
+    status: Status
+    force: np.ndarray
+    torque: np.ndarray
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.OK
+
+
+@dataclass(frozen=True, slots=True)
+class CameraFrame:
+    """One camera frame. ``t_ns`` is the exposure time.
+
+    ``image`` is an ``H×W`` (grey) or ``H×W×3`` uint8 array. A feature-level camera (simulation without
+    rendering, or a smart camera) leaves ``image`` as ``None`` and fills ``points``: an ``N×2`` array of
+    pixel coordinates in the OpenCV convention, one row per landmark in the object's landmark order, with
+    ``NaN`` rows for landmarks not seen.
+    """
+
+    t_ns: int
+    seq: int
+    status: Status
+    image: np.ndarray | None = None
+    points: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.OK
