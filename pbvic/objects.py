@@ -27,6 +27,6 @@ DEFAULT_SPHERE_RADIUS_M = 0.10
 
 def dome_center_o(radius_m: float) -> np.ndarray:
     """Centre of the dome's sphere in the object frame for a dome of radius ``radius_m``."""
-    if not (np.isfinite(radius_m) and 0.0 < radius_m <= 0.17):
-        raise ValueError(f"sphere radius: expected 0 < radius_m <= 0.17 m (the dome must leave the landmarks free), got {radius_m}")
+    if not (np.isfinite(radius_m) and 0.0 < radius_m <= 0.10):
+        raise ValueError(f"sphere radius: expected 0 < radius_m <= 0.10 m (the dome must leave the landmarks free), got {radius_m}")
     return np.array([0.0, 0.0, -0.5 * radius_m])
