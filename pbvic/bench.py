@@ -1,0 +1,91 @@
+"""`pbvic bench`: every benchmark figure of the project in one JSON document.
+
+Each entry comes from the module that owns the code it measures; this file only gathers them. Figures are
+medians and 99th percentiles over many repetitions after warm-up (the machine has 2 shared cores: compare
+figures from the same run, not across runs).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import platform
+import sys
+import time
+
+import numpy as np
+
+#: (key in the JSON document, module, function, keyword arguments for a full run, for a --quick run)
+BENCHMARKS = [
+    ("control_step_us", "pbvic.control.bench", "bench_control_step", {"reps": 5000}, {"reps": 300}),
+    (None, "pbvic.estimation.bench", "bench_ekf_step", {"reps": 2000}, {"reps": 200}),
+    ("landmarks_640x480_ms", "pbvic.vision.bench", "bench_landmarks", {"reps": 2000}, {"reps": 100}),
+    (None, "sim_backend.bench", "bench_sim", {}, {"quick": True}),
+    ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
+]
+
+
+def percentiles(samples, scale: float = 1.0) -> dict:
+    """``{"p50", "p99", "n"}`` of ``samples`` multiplied by ``scale``."""
+    a = np.asarray(samples, dtype=float) * scale
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def bench_drivers(quick: bool = False) -> dict:
+    """Driver cycle figures, one entry per arm and F/T driver (emulators in other processes)."""
+    seconds = 0.5 if quick else 2.0
+    out = {}
+    for module, func in (("drivers.bench_arm", "bench_arm_drivers"), ("drivers.bench_ft", "bench_ft_drivers")):
+        mod = importlib.import_module(module)
+        out.update(getattr(mod, func)(seconds=seconds))
+    return out
+
+
+def run(quick: bool = False, only: list[str] | None = None) -> dict:
+    doc: dict = {
+        "machine": {"python": platform.python_version(), "platform": platform.platform(), "quick": quick},
+        "errors": {},
+    }
+    for key, module, func, kwargs, quick_kwargs in BENCHMARKS:
+        name = key or func
+        if only and not any(o in (name, func, module) for o in only):
+            continue
+        t0 = time.perf_counter()
+        try:
+            result = getattr(importlib.import_module(module), func)(**(quick_kwargs if quick else kwargs))
+        except Exception as exc:  # noqa: BLE001 - a failing benchmark is reported, the others still run
+            doc["errors"][name] = f"{type(exc).__name__}: {exc}"
+            continue
+        if key is None:
+            doc.update(result)
+        else:
+            doc[key] = result
+        print(f"  {name}: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return doc
+
+
+def table(doc: dict) -> str:
+    rows = []
+
+    def walk(prefix, value):
+        if isinstance(value, dict) and "p50" in value:
+            rows.append(f"{prefix:<40} p50 {value['p50']:>10.2f}   p99 {value['p99']:>10.2f}")
+        elif isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else k, v)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            rows.append(f"{prefix:<40} {value:>14.2f}")
+
+    for k, v in doc.items():
+        if k not in ("machine", "errors"):
+            walk(k, v)
+    for k, v in doc.get("errors", {}).items():
+        rows.append(f"{k:<40} FAILED: {v}")
+    return "\n".join(rows)
+
+
+def main(quick: bool = False, only: list[str] | None = None) -> int:
+    doc = run(quick=quick, only=only)
+    print(table(doc), file=sys.stderr)
+    print(json.dumps(doc, indent=2))
+    return 1 if doc["errors"] else 0
