@@ -1,0 +1,151 @@
+"""Figures and numbers of a simulated run: the summary entry of one experiment and the paper-style plots.
+
+Works on the logged time series of a run (:class:`RunLog`), so that the same code summarises a lockstep
+simulation, a real-time run or a replayed recording.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pbvic.spatial import quat_angle, quat_conj, quat_mul
+
+__all__ = ["RunLog", "summarise", "plot_force_moment", "plot_estimate_errors"]
+
+
+@dataclass
+class RunLog:
+    """Time series of one run. Control rows at 1 kHz, estimate rows at the camera rate."""
+
+    name: str
+    scenario: str
+    measurements: list[str]
+    contact_model: str
+    force_expected_N: float
+    # control rate (N rows)
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    phase: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # planner phase code
+    f_sensor: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # compensated, sensor frame
+    m_sensor: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    f_contact_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # environment on robot, base
+    n_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # true outward normal at the tip
+    # estimate rate (K rows)
+    t_est: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    o_est: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    q_est: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    o_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    q_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    offset_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # estimated surface along true normal [m]
+    normal_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # angle [rad]
+    # timing and outcome
+    hold_window: tuple[float, float] = (0.0, 0.0)  # [s] the last second of the hold
+    hold_end_t: float = 0.0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    stable: bool = True
+    unstable_reason: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def _at(t: np.ndarray, values: np.ndarray, t_query: float):
+    """Row of ``values`` at the last time ≤ ``t_query``."""
+    i = int(np.searchsorted(t, t_query, side="right")) - 1
+    return values[max(i, 0)]
+
+
+def summarise(log: RunLog) -> dict:
+    """The ``summary.json`` entry of one experiment (the contract in the sim issue; keys only added)."""
+    t0, t1 = log.hold_window
+    w = (log.t >= t0) & (log.t <= t1)
+    if not np.any(w):
+        raise ValueError(f"{log.name}: the run has no samples in the hold window {t0:.2f}–{t1:.2f} s")
+    # environment-on-robot force along the outward normal = robot's push into the surface (positive)
+    f_normal = np.einsum("ij,ij->i", log.f_contact_true[w], log.n_true[w])
+    force_normal = float(np.mean(f_normal))
+    moment_norm = float(np.linalg.norm(np.mean(log.m_sensor[w], axis=0)))
+    k = int(np.searchsorted(log.t_est, log.hold_end_t, side="right")) - 1
+    k = max(k, 0)
+    if log.t_est.size:
+        q_err = quat_mul(log.q_est[k], quat_conj(log.q_true[k]))
+        estimate = {
+            "surface_offset_error_mm": 1e3 * float(log.offset_err[k]),
+            "normal_error_deg": math.degrees(float(log.normal_err[k])),
+            "position_error_mm": 1e3 * float(np.linalg.norm(log.o_est[k] - log.o_true[k])),
+            "rotation_error_deg": math.degrees(quat_angle(q_err)),
+        }
+    else:
+        estimate = {k_: float("nan") for k_ in ("surface_offset_error_mm", "normal_error_deg", "position_error_mm", "rotation_error_deg")}
+    peak = float(np.max(np.einsum("ij,ij->i", log.f_contact_true, log.n_true))) if log.t.size else 0.0
+    return {
+        "name": log.name,
+        "scenario": log.scenario,
+        "measurements": list(log.measurements),
+        "contact_model": log.contact_model,
+        "stable": bool(log.stable),
+        "unstable_reason": log.unstable_reason,
+        "peak_force_N": peak,
+        "steady_state": {
+            "force_normal_N": force_normal,
+            "force_expected_N": float(log.force_expected_N),
+            "force_error_N": force_normal - float(log.force_expected_N),
+            "moment_norm_Nm": moment_norm,
+            "force_ripple_pp_N": float(np.ptp(f_normal)),
+        },
+        "estimate": estimate,
+        "sim_time_s": float(log.sim_time_s),
+        "wall_time_s": float(log.wall_time_s),
+        "real_time_factor": float(log.sim_time_s / log.wall_time_s) if log.wall_time_s > 0 else float("inf"),
+        **log.extra,
+    }
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never needs a display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_force_moment(log: RunLog, path, title: str | None = None) -> None:
+    """Force (top) and moment (bottom) in the sensor frame against time, as the paper's Fig. 4 and 5."""
+    plt = _pyplot()
+    fig, (ax_f, ax_m) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
+    for i, c in enumerate("xyz"):
+        ax_f.plot(log.t, log.f_sensor[:, i], lw=0.9, label=f"$f_{c}$")
+        ax_m.plot(log.t, log.m_sensor[:, i], lw=0.9, label=f"$\\mu_{c}$")
+    ax_f.axhline(-log.force_expected_N, color="k", ls=":", lw=0.8, label=f"−{log.force_expected_N:.1f} N expected")
+    ax_f.set_ylabel("force [N]")
+    ax_m.set_ylabel("moment [N·m]")
+    ax_m.set_xlabel("time [s]")
+    for ax in (ax_f, ax_m):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    ax_f.set_title(title or f"{log.name}: measured force and moment, sensor frame ({'+'.join(log.measurements)})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_estimate_errors(logs: list[RunLog], path) -> None:
+    """Surface-offset and normal errors of the estimate against time, one line per experiment."""
+    plt = _pyplot()
+    fig, (ax_d, ax_n) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
+    for log in logs:
+        label = f"{log.name} ({'+'.join(log.measurements)})"
+        ax_d.plot(log.t_est, 1e3 * log.offset_err, lw=1.0, label=label)
+        ax_n.plot(log.t_est, np.degrees(log.normal_err), lw=1.0, label=label)
+    ax_d.set_ylabel("surface offset error [mm]")
+    ax_n.set_ylabel("normal error [deg]")
+    ax_n.set_xlabel("time [s]")
+    for ax in (ax_d, ax_n):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    ax_d.set_title("object estimate against ground truth")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
