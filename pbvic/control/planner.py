@@ -1,0 +1,319 @@
+"""Task planner in the object frame (MATH.md §8, §6.5).
+
+Path ``^o p_d(t) = ^o p_i + s(t) u`` with a trapezoidal speed profile (triangular when the path is too short
+to reach the cruise speed), phases ``approach → hold → retract → done``, fixed ``^oR_d = diag(1, −1, −1)``
+(the stick points into the surface, along −z_o). The desired pose is mapped to the base frame through a
+*low-pass filtered* object estimate (first order on the position, slerp on the orientation), because a
+step in the estimate is a force step of ``K_e δ`` in contact (§6.5). The raw estimate is kept for logging.
+
+An optional ``goto`` phase first moves the desired pose from where the arm is (the pose given to
+:meth:`TaskPlanner.start`) to the start of the approach, so that the first reference is not a jump.
+Before :meth:`TaskPlanner.start` and before the first object estimate the phase is ``wait``.
+
+All float math on 3-vectors and quaternions is inline (the planner runs in the 1 kHz tick).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pbvic.spatial import _rot_to_quat
+
+__all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "PHASES"]
+
+PHASES = ("wait", "goto", "approach", "hold", "retract", "done")
+
+
+def _pos(x, name: str, allow_zero: bool = False) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {x!r}") from None
+    if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+        raise ValueError(f"{name}: expected a {'non-negative' if allow_zero else 'positive'} finite number, got {x!r}")
+    return v
+
+
+class TrapezoidProfile:
+    """``s(t)``, ``ṡ(t)`` on ``[0, t_f]`` for a path of length ``L`` ([SSVO] Ch. 4, MATH §8).
+
+    Trapezoid when ``L ≥ v_c²/a_c`` (``t_c = v_c/a_c``, ``t_f = L/v_c + t_c``); otherwise triangular with
+    ``t_c = √(L/a_c)``, ``t_f = 2 t_c`` and peak speed ``a_c t_c < v_c``. Outside ``[0, t_f]`` the profile is
+    at rest at its ends.
+    """
+
+    __slots__ = ("L", "v_c", "a_c", "t_c", "t_f", "v_peak", "triangular")
+
+    def __init__(self, L: float, v_c: float, a_c: float):
+        self.L = _pos(L, "path length L", allow_zero=True)
+        self.v_c = _pos(v_c, "cruise speed v_c")
+        self.a_c = _pos(a_c, "acceleration a_c")
+        if self.L >= self.v_c * self.v_c / self.a_c:
+            self.triangular = False
+            self.t_c = self.v_c / self.a_c
+            self.t_f = self.L / self.v_c + self.t_c
+            self.v_peak = self.v_c
+        else:
+            self.triangular = True
+            self.t_c = math.sqrt(self.L / self.a_c)
+            self.t_f = 2.0 * self.t_c
+            self.v_peak = self.a_c * self.t_c
+
+    def eval(self, t: float) -> tuple[float, float]:
+        if t <= 0.0:
+            return 0.0, 0.0
+        if t >= self.t_f:
+            return self.L, 0.0
+        a, tc, tf = self.a_c, self.t_c, self.t_f
+        if t < tc:
+            return 0.5 * a * t * t, a * t
+        if t < tf - tc:
+            return self.v_peak * (t - 0.5 * tc), self.v_peak
+        r = tf - t
+        return self.L - 0.5 * a * r * r, a * r
+
+
+def _vec3(x, name: str) -> tuple[float, float, float]:
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected a finite 3-vector, got {x!r}")
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Task parameters; positions in the object frame [m], speeds [m/s], times [s]."""
+
+    p_i_o: tuple = (0.0, 0.0, 0.05)  # approach start (MATH §8: 5 cm above the surface)
+    p_f_o: tuple = (0.0, 0.0, -0.05)  # target, 5 cm *below* the surface (outward z_o, MATH §8 DECISION)
+    v_c: float = 0.01
+    a_c: float = 0.01
+    t_hold: float = 2.0
+    R_o_d: tuple = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
+    tau_filter: float = 0.2  # time constant of the object-estimate low-pass [s]; 0 = no filtering
+    dt: float = 0.001  # tick period [s]
+    # goto phase (from the arm's pose at start() to the approach start)
+    goto: bool = True
+    v_goto: float = 0.05  # [m/s]
+    w_goto: float = 0.3  # [rad/s]
+    t_ramp_goto: float = 0.5  # acceleration time of the goto profile [s]
+    _q_o_d: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "p_i_o", _vec3(self.p_i_o, "p_i_o"))
+        object.__setattr__(self, "p_f_o", _vec3(self.p_f_o, "p_f_o"))
+        for n in ("v_c", "a_c", "dt", "v_goto", "w_goto", "t_ramp_goto"):
+            object.__setattr__(self, n, _pos(getattr(self, n), n))
+        for n in ("t_hold", "tau_filter"):
+            object.__setattr__(self, n, _pos(getattr(self, n), n, allow_zero=True))
+        R = np.asarray(self.R_o_d, dtype=float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
+            raise ValueError(f"R_o_d: expected a proper rotation matrix, got {self.R_o_d!r}")
+        object.__setattr__(self, "R_o_d", tuple(map(tuple, R.tolist())))
+        object.__setattr__(self, "_q_o_d", tuple(_rot_to_quat(R).tolist()))
+
+
+def _qmul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def _qrot(q, v0, v1, v2):
+    w, x, y, z = q
+    tx = 2.0 * (y * v2 - z * v1)
+    ty = 2.0 * (z * v0 - x * v2)
+    tz = 2.0 * (x * v1 - y * v0)
+    return v0 + w * tx + (y * tz - z * ty), v1 + w * ty + (z * tx - x * tz), v2 + w * tz + (x * ty - y * tx)
+
+
+def _slerp(q0, q1, t):
+    d = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
+    if d < 0.0:
+        q1 = (-q1[0], -q1[1], -q1[2], -q1[3])
+        d = -d
+    if d > 0.9995:
+        a, b = 1.0 - t, t
+    else:
+        th = math.acos(min(d, 1.0))
+        s = math.sin(th)
+        a, b = math.sin((1.0 - t) * th) / s, math.sin(t * th) / s
+    w, x, y, z = a * q0[0] + b * q1[0], a * q0[1] + b * q1[1], a * q0[2] + b * q1[2], a * q0[3] + b * q1[3]
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return (w * n, x * n, y * n, z * n)
+
+
+def _qlog(q):
+    w, x, y, z = q
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    nv = math.sqrt(x * x + y * y + z * z)
+    if nv < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    k = 2.0 * math.atan2(nv, w) / nv
+    return (k * x, k * y, k * z)
+
+
+def _unit_quat(q, name):
+    a = np.asarray(q, dtype=float)
+    if a.shape != (4,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected a finite quaternion [w,x,y,z], got {q!r}")
+    n = math.sqrt(float(a @ a))
+    if abs(n - 1.0) > 1e-3:
+        raise ValueError(f"{name}: expected a unit quaternion, got norm {n}")
+    return tuple((a / n).tolist())
+
+
+class TaskPlanner:
+    """Approach / hold / retract in the object frame, mapped to base through the filtered estimate.
+
+    Use: ``set_estimate(p, q)`` whenever a new object estimate arrives (raw, 26 Hz), ``start(t0, p0, q0)``
+    once (``p0, q0``: the pose the reference is at now, for the goto phase), then ``step(t)`` every tick;
+    the outputs are the attributes ``p_d, q_d, v_d, w_d`` (float lists) and ``phase``.
+    """
+
+    def __init__(self, params: PlannerParams | None = None):
+        self.params = params if params is not None else PlannerParams()
+        P = self.params
+        d = [f - i for f, i in zip(P.p_f_o, P.p_i_o)]
+        L = math.sqrt(sum(c * c for c in d))
+        self.profile = TrapezoidProfile(L, P.v_c, P.a_c)
+        self._u = tuple(c / L for c in d) if L > 0.0 else (0.0, 0.0, 0.0)
+        self._alpha = 1.0 - math.exp(-P.dt / P.tau_filter) if P.tau_filter > 0.0 else 1.0
+        self.raw_p = None  # latest raw estimate (kept for logging)
+        self.raw_q = None
+        self.filt_p = [0.0, 0.0, 0.0]
+        self.filt_q = (1.0, 0.0, 0.0, 0.0)
+        self.has_estimate = False
+        self.started = False
+        self.t0 = 0.0
+        self.t_goto = 0.0
+        self._goto_prof = None
+        self._p0 = (0.0, 0.0, 0.0)
+        self._q0 = (1.0, 0.0, 0.0, 0.0)
+        self._goto_phi = (0.0, 0.0, 0.0)
+        self.p_d = [0.0, 0.0, 0.0]
+        self.q_d = [1.0, 0.0, 0.0, 0.0]
+        self.v_d = [0.0, 0.0, 0.0]
+        self.w_d = [0.0, 0.0, 0.0]
+        self.phase = "wait"
+        self.s = 0.0  # path coordinate in the current phase
+
+    # --- object estimate ------------------------------------------------------------------------------------
+    def set_estimate(self, p, q) -> None:
+        """Validated raw estimate (base frame): position ``p`` and unit quaternion ``q`` [w,x,y,z]."""
+        self._set_estimate(_vec3(p, "object position"), _unit_quat(q, "object quaternion"))
+
+    def _set_estimate(self, p, q) -> None:
+        self.raw_p, self.raw_q = p, q
+        if not self.has_estimate:  # the first estimate initialises the filter
+            self.filt_p[:] = p
+            self.filt_q = tuple(q)
+            self.has_estimate = True
+
+    def filter_step(self) -> None:
+        """One tick of the estimate low-pass (exact first-order discretisation, α = 1 − e^(−dt/τ))."""
+        if not self.has_estimate:
+            return
+        a, p, r = self._alpha, self.filt_p, self.raw_p
+        p[0] += a * (r[0] - p[0])
+        p[1] += a * (r[1] - p[1])
+        p[2] += a * (r[2] - p[2])
+        self.filt_q = _slerp(self.filt_q, self.raw_q, a)
+
+    # --- task ---------------------------------------------------------------------------------------------------
+    def _target_start(self):
+        """Base-frame pose of the approach start under the filtered estimate."""
+        P = self.params
+        o, qo = self.filt_p, self.filt_q
+        rx, ry, rz = _qrot(qo, *P.p_i_o)
+        return (o[0] + rx, o[1] + ry, o[2] + rz), _qmul(qo, P._q_o_d)
+
+    def start(self, t0: float, p0=None, q0=None) -> None:
+        """Start the task at time ``t0``; with ``p0, q0`` (current reference pose) a goto phase comes first."""
+        if not self.has_estimate:
+            raise ValueError("TaskPlanner.start: no object estimate yet (call set_estimate first)")
+        t0 = float(t0)
+        if not math.isfinite(t0):
+            raise ValueError(f"t0: expected a finite time, got {t0}")
+        self.t0 = t0
+        self.started = True
+        self.t_goto = 0.0
+        self._goto_prof = None
+        P = self.params
+        if P.goto and p0 is not None and q0 is not None:
+            self._p0 = _vec3(p0, "p0")
+            self._q0 = _unit_quat(q0, "q0")
+            pt, qt = self._target_start()
+            dist = math.sqrt(sum((a - b) ** 2 for a, b in zip(pt, self._p0)))
+            qt = qt if sum(a * b for a, b in zip(qt, self._q0)) >= 0.0 else tuple(-c for c in qt)
+            self._goto_phi = _qlog(_qmul(qt, (self._q0[0], -self._q0[1], -self._q0[2], -self._q0[3])))
+            ang = math.sqrt(sum(c * c for c in self._goto_phi))
+            t_cruise = max(dist / P.v_goto, ang / P.w_goto)
+            if t_cruise > 1e-9:
+                v = 1.0 / t_cruise
+                self._goto_prof = TrapezoidProfile(1.0, v, v / P.t_ramp_goto)
+                self.t_goto = self._goto_prof.t_f
+
+    @property
+    def t_end(self) -> float:
+        """Task time (since start) at which the retract ends."""
+        return self.t_goto + 2.0 * self.profile.t_f + self.params.t_hold
+
+    def step(self, t: float) -> str:
+        """Filter the estimate once and compute ``p_d, q_d, v_d, w_d, phase`` at time ``t`` (unchecked)."""
+        self.filter_step()
+        w = self.w_d
+        w[0] = w[1] = w[2] = 0.0
+        if not (self.started and self.has_estimate):
+            self.phase = "wait"
+            return self.phase
+        P = self.params
+        tau = t - self.t0
+        o, qo = self.filt_p, self.filt_q
+        if tau < self.t_goto:
+            self.phase = "goto"
+            sig, dsig = self._goto_prof.eval(tau)
+            pt, qt = self._target_start()
+            p0 = self._p0
+            for i in range(3):
+                d = pt[i] - p0[i]
+                self.p_d[i] = p0[i] + sig * d
+                self.v_d[i] = dsig * d
+            self.q_d[:] = _slerp(self._q0, qt, sig)
+            ph = self._goto_phi
+            w[0], w[1], w[2] = dsig * ph[0], dsig * ph[1], dsig * ph[2]
+            self.s = sig
+            return self.phase
+        tau -= self.t_goto
+        prof = self.profile
+        tf = prof.t_f
+        if tau < tf:
+            self.phase = "approach"
+            s, sd = prof.eval(tau)
+        elif tau < tf + P.t_hold:
+            self.phase = "hold"
+            s, sd = prof.L, 0.0
+        elif tau < 2.0 * tf + P.t_hold:
+            self.phase = "retract"
+            s, sd = prof.eval(tau - tf - P.t_hold)
+            s, sd = prof.L - s, -sd
+        else:
+            self.phase = "done"
+            s, sd = 0.0, 0.0
+        self.s = s
+        u, pi = self._u, P.p_i_o
+        rx, ry, rz = _qrot(qo, pi[0] + s * u[0], pi[1] + s * u[1], pi[2] + s * u[2])
+        self.p_d[0], self.p_d[1], self.p_d[2] = o[0] + rx, o[1] + ry, o[2] + rz
+        vx, vy, vz = _qrot(qo, sd * u[0], sd * u[1], sd * u[2])
+        self.v_d[0], self.v_d[1], self.v_d[2] = vx, vy, vz
+        self.q_d[:] = _qmul(qo, P._q_o_d)
+        return self.phase
