@@ -1,0 +1,179 @@
+import math
+
+import numpy as np
+import pytest
+
+from pbvic.control.planner import PlannerParams, TaskPlanner, TrapezoidProfile
+from pbvic.spatial import quat_exp, quat_mul, quat_to_rot, rot_to_quat
+
+DT = 1e-3
+
+
+def test_paper_profile_timing():
+    prof = TrapezoidProfile(0.10, 0.01, 0.01)
+    assert not prof.triangular
+    assert prof.L == pytest.approx(0.10)
+    assert prof.t_c == pytest.approx(1.0)
+    assert prof.t_f == pytest.approx(11.0)
+    # the surface (half way, s = 0.05) is reached at 5.5 s
+    assert prof.eval(5.5)[0] == pytest.approx(0.05, abs=1e-12)
+    assert prof.eval(11.0) == (pytest.approx(0.10), 0.0)
+
+
+@pytest.mark.parametrize("L,v,a", [(0.10, 0.01, 0.01), (0.02, 0.05, 0.1), (1.0, 0.3, 2.0), (1e-4, 0.01, 0.01)])
+def test_profile_continuity_and_speed_bound(L, v, a):
+    prof = TrapezoidProfile(L, v, a)
+    ts = np.linspace(-0.1, prof.t_f + 0.1, 20001)
+    s, sd = np.array([prof.eval(t) for t in ts]).T
+    h = ts[1] - ts[0]
+    assert np.all(sd <= v * (1 + 1e-12)) and np.all(sd >= 0.0)
+    assert np.all(np.abs(np.diff(s)) <= v * h * (1 + 1e-9))  # continuous position
+    assert np.all(np.abs(np.diff(sd)) <= a * h * (1 + 1e-9))  # continuous speed (bounded accel)
+    # ṡ is the derivative of s
+    np.testing.assert_allclose(np.gradient(s, h)[1:-1], sd[1:-1], atol=a * h * 2)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(L)
+    assert np.all(np.diff(s) >= 0.0)
+
+
+def test_triangular_fallback():
+    prof = TrapezoidProfile(0.004, 0.01, 0.01)  # needs L ≥ v²/a = 0.01 for a cruise phase
+    assert prof.triangular
+    assert prof.t_c == pytest.approx(math.sqrt(0.004 / 0.01))
+    assert prof.t_f == pytest.approx(2 * prof.t_c)
+    assert prof.v_peak < 0.01
+    assert prof.eval(prof.t_c) == (pytest.approx(0.002), pytest.approx(prof.v_peak))
+
+
+@pytest.mark.parametrize("args", [(0.1, 0.0, 0.01), (0.1, -1.0, 0.01), (0.1, 0.01, 0.0), (-0.1, 0.01, 0.01),
+                                  (float("nan"), 0.01, 0.01), (0.1, float("inf"), 0.01)])
+def test_profile_rejects_bad_params(args):
+    with pytest.raises(ValueError):
+        TrapezoidProfile(*args)
+
+
+@pytest.mark.parametrize("kw,name", [(dict(v_c=0.0), "v_c"), (dict(a_c=-1.0), "a_c"), (dict(t_hold=-1.0), "t_hold"),
+                                     (dict(tau_filter=float("nan")), "tau_filter"), (dict(p_i_o=(0, 0)), "p_i_o"),
+                                     (dict(R_o_d=np.eye(3) * 2), "R_o_d"), (dict(dt=0.0), "dt")])
+def test_planner_params_validated(kw, name):
+    with pytest.raises(ValueError, match=name):
+        PlannerParams(**kw)
+
+
+def _run(planner, t_end, t0=0.0):
+    out = []
+    n = int(round(t_end / DT))
+    for k in range(n + 1):
+        t = t0 + k * DT
+        ph = planner.step(t)
+        out.append((t, ph, list(planner.p_d), list(planner.q_d), list(planner.v_d), list(planner.w_d)))
+    return out
+
+
+def test_phases_and_base_mapping():
+    q_o = quat_exp([0.1, -0.2, 0.3])
+    o = np.array([0.9, 0.1, 0.2])
+    pl = TaskPlanner(PlannerParams(tau_filter=0.0, goto=False))
+    assert pl.step(0.0) == "wait"
+    pl.set_estimate(o, q_o)
+    pl.start(1.0)
+    R_o = quat_to_rot(q_o)
+    out = _run(pl, 16.0, t0=1.0)
+    phases = {ph: [r[0] for r in out if r[1] == ph] for ph in ("approach", "hold", "retract", "done")}
+    assert min(phases["approach"]) == pytest.approx(1.0)
+    assert min(phases["hold"]) == pytest.approx(12.0, abs=1.5 * DT)
+    assert min(phases["retract"]) == pytest.approx(14.0, abs=1.5 * DT)
+    assert min(phases["done"]) == pytest.approx(25.0, abs=1.5 * DT) if phases["done"] else True
+    for t, ph, p_d, q_d, v_d, w_d in out[::250]:
+        p_o = R_o.T @ (np.array(p_d) - o)
+        assert abs(p_o[0]) < 1e-12 and abs(p_o[1]) < 1e-12
+        assert w_d == [0.0, 0.0, 0.0]
+        np.testing.assert_allclose(quat_to_rot(q_d), R_o @ np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+        v_o = R_o.T @ np.array(v_d)
+        assert v_o[2] <= 1e-12 if ph == "approach" else True
+        assert np.linalg.norm(v_d) <= 0.01 * (1 + 1e-12)
+    # in object coordinates: start 0.05 above, 0 (the surface) at 5.5 s, −0.05 from 11 s (end of motion)
+    z_o = {round(r[0] - 1.0, 6): (R_o.T @ (np.array(r[2]) - o))[2] for r in out}
+    assert z_o[0.0] == pytest.approx(0.05)
+    assert z_o[5.5] == pytest.approx(0.0, abs=1e-12)
+    assert z_o[11.0] == pytest.approx(-0.05)
+    assert z_o[12.5] == pytest.approx(-0.05)
+    # velocity is the derivative of position
+    P = np.array([r[2] for r in out])
+    V = np.array([r[4] for r in out])
+    np.testing.assert_allclose(np.gradient(P, DT, axis=0)[1:-1], V[1:-1], atol=2e-5)
+
+
+def test_estimate_filter_time_constant_and_raw_kept():
+    tau = 0.2
+    pl = TaskPlanner(PlannerParams(tau_filter=tau, goto=False))
+    pl.set_estimate([0.0, 0.0, 0.0], [1, 0, 0, 0])
+    pl.start(0.0)
+    step = np.array([0.01, -0.02, 0.005])
+    pl.set_estimate(step, [1, 0, 0, 0])
+    n_tau = int(round(tau / DT))
+    traj = []
+    for k in range(5 * n_tau):
+        pl.filter_step()
+        traj.append(list(pl.filt_p))
+    traj = np.array(traj)
+    # first-order step response: 1 − e^{−t/τ} at t = τ, 2τ, ...
+    for m in (1, 2, 3):
+        np.testing.assert_allclose(traj[m * n_tau - 1], step * (1 - math.exp(-m)), rtol=1e-9)
+    assert tuple(pl.raw_p) == tuple(step.tolist())
+
+
+def test_orientation_filter_stays_unit_and_converges():
+    pl = TaskPlanner(PlannerParams(tau_filter=0.1, goto=False))
+    q0 = np.array([1.0, 0, 0, 0])
+    pl.set_estimate([0, 0, 0], q0)
+    q1 = quat_exp([0.0, 0.0, 2.5])  # large rotation: the slerp branch, not the nlerp one
+    pl.set_estimate([0, 0, 0], q1)
+    angles = []
+    for _ in range(1500):
+        pl.filter_step()
+        q = np.array(pl.filt_q)
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+        angles.append(2 * math.atan2(np.linalg.norm(q[1:]), q[0]))
+    a = np.array(angles)
+    assert np.all(np.diff(a) >= -1e-12)
+    assert abs(abs(np.array(pl.filt_q) @ q1) - 1.0) < 1e-10
+    # geodesic first order: remaining angle after τ is e^{-1} of the initial one
+    assert a[99] == pytest.approx(2.5 * (1 - math.exp(-1)), rel=1e-6)
+
+
+def test_goto_phase_is_continuous_from_the_current_pose():
+    pl = TaskPlanner(PlannerParams(tau_filter=0.0))
+    o = np.array([0.8, 0.0, 0.1])
+    pl.set_estimate(o, [1, 0, 0, 0])
+    p0 = np.array([0.9, 0.1, 0.4])
+    q0 = rot_to_quat(np.diag([1.0, -1.0, -1.0]))
+    q0 = quat_mul(quat_exp([0.3, 0.0, 0.0]), q0)
+    pl.start(0.0, p0, q0)
+    assert pl.t_goto > 0
+    out = _run(pl, pl.t_goto + 0.5)
+    assert out[0][1] == "goto"
+    np.testing.assert_allclose(out[0][2], p0, atol=1e-12)
+    np.testing.assert_allclose(abs(np.array(out[0][3]) @ q0), 1.0, atol=1e-12)
+    P = np.array([r[2] for r in out])
+    Q = np.array([r[3] for r in out])
+    assert np.all(np.linalg.norm(np.diff(P, axis=0), axis=1) <= 0.05 * DT * (1 + 1e-9))
+    assert np.all(np.abs(np.abs(np.sum(Q[1:] * Q[:-1], axis=1)) - 1.0) < 1e-6)  # no orientation jump
+    # at the end of goto the reference is the approach start, then the approach continues smoothly
+    after = [r for r in out if r[1] == "approach"][0]
+    np.testing.assert_allclose(after[2], o + [0, 0, 0.05], atol=1e-6)
+    np.testing.assert_allclose(quat_to_rot(after[3]), np.diag([1.0, -1.0, -1.0]), atol=1e-9)
+    # ω_d during goto is consistent with the orientation change
+    k = len(out) // 3
+    from pbvic.spatial import rot_log
+
+    w_fd = rot_log(quat_to_rot(Q[k + 1]) @ quat_to_rot(Q[k - 1]).T) / (2 * DT)
+    np.testing.assert_allclose(w_fd, out[k][5], atol=1e-6)
+
+
+def test_start_without_estimate_rejected():
+    with pytest.raises(ValueError, match="estimate"):
+        TaskPlanner().start(0.0)
+    with pytest.raises(ValueError, match="quaternion"):
+        TaskPlanner().set_estimate([0, 0, 0], [2, 0, 0, 0])
+    with pytest.raises(ValueError, match="position"):
+        TaskPlanner().set_estimate([0, np.nan, 0], [1, 0, 0, 0])
