@@ -1,0 +1,387 @@
+"""Simulated devices behind pbvic.interfaces, sharing the world's simulated clock.
+
+* :class:`SimClock` — ``now_ns()`` is the simulation time (steps × timestep, exact integers).
+* :class:`SimArm` — clocked (one state per 1 ms step); ``write`` feeds :class:`sim_backend.servo.JointServo`.
+* :class:`SimForceTorque` — the F/T sensor at ``ft_site``; see its docstring for the sign.
+* :class:`SimCamera` — rendered (grey uint8 images) or feature-level (``CameraFrame.points``), 26 Hz of
+  simulated time, with scheduled occlusions and dropouts.
+
+The lockstep runner steps the world (``world.step()``); devices only read it (the camera captures its
+exposures in a step hook, exactly at ``k·period``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from pbvic.interfaces import Arm, Clock, ForceTorqueSensor, FrameGrabber
+from pbvic.objects import PAPER_LANDMARKS_O
+from pbvic.types import CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array
+from sim_backend.camera import TrueCamera, true_camera
+from sim_backend.world import SURFACE_RGBA, CameraConfig, FTConfig, SimWorld
+
+__all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera"]
+
+
+def _in_intervals(t_s: float, intervals) -> bool:
+    for iv in intervals:
+        if iv[0] <= t_s < iv[1]:
+            return True
+    return False
+
+
+class SimClock(Clock):
+    """Simulated time of a world [ns]."""
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+
+    def now_ns(self) -> int:
+        return self.world.time_ns
+
+
+class SimArm(Arm):
+    """The simulated arm: a clocked arm whose controller cycle is the world step.
+
+    ``read`` returns the state of the current step (``t_ns`` = simulation time, ``seq`` = step count,
+    ``Status.OK``; ``Status.LOST`` when not active). ``write`` validates the set-point (type, shape 6,
+    finite, inside the joint limits; ``dq`` empty or 6 finite values) and hands it to the servo; a rejected
+    command is counted in ``counters.dropped_malformed`` (``counters.extra['rejected_inactive']`` when the
+    device is not active) and leaves the previous set-point in force. Never raises.
+    """
+
+    clocked = True
+
+    def __init__(self, world: SimWorld, clock: Clock | None = None, name: str = "sim_arm"):
+        super().__init__(name, clock if clock is not None else SimClock(world))
+        self.world = world
+        self.period_s = float(world.m.opt.timestep)
+        self.stale_after_s = 2.5 * self.period_s
+        self._last: JointState | None = None
+        self._lost = JointState(-1, -1, Status.LOST, frozen_array(np.full(6, np.nan)), frozen_array(np.full(6, np.nan)))
+        self.counters.extra.update(rejected_inactive=0, accepted=0)
+        self._lo = world.q_lower
+        self._hi = world.q_upper
+
+    def on_activate(self) -> None:
+        # hold the current position: no jump on activation
+        self.world.servo.set_target(self.world.q())
+
+    def read(self) -> JointState:
+        if self.state.value != "active":
+            self.counters.stale_reads += 1
+            return self._lost
+        w = self.world
+        if self._last is not None and self._last.seq == w.steps:
+            return self._last
+        d = w.d
+        st = JointState(w.time_ns, w.steps, Status.OK, frozen_array(d.qpos[w.qpos_adr]),
+                        frozen_array(d.qvel[w.dof_ids]))
+        self._last = st
+        self.counters.received += 1
+        return st
+
+    def write(self, cmd: JointCommand) -> bool:
+        try:
+            if self.state.value != "active":
+                self.counters.extra["rejected_inactive"] += 1
+                return False
+            q = np.asarray(cmd.q, dtype=float)
+            if q.shape != (6,) or not np.all(np.isfinite(q)) or np.any(q < self._lo) or np.any(q > self._hi):
+                self.counters.dropped_malformed += 1
+                return False
+            dq = cmd.dq
+            if dq is not None and len(dq) != 0:
+                dq = np.asarray(dq, dtype=float)
+                if dq.shape != (6,) or not np.all(np.isfinite(dq)):
+                    self.counters.dropped_malformed += 1
+                    return False
+            else:
+                dq = None
+            self.world.servo.set_target(q, dq)
+            self.counters.extra["accepted"] += 1
+            return True
+        except Exception:  # noqa: BLE001 - a write never raises into the loop
+            self.counters.dropped_malformed += 1
+            return False
+
+
+class SimForceTorque(ForceTorqueSensor):
+    """Six-axis F/T sensor at ``ft_site`` (frame: origin at the flange, z along the stick away from it).
+
+    **Sign.** The reading is the wrench that the tool side applies to the sensor — i.e. the wrench of the
+    environment *and gravity* on everything beyond the sensor (plus that part's inertial forces), expressed
+    in the sensor frame, torque about the sensor origin — the way a real sensor reads it:
+
+    * at rest, out of contact: ``f_s = R_sᵀ (m_tool g)`` (the tool's weight, pointing down in the world),
+      ``m_s = R_sᵀ (c × m_tool g)`` with ``c`` the tool's centre of mass relative to the sensor origin;
+    * pressed statically: ``f_s(pressed) − f_s(rest) = R_sᵀ f_c``, with ``f_c`` the contact force of the
+      environment on the robot in base (``SimWorld.true_contact_wrench()[0]``), so the tared,
+      gravity-compensated reading rotated into base is ``h_e`` of MATH.md §0.3 (points up, out of the
+      surface, while pressing).
+
+    MuJoCo's force/torque sensor pair reports the opposite (the force the parent applies to the tool
+    subtree); this class negates it. Then ``+ bias + N(0, σ²)`` per axis, clipped to ``±force_range`` /
+    ``±torque_range``: a sample with a clipped axis has ``Status.ERROR`` and ``saturated`` (6 bools) set.
+    During a scheduled dropout no new sample arrives: ``read`` returns the last sample, ``STALE`` (``LOST``
+    after ``lost_after_s`` or if there is none).
+    """
+
+    def __init__(self, world: SimWorld, cfg: FTConfig | None = None, clock: Clock | None = None, name: str = "sim_ft"):
+        super().__init__(name, clock if clock is not None else SimClock(world))
+        self.world = world
+        self.cfg = cfg = cfg if cfg is not None else FTConfig()
+        self.rate_hz = 1.0 / float(world.m.opt.timestep)
+        self.stale_after_s = 2.5 / self.rate_hz
+        self.lost_after_s = 0.05
+        self._fa, self._ta = world.ft_force_adr, world.ft_torque_adr
+        self._sf = np.broadcast_to(np.asarray(cfg.noise_force_std, dtype=float), (3,)).copy()
+        self._st = np.broadcast_to(np.asarray(cfg.noise_torque_std, dtype=float), (3,)).copy()
+        self._bias = np.concatenate([np.asarray(cfg.bias_force, float), np.asarray(cfg.bias_torque, float)])
+        self._rng = np.random.default_rng(cfg.seed)
+        self._range = np.array([cfg.force_range] * 3 + [cfg.torque_range] * 3, dtype=float)
+        self._dropouts = tuple(cfg.dropouts)
+        self._w = np.zeros(6)
+        self._noise = np.zeros(6)
+        self._tare = np.zeros(6)
+        self._last: WrenchSample | None = None
+        self._last_seq_step = -1
+        self.saturated = np.zeros(6, dtype=bool)
+        self._lost = WrenchSample(-1, -1, Status.LOST, frozen_array(np.full(3, np.nan)), frozen_array(np.full(3, np.nan)))
+        self._seq = 0
+        self.counters.extra.update(saturated=0, dropout_reads=0)
+
+    def true_wrench_s(self) -> np.ndarray:
+        """Noise-free, bias-free reading (6,) at the current step (sign as in the class docstring)."""
+        sd = self.world.d.sensordata
+        out = np.empty(6)
+        out[:3] = sd[self._fa:self._fa + 3]
+        out[3:] = sd[self._ta:self._ta + 3]
+        np.negative(out, out=out)
+        return out
+
+    def bias(self) -> bool:
+        """Software tare: subtract the current noise-free reading from now on (like a sensor's bias command)."""
+        self._tare[:] = self.true_wrench_s()
+        return True
+
+    def read(self) -> WrenchSample:
+        if self.state.value != "active":
+            self.counters.stale_reads += 1
+            return self._lost
+        w = self.world
+        now = w.time_ns
+        if self._dropouts and _in_intervals(now * 1e-9, self._dropouts):
+            self.counters.extra["dropout_reads"] += 1
+            self.counters.stale_reads += 1
+            last = self._last
+            if last is None or now - last.t_ns > int(self.lost_after_s * 1e9):
+                return self._lost
+            if last.status is not Status.STALE:
+                last = WrenchSample(last.t_ns, last.seq, Status.STALE, last.force, last.torque)
+                self._last = last
+            return last
+        if self._last is not None and self._last_seq_step == w.steps:
+            return self._last
+        sd = w.d.sensordata
+        x = self._w
+        x[:3] = sd[self._fa:self._fa + 3]
+        x[3:] = sd[self._ta:self._ta + 3]
+        np.negative(x, out=x)
+        x += self._bias
+        x -= self._tare
+        if self._sf.any() or self._st.any():
+            n = self._rng.standard_normal(6, out=self._noise)
+            n[:3] *= self._sf
+            n[3:] *= self._st
+            x += n
+        np.greater(np.abs(x), self._range, out=self.saturated)
+        status = Status.OK
+        if self.saturated.any():
+            np.clip(x, -self._range, self._range, out=x)
+            status = Status.ERROR
+            self.counters.extra["saturated"] += 1
+        self._seq += 1
+        s = WrenchSample(now, self._seq, status, frozen_array(x[:3]), frozen_array(x[3:]))
+        self._last = s
+        self._last_seq_step = w.steps
+        self.counters.received += 1
+        return s
+
+
+class SimCamera(FrameGrabber):
+    """The fixed camera: exposures at ``k·period`` of simulated time (26 Hz), captured in a world step hook.
+
+    ``mode="rendered"``: offscreen MuJoCo rendering at W×H, grey uint8, top row first (``image``).
+    ``mode="features"``: the TRUE landmark centres projected by the true camera plus N(0, σ²) pixel noise
+    per coordinate (``points`` N×2, OpenCV pixel-index convention), NaN for a landmark outside the image,
+    behind the camera, hidden by the arm (ray cast, ``ray_occlusion``) or by a scheduled occlusion.
+    Faults: ``occlusions`` ((t0, t1, indices), ...) hide landmarks (rendered mode: the disks take the
+    surface colour); ``dropouts`` ((t0, t1), ...) skip exposures: ``read`` then returns the last frame as
+    ``STALE`` (``LOST`` if there is none). ``last_true_points`` holds the noise-free projection (N×2) of the
+    latest frame for ground-truth logging.
+    """
+
+    def __init__(self, world: SimWorld, cfg: CameraConfig | None = None, clock: Clock | None = None,
+                 name: str = "sim_camera"):
+        super().__init__(name, clock if clock is not None else SimClock(world))
+        self.world = world
+        self.cfg = cfg = cfg if cfg is not None else CameraConfig()
+        if cfg.mode not in ("rendered", "features"):
+            raise ValueError(f"camera mode: expected 'rendered' or 'features', got {cfg.mode!r}")
+        self.width = int(world.cfg.camera.width)
+        self.height = int(world.cfg.camera.height)
+        self.period_ns = int(round(cfg.period_s * 1e9))
+        self.rate_hz = 1.0 / cfg.period_s
+        self.stale_after_s = 1.5 * cfg.period_s
+        self.camera: TrueCamera = world.true_camera()
+        self._rng = np.random.default_rng(cfg.seed)
+        self._renderer = None
+        self._rgb = None
+        self._last: CameraFrame | None = None
+        self._missed = False
+        self._seq = 0
+        self._next_ns = 0
+        self.last_true_points = None
+        self.counters.extra.update(frames=0, dropped_exposures=0, render_s=0.0)
+        self._lm_o = np.asarray(PAPER_LANDMARKS_O, dtype=float)
+        self._cam_pos = np.array(self.camera.p_base_cam)
+        self._gid = np.zeros(1, dtype=np.int32)
+        world.add_step_hook(self._on_step)
+
+    # --- lifecycle -----------------------------------------------------------------------------------
+    def on_configure(self) -> None:
+        if self.cfg.mode == "rendered" and self._renderer is None:
+            self._renderer = mujoco.Renderer(self.world.m, self.height, self.width)
+            self._rgb = np.zeros((self.height, self.width, 3), dtype=np.uint8)
+
+    def on_activate(self) -> None:
+        now = self.world.time_ns
+        k = -(-now // self.period_ns)  # ceil
+        self._next_ns = k * self.period_ns
+        if now == self._next_ns:
+            self._capture(now)
+
+    def on_close(self) -> None:
+        if self._renderer is not None:
+            try:
+                self._renderer.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._renderer = None
+
+    # --- capture -------------------------------------------------------------------------------------
+    def _on_step(self, world: SimWorld) -> None:
+        if self.state.value != "active":
+            return
+        now = world.time_ns
+        if now >= self._next_ns:
+            self._capture(now)
+
+    def hidden_landmarks(self, t_s: float) -> set:
+        hidden = set()
+        for t0, t1, idx in self.cfg.occlusions:
+            if t0 <= t_s < t1:
+                hidden.update(int(i) for i in idx)
+        return hidden
+
+    def true_landmarks_base(self) -> np.ndarray:
+        """Landmark centres in base at the current simulation state (N×3)."""
+        w = self.world
+        p = w.d.mocap_pos[w._mocap]
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, w.d.mocap_quat[w._mocap])
+        return p + self._lm_o @ R.reshape(3, 3).T
+
+    def _capture(self, now: int) -> None:
+        self._next_ns += self.period_ns
+        while self._next_ns <= now:
+            self._next_ns += self.period_ns
+        t_s = now * 1e-9
+        if self.cfg.dropouts and _in_intervals(t_s, self.cfg.dropouts):
+            self._missed = True
+            self.counters.extra["dropped_exposures"] += 1
+            return
+        hidden = self.hidden_landmarks(t_s) if self.cfg.occlusions else set()
+        P = self.true_landmarks_base()
+        uv_true = self.camera.project_true(P)
+        self.last_true_points = uv_true
+        self._seq += 1
+        if self.cfg.mode == "rendered":
+            img = self._render(hidden)
+            frame = CameraFrame(now, self._seq, Status.OK, image=img, points=None)
+        else:
+            uv = uv_true.copy()
+            if self.cfg.pixel_noise_px > 0:
+                uv += self.cfg.pixel_noise_px * self._rng.standard_normal(uv.shape)
+            bad = ~self.camera.in_image(uv_true)
+            for i in hidden:
+                bad[i] = True
+            if self.cfg.ray_occlusion:
+                bad |= self._ray_hidden(P)
+            uv[bad] = np.nan
+            uv.setflags(write=False)
+            frame = CameraFrame(now, self._seq, Status.OK, image=None, points=uv)
+        self._last = frame
+        self._missed = False
+        self.counters.extra["frames"] += 1
+        self.counters.received += 1
+
+    def _ray_hidden(self, P: np.ndarray) -> np.ndarray:
+        w = self.world
+        out = np.zeros(P.shape[0], dtype=bool)
+        for i, p in enumerate(P):
+            v = p - self._cam_pos
+            dist = float(np.linalg.norm(v))
+            x = mujoco.mj_ray(w.m, w.d, self._cam_pos, v / dist, None, 1, w.object_body, self._gid)
+            out[i] = 0.0 <= x < dist - 1e-4
+        return out
+
+    def _render(self, hidden: set) -> np.ndarray:
+        import time
+
+        w = self.world
+        t0 = time.perf_counter()
+        saved = None
+        if hidden:
+            ids = [w.landmark_geoms[i] for i in hidden if 0 <= i < len(w.landmark_geoms)]
+            saved = (ids, w.m.geom_rgba[ids].copy())
+            w.m.geom_rgba[ids] = SURFACE_RGBA
+        r = self._renderer
+        r.update_scene(w.d, camera=w.camera_id)
+        r.render(out=self._rgb)
+        if saved is not None:
+            w.m.geom_rgba[saved[0]] = saved[1]
+        rgb = self._rgb
+        # ITU-R BT.601 luma, integer arithmetic
+        g = (rgb[..., 0].astype(np.uint16) * 77 + rgb[..., 1].astype(np.uint16) * 150
+             + rgb[..., 2].astype(np.uint16) * 29) >> 8
+        img = g.astype(np.uint8)
+        img.setflags(write=False)
+        self.counters.extra["render_s"] += time.perf_counter() - t0
+        return img
+
+    def render_now(self) -> np.ndarray:
+        """Render the current state (grey uint8), outside the frame schedule (tests, tools)."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.world.m, self.height, self.width)
+            self._rgb = np.zeros((self.height, self.width, 3), dtype=np.uint8)
+        return self._render(set())
+
+    # --- read ----------------------------------------------------------------------------------------
+    def read(self) -> CameraFrame:
+        if self.state.value != "active" or self._last is None:
+            self.counters.stale_reads += 1
+            return CameraFrame(-1, -1, Status.LOST)
+        f = self._last
+        if self._missed:
+            self.counters.stale_reads += 1
+            return CameraFrame(f.t_ns, f.seq, Status.STALE, f.image, f.points)
+        st = self.age_status(f.t_ns)
+        if st is not Status.OK:
+            self.counters.stale_reads += 1
+            return CameraFrame(f.t_ns, f.seq, st, f.image, f.points)
+        return f

@@ -1,0 +1,611 @@
+"""The MuJoCo world of the lockstep simulation: the arm, the object with its landmarks, the camera.
+
+Composition (the arm file ``pbvic/models/arm6.xml`` is loaded unchanged with ``MjSpec.from_file`` and the
+world is added around it):
+
+* the arm at the origin, six ``position`` actuators driven by :class:`sim_backend.servo.JointServo`
+  (gravity compensation through the actuators, torque limits on the joints);
+* the object: a mocap body (moved kinematically by :meth:`SimWorld.step` for the configured motion) whose
+  frame is the object frame of ``pbvic.objects`` (origin on the surface, ``z_o`` the outward normal):
+  ``plane``: a thin light box whose top face is ``z_o = 0``; ``sphere``: the same plate plus a dome, a
+  sphere geom of radius ``ρ`` centred at ``dome_center_o(ρ)``;
+* the 8 landmark disks: flat (0.2 mm) dark cylinders lying 0.1 mm above the plate, visual only
+  (``contype = conaffinity = 0``);
+* contact: only ``tip_sphere`` against the object geoms, through explicit contact pairs (the tool sphere's
+  own contype/conaffinity are cleared so nothing else collides). ``condim = 1``: the paper's frictionless
+  point contact, one constraint row per contact, and no tangential force that would bias the force-normal
+  measurement of the estimator;
+* contact stiffness ``k`` by the measured recipe (DESIGN.md): ``solimp = 0.95 0.95 0.001 0.5 2`` (constant
+  impedance d = 0.95) and a direct ``solref = -s -b`` with ``s = k(1−d)·A``, ``b = 2√(s·d)/d``, where
+  ``A`` is the contact row's ``efc_diagA``; for a contact between the tool body and the (static, mocap)
+  object MuJoCo uses ``A = body_invweight0[tool, 0]``, pose independent (checked by a press in the tests);
+* a fixed camera (``true_cam``) looking at the object from the side of the arm, one directional light plus
+  a dim headlight, no shadows, multisampling off.
+
+Ground truth accessors: :meth:`object_pose`, :meth:`true_contact_wrench`, :meth:`contact_depth`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from scipy.optimize import least_squares
+
+from pbvic.objects import (
+    DEFAULT_SPHERE_RADIUS_M,
+    LANDMARK_DIAMETER_M,
+    PAPER_LANDMARKS_O,
+    dome_center_o,
+)
+from sim_backend.servo import JointServo, ServoConfig
+
+__all__ = [
+    "CameraPlacement",
+    "FTConfig",
+    "CameraConfig",
+    "WorldConfig",
+    "SimWorld",
+    "rpy_to_rot",
+    "ARM_JOINTS",
+]
+
+ARM_JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
+
+#: solimp giving a constant impedance d = 0.95 (DESIGN.md recipe)
+CONTACT_SOLIMP = (0.95, 0.95, 0.001, 0.5, 2.0)
+SURFACE_RGBA = (0.85, 0.85, 0.82, 1.0)
+LANDMARK_RGBA = (0.04, 0.04, 0.04, 1.0)
+
+
+def rpy_to_rot(rpy) -> np.ndarray:
+    """Roll-pitch-yaw (fixed x, y, z), radians: ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (as pbvic.spatial)."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _rot_to_quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
+    return q
+
+
+def _look_at(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """MuJoCo camera rotation (columns x right, y up, z backwards) looking from ``pos`` at ``target``."""
+    f = target - pos
+    f = f / np.linalg.norm(f)
+    up = np.array([0.0, 0.0, 1.0])
+    x = np.cross(f, up)
+    if np.linalg.norm(x) < 1e-9:  # looking straight down: pick world x as image right
+        x = np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    z = -f
+    y = np.cross(z, x)
+    return np.column_stack([x, y, z])
+
+
+@dataclass
+class CameraPlacement:
+    """Fixed camera looking at ``target_m`` (None: the object's initial position) from ``distance_m``,
+    ``elevation`` above the horizontal and ``azimuth`` about the vertical (−π/2: from −y, beside the arm)."""
+
+    target_m: tuple | None = None
+    distance_m: float = 1.2
+    elevation: float = math.radians(40.0)
+    azimuth: float = -math.pi / 2.0
+    fovy: float = math.radians(45.0)
+    width: int = 640
+    height: int = 480
+
+
+@dataclass
+class FTConfig:
+    """Simulated six-axis F/T sensor (see devices.SimForceTorque)."""
+
+    noise_force_std: float | tuple = 0.0  # N, per axis (scalar or 3)
+    noise_torque_std: float | tuple = 0.0  # N·m, per axis
+    bias_force: tuple = (0.0, 0.0, 0.0)  # N
+    bias_torque: tuple = (0.0, 0.0, 0.0)  # N·m
+    force_range: float = 130.0  # N, per axis
+    torque_range: float = 10.0  # N·m, per axis
+    dropouts: tuple = ()  # ((t0_s, t1_s), ...): no new sample in [t0, t1)
+    seed: int = 1
+
+
+@dataclass
+class CameraConfig:
+    """Simulated camera (see devices.SimCamera)."""
+
+    mode: str = "rendered"  # "rendered" | "features"
+    period_s: float = 0.038  # 26 Hz of simulated time
+    pixel_noise_px: float = 0.0  # feature mode: Gaussian σ per coordinate
+    occlusions: tuple = ()  # ((t0_s, t1_s, (landmark indices...)), ...)
+    dropouts: tuple = ()  # ((t0_s, t1_s), ...): no new frame in [t0, t1)
+    ray_occlusion: bool = True  # feature mode: NaN for landmarks hidden behind the arm (ray cast)
+    seed: int = 2
+
+
+@dataclass
+class WorldConfig:
+    object_kind: str = "plane"  # "plane" | "sphere"
+    position_m: tuple = (0.86, 0.0, 0.30)
+    rpy: tuple = (0.0, 0.0, 0.0)  # radians
+    sphere_radius_m: float = DEFAULT_SPHERE_RADIUS_M
+    contact_stiffness: float = 46000.0  # N/m
+    motion: str = "static"  # "static" | "constant_velocity" | "sinusoid"
+    velocity_mps: tuple = (0.0, 0.0, 0.0)  # constant_velocity
+    amplitude_m: tuple = (0.0, 0.0, 0.0)  # sinusoid
+    frequency_hz: float = 0.0  # sinusoid
+    timestep_s: float = 0.001
+    home_height_m: float = 0.05  # home: tip this far above the object origin along z_o, stick along −z_o
+    plate_half_size_m: tuple = (0.30, 0.20)
+    camera: CameraPlacement = field(default_factory=CameraPlacement)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    ft: FTConfig = field(default_factory=FTConfig)
+    cam: CameraConfig = field(default_factory=CameraConfig)
+
+    def validate(self) -> None:
+        if self.object_kind not in ("plane", "sphere"):
+            raise ValueError(f"object_kind: expected 'plane' or 'sphere', got {self.object_kind!r}")
+        for key in ("position_m", "rpy", "velocity_mps", "amplitude_m"):
+            v = np.asarray(getattr(self, key), dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"{key}: expected 3 finite numbers, got {getattr(self, key)!r}")
+        if self.motion not in ("static", "constant_velocity", "sinusoid"):
+            raise ValueError(f"motion: expected static|constant_velocity|sinusoid, got {self.motion!r}")
+        if not (self.contact_stiffness > 0 and math.isfinite(self.contact_stiffness)):
+            raise ValueError(f"contact_stiffness: expected > 0 N/m, got {self.contact_stiffness}")
+        if not (0 < self.timestep_s <= 0.005):
+            raise ValueError(f"timestep_s: expected 0 < dt <= 0.005 s, got {self.timestep_s}")
+        if self.object_kind == "sphere":
+            dome_center_o(self.sphere_radius_m)  # raises with the reason
+        if not (self.frequency_hz >= 0 and math.isfinite(self.frequency_hz)):
+            raise ValueError(f"frequency_hz: expected >= 0, got {self.frequency_hz}")
+        self.servo.validate()
+
+
+def arm_xml_path() -> str:
+    """Path of the shipped arm model (pbvic/models/arm6.xml)."""
+    import pbvic
+
+    return os.path.join(os.path.dirname(pbvic.__file__), "models", "arm6.xml")
+
+
+class SimWorld:
+    """The compiled MuJoCo world plus the servo and the ground truth.
+
+    Typical use (lockstep)::
+
+        world = SimWorld(WorldConfig())
+        clock, arm, ft, cam = world.make_devices()
+        ...  arm.write(cmd); world.step()  ...
+    """
+
+    def __init__(self, cfg: WorldConfig | None = None):
+        self.cfg = cfg = cfg if cfg is not None else WorldConfig()
+        cfg.validate()
+        self.arm_xml = arm_xml_path()
+        spec = mujoco.MjSpec.from_file(self.arm_xml)
+        self._build(spec)
+        self.spec = spec
+        self.m = spec.compile()
+        self.d = mujoco.MjData(self.m)
+        self._bind()
+        self._set_contact_stiffness(cfg.contact_stiffness)
+        # initial object pose and the home configuration
+        self._p0 = np.asarray(cfg.position_m, dtype=float).copy()
+        self._R0 = rpy_to_rot(cfg.rpy)
+        self._q0 = _rot_to_quat(self._R0)
+        self.set_object_motion(cfg.motion, cfg.velocity_mps, cfg.amplitude_m, cfg.frequency_hz)
+        self.d.mocap_pos[self._mocap] = self._p0
+        self.d.mocap_quat[self._mocap] = self._q0
+        self.home_q = self.home_configuration(cfg.home_height_m)
+        self.servo = JointServo(self.m, self.d, cfg.servo, self.joint_ids, self.actuator_ids, self.dof_ids,
+                                self.home_q)
+        self._hooks: list = []
+        self.reset()
+
+    # ------------------------------------------------------------------ model construction
+    def _build(self, spec: mujoco.MjSpec) -> None:
+        cfg = self.cfg
+        spec.option.timestep = cfg.timestep_s
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        spec.visual.quality.offsamples = 0
+        spec.visual.quality.shadowsize = 0
+        spec.visual.global_.offwidth = max(640, int(cfg.camera.width))
+        spec.visual.global_.offheight = max(480, int(cfg.camera.height))
+        spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
+        spec.visual.headlight.diffuse = [0.25, 0.25, 0.25]
+        spec.visual.headlight.specular = [0.0, 0.0, 0.0]
+        spec.visual.map.znear = 0.01
+
+        # only the tool sphere touches the object, through explicit pairs
+        tip = spec.geom("tip_sphere")
+        tip.contype = 0
+        tip.conaffinity = 0
+
+        # actuators + gravity compensation routed through them (counts against the torque limit)
+        for name, tau in zip(ARM_JOINTS, cfg.servo.torque_limits):
+            j = spec.joint(name)
+            j.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
+            j.actfrcrange = [-float(tau), float(tau)]
+            j.actgravcomp = bool(cfg.servo.gravity_compensation)
+            a = spec.add_actuator()
+            a.name = f"servo_{name}"
+            a.target = name
+            a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+            a.set_to_position(kp=1.0, kv=0.0)
+        if cfg.servo.gravity_compensation:
+            for b in spec.bodies:
+                if b.name != "world":
+                    b.gravcomp = 1.0
+
+        # F/T sensor pair at ft_site (force/torque the parent applies on the tool subtree, site frame)
+        fs = spec.add_sensor()
+        fs.name = "ft_force"
+        fs.type = mujoco.mjtSensor.mjSENS_FORCE
+        fs.objtype = mujoco.mjtObj.mjOBJ_SITE
+        fs.objname = "ft_site"
+        ts = spec.add_sensor()
+        ts.name = "ft_torque"
+        ts.type = mujoco.mjtSensor.mjSENS_TORQUE
+        ts.objtype = mujoco.mjtObj.mjOBJ_SITE
+        ts.objname = "ft_site"
+
+        # object (mocap) body
+        wb = spec.worldbody
+        obj = wb.add_body()
+        obj.name = "object"
+        obj.mocap = True
+        obj.pos = list(cfg.position_m)
+        obj.quat = list(_rot_to_quat(rpy_to_rot(cfg.rpy)))
+        hx, hy = cfg.plate_half_size_m
+        t = 0.01
+        plate = obj.add_geom()
+        plate.name = "object_plate"
+        plate.type = mujoco.mjtGeom.mjGEOM_BOX
+        plate.size = [hx, hy, t]
+        plate.pos = [0.0, 0.0, -t]
+        plate.rgba = list(SURFACE_RGBA)
+        plate.contype = 0
+        plate.conaffinity = 0
+        plate.group = 0
+        contact_geoms = ["object_plate"]
+        if cfg.object_kind == "sphere":
+            dome = obj.add_geom()
+            dome.name = "object_dome"
+            dome.type = mujoco.mjtGeom.mjGEOM_SPHERE
+            dome.size = [cfg.sphere_radius_m, 0, 0]
+            dome.pos = list(dome_center_o(cfg.sphere_radius_m))
+            dome.rgba = list(SURFACE_RGBA)
+            dome.contype = 0
+            dome.conaffinity = 0
+            contact_geoms.append("object_dome")
+        rad = 0.5 * LANDMARK_DIAMETER_M
+        half_thick = 1e-4
+        for i, p in enumerate(PAPER_LANDMARKS_O):
+            g = obj.add_geom()
+            g.name = f"landmark_{i}"
+            g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+            g.size = [rad, half_thick, 0]
+            g.pos = [float(p[0]), float(p[1]), float(p[2]) + 1e-4 + half_thick]
+            g.rgba = list(LANDMARK_RGBA)
+            g.contype = 0
+            g.conaffinity = 0
+            g.group = 0
+        # contact pairs (stiffness set after compiling, once efc_diagA is known)
+        self._pair_names = []
+        for gname in contact_geoms:
+            pr = spec.add_pair()
+            pr.name = f"tip_{gname}"
+            pr.geomname1 = "tip_sphere"
+            pr.geomname2 = gname
+            pr.condim = 1
+            pr.solimp = list(CONTACT_SOLIMP)
+            pr.solref = [0.02, 1.0]
+            pr.margin = 0.0
+            pr.gap = 0.0
+            self._pair_names.append(pr.name)
+
+        # light and camera
+        cp = cfg.camera
+        target = np.asarray(cp.target_m if cp.target_m is not None else cfg.position_m, dtype=float)
+        el, az = cp.elevation, cp.azimuth
+        cam_pos = target + cp.distance_m * np.array(
+            [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+        )
+        R_cam = _look_at(cam_pos, target)
+        cam = wb.add_camera()
+        cam.name = "true_cam"
+        cam.pos = list(cam_pos)
+        cam.quat = list(_rot_to_quat(R_cam))
+        cam.fovy = math.degrees(cp.fovy)
+        light = wb.add_light()
+        light.name = "key_light"
+        light.pos = list(target + np.array([0.0, -0.6, 1.5]))
+        light.dir = list(-np.array([0.0, -0.6, 1.5]) / np.linalg.norm([0.0, -0.6, 1.5]))
+        light.diffuse = [0.5, 0.5, 0.5]
+        light.ambient = [0.1, 0.1, 0.1]
+        light.specular = [0.0, 0.0, 0.0]
+        light.castshadow = False
+        light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+
+    def _bind(self) -> None:
+        m = self.m
+        self.joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
+        self.qpos_adr = np.array([m.jnt_qposadr[j] for j in self.joint_ids], dtype=int)
+        self.dof_ids = np.array([m.jnt_dofadr[j] for j in self.joint_ids], dtype=int)
+        self.actuator_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"servo_{n}") for n in ARM_JOINTS]
+        self.q_lower = np.array([m.jnt_range[j, 0] for j in self.joint_ids])
+        self.q_upper = np.array([m.jnt_range[j, 1] for j in self.joint_ids])
+        self.tip_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tip")
+        self.ft_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ft_site")
+        self.tool_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool")
+        self.tip_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tip_sphere")
+        self.tip_radius = float(m.geom_size[self.tip_geom, 0])
+        self.object_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
+        self._mocap = int(m.body_mocapid[self.object_body])
+        self.object_geoms = [
+            mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+            for n in ("object_plate", "object_dome")
+            if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) >= 0
+        ]
+        self.landmark_geoms = [
+            mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"landmark_{i}") for i in range(len(PAPER_LANDMARKS_O))
+        ]
+        self.camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "true_cam")
+        self.pair_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_PAIR, n) for n in self._pair_names]
+        fs = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")
+        ts = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")
+        self.ft_force_adr = int(m.sensor_adr[fs])
+        self.ft_torque_adr = int(m.sensor_adr[ts])
+        #: mass of everything on the tool side of the F/T sensor [kg]
+        self.tool_mass = float(m.body_subtreemass[self.tool_body])
+        # tool subtree centre of mass in the sensor (= tool body) frame
+        self.tool_com_s = np.array(m.body_ipos[self.tool_body], dtype=float)
+        self.gravity = np.array(m.opt.gravity, dtype=float)
+        self._f6 = np.zeros(6)
+        self._jacp = np.zeros((3, m.nv))
+        self._jacr = np.zeros((3, m.nv))
+
+    def _set_contact_stiffness(self, k: float) -> None:
+        """solref = −s −b with s = k(1−d)A, b = 2√(s d)/d (DESIGN.md), A = the contact row's efc_diagA."""
+        d_imp = CONTACT_SOLIMP[0]
+        #: efc_diagA of a tip/object contact row: the tool body's translational inverse weight (the object
+        #: is a mocap body, i.e. static, with zero inverse weight); verified against a press in the tests
+        self.contact_diagA = float(self.m.body_invweight0[self.tool_body, 0]) + float(
+            self.m.body_invweight0[self.object_body, 0]
+        )
+        s = k * (1.0 - d_imp) * self.contact_diagA
+        b = 2.0 * math.sqrt(s * d_imp) / d_imp
+        self.contact_solref = (-s, -b)
+        for pid in self.pair_ids:
+            self.m.pair_solref[pid, :2] = (-s, -b)
+        self.contact_stiffness = float(k)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Time 0, arm at rest at ``q`` (default: home), servo holding it, object at its t=0 pose."""
+        mujoco.mj_resetData(self.m, self.d)
+        q = self.home_q if q is None else np.asarray(q, dtype=float)
+        self.d.qpos[self.qpos_adr] = q
+        self._update_object(0.0)
+        self.servo.reset(q)
+        self.steps = 0
+        mujoco.mj_forward(self.m, self.d)
+
+    @property
+    def time(self) -> float:
+        return float(self.d.time)
+
+    @property
+    def time_ns(self) -> int:
+        return self.steps * self._dt_ns
+
+    @property
+    def _dt_ns(self) -> int:
+        return int(round(self.m.opt.timestep * 1e9))
+
+    def add_step_hook(self, fn) -> None:
+        """``fn(world)`` is called after every step (cameras capture their exposures there)."""
+        self._hooks.append(fn)
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` steps of ``timestep`` (1 ms): servo set-point, object motion, ``mj_step``, hooks."""
+        m, d = self.m, self.d
+        for _ in range(n):
+            self.servo.apply()
+            if self._moving:
+                self._update_object(d.time + m.opt.timestep)
+            mujoco.mj_step(m, d)
+            self.steps += 1
+            for h in self._hooks:
+                h(self)
+
+    # ------------------------------------------------------------------ object motion / ground truth
+    def set_object_motion(self, kind: str = "static", velocity_mps=(0.0, 0.0, 0.0), amplitude_m=(0.0, 0.0, 0.0),
+                          frequency_hz: float = 0.0) -> None:
+        """Object translation ``p(t)`` (orientation fixed): static; ``p0 + v t``; ``p0 + A sin(2π f t)``."""
+        if kind not in ("static", "constant_velocity", "sinusoid"):
+            raise ValueError(f"motion: expected static|constant_velocity|sinusoid, got {kind!r}")
+        self._motion = kind
+        self._vel = np.asarray(velocity_mps, dtype=float).copy()
+        self._amp = np.asarray(amplitude_m, dtype=float).copy()
+        self._freq = float(frequency_hz)
+        self._moving = kind != "static"
+        self._pbuf = np.zeros(3)
+
+    def object_position(self, t: float) -> np.ndarray:
+        if self._motion == "constant_velocity":
+            return self._p0 + self._vel * t
+        if self._motion == "sinusoid":
+            return self._p0 + self._amp * math.sin(2.0 * math.pi * self._freq * t)
+        return self._p0.copy()
+
+    def object_pose(self, t: float | None = None):
+        """Ground-truth object pose at time ``t`` (default: now): ``(p [m], quat [w,x,y,z], R)`` in base."""
+        t = self.time if t is None else float(t)
+        return self.object_position(t), self._q0.copy(), self._R0.copy()
+
+    def object_T(self, t: float | None = None) -> np.ndarray:
+        p, _, R = self.object_pose(t)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = p
+        return T
+
+    def _update_object(self, t: float) -> None:
+        mp = self.d.mocap_pos[self._mocap]
+        if self._motion == "constant_velocity":
+            np.multiply(self._vel, t, out=self._pbuf)
+            np.add(self._p0, self._pbuf, out=mp)
+        elif self._motion == "sinusoid":
+            np.multiply(self._amp, math.sin(2.0 * math.pi * self._freq * t), out=self._pbuf)
+            np.add(self._p0, self._pbuf, out=mp)
+        else:
+            mp[:] = self._p0
+        self.d.mocap_quat[self._mocap] = self._q0
+
+    def _tip_contacts(self):
+        d = self.d
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.geom1 == self.tip_geom or c.geom2 == self.tip_geom:
+                yield i, c
+
+    def true_contact_wrench(self) -> tuple[np.ndarray, np.ndarray]:
+        """Contact wrench of the environment on the robot, in base: ``(force [N], torque about the tip
+        centre [N·m])``. Zero out of contact."""
+        f = np.zeros(3)
+        tau = np.zeros(3)
+        p_tip = self.d.site_xpos[self.tip_site]
+        for i, c in self._tip_contacts():
+            mujoco.mj_contactForce(self.m, self.d, i, self._f6)
+            frame = c.frame.reshape(3, 3)  # rows: contact axes in world; x = normal from geom1 to geom2
+            fw = frame.T @ self._f6[:3]  # force of geom1 on geom2 ... sign fixed below
+            # mj_contactForce gives the force geom2 exerts on geom1? MuJoCo: the force is applied to
+            # geom2 along +normal (normal points from geom1 to geom2): on geom1 it is −fw.
+            fw_on_tip = -fw if c.geom1 == self.tip_geom else fw
+            f += fw_on_tip
+            tau += np.cross(c.pos - p_tip, fw_on_tip)
+        return f, tau
+
+    def contact_depth(self) -> float:
+        """Penetration of the tool sphere into the object [m] from the geometry (≥ 0 inside, < 0 gap)."""
+        p_tip = self.d.site_xpos[self.tip_site]
+        p, _, R = self.object_pose()
+        po = R.T @ (p_tip - p)
+        depth_plane = self.tip_radius - po[2]
+        if self.cfg.object_kind == "sphere":
+            c = dome_center_o(self.cfg.sphere_radius_m)
+            depth_dome = self.cfg.sphere_radius_m + self.tip_radius - float(np.linalg.norm(po - c))
+            return max(depth_plane, depth_dome)
+        return float(depth_plane)
+
+    # ------------------------------------------------------------------ kinematics
+    def q(self) -> np.ndarray:
+        return self.d.qpos[self.qpos_adr].copy()
+
+    def dq(self) -> np.ndarray:
+        return self.d.qvel[self.dof_ids].copy()
+
+    def tip_pose(self, q: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(p, R)`` of the tip site in base (at ``q`` if given: uses a scratch MjData)."""
+        if q is None:
+            return self.d.site_xpos[self.tip_site].copy(), self.d.site_xmat[self.tip_site].reshape(3, 3).copy()
+        d = self._scratch()
+        d.qpos[self.qpos_adr] = q
+        mujoco.mj_kinematics(self.m, d)
+        return d.site_xpos[self.tip_site].copy(), d.site_xmat[self.tip_site].reshape(3, 3).copy()
+
+    def tip_jacobian(self, q: np.ndarray | None = None) -> np.ndarray:
+        """6×6 world-aligned ``[jacp; jacr]`` of the tip site over the arm joints."""
+        if q is None:
+            d = self.d
+        else:
+            d = self._scratch()
+            d.qpos[self.qpos_adr] = q
+            mujoco.mj_kinematics(self.m, d)
+            mujoco.mj_comPos(self.m, d)
+        mujoco.mj_jacSite(self.m, d, self._jacp, self._jacr, self.tip_site)
+        return np.vstack([self._jacp[:, self.dof_ids], self._jacr[:, self.dof_ids]])
+
+    def _scratch(self) -> mujoco.MjData:
+        if not hasattr(self, "_dscratch"):
+            self._dscratch = mujoco.MjData(self.m)
+        return self._dscratch
+
+    def ik(self, p_tip, R_tip, q_seed=None, tol: float = 1e-12) -> tuple[np.ndarray, float]:
+        """Numeric IK of the tip pose (scipy least squares on MuJoCo FK, within joint limits).
+        Returns ``(q, residual norm)``; for set-up only, not a hot path."""
+        p_tip = np.asarray(p_tip, dtype=float)
+        R_tip = np.asarray(R_tip, dtype=float)
+        if q_seed is None:
+            q_seed = np.array([0.0, 0.3, -0.3, 0.0, 1.5, 0.0])
+
+        def res(q):
+            p, R = self.tip_pose(q)
+            E = R_tip.T @ R
+            rot = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+            return np.concatenate([p - p_tip, 0.3 * rot])
+
+        lo, hi = self.q_lower + 1e-6, self.q_upper - 1e-6
+        x0 = np.clip(np.asarray(q_seed, dtype=float), lo, hi)
+        sol = least_squares(res, x0, bounds=(lo, hi), xtol=tol, ftol=tol, gtol=tol, max_nfev=2000)
+        return sol.x, float(np.linalg.norm(res(sol.x)))
+
+    def tip_target(self, height_m: float, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Tip pose ``height_m`` above the object origin along ``z_o`` (for the sphere: above the dome's
+        top), stick along −z_o, tool x towards the base (R = R_o·diag(−1, 1, −1))."""
+        p, _, R = self.object_pose(t)
+        top = 0.0
+        if self.cfg.object_kind == "sphere":
+            top = 0.5 * self.cfg.sphere_radius_m
+        p_tip = p + R @ np.array([0.0, 0.0, top + self.tip_radius + height_m])
+        return p_tip, R @ np.diag([-1.0, 1.0, -1.0])
+
+    def home_configuration(self, height_m: float = 0.05, q_seed=None) -> np.ndarray:
+        """Joint configuration with the tool sphere's surface ``height_m`` above the object surface at the
+        object origin (negative: below, i.e. a commanded penetration), stick along −z_o."""
+        p, R = self.tip_target(height_m)
+        q, r = self.ik(p, R, q_seed=q_seed)
+        if r > 1e-7:
+            raise ValueError(f"home configuration: tip pose {p} not reachable (IK residual {r:.3g})")
+        return q
+
+    def grav_torque(self) -> np.ndarray:
+        """Gravity torque the servo feeds forward at the current state [N·m]."""
+        return self.d.qfrc_gravcomp[self.dof_ids].copy()
+
+    def true_camera(self):
+        """The true camera (OpenCV convention), see sim_backend.camera.TrueCamera."""
+        from sim_backend.camera import true_camera
+
+        mujoco.mj_forward(self.m, self._scratch_cam())
+        return true_camera(self.m, self._dcam, self.camera_id, self.cfg.camera.width, self.cfg.camera.height)
+
+    def _scratch_cam(self) -> mujoco.MjData:
+        if not hasattr(self, "_dcam"):
+            self._dcam = mujoco.MjData(self.m)
+        return self._dcam
+
+    # ------------------------------------------------------------------ devices
+    def make_devices(self, clock=None):
+        """``(clock, arm, ft, camera)`` sharing this world's simulated clock (see devices.py)."""
+        from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque
+
+        clock = clock if clock is not None else SimClock(self)
+        arm = SimArm(self, clock)
+        ft = SimForceTorque(self, self.cfg.ft, clock)
+        cam = SimCamera(self, self.cfg.cam, clock)
+        return clock, arm, ft, cam
