@@ -142,6 +142,9 @@ class WorldConfig:
     rpy: tuple = (0.0, 0.0, 0.0)  # radians
     sphere_radius_m: float = DEFAULT_SPHERE_RADIUS_M
     contact_stiffness: float = 46000.0  # N/m
+    #: physical contact damping [N·s/m]; None: the DESIGN.md recipe b = 2√(s·d)/d, which gives
+    #: B = b·d/((1−d)·A) ≈ 5.3 kN·s/m for this arm (SimWorld.contact_damping)
+    contact_damping_nspm: float | None = None
     motion: str = "static"  # "static" | "constant_velocity" | "sinusoid"
     velocity_mps: tuple = (0.0, 0.0, 0.0)  # constant_velocity
     amplitude_m: tuple = (0.0, 0.0, 0.0)  # sinusoid
@@ -165,6 +168,10 @@ class WorldConfig:
             raise ValueError(f"motion: expected static|constant_velocity|sinusoid, got {self.motion!r}")
         if not (self.contact_stiffness > 0 and math.isfinite(self.contact_stiffness)):
             raise ValueError(f"contact_stiffness: expected > 0 N/m, got {self.contact_stiffness}")
+        if self.contact_damping_nspm is not None and not (
+            math.isfinite(self.contact_damping_nspm) and self.contact_damping_nspm > 0
+        ):
+            raise ValueError(f"contact_damping_nspm: expected > 0 N·s/m or None, got {self.contact_damping_nspm}")
         if not (0 < self.timestep_s <= 0.005):
             raise ValueError(f"timestep_s: expected 0 < dt <= 0.005 s, got {self.timestep_s}")
         if self.object_kind == "sphere":
@@ -387,7 +394,12 @@ class SimWorld:
             self.m.body_invweight0[self.object_body, 0]
         )
         s = k * (1.0 - d_imp) * self.contact_diagA
-        b = 2.0 * math.sqrt(s * d_imp) / d_imp
+        if self.cfg.contact_damping_nspm is None:
+            b = 2.0 * math.sqrt(s * d_imp) / d_imp
+        else:
+            b = float(self.cfg.contact_damping_nspm) * (1.0 - d_imp) * self.contact_diagA / d_imp
+        #: physical damping of the contact [N·s/m]: f = k·depth + B·d(depth)/dt (slow motion)
+        self.contact_damping = b * d_imp / ((1.0 - d_imp) * self.contact_diagA)
         self.contact_solref = (-s, -b)
         for pid in self.pair_ids:
             self.m.pair_solref[pid, :2] = (-s, -b)
