@@ -1,4 +1,12 @@
-"""MuJoCo world and simulated devices behind pbvic's interfaces (lockstep simulation backend)."""
+"""MuJoCo world and simulated devices behind pbvic's interfaces (lockstep simulation backend).
+
+Offscreen rendering needs ``MUJOCO_GL`` set before MuJoCo is first imported: default ``egl`` (Mesa's
+software EGL works headless); set it yourself to override.
+"""
+
+import os as _os
+
+_os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sim_backend.camera import TrueCamera, true_camera
 from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque
