@@ -443,9 +443,12 @@ def main(argv: list[str] | None = None) -> int:
     pp.add_argument("--fps", type=float, default=26.0, help="rate of --synthetic frames")
     pp.add_argument("--loop", action="store_true", help="loop the video file")
     pp.add_argument("--gray", action="store_true", help="convert the video to grey")
-    pp.add_argument("--no-shm", action="store_true", help="plain payloads even if SHM is available")
+    pp.add_argument("--no-shm", action="store_true",
+                    help="plain payloads, and SHM transport off in the session (no implicit SHM either)")
     args = ap.parse_args(argv)
-    cfg = zenoh_config(args.listen, args.connect, allow_remote=args.allow_remote)
+    no_shm = getattr(args, "no_shm", False)
+    cfg = zenoh_config(args.listen, args.connect, allow_remote=args.allow_remote,
+                       shared_memory=False if no_shm else None)
     deadline = time.monotonic() + args.seconds if args.seconds else float("inf")
 
     if args.cmd == "listen":
@@ -466,8 +469,8 @@ def main(argv: list[str] | None = None) -> int:
 
     pub = FramePublisher(args.robot, config=cfg, use_shm=not args.no_shm)
     try:
-        pub.wait_matching(timeout_s=min(5.0, args.seconds or 5.0))
         print(f"publishing on {pub.key} (shm: {'on' if pub.shm_active else pub.shm_reason})", flush=True)
+        pub.wait_matching(timeout_s=min(5.0, args.seconds or 5.0))
         if args.synthetic:
             w, h = _parse_size(args.synthetic)
             period = 1.0 / args.fps

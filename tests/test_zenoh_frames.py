@@ -182,3 +182,14 @@ def test_config_is_loopback_safe():
     assert frame_key("r1") == "pbvic/r1/camera/frame"
     with pytest.raises(ValueError):
         frame_key("a/b")
+
+
+def test_bench_frames_smoke():
+    from drivers.bench_frames import bench_frames
+
+    r = bench_frames(seconds=0.5, mode="inprocess")
+    lat = r["zenoh_frame_640x480_ms"]
+    info = r["zenoh_frame_640x480_info"]
+    assert set(lat) == {"p50", "p99"}
+    assert info["samples"] >= info["published"] // 2 and info["lost"] == 0
+    assert 0 < lat["p50"] <= lat["p99"] < 500  # loopback; generous for a loaded 2-core machine
