@@ -216,6 +216,14 @@ def test_match_is_one_to_one_and_cheapest_first():
     assert list(idx) == [-1, -1, -1]
 
 
+def test_blank_frame_finds_nothing(det):
+    img = render_disks(centres=np.zeros((0, 2)))
+    assert len(det.detect_blobs(img)) == 0
+    for roi in (True, False):
+        out = det.track(img, paper_pattern_pixels(), roi=roi)
+        assert out.n_found == 0 and np.isnan(out.points).all()
+
+
 def test_landmark_cut_by_image_border_is_nan(det):
     truth, _, rng = _scene(12)
     truth = truth.copy()
@@ -273,9 +281,15 @@ def test_order_two_rectangles_up_to_180_degrees(det, seed):
     assert res.rms_px < 0.5
 
 
-def test_order_two_rectangles_with_an_extra_blob(det):
+@pytest.mark.parametrize("hide_corner", [False, True])
+def test_order_two_rectangles_with_an_extra_blob(det, hide_corner):
     truth, _, rng = _scene(19)
-    img = render_disks(centres=np.r_[np.c_[truth, np.full(8, 10.0)], [[600.0, 30.0, 10.0]]], rng=rng)
+    if hide_corner:  # beyond corner 0 on the diagonal: corner 0 is no longer a hull vertex
+        c = truth.mean(axis=0)
+        extra = truth[0] + 30.0 * (truth[0] - c) / np.linalg.norm(truth[0] - c)
+    else:
+        extra = np.array([600.0, 30.0])
+    img = render_disks(centres=np.r_[np.c_[truth, np.full(8, 10.0)], [[*extra, 10.0]]], rng=rng)
     b = det.detect_blobs(img)
     assert len(b) == 9
     res = order_two_rectangles(b.points)

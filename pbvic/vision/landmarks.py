@@ -45,6 +45,7 @@ __all__ = [
     "match_to_predictions",
     "order_by_homography",
     "order_two_rectangles",
+    "PatternOrder",
     "CHI2_2DOF_99",
 ]
 
@@ -319,7 +320,7 @@ class LandmarkDetector:
 
     # -- candidate extraction shared by both modes --
 
-    def _candidates(self, gray, binary, ox: int, oy: int, out: list, border_ok=(False, False, False, False)):
+    def _candidates(self, gray, binary, ox: int, oy: int, out: list) -> None:
         """Analyse the external contours of ``binary`` (a window of ``gray`` at offset ``ox, oy``)."""
         p = self.params
         lo, hi = p.area_bounds
@@ -503,37 +504,13 @@ def order_two_rectangles(points, model_xy=None, max_points: int = 12) -> Pattern
         raise ValueError(f"points: at most {max_points} blobs (filter first), got {len(pts)}")
     corners = _hull_corners(model)
     mc = model[corners].astype(np.float32)
-    best = None
-    for quad in itertools.combinations(range(len(pts)), 4):
-        q = pts[list(quad)]
-        c = q.mean(axis=0)
-        ang = np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0])
-        q = q[np.argsort(ang)]  # cyclic order (counter-clockwise in a y-down image = clockwise on screen)
-        e0 = np.roll(q, -1, 0) - q
-        e1 = np.roll(e0, -1, 0)
-        cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
-        if not (np.all(cross > 0) or np.all(cross < 0)):
-            continue  # not a convex quadrilateral
-        for rev in (False, True):
-            qq = q[::-1] if rev else q
-            for shift in range(4):
-                img = np.roll(qq, shift, axis=0).astype(np.float32)
-                Hh = cv2.getPerspectiveTransform(mc, img)
-                # viewed from the front (z_o toward the camera, image v down), det ∂(u,v)/∂(x,y) < 0
-                cen = model.mean(axis=0)
-                J = _jac_h(Hh, cen)
-                if np.linalg.det(J) >= 0:
-                    continue
-                pred = _apply_h(Hh, model)
-                if not np.all(np.isfinite(pred)):
-                    continue
-                spacing = _min_spacing(pred)
-                idx, dist = match_to_predictions(pts, pred, 0.15 * spacing)
-                k = int(np.count_nonzero(idx >= 0))
-                rms = float(np.sqrt(np.nanmean(dist**2))) if k else np.inf
-                key = (-k, rms)
-                if best is None or key < best[0]:
-                    best = (key, idx.copy(), Hh)
+    # the model's hull corners image onto hull vertices of the detections (a projective map of points in
+    # front of the camera keeps convex hulls), so try those first; an extra blob outside the pattern can
+    # hide a corner, then fall back to all 4-subsets
+    hull = sorted(cv2.convexHull(pts.astype(np.float32), returnPoints=False).ravel().tolist())
+    best = _search_quads(pts, model, mc, itertools.combinations(hull, 4))
+    if best is None or -best[0][0] < n:
+        best = _search_quads(pts, model, mc, itertools.combinations(range(len(pts)), 4))
     if best is None or -best[0][0] < n:
         raise ValueError("points: no assignment explains all landmarks of the pattern")
     (_, rms), idx, Hh = best
@@ -551,6 +528,41 @@ def order_two_rectangles(points, model_xy=None, max_points: int = 12) -> Pattern
         ordered, alt = alt, ordered
         Hh = Hh @ np.diag([-1.0, -1.0, 1.0])
     return PatternOrder(ordered, alt, Hh, rms)
+
+
+def _search_quads(pts, model, mc, quads):
+    best = None
+    cen = model.mean(axis=0)
+    for quad in quads:
+        q = pts[list(quad)]
+        c = q.mean(axis=0)
+        ang = np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0])
+        q = q[np.argsort(ang)]  # cyclic order (counter-clockwise in a y-down image = clockwise on screen)
+        e0 = np.roll(q, -1, 0) - q
+        e1 = np.roll(e0, -1, 0)
+        cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
+        if not (np.all(cross > 0) or np.all(cross < 0)):
+            continue  # not a convex quadrilateral
+        for rev in (False, True):
+            qq = q[::-1] if rev else q
+            for shift in range(4):
+                img = np.roll(qq, shift, axis=0).astype(np.float32)
+                Hh = cv2.getPerspectiveTransform(mc, img)
+                # viewed from the front (z_o toward the camera, image v down), det ∂(u,v)/∂(x,y) < 0
+                J = _jac_h(Hh, cen)
+                if np.linalg.det(J) >= 0:
+                    continue
+                pred = _apply_h(Hh, model)
+                if not np.all(np.isfinite(pred)):
+                    continue
+                spacing = _min_spacing(pred)
+                idx, dist = match_to_predictions(pts, pred, 0.15 * spacing)
+                k = int(np.count_nonzero(idx >= 0))
+                rms = float(np.sqrt(np.nanmean(dist**2))) if k else np.inf
+                key = (-k, rms)
+                if best is None or key < best[0]:
+                    best = (key, idx.copy(), Hh)
+    return best
 
 
 def _jac_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
