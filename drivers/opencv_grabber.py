@@ -513,6 +513,14 @@ class OpenCVGrabber(FrameGrabber):
                     continue
                 nxt = self._next()
                 if nxt is None:
+                    # the stream is gone when the next frame is due and does not come: the last frame stays
+                    # readable for one period, as it would from a camera
+                    if self._last_t is not None:
+                        while not self._stop.is_set():
+                            wait = (self._last_t + self.period_ns - self.clock.now_ns()) / 1e9
+                            if wait <= 0:
+                                break
+                            self._stop.wait(min(wait, 0.05))
                     self._eof = True
                     self.counters.extra["eof"] = True
                     return

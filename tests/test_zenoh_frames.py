@@ -193,3 +193,34 @@ def test_bench_frames_smoke():
     assert set(lat) == {"p50", "p99"}
     assert info["samples"] >= info["published"] // 2 and info["lost"] == 0
     assert 0 < lat["p50"] <= lat["p99"] < 500  # loopback; generous for a loaded 2-core machine
+
+
+def test_cli_streams_a_video_file(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    import cv2
+
+    path = tmp_path / "clip.avi"
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 26.0, (160, 120))
+    for i in range(8):
+        wr.write(np.full((120, 160, 3), 20 * i + 10, np.uint8))
+    wr.release()
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    g = ZenohFrameGrabber("cli", config=zenoh_config(listen=[ep]), expect_shape=(120, 160))
+    with g:
+        g.configure().activate()
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        out = subprocess.run(
+            [sys.executable, "-m", "drivers.zenoh_frames", "publish", "--video", str(path), "--gray",
+             "--robot", "cli", "--connect", ep, "--seconds", "15"],
+            capture_output=True, text=True, timeout=30, env=env,
+        )
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "'published': 8" in out.stdout
+        assert wait_until(lambda: g.counters.received == 8, 5.0), g.counters
+        f = g.read()
+        assert f.seq == 7 and f.image.shape == (120, 160) and abs(int(np.median(f.image)) - 150) < 4
+        assert g.counters.lost == 0 and g.counters.dropped_malformed == 0
