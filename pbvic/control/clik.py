@@ -1,0 +1,251 @@
+"""Closed-loop inverse kinematics with damped least squares and variable damping (MATH.md §7).
+
+    e_P = p_r − p_e(q_c) ,   e_O = vec(Q_r ⊗ Q_e*)   (Q_r in the hemisphere of Q_e)
+    v   = [ṗ_r + K_P e_P ; ω_r + K_O e_O]
+    q̇   = J_sᵀ (J_s J_sᵀ + λ² I)⁻¹ v_s ,   λ² = (1 − (σ_min/ε_s)²) λ²_max if σ_min < ε_s else 0
+    q_c ← clamp(q_c + T clamp(q̇))
+
+``J_s`` and ``v_s`` are J (tip, LOCAL_WORLD_ALIGNED) and v with the angular rows multiplied by a
+characteristic length ``ℓ`` (0.3 m), so that σ_min mixes consistent units (m/rad); with λ = 0 the result
+is the same as J⁻¹v.
+
+σ_min is the expensive part, and an SVD per tick is not affordable. J is square (6×6), so with λ = 0
+``q̇ = J⁻¹ v`` (the scaling cancels). Each tick solves ``J X = [v | S⁻¹]`` by one LU (LAPACK ``dgesv``),
+``S = diag(1,1,1,ℓ,ℓ,ℓ)``: the first column is q̇, the others are ``J_s⁻¹``. Because
+``‖J_s⁻¹‖_F² = Σ 1/σ_i² ≤ 6/σ_min²``, the bound ``σ_min² ≥ 1/‖J_s⁻¹‖_F²`` is within a factor √6 in σ.
+When that bound already exceeds ``ε_s²`` no damping is needed and nothing else is computed. Otherwise (or if
+the LU is singular) the eigenvalues of ``J_s J_sᵀ`` are computed (``dsyev``) and, if σ_min < ε_s, the damped
+system ``(J_s J_sᵀ + λ²I) y = v_s`` is solved by Cholesky (``dposv``), ``q̇ = J_sᵀ y``.
+
+Joint rates are limited by scaling the whole q̇ (keeps the Cartesian direction), joint positions by
+clipping to the model's limits (minus a margin).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import lapack
+
+from pbvic.kinematics import Kinematics
+
+__all__ = ["ClikParams", "Clik", "rot_to_quat_floats"]
+
+_dposv = lapack.dposv
+_dsyev = lapack.dsyev
+_dgesv = lapack.dgesv
+
+
+def _num(x, name, *, positive=True, nonneg=False):
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {x!r}") from None
+    if not math.isfinite(v) or (positive and not nonneg and v <= 0.0) or (nonneg and v < 0.0):
+        raise ValueError(f"{name}: expected a {'non-negative' if nonneg else 'positive'} finite number, got {x!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class ClikParams:
+    K_P: float = 500.0  # [1/s]
+    K_O: float = 1000.0  # [1/s]; e_O ≈ ½ rotation vector, so the loop gain is K_O/2 (MATH §7)
+    eps_s: float = 0.05  # σ_min threshold of the scaled Jacobian [m/rad]
+    lambda_max: float = 0.05  # [m/rad]
+    char_length: float = 0.3  # ℓ [m]
+    dt: float = 0.001  # [s]
+    dq_max: object = 3.0  # joint-rate limit [rad/s], scalar or per joint (the model has no velocity limits)
+    limit_margin: float = 0.0  # [rad] kept from the model's position limits
+
+    def __post_init__(self):
+        for n in ("K_P", "K_O", "eps_s", "char_length", "dt"):
+            object.__setattr__(self, n, _num(getattr(self, n), n))
+        object.__setattr__(self, "lambda_max", _num(self.lambda_max, "lambda_max", nonneg=True))
+        object.__setattr__(self, "limit_margin", _num(self.limit_margin, "limit_margin", nonneg=True))
+        d = np.asarray(self.dq_max, dtype=float)
+        if d.ndim > 1 or d.size == 0 or not np.all(np.isfinite(d)) or np.any(d <= 0):
+            raise ValueError(f"dq_max: expected a positive finite scalar or vector, got {self.dq_max!r}")
+        if self.dt * self.K_P >= 2.0 or self.dt * self.K_O / 2.0 >= 2.0:
+            raise ValueError(f"K_P, K_O: discrete stability needs dt·K_P < 2 and dt·K_O/2 < 2 (MATH §7), "
+                             f"got dt={self.dt}, K_P={self.K_P}, K_O={self.K_O}")
+
+
+def rot_to_quat_floats(R) -> tuple[float, float, float, float]:
+    """Shepperd's method on a nested-list / array 3×3 rotation, returning [w,x,y,z] floats (w ≥ 0)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tr = r00 + r11 + r22
+    if tr > r00 and tr > r11 and tr > r22:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300))
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 >= r22:
+        s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300))
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300))
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return w * n, x * n, y * n, z * n
+
+
+class Clik:
+    """CLIK integrator; state ``q_c`` (the joint set-point). Diagnostics of the last step:
+    ``sigma_min`` (NaN when the cheap bound made it unnecessary), ``lambda2``, ``e_P``, ``e_O``
+    (float lists), ``rate_limited``, ``pos_limited``, ``eig_evals`` (counters)."""
+
+    def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None):
+        self.kin = kin
+        self.params = params if params is not None else ClikParams()
+        P = self.params
+        n = kin.nv
+        if n != 6:
+            raise ValueError(f"Clik: needs a 6-joint arm (square 6×n DLS), got n={n}")
+        dq = np.broadcast_to(np.asarray(P.dq_max, dtype=float), (n,)).astype(float)
+        self._dq_max_inv_l = (1.0 / dq).tolist()
+        self.q_lo = kin.q_min + P.limit_margin
+        self.q_hi = kin.q_max - P.limit_margin
+        self._lo_l = self.q_lo.tolist()
+        self._hi_l = self.q_hi.tolist()
+        if np.any(self.q_lo >= self.q_hi):
+            raise ValueError("limit_margin: leaves no room inside the joint limits")
+        ell = P.char_length
+        self._row_scale = np.array([1.0, 1.0, 1.0, ell, ell, ell]).reshape(6, 1)
+        self._Js = np.zeros((6, n))
+        self._A = np.zeros((6, 6))
+        self._v = np.zeros(6)
+        self._qd = np.zeros(n)
+        self._B = np.zeros((6, 7), order="F")
+        self._B[:, 1:] = np.diag([1.0, 1.0, 1.0, 1.0 / ell, 1.0 / ell, 1.0 / ell])
+        self.q_c = np.zeros(n)
+        self._q_l = [0.0] * n  # float mirror of q_c for the per-joint clamping
+        self.dq = self._qd
+        self.sigma_min = float("nan")
+        self.lambda2 = 0.0
+        self.e_P = [0.0, 0.0, 0.0]
+        self.e_O = [0.0, 0.0, 0.0]
+        self.rate_limited = 0
+        self.pos_limited = 0
+        self.eig_evals = 0
+        self.steps = 0
+        self._eps2 = P.eps_s * P.eps_s
+        self._lmax2 = P.lambda_max * P.lambda_max
+        self._bound_k = 5.0**5
+        if q0 is not None:
+            self.reset(q0)
+
+    def reset(self, q0) -> None:
+        q0 = self.kin.check_q(q0, "q0")
+        np.clip(q0, self.q_lo, self.q_hi, out=self.q_c)
+        self._q_l[:] = self.q_c.tolist()
+        self._qd[:] = 0.0
+
+    # --- validated entry ------------------------------------------------------------------------------------
+    def step(self, p_r, q_r, v_r, w_r) -> np.ndarray:
+        """One CLIK step toward ``p_r, q_r`` ([w,x,y,z]) with feed-forward ``v_r, w_r``; returns a copy of q_c."""
+        vals = []
+        for x, n, name in ((p_r, 3, "p_r"), (q_r, 4, "q_r"), (v_r, 3, "v_r"), (w_r, 3, "w_r")):
+            a = np.asarray(x, dtype=float)
+            if a.shape != (n,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"{name}: expected a finite vector of shape ({n},), got {x!r}")
+            vals.append(a.tolist())
+        nq = math.sqrt(sum(c * c for c in vals[1]))
+        if abs(nq - 1.0) > 1e-6:
+            raise ValueError(f"q_r: expected a unit quaternion, got norm {nq}")
+        self._step(*vals)
+        return self.q_c.copy()
+
+    # --- kernel ---------------------------------------------------------------------------------------------
+    def _step(self, p_r, q_r, v_r, w_r) -> None:
+        P = self.params
+        kin = self.kin
+        kin.update(self.q_c)
+        pe0, pe1, pe2 = kin.p_tip.tolist()
+        ew, ex, ey, ez = rot_to_quat_floats(kin.R_tip.tolist())
+        rw, rx, ry, rz = q_r
+        if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
+            rw, rx, ry, rz = -rw, -rx, -ry, -rz
+        # e_O = η_e ε_r − η_r ε_e − ε_r × ε_e
+        eo0 = ew * rx - rw * ex - (ry * ez - rz * ey)
+        eo1 = ew * ry - rw * ey - (rz * ex - rx * ez)
+        eo2 = ew * rz - rw * ez - (rx * ey - ry * ex)
+        ep0, ep1, ep2 = p_r[0] - pe0, p_r[1] - pe1, p_r[2] - pe2
+        self.e_P[0], self.e_P[1], self.e_P[2] = ep0, ep1, ep2
+        self.e_O[0], self.e_O[1], self.e_O[2] = eo0, eo1, eo2
+        kp, ko = P.K_P, P.K_O
+        v = (
+            v_r[0] + kp * ep0,
+            v_r[1] + kp * ep1,
+            v_r[2] + kp * ep2,
+            w_r[0] + ko * eo0,
+            w_r[1] + ko * eo1,
+            w_r[2] + ko * eo2,
+        )
+        B = self._B
+        B[:, 0] = v
+        lam2 = 0.0
+        self.sigma_min = float("nan")
+        _, _, X, info = _dgesv(kin.J_tip, B)
+        if info == 0:
+            xl = X.ravel(order="F").tolist()
+            qd = xl[:6]
+            fro = 0.0
+            for a in xl[6:]:
+                fro += a * a
+            need_eig = fro * self._eps2 > 1.0  # the bound 1/‖J_s⁻¹‖_F² does not prove σ_min ≥ ε_s
+        else:
+            need_eig = True
+        if need_eig:
+            self.eig_evals += 1
+            Js, A = self._Js, self._A
+            np.multiply(kin.J_tip, self._row_scale, out=Js)
+            np.dot(Js, Js.T, out=A)
+            mu = max(float(_dsyev(A, compute_v=0)[0][0]), 0.0)
+            self.sigma_min = math.sqrt(mu)
+            if mu < self._eps2 or info != 0:
+                lam2 = max((1.0 - mu / self._eps2) * self._lmax2, 1e-12)
+                A.flat[::7] += lam2
+                ell = P.char_length
+                vs = self._v
+                vs[:] = v
+                vs[3:] *= ell
+                _, y, info2 = _dposv(A, vs)
+                if info2 != 0:  # A + λ²I is PD for finite input; anything else: do not move
+                    self.lambda2 = lam2
+                    return
+                qd = np.dot(Js.T, y).tolist()
+        self.lambda2 = lam2
+        # joint-rate limit by uniform scaling (keeps the Cartesian direction), then the position limits
+        dqi = self._dq_max_inv_l
+        r = 0.0
+        for i in range(6):
+            a = abs(qd[i]) * dqi[i]
+            if a > r:
+                r = a
+        if r > 1.0:
+            k = 1.0 / r
+            qd = [k * a for a in qd]
+            self.rate_limited += 1
+        dt = P.dt
+        q = self._q_l
+        lo, hi = self._lo_l, self._hi_l
+        clipped = False
+        for i in range(6):
+            a = q[i] + dt * qd[i]
+            if a < lo[i]:
+                a = lo[i]
+                clipped = True
+            elif a > hi[i]:
+                a = hi[i]
+                clipped = True
+            q[i] = a
+        if clipped:
+            self.pos_limited += 1
+        self.q_c[:] = q
+        self._qd[:] = qd
+        self.steps += 1
