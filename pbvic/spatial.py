@@ -64,6 +64,16 @@ def _as_matrix(x, shape: tuple[int, int], name: str) -> np.ndarray:
     return a
 
 
+def _as_scalar(x, name: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
+        if not (isinstance(x, np.ndarray) and x.shape == ()):
+            raise ValueError(f"{name}: expected a finite number, got {x!r}")
+    v = float(x)
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: expected a finite number, got {v}")
+    return v
+
+
 def _as_quat(q, name: str = "quaternion") -> np.ndarray:
     a = as_vector(q, 4, name)
     n = math.sqrt(float(a @ a))
@@ -87,9 +97,7 @@ def skew(a) -> np.ndarray:
 
 def E_matrix(eta: float, eps) -> np.ndarray:
     """``E(η, ε) = η I − S(ε)`` (MATH §1.3, §6.2)."""
-    eta = float(eta)
-    if not math.isfinite(eta):
-        raise ValueError(f"E_matrix: eta must be finite, got {eta}")
+    eta = _as_scalar(eta, "E_matrix eta")
     return eta * _I3 - _skew(as_vector(eps, 3, "E_matrix eps"))
 
 
@@ -142,8 +150,8 @@ def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def quat_mul(p, q) -> np.ndarray:
-    """Hamilton product ``p ⊗ q``; ``R(p ⊗ q) = R(p) R(q)``."""
-    return _quat_mul(_as_quat(p, "quat_mul p"), _as_quat(q, "quat_mul q"))
+    """Hamilton product ``p ⊗ q``; ``R(p ⊗ q) = R(p) R(q)``. Any quaternions (pure ones too, e.g. ``(0, ω)``)."""
+    return _quat_mul(as_vector(p, 4, "quat_mul p"), as_vector(q, 4, "quat_mul q"))
 
 
 def quat_conj(q) -> np.ndarray:
@@ -250,9 +258,9 @@ def quat_slerp(q0, q1, t: float) -> np.ndarray:
     """Spherical linear interpolation along the shorter arc; ``t`` in ``[0, 1]``."""
     q0 = quat_normalize(q0)
     q1 = quat_normalize(q1)
-    t = float(t)
-    if not math.isfinite(t):
-        raise ValueError(f"quat_slerp t: expected a finite number, got {t}")
+    t = _as_scalar(t, "quat_slerp t")
+    if not -1e-12 <= t <= 1.0 + 1e-12:
+        raise ValueError(f"quat_slerp t: expected a number in [0, 1], got {t}")
     return _quat_slerp(q0, q1, t)
 
 
@@ -260,12 +268,14 @@ def _quat_slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
     d = float(q0 @ q1)
     if d < 0.0:
         q1, d = -q1, -d
-    if d > 0.9995:  # nearly parallel: normalised lerp is exact to 1e-7 and avoids 0/0
-        q = q0 + t * (q1 - q0)
-        return q / math.sqrt(float(q @ q))
-    th = math.acos(min(d, 1.0))
-    s = math.sin(th)
-    return (math.sin((1.0 - t) * th) / s) * q0 + (math.sin(t * th) / s) * q1
+    # θ from atan2 stays accurate for small arcs, where acos(d) loses half the digits
+    perp = q1 - d * q0
+    sn = math.sqrt(float(perp @ perp))
+    if sn < 1e-15:
+        return q0.copy()
+    th = math.atan2(sn, d)
+    q = math.cos(t * th) * q0 + (math.sin(t * th) / sn) * perp
+    return q / math.sqrt(float(q @ q))
 
 
 # --- rotation matrices ------------------------------------------------------------------------------------
@@ -303,8 +313,11 @@ def make_T(R, p) -> np.ndarray:
 
 
 def inv_T(T) -> np.ndarray:
-    """Inverse of a homogeneous transform."""
+    """Inverse of a rigid homogeneous transform."""
     T = _as_matrix(T, (4, 4), "inv_T T")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - _I3).max() > 1e-6 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-12:
+        raise ValueError("inv_T T: expected a rigid transform [[R, p], [0, 1]] with R a rotation")
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]

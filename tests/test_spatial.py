@@ -294,7 +294,6 @@ BAD_CALLS = {
     "skew shape": lambda: sp.skew(np.zeros(2)),
     "quat_mul nan": lambda: sp.quat_mul(Q1, NANQ),
     "quat_mul shape": lambda: sp.quat_mul(np.zeros(3), Q1),
-    "quat_mul zero": lambda: sp.quat_mul(np.zeros(4), Q1),
     "quat_conj inf": lambda: sp.quat_conj(INFQ),
     "quat_conj shape": lambda: sp.quat_conj(np.zeros((2, 2))),
     "quat_normalize zero": lambda: sp.quat_normalize(np.zeros(4)),
@@ -354,3 +353,11 @@ def test_every_public_function_is_covered():
 def test_bad_input_raises_value_error(name):
     with pytest.raises(ValueError):
         BAD_CALLS[name]()
+
+
+def test_quat_mul_takes_pure_quaternions():
+    # Q̇ = ½ (0, ω) ⊗ Q (MATH §1.3) needs the product of a pure quaternion, which is not unit
+    w = np.array([0.3, -0.2, 0.5])
+    q = sp.quat_exp([0.1, 0.2, -0.3])
+    qdot = 0.5 * sp.quat_mul(np.r_[0.0, w], q)
+    assert np.allclose(qdot, 0.5 * sp.E_omega(q).T @ w, atol=1e-15)
