@@ -313,7 +313,7 @@ class CanFTSensor(ForceTorqueSensor):
         self._thread: threading.Thread | None = None
         self._last_send_done = 0.0
         #: no request starts sooner than this after the previous send returned (half a period by default)
-        self.min_request_gap_s = min_request_gap_s if min_request_gap_s is not None else 0.5 / rate_hz
+        self.min_request_gap_s = min_request_gap_s  # None: half a period (set at configure)
         for k in ("delayed_polls", "requests", "send_errors", "missed_polls", "late_replies", "unmatched_half", "unexpected",
                   "foreign", "status_errors", "listener_errors"):
             self.counters.extra[k] = 0
@@ -346,6 +346,8 @@ class CanFTSensor(ForceTorqueSensor):
             )
         if self.reply_timeout_s is None:
             self.reply_timeout_s = max(0.005, 5.0 / self.rate_hz)
+        if self.min_request_gap_s is None:
+            self.min_request_gap_s = 0.5 / self.rate_hz
 
     def _where(self) -> str:
         return (f"interface {self.interface!r} channel {self.channel!r} base_id 0x{self.base_id:02X} "

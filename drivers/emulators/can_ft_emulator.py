@@ -113,8 +113,8 @@ class CanFTEmulator:
         rng = np.random.default_rng(seed)
         # gauge counts -> wrench: ~5e-3 N and ~2e-4 N·m per count, strongly coupled like a real sensor
         m = np.eye(6) + 0.2 * rng.uniform(-1, 1, (6, 6))
-        m[0:3] *= 5e-3 * self.cpf
-        m[3:6] *= 2e-4 * self.cpt
+        m[0:3] *= 5e-3 * self.cpf / _FORCE_SI[force_unit]  # a calibration in lbf stores lbf per count
+        m[3:6] *= 2e-4 * self.cpt / _TORQUE_SI[torque_unit]
         self.matrix = m.astype(np.float32)  # what the board stores and sends
         self.C = self.matrix.astype(np.float64)
         self.C[0:3] *= _FORCE_SI[force_unit] / self.cpf

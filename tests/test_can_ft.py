@@ -1,0 +1,293 @@
+"""CanFTSensor (ATI Net CANbus OEM) against its emulator on python-can's in-process ``virtual`` bus."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+from drivers.can_ft import CanFTSensor, OemGaugeAssembler, frame_bits, required_bitrate
+from drivers.emulators.can_ft_emulator import CanFTEmulator, CanFTFaults
+from pbvic.interfaces import LifecycleState
+from pbvic.types import Status
+
+_ids = itertools.count()
+
+
+@pytest.fixture
+def channel(request):
+    return f"test-canft-{request.node.name}-{next(_ids)}"
+
+
+@pytest.fixture
+def emulators():
+    made = []
+
+    def make(channel, **kw):
+        e = CanFTEmulator(channel, **kw).start()
+        made.append(e)
+        return e
+
+    yield make
+    for e in made:
+        e.stop()
+
+
+@pytest.fixture
+def sensors():
+    made = []
+
+    def make(channel, **kw):
+        s = CanFTSensor(interface="virtual", channel=channel, **kw)
+        made.append(s)
+        return s
+
+    yield make
+    for s in made:
+        s.close()
+
+
+def wait_until(pred, timeout=3.0, step=0.001):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+def test_bus_budget_arithmetic():
+    assert frame_bits(0, False) == 47 and frame_bits(8, False) == 111 and frame_bits(6, False) == 95
+    assert frame_bits(0) == 55 and frame_bits(8) == 135 and frame_bits(6) == 115
+    assert required_bitrate(1000.0) == 305_000
+    assert required_bitrate(1000.0, worst_case_stuffing=False) == 253_000
+
+
+def test_streams_5s_at_1khz_exact_values(channel, emulators, sensors):
+    emu = emulators(channel, seed=11)
+    s = sensors(channel, history=20_000)
+    s.configure()
+    assert s.serial == "FT12345" and s.firmware == (2, 1, 7)
+    assert np.array_equal(s.C, emu.C)
+    s.activate()
+    ok_reads = 0
+    t_end = time.monotonic() + 5.0
+    while time.monotonic() < t_end:
+        ok_reads += s.read().status is Status.OK
+        time.sleep(0.001)
+    s.close()  # settles: waits for the last reply, then every unanswered request counts as lost
+    c, e = s.counters, emu.counters
+    req = c.extra["requests"]
+    assert req == e["requests"]
+    assert req >= 0.95 * 5000, f"{req} requests in 5 s (missed polls {c.extra['missed_polls']})"
+    assert c.received + c.lost == req
+    assert c.lost == e["requests"] - e["replies"] + c.extra["late_replies"]
+    assert c.lost / req < 0.005
+    assert c.duplicates == 0 and c.dropped_malformed == 0 and c.extra["unmatched_half"] == 0
+    assert ok_reads > 0.9 * 5000 * 0.5
+    hist = list(s.history)
+    assert len(hist) == c.received
+    bound = 0.5 * np.sum(np.abs(emu.C), axis=1) + 1e-12  # gauge rounding, per axis
+    for w in hist:
+        got = np.concatenate([w.force, w.torque])
+        assert np.array_equal(got, emu.expected_wrench(w.seq))
+        assert np.all(np.abs(got - emu.truth_wrench(w.seq)) <= bound)
+    assert e["clipped"] == 0
+
+
+def test_faults_counted_exactly(channel, emulators, sensors):
+    f = CanFTFaults(drop_first={100}, drop_second={150}, no_reply={200}, duplicate={250}, corrupt_dlc={300},
+                    wrong_id={350}, swap={400}, status={450: 0x8040})
+    emu = emulators(channel, faults=f)
+    s = sensors(channel, history=5000)
+    s.configure().activate()
+    assert wait_until(lambda: emu.counters["requests"] >= 600, timeout=10)
+    s.close()
+    c, x, e = s.counters, s.counters.extra, emu.counters
+    broken = {"dropped_first", "dropped_second", "no_reply", "corrupt_dlc", "wrong_id", "swapped"}
+    assert all(e[k] == 1 for k in broken) and e["duplicated"] == 1
+    assert c.lost == len(broken) + x["late_replies"]
+    assert c.received + c.lost == e["requests"]
+    assert c.duplicates == e["duplicated"]
+    # halves: f1 alone (drop_first, corrupt first, wrong-id first), f0 replaced (drop_second), swap (both)
+    assert x["unmatched_half"] == 1 + 1 + 1 + 1 + 2
+    assert c.dropped_malformed == e["corrupt_dlc"]
+    assert x["unexpected"] == e["wrong_id"]
+    assert x["status_errors"] == e["status_injected"] == 1
+    errs = [w for w in s.history if w.status is Status.ERROR]
+    assert [w.seq for w in errs] == [450]
+    assert s.last_fault_word == 0x8040 and "bad active calibration" in __import__(
+        "drivers.can_ft", fromlist=["decode_status"]).decode_status(0x8040)
+    lost_seqs = {100, 150, 200, 300, 350, 400}
+    assert lost_seqs.isdisjoint(w.seq for w in s.history)
+    for w in s.history:
+        assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
+
+
+def test_stale_when_board_stops_answering_and_recovery(channel, emulators, sensors):
+    emu = emulators(channel)
+    s = sensors(channel, stale_after_s=0.003, lost_after_s=0.2)
+    s.configure().activate()
+    assert wait_until(lambda: s.read().ok)
+    emu.mute()
+    time.sleep(0.002)
+    last = s.read()
+    t_stale = None
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        if s.read().status is Status.STALE:
+            t_stale = time.monotonic_ns()
+            break
+        time.sleep(0.0002)
+    assert t_stale is not None
+    assert (t_stale - last.t_ns) * 1e-9 <= 0.003 + 0.001 + 0.001
+    assert wait_until(lambda: s.read().status is Status.LOST, timeout=1.0)
+    lost = s.counters.lost
+    assert lost > 0
+    # polling never stops, so the board is back with the next request: no reconnect needed
+    emu.unmute()
+    assert wait_until(lambda: s.read().ok, timeout=1.0)
+
+
+def test_bias_under_constant_load(channel, emulators, sensors):
+    load = [15.0, -4.0, 25.0, 0.6, -0.2, 0.1]
+    emu = emulators(channel, wrench=load)
+    s = sensors(channel)
+    s.configure().activate()
+    assert wait_until(lambda: s.read().ok)
+    r = s.read()
+    bound = 0.5 * np.sum(np.abs(emu.C), axis=1) + 1e-12
+    assert np.all(np.abs(np.concatenate([r.force, r.torque]) - load) <= bound)
+    assert wait_until(lambda: len(s._gauges) == s.bias_samples)
+    assert s.bias()
+    time.sleep(0.01)
+    r = s.read()
+    assert r.ok
+    assert np.max(np.abs(r.force)) < 1e-9 and np.max(np.abs(r.torque)) < 1e-9
+    s.clear_bias()
+    time.sleep(0.01)
+    assert np.allclose(s.read().force, load[:3], atol=0.1)
+
+
+def test_poll_on_read_mode(channel, emulators, sensors):
+    emu = emulators(channel)
+    s = sensors(channel, poll="read", history=2000)
+    s.configure().activate()
+    ok = 0
+    for _ in range(300):
+        ok += s.read().ok
+        time.sleep(0.001)
+    s.close()
+    assert s.counters.extra["requests"] == emu.counters["requests"] >= 250
+    assert s.counters.received >= 0.95 * s.counters.extra["requests"]
+    assert ok > 150
+    for w in s.history:
+        assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
+
+
+def test_close_stops_polling(channel, emulators, sensors):
+    emu = emulators(channel)
+    s = sensors(channel)
+    s.configure().activate()
+    assert wait_until(lambda: emu.counters["requests"] > 50)
+    s.close()
+    n = emu.counters["requests"]
+    time.sleep(0.05)
+    assert emu.counters["requests"] == n
+    assert s.state is LifecycleState.FINALIZED and s.read().status is Status.LOST
+
+
+# --- configuration errors --------------------------------------------------------------------------------
+def test_bitrate_too_low_is_a_configuration_error(channel, sensors):
+    s = sensors(channel, bitrate=250_000)
+    with pytest.raises(ValueError, match="'bitrate' = 250000.*'rate_hz' = 1000"):
+        s.configure()
+    assert s.state is LifecycleState.ERROR
+
+
+def test_bitrate_500k_fits(channel, emulators, sensors):
+    emulators(channel)
+    s = sensors(channel, bitrate=500_000)
+    s.configure()
+    s2 = sensors(channel + "x", bitrate=500_000, rate_hz=2000.0)
+    with pytest.raises(ValueError, match="bitrate"):
+        s2.configure()
+
+
+@pytest.mark.parametrize(
+    "kw, key",
+    [({"base_id": 0x80}, "base_id"), ({"base_id": -1}, "base_id"), ({"poll": "stream"}, "poll"),
+     ({"rate_hz": 0}, "rate_hz"), ({"max_bus_load": 1.5}, "max_bus_load"), ({"calibration_index": 16},
+                                                                              "calibration_index")],
+)
+def test_bad_settings_name_the_key(channel, sensors, kw, key):
+    s = sensors(channel, **kw)
+    with pytest.raises(ValueError, match=f"'{key}'"):
+        s.configure()
+
+
+def test_no_board_on_the_bus(channel, sensors):
+    s = sensors(channel, config_timeout_s=0.02, config_retries=2)
+    with pytest.raises(ConnectionError, match=f"READ_MATRIX row 0.*channel '{channel}' base_id 0x20"):
+        s.configure()
+
+
+def test_wrong_base_id(channel, emulators, sensors):
+    emulators(channel, base_id=0x20)
+    s = sensors(channel, base_id=0x21, config_timeout_s=0.02, config_retries=1)
+    with pytest.raises(ConnectionError, match="base_id 0x21"):
+        s.configure()
+
+
+def test_unknown_interface(channel, sensors):
+    s = CanFTSensor(interface="no-such-interface", channel=channel)
+    with pytest.raises(ConnectionError, match="interface 'no-such-interface'"):
+        s.configure()
+
+
+@pytest.mark.parametrize(
+    "faults, exc, match",
+    [
+        (CanFTFaults(nan_matrix=True), ValueError, "matrix row 3 has a non-finite entry"),
+        (CanFTFaults(zero_cpu=True), ValueError, "counts per force/torque = 0/"),
+        (CanFTFaults(unit_codes=(9, 3)), ValueError, "force unit code 9 is unknown"),
+        (CanFTFaults(unit_codes=(2, 0)), ValueError, "torque unit code 0 is unknown"),
+        (CanFTFaults(silent_calibration=True), ConnectionError, "no answer to READ_MATRIX"),
+    ],
+)
+def test_calibration_faults(channel, emulators, sensors, faults, exc, match):
+    emulators(channel, faults=faults)
+    s = sensors(channel, config_timeout_s=0.02, config_retries=1)
+    with pytest.raises(exc, match=match):
+        s.configure()
+    assert s.state is LifecycleState.ERROR
+
+
+def test_units_converted_to_si(channel, emulators, sensors):
+    load = [10.0, -20.0, 5.0, 1.0, 0.5, -0.25]
+    emu = emulators(channel, force_unit=1, torque_unit=1, wrench=load)  # lbf, lbf-in
+    s = sensors(channel)
+    s.configure().activate()
+    assert wait_until(lambda: s.read().ok)
+    r = s.read()
+    assert np.array_equal(s.C, emu.C)
+    bound = 0.5 * np.sum(np.abs(emu.C), axis=1) + 1e-12
+    assert np.all(np.abs(np.concatenate([r.force, r.torque]) - load) <= bound)
+    assert emu.counters["clipped"] == 0
+
+
+def test_assembler_pairs_only_matching_halves():
+    a = OemGaugeAssembler(0x20)
+    f0 = bytes.fromhex("0000000100020003")
+    f1 = bytes.fromhex("000a000b000c")
+    assert a.feed(0x201, f1, timestamp=1.0) is None and a.unmatched_half == 1
+    assert a.feed(0x200, f0, timestamp=1.0) is None
+    assert a.feed(0x201, f1, timestamp=1.0001) == (0, (1, 10, 2, 11, 3, 12), 1.0)
+    a.feed(0x200, f0, timestamp=2.0)
+    assert a.feed(0x201, f1, timestamp=2.01) is None and a.unmatched_half == 3  # too far apart
+    assert a.feed(0x310, f0) is None and a.foreign == 1
+    assert a.feed(0x200, f0, is_extended_id=True) is None and a.foreign == 2
+    assert a.feed(0x20A, f0) is None and a.unexpected == 1
+    assert a.feed(0x200, f0[:7]) is None and a.malformed == 1
