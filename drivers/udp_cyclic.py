@@ -1,0 +1,731 @@
+"""Controller-clocked cyclic UDP server core (PROTOCOLS.md §3.8).
+
+The arm controller (C4G Open, KUKA RSI, ...) is the UDP *client* and the clock master: it sends one state
+datagram per cycle and expects one answer, sent to the datagram's source address, before its deadline. This
+module owns the socket and the per-cycle bookkeeping; a protocol *codec* owns the bytes:
+
+    recv_into (blocking, timeout) -> t_ns = time.monotonic_ns()   (stamped at arrival)
+      -> source check (lock to one client; others are counted as ``foreign`` and dropped)
+      -> codec.decode(view, t_ns) -> seq  (raises / returns None: malformed, counted, dropped, no reply)
+      -> SeqTracker.classify(seq)          (new / duplicate / reordered / too old; gaps = missed cycles)
+      -> codec.reply(kind, t_ns) -> bytes-like or None
+      -> sendto(source) ; reply latency > deadline -> ``late_replies``
+
+The loop never raises: every failure is a counter. A stream that is silent for ``lost_after_s`` and then
+resumes (from any source) is a *new stream*: the tracker is reset and ``codec.on_stream_reset`` is called
+(the C4G codec expects a fresh handshake, the RSI codec re-latches the start pose).
+
+Test hook: ``reply_delay_fn(seq) -> seconds`` delays (``inf``: suppresses) the reply of a packet, so tests can
+inject late or missing replies on the driver side and compare the counts with the emulator's.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import socket
+import threading
+import time
+from array import array
+from dataclasses import dataclass, field, asdict
+from typing import Callable
+
+__all__ = [
+    "Malformed",
+    "NEW",
+    "DUPLICATE",
+    "REORDERED",
+    "OLD",
+    "SeqTracker",
+    "CycleCounters",
+    "CyclicCodec",
+    "CyclicUdpServer",
+    "check_host",
+    "wrap_delta",
+]
+
+NEW, DUPLICATE, REORDERED, OLD = 0, 1, 2, 3
+
+
+class Malformed(ValueError):
+    """Raised by a codec's ``decode`` for a datagram it rejects; the core counts and drops it."""
+
+
+def check_host(host: str, setting: str = "host") -> str:
+    """Validate the bind address. Only loopback/explicit IPv4 literals are accepted (no name resolution)."""
+    if not isinstance(host, str):
+        raise ValueError(f"{setting}: expected an IPv4 address string, got {host!r}")
+    try:
+        ipaddress.IPv4Address(host)
+    except ValueError:
+        raise ValueError(f"{setting}: {host!r} is not an IPv4 address (e.g. '127.0.0.1')") from None
+    return host
+
+
+def wrap_delta(seq: int, last: int, lo: int, hi: int) -> int:
+    """Signed distance ``seq - last`` on a ring of the integers ``lo..hi`` (inclusive)."""
+    r = hi - lo + 1
+    d = (seq - last) % r
+    return d if d <= r // 2 else d - r
+
+
+class SeqTracker:
+    """Classifies sequence numbers of one stream and counts gaps, duplicates and reordering exactly.
+
+    A bitmask remembers the last ``window`` sequence numbers relative to the highest seen: a packet that
+    arrives late inside the window fills its gap (``missed`` is decremented, ``reordered`` incremented); one
+    already seen is a duplicate; one older than the window is ``too_old``.
+    """
+
+    def __init__(self, delta_fn: Callable[[int, int], int], window: int = 64):
+        self.delta_fn = delta_fn
+        self.window = window
+        self._full = (1 << window) - 1
+        self.missed = 0
+        self.duplicates = 0
+        self.reordered = 0
+        self.too_old = 0
+        self.last_gap = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.highest: int | None = None
+        self._mask = 0
+
+    def classify(self, seq: int) -> int:
+        self.last_gap = 0
+        if self.highest is None:
+            self.highest = seq
+            self._mask = 1
+            return NEW
+        d = self.delta_fn(seq, self.highest)
+        if d > 0:
+            self.last_gap = d - 1
+            self.missed += d - 1
+            self._mask = ((self._mask << d) | 1) & self._full if d < self.window else 1
+            self.highest = seq
+            return NEW
+        if d == 0:
+            self.duplicates += 1
+            return DUPLICATE
+        b = -d
+        if b >= self.window:
+            self.too_old += 1
+            return OLD
+        bit = 1 << b
+        if self._mask & bit:
+            self.duplicates += 1
+            return DUPLICATE
+        self._mask |= bit
+        self.missed -= 1
+        self.reordered += 1
+        return REORDERED
+
+
+@dataclass
+class CycleCounters:
+    """Per-stream counters of the cyclic core (all cumulative over the server's life)."""
+
+    received: int = 0  # datagrams from the locked source that decoded
+    malformed: int = 0  # rejected by the codec (size, content, non-finite)
+    foreign: int = 0  # datagrams from another source while a stream is live (a second client)
+    duplicates: int = 0
+    reordered: int = 0  # arrived after a newer one, filled its gap
+    too_old: int = 0  # older than the reorder window
+    missed: int = 0  # sequence gaps not filled (lost cycles)
+    replies_sent: int = 0
+    late_replies: int = 0  # reply sent later than ``deadline_s`` after the arrival stamp
+    suppressed_replies: int = 0  # test hook asked for no reply
+    send_errors: int = 0
+    recv_errors: int = 0
+    handler_errors: int = 0  # unexpected exception in the codec (a bug; counted, never raised)
+    recv_timeouts: int = 0
+    stream_starts: int = 0
+    streams_lost: int = 0  # silent for ``lost_after_s`` (counted once per silence)
+    max_latency_ns: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class CyclicCodec:
+    """Interface a protocol codec implements for :class:`CyclicUdpServer` (duck-typed)."""
+
+    def delta(self, seq: int, last: int) -> int:
+        return seq - last
+
+    def decode(self, view: memoryview, t_ns: int) -> int | None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def reply(self, kind: int, t_ns: int):  # pragma: no cover - interface
+        return None
+
+    def on_stream_reset(self, t_ns: int) -> None:
+        pass
+
+    def on_lost(self, t_ns: int) -> None:
+        pass
+
+
+class CyclicUdpServer:
+    """Bind, receive, stamp, decode, reply, count. One thread; ``start``/``stop`` are idempotent."""
+
+    def __init__(
+        self,
+        codec,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        deadline_s: float = 0.002,
+        lost_after_s: float = 0.1,
+        recv_timeout_s: float = 0.02,
+        max_packet: int = 2048,
+        reorder_window: int = 64,
+        name: str = "udp-cyclic",
+    ):
+        check_host(host)
+        if not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"port: expected an integer 0..65535, got {port!r}")
+        if not (deadline_s > 0 and math.isfinite(deadline_s)):
+            raise ValueError(f"deadline_s: expected a positive number of seconds, got {deadline_s!r}")
+        if not (lost_after_s > 0 and math.isfinite(lost_after_s)):
+            raise ValueError(f"lost_after_s: expected a positive number of seconds, got {lost_after_s!r}")
+        self.codec = codec
+        self.host, self.port_requested = host, port
+        self.deadline_ns = int(deadline_s * 1e9)
+        self.lost_after_ns = int(lost_after_s * 1e9)
+        self.recv_timeout_s = recv_timeout_s
+        self.name = name
+        self.counters = CycleCounters()
+        self.tracker = SeqTracker(codec.delta, reorder_window)
+        self.reply_delay_fn: Callable[[int], float] | None = None
+        self._buf = bytearray(max_packet + 1)  # +1: a datagram that fills it is too long
+        self._view = memoryview(self._buf)
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.source: tuple | None = None
+        self.t_last_ns = -1  # arrival of the last accepted datagram
+        self._lost_flag = False
+        self.latencies = array("q", [0]) * 8192  # ring of reply latencies [ns]
+        self._lat_i = 0
+        self._lat_n = 0
+
+    # --- socket ------------------------------------------------------------------------------------------
+    def open(self) -> int:
+        if self._sock is not None:
+            return self.port
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind((self.host, self.port_requested))
+        except OSError as exc:
+            s.close()
+            if getattr(exc, "errno", None) == 98:
+                raise ValueError(f"port: {self.port_requested} is already in use on {self.host}") from None
+            raise ValueError(f"host/port: cannot bind {self.host}:{self.port_requested}: {exc}") from None
+        s.settimeout(self.recv_timeout_s)
+        self._sock = s
+        return self.port
+
+    @property
+    def port(self) -> int:
+        return self._sock.getsockname()[1] if self._sock is not None else 0
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> None:
+        self.open()
+        if self.running:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 1.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    # --- loop --------------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        sock = self._sock
+        buf = self._buf
+        while not self._stop.is_set():
+            try:
+                n, addr = sock.recvfrom_into(buf)
+            except socket.timeout:
+                self.counters.recv_timeouts += 1
+                self._check_lost(time.monotonic_ns())
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    break
+                self.counters.recv_errors += 1  # e.g. ECONNREFUSED from an ICMP of an earlier send
+                time.sleep(0.0005)
+                continue
+            t_ns = time.monotonic_ns()
+            try:
+                self.handle(n, addr, t_ns)
+            except Exception:  # noqa: BLE001 - the loop never dies on a codec bug
+                self.counters.handler_errors += 1
+
+    def _check_lost(self, t_ns: int) -> None:
+        if self.t_last_ns >= 0 and not self._lost_flag and t_ns - self.t_last_ns > self.lost_after_ns:
+            self._lost_flag = True
+            self.counters.streams_lost += 1
+            self.codec.on_lost(t_ns)
+
+    def handle(self, n: int, addr, t_ns: int) -> None:
+        """Process one datagram of ``n`` bytes in the buffer (public for tests and single-step use)."""
+        c = self.counters
+        gap = self.t_last_ns < 0 or t_ns - self.t_last_ns > self.lost_after_ns
+        if self.source is not None and addr != self.source and not gap:
+            c.foreign += 1
+            return
+        if n >= len(self._buf):
+            c.malformed += 1
+            return
+        try:
+            seq = self.codec.decode(self._view[:n], t_ns)
+        except Malformed:
+            seq = None
+        if seq is None:
+            c.malformed += 1
+            return
+        if gap or addr != self.source:
+            if self.t_last_ns >= 0 and not self._lost_flag:
+                c.streams_lost += 1
+            self.source = addr
+            self.tracker.reset()
+            c.stream_starts += 1
+            self.codec.on_stream_reset(t_ns)
+        self._lost_flag = False
+        self.t_last_ns = t_ns
+        c.received += 1
+        tr = self.tracker
+        kind = tr.classify(seq)
+        c.missed, c.duplicates, c.reordered, c.too_old = tr.missed, tr.duplicates, tr.reordered, tr.too_old
+        out = self.codec.reply(kind, t_ns)
+        if out is None:
+            return
+        if self.reply_delay_fn is not None:
+            d = self.reply_delay_fn(seq)
+            if d:
+                if d == math.inf:
+                    c.suppressed_replies += 1
+                    return
+                time.sleep(d)
+        try:
+            self._sock.sendto(out, addr)
+        except OSError:
+            c.send_errors += 1
+            return
+        lat = time.monotonic_ns() - t_ns
+        c.replies_sent += 1
+        if lat > self.deadline_ns:
+            c.late_replies += 1
+        if lat > c.max_latency_ns:
+            c.max_latency_ns = lat
+        self.latencies[self._lat_i] = lat
+        self._lat_i = (self._lat_i + 1) % len(self.latencies)
+        self._lat_n += 1
+
+    def latency_percentiles_us(self, ps=(50, 99)) -> dict:
+        """Percentiles of the recent reply latencies (arrival stamp → sendto returned), µs."""
+        k = min(self._lat_n, len(self.latencies))
+        if k == 0:
+            return {f"p{p}": float("nan") for p in ps}
+        xs = sorted(self.latencies[:k])
+        return {f"p{p}": xs[min(k - 1, int(round(p / 100 * (k - 1))))] / 1e3 for p in ps}
+
+
+# =====================================================================================================
+# Client side: the base of the loopback controller emulators (drivers/emulators/*). The emulated
+# controller is the clock master: it sends one datagram per cycle on an absolute-deadline schedule and
+# collects the replies in between (``select`` with µs timeouts, no busy spin).
+# =====================================================================================================
+
+import os  # noqa: E402
+import select  # noqa: E402
+from dataclasses import fields as _dc_fields  # noqa: E402
+
+
+@dataclass
+class FaultPlan:
+    """Faults to inject, by cyclic packet index ``k`` (0 = first cyclic packet after any handshake).
+
+    * ``drop``: the packet is not sent (its sequence number is consumed: the driver sees a gap)
+    * ``duplicate``: the packet is sent twice
+    * ``reorder``: packet k is held back and sent right after packet k+1
+    * ``delay``: ``{k: seconds}`` packet k leaves that much later (the schedule after it stays absolute)
+    * ``malformed``: an extra datagram of random bytes is sent before packet k
+    * ``truncated``: an extra, truncated copy of packet k is sent before it
+    * ``steal``: a second socket (another client) sends a copy of packet k to the driver
+    """
+
+    drop: set = field(default_factory=set)
+    duplicate: set = field(default_factory=set)
+    reorder: set = field(default_factory=set)
+    delay: dict = field(default_factory=dict)
+    malformed: set = field(default_factory=set)
+    truncated: set = field(default_factory=set)
+    steal: set = field(default_factory=set)
+
+    @classmethod
+    def random(cls, seed: int, cycles: int, rates: dict, start: int = 50, delay_s: float = 0.003) -> "FaultPlan":
+        """Deterministic plan for ``seed``: each kind hits a cycle in ``start..cycles-10`` with its rate;
+        kinds never share a cycle and a reordered/dropped cycle is never adjacent to another fault."""
+        import random as _random
+
+        rng = _random.Random(seed)
+        plan = cls()
+        used: set[int] = set()
+        for kind in ("drop", "duplicate", "reorder", "delay", "malformed", "truncated", "steal"):
+            rate = rates.get(kind, 0.0)
+            if rate <= 0:
+                continue
+            n = max(1, int(round(rate * (cycles - start - 10))))
+            tries = 0
+            while n and tries < 100 * n:
+                tries += 1
+                k = rng.randrange(start, cycles - 10)
+                if used & {k - 2, k - 1, k, k + 1, k + 2}:
+                    continue
+                used.add(k)
+                n -= 1
+                if kind == "delay":
+                    plan.delay[k] = delay_s
+                else:
+                    getattr(plan, kind).add(k)
+        return plan
+
+    def counts(self) -> dict:
+        return {f.name: len(getattr(self, f.name)) for f in _dc_fields(self)}
+
+
+def check_loopback(host: str, setting: str = "host") -> str:
+    check_host(host, setting)
+    if not ipaddress.IPv4Address(host).is_loopback:
+        raise ValueError(f"{setting}: emulators only talk to loopback (127.0.0.0/8), got {host!r}")
+    return host
+
+
+class CyclicEmulator:
+    """Base of an emulated controller (UDP client, clock master). Subclasses implement the hooks."""
+
+    period_s: float = 0.001
+    deadline_s: float = 0.002
+
+    def __init__(self, port: int, host: str = "127.0.0.1", seconds: float = 2.0, faults: FaultPlan | None = None,
+                 seed: int = 0, stop_at: int | None = None, restart_after_s: float | None = None,
+                 record_truth: bool = True):
+        check_loopback(host)
+        if not isinstance(port, int) or not 1 <= port <= 65535:
+            raise ValueError(f"port: expected the driver's port 1..65535, got {port!r}")
+        if not 0 < seconds <= 600:
+            raise ValueError(f"seconds: expected 0 < seconds <= 600, got {seconds!r}")
+        self.addr = (host, port)
+        self.seconds = float(seconds)
+        self.faults = faults if faults is not None else FaultPlan()
+        self.seed = seed
+        self.stop_at = stop_at
+        self.restart_after_s = restart_after_s
+        self.record_truth = record_truth
+        import random as _random
+
+        self.rng = _random.Random(seed)
+        self.sock: socket.socket | None = None
+        self.thief: socket.socket | None = None
+        self._rbuf = bytearray(65536)
+        self.stats = dict(
+            sent=0, cycles=0, replies=0, late_replies=0, missing_replies=0, duplicate_replies=0,
+            validation_failures=0, failures={}, injected={k: 0 for k in FaultPlan().counts()},
+            overruns=0, restarts=0, exit_reason=None, exit_cycle=None, stopped_at=None,
+        )
+        self._sent_t: dict = {}  # key -> send time ns (sent, not yet answered)
+        self._answered: dict = {}  # key -> True for answered (for duplicate replies)
+        self._lat = array("q")
+        self.truth_keys: list = []
+        self.truth_q: list = []
+        self._stop_flag = False
+
+    # --- hooks ---------------------------------------------------------------------------------------
+    def handshake(self, t_end: float) -> bool:
+        return True
+
+    def build(self, k: int) -> tuple:
+        """Build cyclic packet ``k``: ``(key, bytes)``; also advance the model one period."""
+        raise NotImplementedError
+
+    def reply_key(self, data: memoryview):
+        """Validate a reply; returns the key of the packet it answers or ``None`` (a validation failure
+        recorded through ``fail``)."""
+        raise NotImplementedError
+
+    def on_reply(self, key, data: memoryview, t_ns: int, latency_ns: int) -> None:
+        pass
+
+    def on_cycle(self, k: int, t_ns: int) -> None:
+        """Called after packet k was (or was not) sent; subclasses check their own deadlines here."""
+
+    def new_stream(self) -> None:
+        """Reset the protocol state for a restart (new socket, new handshake / IPOC stream)."""
+
+    # --- helpers -------------------------------------------------------------------------------------
+    def fail(self, reason: str) -> None:
+        self.stats["validation_failures"] += 1
+        f = self.stats["failures"]
+        f[reason] = f.get(reason, 0) + 1
+
+    def stop(self, reason: str, k: int | None = None) -> None:
+        if not self._stop_flag:
+            self._stop_flag = True
+            self.stats["exit_reason"] = reason
+            self.stats["exit_cycle"] = k
+
+    def _open(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((self.addr[0], 0))
+        self.sock.setblocking(False)
+
+    def send(self, data, key=None) -> None:
+        try:
+            self.sock.sendto(data, self.addr)
+        except OSError:
+            self.stats.setdefault("send_errors", 0)
+            self.stats["send_errors"] += 1
+            return
+        self.stats["sent"] += 1
+        if key is not None and key not in self._sent_t and key not in self._answered:
+            self._sent_t[key] = time.monotonic_ns()
+
+    def pump(self, until_ns: int) -> None:
+        """Receive and handle replies until the monotonic time ``until_ns``."""
+        sock = self.sock
+        buf = self._rbuf
+        while True:
+            now = time.monotonic_ns()
+            left = until_ns - now
+            if left <= 0:
+                return
+            try:
+                r, _, _ = select.select([sock], [], [], left / 1e9)
+            except (OSError, ValueError):
+                return
+            if not r:
+                return
+            while True:
+                try:
+                    n, _ = sock.recvfrom_into(buf)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break  # ICMP port unreachable: the driver is gone
+                t = time.monotonic_ns()
+                self._handle_reply(memoryview(buf)[:n], t)
+
+    def _handle_reply(self, data, t_ns: int) -> None:
+        key = self.reply_key(data)
+        if key is None:
+            return
+        t_sent = self._sent_t.pop(key, None)
+        if t_sent is None:
+            if key in self._answered:
+                self.stats["duplicate_replies"] += 1
+            else:
+                self.fail("reply_to_unknown_packet")
+            return
+        self._answered[key] = True
+        lat = t_ns - t_sent
+        self.stats["replies"] += 1
+        self._lat.append(lat)
+        if lat > self.deadline_s * 1e9:
+            self.stats["late_replies"] += 1
+        self.on_reply(key, data, t_ns, lat)
+
+    def _prune(self, now_ns: int, older_than_ns: int) -> None:
+        dead = [k for k, t in self._sent_t.items() if now_ns - t > older_than_ns]
+        for k in dead:
+            del self._sent_t[k]
+            self._answered[k] = True  # a reply after this is counted as a duplicate, not unknown
+            self.stats["missing_replies"] += 1
+        if len(self._answered) > 20000:
+            for k in list(self._answered)[:10000]:
+                del self._answered[k]
+
+    # --- main loop -----------------------------------------------------------------------------------
+    def run(self) -> dict:
+        t_start = time.monotonic()
+        t_end = t_start + self.seconds
+        self._open()
+        try:
+            if not self.handshake(t_end):
+                self.stop("handshake_failed")
+                return self.result()
+            fp = self.faults
+            period_ns = int(self.period_s * 1e9)
+            t0 = time.monotonic_ns()
+            k = 0
+            kk = 0  # index within the current stream's schedule
+            held = None
+            while not self._stop_flag and time.monotonic() < t_end:
+                due = t0 + kk * period_ns + int(fp.delay.get(k, 0.0) * 1e9)
+                self.pump(due)
+                now = time.monotonic_ns()
+                if now - due > 5 * period_ns:  # the emulator itself fell behind: resynchronise
+                    self.stats["overruns"] += 1
+                    t0 = now - kk * period_ns
+                if self.stop_at is not None and k == self.stop_at:
+                    self.stats["stopped_at"] = k
+                    if self.restart_after_s is None:
+                        self.pump(now + int(max(0.05, 2 * self.deadline_s) * 1e9))
+                        self.stop("stop_at", k)
+                        break
+                    self.pump(now + int(self.restart_after_s * 1e9))
+                    self._prune(time.monotonic_ns(), 0)
+                    self.stop_at = None
+                    self.stats["restarts"] += 1
+                    self._open()
+                    self.new_stream()
+                    if not self.handshake(t_end):
+                        self.stop("handshake_failed")
+                        break
+                    t0 = time.monotonic_ns()
+                    kk = 0
+                    continue
+                key, pkt = self.build(k)
+                if self._stop_flag:
+                    break
+                inj = self.stats["injected"]
+                if k in fp.malformed:
+                    inj["malformed"] += 1
+                    self.send(os.urandom(0) + bytes(self.rng.getrandbits(8) for _ in range(self.rng.randrange(1, 300))))
+                if k in fp.truncated:
+                    inj["truncated"] += 1
+                    self.send(pkt[: self.rng.randrange(1, len(pkt))])
+                if k in fp.steal:
+                    inj["steal"] += 1
+                    if self.thief is None:
+                        self.thief = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                        self.thief.bind((self.addr[0], 0))
+                    self.thief.sendto(pkt, self.addr)
+                    self.stats["sent"] += 1
+                if k in fp.delay:
+                    inj["delay"] += 1
+                if k in fp.drop:
+                    inj["drop"] += 1
+                elif k in fp.reorder and held is None:
+                    inj["reorder"] += 1
+                    held = (key, pkt)
+                else:
+                    self.send(pkt, key)
+                    if held is not None:
+                        self.send(held[1], held[0])
+                        held = None
+                    if k in fp.duplicate:
+                        inj["duplicate"] += 1
+                        self.send(pkt)
+                self.stats["cycles"] += 1
+                self.on_cycle(k, time.monotonic_ns())
+                self._prune(time.monotonic_ns(), int(0.5e9))
+                k += 1
+                kk += 1
+            # final drain: late replies still count
+            self.pump(time.monotonic_ns() + int(max(0.05, 3 * self.deadline_s) * 1e9))
+            self._prune(time.monotonic_ns(), 0)
+        finally:
+            self.sock.close()
+            if self.thief is not None:
+                self.thief.close()
+        return self.result()
+
+    def result(self) -> dict:
+        lat = sorted(self._lat)
+        out = dict(self.stats)
+        if lat:
+            out["latency_us"] = {
+                "p50": lat[len(lat) // 2] / 1e3,
+                "p99": lat[min(len(lat) - 1, int(0.99 * (len(lat) - 1)))] / 1e3,
+                "max": lat[-1] / 1e3,
+            }
+        out["truth_keys"] = self.truth_keys
+        out["truth_q"] = self.truth_q
+        return out
+
+
+def _subproc_main() -> None:
+    """Entry of the emulator child process: a pickled (module, class, kwargs) on stdin, the pickled
+    ``("ok", stats)`` / ``("error", text)`` on stdout."""
+    import importlib
+    import pickle
+    import sys
+
+    module, clsname, kwargs = pickle.load(sys.stdin.buffer)
+    try:
+        cls = getattr(importlib.import_module(module), clsname)
+        out = ("ok", cls(**kwargs).run())
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+        out = ("error", repr(exc))
+    sys.stdout.buffer.write(pickle.dumps(out))
+    sys.stdout.buffer.flush()
+
+
+class EmulatorProcess:
+    """Run an emulator class in a separate Python process (its own GIL); ``result()`` returns its stats.
+
+    A plain subprocess (not ``multiprocessing``) so that it works from any caller, including scripts
+    without a ``__main__`` guard. The child gets the project root on ``PYTHONPATH``.
+    """
+
+    def __init__(self, cls, **kwargs):
+        import pickle
+        import subprocess
+        import sys
+
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.seconds = float(kwargs.get("seconds", 2.0))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "from drivers.udp_cyclic import _subproc_main; _subproc_main()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=root,
+        )
+        self.proc.stdin.write(pickle.dumps((cls.__module__, cls.__name__, kwargs)))
+        self.proc.stdin.close()
+        self.proc.stdin = None  # communicate() must not touch it again
+
+    def result(self, timeout_s: float | None = None) -> dict:
+        import pickle
+        import subprocess
+
+        timeout_s = self.seconds + 30.0 if timeout_s is None else timeout_s
+        try:
+            out, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise TimeoutError("emulator process did not finish") from None
+        try:
+            status, res = pickle.loads(out)
+        except Exception:  # noqa: BLE001
+            raise RuntimeError(f"emulator process crashed: {err.decode(errors='replace')[-2000:]}") from None
+        if status != "ok":
+            raise RuntimeError(f"emulator failed: {res}")
+        return res
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        try:
+            self.proc.communicate(timeout=5)
+        except Exception:  # noqa: BLE001
+            pass
