@@ -1,0 +1,270 @@
+"""The whole 1 ms control tick (DESIGN.md data flow, MATH.md §3.1, §6, §7, §8) as one object.
+
+    q_cmd = controller.step(t, joint_state, wrench_sample, object_pose_estimate)
+
+One tick: validate the inputs → FK at the measured joints (sensor and tip pose) → wrench pipeline
+(``h_e, m_e`` at the tip, base axes) → contact detector → planner (object-frame task through the filtered
+estimate) → impedance (compliant frame ``p_r, Q_r``) → CLIK (FK + Jacobian at ``q_c``) → ``q_cmd = q_c``.
+
+Safety hold: if the joint state or the wrench sample is not ``Status.OK`` or carries a non-finite value, or
+the object estimate is non-finite, nothing is integrated on that data (planner, impedance and CLIK keep
+their state) and the last command is returned again; a counter per reason records it (``status.holds``).
+Before the first object estimate the controller holds the pose measured on its first valid tick.
+
+Time: ``t`` [s] stamps the status and times the contact detector; all integrators (impedance, CLIK, planner
+clock) advance by the fixed ``dt`` per integrated tick, so a hold pauses the task instead of making the
+desired pose jump when the data come back.
+
+The tick is written for low overhead: preallocated buffers, inline float math for 3-vectors and
+quaternions, no per-tick object construction beyond the few lists numpy's ``tolist`` returns.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pbvic.control.clik import Clik, ClikParams, rot_to_quat_floats
+from pbvic.control.impedance import ImpedanceParams, ImpedanceState, _impedance_step
+from pbvic.control.planner import PlannerParams, TaskPlanner
+from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
+from pbvic.kinematics import Kinematics
+from pbvic.types import JointState, Status, WrenchSample
+
+__all__ = ["ControllerConfig", "ControllerStatus", "Controller", "HOLD_REASONS"]
+
+HOLD_REASONS = (
+    "joint_status",  # JointState.status is not OK (stale, lost, error)
+    "joint_invalid",  # wrong shape or non-finite joint values
+    "wrench_status",  # WrenchSample missing or not OK
+    "wrench_invalid",  # non-finite wrench (also counted by the pipeline)
+    "estimate_invalid",  # object estimate with wrong shape or non-finite values
+)
+
+_OK = Status.OK
+_IGNORE = object()
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    dt: float = 0.001
+    impedance: ImpedanceParams = field(default_factory=ImpedanceParams)
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    wrench: WrenchParams = field(default_factory=WrenchParams)
+    clik: ClikParams = field(default_factory=ClikParams)
+    contact_f_on: float = 10.0
+    contact_f_off: float = 5.0
+    contact_t_on: float = 0.05
+    model_path: str | None = None  # MJCF/URDF; the shipped arm6.xml when None
+
+    def __post_init__(self):
+        dt = float(self.dt)
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt: expected a positive finite period, got {self.dt!r}")
+        for name, sub in (("planner", self.planner), ("wrench", self.wrench), ("clik", self.clik)):
+            if abs(sub.dt - dt) > 1e-12:
+                raise ValueError(f"{name}.dt: expected the controller period {dt}, got {sub.dt}")
+        if not isinstance(self.impedance, ImpedanceParams):
+            raise ValueError("impedance: expected an ImpedanceParams")
+
+
+class ControllerStatus:
+    """Diagnostic record of the last tick. The vector fields are the controller's own live lists
+    (no copy per tick): copy them (or call :meth:`snapshot`) to keep values."""
+
+    __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
+                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2",
+                 "rate_limited", "pos_limited", "initialised")
+
+    def __init__(self):
+        self.t = float("nan")
+        self.ticks = 0
+        self.integrated = 0
+        self.held = False
+        self.hold_reason = ""
+        self.holds = {r: 0 for r in HOLD_REASONS}
+        self.phase = "init"
+        self.in_contact = False
+        self.initialised = False
+        self.wrench_rejected = 0
+        self.sigma_min = float("nan")
+        self.lambda2 = 0.0
+        self.rate_limited = 0
+        self.pos_limited = 0
+
+    def snapshot(self) -> dict:
+        d = {}
+        for k in self.__slots__:
+            v = getattr(self, k, None)
+            d[k] = list(v) if isinstance(v, list) else dict(v) if isinstance(v, dict) else v
+        return d
+
+
+class Controller:
+    """Position-based visual impedance controller, one ``step`` per 1 ms tick.
+
+    ``step(t, joint_state, wrench_sample, object_pose_estimate) -> q_cmd | None``
+
+    * ``joint_state``: :class:`~pbvic.types.JointState` (its ``status`` is honoured) or a joint array (OK).
+    * ``wrench_sample``: :class:`~pbvic.types.WrenchSample` (raw sensor frame, ``status`` honoured),
+      a ``(force, torque)`` pair (OK), or ``None`` (counted as missing: hold).
+    * ``object_pose_estimate``: ``None`` (none yet / no new one), a ``(p_base_obj, q_base_obj)`` pair
+      (quaternion [w,x,y,z]) or an object with ``p`` and ``q`` attributes (and optionally ``status``).
+      Pass the latest estimate every tick; a new object is taken as a new estimate.
+    * returns the joint set-point (a new array), the last one again on a hold, or ``None`` while no valid
+      tick has happened yet.
+    """
+
+    def __init__(self, config: ControllerConfig | None = None, kinematics: Kinematics | None = None):
+        self.config = cfg = config if config is not None else ControllerConfig()
+        self.dt = float(cfg.dt)
+        self.kin = kinematics if kinematics is not None else Kinematics(cfg.model_path)
+        # second Data on the same model: the measured joints (sensor pose) vs the CLIK state q_c
+        self.kin_meas = Kinematics(model=self.kin.model, tip_frame=self.kin.tip_frame,
+                                   sensor_frame=self.kin.sensor_frame)
+        self.n = self.kin.nq
+        self.imp_params = cfg.impedance
+        self._g = cfg.impedance._g
+        self.imp = ImpedanceState()
+        self.planner = TaskPlanner(cfg.planner)
+        self.wrench = WrenchPipeline(cfg.wrench)
+        self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
+        self.clik = Clik(self.kin, cfg.clik)
+        self.status = st = ControllerStatus()
+        st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
+        st.p_r, st.q_r = self.imp.p_r, self.imp.q_r
+        st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
+        self.q_cmd = None
+        self.task_time = 0.0
+        self._last_est = None
+        self._q_meas = np.zeros(self.n)
+        self._zero3 = (0.0, 0.0, 0.0)
+
+    # --- operator actions (outside the tick) ------------------------------------------------------------------
+    def tare(self) -> None:
+        """Take the current compensated F/T reading as bias (tool in free space)."""
+        self.wrench.tare()
+
+    # --- the tick ---------------------------------------------------------------------------------------------
+    def _hold(self, reason: str):
+        st = self.status
+        st.held = True
+        st.hold_reason = reason
+        st.holds[reason] += 1
+        return None if self.q_cmd is None else self.q_cmd.copy()
+
+    def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
+        st = self.status
+        st.t = t
+        st.ticks += 1
+        n = self.n
+        # --- joints -------------------------------------------------------------------------------------------
+        if type(joint_state) is JointState:
+            if joint_state.status is not _OK:
+                return self._hold("joint_status")
+            q = joint_state.q
+        else:
+            q = joint_state
+        if type(q) is not np.ndarray:
+            q = np.asarray(q, dtype=float)
+        if q.shape != (n,):
+            return self._hold("joint_invalid")
+        ql = q.tolist()
+        if not math.isfinite(sum(ql)):
+            return self._hold("joint_invalid")
+        # --- wrench -----------------------------------------------------------------------------------------------
+        if type(wrench_sample) is WrenchSample:
+            if wrench_sample.status is not _OK:
+                return self._hold("wrench_status")
+            fa, ta = wrench_sample.force, wrench_sample.torque
+        elif wrench_sample is None:
+            return self._hold("wrench_status")
+        else:
+            fa, ta = wrench_sample
+        if type(fa) is not np.ndarray:
+            fa = np.asarray(fa, dtype=float)
+        if type(ta) is not np.ndarray:
+            ta = np.asarray(ta, dtype=float)
+        if fa.shape != (3,) or ta.shape != (3,):
+            return self._hold("wrench_invalid")
+        fl, tl = fa.tolist(), ta.tolist()
+        if not math.isfinite(fl[0] + fl[1] + fl[2] + tl[0] + tl[1] + tl[2]):
+            self.wrench.rejected_nonfinite += 1
+            st.wrench_rejected = self.wrench.rejected_nonfinite
+            return self._hold("wrench_invalid")
+        # --- object estimate (validated only when a new one arrives) -------------------------------------------
+        est = object_pose_estimate
+        new_est = None
+        if est is not None and est is not self._last_est:
+            new_est = self._parse_estimate(est)
+            if new_est is None:
+                return self._hold("estimate_invalid")
+            if new_est is _IGNORE:  # the estimator itself flags it (stale, lost): keep the last good one
+                self._last_est = est
+                new_est = None
+        # ---- all inputs valid from here: integrate ---------------------------------------------------------------
+        st.held = False
+        st.hold_reason = ""
+        if not st.initialised:  # hold the measured pose until the first reference
+            self.clik.reset(q)
+            self.q_cmd = self.clik.q_c.copy()
+            st.initialised = True
+        km = self.kin_meas
+        self._q_meas[:] = ql
+        km.update_poses(self._q_meas)
+        wp = self.wrench
+        wp._step(fl, tl, km.R_sensor.ravel().tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
+        st.in_contact = self.contact.update(t, wp.h_e)
+        pl = self.planner
+        if new_est is not None:
+            self._last_est = est
+            pl._set_estimate(*new_est)
+        if not pl.started:
+            if not pl.has_estimate:
+                st.phase = "wait"
+                st.integrated += 1
+                return self.q_cmd.copy()
+            # start from where the reference is: the CLIK state's tip pose
+            p0, R0 = self.kin.frame_pose(self.clik.q_c, self.kin.tip_frame)
+            pl.start(self.task_time, p0, rot_to_quat_floats(R0.tolist()))
+            self.imp.reset()
+        self.task_time += self.dt
+        st.phase = pl.step(self.task_time)
+        imp = self.imp
+        _impedance_step(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+        clik = self.clik
+        clik._step(imp.p_r, imp.q_r, imp.v_r, imp.w_r)
+        self.q_cmd[:] = clik.q_c
+        st.integrated += 1
+        st.sigma_min = clik.sigma_min
+        st.lambda2 = clik.lambda2
+        st.rate_limited = clik.rate_limited
+        st.pos_limited = clik.pos_limited
+        st.wrench_rejected = wp.rejected_nonfinite
+        return self.q_cmd.copy()
+
+    @staticmethod
+    def _parse_estimate(est):
+        """``(p, q)`` float tuples of a valid estimate, or ``None`` (never raises)."""
+        try:
+            if getattr(est, "status", _OK) is not _OK:
+                return _IGNORE
+            if hasattr(est, "p") and hasattr(est, "q"):
+                p, q = est.p, est.q
+            else:
+                p, q = est
+            p = np.asarray(p, dtype=float)
+            q = np.asarray(q, dtype=float)
+            if p.shape != (3,) or q.shape != (4,):
+                return None
+            pl, qlist = p.tolist(), q.tolist()
+            if not math.isfinite(sum(pl) + sum(qlist)):
+                return None
+            nq = math.sqrt(sum(c * c for c in qlist))
+            if not 0.5 < nq < 1.5:
+                return None
+            return tuple(pl), tuple(c / nq for c in qlist)
+        except (TypeError, ValueError):
+            return None

@@ -1,0 +1,226 @@
+import math
+
+import numpy as np
+import pytest
+
+from pbvic.control.controller import HOLD_REASONS, Controller, ControllerConfig
+from pbvic.control.impedance import ImpedanceParams
+from pbvic.control.planner import PlannerParams
+from pbvic.kinematics import Kinematics
+from pbvic.spatial import quat_exp, quat_to_rot
+from pbvic.types import JointState, Status, WrenchSample, frozen_array
+
+DT = 1e-3
+K_E = 46000.0
+G = np.array([0.0, 0.0, -9.81])
+Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])  # stick pointing down, tip at ≈ (0.977, 0, 0.839)
+
+
+class PlaneWorld:
+    """Ideal servo (q_meas = last q_cmd), a rigid-ish plane (K_e) through the object origin, an ideal
+    F/T sensor reading the tool weight plus the contact force at the tip (environment-on-tool convention)."""
+
+    def __init__(self, o, q_o, mass=0.6, com=(0, 0, 0.07)):
+        self.kin = Kinematics()
+        self.o, self.R_o = np.asarray(o, float), quat_to_rot(q_o)
+        self.q_o = np.asarray(q_o, float)
+        self.mass, self.com = mass, np.asarray(com, float)
+        self.q = Q0.copy()
+        self.seq = 0
+        self.f_contact = np.zeros(3)
+
+    def sense(self, t):
+        self.kin.update(self.q)
+        R_s, p_s, p_tip = self.kin.R_sensor, self.kin.p_sensor, self.kin.p_tip
+        n = self.R_o[:, 2]
+        depth = -float(n @ (p_tip - self.o))
+        self.f_contact = K_E * max(depth, 0.0) * n
+        fg_s = self.mass * R_s.T @ G
+        fc_s = R_s.T @ self.f_contact
+        force = fg_s + fc_s
+        torque = np.cross(self.com, fg_s) + np.cross(R_s.T @ (p_tip - p_s), fc_s)
+        self.seq += 1
+        t_ns = int(round(t * 1e9))
+        js = JointState(t_ns, self.seq, Status.OK, frozen_array(self.q))
+        ws = WrenchSample(t_ns, self.seq, Status.OK, frozen_array(force), frozen_array(torque))
+        return js, ws
+
+
+def _config(**planner_kw):
+    pk = dict(p_i_o=(0.0, 0.0, 0.02), p_f_o=(0.0, 0.0, -0.05), v_c=0.05, a_c=0.5, t_hold=1.0, tau_filter=0.1)
+    pk.update(planner_kw)
+    # D_p for stiff contact with one tick of loop delay (MATH §6.4: the paper's 26.3 is unstable here)
+    return ControllerConfig(impedance=ImpedanceParams(D_p=1900.0), planner=PlannerParams(**pk))
+
+
+def _object_below_tip():
+    kin = Kinematics()
+    p_tip, _ = kin.tip_pose(Q0)
+    q_o = quat_exp([0.02, -0.03, 0.1])  # slightly tilted plane, yawed
+    return p_tip - np.array([0.0, 0.0, 0.06]), q_o
+
+
+def test_closed_loop_press_reaches_the_impedance_force():
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config())
+    est = (o, q_o)
+    phases, forces, h_up, contact = [], [], [], []
+    t = 0.0
+    n_ticks = None
+    k = 0
+    while True:
+        js, ws = world.sense(t)
+        q_cmd = ctl.step(t, js, ws, est)
+        assert q_cmd is not None and np.all(np.isfinite(q_cmd))
+        world.q = q_cmd
+        st = ctl.status
+        phases.append(st.phase)
+        forces.append(np.linalg.norm(world.f_contact))
+        h_up.append(float(np.asarray(st.h_e) @ world.R_o[:, 2]))
+        contact.append(st.in_contact)
+        if n_ticks is None and ctl.planner.started:
+            n_ticks = int((ctl.planner.t_end + 0.3) / DT) + k
+        k += 1
+        t += DT
+        if n_ticks is not None and k >= n_ticks:
+            break
+    assert sum(ctl.status.holds.values()) == 0
+    seq = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert seq == ["goto", "approach", "hold", "retract", "done"]
+    hold = [i for i, p in enumerate(phases) if p == "hold"]
+    f_hold = np.array(forces)[hold]
+    expected = 0.05 * 1020.0 * K_E / (1020.0 + K_E)  # 49.9 N, MATH §6.4
+    assert np.mean(f_hold[-300:]) == pytest.approx(expected, rel=0.01)
+    assert f_hold.max() < 1.5 * expected  # overshoot from the 5 cm/s approach, bounded
+    # the measured h_e is the environment on the robot: it points out of the surface (§0.3)
+    assert np.mean(np.array(h_up)[hold][-300:]) == pytest.approx(expected, rel=0.01)
+    assert all(np.array(contact)[hold[100:]])
+    assert not contact[-1] and forces[-1] == 0.0
+    # done: p_d back at the approach start; the tip follows p_r (CLIK), which returns to p_d with the
+    # slow free-space pole of this overdamped impedance (K_p/D_p ≈ 0.54 s⁻¹), so it is still above it
+    kin = Kinematics()
+    p_end, R_end = kin.tip_pose(world.q)
+    np.testing.assert_allclose(world.R_o.T @ (np.array(ctl.status.p_d) - o), [0, 0, 0.02], atol=1e-12)
+    np.testing.assert_allclose(p_end, ctl.status.p_r, atol=1e-4)
+    z_end = (world.R_o.T @ (p_end - o))[2]
+    assert 0.02 < z_end < 0.02 + expected / 1020.0
+
+
+def test_free_space_reference_equals_desired_and_tool_weight_is_compensated():
+    o, q_o = _object_below_tip()
+    o = o - np.array([0.0, 0.0, 0.5])  # surface far below: no contact at all
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config(p_i_o=(0.0, 0.0, 0.55), p_f_o=(0.0, 0.0, 0.52)))
+    for k in range(1500):
+        js, ws = world.sense(k * DT)
+        world.q = ctl.step(k * DT, js, ws, (o, q_o))
+        st = ctl.status
+        assert st.h_e == [0.0, 0.0, 0.0]  # weight compensated below the deadband
+        assert st.p_r == st.p_d and st.q_r == st.q_d
+    assert not ctl.status.in_contact
+
+
+def test_holds_the_measured_pose_until_the_first_estimate():
+    ctl = Controller(_config())
+    q_first = Q0 + 0.01
+    z = np.zeros(3)
+    out = ctl.step(0.0, q_first, (z, z), None)
+    np.testing.assert_array_equal(out, q_first)
+    assert ctl.status.phase == "wait"
+    for k in range(1, 50):
+        out = ctl.step(k * DT, Q0 + 0.02 * k, (z, z), None)  # measured joints move: the set-point holds
+        np.testing.assert_array_equal(out, q_first)
+    out[0] = 99.0  # the returned array is the caller's own copy
+    assert ctl.step(0.05, Q0, (z, z), None)[0] == q_first[0]
+
+
+def test_nothing_commanded_before_a_valid_tick():
+    ctl = Controller(_config())
+    z = np.zeros(3)
+    assert ctl.step(0.0, JointState(0, 0, Status.LOST, frozen_array(np.zeros(6))), (z, z), None) is None
+    assert ctl.status.holds["joint_status"] == 1
+
+
+@pytest.mark.parametrize("fault", ["joint_stale", "joint_error", "joint_nan", "joint_shape", "wrench_lost",
+                                   "wrench_none", "wrench_nan", "estimate_nan"])
+def test_safety_hold_on_bad_input(fault):
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config())
+    q_cmd = None
+    for k in range(300):  # into the goto phase, moving
+        js, ws = world.sense(k * DT)
+        q_cmd = ctl.step(k * DT, js, ws, (o, q_o))
+        world.q = q_cmd
+    assert ctl.status.phase == "goto"
+    tt, p_r, e_state = ctl.task_time, list(ctl.imp.p_r), list(ctl.imp.e)
+    q_c = ctl.clik.q_c.copy()
+    js, ws = world.sense(0.3)
+    est = (o, q_o)
+    if fault == "joint_stale":
+        js = JointState(js.t_ns, js.seq, Status.STALE, js.q)
+        reason = "joint_status"
+    elif fault == "joint_error":
+        js = JointState(js.t_ns, js.seq, Status.ERROR, js.q)
+        reason = "joint_status"
+    elif fault == "joint_nan":
+        q = np.array(js.q)
+        q[2] = np.nan
+        js = JointState(js.t_ns, js.seq, Status.OK, frozen_array(q))
+        reason = "joint_invalid"
+    elif fault == "joint_shape":
+        js = np.zeros(5)
+        reason = "joint_invalid"
+    elif fault == "wrench_lost":
+        ws = WrenchSample(ws.t_ns, ws.seq, Status.LOST, ws.force, ws.torque)
+        reason = "wrench_status"
+    elif fault == "wrench_none":
+        ws = None
+        reason = "wrench_status"
+    elif fault == "wrench_nan":
+        ws = WrenchSample(ws.t_ns, ws.seq, Status.OK, frozen_array([0, np.inf, 0]), ws.torque)
+        reason = "wrench_invalid"
+    else:
+        est = (o, [np.nan, 0, 0, 1.0])
+        reason = "estimate_invalid"
+    for _ in range(3):
+        out = ctl.step(0.3, js, ws, est)
+        np.testing.assert_array_equal(out, q_cmd)  # the last command, again
+    st = ctl.status
+    assert st.held and st.hold_reason == reason
+    assert st.holds[reason] == 3 and sum(st.holds.values()) == 3
+    # nothing integrated on bad data
+    assert ctl.task_time == tt and ctl.imp.p_r == p_r and ctl.imp.e == e_state
+    np.testing.assert_array_equal(ctl.clik.q_c, q_c)
+    if fault == "wrench_nan":
+        assert st.wrench_rejected == 3
+    # good data again: resumes from where it was, no jump
+    js, ws = world.sense(0.301)
+    out = ctl.step(0.301, js, ws, (o, q_o))
+    assert not ctl.status.held
+    assert np.abs(out - q_cmd).max() < 5e-3
+    assert ctl.task_time == pytest.approx(tt + DT)
+
+
+def test_stale_estimate_is_ignored_not_held():
+    class Est:
+        def __init__(self, p, q, status):
+            self.p, self.q, self.status = p, q, status
+
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config())
+    js, ws = world.sense(0.0)
+    ctl.step(0.0, js, ws, Est(o, q_o, Status.OK))
+    ctl.step(0.001, js, ws, Est(o + 1.0, q_o, Status.STALE))
+    assert not ctl.status.held
+    np.testing.assert_allclose(ctl.planner.raw_p, o)
+
+
+def test_config_validated():
+    with pytest.raises(ValueError, match="dt"):
+        ControllerConfig(dt=0.002)  # sub-configs still at 1 ms
+    with pytest.raises(ValueError, match="dt"):
+        ControllerConfig(dt=-1.0)
+    assert set(HOLD_REASONS) == set(Controller().status.holds)
