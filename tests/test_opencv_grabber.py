@@ -115,9 +115,9 @@ def test_realtime_keeps_only_the_freshest_frame(avi):
 
 
 def test_image_sequence_timestamp_gap_counts_dropped_frames_and_goes_stale(tmp_path):
-    # 10 frames; three camera frames are missing between image 4 and image 5 (exposure stamp gap 4 periods)
+    # 10 frames; seven camera frames are missing between image 4 and image 5 (exposure stamp gap 8 periods)
     p = int(PERIOD_NS)
-    stamps = [i * p for i in range(5)] + [(i + 3) * p for i in range(5, 10)]
+    stamps = [i * p for i in range(5)] + [(i + 7) * p for i in range(5, 10)]
     pattern, csv_path = write_sequence(tmp_path, 10, [1_000_000 + t for t in stamps])
     g = OpenCVGrabber(pattern, timestamps_csv=csv_path, playback="fast", fps=FPS, start_ns=0)
     with g:
@@ -127,8 +127,8 @@ def test_image_sequence_timestamp_gap_counts_dropped_frames_and_goes_stale(tmp_p
         assert g.read().status is Status.LOST
     assert all(f.status is Status.OK for f in frames)
     assert [f.t_ns for f in frames] == stamps  # re-based on the first CSV row
-    assert [f.seq for f in frames] == [0, 1, 2, 3, 4, 8, 9, 10, 11, 12]
-    assert g.counters.lost == 3 and g.counters.extra["dropped_ts_gap"] == 3
+    assert [f.seq for f in frames] == [0, 1, 2, 3, 4, 12, 13, 14, 15, 16]
+    assert g.counters.lost == 7 and g.counters.extra["dropped_ts_gap"] == 7
     assert frames[5].image[0, 0] == (5 * 17) % 256  # grey PNG stays H×W
 
     # the same sequence in real time: during the pause the latest frame goes STALE, then OK again
@@ -140,13 +140,13 @@ def test_image_sequence_timestamp_gap_counts_dropped_frames_and_goes_stale(tmp_p
         while f.seq < 4 and time.monotonic() < deadline:
             time.sleep(0.005)
             f = g.read()
-        assert f.seq == 4  # frame 4 is followed by a 4-period pause (~154 ms)
-        time.sleep(max(0.0, (f.t_ns + 0.09e9 - time.monotonic_ns()) / 1e9))
+        assert f.seq == 4  # frame 4 is followed by an 8-period pause (~308 ms)
+        time.sleep(max(0.0, (f.t_ns + 0.12e9 - time.monotonic_ns()) / 1e9))
         mid = g.read()
         assert mid.status is Status.STALE and mid.seq == 4 and mid.image is not None
         while not g.eof and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert g.eof and g.counters.lost == 3
+        assert g.eof and g.counters.lost == 7
 
 
 def test_frame_counter_gap_is_counted_once(tmp_path):
