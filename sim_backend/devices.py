@@ -17,7 +17,7 @@ import math
 import mujoco
 import numpy as np
 
-from pbvic.interfaces import Arm, Clock, ForceTorqueSensor, FrameGrabber
+from pbvic.interfaces import Arm, Clock, ForceTorqueSensor, FrameGrabber, LifecycleState
 from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.types import CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array
 from sim_backend.camera import TrueCamera, true_camera
@@ -63,40 +63,50 @@ class SimArm(Arm):
         self._last: JointState | None = None
         self._lost = JointState(-1, -1, Status.LOST, frozen_array(np.full(6, np.nan)), frozen_array(np.full(6, np.nan)))
         self.counters.extra.update(rejected_inactive=0, accepted=0)
-        self._lo = world.q_lower
-        self._hi = world.q_upper
+        self._lo_l = world.q_lower.tolist()
+        self._hi_l = world.q_upper.tolist()
 
     def on_activate(self) -> None:
         # hold the current position: no jump on activation
         self.world.servo.set_target(self.world.q())
 
     def read(self) -> JointState:
-        if self.state.value != "active":
+        if self.state is not LifecycleState.ACTIVE:
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
         if self._last is not None and self._last.seq == w.steps:
             return self._last
         d = w.d
-        st = JointState(w.time_ns, w.steps, Status.OK, frozen_array(d.qpos[w.qpos_adr]),
-                        frozen_array(d.qvel[w.dof_ids]))
+        q = d.qpos[w.qpos_slice].copy()
+        q.flags.writeable = False
+        dq = d.qvel[w.dof_slice].copy()
+        dq.flags.writeable = False
+        st = JointState(w.time_ns, w.steps, Status.OK, q, dq)
         self._last = st
         self.counters.received += 1
         return st
 
     def write(self, cmd: JointCommand) -> bool:
         try:
-            if self.state.value != "active":
+            if self.state is not LifecycleState.ACTIVE:
                 self.counters.extra["rejected_inactive"] += 1
                 return False
-            q = np.asarray(cmd.q, dtype=float)
-            if q.shape != (6,) or not np.all(np.isfinite(q)) or np.any(q < self._lo) or np.any(q > self._hi):
+            q = cmd.q
+            if type(q) is not np.ndarray or q.dtype != np.float64:
+                q = np.asarray(q, dtype=float)
+            if q.shape != (6,):
                 self.counters.dropped_malformed += 1
                 return False
+            # inside the limits (NaN fails every comparison, ±inf fails the limits)
+            for x, lo, hi in zip(q.tolist(), self._lo_l, self._hi_l):
+                if not (lo <= x <= hi):
+                    self.counters.dropped_malformed += 1
+                    return False
             dq = cmd.dq
             if dq is not None and len(dq) != 0:
                 dq = np.asarray(dq, dtype=float)
-                if dq.shape != (6,) or not np.all(np.isfinite(dq)):
+                if dq.shape != (6,) or not all(math.isfinite(x) for x in dq.tolist()):
                     self.counters.dropped_malformed += 1
                     return False
             else:
@@ -144,9 +154,13 @@ class SimForceTorque(ForceTorqueSensor):
         self._rng = np.random.default_rng(cfg.seed)
         self._range = np.array([cfg.force_range] * 3 + [cfg.torque_range] * 3, dtype=float)
         self._dropouts = tuple(cfg.dropouts)
-        self._w = np.zeros(6)
-        self._noise = np.zeros(6)
+        if self._ta != self._fa + 3:
+            raise ValueError("F/T sensor pair: torque data must follow the force data")
+        self._sig = np.concatenate([self._sf, self._st])
+        self._noisy = bool(np.any(self._sig > 0))
+        self._range_l = self._range.tolist()
         self._tare = np.zeros(6)
+        self._offset = self._bias.copy()
         self._last: WrenchSample | None = None
         self._last_seq_step = -1
         self.saturated = np.zeros(6, dtype=bool)
@@ -166,10 +180,11 @@ class SimForceTorque(ForceTorqueSensor):
     def bias(self) -> bool:
         """Software tare: subtract the current noise-free reading from now on (like a sensor's bias command)."""
         self._tare[:] = self.true_wrench_s()
+        self._offset = self._bias - self._tare
         return True
 
     def read(self) -> WrenchSample:
-        if self.state.value != "active":
+        if self.state is not LifecycleState.ACTIVE:
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
@@ -186,26 +201,25 @@ class SimForceTorque(ForceTorqueSensor):
             return last
         if self._last is not None and self._last_seq_step == w.steps:
             return self._last
-        sd = w.d.sensordata
-        x = self._w
-        x[:3] = sd[self._fa:self._fa + 3]
-        x[3:] = sd[self._ta:self._ta + 3]
-        np.negative(x, out=x)
-        x += self._bias
-        x -= self._tare
-        if self._sf.any() or self._st.any():
-            n = self._rng.standard_normal(6, out=self._noise)
-            n[:3] *= self._sf
-            n[3:] *= self._st
-            x += n
-        np.greater(np.abs(x), self._range, out=self.saturated)
+        x = np.subtract(self._offset, w.d.sensordata[self._fa:self._fa + 6])  # = −raw + bias − tare
+        if self._noisy:
+            x += self._rng.standard_normal(6) * self._sig
         status = Status.OK
-        if self.saturated.any():
+        saturated = False
+        for v, r in zip(x.tolist(), self._range_l):
+            if v > r or v < -r:
+                saturated = True
+                break
+        if saturated:
+            np.greater(np.abs(x), self._range, out=self.saturated)
             np.clip(x, -self._range, self._range, out=x)
             status = Status.ERROR
             self.counters.extra["saturated"] += 1
+        else:
+            self.saturated[:] = False
+        x.flags.writeable = False
         self._seq += 1
-        s = WrenchSample(now, self._seq, status, frozen_array(x[:3]), frozen_array(x[3:]))
+        s = WrenchSample(now, self._seq, status, x[:3], x[3:])
         self._last = s
         self._last_seq_step = w.steps
         self.counters.received += 1
@@ -242,6 +256,10 @@ class SimCamera(FrameGrabber):
         self._renderer = None
         self._rgb = None
         self._last: CameraFrame | None = None
+        self._pending: list = []  # (deliver_ns, frame) of exposures not yet readable (latency)
+        self._latency_ns = int(round(cfg.latency_s * 1e9))
+        if self._latency_ns < 0:
+            raise ValueError(f"camera latency_s: expected >= 0, got {cfg.latency_s}")
         self._missed = False
         self._seq = 0
         self._next_ns = 0
@@ -255,7 +273,13 @@ class SimCamera(FrameGrabber):
     # --- lifecycle -----------------------------------------------------------------------------------
     def on_configure(self) -> None:
         if self.cfg.mode == "rendered" and self._renderer is None:
-            self._renderer = mujoco.Renderer(self.world.m, self.height, self.width)
+            try:
+                self._renderer = mujoco.Renderer(self.world.m, self.height, self.width)
+            except Exception as exc:  # noqa: BLE001 - configure may raise; say what to do
+                raise RuntimeError(
+                    f"cannot create the offscreen renderer ({exc}); set MUJOCO_GL=egl (or osmesa) before "
+                    "MuJoCo is first imported, or use the feature-level camera (mode='features')"
+                ) from exc
             self._rgb = np.zeros((self.height, self.width, 3), dtype=np.uint8)
 
     def on_activate(self) -> None:
@@ -275,11 +299,20 @@ class SimCamera(FrameGrabber):
 
     # --- capture -------------------------------------------------------------------------------------
     def _on_step(self, world: SimWorld) -> None:
-        if self.state.value != "active":
-            return
-        now = world.time_ns
-        if now >= self._next_ns:
+        now = world.steps * world.dt_ns
+        if self._pending and self._pending[0][0] <= now:
+            self._deliver(now)
+        if now >= self._next_ns and self.state is LifecycleState.ACTIVE:
             self._capture(now)
+
+    def _deliver(self, now: int) -> None:
+        while self._pending and self._pending[0][0] <= now:
+            _, frame = self._pending.pop(0)
+            if frame is None:
+                self._missed = True
+            else:
+                self._last = frame
+                self._missed = False
 
     def hidden_landmarks(self, t_s: float) -> set:
         hidden = set()
@@ -302,8 +335,12 @@ class SimCamera(FrameGrabber):
             self._next_ns += self.period_ns
         t_s = now * 1e-9
         if self.cfg.dropouts and _in_intervals(t_s, self.cfg.dropouts):
-            self._missed = True
             self.counters.extra["dropped_exposures"] += 1
+            self.counters.lost += 1
+            if self._latency_ns > 0:
+                self._pending.append((now + self._latency_ns, None))  # noticed when it would have arrived
+            else:
+                self._missed = True
             return
         hidden = self.hidden_landmarks(t_s) if self.cfg.occlusions else set()
         P = self.true_landmarks_base()
@@ -325,8 +362,11 @@ class SimCamera(FrameGrabber):
             uv[bad] = np.nan
             uv.setflags(write=False)
             frame = CameraFrame(now, self._seq, Status.OK, image=None, points=uv)
-        self._last = frame
-        self._missed = False
+        if self._latency_ns > 0:
+            self._pending.append((now + self._latency_ns, frame))
+        else:
+            self._last = frame
+            self._missed = False
         self.counters.extra["frames"] += 1
         self.counters.received += 1
 
@@ -373,7 +413,7 @@ class SimCamera(FrameGrabber):
 
     # --- read ----------------------------------------------------------------------------------------
     def read(self) -> CameraFrame:
-        if self.state.value != "active" or self._last is None:
+        if self.state is not LifecycleState.ACTIVE or self._last is None:
             self.counters.stale_reads += 1
             return CameraFrame(-1, -1, Status.LOST)
         f = self._last

@@ -50,6 +50,9 @@ class ServoConfig:
     command_delay_steps: int = 1
     #: feed the model's gravity torque forward
     gravity_compensation: bool = True
+    #: integral time T_i [s] of a PI velocity loop (0: P velocity loop, the default). With integral action
+    #: the static servo compliance vanishes (only the dynamic one stays); T_i >~ 4/w_v keeps it well damped
+    velocity_integral_time_s: float = 0.0
 
     def validate(self) -> None:
         if not (math.isfinite(self.position_gain) and self.position_gain > 0):
@@ -58,8 +61,17 @@ class ServoConfig:
             raise ValueError(f"servo.velocity_bandwidth: expected > 0 [rad/s], got {self.velocity_bandwidth}")
         if len(self.torque_limits) != 6 or not all(math.isfinite(t) and t > 0 for t in self.torque_limits):
             raise ValueError(f"servo.torque_limits: expected 6 positive values [N·m], got {self.torque_limits}")
+        if not (math.isfinite(self.velocity_integral_time_s) and self.velocity_integral_time_s >= 0):
+            raise ValueError(f"servo.velocity_integral_time_s: expected >= 0 s, got {self.velocity_integral_time_s}")
         if int(self.command_delay_steps) != self.command_delay_steps or self.command_delay_steps < 0:
             raise ValueError(f"servo.command_delay_steps: expected an integer >= 0, got {self.command_delay_steps}")
+
+
+def _as_slice(idx):
+    idx = np.asarray(idx, dtype=int)
+    if idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 class JointServo:
@@ -76,6 +88,8 @@ class JointServo:
         self.m, self.d = m, d
         self.n = len(joint_ids)
         self._act = np.asarray(actuator_ids, dtype=int)
+        if np.all(np.diff(self._act) == 1):
+            self._act = slice(int(self._act[0]), int(self._act[-1]) + 1)
         self._dof = np.asarray(dof_ids, dtype=int)
         self._qadr = np.array([m.jnt_qposadr[j] for j in joint_ids], dtype=int)
         self.kp = float(cfg.position_gain)
@@ -88,7 +102,7 @@ class JointServo:
         self.inertia_home = np.array([M[i, i] for i in self._dof])
         self.joint_damping = np.array([m.dof_damping[i] for i in self._dof])
         self.kv = cfg.velocity_bandwidth * self.inertia_home  # N·m·s/rad
-        for k, a in enumerate(self._act):
+        for k, a in enumerate(np.asarray(actuator_ids, dtype=int)):
             m.actuator_gainprm[a, :] = 0.0
             m.actuator_biasprm[a, :] = 0.0
             m.actuator_gainprm[a, 0] = self.kv[k] * self.kp
@@ -98,6 +112,15 @@ class JointServo:
         self._line = np.tile(np.asarray(q_home, dtype=float), (self._delay + 1, 1))
         self._head = 0
         self.target = self._line[0].copy()
+        # PI velocity loop: z = ∫(Kp(r − q) − q̇)dt enters as ctrl = r + z/(Kp·T_i)
+        self._ti = float(cfg.velocity_integral_time_s)
+        self._z = np.zeros(self.n)
+        self._u = np.zeros(self.n)
+        self._qs = _as_slice([m.jnt_qposadr[j] for j in joint_ids])
+        self._vs = _as_slice(dof_ids)
+        self._dt = float(m.opt.timestep)
+        #: anti-windup bound of z [rad]: the integral alone may not ask for more than the torque limit
+        self._zmax = np.asarray(cfg.torque_limits, dtype=float) / self.kv
 
     # --- set-point pipeline -------------------------------------------------------------------------
     def set_target(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
@@ -110,18 +133,35 @@ class JointServo:
     def reset(self, q: np.ndarray) -> None:
         self._line[:] = q
         self.target[:] = q
+        self._z[:] = 0.0
         self.d.ctrl[self._act] = q
 
     def apply(self) -> None:
         """Advance the delay line one cycle and write the actuator inputs (once per 1 ms step)."""
         if self._delay == 0:
-            self.d.ctrl[self._act] = self.target
-            return
-        line = self._line
-        line[self._head] = self.target
-        self._head = (self._head + 1) % (self._delay + 1)
-        # the oldest entry is at the new head position
-        self.d.ctrl[self._act] = line[self._head]
+            r = self.target
+        else:
+            line = self._line
+            h = self._head
+            line[h] = self.target
+            h += 1
+            if h > self._delay:
+                h = 0
+            self._head = h
+            r = line[h]  # the oldest entry is at the new head position
+        if self._ti > 0.0:
+            d, u, z = self.d, self._u, self._z
+            np.subtract(r, d.qpos[self._qs], out=u)
+            u *= self.kp
+            u -= d.qvel[self._vs]
+            u *= self._dt
+            z += u
+            np.clip(z, -self._zmax, self._zmax, out=z)
+            np.multiply(z, 1.0 / (self.kp * self._ti), out=u)
+            u += r
+            d.ctrl[self._act] = u
+        else:
+            self.d.ctrl[self._act] = r
 
     # --- documented figures -----------------------------------------------------------------------
     def poles(self, joint: int) -> np.ndarray:
@@ -135,7 +175,11 @@ class JointServo:
         M, b, kv = self.inertia_home[joint], self.joint_damping[joint], self.kv[joint]
         s = 2j * np.pi * np.asarray(f_hz, dtype=float)
         delay = (self._delay + 0.5) * self.m.opt.timestep
-        G = kv * self.kp / (M * s**2 + (kv + b) * s + kv * self.kp) * np.exp(-s * delay)
+        if self._ti > 0.0:  # tau = kv(1 + 1/(Ti s))(kp e − s q)
+            C = kv * (1.0 + 1.0 / (self._ti * s))
+            G = C * self.kp / (M * s**2 + b * s + C * (self.kp + s)) * np.exp(-s * delay)
+        else:
+            G = kv * self.kp / (M * s**2 + (kv + b) * s + kv * self.kp) * np.exp(-s * delay)
         return G
 
     def bandwidth_hz(self, joint: int) -> float:
@@ -146,5 +190,8 @@ class JointServo:
         return float(f[below[0]]) if below.size else float("inf")
 
     def joint_stiffness(self) -> np.ndarray:
-        """Static servo stiffness per joint against external torques [N·m/rad] (= Kv_i·Kp)."""
+        """Static servo stiffness per joint against external torques [N·m/rad] (= Kv_i·Kp; infinite with
+        integral action in the velocity loop)."""
+        if self._ti > 0.0:
+            return np.full(self.n, np.inf)
         return self.kv * self.kp

@@ -132,6 +132,7 @@ class CameraConfig:
     occlusions: tuple = ()  # ((t0_s, t1_s, (landmark indices...)), ...)
     dropouts: tuple = ()  # ((t0_s, t1_s), ...): no new frame in [t0, t1)
     ray_occlusion: bool = True  # feature mode: NaN for landmarks hidden behind the arm (ray cast)
+    latency_s: float = 0.0  # a frame becomes readable this long after its exposure (t_ns stays the exposure)
     seed: int = 2
 
 
@@ -186,6 +187,13 @@ def arm_xml_path() -> str:
     import pbvic
 
     return os.path.join(os.path.dirname(pbvic.__file__), "models", "arm6.xml")
+
+
+def _as_slice(idx) -> slice | np.ndarray:
+    idx = np.asarray(idx, dtype=int)
+    if idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 class SimWorld:
@@ -352,6 +360,10 @@ class SimWorld:
         self.joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
         self.qpos_adr = np.array([m.jnt_qposadr[j] for j in self.joint_ids], dtype=int)
         self.dof_ids = np.array([m.jnt_dofadr[j] for j in self.joint_ids], dtype=int)
+        # contiguous index ranges as slices (no fancy-index copies in the hot path)
+        self.qpos_slice = _as_slice(self.qpos_adr)
+        self.dof_slice = _as_slice(self.dof_ids)
+        self.dt_ns = int(round(m.opt.timestep * 1e9))
         self.actuator_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"servo_{n}") for n in ARM_JOINTS]
         self.q_lower = np.array([m.jnt_range[j, 0] for j in self.joint_ids])
         self.q_upper = np.array([m.jnt_range[j, 1] for j in self.joint_ids])
@@ -422,11 +434,7 @@ class SimWorld:
 
     @property
     def time_ns(self) -> int:
-        return self.steps * self._dt_ns
-
-    @property
-    def _dt_ns(self) -> int:
-        return int(round(self.m.opt.timestep * 1e9))
+        return self.steps * self.dt_ns
 
     def add_step_hook(self, fn) -> None:
         """``fn(world)`` is called after every step (cameras capture their exposures there)."""
@@ -435,13 +443,16 @@ class SimWorld:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` steps of ``timestep`` (1 ms): servo set-point, object motion, ``mj_step``, hooks."""
         m, d = self.m, self.d
+        apply = self.servo.apply
+        hooks = self._hooks
+        step = mujoco.mj_step
         for _ in range(n):
-            self.servo.apply()
+            apply()
             if self._moving:
-                self._update_object(d.time + m.opt.timestep)
-            mujoco.mj_step(m, d)
+                self._update_object((self.steps + 1) * self.m.opt.timestep)
+            step(m, d)
             self.steps += 1
-            for h in self._hooks:
+            for h in hooks:
                 h(self)
 
     # ------------------------------------------------------------------ object motion / ground truth
@@ -504,9 +515,10 @@ class SimWorld:
         for i, c in self._tip_contacts():
             mujoco.mj_contactForce(self.m, self.d, i, self._f6)
             frame = c.frame.reshape(3, 3)  # rows: contact axes in world; x = normal from geom1 to geom2
-            fw = frame.T @ self._f6[:3]  # force of geom1 on geom2 ... sign fixed below
-            # mj_contactForce gives the force geom2 exerts on geom1? MuJoCo: the force is applied to
-            # geom2 along +normal (normal points from geom1 to geom2): on geom1 it is −fw.
+            # mj_contactForce: in the contact frame, normal (x) from geom1 to geom2, a positive normal
+            # force pushes the geoms apart; in world axes fw is the force geom1 exerts on geom2
+            # (checked by the press tests: pressing down, the force on the tip points up)
+            fw = frame.T @ self._f6[:3]
             fw_on_tip = -fw if c.geom1 == self.tip_geom else fw
             f += fw_on_tip
             tau += np.cross(c.pos - p_tip, fw_on_tip)

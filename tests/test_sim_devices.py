@@ -358,3 +358,59 @@ def test_rendered_camera_occlusion_hides_the_disks():
         u, v = uv[i]
         assert f2.image[v - 2:v + 3, u - 2:u + 3].min() < 60
     cam.close()
+
+
+def test_servo_with_pi_velocity_loop_removes_the_static_compliance_and_matches_its_model():
+    cfg = ServoConfig(velocity_integral_time_s=0.05)
+    w = SimWorld(WorldConfig(servo=cfg, home_height_m=0.002))
+    sv = w.servo
+    assert np.all(np.isinf(sv.joint_stiffness()))
+    # step response of j1 against the PI-cascade model q/r = kv kp (Ti s + 1) / (M Ti s³ + (b + kv) Ti s² + kv (Ti kp + 1) s + kv kp)
+    j = 0
+    M, b, kv, kp, Ti = sv.inertia_home[j], sv.joint_damping[j], sv.kv[j], sv.kp, 0.05
+    step = 0.004
+    target = w.home_q.copy()
+    target[j] += step
+    sv.set_target(target)
+    n = 400
+    y = np.zeros(n)
+    for k in range(n):
+        w.step()
+        y[k] = w.q()[j] - w.home_q[j]
+    t = np.arange(1, n + 1) * w.m.opt.timestep
+    sys = signal.lti([kv * kp * Ti, kv * kp], [M * Ti, (b + kv) * Ti, kv * (Ti * kp + 1), kv * kp])
+    _, ym = signal.step(sys, T=np.clip(t - 0.001, 0.0, None))
+    ym = np.where(t > 0.001, ym, 0.0) * step
+    np.testing.assert_allclose(y, ym, atol=0.03 * step)
+    assert y[-1] == pytest.approx(step, rel=0.01)
+    for i in range(6):
+        assert 10.0 < sv.bandwidth_hz(i) < 20.0
+    # pressed: commanded and real penetration agree in steady state (only dynamic compliance left)
+    sv.reset(w.home_q)
+    w.reset()
+    for c in (0.001, 0.004):
+        sv.set_target(w.home_configuration(-c, q_seed=w.home_q))
+        w.step(1500)
+        assert w.contact_depth() == pytest.approx(c, rel=0.005)
+        assert np.linalg.norm(w.true_contact_wrench()[0]) == pytest.approx(w.contact_stiffness * c, rel=0.01)
+
+
+def test_camera_latency_delays_availability_not_the_exposure_stamp():
+    cfg = CameraConfig(mode="features", latency_s=0.012, dropouts=((0.07, 0.08),))
+    w = SimWorld(WorldConfig(cam=cfg))
+    _, _, _, cam = w.make_devices()
+    _active(cam)
+    assert cam.read().status is Status.LOST  # exposed at 0, readable at 12 ms
+    w.step(11)
+    assert cam.read().status is Status.LOST
+    w.step(1)
+    f = cam.read()
+    assert f.ok and f.t_ns == 0
+    w.step(38)  # 50 ms: exposure of 38 ms is readable
+    assert cam.read().t_ns == 38_000_000
+    w.step(38)  # 88 ms: the 76 ms exposure was dropped; noticed at 88 ms
+    f = cam.read()
+    assert f.status is Status.STALE and f.t_ns == 38_000_000
+    w.step(38)  # 126 ms: the 114 ms exposure arrived
+    f = cam.read()
+    assert f.ok and f.t_ns == 114_000_000
