@@ -226,6 +226,8 @@ class OpenCVGrabber(FrameGrabber):
         self._latest: tuple[int, int, np.ndarray] | None = None  # (t_ns, seq, image)
         self._latest_read = True
         self._eof = False
+        self._base_ns: int | None = None
+        self._pending: tuple[np.ndarray, int, int | None] | None = None  # (image, rel_ns, counter)
         self._stamps: list[int] | None = None
         self._frame_counters: list[int] | None = None
         self._reset_stream_state()
@@ -242,6 +244,13 @@ class OpenCVGrabber(FrameGrabber):
     @property
     def eof(self) -> bool:
         return self._eof
+
+    @property
+    def _absolute_stamps(self) -> bool:
+        return self._stamps is not None and self.absolute_timestamps
+
+    def _stamp(self, rel: int) -> int:
+        return rel + self._loop_offset + (0 if self._absolute_stamps else self._base_ns)
 
     @staticmethod
     def _guess_kind(source) -> str:
@@ -271,6 +280,8 @@ class OpenCVGrabber(FrameGrabber):
             raise CaptureConfigError("OpenCV (cv2) is not installed")
         self._eof = False
         self.counters.extra["eof"] = False
+        self._pending = None
+        self._base_ns = None
         if self.kind == "images" and self.timestamps_csv is not None:
             self._stamps, self._frame_counters = read_timestamps_csv(self.timestamps_csv)
         elif self.timestamps_csv is not None:
@@ -347,12 +358,21 @@ class OpenCVGrabber(FrameGrabber):
         if self._cap is None:
             raise CaptureOpenError("capture not open")
         now = self.clock.now_ns()
-        # files: the next frame's relative stamp maps to now (or to start_ns on the first activation)
-        next_rel = self._last_rel + self.period_ns if self._last_rel >= 0 else 0
+        # files: the next frame's relative stamp maps to now (or to start_ns on the first activation); on a
+        # re-activation the time base moves by the pause, so no gap (and no false drop) appears
+        old_base = self._base_ns
+        if self._pending is not None:
+            next_rel = self._pending[1]
+        else:
+            next_rel = self._last_rel + self.period_ns if self._last_rel >= 0 else 0
         if self._start_arg is not None and self._last_rel < 0:
             self._base_ns = int(self._start_arg)
         else:
             self._base_ns = now - next_rel - self._loop_offset
+        if self.live:
+            self._last_t = None  # what the camera did while we were not grabbing is not a drop
+        elif self._last_t is not None and old_base is not None and not self._absolute_stamps:
+            self._last_t += self._base_ns - old_base
         self._mono_offset = now - time.monotonic_ns()  # V4L2 stamps are CLOCK_MONOTONIC
         self._stop.clear()
         if self.live or self.playback == "realtime":
@@ -450,11 +470,7 @@ class OpenCVGrabber(FrameGrabber):
         else:
             rel = i * self.period_ns
         self._last_rel = rel
-        if self._stamps is not None and self.absolute_timestamps:
-            t = rel + self._loop_offset
-        else:
-            t = self._base_ns + self._loop_offset + rel
-        return img, t, counter
+        return img, self._stamp(rel), counter
 
     def _account(self, t: int, counter: int | None) -> int:
         """Drop detection; returns the new frame's seq."""
@@ -511,7 +527,12 @@ class OpenCVGrabber(FrameGrabber):
                     if not self._take():
                         self._stop.wait(0.005)  # device hiccup: retry; read() ages the last frame out
                     continue
-                nxt = self._next()
+                if self._pending is not None:  # the frame being paced when we were deactivated
+                    img, rel, counter = self._pending
+                    self._pending = None
+                    nxt = (img, self._stamp(rel), counter)
+                else:
+                    nxt = self._next()
                 if nxt is None:
                     # the stream is gone when the next frame is due and does not come: the last frame stays
                     # readable for one period, as it would from a camera
@@ -532,8 +553,9 @@ class OpenCVGrabber(FrameGrabber):
                     if wait <= 0:
                         break
                     self._stop.wait(min(wait, 0.05))
-                if self._stop.is_set():
-                    return  # deactivated while pacing: this frame is skipped, playback resumes after it
+                if self._stop.is_set():  # deactivated while pacing: deliver this frame after re-activation
+                    self._pending = (img, self._last_rel, counter)
+                    return
                 seq = self._account(t, counter)
                 with self._lock:
                     if self._latest is not None and not self._latest_read:

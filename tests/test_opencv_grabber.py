@@ -209,3 +209,25 @@ def test_missing_csv_corrupt_file_and_gstreamer(tmp_path):
         g.configure()
     with pytest.raises(CaptureConfigError):
         OpenCVGrabber("x.avi", playback="sometimes")
+
+
+def test_realtime_pause_and_resume_is_not_a_drop(avi):
+    g = OpenCVGrabber(avi, playback="realtime", grayscale=True)
+    with g:
+        g.configure().activate()
+        time.sleep(0.12)
+        g.deactivate()
+        assert g.read().status is Status.LOST  # not streaming
+        before = g.read().seq
+        time.sleep(0.25)  # a pause of ~6 periods
+        g.activate()
+        seqs = []
+        deadline = time.monotonic() + 3.0
+        while not g.eof and time.monotonic() < deadline:
+            f = g.read()
+            if f.image is not None and (not seqs or f.seq != seqs[-1]):
+                seqs.append(f.seq)
+                assert abs(float(np.median(f.image)) - level(f.seq)) < 4
+            time.sleep(0.005)
+    assert g.eof and seqs and seqs[0] > before and seqs[-1] == N_AVI - 1
+    assert g.counters.lost == 0 and g.counters.received == N_AVI  # nothing skipped, no false drops
