@@ -36,20 +36,62 @@ __all__ = [
 # --- kernels ------------------------------------------------------------------------------------------
 
 
+_HOMOG_CACHE: dict = {}
+
+
+def _homog(lm_o: np.ndarray) -> np.ndarray:
+    """``[1, ^o p_j]`` rows of a landmark array (cached per array: the layout is fixed per filter)."""
+    key = id(lm_o)
+    h = _HOMOG_CACHE.get(key)
+    if h is None or h[0] is not lm_o:
+        if len(_HOMOG_CACHE) > 32:
+            _HOMOG_CACHE.clear()
+        arr = np.hstack([np.ones((lm_o.shape[0], 1)), lm_o])
+        _HOMOG_CACHE[key] = h = (lm_o, arr)
+    return h[1]
+
+
 def _image_points(o, R, lm_o, cam: CameraModel, distort: bool):
     """uv (N×2), J^ν (N×2×6), camera-frame depth z (N). Rows with z ≤ 0 are garbage; the caller masks them."""
+    n = lm_o.shape[0]
+    if not distort or not any(cam.dist_coeffs):
+        # pinhole fast path (few numpy calls: the estimator's step lives on this). One product gives the
+        # camera-frame points and the 24 coefficients of the Jacobian rows (see _pinhole_screw_coeffs).
+        RcT = (cam._R_cb @ R).T
+        G = np.empty((4, 27))
+        G[0, :3] = cam._R_cb @ (o - cam._o_c)
+        G[1:, :3] = RcT
+        G[0, 3:] = cam._jac_C[0]
+        G[1:, 3:] = RcT @ cam._jac_C[1:]
+        Y = _homog(lm_o) @ G
+        z = Y[:, 2]
+        iz = 1.0 / np.maximum(z, 1e-9)  # keep finite; the caller masks z ≤ z_min
+        xy = Y[:, :2] * iz[:, None]
+        uv = xy * cam._f + cam._c
+        W = Y[:, 3:].reshape(n, 2, 12)
+        J = (W[:, :, :6] + xy[:, :, None] * W[:, :, 6:]) * (iz[:, None] * cam._f)[:, :, None]
+        return uv, J, z
     a = lm_o @ R.T  # R_o ^o p_j
-    pc = (o + a - cam._o_c) @ cam._R_cb.T
-    z = pc[:, 2]
-    zs = np.where(z > 1e-9, z, 1.0)  # keep the kernel finite; masked later
-    pc[:, 2] = zs
-    uv, Jpix = _project_cam(pc, cam.fx, cam.fy, cam.cx, cam.cy, cam._dist if distort else cam._nodist, True)
-    M = Jpix @ cam._R_cb  # ∂uv/∂p_base, N×2×3
-    J = np.empty((lm_o.shape[0], 2, 6))
-    J[:, :, :3] = M
+    pc = (a + (o - cam._o_c)) @ cam._R_cb.T
+    z = pc[:, 2].copy()
+    pc[:, 2] = np.where(z > 1e-9, z, 1.0)
+    J = np.empty((n, 2, 6))
+    M = J[:, :, :3]  # ∂uv/∂p_base = J_pix R_cᵀ
+    uv, Jpix = _project_cam(pc, cam.fx, cam.fy, cam.cx, cam.cy, cam._dist, True)
+    np.matmul(Jpix, cam._R_cb, out=M)
     # rows of −M S(a): for a row m, −mᵀS(a) = (a × m)ᵀ
-    J[:, :, 3:] = np.cross(a[:, None, :], M)
+    ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
+    mx, my, mz = M[:, :, 0], M[:, :, 1], M[:, :, 2]
+    J[:, :, 3] = ay * mz - az * my
+    J[:, :, 4] = az * mx - ax * mz
+    J[:, :, 5] = ax * my - ay * mx
     return uv, J, z
+
+
+def _cross3(a, b) -> np.ndarray:
+    ax, ay, az = a
+    bx, by, bz = b
+    return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
 
 def _force_normal(o, R, p_q, surf: Surface):
@@ -75,7 +117,7 @@ def _constraint_row(n, r):
     """J^ν_c = n_hᵀ [−I₃, S(p_q − o)]  (nᵀS(r) = (n × r)ᵀ)."""
     J = np.empty(6)
     J[:3] = -n
-    J[3:] = np.cross(n, r)
+    J[3:] = _cross3(n, r)
     return J
 
 
@@ -134,7 +176,7 @@ def _paper_dhq(o, R, p_q, surf: Surface, r_s: float):
     # eq. 26 in screw form: p_qᵀ J^ν_h + n_hᵀ Λ(p_q − o_o), Λ(r) = [I, −S(r)], nᵀ(−S(r)) = (r × n)ᵀ
     J = p_q @ Jh
     J[:3] += n
-    J[3:] += np.cross(r, n)
+    J[3:] += _cross3(r, n)
     return float(n @ o) + r_s, J, n, Jh
 
 

@@ -117,6 +117,12 @@ class Plane(Surface):
     def _normal(self, p):
         return self._e3.copy()
 
+    _Z33 = np.zeros((3, 3))
+    _Z33.setflags(write=False)
+
+    def _normal_and_N(self, p):
+        return self._e3.copy(), self._Z33
+
     def _signed_distance(self, p):
         return float(p[2])
 

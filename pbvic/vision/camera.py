@@ -83,6 +83,22 @@ def _project_cam(pc: np.ndarray, fx, fy, cx, cy, dist: np.ndarray, want_jac: boo
     return uv, J
 
 
+def _pinhole_screw_coeffs(R_cb: np.ndarray) -> np.ndarray:
+    """4×24 constant of the vectorised pinhole point Jacobian (used by the estimator).
+
+    For a landmark with camera-frame offset ``a = R_cᵀ R_o ^o p`` and normalised coordinates (x_n, y_n),
+    the screw Jacobian row r (r = 0: u, 1: v) is ``(f_r/z) (U_r(a) + n_r V(a)) blkdiag(R_cᵀ, R_cᵀ)`` with
+    ``U_0 = [1,0,0,0,a_z,−a_y]``, ``U_1 = [0,1,0,−a_z,0,a_x]``, ``V = [0,0,−1,−a_y,a_x,0]`` — all linear
+    in ``[1, a_x, a_y, a_z]``. Columns: [U_0 B | V B | U_1 B | V B], B = blkdiag(R_cᵀ, R_cᵀ)."""
+    CU0 = np.zeros((4, 6)); CU0[0, 0] = 1.0; CU0[2, 5] = -1.0; CU0[3, 4] = 1.0  # noqa: E702
+    CU1 = np.zeros((4, 6)); CU1[0, 1] = 1.0; CU1[1, 5] = 1.0; CU1[3, 3] = -1.0  # noqa: E702
+    CV = np.zeros((4, 6)); CV[0, 2] = -1.0; CV[1, 4] = 1.0; CV[2, 3] = -1.0  # noqa: E702
+    B = np.zeros((6, 6))
+    B[:3, :3] = R_cb
+    B[3:, 3:] = R_cb
+    return np.hstack([CU0 @ B, CV @ B, CU1 @ B, CV @ B])
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Calibrated camera: intrinsics (OpenCV pixel-index convention), distortion, image size, extrinsics.
@@ -128,6 +144,10 @@ class CameraModel:
         object.__setattr__(self, "_o_c", T[:3, 3].copy())
         object.__setattr__(self, "_dist", np.array(self.dist_coeffs))
         object.__setattr__(self, "_nodist", np.zeros(5))
+        object.__setattr__(self, "_K", self.K)
+        object.__setattr__(self, "_f", np.array([self.fx, self.fy]))
+        object.__setattr__(self, "_c", np.array([self.cx, self.cy]))
+        object.__setattr__(self, "_jac_C", _pinhole_screw_coeffs(R.T))
 
     # --- basic matrices ---------------------------------------------------------------------------------
     @property
@@ -180,6 +200,8 @@ class CameraModel:
     def _undistort(self, a: np.ndarray) -> np.ndarray:
         if not any(self.dist_coeffs):
             return a.copy()
+        if np.isfinite(a).all():  # the common case, without masks
+            return cv2.undistortPoints(a.reshape(-1, 1, 2), self._K, self._dist, P=self._K).reshape(-1, 2)
         ok = np.isfinite(a).all(axis=1)
         out = np.full_like(a, np.nan)
         if ok.any():

@@ -1,0 +1,584 @@
+"""Error-state (multiplicative) EKF of the object pose (MATH.md §1.2, §5).
+
+Nominal state ``[o, Q, v, ω]`` (base frame), 12 error states ``δ = [δo; δθ; δv; δω]`` with the global
+angular error ``R_true = Exp(δθ) R̂``. Constant-twist prediction (§5.2), a variable measurement set per step
+(§5.3): any subset of the landmark image points (NaN rows = not seen), the force direction ``n_h`` and one
+contact row — the constraint pseudo-measurement (default, §4.2) or the paper's δ_hq (§4.1). Each item is
+chi-square gated on its own against the prior (§5.4), the accepted set is used in one joint update in
+Joseph form (§5.5).
+
+``n_h`` gating (DECISION, see ``normal_mode``): the measured direction is a unit vector, so its innovation
+has no radial noise and a 3-D ``d²`` is distributed like χ²(2), not χ²(3); gating it at χ²(3, 0.99) = 11.34
+actually accepts 99.7 %. The default ``"tangent"`` mode expresses the innovation in the 2-D tangent plane of
+the predicted normal (2 rows, gate χ²(2, p) = 9.21 at p = 0.99), which is calibrated and one row cheaper;
+it gives the same update (the radial row of J_h is zero, MATH §3.3). ``"full"`` keeps 3 rows and 11.34.
+
+More than ``max_contact_rejections`` (3) consecutive rejections of the n_h or contact row means the contact
+model is violated (sliding with friction, lost contact): both contact rows are disabled until a step comes
+without contact data (contact lost, to be re-established) or :meth:`ObjectPoseEKF.reset_contact` is called.
+
+Typical use in the 38 ms estimation task::
+
+    ekf = ObjectPoseEKF(camera, Plane(), PAPER_LANDMARKS_O, EKFConfig())
+    ekf.initialize_from_points(first_frame_points)            # planar PnP (IPPE), P0 of §5.7
+    rep = ekf.step(points, n_h=n_h, p_q=p_q, dt=0.038)         # contact data only in established contact
+    o, q, P = ekf.o, ekf.q, ekf.P                              # P is 12×12, pose block P[:6, :6]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
+from scipy.stats import chi2
+
+from pbvic.objects import PAPER_LANDMARKS_O
+from pbvic.spatial import _quat_exp, _quat_mul, _quat_to_rot, _rot_to_quat, _skew, as_vector, _as_quat
+from pbvic.vision.camera import CameraModel
+
+from .measurements import _constraint_row, _cross3, _force_normal, _image_points
+from .surfaces import Surface
+
+__all__ = ["EKFConfig", "ObjectPoseEKF", "StepReport", "default_P0"]
+
+_I3 = np.eye(3)
+_I12 = np.eye(12)
+
+
+@dataclass
+class EKFConfig:
+    """Tuning of :class:`ObjectPoseEKF`. Defaults are the paper's values (MATH §9)."""
+
+    dt: float = 0.038  #: nominal step [s] (used when step() gets no dt)
+    q_vel: float = 1e-8  #: Q_d entry of δv per step [m²/s²]
+    q_omega: float = 1e-9  #: Q_d entry of δω per step [rad²/s²]
+    pixel_var: float = 2.5  #: Π_f per image coordinate [px²]
+    normal_var: float = 5e-4  #: Π_h per component of n_h
+    contact_var: float = 1e-6  #: Π_c (constraint) or Π_hq (paper) [m²]
+    contact_model: str = "constraint"  #: "constraint" (MATH §4.2) or "paper" (δ_hq, §4.1)
+    tip_radius: float = 0.0  #: r_s: 0 if p_q is the contact point, the tip-sphere radius if p_q is its centre
+    undistort_first: bool = True  #: undistort the measured points, then use the pure pinhole model
+    normal_mode: str = "tangent"  #: "tangent" (2 rows, 2-dof gate) or "full" (3 rows, 3-dof gate)
+    gate_prob: float = 0.99  #: chi-square gate probability per item
+    gate_contact_rows: bool = True  #: gate n_h and the contact row (False only to reproduce [P], which had no gate)
+    max_contact_rejections: int = 3  #: more consecutive rejections than this disable the contact rows
+    z_min: float = 0.05  #: minimum depth of a usable landmark [m]
+    image_margin: float = 2.0  #: a predicted landmark must lie this far inside the image [px]
+    p0_pos_std: float = 0.01  #: P0 (§5.7) [m]
+    p0_ang_std: float = math.radians(3.0)  #: [rad]
+    p0_vel_var: float = 1e-6
+    p0_omega_var: float = 1e-6
+
+    def validate(self) -> None:
+        for name in ("dt", "pixel_var", "normal_var", "contact_var", "z_min", "p0_pos_std", "p0_ang_std",
+                     "p0_vel_var", "p0_omega_var"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"EKFConfig.{name}: expected a positive finite number, got {v!r}")
+        for name in ("q_vel", "q_omega", "tip_radius", "image_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"EKFConfig.{name}: expected a finite number ≥ 0, got {v!r}")
+        if self.contact_model not in ("constraint", "paper"):
+            raise ValueError(f"EKFConfig.contact_model: expected 'constraint' or 'paper', got {self.contact_model!r}")
+        if self.normal_mode not in ("tangent", "full"):
+            raise ValueError(f"EKFConfig.normal_mode: expected 'tangent' or 'full', got {self.normal_mode!r}")
+        if not (0.0 < self.gate_prob < 1.0):
+            raise ValueError(f"EKFConfig.gate_prob: expected 0 < p < 1, got {self.gate_prob!r}")
+        if not (isinstance(self.max_contact_rejections, int) and self.max_contact_rejections >= 0):
+            raise ValueError(f"EKFConfig.max_contact_rejections: expected an int ≥ 0, got {self.max_contact_rejections!r}")
+
+
+def default_P0(cfg: EKFConfig) -> np.ndarray:
+    """``P0 = diag((10 mm)² I₃, (3°)² I₃, 10⁻⁶ I₃, 10⁻⁶ I₃)`` (MATH §5.7) with the config's values."""
+    return np.diag(np.r_[np.full(3, cfg.p0_pos_std**2), np.full(3, cfg.p0_ang_std**2),
+                         np.full(3, cfg.p0_vel_var), np.full(3, cfg.p0_omega_var)])
+
+
+@dataclass
+class StepReport:
+    """What one update did. Item names: ``"pt0"…"pt7"`` (landmarks), ``"n_h"``, ``"contact"`` (the
+    constraint row or the paper's δ_hq, see ``contact_model``)."""
+
+    used: list = field(default_factory=list)  #: items in the joint update
+    rejected: list = field(default_factory=list)  #: items that failed the chi-square gate
+    dropped: dict = field(default_factory=dict)  #: name → reason (not_seen, out_of_view, invalid, disabled)
+    d2: dict = field(default_factory=dict)  #: name → d² of every gated item
+    nis: float = 0.0  #: total NIS νᵀS⁻¹ν of the accepted set
+    dof: int = 0  #: rows in the joint update
+    contact_model: str = "constraint"
+    contact_enabled: bool = True  #: False once the contact rows are disabled (after this step)
+
+    @property
+    def n_points(self) -> int:
+        return sum(1 for u in self.used if u.startswith("pt"))
+
+
+class ObjectPoseEKF:
+    """Error-state EKF of an object pose seen by a fixed (eye-to-hand) camera, with force/joint data in contact.
+
+    State: ``o`` (3), ``q`` (4, [w,x,y,z]), ``v`` (3), ``w`` (3) in the base frame, ``P`` (12×12) over
+    ``[δo, δθ, δv, δω]``."""
+
+    def __init__(self, camera: CameraModel, surface: Surface, landmarks_o=PAPER_LANDMARKS_O,
+                 config: EKFConfig | None = None):
+        if not isinstance(camera, CameraModel):
+            raise ValueError("ObjectPoseEKF camera: expected a CameraModel")
+        if not isinstance(surface, Surface):
+            raise ValueError("ObjectPoseEKF surface: expected a Surface")
+        lm = np.array(landmarks_o, dtype=float)
+        if lm.ndim != 2 or lm.shape[1] != 3 or lm.shape[0] < 4 or not np.all(np.isfinite(lm)):
+            raise ValueError(f"ObjectPoseEKF landmarks_o: expected a finite N×3 array with N ≥ 4, got shape {lm.shape}")
+        self.cfg = config if config is not None else EKFConfig()
+        self.cfg.validate()
+        self.camera = camera
+        self.surface = surface
+        self.landmarks_o = lm
+        self.n_landmarks = lm.shape[0]
+        self._pt_names = [f"pt{j}" for j in range(self.n_landmarks)]
+        p = self.cfg.gate_prob
+        self._thr1, self._thr2, self._thr3 = (float(chi2.ppf(p, k)) for k in (1, 2, 3))
+        self._Qd = np.diag(np.r_[np.zeros(6), np.full(3, self.cfg.q_vel), np.full(3, self.cfg.q_omega)])
+        # preallocated work buffers for the stacked update (≤ 2N + 3 + 1 rows)
+        mmax = 2 * self.n_landmarks + 4
+        self._H = np.zeros((mmax, 6))
+        self._nu = np.zeros(mmax)
+        self._r = np.zeros(mmax)
+        self._F = np.eye(12)
+        self._F_dt = 0.0
+        self._A = np.eye(12)
+        mg = self.cfg.image_margin
+        self._pixR = self.cfg.pixel_var * np.eye(2)
+        self._flip = np.array([1.0, -1.0])
+        self._uv_lo = np.array([mg - 0.5, mg - 0.5])
+        self._uv_hi = np.array([camera.width - 0.5 - mg, camera.height - 0.5 - mg])
+        # nominal state [o (3), q (4), v (3), ω (3)] in one buffer
+        self.x = np.zeros(13)
+        self.x[3] = 1.0
+        self.P = default_P0(self.cfg)
+        self.initialized = False
+        self._contact_enabled = True
+        self._contact_reject_run = 0
+
+    # --- state access -----------------------------------------------------------------------------------
+    @property
+    def o(self) -> np.ndarray:
+        """Estimated object position (base frame) [m]."""
+        return self.x[0:3].copy()
+
+    @property
+    def q(self) -> np.ndarray:
+        """Estimated object orientation, unit quaternion [w, x, y, z] (base ← object)."""
+        return self.x[3:7].copy()
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.x[7:10].copy()
+
+    @property
+    def w(self) -> np.ndarray:
+        return self.x[10:13].copy()
+
+    @property
+    def R(self) -> np.ndarray:
+        return _quat_to_rot(self.x[3:7])
+
+    @property
+    def base_T_obj(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.x[0:3]
+        return T
+
+    @property
+    def pose_covariance(self) -> np.ndarray:
+        """6×6 covariance of ``[δo; δθ]`` (global angular error)."""
+        return self.P[:6, :6].copy()
+
+    @property
+    def contact_enabled(self) -> bool:
+        return self._contact_enabled
+
+    def reset_contact(self) -> None:
+        """Re-enable the contact rows (after they were disabled by repeated rejections)."""
+        self._contact_enabled = True
+        self._contact_reject_run = 0
+
+    # --- initialisation ---------------------------------------------------------------------------------
+    def initialize(self, o, q, v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0), P0=None) -> None:
+        x = np.empty(13)
+        x[0:3] = as_vector(o, 3, "initialize o")
+        qq = _as_quat(q, "initialize q")
+        x[3:7] = qq / math.sqrt(float(qq @ qq))
+        x[7:10] = as_vector(v, 3, "initialize v")
+        x[10:13] = as_vector(w, 3, "initialize w")
+        if P0 is None:
+            self.P = default_P0(self.cfg)
+        else:
+            P0 = np.array(P0, dtype=float)
+            if P0.shape != (12, 12) or not np.all(np.isfinite(P0)) or np.abs(P0 - P0.T).max() > 1e-12 * max(1.0, np.abs(P0).max()):
+                raise ValueError("initialize P0: expected a finite symmetric 12×12 matrix")
+            if np.linalg.eigvalsh(P0).min() <= 0:
+                raise ValueError("initialize P0: expected a positive definite matrix")
+            self.P = P0
+        self.x = x
+        self.initialized = True
+        self.reset_contact()
+
+    def initialize_from_points(self, points_uv, P0=None, pose_cov_from_pnp: bool = False):
+        """Initialise the pose from one image by planar PnP (``cv2.solvePnP``, ``SOLVEPNP_IPPE``) on the
+        (undistorted) points in the object's landmark order; NaN rows are ignored, ≥ 4 points needed.
+        Velocities 0, ``P0`` per MATH §5.7 (or the given ``P0``). Returns the RMS reprojection error [px].
+
+        A single-image planar PnP is weak along the viewing ray: at 1.2 m with 8 points and 2.5 px² it is off
+        by 1–3 cm, more than §5.7's 10 mm. ``pose_cov_from_pnp=True`` replaces the pose block of P0 by the
+        PnP's own covariance ``(Jᵀ Π⁻¹ J)⁻¹`` (plus the §5.7 diagonal), which keeps the start consistent."""
+        uv = self._check_points(points_uv)
+        ok = np.isfinite(uv).all(axis=1)
+        if ok.sum() < 4:
+            raise ValueError(f"initialize_from_points: need at least 4 visible points, got {int(ok.sum())}")
+        cam = self.camera
+        und = cam._undistort(uv[ok])
+        obj = np.ascontiguousarray(self.landmarks_o[ok])
+        K = cam.K
+        planar = np.ptp(obj[:, 2]) < 1e-12 and abs(obj[0, 2]) < 1e-12
+        flags = cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_ITERATIVE
+        good, rvec, tvec = cv2.solvePnP(obj, np.ascontiguousarray(und).reshape(-1, 1, 2), K, np.zeros(5), flags=flags)
+        if not good:
+            raise ValueError("initialize_from_points: solvePnP found no solution")
+        cam_R_obj, _ = cv2.Rodrigues(rvec)
+        R_bc = cam.R_base_cam
+        base_R_obj = R_bc @ cam_R_obj
+        o = R_bc @ tvec.ravel() + cam.p_base_cam
+        self.initialize(o, _rot_to_quat(base_R_obj), P0=P0)
+        if pose_cov_from_pnp:
+            _, J, _ = _image_points(self.x[0:3], base_R_obj, obj, cam, False)
+            J2 = J.reshape(-1, 6)
+            self.P[:6, :6] += np.linalg.inv(J2.T @ J2 / self.cfg.pixel_var)
+            self.P = 0.5 * (self.P + self.P.T)
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, np.zeros(5))
+        return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - und) ** 2, axis=1))))
+
+    # --- prediction -------------------------------------------------------------------------------------
+    def predict(self, dt: float | None = None) -> None:
+        """Constant-twist prediction (MATH §5.2); ``Q_d`` is added once per call (per step)."""
+        dt = self.cfg.dt if dt is None else float(dt)
+        if not (math.isfinite(dt) and dt >= 0.0):
+            raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
+        # scalar work in Python floats: numpy calls on 3-vectors cost more than the arithmetic
+        x = self.x
+        tx, ty, tz = (dt * x[10:13]).tolist()
+        a2 = tx * tx + ty * ty + tz * tz
+        a = math.sqrt(a2)
+        if a < 1e-8:
+            ew, es = 1.0 - a2 / 8.0, 0.5
+        else:
+            ew, es = math.cos(0.5 * a), math.sin(0.5 * a) / a
+        ex, ey, ez = es * tx, es * ty, es * tz
+        qw, qx, qy, qz = x[3:7].tolist()
+        nw = ew * qw - ex * qx - ey * qy - ez * qz
+        nx = ew * qx + ex * qw + ey * qz - ez * qy
+        ny = ew * qy - ex * qz + ey * qw + ez * qx
+        nz = ew * qz + ex * qy - ey * qx + ez * qw
+        inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
+        x[0:3] += dt * x[7:10]
+        F = self._F
+        if dt != self._F_dt:
+            F[0:3, 6:9] = dt * _I3
+            self._F_dt = dt
+        if a == 0.0:
+            F[3:6, 3:6] = _I3
+            F[3:6, 9:12] = dt * _I3
+        else:
+            # Exp(Tω) = R(eq), and the left Jacobian of SO(3): δθ⁻ = Exp(Tω) δθ + T J_l(Tω) δω
+            F[3:6, 3:6] = _quat_to_rot(np.array((ew, ex, ey, ez)))
+            if a < 1e-4:
+                c1, c2 = 0.5, 1.0 / 6.0
+            else:
+                c1, c2 = (1.0 - math.cos(a)) / a2, (a - math.sin(a)) / (a2 * a)
+            # J_l = I + c1 S + c2 S², S = S(th): S² = th thᵀ − a² I
+            d0 = 1.0 - c2 * a2
+            F[3:6, 9:12] = (
+                (dt * (d0 + c2 * tx * tx), dt * (c2 * tx * ty - c1 * tz), dt * (c2 * tx * tz + c1 * ty)),
+                (dt * (c2 * ty * tx + c1 * tz), dt * (d0 + c2 * ty * ty), dt * (c2 * ty * tz - c1 * tx)),
+                (dt * (c2 * tz * tx - c1 * ty), dt * (c2 * tz * ty + c1 * tx), dt * (d0 + c2 * tz * tz)),
+            )
+        P = F @ self.P @ F.T
+        P += self._Qd
+        self.P = P
+
+    # --- update -----------------------------------------------------------------------------------------
+    def _check_points(self, points_uv) -> np.ndarray:
+        uv = np.asarray(points_uv, dtype=float)
+        if uv.shape != (self.n_landmarks, 2):
+            raise ValueError(f"points: expected a {self.n_landmarks}×2 array (NaN rows = not seen), got shape {uv.shape}")
+        return uv
+
+    def step(self, points_uv=None, n_h=None, p_q=None, dt: float | None = None) -> StepReport:
+        """One estimation step: :meth:`predict` then :meth:`update`."""
+        if not self.initialized:
+            raise ValueError("step: the filter is not initialised (call initialize or initialize_from_points)")
+        self.predict(dt)
+        return self.update(points_uv, n_h, p_q)
+
+    def update(self, points_uv=None, n_h=None, p_q=None) -> StepReport:
+        """Gate every item against the prior, then one joint Joseph-form update with the accepted set.
+
+        ``points_uv``: N×2 measured pixels (raw, distorted) in landmark order, NaN rows not seen.
+        ``n_h``: measured force direction ``h_e/‖h_e‖`` (3,), only in established contact.
+        ``p_q``: tip point from the measured joints (3,), base frame; without it no contact row is used.
+        Non-finite measurement values are dropped (reported as ``invalid``), wrong shapes raise ValueError."""
+        cfg = self.cfg
+        rep = StepReport(contact_model=cfg.contact_model)
+        dropped = rep.dropped
+        d2s = rep.d2
+        used = rep.used
+        rejected = rep.rejected
+        if points_uv is not None:
+            uv_meas = self._check_points(points_uv)
+        if n_h is not None:
+            n_h = np.asarray(n_h, dtype=float)
+            if n_h.shape != (3,):
+                raise ValueError(f"n_h: expected shape (3,), got {n_h.shape}")
+        if p_q is not None:
+            p_q = np.asarray(p_q, dtype=float)
+            if p_q.shape != (3,):
+                raise ValueError(f"p_q: expected shape (3,), got {p_q.shape}")
+
+        x = self.x
+        o = x[0:3]
+        R = _quat_to_rot(x[3:7])
+        P = self.P
+        Ppp = P[:6, :6]
+        H, nu, rr = self._H, self._nu, self._r
+        m = 0
+
+        # --- image points: vectorised prediction, Jacobians and per-point gates ---
+        if points_uv is not None:
+            cam = self.camera
+            if cfg.undistort_first:
+                meas = cam._undistort(uv_meas)
+                pred, J, z = _image_points(o, R, self.landmarks_o, cam, False)
+            else:
+                meas = uv_meas
+                pred, J, z = _image_points(o, R, self.landmarks_o, cam, True)
+            nl = self.n_landmarks
+            nu_all = meas - pred  # NaN rows: not seen
+            J2 = J.reshape(2 * nl, 6)
+            JP = J2 @ Ppp
+            sd = (JP * J2).sum(axis=1).reshape(nl, 2) + cfg.pixel_var  # [s00, s11] per point
+            s01 = (JP[0::2] * J2[1::2]).sum(axis=1)
+            # d² = νᵀS⁻¹ν for each 2×2 S = [[s00, s01], [s01, s11]]
+            d2 = ((sd[:, ::-1] * (nu_all * nu_all)).sum(axis=1) - 2.0 * s01 * nu_all[:, 0] * nu_all[:, 1]) \
+                / (sd[:, 0] * sd[:, 1] - s01 * s01)
+            inview = ((pred >= self._uv_lo) & (pred <= self._uv_hi)).all(axis=1) & (z > cfg.z_min)
+            names = self._pt_names
+            thr = self._thr2
+            acc = []
+            for j, dd, ok in zip(range(nl), d2.tolist(), inview.tolist()):
+                if not math.isfinite(dd):
+                    dropped[names[j]] = "not_seen" if np.isnan(uv_meas[j]).any() else "invalid"
+                elif not ok:
+                    dropped[names[j]] = "out_of_view"
+                else:
+                    d2s[names[j]] = dd
+                    if dd <= thr:
+                        acc.append(j)
+                        used.append(names[j])
+                    else:
+                        rejected.append(names[j])
+            k = len(acc)
+            if k == nl:
+                H[:2 * nl] = J2
+                nu[:2 * nl] = nu_all.ravel()
+            elif k:
+                H[:2 * k] = J[acc].reshape(2 * k, 6)
+                nu[:2 * k] = nu_all[acc].ravel()
+            rr[:2 * k] = cfg.pixel_var
+            m = 2 * k
+
+        # --- contact rows: n_h and the constraint / paper δ_hq ---
+        if p_q is None:
+            if n_h is not None:
+                dropped["n_h"] = "no_tip_point"
+            # no contact data: contact is lost, the rows are re-armed for the next contact
+            self._contact_enabled = True
+            self._contact_reject_run = 0
+        elif not self._contact_enabled:
+            if n_h is not None:
+                dropped["n_h"] = "disabled"
+            dropped["contact"] = "disabled"
+        elif not math.isfinite(float(p_q.sum())):
+            if n_h is not None:
+                dropped["n_h"] = "invalid"
+            dropped["contact"] = "invalid"
+        else:
+            # 3-vector work in Python floats (cheaper than numpy calls at this size)
+            surf = self.surface
+            ox, oy, oz = o.tolist()
+            px, py, pz = p_q.tolist()
+            rx, ry, rz = px - ox, py - oy, pz - oz
+            nm = None
+            if n_h is not None:
+                hx, hy, hz = n_h.tolist()
+                nn = math.sqrt(hx * hx + hy * hy + hz * hz)
+                if math.isfinite(nn) and nn > 1e-9:
+                    nm = (hx / nn, hy / nn, hz / nn)
+                else:
+                    dropped["n_h"] = "invalid"
+            if surf.flat:
+                Jh = None
+                nx, ny, nz = R[:, 2].tolist()  # n_h = R_o e3, J^ν_h = [0, −S(n_h)]
+            else:
+                n_arr, Jh, _, _ = _force_normal(o, R, p_q, surf)
+                nx, ny, nz = n_arr.tolist()
+            any_contact_reject = False
+            if nm is not None:
+                if cfg.normal_mode == "tangent":
+                    # orthonormal basis (b1, b2 = n × b1) of the tangent plane of the predicted normal
+                    if abs(nx) < 0.9:
+                        b1x, b1y, b1z = 1.0 - nx * nx, -nx * ny, -nx * nz
+                    else:
+                        b1x, b1y, b1z = -ny * nx, 1.0 - ny * ny, -ny * nz
+                    ib = 1.0 / math.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
+                    b1x, b1y, b1z = b1x * ib, b1y * ib, b1z * ib
+                    b2x, b2y, b2z = ny * b1z - nz * b1y, nz * b1x - nx * b1z, nx * b1y - ny * b1x
+                    nun = (b1x * nm[0] + b1y * nm[1] + b1z * nm[2], b2x * nm[0] + b2y * nm[1] + b2z * nm[2])
+                    if Jh is None:
+                        # plane: rows bᵢᵀ[0, −S(n)] = [0, (n × bᵢ)ᵀ] = [0, b2ᵀ], [0, −b1ᵀ]
+                        Hn = ((0.0, 0.0, 0.0, b2x, b2y, b2z), (0.0, 0.0, 0.0, -b1x, -b1y, -b1z))
+                        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = Ppp[3:, 3:].tolist()
+                        u0 = (p00 * b2x + p01 * b2y + p02 * b2z, p10 * b2x + p11 * b2y + p12 * b2z,
+                              p20 * b2x + p21 * b2y + p22 * b2z)
+                        u1 = (p00 * b1x + p01 * b1y + p02 * b1z, p10 * b1x + p11 * b1y + p12 * b1z,
+                              p20 * b1x + p21 * b1y + p22 * b1z)
+                        a00 = b2x * u0[0] + b2y * u0[1] + b2z * u0[2]
+                        a11 = b1x * u1[0] + b1y * u1[1] + b1z * u1[2]
+                        a01 = -(b1x * u0[0] + b1y * u0[1] + b1z * u0[2])
+                    else:
+                        B = np.array(((b1x, b1y, b1z), (b2x, b2y, b2z)))
+                        Hn = B @ Jh
+                        (a00, a01), (_, a11) = (Hn @ Ppp @ Hn.T).tolist()
+                    a00 += cfg.normal_var
+                    a11 += cfg.normal_var
+                    e0, e1 = nun
+                    dd = (a11 * e0 * e0 - 2.0 * a01 * e0 * e1 + a00 * e1 * e1) / (a00 * a11 - a01 * a01)
+                    thr = self._thr2
+                    k = 2
+                else:
+                    if Jh is None:
+                        Jh = np.zeros((3, 6))
+                        Jh[:, 3:] = -_skew(np.array((nx, ny, nz)))
+                    Hn = Jh
+                    nun = (nm[0] - nx, nm[1] - ny, nm[2] - nz)
+                    Sn = Hn @ Ppp @ Hn.T
+                    Sn.flat[::4] += cfg.normal_var
+                    dd = float(np.dot(nun, np.linalg.solve(Sn, nun)))
+                    thr = self._thr3
+                    k = 3
+                d2s["n_h"] = dd
+                if dd <= thr or not cfg.gate_contact_rows:
+                    H[m:m + k] = Hn
+                    nu[m:m + k] = nun
+                    rr[m:m + k] = cfg.normal_var
+                    m += k
+                    used.append("n_h")
+                else:
+                    rejected.append("n_h")
+                    any_contact_reject = True
+            # contact row
+            hc = None
+            if cfg.contact_model == "constraint":
+                # J^ν_c = n_hᵀ[−I, S(r)] = [−nᵀ, (n × r)ᵀ]; value r_s, prediction φ/‖∇φ‖
+                hc = np.array((-nx, -ny, -nz, ny * rz - nz * ry, nz * rx - nx * rz, nx * ry - ny * rx))
+                if surf.flat:
+                    g = nx * rx + ny * ry + nz * rz
+                else:
+                    g = float(surf._signed_distance(R.T @ (p_q - o)))
+                resid = cfg.tip_radius - g
+            elif nm is not None:
+                # [P] eq. 26 in screw form, predicted value n̂ᵀô + r_s, measured n_measᵀ p_q
+                if Jh is None:  # plane: [nᵀ, (n × o)ᵀ]
+                    hc = np.array((nx, ny, nz, ny * oz - nz * oy, nz * ox - nx * oz, nx * oy - ny * ox))
+                else:
+                    hc = p_q @ Jh
+                    hc[:3] += (nx, ny, nz)
+                    hc[3:] += (ry * nz - rz * ny, rz * nx - rx * nz, rx * ny - ry * nx)
+                resid = (nm[0] * px + nm[1] * py + nm[2] * pz) - (nx * ox + ny * oy + nz * oz + cfg.tip_radius)
+            else:
+                dropped["contact"] = "needs_n_h"
+            if hc is not None:
+                sc = float(hc @ Ppp @ hc) + cfg.contact_var
+                dd = resid * resid / sc
+                d2s["contact"] = dd
+                if dd <= self._thr1 or not cfg.gate_contact_rows:
+                    H[m] = hc
+                    nu[m] = resid
+                    rr[m] = cfg.contact_var
+                    m += 1
+                    used.append("contact")
+                else:
+                    rejected.append("contact")
+                    any_contact_reject = True
+            if any_contact_reject:
+                self._contact_reject_run += 1
+                if self._contact_reject_run > cfg.max_contact_rejections:
+                    self._contact_enabled = False
+            elif "n_h" in used or "contact" in used:
+                self._contact_reject_run = 0
+
+        rep.contact_enabled = self._contact_enabled
+        if m:
+            self._joint_update(m, rep)
+        return rep
+
+    def _joint_update(self, m: int, rep: StepReport) -> None:
+        H = self._H[:m]
+        nu = self._nu[:m]
+        r = self._r[:m]
+        P = self.P
+        PHt = P[:, :6] @ H.T  # 12×m (H has no velocity columns)
+        S = H @ PHt[:6]
+        S.flat[:: m + 1] += r
+        rhs = np.empty((m, 13))
+        rhs[:, :12] = PHt.T
+        rhs[:, 12] = nu
+        # Cholesky solve S X = [H P, ν] (S is SPD), no explicit inverse; LU if S is not numerically PD
+        _, X, info = _dposv(S, rhs, lower=0, overwrite_a=0, overwrite_b=0)
+        if info != 0:
+            X = np.linalg.solve(S, rhs)
+        K = X[:, :12].T
+        rep.nis = float(nu @ X[:, 12])
+        rep.dof = m
+        A = self._A
+        A[:] = _I12
+        A[:, :6] -= K @ H
+        Pn = A @ P @ A.T
+        Pn += (K * r) @ K.T
+        Pn += Pn.T
+        Pn *= 0.5
+        self.P = Pn
+        dx = K @ nu
+        x = self.x
+        x[0:3] += dx[0:3]
+        x[7:13] += dx[6:12]
+        # q ← Exp(δθ) ⊗ q, normalised
+        tx, ty, tz = dx[3:6].tolist()
+        a2 = tx * tx + ty * ty + tz * tz
+        a = math.sqrt(a2)
+        if a < 1e-8:
+            ew, es = 1.0 - a2 / 8.0, 0.5
+        else:
+            ew, es = math.cos(0.5 * a), math.sin(0.5 * a) / a
+        ex, ey, ez = es * tx, es * ty, es * tz
+        qw, qx, qy, qz = x[3:7].tolist()
+        nw = ew * qw - ex * qx - ey * qy - ez * qz
+        nx = ew * qx + ex * qw + ey * qz - ez * qy
+        ny = ew * qy - ex * qz + ey * qw + ez * qx
+        nz = ew * qz + ex * qy - ey * qx + ez * qw
+        inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
