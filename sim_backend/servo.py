@@ -21,10 +21,14 @@ gain is integrated implicitly. Per joint the closed loop (inertia ``M_ii``, join
 
     M_ii s² + (Kv_i + b_i) s + Kv_i Kp = Kv_i Kp          (plus the delay)
 
-Defaults: ``Kp = 2π·10 s⁻¹``, ``w_v = 2π·50 rad/s``: poles at about −87 and −227 rad/s, a −3 dB
-closed-loop bandwidth of about 12–13 Hz per joint (computed by :meth:`JointServo.bandwidth_hz`), and a
-static joint stiffness ``Kv_i·Kp`` against external torques (the servo compliance in series with the
-contact, see :meth:`JointServo.joint_stiffness`).
+Defaults (measured on this model, tests/test_sim_devices.py): ``Kp = 2π·10 s⁻¹``, ``w_v = 2π·50 rad/s``,
+one cycle of command delay: poles about −86 and −230 rad/s (no overshoot), a −3 dB closed-loop bandwidth of
+11.8–12.2 Hz per joint incl. the delay (:meth:`JointServo.bandwidth_hz`), 10–90 % rise time ≈ 28 ms for a
+small step; static joint stiffness ``Kv_i·Kp`` (:meth:`JointServo.joint_stiffness`) ≈ 2.0e5, 2.2e5, 8.5e4,
+6.4e3, 6.5e3, 2.0e3 N·m/rad, i.e. ≈ 1.84e5 N/m at the tip along the vertical at home. In series with the
+46 kN/m contact: commanded penetration 1 mm → 0.81 mm real, 4 mm → 3.25 mm (linear, ratio 0.81).
+With ``velocity_integral_time_s > 0`` (PI velocity loop) the static compliance vanishes (commanded = real
+penetration in steady state, within 0.5 % after 1.5 s for T_i = 50 ms); the dynamic one stays.
 """
 
 from __future__ import annotations

@@ -19,6 +19,10 @@ world is added around it):
   impedance d = 0.95) and a direct ``solref = -s -b`` with ``s = k(1−d)·A``, ``b = 2√(s·d)/d``, where
   ``A`` is the contact row's ``efc_diagA``; for a contact between the tool body and the (static, mocap)
   object MuJoCo uses ``A = body_invweight0[tool, 0]``, pose independent (checked by a press in the tests);
+  for this arm A = 0.12482, ``solref = -287.086 -34.768``: F/depth = 46 000 N/m within 0.01 % (flat, tilted,
+  dome, 1–4 mm). The recipe's damping is a physical contact damper ``B = b·d/((1−d)·A)`` ≈ 5.3 kN·s/m
+  (``SimWorld.contact_damping``; f = k·depth + B·d(depth)/dt while moving), ≈ 4.4× critical for the arm's
+  reflected mass — a dissipation the impedance controller sees; ``contact_damping_nspm`` overrides it;
 * a fixed camera (``true_cam``) looking at the object from the side of the arm, one directional light plus
   a dim headlight, no shadows, multisampling off.
 
