@@ -40,7 +40,7 @@ def test_pnp_initialisation_recovers_pose():
         assert rms < 4.0 and np.linalg.norm(ekf.o - O_TRUE) < 0.15
         e = np.r_[O_TRUE - ekf.o, quat_log(quat_mul(Q_TRUE, quat_conj(ekf.q)))]
         nees.append(float(e @ np.linalg.solve(ekf.P[:6, :6], e)))
-    assert 2.0 < np.mean(nees) < 12.0
+    assert 0.5 < np.mean(nees) < 9.0  # not overconfident (the §5.7 diagonal on top makes it conservative)
     with pytest.raises(ValueError):
         uv[[0, 2]] = np.nan
         ekf.initialize_from_points(uv)
