@@ -4,7 +4,7 @@
 
     kin.update(q)        # one FK + joint Jacobians, frame placements of the tracked frames
     kin.p_tip, kin.R_tip  # views into Pinocchio's data, refreshed in place by update()
-    kin.J_tip             # 6×n [v; ω] of the tip, LOCAL_WORLD_ALIGNED, refreshed by update()
+    kin.J_tip             # 6×n [v; ω] of the tip, LOCAL_WORLD_ALIGNED, rebound by update() (read it anew)
 
 Geometric Jacobians are ``[v; ω]`` (linear rows first, Pinocchio's order). The reference frame is always
 named: ``"local_world_aligned"`` (velocity of the frame origin and angular velocity, both in base axes) or
@@ -160,18 +160,24 @@ class Kinematics:
         pin.computeJointJacobians(m, d, q)  # includes forwardKinematics
         pin.updateFramePlacement(m, d, self._fid_tip)
         pin.updateFramePlacement(m, d, self._fid_sensor)
-        self.J_tip[:, :] = pin.getFrameJacobian(m, d, self._fid_tip, self._lwa)
+        self.J_tip = pin.getFrameJacobian(m, d, self._fid_tip, self._lwa)  # a fresh array: rebind, no copy
         self.q[:] = q
         self._updated = True
 
     def update_poses(self, q: np.ndarray) -> None:
-        """FK only (no Jacobian) at ``q``: refreshes ``p_tip, R_tip, p_sensor, R_sensor``; ``J_tip`` is stale."""
-        m, d = self.model, self.data
-        pin.forwardKinematics(m, d, q)
-        pin.updateFramePlacement(m, d, self._fid_tip)
-        pin.updateFramePlacement(m, d, self._fid_sensor)
-        self.q[:] = q
+        """FK only (no Jacobian) at ``q``: refreshes ``p_tip, R_tip, p_sensor, R_sensor``; ``J_tip`` is stale.
+        Unchecked, like :meth:`update`."""
+        # one call placing every frame is cheaper from Python than FK plus two frame updates
+        pin.framesForwardKinematics(self.model, self.data, q)
         self._updated = False
+
+    def update_tip_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """FK + tip Jacobian (LOCAL_WORLD_ALIGNED) in one Pinocchio call; refreshes ``p_tip, R_tip`` and
+        rebinds ``J_tip`` (returned). ``p_sensor, R_sensor`` are stale afterwards. Unchecked."""
+        J = pin.computeFrameJacobian(self.model, self.data, q, self._fid_tip, self._lwa)
+        self.J_tip = J
+        self._updated = False  # sensor pose and joint Jacobians are not those of q
+        return J
 
     def frame_jacobian_cached(self, frame: str, reference="local_world_aligned") -> np.ndarray:
         """Jacobian of any frame from the joint Jacobians of the last :meth:`update` (no new FK)."""

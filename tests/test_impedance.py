@@ -268,3 +268,22 @@ def test_paper_task_1d_bounded_and_about_50N():
     last = f[-1000:]
     assert last.mean() == pytest.approx(49.9, abs=0.2)
     assert 1.0 < last.max() - last.min() < 8.0  # the lightly damped ripple MATH reports (≈ 3.9 N p-p)
+
+
+def test_isotropic_fast_path_equals_the_general_path():
+    par = ImpedanceParams()
+    assert par._g["iso"]
+    g_general = dict(par._g, iso=False)
+    a, b = ImpedanceState(), ImpedanceState()
+    rng = np.random.default_rng(9)
+    q_d = quat_exp([0.3, -0.1, 0.2])
+    for k in range(300):
+        h = rng.standard_normal(3) * 20
+        m = rng.standard_normal(3) * 0.2
+        _impedance_step(a, par._g, T, [0.1, 0.2, 0.3], q_d, Z3, Z3, h, m)
+        _impedance_step(b, g_general, T, [0.1, 0.2, 0.3], q_d, Z3, Z3, h, m)
+    np.testing.assert_allclose(a.p_r, b.p_r, atol=1e-14)
+    np.testing.assert_allclose(a.q_r, b.q_r, atol=1e-14)
+    np.testing.assert_allclose(a.w_r, b.w_r, atol=1e-14)
+    assert np.linalg.norm(a.dw) > 1e-4  # the rotational part was exercised
+    assert not ImpedanceParams(K_o=[3.0, 3.0, 4.0])._g["iso"]

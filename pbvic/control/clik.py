@@ -24,6 +24,7 @@ clipping to the model's limits (minus a margin).
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,9 @@ __all__ = ["ClikParams", "Clik", "rot_to_quat_floats"]
 _dposv = lapack.dposv
 _dsyev = lapack.dsyev
 _dgesv = lapack.dgesv
+_NAN = float("nan")
+_mul = operator.mul  # C-level callables: map() over them beats a Python loop
+_sub = operator.sub
 
 
 def _num(x, name, *, positive=True, nonneg=False):
@@ -119,12 +123,11 @@ class Clik:
         self._Js = np.zeros((6, n))
         self._A = np.zeros((6, 6))
         self._v = np.zeros(6)
-        self._qd = np.zeros(n)
+        self._dq_l = [0.0] * n
         self._B = np.zeros((6, 7), order="F")
         self._B[:, 1:] = np.diag([1.0, 1.0, 1.0, 1.0 / ell, 1.0 / ell, 1.0 / ell])
         self.q_c = np.zeros(n)
         self._q_l = [0.0] * n  # float mirror of q_c for the per-joint clamping
-        self.dq = self._qd
         self.sigma_min = float("nan")
         self.lambda2 = 0.0
         self.e_P = [0.0, 0.0, 0.0]
@@ -142,8 +145,8 @@ class Clik:
     def reset(self, q0) -> None:
         q0 = self.kin.check_q(q0, "q0")
         np.clip(q0, self.q_lo, self.q_hi, out=self.q_c)
-        self._q_l[:] = self.q_c.tolist()
-        self._qd[:] = 0.0
+        self._q_l = self.q_c.tolist()
+        self._dq_l = [0.0] * self.kin.nv
 
     # --- validated entry ------------------------------------------------------------------------------------
     def step(self, p_r, q_r, v_r, w_r) -> np.ndarray:
@@ -161,10 +164,15 @@ class Clik:
         return self.q_c.copy()
 
     # --- kernel ---------------------------------------------------------------------------------------------
+    @property
+    def dq(self) -> np.ndarray:
+        """Joint rate of the last step (after the rate limit)."""
+        return np.array(self._dq_l)
+
     def _step(self, p_r, q_r, v_r, w_r) -> None:
         P = self.params
         kin = self.kin
-        kin.update(self.q_c)
+        J = kin.update_tip_jacobian(self.q_c)
         pe0, pe1, pe2 = kin.p_tip.tolist()
         ew, ex, ey, ez = rot_to_quat_floats(kin.R_tip.tolist())
         rw, rx, ry, rz = q_r
@@ -175,8 +183,9 @@ class Clik:
         eo1 = ew * ry - rw * ey - (rz * ex - rx * ez)
         eo2 = ew * rz - rw * ez - (rx * ey - ry * ex)
         ep0, ep1, ep2 = p_r[0] - pe0, p_r[1] - pe1, p_r[2] - pe2
-        self.e_P[0], self.e_P[1], self.e_P[2] = ep0, ep1, ep2
-        self.e_O[0], self.e_O[1], self.e_O[2] = eo0, eo1, eo2
+        eP, eO = self.e_P, self.e_O
+        eP[0], eP[1], eP[2] = ep0, ep1, ep2
+        eO[0], eO[1], eO[2] = eo0, eo1, eo2
         kp, ko = P.K_P, P.K_O
         v = (
             v_r[0] + kp * ep0,
@@ -189,21 +198,20 @@ class Clik:
         B = self._B
         B[:, 0] = v
         lam2 = 0.0
-        self.sigma_min = float("nan")
-        _, _, X, info = _dgesv(kin.J_tip, B)
+        self.sigma_min = _NAN
+        _, _, X, info = _dgesv(J, B)
         if info == 0:
-            xl = X.ravel(order="F").tolist()
+            xl = X.T.ravel().tolist()  # X is Fortran-ordered: its transpose ravels without a copy
             qd = xl[:6]
-            fro = 0.0
-            for a in xl[6:]:
-                fro += a * a
-            need_eig = fro * self._eps2 > 1.0  # the bound 1/‖J_s⁻¹‖_F² does not prove σ_min ≥ ε_s
+            xs = xl[6:]
+            # the bound 1/‖J_s⁻¹‖_F² does not prove σ_min ≥ ε_s: look closer
+            need_eig = sum(map(_mul, xs, xs)) * self._eps2 > 1.0
         else:
             need_eig = True
         if need_eig:
             self.eig_evals += 1
             Js, A = self._Js, self._A
-            np.multiply(kin.J_tip, self._row_scale, out=Js)
+            np.multiply(J, self._row_scale, out=Js)
             np.dot(Js, Js.T, out=A)
             mu = max(float(_dsyev(A, compute_v=0)[0][0]), 0.0)
             self.sigma_min = math.sqrt(mu)
@@ -221,31 +229,18 @@ class Clik:
                 qd = np.dot(Js.T, y).tolist()
         self.lambda2 = lam2
         # joint-rate limit by uniform scaling (keeps the Cartesian direction), then the position limits
-        dqi = self._dq_max_inv_l
-        r = 0.0
-        for i in range(6):
-            a = abs(qd[i]) * dqi[i]
-            if a > r:
-                r = a
+        r = max(map(_mul, map(abs, qd), self._dq_max_inv_l))
         if r > 1.0:
             k = 1.0 / r
             qd = [k * a for a in qd]
             self.rate_limited += 1
         dt = P.dt
-        q = self._q_l
+        q = [a + dt * b for a, b in zip(self._q_l, qd)]
         lo, hi = self._lo_l, self._hi_l
-        clipped = False
-        for i in range(6):
-            a = q[i] + dt * qd[i]
-            if a < lo[i]:
-                a = lo[i]
-                clipped = True
-            elif a > hi[i]:
-                a = hi[i]
-                clipped = True
-            q[i] = a
-        if clipped:
+        if min(map(_sub, q, lo)) < 0.0 or min(map(_sub, hi, q)) < 0.0:
+            q = [lo[i] if a < lo[i] else hi[i] if a > hi[i] else a for i, a in enumerate(q)]
             self.pos_limited += 1
+        self._q_l = q
+        self._dq_l = qd
         self.q_c[:] = q
-        self._qd[:] = qd
         self.steps += 1

@@ -215,7 +215,7 @@ class Controller:
         self._q_meas[:] = ql
         km.update_poses(self._q_meas)
         wp = self.wrench
-        wp._step(fl, tl, km.R_sensor.ravel().tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
+        wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
         st.in_contact = self.contact.update(t, wp.h_e)
         pl = self.planner
         if new_est is not None:

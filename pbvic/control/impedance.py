@@ -87,7 +87,16 @@ class ImpedanceParams:
             object.__setattr__(self, n, a)
         Mpi = np.linalg.inv(mats["M_p"])
         Moi = np.linalg.inv(mats["M_o"])
+        # isotropic (all scalar multiples of I, the paper's case): the kernel takes a scalar fast path
+        iso = all(np.array_equal(a, a[0, 0] * np.eye(3)) for a in mats.values())
         g = {
+            "iso": iso,
+            "mpi": float(Mpi[0, 0]),
+            "mpid": float((Mpi @ mats["D_p"])[0, 0]),
+            "mpik": float((Mpi @ mats["K_p"])[0, 0]),
+            "moi": float(Moi[0, 0]),
+            "moid": float((Moi @ mats["D_o"])[0, 0]),
+            "ko": float(mats["K_o"][0, 0]),
             "Mpi": _flat(Mpi),
             "MpiD": _flat(Mpi @ mats["D_p"]),
             "MpiK": _flat(Mpi @ mats["K_p"]),
@@ -142,19 +151,27 @@ def _impedance_step(st: ImpedanceState, g: dict, dt: float, p_d, q_d, v_d, w_d, 
     e, de = st.e, st.de
     e0, e1, e2 = e
     d0, d1, d2 = de
-    a0, a1, a2 = _mv(g["Mpi"], -h_e[0], -h_e[1], -h_e[2])
-    b0, b1, b2 = _mv(g["MpiD"], d0, d1, d2)
-    c0, c1, c2 = _mv(g["MpiK"], e0, e1, e2)
-    d0 += dt * (a0 - b0 - c0)
-    d1 += dt * (a1 - b1 - c1)
-    d2 += dt * (a2 - b2 - c2)
+    iso = g["iso"]
+    if iso:
+        mpi, mpid, mpik = g["mpi"], g["mpid"], g["mpik"]
+        d0 += dt * (-mpi * h_e[0] - mpid * d0 - mpik * e0)
+        d1 += dt * (-mpi * h_e[1] - mpid * d1 - mpik * e1)
+        d2 += dt * (-mpi * h_e[2] - mpid * d2 - mpik * e2)
+    else:
+        a0, a1, a2 = _mv(g["Mpi"], -h_e[0], -h_e[1], -h_e[2])
+        b0, b1, b2 = _mv(g["MpiD"], d0, d1, d2)
+        c0, c1, c2 = _mv(g["MpiK"], e0, e1, e2)
+        d0 += dt * (a0 - b0 - c0)
+        d1 += dt * (a1 - b1 - c1)
+        d2 += dt * (a2 - b2 - c2)
     e0 += dt * d0
     e1 += dt * d1
     e2 += dt * d2
     e[0], e[1], e[2] = e0, e1, e2
     de[0], de[1], de[2] = d0, d1, d2
-    st.p_r[0], st.p_r[1], st.p_r[2] = p_d[0] - e0, p_d[1] - e1, p_d[2] - e2
-    st.v_r[0], st.v_r[1], st.v_r[2] = v_d[0] - d0, v_d[1] - d1, v_d[2] - d2
+    pr, vr = st.p_r, st.v_r
+    pr[0], pr[1], pr[2] = p_d[0] - e0, p_d[1] - e1, p_d[2] - e2
+    vr[0], vr[1], vr[2] = v_d[0] - d0, v_d[1] - d1, v_d[2] - d2
 
     # --- rotation (§6.2) ----------------------------------------------------------------------------------
     dw = st.dw
@@ -176,15 +193,22 @@ def _impedance_step(st: ImpedanceState, g: dict, dt: float, p_d, q_d, v_d, w_d, 
     rm1 = my + rw * ty + (uz * tx - ux * tz)
     rm2 = mz + rw * tz + (ux * ty - uy * tx)
     # K'_o ε = 2 Eᵀ K_o ε = 2 (η k + ε × k),  k = K_o ε
-    k0, k1, k2 = _mv(g["Ko"], x, y, z)
-    s0 = 2.0 * (n * k0 + (y * k2 - z * k1))
-    s1 = 2.0 * (n * k1 + (z * k0 - x * k2))
-    s2 = 2.0 * (n * k2 + (x * k1 - y * k0))
-    a0, a1, a2 = _mv(g["Moi"], rm0 - s0, rm1 - s1, rm2 - s2)
-    b0, b1, b2 = _mv(g["MoiD"], dw0, dw1, dw2)
-    dw0 += dt * (a0 - b0)
-    dw1 += dt * (a1 - b1)
-    dw2 += dt * (a2 - b2)
+    if iso:  # K'_o ε = 2 k η ε  (ε × ε = 0)
+        k2n = 2.0 * g["ko"] * n
+        moi, moid = g["moi"], g["moid"]
+        dw0 += dt * (moi * (rm0 - k2n * x) - moid * dw0)
+        dw1 += dt * (moi * (rm1 - k2n * y) - moid * dw1)
+        dw2 += dt * (moi * (rm2 - k2n * z) - moid * dw2)
+    else:
+        k0, k1, k2 = _mv(g["Ko"], x, y, z)
+        s0 = 2.0 * (n * k0 + (y * k2 - z * k1))
+        s1 = 2.0 * (n * k1 + (z * k0 - x * k2))
+        s2 = 2.0 * (n * k2 + (x * k1 - y * k0))
+        a0, a1, a2 = _mv(g["Moi"], rm0 - s0, rm1 - s1, rm2 - s2)
+        b0, b1, b2 = _mv(g["MoiD"], dw0, dw1, dw2)
+        dw0 += dt * (a0 - b0)
+        dw1 += dt * (a1 - b1)
+        dw2 += dt * (a2 - b2)
     dw[0], dw[1], dw[2] = dw0, dw1, dw2
     # Q_rd ← normalise(Exp(T Δω) ⊗ Q_rd)
     px, py, pz = dt * dw0, dt * dw1, dt * dw2

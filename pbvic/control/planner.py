@@ -213,7 +213,7 @@ class TaskPlanner:
         self._set_estimate(_vec3(p, "object position"), _unit_quat(q, "object quaternion"))
 
     def _set_estimate(self, p, q) -> None:
-        self.raw_p, self.raw_q = p, q
+        self.raw_p, self.raw_q = tuple(p), tuple(q)
         if not self.has_estimate:  # the first estimate initialises the filter
             self.filt_p[:] = p
             self.filt_q = tuple(q)
@@ -227,7 +227,9 @@ class TaskPlanner:
         p[0] += a * (r[0] - p[0])
         p[1] += a * (r[1] - p[1])
         p[2] += a * (r[2] - p[2])
-        self.filt_q = _slerp(self.filt_q, self.raw_q, a)
+        q0, q1 = self.filt_q, self.raw_q
+        if q0 != q1:  # tuples: equal once converged, then slerp is the identity
+            self.filt_q = _slerp(q0, q1, a)
 
     # --- task ---------------------------------------------------------------------------------------------------
     def _target_start(self):
@@ -311,9 +313,23 @@ class TaskPlanner:
             s, sd = 0.0, 0.0
         self.s = s
         u, pi = self._u, P.p_i_o
-        rx, ry, rz = _qrot(qo, pi[0] + s * u[0], pi[1] + s * u[1], pi[2] + s * u[2])
-        self.p_d[0], self.p_d[1], self.p_d[2] = o[0] + rx, o[1] + ry, o[2] + rz
-        vx, vy, vz = _qrot(qo, sd * u[0], sd * u[1], sd * u[2])
-        self.v_d[0], self.v_d[1], self.v_d[2] = vx, vy, vz
+        # rotation matrix of the filtered estimate once, then two matrix-vector products
+        qw, qx, qy, qz = qo
+        xx, yy, zz = qx * qx, qy * qy, qz * qz
+        xy, xz, yz = qx * qy, qx * qz, qy * qz
+        wx, wy, wz = qw * qx, qw * qy, qw * qz
+        r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)
+        r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
+        r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+        a0, a1, a2 = pi[0] + s * u[0], pi[1] + s * u[1], pi[2] + s * u[2]
+        pd = self.p_d
+        pd[0] = o[0] + r00 * a0 + r01 * a1 + r02 * a2
+        pd[1] = o[1] + r10 * a0 + r11 * a1 + r12 * a2
+        pd[2] = o[2] + r20 * a0 + r21 * a1 + r22 * a2
+        b0, b1, b2 = sd * u[0], sd * u[1], sd * u[2]
+        vd = self.v_d
+        vd[0] = r00 * b0 + r01 * b1 + r02 * b2
+        vd[1] = r10 * b0 + r11 * b1 + r12 * b2
+        vd[2] = r20 * b0 + r21 * b1 + r22 * b2
         self.q_d[:] = _qmul(qo, P._q_o_d)
         return self.phase

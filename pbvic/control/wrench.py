@@ -138,15 +138,16 @@ class WrenchPipeline:
                                (ps, (3,), "p_base_sensor"), (pt, (3,), "p_base_tip")):
             if a.shape != shape:
                 raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
-        return self._step(f.tolist(), t.tolist(), R.ravel().tolist(), ps.tolist(), pt.tolist())
+        return self._step(f.tolist(), t.tolist(), R.tolist(), ps.tolist(), pt.tolist())
 
     def _step(self, f, t, R, ps, pt) -> bool:
-        """Kernel: ``f, t, ps, pt`` 3 floats, ``R`` 9 floats row-major."""
-        if not math.isfinite(f[0] + f[1] + f[2] + t[0] + t[1] + t[2] + sum(R) + sum(ps) + sum(pt)):
+        """Kernel: ``f, t, ps, pt`` 3 floats, ``R`` 3×3 nested rows (``ndarray.tolist()``)."""
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        if not math.isfinite(f[0] + f[1] + f[2] + t[0] + t[1] + t[2] + r00 + r01 + r02 + r10 + r11 + r12 + r20
+                             + r21 + r22 + ps[0] + ps[1] + ps[2] + pt[0] + pt[1] + pt[2]):
             self.rejected_nonfinite += 1
             return False
         s, bf, bt = self._sign, self.bias_force, self.bias_torque
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
         # tool weight in the sensor frame, f_g = m R_sᵀ g, m_g = c × f_g
         g0, g1, g2 = self._g
         m = self._m

@@ -1,0 +1,97 @@
+"""Benchmark of the whole 1 ms control tick (``Controller.step``) on the shipped 6-DOF arm.
+
+Contact-like conditions: the planner is in its hold phase against a plane, the F/T sample carries the tool
+weight plus a ≈ 50 N contact force, the joints follow the command (ideal servo). Only ``step`` is timed
+(``time.perf_counter_ns``), not the construction of the samples, which is the drivers' work. The garbage
+collector is disabled during the loop, as in the real-time task.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+
+import numpy as np
+
+from pbvic.control.controller import Controller, ControllerConfig
+from pbvic.control.impedance import ImpedanceParams
+from pbvic.control.planner import PlannerParams
+from pbvic.kinematics import Kinematics
+from pbvic.spatial import quat_exp
+from pbvic.types import JointState, Status, WrenchSample, frozen_array
+
+__all__ = ["bench_control_step"]
+
+_Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])
+
+
+def _setup():
+    kin = Kinematics()
+    p_tip, _ = kin.tip_pose(_Q0)
+    # the tip is 5 cm above the approach end: a short approach, then a long hold in contact
+    o = p_tip - np.array([0.0, 0.0, 0.0])
+    q_o = quat_exp([0.01, -0.02, 0.05])
+    cfg = ControllerConfig(
+        impedance=ImpedanceParams(D_p=1900.0),
+        planner=PlannerParams(p_i_o=(0, 0, 0.0), p_f_o=(0, 0, -0.001), v_c=0.05, a_c=1.0, t_hold=1e6),
+    )
+    ctl = Controller(cfg, kinematics=kin)
+    return ctl, kin, o, q_o
+
+
+def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
+    """Percentiles [µs] of ``Controller.step``: ``{"p50", "p90", "p99", "max", "mean", "reps"}``."""
+    reps, warmup = int(reps), int(warmup)
+    if reps < 1 or warmup < 0:
+        raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
+    ctl, kin, o, q_o = _setup()
+    sense = Kinematics(model=kin.model)
+    est = (o, q_o)
+    g = np.array([0.0, 0.0, -9.81])
+    q = _Q0.copy()
+    times = np.empty(reps, dtype=np.int64)
+    t_ns = 0
+    gc_was = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(warmup + reps):
+            # the world: tool weight + 50 N contact (along the surface normal) in the sensor frame
+            sense.update_poses(q)
+            R_s = sense.R_sensor
+            f_c = np.array([0.3, -0.2, 50.0])
+            force = R_s.T @ (0.6 * g + f_c)
+            torque = np.cross([0.0, 0.0, 0.07], 0.6 * R_s.T @ g) + np.cross([0.0, 0.0, 0.15], R_s.T @ f_c)
+            js = JointState(t_ns, k, Status.OK, frozen_array(q))
+            ws = WrenchSample(t_ns, k, Status.OK, frozen_array(force), frozen_array(torque))
+            t = k * 1e-3
+            t0 = time.perf_counter_ns()
+            q_cmd = ctl.step(t, js, ws, est)
+            t1 = time.perf_counter_ns()
+            if k >= warmup:
+                times[k - warmup] = t1 - t0
+            q = q_cmd
+            t_ns += 1_000_000
+    finally:
+        if gc_was:
+            gc.enable()
+    if sum(ctl.status.holds.values()):
+        raise RuntimeError(f"bench: the controller held ({ctl.status.holds}); the figures would be wrong")
+    us = times / 1000.0
+    return {
+        "p50": float(np.percentile(us, 50)),
+        "p90": float(np.percentile(us, 90)),
+        "p99": float(np.percentile(us, 99)),
+        "max": float(us.max()),
+        "mean": float(us.mean()),
+        "reps": reps,
+        "phase": ctl.status.phase,
+        "in_contact": bool(ctl.status.in_contact),
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import json
+
+    print(json.dumps(bench_control_step(), indent=2))
