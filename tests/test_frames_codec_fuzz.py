@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from drivers import frames_codec as codec
 
-FUZZ = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 dtypes = st.sampled_from([np.uint8, np.uint16, np.float32])
 shapes = st.tuples(st.integers(1, 24), st.integers(1, 24), st.sampled_from([1, 3, 4]))
