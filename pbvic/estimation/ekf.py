@@ -48,6 +48,46 @@ _I3 = np.eye(3)
 _I12 = np.eye(12)
 
 
+def _propagate(x: np.ndarray, dt: float, F: np.ndarray) -> None:
+    """Constant-twist propagation of the nominal state ``x = [o, q, v, ω]`` in place, and the error-state
+    transition ``F`` (12×12, written in place; MATH §5.2 with the exact left Jacobian)."""
+    # scalar work in Python floats: numpy calls on 3-vectors cost more than the arithmetic
+    tx, ty, tz = (dt * x[10:13]).tolist()
+    a2 = tx * tx + ty * ty + tz * tz
+    a = math.sqrt(a2)
+    if a < 1e-8:
+        ew, es = 1.0 - a2 / 8.0, 0.5
+    else:
+        ew, es = math.cos(0.5 * a), math.sin(0.5 * a) / a
+    ex, ey, ez = es * tx, es * ty, es * tz
+    qw, qx, qy, qz = x[3:7].tolist()
+    nw = ew * qw - ex * qx - ey * qy - ez * qz
+    nx = ew * qx + ex * qw + ey * qz - ez * qy
+    ny = ew * qy - ex * qz + ey * qw + ez * qx
+    nz = ew * qz + ex * qy - ey * qx + ez * qw
+    inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
+    x[0:3] += dt * x[7:10]
+    F[0:3, 6:9] = dt * _I3
+    if a == 0.0:
+        F[3:6, 3:6] = _I3
+        F[3:6, 9:12] = dt * _I3
+    else:
+        # Exp(Tω) = R(eq), and the left Jacobian of SO(3): δθ⁻ = Exp(Tω) δθ + T J_l(Tω) δω
+        F[3:6, 3:6] = _quat_to_rot((ew, ex, ey, ez))
+        if a < 1e-4:
+            c1, c2 = 0.5, 1.0 / 6.0
+        else:
+            c1, c2 = (1.0 - math.cos(a)) / a2, (a - math.sin(a)) / (a2 * a)
+        # J_l = I + c1 S + c2 S², S = S(th): S² = th thᵀ − a² I
+        d0 = 1.0 - c2 * a2
+        F[3:6, 9:12] = (
+            (dt * (d0 + c2 * tx * tx), dt * (c2 * tx * ty - c1 * tz), dt * (c2 * tx * tz + c1 * ty)),
+            (dt * (c2 * ty * tx + c1 * tz), dt * (d0 + c2 * ty * ty), dt * (c2 * ty * tz - c1 * tx)),
+            (dt * (c2 * tz * tx - c1 * ty), dt * (c2 * tz * ty + c1 * tx), dt * (d0 + c2 * tz * tz)),
+        )
+
+
 @dataclass
 class EKFConfig:
     """Tuning of :class:`ObjectPoseEKF`. Defaults are the paper's values (MATH §9)."""
@@ -148,8 +188,9 @@ class ObjectPoseEKF:
         self._nu = np.zeros(mmax)
         self._r = np.zeros(mmax)
         self._F = np.eye(12)
-        self._F_dt = 0.0
         self._A = np.eye(12)
+        self._I12_6 = np.ascontiguousarray(_I12[:, :6])
+        self._rhs = np.zeros((mmax, 13))
         mg = self.cfg.image_margin
         self._pixR = self.cfg.pixel_var * np.eye(2)
         self._flip = np.array([1.0, -1.0])
@@ -268,45 +309,8 @@ class ObjectPoseEKF:
         dt = self.cfg.dt if dt is None else float(dt)
         if not (math.isfinite(dt) and dt >= 0.0):
             raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
-        # scalar work in Python floats: numpy calls on 3-vectors cost more than the arithmetic
-        x = self.x
-        tx, ty, tz = (dt * x[10:13]).tolist()
-        a2 = tx * tx + ty * ty + tz * tz
-        a = math.sqrt(a2)
-        if a < 1e-8:
-            ew, es = 1.0 - a2 / 8.0, 0.5
-        else:
-            ew, es = math.cos(0.5 * a), math.sin(0.5 * a) / a
-        ex, ey, ez = es * tx, es * ty, es * tz
-        qw, qx, qy, qz = x[3:7].tolist()
-        nw = ew * qw - ex * qx - ey * qy - ez * qz
-        nx = ew * qx + ex * qw + ey * qz - ez * qy
-        ny = ew * qy - ex * qz + ey * qw + ez * qx
-        nz = ew * qz + ex * qy - ey * qx + ez * qw
-        inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
-        x[0:3] += dt * x[7:10]
         F = self._F
-        if dt != self._F_dt:
-            F[0:3, 6:9] = dt * _I3
-            self._F_dt = dt
-        if a == 0.0:
-            F[3:6, 3:6] = _I3
-            F[3:6, 9:12] = dt * _I3
-        else:
-            # Exp(Tω) = R(eq), and the left Jacobian of SO(3): δθ⁻ = Exp(Tω) δθ + T J_l(Tω) δω
-            F[3:6, 3:6] = _quat_to_rot(np.array((ew, ex, ey, ez)))
-            if a < 1e-4:
-                c1, c2 = 0.5, 1.0 / 6.0
-            else:
-                c1, c2 = (1.0 - math.cos(a)) / a2, (a - math.sin(a)) / (a2 * a)
-            # J_l = I + c1 S + c2 S², S = S(th): S² = th thᵀ − a² I
-            d0 = 1.0 - c2 * a2
-            F[3:6, 9:12] = (
-                (dt * (d0 + c2 * tx * tx), dt * (c2 * tx * ty - c1 * tz), dt * (c2 * tx * tz + c1 * ty)),
-                (dt * (c2 * ty * tx + c1 * tz), dt * (d0 + c2 * ty * ty), dt * (c2 * ty * tz - c1 * tx)),
-                (dt * (c2 * tz * tx - c1 * ty), dt * (c2 * tz * ty + c1 * tx), dt * (d0 + c2 * tz * tz)),
-            )
+        _propagate(self.x, dt, F)
         P = F @ self.P @ F.T
         P += self._Qd
         self.P = P
@@ -351,7 +355,7 @@ class ObjectPoseEKF:
 
         x = self.x
         o = x[0:3]
-        R = _quat_to_rot(x[3:7])
+        R = _quat_to_rot(x[3:7].tolist())  # floats: faster than numpy scalars
         P = self.P
         Ppp = P[:6, :6]
         H, nu, rr = self._H, self._nu, self._r
@@ -370,27 +374,33 @@ class ObjectPoseEKF:
             nu_all = meas - pred  # NaN rows: not seen
             J2 = J.reshape(2 * nl, 6)
             JP = J2 @ Ppp
-            sd = (JP * J2).sum(axis=1).reshape(nl, 2) + cfg.pixel_var  # [s00, s11] per point
-            s01 = (JP[0::2] * J2[1::2]).sum(axis=1)
-            # d² = νᵀS⁻¹ν for each 2×2 S = [[s00, s01], [s01, s11]]
-            d2 = ((sd[:, ::-1] * (nu_all * nu_all)).sum(axis=1) - 2.0 * s01 * nu_all[:, 0] * nu_all[:, 1]) \
-                / (sd[:, 0] * sd[:, 1] - s01 * s01)
-            inview = ((pred >= self._uv_lo) & (pred <= self._uv_hi)).all(axis=1) & (z > cfg.z_min)
+            sd = (JP * J2).sum(axis=1).tolist()  # [s00, s11] of each point's 2×2 S, interleaved
+            s01 = (JP[0::2] * J2[1::2]).sum(axis=1).tolist()
+            pv = cfg.pixel_var
+            lo_u, lo_v = self._uv_lo.tolist()
+            hi_u, hi_v = self._uv_hi.tolist()
+            zmin = cfg.z_min
             names = self._pt_names
             thr = self._thr2
             acc = []
-            for j, dd, ok in zip(range(nl), d2.tolist(), inview.tolist()):
-                if not math.isfinite(dd):
+            # per-point gate in Python floats (8 tiny 2×2 problems: cheaper than a dozen numpy calls)
+            for j, (e0, e1), (pu, pvv), zj in zip(range(nl), nu_all.tolist(), pred.tolist(), z.tolist()):
+                if not (math.isfinite(e0) and math.isfinite(e1)):
                     dropped[names[j]] = "not_seen" if np.isnan(uv_meas[j]).any() else "invalid"
-                elif not ok:
+                    continue
+                if not (zj > zmin and lo_u <= pu <= hi_u and lo_v <= pvv <= hi_v):
                     dropped[names[j]] = "out_of_view"
+                    continue
+                a00 = sd[2 * j] + pv
+                a11 = sd[2 * j + 1] + pv
+                a01 = s01[j]
+                dd = (a11 * e0 * e0 - 2.0 * a01 * e0 * e1 + a00 * e1 * e1) / (a00 * a11 - a01 * a01)
+                d2s[names[j]] = dd
+                if dd <= thr:
+                    acc.append(j)
+                    used.append(names[j])
                 else:
-                    d2s[names[j]] = dd
-                    if dd <= thr:
-                        acc.append(j)
-                        used.append(names[j])
-                    else:
-                        rejected.append(names[j])
+                    rejected.append(names[j])
             k = len(acc)
             if k == nl:
                 H[:2 * nl] = J2
@@ -541,12 +551,11 @@ class ObjectPoseEKF:
         nu = self._nu[:m]
         r = self._r[:m]
         P = self.P
-        PHt = P[:, :6] @ H.T  # 12×m (H has no velocity columns)
-        S = H @ PHt[:6]
-        S.flat[:: m + 1] += r
-        rhs = np.empty((m, 13))
-        rhs[:, :12] = PHt.T
+        rhs = self._rhs[:m]
+        np.matmul(H, P[:6], out=rhs[:, :12])  # H P (H has no velocity columns)
         rhs[:, 12] = nu
+        S = rhs[:, :6] @ H.T
+        S.flat[:: m + 1] += r
         # Cholesky solve S X = [H P, ν] (S is SPD), no explicit inverse; LU if S is not numerically PD
         _, X, info = _dposv(S, rhs, lower=0, overwrite_a=0, overwrite_b=0)
         if info != 0:
@@ -554,9 +563,9 @@ class ObjectPoseEKF:
         K = X[:, :12].T
         rep.nis = float(nu @ X[:, 12])
         rep.dof = m
+        # Joseph form with A = I − K [H, 0]; A's velocity columns stay the identity
         A = self._A
-        A[:] = _I12
-        A[:, :6] -= K @ H
+        np.subtract(self._I12_6, K @ H, out=A[:, :6])
         Pn = A @ P @ A.T
         Pn += (K * r) @ K.T
         Pn += Pn.T

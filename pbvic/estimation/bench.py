@@ -1,0 +1,148 @@
+"""Benchmark of one EKF estimation step, against the same step through filterpy's ExtendedKalmanFilter.
+
+The step: constant-twist prediction, then one update with the 8 landmark points (raw pixels, undistorted
+first), the force direction n_h (tangent-plane rows) and the contact constraint — models, Jacobians,
+per-item gates, joint update. The baseline does the same arithmetic with the same model kernels and the
+same gates, but lets ``filterpy.kalman.ExtendedKalmanFilter`` do ``predict`` and ``update(z, HJacobian, Hx, R)``
+on the 12-dimensional error state (x reset to 0 before, injected into the nominal state after).
+Both run in the same process on the same measurement sequence, with the garbage collector disabled in the
+timed loops.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+
+import numpy as np
+
+from pbvic.objects import PAPER_LANDMARKS_O
+from pbvic.spatial import _quat_exp, _quat_mul, _quat_to_rot, rot_to_quat
+
+from .ekf import EKFConfig, ObjectPoseEKF, _propagate
+from .measurements import _constraint_row, _force_normal, _image_points
+from .study import O_TRUE, R_TRUE, study_camera
+from .surfaces import Plane
+
+__all__ = ["bench_ekf_step"]
+
+
+def _measurements(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    cam = study_camera()
+    uv0 = cam.project(O_TRUE + PAPER_LANDMARKS_O @ R_TRUE.T)
+    uv = uv0 + rng.normal(0.0, math.sqrt(2.5), (n, 8, 2))
+    nh = R_TRUE[:, 2] + rng.normal(0.0, math.sqrt(5e-4), (n, 3))
+    nh /= np.linalg.norm(nh, axis=1)[:, None]
+    pq = O_TRUE + rng.normal(0.0, 1e-3, (n, 3))
+    return cam, uv0, uv, nh, pq
+
+
+class _FilterpyStep:
+    """The same error-state step, with filterpy doing predict/update."""
+
+    def __init__(self, ekf_template: ObjectPoseEKF):
+        from filterpy.kalman import ExtendedKalmanFilter
+
+        t = ekf_template
+        self.cfg, self.cam, self.surf, self.lm = t.cfg, t.camera, t.surface, t.landmarks_o
+        self.kf = ExtendedKalmanFilter(dim_x=12, dim_z=19)
+        self.kf.P = t.P.copy()
+        self.kf.Q = t._Qd.copy()
+        self.x = t.x.copy()
+        self.thr1, self.thr2 = t._thr1, t._thr2
+        self.F = np.eye(12)
+
+    def step(self, uv, n_meas, p_q, dt):
+        cfg, kf, x = self.cfg, self.kf, self.x
+        # nominal propagation and F (as in ObjectPoseEKF.predict)
+        F = self.F
+        _propagate(x, dt, F)
+        kf.F = F
+        kf.x = np.zeros(12)
+        kf.predict()
+        P = kf.P[:6, :6]
+        o, R = x[0:3], _quat_to_rot(x[3:7])
+        # models and Jacobians (same kernels), gates (same formulas)
+        meas = self.cam._undistort(uv)
+        pred, J, z = _image_points(o, R, self.lm, self.cam, False)
+        nu = meas - pred
+        S = J @ P @ J.transpose(0, 2, 1) + cfg.pixel_var * np.eye(2)
+        d2 = np.einsum("ni,nij,nj->n", nu, np.linalg.inv(S), nu)
+        acc = (d2 <= self.thr2) & (z > cfg.z_min)
+        rows, zs, hs, rv = [J[acc].reshape(-1, 6)], [meas[acc].ravel()], [pred[acc].ravel()], [np.full(2 * acc.sum(), cfg.pixel_var)]
+        n_pred, Jh, r, _ = _force_normal(o, R, p_q, self.surf)
+        B = np.linalg.svd(n_pred[None, :])[2][1:]
+        Hn = B @ Jh
+        Sn = Hn @ P @ Hn.T + cfg.normal_var * np.eye(2)
+        e = B @ (n_meas - n_pred)
+        if e @ np.linalg.solve(Sn, e) <= self.thr2:
+            rows.append(Hn)
+            zs.append(B @ n_meas)
+            hs.append(B @ n_pred)
+            rv.append(np.full(2, cfg.normal_var))
+        hc = _constraint_row(n_pred, r)
+        g = self.surf._signed_distance(R.T @ r)
+        if (cfg.tip_radius - g) ** 2 / (hc @ P @ hc + cfg.contact_var) <= self.thr1:
+            rows.append(hc[None, :])
+            zs.append(np.array([cfg.tip_radius]))
+            hs.append(np.array([g]))
+            rv.append(np.array([cfg.contact_var]))
+        Hp = np.vstack(rows)
+        H = np.hstack([Hp, np.zeros((Hp.shape[0], 6))])
+        zv, hv = np.concatenate(zs), np.concatenate(hs)
+        kf.update(zv, lambda _x: H, lambda _x: hv, R=np.diag(np.concatenate(rv)))
+        kf.P = 0.5 * (kf.P + kf.P.T)
+        dx = kf.x
+        x[0:3] += dx[0:3]
+        x[7:13] += dx[6:12]
+        q = _quat_mul(_quat_exp(dx[3:6]), x[3:7])
+        x[3:7] = q / np.linalg.norm(q)
+
+
+def _run_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
+    """Time both steps on the same sequence; returns (ours µs, filterpy µs, final states, final Ps)."""
+    n = reps + warmup
+    cam, uv0, uv, nh, pq = _measurements(n, seed)
+    ekf = ObjectPoseEKF(cam, Plane(), PAPER_LANDMARKS_O, EKFConfig())
+    ekf.initialize(O_TRUE + np.array([0.004, -0.003, 0.006]), rot_to_quat(R_TRUE))
+    base = _FilterpyStep(ekf)
+    dt = ekf.cfg.dt
+    out = {}
+    gc_was = gc.isenabled()
+    try:
+        for name, fn in (("ours", lambda k: ekf.step(uv[k], n_h=nh[k], p_q=pq[k], dt=dt)),
+                         ("filterpy", lambda k: base.step(uv[k], nh[k], pq[k], dt))):
+            for k in range(warmup):
+                fn(k)
+            ts = np.empty(reps)
+            gc.collect()
+            gc.disable()
+            clock = time.perf_counter_ns
+            for i in range(reps):
+                t0 = clock()
+                fn(warmup + i)
+                ts[i] = clock() - t0
+            gc.enable()
+            out[name] = ts * 1e-3
+    finally:
+        if gc_was:
+            gc.enable()
+    return out["ours"], out["filterpy"], (ekf.x.copy(), base.x.copy()), (ekf.P.copy(), base.kf.P.copy())
+
+
+def bench_ekf_step(reps: int = 2000, warmup: int = 200) -> dict:
+    """``{"ekf_step_us": {"p50","p99"}, "ekf_step_filterpy_us": {"p50","p99"}}`` (plus ``n``)."""
+    ours, fp, _, _ = _run_both(int(reps), int(warmup))
+
+    def pct(a):
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+    return {"ekf_step_us": pct(ours), "ekf_step_filterpy_us": pct(fp)}
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import json
+
+    print(json.dumps(bench_ekf_step(), indent=2))
