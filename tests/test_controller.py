@@ -224,3 +224,14 @@ def test_config_validated():
     with pytest.raises(ValueError, match="dt"):
         ControllerConfig(dt=-1.0)
     assert set(HOLD_REASONS) == set(Controller().status.holds)
+
+
+def test_bench_runs_in_contact_without_holds():
+    from pbvic.control.bench import bench_control_step
+
+    r = bench_control_step(reps=50, warmup=400)  # no timing assertions: shared machine
+    assert r["phase"] == "hold" and r["in_contact"]
+    assert r["reps"] == 50
+    assert 0 < r["p50"] <= r["p99"] <= r["max"]
+    with pytest.raises(ValueError, match="reps"):
+        bench_control_step(reps=0)

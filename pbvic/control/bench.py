@@ -40,8 +40,19 @@ def _setup():
     return ctl, kin, o, q_o
 
 
+def _python_ref_us(n: int = 20000) -> float:
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            sum(range(100))
+        best = min(best, (time.perf_counter_ns() - t0) / n / 1000.0)
+    return best
+
+
 def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
-    """Percentiles [µs] of ``Controller.step``: ``{"p50", "p90", "p99", "max", "mean", "reps"}``."""
+    """Percentiles [µs] of ``Controller.step``: ``{"p50", "p90", "p99", "max", "mean", "reps", "cpu_p50",
+    "cpu_p99", "python_ref_us", "phase", "in_contact"}`` (wall-clock figures from ``perf_counter_ns``)."""
     reps, warmup = int(reps), int(warmup)
     if reps < 1 or warmup < 0:
         raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
@@ -51,6 +62,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     g = np.array([0.0, 0.0, -9.81])
     q = _Q0.copy()
     times = np.empty(reps, dtype=np.int64)
+    cpu = np.empty(reps, dtype=np.int64)
     t_ns = 0
     gc_was = gc.isenabled()
     gc.collect()
@@ -66,11 +78,14 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
             js = JointState(t_ns, k, Status.OK, frozen_array(q))
             ws = WrenchSample(t_ns, k, Status.OK, frozen_array(force), frozen_array(torque))
             t = k * 1e-3
+            c0 = time.thread_time_ns()
             t0 = time.perf_counter_ns()
             q_cmd = ctl.step(t, js, ws, est)
             t1 = time.perf_counter_ns()
+            c1 = time.thread_time_ns()
             if k >= warmup:
                 times[k - warmup] = t1 - t0
+                cpu[k - warmup] = c1 - c0
             q = q_cmd
             t_ns += 1_000_000
     finally:
@@ -79,6 +94,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     if sum(ctl.status.holds.values()):
         raise RuntimeError(f"bench: the controller held ({ctl.status.holds}); the figures would be wrong")
     us = times / 1000.0
+    cpu_us = cpu / 1000.0
     return {
         "p50": float(np.percentile(us, 50)),
         "p90": float(np.percentile(us, 90)),
@@ -86,6 +102,12 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
         "max": float(us.max()),
         "mean": float(us.mean()),
         "reps": reps,
+        # thread CPU time of the same calls: excludes preemption by other processes on the shared cores
+        "cpu_p50": float(np.percentile(cpu_us, 50)),
+        "cpu_p99": float(np.percentile(cpu_us, 99)),
+        # speed reference of this interpreter right now (sum(range(100)), µs; ≈ 0.6–0.8 on an idle modern
+        # core), so figures taken under load can be compared
+        "python_ref_us": _python_ref_us(),
         "phase": ctl.status.phase,
         "in_contact": bool(ctl.status.in_contact),
     }

@@ -44,6 +44,7 @@ HOLD_REASONS = (
 )
 
 _OK = Status.OK
+_F64 = np.dtype(np.float64)
 _IGNORE = object()
 
 
@@ -136,7 +137,6 @@ class Controller:
         st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
         st.p_r, st.q_r = self.imp.p_r, self.imp.q_r
         st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
-        self.q_cmd = None
         self.task_time = 0.0
         self._last_est = None
         self._q_meas = np.zeros(self.n)
@@ -153,7 +153,8 @@ class Controller:
         st.held = True
         st.hold_reason = reason
         st.holds[reason] += 1
-        return None if self.q_cmd is None else self.q_cmd.copy()
+        # q_c is the last command: nothing below integrates it on a hold
+        return self.clik.q_c.copy() if self.status.initialised else None
 
     def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
         st = self.status
@@ -167,8 +168,11 @@ class Controller:
             q = joint_state.q
         else:
             q = joint_state
-        if type(q) is not np.ndarray:
-            q = np.asarray(q, dtype=float)
+        if type(q) is not np.ndarray or q.dtype is not _F64:
+            try:
+                q = np.ascontiguousarray(q, dtype=float)
+            except (TypeError, ValueError):
+                return self._hold("joint_invalid")
         if q.shape != (n,):
             return self._hold("joint_invalid")
         ql = q.tolist()
@@ -183,10 +187,13 @@ class Controller:
             return self._hold("wrench_status")
         else:
             fa, ta = wrench_sample
-        if type(fa) is not np.ndarray:
-            fa = np.asarray(fa, dtype=float)
-        if type(ta) is not np.ndarray:
-            ta = np.asarray(ta, dtype=float)
+        try:
+            if type(fa) is not np.ndarray:
+                fa = np.asarray(fa, dtype=float)
+            if type(ta) is not np.ndarray:
+                ta = np.asarray(ta, dtype=float)
+        except (TypeError, ValueError):
+            return self._hold("wrench_invalid")
         if fa.shape != (3,) or ta.shape != (3,):
             return self._hold("wrench_invalid")
         fl, tl = fa.tolist(), ta.tolist()
@@ -209,11 +216,13 @@ class Controller:
         st.hold_reason = ""
         if not st.initialised:  # hold the measured pose until the first reference
             self.clik.reset(q)
-            self.q_cmd = self.clik.q_c.copy()
             st.initialised = True
         km = self.kin_meas
-        self._q_meas[:] = ql
-        km.update_poses(self._q_meas)
+        if q.flags.c_contiguous:
+            km.update_poses(q)
+        else:
+            self._q_meas[:] = ql
+            km.update_poses(self._q_meas)
         wp = self.wrench
         wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
         st.in_contact = self.contact.update(t, wp.h_e)
@@ -225,7 +234,7 @@ class Controller:
             if not pl.has_estimate:
                 st.phase = "wait"
                 st.integrated += 1
-                return self.q_cmd.copy()
+                return self.clik.q_c.copy()
             # start from where the reference is: the CLIK state's tip pose
             p0, R0 = self.kin.frame_pose(self.clik.q_c, self.kin.tip_frame)
             pl.start(self.task_time, p0, rot_to_quat_floats(R0.tolist()))
@@ -236,14 +245,18 @@ class Controller:
         _impedance_step(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
         clik = self.clik
         clik._step(imp.p_r, imp.q_r, imp.v_r, imp.w_r)
-        self.q_cmd[:] = clik.q_c
         st.integrated += 1
         st.sigma_min = clik.sigma_min
         st.lambda2 = clik.lambda2
         st.rate_limited = clik.rate_limited
         st.pos_limited = clik.pos_limited
         st.wrench_rejected = wp.rejected_nonfinite
-        return self.q_cmd.copy()
+        return clik.q_c.copy()
+
+    @property
+    def q_cmd(self):
+        """The current joint set-point (a copy), ``None`` before the first valid tick."""
+        return self.clik.q_c.copy() if self.status.initialised else None
 
     @staticmethod
     def _parse_estimate(est):
