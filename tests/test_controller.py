@@ -229,7 +229,7 @@ def test_config_validated():
 def test_bench_runs_in_contact_without_holds():
     from pbvic.control.bench import bench_control_step
 
-    r = bench_control_step(reps=50, warmup=400)  # no timing assertions: shared machine
+    r = bench_control_step(reps=50, warmup=150)  # no timing assertions: shared machine
     assert r["phase"] == "hold" and r["in_contact"]
     assert r["reps"] == 50
     assert 0 < r["p50"] <= r["p99"] <= r["max"]

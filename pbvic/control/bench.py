@@ -31,10 +31,11 @@ def _setup():
     p_tip, _ = kin.tip_pose(_Q0)
     # the tip is 5 cm above the approach end: a short approach, then a long hold in contact
     o = p_tip - np.array([0.0, 0.0, 0.0])
-    q_o = quat_exp([0.01, -0.02, 0.05])
+    q_o = quat_exp([0.001, -0.002, 0.003])  # the stick already points (almost) into the surface
     cfg = ControllerConfig(
         impedance=ImpedanceParams(D_p=1900.0),
-        planner=PlannerParams(p_i_o=(0, 0, 0.0), p_f_o=(0, 0, -0.001), v_c=0.05, a_c=1.0, t_hold=1e6),
+        # a 1 mm approach (63 ms) and then the hold phase for the rest of the run
+        planner=PlannerParams(p_i_o=(0, 0, 0.0), p_f_o=(0, 0, -0.001), v_c=0.05, a_c=1.0, t_hold=1e6, goto=False),
     )
     ctl = Controller(cfg, kinematics=kin)
     return ctl, kin, o, q_o
