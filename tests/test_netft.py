@@ -388,3 +388,12 @@ def test_emulator_in_a_separate_process(sensors):
     # records already on their way when STOP was processed may miss the closing socket
     assert 0 <= counters["sent"] - (s.counters.received + s.counters.lost) <= 5
     assert s.counters.received > 250
+
+
+def test_bench_ft_drivers_smoke():
+    from drivers.bench_ft import bench_ft_drivers
+
+    r = bench_ft_drivers(seconds=0.3)
+    for k in ("netft", "can_ft"):
+        assert r[k]["n"] > 100
+        assert 0 < r[k]["p50"] <= r[k]["p99"]
