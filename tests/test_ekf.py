@@ -105,10 +105,10 @@ def test_prediction_and_F_by_finite_differences():
     assert np.allclose(ekf.P, F @ P0 @ F.T + ekf._Qd)
 
 
-def _reference_update(ekf, uv_und, n_meas, p_q, surface):
+def _reference_update(ekf, uv_und, n_meas, p_q, surface, distort=False):
     """Textbook EKF update from the public measurement functions, with an explicit inverse."""
     o, q, P = ekf.o, ekf.q, ekf.P.copy()
-    pred, J, _ = image_points(o, q, PAPER_LANDMARKS_O, ekf.camera, distort=False)
+    pred, J, _ = image_points(o, q, PAPER_LANDMARKS_O, ekf.camera, distort=distort)
     rows, res, var = [J.reshape(16, 6)], [(uv_und - pred).ravel()], [np.full(16, ekf.cfg.pixel_var)]
     n, Jh = force_normal(o, q, p_q, surface)
     B = np.linalg.svd(n[None, :])[2][1:]  # any orthonormal tangent basis gives the same update
@@ -130,9 +130,10 @@ def _reference_update(ekf, uv_und, n_meas, p_q, surface):
     return o + dx[:3], qn / np.linalg.norm(qn), Pn, float(nu @ np.linalg.inv(S) @ nu)
 
 
+@pytest.mark.parametrize("undistort_first", [True, False], ids=["undistorted", "distorted_model"])
 @pytest.mark.parametrize("surface", [Plane(), Sphere([0, 0, -0.05], 0.1)], ids=["plane", "dome"])
-def test_joint_update_equals_textbook_ekf(surface):
-    ekf, cam = _ekf(surface)
+def test_joint_update_equals_textbook_ekf(surface, undistort_first):
+    ekf, cam = _ekf(surface, undistort_first=undistort_first)
     rng = np.random.default_rng(2)
     top = surface.project(np.array([0.0, 0.0, 0.05]))
     p_q = O_TRUE + R_TRUE @ top + rng.normal(0, 1e-3, 3)
@@ -141,7 +142,8 @@ def test_joint_update_equals_textbook_ekf(surface):
     uv = _truth_points(cam) + rng.normal(0, 1.0, (8, 2))
     nm = n_true + rng.normal(0, 0.01, 3)
     nm /= np.linalg.norm(nm)
-    o_ref, q_ref, P_ref, nis_ref = _reference_update(ekf, cam.undistort_points(uv), nm, p_q, surface)
+    z = cam.undistort_points(uv) if undistort_first else uv
+    o_ref, q_ref, P_ref, nis_ref = _reference_update(ekf, z, nm, p_q, surface, distort=not undistort_first)
     rep = ekf.update(uv, n_h=nm, p_q=p_q)
     assert rep.dof == 19 and len(rep.used) == 10 and not rep.rejected
     assert np.allclose(ekf.o, o_ref, atol=1e-10)
@@ -231,3 +233,15 @@ def test_paper_model_rows():
     rep = ekf.update(uv, n_h=R_TRUE[:, 2], p_q=O_TRUE)
     assert "contact" in rep.used and rep.d2["contact"] < 1e-6
     assert rep.contact_model == "paper"
+
+
+def test_bench_runs_the_same_update_as_filterpy():
+    from pbvic.estimation.bench import _run_both, bench_ekf_step
+
+    ours, fp, (x_ours, x_fp), (P_ours, P_fp) = _run_both(reps=30, warmup=5)
+    assert ours.shape == fp.shape == (30,) and np.all(ours > 0) and np.all(fp > 0)
+    assert np.abs(x_ours - x_fp).max() < 1e-12
+    assert np.abs(P_ours - P_fp).max() < 1e-12 * np.abs(P_ours).max()
+    doc = bench_ekf_step(reps=20, warmup=5)
+    assert set(doc) == {"ekf_step_us", "ekf_step_filterpy_us"}
+    assert {"p50", "p99"} <= set(doc["ekf_step_us"]) and {"p50", "p99"} <= set(doc["ekf_step_filterpy_us"])

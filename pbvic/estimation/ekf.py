@@ -336,6 +336,8 @@ class ObjectPoseEKF:
         ``n_h``: measured force direction ``h_e/‖h_e‖`` (3,), only in established contact.
         ``p_q``: tip point from the measured joints (3,), base frame; without it no contact row is used.
         Non-finite measurement values are dropped (reported as ``invalid``), wrong shapes raise ValueError."""
+        if not self.initialized:
+            raise ValueError("update: the filter is not initialised (call initialize or initialize_from_points)")
         cfg = self.cfg
         rep = StepReport(contact_model=cfg.contact_model)
         dropped = rep.dropped
