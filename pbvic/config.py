@@ -113,6 +113,8 @@ class EstimatorConfig(_Strict):
     normal_variance: PositiveFloat = 5e-4
     contact_variance_m2: PositiveFloat = 1e-6
     gate_probability: Annotated[float, Field(gt=0.5, lt=1.0)] = 0.99
+    #: contact stiffness the estimator assumes (the paper's estimate); 0 treats the object as rigid
+    environment_stiffness_N_per_m: NonNegFloat = 46000.0
 
     @field_validator("measurements")
     @classmethod
@@ -173,11 +175,13 @@ class TaskConfig(_Strict):
 
 
 class ServoConfig(_Strict):
-    """Joint position servo of the simulated arm (an industrial position loop)."""
+    """Joint position servo of the simulated arm (an industrial cascade: P position loop of gain
+    2π·position_loop_hz over a velocity loop of bandwidth 2π·velocity_loop_hz, gravity fed forward)."""
 
-    bandwidth_hz: PositiveFloat = 15.0
-    velocity_loop_hz: PositiveFloat = 80.0
+    position_loop_hz: PositiveFloat = 10.0
+    velocity_loop_hz: PositiveFloat = 50.0
     delay_cycles: Annotated[int, Field(ge=0, le=10)] = 1
+    velocity_integral_time_s: NonNegFloat = 0.0
 
 
 class ForceTorqueConfig(_Strict):

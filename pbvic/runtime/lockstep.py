@@ -1,0 +1,349 @@
+"""Lockstep simulation: the control task (1 ms) and the estimation task (camera period) driven by the
+simulated clock of a MuJoCo world, in one process, deterministic for a seed, as fast as the machine allows.
+
+This is a composition root: it is the one place in ``pbvic`` that imports ``sim_backend`` (lazily).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from pbvic.config import Scenario
+from pbvic.control.controller import Controller, ControllerConfig
+from pbvic.control.impedance import ImpedanceParams
+from pbvic.control.planner import PlannerParams
+from pbvic.control.wrench import WrenchParams
+from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
+from pbvic.estimation.surfaces import Plane, Sphere
+from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O, dome_center_o
+from pbvic.report import RunLog
+from pbvic.runtime.history import ControlHistory
+from pbvic.runtime.tasks import ControlTask, EstimationTask
+from pbvic.spatial import quat_to_rot, rpy_to_rot
+from pbvic.vision.camera import CameraModel
+from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
+
+__all__ = ["run_experiment", "build_experiment", "PHASES"]
+
+PHASES = ("init", "wait", "goto", "approach", "hold", "retract", "done")
+#: radius of the tool's sphere [m] (pbvic/models/arm6.xml, geom tip_sphere); p_q is its centre
+TIP_RADIUS_M = 0.01
+#: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
+#: from its home pose without turning the flange half a turn
+R_OBJ_TIP = np.diag([-1.0, 1.0, -1.0])
+
+
+def _surface(scn: Scenario):
+    if scn.object.kind == "plane":
+        return Plane(), np.zeros(3)
+    r = scn.object.radius_m
+    c = dome_center_o(r)
+    return Sphere(c, r), c + np.array([0.0, 0.0, r])  # the dome's top: the surface point under the tool
+
+
+def _world_config(scn: Scenario, render: bool):
+    from sim_backend import CameraConfig, CameraPlacement, FTConfig, ServoConfig, WorldConfig
+
+    o = scn.object
+    m = o.motion
+    faults = scn.faults
+    occl = tuple((f.start_s, f.end_s, tuple(f.landmarks)) for f in faults if f.kind == "occlusion")
+    cam_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "camera_dropout")
+    ft_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "ft_dropout")
+    ft = scn.ft
+    return WorldConfig(
+        object_kind=o.kind,
+        position_m=tuple(o.position_m),
+        rpy=tuple(math.radians(a) for a in o.rpy_deg),
+        sphere_radius_m=o.radius_m,
+        contact_stiffness=o.stiffness_N_per_m,
+        motion=m.kind,
+        velocity_mps=tuple(m.velocity_m_per_s),
+        amplitude_m=tuple(m.amplitude_m),
+        frequency_hz=m.frequency_hz if m.kind == "sinusoid" else 0.0,
+        home_height_m=scn.task.start_height_m,
+        camera=CameraPlacement(width=scn.camera.width, height=scn.camera.height),
+        servo=ServoConfig(**_servo_kwargs(scn)),
+        ft=FTConfig(noise_force_std=ft.noise_force_N, noise_torque_std=ft.noise_torque_Nm,
+                    bias_force=tuple(ft.bias_force_N), bias_torque=tuple(ft.bias_torque_Nm),
+                    force_range=ft.range_force_N, torque_range=ft.range_torque_Nm, dropouts=ft_drop,
+                    seed=scn.seed * 7 + 1),
+        cam=CameraConfig(mode="rendered" if render else "features", period_s=scn.camera.period_ms * 1e-3,
+                         pixel_noise_px=scn.camera.pixel_noise_px, occlusions=occl, dropouts=cam_drop,
+                         seed=scn.seed * 7 + 2),
+    )
+
+
+def _servo_kwargs(scn: Scenario) -> dict:
+    s = scn.servo
+    return {"position_gain": 2.0 * math.pi * s.position_loop_hz, "velocity_bandwidth": 2.0 * math.pi * s.velocity_loop_hz,
+            "command_delay_steps": s.delay_cycles, "velocity_integral_time_s": s.velocity_integral_time_s}
+
+
+def _estimator_camera(true_cam, scn: Scenario) -> CameraModel:
+    cal = scn.camera.calibration_error
+    exact = CameraModel(true_cam.fx, true_cam.fy, true_cam.cx, true_cam.cy, true_cam.width, true_cam.height,
+                        np.array(true_cam.base_T_cam))
+    return exact.perturbed(np.array(cal.translation_mm) * 1e-3, np.radians(cal.rotation_deg), cal.focal_pct)
+
+
+def _controller(scn: Scenario, world, contact_o: np.ndarray) -> Controller:
+    imp = scn.impedance
+    task = scn.task
+    n = np.array([0.0, 0.0, 1.0])
+    tool = world.m.body("tool")
+    planner = PlannerParams(
+        p_i_o=tuple(contact_o + (TIP_RADIUS_M + task.start_height_m) * n),
+        p_f_o=tuple(contact_o + (TIP_RADIUS_M - task.depth_m) * n),
+        v_c=task.cruise_speed_m_per_s,
+        a_c=task.acceleration_m_per_s2,
+        t_hold=task.hold_s,
+        R_o_d=tuple(map(tuple, R_OBJ_TIP)),
+        tau_filter=scn.estimator.planner_filter_tau_s,
+    )
+    wrench = WrenchParams(tool_mass=float(tool.mass[0]), tool_com_s=tuple(float(x) for x in tool.ipos),
+                          cutoff_hz=scn.ft.filter_cutoff_hz)
+    impedance = ImpedanceParams(M_p=imp.matrix("M_p"), D_p=imp.matrix("D_p"), K_p=imp.matrix("K_p"),
+                                M_o=imp.matrix("M_o"), D_o=imp.matrix("D_o"), K_o=imp.matrix("K_o"))
+    return Controller(ControllerConfig(impedance=impedance, planner=planner, wrench=wrench))
+
+
+def build_experiment(scn: Scenario, render: bool):
+    """World, devices and tasks of one experiment, ready to run."""
+    from sim_backend import SimWorld
+
+    world = SimWorld(_world_config(scn, render))
+    surface, contact_o = _surface(scn)
+    # home: tip above the task's start point with the stick along −z_o
+    R_o = world.object_T(0.0)[:3, :3]
+    p_start = world.object_T(0.0)[:3, 3] + R_o @ (contact_o + np.array([0, 0, TIP_RADIUS_M + scn.task.start_height_m]))
+    q_home, _ = world.ik(p_start, R_o @ R_OBJ_TIP, world.home_q)
+    world.reset(q_home)
+    clock, arm, ft, cam = world.make_devices()
+    for dev in (arm, ft, cam):
+        dev.configure()
+        dev.activate()
+    true_cam = world.true_camera()
+    est_cam = _estimator_camera(true_cam, scn)
+    est = scn.estimator
+    ekf = ObjectPoseEKF(
+        est_cam, surface, PAPER_LANDMARKS_O,
+        EKFConfig(dt=scn.camera.period_ms * 1e-3, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
+                  contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=TIP_RADIUS_M,
+                  gate_prob=est.gate_probability),
+    )
+    # expected landmark size in the image, from the nominal distance: sizes the detector's area filter
+    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - true_cam.p_base_cam))
+    detector = LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O),
+                                               dot_diameter_px=est_cam.fx * LANDMARK_DIAMETER_M / dist))
+    history = ControlHistory(capacity=4 * scn.camera.period_ms + 64)
+    controller = _controller(scn, world, contact_o)
+    control = ControlTask(arm, ft, controller, history)
+    prior_R = rpy_to_rot(np.radians(scn.object.rpy_deg))
+    estimation = EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R,
+                                environment_stiffness=est.environment_stiffness_N_per_m)
+    return world, (arm, ft, cam), control, estimation, surface, contact_o
+
+
+def _task_duration(scn: Scenario) -> tuple[float, float]:
+    """(end of the hold, end of the run) in simulated seconds, from the planner's own profile."""
+    t = scn.task
+    L = t.start_height_m + t.depth_m
+    v, a = t.cruise_speed_m_per_s, t.acceleration_m_per_s2
+    t_motion = L / v + v / a if L >= v * v / a else 2.0 * math.sqrt(L / a)
+    t_hold_end = t.settle_s + t_motion + t.hold_s
+    t_end = t_hold_end + (t_motion + 0.5 if t.retract else 0.0) + 0.5
+    return t_hold_end, t_end
+
+
+def run_experiment(scn: Scenario, name: str | None = None, render: bool | None = None, duration_s: float | None = None,
+                   recorder=None, topic_prefix: str = "", progress: str | None = None) -> RunLog:
+    """Run one experiment of ``scn`` and return its log (see :class:`pbvic.report.RunLog`)."""
+    render = scn.camera.render if render is None else bool(render and scn.camera.render)
+    world, (arm, ft, cam), control, estimation, surface, contact_o = build_experiment(scn, render)
+    controller = control.controller
+    t_hold_end_nominal, t_end = _task_duration(scn)
+    n_true = None
+    if scn.duration_s is not None:
+        t_end = scn.duration_s
+    if duration_s is not None:
+        t_end = duration_s
+    n_ticks = int(round(t_end / world.m.opt.timestep))
+    dt = world.m.opt.timestep
+
+    t_log = np.zeros(n_ticks)
+    phase_log = np.zeros(n_ticks, dtype=np.int8)
+    f_s = np.zeros((n_ticks, 3))
+    m_s = np.zeros((n_ticks, 3))
+    f_true = np.zeros((n_ticks, 3))
+    q_log = np.zeros((n_ticks, arm.n_joints))
+    p_tip_log = np.zeros((n_ticks, 3))
+    tip_xpos = world.d.site_xpos[world.tip_site]
+    qpos = world.d.qpos[world.qpos_adr]
+    f_exp = _expected_force(scn)
+    f_bound = 10.0 * max(1.0, f_exp)
+    est_rows = []
+    phase_code = {p: i for i, p in enumerate(PHASES)}
+    phase_code.update({"settle": phase_code["wait"]})
+    wp = controller.wrench
+    hold_start = hold_end = None
+    tared = False
+    t_settle = scn.task.settle_s
+    bar = _progress(progress, n_ticks)
+    wall0 = time.perf_counter()
+    stable, reason = True, ""
+    for k in range(n_ticks):
+        t = k * dt
+        # camera: a new frame is processed at its exposure tick; the estimate reaches the planner next tick
+        frame = cam.read()
+        if frame.seq != estimation.last_frame_seq:
+            est = estimation.step(frame)
+            if est is not None and (tared or not estimation.measurements - {"vision"}):
+                # the planner starts once the F/T is tared and the filter has had time to converge
+                if t >= t_settle:
+                    control.estimate = est
+            if est is not None:
+                est_rows.append(_estimate_row(world, surface, est, t))
+        control.tick()
+        if not tared and t >= 0.1 and wp.accepted > 0:
+            controller.tare()  # tare in free space, before the approach (DESIGN: auto-tare on activation)
+            tared = True
+        world.step()
+        st = controller.status
+        t_log[k] = t
+        phase_log[k] = phase_code.get(st.phase, 0)
+        if st.phase == "hold":
+            hold_start = t if hold_start is None else hold_start
+            hold_end = t
+        f_s[k] = wp.f_s_comp
+        m_s[k] = wp.m_s_comp
+        fc, _ = world.true_contact_wrench()
+        f_true[k] = fc
+        q_log[k] = qpos
+        p_tip_log[k] = tip_xpos
+        fl = fc.tolist()
+        if not math.isfinite(fl[0] + fl[1] + fl[2]) or abs(fl[0]) + abs(fl[1]) + abs(fl[2]) > f_bound:
+            stable, reason = False, f"contact force out of bounds at t = {t:.3f} s"
+            n_ticks = k + 1
+            break
+        if bar is not None and k % 100 == 0:
+            bar.update(100)
+    wall = time.perf_counter() - wall0
+    if bar is not None:
+        bar.close()
+    sl = slice(0, n_ticks)
+    n_true = _true_normals(world, surface, t_log[sl], p_tip_log[sl])
+    log = RunLog(
+        name=name or scn.name, scenario=scn.name, measurements=list(scn.estimator.measurements),
+        contact_model=scn.estimator.contact_model, force_expected_N=_expected_force(scn),
+        t=t_log[sl], phase=phase_log[sl], f_sensor=f_s[sl], m_sensor=m_s[sl], f_contact_true=f_true[sl],
+        n_true=n_true, sim_time_s=n_ticks * dt, wall_time_s=wall,
+    )
+    if est_rows:
+        cols = list(zip(*est_rows))
+        log.t_est, log.o_est, log.q_est, log.o_true, log.q_true, log.offset_err, log.normal_err = (np.array(c) for c in cols)
+    if hold_end is None:
+        hold_end = t_hold_end_nominal
+        hold_start = hold_end - scn.task.hold_s
+    log.hold_end_t = hold_end
+    log.hold_window = (max(hold_start, hold_end - 1.0), hold_end)
+    if stable:
+        stable, reason = _judge_stability(log, scn)
+    log.stable, log.unstable_reason = stable, reason
+    log.extra = {
+        "controller_holds": dict(controller.status.holds),
+        "estimator": {
+            "frames": int(estimation.seq),
+            "frames_skipped": int(estimation.frames_skipped),
+            "init_failures": int(estimation.init_failures),
+        },
+        "commands_rejected": int(control.commands_rejected),
+    }
+    if recorder is not None:
+        _record(recorder, topic_prefix, log, q_log[sl])
+    return log
+
+
+def _expected_force(scn: Scenario) -> float:
+    """``depth · K_p K_e / (K_p + K_e)`` along the normal (isotropic part of K_p along z_o)."""
+    kp = float(scn.impedance.matrix("K_p")[2, 2])
+    ke = scn.object.stiffness_N_per_m
+    return scn.task.depth_m * kp * ke / (kp + ke)
+
+
+def _true_normals(world, surface, t: np.ndarray, p_tip: np.ndarray) -> np.ndarray:
+    """True outward normal at the surface point under the tip, per row (objects translate, never rotate)."""
+    R = world.object_T(0.0)[:3, :3]
+    o = np.array([world.object_position(float(ti)) for ti in t]) if t.size else np.zeros((0, 3))
+    p_o = (p_tip - o) @ R  # rows of Rᵀ(p − o)
+    if isinstance(surface, Plane):
+        n_o = np.tile([0.0, 0.0, 1.0], (len(t), 1))
+    elif isinstance(surface, Sphere):
+        d = p_o - surface.center_o
+        n_o = d / np.linalg.norm(d, axis=1, keepdims=True)
+    else:
+        n_o = np.array([surface.normal(surface.project(p)) for p in p_o])
+    return n_o @ R.T
+
+
+def _estimate_row(world, surface, est, t: float):
+    """Estimate against ground truth at the frame time: offset of the estimated surface along the true
+    normal at the true surface point under the tip, and the angle between the normals there."""
+    T = world.object_T(t)
+    R, o = T[:3, :3], T[:3, 3]
+    p_tip, _ = world.tip_pose()
+    c_true = o + R @ surface.project(R.T @ (p_tip - o))
+    n_t = R @ surface.normal(R.T @ (c_true - o))
+    R_e = quat_to_rot(est.q)
+    c_in_est = R_e.T @ (c_true - est.p)
+    # the estimated surface lies −(its signed distance of c_true) along its own normal ≈ along the true one
+    offset = -surface.signed_distance(c_in_est)
+    n_e = R_e @ surface.normal(surface.project(c_in_est))
+    ang = math.acos(max(-1.0, min(1.0, float(n_e @ n_t))))
+    _, q_true, _ = world.object_pose(t)
+    return (t, est.p.copy(), est.q.copy(), o.copy(), np.array(q_true), offset, ang)
+
+
+def _judge_stability(log: RunLog, scn: Scenario) -> tuple[bool, str]:
+    """Measured, not assumed: bounded force, contact kept through the hold, the hold's ripple small."""
+    f_exp = log.force_expected_N
+    fn = np.einsum("ij,ij->i", log.f_contact_true, log.n_true)
+    peak = float(fn.max()) if fn.size else 0.0
+    if peak > min(scn.ft.range_force_N, 2.5 * max(f_exp, 1.0)):
+        return False, f"peak force {peak:.1f} N exceeds min(sensor range, 2.5 × expected)"
+    t0, t1 = log.hold_window
+    w = (log.t >= t0) & (log.t <= t1)
+    if f_exp > 0 and np.any(w):
+        if fn[w].min() < 0.3 * f_exp:
+            return False, f"contact lost during the hold (min {fn[w].min():.1f} N)"
+        ripple = float(np.ptp(fn[w]))
+        if ripple > 0.2 * f_exp:
+            return False, f"force ripple {ripple:.1f} N p-p in the last second of the hold (> 20 % of expected)"
+    return True, ""
+
+
+def _progress(label: str | None, total: int):
+    if label is None:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=label, unit="ms", unit_scale=True, leave=True, mininterval=0.5)
+
+
+def _record(rec, prefix: str, log: RunLog, q: np.ndarray) -> None:
+    """The run's time series into the MCAP recording (1 kHz control rows, estimate rows)."""
+    p = prefix.rstrip("/") + "/" if prefix else ""
+    for k in range(log.t.size):
+        t_ns = int(round(log.t[k] * 1e9))
+        rec.write(p + "control", t_ns, {
+            "phase": PHASES[int(log.phase[k])], "q": q[k], "f_sensor": log.f_sensor[k], "m_sensor": log.m_sensor[k],
+            "f_contact_true": log.f_contact_true[k], "n_true": log.n_true[k],
+        })
+    for k in range(log.t_est.size):
+        rec.write(p + "estimate", int(round(log.t_est[k] * 1e9)), {
+            "o": log.o_est[k], "q": log.q_est[k], "o_true": log.o_true[k], "q_true": log.q_true[k],
+            "offset_error_m": log.offset_err[k], "normal_error_rad": log.normal_err[k],
+        })
