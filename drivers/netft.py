@@ -31,12 +31,20 @@ of both (DeviceCounters' definition). ``resync_after`` consecutive backward reco
 mean the sensor restarted its counter: tracking restarts (``extra["resyncs"]``). ft_sequence is informative:
 a repeat is counted as ``ft_seq_stalled``, a step backwards as ``ft_seq_backwards``; ``WrenchSample.seq`` is
 the ft_sequence (the sensor's own sample number).
+
+[UNVERIFIED] protocol details are settings, not constants: ``calibration_path`` and ``xml_tags`` (the XML field
+names differ per firmware), ``units`` (extra unit strings of the web page), ``http_port``/``rdt_port``,
+``require_rate`` (whether comrdtrate must equal ``rate_hz``), ``start_command`` (only 0x0002; the buffered
+0x0003 layout is unverified, so datagrams of any length but 36 are dropped and counted), ``stale_after_s``,
+``lost_after_s``, ``reconnect_after_s``, ``start_retries``/``start_retry_wait_s`` (ROS driver: 10 × 100 ms).
+An explicit ``calibration=NetFTCalibration(...)`` skips HTTP (sensors without the web page).
 """
 
 from __future__ import annotations
 
 import collections
 import ipaddress
+import logging
 import math
 import socket
 import struct
@@ -68,6 +76,8 @@ __all__ = [
     "RdtStreamTracker",
     "NetFTSensor",
 ]
+
+log = logging.getLogger(__name__)
 
 RDT_REQ = struct.Struct(">HHI")
 RDT_REC = struct.Struct(">III6i")
@@ -130,14 +140,19 @@ class NetFTCalibration:
     force_unit: str
     torque_unit: str
     rdt_rate_hz: float | None = None
+    force_unit_si: float | None = None  # SI value of one force unit (None: look up force_unit)
+    torque_unit_si: float | None = None
 
     @property
     def newton_per_count(self) -> float:
-        return FORCE_UNITS_TO_N[_norm_unit(self.force_unit)] / self.counts_per_force
+        u = self.force_unit_si if self.force_unit_si is not None else FORCE_UNITS_TO_N[_norm_unit(self.force_unit)]
+        return u / self.counts_per_force
 
     @property
     def newton_metre_per_count(self) -> float:
-        return TORQUE_UNITS_TO_NM[_norm_unit(self.torque_unit)] / self.counts_per_torque
+        u = (self.torque_unit_si if self.torque_unit_si is not None
+             else TORQUE_UNITS_TO_NM[_norm_unit(self.torque_unit)])
+        return u / self.counts_per_torque
 
 
 DEFAULT_TAGS = {
@@ -161,27 +176,36 @@ def _positive_number(text: str | None, tag: str) -> float:
     return v
 
 
-def calibration_from_values(cpf, cpt, force_unit: str, torque_unit: str, rdt_rate_hz=None) -> NetFTCalibration:
+def _unit_tables(units: dict | None):
+    fu, tu = dict(FORCE_UNITS_TO_N), dict(TORQUE_UNITS_TO_NM)
+    if units:
+        fu.update({_norm_unit(k): float(v) for k, v in units.get("force", {}).items()})
+        tu.update({_norm_unit(k): float(v) for k, v in units.get("torque", {}).items()})
+    return fu, tu
+
+
+def calibration_from_values(cpf, cpt, force_unit: str, torque_unit: str, rdt_rate_hz=None,
+                            units: dict | None = None) -> NetFTCalibration:
     """Validate explicit calibration values (same checks as the XML path)."""
+    fu_table, tu_table = _unit_tables(units)
     cpf = _positive_number(str(cpf), "counts_per_force")
     cpt = _positive_number(str(cpt), "counts_per_torque")
-    if _norm_unit(str(force_unit)) not in FORCE_UNITS_TO_N:
-        raise ValueError(
-            f"calibration: force unit {str(force_unit)[:40]!r} is unknown (known: {sorted(FORCE_UNITS_TO_N)})"
-        )
-    if _norm_unit(str(torque_unit)) not in TORQUE_UNITS_TO_NM:
-        raise ValueError(
-            f"calibration: torque unit {str(torque_unit)[:40]!r} is unknown (known: {sorted(TORQUE_UNITS_TO_NM)})"
-        )
-    return NetFTCalibration(cpf, cpt, str(force_unit), str(torque_unit), rdt_rate_hz)
+    if _norm_unit(str(force_unit)) not in fu_table:
+        raise ValueError(f"calibration: force unit {str(force_unit)[:40]!r} is unknown (known: {sorted(fu_table)})")
+    if _norm_unit(str(torque_unit)) not in tu_table:
+        raise ValueError(f"calibration: torque unit {str(torque_unit)[:40]!r} is unknown (known: {sorted(tu_table)})")
+    return NetFTCalibration(cpf, cpt, str(force_unit), str(torque_unit), rdt_rate_hz,
+                            fu_table[_norm_unit(str(force_unit))], tu_table[_norm_unit(str(torque_unit))])
 
 
-def parse_calibration_xml(data: bytes | str, tags: dict | None = None) -> NetFTCalibration:
+def parse_calibration_xml(data: bytes | str, tags: dict | None = None, units: dict | None = None) -> NetFTCalibration:
     """Parse the sensor's configuration XML. Raises only ``ValueError`` (naming the tag) on bad input.
 
     The tag names are configuration (``tags``), defaulting to the ones public clients read
-    (PROTOCOLS.md §1.5a); the field set differs per firmware [UNVERIFIED per device].
+    (PROTOCOLS.md §1.5a); the field set differs per firmware [UNVERIFIED per device]. ``units`` may add unit
+    strings: ``{"force": {"daN": 10.0}, "torque": {"daN-m": 10.0}}`` (SI value of one unit).
     """
+    fu_table, tu_table = _unit_tables(units)
     t = dict(DEFAULT_TAGS)
     if tags:
         t.update(tags)
@@ -204,21 +228,22 @@ def parse_calibration_xml(data: bytes | str, tags: dict | None = None) -> NetFTC
         raise ValueError(f"calibration: <{t['force_unit']}> (force unit) is missing or empty")
     if tu is None or not tu.strip():
         raise ValueError(f"calibration: <{t['torque_unit']}> (torque unit) is missing or empty")
-    if _norm_unit(fu) not in FORCE_UNITS_TO_N:
+    if _norm_unit(fu) not in fu_table:
         raise ValueError(
             f"calibration: <{t['force_unit']}> = {fu.strip()[:40]!r} is an unknown force unit "
-            f"(known: {sorted(FORCE_UNITS_TO_N)})"
+            f"(known: {sorted(fu_table)}; setting 'units' adds more)"
         )
-    if _norm_unit(tu) not in TORQUE_UNITS_TO_NM:
+    if _norm_unit(tu) not in tu_table:
         raise ValueError(
             f"calibration: <{t['torque_unit']}> = {tu.strip()[:40]!r} is an unknown torque unit "
-            f"(known: {sorted(TORQUE_UNITS_TO_NM)})"
+            f"(known: {sorted(tu_table)}; setting 'units' adds more)"
         )
     rate_txt = text(t["rdt_rate"])
     rate = None
     if rate_txt is not None and rate_txt.strip():
         rate = _positive_number(rate_txt, t["rdt_rate"])
-    return NetFTCalibration(cpf, cpt, fu.strip(), tu.strip(), rate)
+    return NetFTCalibration(cpf, cpt, fu.strip(), tu.strip(), rate,
+                            fu_table[_norm_unit(fu)], tu_table[_norm_unit(tu)])
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -340,6 +365,8 @@ class NetFTSensor(ForceTorqueSensor):
         calibration_path: str = "/netftapi2.xml",
         calibration: NetFTCalibration | None = None,
         xml_tags: dict | None = None,
+        units: dict | None = None,
+        start_command: int = CMD_START,
         http_timeout_s: float = 1.0,
         rate_hz: float = 1000.0,
         require_rate: bool = False,
@@ -361,6 +388,8 @@ class NetFTSensor(ForceTorqueSensor):
         self.calibration_path = calibration_path
         self.calibration = calibration
         self.xml_tags = xml_tags
+        self.units = units
+        self.start_command = start_command
         self.http_timeout_s = http_timeout_s
         self.rate_hz = rate_hz
         self.require_rate = require_rate
@@ -414,6 +443,9 @@ class NetFTSensor(ForceTorqueSensor):
         if self.reconnect_after_s is not None and not self.reconnect_after_s > 0:
             raise ValueError(f"{self.name}: setting 'reconnect_after_s' = {self.reconnect_after_s!r} must be "
                              "positive or None (never reconnect)")
+        if self.start_command != CMD_START:
+            raise ValueError(f"{self.name}: setting 'start_command' = {self.start_command!r}: only 0x0002 (real-time, "
+                             "one 36-byte record per datagram) is supported; the buffered layout is unverified")
         if not isinstance(self.start_retries, int) or self.start_retries < 1:
             raise ValueError(f"{self.name}: setting 'start_retries' = {self.start_retries!r} must be >= 1")
         try:
@@ -441,7 +473,7 @@ class NetFTSensor(ForceTorqueSensor):
                 f"{self.http_port} ({reason}); check settings 'host' and 'http_port'"
             ) from None
         try:
-            return parse_calibration_xml(body, self.xml_tags)
+            return parse_calibration_xml(body, self.xml_tags, self.units)
         except ValueError as exc:
             raise ValueError(f"{self.name}: {url}: {exc}") from None
 
@@ -452,7 +484,7 @@ class NetFTSensor(ForceTorqueSensor):
         else:
             c = self.calibration
             cal = calibration_from_values(c.counts_per_force, c.counts_per_torque, c.force_unit, c.torque_unit,
-                                          c.rdt_rate_hz)
+                                          c.rdt_rate_hz, self.units)
         if self.require_rate and cal.rdt_rate_hz is not None and abs(cal.rdt_rate_hz - self.rate_hz) > 1e-6:
             raise ValueError(
                 f"{self.name}: the sensor streams at {cal.rdt_rate_hz:g} Hz (comrdtrate) but setting 'rate_hz' "
@@ -501,7 +533,7 @@ class NetFTSensor(ForceTorqueSensor):
         self.tracker.restart()
         self._last_start_ns = self.clock.now_ns()
         self._stop_pending = True
-        if self._send(CMD_START, 0):
+        if self._send(self.start_command, 0):
             self.counters.extra["starts_sent"] += 1
 
     def _send_stop(self) -> None:
@@ -635,6 +667,8 @@ class NetFTSensor(ForceTorqueSensor):
         if latest is not None and not self._stalled and silent_s > self.stale_after_s:
             self._stalled = True
             self.counters.extra["stream_stalls"] += 1
+            log.warning("%s: no RDT record for %.1f ms (stream stopped, or another client took it with START)",
+                        self.name, silent_s * 1e3)
         if (
             self.reconnect_after_s is not None
             and self._first.is_set()
@@ -642,6 +676,7 @@ class NetFTSensor(ForceTorqueSensor):
             and (now - self._last_start_ns) * 1e-9 > self.reconnect_after_s
         ):
             self.counters.extra["reconnects"] += 1
+            log.warning("%s: stream silent for %.0f ms, re-sending START", self.name, silent_s * 1e3)
             self._send_start()
 
     # --- real-time surface ---------------------------------------------------------------------------

@@ -119,6 +119,16 @@ def test_unit_conversion_lbf(emulators, sensors):
     assert np.allclose(w.torque, [1.0, -2.0, 0.5], atol=0.113e-3 / 2 + 1e-9)
 
 
+def test_extra_unit_strings_by_configuration(emulators, sensors):
+    body = b"<netft><cfgcpf>100</cfgcpf><cfgcpt>100</cfgcpt><scfgfu>daN</scfgfu><scfgtu>daN-m</scfgtu></netft>"
+    emu = emulators(xml_body=body)
+    with pytest.raises(ValueError, match="'daN'.*unknown force unit.*'units'"):
+        sensors(emu).configure()
+    s = sensors(emu, units={"force": {"daN": 10.0}, "torque": {"daN-m": 10.0}})
+    s.configure()
+    assert s.calibration.newton_per_count == 0.1 and s.calibration.newton_metre_per_count == 0.1
+
+
 def test_faults_counted_exactly(emulators, sensors):
     f = NetFTFaults(drop={100, 300, 301}, duplicate={150}, reorder={200}, stall_ft={250}, ft_jump_back={350: 7},
                     status={400: 0x80010000, 450: 0x20000001}, malformed_after={120, 121, 122, 123, 124})
@@ -317,7 +327,8 @@ def test_garbled_calibration(emulators, sensors, body, match):
 @pytest.mark.parametrize(
     "kw, key",
     [({"host": ""}, "host"), ({"rdt_port": 70000}, "rdt_port"), ({"http_port": 0}, "http_port"),
-     ({"host": "0.0.0.0"}, "host"), ({"stale_after_s": 0}, "stale_after_s"), ({"start_retries": 0}, "start_retries")],
+     ({"host": "0.0.0.0"}, "host"), ({"stale_after_s": 0}, "stale_after_s"), ({"start_retries": 0}, "start_retries"),
+     ({"start_command": 3}, "start_command"), ({"reconnect_after_s": -1}, "reconnect_after_s")],
 )
 def test_bad_settings_name_the_key(sensors, kw, key):
     s = sensors(**{"host": "127.0.0.1", **kw})
