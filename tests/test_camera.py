@@ -109,3 +109,28 @@ def test_mujoco_conversion_hand_made_case():
     assert np.allclose(uv[0], [319.5, 239.5])
     assert uv[1, 0] == pytest.approx(319.5 + f * 0.05) and uv[1, 1] == pytest.approx(239.5)
     assert uv[2, 1] == pytest.approx(239.5 - f * 0.05) and uv[2, 0] == pytest.approx(319.5)
+
+
+def test_mujoco_conversion_matches_a_mujoco_style_projection():
+    # a tilted MuJoCo camera: project a world point the MuJoCo way (camera looks along −z, +y up, continuous
+    # pixel coordinates with the image's top row first) and compare with the converted OpenCV model
+    R_mj = rot_exp([0.4, -0.3, 1.2])
+    p_cam = np.array([0.3, -0.2, 1.5])
+    W, H, fovy = 640, 480, 50.0
+    base_T_world = np.eye(4)
+    base_T_world[:3, 3] = [0.0, 0.0, -0.1]  # the robot base 10 cm above the world origin
+    cam = camera_from_mujoco(p_cam, R_mj, fovy, W, H, base_T_world=base_T_world)
+    f = (H / 2) / math.tan(math.radians(fovy) / 2)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        d = R_mj @ np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), -1.0]) * rng.uniform(0.5, 2.0)
+        p_world = p_cam + d
+        x, y, z = R_mj.T @ (p_world - p_cam)  # MuJoCo camera frame, z < 0 in front
+        u_cont = W / 2 + f * x / (-z)
+        v_cont = H / 2 - f * y / (-z)  # +y up, rows counted from the top
+        uv = cam.project(p_world + base_T_world[:3, 3])
+        assert np.allclose(uv[0], [u_cont - 0.5, v_cont - 0.5], atol=1e-9)
+    with pytest.raises(ValueError):
+        camera_from_mujoco(p_cam, np.eye(2), fovy, W, H)
+    with pytest.raises(ValueError):
+        camera_from_mujoco(p_cam, R_mj, 0.0, W, H)

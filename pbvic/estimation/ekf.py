@@ -506,7 +506,7 @@ class ObjectPoseEKF:
             hc = None
             if cfg.contact_model == "constraint":
                 # J^ν_c = n_hᵀ[−I, S(r)] = [−nᵀ, (n × r)ᵀ]; value r_s, prediction φ/‖∇φ‖
-                hc = np.array((-nx, -ny, -nz, ny * rz - nz * ry, nz * rx - nx * rz, nx * ry - ny * rx))
+                hc = (-nx, -ny, -nz, ny * rz - nz * ry, nz * rx - nx * rz, nx * ry - ny * rx)
                 if surf.flat:
                     g = nx * rx + ny * ry + nz * rz
                 else:
@@ -515,16 +515,18 @@ class ObjectPoseEKF:
             elif nm is not None:
                 # [P] eq. 26 in screw form, predicted value n̂ᵀô + r_s, measured n_measᵀ p_q
                 if Jh is None:  # plane: [nᵀ, (n × o)ᵀ]
-                    hc = np.array((nx, ny, nz, ny * oz - nz * oy, nz * ox - nx * oz, nx * oy - ny * ox))
+                    hc = (nx, ny, nz, ny * oz - nz * oy, nz * ox - nx * oz, nx * oy - ny * ox)
                 else:
                     hc = p_q @ Jh
                     hc[:3] += (nx, ny, nz)
                     hc[3:] += (ry * nz - rz * ny, rz * nx - rx * nz, rx * ny - ry * nx)
+                    hc = hc.tolist()
                 resid = (nm[0] * px + nm[1] * py + nm[2] * pz) - (nx * ox + ny * oy + nz * oz + cfg.tip_radius)
             else:
                 dropped["contact"] = "needs_n_h"
             if hc is not None:
-                sc = float(hc @ Ppp @ hc) + cfg.contact_var
+                Pl = Ppp.tolist()
+                sc = sum(hi * sum(pij * hj for pij, hj in zip(row, hc)) for hi, row in zip(hc, Pl)) + cfg.contact_var
                 dd = resid * resid / sc
                 d2s["contact"] = dd
                 if dd <= self._thr1 or not cfg.gate_contact_rows:
