@@ -339,6 +339,7 @@ class C4GArm(Arm):
         self._exit_mode = 0  # 0 = none, else MODE_EXIT / MODE_DRIVE_OFF / MODE_FOLLOWING_ERROR
         self._fe_axes: set[int] = set()
         self._streaming = False
+        self._t_write_ns = 0
         self._state = JointState(-1, -1, Status.LOST, frozen_array(np.zeros(0)), frozen_array(np.zeros(0)))
         self._state_gen = 0
 
@@ -739,6 +740,13 @@ class C4GArm(Arm):
                 self._cond.wait(left)
         return self.read()
 
+    @property
+    def commandable(self) -> bool:
+        """True when ``write`` is accepted: active, every open axis in mode 4, no exit pending. After a
+        controller restart it turns False until the new handshake and mode switch are done; re-plan from the
+        current state when it turns True again."""
+        return self.state is LifecycleState.ACTIVE and self._streaming and self._all_mode4 and self._exit_mode == 0
+
     def write(self, cmd: JointCommand) -> bool:
         if not (self.state is LifecycleState.ACTIVE and self._streaming and self._all_mode4 and self._exit_mode == 0):
             return False
@@ -755,10 +763,15 @@ class C4GArm(Arm):
                 if not self.velocity_per_s:
                     vel = vel * self.period_s
             else:
-                vel = (pos - self._cmd_pos) / self.period_s if self._has_cmd else np.zeros(self.n_joints)
+                now = time.monotonic_ns()
+                dt = max(self.period_s, (now - self._t_write_ns) * 1e-9)
+                vel = (pos - self._cmd_pos) / dt if self._has_cmd else np.zeros(self.n_joints)
+                self._t_write_ns = now
         except Exception:  # noqa: BLE001 - never raises
             return False
-        with self._lock:
+        with self._lock:  # checked again under the lock: a restart may have reset the stream meanwhile
+            if not (self._all_mode4 and self._streaming and self._exit_mode == 0):
+                return False
             self._cmd_pos[:] = pos
             self._cmd_vel[:] = vel
             self._has_cmd = True
@@ -774,5 +787,6 @@ class C4GArm(Arm):
             exit_replies=self.exit_replies,
             fault=self.fault,
             all_mode4=self._all_mode4,
+            commandable=self.commandable,
         )
         return d

@@ -27,6 +27,7 @@ import socket
 import threading
 import time
 from array import array
+from collections import deque
 from dataclasses import dataclass, field, asdict
 from typing import Callable
 
@@ -207,6 +208,7 @@ class CyclicUdpServer:
         self.t_last_ns = -1  # arrival of the last accepted datagram
         self._lost_flag = False
         self.latencies = array("q", [0]) * 8192  # ring of reply latencies [ns]
+        self.late_seqs: deque = deque(maxlen=4096)  # sequence numbers of the latest late replies
         self._lat_i = 0
         self._lat_n = 0
 
@@ -323,15 +325,17 @@ class CyclicUdpServer:
                     c.suppressed_replies += 1
                     return
                 time.sleep(d)
+        t_send = time.monotonic_ns()  # stamped before the send: never later than the reply really left
         try:
             self._sock.sendto(out, addr)
         except OSError:
             c.send_errors += 1
             return
-        lat = time.monotonic_ns() - t_ns
+        lat = t_send - t_ns
         c.replies_sent += 1
         if lat > self.deadline_ns:
             c.late_replies += 1
+            self.late_seqs.append(seq)
         if lat > c.max_latency_ns:
             c.max_latency_ns = lat
         self.latencies[self._lat_i] = lat
@@ -453,6 +457,7 @@ class CyclicEmulator:
         self._sent_t: dict = {}  # key -> send time ns (sent, not yet answered)
         self._answered: dict = {}  # key -> True for answered (for duplicate replies)
         self._lat = array("q")
+        self.late_keys: list = []
         self.truth_keys: list = []
         self.truth_q: list = []
         self._stop_flag = False
@@ -499,6 +504,7 @@ class CyclicEmulator:
         self.sock.setblocking(False)
 
     def send(self, data, key=None) -> None:
+        t = time.monotonic_ns()  # stamped before the send: the measured latency is never too small
         try:
             self.sock.sendto(data, self.addr)
         except OSError:
@@ -507,7 +513,7 @@ class CyclicEmulator:
             return
         self.stats["sent"] += 1
         if key is not None and key not in self._sent_t and key not in self._answered:
-            self._sent_t[key] = time.monotonic_ns()
+            self._sent_t[key] = t
 
     def pump(self, until_ns: int) -> None:
         """Receive and handle replies until the monotonic time ``until_ns``."""
@@ -551,6 +557,8 @@ class CyclicEmulator:
         self._lat.append(lat)
         if lat > self.deadline_s * 1e9:
             self.stats["late_replies"] += 1
+            if len(self.late_keys) < 100000:
+                self.late_keys.append(key)
         self.on_reply(key, data, t_ns, lat)
 
     def _prune(self, now_ns: int, older_than_ns: int) -> None:
@@ -593,6 +601,7 @@ class CyclicEmulator:
                         break
                     self.pump(now + int(self.restart_after_s * 1e9))
                     self._prune(time.monotonic_ns(), 0)
+                    self._answered.clear()  # a new stream reuses sequence numbers
                     self.stop_at = None
                     self.stats["restarts"] += 1
                     self._open()
@@ -658,6 +667,7 @@ class CyclicEmulator:
                 "p99": lat[min(len(lat) - 1, int(0.99 * (len(lat) - 1)))] / 1e3,
                 "max": lat[-1] / 1e3,
             }
+        out["late_keys"] = list(self.late_keys)
         out["truth_keys"] = self.truth_keys
         out["truth_q"] = self.truth_q
         return out

@@ -283,6 +283,8 @@ class C4GEmulator(CyclicEmulator):
 
     def on_reply(self, key, data, t_ns: int, latency_ns: int) -> None:
         modes_sent, tgt_sent, k = self._modes_at[key]
+        if self.leave_open_at is not None and k >= self.leave_open_at:
+            return  # out of open mode: the controller no longer listens to the PC
         st = bytes(data[4:8])
         if self.strict and latency_ns > self.deadline_s * 1e9:
             self.stop("late_reply", k)

@@ -1,0 +1,368 @@
+"""C4G Open driver against the loopback C4G emulator (handshake, mode 4 streaming, faults, exit, reconnect)."""
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.c4g import (
+    INIT_SIZE,
+    C4GArm,
+    C4GFormats,
+    C4GInit,
+    decode_init,
+    encode_init,
+    transmission_matrix,
+)
+from drivers.emulators.c4g_emulator import (
+    DEFAULT_COUPLING,
+    DEFAULT_TX,
+    C4GEmulator,
+    EmulatorProcess,
+    FaultPlan,
+    joint_from_motor,
+    motor_from_joint,
+)
+from pbvic.interfaces import LifecycleState, MonotonicClock
+from pbvic.types import JointCommand, Status
+
+
+class ThreadEmu:
+    """The emulator in a thread of this process (cheap; for behaviour, not for timing figures)."""
+
+    def __init__(self, **kw):
+        self.emu = C4GEmulator(**kw)
+        self.res = None
+        self.th = threading.Thread(target=self._run, daemon=True)
+        self.th.start()
+
+    def _run(self):
+        self.res = self.emu.run()
+
+    def result(self, timeout_s=30):
+        self.th.join(timeout_s)
+        assert self.res is not None, "emulator did not finish"
+        return self.res
+
+
+def _arm(**kw):
+    kw.setdefault("handshake_timeout_s", 15)
+    kw.setdefault("open_mode_timeout_s", 15)
+    arm = C4GArm(port=0, **kw)
+    arm.configure()
+    return arm
+
+
+def stream(arm, seconds, amp=0.05, freq=0.5, slow=None, stop_on_bad=True):
+    """Control loop: wait_state -> write a slow sinusoid around the first state. Returns (seq, q) records."""
+    rec = []
+    q0 = t0 = None
+    t_end = time.monotonic() + seconds
+    i = 0
+    while time.monotonic() < t_end:
+        s = arm.wait_state(0.05)
+        if s.status is not Status.OK:
+            if stop_on_bad and (s.status is not Status.STALE or not arm.active):
+                break
+            continue
+        if not getattr(arm, "commandable", True):  # reconnecting: re-plan from the pose once commandable
+            q0 = None
+            continue
+        if q0 is None:
+            q0, t0 = s.q.copy(), s.t_ns
+        rec.append((s.seq, s.q))
+        if slow is not None and i in slow:
+            time.sleep(slow[i])
+        t = (time.monotonic_ns() - t0) * 1e-9  # the reference is a function of the time of the write
+        arm.write(JointCommand(s.t_ns, q0 + amp * math.sin(2 * math.pi * freq * t) * np.ones(arm.n_joints)))
+        i += 1
+    return rec
+
+
+def check_truth(rec, res, atol=1e-6):
+    truth = dict(zip(res["truth_keys"], res["truth_q"]))
+    assert len(rec) > 0
+    err = max(float(np.max(np.abs(q - np.asarray(truth[seq])))) for seq, q in rec)
+    assert err < atol, err
+    return err
+
+
+# --- codec -------------------------------------------------------------------------------------------------
+def test_init_packet_roundtrip_both_byte_orders():
+    amap = np.full((4, 10), 0xFF)
+    amap[0, :6] = range(6)
+    tx = np.zeros((4, 10))
+    tx[0, :6] = DEFAULT_TX
+    for bo in ("little", "big"):
+        f = C4GFormats(bo)
+        raw = encode_init(C4GInit(n_open=6, sample_time_ms=2, open_axes_map=amap, tx_rate=tx), f)
+        assert len(raw) == INIT_SIZE
+        back = decode_init(raw, f)
+        assert back.sample_time_ms == 2 and back.n_open == 6 and back.arm_axes(1) == [(j, j) for j in range(6)]
+        assert np.allclose(back.tx_rate[0, :6], DEFAULT_TX)
+    with pytest.raises(ValueError, match="byte_order"):
+        C4GFormats("middle")
+    with pytest.raises(ValueError, match="byte_order"):
+        C4GArm(port=0, byte_order="pdp")
+
+
+def test_transmission_matrix_matches_the_emulators_explicit_formulas():
+    rng = np.random.default_rng(3)
+    kin = [0, 0, 0, *DEFAULT_COUPLING]
+    M = transmission_matrix(list(range(6)), DEFAULT_TX, kin)
+    for _ in range(20):
+        q = rng.uniform(-3, 3, 6)
+        assert np.allclose(M @ q, motor_from_joint(q, DEFAULT_TX, DEFAULT_COUPLING), rtol=0, atol=1e-12)
+        assert np.allclose(np.linalg.solve(M, M @ q), joint_from_motor(M @ q, DEFAULT_TX, DEFAULT_COUPLING))
+
+
+# --- 5 s streaming (the one long run) ----------------------------------------------------------------
+def test_streams_5s_at_1khz_exact_conversion_every_cycle_answered_and_clean_exit():
+    arm = _arm()
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=9.0, seed=1)
+    try:
+        arm.activate()
+        assert arm._all_mode4 and arm.period_s == 0.001
+        rec = stream(arm, 5.0)
+        st = arm.stats()
+        arm.close()  # emulator still streaming: 504 + EXIT_FROM_OPEN must reach it
+        res = emu.result()
+    finally:
+        arm.close()
+        emu.kill()
+    loss = st["missed"] / res["cycles"]
+    print(f"\nC4G 5 s: cycles {res['cycles']}, states {len(rec)}, driver missed {st['missed']}, loss {loss:.4%}, "
+          f"emulator latency {res.get('latency_us')}, late {res['late_replies']}, app_late {st['app_late']}")
+    assert res["cycles"] >= 4500 and len(rec) >= 0.9 * (res["cycles"] - 100)
+    assert loss < 0.005
+    # every emulated cycle answered (exit replies included), nothing invalid in any reply
+    assert res["missing_replies"] == 0 and res["replies"] == res["cycles"]
+    assert res["validation_failures"] == 0, res["failures"]
+    # the staggered 0 -> 4 switch was waited for: the first real command came after the last axis switched
+    assert res["first_command_k"] is not None and res["first_command_k"] >= res["all_mode4_k"]
+    assert res["exit_reason"] == "exit" and res["exit_status_seen"] >= 1 and st["exit_replies"] == 0
+    check_truth(rec, res)
+
+
+# --- exact fault accounting ------------------------------------------------------------------------
+def test_loss_duplicates_reordering_malformed_and_stealing_counted_exactly():
+    plan = FaultPlan(drop={150, 260}, duplicate={180, 330}, reorder={210, 400}, malformed={160, 300, 500},
+                     truncated={190, 360}, steal={230, 430, 630}, delay={470: 0.004})
+    arm = _arm()
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=1.2, faults=plan, seed=2)
+    try:
+        arm.activate()
+        rec = stream(arm, 3.0)
+        res = emu.result()
+        c = arm.stats()
+    finally:
+        arm.close()
+        emu.kill()
+    inj = res["injected"]
+    assert inj == {"drop": 2, "duplicate": 2, "reorder": 2, "delay": 1, "malformed": 3, "truncated": 2, "steal": 3}
+    assert c["missed"] == inj["drop"]
+    assert c["duplicates"] == inj["duplicate"] and c["reordered"] == inj["reorder"] and c["too_old"] == 0
+    assert c["malformed"] == inj["malformed"] + inj["truncated"]
+    assert c["foreign"] == inj["steal"]
+    assert res["duplicate_replies"] == inj["duplicate"] and res["missing_replies"] == 0
+    assert res["validation_failures"] == 0, res["failures"]
+    assert arm.counters.lost == 2 and arm.counters.duplicates == 4 and arm.counters.dropped_malformed == 5
+    check_truth(rec, res)
+
+
+def test_late_replies_counted_the_same_on_both_sides_2ms_cycle():
+    arm = _arm()
+    delayed = {300, 400, 500, 600, 700}
+    suppressed = {350, 650}
+    arm.server.reply_delay_fn = lambda seq: 0.0025 if seq in delayed else (math.inf if seq in suppressed else 0.0)
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=2.0, sample_time_ms=2, seed=3)
+    try:
+        arm.activate()
+        assert arm.period_s == 0.002
+        stream(arm, 4.0)
+        res = emu.result()
+        c = arm.stats()
+    finally:
+        arm.close()
+        emu.kill()
+    assert c["suppressed_replies"] == 2 and res["missing_replies"] == 2
+    # the same replies are late on both sides: every injected one on each side, and every reply the driver
+    # sent late was also late at the emulator (natural lateness under load may add more on the emulator side,
+    # its measurement includes the loopback transit)
+    drv, emu_late = set(arm.server.late_seqs), set(res["late_keys"])
+    assert delayed <= drv and delayed <= emu_late
+    assert drv <= emu_late, drv - emu_late
+    assert c["late_replies"] == len(drv) and res["late_replies"] == len(emu_late)
+    assert res["validation_failures"] == 0, res["failures"]
+
+
+def test_slow_application_is_answered_with_the_held_command_and_counted():
+    arm = _arm()
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=1.5, seed=4)
+    try:
+        arm.activate()
+        stream(arm, 3.0, slow={200: 0.08, 400: 0.08, 600: 0.08})
+        res = emu.result()
+    finally:
+        arm.close()
+        emu.kill()
+    assert arm.app_late >= 3
+    assert res["missing_replies"] == 0 and res["replies"] == res["cycles"]
+    # the responder answered without the application: no reply waited for the 80 ms naps
+    assert arm.server.counters.max_latency_ns < 0.04e9
+    assert res["validation_failures"] == 0, res["failures"]
+
+
+# --- faults end open mode ----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "knob,reason,emu_reason",
+    [
+        ({"following_fault_at": (300, 2, 5.0)}, "following error", "following_error"),
+        ({"drive_off_at": 300}, "drives off", "drive_off"),
+        ({"leave_open_at": 300}, "left open mode", "left_open_mode"),
+    ],
+)
+def test_faults_fail_the_driver_and_leave_open_mode(knob, reason, emu_reason):
+    arm = _arm()
+    emu = ThreadEmu(port=arm.port, seconds=3.0, **knob)
+    try:
+        arm.activate()
+        stream(arm, 3.0)
+        res = emu.result()
+        assert arm.state is LifecycleState.ERROR and reason in arm.error
+        assert arm.read().status is Status.ERROR
+        assert not arm.write(JointCommand(0, np.zeros(6)))
+    finally:
+        arm.close()
+    assert res["exit_reason"] == emu_reason
+    if emu_reason != "left_open_mode":
+        assert res["exit_status_seen"] >= 1 and res["exit_cycle"] >= 300
+
+
+def test_strict_controller_leaves_open_mode_on_a_missing_reply_and_the_driver_reports_lost():
+    arm = _arm(lost_after_s=0.05)
+    arm.server.reply_delay_fn = lambda seq: math.inf if seq == 400 else 0.0
+    # strict policy, with a generous deadline of its own so that only the suppressed reply trips it
+    emu = ThreadEmu(port=arm.port, seconds=3.0, strict=True, deadline_s=0.05)
+    try:
+        arm.activate()
+        stream(arm, 3.0)
+        res = emu.result()
+        time.sleep(0.06)
+        assert arm.read().status is Status.LOST
+    finally:
+        arm.close()
+    assert res["exit_reason"] == "missing_reply" and res["exit_cycle"] >= 400 - 13
+
+
+# --- stale, reconnect ---------------------------------------------------------------------------------
+class OffsetClock(MonotonicClock):
+    """The monotonic clock plus an offset the test moves forward (the arrival stamps stay real)."""
+
+    offset_ns = 0
+
+    def now_ns(self):
+        return time.monotonic_ns() + self.offset_ns
+
+
+def test_stopped_stream_is_stale_within_one_cycle_budget_then_lost():
+    clock = OffsetClock()
+    arm = _arm(lost_after_s=0.08, clock=clock)
+    emu = ThreadEmu(port=arm.port, seconds=3.0, stop_at=200)
+    try:
+        arm.activate()
+        n0 = arm.server.counters.received
+        while arm.server.counters.received < n0 + 200 and emu.th.is_alive():
+            s = arm.wait_state(0.05)
+            if s.status is Status.OK:
+                arm.write(JointCommand(s.t_ns, s.q))
+        emu.result()
+        last = arm._state
+        assert arm.stale_after_s == pytest.approx(0.003)  # one cycle + the 2 ms reply deadline
+        budget = int(arm.stale_after_s * 1e9)
+        # freeze "now" relative to the last arrival: OK up to the budget, STALE after it, LOST after lost_after
+        for age, want in ((budget - 10_000, Status.OK), (budget + 10_000, Status.STALE),
+                          (int(0.08e9) - 10_000, Status.STALE), (int(0.08e9) + 10_000, Status.LOST)):
+            clock.offset_ns = last.t_ns + age - time.monotonic_ns()
+            st = arm.read()
+            assert st.status is want, (age, st.status)
+            assert st.seq == last.seq and np.array_equal(st.q, last.q)  # the last sample, flagged
+        clock.offset_ns = 0
+        assert arm.read().status is Status.LOST  # really stopped
+        assert arm.counters.stale_reads >= 4
+    finally:
+        arm.close()
+
+
+def test_controller_restart_rehandshakes_and_resumes_commanding_after_mode4():
+    arm = _arm(lost_after_s=0.05)
+    emu = ThreadEmu(port=arm.port, seconds=3.0, stop_at=300, restart_after_s=0.2, mode_switch_at=30)
+    try:
+        arm.activate()
+        rec = stream(arm, 3.0, stop_on_bad=False)
+        res = emu.result()
+        st = arm.stats()
+    finally:
+        arm.close()
+    assert res["restarts"] == 1 and res["handshakes"] == 2 and st["handshakes"] == 2
+    assert st["stream_starts"] == 2
+    assert res["validation_failures"] == 0, res["failures"]  # no command while the axes were in mode 0
+    seqs = [s for s, _ in rec]
+    assert max(seqs) > 13 + 300 or len(rec) > 300 + 100  # states came again after the restart
+    assert res["applied"] > 300
+
+
+# --- configuration errors ----------------------------------------------------------------------------
+def test_missing_transmission_data_is_a_clear_error_and_exits_open_mode():
+    arm = _arm()
+    emu = ThreadEmu(port=arm.port, seconds=2.0, init_override={"tx_rate": np.zeros((4, 10))})
+    try:
+        with pytest.raises(ValueError, match="tx_rate"):
+            arm.activate()
+        res = emu.result()
+    finally:
+        arm.close()
+    assert res["exit_reason"] == "exit"
+
+
+def test_tx_rate_override_and_bad_settings():
+    # TxRate override: the emulator's init packet says 0, the configuration supplies the ratios
+    arm = _arm(tx_rate=DEFAULT_TX)
+    emu = ThreadEmu(port=arm.port, seconds=0.6, init_override={"tx_rate": np.zeros((4, 10))}, tx_rate=DEFAULT_TX)
+    try:
+        arm.activate()
+        rec = stream(arm, 1.0)
+        res = emu.result()
+    finally:
+        arm.close()
+    check_truth(rec, res)
+    with pytest.raises(ValueError, match="host"):
+        C4GArm(host="192.168.0.300")
+    with pytest.raises(ValueError, match="coupling"):
+        C4GArm(port=0, coupling=(1, 2))
+    with pytest.raises(ValueError, match="tx_rate"):
+        C4GArm(port=0, tx_rate=[1, float("nan")])
+    a = _arm()
+    try:
+        b = C4GArm(port=a.port)
+        with pytest.raises(ValueError, match="port"):
+            b.configure()
+        assert b.state is LifecycleState.ERROR
+        b.close()
+    finally:
+        a.close()
+
+
+def test_big_endian_wire_is_configurable():
+    arm = _arm(byte_order="big")
+    emu = ThreadEmu(port=arm.port, seconds=0.6, byte_order="big")
+    try:
+        arm.activate()
+        rec = stream(arm, 1.0)
+        res = emu.result()
+    finally:
+        arm.close()
+    assert res["validation_failures"] == 0, res["failures"]
+    check_truth(rec, res)

@@ -1,0 +1,147 @@
+"""The controller-clocked cyclic UDP core: sequence accounting, source locking, late replies, errors."""
+
+import math
+import socket
+import time
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drivers.udp_cyclic import (
+    DUPLICATE,
+    NEW,
+    OLD,
+    REORDERED,
+    CyclicEmulator,
+    CyclicUdpServer,
+    FaultPlan,
+    Malformed,
+    SeqTracker,
+    wrap_delta,
+)
+from drivers.c4g import SEQ_MAX, next_seq, seq_delta
+
+
+class EchoCodec:
+    """4-byte big-endian sequence number; reply = the same bytes. b'BAD!' is malformed."""
+
+    def __init__(self):
+        self.resets = 0
+        self.lost = 0
+        self.kinds = []
+
+    def delta(self, seq, last):
+        return seq - last
+
+    def decode(self, view, t_ns):
+        if len(view) != 4 or bytes(view) == b"BAD!":
+            raise Malformed("size")
+        self._b = bytes(view)
+        return int.from_bytes(self._b, "big")
+
+    def reply(self, kind, t_ns):
+        self.kinds.append(kind)
+        return self._b
+
+    def on_stream_reset(self, t_ns):
+        self.resets += 1
+
+    def on_lost(self, t_ns):
+        self.lost += 1
+
+
+def test_tracker_gaps_duplicates_reordering_exact():
+    t = SeqTracker(lambda a, b: a - b, window=8)
+    kinds = [t.classify(s) for s in (1, 2, 4, 3, 3, 7, 5, 6, 7, 20, 11, 1)]
+    assert kinds == [NEW, NEW, NEW, REORDERED, DUPLICATE, NEW, REORDERED, REORDERED, DUPLICATE, NEW, OLD, OLD]
+    # gaps: 3 (filled), 5, 6 (filled), 8..19 = 12 missing, then 11 too old (window 8) stays missing
+    assert t.missed == 12 and t.reordered == 3 and t.duplicates == 2 and t.too_old == 2
+
+
+def test_c4g_sequence_wraps_above_0x7fff_to_1():
+    assert next_seq(SEQ_MAX - 1) == SEQ_MAX and next_seq(SEQ_MAX) == 1
+    t = SeqTracker(seq_delta)
+    for s in (SEQ_MAX - 2, SEQ_MAX - 1, SEQ_MAX, 1, 2, 4):
+        assert t.classify(s) == NEW
+    assert t.missed == 1 and t.classify(SEQ_MAX) == DUPLICATE and t.classify(3) == REORDERED and t.missed == 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, SEQ_MAX), st.integers(-1000, 1000))
+def test_wrap_delta_inverts_stepping(start, d):
+    s = (start - 1 + d) % SEQ_MAX + 1
+    assert wrap_delta(s, start, 1, SEQ_MAX) == d
+
+
+def _client():
+    c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    c.bind(("127.0.0.1", 0))
+    c.settimeout(1.0)
+    return c
+
+
+def _wait(pred, timeout=2.0):
+    t = time.monotonic() + timeout
+    while time.monotonic() < t:
+        if pred():
+            return True
+        time.sleep(0.002)
+    return pred()
+
+
+def test_server_counts_malformed_foreign_late_and_suppressed():
+    codec = EchoCodec()
+    srv = CyclicUdpServer(codec, "127.0.0.1", 0, deadline_s=0.002, lost_after_s=0.5)
+    srv.start()
+    a, b = _client(), _client()
+    try:
+        srv.reply_delay_fn = lambda seq: {5: 0.01, 6: math.inf}.get(seq, 0.0)
+        addr = ("127.0.0.1", srv.port)
+        for s in range(1, 9):
+            a.sendto(s.to_bytes(4, "big"), addr)
+            if s == 3:
+                a.sendto(b"BAD!", addr)
+                a.sendto(b"xy", addr)
+                b.sendto((3).to_bytes(4, "big"), addr)  # a second client while the stream is live
+            if s != 6:
+                assert a.recv(16) == s.to_bytes(4, "big")  # reply goes to the source address
+            time.sleep(0.003)
+        assert _wait(lambda: srv.counters.received == 8)
+        c = srv.counters
+        assert (c.malformed, c.foreign, c.missed, c.duplicates) == (2, 1, 0, 0)
+        assert c.late_replies >= 1 and c.suppressed_replies == 1 and c.replies_sent == 7
+        # silence > lost_after_s: the stream is reported lost; the next client (b) starts a new stream
+        assert _wait(lambda: codec.lost == 1, 2.0)
+        b.sendto((100).to_bytes(4, "big"), addr)
+        assert b.recv(16) == (100).to_bytes(4, "big")
+        assert c.stream_starts == 2 and codec.resets == 2 and c.missed == 0 and c.streams_lost == 1
+    finally:
+        srv.close()
+        a.close()
+        b.close()
+
+
+def test_configuration_errors_name_the_setting():
+    with pytest.raises(ValueError, match="host"):
+        CyclicUdpServer(EchoCodec(), "localhost.invalid", 0)
+    with pytest.raises(ValueError, match="host"):
+        CyclicUdpServer(EchoCodec(), "300.1.2.3", 0)
+    with pytest.raises(ValueError, match="port"):
+        CyclicUdpServer(EchoCodec(), "127.0.0.1", 70000)
+    s1 = CyclicUdpServer(EchoCodec(), "127.0.0.1", 0)
+    p = s1.open()
+    try:
+        with pytest.raises(ValueError, match="port"):
+            CyclicUdpServer(EchoCodec(), "127.0.0.1", p).open()
+    finally:
+        s1.close()
+    with pytest.raises(ValueError, match="host"):
+        CyclicEmulator(port=1000, host="10.1.2.3")
+
+
+def test_fault_plan_is_deterministic_per_seed():
+    r = {"drop": 0.01, "duplicate": 0.01, "reorder": 0.005, "malformed": 0.01, "delay": 0.002}
+    a, b, c = FaultPlan.random(7, 2000, r), FaultPlan.random(7, 2000, r), FaultPlan.random(8, 2000, r)
+    assert a == b and a != c
+    cycles = [k for kind in ("drop", "duplicate", "reorder", "malformed") for k in getattr(a, kind)] + list(a.delay)
+    assert len(cycles) == len(set(cycles)) and sum(a.counts().values()) == len(cycles)
