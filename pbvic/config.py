@@ -115,6 +115,9 @@ class EstimatorConfig(_Strict):
     gate_probability: Annotated[float, Field(gt=0.5, lt=1.0)] = 0.99
     #: contact stiffness the estimator assumes (the paper's estimate); 0 treats the object as rigid
     environment_stiffness_N_per_m: NonNegFloat = 46000.0
+    #: accuracy of the camera calibration: the pose covariance is widened by it when contact begins
+    calibration_std_mm: NonNegFloat = 20.0
+    calibration_std_deg: NonNegFloat = 1.0
 
     @field_validator("measurements")
     @classmethod

@@ -144,7 +144,9 @@ def build_experiment(scn: Scenario, render: bool):
     control = ControlTask(arm, ft, controller, history)
     prior_R = rpy_to_rot(np.radians(scn.object.rpy_deg))
     estimation = EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R,
-                                environment_stiffness=est.environment_stiffness_N_per_m)
+                                environment_stiffness=est.environment_stiffness_N_per_m,
+                                onset_std_m=est.calibration_std_mm * 1e-3,
+                                onset_std_rad=math.radians(est.calibration_std_deg))
     return world, (arm, ft, cam), control, estimation, surface, contact_o
 
 
