@@ -130,8 +130,9 @@ class Clik:
         self._q_l = [0.0] * n  # float mirror of q_c for the per-joint clamping
         self.sigma_min = float("nan")
         self.lambda2 = 0.0
-        self.e_P = [0.0, 0.0, 0.0]
-        self.e_O = [0.0, 0.0, 0.0]
+        self.e_P = (0.0, 0.0, 0.0)  # position error of the last step (tuple, rebound each step)
+        self.e_O = (0.0, 0.0, 0.0)
+        self._kp, self._ko, self._dt = P.K_P, P.K_O, P.dt
         self.rate_limited = 0
         self.pos_limited = 0
         self.eig_evals = 0
@@ -170,23 +171,28 @@ class Clik:
         return np.array(self._dq_l)
 
     def _step(self, p_r, q_r, v_r, w_r) -> None:
-        P = self.params
         kin = self.kin
         J = kin.update_tip_jacobian(self.q_c)
         pe0, pe1, pe2 = kin.p_tip.tolist()
-        ew, ex, ey, ez = rot_to_quat_floats(kin.R_tip.tolist())
+        # Q_e from R_e (Shepperd, inline: this runs every tick)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = kin.R_tip.tolist()
+        tr = r00 + r11 + r22
+        if tr > r00 and tr > r11 and tr > r22:
+            s = 2.0 * math.sqrt(1.0 + tr)
+            ew, ex, ey, ez = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+        else:
+            ew, ex, ey, ez = rot_to_quat_floats(((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)))
         rw, rx, ry, rz = q_r
         if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
             rw, rx, ry, rz = -rw, -rx, -ry, -rz
-        # e_O = η_e ε_r − η_r ε_e − ε_r × ε_e
+        # e_O = η_e ε_r − η_r ε_e − ε_r × ε_e  (sign of Q_e irrelevant: the hemisphere flip above)
         eo0 = ew * rx - rw * ex - (ry * ez - rz * ey)
         eo1 = ew * ry - rw * ey - (rz * ex - rx * ez)
         eo2 = ew * rz - rw * ez - (rx * ey - ry * ex)
         ep0, ep1, ep2 = p_r[0] - pe0, p_r[1] - pe1, p_r[2] - pe2
-        eP, eO = self.e_P, self.e_O
-        eP[0], eP[1], eP[2] = ep0, ep1, ep2
-        eO[0], eO[1], eO[2] = eo0, eo1, eo2
-        kp, ko = P.K_P, P.K_O
+        self.e_P = (ep0, ep1, ep2)
+        self.e_O = (eo0, eo1, eo2)
+        kp, ko = self._kp, self._ko
         v = (
             v_r[0] + kp * ep0,
             v_r[1] + kp * ep1,
@@ -218,7 +224,7 @@ class Clik:
             if mu < self._eps2 or info != 0:
                 lam2 = max((1.0 - mu / self._eps2) * self._lmax2, 1e-12)
                 A.flat[::7] += lam2
-                ell = P.char_length
+                ell = self.params.char_length
                 vs = self._v
                 vs[:] = v
                 vs[3:] *= ell
@@ -234,7 +240,7 @@ class Clik:
             k = 1.0 / r
             qd = [k * a for a in qd]
             self.rate_limited += 1
-        dt = P.dt
+        dt = self._dt
         q = [a + dt * b for a, b in zip(self._q_l, qd)]
         lo, hi = self._lo_l, self._hi_l
         if min(map(_sub, q, lo)) < 0.0 or min(map(_sub, hi, q)) < 0.0:
