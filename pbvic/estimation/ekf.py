@@ -186,7 +186,9 @@ class ObjectPoseEKF:
         mmax = 2 * self.n_landmarks + 4
         self._H = np.zeros((mmax, 6))
         self._nu = np.zeros(mmax)
-        self._r = np.zeros(mmax)
+        self._isig_px = 1.0 / math.sqrt(self.cfg.pixel_var)
+        self._isig_n = 1.0 / math.sqrt(self.cfg.normal_var)
+        self._isig_c = 1.0 / math.sqrt(self.cfg.contact_var)
         self._F = np.eye(12)
         self._A = np.eye(12)
         self._I12_6 = np.ascontiguousarray(_I12[:, :6])
@@ -360,7 +362,7 @@ class ObjectPoseEKF:
         R = _quat_to_rot(x[3:7].tolist())  # floats: faster than numpy scalars
         P = self.P
         Ppp = P[:6, :6]
-        H, nu, rr = self._H, self._nu, self._r
+        H, nu = self._H, self._nu  # rows are stored whitened (divided by their noise σ): R = I
         m = 0
 
         # --- image points: vectorised prediction, Jacobians and per-point gates ---
@@ -405,12 +407,11 @@ class ObjectPoseEKF:
                     rejected.append(names[j])
             k = len(acc)
             if k == nl:
-                H[:2 * nl] = J2
-                nu[:2 * nl] = nu_all.ravel()
+                np.multiply(J2, self._isig_px, out=H[:2 * nl])
+                np.multiply(nu_all.ravel(), self._isig_px, out=nu[:2 * nl])
             elif k:
-                H[:2 * k] = J[acc].reshape(2 * k, 6)
-                nu[:2 * k] = nu_all[acc].ravel()
-            rr[:2 * k] = cfg.pixel_var
+                np.multiply(J[acc].reshape(2 * k, 6), self._isig_px, out=H[:2 * k])
+                np.multiply(nu_all[acc].ravel(), self._isig_px, out=nu[:2 * k])
             m = 2 * k
 
         # --- contact rows: n_h and the constraint / paper δ_hq ---
@@ -494,9 +495,8 @@ class ObjectPoseEKF:
                     k = 3
                 d2s["n_h"] = dd
                 if dd <= thr or not cfg.gate_contact_rows:
-                    H[m:m + k] = Hn
-                    nu[m:m + k] = nun
-                    rr[m:m + k] = cfg.normal_var
+                    np.multiply(Hn, self._isig_n, out=H[m:m + k])
+                    np.multiply(nun, self._isig_n, out=nu[m:m + k])
                     m += k
                     used.append("n_h")
                 else:
@@ -530,9 +530,9 @@ class ObjectPoseEKF:
                 dd = resid * resid / sc
                 d2s["contact"] = dd
                 if dd <= self._thr1 or not cfg.gate_contact_rows:
-                    H[m] = hc
-                    nu[m] = resid
-                    rr[m] = cfg.contact_var
+                    isc = self._isig_c
+                    H[m] = (hc[0] * isc, hc[1] * isc, hc[2] * isc, hc[3] * isc, hc[4] * isc, hc[5] * isc)
+                    nu[m] = resid * isc
                     m += 1
                     used.append("contact")
                 else:
@@ -551,15 +551,15 @@ class ObjectPoseEKF:
         return rep
 
     def _joint_update(self, m: int, rep: StepReport) -> None:
+        # H and ν are whitened (each row divided by its noise σ), so R = I and S = H P Hᵀ + I
         H = self._H[:m]
         nu = self._nu[:m]
-        r = self._r[:m]
         P = self.P
         rhs = self._rhs[:m]
         np.matmul(H, P[:6], out=rhs[:, :12])  # H P (H has no velocity columns)
         rhs[:, 12] = nu
         S = rhs[:, :6] @ H.T
-        S.flat[:: m + 1] += r
+        S.flat[:: m + 1] += 1.0
         # Cholesky solve S X = [H P, ν] (S is SPD), no explicit inverse; LU if S is not numerically PD
         _, X, info = _dposv(S, rhs, lower=0, overwrite_a=0, overwrite_b=0)
         if info != 0:
@@ -567,11 +567,11 @@ class ObjectPoseEKF:
         K = X[:, :12].T
         rep.nis = float(nu @ X[:, 12])
         rep.dof = m
-        # Joseph form with A = I − K [H, 0]; A's velocity columns stay the identity
+        # Joseph form (I − K[H, 0]) P (I − K[H, 0])ᵀ + K Kᵀ; A's velocity columns stay the identity
         A = self._A
         np.subtract(self._I12_6, K @ H, out=A[:, :6])
         Pn = A @ P @ A.T
-        Pn += (K * r) @ K.T
+        Pn += K @ K.T
         Pn += Pn.T
         Pn *= 0.5
         self.P = Pn

@@ -68,8 +68,8 @@ def _image_points(o, R, lm_o, cam: CameraModel, distort: bool):
         iz = 1.0 / np.maximum(z, 1e-9)  # keep finite; the caller masks z ≤ z_min
         xy = Y[:, :2] * iz[:, None]
         uv = xy * cam._f + cam._c
-        W = Y[:, 3:].reshape(n, 2, 12)
-        J = (W[:, :, :6] + xy[:, :, None] * W[:, :, 6:]) * (iz[:, None] * cam._f)[:, :, None]
+        W = Y[:, 3:].reshape(n, 2, 12)  # the focal lengths are folded into the coefficients
+        J = (W[:, :, :6] + xy[:, :, None] * W[:, :, 6:]) * iz[:, None, None]
         return uv, J, z
     a = lm_o @ R.T  # R_o ^o p_j
     pc = (a + (o - cam._o_c)) @ cam._R_cb.T

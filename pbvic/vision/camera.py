@@ -83,20 +83,20 @@ def _project_cam(pc: np.ndarray, fx, fy, cx, cy, dist: np.ndarray, want_jac: boo
     return uv, J
 
 
-def _pinhole_screw_coeffs(R_cb: np.ndarray) -> np.ndarray:
+def _pinhole_screw_coeffs(R_cb: np.ndarray, fx: float, fy: float) -> np.ndarray:
     """4×24 constant of the vectorised pinhole point Jacobian (used by the estimator).
 
     For a landmark with camera-frame offset ``a = R_cᵀ R_o ^o p`` and normalised coordinates (x_n, y_n),
     the screw Jacobian row r (r = 0: u, 1: v) is ``(f_r/z) (U_r(a) + n_r V(a)) blkdiag(R_cᵀ, R_cᵀ)`` with
     ``U_0 = [1,0,0,0,a_z,−a_y]``, ``U_1 = [0,1,0,−a_z,0,a_x]``, ``V = [0,0,−1,−a_y,a_x,0]`` — all linear
-    in ``[1, a_x, a_y, a_z]``. Columns: [U_0 B | V B | U_1 B | V B], B = blkdiag(R_cᵀ, R_cᵀ)."""
+    in ``[1, a_x, a_y, a_z]``. Columns: f_x [U_0 B | V B], f_y [U_1 B | V B], B = blkdiag(R_cᵀ, R_cᵀ)."""
     CU0 = np.zeros((4, 6)); CU0[0, 0] = 1.0; CU0[2, 5] = -1.0; CU0[3, 4] = 1.0  # noqa: E702
     CU1 = np.zeros((4, 6)); CU1[0, 1] = 1.0; CU1[1, 5] = 1.0; CU1[3, 3] = -1.0  # noqa: E702
     CV = np.zeros((4, 6)); CV[0, 2] = -1.0; CV[1, 4] = 1.0; CV[2, 3] = -1.0  # noqa: E702
     B = np.zeros((6, 6))
     B[:3, :3] = R_cb
     B[3:, 3:] = R_cb
-    return np.hstack([CU0 @ B, CV @ B, CU1 @ B, CV @ B])
+    return np.hstack([fx * (CU0 @ B), fx * (CV @ B), fy * (CU1 @ B), fy * (CV @ B)])
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ class CameraModel:
         object.__setattr__(self, "_K", self.K)
         object.__setattr__(self, "_f", np.array([self.fx, self.fy]))
         object.__setattr__(self, "_c", np.array([self.cx, self.cy]))
-        object.__setattr__(self, "_jac_C", _pinhole_screw_coeffs(R.T))
+        object.__setattr__(self, "_jac_C", _pinhole_screw_coeffs(R.T, self.fx, self.fy))
 
     # --- basic matrices ---------------------------------------------------------------------------------
     @property
