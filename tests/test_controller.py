@@ -235,3 +235,21 @@ def test_bench_runs_in_contact_without_holds():
     assert 0 < r["p50"] <= r["p99"] <= r["max"]
     with pytest.raises(ValueError, match="reps"):
         bench_control_step(reps=0)
+
+
+def test_status_snapshot_is_a_copy():
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config())
+    for k in range(5):
+        js, ws = world.sense(k * DT)
+        world.q = ctl.step(k * DT, js, ws, (o, q_o))
+    snap = ctl.status.snapshot()
+    assert snap["phase"] == "goto" and snap["ticks"] == 5 and snap["initialised"]
+    assert set(HOLD_REASONS) <= set(snap["holds"])
+    for key in ("p_d", "p_r", "h_e", "sigma_min", "lambda2", "rate_limited", "pos_limited", "wrench_rejected"):
+        assert key in snap
+    p_r = list(snap["p_r"])
+    js, ws = world.sense(0.005)
+    ctl.step(0.005, js, ws, (o, q_o))
+    assert snap["p_r"] == p_r  # not aliased to the live list

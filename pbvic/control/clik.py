@@ -112,6 +112,9 @@ class Clik:
             raise ValueError(f"Clik: needs a 6-joint arm (square 6×n DLS), got n={n}")
         dq = np.broadcast_to(np.asarray(P.dq_max, dtype=float), (n,)).astype(float)
         self._dq_max_inv_l = (1.0 / dq).tolist()
+        self._dq_uniform = float(dq[0]) if np.all(dq == dq[0]) else None
+        self._step_max = float(dq.max()) * P.dt  # largest joint move in one step [rad]
+        self._skip = 0  # steps before the next joint-limit check
         self.q_lo = kin.q_min + P.limit_margin
         self.q_hi = kin.q_max - P.limit_margin
         self._lo_l = self.q_lo.tolist()
@@ -148,6 +151,7 @@ class Clik:
         np.clip(q0, self.q_lo, self.q_hi, out=self.q_c)
         self._q_l = self.q_c.tolist()
         self._dq_l = [0.0] * self.kin.nv
+        self._skip = 0
 
     # --- validated entry ------------------------------------------------------------------------------------
     def step(self, p_r, q_r, v_r, w_r) -> np.ndarray:
@@ -207,11 +211,10 @@ class Clik:
         self.sigma_min = _NAN
         _, _, X, info = _dgesv(J, B)
         if info == 0:
-            xl = X.T.ravel().tolist()  # X is Fortran-ordered: its transpose ravels without a copy
-            qd = xl[:6]
-            xs = xl[6:]
+            qd = X[:, 0].tolist()
+            xs = X.ravel("F")[6:]  # J_s⁻¹, a view (X is Fortran-ordered)
             # the bound 1/‖J_s⁻¹‖_F² does not prove σ_min ≥ ε_s: look closer
-            need_eig = sum(map(_mul, xs, xs)) * self._eps2 > 1.0
+            need_eig = float(xs.dot(xs)) * self._eps2 > 1.0
         else:
             need_eig = True
         if need_eig:
@@ -235,17 +238,30 @@ class Clik:
                 qd = np.dot(Js.T, y).tolist()
         self.lambda2 = lam2
         # joint-rate limit by uniform scaling (keeps the Cartesian direction), then the position limits
-        r = max(map(_mul, map(abs, qd), self._dq_max_inv_l))
+        if self._dq_uniform is not None:
+            dqm = self._dq_uniform
+            hi_ = max(qd)
+            lo_ = -min(qd)
+            r = (hi_ if hi_ > lo_ else lo_) / dqm
+        else:
+            r = max(map(_mul, map(abs, qd), self._dq_max_inv_l))
         if r > 1.0:
             k = 1.0 / r
             qd = [k * a for a in qd]
             self.rate_limited += 1
         dt = self._dt
         q = [a + dt * b for a, b in zip(self._q_l, qd)]
-        lo, hi = self._lo_l, self._hi_l
-        if min(map(_sub, q, lo)) < 0.0 or min(map(_sub, hi, q)) < 0.0:
-            q = [lo[i] if a < lo[i] else hi[i] if a > hi[i] else a for i, a in enumerate(q)]
-            self.pos_limited += 1
+        # Each step moves a joint by at most dq_max·dt, so after measuring the smallest slack to the limits
+        # the next check can wait until that slack could be used up (exact, not a heuristic).
+        self._skip -= 1
+        if self._skip <= 0:
+            lo, hi = self._lo_l, self._hi_l
+            slack = min(min(map(_sub, q, lo)), min(map(_sub, hi, q)))
+            if slack < 0.0:
+                q = [lo[i] if a < lo[i] else hi[i] if a > hi[i] else a for i, a in enumerate(q)]
+                self.pos_limited += 1
+                slack = 0.0
+            self._skip = int(slack / self._step_max)
         self._q_l = q
         self._dq_l = qd
         self.q_c[:] = q

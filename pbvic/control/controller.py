@@ -76,10 +76,12 @@ class ControllerStatus:
     (no copy per tick): copy them (or call :meth:`snapshot`) to keep values."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2",
-                 "rate_limited", "pos_limited", "initialised")
+                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "_ctl")
+    # read from the components on access (not copied every tick)
+    _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited")
 
-    def __init__(self):
+    def __init__(self, ctl=None):
+        self._ctl = ctl
         self.t = float("nan")
         self.ticks = 0
         self.integrated = 0
@@ -89,17 +91,35 @@ class ControllerStatus:
         self.phase = "init"
         self.in_contact = False
         self.initialised = False
-        self.wrench_rejected = 0
-        self.sigma_min = float("nan")
-        self.lambda2 = 0.0
-        self.rate_limited = 0
-        self.pos_limited = 0
+
+    @property
+    def wrench_rejected(self) -> int:
+        """Non-finite wrench samples rejected (by the pipeline or at the controller's input check)."""
+        return self._ctl.wrench.rejected_nonfinite
+
+    @property
+    def sigma_min(self) -> float:
+        """σ_min of the scaled Jacobian at the last CLIK step; NaN when the cheap bound made it unnecessary."""
+        return self._ctl.clik.sigma_min
+
+    @property
+    def lambda2(self) -> float:
+        return self._ctl.clik.lambda2
+
+    @property
+    def rate_limited(self) -> int:
+        return self._ctl.clik.rate_limited
+
+    @property
+    def pos_limited(self) -> int:
+        return self._ctl.clik.pos_limited
 
     def snapshot(self) -> dict:
+        """A copy of every field (for telemetry and logs; allocates)."""
         d = {}
-        for k in self.__slots__:
+        for k in self.__slots__[:-1] + self._PULLED:
             v = getattr(self, k, None)
-            d[k] = list(v) if isinstance(v, list) else dict(v) if isinstance(v, dict) else v
+            d[k] = list(v) if isinstance(v, (list, tuple)) else dict(v) if isinstance(v, dict) else v
         return d
 
 
@@ -133,7 +153,7 @@ class Controller:
         self.wrench = WrenchPipeline(cfg.wrench)
         self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
         self.clik = Clik(self.kin, cfg.clik)
-        self.status = st = ControllerStatus()
+        self.status = st = ControllerStatus(self)
         st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
         st.p_r, st.q_r = self.imp.p_r, self.imp.q_r
         st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
@@ -199,7 +219,6 @@ class Controller:
         fl, tl = fa.tolist(), ta.tolist()
         if not math.isfinite(fl[0] + fl[1] + fl[2] + tl[0] + tl[1] + tl[2]):
             self.wrench.rejected_nonfinite += 1
-            st.wrench_rejected = self.wrench.rejected_nonfinite
             return self._hold("wrench_invalid")
         # --- object estimate (validated only when a new one arrives) -------------------------------------------
         est = object_pose_estimate
@@ -246,11 +265,6 @@ class Controller:
         clik = self.clik
         clik._step(imp.p_r, imp.q_r, imp.v_r, imp.w_r)
         st.integrated += 1
-        st.sigma_min = clik.sigma_min
-        st.lambda2 = clik.lambda2
-        st.rate_limited = clik.rate_limited
-        st.pos_limited = clik.pos_limited
-        st.wrench_rejected = wp.rejected_nonfinite
         return clik.q_c.copy()
 
     @property
