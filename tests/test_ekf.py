@@ -245,3 +245,21 @@ def test_bench_runs_the_same_update_as_filterpy():
     doc = bench_ekf_step(reps=20, warmup=5)
     assert set(doc) == {"ekf_step_us", "ekf_step_filterpy_us"}
     assert {"p50", "p99"} <= set(doc["ekf_step_us"]) and {"p50", "p99"} <= set(doc["ekf_step_filterpy_us"])
+
+
+def test_predicted_points_and_undistorted_input():
+    ekf, cam = _ekf()
+    uv = _truth_points(cam)
+    ekf.initialize(O_TRUE, Q_TRUE)
+    pred, S, vis = ekf.predicted_points()
+    assert np.allclose(pred, uv) and vis.all()
+    assert np.all(np.linalg.eigvalsh(S) > 2.5 - 1e-9)  # pixel noise plus the pose uncertainty
+    pred_u, _, _ = ekf.predicted_points(distort=False)
+    assert np.allclose(pred_u, cam.undistort_points(uv), atol=1e-3)
+    # the same image, given raw or already undistorted, gives the same update
+    ekf2, _ = _ekf()
+    ekf2.initialize(O_TRUE + 0.003, Q_TRUE)
+    ekf.initialize(O_TRUE + 0.003, Q_TRUE)
+    r1 = ekf.step(uv)
+    r2 = ekf2.step(cam.undistort_points(uv), points_undistorted=True)
+    assert r1.used == r2.used and np.allclose(ekf.x, ekf2.x) and np.allclose(ekf.P, ekf2.P)

@@ -13,7 +13,7 @@ from pbvic.estimation.measurements import (
 )
 from pbvic.estimation.surfaces import Ellipsoid, Plane, Sphere
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import L_matrix, quat_exp, quat_mul, quat_to_rot, rot_exp
+from pbvic.spatial import L_matrix, quat_exp, quat_mul, quat_to_rot
 from pbvic.vision.camera import CameraModel
 
 H = 1e-6

@@ -21,8 +21,15 @@ Typical use in the 38 ms estimation task::
 
     ekf = ObjectPoseEKF(camera, Plane(), PAPER_LANDMARKS_O, EKFConfig())
     ekf.initialize_from_points(first_frame_points)            # planar PnP (IPPE), P0 of §5.7
-    rep = ekf.step(points, n_h=n_h, p_q=p_q, dt=0.038)         # contact data only in established contact
-    o, q, P = ekf.o, ekf.q, ekf.P                              # P is 12×12, pose block P[:6, :6]
+    ...
+    ekf.predict(dt)                                           # or let step() do it
+    uv_pred, S_pred, visible = ekf.predicted_points()         # to match detections to landmarks
+    rep = ekf.update(points, n_h=n_h, p_q=p_q)                # n_h/p_q only in established contact
+    o, q, P = ekf.o, ekf.q, ekf.P                             # P is 12×12, pose block P[:6, :6]
+
+Implementation notes: the stacked rows are whitened (divided by their noise σ) so that R = I; the gain comes
+from a Cholesky solve of S against [H P, ν] (no explicit inverse); small 3-vector work is done in Python
+floats because a numpy call costs more than the arithmetic at that size.
 """
 
 from __future__ import annotations
@@ -36,10 +43,10 @@ from scipy.linalg.lapack import dposv as _dposv
 from scipy.stats import chi2
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_mul, _quat_to_rot, _rot_to_quat, _skew, as_vector, _as_quat
+from pbvic.spatial import _as_quat, _quat_to_rot, _rot_to_quat, _skew, as_vector
 from pbvic.vision.camera import CameraModel
 
-from .measurements import _constraint_row, _cross3, _force_normal, _image_points
+from .measurements import _force_normal, _image_points
 from .surfaces import Surface
 
 __all__ = ["EKFConfig", "ObjectPoseEKF", "StepReport", "default_P0"]
@@ -245,6 +252,17 @@ class ObjectPoseEKF:
     def contact_enabled(self) -> bool:
         return self._contact_enabled
 
+    def predicted_points(self, distort: bool = True):
+        """Predicted landmark pixels at the current estimate and their innovation covariances, for matching
+        detections to landmarks (nearest neighbour inside the gate, MATH §2.1): ``(uv N×2, S N×2×2, visible N)``.
+        ``distort=True`` gives raw-image pixels (compare with raw detections). Call after :meth:`predict`
+        to match the image of the coming update."""
+        R = _quat_to_rot(self.x[3:7].tolist())
+        uv, J, z = _image_points(self.x[0:3], R, self.landmarks_o, self.camera, bool(distort))
+        S = J @ self.P[:6, :6] @ J.transpose(0, 2, 1) + self._pixR
+        vis = (z > self.cfg.z_min) & ((uv >= self._uv_lo) & (uv <= self._uv_hi)).all(axis=1)
+        return uv, S, vis
+
     def reset_contact(self) -> None:
         """Re-enable the contact rows (after they were disabled by repeated rejections)."""
         self._contact_enabled = True
@@ -324,17 +342,19 @@ class ObjectPoseEKF:
             raise ValueError(f"points: expected a {self.n_landmarks}×2 array (NaN rows = not seen), got shape {uv.shape}")
         return uv
 
-    def step(self, points_uv=None, n_h=None, p_q=None, dt: float | None = None) -> StepReport:
-        """One estimation step: :meth:`predict` then :meth:`update`."""
+    def step(self, points_uv=None, n_h=None, p_q=None, dt: float | None = None,
+             points_undistorted: bool = False) -> StepReport:
+        """One estimation step: :meth:`predict` (``dt`` s, default ``cfg.dt``) then :meth:`update`."""
         if not self.initialized:
             raise ValueError("step: the filter is not initialised (call initialize or initialize_from_points)")
         self.predict(dt)
-        return self.update(points_uv, n_h, p_q)
+        return self.update(points_uv, n_h, p_q, points_undistorted)
 
-    def update(self, points_uv=None, n_h=None, p_q=None) -> StepReport:
+    def update(self, points_uv=None, n_h=None, p_q=None, points_undistorted: bool = False) -> StepReport:
         """Gate every item against the prior, then one joint Joseph-form update with the accepted set.
 
-        ``points_uv``: N×2 measured pixels (raw, distorted) in landmark order, NaN rows not seen.
+        ``points_uv``: N×2 measured pixels in landmark order, NaN rows not seen; raw (distorted) pixels, or
+        already undistorted ones with ``points_undistorted=True`` (then the pinhole model is used).
         ``n_h``: measured force direction ``h_e/‖h_e‖`` (3,), only in established contact.
         ``p_q``: tip point from the measured joints (3,), base frame; without it no contact row is used.
         Non-finite measurement values are dropped (reported as ``invalid``), wrong shapes raise ValueError."""
@@ -368,7 +388,10 @@ class ObjectPoseEKF:
         # --- image points: vectorised prediction, Jacobians and per-point gates ---
         if points_uv is not None:
             cam = self.camera
-            if cfg.undistort_first:
+            if points_undistorted:
+                meas = uv_meas
+                pred, J, z = _image_points(o, R, self.landmarks_o, cam, False)
+            elif cfg.undistort_first:
                 meas = cam._undistort(uv_meas)
                 pred, J, z = _image_points(o, R, self.landmarks_o, cam, False)
             else:
@@ -525,8 +548,8 @@ class ObjectPoseEKF:
             else:
                 dropped["contact"] = "needs_n_h"
             if hc is not None:
-                Pl = Ppp.tolist()
-                sc = sum(hi * sum(pij * hj for pij, hj in zip(row, hc)) for hi, row in zip(hc, Pl)) + cfg.contact_var
+                hca = np.array(hc)
+                sc = float(hca @ (Ppp @ hca)) + cfg.contact_var
                 dd = resid * resid / sc
                 d2s["contact"] = dd
                 if dd <= self._thr1 or not cfg.gate_contact_rows:

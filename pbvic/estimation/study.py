@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import rot_exp, rot_to_quat, _quat_to_rot, quat_conj, quat_mul, _quat_log
+from pbvic.spatial import _quat_log, quat_conj, quat_mul, rot_exp, rot_to_quat
 from pbvic.vision.camera import CameraModel
 
 from .ekf import EKFConfig, ObjectPoseEKF
