@@ -153,9 +153,10 @@ class Kinematics:
     def update(self, q: np.ndarray) -> None:
         """FK + Jacobians at ``q`` once; refreshes ``p_tip, R_tip, p_sensor, R_sensor, J_tip`` in place.
 
-        ``q`` must be a float array of shape (nq,) with finite values: the caller validates at its
-        boundary (the controller does), this function does not, to stay cheap.
+        Validated (``ValueError``); the controller's tick uses the unchecked :meth:`update_poses` and
+        :meth:`update_tip_jacobian` after validating its inputs once.
         """
+        q = self.check_q(q)
         m, d = self.model, self.data
         pin.computeJointJacobians(m, d, q)  # includes forwardKinematics
         pin.updateFramePlacement(m, d, self._fid_tip)

@@ -253,3 +253,14 @@ def test_status_snapshot_is_a_copy():
     js, ws = world.sense(0.005)
     ctl.step(0.005, js, ws, (o, q_o))
     assert snap["p_r"] == p_r  # not aliased to the live list
+
+
+def test_nonfinite_time_holds():
+    ctl = Controller(_config())
+    z = np.zeros(3)
+    ctl.step(0.0, Q0, (z, z), None)
+    out = ctl.step(float("nan"), Q0 + 0.1, (z, z), None)
+    np.testing.assert_array_equal(out, Q0)
+    assert ctl.status.holds["time_invalid"] == 1
+    ctl.step("later", Q0, (z, z), None)
+    assert ctl.status.holds["time_invalid"] == 2

@@ -110,3 +110,10 @@ def test_bad_reference_and_path():
         kin.jacobian(np.zeros(6), "tip", "body")
     with pytest.raises(ValueError, match="not found"):
         Kinematics("/nonexistent/arm.xml")
+
+
+def test_update_validates(kin):
+    with pytest.raises(ValueError, match="q"):
+        kin.update(np.full(6, np.nan))
+    with pytest.raises(ValueError, match="q"):
+        kin.update(np.zeros(7))

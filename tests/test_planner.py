@@ -177,3 +177,14 @@ def test_start_without_estimate_rejected():
         TaskPlanner().set_estimate([0, 0, 0], [2, 0, 0, 0])
     with pytest.raises(ValueError, match="position"):
         TaskPlanner().set_estimate([0, np.nan, 0], [1, 0, 0, 0])
+
+
+def test_nonfinite_time_rejected():
+    with pytest.raises(ValueError, match="t"):
+        TrapezoidProfile(0.1, 0.01, 0.01).eval(float("nan"))
+    pl = TaskPlanner(PlannerParams(goto=False))
+    pl.set_estimate([0, 0, 0], [1, 0, 0, 0])
+    pl.start(0.0)
+    pl.step(1.0)
+    p = list(pl.p_d)
+    assert pl.step(float("nan")) == "approach" and pl.p_d == p and pl.rejected == 1

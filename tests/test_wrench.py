@@ -201,3 +201,13 @@ def test_contact_hysteresis_timing():
     for k in range(60):
         cd2.update(k * dt, [8.0, 8.0, 0.0])
     assert cd2.in_contact
+
+
+def test_contact_detector_rejects_nonfinite():
+    cd = ContactDetector()
+    for k in range(60):
+        cd.update(k * 1e-3, [0.0, 0.0, 20.0])
+    assert cd.in_contact
+    assert cd.update(0.061, [np.nan, 0.0, 0.0]) is True  # state kept
+    assert cd.update(float("nan"), [0.0, 0.0, 0.0]) is True
+    assert cd.rejected == 2 and cd.in_contact

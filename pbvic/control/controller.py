@@ -36,6 +36,7 @@ from pbvic.types import JointState, Status, WrenchSample
 __all__ = ["ControllerConfig", "ControllerStatus", "Controller", "HOLD_REASONS"]
 
 HOLD_REASONS = (
+    "time_invalid",  # t is not a finite number
     "joint_status",  # JointState.status is not OK (stale, lost, error)
     "joint_invalid",  # wrong shape or non-finite joint values
     "wrench_status",  # WrenchSample missing or not OK
@@ -178,8 +179,13 @@ class Controller:
 
     def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
         st = self.status
-        st.t = t
         st.ticks += 1
+        try:
+            if t - t != 0.0:  # NaN or ±inf
+                return self._hold("time_invalid")
+        except TypeError:
+            return self._hold("time_invalid")
+        st.t = t
         n = self.n
         # --- joints -------------------------------------------------------------------------------------------
         if type(joint_state) is JointState:

@@ -63,6 +63,16 @@ class TrapezoidProfile:
             self.v_peak = self.a_c * self.t_c
 
     def eval(self, t: float) -> tuple[float, float]:
+        """``(s, ṡ)`` at time ``t`` (validated)."""
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise ValueError(f"t: expected a number, got {t!r}") from None
+        if not math.isfinite(t):
+            raise ValueError(f"t: expected a finite time, got {t}")
+        return self._eval(t)
+
+    def _eval(self, t: float) -> tuple[float, float]:
         if t <= 0.0:
             return 0.0, 0.0
         if t >= self.t_f:
@@ -206,6 +216,7 @@ class TaskPlanner:
         self.w_d = [0.0, 0.0, 0.0]
         self.phase = "wait"
         self.s = 0.0  # path coordinate in the current phase
+        self.rejected = 0
 
     # --- object estimate ------------------------------------------------------------------------------------
     def set_estimate(self, p, q) -> None:
@@ -271,7 +282,11 @@ class TaskPlanner:
         return self.t_goto + 2.0 * self.profile.t_f + self.params.t_hold
 
     def step(self, t: float) -> str:
-        """Filter the estimate once and compute ``p_d, q_d, v_d, w_d, phase`` at time ``t`` (unchecked)."""
+        """Filter the estimate once and compute ``p_d, q_d, v_d, w_d, phase`` at time ``t``.
+        A non-finite ``t`` is rejected (counted in ``rejected``): nothing changes."""
+        if t - t != 0.0:  # NaN or ±inf (cheaper than math.isfinite on the hot path)
+            self.rejected += 1
+            return self.phase
         self.filter_step()
         w = self.w_d
         w[0] = w[1] = w[2] = 0.0
@@ -283,7 +298,7 @@ class TaskPlanner:
         o, qo = self.filt_p, self.filt_q
         if tau < self.t_goto:
             self.phase = "goto"
-            sig, dsig = self._goto_prof.eval(tau)
+            sig, dsig = self._goto_prof._eval(tau)
             pt, qt = self._target_start()
             p0 = self._p0
             for i in range(3):
@@ -300,13 +315,13 @@ class TaskPlanner:
         tf = prof.t_f
         if tau < tf:
             self.phase = "approach"
-            s, sd = prof.eval(tau)
+            s, sd = prof._eval(tau)
         elif tau < tf + P.t_hold:
             self.phase = "hold"
             s, sd = prof.L, 0.0
         elif tau < 2.0 * tf + P.t_hold:
             self.phase = "retract"
-            s, sd = prof.eval(tau - tf - P.t_hold)
+            s, sd = prof._eval(tau - tf - P.t_hold)
             s, sd = prof.L - s, -sd
         else:
             self.phase = "done"

@@ -220,13 +220,18 @@ class ContactDetector:
         self._t_above = None  # time the force first exceeded f_on in the current run
         self.transitions = 0
         self.t_changed = None
+        self.rejected = 0
 
     def reset(self) -> None:
         self.in_contact = False
         self._t_above = None
 
     def update(self, t: float, h_e) -> bool:
+        """Non-finite ``t`` or ``h_e`` is rejected (counted in ``rejected``) and leaves the state unchanged."""
         n2 = h_e[0] * h_e[0] + h_e[1] * h_e[1] + h_e[2] * h_e[2]
+        if n2 - n2 != 0.0 or t - t != 0.0:
+            self.rejected += 1
+            return self.in_contact
         if self.in_contact:
             if n2 < self._f_off2:
                 self.in_contact = False
