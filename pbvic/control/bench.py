@@ -57,6 +57,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     reps, warmup = int(reps), int(warmup)
     if reps < 1 or warmup < 0:
         raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
+    ref_before = _python_ref_us()
     ctl, kin, o, q_o = _setup()
     sense = Kinematics(model=kin.model)
     est = (o, q_o)
@@ -75,7 +76,9 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
             R_s = sense.R_sensor
             f_c = np.array([0.3, -0.2, 50.0])
             force = R_s.T @ (0.6 * g + f_c)
-            torque = np.cross([0.0, 0.0, 0.07], 0.6 * R_s.T @ g) + np.cross([0.0, 0.0, 0.15], R_s.T @ f_c)
+            # plus a small residual moment (misaligned normal): exercises the rotational impedance too
+            torque = (np.cross([0.0, 0.0, 0.07], 0.6 * R_s.T @ g) + np.cross([0.0, 0.0, 0.15], R_s.T @ f_c)
+                      + [0.02, -0.01, 0.005])
             js = JointState(t_ns, k, Status.OK, frozen_array(q))
             ws = WrenchSample(t_ns, k, Status.OK, frozen_array(force), frozen_array(torque))
             t = k * 1e-3
@@ -108,7 +111,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
         "cpu_p99": float(np.percentile(cpu_us, 99)),
         # speed reference of this interpreter right now (sum(range(100)), µs; ≈ 0.6–0.8 on an idle modern
         # core), so figures taken under load can be compared
-        "python_ref_us": _python_ref_us(),
+        "python_ref_us": min(ref_before, _python_ref_us()),
         "phase": ctl.status.phase,
         "in_contact": bool(ctl.status.in_contact),
     }

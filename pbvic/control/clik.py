@@ -18,7 +18,8 @@ the LU is singular) the eigenvalues of ``J_s J_sᵀ`` are computed (``dsyev``) a
 system ``(J_s J_sᵀ + λ²I) y = v_s`` is solved by Cholesky (``dposv``), ``q̇ = J_sᵀ y``.
 
 Joint rates are limited by scaling the whole q̇ (keeps the Cartesian direction), joint positions by
-clipping to the model's limits (minus a margin).
+clipping to the model's limits (minus a margin). Since one step moves a joint by at most ``dq_max·T``, the
+position check is skipped for as many steps as the smallest slack measured at the last check allows.
 """
 
 from __future__ import annotations
@@ -101,7 +102,8 @@ def rot_to_quat_floats(R) -> tuple[float, float, float, float]:
 class Clik:
     """CLIK integrator; state ``q_c`` (the joint set-point). Diagnostics of the last step:
     ``sigma_min`` (NaN when the cheap bound made it unnecessary), ``lambda2``, ``e_P``, ``e_O``
-    (float lists), ``rate_limited``, ``pos_limited``, ``eig_evals`` (counters)."""
+    (float tuples), ``dq``; counters ``rate_limited``, ``pos_limited``, ``eig_evals``, ``steps``.
+    Change ``q_c`` only through :meth:`reset` (a float mirror of it is kept for the clamping)."""
 
     def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None):
         self.kin = kin
@@ -142,7 +144,6 @@ class Clik:
         self.steps = 0
         self._eps2 = P.eps_s * P.eps_s
         self._lmax2 = P.lambda_max * P.lambda_max
-        self._bound_k = 5.0**5
         if q0 is not None:
             self.reset(q0)
 
