@@ -9,8 +9,9 @@ float32 matrix row by row (READ_MATRIX, answers on ``base|2..4``), counts per fo
 
 Polling (§2.5 recommends request/response at the control rate):
 
-* ``poll="thread"`` (default): a driver thread sends READ_SG every ``1/rate_hz`` on absolute deadlines; a
-  late tick is skipped (``extra["missed_polls"]``), never sent in a burst, so one request is outstanding.
+* ``poll="thread"`` (default): a driver thread sends READ_SG every ``1/rate_hz`` on absolute deadlines; late
+  ticks are made up at most ``min_request_gap_s`` apart while fewer than ``max_catch_up`` periods behind,
+  further behind they are skipped (``extra["missed_polls"]``) - never a burst of requests.
 * ``poll="read"``: each ``read()`` sends the next request (the control loop clocks the board) and returns the
   reading answered to the previous one.
 
@@ -262,6 +263,7 @@ class CanFTSensor(ForceTorqueSensor):
         reply_timeout_s: float | None = None,
         pair_gap_s: float = 0.0005,
         min_request_gap_s: float | None = None,
+        max_catch_up: int = 20,
         use_rx_timestamps: bool = True,
         config_timeout_s: float = 0.1,
         config_retries: int = 3,
@@ -313,6 +315,7 @@ class CanFTSensor(ForceTorqueSensor):
         self._thread: threading.Thread | None = None
         self._last_send_done = 0.0
         #: no request starts sooner than this after the previous send returned (half a period by default)
+        self.max_catch_up = max_catch_up  # late ticks made up (at most this many periods behind)
         self.min_request_gap_s = min_request_gap_s  # None: half a period (set at configure)
         for k in ("delayed_polls", "requests", "send_errors", "missed_polls", "late_replies", "unmatched_half", "unexpected",
                   "foreign", "status_errors", "listener_errors"):
@@ -500,16 +503,18 @@ class CanFTSensor(ForceTorqueSensor):
     # --- polling -------------------------------------------------------------------------------------
     def _poll_loop(self) -> None:
         period = 1.0 / self.rate_hz
+        max_behind = self.max_catch_up * period
         deadline = time.monotonic()
         while self._running:
             deadline += period
             now = time.monotonic()
             if deadline > now:
                 time.sleep(deadline - now)
-            elif now - deadline > 0.5 * period:  # late: poll now, skip the missed ticks (no burst)
+            elif now - deadline > max_behind:  # far behind (stalled): skip the missed ticks, no burst
                 missed = int((now - deadline) / period)
                 self.counters.extra["missed_polls"] += missed
                 deadline += missed * period
+            # a little late: poll now and catch up, never faster than min_request_gap_s apart
             # never start a request within min_request_gap of the previous send's return: a send that was
             # delayed (preempted thread) must not leave two requests so close that a reply is ambiguous
             wait = self._last_send_done + self.min_request_gap_s - time.monotonic()

@@ -75,10 +75,11 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     s.configure().activate()
     assert s.calibration.counts_per_force == cpf and s.calibration.counts_per_torque == cpt
     assert s.rdt_rate_hz == 1000.0
-    ok_reads = 0
+    ok_reads = n_reads = 0
     t_end = time.monotonic() + 5.0
     while time.monotonic() < t_end:
         ok_reads += s.read().status is Status.OK
+        n_reads += 1
         time.sleep(0.001)
     emu.pause()
     time.sleep(0.05)
@@ -94,7 +95,7 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     t = np.array([w.t_ns for w in hist])
     period = (t[-1] - t[0]) / (len(t) - 1) * 1e-9
     assert 0.0009 < period < 0.0011
-    assert ok_reads > 0.9 * 5000 * 0.5  # most reads fresh even on a busy machine (generous)
+    assert ok_reads > 0.5 * n_reads  # most reads fresh (3 ms budget) even on a busy machine  # most reads fresh even on a busy machine (generous)
     fs, ts = 1.0 / cpf, 1.0 / cpt
     max_err_f = max_err_t = 0.0
     for w in hist:
