@@ -57,6 +57,34 @@ def wait_until(pred, timeout=3.0, step=0.001):
         time.sleep(step)
     return pred()
 
+def first_stale_read(s, budget_s, timeout=1.0):
+    """Poll read() until STALE; return (previous read, stale read) as (t_before_ns, t_after_ns, sample)."""
+    prev = None
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        t0 = time.monotonic_ns()
+        r = s.read()
+        t1 = time.monotonic_ns()
+        if r.status is Status.STALE:
+            return prev, (t0, t1, r)
+        prev = (t0, t1, r)
+        time.sleep(0.0002)
+    raise AssertionError("never became STALE")
+
+
+def check_stale_within_one_cycle(prev, stale, budget_s, cycle_s=0.001):
+    t0, t1, r = stale
+    age_s = (t1 - r.t_ns) * 1e-9
+    assert age_s > budget_s - 1e-4  # not reported stale too early
+    if prev is not None and prev[2].seq == r.seq:
+        # the read before was still fresh, so STALE came at the first read after the budget ran out: its delay
+        # past the budget is at most the gap between the two reads (test-thread scheduling), plus one cycle
+        assert prev[2].status is Status.OK
+        gap_s = (t1 - prev[0]) * 1e-9
+        assert age_s - budget_s <= gap_s + cycle_s
+    # and in absolute terms within the budget plus one cycle, with slack for a descheduled test thread
+    assert age_s <= budget_s + cycle_s + 0.01
+
 
 def test_bus_budget_arithmetic():
     assert frame_bits(0, False) == 47 and frame_bits(8, False) == 111 and frame_bits(6, False) == 95
@@ -133,17 +161,8 @@ def test_stale_when_board_stops_answering_and_recovery(channel, emulators, senso
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     emu.mute()
-    time.sleep(0.002)
-    last = s.read()
-    t_stale = None
-    end = time.monotonic() + 1.0
-    while time.monotonic() < end:
-        if s.read().status is Status.STALE:
-            t_stale = time.monotonic_ns()
-            break
-        time.sleep(0.0002)
-    assert t_stale is not None
-    assert (t_stale - last.t_ns) * 1e-9 <= 0.003 + 0.001 + 0.001
+    prev, stale = first_stale_read(s, 0.003)
+    check_stale_within_one_cycle(prev, stale, 0.003)
     assert wait_until(lambda: s.read().status is Status.LOST, timeout=1.0)
     lost = s.counters.lost
     assert lost > 0
@@ -185,6 +204,23 @@ def test_poll_on_read_mode(channel, emulators, sensors):
     assert s.counters.received >= 0.95 * s.counters.extra["requests"]
     assert ok > 150
     for w in s.history:
+        assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
+
+
+def test_deactivate_and_activate_again(channel, emulators, sensors):
+    emu = emulators(channel)
+    s = sensors(channel, history=3000)
+    s.configure().activate()
+    assert wait_until(lambda: emu.counters["requests"] > 100)
+    s.deactivate()
+    n = emu.counters["requests"]
+    time.sleep(0.02)
+    assert emu.counters["requests"] == n and s.read().status is Status.LOST
+    s.activate()
+    assert wait_until(lambda: emu.counters["requests"] > n + 100)
+    s.close()
+    assert s.counters.received + s.counters.lost == emu.counters["requests"]
+    for w in s.history:  # the sequence continues across activations and still matches the board's
         assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
 
 

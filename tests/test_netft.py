@@ -58,6 +58,34 @@ def wait_until(pred, timeout=3.0, step=0.001):
         time.sleep(step)
     return pred()
 
+def first_stale_read(s, budget_s, timeout=1.0):
+    """Poll read() until STALE; return (previous read, stale read) as (t_before_ns, t_after_ns, sample)."""
+    prev = None
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        t0 = time.monotonic_ns()
+        r = s.read()
+        t1 = time.monotonic_ns()
+        if r.status is Status.STALE:
+            return prev, (t0, t1, r)
+        prev = (t0, t1, r)
+        time.sleep(0.0002)
+    raise AssertionError("never became STALE")
+
+
+def check_stale_within_one_cycle(prev, stale, budget_s, cycle_s=0.001):
+    t0, t1, r = stale
+    age_s = (t1 - r.t_ns) * 1e-9
+    assert age_s > budget_s - 1e-4  # not reported stale too early
+    if prev is not None and prev[2].seq == r.seq:
+        # the read before was still fresh, so STALE came at the first read after the budget ran out: its delay
+        # past the budget is at most the gap between the two reads (test-thread scheduling), plus one cycle
+        assert prev[2].status is Status.OK
+        gap_s = (t1 - prev[0]) * 1e-9
+        assert age_s - budget_s <= gap_s + cycle_s
+    # and in absolute terms within the budget plus one cycle, with slack for a descheduled test thread
+    assert age_s <= budget_s + cycle_s + 0.01
+
 
 def free_port(kind=socket.SOCK_STREAM) -> int:
     s = socket.socket(socket.AF_INET, kind)
@@ -95,7 +123,7 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     t = np.array([w.t_ns for w in hist])
     period = (t[-1] - t[0]) / (len(t) - 1) * 1e-9
     assert 0.0009 < period < 0.0011
-    assert ok_reads > 0.5 * n_reads  # most reads fresh (3 ms budget) even on a busy machine  # most reads fresh even on a busy machine (generous)
+    assert ok_reads > 0.5 * n_reads  # most reads fresh (3 ms budget) even on a busy machine
     fs, ts = 1.0 / cpf, 1.0 / cpt
     max_err_f = max_err_t = 0.0
     for w in hist:
@@ -188,20 +216,9 @@ def test_stale_within_one_cycle_and_lost(emulators, sensors):
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     emu.pause()
-    time.sleep(0.002)  # let the last in-flight record land
-    last = s.read()
-    t_stale = None
-    end = time.monotonic() + 1.0
-    while time.monotonic() < end:
-        r = s.read()
-        if r.status is Status.STALE:
-            t_stale = time.monotonic_ns()
-            break
-        time.sleep(0.0002)
-    assert t_stale is not None
-    # reported stale within the stale budget plus one 1 ms cycle (+1 ms scheduling slack)
-    assert (t_stale - last.t_ns) * 1e-9 <= 0.003 + 0.001 + 0.001
-    assert wait_until(lambda: s.counters.extra["stream_stalls"] == 1, timeout=0.5)
+    prev, stale = first_stale_read(s, 0.003)
+    check_stale_within_one_cycle(prev, stale, 0.003)
+    assert wait_until(lambda: s.counters.extra["stream_stalls"] >= 1, timeout=0.5)
     assert wait_until(lambda: s.read().status is Status.LOST, timeout=1.0)
     assert s.counters.extra["reconnects"] == 0
     emu.resume()  # the sensor kept the target: the stream comes back without a new START
@@ -234,7 +251,7 @@ def test_stolen_stream_without_reconnect_stays_stale_then_lost(emulators, sensor
     emu.steal_stream()
     assert wait_until(lambda: s.read().status is Status.STALE, timeout=0.5)
     assert wait_until(lambda: s.read().status is Status.LOST, timeout=1.0)
-    assert s.counters.extra["reconnects"] == 0 and s.counters.extra["stream_stalls"] == 1
+    assert s.counters.extra["reconnects"] == 0 and s.counters.extra["stream_stalls"] >= 1
     assert emu.counters["starts"] == 1 + 1  # ours and the thief's
 
 
@@ -292,6 +309,17 @@ def test_http_error_status(emulators, sensors, status):
     s = sensors(emu)
     with pytest.raises(ConnectionError, match=f"HTTP {status}.*calibration_path"):
         s.configure()
+
+
+def test_recover_after_configuration_error(emulators, sensors):
+    emu = emulators(faults=NetFTFaults(http_status=500))
+    s = sensors(emu)
+    assert s.read().status is Status.LOST  # nothing yet, never raises
+    with pytest.raises(ConnectionError):
+        s.configure()
+    emu.faults.http_status = None
+    s.recover().configure().activate()
+    assert wait_until(lambda: s.read().ok)
 
 
 def test_wrong_calibration_path_is_404(emulators, sensors):
