@@ -135,6 +135,10 @@ class RSIEmulator(CyclicEmulator):
         ak = self._reply_ak
         if latency_ns <= self.deadline_s * 1e9:
             self._consec = 0
+        elif key not in self._late_marked:  # arrived late, between two checks
+            self._late_marked.add(key)
+            self.stats["late_packets"] += 1
+            self._consec += 1
         if self._last_applied is not None and key < self._last_applied:
             return  # a stale (reordered) reply does not move the robot back
         self._last_applied = key
