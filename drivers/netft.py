@@ -422,6 +422,7 @@ class NetFTSensor(ForceTorqueSensor):
         self._stalled = False
         self._send_lock = threading.Lock()
         self._stop_pending = False  # a START was sent and no STOP since
+        self._last_log_ns = -(10**18)
         for k in ("foreign", "stream_stalls", "reconnects", "starts_sent", "stops_sent", "biases_sent",
                   "repeated", "out_of_order", "resyncs", "ft_seq_stalled", "ft_seq_backwards",
                   "status_threshold", "status_fault", "socket_errors"):
@@ -667,8 +668,11 @@ class NetFTSensor(ForceTorqueSensor):
         if latest is not None and not self._stalled and silent_s > self.stale_after_s:
             self._stalled = True
             self.counters.extra["stream_stalls"] += 1
-            log.warning("%s: no RDT record for %.1f ms (stream stopped, or another client took it with START)",
-                        self.name, silent_s * 1e3)
+            if now - self._last_log_ns > 1_000_000_000:  # at most one line a second
+                self._last_log_ns = now
+                log.warning("%s: no RDT record for %.1f ms (stream stopped, or another client took it with "
+                            "START); %d stalls so far", self.name, silent_s * 1e3,
+                            self.counters.extra["stream_stalls"])
         if (
             self.reconnect_after_s is not None
             and self._first.is_set()
