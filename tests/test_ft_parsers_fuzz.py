@@ -88,10 +88,11 @@ def test_rdt_tracker_never_raises_and_classifies_every_datagram(datagrams):
 
 
 @FUZZ
-@given(st.lists(st.integers(0, 40), min_size=1, max_size=30), u32)
-def test_rdt_loss_accounting_on_permutations(seq_offsets, base):
+@given(st.binary(min_size=1, max_size=30), u32)
+def test_rdt_loss_accounting_on_permutations(blob, base):
     """Records with arbitrary (possibly repeated, reordered) sequence numbers near a base: lost counts the
     numbers never seen between the first and the highest accepted one, when no resync happened."""
+    seq_offsets = [b % 41 for b in blob]
     tr = RdtStreamTracker(missing_window=1000, resync_after=10**9)
     for off in seq_offsets:
         tr.feed(RDT_REC.pack((base + off) & 0xFFFFFFFF, 0, 0, 0, 0, 0, 0, 0, 0))
