@@ -76,6 +76,8 @@ class ObjectConfig(_Strict):
     rpy_deg: Vec3 = (0.0, 0.0, 0.0)
     radius_m: Annotated[float, Field(gt=0, le=0.10, allow_inf_nan=False)] = 0.10
     stiffness_N_per_m: PositiveFloat = 46000.0
+    #: contact damping (the surface's own dissipation, ≈ 0.8 of critical for the arm's reflected mass)
+    damping_N_s_per_m: PositiveFloat = 1000.0
     motion: MotionConfig = MotionConfig()
 
     @field_validator("motion", mode="before")
@@ -115,9 +117,11 @@ class EstimatorConfig(_Strict):
     gate_probability: Annotated[float, Field(gt=0.5, lt=1.0)] = 0.99
     #: contact stiffness the estimator assumes (the paper's estimate); 0 treats the object as rigid
     environment_stiffness_N_per_m: NonNegFloat = 46000.0
-    #: accuracy of the camera calibration: the pose covariance is widened by it when contact begins
-    calibration_std_mm: NonNegFloat = 20.0
-    calibration_std_deg: NonNegFloat = 1.0
+    #: camera-bias states of the EKF: the extrinsic calibration error, learnt in contact (see ekf.py)
+    camera_bias: Literal["none", "translation", "pose"] = "pose"
+    #: accuracy of the camera calibration: the prior σ of the camera-bias states
+    calibration_std_mm: PositiveFloat = 20.0
+    calibration_std_deg: PositiveFloat = 1.0
 
     @field_validator("measurements")
     @classmethod

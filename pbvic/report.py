@@ -60,12 +60,15 @@ def summarise(log: RunLog) -> dict:
     """The ``summary.json`` entry of one experiment (the contract in the sim issue; keys only added)."""
     t0, t1 = log.hold_window
     w = (log.t >= t0) & (log.t <= t1)
-    if not np.any(w):
-        raise ValueError(f"{log.name}: the run has no samples in the hold window {t0:.2f}–{t1:.2f} s")
-    # environment-on-robot force along the outward normal = robot's push into the surface (positive)
-    f_normal = np.einsum("ij,ij->i", log.f_contact_true[w], log.n_true[w])
-    force_normal = float(np.mean(f_normal))
-    moment_norm = float(np.linalg.norm(np.mean(log.m_sensor[w], axis=0)))
+    nan = float("nan")
+    if np.any(w):
+        # environment-on-robot force along the outward normal = robot's push into the surface (positive)
+        f_normal = np.einsum("ij,ij->i", log.f_contact_true[w], log.n_true[w])
+        force_normal = float(np.mean(f_normal))
+        moment_norm = float(np.linalg.norm(np.mean(log.m_sensor[w], axis=0)))
+        ripple = float(np.ptp(f_normal))
+    else:  # the run ended before the hold (it was stopped as unstable): no steady state to report
+        force_normal = moment_norm = ripple = nan
     k = int(np.searchsorted(log.t_est, log.hold_end_t, side="right")) - 1
     k = max(k, 0)
     if log.t_est.size:
@@ -92,7 +95,7 @@ def summarise(log: RunLog) -> dict:
             "force_expected_N": float(log.force_expected_N),
             "force_error_N": force_normal - float(log.force_expected_N),
             "moment_norm_Nm": moment_norm,
-            "force_ripple_pp_N": float(np.ptp(f_normal)),
+            "force_ripple_pp_N": ripple,
         },
         "estimate": estimate,
         "sim_time_s": float(log.sim_time_s),

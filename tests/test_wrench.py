@@ -211,3 +211,34 @@ def test_contact_detector_rejects_nonfinite():
     assert cd.update(0.061, [np.nan, 0.0, 0.0]) is True  # state kept
     assert cd.update(float("nan"), [0.0, 0.0, 0.0]) is True
     assert cd.rejected == 2 and cd.in_contact
+
+
+def test_averaged_tare_removes_the_noise_a_single_reading_would_keep():
+    import numpy as np
+
+    from pbvic.control.wrench import WrenchParams, WrenchPipeline
+
+    rng = np.random.default_rng(4)
+    R, ps, pt = np.eye(3).tolist(), [0.0, 0.0, 1.0], [0.0, 0.0, 0.85]
+    bias_f, bias_t = np.array([1.0, -2.0, 0.5]), np.array([0.03, 0.01, -0.02])
+    weight = WrenchParams().tool_mass * np.array([0.0, 0.0, -9.81])
+    com = np.array(WrenchParams().tool_com_s)
+
+    def sample():
+        return (bias_f + weight + rng.normal(0, 0.1, 3)).tolist(), (bias_t + np.cross(com, weight) + rng.normal(0, 0.005, 3)).tolist()
+
+    single, averaged = WrenchPipeline(), WrenchPipeline()
+    for wp in (single, averaged):
+        wp._step(*sample(), R, ps, pt)
+    single.tare()
+    averaged.tare(samples=400)
+    assert averaged.tare_pending
+    for _ in range(400):
+        averaged._step(*sample(), R, ps, pt)
+    assert not averaged.tare_pending
+    err_single = np.abs(np.array(single.bias_torque) - bias_t).max()
+    err_avg = np.abs(np.array(averaged.bias_torque) - bias_t).max()
+    assert err_avg < 1.5e-3 and np.abs(np.array(averaged.bias_force) - bias_f).max() < 0.03
+    assert err_avg < err_single or err_single < 2e-3  # a single reading is as good only by luck
+    with pytest.raises(ValueError, match="samples"):
+        averaged.tare(samples=0)

@@ -164,9 +164,10 @@ class Controller:
         self._zero3 = (0.0, 0.0, 0.0)
 
     # --- operator actions (outside the tick) ------------------------------------------------------------------
-    def tare(self) -> None:
-        """Take the current compensated F/T reading as bias (tool in free space)."""
-        self.wrench.tare()
+    def tare(self, samples: int = 1) -> None:
+        """Take the compensated F/T reading as bias (tool at rest in free space), averaged over the next
+        ``samples`` readings when ``samples > 1`` (see WrenchPipeline.tare)."""
+        self.wrench.tare(samples)
 
     # --- the tick ---------------------------------------------------------------------------------------------
     def _hold(self, reason: str):

@@ -106,19 +106,40 @@ class WrenchPipeline:
         self.accepted = 0
         self.rejected_nonfinite = 0
         self._primed = False
+        self._tare_left = 0  # readings still to average for a pending tare
+        self._tare_n = 0
+        self._tare_sum = [0.0] * 6
 
     # --- bias -----------------------------------------------------------------------------------------------
     def set_bias(self, force, torque) -> None:
         self.bias_force[:] = _v3(force, "bias force")
         self.bias_torque[:] = _v3(torque, "bias torque")
 
-    def tare(self) -> None:
-        """Take the current compensated reading as additional bias (call with the tool in free space)."""
+    def tare(self, samples: int = 1) -> None:
+        """Take the compensated reading as additional bias (call with the tool at rest in free space).
+
+        ``samples = 1`` uses the current reading; ``samples > 1`` averages the next ``samples`` readings
+        (a single reading carries the sensor noise into the bias for good) and applies the mean then;
+        ``tare_pending`` is true until it has."""
+        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+            raise ValueError(f"tare samples: expected an integer ≥ 1, got {samples!r}")
+        if samples > 1:
+            self._tare_left = samples
+            self._tare_n = samples
+            self._tare_sum = [0.0] * 6
+            return
         if self.accepted == 0:
             raise ValueError("tare: no wrench sample accepted yet")
+        self._apply_tare(self.f_s_comp + self.m_s_comp)
+
+    @property
+    def tare_pending(self) -> bool:
+        return self._tare_left > 0
+
+    def _apply_tare(self, w) -> None:
         for i in range(3):
-            self.bias_force[i] += self.f_s_comp[i]
-            self.bias_torque[i] += self.m_s_comp[i]
+            self.bias_force[i] += w[i]
+            self.bias_torque[i] += w[3 + i]
             self.f_s_comp[i] = 0.0
             self.m_s_comp[i] = 0.0
         self._primed = False  # restart the filter from the next (now unbiased) sample
@@ -164,6 +185,19 @@ class WrenchPipeline:
         fc, mc = self.f_s_comp, self.m_s_comp
         fc[0], fc[1], fc[2] = fs0, fs1, fs2
         mc[0], mc[1], mc[2] = ms0, ms1, ms2
+        if self._tare_left:
+            ts = self._tare_sum
+            ts[0] += fs0
+            ts[1] += fs1
+            ts[2] += fs2
+            ts[3] += ms0
+            ts[4] += ms1
+            ts[5] += ms2
+            self._tare_left -= 1
+            if not self._tare_left:
+                n = self._tare_n
+                self._apply_tare([v / n for v in ts])
+                return self._step(f, t, R, ps, pt)  # this sample again, with the new bias
         # to base
         h0 = r00 * fs0 + r01 * fs1 + r02 * fs2
         h1 = r10 * fs0 + r11 * fs1 + r12 * fs2

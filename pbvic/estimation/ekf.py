@@ -43,7 +43,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from scipy.stats import chi2
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _as_quat, _quat_to_rot, _rot_to_quat, _skew, as_vector
+from pbvic.spatial import _as_quat, _quat_exp, _quat_to_rot, _rot_to_quat, _skew, as_vector
 from pbvic.vision.camera import CameraModel
 
 from .measurements import _force_normal, _image_points
@@ -55,9 +55,10 @@ _I3 = np.eye(3)
 _I12 = np.eye(12)
 
 
-def _propagate(x: np.ndarray, dt: float, F: np.ndarray) -> None:
+def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
     """Constant-twist propagation of the nominal state ``x = [o, q, v, ω]`` in place, and the error-state
-    transition ``F`` (12×12, written in place; MATH §5.2 with the exact left Jacobian)."""
+    transition ``F`` (written in place; MATH §5.2 with the exact left Jacobian). ``iv`` is the index of δv
+    in the error state (6, or 6 + the camera-bias states)."""
     # scalar work in Python floats: numpy calls on 3-vectors cost more than the arithmetic
     tx, ty, tz = (dt * x[10:13]).tolist()
     a2 = tx * tx + ty * ty + tz * tz
@@ -75,10 +76,10 @@ def _propagate(x: np.ndarray, dt: float, F: np.ndarray) -> None:
     inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
     x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
     x[0:3] += dt * x[7:10]
-    F[0:3, 6:9] = dt * _I3
+    F[0:3, iv:iv + 3] = dt * _I3
     if a == 0.0:
         F[3:6, 3:6] = _I3
-        F[3:6, 9:12] = dt * _I3
+        F[3:6, iv + 3:iv + 6] = dt * _I3
     else:
         # Exp(Tω) = R(eq), and the left Jacobian of SO(3): δθ⁻ = Exp(Tω) δθ + T J_l(Tω) δω
         F[3:6, 3:6] = _quat_to_rot((ew, ex, ey, ez))
@@ -88,7 +89,7 @@ def _propagate(x: np.ndarray, dt: float, F: np.ndarray) -> None:
             c1, c2 = (1.0 - math.cos(a)) / a2, (a - math.sin(a)) / (a2 * a)
         # J_l = I + c1 S + c2 S², S = S(th): S² = th thᵀ − a² I
         d0 = 1.0 - c2 * a2
-        F[3:6, 9:12] = (
+        F[3:6, iv + 3:iv + 6] = (
             (dt * (d0 + c2 * tx * tx), dt * (c2 * tx * ty - c1 * tz), dt * (c2 * tx * tz + c1 * ty)),
             (dt * (c2 * ty * tx + c1 * tz), dt * (d0 + c2 * ty * ty), dt * (c2 * ty * tz - c1 * tx)),
             (dt * (c2 * tz * tx - c1 * ty), dt * (c2 * tz * ty + c1 * tx), dt * (d0 + c2 * tz * tz)),
@@ -118,6 +119,17 @@ class EKFConfig:
     p0_ang_std: float = math.radians(3.0)  #: [rad]
     p0_vel_var: float = 1e-6
     p0_omega_var: float = 1e-6
+    #: camera-bias states: "none"; "translation" (3: the camera's position error, base frame); "pose"
+    #: (6: position error and rotation error R_cam ← R_cam Exp(b_θ), camera frame). Vision alone cannot
+    #: tell them from the object pose; contact rows can, and once learnt they keep the estimate corrected
+    #: after the contact ends (self-calibration of the extrinsics).
+    camera_bias: str = "none"
+    bias_pos_std: float = 0.02  #: prior σ of the camera position error [m]
+    bias_ang_std: float = math.radians(1.0)  #: prior σ of the camera rotation error [rad]
+
+    @property
+    def n_bias(self) -> int:
+        return {"none": 0, "translation": 3, "pose": 6}[self.camera_bias]
 
     def validate(self) -> None:
         for name in ("dt", "pixel_var", "normal_var", "contact_var", "z_min", "p0_pos_std", "p0_ang_std",
@@ -131,6 +143,12 @@ class EKFConfig:
                 raise ValueError(f"EKFConfig.{name}: expected a finite number ≥ 0, got {v!r}")
         if self.contact_model not in ("constraint", "paper"):
             raise ValueError(f"EKFConfig.contact_model: expected 'constraint' or 'paper', got {self.contact_model!r}")
+        if self.camera_bias not in ("none", "translation", "pose"):
+            raise ValueError(f"EKFConfig.camera_bias: expected 'none', 'translation' or 'pose', got {self.camera_bias!r}")
+        for name in ("bias_pos_std", "bias_ang_std"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"EKFConfig.{name}: expected a positive finite number, got {v!r}")
         if self.normal_mode not in ("tangent", "full"):
             raise ValueError(f"EKFConfig.normal_mode: expected 'tangent' or 'full', got {self.normal_mode!r}")
         if not (0.0 < self.gate_prob < 1.0):
@@ -140,9 +158,11 @@ class EKFConfig:
 
 
 def default_P0(cfg: EKFConfig) -> np.ndarray:
-    """``P0 = diag((10 mm)² I₃, (3°)² I₃, 10⁻⁶ I₃, 10⁻⁶ I₃)`` (MATH §5.7) with the config's values."""
-    return np.diag(np.r_[np.full(3, cfg.p0_pos_std**2), np.full(3, cfg.p0_ang_std**2),
-                         np.full(3, cfg.p0_vel_var), np.full(3, cfg.p0_omega_var)])
+    """``P0 = diag((10 mm)² I₃, (3°)² I₃, 10⁻⁶ I₃, 10⁻⁶ I₃)`` (MATH §5.7) with the config's values, and the
+    camera-bias priors between the pose and the velocity blocks when the config has bias states."""
+    bias = [np.full(3, cfg.bias_pos_std**2), np.full(3, cfg.bias_ang_std**2)][: cfg.n_bias // 3]
+    return np.diag(np.concatenate([np.full(3, cfg.p0_pos_std**2), np.full(3, cfg.p0_ang_std**2), *bias,
+                                   np.full(3, cfg.p0_vel_var), np.full(3, cfg.p0_omega_var)]))
 
 
 @dataclass
@@ -168,7 +188,8 @@ class ObjectPoseEKF:
     """Error-state EKF of an object pose seen by a fixed (eye-to-hand) camera, with force/joint data in contact.
 
     State: ``o`` (3), ``q`` (4, [w,x,y,z]), ``v`` (3), ``w`` (3) in the base frame, ``P`` (12×12) over
-    ``[δo, δθ, δv, δω]``."""
+    ``[δo, δθ, δv, δω]``; with ``camera_bias`` the camera's position error ``b_t`` and rotation error
+    ``R_b`` join it, and ``P`` is over ``[δo, δθ, δb, δv, δω]``."""
 
     def __init__(self, camera: CameraModel, surface: Surface, landmarks_o=PAPER_LANDMARKS_O,
                  config: EKFConfig | None = None):
@@ -188,18 +209,23 @@ class ObjectPoseEKF:
         self._pt_names = [f"pt{j}" for j in range(self.n_landmarks)]
         p = self.cfg.gate_prob
         self._thr1, self._thr2, self._thr3 = (float(chi2.ppf(p, k)) for k in (1, 2, 3))
-        self._Qd = np.diag(np.r_[np.zeros(6), np.full(3, self.cfg.q_vel), np.full(3, self.cfg.q_omega)])
+        self.nb = nb = self.cfg.n_bias
+        self._nm = nm = 6 + nb  # error states the measurements see (pose and camera bias)
+        self._n = n = 12 + nb
+        self._Qd = np.diag(np.r_[np.zeros(nm), np.full(3, self.cfg.q_vel), np.full(3, self.cfg.q_omega)])
         # preallocated work buffers for the stacked update (≤ 2N + 3 + 1 rows)
         mmax = 2 * self.n_landmarks + 4
-        self._H = np.zeros((mmax, 6))
+        self._H = np.zeros((mmax, nm))
         self._nu = np.zeros(mmax)
         self._isig_px = 1.0 / math.sqrt(self.cfg.pixel_var)
         self._isig_n = 1.0 / math.sqrt(self.cfg.normal_var)
         self._isig_c = 1.0 / math.sqrt(self.cfg.contact_var)
-        self._F = np.eye(12)
-        self._A = np.eye(12)
-        self._I12_6 = np.ascontiguousarray(_I12[:, :6])
-        self._rhs = np.zeros((mmax, 13))
+        self._F = np.eye(n)
+        self._A = np.eye(n)
+        self._I12_6 = np.ascontiguousarray(np.eye(n)[:, :nm])
+        self._rhs = np.zeros((mmax, n + 1))
+        self.b_t = np.zeros(3)  # camera position error (base frame) [m]
+        self.R_b = np.eye(3)  # camera rotation error, R_cam,true = R_cam R_b
         mg = self.cfg.image_margin
         self._pixR = self.cfg.pixel_var * np.eye(2)
         self._flip = np.array([1.0, -1.0])
@@ -258,10 +284,35 @@ class ObjectPoseEKF:
         ``distort=True`` gives raw-image pixels (compare with raw detections). Call after :meth:`predict`
         to match the image of the coming update."""
         R = _quat_to_rot(self.x[3:7].tolist())
-        uv, J, z = _image_points(self.x[0:3], R, self.landmarks_o, self.camera, bool(distort))
-        S = J @ self.P[:6, :6] @ J.transpose(0, 2, 1) + self._pixR
+        uv, J, z = self._points_model(self.x[0:3], R, bool(distort))
+        nm = self._nm
+        S = J @ self.P[:nm, :nm] @ J.transpose(0, 2, 1) + self._pixR
         vis = (z > self.cfg.z_min) & ((uv >= self._uv_lo) & (uv <= self._uv_hi)).all(axis=1)
         return uv, S, vis
+
+    def _points_model(self, o, R, distort: bool):
+        """uv, J (N×2×nm: pose and camera-bias columns) and depth of the landmarks, seen by the camera
+        corrected by the bias states: the model camera sees the equivalent object pose
+        ``o' = o_c + E(o − o_c − b_t)``, ``R' = E R`` with ``E = R_c R_bᵀ R_cᵀ``."""
+        cam = self.camera
+        if not self.nb:
+            return _image_points(o, R, self.landmarks_o, cam, distort)
+        Rc, oc = cam.R_base_cam, cam.p_base_cam
+        E = Rc @ self.R_b.T @ Rc.T
+        o_eq = oc + E @ (o - oc - self.b_t)
+        R_eq = E @ R
+        uv, Jq, z = _image_points(o_eq, R_eq, self.landmarks_o, cam, distort)
+        n = Jq.shape[0]
+        J = np.empty((n, 2, self._nm))
+        np.matmul(Jq[..., :3], E, out=J[..., :3])  # δo' = E δo, δθ' = E δθ
+        np.matmul(Jq[..., 3:], E, out=J[..., 3:6])
+        J[..., 6:9] = -J[..., :3]  # the camera moved by δb_t moves the object by −δb_t relative to it
+        if self.nb == 6:
+            # R_b ← R_b Exp(δφ): the camera-frame point changes by S(p_c) δφ, pixels by J_pix S(p_c) δφ
+            p_c = (o_eq + self.landmarks_o @ R_eq.T - oc) @ Rc
+            J_pix = Jq[..., :3] @ Rc
+            J[..., 9:12] = np.cross(J_pix, p_c[:, None, :])
+        return uv, J, z
 
     def reset_contact(self) -> None:
         """Re-enable the contact rows (after they were disabled by repeated rejections)."""
@@ -280,12 +331,15 @@ class ObjectPoseEKF:
             self.P = default_P0(self.cfg)
         else:
             P0 = np.array(P0, dtype=float)
-            if P0.shape != (12, 12) or not np.all(np.isfinite(P0)) or np.abs(P0 - P0.T).max() > 1e-12 * max(1.0, np.abs(P0).max()):
-                raise ValueError("initialize P0: expected a finite symmetric 12×12 matrix")
+            n = self._n
+            if P0.shape != (n, n) or not np.all(np.isfinite(P0)) or np.abs(P0 - P0.T).max() > 1e-12 * max(1.0, np.abs(P0).max()):
+                raise ValueError(f"initialize P0: expected a finite symmetric {n}×{n} matrix")
             if np.linalg.eigvalsh(P0).min() <= 0:
                 raise ValueError("initialize P0: expected a positive definite matrix")
             self.P = P0
         self.x = x
+        self.b_t = np.zeros(3)
+        self.R_b = np.eye(3)
         self.initialized = True
         self.reset_contact()
 
@@ -330,7 +384,7 @@ class ObjectPoseEKF:
         if not (math.isfinite(dt) and dt >= 0.0):
             raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
         F = self._F
-        _propagate(self.x, dt, F)
+        _propagate(self.x, dt, F, self._nm)
         P = F @ self.P @ F.T
         P += self._Qd
         self.P = P
@@ -390,17 +444,18 @@ class ObjectPoseEKF:
             cam = self.camera
             if points_undistorted:
                 meas = uv_meas
-                pred, J, z = _image_points(o, R, self.landmarks_o, cam, False)
+                pred, J, z = self._points_model(o, R, False)
             elif cfg.undistort_first:
                 meas = cam._undistort(uv_meas)
-                pred, J, z = _image_points(o, R, self.landmarks_o, cam, False)
+                pred, J, z = self._points_model(o, R, False)
             else:
                 meas = uv_meas
-                pred, J, z = _image_points(o, R, self.landmarks_o, cam, True)
+                pred, J, z = self._points_model(o, R, True)
             nl = self.n_landmarks
+            nm = self._nm
             nu_all = meas - pred  # NaN rows: not seen
-            J2 = J.reshape(2 * nl, 6)
-            JP = J2 @ Ppp
+            J2 = J.reshape(2 * nl, nm)
+            JP = J2 @ P[:nm, :nm]
             sd = (JP * J2).sum(axis=1).tolist()  # [s00, s11] of each point's 2×2 S, interleaved
             s01 = (JP[0::2] * J2[1::2]).sum(axis=1).tolist()
             pv = cfg.pixel_var
@@ -433,7 +488,7 @@ class ObjectPoseEKF:
                 np.multiply(J2, self._isig_px, out=H[:2 * nl])
                 np.multiply(nu_all.ravel(), self._isig_px, out=nu[:2 * nl])
             elif k:
-                np.multiply(J[acc].reshape(2 * k, 6), self._isig_px, out=H[:2 * k])
+                np.multiply(J[acc].reshape(2 * k, nm), self._isig_px, out=H[:2 * k])
                 np.multiply(nu_all[acc].ravel(), self._isig_px, out=nu[:2 * k])
             m = 2 * k
 
@@ -518,7 +573,8 @@ class ObjectPoseEKF:
                     k = 3
                 d2s["n_h"] = dd
                 if dd <= thr or not cfg.gate_contact_rows:
-                    np.multiply(Hn, self._isig_n, out=H[m:m + k])
+                    np.multiply(Hn, self._isig_n, out=H[m:m + k, :6])
+                    H[m:m + k, 6:] = 0.0  # contact rows do not see the camera
                     np.multiply(nun, self._isig_n, out=nu[m:m + k])
                     m += k
                     used.append("n_h")
@@ -554,7 +610,8 @@ class ObjectPoseEKF:
                 d2s["contact"] = dd
                 if dd <= self._thr1 or not cfg.gate_contact_rows:
                     isc = self._isig_c
-                    H[m] = (hc[0] * isc, hc[1] * isc, hc[2] * isc, hc[3] * isc, hc[4] * isc, hc[5] * isc)
+                    H[m, :6] = (hc[0] * isc, hc[1] * isc, hc[2] * isc, hc[3] * isc, hc[4] * isc, hc[5] * isc)
+                    H[m, 6:] = 0.0
                     nu[m] = resid * isc
                     m += 1
                     used.append("contact")
@@ -579,20 +636,21 @@ class ObjectPoseEKF:
         nu = self._nu[:m]
         P = self.P
         rhs = self._rhs[:m]
-        np.matmul(H, P[:6], out=rhs[:, :12])  # H P (H has no velocity columns)
-        rhs[:, 12] = nu
-        S = rhs[:, :6] @ H.T
+        n, nm = self._n, self._nm
+        np.matmul(H, P[:nm], out=rhs[:, :n])  # H P (H has no velocity columns)
+        rhs[:, n] = nu
+        S = rhs[:, :nm] @ H.T
         S.flat[:: m + 1] += 1.0
         # Cholesky solve S X = [H P, ν] (S is SPD), no explicit inverse; LU if S is not numerically PD
         _, X, info = _dposv(S, rhs, lower=0, overwrite_a=0, overwrite_b=0)
         if info != 0:
             X = np.linalg.solve(S, rhs)
-        K = X[:, :12].T
-        rep.nis = float(nu @ X[:, 12])
+        K = X[:, :n].T
+        rep.nis = float(nu @ X[:, n])
         rep.dof = m
         # Joseph form (I − K[H, 0]) P (I − K[H, 0])ᵀ + K Kᵀ; A's velocity columns stay the identity
         A = self._A
-        np.subtract(self._I12_6, K @ H, out=A[:, :6])
+        np.subtract(self._I12_6, K @ H, out=A[:, :nm])
         Pn = A @ P @ A.T
         Pn += K @ K.T
         Pn += Pn.T
@@ -601,7 +659,11 @@ class ObjectPoseEKF:
         dx = K @ nu
         x = self.x
         x[0:3] += dx[0:3]
-        x[7:13] += dx[6:12]
+        x[7:13] += dx[nm:nm + 6]
+        if self.nb:
+            self.b_t += dx[6:9]
+            if self.nb == 6:
+                self.R_b = self.R_b @ _quat_to_rot(_quat_exp(dx[9:12]))
         # q ← Exp(δθ) ⊗ q, normalised
         tx, ty, tz = dx[3:6].tolist()
         a2 = tx * tx + ty * ty + tz * tz

@@ -60,6 +60,7 @@ def _world_config(scn: Scenario, render: bool):
         rpy=tuple(math.radians(a) for a in o.rpy_deg),
         sphere_radius_m=o.radius_m,
         contact_stiffness=o.stiffness_N_per_m,
+        contact_damping_nspm=o.damping_N_s_per_m,
         motion=m.kind,
         velocity_mps=tuple(m.velocity_m_per_s),
         amplitude_m=tuple(m.amplitude_m),
@@ -133,7 +134,8 @@ def build_experiment(scn: Scenario, render: bool):
         est_cam, surface, PAPER_LANDMARKS_O,
         EKFConfig(dt=scn.camera.period_ms * 1e-3, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
                   contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=TIP_RADIUS_M,
-                  gate_prob=est.gate_probability),
+                  gate_prob=est.gate_probability, camera_bias=est.camera_bias,
+                  bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg)),
     )
     # expected landmark size in the image, from the nominal distance: sizes the detector's area filter
     dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - true_cam.p_base_cam))
@@ -144,9 +146,7 @@ def build_experiment(scn: Scenario, render: bool):
     control = ControlTask(arm, ft, controller, history)
     prior_R = rpy_to_rot(np.radians(scn.object.rpy_deg))
     estimation = EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R,
-                                environment_stiffness=est.environment_stiffness_N_per_m,
-                                onset_std_m=est.calibration_std_mm * 1e-3,
-                                onset_std_rad=math.radians(est.calibration_std_deg))
+                                environment_stiffness=est.environment_stiffness_N_per_m)
     return world, (arm, ft, cam), control, estimation, surface, contact_o
 
 
@@ -203,15 +203,15 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         frame = cam.read()
         if frame.seq != estimation.last_frame_seq:
             est = estimation.step(frame)
-            if est is not None and (tared or not estimation.measurements - {"vision"}):
+            if est is not None and tared and not wp.tare_pending and t >= t_settle:
                 # the planner starts once the F/T is tared and the filter has had time to converge
-                if t >= t_settle:
-                    control.estimate = est
+                control.estimate = est
             if est is not None:
                 est_rows.append(_estimate_row(world, surface, est, t))
         control.tick()
         if not tared and t >= 0.1 and wp.accepted > 0:
-            controller.tare()  # tare in free space, before the approach (DESIGN: auto-tare on activation)
+            # tare in free space, before the approach (DESIGN: auto-tare on activation), over 0.3 s
+            controller.tare(samples=300)
             tared = True
         world.step()
         st = controller.status

@@ -71,8 +71,7 @@ class EstimationTask:
     the constraint or the paper's δ_hq, which also needs ``force``)."""
 
     def __init__(self, ekf: ObjectPoseEKF, history: ControlHistory, measurements, detector: LandmarkDetector | None = None,
-                 prior_R_base_obj: np.ndarray | None = None, environment_stiffness: float = 0.0,
-                 onset_std_m: float = 0.0, onset_std_rad: float = 0.0):
+                 prior_R_base_obj: np.ndarray | None = None, environment_stiffness: float = 0.0):
         self.ekf = ekf
         self.history = history
         self.measurements = set(measurements)
@@ -89,14 +88,6 @@ class EstimationTask:
         if not (math.isfinite(environment_stiffness) and environment_stiffness >= 0.0):
             raise ValueError(f"environment_stiffness: expected a number ≥ 0 [N/m], got {environment_stiffness}")
         self.inv_stiffness = 1.0 / environment_stiffness if environment_stiffness > 0.0 else 0.0
-        # The filter's vision-only covariance knows the pixel noise, not the camera's calibration error, which
-        # vision cannot observe. When contact brings an independent measurement of the surface, the pose
-        # covariance is widened by the calibration accuracy, so that the contact rows pass the gate and can
-        # correct the bias instead of being rejected as outliers against an overconfident prior.
-        for name, v in (("onset_std_m", onset_std_m), ("onset_std_rad", onset_std_rad)):
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"{name}: expected a number ≥ 0, got {v}")
-        self.onset_var = np.r_[np.full(3, onset_std_m**2), np.full(3, onset_std_rad**2)]
         self.in_contact = False
         self.contact_onsets = 0
         self.last_report: StepReport | None = None
@@ -165,11 +156,7 @@ class EstimationTask:
         self.last_t_ns = frame.t_ns
         n_h = p_q = None
         contact = window is not None and window.in_contact
-        uses_contact = bool(self.measurements & {"force", "joint"})
-        if contact and not self.in_contact and uses_contact:
-            self.contact_onsets += 1
-            idx = np.arange(6)
-            ekf.P[idx, idx] += self.onset_var
+        self.contact_onsets += contact and not self.in_contact
         self.in_contact = contact
         if contact:
             h = window.h_e
