@@ -453,6 +453,8 @@ class C4GArm(Arm):
         if n == INIT_SIZE:
             self._init_pending = decode_init(view, self.fmt, self.axis_map_base)
             self._kind = "init"
+            if self._cyc_seen:  # client restart (506): a new handshake, a new sequence
+                self.server.tracker.reset()
             return seq
         if self._phase == _CYCLIC and n == self._cyc_size:
             hdr = self.fmt.header.unpack_from(view, 0)
@@ -472,6 +474,8 @@ class C4GArm(Arm):
             return seq
         if self._phase == _SYNC or seq <= 12:
             self._kind = "sync"
+            if self._phase == _CYCLIC and self._cyc_seen:  # controller restart: a new sequence
+                self.server.tracker.reset()
             return seq
         raise Malformed("unexpected packet size")
 

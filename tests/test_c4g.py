@@ -298,10 +298,10 @@ def test_stopped_stream_is_stale_within_one_cycle_budget_then_lost():
 
 def test_controller_restart_rehandshakes_and_resumes_commanding_after_mode4():
     arm = _arm(lost_after_s=0.05)
-    emu = ThreadEmu(port=arm.port, seconds=3.0, stop_at=300, restart_after_s=0.2, mode_switch_at=30)
+    emu = ThreadEmu(port=arm.port, seconds=1.3, stop_at=300, restart_after_s=0.2, mode_switch_at=30)
     try:
         arm.activate()
-        rec = stream(arm, 3.0, stop_on_bad=False)
+        rec = stream(arm, 1.6, stop_on_bad=False)
         res = emu.result()
         st = arm.stats()
     finally:
@@ -366,3 +366,53 @@ def test_big_endian_wire_is_configurable():
         arm.close()
     assert res["validation_failures"] == 0, res["failures"]
     check_truth(rec, res)
+
+
+def test_passive_freezing_is_echoed_and_streaming_resumes():
+    arm = _arm()
+    emu = ThreadEmu(port=arm.port, seconds=1.0, freeze_at=(300, 60, 502))
+    try:
+        arm.activate()
+        rec = stream(arm, 2.0)
+        res = emu.result()
+    finally:
+        arm.close()
+    assert arm.fault is None and res["exit_reason"] is None  # no fault, no exit: freezing is not an error
+    assert res["validation_failures"] == 0, res["failures"]
+    assert res["first_command_k"] < 300 and res["applied"] > 600
+    check_truth(rec, res)
+
+
+def test_client_restart_init_packet_rehandshakes_on_the_same_socket():
+    """After special mode 506 the init packet arrives directly (no sync, same source, no silence)."""
+    arm = C4GArm(port=0)
+    arm.server.open()
+    sink = __import__("socket").socket(2, 2)
+    sink.bind(("127.0.0.1", 0))
+    emu = C4GEmulator(port=1, seconds=1, mode_switch_at=0, mode_stagger=0)
+    fmt = C4GFormats("little")
+    t = [10**9]
+
+    def feed(pkt):
+        arm.server._buf[: len(pkt)] = pkt
+        t[0] += 10**6
+        arm.server.handle(len(pkt), sink.getsockname(), t[0])
+
+    try:
+        for seq in range(1, 13):
+            feed(emu.init_packet() if seq == 10 else fmt.header.pack(seq, 0, 0))
+        emu.seq = 12
+        for k in range(50):
+            feed(emu.build(k)[1])
+        assert arm._all_mode4 and arm.handshakes == 1
+        feed(emu.init_packet())  # seq 10 again: restart, not an old packet
+        c = arm.server.counters
+        assert arm.handshakes == 2 and not arm._all_mode4 and c.too_old == 0 and c.missed == 0
+        emu.new_stream()
+        emu.seq = 10
+        for k in range(50, 60):
+            feed(emu.build(k)[1])
+        assert arm._state.seq == 20 and c.missed == 0 and arm._all_mode4
+    finally:
+        arm.server.close()
+        sink.close()

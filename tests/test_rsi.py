@@ -237,10 +237,10 @@ def test_stopped_stream_is_stale_within_one_cycle_budget_then_lost():
 
 def test_new_ipoc_stream_after_restart_relatches_the_start_pose():
     arm = _arm(lost_after_s=0.05)
-    emu = ThreadEmu(port=arm.port, seconds=2.0, stop_at=100, restart_after_s=0.15, restart_offset_deg=1.5)
+    emu = ThreadEmu(port=arm.port, seconds=1.2, stop_at=100, restart_after_s=0.15, restart_offset_deg=1.5)
     try:
         arm.activate()
-        stream(arm, 2.5, offset_deg=[2.0, 0, 0, 0, 0, 0])
+        stream(arm, 1.5, offset_deg=[2.0, 0, 0, 0, 0, 0])
         res = emu.result()
         st = arm.stats()
     finally:
