@@ -618,7 +618,7 @@ class CyclicEmulator:
                 inj = self.stats["injected"]
                 if k in fp.malformed:
                     inj["malformed"] += 1
-                    self.send(os.urandom(0) + bytes(self.rng.getrandbits(8) for _ in range(self.rng.randrange(1, 300))))
+                    self.send(bytes(self.rng.getrandbits(8) for _ in range(self.rng.randrange(1, 300))))
                 if k in fp.truncated:
                     inj["truncated"] += 1
                     self.send(pkt[: self.rng.randrange(1, len(pkt))])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from drivers.c4g import INIT_SIZE, MAX_ABS_VALUE, C4GArm, C4GFormats, decode_init
+from drivers.c4g import MAX_ABS_VALUE, C4GArm, C4GFormats, decode_init
 from drivers.emulators.c4g_emulator import C4GEmulator
 from drivers.rsi import MAX_ABS_DEG, Malformed, RSIArm, parse_rob, parse_sen
 

@@ -30,7 +30,6 @@ from drivers.c4g import (
     EXIT_FROM_OPEN,
     HEADER_SIZE,
     AXIS_SIZE,
-    INIT_SIZE,
     MODE_ABS_POS,
     MODE_DRIVE_OFF,
     MODE_EXIT,
