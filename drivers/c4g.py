@@ -342,6 +342,7 @@ class C4GArm(Arm):
         self._t_write_ns = 0
         self._state = JointState(-1, -1, Status.LOST, frozen_array(np.zeros(0)), frozen_array(np.zeros(0)))
         self._state_gen = 0
+        self.counters.extra["core"] = self.server.counters  # the cyclic core's counters, live
 
     @staticmethod
     def _check_vector(x, setting):
@@ -764,13 +765,13 @@ class C4GArm(Arm):
                 if dq.shape != (self.n_joints,) or not np.isfinite(dq).all():
                     return False
                 vel = self.M @ dq
-                if not self.velocity_per_s:
-                    vel = vel * self.period_s
-            else:
+            else:  # finite difference over the real time between writes (never less than one cycle)
                 now = time.monotonic_ns()
                 dt = max(self.period_s, (now - self._t_write_ns) * 1e-9)
                 vel = (pos - self._cmd_pos) / dt if self._has_cmd else np.zeros(self.n_joints)
                 self._t_write_ns = now
+            if not self.velocity_per_s:  # [UNVERIFIED] unit: rotations per cycle instead of per second
+                vel = vel * self.period_s
         except Exception:  # noqa: BLE001 - never raises
             return False
         with self._lock:  # checked again under the lock: a restart may have reset the stream meanwhile

@@ -230,6 +230,7 @@ class RSIArm(Arm):
         z = frozen_array(np.zeros(6))
         self._state = JointState(-1, -1, Status.LOST, z, z)
         self._state_gen = 0
+        self.counters.extra["core"] = self.server.counters  # the cyclic core's counters, live
 
     # --- codec ---------------------------------------------------------------------------------------
     def delta(self, seq: int, last: int) -> int:
