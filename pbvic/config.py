@@ -110,7 +110,8 @@ class CameraConfig(_Strict):
 class EstimatorConfig(_Strict):
     measurements: list[Measurement] = ["vision", "force", "joint"]
     contact_model: Literal["constraint", "paper"] = "constraint"
-    planner_filter_tau_s: PositiveFloat = 0.2
+    planner_filter_tau_s: PositiveFloat = 0.3
+    planner_filter_order: Annotated[int, Field(ge=1, le=2)] = 2
     pixel_variance_px2: PositiveFloat = 2.5
     normal_variance: PositiveFloat = 5e-4
     contact_variance_m2: PositiveFloat = 1e-6
@@ -153,7 +154,10 @@ class ImpedanceConfig(_Strict):
     """Impedance parameters (MATH §6, §9): a number (isotropic), 3 diagonal values or a 3×3 SPD matrix."""
 
     M_p: Gain = 40.0
-    D_p: Gain = 26.3
+    # The paper's D_p = 26.3 leaves the contact mode almost undamped (ζ ≈ 0.01, MATH §6.4); with the
+    # simulated servo's lag (≈ 12 Hz position loop, one cycle of delay) the tool bounces at touch-down.
+    # 450 is MATH §6.4's smallest stable value for ~10 ms of loop delay; paper_damping.toml keeps 26.3.
+    D_p: Gain = 450.0
     K_p: Gain = 1020.0
     M_o: Gain = 15.0
     D_o: Gain = 17.4

@@ -118,9 +118,13 @@ def plot_force_moment(log: RunLog, path, title: str | None = None) -> None:
     """Force (top) and moment (bottom) in the sensor frame against time, as the paper's Fig. 4 and 5."""
     plt = _pyplot()
     fig, (ax_f, ax_m) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
+    k = 20  # 20 ms moving mean: the sensor noise would otherwise hide the moment of a few mN·m
+    kern = np.ones(k) / k
+    f = np.column_stack([np.convolve(log.f_sensor[:, i], kern, mode="same") for i in range(3)]) if log.t.size > k else log.f_sensor
+    m = np.column_stack([np.convolve(log.m_sensor[:, i], kern, mode="same") for i in range(3)]) if log.t.size > k else log.m_sensor
     for i, c in enumerate("xyz"):
-        ax_f.plot(log.t, log.f_sensor[:, i], lw=0.9, label=f"$f_{c}$")
-        ax_m.plot(log.t, log.m_sensor[:, i], lw=0.9, label=f"$\\mu_{c}$")
+        ax_f.plot(log.t, f[:, i], lw=0.9, label=f"$f_{c}$")
+        ax_m.plot(log.t, m[:, i], lw=0.9, label=f"$\\mu_{c}$")
     ax_f.axhline(-log.force_expected_N, color="k", ls=":", lw=0.8, label=f"−{log.force_expected_N:.1f} N expected")
     ax_f.set_ylabel("force [N]")
     ax_m.set_ylabel("moment [N·m]")
@@ -128,7 +132,8 @@ def plot_force_moment(log: RunLog, path, title: str | None = None) -> None:
     for ax in (ax_f, ax_m):
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-    ax_f.set_title(title or f"{log.name}: measured force and moment, sensor frame ({'+'.join(log.measurements)})")
+    ax_f.set_title(title or f"{log.name} ({'+'.join(log.measurements)})\nforce and moment in the sensor frame, tared and "
+                   "gravity-compensated, 20 ms mean", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -104,6 +104,9 @@ class PlannerParams:
     t_hold: float = 2.0
     R_o_d: tuple = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
     tau_filter: float = 0.2  # time constant of the object-estimate low-pass [s]; 0 = no filtering
+    # 1: first order; 2: two first-order stages of τ/2 each (critically damped, same delay τ, but 40 dB/decade:
+    # in stiff contact the estimate's frame-to-frame jitter above the contact mode goes to the force with K_e)
+    filter_order: int = 1
     dt: float = 0.001  # tick period [s]
     # goto phase (from the arm's pose at start() to the approach start)
     goto: bool = True
@@ -117,6 +120,8 @@ class PlannerParams:
         object.__setattr__(self, "p_f_o", _vec3(self.p_f_o, "p_f_o"))
         for n in ("v_c", "a_c", "dt", "v_goto", "w_goto", "t_ramp_goto"):
             object.__setattr__(self, n, _pos(getattr(self, n), n))
+        if self.filter_order not in (1, 2):
+            raise ValueError(f"filter_order: expected 1 or 2, got {self.filter_order!r}")
         for n in ("t_hold", "tau_filter"):
             object.__setattr__(self, n, _pos(getattr(self, n), n, allow_zero=True))
         R = np.asarray(self.R_o_d, dtype=float)
@@ -197,7 +202,11 @@ class TaskPlanner:
         L = math.sqrt(sum(c * c for c in d))
         self.profile = TrapezoidProfile(L, P.v_c, P.a_c)
         self._u = tuple(c / L for c in d) if L > 0.0 else (0.0, 0.0, 0.0)
-        self._alpha = 1.0 - math.exp(-P.dt / P.tau_filter) if P.tau_filter > 0.0 else 1.0
+        stage_tau = P.tau_filter / P.filter_order
+        self._alpha = 1.0 - math.exp(-P.dt / stage_tau) if P.tau_filter > 0.0 else 1.0
+        self._two_stage = P.filter_order == 2
+        self._mid_p = [0.0, 0.0, 0.0]  # first stage of the second-order filter
+        self._mid_q = (1.0, 0.0, 0.0, 0.0)
         self.raw_p = None  # latest raw estimate (kept for logging)
         self.raw_q = None
         self.filt_p = [0.0, 0.0, 0.0]
@@ -228,19 +237,29 @@ class TaskPlanner:
         if not self.has_estimate:  # the first estimate initialises the filter
             self.filt_p[:] = p
             self.filt_q = tuple(q)
+            self._mid_p[:] = p
+            self._mid_q = tuple(q)
             self.has_estimate = True
 
     def filter_step(self) -> None:
         """One tick of the estimate low-pass (exact first-order discretisation, α = 1 − e^(−dt/τ))."""
         if not self.has_estimate:
             return
-        a, p, r = self._alpha, self.filt_p, self.raw_p
+        a, p, r, rq = self._alpha, self.filt_p, self.raw_p, self.raw_q
+        if self._two_stage:
+            m = self._mid_p
+            m[0] += a * (r[0] - m[0])
+            m[1] += a * (r[1] - m[1])
+            m[2] += a * (r[2] - m[2])
+            if self._mid_q != rq:
+                self._mid_q = _slerp(self._mid_q, rq, a)
+            r, rq = m, self._mid_q
         p[0] += a * (r[0] - p[0])
         p[1] += a * (r[1] - p[1])
         p[2] += a * (r[2] - p[2])
-        q0, q1 = self.filt_q, self.raw_q
-        if q0 != q1:  # tuples: equal once converged, then slerp is the identity
-            self.filt_q = _slerp(q0, q1, a)
+        q0 = self.filt_q
+        if q0 != rq:  # tuples: equal once converged, then slerp is the identity
+            self.filt_q = _slerp(q0, rq, a)
 
     # --- task ---------------------------------------------------------------------------------------------------
     def _target_start(self):

@@ -104,6 +104,7 @@ def _controller(scn: Scenario, world, contact_o: np.ndarray) -> Controller:
         t_hold=task.hold_s,
         R_o_d=tuple(map(tuple, R_OBJ_TIP)),
         tau_filter=scn.estimator.planner_filter_tau_s,
+        filter_order=scn.estimator.planner_filter_order,
     )
     wrench = WrenchParams(tool_mass=float(tool.mass[0]), tool_com_s=tuple(float(x) for x in tool.ipos),
                           cutoff_hz=scn.ft.filter_cutoff_hz)
@@ -134,7 +135,9 @@ def build_experiment(scn: Scenario, render: bool):
         est_cam, surface, PAPER_LANDMARKS_O,
         EKFConfig(dt=scn.camera.period_ms * 1e-3, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
                   contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=TIP_RADIUS_M,
-                  gate_prob=est.gate_probability, camera_bias=est.camera_bias,
+                  gate_prob=est.gate_probability,
+                  # the bias states are unobservable without contact rows: a vision-only filter goes without
+                  camera_bias=est.camera_bias if set(est.measurements) & {"force", "joint"} else "none",
                   bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg)),
     )
     # expected landmark size in the image, from the nominal distance: sizes the detector's area filter
@@ -252,9 +255,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         hold_start = hold_end - scn.task.hold_s
     log.hold_end_t = hold_end
     log.hold_window = (max(hold_start, hold_end - 1.0), hold_end)
-    if stable:
-        stable, reason = _judge_stability(log, scn)
-    log.stable, log.unstable_reason = stable, reason
     log.extra = {
         "controller_holds": dict(controller.status.holds),
         "estimator": {
@@ -264,6 +264,9 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         },
         "commands_rejected": int(control.commands_rejected),
     }
+    if stable:
+        stable, reason = _judge_stability(log, scn)
+    log.stable, log.unstable_reason = stable, reason
     if recorder is not None:
         _record(recorder, topic_prefix, log, q_log[sl])
     return log
@@ -310,21 +313,47 @@ def _estimate_row(world, surface, est, t: float):
 
 
 def _judge_stability(log: RunLog, scn: Scenario) -> tuple[bool, str]:
-    """Measured, not assumed: bounded force, contact kept through the hold, the hold's ripple small."""
+    """Measured, not assumed: bounded force, contact kept through the hold, no oscillation in the hold.
+
+    The oscillation is the peak-to-peak of the force minus its 0.2 s moving mean over the last second of
+    the hold: it sees the impedance and contact modes (several Hz) and not the slow wander that the
+    estimate's own noise puts into the force through the planner."""
     f_exp = log.force_expected_N
     fn = np.einsum("ij,ij->i", log.f_contact_true, log.n_true)
     peak = float(fn.max()) if fn.size else 0.0
     if peak > min(scn.ft.range_force_N, 2.5 * max(f_exp, 1.0)):
         return False, f"peak force {peak:.1f} N exceeds min(sensor range, 2.5 × expected)"
+    log.extra["contact_losses"] = _contact_losses(fn, f_exp)
     t0, t1 = log.hold_window
     w = (log.t >= t0) & (log.t <= t1)
     if f_exp > 0 and np.any(w):
         if fn[w].min() < 0.3 * f_exp:
             return False, f"contact lost during the hold (min {fn[w].min():.1f} N)"
-        ripple = float(np.ptp(fn[w]))
-        if ripple > 0.2 * f_exp:
-            return False, f"force ripple {ripple:.1f} N p-p in the last second of the hold (> 20 % of expected)"
+        k = 200  # 0.2 s at 1 kHz
+        seg = fn[w]
+        if seg.size > k:
+            mean = np.convolve(seg, np.ones(k) / k, mode="valid")  # centred means where the window fits
+            osc = float(np.ptp(seg[k // 2: k // 2 + mean.size] - mean))
+        else:
+            osc = float(np.ptp(seg))
+        log.extra["hold_oscillation_pp_N"] = osc
+        if osc > 0.1 * f_exp:
+            return False, f"force oscillates {osc:.1f} N p-p in the last second of the hold (> 10 % of expected)"
     return True, ""
+
+
+def _contact_losses(fn: np.ndarray, f_exp: float) -> int:
+    """How often the tip bounced off: the force fell below 2 % of the expected force after it had been
+    above 20 %, before the retraction (counted on the whole run; the retraction ends with one loss)."""
+    hi, lo = 0.2 * f_exp, 0.02 * f_exp
+    armed, losses = False, 0
+    for above, below in zip((fn > hi).tolist(), (fn < lo).tolist()):
+        if above:
+            armed = True
+        elif below and armed:
+            losses += 1
+            armed = False
+    return losses
 
 
 def _progress(label: str | None, total: int):

@@ -1,0 +1,119 @@
+"""Closed-loop contact control end to end in the lockstep simulation (MuJoCo world, the real tasks)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pbvic.config import load_scenario, parse_scenario  # noqa: E402
+from pbvic.report import summarise  # noqa: E402
+from pbvic.runtime.lockstep import run_experiment  # noqa: E402
+from pbvic.sim import scenario_dir  # noqa: E402
+
+# a shortened paper task: 3 cm above (more than vision's error, so the arm does not hit the surface while
+# it moves to the start), 3 cm press at the paper's 1 cm/s, 2 s hold, no retraction
+SHORT_TASK = {"start_height_m": 0.03, "depth_m": 0.03, "cruise_speed_m_per_s": 0.01,
+              "acceleration_m_per_s2": 0.02, "hold_s": 2.0, "retract": False, "settle_s": 0.3}
+PAPER_CALIBRATION = {"translation_mm": [0.0, 0.0, -12.0], "rotation_deg": [0.3, 0.0, 0.0], "focal_pct": 1.0}
+
+
+def short(measurements, render=False, **extra):
+    data = {"name": "short", "seed": 11, "task": dict(SHORT_TASK),
+            "camera": {"render": render, "calibration_error": PAPER_CALIBRATION},
+            "estimator": {"measurements": measurements}}
+    for k, v in extra.items():
+        data.setdefault(k, {}).update(v) if isinstance(v, dict) else data.__setitem__(k, v)
+    return parse_scenario(data)
+
+
+@pytest.fixture(scope="module")
+def fusion():
+    return summarise(run_experiment(short(["vision", "force", "joint"])))
+
+
+@pytest.fixture(scope="module")
+def vision_only():
+    return summarise(run_experiment(short(["vision"])))
+
+
+def test_fusion_reaches_the_expected_force_and_surface(fusion):
+    assert fusion["stable"], fusion["unstable_reason"]
+    ss = fusion["steady_state"]
+    assert ss["force_expected_N"] == pytest.approx(0.03 * 1020 * 46000 / 47020)
+    assert abs(ss["force_error_N"]) <= 1.0, ss
+    assert abs(fusion["estimate"]["surface_offset_error_mm"]) <= 1.0, fusion["estimate"]
+    assert fusion["estimator"]["init_failures"] == 0
+
+
+def test_vision_only_carries_the_calibration_error_into_the_force(vision_only, fusion):
+    assert vision_only["stable"], vision_only["unstable_reason"]
+    # the camera model's errors put the plane about 15 mm low: the press is deeper by as much
+    assert vision_only["estimate"]["surface_offset_error_mm"] < -8.0
+    assert vision_only["steady_state"]["force_error_N"] > 8.0
+    assert vision_only["steady_state"]["force_error_N"] > fusion["steady_state"]["force_error_N"] + 7.0
+
+
+def test_rendered_images_close_the_loop():
+    s = summarise(run_experiment(short(["vision", "force", "joint"], render=True)))
+    assert s["stable"], s["unstable_reason"]
+    assert abs(s["steady_state"]["force_error_N"]) <= 1.0
+    assert abs(s["estimate"]["surface_offset_error_mm"]) <= 1.0
+    assert s["estimator"]["frames"] > 100 and s["estimator"]["init_failures"] == 0
+
+
+def test_ft_dropout_in_contact_holds_the_arm_and_recovers():
+    scn = short(["vision", "force", "joint"], faults=[])
+    data = scn.model_dump()
+    data["faults"] = [{"kind": "ft_dropout", "start_s": 2.8, "end_s": 3.0}]
+    log = run_experiment(parse_scenario(data))
+    s = summarise(log)
+    assert s["controller_holds"]["wrench_status"] >= 150  # ~200 ticks without fresh F/T data were held
+    fn = np.einsum("ij,ij->i", log.f_contact_true, log.n_true)
+    assert fn.max() < 1.5 * s["steady_state"]["force_expected_N"]  # holding never pressed harder
+    assert s["stable"], s["unstable_reason"]
+
+
+def test_shipped_scenarios_parse():
+    names = sorted(p.stem for p in scenario_dir().glob("*.toml"))
+    assert {"paper", "tilted_plane", "sphere", "moving_plane", "occlusion"} <= set(names)
+    for p in scenario_dir().glob("*.toml"):
+        load_scenario(p)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["tilted_plane", "sphere", "moving_plane", "occlusion", "paper_damping"])
+def test_shipped_scenarios_are_stable_with_fusion(name):
+    scn = load_scenario(scenario_dir() / f"{name}.toml")
+    log = run_experiment(scn, render=False)
+    s = summarise(log)
+    assert s["stable"], s["unstable_reason"]
+    assert abs(s["steady_state"]["force_error_N"]) <= 2.0, s["steady_state"]
+
+
+def test_cli_sim_writes_the_summary_contract(tmp_path):
+    scn = tmp_path / "short.toml"
+    scn.write_text(
+        'name = "short"\nseed = 3\n[task]\nstart_height_m = 0.02\ndepth_m = 0.02\ncruise_speed_m_per_s = 0.02\n'
+        'acceleration_m_per_s2 = 0.05\nhold_s = 1.1\nretract = false\nsettle_s = 0.3\n'
+    )
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "pbvic.cli", "sim", str(scn), "--no-render", "--no-progress", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    (e,) = summary["experiments"]
+    for key in ("name", "scenario", "measurements", "contact_model", "stable", "peak_force_N", "steady_state",
+                "estimate", "sim_time_s", "wall_time_s", "real_time_factor"):
+        assert key in e
+    for key in ("force_normal_N", "force_expected_N", "force_error_N", "moment_norm_Nm"):
+        assert math.isfinite(e["steady_state"][key])
+    for key in ("surface_offset_error_mm", "normal_error_deg", "position_error_mm", "rotation_error_deg"):
+        assert math.isfinite(e["estimate"][key])
+    assert (out / e["figure"]).stat().st_size > 10_000
+    assert (out / "estimate_error.png").exists() and (out / "recording.mcap").stat().st_size > 1000
