@@ -20,7 +20,7 @@ BENCHMARKS = [
     ("control_step_us", "pbvic.control.bench", "bench_control_step", {"reps": 5000}, {"reps": 300}),
     (None, "pbvic.estimation.bench", "bench_ekf_step", {"reps": 2000}, {"reps": 200}),
     ("landmarks_640x480_ms", "pbvic.vision.bench", "bench_landmarks", {"reps": 2000}, {"reps": 100}),
-    (None, "sim_backend.bench", "bench_sim", {}, {"quick": True}),
+    (None, "pbvic.bench", "bench_sim", {}, {"quick": True}),
     ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
 ]
 
@@ -29,6 +29,27 @@ def percentiles(samples, scale: float = 1.0) -> dict:
     """``{"p50", "p99", "n"}`` of ``samples`` multiplied by ``scale``."""
     a = np.asarray(samples, dtype=float) * scale
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def bench_sim(quick: bool = False) -> dict:
+    """Real-time factor of the lockstep simulation (the paper's experiment 2: contact, fusion), rendered
+    at 640×480 and with the feature-level camera. Each figure is simulated time over wall time of one run
+    through approach and contact (the median of 3 runs, 1 when quick)."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pbvic.runtime.lockstep import run_experiment
+    from pbvic.sim import default_scenario_path
+    from pbvic.config import load_scenario
+
+    _, scn = load_scenario(default_scenario_path()).experiment_list()[1]
+    seconds, runs = (4.0, 1) if quick else (12.0, 3)
+    out = {}
+    for key, render in (("sim_rtf_render", True), ("sim_rtf_features", False)):
+        rtf = [run_experiment(scn, render=render, duration_s=seconds).real_time_factor_measured for _ in range(runs)]
+        out[key] = float(np.median(rtf))
+    out["sim_rtf_info"] = {"scenario": "paper/experiment2_fusion", "simulated_s": seconds, "runs": runs}
+    return out
 
 
 def bench_drivers(quick: bool = False) -> dict:

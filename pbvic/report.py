@@ -49,6 +49,10 @@ class RunLog:
     unstable_reason: str = ""
     extra: dict = field(default_factory=dict)
 
+    @property
+    def real_time_factor_measured(self) -> float:
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else float("inf")
+
 
 def _at(t: np.ndarray, values: np.ndarray, t_query: float):
     """Row of ``values`` at the last time ≤ ``t_query``."""

@@ -133,9 +133,14 @@ def test_malformed_payloads_dropped_and_counted(pair):
         "size": [good[:-1], good + b"\0", good[: codec.HEADER_SIZE + 100]],
         "dims": [small],
     }
+    # one at a time: the publisher's congestion control is DROP (right for a live camera), so a burst of
+    # 300 kB payloads on a loaded machine may lose some before they reach the grabber's parser
+    n = 0
     for payloads in bad.values():
         for p in payloads:
             assert pub.publish_raw(p)
+            n += 1
+            assert wait_until(lambda: g.counters.dropped_malformed >= n, 10.0), g.counters
     # and raw puts from the session itself (not the declared publisher)
     pub.session.put(frame_key("t"), b"garbage" * 10)
     n_bad = sum(len(v) for v in bad.values()) + 1

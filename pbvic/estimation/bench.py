@@ -139,7 +139,30 @@ def bench_ekf_step(reps: int = 2000, warmup: int = 200) -> dict:
     def pct(a):
         return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
 
-    return {"ekf_step_us": pct(ours), "ekf_step_filterpy_us": pct(fp)}
+    return {"ekf_step_us": pct(ours), "ekf_step_filterpy_us": pct(fp),
+            "ekf_step_camera_bias_us": pct(_time_camera_bias(int(reps), int(warmup)))}
+
+
+def _time_camera_bias(reps: int, warmup: int) -> np.ndarray:
+    """The same step with the 6 camera-bias states (18 error states), as the simulation runs it."""
+    cam, _, uv, nh, pq = _measurements(reps + warmup, 1)
+    ekf = ObjectPoseEKF(cam, Plane(), PAPER_LANDMARKS_O, EKFConfig(camera_bias="pose"))
+    ekf.initialize(O_TRUE + np.array([0.004, -0.003, 0.006]), rot_to_quat(R_TRUE))
+    dt = ekf.cfg.dt
+    for k in range(warmup):
+        ekf.step(uv[k], n_h=nh[k], p_q=pq[k], dt=dt)
+    ts = np.empty(reps)
+    gc.collect()
+    gc.disable()
+    try:
+        clock = time.perf_counter_ns
+        for i in range(reps):
+            t0 = clock()
+            ekf.step(uv[warmup + i], n_h=nh[warmup + i], p_q=pq[warmup + i], dt=dt)
+            ts[i] = clock() - t0
+    finally:
+        gc.enable()
+    return ts * 1e-3
 
 
 if __name__ == "__main__":  # pragma: no cover
