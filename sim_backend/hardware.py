@@ -1,0 +1,612 @@
+"""The simulation as hardware: the MuJoCo world in wall-clock time, serving the real wire protocols on loopback.
+
+``SimHardware`` runs a :class:`sim_backend.world.SimWorld` built exactly as the lockstep runner builds it
+(``pbvic.runtime.lockstep._world_config`` and the same start pose) and makes it look like the cell's devices:
+
+* **Arm = a Comau C4G Open controller** (PROTOCOLS.md §3.1): the UDP client and clock master of the real
+  :class:`drivers.c4g.C4GArm` driver. :class:`WorldC4G` subclasses the loopback emulator
+  :class:`drivers.emulators.c4g_emulator.C4GEmulator` (its handshake, init packet with TxRate / coupling,
+  cyclic packets, reply validation and late / missing reply accounting are reused unchanged) and replaces
+  its first-order servo by the world: every cycle the last accepted mode-4 targets (motor gear rotations →
+  joint angles with the announced transmission) become the :class:`sim_backend.servo.JointServo` set-point,
+  the world steps 1 ms, and the packet carries the simulated joint positions as motor rotations.
+  The schedule is the emulator's absolute-deadline loop; the wait before each send is ``select`` until
+  ``spin_us`` before the deadline and a busy spin (non-blocking receive) for the rest. Lateness of every
+  send against the absolute schedule is measured (``late_cycles``: > ``late_threshold_us``); when the loop
+  falls more than 5 cycles behind the emulator resynchronises (``skipped_cycles`` counts the lost time).
+  Simulated time advances one step per cycle sent, so it lags the wall clock by the skipped cycles only.
+* **F/T = an ATI Net F/T**: :class:`drivers.emulators.netft_emulator.NetFTEmulator` (RDT stream at 1 kHz,
+  bias command, the calibration XML over HTTP) with its wrench source fed by the world after every step:
+  the F/T site reading with :class:`sim_backend.devices.SimForceTorque`'s sign (the wrench the tool side
+  applies to the sensor: at rest the tool's weight) plus the scenario's bias and Gaussian noise
+  (saturation is not modelled here; the counts carry the value).
+* **Camera = a Zenoh camera node**: frames published with :class:`drivers.zenoh_frames.FramePublisher` on
+  ``pbvic/<robot>/camera/frame`` every ``period_ms`` (38 ms, 26 Hz) of simulated time, rendered 640×480
+  grey by :meth:`sim_backend.devices.SimCamera._render` (scheduled occlusions and dropouts of the scenario
+  apply). Rendering (6–15 ms with Mesa's software EGL) runs in a separate *camera worker process*
+  (own GIL, ``nice`` +5, ``LP_NUM_THREADS=1``): at each exposure the physics loop sends a ~100-byte state
+  snapshot over a pipe; the worker renders the newest snapshot (older ones are dropped and counted) and
+  stamps the frame with the wall-clock time of its exposure cycle (``time.monotonic_ns``, the clock the C4G
+  driver stamps its states with), so the estimator's history windows line up. ``render=False`` turns the
+  camera off (FramePublisher carries images only, no feature points).
+
+Ground truth: every ``truth_period_ms`` the contact force on the tip (base frame) and the penetration depth
+are recorded with the cycle's wall-clock stamp and returned in the final report (``truth``).
+
+Command line (prints one JSON line ``{"event": "ready", ...}`` with the ports, then
+``{"event": "final", ...}`` with the counters; a line ``stop`` on stdin stops it early)::
+
+    python -m sim_backend.hardware --c4g-port P [--seconds S] [--scenario FILE.toml] [--no-render]
+                                   [--zenoh-port Z] [--robot NAME]
+
+The Net F/T emulator binds ephemeral RDT / HTTP ports (reported in the ready line; ``--netft-port`` only
+accepts 0). Programmatic: :func:`start_hardware_process` (a subprocess; returns a :class:`HardwareProcess`
+with ``info`` and ``stop() -> final counters``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+__all__ = ["SimHardware", "WorldC4G", "HardwareProcess", "start_hardware_process", "build_world", "main"]
+
+_SNAP_HDR = struct.Struct("<qqd")  # seq, exposure t_ns (wall clock), simulated time [s]
+
+
+# ------------------------------------------------------------------------------------------------ world
+def _load_scenario(scenario):
+    from pbvic.config import Scenario, load_scenario, parse_scenario
+
+    if scenario is None:
+        return Scenario()
+    if isinstance(scenario, Scenario):
+        return scenario
+    if isinstance(scenario, dict):
+        return parse_scenario(scenario)
+    return load_scenario(scenario)
+
+
+def build_world(scn, render: bool = True):
+    """The world of ``scn`` at the start pose, exactly as ``lockstep.build_experiment`` builds it.
+    Returns ``(world, q_home)``."""
+    from pbvic.runtime.lockstep import R_OBJ_TIP, TIP_RADIUS_M, _surface, _world_config
+    from sim_backend.world import SimWorld
+
+    world = SimWorld(_world_config(scn, render))
+    _, contact_o = _surface(scn)
+    T0 = world.object_T(0.0)
+    R_o = T0[:3, :3]
+    p_start = T0[:3, 3] + R_o @ (contact_o + np.array([0.0, 0.0, TIP_RADIUS_M + scn.task.start_height_m]))
+    q_home, _ = world.ik(p_start, R_o @ R_OBJ_TIP, world.home_q)
+    world.reset(q_home)
+    return world, q_home
+
+
+# ------------------------------------------------------------------------------------------------ C4G
+def _make_world_c4g_class():
+    from drivers.emulators.c4g_emulator import C4GEmulator
+
+    class _WorldC4G(C4GEmulator):
+        """The C4G emulator with the MuJoCo world as its servo and mechanics (see the module docstring)."""
+
+        def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
+                     late_threshold_us: float = 500.0, **kw):
+            w = hardware.world
+            kw.setdefault("record_truth", False)
+            super().__init__(port, q0=[float(x) for x in w.q()], tau_s=1e-3, **kw)
+            self.alpha = 1.0  # the base's servo line becomes "q = q_target": fed with the world's q below
+            self.hw = hardware
+            self.spin_ns = int(spin_us * 1e3)
+            self.late_ns = int(late_threshold_us * 1e3)
+            self.period_ns = int(round(self.period_s * 1e9))
+            self.steps_per_cycle = max(1, int(round(self.period_s / w.m.opt.timestep)))
+            self._t0 = None
+            self._k0 = 0
+            self._overruns_seen = 0
+            self._lateness = np.zeros(1 << 16, dtype=np.int64)
+            self._n_lat = 0
+            self.stats.update(late_cycles=0, skipped_cycles=0, max_lateness_us=0.0, physics_us_max=0.0)
+
+        def new_stream(self) -> None:
+            super().new_stream()
+            self._t0 = None
+
+        def pump(self, until_ns: int) -> None:
+            # sleep (select) until spin_us before the deadline, then spin on a non-blocking receive
+            super().pump(until_ns - self.spin_ns)
+            sock, buf = self.sock, self._rbuf
+            while time.monotonic_ns() < until_ns:
+                try:
+                    n, _ = sock.recvfrom_into(buf)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:
+                    return
+                self._handle_reply(memoryview(buf)[:n], time.monotonic_ns())
+
+        def build(self, k: int):
+            now = time.monotonic_ns()
+            st = self.stats
+            if self._t0 is None:
+                self._t0, self._k0 = now, k
+            elif st["overruns"] != self._overruns_seen:  # the base resynchronised its schedule
+                self._overruns_seen = st["overruns"]
+                due = self._t0 + (k - self._k0) * self.period_ns
+                st["skipped_cycles"] += max(0, (now - due) // self.period_ns)
+                self._t0, self._k0 = now, k
+            lateness = now - (self._t0 + (k - self._k0) * self.period_ns)
+            if lateness > self.late_ns:
+                st["late_cycles"] += 1
+            if lateness > st["max_lateness_us"] * 1e3:
+                st["max_lateness_us"] = lateness / 1e3
+            self._lateness[self._n_lat % self._lateness.size] = lateness
+            self._n_lat += 1
+            # the world is the servo: set-point = the last accepted mode-4 targets (joint space)
+            t_ph = time.perf_counter()
+            target = self.q_target
+            self.hw.step_world(target, self.steps_per_cycle, now)
+            q = self.hw.world.d.qpos[self.hw.world.qpos_slice].tolist()
+            self.q_target = q  # with alpha = 1 the base's servo line sets self.q = q (and qd by difference)
+            try:
+                out = super().build(k)
+            finally:
+                self.q_target = target
+            dt = (time.perf_counter() - t_ph) * 1e6
+            if dt > st["physics_us_max"]:
+                st["physics_us_max"] = dt
+            return out
+
+        def lateness_percentiles_us(self) -> dict:
+            n = min(self._n_lat, self._lateness.size)
+            if n == 0:
+                return {}
+            x = np.sort(self._lateness[:n]) / 1e3
+            return {"p50": float(x[n // 2]), "p99": float(x[int(0.99 * (n - 1))]),
+                    "p999": float(x[int(0.999 * (n - 1))]), "max": float(x[-1])}
+
+    return _WorldC4G
+
+
+def WorldC4G(*a, **kw):  # noqa: N802 - a factory so that importing this module does not import the drivers
+    """Construct the world-driven C4G controller emulator (class created lazily)."""
+    return _make_world_c4g_class()(*a, **kw)
+
+
+# ------------------------------------------------------------------------------------------------ camera
+def _camera_worker(conn, world_cfg, q_home, endpoint: str, robot: str) -> None:
+    """Camera process: render the newest snapshot, publish it over Zenoh."""
+    try:
+        os.nice(5)
+    except OSError:
+        pass
+    stats = {"frames": 0, "dropped_snapshots": 0, "render_s": 0.0, "render_max_s": 0.0, "publish_failed": 0,
+             "dropouts": 0, "error": None}
+    pub = None
+    try:
+        import mujoco
+
+        from drivers.zenoh_frames import FramePublisher, zenoh_config
+        from sim_backend.devices import SimCamera, _in_intervals
+        from sim_backend.world import SimWorld
+
+        world = SimWorld(world_cfg)
+        world.reset(np.asarray(q_home))
+        cam = SimCamera(world, world_cfg.cam)
+        cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
+        pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint]))
+        m, d = world.m, world.d
+        nq = m.nq
+        conn.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason}))
+        while True:
+            try:
+                msg = conn.recv_bytes()
+            except EOFError:
+                break
+            while conn.poll(0):  # render the newest exposure only
+                try:
+                    nxt = conn.recv_bytes()
+                except EOFError:
+                    break
+                stats["dropped_snapshots"] += 1
+                msg = nxt
+            if not msg:
+                break
+            seq, t_ns, t_sim = _SNAP_HDR.unpack_from(msg, 0)
+            arr = np.frombuffer(msg, dtype=np.float64, offset=_SNAP_HDR.size)
+            d.qpos[:] = arr[:nq]
+            d.mocap_pos[:] = arr[nq:nq + 3 * m.nmocap].reshape(-1, 3)
+            d.mocap_quat[:] = arr[nq + 3 * m.nmocap:nq + 7 * m.nmocap].reshape(-1, 4)
+            if world_cfg.cam.dropouts and _in_intervals(t_sim, world_cfg.cam.dropouts):
+                stats["dropouts"] += 1
+                continue
+            mujoco.mj_kinematics(m, d)
+            t0 = time.perf_counter()
+            img = cam._render(cam.hidden_landmarks(t_sim) if world_cfg.cam.occlusions else set())
+            dt = time.perf_counter() - t0
+            stats["render_s"] += dt
+            stats["render_max_s"] = max(stats["render_max_s"], dt)
+            if pub.publish(img, int(t_ns), int(seq)):
+                stats["frames"] += 1
+            else:
+                stats["publish_failed"] += 1
+    except Exception as exc:  # noqa: BLE001 - reported to the parent
+        stats["error"] = repr(exc)
+        try:
+            conn.send(("error", repr(exc)))
+        except Exception:  # noqa: BLE001
+            pass
+    finally:
+        if pub is not None:
+            stats.update({f"pub_{k}": int(v) for k, v in pub.stats.items()})
+            pub.close()
+        try:
+            conn.send(("final", stats))
+        except Exception:  # noqa: BLE001
+            pass
+
+
+# ------------------------------------------------------------------------------------------------ hardware
+class SimHardware:
+    """The world as the cell's hardware (in this process). ``start()`` → ports; ``run()`` blocks until the
+    C4G stream ends (``seconds``, ``stop()``, the driver's exit) and returns the final counters."""
+
+    def __init__(self, c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
+                 robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
+                 truth_period_ms: int = 10, host: str = "127.0.0.1"):
+        from drivers.udp_cyclic import check_loopback
+
+        check_loopback(host)
+        self.host = host
+        self.scn = _load_scenario(scenario)
+        self.render = bool(render and self.scn.camera.render)
+        self.world, self.q_home = build_world(self.scn, self.render)
+        w = self.world
+        self.c4g_port = int(c4g_port)
+        self.seconds = float(seconds)
+        self.robot = robot
+        self.zenoh_port = int(zenoh_port)
+        self.spin_us, self.late_threshold_us = spin_us, late_threshold_us
+        # F/T reading (SimForceTorque's sign and noise model)
+        ft = w.cfg.ft
+        self._fa = w.ft_force_adr
+        self._ft_bias = np.concatenate([np.asarray(ft.bias_force, float), np.asarray(ft.bias_torque, float)])
+        self._ft_sig = np.concatenate([np.broadcast_to(np.asarray(ft.noise_force_std, float), (3,)),
+                                       np.broadcast_to(np.asarray(ft.noise_torque_std, float), (3,))])
+        self._ft_noisy = bool(np.any(self._ft_sig > 0))
+        self._rng = np.random.default_rng(ft.seed)
+        self._noise = self._rng.standard_normal((4096, 6)) * self._ft_sig
+        self._noise_i = 0
+        self._wrench = tuple(self._ft_reading())
+        # camera exposures every period_ms of simulated time
+        self.cam_period_steps = max(1, int(round(w.cfg.cam.period_s / w.m.opt.timestep)))
+        self._cam_conn = None
+        self._cam_proc = None
+        self._cam_seq = 0
+        self.snapshots_sent = 0
+        self.truth_every = max(1, int(truth_period_ms))
+        self.truth: list = []
+        self.netft = None
+        self.c4g = None
+        self.info: dict = {}
+        self._stop_requested = False
+
+    # --- per cycle (called by the C4G loop) -------------------------------------------------------
+    def _ft_reading(self) -> np.ndarray:
+        sd = self.world.d.sensordata
+        x = -np.asarray(sd[self._fa:self._fa + 6]) + self._ft_bias
+        if self._ft_noisy:
+            x += self._noise[self._noise_i]
+            self._noise_i += 1
+            if self._noise_i == self._noise.shape[0]:
+                self._noise = self._rng.standard_normal((4096, 6)) * self._ft_sig
+                self._noise_i = 0
+        return x
+
+    def step_world(self, q_target, n_steps: int, t_ns: int) -> None:
+        w = self.world
+        w.servo.set_target(np.asarray(q_target, dtype=float))
+        w.step(n_steps)
+        self._wrench = tuple(self._ft_reading().tolist())  # one reference swap: read by the RDT thread
+        steps = w.steps
+        if self._cam_conn is not None and steps % self.cam_period_steps == 0:
+            self._send_snapshot(t_ns)
+        if steps % self.truth_every == 0:
+            f, _ = w.true_contact_wrench()
+            self.truth.append((int(t_ns), float(w.time), float(f[0]), float(f[1]), float(f[2]),
+                               float(w.contact_depth())))
+
+    def _send_snapshot(self, t_ns: int) -> None:
+        d = self.world.d
+        self._cam_seq += 1
+        body = np.concatenate([d.qpos, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
+        try:
+            self._cam_conn.send_bytes(_SNAP_HDR.pack(self._cam_seq, int(t_ns), float(self.world.time)) + body.tobytes())
+            self.snapshots_sent += 1
+        except (OSError, ValueError):
+            self._cam_conn = None
+
+    def wrench_now(self, t: float = 0.0):
+        return self._wrench
+
+    # --- lifecycle --------------------------------------------------------------------------------
+    def start(self) -> dict:
+        from drivers.emulators.netft_emulator import NetFTEmulator
+
+        self.netft = NetFTEmulator(rate_hz=1000.0, wrench=self.wrench_now, host=self.host).start()
+        info = {"c4g_port": self.c4g_port, "netft_rdt_port": self.netft.rdt_port,
+                "netft_http_port": self.netft.http_port, "host": self.host, "robot": self.robot,
+                "render": self.render, "zenoh_endpoint": None, "q_home": [float(x) for x in self.q_home],
+                "tool_mass_kg": self.world.tool_mass, "contact_stiffness": self.world.contact_stiffness,
+                "wrench_at_rest": list(self._wrench), "pid": os.getpid()}
+        if self.render:
+            import multiprocessing as mp
+
+            from drivers.zenoh_frames import free_tcp_port
+
+            port = self.zenoh_port or free_tcp_port()
+            ep = f"tcp/{self.host}:{port}"
+            os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe: one render thread, not one per core
+            ctx = mp.get_context("spawn")
+            parent, child = ctx.Pipe(duplex=True)
+            self._cam_proc = ctx.Process(target=_camera_worker, args=(child, self.world.cfg, list(self.q_home), ep,
+                                                                      self.robot), daemon=True, name="sim-camera")
+            self._cam_proc.start()
+            child.close()
+            if not parent.poll(60.0):
+                raise RuntimeError("camera worker did not start within 60 s")
+            kind, payload = parent.recv()
+            if kind != "ready":
+                raise RuntimeError(f"camera worker failed: {payload}")
+            self._cam_conn = parent
+            self._cam_final_conn = parent
+            info["zenoh_endpoint"] = ep
+            info["camera"] = payload
+        self.c4g = WorldC4G(self.c4g_port, self, host=self.host, seconds=self.seconds, spin_us=self.spin_us,
+                            late_threshold_us=self.late_threshold_us)
+        if self._stop_requested:
+            self.c4g.stop("stop_requested")
+        self.info = info
+        return info
+
+    def stop(self) -> None:
+        """Ask the C4G loop to end (thread-safe); ``run`` then returns."""
+        self._stop_requested = True
+        if self.c4g is not None:
+            self.c4g.stop("stop_requested")
+
+    def run(self) -> dict:
+        if self.c4g is None:
+            self.start()
+        t0 = time.monotonic()
+        c4g_res = self.c4g.run()
+        wall = time.monotonic() - t0
+        return self._finish(c4g_res, wall)
+
+    def _finish(self, c4g_res: dict, wall: float) -> dict:
+        for key in ("truth_keys", "truth_q"):
+            c4g_res.pop(key, None)
+        late_keys = c4g_res.pop("late_keys", [])
+        cam = None
+        conn = getattr(self, "_cam_final_conn", None)
+        if conn is not None:
+            self._cam_conn = None
+            try:
+                conn.send_bytes(b"")
+                deadline = time.monotonic() + 10.0
+                while time.monotonic() < deadline and conn.poll(max(0.0, deadline - time.monotonic())):
+                    kind, payload = conn.recv()
+                    if kind == "final":
+                        cam = payload
+                        break
+            except (EOFError, OSError):
+                pass
+            self._cam_proc.join(5.0)
+            if self._cam_proc.is_alive():
+                self._cam_proc.kill()
+                self._cam_proc.join(2.0)
+        netft = None
+        if self.netft is not None:
+            netft = dict(self.netft.counters)
+            self.netft.stop()
+        cycles = int(c4g_res.get("cycles", 0))
+        return {
+            "wall_s": wall,
+            "sim_time_s": self.world.time,
+            "cycles": cycles,
+            "rate_hz": cycles / wall if wall > 0 else 0.0,
+            "late_cycles": int(c4g_res.get("late_cycles", 0)),
+            "skipped_cycles": int(c4g_res.get("skipped_cycles", 0)),
+            "lateness_us": self.c4g.lateness_percentiles_us(),
+            "c4g": c4g_res,
+            "late_reply_count": len(late_keys),
+            "netft": netft,
+            "camera": cam,
+            "snapshots_sent": self.snapshots_sent,
+            "truth_fields": ["t_ns", "t_sim_s", "fx", "fy", "fz", "depth_m"],
+            "truth": self.truth,
+        }
+
+
+# ------------------------------------------------------------------------------------------------ subprocess
+class HardwareProcess:
+    """Handle of a hardware subprocess: ``info`` (the ready line), ``stop()`` → the final counters."""
+
+    def __init__(self, proc: subprocess.Popen, ready_timeout_s: float = 60.0):
+        self.proc = proc
+        self._lines: queue.Queue = queue.Queue()
+        self._err: list = []
+        self.final: dict | None = None
+        threading.Thread(target=self._read_out, daemon=True, name="hw-stdout").start()
+        threading.Thread(target=self._read_err, daemon=True, name="hw-stderr").start()
+        self.info = self._wait_event("ready", ready_timeout_s)
+
+    def _read_out(self) -> None:
+        for line in self.proc.stdout:
+            self._lines.put(line)
+        self._lines.put(None)
+
+    def _read_err(self) -> None:
+        for line in self.proc.stderr:
+            self._err.append(line.rstrip())
+            del self._err[:-200]
+
+    @property
+    def stderr_tail(self) -> str:
+        return "\n".join(self._err[-40:])
+
+    def _wait_event(self, event: str, timeout_s: float) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"hardware process: no {event!r} line within {timeout_s} s\n{self.stderr_tail}")
+            try:
+                line = self._lines.get(timeout=left)
+            except queue.Empty:
+                continue
+            if line is None:
+                time.sleep(0.2)
+                raise RuntimeError(f"hardware process exited (rc {self.proc.poll()}) before {event!r}:\n"
+                                   f"{self.stderr_tail}")
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if msg.get("event") == event:
+                return msg
+
+    def stop(self, timeout_s: float = 20.0) -> dict:
+        """Ask for a clean stop (``stop`` on stdin) and return the final counters."""
+        if self.final is not None:
+            return self.final
+        try:
+            self.proc.stdin.write("stop\n")
+            self.proc.stdin.flush()
+        except (OSError, ValueError):
+            pass
+        try:
+            self.final = self._wait_event("final", timeout_s)
+        finally:
+            try:
+                self.proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        return self.final
+
+    def wait_final(self, timeout_s: float) -> dict:
+        """Wait for the process to end by itself (``seconds`` elapsed or the driver closed the stream)."""
+        if self.final is None:
+            self.final = self._wait_event("final", timeout_s)
+        return self.final
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        try:
+            self.proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if self.final is None and self.proc.poll() is None:
+                self.stop()
+        finally:
+            self.kill()
+
+
+def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
+                           robot: str = "sim", zenoh_port: int = 0, ready_timeout_s: float = 60.0,
+                           extra_args: tuple = ()) -> HardwareProcess:
+    """Start ``python -m sim_backend.hardware`` for the C4G driver listening on ``c4g_port`` (127.0.0.1).
+
+    ``scenario``: a :class:`pbvic.config.Scenario`, a dict, a TOML path or None (defaults). Returns once
+    the process has printed its ready line (``handle.info``: ``netft_rdt_port``, ``netft_http_port``,
+    ``zenoh_endpoint``, ``q_home``, ...); the C4G handshake starts right after it."""
+    from pbvic.config import Scenario
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("MUJOCO_GL", "egl")
+    env["PYTHONUNBUFFERED"] = "1"
+    args = [sys.executable, "-m", "sim_backend.hardware", "--c4g-port", str(int(c4g_port)), "--seconds",
+            str(float(seconds)), "--robot", robot, "--zenoh-port", str(int(zenoh_port)), "--stdin-control"]
+    if scenario is not None:
+        if not isinstance(scenario, Scenario):
+            scenario = _load_scenario(scenario)
+        args += ["--scenario-json", scenario.model_dump_json()]
+    if not render:
+        args.append("--no-render")
+    args += list(extra_args)
+    proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, bufsize=1, env=env, cwd=root)
+    try:
+        return HardwareProcess(proc, ready_timeout_s)
+    except BaseException:
+        if proc.poll() is None:
+            proc.kill()
+        raise
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="The MuJoCo world as C4G / Net F/T / Zenoh-camera hardware (loopback)")
+    ap.add_argument("--c4g-port", type=int, required=True, help="UDP port of the C4GArm driver on 127.0.0.1")
+    ap.add_argument("--netft-port", type=int, default=0, help="only 0: the Net F/T ports are ephemeral, reported")
+    ap.add_argument("--zenoh-port", type=int, default=0, help="TCP port of the camera's Zenoh listener (0: free)")
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--scenario", help="scenario TOML (default: built-in defaults)")
+    ap.add_argument("--scenario-json", help=argparse.SUPPRESS)
+    ap.add_argument("--no-render", action="store_true", help="no camera")
+    ap.add_argument("--robot", default="sim")
+    ap.add_argument("--spin-us", type=float, default=150.0)
+    ap.add_argument("--stdin-control", action="store_true", help="stop on a 'stop' line or EOF on stdin")
+    ap.add_argument("--truth", action="store_true", help="keep the ground-truth series in the CLI's final line")
+    a = ap.parse_args(argv)
+    if a.netft_port != 0:
+        ap.error("--netft-port: the Net F/T emulator binds ephemeral ports; pass 0 and read them from the ready line")
+    scenario = json.loads(a.scenario_json) if a.scenario_json else a.scenario
+    hw = SimHardware(a.c4g_port, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
+                     zenoh_port=a.zenoh_port, spin_us=a.spin_us)
+    info = hw.start()
+    print(json.dumps({"event": "ready", **info}), flush=True)
+    if a.stdin_control:
+        def _watch():
+            for line in sys.stdin:
+                if line.strip() == "stop":
+                    break
+            hw.stop()  # a stop line or EOF (the parent went away)
+
+        threading.Thread(target=_watch, daemon=True, name="hw-stdin").start()
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    gc.disable()  # keep the collector out of the 1 ms loop (allocation is small and short-lived)
+    try:
+        final = hw.run()
+    finally:
+        gc.enable()
+    if not (a.truth or a.stdin_control):
+        final.pop("truth", None)
+    print(json.dumps({"event": "final", **final}, default=str), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
