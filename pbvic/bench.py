@@ -22,6 +22,7 @@ BENCHMARKS = [
     ("landmarks_640x480_ms", "pbvic.vision.bench", "bench_landmarks", {"reps": 2000}, {"reps": 100}),
     (None, "pbvic.bench", "bench_sim", {}, {"quick": True}),
     ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
+    (None, "drivers.bench_frames", "bench_frames", {"seconds": 2.0}, {"seconds": 0.5}),
 ]
 
 

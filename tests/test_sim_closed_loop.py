@@ -79,6 +79,18 @@ def test_ft_dropout_in_contact_holds_the_arm_and_recovers():
     assert s["stable"], s["unstable_reason"]
 
 
+@pytest.mark.slow
+def test_paper_damping_bounces_on_an_elastic_surface_and_the_default_does_not():
+    # MATH §6.4: D_p = 26.3 is almost undamped in contact; with the servo's lag it cannot hold the press
+    results = {}
+    for d_p in (26.3, 450.0):
+        scn = short(["vision", "force", "joint"], impedance={"D_p": d_p}, object={"damping_N_s_per_m": 300.0})
+        results[d_p] = summarise(run_experiment(scn))
+    assert not results[26.3]["stable"], results[26.3]["steady_state"]
+    assert results[450.0]["stable"], results[450.0]["unstable_reason"]
+    assert abs(results[450.0]["steady_state"]["force_error_N"]) <= 1.0
+
+
 def test_shipped_scenarios_parse():
     names = sorted(p.stem for p in scenario_dir().glob("*.toml"))
     assert {"paper", "tilted_plane", "sphere", "moving_plane", "occlusion"} <= set(names)
