@@ -328,3 +328,16 @@ def test_assembler_pairs_only_matching_halves():
     assert a.feed(0x200, f0, is_extended_id=True) is None and a.foreign == 2
     assert a.feed(0x20A, f0) is None and a.unexpected == 1
     assert a.feed(0x200, f0[:7]) is None and a.malformed == 1
+
+
+def test_emulator_cli_reports_a_missing_channel_without_traceback():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "drivers.emulators.can_ft_emulator", "--interface", "socketcan",
+                        "--channel", "vcan-does-not-exist", "--seconds", "0.1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "cannot open socketcan channel 'vcan-does-not-exist'" in r.stdout and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "drivers.emulators.can_ft_emulator", "--interface", "virtual",
+                        "--channel", "cli-test", "--seconds", "0.1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and '"requests": 0' in r.stdout

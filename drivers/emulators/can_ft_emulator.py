@@ -298,3 +298,43 @@ class CanFTEmulator:
         if self.log_send_times:
             self.send_t_ns[n] = time.monotonic_ns()
         c["replies"] += 1
+
+
+def main(argv=None) -> int:
+    """Run the emulated OEM board on a CAN channel for manual tests.
+
+    python-can's ``virtual`` bus does not cross processes, so from the command line the emulator is useful on
+    a real or virtual SocketCAN channel (e.g. ``--interface socketcan --channel vcan0`` on a machine that has
+    vcan), or on any other python-can interface that a driver in another process can reach."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description="Emulated ATI Net CANbus OEM F/T board")
+    ap.add_argument("--interface", default="socketcan")
+    ap.add_argument("--channel", default="vcan0")
+    ap.add_argument("--base-id", type=lambda s: int(s, 0), default=0x20)
+    ap.add_argument("--bitrate", type=int, default=1_000_000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    a = ap.parse_args(argv)
+    if not (0.0 < a.seconds <= 3600.0):
+        ap.error("--seconds: expected 0 < S <= 3600")
+    emu = CanFTEmulator(a.channel, interface=a.interface, base_id=a.base_id, bitrate=a.bitrate, seed=a.seed,
+                        log_replies=False)
+    try:
+        emu.start()
+    except Exception as exc:  # noqa: BLE001 - a missing channel is a user error: say so, no traceback
+        print(f"can_ft_emulator: cannot open {a.interface} channel {a.channel!r}: {exc}")
+        return 2
+    try:
+        time.sleep(a.seconds)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emu.stop()
+    print(json.dumps(emu.counters))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
