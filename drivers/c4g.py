@@ -54,6 +54,7 @@ from drivers.udp_cyclic import (
     CyclicUdpServer,
     Malformed,
     check_host,
+    judged_state,
     wrap_delta,
 )
 
@@ -712,27 +713,7 @@ class C4GArm(Arm):
 
     # --- real-time surface ---------------------------------------------------------------------------
     def read(self) -> JointState:
-        st = self._state
-        c, k = self.counters, self.server.counters
-        c.received, c.dropped_malformed, c.lost = k.received, k.malformed, k.missed
-        c.duplicates = k.duplicates + k.reordered + k.too_old
-        if st.t_ns < 0:
-            c.stale_reads += 1
-            return st
-        age = self.clock.now_ns() - st.t_ns
-        status = st.status
-        if self.state is LifecycleState.ERROR:
-            status = Status.ERROR
-        elif age > self.lost_after_s * 1e9:
-            status = Status.LOST
-        elif age > self.stale_after_s * 1e9:
-            status = Status.STALE
-        if status is not st.status:
-            c.stale_reads += 1
-            return JointState(st.t_ns, st.seq, status, st.q, st.dq)
-        if status is not Status.OK:
-            c.stale_reads += 1
-        return st
+        return judged_state(self, self._state)
 
     def wait_state(self, timeout_s: float) -> JointState:
         deadline = time.monotonic() + timeout_s

@@ -34,7 +34,7 @@ import numpy as np
 from pbvic.interfaces import Arm, Clock, LifecycleState
 from pbvic.types import JointCommand, JointState, Status, frozen_array
 
-from drivers.udp_cyclic import NEW, CyclicUdpServer, Malformed, check_host
+from drivers.udp_cyclic import NEW, CyclicUdpServer, Malformed, check_host, judged_state
 
 __all__ = ["RobPacket", "parse_rob", "format_sen", "parse_sen", "RSIArm", "MAX_RSI_PACKET", "AXES"]
 
@@ -331,25 +331,7 @@ class RSIArm(Arm):
 
     # --- real-time surface ---------------------------------------------------------------------------
     def read(self) -> JointState:
-        st = self._state
-        c, k = self.counters, self.server.counters
-        c.received, c.dropped_malformed, c.lost = k.received, k.malformed, k.missed
-        c.duplicates = k.duplicates + k.reordered + k.too_old
-        if st.t_ns < 0:
-            c.stale_reads += 1
-            return st
-        age = self.clock.now_ns() - st.t_ns
-        status = Status.OK
-        if self.state is LifecycleState.ERROR:
-            status = Status.ERROR
-        elif age > self.lost_after_s * 1e9:
-            status = Status.LOST
-        elif age > self.stale_after_s * 1e9:
-            status = Status.STALE
-        if status is not Status.OK:
-            c.stale_reads += 1
-            return JointState(st.t_ns, st.seq, status, st.q, st.dq)
-        return st
+        return judged_state(self, self._state)
 
     def wait_state(self, timeout_s: float) -> JointState:
         deadline = time.monotonic() + timeout_s

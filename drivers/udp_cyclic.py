@@ -31,6 +31,9 @@ from collections import deque
 from dataclasses import dataclass, field, asdict
 from typing import Callable
 
+from pbvic.interfaces import LifecycleState
+from pbvic.types import JointState, Status
+
 __all__ = [
     "Malformed",
     "NEW",
@@ -147,6 +150,31 @@ class CycleCounters:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+def judged_state(arm, st):
+    """``read()`` of a controller-clocked arm driver: the latest ``JointState`` with its status judged now
+    (ERROR in the error state, LOST/STALE by age), the device counters mirrored from the server's.
+    ``arm`` has ``counters``, ``server``, ``clock``, ``state``, ``stale_after_s`` and ``lost_after_s``."""
+    c, k = arm.counters, arm.server.counters
+    c.received, c.dropped_malformed, c.lost = k.received, k.malformed, k.missed
+    c.duplicates = k.duplicates + k.reordered + k.too_old
+    if st.t_ns < 0:
+        c.stale_reads += 1
+        return st
+    age = arm.clock.now_ns() - st.t_ns
+    status = st.status
+    if arm.state is LifecycleState.ERROR:
+        status = Status.ERROR
+    elif age > arm.lost_after_s * 1e9:
+        status = Status.LOST
+    elif age > arm.stale_after_s * 1e9:
+        status = Status.STALE
+    if status is not Status.OK:
+        c.stale_reads += 1
+    if status is not st.status:
+        return JointState(st.t_ns, st.seq, status, st.q, st.dq)
+    return st
 
 
 class CyclicCodec:
