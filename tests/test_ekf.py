@@ -243,7 +243,7 @@ def test_bench_runs_the_same_update_as_filterpy():
     assert np.abs(x_ours - x_fp).max() < 1e-12
     assert np.abs(P_ours - P_fp).max() < 1e-12 * np.abs(P_ours).max()
     doc = bench_ekf_step(reps=20, warmup=5)
-    assert set(doc) == {"ekf_step_us", "ekf_step_filterpy_us"}
+    assert set(doc) == {"ekf_step_us", "ekf_step_filterpy_us", "ekf_step_camera_bias_us"}
     assert {"p50", "p99"} <= set(doc["ekf_step_us"]) and {"p50", "p99"} <= set(doc["ekf_step_filterpy_us"])
 
 
