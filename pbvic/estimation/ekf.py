@@ -55,12 +55,8 @@ _I3 = np.eye(3)
 _I12 = np.eye(12)
 
 
-def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
-    """Constant-twist propagation of the nominal state ``x = [o, q, v, ω]`` in place, and the error-state
-    transition ``F`` (written in place; MATH §5.2 with the exact left Jacobian). ``iv`` is the index of δv
-    in the error state (6, or 6 + the camera-bias states)."""
-    # scalar work in Python floats: numpy calls on 3-vectors cost more than the arithmetic
-    tx, ty, tz = (dt * x[10:13]).tolist()
+def _rotate_quat_in_place(x: np.ndarray, tx: float, ty: float, tz: float):
+    """``q ← normalise(Exp(θ) ⊗ q)`` on ``x[3:7]`` in Python floats; returns ``Exp(θ)`` as a float tuple."""
     a2 = tx * tx + ty * ty + tz * tz
     a = math.sqrt(a2)
     if a < 1e-8:
@@ -75,6 +71,18 @@ def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
     nz = ew * qz + ex * qy - ey * qx + ez * qw
     inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
     x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
+    return ew, ex, ey, ez
+
+
+def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
+    """Constant-twist propagation of the nominal state ``x = [o, q, v, ω]`` in place, and the error-state
+    transition ``F`` (written in place; MATH §5.2 with the exact left Jacobian). ``iv`` is the index of δv
+    in the error state (6, or 6 + the camera-bias states)."""
+    # scalar work in Python floats: numpy calls on 3-vectors cost more than the arithmetic
+    tx, ty, tz = (dt * x[10:13]).tolist()
+    a2 = tx * tx + ty * ty + tz * tz
+    a = math.sqrt(a2)
+    ew, ex, ey, ez = _rotate_quat_in_place(x, tx, ty, tz)
     x[0:3] += dt * x[7:10]
     F[0:3, iv:iv + 3] = dt * _I3
     if a == 0.0:
@@ -665,18 +673,4 @@ class ObjectPoseEKF:
             if self.nb == 6:
                 self.R_b = self.R_b @ _quat_to_rot(_quat_exp(dx[9:12]))
         # q ← Exp(δθ) ⊗ q, normalised
-        tx, ty, tz = dx[3:6].tolist()
-        a2 = tx * tx + ty * ty + tz * tz
-        a = math.sqrt(a2)
-        if a < 1e-8:
-            ew, es = 1.0 - a2 / 8.0, 0.5
-        else:
-            ew, es = math.cos(0.5 * a), math.sin(0.5 * a) / a
-        ex, ey, ez = es * tx, es * ty, es * tz
-        qw, qx, qy, qz = x[3:7].tolist()
-        nw = ew * qw - ex * qx - ey * qy - ez * qz
-        nx = ew * qx + ex * qw + ey * qz - ez * qy
-        ny = ew * qy - ex * qz + ey * qw + ez * qx
-        nz = ew * qz + ex * qy - ey * qx + ez * qw
-        inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        x[3:7] = (nw * inv, nx * inv, ny * inv, nz * inv)
+        _rotate_quat_in_place(x, *dx[3:6].tolist())
