@@ -59,9 +59,23 @@ import time
 
 import numpy as np
 
-__all__ = ["SimHardware", "WorldC4G", "HardwareProcess", "start_hardware_process", "build_world", "main"]
+__all__ = ["SimHardware", "WorldC4G", "HardwareProcess", "start_hardware_process", "build_world", "set_fifo", "main"]
 
 _SNAP_HDR = struct.Struct("<qqd")  # seq, exposure t_ns (wall clock), simulated time [s]
+
+
+# ------------------------------------------------------------------------------------------------ real time
+def set_fifo(priority: int, tid: int = 0) -> str:
+    """``SCHED_FIFO`` at ``priority`` for the thread ``tid`` (0: the calling thread); 0 restores
+    ``SCHED_OTHER``. Returns ``"ok"`` or why not (never raises: log and go on where not permitted)."""
+    try:
+        if priority > 0:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+        else:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        return "ok"
+    except (OSError, AttributeError, ValueError) as exc:
+        return f"not permitted: {exc}"
 
 
 # ------------------------------------------------------------------------------------------------ world
@@ -263,7 +277,7 @@ class SimHardware:
 
     def __init__(self, c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                  robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
-                 truth_period_ms: int = 10, host: str = "127.0.0.1"):
+                 truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
@@ -300,6 +314,8 @@ class SimHardware:
         self.c4g = None
         self.info: dict = {}
         self._stop_requested = False
+        self.rt_priority = int(rt_priority)
+        self.realtime: dict = {}
 
     # --- per cycle (called by the C4G loop) -------------------------------------------------------
     def _ft_reading(self) -> np.ndarray:
@@ -388,6 +404,12 @@ class SimHardware:
     def run(self) -> dict:
         if self.c4g is None:
             self.start()
+        if self.rt_priority > 0:
+            # the 1 ms loop (this thread) and the RDT sender; the camera worker stays SCHED_OTHER, niced
+            self.realtime["c4g_loop"] = set_fifo(self.rt_priority)
+            for th in self.netft._threads:
+                if th.name == "netft-emu-tx" and th.native_id is not None:
+                    self.realtime["netft_tx"] = set_fifo(max(1, self.rt_priority - 1), th.native_id)
         t0 = time.monotonic()
         c4g_res = self.c4g.run()
         wall = time.monotonic() - t0
@@ -421,6 +443,7 @@ class SimHardware:
             self.netft.stop()
         cycles = int(c4g_res.get("cycles", 0))
         return {
+            "realtime": dict(self.realtime),
             "wall_s": wall,
             "sim_time_s": self.world.time,
             "cycles": cycles,
@@ -430,6 +453,9 @@ class SimHardware:
             "lateness_us": self.c4g.lateness_percentiles_us(),
             "c4g": c4g_res,
             "late_reply_count": len(late_keys),
+            # C4G sequence numbers of the packets answered late (= JointState.seq on the driver side; they
+            # start at 13 after the handshake and wrap after 0x7FFF cycles)
+            "late_reply_seqs": [int(x) for x in late_keys[:20000]],
             "netft": netft,
             "camera": cam,
             "snapshots_sent": self.snapshots_sent,
@@ -531,7 +557,7 @@ class HardwareProcess:
 
 def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                            robot: str = "sim", zenoh_port: int = 0, ready_timeout_s: float = 60.0,
-                           extra_args: tuple = ()) -> HardwareProcess:
+                           rt_priority: int = 0, extra_args: tuple = ()) -> HardwareProcess:
     """Start ``python -m sim_backend.hardware`` for the C4G driver listening on ``c4g_port`` (127.0.0.1).
 
     ``scenario``: a :class:`pbvic.config.Scenario`, a dict, a TOML path or None (defaults). Returns once
@@ -545,7 +571,8 @@ def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, 
     env.setdefault("MUJOCO_GL", "egl")
     env["PYTHONUNBUFFERED"] = "1"
     args = [sys.executable, "-m", "sim_backend.hardware", "--c4g-port", str(int(c4g_port)), "--seconds",
-            str(float(seconds)), "--robot", robot, "--zenoh-port", str(int(zenoh_port)), "--stdin-control"]
+            str(float(seconds)), "--robot", robot, "--zenoh-port", str(int(zenoh_port)), "--stdin-control",
+            "--rt-priority", str(int(rt_priority))]
     if scenario is not None:
         if not isinstance(scenario, Scenario):
             scenario = _load_scenario(scenario)
@@ -575,6 +602,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-render", action="store_true", help="no camera")
     ap.add_argument("--robot", default="sim")
     ap.add_argument("--spin-us", type=float, default=150.0)
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of the 1 ms loop and the RDT sender (0: off; where permitted)")
     ap.add_argument("--stdin-control", action="store_true", help="stop on a 'stop' line or EOF on stdin")
     ap.add_argument("--truth", action="store_true", help="keep the ground-truth series in the CLI's final line")
     a = ap.parse_args(argv)
@@ -582,7 +611,7 @@ def main(argv=None) -> int:
         ap.error("--netft-port: the Net F/T emulator binds ephemeral ports; pass 0 and read them from the ready line")
     scenario = json.loads(a.scenario_json) if a.scenario_json else a.scenario
     hw = SimHardware(a.c4g_port, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
-                     zenoh_port=a.zenoh_port, spin_us=a.spin_us)
+                     zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority)
     info = hw.start()
     print(json.dumps({"event": "ready", **info}), flush=True)
     if a.stdin_control:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import gc
 import math
 import os
+import sys
 import threading
 import time
 
@@ -28,11 +29,19 @@ from drivers.zenoh_frames import ZenohFrameGrabber, zenoh_config  # noqa: E402
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.interfaces import LifecycleState  # noqa: E402
 from pbvic.runtime.lockstep import _expected_force, build_experiment  # noqa: E402
-from pbvic.runtime.tasks import ControlTask  # noqa: E402
+from pbvic.runtime.history import ControlHistory  # noqa: E402
+from pbvic.runtime.tasks import ControlTask, ObjectEstimate  # noqa: E402
 from pbvic.types import Status  # noqa: E402
-from sim_backend.hardware import start_hardware_process  # noqa: E402
+from sim_backend.hardware import set_fifo, start_hardware_process  # noqa: E402
 
 ROBOT = "simhw"
+#: GIL switch interval during the contact loop (default 5 ms: a thread holding the GIL would delay the C4G
+#: driver's responder by up to that much)
+SWITCH_INTERVAL_S = float(os.environ.get("PBVIC_TEST_SWITCH_S", "0.0005"))
+#: SCHED_FIFO priority of the 1 ms threads on both sides where permitted (0: off). The loops sleep between
+#: cycles (the hardware spins 150 µs a cycle), and the kernel's RT throttling leaves the rest of the machine
+#: its share, so this is safe on a shared host; without it the shared 2 cores make the figures much worse.
+RT_PRIORITY = int(os.environ.get("PBVIC_TEST_RT", "20"))
 
 
 def _scenario():
@@ -52,7 +61,8 @@ class _Rig:
     def __init__(self, scn, seconds: float):
         self.arm = C4GArm(port=0, handshake_timeout_s=30.0)
         self.arm.configure()
-        self.hw = start_hardware_process(self.arm.port, scenario=scn, seconds=seconds, robot=ROBOT)
+        self.hw = start_hardware_process(self.arm.port, scenario=scn, seconds=seconds, robot=ROBOT,
+                                         rt_priority=RT_PRIORITY)
         info = self.hw.info
         self.ft = NetFTSensor(host="127.0.0.1", rdt_port=info["netft_rdt_port"], http_port=info["netft_http_port"],
                               local_host="127.0.0.1")
@@ -60,11 +70,15 @@ class _Rig:
                                      expect_shape=(480, 640))
         self.final = None
 
-    def activate(self):
-        self.arm.activate()  # configured (bound) before the hardware process started: it needs the port
-        for dev in (self.ft, self.cam):
+    def activate(self, camera: bool = True):
+        for dev in (self.ft, self.cam) if camera else (self.ft,):
             dev.configure()
             dev.activate()
+        self.arm.activate()  # configured (bound) before the hardware process started: it needs the port
+        self.realtime = {}
+        if RT_PRIORITY > 0:  # the drivers' receive threads: the C4G responder must answer within 2 ms
+            self.realtime["c4g_responder"] = set_fifo(RT_PRIORITY, self.arm.server._thread.native_id)
+            self.realtime["netft_rx"] = set_fifo(RT_PRIORITY - 1, self.ft._thread.native_id)
 
     def close(self):
         for dev in (self.arm, self.ft, self.cam):
@@ -142,6 +156,156 @@ def test_hardware_smoke():
     assert final["netft"]["starts"] >= 1 and final["netft"]["sent"] > 300
 
 
+#: where the estimation task runs in the contact-loop test: "process" (default) or "thread"
+ESTIMATION_MODE = os.environ.get("PBVIC_TEST_ESTIMATION", "process")
+_ROW = np.dtype([("t", "<i8"), ("p", "<f8", 3), ("h", "<f8", 3), ("c", "?")])
+
+
+class _ForwardingHistory(ControlHistory):
+    """The control task's history that also batches its rows for an estimation process."""
+
+    def __init__(self, capacity: int):
+        super().__init__(capacity)
+        self.batch = np.zeros(64, dtype=_ROW)
+        self.n_batch = 0
+
+    def append(self, t_ns, p_tip, h_e, in_contact) -> None:
+        super().append(t_ns, p_tip, h_e, in_contact)
+        if self.n_batch < self.batch.size:
+            r = self.batch[self.n_batch]
+            r["t"], r["p"], r["h"], r["c"] = t_ns, p_tip, h_e, in_contact
+            self.n_batch += 1
+
+    def take(self) -> bytes:
+        out = self.batch[: self.n_batch].tobytes()
+        self.n_batch = 0
+        return out
+
+
+def _estimation_worker(conn, scn_json: str, endpoint: str, robot: str) -> None:
+    """Estimation process: its own EstimationTask (built as lockstep builds it), frames from Zenoh, the
+    control rows from the pipe; each estimate goes back over the pipe."""
+    import json
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    scn = parse_scenario(json.loads(scn_json))
+    _, _, _, estimation, _, _ = build_experiment(scn, render=False)
+    hist = estimation.history
+    cam = ZenohFrameGrabber(robot, config=zenoh_config(connect=[endpoint]), expect_shape=(480, 640))
+    cam.configure()
+    cam.activate()
+    conn.send(("ready", None))
+    seq, t_rows, times = -1, -1, []
+    try:
+        while True:
+            while conn.poll(0):
+                msg = conn.recv_bytes()
+                if msg == b"stop":
+                    conn.send(("final", {"estimates": int(estimation.seq), "frames": len(times), "times": times,
+                                         "init_failures": int(estimation.init_failures),
+                                         "frames_skipped": int(estimation.frames_skipped)}))
+                    return
+                rows = np.frombuffer(msg, dtype=_ROW)
+                for r in rows:
+                    hist.append(int(r["t"]), r["p"], r["h"], bool(r["c"]))
+                if rows.size:
+                    t_rows = int(rows["t"][-1])
+            fr = cam.read()
+            # a frame is processed once the control rows up to its exposure are here (or to initialise)
+            if fr.status is Status.OK and fr.seq != seq and (t_rows >= fr.t_ns or not estimation.ekf.initialized):
+                seq = fr.seq
+                t0 = time.perf_counter()
+                est = estimation.step(fr)
+                times.append(time.perf_counter() - t0)
+                if est is not None:
+                    conn.send(("est", (est.t_ns, est.seq, est.p, est.q, est.P)))
+            else:
+                conn.poll(0.002)
+    finally:
+        cam.close()
+
+
+class _EstimatorRunner:
+    """The estimation task beside the control loop: ``latest()`` (non-blocking) and ``pump()`` each tick."""
+
+    def __init__(self, mode, rig, scn, estimation, history):
+        self.mode, self.rig, self.estimation = mode, rig, estimation
+        self.history = history
+        self.box = None
+        self.times: list = []
+        self.stats: dict = {}
+        if mode == "thread":
+            self._stop = threading.Event()
+            self._th = threading.Thread(target=self._thread_loop, name="estimation", daemon=True)
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            self.conn, child = ctx.Pipe(duplex=True)
+            self.proc = ctx.Process(target=_estimation_worker, daemon=True, name="estimation",
+                                    args=(child, scn.model_dump_json(), rig.hw.info["zenoh_endpoint"], ROBOT))
+
+    def start(self):
+        if self.mode == "thread":
+            self._th.start()
+            return
+        self.proc.start()
+        if not self.conn.poll(60.0) or self.conn.recv()[0] != "ready":
+            raise RuntimeError("estimation process did not start")
+
+    def _thread_loop(self):
+        seq = -1
+        while not self._stop.is_set():
+            fr = self.rig.cam.wait_for(seq, 0.2)
+            if fr.status is not Status.OK or fr.seq == seq:
+                continue
+            seq = fr.seq
+            t0 = time.perf_counter()
+            est = self.estimation.step(fr)
+            self.times.append(time.perf_counter() - t0)
+            if est is not None:
+                self.box = est
+
+    def pump(self, k: int):
+        if self.mode == "thread":
+            return
+        if k % 10 == 0 and self.history.n_batch:
+            self.conn.send_bytes(self.history.take())
+        if self.conn.poll(0):
+            kind, v = self.conn.recv()
+            if kind == "est":
+                self.box = ObjectEstimate(v[0], v[1], Status.OK, v[2], v[3], v[4])
+
+    def latest(self):
+        if self.mode != "thread" and self.box is None and self.conn.poll(0):
+            self.pump(1)
+        return self.box
+
+    def stop(self) -> dict:
+        if self.mode == "thread":
+            self._stop.set()
+            self._th.join(2.0)
+            e = self.estimation
+            return {"estimates": e.seq, "frames": len(self.times), "times": self.times,
+                    "init_failures": e.init_failures, "frames_skipped": e.frames_skipped}
+        out = {}
+        try:
+            self.conn.send_bytes(b"stop")
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and self.conn.poll(max(0.0, deadline - time.monotonic())):
+                kind, v = self.conn.recv()
+                if kind == "final":
+                    out = v
+                    break
+        except (OSError, EOFError):
+            pass
+        self.proc.join(5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(2.0)
+        return out
+
+
 @pytest.mark.slow
 def test_contact_loop_over_the_wire():
     """Real drivers + ControlTask (controller built as lockstep builds it) + EstimationTask on rendered frames,
@@ -157,35 +321,32 @@ def test_contact_loop_over_the_wire():
     wp = controller.wrench
     f_exp = _expected_force(scn)
     rig = _Rig(scn, seconds=45.0)
-    control = ControlTask(rig.arm, rig.ft, controller, control_sim.history)
-    est_box = [None]
-    est_times = []
-    stop = threading.Event()
-
-    def estimate_loop():
-        seq = -1
-        while not stop.is_set():
-            fr = rig.cam.wait_for(seq, 0.2)
-            if fr.status is not Status.OK or fr.seq == seq:
-                continue
-            seq = fr.seq
-            t0 = time.perf_counter()
-            est = estimation.step(fr)
-            est_times.append(time.perf_counter() - t0)
-            if est is not None:
-                est_box[0] = est
+    history = _ForwardingHistory(control_sim.history.capacity) if ESTIMATION_MODE == "process" else control_sim.history
+    control = ControlTask(rig.arm, rig.ft, controller, history)
+    runner = _EstimatorRunner(ESTIMATION_MODE, rig, scn, estimation, history)
+    est_stats = {}
 
     rows = []  # t_ns, phase, in_contact, h_e (3)
     tared = False
     t_first = None
     hold_t = []
     arm_stats = None
-    th = threading.Thread(target=estimate_loop, name="estimation", daemon=True)
     try:
-        rig.activate()
-        th.start()
+        # an estimation process subscribes to the frames itself: no grabber (and its GIL-held callback) here
+        rig.activate(camera=ESTIMATION_MODE == "thread")
+        runner.start()
+        # the estimator initialises from the first frame (PnP, ~0.2 s): wait for it before the control loop
+        t_wait = time.monotonic() + 15.0
+        while runner.latest() is None and time.monotonic() < t_wait:
+            time.sleep(0.01)
+        assert runner.latest() is not None, "no initial estimate from the frames"
         gc.collect()
         gc.disable()
+        switch0 = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        if RT_PRIORITY > 0:
+            rig.realtime["control_loop"] = set_fifo(RT_PRIORITY - 2)
+        seq0 = rig.arm.read().seq
         t_wall0 = time.monotonic()
         while time.monotonic() - t_wall0 < 25.0:
             js = rig.arm.wait_state(0.05)
@@ -196,10 +357,11 @@ def test_contact_loop_over_the_wire():
             if t_first is None:
                 t_first = js.t_ns
             t = (js.t_ns - t_first) * 1e-9
-            est = est_box[0]
+            est = runner.latest()
             if est is not None and tared and not wp.tare_pending and t >= scn.task.settle_s:
                 control.estimate = est
             control.tick()
+            runner.pump(len(rows))
             if not tared and t >= 0.1 and wp.accepted > 0:
                 controller.tare(samples=300)
                 tared = True
@@ -211,23 +373,34 @@ def test_contact_loop_over_the_wire():
                     break
             elif hold_t:
                 break  # the hold ended
+        seq1 = rig.arm.read().seq
         arm_stats = rig.arm.stats()
         arm_fault = rig.arm.fault
         arm_state = rig.arm.state
     finally:
-        gc.enable()
-        stop.set()
-        th.join(2.0)
+        est_stats = runner.stop()
         final = rig.close()
+        if "switch0" in locals():
+            sys.setswitchinterval(switch0)
+        set_fifo(0)  # this (pytest's) thread back to SCHED_OTHER
+        gc.enable()
     print("\n" + _summary(final, arm_stats or rig.arm.stats()))
-    et = np.array(est_times) * 1e3
-    print(f"estimation: {estimation.seq} estimates from {len(et)} frames, step {np.median(et):.1f} ms median, "
-          f"{et.max():.1f} ms max; init failures {estimation.init_failures}; control ticks {len(rows)}, "
+    print(f"SCHED_FIFO: hardware {final.get('realtime')}, test process {rig.realtime}")
+    late = np.array(final["late_reply_seqs"], dtype=int)
+    late_in_loop = int(((late >= seq0) & (late <= seq1)).sum())
+    n_loop = seq1 - seq0 + 1
+    print(f"control loop: C4G seq {seq0}..{seq1} ({n_loop} cycles), replies late at the controller (> 2 ms) "
+          f"{late_in_loop} ({100.0 * late_in_loop / n_loop:.2f} %); outside the loop (start-up, shut-down) "
+          f"{late.size - late_in_loop}")
+    et = np.array(est_stats.get("times") or [math.nan]) * 1e3
+    print(f"estimation ({ESTIMATION_MODE}): {est_stats.get('estimates')} estimates from {est_stats.get('frames')} "
+          f"frames, step {np.median(et):.1f} ms median, {et.max():.1f} ms max; init failures "
+          f"{est_stats.get('init_failures')}; control ticks {len(rows)}, "
           f"commands rejected {control.commands_rejected}; holds {dict(controller.status.holds)}")
     assert arm_fault is None and arm_state is LifecycleState.ACTIVE, arm_fault
     assert final["c4g"]["validation_failures"] == 0, final["c4g"]["failures"]
     assert final["c4g"]["exit_reason"] == "exit"
-    assert estimation.seq > 20
+    assert est_stats["estimates"] > 20
     assert hold_t, f"never reached the hold (phases {sorted(set(r[1] for r in rows))})"
     # the hold window: its last 0.6 s, on the driver's clock (shared with the hardware's truth stamps)
     h1 = hold_t[-1]
@@ -248,4 +421,7 @@ def test_contact_loop_over_the_wire():
     assert final["rate_hz"] > 700
     assert final["late_cycles"] < 0.1 * final["cycles"]
     assert final["c4g"]["missing_replies"] < 0.02 * final["cycles"]
+    # with SCHED_FIFO on both sides this is the VM's floor (~0.1 %); without it the shared cores dominate
+    fifo = rig.realtime.get("c4g_responder") == "ok" and (final.get("realtime") or {}).get("c4g_loop") == "ok"
+    assert late_in_loop < (0.05 if fifo else 0.3) * n_loop
     assert math.isfinite(f_true.mean())
