@@ -36,8 +36,12 @@ are recorded with the cycle's wall-clock stamp and returned in the final report 
 Command line (prints one JSON line ``{"event": "ready", ...}`` with the ports, then
 ``{"event": "final", ...}`` with the counters; a line ``stop`` on stdin stops it early)::
 
-    python -m sim_backend.hardware --c4g-port P [--seconds S] [--scenario FILE.toml] [--no-render]
-                                   [--zenoh-port Z] [--robot NAME]
+    python -m sim_backend.hardware --c4g-port P [--seconds S (<= 600)] [--scenario FILE.toml] [--no-render]
+                                   [--zenoh-port Z] [--robot NAME] [--rt-priority N] [--strict]
+
+``--rt-priority N`` puts the 1 ms loop and the RDT sender under ``SCHED_FIFO`` where permitted (measured
+here: late cycles ~1 % → ~0.1 %, p99 lateness ~1.3 ms → ~30 µs); ``--strict`` makes the emulated controller
+leave open mode at the first reply later than 2 ms, like the real C4G (default: count and go on).
 
 The Net F/T emulator binds ephemeral RDT / HTTP ports (reported in the ready line; ``--netft-port`` only
 accepts 0). Programmatic: :func:`start_hardware_process` (a subprocess; returns a :class:`HardwareProcess`
@@ -58,6 +62,8 @@ import threading
 import time
 
 import numpy as np
+
+from drivers.emulators.c4g_emulator import C4GEmulator
 
 __all__ = ["SimHardware", "WorldC4G", "HardwareProcess", "start_hardware_process", "build_world", "set_fifo", "main"]
 
@@ -108,93 +114,83 @@ def build_world(scn, render: bool = True):
 
 
 # ------------------------------------------------------------------------------------------------ C4G
-def _make_world_c4g_class():
-    from drivers.emulators.c4g_emulator import C4GEmulator
+class WorldC4G(C4GEmulator):
+    """The C4G emulator with the MuJoCo world as its servo and mechanics (see the module docstring)."""
 
-    class _WorldC4G(C4GEmulator):
-        """The C4G emulator with the MuJoCo world as its servo and mechanics (see the module docstring)."""
+    def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
+                 late_threshold_us: float = 500.0, **kw):
+        w = hardware.world
+        kw.setdefault("record_truth", False)
+        super().__init__(port, q0=[float(x) for x in w.q()], tau_s=1e-3, **kw)
+        self.alpha = 1.0  # the base's servo line becomes "q = q_target": fed with the world's q below
+        self.hw = hardware
+        self.spin_ns = int(spin_us * 1e3)
+        self.late_ns = int(late_threshold_us * 1e3)
+        self.period_ns = int(round(self.period_s * 1e9))
+        self.steps_per_cycle = max(1, int(round(self.period_s / w.m.opt.timestep)))
+        self._t0 = None
+        self._k0 = 0
+        self._overruns_seen = 0
+        self._lateness = np.zeros(1 << 16, dtype=np.int64)
+        self._n_lat = 0
+        self.stats.update(late_cycles=0, skipped_cycles=0, max_lateness_us=0.0, cycle_work_us_max=0.0)
 
-        def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
-                     late_threshold_us: float = 500.0, **kw):
-            w = hardware.world
-            kw.setdefault("record_truth", False)
-            super().__init__(port, q0=[float(x) for x in w.q()], tau_s=1e-3, **kw)
-            self.alpha = 1.0  # the base's servo line becomes "q = q_target": fed with the world's q below
-            self.hw = hardware
-            self.spin_ns = int(spin_us * 1e3)
-            self.late_ns = int(late_threshold_us * 1e3)
-            self.period_ns = int(round(self.period_s * 1e9))
-            self.steps_per_cycle = max(1, int(round(self.period_s / w.m.opt.timestep)))
-            self._t0 = None
-            self._k0 = 0
-            self._overruns_seen = 0
-            self._lateness = np.zeros(1 << 16, dtype=np.int64)
-            self._n_lat = 0
-            self.stats.update(late_cycles=0, skipped_cycles=0, max_lateness_us=0.0, physics_us_max=0.0)
+    def new_stream(self) -> None:
+        super().new_stream()
+        self._t0 = None
 
-        def new_stream(self) -> None:
-            super().new_stream()
-            self._t0 = None
-
-        def pump(self, until_ns: int) -> None:
-            # sleep (select) until spin_us before the deadline, then spin on a non-blocking receive
-            super().pump(until_ns - self.spin_ns)
-            sock, buf = self.sock, self._rbuf
-            while time.monotonic_ns() < until_ns:
-                try:
-                    n, _ = sock.recvfrom_into(buf)
-                except (BlockingIOError, InterruptedError):
-                    continue
-                except OSError:
-                    return
-                self._handle_reply(memoryview(buf)[:n], time.monotonic_ns())
-
-        def build(self, k: int):
-            now = time.monotonic_ns()
-            st = self.stats
-            if self._t0 is None:
-                self._t0, self._k0 = now, k
-            elif st["overruns"] != self._overruns_seen:  # the base resynchronised its schedule
-                self._overruns_seen = st["overruns"]
-                due = self._t0 + (k - self._k0) * self.period_ns
-                st["skipped_cycles"] += max(0, (now - due) // self.period_ns)
-                self._t0, self._k0 = now, k
-            lateness = now - (self._t0 + (k - self._k0) * self.period_ns)
-            if lateness > self.late_ns:
-                st["late_cycles"] += 1
-            if lateness > st["max_lateness_us"] * 1e3:
-                st["max_lateness_us"] = lateness / 1e3
-            self._lateness[self._n_lat % self._lateness.size] = lateness
-            self._n_lat += 1
-            # the world is the servo: set-point = the last accepted mode-4 targets (joint space)
-            t_ph = time.perf_counter()
-            target = self.q_target
-            self.hw.step_world(target, self.steps_per_cycle, now)
-            q = self.hw.world.d.qpos[self.hw.world.qpos_slice].tolist()
-            self.q_target = q  # with alpha = 1 the base's servo line sets self.q = q (and qd by difference)
+    def pump(self, until_ns: int) -> None:
+        # sleep (select) until spin_us before the deadline, then spin on a non-blocking receive
+        super().pump(until_ns - self.spin_ns)
+        sock, buf = self.sock, self._rbuf
+        while time.monotonic_ns() < until_ns:
             try:
-                out = super().build(k)
-            finally:
-                self.q_target = target
-            dt = (time.perf_counter() - t_ph) * 1e6
-            if dt > st["physics_us_max"]:
-                st["physics_us_max"] = dt
-            return out
+                n, _ = sock.recvfrom_into(buf)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                return
+            self._handle_reply(memoryview(buf)[:n], time.monotonic_ns())
 
-        def lateness_percentiles_us(self) -> dict:
-            n = min(self._n_lat, self._lateness.size)
-            if n == 0:
-                return {}
-            x = np.sort(self._lateness[:n]) / 1e3
-            return {"p50": float(x[n // 2]), "p99": float(x[int(0.99 * (n - 1))]),
-                    "p999": float(x[int(0.999 * (n - 1))]), "max": float(x[-1])}
+    def build(self, k: int):
+        now = time.monotonic_ns()
+        st = self.stats
+        if self._t0 is None:
+            self._t0, self._k0 = now, k
+        elif st["overruns"] != self._overruns_seen:  # the base resynchronised its schedule
+            self._overruns_seen = st["overruns"]
+            due = self._t0 + (k - self._k0) * self.period_ns
+            st["skipped_cycles"] += max(0, (now - due) // self.period_ns)
+            self._t0, self._k0 = now, k
+        lateness = now - (self._t0 + (k - self._k0) * self.period_ns)
+        if lateness > self.late_ns:
+            st["late_cycles"] += 1
+        if lateness > st["max_lateness_us"] * 1e3:
+            st["max_lateness_us"] = lateness / 1e3
+        self._lateness[self._n_lat % self._lateness.size] = lateness
+        self._n_lat += 1
+        # the world is the servo: set-point = the last accepted mode-4 targets (joint space)
+        t_ph = time.perf_counter()
+        target = self.q_target
+        self.hw.step_world(target, self.steps_per_cycle, now)
+        q = self.hw.world.d.qpos[self.hw.world.qpos_slice].tolist()
+        self.q_target = q  # with alpha = 1 the base's servo line sets self.q = q (and qd by difference)
+        try:
+            out = super().build(k)
+        finally:
+            self.q_target = target
+        dt = (time.perf_counter() - t_ph) * 1e6
+        if dt > st["cycle_work_us_max"]:
+            st["cycle_work_us_max"] = dt
+        return out
 
-    return _WorldC4G
-
-
-def WorldC4G(*a, **kw):  # noqa: N802 - a factory so that importing this module does not import the drivers
-    """Construct the world-driven C4G controller emulator (class created lazily)."""
-    return _make_world_c4g_class()(*a, **kw)
+    def lateness_percentiles_us(self) -> dict:
+        n = min(self._n_lat, self._lateness.size)
+        if n == 0:
+            return {}
+        x = np.sort(self._lateness[:n]) / 1e3
+        return {"p50": float(x[n // 2]), "p99": float(x[int(0.99 * (n - 1))]),
+                "p999": float(x[int(0.999 * (n - 1))]), "max": float(x[-1])}
 
 
 # ------------------------------------------------------------------------------------------------ camera
@@ -277,7 +273,8 @@ class SimHardware:
 
     def __init__(self, c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                  robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
-                 truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0):
+                 truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0, strict: bool = False,
+                 c4g_kw: dict | None = None):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
@@ -316,6 +313,8 @@ class SimHardware:
         self._stop_requested = False
         self.rt_priority = int(rt_priority)
         self.realtime: dict = {}
+        # strict: leave open mode at the first reply later than 2 ms or missing, as the real controller does
+        self.c4g_kw = dict(c4g_kw or {}, strict=bool(strict))
 
     # --- per cycle (called by the C4G loop) -------------------------------------------------------
     def _ft_reading(self) -> np.ndarray:
@@ -389,7 +388,7 @@ class SimHardware:
             info["zenoh_endpoint"] = ep
             info["camera"] = payload
         self.c4g = WorldC4G(self.c4g_port, self, host=self.host, seconds=self.seconds, spin_us=self.spin_us,
-                            late_threshold_us=self.late_threshold_us)
+                            late_threshold_us=self.late_threshold_us, **self.c4g_kw)
         if self._stop_requested:
             self.c4g.stop("stop_requested")
         self.info = info
@@ -604,6 +603,7 @@ def main(argv=None) -> int:
     ap.add_argument("--spin-us", type=float, default=150.0)
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the 1 ms loop and the RDT sender (0: off; where permitted)")
+    ap.add_argument("--strict", action="store_true", help="leave open mode at the first late/missing reply")
     ap.add_argument("--stdin-control", action="store_true", help="stop on a 'stop' line or EOF on stdin")
     ap.add_argument("--truth", action="store_true", help="keep the ground-truth series in the CLI's final line")
     a = ap.parse_args(argv)
@@ -611,7 +611,8 @@ def main(argv=None) -> int:
         ap.error("--netft-port: the Net F/T emulator binds ephemeral ports; pass 0 and read them from the ready line")
     scenario = json.loads(a.scenario_json) if a.scenario_json else a.scenario
     hw = SimHardware(a.c4g_port, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
-                     zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority)
+                     zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority,
+                     strict=a.strict)
     info = hw.start()
     print(json.dumps({"event": "ready", **info}), flush=True)
     if a.stdin_control:

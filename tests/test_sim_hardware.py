@@ -307,14 +307,18 @@ class _EstimatorRunner:
 
 
 @pytest.mark.slow
-def test_contact_loop_over_the_wire():
+def test_contact_loop_over_the_wire(record_property):
     """Real drivers + ControlTask (controller built as lockstep builds it) + EstimationTask on rendered frames,
     paced by the C4G driver's wait_state(), against the hardware process: approach, press 2 cm, hold 1 s.
 
-    The estimation task runs in a thread of this process (it takes ~2–15 ms a frame on this machine: inline it
-    would make the C4G replies late every frame; a thread lets the control loop go on while numpy/OpenCV
-    release the GIL). Its estimate is handed to the control task through a one-slot box, gated as lockstep
-    gates it (after the tare and the settle time)."""
+    The estimation task (4–15 ms a frame here, ~0.2 s for the PnP initialisation) runs in its own process by
+    default: inline it would block the control loop for whole cycles every frame, and in a thread of this
+    process the GIL delays the C4G driver's responder (measured: 5–8 % of the loop's replies later than 2 ms
+    at the controller in a thread, 0.02–0.2 % in a process, both with SCHED_FIFO). The process builds its
+    EstimationTask as lockstep does, subscribes to the frames itself, receives the control rows (t, p_tip,
+    h_e, contact) in 10 ms batches over a pipe and sends each estimate back; the control loop takes the
+    newest one, gated as lockstep gates it (after the tare and the settle time).
+    ``PBVIC_TEST_ESTIMATION=thread`` runs the thread variant instead."""
     scn = _scenario()
     world, _, control_sim, estimation, _, _ = build_experiment(scn, render=False)
     controller = control_sim.controller
@@ -397,6 +401,10 @@ def test_contact_loop_over_the_wire():
           f"frames, step {np.median(et):.1f} ms median, {et.max():.1f} ms max; init failures "
           f"{est_stats.get('init_failures')}; control ticks {len(rows)}, "
           f"commands rejected {control.commands_rejected}; holds {dict(controller.status.holds)}")
+    for key in ("cycles", "rate_hz", "late_cycles", "skipped_cycles"):
+        record_property(f"hardware_{key}", final[key])
+    record_property("controller_late_replies_in_loop", late_in_loop)
+    record_property("driver_app_late", (arm_stats or {}).get("app_late"))
     assert arm_fault is None and arm_state is LifecycleState.ACTIVE, arm_fault
     assert final["c4g"]["validation_failures"] == 0, final["c4g"]["failures"]
     assert final["c4g"]["exit_reason"] == "exit"
