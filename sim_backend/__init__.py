@@ -10,7 +10,6 @@ _os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sim_backend.camera import TrueCamera, true_camera
 from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque
-from sim_backend.hardware import HardwareProcess, SimHardware, start_hardware_process
 from sim_backend.servo import JointServo, ServoConfig
 from sim_backend.world import CameraConfig, CameraPlacement, FTConfig, SimWorld, WorldConfig
 
