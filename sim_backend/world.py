@@ -528,6 +528,23 @@ class SimWorld:
             tau += np.cross(c.pos - p_tip, fw_on_tip)
         return f, tau
 
+    def true_contact_force(self, out: np.ndarray) -> np.ndarray:
+        """The force part of :meth:`true_contact_wrench`, written into ``out`` (3,): the per-step ground
+        truth of the lockstep runner, without the torque's cross products."""
+        out[:] = 0.0
+        d = self.d
+        if d.ncon == 0:
+            return out
+        tip = self.tip_geom
+        for i, c in self._tip_contacts():
+            mujoco.mj_contactForce(self.m, d, i, self._f6)
+            fw = self._f6[:3] @ c.frame.reshape(3, 3)  # = frameᵀ f, the force geom1 exerts on geom2
+            if c.geom1 == tip:
+                out -= fw
+            else:
+                out += fw
+        return out
+
     def contact_depth(self) -> float:
         """Penetration of the tool sphere into the object [m] from the geometry (≥ 0 inside, < 0 gap)."""
         p_tip = self.d.site_xpos[self.tip_site]

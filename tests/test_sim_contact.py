@@ -112,3 +112,21 @@ def test_contact_damping_override():
     sl = slice(first + 150, n_move - 20)
     np.testing.assert_allclose(f[sl], K * depth[sl] + 500.0 * rate[sl], rtol=0.06)
     assert f[-1] == pytest.approx(K * depth[-1], rel=0.02)
+
+
+def test_true_contact_force_equals_the_force_of_the_wrench():
+    import numpy as np
+
+    from sim_backend import SimWorld, WorldConfig
+
+    w = SimWorld(WorldConfig())
+    out = np.zeros(3)
+    assert np.all(w.true_contact_force(out) == 0.0)  # free space
+    q, _ = w.ik(w.object_T(0.0)[:3, 3] + np.array([0, 0, 0.008]), w.tip_pose()[1], w.home_q)
+    w.reset(q)
+    w.servo.reset(q)
+    for _ in range(300):
+        w.step()
+    f, _ = w.true_contact_wrench()
+    assert np.linalg.norm(f) > 10.0
+    assert np.allclose(w.true_contact_force(out), f, atol=1e-9)

@@ -225,8 +225,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             hold_end = t
         f_s[k] = wp.f_s_comp
         m_s[k] = wp.m_s_comp
-        fc, _ = world.true_contact_wrench()
-        f_true[k] = fc
+        fc = world.true_contact_force(f_true[k])
         q_log[k] = qpos
         p_tip_log[k] = tip_xpos
         fl = fc.tolist()
