@@ -192,6 +192,7 @@ class Arm(Device):
     clocked: bool = False
     #: cycle period of the arm's controller [s]
     period_s: float = 0.001
+    stale_after_s: float = 0.002  # two 1 ms cycles
 
     @abc.abstractmethod
     def read(self) -> JointState:
@@ -211,6 +212,7 @@ class ForceTorqueSensor(Device):
     """Six-axis force/torque sensor; ``read`` gives the raw sensor-frame wrench (see WrenchSample)."""
 
     rate_hz: float = 1000.0
+    stale_after_s: float = 0.003  # three 1 kHz samples
 
     @abc.abstractmethod
     def read(self) -> WrenchSample:
@@ -228,6 +230,7 @@ class FrameGrabber(Device):
     width: int = 640
     height: int = 480
     rate_hz: float = 26.0
+    stale_after_s: float = 0.1  # 2.5 frame periods at 26 Hz
 
     @abc.abstractmethod
     def read(self) -> CameraFrame:
