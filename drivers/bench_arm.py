@@ -81,8 +81,9 @@ def _one(kind: str, seconds: float) -> dict:
 
 
 def bench_arm_drivers(seconds: float = 2.0) -> dict:
-    """Round-trip percentiles [µs] of one read+write cycle per driver (C4G at 1 ms, RSI at 4 ms)."""
-    return {"c4g": _one("c4g", seconds), "rsi": _one("rsi", seconds)}
+    """Round-trip percentiles [µs] of one read+write cycle per driver (C4G at 1 ms, RSI at 4 ms). RSI runs
+    four times as long, so that both figures rest on the same number of cycles."""
+    return {"c4g": _one("c4g", seconds), "rsi": _one("rsi", 4.0 * seconds)}
 
 
 if __name__ == "__main__":
