@@ -194,8 +194,8 @@ class WorldC4G(C4GEmulator):
 
 
 # ------------------------------------------------------------------------------------------------ camera
-def _camera_worker(conn, world_cfg, q_home, endpoint: str, robot: str) -> None:
-    """Camera process: render the newest snapshot, publish it over Zenoh."""
+def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str) -> None:
+    """Camera process: render the newest snapshot (from ``conn``), publish it over Zenoh; status to ``out``."""
     try:
         os.nice(5)
     except OSError:
@@ -217,7 +217,7 @@ def _camera_worker(conn, world_cfg, q_home, endpoint: str, robot: str) -> None:
         pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint]))
         m, d = world.m, world.d
         nq = m.nq
-        conn.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason}))
+        out.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason}))
         while True:
             try:
                 msg = conn.recv_bytes()
@@ -253,7 +253,7 @@ def _camera_worker(conn, world_cfg, q_home, endpoint: str, robot: str) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the parent
         stats["error"] = repr(exc)
         try:
-            conn.send(("error", repr(exc)))
+            out.send(("error", repr(exc)))
         except Exception:  # noqa: BLE001
             pass
     finally:
@@ -261,7 +261,7 @@ def _camera_worker(conn, world_cfg, q_home, endpoint: str, robot: str) -> None:
             stats.update({f"pub_{k}": int(v) for k, v in pub.stats.items()})
             pub.close()
         try:
-            conn.send(("final", stats))
+            out.send(("final", stats))
         except Exception:  # noqa: BLE001
             pass
 
@@ -305,6 +305,8 @@ class SimHardware:
         self._cam_proc = None
         self._cam_seq = 0
         self.snapshots_sent = 0
+        self.snapshots_blocked = 0
+        self._cam_status = None
         self.truth_every = max(1, int(truth_period_ms))
         self.truth: list = []
         self.netft = None
@@ -348,8 +350,10 @@ class SimHardware:
         try:
             self._cam_conn.send_bytes(_SNAP_HDR.pack(self._cam_seq, int(t_ns), float(self.world.time)) + body.tobytes())
             self.snapshots_sent += 1
+        except BlockingIOError:
+            self.snapshots_blocked += 1  # the worker is far behind: this exposure is lost
         except (OSError, ValueError):
-            self._cam_conn = None
+            self._cam_conn = None  # the worker is gone
 
     def wrench_now(self, t: float = 0.0):
         return self._wrench
@@ -373,18 +377,24 @@ class SimHardware:
             ep = f"tcp/{self.host}:{port}"
             os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe: one render thread, not one per core
             ctx = mp.get_context("spawn")
-            parent, child = ctx.Pipe(duplex=True)
-            self._cam_proc = ctx.Process(target=_camera_worker, args=(child, self.world.cfg, list(self.q_home), ep,
-                                                                      self.robot), daemon=True, name="sim-camera")
+            # two one-way pipes: snapshots (one write of ~130 B < PIPE_BUF: atomic, so the write end can be
+            # non-blocking: a stuck worker costs dropped snapshots, never a stalled 1 ms loop) and status back
+            snap_r, snap_w = ctx.Pipe(duplex=False)
+            stat_r, stat_w = ctx.Pipe(duplex=False)
+            self._cam_proc = ctx.Process(target=_camera_worker, args=(snap_r, stat_w, self.world.cfg,
+                                                                      list(self.q_home), ep, self.robot),
+                                         daemon=True, name="sim-camera")
             self._cam_proc.start()
-            child.close()
-            if not parent.poll(60.0):
+            snap_r.close()
+            stat_w.close()
+            if not stat_r.poll(60.0):
                 raise RuntimeError("camera worker did not start within 60 s")
-            kind, payload = parent.recv()
+            kind, payload = stat_r.recv()
             if kind != "ready":
                 raise RuntimeError(f"camera worker failed: {payload}")
-            self._cam_conn = parent
-            self._cam_final_conn = parent
+            os.set_blocking(snap_w.fileno(), False)
+            self._cam_conn = snap_w
+            self._cam_status = stat_r
             info["zenoh_endpoint"] = ep
             info["camera"] = payload
         self.c4g = WorldC4G(self.c4g_port, self, host=self.host, seconds=self.seconds, spin_us=self.spin_us,
@@ -419,19 +429,25 @@ class SimHardware:
             c4g_res.pop(key, None)
         late_keys = c4g_res.pop("late_keys", [])
         cam = None
-        conn = getattr(self, "_cam_final_conn", None)
-        if conn is not None:
-            self._cam_conn = None
+        snap, stat = self._cam_conn, self._cam_status
+        self._cam_conn = None
+        if snap is not None:
             try:
-                conn.send_bytes(b"")
+                snap.send_bytes(b"")  # end of stream (closing it below gives EOF if this did not fit)
+            except OSError:
+                pass
+            snap.close()
+        if stat is not None:
+            try:
                 deadline = time.monotonic() + 10.0
-                while time.monotonic() < deadline and conn.poll(max(0.0, deadline - time.monotonic())):
-                    kind, payload = conn.recv()
+                while time.monotonic() < deadline and stat.poll(max(0.0, deadline - time.monotonic())):
+                    kind, payload = stat.recv()
                     if kind == "final":
                         cam = payload
                         break
             except (EOFError, OSError):
                 pass
+        if self._cam_proc is not None:
             self._cam_proc.join(5.0)
             if self._cam_proc.is_alive():
                 self._cam_proc.kill()
@@ -458,6 +474,7 @@ class SimHardware:
             "netft": netft,
             "camera": cam,
             "snapshots_sent": self.snapshots_sent,
+            "snapshots_blocked": self.snapshots_blocked,
             "truth_fields": ["t_ns", "t_sim_s", "fx", "fy", "fz", "depth_m"],
             "truth": self.truth,
         }
