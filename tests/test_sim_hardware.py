@@ -20,9 +20,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-pytest.importorskip("zenoh")
-pytest.importorskip("mujoco")
-
 from drivers.c4g import C4GArm  # noqa: E402
 from drivers.netft import NetFTSensor  # noqa: E402
 from drivers.zenoh_frames import ZenohFrameGrabber, zenoh_config  # noqa: E402
