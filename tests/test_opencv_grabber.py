@@ -203,10 +203,9 @@ def test_missing_csv_corrupt_file_and_gstreamer(tmp_path):
         OpenCVGrabber(pattern, timestamps_csv=str(tmp_path / "back.csv")).configure()
     g = OpenCVGrabber("videotestsrc ! videoconvert ! appsink")
     assert g.kind == "gstreamer"
-    if gstreamer_available():  # pragma: no cover - not the pip wheel
-        pytest.skip("this OpenCV build has GStreamer")
-    with pytest.raises(CaptureConfigError, match="GStreamer"):
-        g.configure()
+    if not gstreamer_available():  # the pip wheel: a pipeline is a clear configuration error
+        with pytest.raises(CaptureConfigError, match="GStreamer"):
+            g.configure()
     with pytest.raises(CaptureConfigError):
         OpenCVGrabber("x.avi", playback="sometimes")
 

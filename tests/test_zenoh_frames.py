@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh  # noqa: F401
 
 from drivers import frames_codec as codec  # noqa: E402
 from drivers.zenoh_frames import (  # noqa: E402
