@@ -79,9 +79,9 @@ class SimArm(Arm):
             return self._last
         d = w.d
         q = d.qpos[w.qpos_slice].copy()
-        q.flags.writeable = False
+        q.setflags(write=False)
         dq = d.qvel[w.dof_slice].copy()
-        dq.flags.writeable = False
+        dq.setflags(write=False)
         st = JointState(w.time_ns, w.steps, Status.OK, q, dq)
         self._last = st
         self.counters.received += 1
@@ -166,7 +166,14 @@ class SimForceTorque(ForceTorqueSensor):
         self.saturated = np.zeros(6, dtype=bool)
         self._lost = WrenchSample(-1, -1, Status.LOST, frozen_array(np.full(3, np.nan)), frozen_array(np.full(3, np.nan)))
         self._seq = 0
+        self._any_saturated = False  # saturated[] holds a True somewhere (cleared only then)
+        # Noise is drawn in blocks: the Generator fills element by element, so a (k, 6) block holds exactly
+        # the values k calls of standard_normal(6) would give (same sequence per seed), for one call per k.
+        self._noise = np.empty((self._NOISE_BLOCK, 6))
+        self._noise_i = self._NOISE_BLOCK
         self.counters.extra.update(saturated=0, dropout_reads=0)
+
+    _NOISE_BLOCK = 1000
 
     def true_wrench_s(self) -> np.ndarray:
         """Noise-free, bias-free reading (6,) at the current step (sign as in the class docstring)."""
@@ -203,21 +210,30 @@ class SimForceTorque(ForceTorqueSensor):
             return self._last
         x = np.subtract(self._offset, w.d.sensordata[self._fa:self._fa + 6])  # = −raw + bias − tare
         if self._noisy:
-            x += self._rng.standard_normal(6) * self._sig
+            i = self._noise_i
+            if i == self._NOISE_BLOCK:
+                nb = self._noise
+                self._rng.standard_normal(out=nb)
+                nb *= self._sig  # row-wise, the same products as standard_normal(6) * sig
+                i = 0
+            x += self._noise[i]
+            self._noise_i = i + 1
         status = Status.OK
-        saturated = False
-        for v, r in zip(x.tolist(), self._range_l):
-            if v > r or v < -r:
-                saturated = True
-                break
-        if saturated:
+        xl = x.tolist()
+        r0, r1, r2, r3, r4, r5 = self._range_l
+        a0, a1, a2, a3, a4, a5 = xl
+        # NaN compares false, as in the per-axis test
+        if (a0 > r0 or a0 < -r0 or a1 > r1 or a1 < -r1 or a2 > r2 or a2 < -r2
+                or a3 > r3 or a3 < -r3 or a4 > r4 or a4 < -r4 or a5 > r5 or a5 < -r5):
             np.greater(np.abs(x), self._range, out=self.saturated)
             np.clip(x, -self._range, self._range, out=x)
             status = Status.ERROR
             self.counters.extra["saturated"] += 1
-        else:
+            self._any_saturated = True
+        elif self._any_saturated:
             self.saturated[:] = False
-        x.flags.writeable = False
+            self._any_saturated = False
+        x.setflags(write=False)
         self._seq += 1
         s = WrenchSample(now, self._seq, status, x[:3], x[3:])
         self._last = s

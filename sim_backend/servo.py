@@ -125,6 +125,8 @@ class JointServo:
         self._dt = float(m.opt.timestep)
         #: anti-windup bound of z [rad]: the integral alone may not ask for more than the torque limit
         self._zmax = np.asarray(cfg.torque_limits, dtype=float) / self.kv
+        # d.ctrl of the arm's actuators as a view bound once (None: not contiguous, index every step)
+        self._ctrl = d.ctrl[self._act] if isinstance(self._act, slice) else None
 
     # --- set-point pipeline -------------------------------------------------------------------------
     def set_target(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
@@ -164,6 +166,8 @@ class JointServo:
             np.multiply(z, 1.0 / (self.kp * self._ti), out=u)
             u += r
             d.ctrl[self._act] = u
+        elif self._ctrl is not None:
+            self._ctrl[:] = r
         else:
             self.d.ctrl[self._act] = r
 

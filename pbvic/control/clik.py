@@ -131,6 +131,7 @@ class Clik:
         self._dq_l = [0.0] * n
         self._B = np.zeros((6, 7), order="F")
         self._B[:, 1:] = np.diag([1.0, 1.0, 1.0, 1.0 / ell, 1.0 / ell, 1.0 / ell])
+        self._B0 = self._B[:, 0]
         self.q_c = np.zeros(n)
         self._q_l = [0.0] * n  # float mirror of q_c for the per-joint clamping
         self.sigma_min = float("nan")
@@ -185,8 +186,20 @@ class Clik:
         if tr > r00 and tr > r11 and tr > r22:
             s = 2.0 * math.sqrt(1.0 + tr)
             ew, ex, ey, ez = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-        else:
-            ew, ex, ey, ez = rot_to_quat_floats(((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)))
+        else:  # rot_to_quat_floats, inlined: this branch is the common one for a tool pointing down
+            if r00 >= r11 and r00 >= r22:
+                s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300))
+                ew, ex, ey, ez = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+            elif r11 >= r22:
+                s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300))
+                ew, ex, ey, ez = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+            else:
+                s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300))
+                ew, ex, ey, ez = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+            if ew < 0.0:
+                ew, ex, ey, ez = -ew, -ex, -ey, -ez
+            s = 1.0 / math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
+            ew, ex, ey, ez = ew * s, ex * s, ey * s, ez * s
         rw, rx, ry, rz = q_r
         if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
             rw, rx, ry, rz = -rw, -rx, -ry, -rz
@@ -206,14 +219,14 @@ class Clik:
             w_r[1] + ko * eo1,
             w_r[2] + ko * eo2,
         )
-        B = self._B
-        B[:, 0] = v
+        self._B0[:] = v  # column 0 of B (a view bound once)
         lam2 = 0.0
         self.sigma_min = _NAN
-        _, _, X, info = _dgesv(J, B)
+        _, _, X, info = _dgesv(J, self._B)
         if info == 0:
-            qd = X[:, 0].tolist()
-            xs = X.ravel("F")[6:]  # J_s⁻¹, a view (X is Fortran-ordered)
+            xf = X.ravel("F")  # a view (X is Fortran-ordered): q̇, then the columns of J_s⁻¹
+            qd = xf[:6].tolist()
+            xs = xf[6:]
             # the bound 1/‖J_s⁻¹‖_F² does not prove σ_min ≥ ε_s: look closer
             need_eig = float(xs.dot(xs)) * self._eps2 > 1.0
         else:

@@ -224,6 +224,9 @@ class TaskPlanner:
         self.v_d = [0.0, 0.0, 0.0]
         self.w_d = [0.0, 0.0, 0.0]
         self.phase = "wait"
+        self._rot_key = None  # filt_q the cached rotation (and q_d) belong to
+        self._rot = None
+        self._qd_rot = None
         self.s = 0.0  # path coordinate in the current phase
         self.rejected = 0
 
@@ -347,14 +350,19 @@ class TaskPlanner:
             s, sd = 0.0, 0.0
         self.s = s
         u, pi = self._u, P.p_i_o
-        # rotation matrix of the filtered estimate once, then two matrix-vector products
-        qw, qx, qy, qz = qo
-        xx, yy, zz = qx * qx, qy * qy, qz * qz
-        xy, xz, yz = qx * qy, qx * qz, qy * qz
-        wx, wy, wz = qw * qx, qw * qy, qw * qz
-        r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)
-        r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
-        r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+        # rotation matrix of the filtered estimate once, then two matrix-vector products; both it and q_d
+        # are kept while filt_q is the same tuple (the filter rebinds it whenever it moves)
+        if qo is not self._rot_key:
+            qw, qx, qy, qz = qo
+            xx, yy, zz = qx * qx, qy * qy, qz * qz
+            xy, xz, yz = qx * qy, qx * qz, qy * qz
+            wx, wy, wz = qw * qx, qw * qy, qw * qz
+            self._rot = (1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
+                         2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
+                         2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy))
+            self._qd_rot = _qmul(qo, P._q_o_d)
+            self._rot_key = qo
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._rot
         a0, a1, a2 = pi[0] + s * u[0], pi[1] + s * u[1], pi[2] + s * u[2]
         pd = self.p_d
         pd[0] = o[0] + r00 * a0 + r01 * a1 + r02 * a2
@@ -365,5 +373,5 @@ class TaskPlanner:
         vd[0] = r00 * b0 + r01 * b1 + r02 * b2
         vd[1] = r10 * b0 + r11 * b1 + r12 * b2
         vd[2] = r20 * b0 + r21 * b1 + r22 * b2
-        self.q_d[:] = _qmul(qo, P._q_o_d)
+        self.q_d[:] = self._qd_rot
         return self.phase

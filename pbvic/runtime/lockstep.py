@@ -200,42 +200,54 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     bar = _progress(progress, n_ticks)
     wall0 = time.perf_counter()
     stable, reason = True, ""
+    # per-tick logging into Python lists (an append is far cheaper than a numpy row assignment); the
+    # arrays are filled from them once after the loop
+    phase_rows, fs_rows, ms_rows, ptip_rows = [], [], [], []
+    log_phase, log_fs, log_ms, log_ptip = phase_rows.append, fs_rows.append, ms_rows.append, ptip_rows.append
+    cam_read, est_step, tick, wstep = cam.read, estimation.step, control.tick, world.step
+    true_force = world.true_contact_force
+    st = controller.status
     for k in range(n_ticks):
         t = k * dt
         # camera: a new frame is processed at its exposure tick; the estimate reaches the planner next tick
-        frame = cam.read()
+        frame = cam_read()
         if frame.seq != estimation.last_frame_seq:
-            est = estimation.step(frame)
+            est = est_step(frame)
             if est is not None and tared and not wp.tare_pending and t >= t_settle:
                 # the planner starts once the F/T is tared and the filter has had time to converge
                 control.estimate = est
             if est is not None:
                 est_rows.append(_estimate_row(world, surface, est, t))
-        control.tick()
+        tick()
         if not tared and t >= 0.1 and wp.accepted > 0:
             # tare in free space, before the approach (DESIGN: auto-tare on activation), over 0.3 s
             controller.tare(samples=300)
             tared = True
-        world.step()
-        st = controller.status
-        t_log[k] = t
-        phase_log[k] = phase_code.get(st.phase, 0)
-        if st.phase == "hold":
+        wstep()
+        phase = st.phase
+        log_phase(phase_code.get(phase, 0))
+        if phase == "hold":
             hold_start = t if hold_start is None else hold_start
             hold_end = t
-        f_s[k] = wp.f_s_comp
-        m_s[k] = wp.m_s_comp
-        fc = world.true_contact_force(f_true[k])
-        q_log[k] = qpos
-        p_tip_log[k] = tip_xpos
-        fl = fc.tolist()
+        log_fs(wp.f_s_comp.copy())  # the pipeline's lists are updated in place: copy
+        log_ms(wp.m_s_comp.copy())
+        fl = true_force(f_true[k]).tolist()
+        log_ptip(tip_xpos.tolist())
         if not math.isfinite(fl[0] + fl[1] + fl[2]) or abs(fl[0]) + abs(fl[1]) + abs(fl[2]) > f_bound:
             stable, reason = False, f"contact force out of bounds at t = {t:.3f} s"
             n_ticks = k + 1
             break
         if bar is not None and k % 100 == 0:
             bar.update(100)
-    wall = time.perf_counter() - wall0
+    n_done = len(fs_rows)
+    t_log[:n_done] = np.arange(n_done) * dt  # the same products k·dt as in the loop
+    if n_done:
+        phase_log[:n_done] = phase_rows
+        f_s[:n_done] = fs_rows
+        m_s[:n_done] = ms_rows
+        p_tip_log[:n_done] = ptip_rows
+        q_log[:n_done] = qpos  # qpos: a copy taken before the loop (fancy index), as before
+    wall = time.perf_counter() - wall0  # including the fill: the logging's whole cost
     if bar is not None:
         bar.close()
     sl = slice(0, n_ticks)
