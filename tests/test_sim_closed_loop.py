@@ -129,3 +129,14 @@ def test_cli_sim_writes_the_summary_contract(tmp_path):
         assert math.isfinite(e["estimate"][key])
     assert (out / e["figure"]).stat().st_size > 10_000
     assert (out / "estimate_error.png").exists() and (out / "recording.mcap").stat().st_size > 1000
+
+
+def test_recording_holds_the_joint_motion(tmp_path):
+    from pbvic.telemetry.recording import Recorder, read_recording
+
+    scn = short(["vision"], task={"hold_s": 0.2})
+    with Recorder(tmp_path / "r.mcap") as rec:
+        log = run_experiment(scn, recorder=rec, topic_prefix="t", duration_s=3.0)
+    q = np.array([m["q"] for _, _, m in read_recording(tmp_path / "r.mcap", topics=["t/control"])])
+    assert q.shape == (log.t.size, 6)
+    assert np.ptp(q, axis=0).max() > 0.01  # the arm moved to the start pose and down: the joints changed

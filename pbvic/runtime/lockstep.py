@@ -187,7 +187,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     q_log = np.zeros((n_ticks, arm.n_joints))
     p_tip_log = np.zeros((n_ticks, 3))
     tip_xpos = world.d.site_xpos[world.tip_site]
-    qpos = world.d.qpos[world.qpos_adr]
+    qpos = world.d.qpos[world.qpos_slice]  # a view (the arm's joints are contiguous): read every tick
     f_exp = _expected_force(scn)
     f_bound = 10.0 * max(1.0, f_exp)
     est_rows = []
@@ -202,8 +202,9 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     stable, reason = True, ""
     # per-tick logging into Python lists (an append is far cheaper than a numpy row assignment); the
     # arrays are filled from them once after the loop
-    phase_rows, fs_rows, ms_rows, ptip_rows = [], [], [], []
-    log_phase, log_fs, log_ms, log_ptip = phase_rows.append, fs_rows.append, ms_rows.append, ptip_rows.append
+    phase_rows, fs_rows, ms_rows, ptip_rows, q_rows = [], [], [], [], []
+    log_phase, log_fs, log_ms, log_ptip, log_q = (phase_rows.append, fs_rows.append, ms_rows.append,
+                                                  ptip_rows.append, q_rows.append)
     cam_read, est_step, tick, wstep = cam.read, estimation.step, control.tick, world.step
     true_force = world.true_contact_force
     st = controller.status
@@ -233,6 +234,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         log_ms(wp.m_s_comp.copy())
         fl = true_force(f_true[k]).tolist()
         log_ptip(tip_xpos.tolist())
+        log_q(qpos.tolist())
         if not math.isfinite(fl[0] + fl[1] + fl[2]) or abs(fl[0]) + abs(fl[1]) + abs(fl[2]) > f_bound:
             stable, reason = False, f"contact force out of bounds at t = {t:.3f} s"
             n_ticks = k + 1
@@ -246,7 +248,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         f_s[:n_done] = fs_rows
         m_s[:n_done] = ms_rows
         p_tip_log[:n_done] = ptip_rows
-        q_log[:n_done] = qpos  # qpos: a copy taken before the loop (fancy index), as before
+        q_log[:n_done] = q_rows
     wall = time.perf_counter() - wall0  # including the fill: the logging's whole cost
     if bar is not None:
         bar.close()
