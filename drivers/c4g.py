@@ -54,7 +54,7 @@ from drivers.udp_cyclic import (
     CyclicUdpServer,
     Malformed,
     check_host,
-    judged_state,
+    ClockedStateMixin,
     wrap_delta,
 )
 
@@ -250,7 +250,7 @@ def transmission_matrix(axes: list[int], tx_rate, kin_infl) -> np.ndarray:
 _SYNC, _CYCLIC = 0, 1
 
 
-class C4GArm(Arm):
+class C4GArm(ClockedStateMixin, Arm):
     """Comau C4G Open arm in mode 4 (absolute target position + velocity), PC side (UDP server).
 
     Control loop::
@@ -712,20 +712,6 @@ class C4GArm(Arm):
             self.server.close()
 
     # --- real-time surface ---------------------------------------------------------------------------
-    def read(self) -> JointState:
-        return judged_state(self, self._state)
-
-    def wait_state(self, timeout_s: float) -> JointState:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            gen = self._state_gen
-            while self._state_gen == gen:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-        return self.read()
-
     @property
     def commandable(self) -> bool:
         """True when ``write`` is accepted: active, every open axis in mode 4, no exit pending. After a

@@ -34,7 +34,7 @@ import numpy as np
 from pbvic.interfaces import Arm, Clock, LifecycleState
 from pbvic.types import JointCommand, JointState, Status, frozen_array
 
-from drivers.udp_cyclic import NEW, CyclicUdpServer, Malformed, check_host, judged_state
+from drivers.udp_cyclic import NEW, CyclicUdpServer, Malformed, check_host, ClockedStateMixin
 
 __all__ = ["RobPacket", "parse_rob", "format_sen", "parse_sen", "RSIArm", "MAX_RSI_PACKET", "AXES"]
 
@@ -154,7 +154,7 @@ def _limits(x, setting):
     return a
 
 
-class RSIArm(Arm):
+class RSIArm(ClockedStateMixin, Arm):
     """KUKA RSI arm, PC side. Control loop::
 
         arm = RSIArm(port=49152, corr_lower_deg=-5, corr_upper_deg=5)
@@ -330,20 +330,6 @@ class RSIArm(Arm):
         self.server.close()
 
     # --- real-time surface ---------------------------------------------------------------------------
-    def read(self) -> JointState:
-        return judged_state(self, self._state)
-
-    def wait_state(self, timeout_s: float) -> JointState:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            gen = self._state_gen
-            while self._state_gen == gen:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-        return self.read()
-
     def write(self, cmd: JointCommand) -> bool:
         if not (self.state is LifecycleState.ACTIVE and self._streaming and self.start_deg is not None):
             return False

@@ -152,6 +152,25 @@ class CycleCounters:
         return asdict(self)
 
 
+class ClockedStateMixin:
+    """``read`` and ``wait_state`` of a controller-clocked arm driver whose receive thread publishes each
+    new state in ``self._state``, bumps ``self._state_gen`` and notifies ``self._cond``."""
+
+    def read(self):
+        return judged_state(self, self._state)
+
+    def wait_state(self, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            gen = self._state_gen
+            while self._state_gen == gen:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+        return self.read()
+
+
 def judged_state(arm, st):
     """``read()`` of a controller-clocked arm driver: the latest ``JointState`` with its status judged now
     (ERROR in the error state, LOST/STALE by age), the device counters mirrored from the server's.
