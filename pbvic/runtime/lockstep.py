@@ -171,7 +171,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     world, (arm, ft, cam), control, estimation, surface, contact_o = build_experiment(scn, render)
     controller = control.controller
     t_hold_end_nominal, t_end = _task_duration(scn)
-    n_true = None
     if scn.duration_s is not None:
         t_end = scn.duration_s
     if duration_s is not None:
