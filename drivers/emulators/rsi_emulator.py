@@ -86,15 +86,19 @@ class RSIEmulator(CyclicEmulator):
         # RSI's late-packet rule: a packet whose reply has not arrived within one cycle is late (once)
         now = time.monotonic_ns()
         lim = int(self.deadline_s * 1e9)
+        consecutive = self.timeout_mode == "consecutive"
         for key, t in self._sent_t.items():
             if now - t > lim and key not in self._late_marked:
                 self._late_marked.add(key)
                 self.stats["late_packets"] += 1
                 self._consec += 1
+                # a late emulator thread may find several overdue at once: RSI stops at the limit itself
+                if (self._consec if consecutive else self.stats["late_packets"]) >= self.timeout:
+                    break
         if len(self._late_marked) > 5000:
             self._late_marked = {x for x in self._late_marked if x in self._sent_t}
         self.stats["consecutive_late"] = self._consec
-        n_late = self._consec if self.timeout_mode == "consecutive" else self.stats["late_packets"]
+        n_late = self._consec if consecutive else self.stats["late_packets"]
         if n_late >= self.timeout:
             self.stop("rsi_timeout", k)
         setp = [s + a for s, a in zip(self.start, self.ak)]
