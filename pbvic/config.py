@@ -112,6 +112,7 @@ class EstimatorConfig(_Strict):
     contact_model: Literal["constraint", "paper"] = "constraint"
     planner_filter_tau_s: PositiveFloat = 0.3
     planner_filter_order: Annotated[int, Field(ge=1, le=2)] = 2
+    planner_filter_max_speed_m_per_s: NonNegFloat = 0.003
     pixel_variance_px2: PositiveFloat = 2.5
     normal_variance: PositiveFloat = 5e-4
     contact_variance_m2: PositiveFloat = 1e-6

@@ -53,7 +53,8 @@ def test_profile_rejects_bad_params(args):
 
 @pytest.mark.parametrize("kw,name", [(dict(v_c=0.0), "v_c"), (dict(a_c=-1.0), "a_c"), (dict(t_hold=-1.0), "t_hold"),
                                      (dict(tau_filter=float("nan")), "tau_filter"), (dict(p_i_o=(0, 0)), "p_i_o"),
-                                     (dict(R_o_d=np.eye(3) * 2), "R_o_d"), (dict(dt=0.0), "dt")])
+                                     (dict(R_o_d=np.eye(3) * 2), "R_o_d"), (dict(dt=0.0), "dt"),
+                                     (dict(v_filter_max=-0.1), "v_filter_max")])
 def test_planner_params_validated(kw, name):
     with pytest.raises(ValueError, match=name):
         PlannerParams(**kw)
@@ -120,6 +121,35 @@ def test_estimate_filter_time_constant_and_raw_kept():
     for m in (1, 2, 3):
         np.testing.assert_allclose(traj[m * n_tau - 1], step * (1 - math.exp(-m)), rtol=1e-9)
     assert tuple(pl.raw_p) == tuple(step.tolist())
+
+
+def test_estimate_filter_speed_limit():
+    """A jump of the estimate moves the filtered estimate at most at v_filter_max, along the jump's
+    direction, and it still arrives; without a limit the same jump is followed at the filter's own pace."""
+    v_max = 0.003
+    jump = np.array([0.0, 0.006, 0.012])  # 13.4 mm, as the first contact corrects a vision-only estimate
+    fast = []
+    for v in (v_max, 0.0):
+        pl = TaskPlanner(PlannerParams(tau_filter=0.3, filter_order=2, v_filter_max=v, goto=False))
+        pl.set_estimate([0.0, 0.0, 0.0], [1, 0, 0, 0])
+        pl.start(0.0)
+        pl.set_estimate(jump, [1, 0, 0, 0])
+        traj = []
+        for _ in range(8000):
+            pl.filter_step()
+            traj.append(list(pl.filt_p))
+        traj = np.array(traj)
+        speed = np.linalg.norm(np.diff(traj, axis=0), axis=1) / DT
+        fast.append(speed.max())
+        np.testing.assert_allclose(traj[-1], jump, atol=1e-9)  # converged after 8 s
+        if v > 0.0:
+            assert speed.max() <= v_max * (1 + 1e-9)
+            assert pl.filter_limited > 1000  # 13.4 mm at 3 mm/s: most of 4.5 s
+            off_line = traj - np.outer(traj @ jump / (jump @ jump), jump)
+            assert np.abs(off_line).max() < 1e-12  # the limit scales the step, keeps its direction
+        else:
+            assert pl.filter_limited == 0
+    assert fast[1] > 5 * v_max  # the unlimited filter follows much faster
 
 
 def test_orientation_filter_stays_unit_and_converges():

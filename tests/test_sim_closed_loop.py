@@ -81,14 +81,18 @@ def test_ft_dropout_in_contact_holds_the_arm_and_recovers():
 
 @pytest.mark.slow
 def test_paper_damping_bounces_on_an_elastic_surface_and_the_default_does_not():
-    # MATH §6.4: D_p = 26.3 is almost undamped in contact; with the servo's lag it cannot hold the press
+    # MATH §6.4: D_p = 26.3 is almost undamped in contact; with the servo's lag it bounces on a surface with
+    # little damping of its own (300 N·s/m) and cannot hold the press on a nearly elastic one (100 N·s/m)
     results = {}
     for d_p in (26.3, 450.0):
-        scn = short(["vision", "force", "joint"], impedance={"D_p": d_p}, object={"damping_N_s_per_m": 300.0})
-        results[d_p] = summarise(run_experiment(scn))
-    assert not results[26.3]["stable"], results[26.3]["steady_state"]
-    assert results[450.0]["stable"], results[450.0]["unstable_reason"]
-    assert abs(results[450.0]["steady_state"]["force_error_N"]) <= 1.0
+        for c in (300.0, 100.0):
+            scn = short(["vision", "force", "joint"], impedance={"D_p": d_p}, object={"damping_N_s_per_m": c})
+            results[d_p, c] = summarise(run_experiment(scn))
+    assert not results[26.3, 100.0]["stable"], results[26.3, 100.0]["steady_state"]
+    assert results[26.3, 300.0]["contact_losses"] >= results[450.0, 300.0]["contact_losses"] + 2
+    for c in (300.0, 100.0):
+        assert results[450.0, c]["stable"], results[450.0, c]["unstable_reason"]
+        assert abs(results[450.0, c]["steady_state"]["force_error_N"]) <= 1.0
 
 
 def test_shipped_scenarios_parse():
@@ -140,3 +144,16 @@ def test_recording_holds_the_joint_motion(tmp_path):
     q = np.array([m["q"] for _, _, m in read_recording(tmp_path / "r.mcap", topics=["t/control"])])
     assert q.shape == (log.t.size, 6)
     assert np.ptp(q, axis=0).max() > 0.01  # the arm moved to the start pose and down: the joints changed
+
+
+def test_cli_bench_reports_the_simulation_real_time_factors():
+    r = subprocess.run([sys.executable, "-m", "pbvic.cli", "bench", "--quick", "--only", "bench_sim"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["errors"] == {}
+    # rendering costs: the feature-level camera must be the faster of the two
+    assert 0.0 < doc["sim_rtf_render"] < doc["sim_rtf_features"]
+    info = doc["sim_rtf_info"]
+    assert info["scenario"] == "paper/experiment2_fusion" and info["runs"] == 1 and info["python_ref_us"] > 0.0
+    assert "sim_rtf_features" in r.stderr  # the table

@@ -107,6 +107,11 @@ class PlannerParams:
     # 1: first order; 2: two first-order stages of τ/2 each (critically damped, same delay τ, but 40 dB/decade:
     # in stiff contact the estimate's frame-to-frame jitter above the contact mode goes to the force with K_e)
     filter_order: int = 1
+    # speed limit [m/s] on the filtered estimate's translation (0: none). The estimate's correction on the
+    # first contact (the contact rows find the surface some mm off) would otherwise lift the reference
+    # faster than the approach moves it in, and the tool would bounce off; keep it below v_c and above
+    # the object's own speed
+    v_filter_max: float = 0.0
     dt: float = 0.001  # tick period [s]
     # goto phase (from the arm's pose at start() to the approach start)
     goto: bool = True
@@ -122,7 +127,7 @@ class PlannerParams:
             object.__setattr__(self, n, _pos(getattr(self, n), n))
         if self.filter_order not in (1, 2):
             raise ValueError(f"filter_order: expected 1 or 2, got {self.filter_order!r}")
-        for n in ("t_hold", "tau_filter"):
+        for n in ("t_hold", "tau_filter", "v_filter_max"):
             object.__setattr__(self, n, _pos(getattr(self, n), n, allow_zero=True))
         R = np.asarray(self.R_o_d, dtype=float)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
@@ -205,6 +210,8 @@ class TaskPlanner:
         stage_tau = P.tau_filter / P.filter_order
         self._alpha = 1.0 - math.exp(-P.dt / stage_tau) if P.tau_filter > 0.0 else 1.0
         self._two_stage = P.filter_order == 2
+        self._step_max = P.v_filter_max * P.dt if P.v_filter_max > 0.0 else math.inf  # [m per tick]
+        self.filter_limited = 0  # ticks on which the speed limit held the filtered estimate back
         self._mid_p = [0.0, 0.0, 0.0]  # first stage of the second-order filter
         self._mid_q = (1.0, 0.0, 0.0, 0.0)
         self.raw_p = None  # latest raw estimate (kept for logging)
@@ -245,7 +252,8 @@ class TaskPlanner:
             self.has_estimate = True
 
     def filter_step(self) -> None:
-        """One tick of the estimate low-pass (exact first-order discretisation, α = 1 − e^(−dt/τ))."""
+        """One tick of the estimate low-pass (exact first-order discretisation, α = 1 − e^(−dt/τ)); the
+        output's translation moves at most ``v_filter_max·dt`` per tick."""
         if not self.has_estimate:
             return
         a, p, r, rq = self._alpha, self.filt_p, self.raw_p, self.raw_q
@@ -257,9 +265,16 @@ class TaskPlanner:
             if self._mid_q != rq:
                 self._mid_q = _slerp(self._mid_q, rq, a)
             r, rq = m, self._mid_q
-        p[0] += a * (r[0] - p[0])
-        p[1] += a * (r[1] - p[1])
-        p[2] += a * (r[2] - p[2])
+        d0, d1, d2 = a * (r[0] - p[0]), a * (r[1] - p[1]), a * (r[2] - p[2])
+        dd = d0 * d0 + d1 * d1 + d2 * d2
+        lim = self._step_max
+        if dd > lim * lim:
+            k = lim / math.sqrt(dd)
+            d0, d1, d2 = k * d0, k * d1, k * d2
+            self.filter_limited += 1
+        p[0] += d0
+        p[1] += d1
+        p[2] += d2
         q0 = self.filt_q
         if q0 != rq:  # tuples: equal once converged, then slerp is the identity
             self.filt_q = _slerp(q0, rq, a)

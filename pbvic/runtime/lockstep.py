@@ -105,6 +105,7 @@ def _controller(scn: Scenario, world, contact_o: np.ndarray) -> Controller:
         R_o_d=tuple(map(tuple, R_OBJ_TIP)),
         tau_filter=scn.estimator.planner_filter_tau_s,
         filter_order=scn.estimator.planner_filter_order,
+        v_filter_max=scn.estimator.planner_filter_max_speed_m_per_s,
     )
     wrench = WrenchParams(tool_mass=float(tool.mass[0]), tool_com_s=tuple(float(x) for x in tool.ipos),
                           cutoff_hz=scn.ft.filter_cutoff_hz)
