@@ -21,8 +21,13 @@ world is added around it):
   object MuJoCo uses ``A = body_invweight0[tool, 0]``, pose independent (checked by a press in the tests);
   for this arm A = 0.12482, ``solref = -287.086 -34.768``: F/depth = 46 000 N/m within 0.01 % (flat, tilted,
   dome, 1–4 mm). The recipe's damping is a physical contact damper ``B = b·d/((1−d)·A)`` ≈ 5.3 kN·s/m
-  (``SimWorld.contact_damping``; f = k·depth + B·d(depth)/dt while moving), ≈ 4.4× critical for the arm's
-  reflected mass — a dissipation the impedance controller sees; ``contact_damping_nspm`` overrides it;
+  (``SimWorld.contact_damping``; f = k·depth + B·d(depth)/dt in slow motion), ≈ 4.4× critical for the arm's
+  reflected mass — a dissipation the impedance controller sees; ``contact_damping_nspm`` overrides it.
+  In fast transients the soft constraint is *not* that spring-damper: with d = 0.95 the penetration follows
+  MuJoCo's reference dynamics ``r̈ = −b ṙ − s r`` (≈ 2.7 Hz here) and the force is mostly what holds the
+  arm's push, as on a nearly rigid contact that yields slowly. Measured at a 10 mm/s touch-down: 9.4 N at
+  0.58 mm depth (k·depth = 27 N), 5.2 N at 4 µm while the tip recedes. Impact studies would want a small
+  d with a large s instead (not done: the static recipe is what DESIGN.md measured);
 * a fixed camera (``true_cam``) looking at the object from the side of the arm, one directional light plus
   a dim headlight, no shadows, multisampling off.
 
@@ -414,7 +419,7 @@ class SimWorld:
             b = 2.0 * math.sqrt(s * d_imp) / d_imp
         else:
             b = float(self.cfg.contact_damping_nspm) * (1.0 - d_imp) * self.contact_diagA / d_imp
-        #: physical damping of the contact [N·s/m]: f = k·depth + B·d(depth)/dt (slow motion)
+        #: damping of the contact [N·s/m]: f = k·depth + B·d(depth)/dt in slow motion (module docstring)
         self.contact_damping = b * d_imp / ((1.0 - d_imp) * self.contact_diagA)
         self.contact_solref = (-s, -b)
         for pid in self.pair_ids:
