@@ -106,9 +106,12 @@ def test_plain_payloads_seq_gaps_duplicates_restart(pair):
     assert not pub.shm_active and pub.shm_reason == "disabled"
     img = np.arange(48 * 64, dtype=np.uint8).reshape(48, 64)
     sent = [0, 1, 2, 5, 6, 6, 10, 9, 11]  # gaps 2 + 3, one repeat, one out of order
-    for s in sent:
+    # one at a time (the publisher drops under congestion, right for a live camera, so a burst on a loaded
+    # machine may lose frames before the grabber sees them): each arrival is counted as received or duplicate
+    for i, s in enumerate(sent):
         assert pub.publish(img, time.monotonic_ns(), seq=s)
-    assert wait_until(lambda: g.read().seq == 11), g.counters
+        assert wait_until(lambda: g.counters.received + g.counters.duplicates == i + 1, 10.0), g.counters
+    assert g.read().seq == 11
     c = g.counters
     assert c.received == 7 and c.lost == 5 and c.duplicates == 2 and c.dropped_malformed == 0
     assert pub.stats["plain"] == len(sent) and pub.stats["shm"] == 0
