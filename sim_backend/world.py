@@ -26,8 +26,9 @@ world is added around it):
   In fast transients the soft constraint is *not* that spring-damper: with d = 0.95 the penetration follows
   MuJoCo's reference dynamics ``r̈ = −b ṙ − s r`` (≈ 2.7 Hz here) and the force is mostly what holds the
   arm's push, as on a nearly rigid contact that yields slowly. Measured at a 10 mm/s touch-down: 9.4 N at
-  0.58 mm depth (k·depth = 27 N), 5.2 N at 4 µm while the tip recedes. Impact studies would want a small
-  d with a large s instead (not done: the static recipe is what DESIGN.md measured);
+  0.58 mm depth (k·depth = 27 N), 5.2 N at 4 µm while the tip recedes. A smaller d with the same recipe is
+  more spring-like and keeps the static k, but hits harder: at the paper's touch-down d = 0.2 peaks at
+  41 N and d = 0.5 at 16 N, against 13 N here (d = 0.5 also did not bounce); the DESIGN.md recipe stays;
 * a fixed camera (``true_cam``) looking at the object from the side of the arm, one directional light plus
   a dim headlight, no shadows, multisampling off.
 
