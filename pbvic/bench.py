@@ -49,11 +49,11 @@ def bench_sim(quick: bool = False) -> dict:
     for key, render in (("sim_rtf_render", True), ("sim_rtf_features", False)):
         rtf = [run_experiment(scn, render=render, duration_s=seconds).real_time_factor_measured for _ in range(runs)]
         out[key] = float(np.median(rtf))
-    from pbvic.control.bench import _python_ref_us
+    from pbvic.control.bench import python_ref_us
 
     # the interpreter's speed right now (see control_step_us): RTF figures of two machines compare through it
     out["sim_rtf_info"] = {"scenario": "paper/experiment2_fusion", "simulated_s": seconds, "runs": runs,
-                           "python_ref_us": _python_ref_us()}
+                           "python_ref_us": python_ref_us()}
     return out
 
 

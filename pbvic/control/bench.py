@@ -41,7 +41,8 @@ def _setup():
     return ctl, kin, o, q_o
 
 
-def _python_ref_us(n: int = 20000) -> float:
+def python_ref_us(n: int = 20000) -> float:
+    """Speed of this interpreter right now: best of 5 × ``n`` calls of ``sum(range(100))`` [µs per call]."""
     best = float("inf")
     for _ in range(5):
         t0 = time.perf_counter_ns()
@@ -57,7 +58,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     reps, warmup = int(reps), int(warmup)
     if reps < 1 or warmup < 0:
         raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
-    ref_before = _python_ref_us()
+    ref_before = python_ref_us()
     ctl, kin, o, q_o = _setup()
     sense = Kinematics(model=kin.model)
     est = (o, q_o)
@@ -111,7 +112,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
         "cpu_p99": float(np.percentile(cpu_us, 99)),
         # speed reference of this interpreter right now (sum(range(100)), µs; ≈ 0.6–0.8 on an idle modern
         # core), so figures taken under load can be compared
-        "python_ref_us": min(ref_before, _python_ref_us()),
+        "python_ref_us": min(ref_before, python_ref_us()),
         "phase": ctl.status.phase,
         "in_contact": bool(ctl.status.in_contact),
     }
