@@ -112,7 +112,9 @@ class EstimatorConfig(_Strict):
     contact_model: Literal["constraint", "paper"] = "constraint"
     planner_filter_tau_s: PositiveFloat = 0.3
     planner_filter_order: Annotated[int, Field(ge=1, le=2)] = 2
-    planner_filter_max_speed_m_per_s: NonNegFloat = 0.003
+    #: extra speed limit [m/s] on the estimate the planner uses; 0: none (the planner re-plans its path when
+    #: the estimate moves, so the first contact's correction neither lifts the tool nor drags the press)
+    planner_filter_max_speed_m_per_s: NonNegFloat = 0.0
     pixel_variance_px2: PositiveFloat = 2.5
     normal_variance: PositiveFloat = 5e-4
     contact_variance_m2: PositiveFloat = 1e-6
@@ -157,8 +159,11 @@ class ImpedanceConfig(_Strict):
     M_p: Gain = 40.0
     # The paper's D_p = 26.3 leaves the contact mode almost undamped (ζ ≈ 0.01, MATH §6.4); with the
     # simulated servo's lag (≈ 12 Hz position loop, one cycle of delay) the tool bounces at touch-down.
-    # 450 is MATH §6.4's smallest stable value for ~10 ms of loop delay; paper_damping.toml keeps 26.3.
-    D_p: Gain = 450.0
+    # 1000 damps the contact mode to ζ ≈ 0.4 (K_e = 46 kN/m in series with the servo's 1.8·10⁵ N/m, plus K_p,
+    # on M_p = 40): the 10 mm/s touch-down keeps contact even on a surface of little damping of its own
+    # (300 N·s/m), where MATH §6.4's smallest stable value for 10 ms of delay (≈ 452) still bounces off
+    # once. paper_damping.toml keeps 26.3.
+    D_p: Gain = 1000.0
     K_p: Gain = 1020.0
     M_o: Gain = 15.0
     D_o: Gain = 17.4
@@ -184,6 +189,12 @@ class TaskConfig(_Strict):
     hold_s: NonNegFloat = 2.0
     retract: bool = True
     settle_s: NonNegFloat = 0.5  # time at the start pose before the approach (filter convergence)
+    #: the hold begins once the reference is at the target depth in the current estimate and the contact
+    #: force's magnitude has stayed within hold_settle_force_pp_N over hold_settle_window_s
+    hold_settle_force_pp_N: PositiveFloat = 1.0
+    hold_settle_window_s: Annotated[float, Field(ge=0.05, le=5.0, allow_inf_nan=False)] = 0.3
+    #: how long after the approach's nominal end the press may take to settle before the run is a failure
+    hold_wait_max_s: NonNegFloat = 10.0
 
 
 class ServoConfig(_Strict):
@@ -277,11 +288,64 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+#: period of the control tick [s] (the controller and its integrators)
+CONTROL_PERIOD_S = 0.001
+#: what the semi-implicit Euler step of the impedance must resolve: ω·dt (≤ 2 is the stability limit; at 0.5
+#: a period still has 12 steps) and D·dt/M (the share of the velocity that damping removes in one step)
+MAX_OMEGA_DT = 0.5
+MAX_DAMPING_DT = 0.5
+#: the steady press may use this share of the F/T range: touch-down and the approach's overshoot add to it
+MAX_FORCE_SHARE_OF_RANGE = 0.8
+
+
+def _impedance_problems(scn: Scenario) -> list[str]:
+    """What the 1 ms step cannot integrate: per part, ω·dt with the contact stiffness in series (the
+    largest eigenvalue of M⁻¹K), and D·dt/M."""
+    imp, dt = scn.impedance, CONTROL_PERIOD_S
+    k_e = max(scn.object.stiffness_N_per_m, scn.estimator.environment_stiffness_N_per_m)
+    out = []
+    for part, (m, d, k), k_env, unit in (("p", ("M_p", "D_p", "K_p"), k_e, "N/m"), ("o", ("M_o", "D_o", "K_o"), 0.0, "N·m/rad")):
+        M, D, K = (imp.matrix(n) for n in (m, d, k))
+        Minv = np.linalg.inv(M)
+        w2 = float(np.max(np.linalg.eigvals(Minv @ (K + k_env * np.eye(3))).real))
+        wdt = math.sqrt(max(w2, 0.0)) * dt
+        if wdt > MAX_OMEGA_DT:
+            env = f" in contact (ω² = (K + K_e)/M with the contact's K_e = {k_env:g} {unit}, MATH §6.4)" if k_env else ""
+            out.append(f"impedance.{k}: too stiff for the {dt * 1e3:g} ms control step with impedance.{m}: "
+                       f"ω·dt = {wdt:.3g}{env}; the step follows it only for ω·dt ≤ "
+                       f"{MAX_OMEGA_DT:g} (unstable above 2): lower impedance.{k} or raise impedance.{m}")
+        ddt = float(np.max(np.linalg.eigvals(Minv @ D).real)) * dt
+        if ddt > MAX_DAMPING_DT:
+            out.append(f"impedance.{d}: too much damping for the {dt * 1e3:g} ms control step with impedance.{m}: "
+                       f"D·dt/M = {ddt:.3g}, at most {MAX_DAMPING_DT:g} (unstable above 2): lower impedance.{d} "
+                       f"or raise impedance.{m}")
+    return out
+
+
+def _force_problems(scn: Scenario) -> list[str]:
+    kp = float(scn.impedance.matrix("K_p")[2, 2])
+    ke = scn.object.stiffness_N_per_m
+    f = scn.task.depth_m * kp * ke / (kp + ke)
+    limit = MAX_FORCE_SHARE_OF_RANGE * scn.ft.range_force_N
+    if f <= limit:
+        return []
+    return [f"task.depth_m: the press asks for {f:.0f} N (task.depth_m = {scn.task.depth_m:g} m against "
+            f"impedance.K_p in series with object.stiffness_N_per_m), more than the F/T sensor can measure with "
+            f"margin ({MAX_FORCE_SHARE_OF_RANGE:.0%} of ft.range_force_N = {scn.ft.range_force_N:g} N is "
+            f"{limit:.0f} N): reduce task.depth_m or impedance.K_p"]
+
+
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+    """Validate ``data`` into a :class:`Scenario`, then check what no single key can: that the control step
+    integrates the impedance and that the sensor can measure the press."""
     try:
-        return Scenario.model_validate(data)
+        scn = Scenario.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source)) from None
+    problems = _impedance_problems(scn) + _force_problems(scn)
+    if problems:
+        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+    return scn
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -290,6 +354,9 @@ def load_scenario(path: str | Path) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the scenario file: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file (TOML must be UTF-8; byte {exc.start} is not): "
+                          "give a scenario .toml file") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -38,8 +38,11 @@ def main(args) -> int:
     scenarios: list[Scenario] = [load_scenario(p) for p in paths]
 
     from pbvic.report import plot_estimate_errors, plot_force_moment, summarise
-    from pbvic.runtime.lockstep import run_experiment  # imports MuJoCo: only after the configs are valid
+    from pbvic.runtime.lockstep import check_scenario, run_experiment  # imports MuJoCo: after the configs are valid
     from pbvic.telemetry.recording import Recorder
+
+    for p, s in zip(paths, scenarios):  # reach and view in the simulated cell, also before the first run
+        check_scenario(s, str(p))
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

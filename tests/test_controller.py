@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -79,15 +80,18 @@ def test_closed_loop_press_reaches_the_impedance_force():
         forces.append(np.linalg.norm(world.f_contact))
         h_up.append(float(np.asarray(st.h_e) @ world.R_o[:, 2]))
         contact.append(st.in_contact)
-        if n_ticks is None and ctl.planner.started:
-            n_ticks = int((ctl.planner.t_end + 0.3) / DT) + k
+        if n_ticks is None and st.phase == "done":
+            n_ticks = k + 300  # 0.3 s at rest after the task
         k += 1
         t += DT
         if n_ticks is not None and k >= n_ticks:
             break
+        assert t < 60.0, f"the task did not end (phase {st.phase})"
     assert sum(ctl.status.holds.values()) == 0
     seq = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
-    assert seq == ["goto", "approach", "hold", "retract", "done"]
+    # the hold is timed from the target reached and the force settled (a settle phase before it)
+    assert seq == ["goto", "approach", "settle", "hold", "retract", "done"]
+    assert phases.count("hold") == pytest.approx(1000, abs=1)  # t_hold = 1 s, from the settled press
     hold = [i for i, p in enumerate(phases) if p == "hold"]
     f_hold = np.array(forces)[hold]
     expected = 0.05 * 1020.0 * K_E / (1020.0 + K_E)  # 49.9 N, MATH §6.4
@@ -264,3 +268,44 @@ def test_nonfinite_time_holds():
     assert ctl.status.holds["time_invalid"] == 1
     ctl.step("later", Q0, (z, z), None)
     assert ctl.status.holds["time_invalid"] == 2
+
+
+def test_a_nonfinite_state_latches_a_fault_and_holds_the_last_safe_command():
+    """Gains the 1 ms step cannot integrate (the scenario loader refuses them; the library does not): the
+    impedance diverges, the controller latches a fault, holds the last finite command and never raises."""
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(dataclasses.replace(_config(), impedance=ImpedanceParams(K_p=1e9, D_p=1900.0)))
+    last_ok, cmds = None, []
+    for k in range(4000):  # the tip touches the plane after ≈ 1.5 s: the impedance diverges in contact
+        js, ws = world.sense(k * DT)
+        q_cmd = ctl.step(k * DT, js, ws, (o, q_o))
+        assert q_cmd is not None and np.all(np.isfinite(q_cmd))
+        cmds.append(q_cmd)
+        if not ctl.status.fault:
+            last_ok = q_cmd
+        world.q = q_cmd
+    st = ctl.status
+    assert st.fault.startswith("impedance")
+    assert st.held and st.hold_reason == "state_nonfinite" and st.holds["state_nonfinite"] > 100
+    held = cmds[-st.holds["state_nonfinite"]:]
+    assert all(np.array_equal(c, last_ok) for c in held)  # the last safe command, every tick
+    ctl.clear_fault()
+    assert not ctl.status.fault and ctl.imp.e == [0.0, 0.0, 0.0] and ctl.imp.de == [0.0, 0.0, 0.0]
+
+
+def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config())
+    for k in range(50):
+        ctl.step(k * DT, *world.sense(k * DT), (o, q_o))
+
+    def broken(*_):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(ctl.clik, "_step", broken)
+    before = ctl.q_cmd
+    out = ctl.step(50 * DT, *world.sense(50 * DT), (o, q_o))
+    np.testing.assert_array_equal(out, before)
+    assert "ZeroDivisionError" in ctl.status.fault and ctl.status.hold_reason == "state_nonfinite"

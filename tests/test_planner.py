@@ -81,9 +81,12 @@ def test_phases_and_base_mapping():
     out = _run(pl, 16.0, t0=1.0)
     phases = {ph: [r[0] for r in out if r[1] == ph] for ph in ("approach", "hold", "retract", "done")}
     assert min(phases["approach"]) == pytest.approx(1.0)
-    assert min(phases["hold"]) == pytest.approx(12.0, abs=1.5 * DT)
-    assert min(phases["retract"]) == pytest.approx(14.0, abs=1.5 * DT)
-    assert min(phases["done"]) == pytest.approx(25.0, abs=1.5 * DT) if phases["done"] else True
+    # without a force to settle the hold begins as the braking reference comes within target_tol of the
+    # target, √(2·tol/a_c) before the end of the motion at 12 s, and lasts t_hold from then
+    t_hold0 = 12.0 - math.sqrt(2.0 * pl.params.target_tol / pl.params.a_c)
+    assert min(phases["hold"]) == pytest.approx(t_hold0, abs=1.5 * DT)
+    assert min(phases["retract"]) == pytest.approx(t_hold0 + 2.0, abs=1.5 * DT)
+    assert min(phases["done"]) == pytest.approx(t_hold0 + 13.0, abs=1.5 * DT) if phases["done"] else True
     for t, ph, p_d, q_d, v_d, w_d in out[::250]:
         p_o = R_o.T @ (np.array(p_d) - o)
         assert abs(p_o[0]) < 1e-12 and abs(p_o[1]) < 1e-12
@@ -218,3 +221,86 @@ def test_nonfinite_time_rejected():
     pl.step(1.0)
     p = list(pl.p_d)
     assert pl.step(float("nan")) == "approach" and pl.p_d == p and pl.rejected == 1
+
+
+def _press(planner, t_end, o, q_o, force=None, jump_at=None, jump=None):
+    """Run the task from t = 0; at ``jump_at`` the estimate moves by ``jump`` (base frame). ``force(t)``
+    gives h_e (None: no force). Returns rows (t, phase, p_d, v_d)."""
+    out = []
+    for k in range(int(round(t_end / DT)) + 1):
+        t = k * DT
+        if jump_at is not None and abs(t - jump_at) < 0.5 * DT:
+            planner.set_estimate(np.asarray(o) + jump, q_o)
+        ph = planner.step(t, None if force is None else force(t))
+        out.append((t, ph, list(planner.p_d), list(planner.v_d)))
+    return out
+
+
+@pytest.mark.parametrize("dz", [0.014, -0.014, 0.025])
+def test_estimate_jump_in_the_approach_replans_the_rest_of_the_press(dz):
+    """The first contact corrects the surface by dz along its normal: the base-frame reference does not
+    jump or reverse, it never moves faster than v_c, and the press ends at the target in the corrected
+    estimate |dz|/v_c earlier (surface higher: dz > 0) or later, where the hold begins."""
+    q_o = quat_exp([0.05, -0.04, 0.3])
+    o = np.array([0.86, 0.0, 0.3])
+    R_o = quat_to_rot(q_o)
+    n = R_o[:, 2]
+    P = PlannerParams(tau_filter=0.0, goto=False)
+    pl = TaskPlanner(P)
+    pl.set_estimate(o, q_o)
+    pl.start(0.0)
+    out = _press(pl, 18.0, o, q_o, jump_at=4.0, jump=dz * n)
+    p = np.array([r[2] for r in out])
+    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert steps.max() <= P.v_c * DT * (1 + 1e-9)  # no jump at the correction, never faster than v_c
+    approach = [i for i, r in enumerate(out) if r[1] == "approach"]
+    assert all(np.array(out[i][3]) @ n <= 1e-12 for i in approach)  # never away from the surface
+    t_hold = next(r[0] for r in out if r[1] == "hold")
+    t_nominal = pl.profile.t_f - math.sqrt(2.0 * P.target_tol / P.a_c)  # as when nothing moves
+    assert t_hold == pytest.approx(t_nominal - dz / P.v_c, abs=0.05)
+    hold = [r for r in out if r[1] == "hold"]
+    target = o + dz * n + R_o @ np.array(P.p_f_o)
+    assert np.abs(np.array([r[2] for r in hold]) - target).max() <= P.target_tol
+    assert hold[-1][0] - hold[0][0] == pytest.approx(P.t_hold, abs=1.5 * DT)
+
+
+def test_the_hold_waits_for_the_force_to_settle_and_lasts_t_hold_from_then():
+    P = PlannerParams(tau_filter=0.0, goto=False, t_hold=2.0, settle_pp=1.0, settle_window=0.3)
+    pl = TaskPlanner(P)
+    o, q_o = np.zeros(3), np.array([1.0, 0, 0, 0])
+    pl.set_estimate(o, q_o)
+    pl.start(0.0)
+    t_ramp_end = P.t_hold + 13.0  # the force keeps rising 2 s after the motion has ended (at 11 s)
+    out = _press(pl, 20.0, o, q_o, force=lambda t: (0.0, 0.0, 5.0 * min(t, t_ramp_end) - 25.0))
+    phases = [r[1] for r in out]
+    seq = [ph for i, ph in enumerate(phases) if i == 0 or ph != phases[i - 1]]
+    assert seq == ["approach", "settle", "hold", "retract"]
+    t_settle = next(r[0] for r in out if r[1] == "settle")
+    t_hold = next(r[0] for r in out if r[1] == "hold")
+    assert t_settle == pytest.approx(pl.profile.t_f - math.sqrt(2.0 * P.target_tol / P.a_c), abs=2 * DT)
+    # 5 N/s ramps 1.5 N over the 0.3 s window: settled once the window holds the constant force only
+    assert t_ramp_end < t_hold <= t_ramp_end + P.settle_window + 0.06
+    assert pl.t_hold_start == pytest.approx(t_hold, abs=DT)
+    assert phases.count("hold") == pytest.approx(P.t_hold / DT, abs=1)
+    assert not pl.hold_timeout
+
+
+def test_a_press_that_never_settles_times_out_and_retracts():
+    P = PlannerParams(tau_filter=0.0, goto=False, t_wait_max=1.5)
+    pl = TaskPlanner(P)
+    o, q_o = np.zeros(3), np.array([1.0, 0, 0, 0])
+    pl.set_estimate(o, q_o)
+    pl.start(0.0)
+    out = _press(pl, 14.0, o, q_o, force=lambda t: (0.0, 0.0, 30.0 + 3.0 * math.sin(2 * math.pi * 5 * t)))
+    phases = [r[1] for r in out]
+    assert "hold" not in phases
+    assert pl.hold_timeout
+    t_retract = next(r[0] for r in out if r[1] == "retract")
+    assert t_retract == pytest.approx(pl.profile.t_f + P.t_wait_max, abs=2 * DT)
+
+
+@pytest.mark.parametrize("kw,name", [(dict(settle_pp=0.0), "settle_pp"), (dict(settle_window=-1.0), "settle_window"),
+                                     (dict(t_wait_max=float("nan")), "t_wait_max"), (dict(target_tol=0.0), "target_tol")])
+def test_hold_params_validated(kw, name):
+    with pytest.raises(ValueError, match=name):
+        PlannerParams(**kw)

@@ -11,9 +11,9 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.config import load_scenario, parse_scenario  # noqa: E402
+from pbvic.config import Scenario, load_scenario, parse_scenario  # noqa: E402
 from pbvic.report import summarise  # noqa: E402
-from pbvic.runtime.lockstep import run_experiment  # noqa: E402
+from pbvic.runtime.lockstep import PHASES, run_experiment  # noqa: E402
 from pbvic.sim import scenario_dir  # noqa: E402
 
 # a shortened paper task: 3 cm above (more than vision's error, so the arm does not hit the surface while
@@ -82,17 +82,66 @@ def test_ft_dropout_in_contact_holds_the_arm_and_recovers():
 @pytest.mark.slow
 def test_paper_damping_bounces_on_an_elastic_surface_and_the_default_does_not():
     # MATH §6.4: D_p = 26.3 is almost undamped in contact; with the servo's lag it bounces on a surface with
-    # little damping of its own (300 N·s/m) and cannot hold the press on a nearly elastic one (100 N·s/m)
+    # little damping of its own (300 N·s/m) and cannot hold the press on a nearly elastic one (100 N·s/m).
+    # §6.4's smallest stable value for 10 ms of delay (450) holds the press but still bounces off once at
+    # the 10 mm/s touch-down; the default (1000, ζ ≈ 0.4 in contact) keeps contact from touch-down on
+    d_default = float(parse_scenario({}).impedance.D_p)
+    assert d_default == 1000.0
     results = {}
-    for d_p in (26.3, 450.0):
+    for d_p in (26.3, 450.0, d_default):
         for c in (300.0, 100.0):
             scn = short(["vision", "force", "joint"], impedance={"D_p": d_p}, object={"damping_N_s_per_m": c})
             results[d_p, c] = summarise(run_experiment(scn))
     assert not results[26.3, 100.0]["stable"], results[26.3, 100.0]["steady_state"]
     assert results[26.3, 300.0]["contact_losses"] >= results[450.0, 300.0]["contact_losses"] + 2
-    for c in (300.0, 100.0):
-        assert results[450.0, c]["stable"], results[450.0, c]["unstable_reason"]
-        assert abs(results[450.0, c]["steady_state"]["force_error_N"]) <= 1.0
+    assert results[450.0, 300.0]["contact_losses_in_press"] >= 1
+    assert results[d_default, 300.0]["contact_losses_in_press"] == 0
+    for d_p in (450.0, d_default):
+        for c in (300.0, 100.0):
+            assert results[d_p, c]["stable"], results[d_p, c]["unstable_reason"]
+            assert abs(results[d_p, c]["steady_state"]["force_error_N"]) <= 1.0
+
+
+# extrinsic errors up to 25 mm and 1.5°, focal errors up to 2 % (issue: the hold must be a hold)
+CALIBRATION_SWEEP = [
+    ((0.0, 0.0, -25.0), (1.5, 0.0, 0.0), 2.0),
+    ((0.0, 0.0, 25.0), (-1.5, 0.0, 0.0), -2.0),
+    ((25.0, 0.0, 0.0), (0.0, 1.5, 0.0), 2.0),
+    ((-15.0, 20.0, -10.0), (0.8, -1.0, 0.6), -2.0),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("translation_mm,rotation_deg,focal_pct", CALIBRATION_SWEEP)
+def test_the_hold_is_a_hold_whatever_the_first_contact_corrects(translation_mm, rotation_deg, focal_pct):
+    """The paper's experiment 2 (rendered, full task) with large calibration errors: the first contact
+    corrects the plane by up to ~3 cm; the press is re-planned, the hold starts once it has settled and
+    lasts hold_s, the force is within 1 N of expected with under 1 N p-p, and the tool never leaves the
+    surface between touch-down and retraction."""
+    scn = parse_scenario({"name": "calibration_sweep", "seed": 1, "camera": {"calibration_error": {
+        "translation_mm": list(translation_mm), "rotation_deg": list(rotation_deg), "focal_pct": focal_pct}}})
+    log = run_experiment(scn, name="experiment2_fusion", render=True)
+    s = summarise(log)
+    assert s["stable"], s["unstable_reason"]
+    ss = s["steady_state"]
+    assert abs(ss["force_error_N"]) <= 1.0, ss
+    assert ss["force_ripple_pp_N"] < 1.0, ss
+    assert s["contact_losses_in_press"] == 0, s
+    assert s["hold_start_s"] is not None and not s["hold_timeout"]
+    hold = log.t[log.phase == PHASES.index("hold")]
+    assert hold[-1] - hold[0] == pytest.approx(scn.task.hold_s, abs=0.002)
+    assert s["estimator"]["init_failures"] == 0
+
+
+def test_a_controller_fault_in_the_loop_holds_and_is_reported():
+    # gains the loader refuses (impedance.K_p: too stiff for the 1 ms step), built around its check: the
+    # loop must not crash, it holds the last safe command and the summary says why
+    scn = Scenario.model_validate({"impedance": {"K_p": 1e9}, "camera": {"render": False}})
+    log = run_experiment(scn, duration_s=3.0)
+    s = summarise(log)
+    assert not s["stable"] and "controller fault" in s["unstable_reason"], s["unstable_reason"]
+    assert s["controller_fault"].startswith("impedance") and s["controller_holds"]["state_nonfinite"] > 100
+    assert log.t[-1] == pytest.approx(3.0, abs=0.002)  # ran to the end
 
 
 def test_shipped_scenarios_parse():

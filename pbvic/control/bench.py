@@ -34,8 +34,9 @@ def _setup():
     q_o = quat_exp([0.001, -0.002, 0.003])  # the stick already points (almost) into the surface
     cfg = ControllerConfig(
         impedance=ImpedanceParams(D_p=1900.0),
-        # a 1 mm approach (63 ms) and then the hold phase for the rest of the run
-        planner=PlannerParams(p_i_o=(0, 0, 0.0), p_f_o=(0, 0, -0.001), v_c=0.05, a_c=1.0, t_hold=1e6, goto=False),
+        # a 1 mm approach (63 ms), 50 ms for the (constant) force to settle, then the hold for the rest of the run
+        planner=PlannerParams(p_i_o=(0, 0, 0.0), p_f_o=(0, 0, -0.001), v_c=0.05, a_c=1.0, t_hold=1e6, goto=False,
+                              settle_window=0.05),
     )
     ctl = Controller(cfg, kinematics=kin)
     return ctl, kin, o, q_o

@@ -11,6 +11,11 @@ the object estimate is non-finite, nothing is integrated on that data (planner, 
 their state) and the last command is returned again; a counter per reason records it (``status.holds``).
 Before the first object estimate the controller holds the pose measured on its first valid tick.
 
+Fault: if the integration itself goes wrong — a non-finite value in the impedance or CLIK state (gains the
+1 ms step cannot integrate, a numerical blow-up) or an exception inside the tick — the controller latches a
+fault (``status.fault`` says where), keeps returning the last safe command (reason ``state_nonfinite``)
+and integrates nothing until :meth:`Controller.clear_fault`. It never raises out of the tick.
+
 Time: ``t`` [s] stamps the status and times the contact detector; all integrators (impedance, CLIK, planner
 clock) advance by the fixed ``dt`` per integrated tick, so a hold pauses the task instead of making the
 desired pose jump when the data come back.
@@ -42,6 +47,7 @@ HOLD_REASONS = (
     "wrench_status",  # WrenchSample missing or not OK
     "wrench_invalid",  # non-finite wrench (also counted by the pipeline)
     "estimate_invalid",  # object estimate with wrong shape or non-finite values
+    "state_nonfinite",  # latched fault: the controller's own state went non-finite (status.fault says where)
 )
 
 _OK = Status.OK
@@ -77,7 +83,7 @@ class ControllerStatus:
     (no copy per tick): copy them (or call :meth:`snapshot`) to keep values."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "_ctl")
+                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "fault", "_ctl")
     # read from the components on access (not copied every tick)
     _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited")
 
@@ -92,6 +98,7 @@ class ControllerStatus:
         self.phase = "init"
         self.in_contact = False
         self.initialised = False
+        self.fault = ""  # latched: where the state went non-finite (empty: no fault)
 
     @property
     def wrench_rejected(self) -> int:
@@ -160,6 +167,7 @@ class Controller:
         st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
         self.task_time = 0.0
         self._last_est = None
+        self._last_cmd = None  # the last command returned from an integrated tick: the safe one to hold
         self._q_meas = np.zeros(self.n)
         self._zero3 = (0.0, 0.0, 0.0)
 
@@ -238,6 +246,15 @@ class Controller:
                 self._last_est = est
                 new_est = None
         # ---- all inputs valid from here: integrate ---------------------------------------------------------------
+        if st.fault:
+            return self._hold("state_nonfinite")
+        try:
+            return self._integrate(t, q, ql, fl, tl, est, new_est)
+        except (ArithmeticError, ValueError, IndexError) as exc:  # never out of the tick: latch and hold
+            return self._latch_fault(f"{type(exc).__name__} in the tick: {exc}")
+
+    def _integrate(self, t, q, ql, fl, tl, est, new_est):
+        st = self.status
         st.held = False
         st.hold_reason = ""
         if not st.initialised:  # hold the measured pose until the first reference
@@ -260,19 +277,39 @@ class Controller:
             if not pl.has_estimate:
                 st.phase = "wait"
                 st.integrated += 1
-                return self.clik.q_c.copy()
+                self._last_cmd = cmd = self.clik.q_c.copy()
+                return cmd
             # start from where the reference is: the CLIK state's tip pose
             p0, R0 = self.kin.frame_pose(self.clik.q_c, self.kin.tip_frame)
             pl.start(self.task_time, p0, rot_to_quat_floats(R0.tolist()))
             self.imp.reset()
         self.task_time += self.dt
-        st.phase = pl.step(self.task_time)
+        st.phase = pl.step(self.task_time, wp.h_e)
         imp = self.imp
         _impedance_step(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+        pr, qr = imp.p_r, imp.q_r
+        if not math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3]):
+            return self._latch_fault("impedance: the compliant frame went non-finite")
         clik = self.clik
-        clik._step(imp.p_r, imp.q_r, imp.v_r, imp.w_r)
+        clik._step(pr, qr, imp.v_r, imp.w_r)
+        if not math.isfinite(sum(clik._q_l)):
+            return self._latch_fault("CLIK: the joint set-point went non-finite")
         st.integrated += 1
-        return clik.q_c.copy()
+        self._last_cmd = cmd = clik.q_c.copy()
+        return cmd
+
+    def _latch_fault(self, where: str):
+        """Latch the fault, put the CLIK state back on the last safe command and hold it."""
+        self.status.fault = where
+        if self._last_cmd is not None:
+            self.clik.reset(self._last_cmd)
+        return self._hold("state_nonfinite")
+
+    def clear_fault(self) -> None:
+        """Leave a latched fault: the impedance restarts from rest at the held command (the task continues
+        from where the planner is)."""
+        self.status.fault = ""
+        self.imp.reset()
 
     @property
     def q_cmd(self):

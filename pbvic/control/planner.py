@@ -1,10 +1,26 @@
 """Task planner in the object frame (MATH.md §8, §6.5).
 
-Path ``^o p_d(t) = ^o p_i + s(t) u`` with a trapezoidal speed profile (triangular when the path is too short
-to reach the cruise speed), phases ``approach → hold → retract → done``, fixed ``^oR_d = diag(1, −1, −1)``
-(the stick points into the surface, along −z_o). The desired pose is mapped to the base frame through a
-*low-pass filtered* object estimate (first order on the position, slerp on the orientation), because a
-step in the estimate is a force step of ``K_e δ`` in contact (§6.5). The raw estimate is kept for logging.
+Path from ``^o p_i`` to ``^o p_f`` at the cruise speed ``v_c`` with acceleration ``a_c`` (the trapezoid of
+MATH §8 when nothing moves), phases ``approach → settle → hold → retract → done``, fixed
+``^oR_d = diag(1, −1, −1)`` (the stick points into the surface, along −z_o). The desired pose is mapped to
+the base frame through a *low-pass filtered* object estimate (first order on the position, slerp on the
+orientation), because a step in the estimate is a force step of ``K_e δ`` in contact (§6.5). The raw
+estimate is kept for logging.
+
+**Re-planning when the estimate moves.** The path is followed in the object frame by an online trapezoid
+(speed ``≤ v_c``, acceleration ``≤ a_c``, braking ``√(2 a_c d)`` before the target). When the filtered
+estimate moves, the desired point is first re-expressed in the moved estimate so that the base-frame
+reference stays where it is, and the remaining path is re-planned from there. The first contact's
+correction of a vision-only estimate (a plane 1–3 cm off) then shortens or lengthens the rest of the
+press instead of lifting the tool off (planned relative to the surface, the reference would otherwise
+jump with the estimate) or dragging the reference behind a speed-limited estimate; the base-frame
+reference never moves faster than ``v_c``.
+
+**The hold is timed from reaching the target.** ``settle``: the reference is at the target depth in the
+current filtered estimate and the planner waits until the contact force has settled (its magnitude's
+range over ``settle_window`` is below ``settle_pp``); the hold lasts ``t_hold`` from then. If the target
+is not reached and settled within ``t_wait_max`` after the nominal end of the approach, the planner
+retracts and sets ``hold_timeout`` (a press that never settles is a failure, not a short hold).
 
 An optional ``goto`` phase first moves the desired pose from where the arm is (the pose given to
 :meth:`TaskPlanner.start`) to the start of the approach, so that the first reference is not a jump.
@@ -24,7 +40,7 @@ from pbvic.spatial import _rot_to_quat
 
 __all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "PHASES"]
 
-PHASES = ("wait", "goto", "approach", "hold", "retract", "done")
+PHASES = ("wait", "goto", "approach", "settle", "hold", "retract", "done")
 
 
 def _pos(x, name: str, allow_zero: bool = False) -> float:
@@ -112,6 +128,13 @@ class PlannerParams:
     # faster than the approach moves it in, and the tool would bounce off; keep it below v_c and above
     # the object's own speed
     v_filter_max: float = 0.0
+    # the hold: target reached (within target_tol [m], in the filtered estimate) and the contact force's
+    # magnitude within settle_pp [N] peak-to-peak over the last settle_window [s]; at most t_wait_max [s]
+    # after the approach's nominal end, else hold_timeout and retract
+    target_tol: float = 1e-4
+    settle_pp: float = 1.0
+    settle_window: float = 0.3
+    t_wait_max: float = 10.0
     dt: float = 0.001  # tick period [s]
     # goto phase (from the arm's pose at start() to the approach start)
     goto: bool = True
@@ -123,11 +146,11 @@ class PlannerParams:
     def __post_init__(self):
         object.__setattr__(self, "p_i_o", _vec3(self.p_i_o, "p_i_o"))
         object.__setattr__(self, "p_f_o", _vec3(self.p_f_o, "p_f_o"))
-        for n in ("v_c", "a_c", "dt", "v_goto", "w_goto", "t_ramp_goto"):
+        for n in ("v_c", "a_c", "dt", "v_goto", "w_goto", "t_ramp_goto", "target_tol", "settle_pp", "settle_window"):
             object.__setattr__(self, n, _pos(getattr(self, n), n))
         if self.filter_order not in (1, 2):
             raise ValueError(f"filter_order: expected 1 or 2, got {self.filter_order!r}")
-        for n in ("t_hold", "tau_filter", "v_filter_max"):
+        for n in ("t_hold", "tau_filter", "v_filter_max", "t_wait_max"):
             object.__setattr__(self, n, _pos(getattr(self, n), n, allow_zero=True))
         R = np.asarray(self.R_o_d, dtype=float)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
@@ -234,8 +257,24 @@ class TaskPlanner:
         self._rot_key = None  # filt_q the cached rotation (and q_d) belong to
         self._rot = None
         self._qd_rot = None
-        self.s = 0.0  # path coordinate in the current phase
+        self.s = 0.0  # path coordinate: distance from the approach start along the path [m]
         self.rejected = 0
+        # online path state, object frame: desired point, its velocity, the current target
+        self._a = [0.0, 0.0, 0.0]
+        self._va = [0.0, 0.0, 0.0]
+        self._target = P.p_f_o
+        self._anchor_o = None  # the filtered estimate _a is expressed in
+        self._anchor_q = None
+        self._moving = False  # approach started (after goto)
+        self.t_target = None  # task time at which the target was first reached
+        self.t_hold_start = None  # task time at which the hold began
+        self.hold_timeout = False  # the press did not settle within t_wait_max
+        # ‖h_e‖'s min and max per block of ~50 ticks over the settle window (a ring of blocks)
+        n_blk = max(1, int(round(P.settle_window / (50.0 * P.dt))))
+        self._blk_n = max(1, int(round(P.settle_window / P.dt / n_blk)))
+        self._blk_min = [math.inf] * n_blk
+        self._blk_max = [-math.inf] * n_blk
+        self._blk_i = self._blk_count = self._blk_filled = 0
 
     # --- object estimate ------------------------------------------------------------------------------------
     def set_estimate(self, p, q) -> None:
@@ -299,6 +338,13 @@ class TaskPlanner:
         self.t_goto = 0.0
         self._goto_prof = None
         P = self.params
+        self._moving = False
+        self._target = P.p_f_o
+        self._va[:] = (0.0, 0.0, 0.0)
+        self.t_target = self.t_hold_start = None
+        self.hold_timeout = False
+        self.phase = "wait"
+        self._reset_settle()
         if P.goto and p0 is not None and q0 is not None:
             self._p0 = _vec3(p0, "p0")
             self._q0 = _unit_quat(q0, "q0")
@@ -315,12 +361,15 @@ class TaskPlanner:
 
     @property
     def t_end(self) -> float:
-        """Task time (since start) at which the retract ends."""
+        """Nominal task time (since start) at which the retract ends: the hold starting when the approach
+        ends, as when the estimate does not move."""
         return self.t_goto + 2.0 * self.profile.t_f + self.params.t_hold
 
-    def step(self, t: float) -> str:
-        """Filter the estimate once and compute ``p_d, q_d, v_d, w_d, phase`` at time ``t``.
-        A non-finite ``t`` is rejected (counted in ``rejected``): nothing changes."""
+    def step(self, t: float, h_e=None) -> str:
+        """Filter the estimate once and compute ``p_d, q_d, v_d, w_d, phase`` at time ``t``; ``h_e``
+        (the measured contact force, base frame) tells when the force has settled for the hold (``None``:
+        no force measurement, taken as settled). A non-finite ``t`` is rejected (counted in ``rejected``):
+        nothing changes."""
         if t - t != 0.0:  # NaN or ±inf (cheaper than math.isfinite on the hot path)
             self.rejected += 1
             return self.phase
@@ -330,43 +379,15 @@ class TaskPlanner:
         if not (self.started and self.has_estimate):
             self.phase = "wait"
             return self.phase
-        P = self.params
         tau = t - self.t0
-        o, qo = self.filt_p, self.filt_q
         if tau < self.t_goto:
-            self.phase = "goto"
-            sig, dsig = self._goto_prof._eval(tau)
-            pt, qt = self._target_start()
-            p0 = self._p0
-            for i in range(3):
-                d = pt[i] - p0[i]
-                self.p_d[i] = p0[i] + sig * d
-                self.v_d[i] = dsig * d
-            self.q_d[:] = _slerp(self._q0, qt, sig)
-            ph = self._goto_phi
-            w[0], w[1], w[2] = dsig * ph[0], dsig * ph[1], dsig * ph[2]
-            self.s = sig
+            self._goto(tau)
             return self.phase
         tau -= self.t_goto
-        prof = self.profile
-        tf = prof.t_f
-        if tau < tf:
-            self.phase = "approach"
-            s, sd = prof._eval(tau)
-        elif tau < tf + P.t_hold:
-            self.phase = "hold"
-            s, sd = prof.L, 0.0
-        elif tau < 2.0 * tf + P.t_hold:
-            self.phase = "retract"
-            s, sd = prof._eval(tau - tf - P.t_hold)
-            s, sd = prof.L - s, -sd
-        else:
-            self.phase = "done"
-            s, sd = 0.0, 0.0
-        self.s = s
-        u, pi = self._u, P.p_i_o
-        # rotation matrix of the filtered estimate once, then two matrix-vector products; both it and q_d
-        # are kept while filt_q is the same tuple (the filter rebinds it whenever it moves)
+        P = self.params
+        o, qo = self.filt_p, self.filt_q
+        # rotation matrix of the filtered estimate once per change of filt_q (the filter rebinds the tuple
+        # whenever it moves), with q_d
         if qo is not self._rot_key:
             qw, qx, qy, qz = qo
             xx, yy, zz = qx * qx, qy * qy, qz * qz
@@ -378,15 +399,139 @@ class TaskPlanner:
             self._qd_rot = _qmul(qo, P._q_o_d)
             self._rot_key = qo
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._rot
-        a0, a1, a2 = pi[0] + s * u[0], pi[1] + s * u[1], pi[2] + s * u[2]
+        a = self._a
+        if not self._moving:  # the approach's first tick: at its start, s(0) = 0
+            self._moving = True
+            a[:] = P.p_i_o
+            self._anchor_o, self._anchor_q = list(o), qo
+            dist = math.inf
+        else:
+            if qo is not self._anchor_q or o != self._anchor_o:
+                # the estimate moved: keep the base-frame reference, re-express it in the moved estimate
+                pd = self.p_d
+                d0, d1, d2 = pd[0] - o[0], pd[1] - o[1], pd[2] - o[2]
+                a[0] = r00 * d0 + r10 * d1 + r20 * d2
+                a[1] = r01 * d0 + r11 * d1 + r21 * d2
+                a[2] = r02 * d0 + r12 * d1 + r22 * d2
+                self._anchor_o[:] = o
+                self._anchor_q = qo
+            dist = self._track(self._target)
+        self._advance_phase(tau, dist, h_e)
+        pi, u = P.p_i_o, self._u
+        self.s = (a[0] - pi[0]) * u[0] + (a[1] - pi[1]) * u[1] + (a[2] - pi[2]) * u[2]
         pd = self.p_d
-        pd[0] = o[0] + r00 * a0 + r01 * a1 + r02 * a2
-        pd[1] = o[1] + r10 * a0 + r11 * a1 + r12 * a2
-        pd[2] = o[2] + r20 * a0 + r21 * a1 + r22 * a2
-        b0, b1, b2 = sd * u[0], sd * u[1], sd * u[2]
-        vd = self.v_d
-        vd[0] = r00 * b0 + r01 * b1 + r02 * b2
-        vd[1] = r10 * b0 + r11 * b1 + r12 * b2
-        vd[2] = r20 * b0 + r21 * b1 + r22 * b2
+        pd[0] = o[0] + r00 * a[0] + r01 * a[1] + r02 * a[2]
+        pd[1] = o[1] + r10 * a[0] + r11 * a[1] + r12 * a[2]
+        pd[2] = o[2] + r20 * a[0] + r21 * a[1] + r22 * a[2]
+        va, vd = self._va, self.v_d
+        vd[0] = r00 * va[0] + r01 * va[1] + r02 * va[2]
+        vd[1] = r10 * va[0] + r11 * va[1] + r12 * va[2]
+        vd[2] = r20 * va[0] + r21 * va[1] + r22 * va[2]
         self.q_d[:] = self._qd_rot
         return self.phase
+
+    def _goto(self, tau: float) -> None:
+        self.phase = "goto"
+        sig, dsig = self._goto_prof._eval(tau)
+        pt, qt = self._target_start()
+        p0 = self._p0
+        for i in range(3):
+            d = pt[i] - p0[i]
+            self.p_d[i] = p0[i] + sig * d
+            self.v_d[i] = dsig * d
+        self.q_d[:] = _slerp(self._q0, qt, sig)
+        ph, w = self._goto_phi, self.w_d
+        w[0], w[1], w[2] = dsig * ph[0], dsig * ph[1], dsig * ph[2]
+        self.s = sig
+
+    def _track(self, target) -> float:
+        """One tick of the online trapezoid from the desired point toward ``target`` (object frame):
+        speed along the straight line to it at most ``v_c``, changing by at most ``a_c·dt`` per tick,
+        braking so as to stop on the target; lands on it exactly. The step is the mean of the speeds at
+        both ends of the tick, so with nothing moving the path is the trapezoid ``s(t)`` of MATH §8 at the
+        ticks. Returns the distance left."""
+        P, a, va = self.params, self._a, self._va
+        e0, e1, e2 = target[0] - a[0], target[1] - a[1], target[2] - a[2]
+        d = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if d == 0.0:
+            va[0] = va[1] = va[2] = 0.0
+            return 0.0
+        inv = 1.0 / d
+        e0, e1, e2 = e0 * inv, e1 * inv, e2 * inv
+        dt, ac = P.dt, P.a_c
+        # the speed already along the new line (a re-planned path cannot reverse the motion in one tick)
+        v = max(va[0] * e0 + va[1] * e1 + va[2] * e2, 0.0)
+        # braking: at a tick k ticks before the stop, v = a·k·dt and d = ½·a·(k·dt)², so √(2ad) − a·dt is
+        # the speed one tick later
+        v1 = max(min(v + ac * dt, P.v_c, math.sqrt(2.0 * ac * d) - ac * dt), 0.0)
+        step = max(0.5 * (v + v1) * dt, 0.5 * ac * dt * dt)  # a residue below ½·a·dt² is taken at once
+        if step >= d:
+            a[0], a[1], a[2] = target
+            va[0] = va[1] = va[2] = 0.0
+            return 0.0
+        a[0] += step * e0
+        a[1] += step * e1
+        a[2] += step * e2
+        va[0], va[1], va[2] = v1 * e0, v1 * e1, v1 * e2
+        return d - step
+
+    def _force_settled(self, h_e) -> bool:
+        """Range of ``‖h_e‖`` over the last ``settle_window`` (a ring of per-block min/max) below
+        ``settle_pp``; ``None``: no force measurement, settled."""
+        if h_e is None:
+            return True
+        f = math.sqrt(h_e[0] * h_e[0] + h_e[1] * h_e[1] + h_e[2] * h_e[2])
+        i, lo, hi = self._blk_i, self._blk_min, self._blk_max
+        if self._blk_count == 0:
+            lo[i] = hi[i] = f
+        elif f < lo[i]:
+            lo[i] = f
+        elif f > hi[i]:
+            hi[i] = f
+        self._blk_count += 1
+        if self._blk_count < self._blk_n:
+            return False  # decided at block ends only: a block holds a complete stretch of the window
+        self._blk_count = 0
+        self._blk_i = (i + 1) % len(lo)
+        self._blk_filled += 1
+        # decided once the ring holds a whole window
+        return self._blk_filled >= len(lo) and max(hi) - min(lo) <= self.params.settle_pp
+
+    def _reset_settle(self) -> None:
+        self._blk_min[:] = [math.inf] * len(self._blk_min)
+        self._blk_max[:] = [-math.inf] * len(self._blk_max)
+        self._blk_i = self._blk_count = self._blk_filled = 0
+
+    def _advance_phase(self, tau: float, dist: float, h_e) -> None:
+        P, ph = self.params, self.phase
+        if ph in ("goto", "wait"):
+            ph = "approach"
+        if ph in ("approach", "settle"):
+            # reached: within target_tol of the target (the re-planned reference chases an estimate that
+            # keeps wandering by its noise, so it rarely lands on the target exactly)
+            at_target = dist <= P.target_tol
+            if at_target and self.t_target is None:
+                self.t_target = tau
+            if not at_target:
+                if ph == "settle":
+                    self._reset_settle()
+                ph = "approach"
+            else:
+                if ph == "approach":
+                    self._reset_settle()
+                ph = "settle"
+                if self._force_settled(h_e):
+                    ph = "hold"
+                    self.t_hold_start = tau
+            if ph != "hold" and tau > self.profile.t_f + P.t_wait_max:
+                self.hold_timeout = True
+                ph = "retract"
+                self._target = P.p_i_o
+        elif ph == "hold":
+            if tau - self.t_hold_start >= P.t_hold:
+                ph = "retract"
+                self._target = P.p_i_o
+        elif ph == "retract":
+            if dist == 0.0:
+                ph = "done"
+        self.phase = ph

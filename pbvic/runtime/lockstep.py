@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from pbvic.config import Scenario
+from pbvic.config import ConfigError, Scenario
 from pbvic.control.controller import Controller, ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
@@ -26,9 +26,9 @@ from pbvic.spatial import quat_to_rot, rpy_to_rot
 from pbvic.vision.camera import CameraModel
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
 
-__all__ = ["run_experiment", "build_experiment", "PHASES"]
+__all__ = ["run_experiment", "build_experiment", "check_scenario", "PHASES"]
 
-PHASES = ("init", "wait", "goto", "approach", "hold", "retract", "done")
+PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
 #: radius of the tool's sphere [m] (pbvic/models/arm6.xml, geom tip_sphere); p_q is its centre
 TIP_RADIUS_M = 0.01
 #: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
@@ -106,12 +106,70 @@ def _controller(scn: Scenario, world, contact_o: np.ndarray) -> Controller:
         tau_filter=scn.estimator.planner_filter_tau_s,
         filter_order=scn.estimator.planner_filter_order,
         v_filter_max=scn.estimator.planner_filter_max_speed_m_per_s,
+        settle_pp=task.hold_settle_force_pp_N,
+        settle_window=task.hold_settle_window_s,
+        t_wait_max=task.hold_wait_max_s,
     )
     wrench = WrenchParams(tool_mass=float(tool.mass[0]), tool_com_s=tuple(float(x) for x in tool.ipos),
                           cutoff_hz=scn.ft.filter_cutoff_hz)
     impedance = ImpedanceParams(M_p=imp.matrix("M_p"), D_p=imp.matrix("D_p"), K_p=imp.matrix("K_p"),
                                 M_o=imp.matrix("M_o"), D_o=imp.matrix("D_o"), K_o=imp.matrix("K_o"))
     return Controller(ControllerConfig(impedance=impedance, planner=planner, wrench=wrench))
+
+
+#: smallest apparent width of a landmark dot that the detector can measure [px]
+MIN_DOT_WIDTH_PX = 3.0
+
+
+def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
+    """What the schema cannot know, checked in the simulated cell before anything runs: the arm reaches the
+    task's start and contact poses over the run (the object may move), and the camera sees every landmark
+    of the plate from its front, large enough to measure. Raises :class:`ConfigError` naming the keys."""
+    from sim_backend import SimWorld
+
+    keys = "object.position_m / object.rpy_deg"
+    try:
+        world = SimWorld(_world_config(scn, render=False))
+    except ValueError as exc:  # the home pose (the task's start) is out of reach
+        raise ConfigError(f"{source}: {keys}: the arm cannot reach the task's start pose "
+                          f"{scn.task.start_height_m:g} m above the object ({exc}); move the object") from None
+    _, contact_o = _surface(scn)
+    _, t_end = _task_duration(scn)
+    t_end = scn.duration_s if scn.duration_s is not None else t_end
+    problems = []
+    for t in np.linspace(0.0, t_end, 5):
+        T = world.object_T(float(t))
+        R_o, o = T[:3, :3], T[:3, 3]
+        p_contact = o + R_o @ (contact_o + np.array([0.0, 0.0, TIP_RADIUS_M]))
+        _, residual = world.ik(p_contact, R_o @ R_OBJ_TIP, world.home_q, tol=1e-10)
+        if residual > 1e-6:
+            problems.append(f"{keys}: the arm cannot reach the contact pose at t = {t:.1f} s (IK residual "
+                            f"{residual * 1e3:.1f} mm); move the object or its motion")
+            break
+    cam = world.true_camera()
+    T0 = world.object_T(0.0)
+    R_o, o = T0[:3, :3], T0[:3, 3]
+    to_cam = cam.p_base_cam - o
+    cos_view = float(R_o[:, 2] @ to_cam) / float(np.linalg.norm(to_cam))
+    if cos_view <= 0.0:
+        problems.append(f"object.rpy_deg: the landmark plate faces away from the camera (seen "
+                        f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal); turn it toward the camera")
+    else:
+        lm = o + PAPER_LANDMARKS_O @ R_o.T
+        uv = cam.project_true(lm)
+        depth = cam.to_camera(lm)[:, 2]
+        margin = LANDMARK_DIAMETER_M * cam.fx / float(depth.min()) if np.all(depth > 0) else 0.0
+        inside = np.all(np.isfinite(uv)) and np.all((uv >= margin) & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
+        width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
+        if not inside:
+            problems.append(f"{keys}: not every landmark lies inside the camera image at the start; move the object "
+                            "into the camera's view")
+        elif width < MIN_DOT_WIDTH_PX:
+            problems.append(f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
+                            f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
+                            f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
+    if problems:
+        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
 
 
 def build_experiment(scn: Scenario, render: bool):
@@ -155,13 +213,15 @@ def build_experiment(scn: Scenario, render: bool):
 
 
 def _task_duration(scn: Scenario) -> tuple[float, float]:
-    """(end of the hold, end of the run) in simulated seconds, from the planner's own profile."""
+    """(nominal end of the hold, latest end of the run) in simulated seconds, from the planner's own
+    profile: the hold begins when the press has settled, at most ``hold_wait_max_s`` after the approach's
+    nominal end, so the run is given that much more; it ends earlier when the task is done."""
     t = scn.task
     L = t.start_height_m + t.depth_m
     v, a = t.cruise_speed_m_per_s, t.acceleration_m_per_s2
     t_motion = L / v + v / a if L >= v * v / a else 2.0 * math.sqrt(L / a)
     t_hold_end = t.settle_s + t_motion + t.hold_s
-    t_end = t_hold_end + (t_motion + 0.5 if t.retract else 0.0) + 0.5
+    t_end = t_hold_end + t.hold_wait_max_s + (t_motion + 0.5 if t.retract else 0.0) + 0.5
     return t_hold_end, t_end
 
 
@@ -172,10 +232,14 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     world, (arm, ft, cam), control, estimation, surface, contact_o = build_experiment(scn, render)
     controller = control.controller
     t_hold_end_nominal, t_end = _task_duration(scn)
+    fixed_duration = scn.duration_s is not None or duration_s is not None
     if scn.duration_s is not None:
         t_end = scn.duration_s
     if duration_s is not None:
         t_end = duration_s
+    # without a fixed duration the run ends 0.5 s after the task (or, without retraction, the hold)
+    end_phases = ("done",) if scn.task.retract else ("retract", "done")
+    t_stop = math.inf
     n_ticks = int(round(t_end / world.m.opt.timestep))
     dt = world.m.opt.timestep
 
@@ -192,7 +256,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     f_bound = 10.0 * max(1.0, f_exp)
     est_rows = []
     phase_code = {p: i for i, p in enumerate(PHASES)}
-    phase_code.update({"settle": phase_code["wait"]})
     wp = controller.wrench
     hold_start = hold_end = None
     tared = False
@@ -230,6 +293,8 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         if phase == "hold":
             hold_start = t if hold_start is None else hold_start
             hold_end = t
+        elif phase in end_phases and not fixed_duration and t_stop == math.inf:
+            t_stop = t + 0.5
         log_fs(wp.f_s_comp.copy())  # the pipeline's lists are updated in place: copy
         log_ms(wp.m_s_comp.copy())
         fl = true_force(f_true[k]).tolist()
@@ -241,6 +306,9 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             break
         if bar is not None and k % 100 == 0:
             bar.update(100)
+        if t >= t_stop:
+            n_ticks = k + 1
+            break
     n_done = len(fs_rows)
     t_log[:n_done] = np.arange(n_done) * dt  # the same products k·dt as in the loop
     if n_done:
@@ -263,12 +331,19 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     if est_rows:
         cols = list(zip(*est_rows))
         log.t_est, log.o_est, log.q_est, log.o_true, log.q_true, log.offset_err, log.normal_err = (np.array(c) for c in cols)
+    hold_reached = hold_start
     if hold_end is None:
         hold_end = t_hold_end_nominal
         hold_start = hold_end - scn.task.hold_s
     log.hold_end_t = hold_end
     log.hold_window = (max(hold_start, hold_end - 1.0), hold_end)
+    pl = controller.planner
     log.extra = {
+        # when the press had reached the target and settled (None: never), and the planner's verdict
+        "hold_start_s": hold_reached,
+        "hold_timeout": bool(pl.hold_timeout),
+        # a latched fault of the controller (its state went non-finite): it held the last safe command
+        "controller_fault": controller.status.fault,
         "controller_holds": dict(controller.status.holds),
         "estimator": {
             "frames": int(estimation.seq),
@@ -337,6 +412,14 @@ def _judge_stability(log: RunLog, scn: Scenario) -> tuple[bool, str]:
     if peak > min(scn.ft.range_force_N, 2.5 * max(f_exp, 1.0)):
         return False, f"peak force {peak:.1f} N exceeds min(sensor range, 2.5 × expected)"
     log.extra["contact_losses"] = _contact_losses(fn, f_exp)
+    # between touch-down and the start of the retraction: bounces of the press itself
+    retract = np.nonzero(log.phase >= PHASES.index("retract"))[0]
+    log.extra["contact_losses_in_press"] = _contact_losses(fn[: retract[0] if retract.size else fn.size], f_exp)
+    if log.extra.get("controller_fault"):
+        return False, f"controller fault (held the last safe command): {log.extra['controller_fault']}"
+    if log.extra.get("hold_timeout"):
+        return False, (f"the press did not reach the target and settle within hold_wait_max_s = "
+                       f"{scn.task.hold_wait_max_s:g} s of the approach's nominal end")
     t0, t1 = log.hold_window
     w = (log.t >= t0) & (log.t <= t1)
     if f_exp > 0 and np.any(w):
