@@ -79,14 +79,20 @@ def main(args) -> int:
 
 
 def _table(entries: list[dict]) -> str:
-    head = f"{'experiment':<34}{'measurements':<22}{'stable':>7}{'F_n [N]':>9}{'F_exp':>8}{'err':>7}{'|m| [Nm]':>10}{'offset [mm]':>12}{'normal [°]':>11}{'RTF':>6}"
+    head = (f"{'experiment':<34}{'measurements':<22}{'stable':>7}{'F_n [N]':>9}{'F_exp':>8}{'err':>7}{'p-p':>6}"
+            f"{'|m| [Nm]':>10}{'offset [mm]':>12}{'normal [°]':>11}{'hold at [s]':>12}{'RTF':>6}")
     rows = [head, "-" * len(head)]
     for e in entries:
         ss, est = e["steady_state"], e["estimate"]
         rows.append(
             f"{e['scenario'] + '/' + e['name']:<34}{'+'.join(e['measurements']):<22}{str(e['stable']):>7}"
             f"{ss['force_normal_N']:>9.2f}{ss['force_expected_N']:>8.2f}{ss['force_error_N']:>7.2f}"
-            f"{ss['moment_norm_Nm']:>10.4f}{est['surface_offset_error_mm']:>12.2f}{est['normal_error_deg']:>11.3f}"
-            f"{e['real_time_factor']:>6.1f}"
+            f"{ss['force_ripple_pp_N']:>6.2f}{ss['moment_norm_Nm']:>10.4f}{est['surface_offset_error_mm']:>12.2f}"
+            f"{est['normal_error_deg']:>11.3f}{_hold_at(e):>12}{e['real_time_factor']:>6.1f}"
         )
     return "\n".join(rows)
+
+
+def _hold_at(entry: dict) -> str:
+    t = entry.get("hold_start_s")
+    return "never" if t is None else f"{t:.2f}"
