@@ -5,6 +5,7 @@ import pytest
 
 from pbvic.control.impedance import (
     _impedance_step,
+    PAPER_IMPEDANCE,
     ImpedanceParams,
     ImpedanceState,
     impedance_step,
@@ -25,10 +26,12 @@ def _spd(rng, scale, cond=3.0):
     return scale * U @ np.diag([1.0, 0.5 * (1 + cond), cond]) @ U.T
 
 
-def test_defaults_are_the_paper_values():
+def test_defaults_are_the_paper_values_but_the_damping():
     p = ImpedanceParams()
+    paper = ImpedanceParams(**PAPER_IMPEDANCE)
     for name, v in dict(M_p=40, D_p=26.3, K_p=1020, M_o=15, D_o=17.4, K_o=3).items():
-        np.testing.assert_array_equal(getattr(p, name), v * np.eye(3))
+        np.testing.assert_array_equal(getattr(paper, name), v * np.eye(3))
+        np.testing.assert_array_equal(getattr(p, name), (1000.0 if name == "D_p" else v) * np.eye(3))
 
 
 def test_translational_steady_state_is_K_inverse_h():
@@ -55,7 +58,7 @@ def test_translational_steady_state_is_K_inverse_h():
 
 
 def test_rotational_steady_state_asin_m_over_k():
-    par = ImpedanceParams()  # K_o = 3 I
+    par = ImpedanceParams(**PAPER_IMPEDANCE)  # K_o = 3 I
     st = ImpedanceState()
     # constant moment of the robot on the environment m = −m_e = 0.1 N·m about z (R_d = I, so ^r m ∥ z)
     for _ in range(45000):  # slow pole 0.21 s⁻¹ (MATH §6.4): residual ≈ 1.5e-4°
@@ -69,7 +72,7 @@ def test_rotational_steady_state_asin_m_over_k():
 
 
 def test_free_space_tracks_exactly_while_desired_moves():
-    par = ImpedanceParams()
+    par = ImpedanceParams(**PAPER_IMPEDANCE)
     st = ImpedanceState()
     for k in range(2000):
         t = k * T
@@ -184,7 +187,7 @@ def test_non_pd_params_rejected_naming_the_parameter(kw, name):
 
 
 def test_bad_step_inputs_rejected():
-    st, par = ImpedanceState(), ImpedanceParams()
+    st, par = ImpedanceState(), ImpedanceParams(**PAPER_IMPEDANCE)
     with pytest.raises(ValueError, match="h_e"):
         impedance_step(st, par, T, Z3, QI, Z3, Z3, [np.nan, 0, 0], Z3)
     with pytest.raises(ValueError, match="p_d"):
@@ -217,7 +220,7 @@ def _closed_loop_matrix(par):
 
 
 def test_spectral_radius_semi_implicit_vs_explicit():
-    par = ImpedanceParams()
+    par = ImpedanceParams(**PAPER_IMPEDANCE)
     rho = max(abs(np.linalg.eigvals(_closed_loop_matrix(par))))
     assert rho == pytest.approx(0.99967, abs=1e-5)
     assert rho < 1.0
@@ -250,7 +253,7 @@ def test_paper_task_1d_bounded_and_about_50N():
     from pbvic.control.planner import TrapezoidProfile
 
     prof = TrapezoidProfile(0.10, 0.01, 0.01)
-    par = ImpedanceParams()
+    par = ImpedanceParams(**PAPER_IMPEDANCE)
     st = ImpedanceState()
     p_r = 0.05
     forces = []
@@ -271,7 +274,7 @@ def test_paper_task_1d_bounded_and_about_50N():
 
 
 def test_isotropic_fast_path_equals_the_general_path():
-    par = ImpedanceParams()
+    par = ImpedanceParams(**PAPER_IMPEDANCE)
     assert par._g["iso"]
     g_general = dict(par._g, iso=False)
     a, b = ImpedanceState(), ImpedanceState()

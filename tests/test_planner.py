@@ -109,7 +109,7 @@ def test_phases_and_base_mapping():
 
 def test_estimate_filter_time_constant_and_raw_kept():
     tau = 0.2
-    pl = TaskPlanner(PlannerParams(tau_filter=tau, goto=False))
+    pl = TaskPlanner(PlannerParams(tau_filter=tau, filter_order=1, goto=False))
     pl.set_estimate([0.0, 0.0, 0.0], [1, 0, 0, 0])
     pl.start(0.0)
     step = np.array([0.01, -0.02, 0.005])
@@ -156,7 +156,7 @@ def test_estimate_filter_speed_limit():
 
 
 def test_orientation_filter_stays_unit_and_converges():
-    pl = TaskPlanner(PlannerParams(tau_filter=0.1, goto=False))
+    pl = TaskPlanner(PlannerParams(tau_filter=0.1, filter_order=1, goto=False))
     q0 = np.array([1.0, 0, 0, 0])
     pl.set_estimate([0, 0, 0], q0)
     q1 = quat_exp([0.0, 0.0, 2.5])  # large rotation: the slerp branch, not the nlerp one

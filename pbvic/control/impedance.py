@@ -30,6 +30,7 @@ from pbvic.spatial import _quat_to_rot, _rot_to_quat
 
 __all__ = [
     "ImpedanceParams",
+    "PAPER_IMPEDANCE",
     "ImpedanceState",
     "impedance_step",
     "translational_energy",
@@ -62,17 +63,23 @@ def _flat(a: np.ndarray) -> tuple:
     return tuple(float(x) for x in a.ravel())
 
 
+#: the paper's impedance (MATH.md §9): ``ImpedanceParams(**PAPER_IMPEDANCE)``
+PAPER_IMPEDANCE = {"M_p": 40.0, "D_p": 26.3, "K_p": 1020.0, "M_o": 15.0, "D_o": 17.4, "K_o": 3.0}
+
+
 @dataclass(frozen=True)
 class ImpedanceParams:
     """Impedance matrices (scalar = isotropic, 3-vector = diagonal, or full 3×3 SPD).
 
-    Defaults are the paper's values (MATH.md §9). ``D_p = 26.3`` is very underdamped in stiff contact
-    (ζ ≈ 0.01, unstable with ≥ 1 ms of extra loop delay, §6.4); in simulation with ideal tracking use
-    ``D_p`` ≈ 1900 or model the servo lag.
+    The defaults are pbvic's, and the only place they are defined (the scenario and deployment configs take
+    theirs from here): the paper's values (MATH.md §9, :data:`PAPER_IMPEDANCE`) but ``D_p = 1000``. The
+    paper's ``D_p = 26.3`` is very underdamped in stiff contact (ζ ≈ 0.01, unstable with ≥ 1 ms of extra
+    loop delay, §6.4); 1000 damps the contact mode behind an industrial servo to ζ ≈ 0.4 (README, "The
+    paper's damping").
     """
 
     M_p: object = 40.0
-    D_p: object = 26.3
+    D_p: object = 1000.0
     K_p: object = 1020.0
     M_o: object = 15.0
     D_o: object = 17.4

@@ -119,10 +119,10 @@ class PlannerParams:
     a_c: float = 0.01
     t_hold: float = 2.0
     R_o_d: tuple = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
-    tau_filter: float = 0.2  # time constant of the object-estimate low-pass [s]; 0 = no filtering
+    tau_filter: float = 0.3  # time constant of the object-estimate low-pass [s]; 0 = no filtering
     # 1: first order; 2: two first-order stages of τ/2 each (critically damped, same delay τ, but 40 dB/decade:
     # in stiff contact the estimate's frame-to-frame jitter above the contact mode goes to the force with K_e)
-    filter_order: int = 1
+    filter_order: int = 2
     # speed limit [m/s] on the filtered estimate's translation (0: none). The estimate's correction on the
     # first contact (the contact rows find the surface some mm off) would otherwise lift the reference
     # faster than the approach moves it in, and the tool would bounce off; keep it below v_c and above
