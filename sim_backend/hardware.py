@@ -1,7 +1,7 @@
 """The simulation as hardware: the MuJoCo world in wall-clock time, serving the real wire protocols on loopback.
 
 ``SimHardware`` runs a :class:`sim_backend.world.SimWorld` built exactly as the lockstep runner builds it
-(``pbvic.runtime.lockstep._world_config`` and the same start pose) and makes it look like the cell's devices:
+(``pbvic.runtime.simulation``: the same world and start pose) and makes it look like the cell's devices:
 
 * **Arm = a Comau C4G Open controller** (PROTOCOLS.md §3.1): the UDP client and clock master of the real
   :class:`drivers.c4g.C4GArm` driver. :class:`WorldC4G` subclasses the loopback emulator
@@ -98,19 +98,11 @@ def _load_scenario(scenario):
 
 
 def build_world(scn, render: bool = True):
-    """The world of ``scn`` at the start pose, exactly as ``lockstep.build_experiment`` builds it.
-    Returns ``(world, q_home)``."""
-    from pbvic.runtime.lockstep import R_OBJ_TIP, TIP_RADIUS_M, _surface, _world_config
-    from sim_backend.world import SimWorld
+    """The world of ``scn`` at the start pose, exactly as the lockstep runner builds it
+    (``pbvic.runtime.simulation.build_world``). Returns ``(world, q_home)``."""
+    from pbvic.runtime.simulation import build_world as build
 
-    world = SimWorld(_world_config(scn, render))
-    _, contact_o = _surface(scn)
-    T0 = world.object_T(0.0)
-    R_o = T0[:3, :3]
-    p_start = T0[:3, 3] + R_o @ (contact_o + np.array([0.0, 0.0, TIP_RADIUS_M + scn.task.start_height_m]))
-    q_home, _ = world.ik(p_start, R_o @ R_OBJ_TIP, world.home_q)
-    world.reset(q_home)
-    return world, q_home
+    return build(scn, render)
 
 
 # ------------------------------------------------------------------------------------------------ C4G

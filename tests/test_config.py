@@ -86,3 +86,31 @@ def test_cli_exits_2_without_traceback_on_a_bad_scenario(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pbvic.cli", "sim", str(bad), "--no-render"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert "object.kind" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_config_defaults_are_the_librarys():
+    """Each default is defined once: the config's come from the library's parameter classes."""
+    from pbvic.control.controller import ControllerConfig
+    from pbvic.control.impedance import ImpedanceParams
+    from pbvic.control.planner import PlannerParams
+    from pbvic.control.wrench import WrenchParams
+
+    s = parse_scenario({})
+    imp, P = ImpedanceParams(), PlannerParams()
+    for k in ("M_p", "D_p", "K_p", "M_o", "D_o", "K_o"):
+        np.testing.assert_array_equal(s.impedance.matrix(k), getattr(imp, k))
+    assert (s.estimator.planner_filter_tau_s, s.estimator.planner_filter_order) == (P.tau_filter, P.filter_order)
+    assert (s.task.cruise_speed_m_per_s, s.task.acceleration_m_per_s2, s.task.hold_s) == (P.v_c, P.a_c, P.t_hold)
+    assert (s.task.start_height_m, -s.task.depth_m) == (P.p_i_o[2], P.p_f_o[2])
+    c, C = s.control, ControllerConfig()
+    assert (c.contact_force_on_N, c.contact_force_off_N, c.contact_time_on_s, c.estimate_max_age_s) == (
+        C.contact_f_on, C.contact_f_off, C.contact_t_on, C.estimate_max_age)
+    assert c.wrench_filter_cutoff_hz == WrenchParams().cutoff_hz
+
+
+def test_the_wrench_filter_key_of_older_scenarios_still_works():
+    assert parse_scenario({"ft": {"filter_cutoff_hz": 50}}).control.wrench_filter_cutoff_hz == 50.0
+    with pytest.raises(ConfigError, match="give only control.wrench_filter_cutoff_hz"):
+        parse_scenario({"ft": {"filter_cutoff_hz": 50}, "control": {"wrench_filter_cutoff_hz": 60}})
+    with pytest.raises(ConfigError, match="control: .*hysteresis"):
+        parse_scenario({"control": {"contact_force_on_N": 4.0}})

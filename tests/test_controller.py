@@ -309,3 +309,33 @@ def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
     out = ctl.step(50 * DT, *world.sense(50 * DT), (o, q_o))
     np.testing.assert_array_equal(out, before)
     assert "ZeroDivisionError" in ctl.status.fault and ctl.status.hold_reason == "state_nonfinite"
+
+
+def test_a_stale_estimate_makes_the_controller_hold():
+    """The planner never acts on an old pose: an estimate (stamped with its exposure) older than
+    estimate_max_age holds the controller until a fresh one comes."""
+    from types import SimpleNamespace
+
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(dataclasses.replace(_config(), estimate_max_age=0.2))
+
+    def est(t):
+        return SimpleNamespace(t_ns=int(round(t * 1e9)), p=o, q=q_o)
+
+    e = est(0.0)
+    for k in range(150):  # fresh: integrated
+        ctl.step(k * DT, *world.sense(k * DT), e)
+    assert not ctl.status.held
+    for k in range(150, 400):  # no new estimate for 0.4 s: held from 0.2 s on
+        out = ctl.step(k * DT, *world.sense(k * DT), e)
+    assert ctl.status.held and ctl.status.hold_reason == "estimate_stale"
+    assert ctl.status.holds["estimate_stale"] == pytest.approx(200, abs=2)
+    np.testing.assert_array_equal(out, ctl.q_cmd)
+    old = est(0.1)  # a new estimate that is itself too old is not taken either
+    ctl.step(0.4, *world.sense(0.4), old)
+    assert ctl.status.hold_reason == "estimate_stale"
+    ctl.step(0.401, *world.sense(0.401), est(0.39))
+    assert not ctl.status.held
+    with pytest.raises(ValueError, match="estimate_max_age"):
+        ControllerConfig(estimate_max_age=0.0)

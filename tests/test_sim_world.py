@@ -184,3 +184,15 @@ def test_sphere_object_has_a_dome_on_the_plate():
     # home is above the top of the dome (0.04 above the plate)
     p, R = w.tip_pose()
     np.testing.assert_allclose(p, [0.86, 0, 0.30 + 0.04 + 0.01 + 0.05], atol=1e-9)
+
+
+def test_the_shipped_tool_spec_is_the_models_tool():
+    """The controller of a simulation is configured from pbvic.runtime.builder.SHIPPED_TOOL (the deployment
+    config's [tool] on a real cell), never from the MuJoCo model: both must describe the same tool."""
+    from pbvic.runtime.builder import SHIPPED_TOOL
+
+    w = SimWorld(WorldConfig())
+    tool = w.m.body("tool")
+    assert float(tool.mass[0]) == SHIPPED_TOOL.mass_kg
+    np.testing.assert_array_equal(tool.ipos, SHIPPED_TOOL.com_m)
+    assert float(w.m.geom("tip_sphere").size[0]) == SHIPPED_TOOL.tip_radius_m

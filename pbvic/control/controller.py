@@ -48,6 +48,7 @@ HOLD_REASONS = (
     "wrench_invalid",  # non-finite wrench (also counted by the pipeline)
     "estimate_invalid",  # object estimate with wrong shape or non-finite values
     "state_nonfinite",  # latched fault: the controller's own state went non-finite (status.fault says where)
+    "estimate_stale",  # the newest object estimate (its exposure stamp t_ns) is older than estimate_max_age
 )
 
 _OK = Status.OK
@@ -65,12 +66,18 @@ class ControllerConfig:
     contact_f_on: float = 10.0
     contact_f_off: float = 5.0
     contact_t_on: float = 0.05
+    #: the controller holds while the newest object estimate is older than this [s] (by its ``t_ns``, the
+    #: frame's exposure; estimates without a stamp are not aged): the planner never acts on an old pose
+    estimate_max_age: float = 0.5
     model_path: str | None = None  # MJCF/URDF; the shipped arm6.xml when None
 
     def __post_init__(self):
         dt = float(self.dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt: expected a positive finite period, got {self.dt!r}")
+        age = float(self.estimate_max_age)
+        if not (age > 0.0):  # NaN too
+            raise ValueError(f"estimate_max_age: expected a positive age [s] (inf: never stale), got {self.estimate_max_age!r}")
         for name, sub in (("planner", self.planner), ("wrench", self.wrench), ("clik", self.clik)):
             if abs(sub.dt - dt) > 1e-12:
                 raise ValueError(f"{name}.dt: expected the controller period {dt}, got {sub.dt}")
@@ -168,6 +175,8 @@ class Controller:
         self.task_time = 0.0
         self._last_est = None
         self._last_cmd = None  # the last command returned from an integrated tick: the safe one to hold
+        self._est_t = None  # exposure time [s] of the newest estimate taken (None: none, or not stamped)
+        self._est_max_age = float(cfg.estimate_max_age)
         self._q_meas = np.zeros(self.n)
         self._zero3 = (0.0, 0.0, 0.0)
 
@@ -245,6 +254,12 @@ class Controller:
             if new_est is _IGNORE:  # the estimator itself flags it (stale, lost): keep the last good one
                 self._last_est = est
                 new_est = None
+            else:
+                t_est = getattr(est, "t_ns", None)
+                self._est_t = None if t_est is None else t_est * 1e-9
+        if self._est_t is not None and t - self._est_t > self._est_max_age:
+            self._last_est = est  # taken (and aged): the next tick does not parse it again
+            return self._hold("estimate_stale")
         # ---- all inputs valid from here: integrate ---------------------------------------------------------------
         if st.fault:
             return self._hold("state_nonfinite")

@@ -1,7 +1,7 @@
 """Lockstep simulation: the control task (1 ms) and the estimation task (camera period) driven by the
 simulated clock of a MuJoCo world, in one process, deterministic for a seed, as fast as the machine allows.
 
-This is a composition root: it is the one place in ``pbvic`` that imports ``sim_backend`` (lazily).
+A composition root: with pbvic.runtime.simulation the only place in ``pbvic`` that imports ``sim_backend`` (lazily).
 """
 
 from __future__ import annotations
@@ -11,218 +11,38 @@ import time
 
 import numpy as np
 
-from pbvic.config import ConfigError, Scenario
-from pbvic.control.controller import Controller, ControllerConfig
-from pbvic.control.impedance import ImpedanceParams
-from pbvic.control.planner import PlannerParams
-from pbvic.control.wrench import WrenchParams
-from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
+from pbvic.config import Scenario, expected_press_force
 from pbvic.estimation.surfaces import Plane, Sphere
-from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O, dome_center_o
 from pbvic.report import RunLog
-from pbvic.runtime.history import ControlHistory
-from pbvic.runtime.tasks import ControlTask, EstimationTask
+from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, object_shape
+from pbvic.runtime.simulation import build_world, check_scenario, estimator_camera, task_duration
 from pbvic.spatial import quat_to_rot, rpy_to_rot
-from pbvic.vision.camera import CameraModel
-from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
 
 __all__ = ["run_experiment", "build_experiment", "check_scenario", "PHASES"]
 
 PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
-#: radius of the tool's sphere [m] (pbvic/models/arm6.xml, geom tip_sphere); p_q is its centre
-TIP_RADIUS_M = 0.01
-#: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
-#: from its home pose without turning the flange half a turn
-R_OBJ_TIP = np.diag([-1.0, 1.0, -1.0])
-
-
-def _surface(scn: Scenario):
-    if scn.object.kind == "plane":
-        return Plane(), np.zeros(3)
-    r = scn.object.radius_m
-    c = dome_center_o(r)
-    return Sphere(c, r), c + np.array([0.0, 0.0, r])  # the dome's top: the surface point under the tool
-
-
-def _world_config(scn: Scenario, render: bool):
-    from sim_backend import CameraConfig, CameraPlacement, FTConfig, ServoConfig, WorldConfig
-
-    o = scn.object
-    m = o.motion
-    faults = scn.faults
-    occl = tuple((f.start_s, f.end_s, tuple(f.landmarks)) for f in faults if f.kind == "occlusion")
-    cam_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "camera_dropout")
-    ft_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "ft_dropout")
-    ft = scn.ft
-    return WorldConfig(
-        object_kind=o.kind,
-        position_m=tuple(o.position_m),
-        rpy=tuple(math.radians(a) for a in o.rpy_deg),
-        sphere_radius_m=o.radius_m,
-        contact_stiffness=o.stiffness_N_per_m,
-        contact_damping_nspm=o.damping_N_s_per_m,
-        motion=m.kind,
-        velocity_mps=tuple(m.velocity_m_per_s),
-        amplitude_m=tuple(m.amplitude_m),
-        frequency_hz=m.frequency_hz if m.kind == "sinusoid" else 0.0,
-        home_height_m=scn.task.start_height_m,
-        camera=CameraPlacement(width=scn.camera.width, height=scn.camera.height),
-        servo=ServoConfig(**_servo_kwargs(scn)),
-        ft=FTConfig(noise_force_std=ft.noise_force_N, noise_torque_std=ft.noise_torque_Nm,
-                    bias_force=tuple(ft.bias_force_N), bias_torque=tuple(ft.bias_torque_Nm),
-                    force_range=ft.range_force_N, torque_range=ft.range_torque_Nm, dropouts=ft_drop,
-                    seed=scn.seed * 7 + 1),
-        cam=CameraConfig(mode="rendered" if render else "features", period_s=scn.camera.period_ms * 1e-3,
-                         pixel_noise_px=scn.camera.pixel_noise_px, occlusions=occl, dropouts=cam_drop,
-                         seed=scn.seed * 7 + 2),
-    )
-
-
-def _servo_kwargs(scn: Scenario) -> dict:
-    s = scn.servo
-    return {"position_gain": 2.0 * math.pi * s.position_loop_hz, "velocity_bandwidth": 2.0 * math.pi * s.velocity_loop_hz,
-            "command_delay_steps": s.delay_cycles, "velocity_integral_time_s": s.velocity_integral_time_s}
-
-
-def _estimator_camera(true_cam, scn: Scenario) -> CameraModel:
-    cal = scn.camera.calibration_error
-    exact = CameraModel(true_cam.fx, true_cam.fy, true_cam.cx, true_cam.cy, true_cam.width, true_cam.height,
-                        np.array(true_cam.base_T_cam))
-    return exact.perturbed(np.array(cal.translation_mm) * 1e-3, np.radians(cal.rotation_deg), cal.focal_pct)
-
-
-def _controller(scn: Scenario, world, contact_o: np.ndarray) -> Controller:
-    imp = scn.impedance
-    task = scn.task
-    n = np.array([0.0, 0.0, 1.0])
-    tool = world.m.body("tool")
-    planner = PlannerParams(
-        p_i_o=tuple(contact_o + (TIP_RADIUS_M + task.start_height_m) * n),
-        p_f_o=tuple(contact_o + (TIP_RADIUS_M - task.depth_m) * n),
-        v_c=task.cruise_speed_m_per_s,
-        a_c=task.acceleration_m_per_s2,
-        t_hold=task.hold_s,
-        R_o_d=tuple(map(tuple, R_OBJ_TIP)),
-        tau_filter=scn.estimator.planner_filter_tau_s,
-        filter_order=scn.estimator.planner_filter_order,
-        v_filter_max=scn.estimator.planner_filter_max_speed_m_per_s,
-        settle_pp=task.hold_settle_force_pp_N,
-        settle_window=task.hold_settle_window_s,
-        t_wait_max=task.hold_wait_max_s,
-    )
-    wrench = WrenchParams(tool_mass=float(tool.mass[0]), tool_com_s=tuple(float(x) for x in tool.ipos),
-                          cutoff_hz=scn.ft.filter_cutoff_hz)
-    impedance = ImpedanceParams(M_p=imp.matrix("M_p"), D_p=imp.matrix("D_p"), K_p=imp.matrix("K_p"),
-                                M_o=imp.matrix("M_o"), D_o=imp.matrix("D_o"), K_o=imp.matrix("K_o"))
-    return Controller(ControllerConfig(impedance=impedance, planner=planner, wrench=wrench))
-
-
-#: smallest apparent width of a landmark dot that the detector can measure [px]
-MIN_DOT_WIDTH_PX = 3.0
-
-
-def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
-    """What the schema cannot know, checked in the simulated cell before anything runs: the arm reaches the
-    task's start and contact poses over the run (the object may move), and the camera sees every landmark
-    of the plate from its front, large enough to measure. Raises :class:`ConfigError` naming the keys."""
-    from sim_backend import SimWorld
-
-    keys = "object.position_m / object.rpy_deg"
-    try:
-        world = SimWorld(_world_config(scn, render=False))
-    except ValueError as exc:  # the home pose (the task's start) is out of reach
-        raise ConfigError(f"{source}: {keys}: the arm cannot reach the task's start pose "
-                          f"{scn.task.start_height_m:g} m above the object ({exc}); move the object") from None
-    _, contact_o = _surface(scn)
-    _, t_end = _task_duration(scn)
-    t_end = scn.duration_s if scn.duration_s is not None else t_end
-    problems = []
-    for t in np.linspace(0.0, t_end, 5):
-        T = world.object_T(float(t))
-        R_o, o = T[:3, :3], T[:3, 3]
-        p_contact = o + R_o @ (contact_o + np.array([0.0, 0.0, TIP_RADIUS_M]))
-        _, residual = world.ik(p_contact, R_o @ R_OBJ_TIP, world.home_q, tol=1e-10)
-        if residual > 1e-6:
-            problems.append(f"{keys}: the arm cannot reach the contact pose at t = {t:.1f} s (IK residual "
-                            f"{residual * 1e3:.1f} mm); move the object or its motion")
-            break
-    cam = world.true_camera()
-    T0 = world.object_T(0.0)
-    R_o, o = T0[:3, :3], T0[:3, 3]
-    to_cam = cam.p_base_cam - o
-    cos_view = float(R_o[:, 2] @ to_cam) / float(np.linalg.norm(to_cam))
-    if cos_view <= 0.0:
-        problems.append(f"object.rpy_deg: the landmark plate faces away from the camera (seen "
-                        f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal); turn it toward the camera")
-    else:
-        lm = o + PAPER_LANDMARKS_O @ R_o.T
-        uv = cam.project_true(lm)
-        depth = cam.to_camera(lm)[:, 2]
-        margin = LANDMARK_DIAMETER_M * cam.fx / float(depth.min()) if np.all(depth > 0) else 0.0
-        inside = np.all(np.isfinite(uv)) and np.all((uv >= margin) & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
-        width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
-        if not inside:
-            problems.append(f"{keys}: not every landmark lies inside the camera image at the start; move the object "
-                            "into the camera's view")
-        elif width < MIN_DOT_WIDTH_PX:
-            problems.append(f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
-                            f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
-                            f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
-    if problems:
-        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+#: radius of the tool's sphere [m]; p_q is its centre
+TIP_RADIUS_M = SHIPPED_TOOL.tip_radius_m
 
 
 def build_experiment(scn: Scenario, render: bool):
-    """World, devices and tasks of one experiment, ready to run."""
-    from sim_backend import SimWorld
-
-    world = SimWorld(_world_config(scn, render))
-    surface, contact_o = _surface(scn)
-    # home: tip above the task's start point with the stick along −z_o
-    R_o = world.object_T(0.0)[:3, :3]
-    p_start = world.object_T(0.0)[:3, 3] + R_o @ (contact_o + np.array([0, 0, TIP_RADIUS_M + scn.task.start_height_m]))
-    q_home, _ = world.ik(p_start, R_o @ R_OBJ_TIP, world.home_q)
-    world.reset(q_home)
+    """World, devices and tasks of one experiment, ready to run: the simulated cell of ``scn``
+    (pbvic.runtime.simulation) and the stack built from its shared part (pbvic.runtime.builder), with the
+    shipped model's tool."""
+    world, _ = build_world(scn, render)
+    shape = object_shape(scn.object.kind, scn.object.radius_m)
     clock, arm, ft, cam = world.make_devices()
     for dev in (arm, ft, cam):
         dev.configure()
         dev.activate()
-    true_cam = world.true_camera()
-    est_cam = _estimator_camera(true_cam, scn)
-    est = scn.estimator
-    ekf = ObjectPoseEKF(
-        est_cam, surface, PAPER_LANDMARKS_O,
-        EKFConfig(dt=scn.camera.period_ms * 1e-3, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
-                  contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=TIP_RADIUS_M,
-                  gate_prob=est.gate_probability,
-                  # the bias states are unobservable without contact rows: a vision-only filter goes without
-                  camera_bias=est.camera_bias if set(est.measurements) & {"force", "joint"} else "none",
-                  bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg)),
-    )
+    period = scn.camera.period_ms * 1e-3
+    est_cam = estimator_camera(world, scn)
+    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, period)
     # expected landmark size in the image, from the nominal distance: sizes the detector's area filter
-    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - true_cam.p_base_cam))
-    detector = LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O),
-                                               dot_diameter_px=est_cam.fx * LANDMARK_DIAMETER_M / dist))
-    history = ControlHistory(capacity=4 * scn.camera.period_ms + 64)
-    controller = _controller(scn, world, contact_o)
-    control = ControlTask(arm, ft, controller, history)
-    prior_R = rpy_to_rot(np.radians(scn.object.rpy_deg))
-    estimation = EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R,
-                                environment_stiffness=est.environment_stiffness_N_per_m)
-    return world, (arm, ft, cam), control, estimation, surface, contact_o
-
-
-def _task_duration(scn: Scenario) -> tuple[float, float]:
-    """(nominal end of the hold, latest end of the run) in simulated seconds, from the planner's own
-    profile: the hold begins when the press has settled, at most ``hold_wait_max_s`` after the approach's
-    nominal end, so the run is given that much more; it ends earlier when the task is done."""
-    t = scn.task
-    L = t.start_height_m + t.depth_m
-    v, a = t.cruise_speed_m_per_s, t.acceleration_m_per_s2
-    t_motion = L / v + v / a if L >= v * v / a else 2.0 * math.sqrt(L / a)
-    t_hold_end = t.settle_s + t_motion + t.hold_s
-    t_end = t_hold_end + t.hold_wait_max_s + (t_motion + 0.5 if t.retract else 0.0) + 0.5
-    return t_hold_end, t_end
+    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - world.true_camera().p_base_cam))
+    estimation = build_estimation(scn, est_cam, shape, control.history, period, SHIPPED_TOOL,
+                                  prior_R_base_obj=rpy_to_rot(np.radians(scn.object.rpy_deg)), object_distance_m=dist)
+    return world, (arm, ft, cam), control, estimation, shape.surface, shape.contact_o
 
 
 def run_experiment(scn: Scenario, name: str | None = None, render: bool | None = None, duration_s: float | None = None,
@@ -231,7 +51,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
     world, (arm, ft, cam), control, estimation, surface, contact_o = build_experiment(scn, render)
     controller = control.controller
-    t_hold_end_nominal, t_end = _task_duration(scn)
+    t_hold_end_nominal, t_end = task_duration(scn)
     fixed_duration = scn.duration_s is not None or duration_s is not None
     if scn.duration_s is not None:
         t_end = scn.duration_s
@@ -361,10 +181,8 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
 
 
 def _expected_force(scn: Scenario) -> float:
-    """``depth · K_p K_e / (K_p + K_e)`` along the normal (isotropic part of K_p along z_o)."""
-    kp = float(scn.impedance.matrix("K_p")[2, 2])
-    ke = scn.object.stiffness_N_per_m
-    return scn.task.depth_m * kp * ke / (kp + ke)
+    """The press's steady force: the task's depth against ``K_p`` in series with the object's stiffness."""
+    return expected_press_force(scn, scn.object.stiffness_N_per_m)
 
 
 def _true_normals(world, surface, t: np.ndarray, p_tip: np.ndarray) -> np.ndarray:

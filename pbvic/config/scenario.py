@@ -1,0 +1,176 @@
+"""The simulation part: a scenario is the shared sections (:class:`~pbvic.config.stack.StackConfig`) plus
+what only the MuJoCo world needs — the object's true pose, stiffness and motion, the camera it renders, the
+servo, the simulated F/T sensor's noise and range, scheduled faults — and the experiments to run on it.
+
+Every key a file leaves out takes the paper's value, so a scenario can be a few lines.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from .base import ConfigError, NonNegFloat, PositiveFloat, Vec3, _Strict, format_validation_error, read_toml
+from .stack import Measurement, StackConfig, stack_problems
+
+__all__ = ["MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConfig", "ServoConfig",
+           "ForceTorqueConfig", "FaultConfig", "ExperimentConfig", "Scenario", "parse_scenario", "load_scenario"]
+
+
+class MotionConfig(_Strict):
+    """How the object moves: ``static``, ``constant_velocity`` or ``sinusoid`` (about its start pose)."""
+
+    kind: Literal["static", "constant_velocity", "sinusoid"] = "static"
+    velocity_m_per_s: Vec3 = (0.0, 0.0, 0.0)
+    amplitude_m: Vec3 = (0.0, 0.0, 0.0)
+    frequency_hz: PositiveFloat = 0.1
+
+
+class ObjectConfig(_Strict):
+    kind: Literal["plane", "sphere"] = "plane"
+    position_m: Vec3 = (0.86, 0.0, 0.30)
+    rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    radius_m: Annotated[float, Field(gt=0, le=0.10, allow_inf_nan=False)] = 0.10
+    stiffness_N_per_m: PositiveFloat = 46000.0
+    #: contact damping (the surface's own dissipation, ≈ 0.8 of critical for the arm's reflected mass)
+    damping_N_s_per_m: PositiveFloat = 1000.0
+    motion: MotionConfig = MotionConfig()
+
+    @field_validator("motion", mode="before")
+    @classmethod
+    def _motion_shorthand(cls, v):
+        # `motion = "static"` is accepted as a shorthand for `[object.motion] kind = "static"`
+        return {"kind": v} if isinstance(v, str) else v
+
+
+class CalibrationErrorConfig(_Strict):
+    """Errors of the camera model handed to the estimator (the simulation renders with the true one).
+
+    ``translation_mm``: error of the camera position in the base frame; ``rotation_deg``: rotation vector
+    of the error in the camera frame; ``focal_pct``: relative error of fx and fy in percent."""
+
+    translation_mm: Vec3 = (0.0, 0.0, 0.0)
+    rotation_deg: Vec3 = (0.0, 0.0, 0.0)
+    focal_pct: Annotated[float, Field(gt=-50, lt=50, allow_inf_nan=False)] = 0.0
+
+
+class CameraConfig(_Strict):
+    width: Annotated[int, Field(ge=64, le=4096)] = 640
+    height: Annotated[int, Field(ge=48, le=4096)] = 480
+    render: bool = True
+    pixel_noise_px: NonNegFloat = math.sqrt(2.5)  # feature-level mode; the paper's Π_f = 2.5 px²
+    period_ms: Annotated[int, Field(ge=5, le=1000)] = 38
+    calibration_error: CalibrationErrorConfig = CalibrationErrorConfig()
+
+
+class ServoConfig(_Strict):
+    """Joint position servo of the simulated arm (an industrial cascade: P position loop of gain
+    2π·position_loop_hz over a velocity loop of bandwidth 2π·velocity_loop_hz, gravity fed forward)."""
+
+    position_loop_hz: PositiveFloat = 10.0
+    velocity_loop_hz: PositiveFloat = 50.0
+    delay_cycles: Annotated[int, Field(ge=0, le=10)] = 1
+    velocity_integral_time_s: NonNegFloat = 0.0
+
+
+class ForceTorqueConfig(_Strict):
+    """The simulated F/T sensor. (Older scenario files set the controller's wrench filter here as
+    ``filter_cutoff_hz``: it is read as ``[control] wrench_filter_cutoff_hz``.)"""
+
+    noise_force_N: NonNegFloat = 0.1
+    noise_torque_Nm: NonNegFloat = 0.005
+    bias_force_N: Vec3 = (0.0, 0.0, 0.0)
+    bias_torque_Nm: Vec3 = (0.0, 0.0, 0.0)
+    range_force_N: PositiveFloat = 130.0
+    range_torque_Nm: PositiveFloat = 10.0
+
+
+class FaultConfig(_Strict):
+    """A scheduled fault: ``occlusion`` (hide ``landmarks`` by index), ``camera_dropout``, ``ft_dropout``."""
+
+    kind: Literal["occlusion", "camera_dropout", "ft_dropout"]
+    start_s: NonNegFloat
+    end_s: PositiveFloat
+    landmarks: list[Annotated[int, Field(ge=0, le=7)]] = []
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.end_s <= self.start_s:
+            raise ValueError(f"end_s ({self.end_s}) must be after start_s ({self.start_s})")
+        if self.kind == "occlusion" and not self.landmarks:
+            raise ValueError("an occlusion needs the indices of the hidden landmarks in 'landmarks'")
+        return self
+
+
+class ExperimentConfig(_Strict):
+    """One run of a scenario with its own estimator settings (e.g. the paper's experiments 1 and 2)."""
+
+    name: str
+    measurements: list[Measurement] | None = None
+    contact_model: Literal["constraint", "paper"] | None = None
+
+
+class Scenario(StackConfig):
+    name: str = "scenario"
+    seed: Annotated[int, Field(ge=0)] = 0
+    duration_s: PositiveFloat | None = None  # default: the task's length plus 1 s
+    object: ObjectConfig = ObjectConfig()
+    camera: CameraConfig = CameraConfig()
+    servo: ServoConfig = ServoConfig()
+    ft: ForceTorqueConfig = ForceTorqueConfig()
+    faults: list[FaultConfig] = []
+    experiments: list[ExperimentConfig] = []
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_filter_key(cls, data):
+        # [ft] filter_cutoff_hz is the older home of [control] wrench_filter_cutoff_hz: move it there
+        if isinstance(data, dict) and isinstance(data.get("ft"), dict) and "filter_cutoff_hz" in data["ft"]:
+            ctl = data.get("control", {})
+            if isinstance(ctl, dict) and "wrench_filter_cutoff_hz" in ctl:
+                raise ValueError("ft.filter_cutoff_hz and control.wrench_filter_cutoff_hz set the same wrench "
+                                 "filter: give only control.wrench_filter_cutoff_hz")
+            data = dict(data)
+            ft = dict(data["ft"])
+            cutoff = ft.pop("filter_cutoff_hz")
+            data["ft"] = ft
+            data["control"] = {**(ctl if isinstance(ctl, dict) else {}), "wrench_filter_cutoff_hz": cutoff}
+        return data
+
+    def experiment_list(self) -> list[tuple[str, "Scenario"]]:
+        """The runs this scenario asks for: each experiment's overrides applied, or the scenario itself."""
+        if not self.experiments:
+            return [(self.name, self)]
+        runs = []
+        for exp in self.experiments:
+            est = self.estimator.model_dump()
+            if exp.measurements is not None:
+                est["measurements"] = exp.measurements
+            if exp.contact_model is not None:
+                est["contact_model"] = exp.contact_model
+            data = self.model_dump()
+            data["estimator"] = est
+            data["experiments"] = []
+            runs.append((exp.name, Scenario.model_validate(data)))
+        return runs
+
+
+def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+    """Validate ``data`` into a :class:`Scenario`, then check what no single key can: that the control step
+    integrates the impedance and that the sensor can measure the press."""
+    try:
+        scn = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source)) from None
+    problems = stack_problems(scn, scn.object.stiffness_N_per_m, scn.ft.range_force_N, "ft.range_force_N",
+                              "object.stiffness_N_per_m")
+    if problems:
+        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+    return scn
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    return parse_scenario(read_toml(path, "scenario"), str(path))

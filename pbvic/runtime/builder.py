@@ -1,0 +1,146 @@
+"""Builds the controller and the estimator from the shared configuration (DESIGN.md "Composition").
+
+The one place that turns config sections into the library's parameter objects: the lockstep simulation,
+the real-time processes and replay all build their stack here, so a knob means the same everywhere. Nothing
+here imports MuJoCo, the drivers or Zenoh; what the cell contributes comes in as plain values — the tool
+(:class:`ToolSpec`), the calibrated camera (:class:`~pbvic.vision.camera.CameraModel`), the object's shape.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbvic.config import StackConfig
+from pbvic.control.controller import Controller, ControllerConfig
+from pbvic.control.impedance import ImpedanceParams
+from pbvic.control.planner import PlannerParams
+from pbvic.control.wrench import WrenchParams
+from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
+from pbvic.estimation.surfaces import Plane, Sphere, Surface
+from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O, dome_center_o
+from pbvic.runtime.history import ControlHistory
+from pbvic.runtime.tasks import ControlTask, EstimationTask
+from pbvic.vision.camera import CameraModel
+from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
+
+__all__ = ["ToolSpec", "SHIPPED_TOOL", "R_OBJ_TIP", "ObjectShape", "object_shape", "controller_config",
+           "build_controller", "ekf_config", "build_estimation", "build_control_task"]
+
+#: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
+#: from its home pose without turning the flange half a turn
+R_OBJ_TIP = np.diag([-1.0, 1.0, -1.0])
+R_OBJ_TIP.setflags(write=False)
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    """The tool on the F/T sensor: its mass [kg], centre of gravity in the sensor frame [m] (for the
+    wrench pipeline's gravity compensation) and the radius of its tip sphere [m] (``p_q`` is the sphere's
+    centre, MATH §4.2's ``r_s``)."""
+
+    mass_kg: float
+    com_m: tuple[float, float, float]
+    tip_radius_m: float
+
+    def __post_init__(self):
+        com = tuple(float(c) for c in self.com_m)
+        if not (math.isfinite(self.mass_kg) and self.mass_kg >= 0.0 and len(com) == 3
+                and all(map(math.isfinite, com)) and math.isfinite(self.tip_radius_m) and self.tip_radius_m >= 0.0):
+            raise ValueError(f"ToolSpec: expected mass ≥ 0, a finite 3-vector COM and a radius ≥ 0, got {self}")
+        object.__setattr__(self, "com_m", com)
+
+
+#: the tool of the shipped model (pbvic/models/arm6.xml, body "tool" and geom "tip_sphere"; a test checks
+#: these against the MuJoCo model)
+SHIPPED_TOOL = ToolSpec(mass_kg=0.6, com_m=(0.0, 0.0, 0.07), tip_radius_m=0.01)
+
+
+@dataclass(frozen=True)
+class ObjectShape:
+    """The object's known shape: its surface model and the surface point the task presses on (object frame)."""
+
+    surface: Surface
+    contact_o: np.ndarray
+
+
+def object_shape(kind: str, radius_m: float = 0.1) -> ObjectShape:
+    """``"plane"``: the landmark plane, pressed at its origin; ``"sphere"``: the dome of ``radius_m`` on the
+    landmark plate (pbvic.objects), pressed at its top."""
+    if kind == "plane":
+        return ObjectShape(Plane(), np.zeros(3))
+    if kind == "sphere":
+        c = dome_center_o(radius_m)
+        return ObjectShape(Sphere(c, radius_m), c + np.array([0.0, 0.0, radius_m]))
+    raise ValueError(f"object kind: expected 'plane' or 'sphere', got {kind!r}")
+
+
+def controller_config(stack: StackConfig, tool: ToolSpec, contact_o) -> ControllerConfig:
+    """The controller's parameters: the task relative to the surface point ``contact_o`` (object frame),
+    the impedance, the wrench pipeline with the tool's load, the contact detector and the estimate's age."""
+    imp, task, est, ctl = stack.impedance, stack.task, stack.estimator, stack.control
+    n = np.array([0.0, 0.0, 1.0])
+    c = np.asarray(contact_o, dtype=float)
+    planner = PlannerParams(
+        p_i_o=tuple(c + (tool.tip_radius_m + task.start_height_m) * n),
+        p_f_o=tuple(c + (tool.tip_radius_m - task.depth_m) * n),
+        v_c=task.cruise_speed_m_per_s,
+        a_c=task.acceleration_m_per_s2,
+        t_hold=task.hold_s,
+        R_o_d=tuple(map(tuple, R_OBJ_TIP)),
+        tau_filter=est.planner_filter_tau_s,
+        filter_order=est.planner_filter_order,
+        v_filter_max=est.planner_filter_max_speed_m_per_s,
+        settle_pp=task.hold_settle_force_pp_N,
+        settle_window=task.hold_settle_window_s,
+        t_wait_max=task.hold_wait_max_s,
+    )
+    wrench = WrenchParams(tool_mass=tool.mass_kg, tool_com_s=tool.com_m, cutoff_hz=ctl.wrench_filter_cutoff_hz)
+    impedance = ImpedanceParams(**{k: imp.matrix(k) for k in ("M_p", "D_p", "K_p", "M_o", "D_o", "K_o")})
+    return ControllerConfig(impedance=impedance, planner=planner, wrench=wrench,
+                            contact_f_on=ctl.contact_force_on_N, contact_f_off=ctl.contact_force_off_N,
+                            contact_t_on=ctl.contact_time_on_s, estimate_max_age=ctl.estimate_max_age_s)
+
+
+def build_controller(stack: StackConfig, tool: ToolSpec, contact_o, model_path=None, kinematics=None) -> Controller:
+    cfg = controller_config(stack, tool, contact_o)
+    if model_path is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, model_path=str(model_path))
+    return Controller(cfg, kinematics=kinematics)
+
+
+def build_control_task(arm, ft, stack: StackConfig, tool: ToolSpec, contact_o, camera_period_s: float,
+                       model_path=None) -> ControlTask:
+    """The 1 ms task: the controller on ``arm`` and ``ft``, with the history the estimator reads (four
+    camera periods of rows and some slack)."""
+    controller = build_controller(stack, tool, contact_o, model_path)
+    history = ControlHistory(capacity=int(4 * camera_period_s * 1e3) + 64)
+    return ControlTask(arm, ft, controller, history)
+
+
+def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float) -> EKFConfig:
+    est = stack.estimator
+    # the bias states are unobservable without contact rows: a vision-only filter goes without
+    fusion = bool(set(est.measurements) & {"force", "joint"})
+    return EKFConfig(dt=camera_period_s, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
+                     contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=tip_radius_m,
+                     gate_prob=est.gate_probability, camera_bias=est.camera_bias if fusion else "none",
+                     bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg))
+
+
+def build_estimation(stack: StackConfig, camera: CameraModel, shape: ObjectShape, history: ControlHistory,
+                     camera_period_s: float, tool: ToolSpec, prior_R_base_obj=None,
+                     object_distance_m: float | None = None) -> EstimationTask:
+    """The camera-rate task: EKF on ``camera`` (the calibrated model), the landmark detector sized for the
+    landmarks at ``object_distance_m`` from the camera, the rows of ``history``. ``prior_R_base_obj``: the
+    cell's nominal object orientation (resolves the pattern's 180° symmetry at start-up)."""
+    est = stack.estimator
+    ekf = ObjectPoseEKF(camera, shape.surface, PAPER_LANDMARKS_O, ekf_config(stack, camera_period_s, tool.tip_radius_m))
+    dot = DetectorParams().dot_diameter_px if object_distance_m is None else camera.fx * LANDMARK_DIAMETER_M / object_distance_m
+    detector = LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O), dot_diameter_px=dot))
+    return EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R_base_obj,
+                          environment_stiffness=est.environment_stiffness_N_per_m)

@@ -1,0 +1,154 @@
+"""The simulated cell of a scenario: the MuJoCo world built from the simulation part of the config, its
+start pose, the camera model the estimator is handed, and the checks of what the schema cannot know.
+
+Used by the lockstep runner and by the simulation-as-hardware process (sim_backend/hardware.py), so both
+simulate exactly the same cell. This and the lockstep runner are the only modules of ``pbvic`` that import
+``sim_backend`` (lazily, inside the functions).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pbvic.config import ConfigError, Scenario
+from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
+from pbvic.runtime.builder import R_OBJ_TIP, SHIPPED_TOOL, object_shape
+from pbvic.vision.camera import CameraModel
+
+__all__ = ["world_config", "build_world", "estimator_camera", "task_duration", "check_scenario", "MIN_DOT_WIDTH_PX"]
+
+#: smallest apparent width of a landmark dot that the detector can measure [px]
+MIN_DOT_WIDTH_PX = 3.0
+
+
+def world_config(scn: Scenario, render: bool):
+    """The ``sim_backend.WorldConfig`` of ``scn`` (``render``: rendered images, else feature-level camera)."""
+    from sim_backend import CameraConfig, CameraPlacement, FTConfig, ServoConfig, WorldConfig
+
+    o = scn.object
+    m = o.motion
+    faults = scn.faults
+    occl = tuple((f.start_s, f.end_s, tuple(f.landmarks)) for f in faults if f.kind == "occlusion")
+    cam_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "camera_dropout")
+    ft_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "ft_dropout")
+    ft, s = scn.ft, scn.servo
+    return WorldConfig(
+        object_kind=o.kind,
+        position_m=tuple(o.position_m),
+        rpy=tuple(math.radians(a) for a in o.rpy_deg),
+        sphere_radius_m=o.radius_m,
+        contact_stiffness=o.stiffness_N_per_m,
+        contact_damping_nspm=o.damping_N_s_per_m,
+        motion=m.kind,
+        velocity_mps=tuple(m.velocity_m_per_s),
+        amplitude_m=tuple(m.amplitude_m),
+        frequency_hz=m.frequency_hz if m.kind == "sinusoid" else 0.0,
+        home_height_m=scn.task.start_height_m,
+        camera=CameraPlacement(width=scn.camera.width, height=scn.camera.height),
+        servo=ServoConfig(position_gain=2.0 * math.pi * s.position_loop_hz,
+                          velocity_bandwidth=2.0 * math.pi * s.velocity_loop_hz,
+                          command_delay_steps=s.delay_cycles, velocity_integral_time_s=s.velocity_integral_time_s),
+        ft=FTConfig(noise_force_std=ft.noise_force_N, noise_torque_std=ft.noise_torque_Nm,
+                    bias_force=tuple(ft.bias_force_N), bias_torque=tuple(ft.bias_torque_Nm),
+                    force_range=ft.range_force_N, torque_range=ft.range_torque_Nm, dropouts=ft_drop,
+                    seed=scn.seed * 7 + 1),
+        cam=CameraConfig(mode="rendered" if render else "features", period_s=scn.camera.period_ms * 1e-3,
+                         pixel_noise_px=scn.camera.pixel_noise_px, occlusions=occl, dropouts=cam_drop,
+                         seed=scn.seed * 7 + 2),
+    )
+
+
+def start_pose(world, scn: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Tip pose at the task's start: ``start_height_m`` above the pressed surface point, stick along −z_o."""
+    T0 = world.object_T(0.0)
+    R_o = T0[:3, :3]
+    contact_o = object_shape(scn.object.kind, scn.object.radius_m).contact_o
+    p = T0[:3, 3] + R_o @ (contact_o + np.array([0.0, 0.0, SHIPPED_TOOL.tip_radius_m + scn.task.start_height_m]))
+    return p, R_o @ R_OBJ_TIP
+
+
+def build_world(scn: Scenario, render: bool):
+    """The world of ``scn`` with the arm at the task's start pose. Returns ``(world, q_home)``."""
+    from sim_backend import SimWorld
+
+    world = SimWorld(world_config(scn, render))
+    p, R = start_pose(world, scn)
+    q_home, _ = world.ik(p, R, world.home_q)
+    world.reset(q_home)
+    return world, q_home
+
+
+def estimator_camera(world, scn: Scenario) -> CameraModel:
+    """The camera model the estimator is handed: the world's true camera with the scenario's calibration
+    errors (the world renders with the true one)."""
+    true_cam = world.true_camera()
+    cal = scn.camera.calibration_error
+    exact = CameraModel(true_cam.fx, true_cam.fy, true_cam.cx, true_cam.cy, true_cam.width, true_cam.height,
+                        np.array(true_cam.base_T_cam))
+    return exact.perturbed(np.array(cal.translation_mm) * 1e-3, np.radians(cal.rotation_deg), cal.focal_pct)
+
+
+def task_duration(scn: Scenario) -> tuple[float, float]:
+    """(nominal end of the hold, latest end of the run) in simulated seconds, from the planner's own
+    profile: the hold begins when the press has settled, at most ``hold_wait_max_s`` after the approach's
+    nominal end, so the run is given that much more; it ends earlier when the task is done."""
+    t = scn.task
+    L = t.start_height_m + t.depth_m
+    v, a = t.cruise_speed_m_per_s, t.acceleration_m_per_s2
+    t_motion = L / v + v / a if L >= v * v / a else 2.0 * math.sqrt(L / a)
+    t_hold_end = t.settle_s + t_motion + t.hold_s
+    t_end = t_hold_end + t.hold_wait_max_s + (t_motion + 0.5 if t.retract else 0.0) + 0.5
+    return t_hold_end, t_end
+
+
+def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
+    """What the schema cannot know, checked in the simulated cell before anything runs: the arm reaches the
+    task's start and contact poses over the run (the object may move), and the camera sees every landmark
+    of the plate from its front, large enough to measure. Raises :class:`ConfigError` naming the keys."""
+    from sim_backend import SimWorld
+
+    keys = "object.position_m / object.rpy_deg"
+    try:
+        world = SimWorld(world_config(scn, render=False))
+    except ValueError as exc:  # the home pose (the task's start) is out of reach
+        raise ConfigError(f"{source}: {keys}: the arm cannot reach the task's start pose "
+                          f"{scn.task.start_height_m:g} m above the object ({exc}); move the object") from None
+    contact_o = object_shape(scn.object.kind, scn.object.radius_m).contact_o
+    _, t_end = task_duration(scn)
+    t_end = scn.duration_s if scn.duration_s is not None else t_end
+    problems = []
+    for t in np.linspace(0.0, t_end, 5):
+        T = world.object_T(float(t))
+        R_o, o = T[:3, :3], T[:3, 3]
+        p_contact = o + R_o @ (contact_o + np.array([0.0, 0.0, SHIPPED_TOOL.tip_radius_m]))
+        _, residual = world.ik(p_contact, R_o @ R_OBJ_TIP, world.home_q, tol=1e-10)
+        if residual > 1e-6:
+            problems.append(f"{keys}: the arm cannot reach the contact pose at t = {t:.1f} s (IK residual "
+                            f"{residual * 1e3:.1f} mm); move the object or its motion")
+            break
+    cam = world.true_camera()
+    T0 = world.object_T(0.0)
+    R_o, o = T0[:3, :3], T0[:3, 3]
+    to_cam = cam.p_base_cam - o
+    cos_view = float(R_o[:, 2] @ to_cam) / float(np.linalg.norm(to_cam))
+    if cos_view <= 0.0:
+        problems.append(f"object.rpy_deg: the landmark plate faces away from the camera (seen "
+                        f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal); turn it toward the camera")
+    else:
+        lm = o + PAPER_LANDMARKS_O @ R_o.T
+        uv = cam.project_true(lm)
+        depth = cam.to_camera(lm)[:, 2]
+        margin = LANDMARK_DIAMETER_M * cam.fx / float(depth.min()) if np.all(depth > 0) else 0.0
+        inside = np.all(np.isfinite(uv)) and np.all((uv >= margin) & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
+        width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
+        if not inside:
+            problems.append(f"{keys}: not every landmark lies inside the camera image at the start; move the object "
+                            "into the camera's view")
+        elif width < MIN_DOT_WIDTH_PX:
+            problems.append(f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
+                            f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
+                            f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
+    if problems:
+        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
