@@ -68,13 +68,30 @@ def spd_matrix(value, name: str) -> np.ndarray:
     return a
 
 
-def format_validation_error(exc: ValidationError, source: str, prefix: str = "") -> str:
+def format_validation_error(exc: ValidationError, source: str, tagged: tuple[str, ...] = ()) -> str:
+    """One line per error: ``source: dotted.key: what was expected (got …)``. ``tagged``: dotted keys of
+    tagged unions (a device section chosen by its ``kind``), whose tag pydantic adds to the path."""
     lines = []
     for err in exc.errors():
-        key = prefix + ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
-        # a tagged union (devices by kind) adds the tag as a path element: drop it, the kind is in the file
+        parts: list[str] = []
+        skip = False
+        for p in err["loc"]:
+            if skip:  # the union's tag (the section's kind): not a key of the file
+                skip = False
+                continue
+            if isinstance(p, str) and p.startswith("function-"):
+                continue
+            parts.append(str(p))
+            skip = ".".join(parts) in tagged
+        key = ".".join(parts)
         if err["type"] == "extra_forbidden":
             lines.append(f"{source}: {key}: unknown key")
+            continue
+        if err["type"] in ("union_tag_not_found", "union_tag_invalid"):
+            tags = err.get("ctx", {}).get("expected_tags", "")
+            got = err.get("ctx", {}).get("tag")
+            lines.append(f"{source}: {key}.kind: " + (f"expected one of {tags} (got {got!r})" if got is not None
+                                                       else "missing: say which kind of device this is"))
             continue
         msg = err["msg"].removeprefix("Value error, ")
         given = err.get("input")

@@ -1,0 +1,331 @@
+"""The deployment part: what a cell needs beyond the shared sections — the robot's name (its Zenoh key space
+``pbvic/<robot>/…``), its kinematic model and tool, the calibrated camera, the object's shape, the devices by
+kind (each with its own typed section), the Zenoh endpoints and the real-time settings. A simulation
+deployment adds ``[simulation]``: the scenario whose MuJoCo world serves the devices' real wire protocols on
+loopback (sim_backend/hardware.py).
+
+Example (the paper's cell, ``deploy/config/robot-c4g.toml``)::
+
+    robot = "comau"
+    [tool]               mass_kg = 0.6   com_m = [0, 0, 0.07]   tip_radius_m = 0.01
+    [camera]             width = 640  height = 480  fx = 579.4 ... position_m = [...]  rpy_deg = [...]
+    [devices.arm]        kind = "c4g"      port = 1000
+    [devices.ft]         kind = "netft"    host = "192.168.1.1"
+    [devices.camera]     kind = "opencv"   source = "/dev/video0"
+    [zenoh]              listen = ["tcp/0.0.0.0:7447"]  allow_remote = true
+    [realtime]           control_priority = 80  control_cpus = [1]  lock_memory = true
+
+Device sections name the driver's own keyword arguments (drivers/…): a key the driver does not have is an
+error that names it, so a section is documented by its driver's docstring.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import numpy as np
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from .base import (ConfigError, FiniteFloat, NonNegFloat, PositiveFloat, Vec3, _Strict, format_validation_error,
+                   read_toml)
+from .stack import StackConfig, stack_problems
+
+__all__ = ["ToolConfig", "CameraCalibrationConfig", "ObjectModelConfig", "C4GArmConfig", "RSIArmConfig",
+           "SimArmConfig", "NetFTConfig", "CanFTConfig", "SimFTConfig", "OpenCVCameraConfig", "ZenohCameraConfig",
+           "SimCameraConfig", "DevicesConfig", "ZenohConfig", "RealtimeConfig", "SimulationConfig", "Deployment",
+           "parse_deployment", "load_deployment"]
+
+Port = Annotated[int, Field(ge=0, le=65535)]
+Priority = Annotated[int, Field(ge=0, le=99)]
+
+
+class ToolConfig(_Strict):
+    """The tool on the F/T sensor (defaults: the shipped model's stick, pbvic.runtime.builder.SHIPPED_TOOL):
+    mass and centre of gravity in the sensor frame for the gravity compensation, the tip sphere's radius."""
+
+    mass_kg: NonNegFloat = 0.6
+    com_m: Vec3 = (0.0, 0.0, 0.07)
+    tip_radius_m: NonNegFloat = 0.01
+
+
+class CameraCalibrationConfig(_Strict):
+    """The calibrated camera the estimator uses (OpenCV pixel convention): intrinsics, distortion
+    ``(k1, k2, p1, p2, k3)`` and its pose in the robot base, ``position_m`` and ``rpy_deg`` of the OpenCV
+    camera frame (z along the optical axis, y down); ``period_ms`` the frame period."""
+
+    width: Annotated[int, Field(ge=64, le=8192)]
+    height: Annotated[int, Field(ge=48, le=8192)]
+    fx: PositiveFloat
+    fy: PositiveFloat
+    cx: FiniteFloat
+    cy: FiniteFloat
+    distortion: tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    position_m: Vec3
+    rpy_deg: Vec3
+    period_ms: Annotated[int, Field(ge=5, le=1000)] = 38
+
+    def camera_model(self):
+        from pbvic.spatial import rpy_to_rot
+        from pbvic.vision.camera import CameraModel
+
+        T = np.eye(4)
+        T[:3, :3] = rpy_to_rot(np.radians(self.rpy_deg))
+        T[:3, 3] = self.position_m
+        return CameraModel(self.fx, self.fy, self.cx, self.cy, self.width, self.height, T, tuple(self.distortion))
+
+
+class ObjectModelConfig(_Strict):
+    """What the estimator knows of the object before it sees it: its shape and the cell's nominal pose of
+    it (``rpy_deg`` resolves the landmark pattern's 180° symmetry at start-up; ``position_m`` sizes the
+    landmark detector)."""
+
+    kind: Literal["plane", "sphere"] = "plane"
+    radius_m: Annotated[float, Field(gt=0, le=0.10, allow_inf_nan=False)] = 0.10
+    position_m: Vec3 = (0.86, 0.0, 0.30)
+    rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+
+
+# --- devices by kind ----------------------------------------------------------------------------------------
+class _Device(_Strict):
+    #: keys of a section that are not the driver's keyword arguments
+    _not_kwargs: tuple = ("kind",)
+
+    def driver_kwargs(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if k not in self._not_kwargs and v is not None}
+
+
+class C4GArmConfig(_Device):
+    """Comau C4G Open (drivers/c4g.py, PROTOCOLS.md §3.1): the PC is the UDP server the controller calls."""
+
+    kind: Literal["c4g"]
+    host: str = "0.0.0.0"
+    port: Port = 1000
+    arm_index: Annotated[int, Field(ge=1, le=4)] = 1
+    byte_order: Literal["little", "big"] = "little"
+    axis_map_base: Literal[0, 1] = 0
+    motor_per_joint_rad: list[FiniteFloat] | None = None
+    velocity_unit: Literal["rotations_per_sample", "rev_per_s"] = "rotations_per_sample"
+    deadline_s: PositiveFloat = 0.002
+    lost_after_s: PositiveFloat = 0.1
+    handshake_timeout_s: PositiveFloat = 10.0
+    open_mode_timeout_s: PositiveFloat = 10.0
+
+
+class RSIArmConfig(_Device):
+    """KUKA RSI (drivers/rsi.py, PROTOCOLS.md §3.2): the PC answers the controller's <Rob> every 4 ms."""
+
+    kind: Literal["rsi"]
+    host: str = "0.0.0.0"
+    port: Port = 49152
+    period_s: Annotated[float, Field(gt=0, le=0.012)] = 0.004
+    sen_type: str = "ImFree"
+    corr_lower_deg: FiniteFloat = -10.0
+    corr_upper_deg: FiniteFloat = 10.0
+    lost_after_s: PositiveFloat = 0.1
+    connect_timeout_s: PositiveFloat = 10.0
+
+
+class SimArmConfig(_Device):
+    """The lockstep simulation's arm (sim_backend), for configs run by the lockstep runner."""
+
+    kind: Literal["sim"]
+
+
+class NetFTConfig(_Device):
+    """ATI Net F/T (drivers/netft.py): RDT over UDP, calibration over HTTP. ``range_force_N`` is the
+    sensor's calibrated range (the press must stay well inside it), not a driver argument."""
+
+    _not_kwargs = ("kind", "range_force_N")
+    kind: Literal["netft"]
+    host: str = "192.168.1.1"
+    rdt_port: Port = 49152
+    http_port: Port = 80
+    calibration_path: str = "/netftapi2.xml"
+    rate_hz: PositiveFloat = 1000.0
+    local_host: str = "0.0.0.0"
+    local_port: Port = 0
+    stale_after_s: PositiveFloat = 0.003
+    lost_after_s: PositiveFloat = 0.5
+    range_force_N: PositiveFloat = 130.0
+
+
+class CanFTConfig(_Device):
+    """ATI Net CANbus OEM F/T (drivers/can_ft.py) on any python-can interface."""
+
+    _not_kwargs = ("kind", "range_force_N")
+    kind: Literal["can_ft"]
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: Annotated[int, Field(gt=0)] = 1_000_000
+    base_id: Annotated[int, Field(ge=0, le=0x7FF)] = 0x20
+    rate_hz: PositiveFloat = 1000.0
+    poll: Literal["thread", "read"] = "thread"
+    stale_after_s: PositiveFloat = 0.003
+    lost_after_s: PositiveFloat = 0.5
+    range_force_N: PositiveFloat = 130.0
+
+
+class SimFTConfig(_Device):
+    _not_kwargs = ("kind", "range_force_N")
+    kind: Literal["sim"]
+    range_force_N: PositiveFloat = 130.0
+
+
+class OpenCVCameraConfig(_Device):
+    """A frame grabber through OpenCV (drivers/opencv_grabber.py): a device index, a V4L2 path, a video
+    file or a GStreamer pipeline."""
+
+    kind: Literal["opencv"]
+    source: int | str
+    grayscale: bool = True
+    playback: Literal["realtime", "asap"] = "realtime"
+    loop: bool = False
+    fps: PositiveFloat | None = None
+    width: Annotated[int, Field(gt=0)] | None = None
+    height: Annotated[int, Field(gt=0)] | None = None
+    lost_after_s: PositiveFloat = 1.0
+
+
+class ZenohCameraConfig(_Device):
+    """A camera node publishing on ``pbvic/<robot>/camera/…`` (drivers/zenoh_frames.py): ``payload`` says
+    whether it sends images or the landmark points it found (a smart camera)."""
+
+    _not_kwargs = ("kind", "payload")
+    kind: Literal["zenoh"]
+    payload: Literal["image", "features"] = "image"
+    lost_after_s: PositiveFloat = 1.0
+
+
+class SimCameraConfig(_Device):
+    kind: Literal["sim"]
+
+
+def _device(*types):
+    return Annotated[Union[types], Field(discriminator="kind")]
+
+
+class DevicesConfig(_Strict):
+    arm: _device(C4GArmConfig, RSIArmConfig, SimArmConfig)
+    ft: _device(NetFTConfig, CanFTConfig, SimFTConfig)
+    camera: _device(OpenCVCameraConfig, ZenohCameraConfig, SimCameraConfig)
+
+
+class ZenohConfig(_Strict):
+    """The deployment's Zenoh session: explicit endpoints only (no multicast scouting); endpoints that leave
+    the host must be allowed explicitly."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    allow_remote: bool = False
+    user: str | None = None
+    password_file: str | None = None
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v):
+        for e in v:
+            if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", e):
+                raise ValueError(f"bad endpoint {e!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+        return v
+
+    @model_validator(mode="after")
+    def _local_unless_allowed(self):
+        if not self.listen and not self.connect:
+            raise ValueError("give listen and/or connect endpoints (nothing is discovered)")
+        if not self.allow_remote:
+            for e in self.listen + self.connect:
+                host = e.split("/", 1)[1].rsplit(":", 1)[0]
+                if not (host.startswith("127.") or host in ("[::1]", "localhost") or e.startswith("unixsock")):
+                    raise ValueError(f"endpoint {e!r} leaves this host: set allow_remote = true to open it")
+        return self
+
+
+class RealtimeConfig(_Strict):
+    """Real-time settings per process, applied where permitted (each refusal is logged and reported)."""
+
+    control_priority: Priority = 0
+    control_cpus: list[Annotated[int, Field(ge=0)]] | None = None
+    estimation_priority: Priority = 0
+    estimation_cpus: list[Annotated[int, Field(ge=0)]] | None = None
+    lock_memory: bool = False
+    freeze_gc: bool = True
+
+
+class SimulationConfig(_Strict):
+    """A simulation deployment: the scenario (a path, relative to this file) whose world the simulation
+    hardware process runs in wall-clock time, serving the devices' protocols on loopback; device ports 0
+    are the ones it reports. ``camera_payload`` makes its camera node send images or landmark points."""
+
+    scenario: str
+    camera_payload: Literal["image", "features"] = "image"
+    rt_priority: Priority = 0
+
+
+_ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+class Deployment(StackConfig):
+    robot: str = "robot"
+    model: str | None = None  # MJCF or URDF of the arm (relative to this file); None: the shipped arm6.xml
+    tool: ToolConfig = ToolConfig()
+    camera: CameraCalibrationConfig | None = None  # a simulation takes the world's camera (with its errors)
+    object: ObjectModelConfig = ObjectModelConfig()
+    devices: DevicesConfig
+    zenoh: ZenohConfig = ZenohConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
+    simulation: SimulationConfig | None = None
+
+    @field_validator("robot")
+    @classmethod
+    def _robot(cls, v):
+        if not _ROBOT_NAME.fullmatch(v):
+            raise ValueError("expected 1-64 letters, digits, '_' or '-' (it is a Zenoh key segment)")
+        return v
+
+
+
+_TAGGED = ("devices.arm", "devices.ft", "devices.camera")
+
+
+def _k_e(dep: Deployment) -> float:
+    return dep.estimator.environment_stiffness_N_per_m
+
+
+def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | None = None) -> Deployment:
+    """Validate ``data`` into a :class:`Deployment`; paths (model, scenario) are made absolute against
+    ``base_dir`` (the config file's folder) and must exist."""
+    try:
+        dep = Deployment.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source, tagged=_TAGGED)) from None
+    base = Path(base_dir) if base_dir is not None else Path.cwd()
+    problems = []
+    updates = {}
+    if dep.camera is None and dep.simulation is None:
+        problems.append("camera: required: the calibrated camera the estimator uses (only a [simulation] "
+                        "deployment takes it from the simulated world)")
+    if dep.model is not None:
+        p = (base / dep.model).resolve()
+        if not p.is_file():
+            problems.append(f"model: file not found: {p}")
+        updates["model"] = str(p)
+    if dep.simulation is not None:
+        p = (base / dep.simulation.scenario).resolve()
+        if not p.is_file():
+            problems.append(f"simulation.scenario: file not found: {p}")
+        updates["simulation"] = dep.simulation.model_copy(update={"scenario": str(p)})
+    ft = dep.devices.ft
+    problems += stack_problems(dep, _k_e(dep), ft.range_force_N, "devices.ft.range_force_N",
+                               "estimator.environment_stiffness_N_per_m")
+    if problems:
+        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+    return dep.model_copy(update=updates)
+
+
+def load_deployment(path: str | Path) -> Deployment:
+    path = Path(path)
+    return parse_deployment(read_toml(path, "deployment"), str(path), path.parent)
