@@ -1,0 +1,829 @@
+"""Versioned binary messages of the runtime bus (arm state, control rows, estimate, control status, timing).
+
+Every message is a 24-byte common header followed by a fixed little-endian body of its type. All floats
+are IEEE-754 float64 (a decoded value is bit-identical to the encoded one: replays stay exact), SI units,
+quaternions ``[w, x, y, z]``, ``t_ns`` monotonic-clock nanoseconds (>= 0)::
+
+    off size field     type  meaning
+      0   4  magic     4s    b"PBVM"
+      4   2  version   u16   layout version of this type (1 for every type here)
+      6   2  type      u16   1 ArmState, 2 ControlRows, 3 Estimate, 4 ControlStatus, 5 Timing
+      8   8  seq       u64   publisher's message counter (monotonic per key; receivers count gaps as drops)
+     16   8  t_ns      i64   the message's stamp (per type below), >= 0
+     24   .. body
+
+Bodies (offsets from the start of the message)::
+
+    ArmState (32 + 16 n bytes): the measured joints, for monitors and recordings
+     24 u8 status (pbvic.types.Status)  25 u8 n_joints 1..12  26 u8 flags (bit 0: dq valid)  27 u8 0  28 u32 0
+     32 f64 q[n] [rad]   32+8n f64 dq[n] [rad/s] (zeros when not valid)          t_ns: the joint sample's time
+
+    ControlRows (32 + 64 n bytes): n = 1..256 rows of the stream the estimator needs (ControlHistory.append)
+     24 u16 n_rows  26 u16 0  28 u32 0
+     32 + 64 i: i64 t_ns  f64 p_tip[3] [m]  f64 h_e[3] [N]  u8 in_contact (0/1)  7 bytes 0
+     row times strictly increasing                                               t_ns: when the batch was sent
+
+    Estimate (384 bytes): the object pose the estimator publishes (pbvic.runtime.tasks.ObjectEstimate)
+     24 u8 status  25 u8 points_used  26 u16 contact_rows  28 u32 0  32 u64 frame_seq
+     40 f64 p[3] [m]  64 f64 q[4] (unit within 1e-6)  96 f64 P[36] (6×6 row-major, [δp; δθ], symmetric within
+     1e-9 relative, diagonal >= 0)        t_ns: the frame's exposure time; seq: the estimator's estimate number
+
+    ControlStatus (152 bytes): control telemetry (~50–100 Hz)
+     24 u8 lifecycle (LIFECYCLES)  25 u8 phase (PHASES)  26 u8 hold_reason (HOLD_REASONS, 0 = not held)
+     27 u8 flags (bit 0 in_contact, bit 1 held, bit 2 fault; held iff hold_reason != 0)  28 u32 0
+     32 f64 p_d[3] [m]  56 p_r[3] [m]  80 h_e[3] [N]  104 m_e[3] [N·m]
+     128 f64 age_arm_ms  136 age_ft_ms  144 age_estimate_ms (>= 0, or -1: nothing received yet)
+
+    Timing (120 bytes): one task's loop statistics (~1 Hz)
+     24 16s task (ASCII [A-Za-z0-9_.-], NUL-padded)  40 u64 cycles  48 u64 missed  56 u64 skipped
+     64 f64 lateness_us p50, p99, p999, max (ordered)  96 f64 late_pct (0..100)  104 f64 compute_us p50, p99 (>= 0)
+
+The code tables (LIFECYCLES, PHASES, HOLD_REASONS) are append-only: a code's meaning never changes.
+
+Each message type is a frozen dataclass with ``encode() -> bytes`` (ValueError naming the field for a value
+the layout cannot carry: the sender's bug), ``decode(data, stats=None) -> Decoded`` (never raises; rejects
+anything but an exact valid message with a reason from :data:`REASONS`, counted in the caller's
+:class:`DecodeStats`), ``to_dict()`` (JSON-able), ``from_dict(d)`` and ``json_schema()`` (for MCAP
+``jsonschema`` channels). :func:`decode_any` dispatches on the type field. :class:`RowBatch` is the
+allocation-free builder of ControlRows for the 1 kHz loop.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from pbvic.types import Status
+
+__all__ = [
+    "MAGIC",
+    "HEADER",
+    "HEADER_SIZE",
+    "REASONS",
+    "LIFECYCLES",
+    "PHASES",
+    "HOLD_REASONS",
+    "MAX_JOINTS",
+    "MAX_ROWS",
+    "QUAT_TOL",
+    "Header",
+    "Decoded",
+    "DecodeStats",
+    "ArmState",
+    "ControlRows",
+    "Estimate",
+    "ControlStatus",
+    "Timing",
+    "MESSAGE_TYPES",
+    "RowBatch",
+    "peek_header",
+    "decode_any",
+    "to_dict",
+    "json_schema",
+]
+
+MAGIC = b"PBVM"
+HEADER = struct.Struct("<4sHHQq")
+HEADER_SIZE = HEADER.size
+assert HEADER_SIZE == 24
+MAX_JOINTS = 12
+MAX_ROWS = 256
+QUAT_TOL = 1e-6  # | |q| - 1 | a decoder accepts
+COV_SYM_TOL = 1e-9  # |P - Pᵀ| <= tol · (1 + max |P|)
+_U64_MAX = (1 << 64) - 1
+_I64_MAX = (1 << 63) - 1
+
+REASONS = (
+    "type",  # not bytes-like
+    "short",  # shorter than the common header
+    "magic",
+    "version",  # a layout version this decoder does not know
+    "msgtype",  # unknown type, or not the type this decoder reads
+    "size",  # length inconsistent with the type (and its count)
+    "count",  # n_joints / n_rows outside its range
+    "reserved",  # a reserved byte or flag bit is not 0, or a bool byte is not 0/1
+    "code",  # unknown status / lifecycle / phase / hold-reason code, or held inconsistent with its reason
+    "timestamp",  # negative t_ns, or row times not strictly increasing
+    "nonfinite",  # NaN or inf in a float field
+    "quaternion",  # not unit within QUAT_TOL
+    "covariance",  # not symmetric, or a negative variance
+    "range",  # a value outside its documented range (ages, percent, percentile order, task name)
+    "internal",  # the decoder itself failed (a bug: tests assert it never happens)
+)
+
+#: process lifecycle of a control or estimation process (ControlStatus.lifecycle)
+LIFECYCLES = ("starting", "running", "stopping", "stopped", "failed")
+#: controller phase: "init" before the first tick, then the planner's phases (pbvic.control.planner.PHASES)
+PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
+#: why the command is held: "" (not held), the controller's HOLD_REASONS, then process-level reasons
+HOLD_REASONS = ("", "time_invalid", "joint_status", "joint_invalid", "wrench_status", "wrench_invalid",
+                "estimate_invalid", "state_nonfinite", "estimate_stale", "shutdown")
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    version: int
+    type: int
+    seq: int
+    t_ns: int
+
+
+def peek_header(data) -> Header | None:
+    """The common header of a pbvic message (``None`` if ``data`` does not start with one). No other check."""
+    try:
+        if len(data) < HEADER_SIZE:
+            return None
+        magic, version, mtype, seq, t_ns = HEADER.unpack_from(data, 0)
+    except Exception:  # noqa: BLE001 - not bytes-like
+        return None
+    return Header(version, mtype, seq, t_ns) if magic == MAGIC else None
+
+
+@dataclass(frozen=True, slots=True)
+class Decoded:
+    """Result of a ``decode``: ``ok`` and the message in ``value``, or ``ok=False`` and a ``reason``."""
+
+    ok: bool
+    reason: str | None = None
+    value: object = None
+
+
+class DecodeStats:
+    """Caller-owned counters of a stream's decode results: ``accepted`` and ``rejected[reason]``."""
+
+    __slots__ = ("accepted", "rejected")
+
+    def __init__(self):
+        self.accepted = 0
+        self.rejected: Counter = Counter()
+
+    def record(self, d: Decoded) -> Decoded:
+        if d.ok:
+            self.accepted += 1
+        else:
+            self.rejected[d.reason] += 1
+        return d
+
+    @property
+    def total_rejected(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "rejected": dict(self.rejected)}
+
+    def __repr__(self) -> str:
+        return f"DecodeStats(accepted={self.accepted}, rejected={dict(self.rejected)})"
+
+
+class _Reject(Exception):
+    """Internal: a decode or encode check failed (``reason``, ``field``, human ``detail``)."""
+
+    def __init__(self, reason: str, field_name: str, detail: str):
+        super().__init__(detail)
+        self.reason, self.field, self.detail = reason, field_name, detail
+
+
+# --- checks shared by encoders (raise ValueError) and decoders (reject with a reason) -----------------------
+def _ro(a: np.ndarray) -> np.ndarray:
+    if a.flags.writeable:
+        a.setflags(write=False)
+    return a
+
+
+def _vec(x, n: int, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _Reject("size", name, f"expected {n} numbers, got {x!r}") from None
+    if a.shape != (n,):
+        raise _Reject("size", name, f"expected shape ({n},), got {a.shape}")
+    if not all(map(math.isfinite, a.tolist())):  # faster than np.isfinite for a few values
+        raise _Reject("nonfinite", name, f"non-finite value in {a.tolist()}")
+    return a
+
+
+def _finite(x, name: str) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise _Reject("range", name, f"expected a number, got {x!r}") from None
+    if not math.isfinite(v):
+        raise _Reject("nonfinite", name, f"expected a finite number, got {v}")
+    return v
+
+
+def _int(x, lo: int, hi: int, name: str, reason: str = "range") -> int:
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+        raise _Reject(reason, name, f"expected an integer, got {x!r}")
+    v = int(x)
+    if not lo <= v <= hi:
+        raise _Reject(reason, name, f"expected {lo}..{hi}, got {v}")
+    return v
+
+
+def _code(value, table: tuple, name: str) -> int:
+    try:
+        return table.index(value)
+    except ValueError:
+        raise _Reject("code", name, f"expected one of {table}, got {value!r}") from None
+
+
+def _status(x, name: str = "status") -> Status:
+    try:
+        return Status(x) if not isinstance(x, str) else Status[x]
+    except (ValueError, KeyError):
+        raise _Reject("code", name, f"expected a pbvic.types.Status, got {x!r}") from None
+
+
+def _stamp(t_ns, name: str = "t_ns") -> int:
+    return _int(t_ns, 0, _I64_MAX, name, "timestamp")
+
+
+# --- the message types --------------------------------------------------------------------------------------
+class _Message:
+    """Common encode/decode machinery. Subclasses define TYPE, VERSION, ``_body`` (pack), ``_parse``
+    (unpack from a buffer whose header was checked), ``_validated`` (normalise and check every field),
+    ``_props`` (JSON schema properties) and ``to_dict``/``from_dict``."""
+
+    TYPE: ClassVar[int] = 0
+    VERSION: ClassVar[int] = 1
+    __slots__ = ()
+
+    def encode(self) -> bytes:
+        """The wire bytes. ValueError (naming the field) for a value the layout cannot carry."""
+        try:
+            v = self._validated()
+        except _Reject as r:
+            raise ValueError(f"{type(self).__name__}.{r.field}: {r.detail}") from None
+        return HEADER.pack(MAGIC, self.VERSION, self.TYPE, v.seq, v.t_ns) + v._body()
+
+    @classmethod
+    def decode(cls, data, stats: DecodeStats | None = None) -> Decoded:
+        """Decode one message of this type strictly. Never raises."""
+        d = _decode(data, cls)
+        return stats.record(d) if stats is not None else d
+
+    @classmethod
+    def json_schema(cls) -> dict:
+        props = {"seq": {"type": "integer", "minimum": 0, "description": "publisher's message counter"},
+                 "t_ns": {"type": "integer", "minimum": 0, "description": cls._T_DOC}}
+        props.update(cls._props())
+        return {"title": f"pbvic.{cls.__name__}", "description": (cls.__doc__ or "").strip().split("\n")[0],
+                "type": "object", "properties": props, "required": list(props)}
+
+
+def _decode(data, want: type | None) -> Decoded:
+    try:
+        if isinstance(data, bytes):
+            buf = data
+        elif isinstance(data, (bytearray, memoryview)):
+            buf = bytes(data)
+        else:
+            return Decoded(False, "type")
+        if len(buf) < HEADER_SIZE:
+            return Decoded(False, "short")
+        magic, version, mtype, seq, t_ns = HEADER.unpack_from(buf, 0)
+        if magic != MAGIC:
+            return Decoded(False, "magic")
+        cls = MESSAGE_TYPES.get(mtype)
+        if cls is None or (want is not None and cls is not want):
+            return Decoded(False, "msgtype")
+        if version != cls.VERSION:
+            return Decoded(False, "version")
+        if t_ns < 0:
+            return Decoded(False, "timestamp")
+        try:
+            value = cls._parse(buf, seq, t_ns)._validated()
+        except _Reject as r:
+            return Decoded(False, r.reason)
+        return Decoded(True, None, value)
+    except Exception:  # noqa: BLE001 - last line of defence: a decoder never raises into a loop
+        return Decoded(False, "internal")
+
+
+def _reserved(*values) -> None:
+    if any(values):
+        raise _Reject("reserved", "reserved", "reserved field not 0")
+
+
+def _f64(buf: bytes, offset: int, n: int) -> np.ndarray:
+    return np.frombuffer(buf, dtype="<f8", count=n, offset=offset)
+
+
+def _num_props(names, desc) -> dict:
+    return {k: {"type": "number", "description": desc} for k in names}
+
+
+def _arr(n: int, desc: str) -> dict:
+    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n, "description": desc}
+
+
+_ARM_HEAD = struct.Struct("<BBBBI")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ArmState(_Message):
+    """Measured joint positions and velocities of the arm."""
+
+    TYPE: ClassVar[int] = 1
+    _T_DOC: ClassVar[str] = "time of the joint sample [ns, monotonic]"
+    t_ns: int
+    seq: int
+    status: Status
+    q: np.ndarray
+    dq: np.ndarray = field(default_factory=lambda: np.zeros(0))  # empty: not measured
+
+    def _validated(self) -> "ArmState":
+        try:
+            q = np.asarray(self.q, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {self.q!r}") from None
+        n = q.shape[0] if q.ndim == 1 else -1
+        if not 1 <= n <= MAX_JOINTS:
+            raise _Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
+        dq = np.zeros(0) if self.dq is None else self.dq
+        dq = _ro(_vec(dq, n, "dq")) if np.size(dq) else _ro(np.zeros(0))
+        return ArmState(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
+                        _ro(_vec(q, n, "q")), dq)
+
+    def _body(self) -> bytes:
+        n = self.q.shape[0]
+        dq = self.dq if self.dq.size else np.zeros(n)
+        return (_ARM_HEAD.pack(int(self.status), n, 1 if self.dq.size else 0, 0, 0)
+                + self.q.astype("<f8").tobytes() + dq.astype("<f8").tobytes())
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ArmState":
+        if len(buf) < HEADER_SIZE + _ARM_HEAD.size:
+            raise _Reject("size", "body", "shorter than the ArmState head")
+        status, n, flags, r0, r1 = _ARM_HEAD.unpack_from(buf, HEADER_SIZE)
+        if not 1 <= n <= MAX_JOINTS:
+            raise _Reject("count", "n_joints", f"{n}")
+        if len(buf) != HEADER_SIZE + _ARM_HEAD.size + 16 * n:
+            raise _Reject("size", "body", "length does not match n_joints")
+        _reserved(flags & ~1, r0, r1)
+        off = HEADER_SIZE + _ARM_HEAD.size
+        dq = _f64(buf, off + 8 * n, n) if flags & 1 else np.zeros(0)
+        if not flags & 1 and _f64(buf, off + 8 * n, n).any():
+            raise _Reject("reserved", "dq", "dq marked not valid but not zero")
+        return cls(t_ns, seq, _status(status), _f64(buf, off, n), dq)
+
+    @classmethod
+    def _props(cls) -> dict:
+        return {"status": {"type": "string", "enum": [s.name for s in Status]},
+                "q": {"type": "array", "items": {"type": "number"}, "description": "joint positions [rad]"},
+                "dq": {"type": "array", "items": {"type": "number"}, "description": "joint velocities [rad/s]; empty: not measured"}}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
+                "q": np.asarray(self.q, float).tolist(), "dq": np.asarray(self.dq, float).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ArmState":
+        return cls(d["t_ns"], d["seq"], Status[d["status"]], np.asarray(d["q"], float), np.asarray(d["dq"], float))
+
+
+_ROWS_HEAD = struct.Struct("<HHI")
+_ROW = struct.Struct("<q3d3dB7x")
+ROW_SIZE = _ROW.size
+assert ROW_SIZE == 64
+_ROW_DTYPE = np.dtype([("t_ns", "<i8"), ("p_tip", "<f8", (3,)), ("h_e", "<f8", (3,)), ("in_contact", "u1"),
+                       ("pad", "u1", (7,))])
+assert _ROW_DTYPE.itemsize == ROW_SIZE
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ControlRows(_Message):
+    """A batch of control-stream rows (tip position, wrench on the robot, contact flag) for the estimator."""
+
+    TYPE: ClassVar[int] = 2
+    _T_DOC: ClassVar[str] = "when the batch was sent [ns, monotonic]"
+    t_ns: int
+    seq: int
+    rows_t_ns: np.ndarray  # (n,) int64, strictly increasing
+    p_tip: np.ndarray  # (n, 3) [m]
+    h_e: np.ndarray  # (n, 3) [N]
+    in_contact: np.ndarray  # (n,) bool
+
+    def __len__(self) -> int:
+        return int(np.shape(self.rows_t_ns)[0])
+
+    def _validated(self) -> "ControlRows":
+        t = np.asarray(self.rows_t_ns)
+        n = t.shape[0] if t.ndim == 1 else -1
+        if not 1 <= n <= MAX_ROWS:
+            raise _Reject("count", "rows_t_ns", f"expected 1..{MAX_ROWS} rows, got shape {t.shape}")
+        if t.dtype.kind not in "iu":
+            raise _Reject("timestamp", "rows_t_ns", f"expected integer nanoseconds, got dtype {t.dtype}")
+        if t.dtype.kind == "u" and (t > _I64_MAX).any():
+            raise _Reject("timestamp", "rows_t_ns", "a row time exceeds i64")
+        t = t.astype(np.int64, copy=False)
+        if t[0] < 0 or (n > 1 and (np.diff(t) <= 0).any()):
+            raise _Reject("timestamp", "rows_t_ns", "row times must be >= 0 and strictly increasing")
+        p, h = np.asarray(self.p_tip, dtype=np.float64), np.asarray(self.h_e, dtype=np.float64)
+        for name, a in (("p_tip", p), ("h_e", h)):
+            if a.shape != (n, 3):
+                raise _Reject("size", name, f"expected shape ({n}, 3), got {a.shape}")
+            if not np.isfinite(a).all():
+                raise _Reject("nonfinite", name, "non-finite value")
+        c = np.asarray(self.in_contact)
+        if c.shape != (n,):
+            raise _Reject("size", "in_contact", f"expected shape ({n},), got {c.shape}")
+        return ControlRows(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _ro(t), _ro(p), _ro(h),
+                           _ro(c.astype(bool, copy=False)))
+
+    def _body(self) -> bytes:
+        n = len(self)
+        rows = np.zeros(n, _ROW_DTYPE)
+        rows["t_ns"], rows["p_tip"], rows["h_e"], rows["in_contact"] = self.rows_t_ns, self.p_tip, self.h_e, self.in_contact
+        return _ROWS_HEAD.pack(n, 0, 0) + rows.tobytes()
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlRows":
+        if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
+            raise _Reject("size", "body", "shorter than the ControlRows head")
+        n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
+        if not 1 <= n <= MAX_ROWS:
+            raise _Reject("count", "n_rows", f"{n}")
+        if len(buf) != HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n:
+            raise _Reject("size", "body", "length does not match n_rows")
+        _reserved(r0, r1)
+        rows = np.frombuffer(buf, dtype=_ROW_DTYPE, count=n, offset=HEADER_SIZE + _ROWS_HEAD.size)
+        if rows["pad"].any() or (rows["in_contact"] > 1).any():
+            raise _Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
+        return cls(t_ns, seq, rows["t_ns"], rows["p_tip"], rows["h_e"], rows["in_contact"].astype(bool))
+
+    def append_to(self, history) -> None:
+        """Append every row to a :class:`pbvic.runtime.history.ControlHistory`."""
+        t, p, h, c = self.rows_t_ns, self.p_tip, self.h_e, self.in_contact
+        for i in range(len(self)):
+            history.append(int(t[i]), p[i], h[i], bool(c[i]))
+
+    @classmethod
+    def _props(cls) -> dict:
+        row = {"type": "object", "required": ["t_ns", "p_tip", "h_e", "in_contact"], "properties": {
+            "t_ns": {"type": "integer", "description": "time of the control tick [ns, monotonic]"},
+            "p_tip": _arr(3, "tip position in the base frame [m]"),
+            "h_e": _arr(3, "force of the environment on the robot, base frame [N]"),
+            "in_contact": {"type": "boolean"}}}
+        return {"rows": {"type": "array", "items": row, "minItems": 1, "maxItems": MAX_ROWS}}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "rows": [
+            {"t_ns": int(t), "p_tip": p.tolist(), "h_e": h.tolist(), "in_contact": bool(c)}
+            for t, p, h, c in zip(self.rows_t_ns, self.p_tip, self.h_e, self.in_contact)]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ControlRows":
+        rows = d["rows"]
+        return cls(d["t_ns"], d["seq"], np.array([r["t_ns"] for r in rows], dtype=np.int64),
+                   np.array([r["p_tip"] for r in rows], float).reshape(-1, 3),
+                   np.array([r["h_e"] for r in rows], float).reshape(-1, 3),
+                   np.array([r["in_contact"] for r in rows], bool))
+
+
+_EST = struct.Struct("<BBHIQ3d4d36d")
+assert _EST.size == 360
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Estimate(_Message):
+    """Object pose in the base frame and its covariance, as the estimator publishes it."""
+
+    TYPE: ClassVar[int] = 3
+    _T_DOC: ClassVar[str] = "exposure time of the frame the estimate is for [ns, monotonic]"
+    t_ns: int
+    seq: int
+    status: Status
+    p: np.ndarray  # (3,) [m]
+    q: np.ndarray  # (4,) [w, x, y, z], unit
+    P: np.ndarray  # (6, 6) covariance of [δp; δθ]
+    frame_seq: int = 0  # the camera frame's sequence number
+    points_used: int = 0  # landmark points in the update
+    contact_rows: int = 0  # control rows in the contact window (0: no contact measurement)
+
+    def _validated(self) -> "Estimate":
+        q = _vec(self.q, 4, "q")
+        if abs(math.sqrt(float(q @ q)) - 1.0) > QUAT_TOL:
+            raise _Reject("quaternion", "q", f"expected a unit quaternion, |q| = {math.sqrt(float(q @ q))!r}")
+        try:
+            P = np.asarray(self.P, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _Reject("size", "P", "expected a 6×6 matrix") from None
+        if P.shape == (36,):
+            P = P.reshape(6, 6)
+        if P.shape != (6, 6):
+            raise _Reject("size", "P", f"expected shape (6, 6), got {P.shape}")
+        if not np.isfinite(P).all():
+            raise _Reject("nonfinite", "P", "non-finite value")
+        if np.abs(P - P.T).max() > COV_SYM_TOL * (1.0 + np.abs(P).max()) or (np.diag(P) < 0).any():
+            raise _Reject("covariance", "P", "expected a symmetric matrix with a non-negative diagonal")
+        return Estimate(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
+                        _ro(_vec(self.p, 3, "p")), _ro(q), _ro(P), _int(self.frame_seq, 0, _U64_MAX, "frame_seq"),
+                        _int(self.points_used, 0, 255, "points_used"), _int(self.contact_rows, 0, 65535, "contact_rows"))
+
+    def _body(self) -> bytes:
+        return _EST.pack(int(self.status), self.points_used, self.contact_rows, 0, self.frame_seq,
+                         *self.p.tolist(), *self.q.tolist(), *self.P.ravel().tolist())
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Estimate":
+        if len(buf) != HEADER_SIZE + _EST.size:
+            raise _Reject("size", "body", "not the Estimate size")
+        status, points, rows, r0, frame_seq = struct.unpack_from("<BBHIQ", buf, HEADER_SIZE)
+        _reserved(r0)
+        f = _f64(buf, HEADER_SIZE + 16, 43)
+        return cls(t_ns, seq, _status(status), f[0:3], f[3:7], f[7:43].reshape(6, 6), frame_seq, points, rows)
+
+    @classmethod
+    def from_object_estimate(cls, e, *, frame_seq: int = 0, points_used: int = 0, contact_rows: int = 0) -> "Estimate":
+        """From a :class:`pbvic.runtime.tasks.ObjectEstimate` (its ``seq`` becomes the message's)."""
+        return cls(e.t_ns, e.seq, e.status, e.p, e.q, e.P, frame_seq, points_used, contact_rows)
+
+    def to_object_estimate(self):
+        """The :class:`pbvic.runtime.tasks.ObjectEstimate` the controller consumes."""
+        from pbvic.runtime.tasks import ObjectEstimate
+
+        return ObjectEstimate(self.t_ns, self.seq, self.status, self.p, self.q, self.P)
+
+    @classmethod
+    def _props(cls) -> dict:
+        return {"status": {"type": "string", "enum": [s.name for s in Status]},
+                "p": _arr(3, "object origin in the base frame [m]"),
+                "q": _arr(4, "object orientation in the base frame [w, x, y, z]"),
+                "P": {"type": "array", "minItems": 6, "maxItems": 6, "items": _arr(6, ""),
+                      "description": "6×6 covariance of [δp; δθ] (m², rad²)"},
+                "frame_seq": {"type": "integer", "minimum": 0},
+                "points_used": {"type": "integer", "minimum": 0},
+                "contact_rows": {"type": "integer", "minimum": 0}}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
+                "p": np.asarray(self.p, float).tolist(), "q": np.asarray(self.q, float).tolist(),
+                "P": np.asarray(self.P, float).tolist(), "frame_seq": int(self.frame_seq),
+                "points_used": int(self.points_used), "contact_rows": int(self.contact_rows)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Estimate":
+        return cls(d["t_ns"], d["seq"], Status[d["status"]], np.asarray(d["p"], float), np.asarray(d["q"], float),
+                   np.asarray(d["P"], float), d["frame_seq"], d["points_used"], d["contact_rows"])
+
+
+_STATUS = struct.Struct("<BBBBI15d")
+assert _STATUS.size == 128
+_F_CONTACT, _F_HELD, _F_FAULT = 1, 2, 4
+_VEC_FIELDS = ("p_d", "p_r", "h_e", "m_e")
+_AGE_FIELDS = ("age_arm_ms", "age_ft_ms", "age_estimate_ms")
+
+
+def _age(x, name: str) -> float:
+    v = -1.0 if x is None else _finite(x, name)
+    if v < 0.0 and v != -1.0:
+        raise _Reject("range", name, f"expected an age >= 0 [ms] or -1 (nothing received), got {v}")
+    return v
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ControlStatus(_Message):
+    """Control telemetry: lifecycle, planner phase, hold, contact, desired and compliant positions, wrench,
+    stream ages."""
+
+    TYPE: ClassVar[int] = 4
+    _T_DOC: ClassVar[str] = "time of the control tick [ns, monotonic]"
+    t_ns: int
+    seq: int
+    lifecycle: str  # LIFECYCLES
+    phase: str  # PHASES
+    in_contact: bool
+    hold_reason: str  # HOLD_REASONS; "" = not held
+    fault: bool
+    p_d: np.ndarray  # desired tip position, base frame [m]
+    p_r: np.ndarray  # compliant-frame (reference) position [m]
+    h_e: np.ndarray  # force of the environment on the robot [N]
+    m_e: np.ndarray  # moment [N·m]
+    age_arm_ms: float = -1.0  # age of the newest sample of each stream [ms]; None or -1: nothing received
+    age_ft_ms: float = -1.0
+    age_estimate_ms: float = -1.0
+
+    @property
+    def held(self) -> bool:
+        return self.hold_reason != ""
+
+    def _validated(self) -> "ControlStatus":
+        _code(self.lifecycle, LIFECYCLES, "lifecycle")
+        _code(self.phase, PHASES, "phase")
+        _code(self.hold_reason, HOLD_REASONS, "hold_reason")
+        vecs = [_ro(_vec(getattr(self, k), 3, k)) for k in _VEC_FIELDS]
+        ages = [_age(getattr(self, k), k) for k in _AGE_FIELDS]
+        return ControlStatus(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), self.lifecycle, self.phase,
+                             bool(self.in_contact), self.hold_reason, bool(self.fault), *vecs, *ages)
+
+    def _body(self) -> bytes:
+        flags = (_F_CONTACT if self.in_contact else 0) | (_F_HELD if self.held else 0) | (_F_FAULT if self.fault else 0)
+        return _STATUS.pack(LIFECYCLES.index(self.lifecycle), PHASES.index(self.phase),
+                            HOLD_REASONS.index(self.hold_reason), flags, 0,
+                            *self.p_d.tolist(), *self.p_r.tolist(), *self.h_e.tolist(), *self.m_e.tolist(),
+                            self.age_arm_ms, self.age_ft_ms, self.age_estimate_ms)
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlStatus":
+        if len(buf) != HEADER_SIZE + _STATUS.size:
+            raise _Reject("size", "body", "not the ControlStatus size")
+        life, phase, hold, flags, r0, *f = _STATUS.unpack_from(buf, HEADER_SIZE)
+        _reserved(flags & ~7, r0)
+        if life >= len(LIFECYCLES) or phase >= len(PHASES) or hold >= len(HOLD_REASONS):
+            raise _Reject("code", "codes", "unknown lifecycle, phase or hold-reason code")
+        if bool(flags & _F_HELD) != (hold != 0):
+            raise _Reject("code", "hold_reason", "held flag inconsistent with the hold reason")
+        v = _f64(buf, HEADER_SIZE + 8, 15)
+        return cls(t_ns, seq, LIFECYCLES[life], PHASES[phase], bool(flags & _F_CONTACT), HOLD_REASONS[hold],
+                   bool(flags & _F_FAULT), v[0:3], v[3:6], v[6:9], v[9:12], *f[12:15])
+
+    @classmethod
+    def _props(cls) -> dict:
+        props = {"lifecycle": {"type": "string", "enum": list(LIFECYCLES)},
+                 "phase": {"type": "string", "enum": list(PHASES)},
+                 "in_contact": {"type": "boolean"}, "held": {"type": "boolean"},
+                 "hold_reason": {"type": "string", "enum": list(HOLD_REASONS)}, "fault": {"type": "boolean"},
+                 "p_d": _arr(3, "desired tip position, base frame [m]"),
+                 "p_r": _arr(3, "compliant-frame position, base frame [m]"),
+                 "h_e": _arr(3, "force of the environment on the robot [N]"),
+                 "m_e": _arr(3, "moment of the environment on the robot [N·m]")}
+        props.update(_num_props(_AGE_FIELDS, "age of the stream's newest sample [ms]; -1: nothing received"))
+        return props
+
+    def to_dict(self) -> dict:
+        d = {"seq": int(self.seq), "t_ns": int(self.t_ns), "lifecycle": self.lifecycle, "phase": self.phase,
+             "in_contact": bool(self.in_contact), "held": self.held, "hold_reason": self.hold_reason,
+             "fault": bool(self.fault)}
+        d.update({k: np.asarray(getattr(self, k), float).tolist() for k in _VEC_FIELDS})
+        d.update({k: float(getattr(self, k)) for k in _AGE_FIELDS})
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ControlStatus":
+        return cls(d["t_ns"], d["seq"], d["lifecycle"], d["phase"], d["in_contact"], d["hold_reason"], d["fault"],
+                   *(np.asarray(d[k], float) for k in _VEC_FIELDS), *(d[k] for k in _AGE_FIELDS))
+
+
+_TIMING = struct.Struct("<16sQQQ7d")
+assert _TIMING.size == 96
+_TASK_CHARS = frozenset(b"abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+_LAT_FIELDS = ("lateness_p50_us", "lateness_p99_us", "lateness_p999_us", "lateness_max_us")
+_TIMING_FLOATS = _LAT_FIELDS + ("late_pct", "compute_p50_us", "compute_p99_us")
+
+
+def _task_name(name) -> str:
+    raw = name.encode("ascii", "replace") if isinstance(name, str) else b""
+    if not 1 <= len(raw) <= 16 or not set(raw) <= _TASK_CHARS:
+        raise _Reject("range", "task", f"expected 1..16 characters of [A-Za-z0-9_.-], got {name!r}")
+    return raw.decode("ascii")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Timing(_Message):
+    """Loop statistics of one periodic task (lateness and compute time in µs)."""
+
+    TYPE: ClassVar[int] = 5
+    _T_DOC: ClassVar[str] = "when the statistics were taken [ns, monotonic]"
+    t_ns: int
+    seq: int
+    task: str
+    cycles: int
+    missed: int
+    skipped: int
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_p999_us: float
+    lateness_max_us: float
+    late_pct: float  # share of cycles more than one period late [%]
+    compute_p50_us: float
+    compute_p99_us: float
+
+    def _validated(self) -> "Timing":
+        f = [_finite(getattr(self, k), k) for k in _TIMING_FLOATS]
+        if not f[0] <= f[1] <= f[2] <= f[3]:
+            raise _Reject("range", "lateness", f"expected p50 <= p99 <= p999 <= max, got {f[:4]}")
+        if not 0.0 <= f[4] <= 100.0:
+            raise _Reject("range", "late_pct", f"expected 0..100, got {f[4]}")
+        if not 0.0 <= f[5] <= f[6]:
+            raise _Reject("range", "compute", f"expected 0 <= p50 <= p99, got {f[5:]}")
+        counts = [_int(getattr(self, k), 0, _U64_MAX, k) for k in ("cycles", "missed", "skipped")]
+        return Timing(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _task_name(self.task), *counts, *f)
+
+    def _body(self) -> bytes:
+        return _TIMING.pack(self.task.encode("ascii"), self.cycles, self.missed, self.skipped,
+                            *(getattr(self, k) for k in _TIMING_FLOATS))
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Timing":
+        if len(buf) != HEADER_SIZE + _TIMING.size:
+            raise _Reject("size", "body", "not the Timing size")
+        raw, cycles, missed, skipped, *f = _TIMING.unpack_from(buf, HEADER_SIZE)
+        name = raw.rstrip(b"\0")
+        if b"\0" in name or not name or not set(name) <= _TASK_CHARS:
+            raise _Reject("range", "task", "not a NUL-padded task name")
+        return cls(t_ns, seq, name.decode("ascii"), cycles, missed, skipped, *f)
+
+    @classmethod
+    def _props(cls) -> dict:
+        props = {"task": {"type": "string", "maxLength": 16},
+                 "cycles": {"type": "integer", "minimum": 0}, "missed": {"type": "integer", "minimum": 0},
+                 "skipped": {"type": "integer", "minimum": 0}}
+        props.update(_num_props(_LAT_FIELDS, "start of the cycle after its deadline [µs]"))
+        props["late_pct"] = {"type": "number", "description": "cycles more than one period late [%]"}
+        props.update(_num_props(("compute_p50_us", "compute_p99_us"), "compute time of a cycle [µs]"))
+        return props
+
+    def to_dict(self) -> dict:
+        d = {"seq": int(self.seq), "t_ns": int(self.t_ns), "task": self.task, "cycles": int(self.cycles),
+             "missed": int(self.missed), "skipped": int(self.skipped)}
+        d.update({k: float(getattr(self, k)) for k in _TIMING_FLOATS})
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Timing":
+        return cls(d["t_ns"], d["seq"], d["task"], d["cycles"], d["missed"], d["skipped"],
+                   *(d[k] for k in _TIMING_FLOATS))
+
+
+MESSAGE_TYPES: dict[int, type] = {c.TYPE: c for c in (ArmState, ControlRows, Estimate, ControlStatus, Timing)}
+
+
+def decode_any(data, stats: DecodeStats | None = None) -> Decoded:
+    """Decode a message of any known type (dispatch on the header's type). Never raises."""
+    d = _decode(data, None)
+    return stats.record(d) if stats is not None else d
+
+
+def to_dict(value) -> dict:
+    """JSON-able dict of a decoded message (see each type's ``json_schema``)."""
+    return value.to_dict()
+
+
+def json_schema(message_type) -> dict:
+    """JSON schema (draft 2020-12 subset Foxglove reads) of a message class or its type code."""
+    cls = MESSAGE_TYPES[message_type] if isinstance(message_type, int) else message_type
+    return cls.json_schema()
+
+
+class RowBatch:
+    """Allocation-free builder of :class:`ControlRows` messages for the 1 kHz control loop.
+
+    ``append(t_ns, p_tip, h_e, in_contact)`` packs one row into a preallocated buffer (~1 µs) and never
+    raises: a row that cannot be carried (non-finite or malformed values, time not after the previous row,
+    batch full) is dropped, counted in ``rejected`` or ``overflow``, and ``False`` returned. ``take(t_ns)``
+    returns the encoded batch (or ``None`` if empty), numbered by ``seq`` (0, 1, 2, ...), and starts a new one.
+    """
+
+    def __init__(self, capacity: int = MAX_ROWS):
+        if not 1 <= capacity <= MAX_ROWS:
+            raise ValueError(f"RowBatch capacity: expected 1..{MAX_ROWS}, got {capacity}")
+        self.capacity = capacity
+        self._buf = bytearray(HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * capacity)
+        self._n = 0
+        self._last_t = -1
+        self.seq = 0
+        self.rejected = 0
+        self.overflow = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, t_ns: int, p_tip, h_e, in_contact: bool) -> bool:
+        n = self._n
+        if n >= self.capacity:
+            self.overflow += 1
+            return False
+        try:
+            p0, p1, p2 = p_tip
+            h0, h1, h2 = h_e
+            fin = math.isfinite
+            if not (t_ns > self._last_t and t_ns <= _I64_MAX and fin(p0) and fin(p1) and fin(p2)
+                    and fin(h0) and fin(h1) and fin(h2)):
+                self.rejected += 1
+                return False
+            _ROW.pack_into(self._buf, HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n,
+                           t_ns, p0, p1, p2, h0, h1, h2, 1 if in_contact else 0)
+        except (TypeError, ValueError, struct.error):
+            self.rejected += 1
+            return False
+        self._last_t = t_ns
+        self._n = n + 1
+        return True
+
+    def take(self, t_ns: int) -> bytes | None:
+        """The encoded batch stamped ``t_ns`` (send time, >= 0), or ``None`` if no row is pending."""
+        n = self._n
+        if n == 0:
+            return None
+        HEADER.pack_into(self._buf, 0, MAGIC, ControlRows.VERSION, ControlRows.TYPE, self.seq, max(0, int(t_ns)))
+        _ROWS_HEAD.pack_into(self._buf, HEADER_SIZE, n, 0, 0)
+        self.seq += 1
+        self._n = 0
+        return bytes(memoryview(self._buf)[: HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n])

@@ -1,0 +1,443 @@
+"""The runtime bus messages: exact round trips, strict decoders that reject with a reason and never raise
+(hypothesis fuzzing of random and mutated bytes), the 1 kHz row builder, JSON dicts and schemas."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import struct
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pbvic.control.controller import HOLD_REASONS as CONTROLLER_HOLD_REASONS
+from pbvic.control.planner import PHASES as PLANNER_PHASES
+from pbvic.runtime import messages as m
+from pbvic.runtime.history import ControlHistory
+from pbvic.runtime.tasks import ObjectEstimate
+from pbvic.types import Status
+
+FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64, min_value=-1e12, max_value=1e12)
+stamps = st.integers(0, 2**63 - 1)
+seqs = st.integers(0, 2**64 - 1)
+statuses = st.sampled_from(list(Status))
+
+
+def vec(n):
+    return st.lists(finite, min_size=n, max_size=n).map(np.array)
+
+
+@st.composite
+def quaternions(draw):
+    v = np.array(draw(st.lists(st.floats(-1, 1), min_size=4, max_size=4)))
+    nv = np.linalg.norm(v)
+    return np.array([1.0, 0, 0, 0]) if nv < 1e-3 else v / nv
+
+
+@st.composite
+def covariances(draw):
+    a = np.array(draw(st.lists(st.floats(-1, 1), min_size=36, max_size=36))).reshape(6, 6)
+    return a @ a.T * draw(st.floats(1e-12, 1e3))  # symmetric PSD, exactly symmetric
+
+
+@st.composite
+def arm_states(draw):
+    n = draw(st.integers(1, m.MAX_JOINTS))
+    dq = draw(vec(n)) if draw(st.booleans()) else np.zeros(0)
+    return m.ArmState(draw(stamps), draw(seqs), draw(statuses), draw(vec(n)), dq)
+
+
+@st.composite
+def control_rows(draw):
+    n = draw(st.integers(1, m.MAX_ROWS))
+    t0 = draw(st.integers(0, 2**62))
+    steps = np.array(draw(st.lists(st.integers(1, 10**7), min_size=n, max_size=n)), dtype=np.int64)
+    t = t0 + np.cumsum(steps) - steps[0]
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    return m.ControlRows(draw(stamps), draw(seqs), t, rng.normal(size=(n, 3)), rng.normal(scale=50, size=(n, 3)),
+                         rng.random(n) < 0.5)
+
+
+@st.composite
+def estimates(draw):
+    return m.Estimate(draw(stamps), draw(seqs), draw(statuses), draw(vec(3)), draw(quaternions()),
+                      draw(covariances()), draw(seqs), draw(st.integers(0, 255)), draw(st.integers(0, 65535)))
+
+
+ages = st.one_of(st.just(-1.0), st.floats(0, 1e9))
+
+
+@st.composite
+def control_statuses(draw):
+    return m.ControlStatus(draw(stamps), draw(seqs), draw(st.sampled_from(m.LIFECYCLES)),
+                           draw(st.sampled_from(m.PHASES)), draw(st.booleans()), draw(st.sampled_from(m.HOLD_REASONS)),
+                           draw(st.booleans()), draw(vec(3)), draw(vec(3)), draw(vec(3)), draw(vec(3)),
+                           draw(ages), draw(ages), draw(ages))
+
+
+@st.composite
+def timings(draw):
+    lat = sorted(draw(st.lists(st.floats(-1e3, 1e7), min_size=4, max_size=4)))
+    comp = sorted(draw(st.lists(st.floats(0, 1e6), min_size=2, max_size=2)))
+    name = draw(st.text("abcXYZ019_.-", min_size=1, max_size=16))
+    return m.Timing(draw(stamps), draw(seqs), name, draw(seqs), draw(seqs), draw(seqs), *lat,
+                    draw(st.floats(0, 100)), *comp)
+
+
+any_message = st.one_of(arm_states(), control_rows(), estimates(), control_statuses(), timings())
+
+
+def same(a, b) -> bool:
+    """Field-by-field equality, floats bit-exact (arrays compared as float64/int arrays)."""
+    if type(a) is not type(b):
+        return False
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            x, y = np.asarray(x), np.asarray(y)
+            if x.shape != y.shape or x.tobytes() != y.astype(x.dtype).tobytes():
+                return False
+        elif isinstance(x, float) or isinstance(y, float):
+            if struct.pack("<d", x) != struct.pack("<d", y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def rejected(d, stats=None):
+    assert isinstance(d, m.Decoded)
+    assert not d.ok and d.value is None
+    assert d.reason in m.REASONS and d.reason != "internal", d.reason
+    return d.reason
+
+
+# --- round trips ----------------------------------------------------------------------------------------------
+@FUZZ
+@given(any_message)
+def test_roundtrip_exact_and_canonical(msg):
+    data = msg.encode()
+    stats = m.DecodeStats()
+    d = type(msg).decode(data, stats)
+    assert d.ok and d.reason is None, d.reason
+    assert stats.accepted == 1 and stats.total_rejected == 0
+    assert same(d.value, msg._validated())
+    assert d.value.encode() == data  # every accepted message is canonical
+    assert m.decode_any(data).ok and m.decode_any(bytearray(data)).ok and m.decode_any(memoryview(data)).ok
+    h = m.peek_header(data)
+    assert (h.type, h.seq, h.t_ns, h.version) == (type(msg).TYPE, msg.seq, msg.t_ns, 1)
+    # JSON: valid against the type's schema, and back to the same bytes (float repr round-trips exactly)
+    doc = json.loads(json.dumps(m.to_dict(d.value)))
+    jsonschema.validate(doc, m.json_schema(type(msg)))
+    assert type(msg).from_dict(doc).encode() == data
+
+
+def test_sizes_and_layout():
+    est = m.Estimate(1, 2, Status.OK, [0, 0, 0], [1, 0, 0, 0], np.eye(6))
+    assert len(est.encode()) == 384
+    st_ = m.ControlStatus(1, 2, "running", "hold", True, "", False, *([np.zeros(3)] * 4))
+    assert len(st_.encode()) == 152
+    assert len(m.Timing(1, 2, "control", 1, 0, 0, 0, 0, 0, 0, 0, 0, 0).encode()) == 120
+    assert len(m.ArmState(1, 2, Status.OK, np.zeros(6), np.zeros(6)).encode()) == 32 + 16 * 6
+    b = m.Estimate(123, 7, Status.STALE, [1, 2, 3], [1, 0, 0, 0], np.eye(6), frame_seq=99).encode()
+    assert b[:4] == b"PBVM" and struct.unpack_from("<HHQq", b, 4) == (1, 3, 7, 123)
+    assert struct.unpack_from("<BBHIQ3d", b, 24) == (1, 0, 0, 0, 99, 1.0, 2.0, 3.0)
+
+
+def test_schemas_are_valid_json_schema():
+    for code, cls in m.MESSAGE_TYPES.items():
+        s = m.json_schema(code)
+        jsonschema.Draft202012Validator.check_schema(s)
+        assert s["type"] == "object" and s["title"] == f"pbvic.{cls.__name__}" and s is not m.json_schema(cls)
+
+
+def test_arm_state_without_velocities():
+    d = m.ArmState.decode(m.ArmState(5, 0, Status.OK, [0.1, 0.2]).encode())
+    assert d.ok and d.value.dq.shape == (0,) and d.value.q.tolist() == [0.1, 0.2]
+    assert not d.value.q.flags.writeable
+
+
+def test_estimate_object_estimate_bridge():
+    P = np.diag([1e-6, 2e-6, 3e-6, 1e-4, 2e-4, 3e-4])
+    e = ObjectEstimate(1_000, 5, Status.OK, np.array([0.1, 0.2, 0.3]), np.array([0.0, 1.0, 0.0, 0.0]), P)
+    msg = m.Estimate.from_object_estimate(e, frame_seq=17, points_used=8, contact_rows=38)
+    back = m.Estimate.decode(msg.encode()).value
+    assert (back.frame_seq, back.points_used, back.contact_rows) == (17, 8, 38)
+    oe = back.to_object_estimate()
+    assert isinstance(oe, ObjectEstimate) and (oe.t_ns, oe.seq, oe.status) == (1_000, 5, Status.OK)
+    assert np.array_equal(oe.p, e.p) and np.array_equal(oe.q, e.q) and np.array_equal(oe.P, P)
+
+
+def test_code_tables_cover_the_controller():
+    assert m.PHASES[0] == "init" and set(PLANNER_PHASES) <= set(m.PHASES)
+    assert m.HOLD_REASONS[0] == "" and set(CONTROLLER_HOLD_REASONS) <= set(m.HOLD_REASONS)
+    for table in (m.PHASES, m.HOLD_REASONS, m.LIFECYCLES):
+        assert len(set(table)) == len(table) and len(table) < 256
+
+
+# --- fuzzing: nothing raises, everything rejected is explained and counted ------------------------------------
+@FUZZ
+@given(st.binary(max_size=20000))
+def test_random_bytes_never_raise(data):
+    stats = m.DecodeStats()
+    d = m.decode_any(data, stats)
+    if d.ok:  # astronomically unlikely; if so it must be canonical
+        assert d.value.encode() == data
+    else:
+        rejected(d)
+        assert stats.rejected[d.reason] == 1
+    for cls in m.MESSAGE_TYPES.values():
+        d2 = cls.decode(data)
+        assert d2.ok or rejected(d2)
+
+
+@FUZZ
+@given(st.binary(max_size=600), st.sampled_from(sorted(m.MESSAGE_TYPES)), st.integers(0, 3))
+def test_random_body_behind_a_valid_header(body, mtype, version):
+    data = m.HEADER.pack(m.MAGIC, version, mtype, 0, 0) + body
+    d = m.decode_any(data)
+    if d.ok:
+        assert d.value.encode() == data
+    else:
+        rejected(d)
+        if version != 1:
+            assert d.reason == "version"
+
+
+@FUZZ
+@given(any_message, st.data())
+def test_mutated_messages_never_raise(msg, data):
+    raw = bytearray(msg.encode())
+    kind = data.draw(st.sampled_from(["flip", "byte", "truncate", "extend", "splice"]))
+    if kind == "flip":
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] ^= 1 << data.draw(st.integers(0, 7))
+    elif kind == "byte":
+        for _ in range(data.draw(st.integers(1, 8))):
+            raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    elif kind == "truncate":
+        raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
+    elif kind == "extend":
+        raw += data.draw(st.binary(min_size=1, max_size=64))
+    else:
+        i = data.draw(st.integers(0, len(raw)))
+        raw[i:i] = data.draw(st.binary(min_size=1, max_size=16))
+    stats = m.DecodeStats()
+    d = type(msg).decode(bytes(raw), stats)
+    if d.ok:  # e.g. a flipped mantissa bit: still a valid message, decoded exactly
+        assert d.value.encode() == bytes(raw) and stats.accepted == 1
+    else:
+        rejected(d)
+        assert stats.rejected == {d.reason: 1}
+        if kind in ("truncate", "extend", "splice"):
+            assert d.reason in ("short", "size", "count", "reserved", "code", "timestamp", "nonfinite",
+                                "quaternion", "covariance", "range", "msgtype", "magic", "version")
+
+
+# --- every rejection reason, by construction ------------------------------------------------------------------
+def _est(**kw):
+    base = dict(t_ns=10, seq=1, status=Status.OK, p=[0.1, 0.2, 0.3], q=[1.0, 0, 0, 0], P=np.eye(6) * 1e-4)
+    base.update(kw)
+    return m.Estimate(**base)
+
+
+def _patch(data: bytes, offset: int, fmt: str, *values) -> bytes:
+    b = bytearray(data)
+    struct.pack_into(fmt, b, offset, *values)
+    return bytes(b)
+
+
+EST = _est().encode()
+STATUS = m.ControlStatus(10, 1, "running", "approach", False, "", False, *([np.zeros(3)] * 4), 1.0, 1.0, 1.0).encode()
+TIMING = m.Timing(10, 1, "control", 100, 1, 2, 1.0, 2.0, 3.0, 4.0, 0.5, 10.0, 20.0).encode()
+ROWS = m.ControlRows(10, 1, np.array([1, 2, 3]), np.zeros((3, 3)), np.ones((3, 3)), np.array([0, 1, 1], bool)).encode()
+ARM = m.ArmState(10, 1, Status.OK, np.zeros(6), np.zeros(6)).encode()
+NAN, INF = float("nan"), float("inf")
+
+CASES = [
+    ("type", "not bytes"),
+    ("short", EST[:23]),
+    ("magic", b"PBVF" + EST[4:]),
+    ("version", _patch(EST, 4, "<H", 2)),
+    ("msgtype", _patch(EST, 6, "<H", 77)),
+    ("timestamp", _patch(EST, 16, "<q", -1)),
+    ("size", EST + b"\0"),
+    ("size", EST[:-8]),
+    ("size", ARM[:-8]),
+    ("size", ROWS + b"\0" * 64),
+    ("count", _patch(ARM, 25, "<B", 0)),
+    ("count", _patch(ARM, 25, "<B", 13)),
+    ("count", _patch(ROWS, 24, "<H", 0)),
+    ("count", _patch(ROWS, 24, "<H", 257)),
+    ("reserved", _patch(ARM, 26, "<B", 2)),
+    ("reserved", _patch(m.ArmState(10, 1, Status.OK, np.zeros(6)).encode(), 32 + 48, "<d", 1.0)),  # dq not valid, not 0
+    ("reserved", _patch(EST, 28, "<I", 1)),
+    ("reserved", _patch(ROWS, 32 + 57, "<B", 1)),  # row padding
+    ("reserved", _patch(ROWS, 32 + 56, "<B", 2)),  # in_contact not 0/1
+    ("reserved", _patch(STATUS, 27, "<B", 8)),
+    ("code", _patch(EST, 24, "<B", 4)),  # status
+    ("code", _patch(ARM, 24, "<B", 200)),
+    ("code", _patch(STATUS, 24, "<B", len(m.LIFECYCLES))),
+    ("code", _patch(STATUS, 25, "<B", len(m.PHASES))),
+    ("code", _patch(STATUS, 26, "<B", len(m.HOLD_REASONS))),
+    ("code", _patch(STATUS, 26, "<B", 3)),  # a hold reason without the held flag
+    ("code", _patch(STATUS, 27, "<B", 2)),  # held without a reason
+    ("timestamp", _patch(ROWS, 32 + 64, "<q", 1)),  # row 1 not after row 0
+    ("timestamp", _patch(ROWS, 32, "<q", -5)),
+    ("nonfinite", _patch(EST, 40, "<d", NAN)),
+    ("nonfinite", _patch(EST, 64 + 8, "<d", INF)),
+    ("nonfinite", _patch(EST, 96 + 8 * 35, "<d", NAN)),
+    ("nonfinite", _patch(ARM, 32, "<d", -INF)),
+    ("nonfinite", _patch(ARM, 32 + 48, "<d", NAN)),
+    ("nonfinite", _patch(ROWS, 32 + 8, "<d", NAN)),
+    ("nonfinite", _patch(ROWS, 32 + 64 * 2 + 32, "<d", INF)),
+    ("nonfinite", _patch(STATUS, 80, "<d", NAN)),
+    ("nonfinite", _patch(STATUS, 144, "<d", INF)),
+    ("nonfinite", _patch(TIMING, 96, "<d", NAN)),
+    ("quaternion", _patch(EST, 64, "<d", 1.001)),
+    ("quaternion", _patch(EST, 64, "<d", 0.0)),
+    ("covariance", _patch(EST, 96 + 8 * 1, "<d", 1e-3)),  # P[0,1] != P[1,0]
+    ("covariance", _patch(EST, 96, "<d", -1e-4)),  # negative variance
+    ("range", _patch(STATUS, 128, "<d", -2.0)),  # an age below -1
+    ("range", _patch(TIMING, 96, "<d", 100.5)),  # late_pct
+    ("range", _patch(TIMING, 64, "<d", 5.0)),  # p50 above p99
+    ("range", _patch(TIMING, 104, "<d", -1.0)),  # compute time < 0
+    ("range", _patch(TIMING, 24, "<16s", b"con trol")),
+    ("range", _patch(TIMING, 24, "<16s", b"\0control")),
+    ("range", _patch(TIMING, 24, "<16s", b"\0" * 16)),
+]
+
+
+@pytest.mark.parametrize("reason,data", CASES)
+def test_rejection_reasons(reason, data):
+    stats = m.DecodeStats()
+    d = m.decode_any(data, stats)
+    assert not d.ok and d.reason == reason
+    assert stats.rejected[reason] == 1 and stats.accepted == 0 and stats.total_rejected == 1
+    assert stats.as_dict() == {"accepted": 0, "rejected": {reason: 1}}
+
+
+def test_decoder_of_one_type_rejects_another():
+    assert m.Estimate.decode(STATUS).reason == "msgtype"
+    assert m.Timing.decode(EST).reason == "msgtype"
+    assert m.ControlStatus.decode(STATUS).ok
+
+
+def test_quaternion_tolerance():
+    q = np.array([1.0, 1e-4, 0, 0])
+    assert m.Estimate.decode(_est(q=q / np.linalg.norm(q) * (1 + 0.5e-6)).encode()).ok
+    with pytest.raises(ValueError, match="Estimate.q"):
+        _est(q=[1.0, 0, 0, 1e-2]).encode()
+
+
+# --- encoders: the sender's bugs are ValueErrors naming the field ----------------------------------------------
+@pytest.mark.parametrize("make,field", [
+    (lambda: _est(p=[0, NAN, 0]), "Estimate.p"),
+    (lambda: _est(p=[0, 0]), "Estimate.p"),
+    (lambda: _est(P=np.ones((6, 5))), "Estimate.P"),
+    (lambda: _est(P=np.triu(np.ones((6, 6)))), "Estimate.P"),
+    (lambda: _est(t_ns=-1), "Estimate.t_ns"),
+    (lambda: _est(seq=2**64), "Estimate.seq"),
+    (lambda: _est(points_used=256), "Estimate.points_used"),
+    (lambda: _est(status=9), "Estimate.status"),
+    (lambda: m.ArmState(0, 0, Status.OK, np.zeros(13)), "ArmState.q"),
+    (lambda: m.ArmState(0, 0, Status.OK, np.zeros(6), np.zeros(5)), "ArmState.dq"),
+    (lambda: m.ArmState(0, 0, Status.OK, "abc"), "ArmState.q"),
+    (lambda: m.ControlRows(0, 0, np.array([2, 1]), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2)), "ControlRows.rows_t_ns"),
+    (lambda: m.ControlRows(0, 0, np.arange(257), np.zeros((257, 3)), np.zeros((257, 3)), np.zeros(257)), "ControlRows.rows_t_ns"),
+    (lambda: m.ControlRows(0, 0, np.array([1.5]), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)), "ControlRows.rows_t_ns"),
+    (lambda: m.ControlRows(0, 0, np.array([1]), np.zeros((1, 2)), np.zeros((1, 3)), np.zeros(1)), "ControlRows.p_tip"),
+    (lambda: m.ControlRows(0, 0, np.array([1]), np.zeros((1, 3)), np.full((1, 3), INF), np.zeros(1)), "ControlRows.h_e"),
+    (lambda: m.ControlStatus(0, 0, "flying", "hold", False, "", False, *([np.zeros(3)] * 4)), "ControlStatus.lifecycle"),
+    (lambda: m.ControlStatus(0, 0, "running", "cruise", False, "", False, *([np.zeros(3)] * 4)), "ControlStatus.phase"),
+    (lambda: m.ControlStatus(0, 0, "running", "hold", False, "bored", False, *([np.zeros(3)] * 4)), "ControlStatus.hold_reason"),
+    (lambda: m.ControlStatus(0, 0, "running", "hold", False, "", False, *([np.zeros(3)] * 4), INF), "ControlStatus.age_arm_ms"),
+    (lambda: m.ControlStatus(0, 0, "running", "hold", False, "", False, np.full(3, NAN), *([np.zeros(3)] * 3)), "ControlStatus.p_d"),
+    (lambda: m.Timing(0, 0, "a-task-name-too-long", 1, 0, 0, 0, 0, 0, 0, 0, 0, 0), "Timing.task"),
+    (lambda: m.Timing(0, 0, "ctl", 1, 0, 0, 2, 1, 3, 4, 0, 0, 0), "Timing.lateness"),
+    (lambda: m.Timing(0, 0, "ctl", -1, 0, 0, 0, 0, 0, 0, 0, 0, 0), "Timing.cycles"),
+])
+def test_encoder_errors_name_the_field(make, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        make().encode()
+
+
+def test_control_status_none_age_is_never_received():
+    s = m.ControlStatus(1, 0, "running", "hold", True, "estimate_stale", False, *([np.zeros(3)] * 4), 0.5, 1.0, None)
+    v = m.ControlStatus.decode(s.encode()).value
+    assert v.age_estimate_ms == -1.0 and v.held and v.hold_reason == "estimate_stale" and v.in_contact
+
+
+# --- the 1 kHz row builder ------------------------------------------------------------------------------------
+def test_row_batch_matches_control_rows_and_history():
+    rng = np.random.default_rng(1)
+    b = m.RowBatch(capacity=16)
+    assert b.take(5) is None
+    rows = [(1_000_000 * (i + 1), rng.normal(size=3), rng.normal(size=3).tolist(), i % 3 == 0) for i in range(10)]
+    for r in rows:
+        assert b.append(*r)
+    assert len(b) == 10
+    data = b.take(123)
+    assert len(b) == 0 and b.seq == 1
+    ref = m.ControlRows(123, 0, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                        np.array([r[2] for r in rows]), np.array([r[3] for r in rows]))
+    assert data == ref.encode()
+    d = m.ControlRows.decode(data)
+    assert d.ok and len(d.value) == 10
+    h1, h2 = ControlHistory(64), ControlHistory(64)
+    d.value.append_to(h1)
+    for r in rows:
+        h2.append(*r)
+    w1, w2 = h1.window(0, 10**9), h2.window(0, 10**9)
+    assert w1.t_ns == w2.t_ns and np.array_equal(w1.p_tip, w2.p_tip) and np.array_equal(w1.h_e, w2.h_e)
+    assert w1.in_contact == w2.in_contact and w1[4] == w2[4] == 10
+    assert b.append(11_000_000, [0, 0, 0], [0, 0, 0], False)
+    assert m.peek_header(b.take(200)).seq == 1
+
+
+def test_row_batch_drops_and_counts_what_it_cannot_carry():
+    b = m.RowBatch(capacity=2)
+    assert b.append(10, [0, 0, 0], [0, 0, 0], True)
+    assert not b.append(10, [0, 0, 0], [0, 0, 0], True)  # not after the previous row
+    assert not b.append(11, [0, NAN, 0], [0, 0, 0], True)
+    assert not b.append(11, [0, 0, 0], [0, 0, INF], True)
+    assert not b.append(11, [0, 0], [0, 0, 0], True)
+    assert not b.append(11, None, [0, 0, 0], True)
+    assert not b.append(11.5, [0, 0, 0], [0, 0, 0], True)
+    assert not b.append(2**63, [0, 0, 0], [0, 0, 0], True)
+    assert b.rejected == 7 and b.overflow == 0
+    assert b.append(np.int64(12), np.zeros(3), np.ones(3), np.bool_(False))
+    assert not b.append(13, [0, 0, 0], [0, 0, 0], True)
+    assert b.overflow == 1 and len(b) == 2
+    d = m.ControlRows.decode(b.take(20))
+    assert d.ok and d.value.rows_t_ns.tolist() == [10, 12] and d.value.in_contact.tolist() == [True, False]
+    # the order is kept across batches too: a row before the last one sent is refused
+    assert not b.append(11, [0, 0, 0], [0, 0, 0], True) and b.rejected == 8
+    with pytest.raises(ValueError, match="capacity"):
+        m.RowBatch(capacity=257)
+
+
+def test_peek_header():
+    assert m.peek_header(b"PBVM") is None and m.peek_header(None) is None and m.peek_header(b"x" * 24) is None
+    h = m.peek_header(TIMING)
+    assert (h.type, h.seq, h.t_ns) == (m.Timing.TYPE, 1, 10)
+
+
+def test_decode_stats_accumulate():
+    stats = m.DecodeStats()
+    for data in (EST, EST[:10], b"junk" * 10, STATUS, 42):
+        m.decode_any(data, stats)
+    assert stats.accepted == 2 and stats.rejected == {"short": 1, "magic": 1, "type": 1}
+    assert "accepted=2" in repr(stats)
+
+
+def test_nan_payload_bits_are_rejected_not_normalised():
+    bits = struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000001))[0]
+    assert math.isnan(bits)
+    assert m.decode_any(_patch(EST, 48, "<d", bits)).reason == "nonfinite"
