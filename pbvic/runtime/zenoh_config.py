@@ -1,0 +1,120 @@
+"""Loopback-safe Zenoh session configs for pbvic's processes and tools.
+
+:func:`zenoh_config` builds a ``zenoh.Config`` from explicit endpoints only: multicast scouting and gossip
+are off, so a session finds nothing that was not named, and endpoints that are not loopback are refused
+unless the deployment asks for them (``allow_remote``). Optional user/password authentication
+(``transport/auth/usrpwd``, RUNTIME.md §1) prepares the shipped access-control configs.
+
+``connect_timeout_s`` makes opening the session fail (``zenoh.ZError``) when a connect endpoint does not
+answer in that time: zenoh's own ``connect/timeout_ms`` with ``connect/exit_on_failure`` (measured with
+zenoh 1.10.2: with it, peer and client sessions need *every* connect endpoint; without it a peer opens at
+once and keeps retrying in the background, and a client waits ~10 s on a silent listener).
+
+(``drivers/zenoh_frames.py`` has an older copy of the core of this; pbvic never imports drivers.)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+from collections.abc import Sequence
+
+__all__ = ["MODES", "zenoh_config", "is_loopback", "check_endpoint", "free_tcp_port"]
+
+MODES = ("peer", "client", "router")
+_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "shm", "vsock")
+_LOOPBACK_HOSTS = ("[::1]", "localhost")
+
+
+def check_endpoint(endpoint: str) -> str:
+    """``endpoint`` if it looks like ``<proto>/<address>`` (e.g. ``tcp/127.0.0.1:7447``), else ValueError."""
+    if not isinstance(endpoint, str) or "/" not in endpoint or endpoint.startswith("/") or endpoint.endswith("/"):
+        raise ValueError(f"bad zenoh endpoint {endpoint!r}; expected e.g. tcp/127.0.0.1:7447")
+    return endpoint
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether ``endpoint`` stays on this host (loopback address, unix socket, shared memory)."""
+    proto, _, rest = check_endpoint(endpoint).partition("/")
+    if proto in _LOCAL_PROTOCOLS:
+        return True
+    host = rest.split("#", 1)[0].rsplit(":", 1)[0]
+    return host in _LOOPBACK_HOSTS or host.startswith("127.")
+
+
+def free_tcp_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (tests, benchmarks)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zenoh_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    mode: str = "peer",
+    connect_timeout_s: float | None = None,
+    user: str | None = None,
+    password: str | None = None,
+    dictionary_file: str | None = None,
+    multicast_scouting: bool = False,
+    gossip: bool = False,
+    shared_memory: bool | None = None,
+    allow_remote: bool = False,
+    extra: dict | None = None,
+):
+    """A ``zenoh.Config`` with explicit endpoints (at least one of ``listen``/``connect``).
+
+    mode: ``peer``, ``client`` or ``router``; a client needs a ``connect`` endpoint.
+    connect_timeout_s: open fails if a connect endpoint does not answer within this time (see module doc);
+      ``None`` keeps zenoh's default (a peer retries in the background for ever).
+    user, password: credentials this session presents (both or neither); dictionary_file: the
+      ``user:password`` file a listening session checks (RUNTIME.md §1).
+    shared_memory: force ``transport/shared_memory/enabled``; ``None`` keeps zenoh's default.
+    allow_remote: allow endpoints that are not loopback (a deployment's explicit choice).
+    extra: further ``{json_path: value}`` entries (e.g. ``{"access_control": {...}}``).
+    """
+    import zenoh
+
+    listen, connect = list(listen), list(connect)
+    if mode not in MODES:
+        raise ValueError(f"zenoh mode: expected one of {', '.join(MODES)}, got {mode!r}")
+    if not listen and not connect:
+        raise ValueError("zenoh: give explicit listen and/or connect endpoints (no discovery by default)")
+    if mode == "client" and not connect:
+        raise ValueError("zenoh mode client: needs a connect endpoint (a client only reaches what it connects to)")
+    for ep in listen + connect:
+        check_endpoint(ep)
+        if not allow_remote and not is_loopback(ep):
+            raise ValueError(f"zenoh endpoint {ep!r} is not loopback; allow remote endpoints explicitly to open it")
+    if (user is None) != (password is None):
+        raise ValueError("zenoh usrpwd: give both user and password, or neither")
+    if user is not None and (not user or not password or ":" in user):
+        raise ValueError("zenoh usrpwd: user and password must be non-empty and the user must not contain ':'")
+    if connect_timeout_s is not None and not (math.isfinite(connect_timeout_s) and connect_timeout_s > 0):
+        raise ValueError(f"zenoh connect_timeout_s: expected a positive number of seconds, got {connect_timeout_s!r}")
+
+    entries: dict = {
+        "mode": mode,
+        "listen/endpoints": listen,
+        "connect/endpoints": connect,
+        "scouting/multicast/enabled": bool(multicast_scouting),
+        "scouting/gossip/enabled": bool(gossip),
+    }
+    if connect and connect_timeout_s is not None:
+        entries["connect/timeout_ms"] = max(1, int(round(connect_timeout_s * 1000)))
+        entries["connect/exit_on_failure"] = True
+    if shared_memory is not None:
+        entries["transport/shared_memory/enabled"] = bool(shared_memory)
+    if user is not None:
+        entries["transport/auth/usrpwd/user"] = user
+        entries["transport/auth/usrpwd/password"] = password
+    if dictionary_file is not None:
+        entries["transport/auth/usrpwd/dictionary_file"] = str(dictionary_file)
+    entries.update(extra or {})
+    cfg = zenoh.Config()
+    for k, v in entries.items():
+        cfg.insert_json5(k, json.dumps(v))
+    return cfg
