@@ -509,8 +509,10 @@ class Estimate(_Message):
 
     def _validated(self) -> "Estimate":
         q = _vec(self.q, 4, "q")
-        if abs(math.sqrt(float(q @ q)) - 1.0) > QUAT_TOL:
-            raise _Reject("quaternion", "q", f"expected a unit quaternion, |q| = {math.sqrt(float(q @ q))!r}")
+        w, x, y, z = q.tolist()
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if abs(norm - 1.0) > QUAT_TOL:
+            raise _Reject("quaternion", "q", f"expected a unit quaternion, |q| = {norm!r}")
         try:
             P = np.asarray(self.P, dtype=np.float64)
         except (TypeError, ValueError):
@@ -519,9 +521,12 @@ class Estimate(_Message):
             P = P.reshape(6, 6)
         if P.shape != (6, 6):
             raise _Reject("size", "P", f"expected shape (6, 6), got {P.shape}")
-        if not np.isfinite(P).all():
+        f = P.ravel().tolist()  # plain floats: cheaper than numpy for 36 values
+        if not all(map(math.isfinite, f)):
             raise _Reject("nonfinite", "P", "non-finite value")
-        if np.abs(P - P.T).max() > COV_SYM_TOL * (1.0 + np.abs(P).max()) or (np.diag(P) < 0).any():
+        tol = COV_SYM_TOL * (1.0 + max(map(abs, f)))
+        if any(f[7 * i] < 0.0 for i in range(6)) or any(
+                abs(f[6 * i + j] - f[6 * j + i]) > tol for i in range(6) for j in range(i + 1, 6)):
             raise _Reject("covariance", "P", "expected a symmetric matrix with a non-negative diagonal")
         return Estimate(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
                         _ro(_vec(self.p, 3, "p")), _ro(q), _ro(P), _int(self.frame_seq, 0, _U64_MAX, "frame_seq"),
