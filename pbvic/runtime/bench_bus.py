@@ -21,6 +21,7 @@ are counted from the sequence numbers.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -81,9 +82,10 @@ def publish_main(argv: list[str] | None = None) -> int:
             period = 1.0 / hz
             t_next = time.monotonic()
             for _ in range(n):
+                est = expected_estimate(seq, phase, 0)
                 t_next += period
                 time.sleep(max(0.0, t_next - time.monotonic()))
-                pub.put(expected_estimate(seq, phase, time.monotonic_ns()).encode())
+                pub.put(dataclasses.replace(est, t_ns=time.monotonic_ns()).encode())  # stamp, encode, put
                 seq += 1
         for _ in range(3):
             time.sleep(0.02)
