@@ -150,8 +150,9 @@ def bench_estimate_latency(quick: bool = False, warmup: int = 200, samples: int 
             expected_s = sum(n / hz for n, hz in phases)
             th.join(expected_s + 20.0)
             if th.is_alive():
+                err = proc.stderr.read() if proc.poll() is not None else "(still running)"
                 raise RuntimeError(f"bench_bus: the publisher did not finish in {expected_s + 20:.0f} s "
-                                   f"({len(seqs)} received); its stderr: {proc.stderr.read() if proc.poll() is not None else ''}")
+                                   f"({len(seqs)} received); its stderr: {err}")
             proc.wait(10.0)
         finally:
             if proc.poll() is None:

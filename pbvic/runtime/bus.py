@@ -6,7 +6,7 @@ Keys are relative to the robot's prefix ``pbvic/<robot>/`` given at construction
 may use Zenoh's wildcards as whole chunks: ``*`` (one chunk) and ``**`` (any number of chunks)::
 
     pub = bus.publisher("estimator/pose", realtime=True, express=True)
-    pub.put(payload)                       # bytes; never blocks: dropped (and counted) on congestion
+    pub.put(payload)                       # bytes; never blocks: Zenoh drops it on congestion
     est = bus.latest("estimator/pose")     # est.take() -> newest payload not taken yet, or None (~µs)
     rows = bus.queue("control/rows", 64)   # rows.drain() -> [(key, payload), ...] since the last drain
     mon = bus.queue("**", 1024)            # every key of the robot; keys come back relative ("arm/state")
@@ -30,9 +30,10 @@ would block Zenoh's receive thread when full, stalling every other subscription 
 control process's estimate among them); a ring never does. The ring drops the oldest sample out of our
 sight, so a Zenoh queue counts drops from the gaps in the sequence numbers of pbvic messages
 (:mod:`pbvic.runtime.messages` header, per key, from the first sample drained; a sequence going back is a
-restarted publisher), which also counts what the network dropped. Liveliness watches and queryables run their callbacks on Zenoh's callback
-thread (not for the 1 kHz path). Opening a session whose connect endpoint does not answer raises
-:class:`BusError` naming the endpoint within ``connect_timeout_s`` (+ 1 s to tell which of several).
+restarted publisher), which also counts what congestion dropped on the way. Liveliness watches and
+queryables run their callbacks on Zenoh's callback thread (not for the 1 kHz path). Opening a session
+whose connect endpoint does not answer raises :class:`BusError` naming the endpoint within
+``connect_timeout_s`` (+ 1 s to tell which of several).
 """
 
 from __future__ import annotations

@@ -377,7 +377,8 @@ class ArmState(_Message):
     def _props(cls) -> dict:
         return {"status": {"type": "string", "enum": [s.name for s in Status]},
                 "q": {"type": "array", "items": {"type": "number"}, "description": "joint positions [rad]"},
-                "dq": {"type": "array", "items": {"type": "number"}, "description": "joint velocities [rad/s]; empty: not measured"}}
+                "dq": {"type": "array", "items": {"type": "number"},
+                       "description": "joint velocities [rad/s]; empty: not measured"}}
 
     def to_dict(self) -> dict:
         return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
@@ -440,7 +441,8 @@ class ControlRows(_Message):
     def _body(self) -> bytes:
         n = len(self)
         rows = np.zeros(n, _ROW_DTYPE)
-        rows["t_ns"], rows["p_tip"], rows["h_e"], rows["in_contact"] = self.rows_t_ns, self.p_tip, self.h_e, self.in_contact
+        rows["t_ns"], rows["p_tip"], rows["h_e"] = self.rows_t_ns, self.p_tip, self.h_e
+        rows["in_contact"] = self.in_contact
         return _ROWS_HEAD.pack(n, 0, 0) + rows.tobytes()
 
     @classmethod
@@ -530,7 +532,8 @@ class Estimate(_Message):
             raise _Reject("covariance", "P", "expected a symmetric matrix with a non-negative diagonal")
         return Estimate(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
                         _ro(_vec(self.p, 3, "p")), _ro(q), _ro(P), _int(self.frame_seq, 0, _U64_MAX, "frame_seq"),
-                        _int(self.points_used, 0, 255, "points_used"), _int(self.contact_rows, 0, 65535, "contact_rows"))
+                        _int(self.points_used, 0, 255, "points_used"),
+                        _int(self.contact_rows, 0, 65535, "contact_rows"))
 
     def _body(self) -> bytes:
         return _EST.pack(int(self.status), self.points_used, self.contact_rows, 0, self.frame_seq,
