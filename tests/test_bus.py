@@ -432,3 +432,13 @@ def test_connector_reconnects_when_the_listener_restarts():
     finally:
         b.close()
         a.close()
+
+
+def test_bench_estimate_latency_smoke():
+    from pbvic.runtime.bench_bus import bench_estimate_latency
+
+    r = bench_estimate_latency(warmup=10, samples=100, samples_26hz=5)  # no timing assertions: shared machine
+    lat, info = r["zenoh_estimate_latency_us"], r["zenoh_estimate_latency_info"]
+    assert 0 < lat["p50"] <= lat["p99"] and info["rejected"] == 0
+    assert info["samples"] + info["lost"] >= 100 and info["samples"] >= 90 and info["at_26hz"]["n"] <= 5
+    assert info["bytes"] == 384
