@@ -330,6 +330,7 @@ def test_a_stale_estimate_makes_the_controller_hold():
     for k in range(150, 400):  # no new estimate for 0.4 s: held from 0.2 s on
         out = ctl.step(k * DT, *world.sense(k * DT), e)
     assert ctl.status.held and ctl.status.hold_reason == "estimate_stale"
+    assert ctl.status.measured  # held, but measured: the estimator still gets the control stream's rows
     assert ctl.status.holds["estimate_stale"] == pytest.approx(200, abs=2)
     np.testing.assert_array_equal(out, ctl.q_cmd)
     old = est(0.1)  # a new estimate that is itself too old is not taken either

@@ -106,7 +106,8 @@ def _summary(final: dict, arm_stats: dict) -> str:
 def test_hardware_smoke():
     scn = _scenario()
     # the reference: the same world in this process (lockstep composition), its home pose and F/T at rest
-    world, (sarm, sft, _), _, _, _, _ = build_experiment(scn, render=False)
+    ex = build_experiment(scn, render=False)
+    world, (sarm, sft, _) = ex.world, ex.devices
     q_home = world.q()
     f_rest = np.asarray(sft.read().force)
     rig = _Rig(scn, seconds=20.0)
@@ -186,7 +187,7 @@ def _estimation_worker(conn, scn_json: str, endpoint: str, robot: str) -> None:
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     scn = parse_scenario(json.loads(scn_json))
-    _, _, _, estimation, _, _ = build_experiment(scn, render=False)
+    estimation = build_experiment(scn, render=False).estimation
     hist = estimation.history
     cam = ZenohFrameGrabber(robot, config=zenoh_config(connect=[endpoint]), expect_shape=(480, 640))
     cam.configure()
@@ -317,12 +318,13 @@ def test_contact_loop_over_the_wire(record_property):
     newest one, gated as lockstep gates it (after the tare and the settle time).
     ``PBVIC_TEST_ESTIMATION=thread`` runs the thread variant instead."""
     scn = _scenario()
-    world, _, control_sim, estimation, _, _ = build_experiment(scn, render=False)
-    controller = control_sim.controller
+    ex = build_experiment(scn, render=False)
+    world, estimation = ex.world, ex.estimation
+    controller = ex.control.controller
     wp = controller.wrench
     f_exp = _expected_force(scn)
     rig = _Rig(scn, seconds=45.0)
-    history = _ForwardingHistory(control_sim.history.capacity) if ESTIMATION_MODE == "process" else control_sim.history
+    history = _ForwardingHistory(estimation.history.capacity) if ESTIMATION_MODE == "process" else estimation.history
     control = ControlTask(rig.arm, rig.ft, controller, history)
     runner = _EstimatorRunner(ESTIMATION_MODE, rig, scn, estimation, history)
     est_stats = {}

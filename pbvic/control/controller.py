@@ -90,7 +90,7 @@ class ControllerStatus:
     (no copy per tick): copy them (or call :meth:`snapshot`) to keep values."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "fault", "_ctl")
+                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "fault", "measured", "_ctl")
     # read from the components on access (not copied every tick)
     _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited")
 
@@ -106,6 +106,7 @@ class ControllerStatus:
         self.in_contact = False
         self.initialised = False
         self.fault = ""  # latched: where the state went non-finite (empty: no fault)
+        self.measured = False  # this tick measured the tip pose and the wrench (h_e, in_contact are new)
 
     @property
     def wrench_rejected(self) -> int:
@@ -198,6 +199,7 @@ class Controller:
     def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
         st = self.status
         st.ticks += 1
+        st.measured = False
         try:
             if t - t != 0.0:  # NaN or ±inf
                 return self._hold("time_invalid")
@@ -257,18 +259,19 @@ class Controller:
             else:
                 t_est = getattr(est, "t_ns", None)
                 self._est_t = None if t_est is None else t_est * 1e-9
-        if self._est_t is not None and t - self._est_t > self._est_max_age:
+        stale = self._est_t is not None and t - self._est_t > self._est_max_age
+        if stale:
             self._last_est = est  # taken (and aged): the next tick does not parse it again
-            return self._hold("estimate_stale")
+            new_est = None
         # ---- all inputs valid from here: integrate ---------------------------------------------------------------
         if st.fault:
             return self._hold("state_nonfinite")
         try:
-            return self._integrate(t, q, ql, fl, tl, est, new_est)
+            return self._integrate(t, q, ql, fl, tl, est, new_est, stale)
         except (ArithmeticError, ValueError, IndexError) as exc:  # never out of the tick: latch and hold
             return self._latch_fault(f"{type(exc).__name__} in the tick: {exc}")
 
-    def _integrate(self, t, q, ql, fl, tl, est, new_est):
+    def _integrate(self, t, q, ql, fl, tl, est, new_est, stale):
         st = self.status
         st.held = False
         st.hold_reason = ""
@@ -284,6 +287,9 @@ class Controller:
         wp = self.wrench
         wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
         st.in_contact = self.contact.update(t, wp.h_e)
+        st.measured = True
+        if stale:  # measured (the estimator still gets the control stream), nothing integrated
+            return self._hold("estimate_stale")
         pl = self.planner
         if new_est is not None:
             self._last_est = est

@@ -27,7 +27,7 @@ from pbvic.vision.camera import CameraModel
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
 
 __all__ = ["ToolSpec", "SHIPPED_TOOL", "R_OBJ_TIP", "ObjectShape", "object_shape", "controller_config",
-           "build_controller", "ekf_config", "build_estimation", "build_control_task"]
+           "build_controller", "ekf_config", "build_estimation", "build_control_task", "history_for"]
 
 #: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
 #: from its home pose without turning the flange half a turn
@@ -113,13 +113,15 @@ def build_controller(stack: StackConfig, tool: ToolSpec, contact_o, model_path=N
     return Controller(cfg, kinematics=kinematics)
 
 
-def build_control_task(arm, ft, stack: StackConfig, tool: ToolSpec, contact_o, camera_period_s: float,
-                       model_path=None) -> ControlTask:
-    """The 1 ms task: the controller on ``arm`` and ``ft``, with the history the estimator reads (four
-    camera periods of rows and some slack)."""
-    controller = build_controller(stack, tool, contact_o, model_path)
-    history = ControlHistory(capacity=int(4 * camera_period_s * 1e3) + 64)
-    return ControlTask(arm, ft, controller, history)
+def build_control_task(arm, ft, stack: StackConfig, tool: ToolSpec, contact_o, rows, model_path=None) -> ControlTask:
+    """The 1 ms task: the controller on ``arm`` and ``ft``; ``rows`` receives the control stream's rows for
+    the estimator (a :class:`~pbvic.runtime.links.ControlLink`, or a ControlHistory in one thread)."""
+    return ControlTask(arm, ft, build_controller(stack, tool, contact_o, model_path), rows)
+
+
+def history_for(camera_period_s: float) -> ControlHistory:
+    """The estimator's window of the control stream: four camera periods of 1 ms rows and some slack."""
+    return ControlHistory(capacity=int(round(4 * camera_period_s * 1e3)) + 64)
 
 
 def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float) -> EKFConfig:

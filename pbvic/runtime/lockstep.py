@@ -8,27 +8,47 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from pbvic.config import Scenario, expected_press_force
 from pbvic.estimation.surfaces import Plane, Sphere
 from pbvic.report import RunLog
-from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, object_shape
+from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
+from pbvic.runtime.bus import MemoryBus
+from pbvic.runtime.links import ControlLink, EstimationLink
+from pbvic.runtime.tasks import ControlTask, EstimationTask
 from pbvic.runtime.simulation import build_world, check_scenario, estimator_camera, task_duration
 from pbvic.spatial import quat_to_rot, rpy_to_rot
 
-__all__ = ["run_experiment", "build_experiment", "check_scenario", "PHASES"]
+__all__ = ["run_experiment", "build_experiment", "Experiment", "check_scenario", "PHASES"]
 
 PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
 #: radius of the tool's sphere [m]; p_q is its centre
 TIP_RADIUS_M = SHIPPED_TOOL.tip_radius_m
 
 
-def build_experiment(scn: Scenario, render: bool):
+@dataclass
+class Experiment:
+    """One experiment ready to run: the world and its devices, the two tasks, and the in-memory bus with
+    the links they talk through (as the real-time processes do over Zenoh)."""
+
+    world: object
+    devices: tuple  # arm, ft, camera
+    control: ControlTask
+    estimation: EstimationTask
+    surface: object
+    contact_o: np.ndarray
+    bus: MemoryBus
+    control_link: ControlLink
+    estimation_link: EstimationLink
+
+
+def build_experiment(scn: Scenario, render: bool, robot: str = "sim") -> Experiment:
     """World, devices and tasks of one experiment, ready to run: the simulated cell of ``scn``
     (pbvic.runtime.simulation) and the stack built from its shared part (pbvic.runtime.builder), with the
-    shipped model's tool."""
+    shipped model's tool, talking over a MemoryBus."""
     world, _ = build_world(scn, render)
     shape = object_shape(scn.object.kind, scn.object.radius_m)
     clock, arm, ft, cam = world.make_devices()
@@ -36,20 +56,25 @@ def build_experiment(scn: Scenario, render: bool):
         dev.configure()
         dev.activate()
     period = scn.camera.period_ms * 1e-3
-    est_cam = estimator_camera(world, scn)
-    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, period)
+    bus = MemoryBus(robot)
+    control_link = ControlLink(bus)
+    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, control_link)
     # expected landmark size in the image, from the nominal distance: sizes the detector's area filter
     dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - world.true_camera().p_base_cam))
-    estimation = build_estimation(scn, est_cam, shape, control.history, period, SHIPPED_TOOL,
+    history = history_for(period)
+    estimation = build_estimation(scn, estimator_camera(world, scn), shape, history, period, SHIPPED_TOOL,
                                   prior_R_base_obj=rpy_to_rot(np.radians(scn.object.rpy_deg)), object_distance_m=dist)
-    return world, (arm, ft, cam), control, estimation, shape.surface, shape.contact_o
+    return Experiment(world, (arm, ft, cam), control, estimation, shape.surface, shape.contact_o, bus, control_link,
+                      EstimationLink(bus, history))
 
 
 def run_experiment(scn: Scenario, name: str | None = None, render: bool | None = None, duration_s: float | None = None,
                    recorder=None, topic_prefix: str = "", progress: str | None = None) -> RunLog:
     """Run one experiment of ``scn`` and return its log (see :class:`pbvic.report.RunLog`)."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
-    world, (arm, ft, cam), control, estimation, surface, contact_o = build_experiment(scn, render)
+    ex = build_experiment(scn, render)
+    world, (arm, ft, cam), control, estimation, surface = ex.world, ex.devices, ex.control, ex.estimation, ex.surface
+    control_link, estimation_link = ex.control_link, ex.estimation_link
     controller = control.controller
     t_hold_end_nominal, t_end = task_duration(scn)
     fixed_duration = scn.duration_s is not None or duration_s is not None
@@ -96,12 +121,17 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         # camera: a new frame is processed at its exposure tick; the estimate reaches the planner next tick
         frame = cam_read()
         if frame.seq != estimation.last_frame_seq:
+            # over the bus, as between the real-time processes: the rows up to the frame, then the estimate
+            control_link.flush(frame.t_ns)
+            estimation_link.pull_rows()
             est = est_step(frame)
+            if est is not None:
+                estimation_link.publish(est, estimation.last_report)
+                est_rows.append(_estimate_row(world, surface, est, t))
+            est = control_link.take_estimate()
             if est is not None and tared and not wp.tare_pending and t >= t_settle:
                 # the planner starts once the F/T is tared and the filter has had time to converge
                 control.estimate = est
-            if est is not None:
-                est_rows.append(_estimate_row(world, surface, est, t))
         tick()
         if not tared and t >= 0.1 and wp.accepted > 0:
             # tare in free space, before the approach (DESIGN: auto-tare on activation), over 0.3 s

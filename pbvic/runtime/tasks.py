@@ -46,7 +46,7 @@ class ControlTask:
         if q_cmd is not None and not self.arm.write(JointCommand(js.t_ns, q_cmd)):
             self.commands_rejected += 1
         st = c.status
-        if not st.held and st.initialised:
+        if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
             self.history.append(js.t_ns, c.kin_meas.p_tip, st.h_e, st.in_contact)
         return q_cmd
 

@@ -1,0 +1,101 @@
+"""What the control and the estimation task exchange, over any :class:`~pbvic.runtime.bus.Bus`
+(DESIGN.md data flow): the control stream's rows one way, the object estimate the other.
+
+* :class:`ControlLink` (control side): a rows sink for :class:`~pbvic.runtime.tasks.ControlTask` (one row per
+  tick into a preallocated :class:`~pbvic.runtime.messages.RowBatch`), sent as ``control/rows`` every
+  ``batch_rows`` rows or when flushed; :meth:`ControlLink.take_estimate` returns the newest
+  ``estimator/pose`` not taken yet, decoded, or ``None``.
+* :class:`EstimationLink` (estimation side): :meth:`EstimationLink.pull_rows` appends what arrived to the
+  estimator's own :class:`~pbvic.runtime.history.ControlHistory`; :meth:`EstimationLink.publish` sends an
+  estimate (express, real-time priority).
+
+The same links run the lockstep simulation on a :class:`~pbvic.runtime.bus.MemoryBus` (synchronous: the
+estimator sees every row up to the frame once the control side has flushed) and the real-time processes on
+a :class:`~pbvic.runtime.bus.ZenohBus`. A payload that does not decode is counted (``stats``), never raised.
+"""
+
+from __future__ import annotations
+
+from pbvic.runtime.bus import Bus
+from pbvic.runtime.history import ControlHistory
+from pbvic.runtime.messages import ControlRows, DecodeStats, Estimate, RowBatch
+
+__all__ = ["ROWS_KEY", "ESTIMATE_KEY", "ControlLink", "EstimationLink"]
+
+ROWS_KEY = "control/rows"
+ESTIMATE_KEY = "estimator/pose"
+
+
+class ControlLink:
+    def __init__(self, bus: Bus, batch_rows: int = 10):
+        if not 1 <= batch_rows <= 256:
+            raise ValueError(f"batch_rows: expected 1..256, got {batch_rows}")
+        self.batch_rows = batch_rows
+        self._batch = RowBatch(256)
+        self._rows = bus.publisher(ROWS_KEY)
+        self._estimate = bus.latest(ESTIMATE_KEY)
+        self.stats = DecodeStats()
+        self.estimates = 0
+
+    def append(self, t_ns: int, p_tip, h_e, in_contact: bool) -> None:
+        """One row of the control stream (ControlTask's rows sink); sent when the batch is full."""
+        b = self._batch
+        b.append(t_ns, p_tip, h_e, in_contact)
+        if len(b) >= self.batch_rows:
+            self._rows.put(b.take(t_ns))
+
+    def flush(self, t_ns: int) -> None:
+        """Send the rows not sent yet (before an estimation step in lockstep; on stopping)."""
+        payload = self._batch.take(t_ns)
+        if payload is not None:
+            self._rows.put(payload)
+
+    @property
+    def rows_dropped(self) -> int:
+        """Rows the batch could not carry (non-finite, out of order, overflow)."""
+        return self._batch.rejected + self._batch.overflow
+
+    def take_estimate(self):
+        """The newest estimate not taken yet as an ObjectEstimate, or ``None``."""
+        payload = self._estimate.take()
+        if payload is None:
+            return None
+        d = Estimate.decode(payload, self.stats)
+        if not d.ok:
+            return None
+        self.estimates += 1
+        return d.value.to_object_estimate()
+
+
+class EstimationLink:
+    def __init__(self, bus: Bus, history: ControlHistory, capacity: int = 1024):
+        self.history = history
+        self._rows = bus.queue(ROWS_KEY, capacity)
+        self._pub = bus.publisher(ESTIMATE_KEY, realtime=True, express=True)
+        self.stats = DecodeStats()
+        #: stamp of the newest row received (-1: none): a frame is complete once this reaches its exposure
+        self.t_rows_ns = -1
+
+    def pull_rows(self) -> int:
+        """Append the rows that arrived to the history; returns how many batches were taken."""
+        n = 0
+        for _key, payload in self._rows.drain():
+            d = ControlRows.decode(payload, self.stats)
+            if d.ok:
+                rows = d.value
+                rows.append_to(self.history)
+                self.t_rows_ns = max(self.t_rows_ns, int(rows.rows_t_ns[-1]))
+                n += 1
+        return n
+
+    @property
+    def rows_dropped(self) -> int:
+        """Batches lost on the way (the queue's drop count: evicted or missing by sequence number)."""
+        return self._rows.dropped
+
+    def publish(self, est, report=None) -> None:
+        """Send ``est`` (an ObjectEstimate), with the frame's statistics from the EKF's step report."""
+        points = report.n_points if report is not None else 0
+        contact = sum(1 for u in report.used if u in ("n_h", "contact")) if report is not None else 0
+        self._pub.put(Estimate.from_object_estimate(est, frame_seq=est.seq, points_used=points,
+                                                    contact_rows=contact).encode())
