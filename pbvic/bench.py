@@ -23,6 +23,7 @@ BENCHMARKS = [
     (None, "pbvic.bench", "bench_sim", {}, {"quick": True}),
     ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
     (None, "drivers.bench_frames", "bench_frames", {"seconds": 2.0}, {"seconds": 0.5}),
+    (None, "pbvic.runtime.bench", "bench_loop_lateness", {"cycles": 5000}, {"cycles": 1000}),
 ]
 
 
