@@ -225,10 +225,12 @@ class PeriodicLoop:
 
     Cycle ``k`` starts at or after its deadline, never before. A step that ends after the next deadline makes
     the loop skip every deadline that has passed (``stats.missed`` and ``stats.skipped`` count them, so ``k``
-    jumps) and wait for the next one on the grid.
+    jumps) and wait for the next one on the grid. ``clock_ns`` and ``sleep_until(t_ns)`` (an absolute sleep on
+    that clock) replace the monotonic clock, e.g. by simulated time.
     """
 
-    def __init__(self, period_s: float, spin_us: float = 150.0, stats: LoopStats | None = None):
+    def __init__(self, period_s: float, spin_us: float = 150.0, stats: LoopStats | None = None,
+                 clock_ns: Callable[[], int] = time.monotonic_ns, sleep_until: Callable[[int], None] | None = None):
         self.stats = LoopStats(period_s) if stats is None else stats
         self.period_ns = self.stats.period_ns
         if abs(self.period_ns - period_s * 1e9) > 0.5:
@@ -236,7 +238,9 @@ class PeriodicLoop:
         if isinstance(spin_us, bool) or not isinstance(spin_us, (int, float)) or not 0 <= spin_us < math.inf:
             raise ValueError(f"spin_us: expected a number of microseconds >= 0, got {spin_us!r}")
         self.spin_ns = int(round(spin_us * 1e3))
-        self._sleep = AbsoluteSleeper()
+        # another clock (simulated time, tests) comes with the sleep that waits on it
+        self.clock_ns = clock_ns
+        self.sleep_until = AbsoluteSleeper() if sleep_until is None else sleep_until
 
     def run(self, step: Callable[[int, int], bool | None], stop=None, max_cycles: int | None = None,
             t0_ns: int | None = None, on_window: Callable[[dict], None] | None = None,
@@ -248,8 +252,8 @@ class PeriodicLoop:
         Exceptions of ``step`` propagate. Returns :attr:`stats`."""
         should_stop = _stop_test(stop)
         limit = _check_max_cycles(max_cycles)
-        stats, record, period, spin, sleep = self.stats, self.stats.record, self.period_ns, self.spin_ns, self._sleep
-        now_ns = time.monotonic_ns
+        stats, record, period, spin, sleep = self.stats, self.stats.record, self.period_ns, self.spin_ns, self.sleep_until
+        now_ns = self.clock_ns
         window = Every(window_s) if on_window is not None else None
         t0 = now_ns() if t0_ns is None else int(t0_ns)
         if window is not None:
@@ -297,7 +301,8 @@ class DevicePacedLoop:
     """
 
     def __init__(self, wait: Callable[[float], object], period_s: float, stats: LoopStats | None = None,
-                 timeout_s: float = 0.1, seq_delta: Callable[[int, int], int] | None = None):
+                 timeout_s: float = 0.1, seq_delta: Callable[[int, int], int] | None = None,
+                 clock_ns: Callable[[], int] = time.monotonic_ns):
         if not callable(wait):
             raise TypeError(f"wait: expected a callable wait(timeout_s) -> state, got {wait!r}")
         self.wait = wait
@@ -308,6 +313,7 @@ class DevicePacedLoop:
             raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")
         self.timeout_s = float(timeout_s)
         self.seq_delta = seq_delta or (lambda seq, last: seq - last)
+        self.clock_ns = clock_ns  # the clock of the device's stamps
         self.timeouts = 0
         self.restarts = 0
 
@@ -328,7 +334,7 @@ class DevicePacedLoop:
         should_stop = _stop_test(stop)
         limit = _check_max_cycles(max_cycles)
         stats, record, wait, timeout, delta = self.stats, self.stats.record, self.wait, self.timeout_s, self.seq_delta
-        now_ns = time.monotonic_ns
+        now_ns = self.clock_ns
         window = Every(window_s) if on_window is not None else None
         if window is not None:
             window.due(now_ns())
