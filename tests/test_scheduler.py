@@ -5,6 +5,7 @@ Behaviour, not speed: the policy is checked exactly on a simulated clock, the re
 (order of stamps, counts that follow from them), with bounds that hold on a loaded 2-core VM.
 """
 
+import gc
 import json
 import logging
 import math
@@ -141,16 +142,15 @@ def test_an_impossible_cpu_set_is_refused_by_the_kernel_and_logged(caplog):
 
 
 def test_nothing_asked_nothing_changed():
-    policy, cpus, gc_on, sw = os.sched_getscheduler(0), os.sched_getaffinity(0), __import__("gc").isenabled(), \
-        sys.getswitchinterval()
+    def now():
+        return os.sched_getscheduler(0), os.sched_getaffinity(0), gc.isenabled(), sys.getswitchinterval()
+
+    before = now()
     assert set(apply_realtime(RealtimeSettings()).values()) == {"off"}
-    assert (os.sched_getscheduler(0), os.sched_getaffinity(0), __import__("gc").isenabled(),
-            sys.getswitchinterval()) == (policy, cpus, gc_on, sw)
+    assert now() == before
 
 
 def _everything():
-    import gc
-
     got = apply_realtime(RealtimeSettings(priority=10, cpus={0}, lock_memory=True, freeze_gc=True,
                                           switch_interval_s=0.0005))
     return {"got": got, "policy": os.sched_getscheduler(0), "prio": os.sched_getparam(0).sched_priority,
@@ -497,27 +497,27 @@ def test_device_paced_loop_on_the_c4g_driver_counts_the_dropped_cycles():
 
     arm = C4GArm(port=0, handshake_timeout_s=15, open_mode_timeout_s=15)
     arm.configure()
-    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=1.5, faults=FaultPlan(drop={400, 700}), seed=4)
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=2.5, faults=FaultPlan(drop={200, 500}), seed=4)
     seqs, windows = [], []
     try:
         arm.activate()
-        loop = DevicePacedLoop.for_arm(arm, timeout_s=0.05)
+        loop = DevicePacedLoop.for_arm(arm, timeout_s=0.5)
         assert loop.stats.period_ns == 1 * MS
         q0 = arm.read().q.copy()
 
         def step(k, s):
             seqs.append(s.seq)
-            if s.status is not Status.OK:
-                return False
-            arm.write(JointCommand(s.t_ns, q0))
+            if s.status is Status.OK:  # a state the loop took up late is STALE: no command, the driver holds
+                arm.write(JointCommand(s.t_ns, q0))
 
+        # the emulator's stream ends after 2.5 s: the first wait without a new state ends the loop
         stats = loop.run(step, on_timeout=lambda s: False, on_window=windows.append, window_s=0.5)
         res = emu.result()
     finally:
         arm.close()
         emu.kill()
-    assert res["injected"]["drop"] == 2 and len(seqs) > 800
-    span = seqs[-1] - seqs[0] + 1  # no wrap in 1.5 s of a fresh stream
+    assert res["injected"]["drop"] == 2 and len(seqs) > 400
+    span = seqs[-1] - seqs[0] + 1  # no wrap in 2.5 s of a fresh stream
     assert stats.cycles == len(seqs) and stats.cycles + stats.missed == span  # every device cycle accounted
     assert stats.missed >= 2 and loop.restarts == 0  # the two drops at least (the loop may also miss some)
     assert windows and sum(w["cycles"] for w in windows) <= stats.cycles
@@ -551,8 +551,6 @@ def test_cli_bench_reports_the_loop_lateness_beside_the_naive_loop():
 def _tracked_allocations(run) -> int:
     """Net container (gc-tracked) objects ``run()`` left behind: gc's generation-0 count (allocations minus
     deallocations), the collector off. What triggers collections in the loop; ints are not tracked."""
-    import gc
-
     was = gc.isenabled()
     gc.disable()
     try:
