@@ -485,9 +485,31 @@ def test_device_paced_with_a_wrapping_sequence_and_the_timeout_hook():
     dev = FakeDevice([1, 2, 3])
     assert DevicePacedLoop(dev.wait, 0.001).run(lambda k, s: k != 1).cycles == 2
     with pytest.raises(TypeError, match="wait"):
-        DevicePacedLoop(None, 0.001)
+        DevicePacedLoop(3, 0.001)
+    with pytest.raises(TypeError, match="on_state"):
+        DevicePacedLoop(None, 0.001).run(lambda k, s: None)
     with pytest.raises(ValueError, match="timeout_s"):
         DevicePacedLoop(dev.wait, 0.001, timeout_s=0)
+
+
+def test_states_pushed_by_the_devices_thread_are_accounted_like_pulled_ones():
+    loop = DevicePacedLoop(None, 0.05)
+    seen = []
+    t = time.monotonic_ns()
+    script = [State(t, 1), State(t, 1), State(t + 1, 2), State(t + 2, 5), State(-1, -1), State(t + 3, 40),
+              State(t + 4, 41)]
+    results = []
+
+    def device_thread():  # e.g. a driver's receive thread calling back with each state it decoded
+        for s in script:
+            results.append(loop.on_state(s, lambda k, st: seen.append((k, st.seq)) or st.seq != 41))
+
+    th = threading.Thread(target=device_thread)
+    th.start()
+    th.join()
+    assert seen == [(0, 1), (1, 2), (2, 5), (3, 40), (4, 41)]  # the repeated stamp and the lost state: no step
+    assert results == [True, None, True, True, None, True, False]
+    assert loop.stats.cycles == 5 and loop.stats.missed == 2 and loop.restarts == 0 and loop.timeouts == 0
 
 
 def test_device_paced_loop_on_the_c4g_driver_counts_the_dropped_cycles():

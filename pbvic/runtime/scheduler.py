@@ -288,8 +288,9 @@ class PeriodicLoop:
 
 
 class DevicePacedLoop:
-    """Runs ``step(k, state)`` for each new state the device delivers, ``wait(timeout_s)`` blocking until it
-    does (a controller-clocked arm's ``wait_state``: C4G Open, KUKA RSI).
+    """Runs ``step(k, state)`` for each new state the device delivers: pulled by :meth:`run`, ``wait(timeout_s)``
+    blocking until there is one (a controller-clocked arm's ``wait_state``: C4G Open, KUKA RSI), or pushed by
+    the device's own thread through :meth:`on_state` (the reply computed in the thread that received the state).
 
     ``state`` has ``t_ns`` (the device sample's monotonic stamp, negative while there is none) and ``seq``
     (the device's sequence number, one per device cycle). A state is new when its stamp changed; lateness
@@ -300,11 +301,11 @@ class DevicePacedLoop:
     not as missed cycles; a wait that gives no new state is counted in :attr:`timeouts`.
     """
 
-    def __init__(self, wait: Callable[[float], object], period_s: float, stats: LoopStats | None = None,
+    def __init__(self, wait: Callable[[float], object] | None, period_s: float, stats: LoopStats | None = None,
                  timeout_s: float = 0.1, seq_delta: Callable[[int, int], int] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns):
-        if not callable(wait):
-            raise TypeError(f"wait: expected a callable wait(timeout_s) -> state, got {wait!r}")
+        if wait is not None and not callable(wait):
+            raise TypeError(f"wait: expected a callable wait(timeout_s) -> state (or None: on_state only), got {wait!r}")
         self.wait = wait
         self.stats = LoopStats(period_s) if stats is None else stats
         if abs(self.stats.period_ns - period_s * 1e9) > 0.5:
@@ -314,8 +315,10 @@ class DevicePacedLoop:
         self.timeout_s = float(timeout_s)
         self.seq_delta = seq_delta or (lambda seq, last: seq - last)
         self.clock_ns = clock_ns  # the clock of the device's stamps
+        self.k = 0  # steps run
         self.timeouts = 0
         self.restarts = 0
+        self._last_t = self._last_seq = None
 
     @classmethod
     def for_arm(cls, arm, stats: LoopStats | None = None, timeout_s: float = 0.1) -> "DevicePacedLoop":
@@ -324,45 +327,67 @@ class DevicePacedLoop:
         return cls(arm.wait_state, arm.period_s, stats=stats, timeout_s=timeout_s,
                    seq_delta=getattr(arm, "delta", None))
 
+    def _accept(self, state) -> bool:
+        """Whether ``state`` is new; counts the sequence gap from the last new one."""
+        t = state.t_ns if state is not None else -1
+        if t < 0:
+            self._last_seq = None  # no stream: the next one starts afresh
+            return False
+        if t == self._last_t:
+            return False
+        last = self._last_seq
+        if last is not None:
+            d = self.seq_delta(state.seq, last)
+            if d > 1:
+                self.stats.add_missed(d - 1)
+            elif d <= 0:
+                self.restarts += 1
+        self._last_t, self._last_seq = t, state.seq
+        return True
+
+    def on_state(self, state, step: Callable[[int, object], bool | None]) -> bool | None:
+        """One state handed over by the device's thread: ``step(k, state)`` if it is new (its result), else
+        nothing (``None``). Same accounting as :meth:`run`; do not mix the two on one loop at the same time."""
+        start = self.clock_ns()
+        if not self._accept(state):
+            return None
+        result = step(self.k, state)
+        self.stats.record(start - state.t_ns, self.clock_ns() - start)
+        self.k += 1
+        return result
+
     def run(self, step: Callable[[int, object], bool | None], stop=None, max_cycles: int | None = None,
             on_timeout: Callable[[object], bool | None] | None = None,
             on_window: Callable[[dict], None] | None = None, window_s: float = 1.0) -> LoopStats:
         """Run until ``stop`` (tested after each wait), ``step`` or ``on_timeout(state)`` returns ``False``, or
         ``max_cycles`` steps ran. ``on_timeout`` is called when a wait gave no new state (the device is late
         or silent: the state it returned, with the driver's judged status). ``on_window`` as in
-        :meth:`PeriodicLoop.run`. Exceptions propagate. Returns :attr:`stats`."""
+        :meth:`PeriodicLoop.run`, also while the device is silent. Exceptions propagate. Returns
+        :attr:`stats`."""
+        if self.wait is None:
+            raise TypeError("run: this loop has no wait(timeout_s); feed it with on_state()")
         should_stop = _stop_test(stop)
         limit = _check_max_cycles(max_cycles)
-        stats, record, wait, timeout, delta = self.stats, self.stats.record, self.wait, self.timeout_s, self.seq_delta
+        stats, record, wait, timeout, accept = self.stats, self.stats.record, self.wait, self.timeout_s, self._accept
         now_ns = self.clock_ns
         window = Every(window_s) if on_window is not None else None
         if window is not None:
             window.due(now_ns())
-        last_t = last_seq = None
-        k = 0
+        ran = 0
         while not should_stop():
             state = wait(timeout)
             start = now_ns()
-            t = state.t_ns if state is not None else -1
-            if t < 0 or t == last_t:
-                if t < 0:
-                    last_seq = None  # no stream: the next one starts afresh
+            if not accept(state):
                 self.timeouts += 1
                 if on_timeout is not None and on_timeout(state) is False:
                     break
             else:
-                if last_seq is not None:
-                    d = delta(state.seq, last_seq)
-                    if d > 1:
-                        stats.add_missed(d - 1)
-                    elif d <= 0:
-                        self.restarts += 1
-                last_t, last_seq = t, state.seq
-                result = step(k, state)
-                record(start - t, now_ns() - start)
-                k += 1
-                if result is False or k == limit:
+                result = step(self.k, state)
+                record(start - state.t_ns, now_ns() - start)
+                self.k += 1
+                ran += 1
+                if result is False or ran == limit:
                     break
-            if window is not None and window.due(now_ns()):  # also while the device is silent
+            if window is not None and window.due(now_ns()):
                 on_window(stats.take_window())
         return stats
