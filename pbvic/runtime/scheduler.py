@@ -252,7 +252,8 @@ class PeriodicLoop:
         Exceptions of ``step`` propagate. Returns :attr:`stats`."""
         should_stop = _stop_test(stop)
         limit = _check_max_cycles(max_cycles)
-        stats, record, period, spin, sleep = self.stats, self.stats.record, self.period_ns, self.spin_ns, self.sleep_until
+        stats, record, sleep = self.stats, self.stats.record, self.sleep_until
+        period, spin = self.period_ns, self.spin_ns
         now_ns = self.clock_ns
         window = Every(window_s) if on_window is not None else None
         t0 = now_ns() if t0_ns is None else int(t0_ns)
@@ -305,7 +306,7 @@ class DevicePacedLoop:
                  timeout_s: float = 0.1, seq_delta: Callable[[int, int], int] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns):
         if wait is not None and not callable(wait):
-            raise TypeError(f"wait: expected a callable wait(timeout_s) -> state (or None: on_state only), got {wait!r}")
+            raise TypeError(f"wait: expected a callable wait(timeout_s) -> state or None (on_state only), got {wait!r}")
         self.wait = wait
         self.stats = LoopStats(period_s) if stats is None else stats
         if abs(self.stats.period_ns - period_s * 1e9) > 0.5:
