@@ -24,6 +24,7 @@ BENCHMARKS = [
     ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
     (None, "drivers.bench_frames", "bench_frames", {"seconds": 2.0}, {"seconds": 0.5}),
     (None, "pbvic.runtime.bench_bus", "bench_estimate_latency", {}, {"quick": True}),
+    (None, "pbvic.runtime.bench", "bench_loop_lateness", {"cycles": 5000}, {"cycles": 1000}),
 ]
 
 
