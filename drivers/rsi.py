@@ -7,17 +7,27 @@
 * ``AK`` = axis corrections in degrees relative to the start pose (ASPos of the first packet of a stream):
   ``AK = clip(q_cmd_deg − start_deg, corr_lower_deg, corr_upper_deg)`` — the limits mirror the controller's
   AXISCORR object and are enforced here too (clamped cycles are counted). Until the application has written
-  a command in the current stream, AK = 0 (stay at the start pose); afterwards the last command is held.
+  a command in the current stream, AK = 0 (stay at the start pose); afterwards the last command is held,
+  across pauses of any length (see below).
 * The parser is a bounded regex/attribute parser over at most ``max_packet`` bytes: no XML library, no DTD,
   no entity expansion (a datagram containing ``<!`` or ``&`` is malformed). Non-finite or absurd values,
   missing axes, a bad IPOC: the datagram is dropped and counted, never raised into the loop.
-* Late replies: a reply sent more than ``deadline_s`` (default one cycle) after the arrival stamp.
+* Late replies: a reply sent more than ``deadline_s`` (default one cycle) after the kernel's arrival stamp.
   Sequence accounting uses the IPOC; its increment per cycle is [UNVERIFIED] (1 or the cycle in ms), so
   ``ipoc_step`` is configuration (``None``: learnt as the gcd of the observed increments).
 
-Reconnect: when RSI is restarted the controller starts a new IPOC stream (usually from a new source port).
-After ``lost_after_s`` of silence the next valid packet starts a new stream: the start pose is latched again
-from its ASPos, the command is reset to AK = 0 until the application writes again, ``stream_epoch`` counts up.
+Streams and pauses (PROTOCOLS.md §3.2): a stream is one IPOC sequence from one source, and it lasts until the
+controller ends it (RSI_OFF, or its Timeout on late packets). A pause of any length inside it - the controller
+stalled, the network held packets back, IPOC still counting - is *not* a new stream: the driver keeps the
+start pose and answers the first packet after the pause with the last commanded correction. Answering
+``AK = 0`` there would move the robot back to its start pose in one 4 ms cycle (up to the AXISCORR limit).
+Meanwhile ``read()`` reports STALE, then LOST (by age, ``lost_after_s``): holding or stopping on stale state is
+the job of the controller above the driver, never a reset of the correction.
+A new stream is a new RSI start: packets from a new source after the old one went silent for
+``lost_after_s`` (RSI restarted from a new socket), or, from the same source after such a silence, an IPOC
+older than the reorder window or an ASPos other than the latched start pose (ASPos is the set-point at RSI
+start: constant within a stream). Then the start pose is latched again from its ASPos, the command is
+reset to AK = 0 until the application writes again, and ``stream_epoch`` counts up.
 Close: RSI has no exit message; the driver stops answering and the controller's RSI program is expected to
 end (RSI_OFF) or stop on its Timeout [UNVERIFIED: the recommended KRL side of a PC-initiated stop].
 """
@@ -40,6 +50,7 @@ __all__ = ["RobPacket", "parse_rob", "format_sen", "parse_sen", "RSIArm", "MAX_R
 
 MAX_RSI_PACKET = 4096
 MAX_ABS_DEG = 1e5
+ASPOS_SAME_DEG = 1e-3  # ASPos within this of the latched start pose: the same RSI start (printed to 1e-6 here)
 AXES = (b"A1", b"A2", b"A3", b"A4", b"A5", b"A6")
 
 _RE_ROB = re.compile(rb"\A\s*(?:<\?xml[^<>]{0,200}\?>\s*)?<Rob(?:\s[^<>]{0,200})?>(.{0,4000}?)</Rob>\s*\Z", re.S)
@@ -57,7 +68,7 @@ def _elem_re(name: bytes):
     return r
 
 
-def _attrs6(body: bytes, name: bytes, required: bool = True):
+def _attrs6(body: bytes, name: bytes, required: bool = True, partial: bool = False):
     m = _elem_re(name).search(body)
     if m is None:
         if required:
@@ -68,6 +79,9 @@ def _attrs6(body: bytes, name: bytes, required: bool = True):
     for i, a in enumerate(AXES):
         v = attrs.get(a)
         if v is None:
+            if partial:
+                out[i] = None
+                continue
             raise Malformed(f"<{name.decode()}> without {a.decode()}")
         try:
             x = float(v)
@@ -127,8 +141,10 @@ def format_sen(sen_type: bytes, ak_deg, ipoc_bytes: bytes) -> bytes:
     )
 
 
-def parse_sen(data):
-    """Parse a ``<Sen>`` reply (used by the emulator): ``(type, ak_deg or None, ipoc_bytes)``."""
+def parse_sen(data, partial: bool = False):
+    """Parse a ``<Sen>`` reply (used by the emulator): ``(type, ak_deg or None, ipoc_bytes)``. With
+    ``partial`` an ``AK`` element may leave axes out (``None`` in their place: the controller's HOLDON keeps
+    their last value); otherwise a missing axis is malformed."""
     b = bytes(data)
     if len(b) > MAX_RSI_PACKET or b"<!" in b or b"&" in b:
         raise Malformed("bad Sen datagram")
@@ -140,7 +156,7 @@ def parse_sen(data):
     im = _RE_IPOC.findall(body)
     if len(im) != 1:
         raise Malformed("IPOC missing or repeated")
-    ak = _attrs6(body, b"AK", required=False)
+    ak = _attrs6(body, b"AK", required=False, partial=partial)
     return (tm.group(1) if tm else None), ak, im[0]
 
 
@@ -249,6 +265,11 @@ class RSIArm(ClockedStateMixin, Arm):
         self._pkt = parse_rob(view)
         return self._pkt.ipoc
 
+    def continues(self, seq: int, t_ns: int) -> bool:
+        """After a silence: the same RSI stream unless the start set-point changed (a new RSI start)."""
+        st = self.start_deg
+        return st is None or bool(np.allclose(self._pkt.aspos_deg, st, rtol=0.0, atol=ASPOS_SAME_DEG))
+
     def on_stream_reset(self, t_ns: int) -> None:
         self._need_latch = True
         if self._ipoc_step_cfg is None:
@@ -270,11 +291,11 @@ class RSIArm(ClockedStateMixin, Arm):
                 self.stream_epoch += 1
         if kind == NEW:
             q = np.radians(p.aipos_deg)
-            gap = self.server.tracker.last_gap
-            if self._q_prev is not None and gap == 0:
-                dq = (q - self._q_prev) / self.period_s
+            gap = self.server.tracker.last_gap  # cycles missed before this one (a pause with IPOC counting)
+            if self._q_prev is None:
+                dq = np.zeros(6)
             else:
-                dq = np.zeros(6) if self._q_prev is None else self._state.dq
+                dq = (q - self._q_prev) / (self.period_s * (gap + 1))
             self._q_prev = q
             self.controller_delay = p.delay
             st = JointState(t_ns, p.ipoc, Status.OK, frozen_array(q), frozen_array(dq))

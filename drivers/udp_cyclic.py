@@ -4,16 +4,32 @@ The arm controller (C4G Open, KUKA RSI, ...) is the UDP *client* and the clock m
 datagram per cycle and expects one answer, sent to the datagram's source address, before its deadline. This
 module owns the socket and the per-cycle bookkeeping; a protocol *codec* owns the bytes:
 
-    recv_into (blocking, timeout) -> t_ns = time.monotonic_ns()   (stamped at arrival)
+    recvmsg_into (blocking, timeout) -> t_ns = the kernel's receive stamp (SO_TIMESTAMPNS), monotonic
       -> source check (lock to one client; others are counted as ``foreign`` and dropped)
       -> codec.decode(view, t_ns) -> seq  (raises / returns None: malformed, counted, dropped, no reply)
       -> SeqTracker.classify(seq)          (new / duplicate / reordered / too old; gaps = missed cycles)
       -> codec.reply(kind, t_ns) -> bytes-like or None
       -> sendto(source) ; reply latency > deadline -> ``late_replies``
 
-The loop never raises: every failure is a counter. A stream that is silent for ``lost_after_s`` and then
-resumes (from any source) is a *new stream*: the tracker is reset and ``codec.on_stream_reset`` is called
-(the C4G codec expects a fresh handshake, the RSI codec re-latches the start pose).
+Arrival time: the kernel stamps each datagram when it reaches the socket (``SO_TIMESTAMPNS``, read with
+``recvmsg``), so the time it waited in the socket queue - for this thread to be scheduled or to get the GIL
+back from an application thread - is part of the measured latency, as it is for the controller. The stamp
+is CLOCK_REALTIME; it is moved onto the monotonic clock by the queueing delay measured right after
+``recvmsg`` returns (``t_ns = monotonic_now - (realtime_now - stamp)``), so a realtime clock step cannot
+corrupt it by more than the step itself during that one datagram (such stamps are rejected, counted as
+``stamp_fallbacks`` and replaced by the user-space stamp). Where the option is unavailable the user-space
+stamp is used for every datagram (``kernel_stamps`` is False).
+
+The loop never raises: every failure is a counter.
+
+Streams: a stream is one sequence from one source. It ends when the controller ends it - a new source takes
+over after the old one went silent for ``lost_after_s``, or the same source restarts its sequence (a number
+older than the reorder window after such a silence, or ``codec.continues`` says no) - and only then is the
+tracker reset and ``codec.on_stream_reset`` called (the C4G codec expects a fresh handshake, the RSI codec
+re-latches the start pose). A pause of any length inside a stream is *not* a new stream: it is counted in
+``silences`` (``codec.on_lost`` is called once per silence, for waiters) and the stream resumes where it
+stopped; reporting stale state meanwhile is the job of ``read()`` (STALE/LOST by age) and of the controller
+above it (hold), never a reset of what the driver answers.
 
 Test hook: ``reply_delay_fn(seq) -> seconds`` delays (``inf``: suppresses) the reply of a packet, so tests can
 inject late or missing replies on the driver side and compare the counts with the emulator's.
@@ -24,6 +40,8 @@ from __future__ import annotations
 import ipaddress
 import math
 import socket
+import struct
+import sys
 import threading
 import time
 from array import array
@@ -46,9 +64,17 @@ __all__ = [
     "CyclicUdpServer",
     "check_host",
     "wrap_delta",
+    "percentiles_us",
 ]
 
 NEW, DUPLICATE, REORDERED, OLD = 0, 1, 2, 3
+
+# Linux: SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is 35 on the generic ABI (x86, arm, riscv, ...); Python 3.11 does
+# not export it. Other kernels / ABIs fall back to user-space stamps.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("@qq")  # struct timespec on a 64-bit ABI
+_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+_MAX_QUEUE_NS = 1_000_000_000  # a "queueing delay" beyond 1 s or below 0 is a realtime clock step
 
 
 class Malformed(ValueError):
@@ -71,6 +97,16 @@ def wrap_delta(seq: int, last: int, lo: int, hi: int) -> int:
     r = hi - lo + 1
     d = (seq - last) % r
     return d if d <= r // 2 else d - r
+
+
+def percentiles_us(samples_ns, ps=(50, 99)) -> dict:
+    """``{"p<p>": µs, ..., "max": µs, "n": count}`` of a sequence of nanosecond values (NaN when empty)."""
+    xs = sorted(samples_ns)
+    k = len(xs)
+    out = {f"p{p}": (xs[min(k - 1, int(round(p / 100 * (k - 1))))] / 1e3 if k else float("nan")) for p in ps}
+    out["max"] = xs[-1] / 1e3 if k else float("nan")
+    out["n"] = k
+    return out
 
 
 class SeqTracker:
@@ -138,15 +174,18 @@ class CycleCounters:
     too_old: int = 0  # older than the reorder window
     missed: int = 0  # sequence gaps not filled (lost cycles)
     replies_sent: int = 0
-    late_replies: int = 0  # reply sent later than ``deadline_s`` after the arrival stamp
+    late_replies: int = 0  # reply sent later than ``deadline_s`` after the kernel's arrival stamp
     suppressed_replies: int = 0  # test hook asked for no reply
     send_errors: int = 0
     recv_errors: int = 0
     handler_errors: int = 0  # unexpected exception in the codec (a bug; counted, never raised)
     recv_timeouts: int = 0
     stream_starts: int = 0
-    streams_lost: int = 0  # silent for ``lost_after_s`` (counted once per silence)
-    max_latency_ns: int = 0
+    streams_lost: int = 0  # streams that ended: replaced by a new source or a restarted sequence
+    silences: int = 0  # the stream was silent for ``lost_after_s`` (once per silence; it may resume)
+    max_latency_ns: int = 0  # kernel arrival stamp -> reply handed to the socket
+    max_queue_ns: int = 0  # kernel arrival stamp -> recvmsg returned in this thread
+    stamp_fallbacks: int = 0  # datagrams without a usable kernel stamp (user-space stamp used)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -208,11 +247,15 @@ class CyclicCodec:
     def reply(self, kind: int, t_ns: int):  # pragma: no cover - interface
         return None
 
+    def continues(self, seq: int, t_ns: int) -> bool:
+        """After a silence: does the decoded datagram continue the stream? (optional; default yes)"""
+        return True
+
     def on_stream_reset(self, t_ns: int) -> None:
         pass
 
     def on_lost(self, t_ns: int) -> None:
-        pass
+        """The stream went silent for ``lost_after_s`` (it is not reset: it may resume)."""
 
 
 class CyclicUdpServer:
@@ -228,6 +271,7 @@ class CyclicUdpServer:
         recv_timeout_s: float = 0.02,
         max_packet: int = 2048,
         reorder_window: int = 64,
+        kernel_stamps: bool = True,
         name: str = "udp-cyclic",
     ):
         check_host(host)
@@ -245,7 +289,10 @@ class CyclicUdpServer:
         self.name = name
         self.counters = CycleCounters()
         self.tracker = SeqTracker(codec.delta, reorder_window)
+        self._continues = getattr(codec, "continues", None)  # optional codec hook
         self.reply_delay_fn: Callable[[int], float] | None = None
+        self._want_kernel_stamps = bool(kernel_stamps)
+        self.kernel_stamps = False  # set by open(): whether the socket delivers kernel receive stamps
         self._buf = bytearray(max_packet + 1)  # +1: a datagram that fills it is too long
         self._view = memoryview(self._buf)
         self._sock: socket.socket | None = None
@@ -253,8 +300,10 @@ class CyclicUdpServer:
         self._stop = threading.Event()
         self.source: tuple | None = None
         self.t_last_ns = -1  # arrival of the last accepted datagram
+        self._t_user_ns = -1  # when recvmsg returned the datagram being handled (-1: same as its stamp)
         self._lost_flag = False
-        self.latencies = array("q", [0]) * 8192  # ring of reply latencies [ns]
+        self.latencies = array("q", [0]) * 8192  # ring: kernel arrival stamp -> reply handed to the socket [ns]
+        self.queue_delays = array("q", [0]) * 8192  # same ring index: kernel arrival stamp -> recvmsg returned
         self.late_seqs: deque = deque(maxlen=4096)  # sequence numbers of the latest late replies
         self._lat_i = 0
         self._lat_n = 0
@@ -272,6 +321,13 @@ class CyclicUdpServer:
                 raise ValueError(f"port: {self.port_requested} is already in use on {self.host}") from None
             raise ValueError(f"host/port: cannot bind {self.host}:{self.port_requested}: {exc}") from None
         s.settimeout(self.recv_timeout_s)
+        self.kernel_stamps = False
+        if self._want_kernel_stamps and _SO_TIMESTAMPNS is not None and _ANC_SIZE and hasattr(s, "recvmsg_into"):
+            try:
+                s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self.kernel_stamps = True
+            except OSError:
+                pass
         self._sock = s
         return self.port
 
@@ -307,36 +363,68 @@ class CyclicUdpServer:
     def _run(self) -> None:
         sock = self._sock
         buf = self._buf
+        bufs = [buf]
+        kernel = self.kernel_stamps
+        level, kind, unpack = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack_from
+        c = self.counters
         while not self._stop.is_set():
             try:
-                n, addr = sock.recvfrom_into(buf)
+                if kernel:
+                    n, anc, _flags, addr = sock.recvmsg_into(bufs, _ANC_SIZE)
+                else:
+                    n, addr = sock.recvfrom_into(buf)
             except socket.timeout:
-                self.counters.recv_timeouts += 1
+                c.recv_timeouts += 1
                 self._check_lost(time.monotonic_ns())
                 continue
             except OSError:
                 if self._stop.is_set():
                     break
-                self.counters.recv_errors += 1  # e.g. ECONNREFUSED from an ICMP of an earlier send
+                c.recv_errors += 1  # e.g. ECONNREFUSED from an ICMP of an earlier send
                 time.sleep(0.0005)
                 continue
-            t_ns = time.monotonic_ns()
+            t_user = time.monotonic_ns()
+            t_ns = t_user
+            if kernel:
+                rt_now = time.time_ns()
+                stamped = False
+                for lv, ty, data in anc:
+                    if lv == level and ty == kind and len(data) >= _TIMESPEC.size:
+                        sec, nsec = unpack(data)
+                        q = rt_now - (sec * 1_000_000_000 + nsec)
+                        if 0 <= q < _MAX_QUEUE_NS:
+                            t_ns = t_user - q
+                            stamped = True
+                        break
+                if not stamped:
+                    c.stamp_fallbacks += 1
+            self._t_user_ns = t_user
             try:
                 self.handle(n, addr, t_ns)
             except Exception:  # noqa: BLE001 - the loop never dies on a codec bug
-                self.counters.handler_errors += 1
+                c.handler_errors += 1
 
     def _check_lost(self, t_ns: int) -> None:
         if self.t_last_ns >= 0 and not self._lost_flag and t_ns - self.t_last_ns > self.lost_after_ns:
             self._lost_flag = True
-            self.counters.streams_lost += 1
+            self.counters.silences += 1
             self.codec.on_lost(t_ns)
 
+    def _restarted(self, seq: int, t_ns: int) -> bool:
+        """After a silence, from the locked source: did the controller start a new sequence?"""
+        tr = self.tracker
+        if tr.highest is not None and tr.delta_fn(seq, tr.highest) <= -tr.window:
+            return True
+        return self._continues is not None and not self._continues(seq, t_ns)
+
     def handle(self, n: int, addr, t_ns: int) -> None:
-        """Process one datagram of ``n`` bytes in the buffer (public for tests and single-step use)."""
+        """Process one datagram of ``n`` bytes in the buffer, that arrived at ``t_ns`` (public for tests and
+        single-step use)."""
         c = self.counters
-        gap = self.t_last_ns < 0 or t_ns - self.t_last_ns > self.lost_after_ns
-        if self.source is not None and addr != self.source and not gap:
+        t_user = self._t_user_ns if self._t_user_ns >= 0 else t_ns
+        self._t_user_ns = -1
+        silent = self.t_last_ns < 0 or t_ns - self.t_last_ns > self.lost_after_ns
+        if self.source is not None and addr != self.source and not silent:
             c.foreign += 1
             return
         if n >= len(self._buf):
@@ -349,8 +437,10 @@ class CyclicUdpServer:
         if seq is None:
             c.malformed += 1
             return
-        if gap or addr != self.source:
-            if self.t_last_ns >= 0 and not self._lost_flag:
+        if silent and self.t_last_ns >= 0 and not self._lost_flag:
+            c.silences += 1  # the silence ended before a receive timeout noticed it
+        if addr != self.source or (silent and self._restarted(seq, t_ns)):
+            if self.source is not None:
                 c.streams_lost += 1
             self.source = addr
             self.tracker.reset()
@@ -385,17 +475,35 @@ class CyclicUdpServer:
             self.late_seqs.append(seq)
         if lat > c.max_latency_ns:
             c.max_latency_ns = lat
-        self.latencies[self._lat_i] = lat
-        self._lat_i = (self._lat_i + 1) % len(self.latencies)
+        q = t_user - t_ns
+        if q > c.max_queue_ns:
+            c.max_queue_ns = q
+        i = self._lat_i
+        self.latencies[i] = lat
+        self.queue_delays[i] = q
+        self._lat_i = (i + 1) % len(self.latencies)
         self._lat_n += 1
 
-    def latency_percentiles_us(self, ps=(50, 99)) -> dict:
-        """Percentiles of the recent reply latencies (arrival stamp → sendto returned), µs."""
+    def _recent(self):
         k = min(self._lat_n, len(self.latencies))
-        if k == 0:
-            return {f"p{p}": float("nan") for p in ps}
-        xs = sorted(self.latencies[:k])
-        return {f"p{p}": xs[min(k - 1, int(round(p / 100 * (k - 1))))] / 1e3 for p in ps}
+        return self.latencies[:k], self.queue_delays[:k]
+
+    def latency_percentiles_us(self, ps=(50, 99)) -> dict:
+        """Percentiles of the recent reply latencies (kernel arrival stamp → reply handed to the socket), µs;
+        also ``max`` and ``n``."""
+        lat, _ = self._recent()
+        return percentiles_us(lat, ps)
+
+    def latency_split_us(self, ps=(50, 99, 99.9)) -> dict:
+        """The recent reply latencies split where the GIL and the scheduler hide them, µs: ``socket_to_reply``
+        (kernel stamp → sendto), ``queue`` (kernel stamp → recvmsg returned: the wait in the socket queue)
+        and ``user`` (recvmsg returned → sendto: what a user-space stamp would have shown)."""
+        lat, q = self._recent()
+        return {
+            "socket_to_reply": percentiles_us(lat, ps),
+            "queue": percentiles_us(q, ps),
+            "user": percentiles_us([a - b for a, b in zip(lat, q)], ps),
+        }
 
 
 # =====================================================================================================

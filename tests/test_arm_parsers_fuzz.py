@@ -2,7 +2,6 @@
 never raised into the receive loop; valid input is accepted exactly when an independent oracle says so."""
 
 import math
-import socket
 import struct
 
 import numpy as np
@@ -12,43 +11,12 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from drivers.c4g import MAX_ABS_VALUE, C4GArm, C4GFormats, decode_init
 from drivers.emulators.c4g_emulator import C4GEmulator
 from drivers.rsi import MAX_ABS_DEG, Malformed, RSIArm, parse_rob, parse_sen
+from arm_harness import Harness
 
 FUZZ = settings(max_examples=1500, deadline=None, suppress_health_check=list(HealthCheck))
 FUZZ_SLOW = settings(max_examples=1000, deadline=None, suppress_health_check=list(HealthCheck))
 FMT = C4GFormats("little")
 _INIT = C4GEmulator(port=1, seconds=1).init_packet()
-
-
-class Harness:
-    """A driver whose server is bound but not running: datagrams are injected straight into ``handle``."""
-
-    def __init__(self, arm):
-        self.arm = arm
-        arm.server.open()
-        self.sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sink.bind(("127.0.0.1", 0))
-        self.sink.setblocking(False)
-        self.addr = self.sink.getsockname()
-        self.t = 1_000_000_000
-
-    def feed(self, data: bytes):
-        srv = self.arm.server
-        n = min(len(data), len(srv._buf))
-        srv._buf[:n] = data[:n]
-        self.t += 1_000_000
-        before = srv.counters.received + srv.counters.malformed
-        srv.handle(len(data) if len(data) < len(srv._buf) else len(srv._buf), self.addr, self.t)
-        assert srv.counters.received + srv.counters.malformed == before + 1
-        assert srv.counters.handler_errors == 0
-        try:
-            while True:
-                self.sink.recv(4096)
-        except BlockingIOError:
-            pass
-
-    def close(self):
-        self.arm.server.close()
-        self.sink.close()
 
 
 def _c4g_harness():

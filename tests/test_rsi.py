@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from drivers.emulators.rsi_emulator import EmulatorProcess, FaultPlan, RSIEmulator
+from arm_harness import Harness
 from drivers.rsi import Malformed, RSIArm, format_sen, parse_rob, parse_sen
 from pbvic.interfaces import LifecycleState, MonotonicClock
 from pbvic.types import JointCommand, Status
@@ -273,3 +274,131 @@ def test_configuration_errors_name_the_setting():
         assert b.state is LifecycleState.ERROR
     finally:
         a.close()
+
+
+# --- pauses inside a stream (issue 8 §1) ----------------------------------------------------------------
+def _cmd_deg(n):
+    """The n-th commanded correction [deg]: a smooth swing on A1, a ramp on A2 (which makes every command
+    unique, so a correction on the wire can be traced back to the command it came from)."""
+    return np.array([2.0 * math.sin(2 * math.pi * n / 400), 0.001 * n, 0.0, 0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("pause_s,ipoc_by_clock", [(0.15, False), (1.0, True)])
+def test_pause_inside_a_stream_answers_with_the_last_correction_never_zero(pause_s, ipoc_by_clock):
+    """A pause longer than ``lost_after_s`` inside one stream (same source, IPOC still counting, by one step
+    or by the cycles the pause lasted) must not reset the correction: every AK on the wire is one the
+    application commanded, in order, and across the pause it continues from the last one."""
+    arm = _arm(lost_after_s=0.1)
+    k_pause, ipoc0, step = 150, 1_000_000, 4
+    emu = EmulatorProcess(RSIEmulator, port=arm.port, seconds=1.6 + pause_s, ipoc_start=ipoc0, ipoc_step=step,
+                          faults=FaultPlan(delay={k_pause: pause_s}), ipoc_by_clock=ipoc_by_clock, seed=5)
+    written, statuses = [], []
+    try:
+        arm.activate()
+        start = np.radians(arm.start_deg)
+        t_end = time.monotonic() + 1.6 + pause_s + 1.0
+        while time.monotonic() < t_end:
+            s = arm.wait_state(0.05)
+            statuses.append(s.status)
+            if s.status is not Status.OK:
+                continue  # the application holds: it writes nothing on stale state
+            n = len(written)
+            if arm.write(JointCommand(s.t_ns, start + np.radians(_cmd_deg(n)))):
+                written.append(n)
+        res = emu.result()
+        st = arm.stats()
+    finally:
+        arm.close()
+        emu.kill()
+    assert res["validation_failures"] == 0, res["failures"]
+    assert res["injected"]["delay"] == 1 and res["exit_reason"] is None
+    # the pause was one: longer than lost_after_s, the state went LOST meanwhile, and it stayed one stream
+    assert st["silences"] >= 1 and Status.LOST in statuses
+    assert st["stream_starts"] == 1 and st["stream_epoch"] == 1 and st["streams_lost"] == 0
+    trace = res["ak_trace"]
+    ipocs = [k for k, _ in trace]
+    if ipoc_by_clock:  # IPOC counted through the pause: the driver saw the missed cycles, same stream
+        assert max(b - a for a, b in zip(ipocs, ipocs[1:])) >= step * 0.8 * pause_s / 0.004
+    # every correction on the wire maps to a command, and the command index never goes back
+    idx = []
+    for _, ak in trace:
+        n = int(round(ak[1] / 0.001))
+        assert 0 <= n < len(written) + 1
+        assert np.allclose(ak, _cmd_deg(n), atol=2e-6), (ak, n)  # a commanded value (0 = before any write)
+        idx.append(n)
+    assert all(b >= a for a, b in zip(idx, idx[1:])), "a correction went back to an older one"
+    # across the pause: the reply after it continues from the one before (the next command at most, or two
+    # if the application was late on a loaded machine), never a reset to the start pose
+    i = int(np.argmax(np.diff(ipocs))) if ipoc_by_clock else ipocs.index(ipoc0 + step * (k_pause + 1))
+    before, after = np.array(trace[i - 1][1]), np.array(trace[i][1])
+    max_cmd_step = max(float(np.max(np.abs(_cmd_deg(n + 1) - _cmd_deg(n)))) for n in range(len(written)))
+    assert idx[i - 1] > 100 and abs(before[0]) > 0.5  # a sizeable correction was on when the pause began
+    assert 0 <= idx[i] - idx[i - 1] <= 3
+    assert np.max(np.abs(after - before)) <= 3 * max_cmd_step + 2e-6
+    print(f"\nRSI pause {pause_s * 1e3:.0f} ms: AK before {before[:2]}, after {after[:2]} (command index "
+          f"{idx[i - 1]} -> {idx[i]}), max commanded step {max_cmd_step:.4f} deg, driver missed {st['missed']}")
+
+
+def test_emulator_holdon_keeps_missing_axes_and_aspos_is_the_start_setpoint():
+    emu = RSIEmulator(port=1, seconds=1, start_deg=(10, 20, 30, 40, 50, 60), tau_s=0.004)
+    t = time.monotonic_ns()
+
+    def reply(key, body):
+        emu._sent_t[key] = t
+        emu._handle_reply(memoryview(b'<Sen Type="ImFree">' + body + b"<IPOC>%d</IPOC></Sen>" % key), t + 1000)
+
+    k1, p1 = emu.build(0)
+    reply(k1, b'<AK A1="1.5" A2="-2" A3="0.25" A4="0" A5="0" A6="3"/>')
+    assert emu.ak == [1.5, -2.0, 0.25, 0.0, 0.0, 3.0]
+    k2, p2 = emu.build(1)
+    reply(k2, b'<AK A1="1.0" A6="2.0"/>')  # A2..A5 missing: HOLDON keeps them
+    assert emu.ak == [1.0, -2.0, 0.25, 0.0, 0.0, 2.0]
+    k3, p3 = emu.build(2)
+    reply(k3, b"")  # no AK at all: every axis kept
+    assert emu.ak == [1.0, -2.0, 0.25, 0.0, 0.0, 2.0]
+    assert emu.stats["validation_failures"] == 0 and emu.stats["applied"] == 3
+    # ASPos stays the set-point at RSI start while AIPos follows start + AK
+    for pkt in (p1, p2, p3):
+        assert parse_rob(pkt).aspos_deg == [10.0, 20.0, 30.0, 40.0, 50.0, 60.0]
+    assert parse_rob(emu.build(3)[1]).aipos_deg[0] > 10.5
+    # without HOLDON a missing axis falls back to 0; a missing AK axis is malformed for the strict parser
+    emu2 = RSIEmulator(port=1, seconds=1, holdon=False)
+    k, _ = emu2.build(0)
+    emu2._sent_t[k] = t
+    emu2._handle_reply(memoryview(b'<Sen Type="ImFree"><AK A1="1.0" A2="2"/><IPOC>%d</IPOC></Sen>' % k), t)
+    assert emu2.ak == [1.0, 2.0, 0.0, 0.0, 0.0, 0.0]
+    with pytest.raises(Malformed):
+        parse_sen(b'<Sen Type="ImFree"><AK A1="1.0"/><IPOC>1</IPOC></Sen>')
+    assert parse_sen(b'<Sen Type="ImFree"><AK A1="1.0"/><IPOC>1</IPOC></Sen>', partial=True)[1] == [
+        1.0, None, None, None, None, None]
+
+
+def test_same_source_restart_with_a_new_start_pose_is_a_new_stream():
+    """After a silence, packets from the same source with another ASPos (a new RSI start on the same socket)
+    re-latch the start pose; the same ASPos continues the stream."""
+    h = Harness(RSIArm(port=0, lost_after_s=0.05))
+    arm = h.arm
+
+    def rob(ipoc, aspos):
+        return (_ROBT % ((*aspos,) * 2 + (ipoc,))).encode()
+
+    try:
+        for i in range(5):
+            h.feed(rob(100 + i, (1, 2, 3, 4, 5, 6)))
+        assert arm.stream_epoch == 1 and np.allclose(arm.start_deg, [1, 2, 3, 4, 5, 6])
+        h.t += int(0.2e9)  # a pause: same start pose, IPOC on -> the same stream
+        h.feed(rob(200, (1, 2, 3, 4, 5, 6)))
+        assert arm.stream_epoch == 1 and arm.server.counters.silences == 1
+        h.t += int(0.2e9)  # a pause, then another start pose: RSI was restarted
+        h.feed(rob(300, (1, 2, 3, 4, 5, 7)))
+        assert arm.stream_epoch == 2 and np.allclose(arm.start_deg, [1, 2, 3, 4, 5, 7])
+        h.t += int(0.2e9)  # a pause, then an IPOC far in the past: a restarted sequence
+        h.feed(rob(10, (1, 2, 3, 4, 5, 7)))
+        c = arm.server.counters
+        assert arm.stream_epoch == 3 and c.stream_starts == 3 and c.streams_lost == 2 and c.too_old == 0
+    finally:
+        h.close()
+
+
+_ROBT = ('<Rob Type="KUKA"><AIPos A1="%s" A2="%s" A3="%s" A4="%s" A5="%s" A6="%s"/>'
+         '<ASPos A1="%s" A2="%s" A3="%s" A4="%s" A5="%s" A6="%s"/><IPOC>%d</IPOC></Rob>')

@@ -110,11 +110,12 @@ def test_server_counts_malformed_foreign_late_and_suppressed():
         c = srv.counters
         assert (c.malformed, c.foreign, c.missed, c.duplicates) == (2, 1, 0, 0)
         assert c.late_replies >= 1 and c.suppressed_replies == 1 and c.replies_sent == 7
-        # silence > lost_after_s: the stream is reported lost; the next client (b) starts a new stream
+        # silence > lost_after_s: reported (on_lost); then another client (b) takes over: a new stream
         assert _wait(lambda: codec.lost == 1, 2.0)
         b.sendto((100).to_bytes(4, "big"), addr)
         assert b.recv(16) == (100).to_bytes(4, "big")
         assert c.stream_starts == 2 and codec.resets == 2 and c.missed == 0 and c.streams_lost == 1
+        assert c.silences == 1
     finally:
         srv.close()
         a.close()
@@ -145,3 +146,71 @@ def test_fault_plan_is_deterministic_per_seed():
     assert a == b and a != c
     cycles = [k for kind in ("drop", "duplicate", "reorder", "malformed") for k in getattr(a, kind)] + list(a.delay)
     assert len(cycles) == len(set(cycles)) and sum(a.counts().values()) == len(cycles)
+
+
+def test_a_pause_from_the_same_source_continues_the_stream_a_restarted_sequence_does_not():
+    codec = EchoCodec()
+    srv = CyclicUdpServer(codec, "127.0.0.1", 0, lost_after_s=0.05, reorder_window=64)
+    srv.start()
+    a = _client()
+    addr = ("127.0.0.1", srv.port)
+
+    def send(seq):
+        a.sendto(seq.to_bytes(4, "big"), addr)
+        assert a.recv(16) == seq.to_bytes(4, "big")
+
+    try:
+        for s in range(1, 6):
+            send(s)
+        c = srv.counters
+        assert _wait(lambda: codec.lost == 1, 2.0)  # silent: reported once, not reset
+        send(6)  # the pause ends: the same stream, nothing missed
+        assert (c.stream_starts, codec.resets, c.silences, c.missed) == (1, 1, 1, 0)
+        assert _wait(lambda: codec.lost == 2, 2.0)
+        send(1000)  # the sequence counted on through the pause: the same stream, the gap is missed cycles
+        assert (c.stream_starts, codec.resets, c.silences, c.missed) == (1, 1, 2, 993)
+        assert _wait(lambda: codec.lost == 3, 2.0)
+        send(3)  # far behind the window after a silence: the controller restarted its sequence
+        assert (c.stream_starts, codec.resets, c.streams_lost, c.too_old) == (2, 2, 1, 0)
+        send(960)
+        send(4)  # far behind the window without a silence: only counted, the stream goes on
+        assert c.too_old == 1 and c.stream_starts == 2 and c.missed == 993 + 956
+    finally:
+        srv.close()
+        a.close()
+
+
+def test_arrival_is_the_kernel_stamp_time_queued_in_the_socket_counts():
+    """A datagram that waits 30 ms in the socket before the thread reads it is answered 30 ms late: the
+    kernel's receive stamp sees it, a stamp taken after ``recvfrom`` would not."""
+    codec = EchoCodec()
+    srv = CyclicUdpServer(codec, "127.0.0.1", 0, deadline_s=0.002)
+    srv.open()
+    assert srv.kernel_stamps  # Linux: SO_TIMESTAMPNS
+    a = _client()
+    try:
+        t0 = time.monotonic_ns()
+        a.sendto((1).to_bytes(4, "big"), ("127.0.0.1", srv.port))
+        time.sleep(0.03)
+        srv.start()
+        assert a.recv(16) == (1).to_bytes(4, "big")
+        assert _wait(lambda: srv.counters.replies_sent == 1)
+        c = srv.counters
+        assert c.late_replies == 1 and list(srv.late_seqs) == [1] and c.stamp_fallbacks == 0
+        assert 0.025e9 < c.max_queue_ns <= c.max_latency_ns < 2e9
+        assert t0 <= srv.t_last_ns < t0 + 0.01e9  # the arrival, not when the thread got to it
+        split = srv.latency_split_us()
+        assert split["socket_to_reply"]["n"] == 1 and split["queue"]["max"] > 25e3 and split["user"]["max"] < 25e3
+        # the same datagram read without kernel stamps: the queueing time is invisible
+        srv2 = CyclicUdpServer(EchoCodec(), "127.0.0.1", 0, deadline_s=0.002, kernel_stamps=False)
+        srv2.open()
+        a.sendto((1).to_bytes(4, "big"), ("127.0.0.1", srv2.port))
+        time.sleep(0.03)
+        srv2.start()
+        assert a.recv(16) == (1).to_bytes(4, "big")
+        assert _wait(lambda: srv2.counters.replies_sent == 1)
+        assert not srv2.kernel_stamps and srv2.counters.late_replies == 0
+        srv2.close()
+    finally:
+        srv.close()
+        a.close()

@@ -1,15 +1,20 @@
 """Loopback emulator of a KUKA RSI controller (the UDP client and clock master, PROTOCOLS.md §3.2).
 
 Every ``period_s`` (4 ms) it sends ``<Rob Type="KUKA">`` with RIst/RSol, AIPos (actual axes from a
-first-order servo model, degrees), ASPos (the corrected set-point), ``<Delay D=late count/>`` and an
-incrementing IPOC (``ipoc_step`` per cycle, [UNVERIFIED] 1 or the cycle in ms). A reply is accepted only with
-the expected ``Type`` and an IPOC it sent; its AK corrections (degrees, relative to the start pose) are clamped
-by the AXISCORR limits (counted) and, with ``holdon``, a missing AK keeps the last value. A packet whose reply
-has not arrived when the next packet is due counts as *late* (the RSI Delay counter); at ``timeout`` late
-packets RSI stops (``exit_reason = "rsi_timeout"``; ``timeout_mode`` "total" or "consecutive", [UNVERIFIED]).
+first-order servo model that tracks start + AK, degrees), ASPos (the set-point at RSI start: constant within a
+stream), ``<Delay D=late count/>`` and an incrementing IPOC (``ipoc_step`` per cycle, [UNVERIFIED] 1 or the
+cycle in ms; with ``ipoc_by_clock`` it counts the cycles of the clock, so a pause advances it by the cycles
+it lasted). A reply is accepted only with the expected ``Type`` and an IPOC it sent; its AK corrections
+(degrees, relative to the start pose) are clamped by the AXISCORR limits (counted). An axis missing from AK
+keeps its last value (``holdon``, HOLDON="1"; without it the axis falls back to 0), as does every axis when
+AK is missing altogether. A packet whose reply has not arrived when the next packet is due counts as *late*
+(the RSI Delay counter); at ``timeout`` late packets RSI stops (``exit_reason = "rsi_timeout"``;
+``timeout_mode`` "total" or "consecutive", [UNVERIFIED]).
 
-Knobs: ``faults`` (see ``FaultPlan``), ``stop_at`` / ``restart_after_s`` (RSI stop, then a new IPOC stream from
-a new socket with a new start pose offset ``restart_offset_deg``).
+Knobs: ``faults`` (see ``FaultPlan``; a ``delay`` of 150 ms or 1 s is a pause inside the stream), ``stop_at``
+/ ``restart_after_s`` (RSI stop, then a new IPOC stream from a new socket with a new start pose offset
+``restart_offset_deg``). With ``record_truth`` the AK applied after every reply is kept in ``ak_trace``
+(``(ipoc, AK tuple)``, in reply order).
 
 Command line: ``python -m drivers.emulators.rsi_emulator --port N --seconds S``.
 """
@@ -45,6 +50,7 @@ class RSIEmulator(CyclicEmulator):
         corr_upper_deg=20.0,
         holdon: bool = True,
         restart_offset_deg: float = 1.0,
+        ipoc_by_clock: bool = False,
         **kw,
     ):
         super().__init__(port, host, seconds, **kw)
@@ -64,6 +70,8 @@ class RSIEmulator(CyclicEmulator):
         self.lo, self.hi = [float(x) for x in lo], [float(x) for x in hi]
         self.holdon = holdon
         self.restart_offset_deg = restart_offset_deg
+        self.ipoc_by_clock = ipoc_by_clock
+        self.ak_trace: list = []
         self.stats.update(late_packets=0, consecutive_late=0, corr_limited=0, applied=0, streams=1,
                           start_deg=list(self.start), max_ak_deg=[0.0] * 6)
         self._restart_no = 0
@@ -81,6 +89,7 @@ class RSIEmulator(CyclicEmulator):
         self._last_applied = None
         self._consec = 0
         self._late_marked = set()
+        self._t_prev_ns = None
 
     def build(self, k: int):
         # RSI's late-packet rule: a packet whose reply has not arrived within one cycle is late (once)
@@ -104,9 +113,13 @@ class RSIEmulator(CyclicEmulator):
         setp = [s + a for s, a in zip(self.start, self.ak)]
         for i in range(6):
             self.q[i] += (setp[i] - self.q[i]) * self.alpha
-        self.ipoc += self.ipoc_step
+        cycles = 1
+        if self.ipoc_by_clock and self._t_prev_ns is not None:
+            cycles = max(1, round((now - self._t_prev_ns) / (self.period_s * 1e9)))
+        self._t_prev_ns = now
+        self.ipoc += self.ipoc_step * cycles
         ai = ["%.6f" % x for x in self.q]
-        sp = ["%.6f" % x for x in setp]
+        sp = ["%.6f" % x for x in self.start]  # ASPos: the set-point at RSI start, not start + AK
         pkt = (
             '<Rob Type="KUKA"><RIst X="1200.0" Y="0.0" Z="1500.0" A="0.0" B="90.0" C="0.0"/>'
             '<RSol X="1200.0" Y="0.0" Z="1500.0" A="0.0" B="90.0" C="0.0"/>'
@@ -121,7 +134,7 @@ class RSIEmulator(CyclicEmulator):
 
     def reply_key(self, data):
         try:
-            typ, ak, ipoc_b = parse_sen(data)
+            typ, ak, ipoc_b = parse_sen(data, partial=True)
         except Malformed:
             self.fail("not_sen")
             return None
@@ -147,11 +160,12 @@ class RSIEmulator(CyclicEmulator):
             return  # a stale (reordered) reply does not move the robot back
         self._last_applied = key
         if ak is None:
-            if not self.holdon:
-                self.ak = [0.0] * 6
-            return
+            ak = [None] * 6
         out = []
         for i, a in enumerate(ak):
+            if a is None:  # HOLDON: the axis keeps its last correction
+                out.append(self.ak[i] if self.holdon else 0.0)
+                continue
             c = min(max(a, self.lo[i]), self.hi[i])
             if c != a:
                 self.stats["corr_limited"] += 1
@@ -159,6 +173,13 @@ class RSIEmulator(CyclicEmulator):
             self.stats["max_ak_deg"][i] = max(self.stats["max_ak_deg"][i], abs(c))
         self.ak = out
         self.stats["applied"] += 1
+        if self.record_truth:
+            self.ak_trace.append((key, tuple(out)))
+
+    def result(self) -> dict:
+        out = super().result()
+        out["ak_trace"] = list(self.ak_trace)
+        return out
 
 
 def main(argv=None) -> int:
@@ -169,8 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     res = RSIEmulator(a.port, seconds=a.seconds, timeout=a.timeout, seed=a.seed, record_truth=False).run()
-    res.pop("truth_keys", None)
-    res.pop("truth_q", None)
+    for key in ("truth_keys", "truth_q", "ak_trace"):
+        res.pop(key, None)
     print(json.dumps(res, indent=1, default=str))
     return 0
 
