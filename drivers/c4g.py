@@ -7,15 +7,22 @@ Protocol facts: PROTOCOLS.md §3.1 (libC4gOpen). Summary of what this module doe
   1200-byte init packet (``<97i80f3i120f``) is parsed and echoed; afterwards packets of
   ``12 + 36·N_open`` bytes are cyclic. A short packet with ``seq <= 12`` during cyclic streaming is a
   controller restart (sync again); a 1200-byte packet at any time is a new init (client restart, mode 506).
-* Reply rule: the reply carries ``rx seq + 1`` (wrapping ``> 0x7FFF`` to 1), the per-arm status bytes echoed
-  (``EXIT_FROM_OPEN = 1`` for our arm when leaving), the functionality word echoed.
+* Reply rule (libC4gOpen's ``send``): the reply carries ``rx seq + 1`` (wrapping ``> 0x7FFF`` to 1), a status
+  word of zeros but for our arm's byte ``EXIT_FROM_OPEN = 1`` when leaving open mode, a functionality word of
+  0, and every axis' received mode echoed unless the driver changes it (505 / 508 on a fault).
 * Per axis: mode 4 (absolute target position + target velocity) carries the application's command; every
   other mode is answered with the debug echo (targets ← rx targets, measure ← actual, ffw ← actual/target
   current clamped to the current limit), so the C4G's own motion is untouched until all axes report 4.
+* Leaving and ending open mode (PROTOCOLS.md §3.1): ``close()`` leaves open mode the way the PC does - status
+  byte 1 (EXIT_FROM_OPEN) while the received modes are echoed and the last target is held with zero
+  velocity; 504 is the controller's mode and the driver never sends it of its own. When the *controller*
+  sends 504 (its PDL2 program ended open mode) the session has ended normally: the driver stops commanding,
+  answers with the echo, goes to ``inactive`` (``session_ended``), no DRIVE OFF, no error; ``activate()``
+  waits for the next session's mode 4.
 * Faults: following error (|actual − last target| > FollowingError) → 508 on the offending axes and 505 on
-  the others; drive off, the controller leaving open mode, or any driver failure → 505 on every axis;
-  ``close()`` → 504 (exit) with status byte 1. After the exit mode has been sent the driver keeps answering
-  with it until it is closed.
+  the others; drive off, the controller leaving open mode otherwise (to a mode other than 504), or any
+  driver failure → 505 on every axis, with status byte 1. After a leave or fault reply has been sent the
+  driver keeps answering with it until it is closed.
 * A background responder thread answers every packet. For a new cycle it publishes the state, wakes
   ``wait_state()``, waits at most ``app_wait_s`` for the application's ``write()`` and otherwise answers with
   the held last command (counted as ``app_late``). The reply therefore goes out before the deadline even
@@ -28,8 +35,13 @@ motor↔joint map, built from TxRate and KinInflCoeff as::
     motor_rev = M @ q_rad,  M = diag(tx)/(2π) + wrist coupling
     m5 = tx5·(q5 + k54·q4 + k56·q6)/(2π),  m6 = tx6·(q6 + k64·q4)/(2π)     (k54, k64, k56 = KinInflCoeff[3:6])
 
-overridable with ``tx_rate``, ``coupling`` or a full ``motor_per_joint_rad`` matrix; velocities are taken as
-motor revolutions per second (``velocity_per_s``); sync packet contents (echoed verbatim but for seq).
+overridable with ``tx_rate``, ``coupling`` or a full ``motor_per_joint_rad`` matrix; sync packet contents
+(echoed verbatim but for seq).
+
+Velocity unit: in mode 4 ``targetVelocity`` is the gear-rotation change per sample, what libC4gOpen's
+TestMode4 sends (PROTOCOLS.md §3.1), and that is the default (``velocity_unit="rotations_per_sample"``);
+``velocity_unit="rotations_per_second"`` sends gear rotations per second instead. The Rx ``actualVelocity`` is
+read in the same unit ([UNVERIFIED]: no reference states it).
 
 Reconnect: after a controller restart the C4G sends sync packets again (or an init packet after 506): the
 driver re-handshakes by itself, the state is LOST meanwhile, and commanding resumes only when all axes are
@@ -106,6 +118,8 @@ HEADER_SIZE = 12
 AXIS_SIZE = 36
 NOT_OPEN = 0xFF
 MAX_ABS_VALUE = 1e7  # |motor rotations| or |rev/s| beyond this is an absurd value: packet dropped
+VELOCITY_UNITS = ("rotations_per_sample", "rotations_per_second")
+_LEAVE = EXIT_FROM_OPEN  # internal exit kind: leave open mode cleanly (status byte 1, modes echoed)
 
 
 def parse_byte_order(byte_order) -> str:
@@ -260,7 +274,7 @@ class C4GArm(ClockedStateMixin, Arm):
         while running:
             s = arm.wait_state(0.01)        # paced by the controller (1 or 2 ms)
             arm.write(JointCommand(s.t_ns, q_cmd, dq_cmd))
-        arm.close()                          # sends 504 / EXIT_FROM_OPEN, then releases the socket
+        arm.close()                          # leaves open mode (status byte 1), then releases the socket
     """
 
     clocked = True
@@ -276,7 +290,7 @@ class C4GArm(ClockedStateMixin, Arm):
         tx_rate=None,
         coupling=None,
         motor_per_joint_rad=None,
-        velocity_per_s: bool = True,
+        velocity_unit: str = "rotations_per_sample",
         deadline_s: float = 0.002,
         app_wait_s: float | None = None,
         stale_after_s: float | None = None,
@@ -313,7 +327,10 @@ class C4GArm(ClockedStateMixin, Arm):
             if np.linalg.cond(M) > 1e12:
                 raise ValueError("motor_per_joint_rad: matrix is singular")
             self._M_override = M
-        self.velocity_per_s = velocity_per_s
+        if velocity_unit not in VELOCITY_UNITS:
+            raise ValueError(f"velocity_unit: expected one of {VELOCITY_UNITS}, got {velocity_unit!r}")
+        self.velocity_unit = velocity_unit
+        self._vel_scale = 1.0  # wire velocity per gear rotation per second (set from the sample time)
         self.deadline_s = deadline_s
         self._app_wait_cfg = app_wait_s
         self._stale_cfg = stale_after_s
@@ -337,7 +354,9 @@ class C4GArm(ClockedStateMixin, Arm):
         self.syncs_echoed = 0
         self.exit_replies = 0
         self.fault: str | None = None
-        self._exit_mode = 0  # 0 = none, else MODE_EXIT / MODE_DRIVE_OFF / MODE_FOLLOWING_ERROR
+        self.session_ended = False  # the controller ended open mode (504): a normal end, not a fault
+        self.sessions_ended = 0
+        self._exit_mode = 0  # 0 = none, else _LEAVE / MODE_DRIVE_OFF / MODE_FOLLOWING_ERROR
         self._fe_axes: set[int] = set()
         self._streaming = False
         self._t_write_ns = 0
@@ -364,6 +383,7 @@ class C4GArm(ClockedStateMixin, Arm):
         self._has_cmd = False
         self._rx_seq = 0
         self._cyc_seen = False
+        self.session_ended = False
 
     # --- configuration from the init packet --------------------------------------------------------------
     def _setup_from_init(self, init: C4GInit) -> None:
@@ -383,6 +403,7 @@ class C4GArm(ClockedStateMixin, Arm):
         row = self.arm_index - 1
         self.n_joints = n
         self.period_s = init.sample_time_ms * 1e-3
+        self._vel_scale = self.period_s if self.velocity_unit == "rotations_per_sample" else 1.0
         self.stale_after_s = self._stale_cfg if self._stale_cfg is not None else self.period_s + self.deadline_s
         self.app_wait_s = self._app_wait_cfg if self._app_wait_cfg is not None else 0.4 * self.period_s
         self.current_limit = np.abs(init.current_limit[row])
@@ -517,7 +538,7 @@ class C4GArm(ClockedStateMixin, Arm):
                     self.handshakes += 1
                     if self.config_error is not None:
                         self.fault = str(self.config_error)
-                        self._exit_mode = MODE_EXIT
+                        self._exit_mode = _LEAVE
                     self._state = self._state_lost()
                     self._cond.notify_all()
             return self._echo(n, seq)
@@ -541,6 +562,8 @@ class C4GArm(ClockedStateMixin, Arm):
         act, actv = self._act, self._actv
         all4 = True
         fault = None
+        ended = self.session_ended
+        end = False
         for j, s in enumerate(slots):
             m = modes[s]
             f = fl[s]
@@ -552,16 +575,23 @@ class C4GArm(ClockedStateMixin, Arm):
                     # echo the controller's own target while the axis is not (yet) in mode 4
                     self._tx_pos[j] = f[0]
                     self._tx_vel[j] = f[1]
-                if self._all_mode4 and m not in _HOLD_MODES and fault is None:
+                if m == MODE_EXIT:
+                    end = not ended
+                elif self._all_mode4 and m not in _HOLD_MODES and fault is None:
                     fault = f"controller left open mode (mode {m} on axis {self._axes[j] + 1})"
         status_byte = self._rx_status[self.arm_index - 1]
         drive_on = status_byte == DRIVE_ON
         if drive_on:
             self._drive_on_seen = True
-        elif self._drive_on_seen and fault is None and self._exit_mode == 0:
+        elif self._drive_on_seen and fault is None and self._exit_mode == 0 and not (ended or end):
             fault = f"drives off (status byte {status_byte})"
+        if end and fault is None:
+            self._end_session()
+            ended = True
         if all4 and not self._all_mode4:
             self._all_mode4 = True
+            if ended:  # every axis back in mode 4 after an end: the next session (activate() again)
+                self.session_ended = ended = False
         # following error against the target we sent last cycle (motor rotations)
         if self.check_following_error and self._all_mode4 and self._exit_mode == 0 and fault is None:
             err = np.abs(act - self._tx_pos)
@@ -572,16 +602,14 @@ class C4GArm(ClockedStateMixin, Arm):
                     f"{self._axes[i] + 1} ({err[i]:.4g} > {self._fe_thr[i]:.4g} rot)" for i in sorted(self._fe_axes)
                 )
         q = self.Minv @ act
-        dq = self.Minv @ actv
-        if not self.velocity_per_s:
-            dq = dq / self.period_s
+        dq = self.Minv @ actv / self._vel_scale
         ok = drive_on and fault is None and self._exit_mode == 0
         st = JointState(t_ns, seq, Status.OK if ok else Status.ERROR, frozen_array(q), frozen_array(dq))
         wait = False
         with self._cond:
             self._state = st
             self._state_gen += 1
-            if self._streaming and self._has_cmd and self._exit_mode == 0 and fault is None:
+            if self._streaming and self._has_cmd and self._exit_mode == 0 and fault is None and not ended:
                 self._written.clear()
                 wait = True
             self._cond.notify_all()
@@ -599,22 +627,34 @@ class C4GArm(ClockedStateMixin, Arm):
         if wait and self._all_mode4:
             if not self._written.wait(self.app_wait_s):
                 self.app_late += 1
-        if self._all_mode4 and self._has_cmd and self._exit_mode == 0:
+        if self._all_mode4 and self._has_cmd and self._exit_mode == 0 and not ended:
             with self._lock:
                 self._tx_pos[:] = self._cmd_pos
                 self._tx_vel[:] = self._cmd_vel
 
+    def _end_session(self) -> None:
+        """The controller sent 504: open mode ended normally. Stop commanding, go to ``inactive``."""
+        with self._cond:
+            self.session_ended = True
+            self.sessions_ended += 1
+            self._all_mode4 = False
+            self._has_cmd = False
+            self._streaming = False
+            if self.state is LifecycleState.ACTIVE:
+                self.state = LifecycleState.INACTIVE
+            self._written.set()
+            self._cond.notify_all()
+
     def _build_reply(self, seq: int):
         out = self._reply
         fmt = self.fmt
-        status = bytearray(self._rx_status)
         exit_mode = self._exit_mode
-        if exit_mode:
-            status[self.arm_index - 1] = EXIT_FROM_OPEN
-            self.exit_replies += 1
         fmt.seq.pack_into(out, 0, next_seq(seq))
-        out[4:8] = status
-        fmt.seq.pack_into(out, 8, self._rx_func)
+        out[4:8] = b"\0\0\0\0"  # libC4gOpen: 0 but for the EXIT byte of an arm leaving open mode
+        if exit_mode:
+            out[4 + self.arm_index - 1] = EXIT_FROM_OPEN
+            self.exit_replies += 1
+        fmt.seq.pack_into(out, 8, 0)  # functionality: 0, as libC4gOpen sends it
         pack = fmt.axis.pack_into
         s2j = self._slot_to_j
         for s in range(self._n_slots):
@@ -627,13 +667,14 @@ class C4GArm(ClockedStateMixin, Arm):
             if j is None:  # another arm's axis: debug echo
                 pack(out, off, m, f[0], f[1], f[2], f[3], cur, 0.0, 0.0, 0.0)
                 continue
-            if exit_mode:
+            if exit_mode in (MODE_DRIVE_OFF, MODE_FOLLOWING_ERROR):
                 em = MODE_FOLLOWING_ERROR if (exit_mode == MODE_FOLLOWING_ERROR and j in self._fe_axes) else (
-                    MODE_DRIVE_OFF if exit_mode == MODE_FOLLOWING_ERROR else exit_mode
+                    MODE_DRIVE_OFF
                 )
                 pack(out, off, em, self._tx_pos[j], 0.0, f[2], 0.0, 0.0, 0.0, 0.0, 0.0)
-            elif m == MODE_ABS_POS:
-                pack(out, off, m, self._tx_pos[j], self._tx_vel[j], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            elif m == MODE_ABS_POS:  # leaving (status byte 1) or ended: hold the last target, zero velocity
+                vel = 0.0 if exit_mode or self.session_ended else self._tx_vel[j]
+                pack(out, off, m, self._tx_pos[j], vel, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             else:  # mode 0 / debug / freezing / driving on: echo, do not command
                 pack(out, off, m, f[0], f[1], f[2], f[3], cur, 0.0, 0.0, 0.0)
         return memoryview(out)[: self._cyc_size]
@@ -705,8 +746,8 @@ class C4GArm(ClockedStateMixin, Arm):
     def on_close(self) -> None:
         self._streaming = False
         try:
-            if self.server.running:
-                self._request_exit(MODE_EXIT)
+            if self.server.running and not self.session_ended:
+                self._request_exit(_LEAVE)
                 self._wait_exit_sent()
         finally:
             self.server.close()
@@ -737,8 +778,7 @@ class C4GArm(ClockedStateMixin, Arm):
                 dt = max(self.period_s, (now - self._t_write_ns) * 1e-9)
                 vel = (pos - self._cmd_pos) / dt if self._has_cmd else np.zeros(self.n_joints)
                 self._t_write_ns = now
-            if not self.velocity_per_s:  # [UNVERIFIED] unit: rotations per cycle instead of per second
-                vel = vel * self.period_s
+            vel = vel * self._vel_scale  # gear rotations per sample (the reference's unit) or per second
         except Exception:  # noqa: BLE001 - never raises
             return False
         with self._lock:  # checked again under the lock: a restart may have reset the stream meanwhile
@@ -758,6 +798,8 @@ class C4GArm(ClockedStateMixin, Arm):
             syncs_echoed=self.syncs_echoed,
             exit_replies=self.exit_replies,
             fault=self.fault,
+            session_ended=self.session_ended,
+            sessions_ended=self.sessions_ended,
             all_mode4=self._all_mode4,
             commandable=self.commandable,
         )

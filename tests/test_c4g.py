@@ -9,6 +9,7 @@ import pytest
 
 from drivers.c4g import (
     INIT_SIZE,
+    MODE_EXIT,
     C4GArm,
     C4GFormats,
     C4GInit,
@@ -127,7 +128,7 @@ def test_streams_5s_at_1khz_exact_conversion_every_cycle_answered_and_clean_exit
         assert arm._all_mode4 and arm.period_s == 0.001
         rec = stream(arm, 5.0)
         st = arm.stats()
-        arm.close()  # emulator still streaming: 504 + EXIT_FROM_OPEN must reach it
+        arm.close()  # emulator still streaming: status byte EXIT_FROM_OPEN (modes echoed) must reach it
         res = emu.result()
     finally:
         arm.close()
@@ -191,10 +192,13 @@ def test_late_replies_counted_the_same_on_both_sides_2ms_cycle():
     # the same replies are late on both sides: every injected one on each side, and every reply the driver
     # sent late was also late at the emulator (natural lateness under load may add more on the emulator side,
     # its measurement includes the loopback transit)
-    drv, emu_late = set(arm.server.late_seqs), set(res["late_keys"])
+    # (the emulator times cyclic packets only: the handshake's sequence numbers 1..12 are left out; the kernel
+    # stamp shows the driver's first answers late now and then, when the thread was slow to take them up)
+    drv_all, emu_late = set(arm.server.late_seqs), set(res["late_keys"])
+    drv = {s for s in drv_all if s > 12}
     assert delayed <= drv and delayed <= emu_late
     assert drv <= emu_late, drv - emu_late
-    assert c["late_replies"] == len(drv) and res["late_replies"] == len(emu_late)
+    assert c["late_replies"] == len(drv_all) and res["late_replies"] == len(emu_late)
     assert res["validation_failures"] == 0, res["failures"]
 
 
@@ -416,3 +420,228 @@ def test_client_restart_init_packet_rehandshakes_on_the_same_socket():
     finally:
         arm.server.close()
         sink.close()
+
+
+# --- leaving and ending open mode, the velocity unit (issue 8 §2) -----------------------------------------
+def test_close_leaves_open_mode_with_status_byte_1_echoing_the_modes_never_504():
+    arm = _arm()
+    emu = ThreadEmu(port=arm.port, seconds=3.0)
+    try:
+        arm.activate()
+        stream(arm, 0.6)
+        tx_pos = arm._tx_pos.copy()
+        arm.close()  # the emulator is still streaming
+        res = emu.result()
+    finally:
+        arm.close()
+    assert res["exit_reason"] == "exit" and res["validation_failures"] == 0, res["failures"]
+    x = res["exit_reply"]
+    assert x["status"] == [1, 0, 0, 0]  # EXIT_FROM_OPEN in arm 1's byte, nothing else
+    assert x["modes"] == [4] * 6  # the received modes, echoed: no 504, no 505
+    assert x["velocities"] == [0.0] * 6 and np.allclose(x["targets"], tx_pos, rtol=0, atol=1e-5)  # held
+    assert res["drive_off_requests"] == 0
+
+
+def test_close_before_mode4_echoes_mode_0():
+    arm = _arm()
+    emu = ThreadEmu(port=arm.port, seconds=3.0, mode_switch_at=10**6)
+    try:
+        t_end = time.monotonic() + 10
+        while arm.server.counters.received < 100 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        arm.close()
+        res = emu.result()
+    finally:
+        arm.close()
+    assert res["exit_reason"] == "exit" and res["validation_failures"] == 0, res["failures"]
+    assert res["exit_reply"]["modes"] == [0] * 6 and res["exit_reply"]["status"][0] == 1
+
+
+def test_controller_504_ends_the_session_cleanly_inactive_no_drive_off():
+    arm = _arm()
+    emu = ThreadEmu(port=arm.port, seconds=3.0, controller_exit_at=400)
+    try:
+        arm.activate()
+        rec = stream(arm, 1.5, stop_on_bad=False)
+        res = emu.result()
+        assert arm.state is LifecycleState.INACTIVE and arm.error is None and arm.fault is None
+        assert arm.session_ended and arm.sessions_ended == 1 and not arm.commandable
+        assert not arm.write(JointCommand(0, np.zeros(6)))
+        st = arm.stats()
+    finally:
+        arm.close()
+    assert res["exit_reason"] == "controller_exit" and res["exit_cycle"] == 405
+    assert res["validation_failures"] == 0, res["failures"]  # every 504 packet answered with its echo
+    assert res["drive_off_requests"] == 0 and res["exit_status_seen"] == 0 and st["exit_replies"] == 0
+    assert res["missing_replies"] == 0 and res["first_command_k"] < 400 and len(rec) > 300
+    assert arm.state is LifecycleState.FINALIZED
+
+
+def _ramp(arm, seconds, w):
+    """Command a constant joint velocity ``w`` [rad/s] from the first state, with dq: the target for the state
+    of sequence number ``seq`` is ``q0 + w·(seq − seq0)·period``, whatever states the application missed."""
+    dqs = []
+    q0 = seq0 = None
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        s = arm.wait_state(0.05)
+        if s.status is not Status.OK:
+            continue  # a late read on the shared machine: the next state comes
+        if q0 is None:
+            q0, seq0 = s.q.copy(), s.seq
+        arm.write(JointCommand(s.t_ns, q0 + w * (s.seq + 1 - seq0) * arm.period_s, w))
+        dqs.append(np.asarray(s.dq))
+    return dqs
+
+
+@pytest.mark.parametrize("unit", ["rotations_per_sample", "rotations_per_second"])
+def test_target_velocity_unit_default_is_gear_rotations_per_sample(unit):
+    w = np.array([0.2, -0.1, 0.15, 0.3, -0.2, 0.25])  # rad/s
+    kw = {} if unit == "rotations_per_sample" else {"velocity_unit": unit}
+    arm = _arm(**kw)
+    emu = ThreadEmu(port=arm.port, seconds=1.5, velocity_unit=unit, mode_switch_at=5, mode_stagger=2)
+    try:
+        arm.activate()
+        assert arm.velocity_unit == unit
+        dqs = _ramp(arm, 0.8, w)
+        res = emu.result()
+    finally:
+        arm.close()
+    assert res["validation_failures"] == 0, res["failures"]
+    M = transmission_matrix(list(range(6)), DEFAULT_TX, [0, 0, 0, *DEFAULT_COUPLING])
+    per = 0.001 if unit == "rotations_per_sample" else 1.0
+    trace = res["command_trace"][20:]
+    v = np.array([t[2] for t in trace])
+    assert np.allclose(v, M @ w * per, rtol=1e-5, atol=0)  # targetVelocity on the wire, in the unit
+    # and consistent with the targets: per sample, the velocity is the target's change from one sample to
+    # the next (over the whole trace: a reply of a late application write holds one step back)
+    k = np.array([t[0] for t in trace])
+    p = np.array([t[1] for t in trace])
+    moving = np.nonzero(np.any(p[1:] != p[:-1], axis=1))[0]  # the ramp (then the last target is held)
+    a, b = moving[0], moving[-1] + 1
+    assert k[b] - k[a] > 300
+    step = (p[b] - p[a]) / (k[b] - k[a])
+    assert np.allclose(step, M @ w * 0.001, rtol=0.02)
+    # actualVelocity is read in the same unit: the joint velocity comes back in rad/s
+    assert np.allclose(np.median(dqs[-100:], axis=0), w, rtol=0.05)
+    with pytest.raises(ValueError, match="velocity_unit"):
+        C4GArm(port=0, velocity_unit="rev/s")
+
+
+class LibC4gOpenLike:
+    """A PC peer that does on the wire what libC4gOpen with its TestMode4 program does (PROTOCOLS.md §3.1;
+    written independently of C4GArm): the start-up echo is the library's whole Tx buffer (732 bytes: header +
+    20 axis records) with the stale bytes of earlier packets behind the header; the init packet is echoed;
+    cyclic replies carry status 0 and functionality 0, every received mode echoed, zero targets in mode 0,
+    and in mode 4 TestMode4's cosine (``amp_deg`` at ``freq_hz`` about the first actual position) with the
+    target's change per sample as targetVelocity. After ``seconds`` of mode 4 it leaves open mode with the
+    status byte of arm 1 set to 1; on 504 it stops without answering."""
+
+    TX_SIZE = 12 + 36 * 20
+
+    def __init__(self, seconds=5.0, amp_deg=5.0, freq_hz=0.25):
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(2.0)
+        self.port = self.sock.getsockname()[1]
+        self.seconds, self.amp_deg, self.freq_hz = seconds, amp_deg, freq_hz
+        self.fmt = C4GFormats("little")
+        self.stats = {"sync_echoes": 0, "init_echoes": 0, "cycles": 0, "mode4_cycles": 0, "exit_sent": 0,
+                      "mode4_s": 0.0}
+        self.th = threading.Thread(target=self._run, daemon=True)
+
+    def _echo(self, buf, n, addr):
+        seq = self.fmt.seq.unpack_from(buf, 0)[0] + 1
+        self.fmt.seq.pack_into(buf, 0, 1 if seq > 0x7FFF else seq)
+        self.sock.sendto(bytes(buf[:n]), addr)
+
+    def _run(self):
+        import socket
+
+        buf = bytearray(1200)
+        try:
+            n, addr = self.sock.recvfrom_into(buf)
+            if n != INIT_SIZE:  # controller restart: 9 syncs, the init packet, 2 syncs
+                for _ in range(9):
+                    self._echo(buf, self.TX_SIZE, addr)
+                    self.stats["sync_echoes"] += 1
+                    n, addr = self.sock.recvfrom_into(buf)
+            init = decode_init(bytes(buf[:INIT_SIZE]), self.fmt)
+            self._echo(buf, INIT_SIZE, addr)
+            self.stats["init_echoes"] += 1
+            for _ in range(2):
+                self.sock.recvfrom_into(buf)
+                self._echo(buf, self.TX_SIZE, addr)
+                self.stats["sync_echoes"] += 1
+            n_open, dt = init.n_open, init.sample_time_ms * 1e-3
+            amp = [init.tx_rate[0, j] * self.amp_deg / 360.0 for j in range(n_open)]
+            size = 12 + 36 * n_open
+            rx = bytearray(size)
+            out = bytearray(size)
+            counter, initial, prev, t_mode4, leaving = 0, None, [0.0] * n_open, None, False
+            while True:
+                n, addr = self.sock.recvfrom_into(rx)
+                if n != size:
+                    continue
+                ax = [self.fmt.axis.unpack_from(rx, 12 + 36 * i) for i in range(n_open)]
+                mode = ax[0][0]
+                if mode == MODE_EXIT:
+                    return
+                seq = self.fmt.seq.unpack_from(rx, 0)[0] + 1
+                out[:] = bytes(size)
+                self.fmt.header.pack_into(out, 0, 1 if seq > 0x7FFF else seq, 0, 0)
+                drive_on = rx[4] == 5
+                if mode == 4 and t_mode4 is None:
+                    t_mode4 = time.monotonic()
+                if t_mode4 is not None and time.monotonic() - t_mode4 > self.seconds:
+                    out[4] = 1  # exitFromOpen(1)
+                    leaving = True
+                    self.stats["exit_sent"] += 1
+                    self.stats["mode4_s"] = time.monotonic() - t_mode4
+                if mode == 4 and initial is None:
+                    initial = [a[3] for a in ax]
+                    prev = list(initial)
+                for i, a in enumerate(ax):
+                    m = a[0]
+                    if m == 4 and initial is not None:
+                        tgt, vel = prev[i], 0.0
+                        if drive_on:
+                            om = 2 * math.pi * self.freq_hz * counter * dt
+                            tgt = initial[i] + amp[i] * math.cos(om) - amp[i]
+                            vel = tgt - prev[i]
+                            prev[i] = tgt
+                        self.fmt.axis.pack_into(out, 12 + 36 * i, m, tgt, vel, 0, 0, 0, 0, 0, 0)
+                    else:
+                        self.fmt.axis.pack_into(out, 12 + 36 * i, m, 0, 0, 0, 0, 0, 0, 0, 0)
+                if mode == 4 and drive_on:
+                    counter += 1
+                    self.stats["mode4_cycles"] += 1
+                self.sock.sendto(out, addr)
+                self.stats["cycles"] += 1
+                if leaving:
+                    return
+        except socket.timeout:
+            return
+        finally:
+            self.sock.close()
+
+
+def test_emulator_accepts_what_libc4gopen_sends_handshake_and_5s_of_mode4():
+    pc = LibC4gOpenLike(seconds=5.0)
+    pc.th.start()
+    emu = EmulatorProcess(C4GEmulator, port=pc.port, seconds=8.0, seed=6, record_truth=False)
+    try:
+        res = emu.result()
+    finally:
+        emu.kill()
+        pc.th.join(5)
+    print(f"\nlibC4gOpen-like PC: {pc.stats}; emulator: cycles {res['cycles']}, applied {res['applied']}, late "
+          f"{res['late_replies']}, latency {res.get('latency_us')}")
+    assert pc.stats["sync_echoes"] == 11 and pc.stats["init_echoes"] == 1 and res["handshakes"] == 1
+    # 5 s of mode 4 (fewer than 5000 cycles only where the loaded machine made the controller resynchronise)
+    assert pc.stats["mode4_s"] >= 5.0 and pc.stats["mode4_cycles"] >= 4500
+    assert res["validation_failures"] == 0, res["failures"]  # no reply flagged in 5 s of streaming
+    assert res["exit_reason"] == "exit" and res["exit_reply"]["status"][0] == 1
+    assert res["applied"] >= pc.stats["mode4_cycles"] - 5 and res["first_command_k"] is not None

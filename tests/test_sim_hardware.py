@@ -148,7 +148,7 @@ def test_hardware_smoke():
         final = rig.close()
     print("\n" + _summary(final, arm_stats))
     assert final["c4g"]["validation_failures"] == 0, final["c4g"]["failures"]
-    assert final["c4g"]["exit_reason"] == "exit"  # the driver's close() sent 504
+    assert final["c4g"]["exit_reason"] == "exit"  # the driver's close() left open mode (status byte 1)
     assert final["camera"]["error"] is None and final["camera"]["frames"] >= 10
     assert final["netft"]["starts"] >= 1 and final["netft"]["sent"] > 300
 

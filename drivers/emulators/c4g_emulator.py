@@ -5,13 +5,24 @@ packets), then sends one cyclic packet every ``sampleTime`` (1 or 2 ms) on an ab
 status byte 5 (DRIVE_ON) for arm 1, per-axis mode 0 that switches to 4 axis by axis (staggered), actual
 positions from a first-order servo model in joint space that tracks the accepted mode-4 targets, converted to
 motor gear rotations with TxRate and the wrist coupling (explicit formulas, independent of the driver's
-matrix). Every reply is validated (size, seq = rx + 1, modes, finite values, echo in mode 0, target jump and
-velocity limits) and timed (late > ``deadline_s``, missing). 504 / 505 / 508 in a reply end open mode.
+matrix). Velocities on the wire (actualVelocity, the reply's targetVelocity) are in ``velocity_unit``: gear
+rotations per sample by default, as libC4gOpen's TestMode4 sends them (PROTOCOLS.md §3.1).
+
+It accepts what libC4gOpen sends: a handshake echo of any length from the header on (the library echoes its
+whole 732-byte Tx packet) with seq + 1; in mode 0 targets echoed or zero (the library resets its Tx packet
+after each send); any header words. Every cyclic reply is validated (size, seq = rx + 1, modes echoed unless
+505 / 508, finite values, mode-0 targets, target jump and velocity limits) and timed (late > ``deadline_s``,
+missing). The PC leaves open mode with its arm's status byte 1 (``exit_reason = "exit"``); 505 / 508 in a reply
+end open mode too ("drive_off" / "following_error"); a 504 from the PC is flagged (``exit_mode_from_pc``: 504
+is the controller's mode).
 
 Knobs: ``faults`` (drop, duplicate, reorder, delay, malformed, truncated, steal: see ``FaultPlan``),
-``drive_off_at``, ``leave_open_at``, ``following_fault_at=(k, axis, offset_rot)``, ``stop_at`` /
-``restart_after_s`` (controller restart: new socket, new handshake), ``strict`` (leave open mode at the first
-late or missing reply, like the real controller), ``freeze_at=(k, n, mode)`` (500/502 freezing).
+``drive_off_at``, ``leave_open_at``, ``controller_exit_at`` (the PDL2 program ends open mode: 504 on every
+axis for ``exit_cycles`` cycles, then the controller stops, ``exit_reason = "controller_exit"``),
+``following_fault_at=(k, axis, offset_rot)``, ``stop_at`` / ``restart_after_s`` (controller restart: new socket,
+new handshake), ``strict`` (leave open mode at the first late or missing reply, like the real controller),
+``freeze_at=(k, n, mode)`` (500/502 freezing). With ``record_truth`` the accepted mode-4 targets and
+velocities are kept in ``command_trace`` (``(k, targets, velocities)``).
 
 Command line: ``python -m drivers.emulators.c4g_emulator --port N --seconds S [--sample-time 1|2]``.
 """
@@ -35,6 +46,7 @@ from drivers.c4g import (
     MODE_EXIT,
     MODE_FOLLOWING_ERROR,
     MODE_STANDARD,
+    VELOCITY_UNITS,
     C4GFormats,
     C4GInit,
     encode_init,
@@ -88,6 +100,9 @@ class C4GEmulator(CyclicEmulator):
         max_vel_rot_s: float = 200.0,
         drive_off_at: int | None = None,
         leave_open_at: int | None = None,
+        controller_exit_at: int | None = None,
+        exit_cycles: int = 5,
+        velocity_unit: str = "rotations_per_sample",
         following_fault_at: tuple | None = None,
         freeze_at: tuple | None = None,
         handshake_timeout_s: float = 5.0,
@@ -97,6 +112,8 @@ class C4GEmulator(CyclicEmulator):
         super().__init__(port, host, seconds, **kw)
         if sample_time_ms not in (1, 2):
             raise ValueError(f"sample_time_ms: 1 or 2, got {sample_time_ms!r}")
+        if velocity_unit not in VELOCITY_UNITS:
+            raise ValueError(f"velocity_unit: expected one of {VELOCITY_UNITS}, got {velocity_unit!r}")
         self.fmt = C4GFormats(byte_order)
         self.sample_time_ms = sample_time_ms
         self.period_s = sample_time_ms * 1e-3
@@ -117,6 +134,10 @@ class C4GEmulator(CyclicEmulator):
         self.max_vel_rot_s = max_vel_rot_s
         self.drive_off_at = drive_off_at
         self.leave_open_at = leave_open_at
+        self.controller_exit_at = controller_exit_at
+        self.exit_cycles = exit_cycles
+        self.vel_scale = self.period_s if velocity_unit == "rotations_per_sample" else 1.0  # wire per rot/s
+        self.command_trace: list = []
         self.following_fault_at = following_fault_at
         self.freeze_at = freeze_at
         self.handshake_timeout_s = handshake_timeout_s
@@ -124,7 +145,7 @@ class C4GEmulator(CyclicEmulator):
         self.cyc_size = HEADER_SIZE + AXIS_SIZE * self.n
         self.stats.update(
             handshakes=0, handshake_replies=0, first_mode4_k=None, all_mode4_k=None,
-            first_command_k=None, exit_status_seen=0, applied=0,
+            first_command_k=None, exit_status_seen=0, applied=0, drive_off_requests=0, exit_reply=None,
         )
         self._modes_at: dict = {}  # key (seq) -> modes tuple sent, targets sent
         self._last_applied = None
@@ -184,9 +205,9 @@ class C4GEmulator(CyclicEmulator):
                     n, _ = self.sock.recvfrom_into(self._rbuf)
                 except OSError:
                     continue
-                if n == len(pkt) and self.fmt.seq.unpack_from(self._rbuf, 0)[0] == want:
-                    if self._rbuf[4:n] != pkt[4:]:
-                        self.fail("handshake_echo_content")
+                # libC4gOpen echoes its whole Tx buffer (732 bytes) to a sync packet: any length from the
+                # header on, seq + 1; the rest is not looked at
+                if n >= HEADER_SIZE and self.fmt.seq.unpack_from(self._rbuf, 0)[0] == want:
                     self.stats["handshake_replies"] += 1
                     return True
         return False
@@ -233,13 +254,17 @@ class C4GEmulator(CyclicEmulator):
             self.modes = [MODE_STANDARD] * 6
             if k >= self.leave_open_at + 5:
                 self.stop("left_open_mode", k)
+        if self.controller_exit_at is not None and k >= self.controller_exit_at:
+            self.modes = [MODE_EXIT] * 6  # the PDL2 program ended open mode
+            if k >= self.controller_exit_at + self.exit_cycles:
+                self.stop("controller_exit", k)
         modes = list(self.modes)
         if self.freeze_at is not None and self.freeze_at[0] <= k < self.freeze_at[0] + self.freeze_at[1]:
             modes = [self.freeze_at[2]] * 6
         if self.following_fault_at is not None and k >= self.following_fault_at[0]:
             self._offset[self.following_fault_at[1]] = self.following_fault_at[2]
         act = motor_from_joint(self.q, self.tx, self.k)
-        actv = motor_from_joint(self.qd, self.tx, self.k)
+        actv = [v * self.vel_scale for v in motor_from_joint(self.qd, self.tx, self.k)]
         for i in range(6):
             act[i] += self._offset[i]
             if modes[i] == MODE_STANDARD:
@@ -288,29 +313,33 @@ class C4GEmulator(CyclicEmulator):
         if self.strict and latency_ns > self.deadline_s * 1e9:
             self.stop("late_reply", k)
             return
-        if st[0] == EXIT_FROM_OPEN:
+        leaving = st[0] == EXIT_FROM_OPEN  # arm 1's status byte: the PC leaves open mode
+        if leaving:
             self.stats["exit_status_seen"] += 1
         newest = self._last_applied is None or ((key - self._last_applied) % 0x7FFF) < 0x3FFF
         targets = [None] * 6
+        vels = [None] * 6
         exit_mode = None
         for i in range(6):
             v = self.fmt.axis.unpack_from(data, HEADER_SIZE + AXIS_SIZE * i)
             m = v[0]
-            if m in (MODE_EXIT, MODE_DRIVE_OFF, MODE_FOLLOWING_ERROR):
-                exit_mode = m if exit_mode in (None, MODE_DRIVE_OFF, MODE_EXIT) else exit_mode
-                continue
             if m != modes_sent[i]:
-                self.fail("mode_mismatch")
+                if m in (MODE_DRIVE_OFF, MODE_FOLLOWING_ERROR):  # the PC's requests
+                    exit_mode = m if exit_mode in (None, MODE_DRIVE_OFF) else exit_mode
+                    continue
+                self.fail("exit_mode_from_pc" if m == MODE_EXIT else "mode_mismatch")
+                if m == MODE_EXIT:
+                    self.stop("exit", k)
                 return
             if not all(math.isfinite(x) for x in v[1:]):
                 self.fail("non_finite")
                 return
             if m == MODE_STANDARD:
-                if v[1] != tgt_sent[i]:
+                if not (v[1] == tgt_sent[i] or (v[1] == 0.0 and v[2] == 0.0)):  # echoed, or zero (libC4gOpen)
                     self.fail("command_in_mode0")
                     return
             elif m == MODE_ABS_POS:
-                if abs(v[2]) > self.max_vel_rot_s:
+                if abs(v[2]) / self.vel_scale > self.max_vel_rot_s:
                     self.fail("velocity")
                     return
                 prev = self._last_target_rot[i] if self._last_target_rot is not None else tgt_sent[i]
@@ -318,9 +347,16 @@ class C4GEmulator(CyclicEmulator):
                     self.fail("target_jump")
                     return
                 targets[i] = v[1]
+                vels[i] = v[2]
         if exit_mode is not None:
-            reason = {MODE_EXIT: "exit", MODE_DRIVE_OFF: "drive_off", MODE_FOLLOWING_ERROR: "following_error"}
-            self.stop(reason[exit_mode], k)
+            self.stats["drive_off_requests"] += 1
+            self.stop("drive_off" if exit_mode == MODE_DRIVE_OFF else "following_error", k)
+            return
+        if leaving:
+            ax = [self.fmt.axis.unpack_from(data, HEADER_SIZE + AXIS_SIZE * i) for i in range(6)]
+            self.stats["exit_reply"] = {"status": list(st), "modes": [v[0] for v in ax],
+                                        "targets": [v[1] for v in ax], "velocities": [v[2] for v in ax]}
+            self.stop("exit", k)
             return
         if not newest:
             return
@@ -336,6 +372,8 @@ class C4GEmulator(CyclicEmulator):
                     self._tgt_rot[i] = t
             self.q_target = joint_from_motor(m_now, self.tx, self.k)
             self.stats["applied"] += 1
+            if self.record_truth:
+                self.command_trace.append((k, tuple(targets), tuple(vels)))
             if self.stats["first_command_k"] is None and any(
                 abs(t - s) > 1e-6 for t, s in zip(targets, tgt_sent) if t is not None
             ):
@@ -349,6 +387,11 @@ class C4GEmulator(CyclicEmulator):
                     self.stop("missing_reply", k)
                     break
 
+    def result(self) -> dict:
+        out = super().result()
+        out["command_trace"] = list(self.command_trace)
+        return out
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Emulated C4G Open controller (loopback only)")
@@ -360,8 +403,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     res = C4GEmulator(a.port, seconds=a.seconds, sample_time_ms=a.sample_time, strict=a.strict, seed=a.seed,
                       record_truth=False).run()
-    res.pop("truth_keys", None)
-    res.pop("truth_q", None)
+    for key in ("truth_keys", "truth_q", "command_trace"):
+        res.pop(key, None)
     print(json.dumps(res, indent=1, default=str))
     return 0
 
