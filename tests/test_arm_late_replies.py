@@ -1,0 +1,124 @@
+"""Late replies the controller sees must be late replies the driver counts (issue 8 §3).
+
+An application thread in the driver's process holds the GIL for several milliseconds at a time (a C-level
+loop: the interpreter cannot switch away from it). Datagrams that arrive meanwhile wait in the socket; their
+replies go out late. The driver stamps arrival with the kernel's receive time, so it counts them; with a
+stamp taken after ``recvfrom`` returned it counted none. The emulated controller runs in its own process and
+times every reply from its own send.
+"""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.c4g import C4GArm
+from drivers.emulators.c4g_emulator import C4GEmulator
+from drivers.emulators.rsi_emulator import RSIEmulator
+from drivers.rsi import RSIArm
+from drivers.udp_cyclic import EmulatorProcess
+
+
+def _gil_hold_n(hold_s: float) -> int:
+    """Length of ``sum(range(n))`` that holds the GIL about ``hold_s`` (measured here, now)."""
+    n = 100_000
+    t = time.perf_counter()
+    sum(range(n))
+    per = (time.perf_counter() - t) / n
+    return max(10_000, int(hold_s / per))
+
+
+class GilHog:
+    """An application thread: ``hold_s`` inside one C call that never releases the GIL, then ``rest_s``."""
+
+    def __init__(self, hold_s: float, rest_s: float):
+        self.n = _gil_hold_n(hold_s)
+        self.rest_s = rest_s
+        self.holds = 0
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            sum(range(self.n))  # no bytecode runs inside: no other thread of this process gets the GIL
+            self.holds += 1
+            time.sleep(self.rest_s)
+
+    def __enter__(self):
+        self._th.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._th.join(5)
+
+
+CASES = {
+    # C4G: 1 ms cycle, 2 ms deadline; the hog holds 6 ms of every 16
+    "c4g": dict(arm=lambda: C4GArm(port=0, handshake_timeout_s=20, open_mode_timeout_s=20), emu=C4GEmulator,
+                emu_kw={}, hold_s=0.006, rest_s=0.010, first_cyclic_seq=13),
+    # RSI: 4 ms cycle, 4 ms deadline; the hog holds 12 ms of every 32 (the controller's Timeout is lifted: a
+    # real one would stop RSI after 100 late packets)
+    "rsi": dict(arm=lambda: RSIArm(port=0, connect_timeout_s=20, ipoc_step=4), emu=RSIEmulator,
+                emu_kw={"ipoc_start": 1_000_000, "ipoc_step": 4, "timeout": 10**9}, hold_s=0.012, rest_s=0.020,
+                first_cyclic_seq=0),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CASES))
+def test_gil_holding_application_thread_makes_replies_late_and_the_driver_counts_them(kind):
+    case = CASES[kind]
+    arm = case["arm"]()
+    arm.configure()
+    seconds = 2.5
+    emu = EmulatorProcess(case["emu"], port=arm.port, seconds=seconds, record_truth=False, seed=7, **case["emu_kw"])
+    try:
+        arm.activate()
+        n0 = arm.server.counters.late_replies
+        with GilHog(case["hold_s"], case["rest_s"]) as hog:
+            res = emu.result()
+        split = arm.server.latency_split_us((50, 99, 99.9))
+        c = arm.server.counters
+        drv = {s for s in arm.server.late_seqs if s >= case["first_cyclic_seq"]}
+    finally:
+        arm.close()
+        emu.kill()
+    ctl = set(res["late_keys"])
+    seen = len(ctl & drv) / max(1, len(ctl))
+    print(f"\n{kind}: GIL held {case['hold_s'] * 1e3:.0f} ms every {(case['hold_s'] + case['rest_s']) * 1e3:.0f} ms "
+          f"({hog.holds} holds): controller saw {len(ctl)} of {res['replies']} replies late, the driver counted "
+          f"{c.late_replies - n0} ({100 * seen:.1f} % of the controller's); socket→reply {split['socket_to_reply']}, "
+          f"queue {split['queue']}, user {split['user']}")
+    assert hog.holds >= 50 and res["missing_replies"] == 0 and res["exit_reason"] is None
+    # the hog made many replies late at the controller ...
+    assert len(ctl) >= 0.1 * res["replies"]
+    # ... and the driver saw them: most of those the controller saw (measured 90-99 %; the rest is lateness
+    # outside the driver's process: the emulator's own scheduling on the shared cores, which the hog
+    # loads), and none the controller did not see. Unnoticed, this fraction is ~0 (the test below).
+    assert seen >= 0.7
+    assert drv <= ctl, sorted(drv - ctl)[:10]
+    assert c.max_queue_ns > 0.8 * case["hold_s"] * 1e9  # the wait in the socket is what was invisible before
+    assert c.stamp_fallbacks == 0 and arm.server.kernel_stamps
+
+
+def test_without_kernel_stamps_the_same_late_replies_go_unnoticed():
+    """The control experiment: the same hog, the driver stamping after ``recvfrom`` (the old behaviour) counts
+    (almost) none of the late replies - which is why the kernel stamp is the arrival time."""
+    arm = C4GArm(port=0, handshake_timeout_s=20, open_mode_timeout_s=20)
+    arm.server._want_kernel_stamps = False
+    arm.configure()
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=2.0, record_truth=False, seed=8)
+    try:
+        arm.activate()
+        with GilHog(0.006, 0.010):
+            res = emu.result()
+        drv = {s for s in arm.server.late_seqs if s >= 13}
+    finally:
+        arm.close()
+        emu.kill()
+    ctl = set(res["late_keys"])
+    assert not arm.server.kernel_stamps
+    assert len(ctl) >= 0.1 * res["replies"]
+    assert len(ctl & drv) < 0.5 * len(ctl)
+    print(f"\nuser-space stamps: controller saw {len(ctl)} late, the driver counted {len(drv)}")
