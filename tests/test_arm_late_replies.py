@@ -122,3 +122,21 @@ def test_without_kernel_stamps_the_same_late_replies_go_unnoticed():
     assert len(ctl) >= 0.1 * res["replies"]
     assert len(ctl & drv) < 0.5 * len(ctl)
     print(f"\nuser-space stamps: controller saw {len(ctl)} late, the driver counted {len(drv)}")
+
+
+def test_bench_arm_drivers_keys_old_and_new():
+    """``driver_cycle_us`` is a contract: the keys of earlier versions stay, the kernel-stamped latency joins."""
+    from drivers.bench_arm import bench_arm_drivers
+
+    r = bench_arm_drivers(seconds=0.3)
+    assert set(r) == {"c4g", "rsi", "c4g_busy_app"}
+    for name, d in r.items():
+        for key in ("p50", "p99", "driver_p50", "driver_p99", "cycles", "states", "loss", "late_replies",
+                    "missing_replies", "app_late"):
+            assert key in d, (name, key)
+        for key in ("socket_to_reply_us", "queue_us"):
+            assert set(d[key]) == {"p50", "p99", "p99.9", "max", "n"} and d[key]["n"] > 0
+        assert d["kernel_stamps"] is True and d["driver_late_replies"] >= 0 and d["cycles"] > 50
+        # every reply's latency from the kernel stamp includes its queueing time
+        assert d["socket_to_reply_us"]["max"] >= d["queue_us"]["max"]
+    assert r["c4g_busy_app"]["busy_app"]["bursts"] > 10
