@@ -13,7 +13,10 @@ Lifecycle (pbvic.interfaces.Device):
   ``ConnectionError``.
 * ``read``: latest sample, never blocks. ``OK`` if younger than ``stale_after_s``, ``STALE`` if older,
   ``LOST`` if none since activation or older than ``lost_after_s`` or the device is not active, ``ERROR`` if
-  the record's status word is non-zero (the word is kept in ``last_status_word``).
+  the record's status word reports a fault (the word is kept in ``last_status_word``). The monitor-condition
+  (threshold) warning ``0x80010000`` is not a fault (PROTOCOLS.md §1.4): the values are valid and ``read``
+  says ``OK``, with the warning visible in ``status_kind == "threshold"`` / ``threshold_warning``,
+  ``last_status_word``, the ``status_threshold`` counter and one log line when it appears.
 * ``deactivate`` / ``close`` / ``on_error``: send STOP (0x0000), stop the thread (close also closes the socket).
 
 Stream supervision (the receive thread, no extra thread): when no record has arrived for
@@ -648,15 +651,19 @@ class NetFTSensor(ForceTorqueSensor):
         force = frozen_array((counts[0] * fs, counts[1] * fs, counts[2] * fs))
         torque = frozen_array((counts[3] * ts, counts[4] * ts, counts[5] * ts))
         self.last_status_word = status
+        valid = status == 0 or status == STATUS_THRESHOLD_WARNING  # a warning, not a fault: values valid
         if status == 0:
             self.status_kind = "ok"
         else:
-            self.status_kind = "threshold" if status == STATUS_THRESHOLD_WARNING else "fault"
+            kind = "threshold" if status == STATUS_THRESHOLD_WARNING else "fault"
+            if kind == "threshold" and self.status_kind != "threshold":
+                log.warning("%s: monitor-condition (threshold) warning 0x%08X on the sensor", self.name, status)
+            self.status_kind = kind
             self.last_fault_word = status
-        self._latest = (t_ns, ft, status == 0, force, torque)
+        self._latest = (t_ns, ft, valid, force, torque)
         self._stalled = False
         if self.history is not None:
-            self.history.append(WrenchSample(t_ns, ft, Status.OK if status == 0 else Status.ERROR, force, torque))
+            self.history.append(WrenchSample(t_ns, ft, Status.OK if valid else Status.ERROR, force, torque))
         self._first.set()
 
     def _supervise(self) -> None:
@@ -701,6 +708,11 @@ class NetFTSensor(ForceTorqueSensor):
         if st is Status.STALE or st is Status.LOST:
             self.counters.stale_reads += 1
         return WrenchSample(t_ns, seq, st, f, tq)
+
+    @property
+    def threshold_warning(self) -> bool:
+        """The latest record carried the monitor-condition (threshold) warning (``read`` still says OK)."""
+        return self.status_kind == "threshold"
 
     @property
     def stream_silent_s(self) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -145,7 +146,7 @@ def test_faults_counted_exactly(emulators, sensors):
     assert x["status_fault"] == e["status_fault"] == 1
     assert c.received == e["sent"] - e["duplicated"] - e["reordered"]
     errs = [w for w in s.history if w.status is Status.ERROR]
-    assert len(errs) == 2
+    assert len(errs) == 1  # the fault; the threshold warning's record is valid (OK)
     assert s.last_fault_word == 0x20000001
     assert s.last_status_word == 0 and s.status_kind == "ok"
 
@@ -156,8 +157,20 @@ def test_threshold_warning_distinguished_from_fault(emulators, sensors):
     s.configure().activate()
     assert wait_until(lambda: s.status_kind == "threshold")
     r = s.read()
-    assert r.status is Status.ERROR and s.last_status_word == 0x80010000
+    # a warning, not a fault: the values are valid and read() says OK, the warning is visible beside it
+    assert r.status is Status.OK and s.threshold_warning and s.last_status_word == 0x80010000
     assert s.counters.extra["status_fault"] == 0 and s.counters.extra["status_threshold"] > 0
+    truth = emu.truth_wrench(r.seq)
+    assert np.allclose(r.force, truth[:3], atol=1e-3) and np.allclose(r.torque, truth[3:], atol=1e-3)
+
+
+def test_fault_status_reads_error_warning_reads_ok(emulators, sensors):
+    emu = emulators(faults=NetFTFaults(status={k: 0x20000001 for k in range(50, 10**6)}))
+    s = sensors(emu)
+    s.configure().activate()
+    assert wait_until(lambda: s.status_kind == "fault")
+    assert s.read().status is Status.ERROR and not s.threshold_warning
+    assert s.counters.extra["status_fault"] > 0 and s.counters.extra["status_threshold"] == 0
 
 
 def test_rdt_counter_restart_and_wrap(emulators, sensors):
@@ -239,6 +252,23 @@ def test_stop_sent_on_deactivate_and_close(emulators, sensors):
     time.sleep(0.05)
     assert emu.counters["sent"] == sent  # nothing streams after close
     assert s.state is LifecycleState.FINALIZED
+
+
+def test_emulator_bias_before_the_first_stream_latches_the_current_load(emulators, sensors):
+    load = [12.0, -7.5, 30.0, 0.8, -0.3, 0.15]
+    emu = emulators(wrench=load)
+    c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        c.sendto(struct.pack(">HHI", 0x1234, 0x0042, 0), ("127.0.0.1", emu.rdt_port))  # bias, never streamed
+        assert wait_until(lambda: emu.counters["biases"] == 1, timeout=1.0)
+    finally:
+        c.close()
+    assert emu.bias_counts == emu.truth_counts(0) and any(emu.bias_counts)
+    s = sensors(emu)
+    s.configure().activate()
+    assert wait_until(lambda: s.read().ok)
+    r = s.read()
+    assert np.max(np.abs(r.force)) < 1e-5 and np.max(np.abs(r.torque)) < 1e-5  # tared at the load, not at 0
 
 
 def test_bias_under_constant_load(emulators, sensors):

@@ -127,7 +127,7 @@ class NetFTEmulator:
         self._ft = ft_start
         self._limit = 0
         self._bias = (0, 0, 0, 0, 0, 0)
-        self._last_counts = (0, 0, 0, 0, 0, 0)
+        self._last_counts: tuple | None = None  # counts of the latest record sent (None: none yet)
         self._held = None
         self._restart_schedule = True
         self._thief: socket.socket | None = None
@@ -293,7 +293,8 @@ class NetFTEmulator:
                     self._held = None
                 elif cmd == 0x0042:
                     self.counters["biases"] += 1
-                    self._bias = self._last_counts
+                    # the sensor measures whether it streams or not: before the first record, the load now
+                    self._bias = self._last_counts if self._last_counts is not None else self.truth_counts(self._ft)
                 else:
                     self.counters["bad_requests"] += 1
 
