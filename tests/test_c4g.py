@@ -646,3 +646,28 @@ def test_emulator_accepts_what_libc4gopen_sends_handshake_and_5s_of_mode4():
     assert res["validation_failures"] == 0, res["failures"]  # no reply flagged in 5 s of streaming
     assert res["exit_reason"] == "exit" and res["exit_reply"]["status"][0] == 1
     assert res["applied"] >= pc.stats["mode4_cycles"] - 5 and res["first_command_k"] is not None
+
+
+def test_emulator_flags_a_504_from_the_pc_and_accepts_zero_targets_in_mode_0():
+    fmt = C4GFormats("little")
+    emu = C4GEmulator(port=1, seconds=1, mode_switch_at=10**6)
+    emu.seq = 12
+
+    def reply(mode, target):
+        key, pkt = emu.build(len(emu._modes_at))
+        out = bytearray(pkt)
+        fmt.seq.pack_into(out, 0, key + 1)
+        out[4:12] = bytes(8)
+        for i in range(6):
+            v = list(fmt.axis.unpack_from(pkt, 12 + 36 * i))
+            fmt.axis.pack_into(out, 12 + 36 * i, mode, v[1] if target == "echo" else target, 0, 0, 0, 0, 0, 0, 0)
+        emu._sent_t[key] = time.monotonic_ns()
+        emu._handle_reply(memoryview(bytes(out)), time.monotonic_ns())
+
+    reply(0, "echo")
+    reply(0, 0.0)  # libC4gOpen's reset Tx packet
+    assert emu.stats["validation_failures"] == 0
+    reply(0, 1.234)  # a command while the axis is in mode 0
+    assert emu.stats["failures"] == {"command_in_mode0": 1}
+    reply(MODE_EXIT, "echo")  # 504 is the controller's mode
+    assert emu.stats["failures"]["exit_mode_from_pc"] == 1 and emu.stats["exit_reason"] == "exit"
