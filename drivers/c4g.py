@@ -383,6 +383,7 @@ class C4GArm(ClockedStateMixin, Arm):
         self._has_cmd = False
         self._rx_seq = 0
         self._cyc_seen = False
+        self._restart = False
         self.session_ended = False
 
     # --- configuration from the init packet --------------------------------------------------------------
@@ -476,7 +477,10 @@ class C4GArm(ClockedStateMixin, Arm):
         if n == INIT_SIZE:
             self._init_pending = decode_init(view, self.fmt, self.axis_map_base)
             self._kind = "init"
-            if self._cyc_seen:  # client restart (506): a new handshake, a new sequence
+            # a new sequence starts here: after cyclic packets (client restart, 506), or while waiting for an
+            # init (a controller restart during a handshake: its seq 10 was seen before). Only a resend of the
+            # init just taken (cyclic phase, no cyclic packet yet) is a duplicate.
+            if self._cyc_seen or self._phase == _SYNC:
                 self.server.tracker.reset()
             return seq
         if self._phase == _CYCLIC and n == self._cyc_size:
@@ -497,7 +501,10 @@ class C4GArm(ClockedStateMixin, Arm):
             return seq
         if self._phase == _SYNC or seq <= 12:
             self._kind = "sync"
-            if self._phase == _CYCLIC and self._cyc_seen:  # controller restart: a new sequence
+            # controller restart: a sync during cyclic streaming, or its first sync (seq 1) after an init was
+            # taken but before any cyclic packet (the syncs that follow an init are 11 and 12)
+            self._restart = self._phase == _CYCLIC and (self._cyc_seen or seq == 1)
+            if self._restart:  # a new sequence
                 self.server.tracker.reset()
             return seq
         raise Malformed("unexpected packet size")
@@ -520,7 +527,7 @@ class C4GArm(ClockedStateMixin, Arm):
         n = self._n
         seq = self.fmt.seq.unpack_from(self.server._buf, 0)[0]
         if k == "sync":
-            if self._phase == _CYCLIC and self._cyc_seen:  # controller restart: re-handshake
+            if self._restart:  # controller restart: re-handshake
                 with self._cond:
                     self._reset_stream_state()
                     self._state = self._state_lost()

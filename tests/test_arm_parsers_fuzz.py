@@ -173,7 +173,7 @@ def test_rsi_mutated_valid_packets_accepted_exactly_when_valid(rsi, nums, ipoc, 
     if how == "truncate":
         data = data[: max(0, len(data) - cut)]
     elif how == "extend":
-        data = data + b"<x>" * (cut // 3)
+        data = data + b"<x>" * max(1, cut // 3)  # at least one element: "extend" must change the packet
     elif how == "dup_ipoc":
         data = data.replace(b"</Rob>", b"<IPOC>1</IPOC></Rob>")
 

@@ -671,3 +671,36 @@ def test_emulator_flags_a_504_from_the_pc_and_accepts_zero_targets_in_mode_0():
     assert emu.stats["failures"] == {"command_in_mode0": 1}
     reply(MODE_EXIT, "echo")  # 504 is the controller's mode
     assert emu.stats["failures"]["exit_mode_from_pc"] == 1 and emu.stats["exit_reason"] == "exit"
+
+
+def test_controller_restart_during_the_handshake_rehandshakes():
+    """A restart before the first cyclic packet: its syncs and init (seq 10 again) arrive right after the
+    aborted handshake's, without a silence; the new init must still be taken."""
+    arm = C4GArm(port=0)
+    arm.server.open()
+    sink = __import__("socket").socket(2, 2)
+    sink.bind(("127.0.0.1", 0))
+    emu = C4GEmulator(port=1, seconds=1, mode_switch_at=0, mode_stagger=0)
+    fmt = C4GFormats("little")
+    t = [10**9]
+
+    def feed(pkt):
+        arm.server._buf[: len(pkt)] = pkt
+        t[0] += 10**6
+        arm.server.handle(len(pkt), sink.getsockname(), t[0])
+
+    try:
+        for seq in range(1, 13):
+            feed(emu.init_packet() if seq == 10 else fmt.header.pack(seq, 0, 0))
+        feed(fmt.header.pack(1, 0, 0))  # restart: sync 1 again, no cyclic packet in between
+        assert arm.handshakes == 1
+        for seq in range(2, 13):
+            feed(emu.init_packet() if seq == 10 else fmt.header.pack(seq, 0, 0))
+        assert arm.handshakes == 2 and arm._phase == 1
+        emu.seq = 12
+        for k in range(30):
+            feed(emu.build(k)[1])
+        assert arm._all_mode4 and arm._state.seq == 42 and arm.server.counters.malformed == 0
+    finally:
+        arm.server.close()
+        sink.close()
