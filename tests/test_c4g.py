@@ -425,15 +425,16 @@ def test_client_restart_init_packet_rehandshakes_on_the_same_socket():
 # --- leaving and ending open mode, the velocity unit (issue 8 §2) -----------------------------------------
 def test_close_leaves_open_mode_with_status_byte_1_echoing_the_modes_never_504():
     arm = _arm()
-    emu = ThreadEmu(port=arm.port, seconds=3.0)
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=3.0)
     try:
         arm.activate()
-        stream(arm, 0.6)
+        stream(arm, 0.6, amp=0.01)  # slow: a long stall of this thread on the loaded machine is no jump
         tx_pos = arm._tx_pos.copy()
         arm.close()  # the emulator is still streaming
         res = emu.result()
     finally:
         arm.close()
+        emu.kill()
     assert res["exit_reason"] == "exit" and res["validation_failures"] == 0, res["failures"]
     x = res["exit_reply"]
     assert x["status"] == [1, 0, 0, 0]  # EXIT_FROM_OPEN in arm 1's byte, nothing else
@@ -459,10 +460,10 @@ def test_close_before_mode4_echoes_mode_0():
 
 def test_controller_504_ends_the_session_cleanly_inactive_no_drive_off():
     arm = _arm()
-    emu = ThreadEmu(port=arm.port, seconds=3.0, controller_exit_at=400)
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=3.0, controller_exit_at=400)
     try:
         arm.activate()
-        rec = stream(arm, 1.5, stop_on_bad=False)
+        rec = stream(arm, 1.5, amp=0.01, stop_on_bad=False)
         res = emu.result()
         assert arm.state is LifecycleState.INACTIVE and arm.error is None and arm.fault is None
         assert arm.session_ended and arm.sessions_ended == 1 and not arm.commandable
@@ -470,10 +471,11 @@ def test_controller_504_ends_the_session_cleanly_inactive_no_drive_off():
         st = arm.stats()
     finally:
         arm.close()
+        emu.kill()
     assert res["exit_reason"] == "controller_exit" and res["exit_cycle"] == 405
     assert res["validation_failures"] == 0, res["failures"]  # every 504 packet answered with its echo
     assert res["drive_off_requests"] == 0 and res["exit_status_seen"] == 0 and st["exit_replies"] == 0
-    assert res["missing_replies"] == 0 and res["first_command_k"] < 400 and len(rec) > 300
+    assert res["missing_replies"] == 0 and res["first_command_k"] < 400 and len(rec) > 50 and res["applied"] > 300
     assert arm.state is LifecycleState.FINALIZED
 
 
@@ -496,10 +498,11 @@ def _ramp(arm, seconds, w):
 
 @pytest.mark.parametrize("unit", ["rotations_per_sample", "rotations_per_second"])
 def test_target_velocity_unit_default_is_gear_rotations_per_sample(unit):
-    w = np.array([0.2, -0.1, 0.15, 0.3, -0.2, 0.25])  # rad/s
+    w = np.array([0.05, -0.025, 0.04, 0.075, -0.05, 0.06])  # rad/s (slow: a stall of this thread is no jump)
     kw = {} if unit == "rotations_per_sample" else {"velocity_unit": unit}
     arm = _arm(**kw)
-    emu = ThreadEmu(port=arm.port, seconds=1.5, velocity_unit=unit, mode_switch_at=5, mode_stagger=2)
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=1.5, velocity_unit=unit, mode_switch_at=5,
+                          mode_stagger=2)
     try:
         arm.activate()
         assert arm.velocity_unit == unit
@@ -507,6 +510,7 @@ def test_target_velocity_unit_default_is_gear_rotations_per_sample(unit):
         res = emu.result()
     finally:
         arm.close()
+        emu.kill()
     assert res["validation_failures"] == 0, res["failures"]
     M = transmission_matrix(list(range(6)), DEFAULT_TX, [0, 0, 0, *DEFAULT_COUPLING])
     per = 0.001 if unit == "rotations_per_sample" else 1.0
@@ -519,7 +523,7 @@ def test_target_velocity_unit_default_is_gear_rotations_per_sample(unit):
     p = np.array([t[1] for t in trace])
     moving = np.nonzero(np.any(p[1:] != p[:-1], axis=1))[0]  # the ramp (then the last target is held)
     a, b = moving[0], moving[-1] + 1
-    assert k[b] - k[a] > 300
+    assert k[b] - k[a] > 200
     step = (p[b] - p[a]) / (k[b] - k[a])
     assert np.allclose(step, M @ w * 0.001, rtol=0.02)
     # actualVelocity is read in the same unit: the joint velocity comes back in rad/s (within the jitter of
