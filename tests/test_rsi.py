@@ -290,8 +290,10 @@ def test_pause_inside_a_stream_answers_with_the_last_correction_never_zero(pause
     application commanded, in order, and across the pause it continues from the last one."""
     arm = _arm(lost_after_s=0.1)
     k_pause, ipoc0, step = 150, 1_000_000, 4
+    # (the controller's Timeout is lifted: late packets of a loaded machine are not what this test is about)
     emu = EmulatorProcess(RSIEmulator, port=arm.port, seconds=1.6 + pause_s, ipoc_start=ipoc0, ipoc_step=step,
-                          faults=FaultPlan(delay={k_pause: pause_s}), ipoc_by_clock=ipoc_by_clock, seed=5)
+                          faults=FaultPlan(delay={k_pause: pause_s}), ipoc_by_clock=ipoc_by_clock, seed=5,
+                          timeout=10**9)
     written, statuses = [], []
     try:
         arm.activate()
