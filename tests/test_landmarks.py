@@ -88,8 +88,8 @@ def test_centroid_is_unbiased_without_noise(det):
 def test_quality_info(det):
     truth, img, _ = _scene(3)
     out = det.track(img, truth)
-    assert np.all(np.abs(out.area - np.pi * 4.5**2) < 15)  # contour area of a 10 px disk ≈ π(r−½)²
-    assert np.all(out.circularity > 0.8) and np.all(out.circularity <= 1.0)
+    assert np.all(np.abs(out.area - np.pi * 5.0**2) < 6)  # pixels below the half level of a 10 px disk
+    assert np.all(out.ellipticity > 0.95) and np.all(out.ellipticity <= 1.0)
     assert np.all(out.contrast > 100)
     assert np.all(out.distance_px < 1e-1)
 
@@ -118,7 +118,7 @@ def test_arm_like_blob_next_to_the_dots_is_rejected(det):
     assert gap >= 4, "test geometry: the bar must not touch a dot"
     img = render_disks(centres=truth, rng=rng, extra=_bar(p0, p1, 18), ss=4)
     blobs = det.detect_blobs(img)
-    assert len(blobs) == 8  # the arm fails area/circularity
+    assert len(blobs) == 8  # the arm fails the area and shape tests
     out = det.track(img, truth + 2.0)
     assert out.n_found == 8
     assert np.linalg.norm(out.points - truth, axis=1).max() < 0.2
@@ -135,7 +135,7 @@ def test_arm_touching_a_dot_loses_only_that_dot(det):
     for roi in (True, False):
         out = det.track(img, truth + 1.0, roi=roi)
         assert np.isnan(out.points[0]).all()  # merged with the stick: not a dot, never a wrong point
-        assert np.isnan(out.area[0]) and np.isnan(out.circularity[0])
+        assert np.isnan(out.area[0]) and np.isnan(out.ellipticity[0])
         assert np.linalg.norm(out.points[1:] - truth[1:], axis=1).max() < 0.2
 
 
@@ -296,7 +296,7 @@ def test_order_two_rectangles_with_an_extra_blob(det, hide_corner):
     e = min(np.linalg.norm(res.points - t, axis=1).max() for t in (truth, truth[TWIN]))
     assert e < 0.2
     with pytest.raises(ValueError, match="at least"):
-        order_two_rectangles(b.points[:7])
+        order_two_rectangles(b.points[:6])  # one landmark may be missing, not two
 
 
 def test_order_by_homography(det):
@@ -310,6 +310,106 @@ def test_order_by_homography(det):
     assert np.linalg.norm(out - truth, axis=1).max() < 0.2
     out = order_by_homography(b.points[:6], H_approx)  # missing blobs → NaN rows
     assert np.isnan(out).any(axis=1).sum() == 2
+
+
+# --- what surrounds the plate ------------------------------------------------------------------------------
+
+
+def _plate(img, truth, margin_px, outside):
+    """``img`` with everything outside a plate around the pattern (its hull grown by ``margin_px``) set
+    to the grey level ``outside``: the surround the rendered camera shows around the landmark plate."""
+    import cv2
+
+    c = truth.mean(axis=0)
+    hull = cv2.convexHull(truth.astype(np.float32)).reshape(-1, 2)
+    return _outside(img, c + (hull - c) * (1.0 + margin_px / np.linalg.norm(hull - c, axis=1))[:, None], outside)
+
+
+def _outside(img, polygon, level):
+    import cv2
+
+    mask = np.zeros(img.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(np.asarray(polygon) * 16).astype(np.int32)], 1, lineType=cv2.LINE_AA, shift=4)
+    out = img.copy()
+    out[mask == 0] = level
+    return out
+
+
+@pytest.mark.parametrize("outside", [15, 120, 250])  # darker than the dots' surround, between, brighter
+@pytest.mark.parametrize("seed", [40, 41, 42])
+def test_dots_are_found_whatever_surrounds_the_plate(det, outside, seed):
+    # a dark surround makes the plate a hole in it and the dots holes of that hole: the blobs are taken at
+    # every nesting level (external contours alone returned none of them)
+    truth, img, _ = _scene(seed)
+    img = _plate(img, truth, 45.0, outside)
+    for b in (det.detect_blobs(img), det.track(img, truth + 1.0, roi=False), det.track(img, truth + 1.0)):
+        pts = b.points
+        d = np.linalg.norm(pts[None] - truth[:, None], axis=2).min(axis=1)
+        assert d.max() < 0.2, (outside, d)
+
+
+def test_dots_are_found_on_a_plate_cut_by_the_image_border(det):
+    truth = paper_pattern_pixels(yaw_rad=0.0, tilt_rad=0.3, f=1100.0, distance_m=1.2)
+    rng = np.random.default_rng(43)
+    assert truth[:, 0].min() > 20 and truth[:, 0].max() < 620, "test geometry: dots inside the frame"
+    # the plate's far edge slants across the top of the frame; left, right and bottom are beyond the borders
+    img = _outside(render_disks(centres=truth, diameter_px=20.0, rng=rng), [(-50, 60), (690, 110), (690, 530), (-50, 530)], 10)
+    assert img[:, 0].max() > 150 and img[:, -1].max() > 150, "test geometry: the plate crosses the borders"
+    det20 = LandmarkDetector(DetectorParams(dot_diameter_px=20.0))
+    b = det20.detect_blobs(img)
+    assert len(b) == 8
+    assert np.linalg.norm(b.points[None] - truth[:, None], axis=2).min(axis=1).max() < 0.2
+
+
+# --- first frame with a landmark missing --------------------------------------------------------------------
+
+
+def _check_order(res, truth, missing=()):
+    e = [np.linalg.norm(res.points - t, axis=1) for t in (truth, truth[TWIN])]
+    k = int(np.argmin([np.nanmax(x) for x in e]))
+    assert np.nanmax(e[k]) < 0.2, e[k]
+    hidden = [TWIN[m] if k else m for m in missing]
+    assert sorted(np.flatnonzero(res.index < 0).tolist()) == sorted(hidden)
+    np.testing.assert_array_equal(res.index[TWIN], res.alternative_index)
+
+
+@pytest.mark.parametrize("missing", range(8))
+def test_order_two_rectangles_with_one_landmark_missing_and_an_extra_blob(det, missing):
+    # a landmark hidden by the tool and the tool's sphere as a blob: a normal first frame
+    truth, _, rng = _scene(50 + missing)
+    extra = truth.mean(axis=0) + np.array([3.0, -25.0])
+    cen = np.r_[np.c_[np.delete(truth, missing, axis=0), np.full(7, 10.0)], [[*extra, 9.0]]]
+    b = det.detect_blobs(render_disks(centres=cen, rng=rng))
+    assert len(b) == 8
+    res = order_two_rectangles(b.points)
+    assert res.n_found == 7 and res.rms_px < 0.3
+    _check_order(res, truth, [missing])
+
+
+def test_two_landmarks_missing_is_not_a_first_frame(det):
+    truth, _, rng = _scene(60)
+    b = det.detect_blobs(render_disks(centres=np.delete(truth, [1, 6], axis=0), rng=rng))
+    with pytest.raises(ValueError, match="at least 7"):
+        order_two_rectangles(b.points)
+    with pytest.raises(ValueError, match="explains 8"):
+        order_two_rectangles(np.r_[b.points, [[30.0, 30.0], [600.0, 400.0]]], min_points=8)
+
+
+def test_a_dot_partly_hidden_is_dropped_by_the_pattern_fit(det):
+    # a light bar (the stick) over the right half of landmark 3: the rest of the dot is a blob whose
+    # centroid is ~2 px off; no homography puts it with the others, so the fit drops it rather than use it
+    truth, img, _ = _scene(61)
+    u, v = np.round(truth[3]).astype(int)
+    img = img.copy()
+    img[v - 8 : v + 9, u + 1 : u + 7] = 200
+    b = det.detect_blobs(img)
+    d = np.linalg.norm(b.points - truth[3], axis=1).min()
+    assert 0.8 < d < 5.0, "test geometry: the cut dot is a biased blob"
+    res = order_two_rectangles(b.points)
+    _check_order(res, truth, [3])
+    # with a tolerance above its offset the fit keeps it
+    loose = order_two_rectangles(b.points, max_residual_px=10.0)
+    assert loose.n_found == 8
 
 
 # --- bad input ------------------------------------------------------------------------------------------
@@ -372,5 +472,14 @@ def test_bad_parameters_raise():
         match_to_predictions(np.zeros((1, 2)), np.zeros((1, 2)), gate_px=0.0)
     with pytest.raises(ValueError, match="H"):
         order_by_homography(np.zeros((8, 2)), np.eye(2))
+    for name in ("min_axis_ratio", "min_ellipticity"):
+        with pytest.raises(ValueError, match=name):
+            DetectorParams(**{name: 1.5})
+    pts = paper_pattern_pixels()
+    for bad in (3, 9, 7.0):
+        with pytest.raises(ValueError, match="min_points"):
+            order_two_rectangles(pts, min_points=bad)
+    with pytest.raises(ValueError, match="max_residual_px"):
+        order_two_rectangles(pts, max_residual_px=0.0)
     with pytest.raises(ValueError, match="image"):
         to_gray(np.zeros((10, 10), dtype=bool))

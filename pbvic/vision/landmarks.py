@@ -11,13 +11,19 @@ Pipeline (DESIGN.md "MuJoCo facts"; MATH.md §2.1, §2.4):
    inside the background histogram. The half level puts the binary edge on the 50 % coverage line of the
    anti-aliased rim, so the blob area tracks the true disk area whatever the contrast. Full-frame mode uses
    a per-pixel light level (max-filtered 1/8 downsample), ROI mode the median of each window.
-2. **Contours** (external only) with **area** and **circularity** (4πA/P²) filters; blobs cut by the image
-   or ROI border are dropped (they are partial dots or pieces of the arm).
-3. **Intensity-weighted centroid**: weights ``background − intensity`` over a disk of radius ``r + 1.5`` px
-   around the blob, where the background is a plane fitted to the surrounding ring (so an illumination
-   gradient adds no ramp to the weights). Negative weights are kept: clipping noise at 0 would bias the
-   estimate toward the mask centre. The mask is centred on an integer pixel and re-centred once, so the
-   result depends on the pixels only, not on which threshold found the blob (ROI and full modes agree).
+2. **Blobs**: the outer boundary of every dark region at any nesting level (``RETR_CCOMP``'s top level:
+   a dot on a bright plate that a dark background encloses lies in a hole of the background, which
+   "external contours only" never returned), with **area** bounds and two affine-invariant shape tests on
+   the blob's pixel moments, since a disk seen obliquely is an ellipse (up to 1:3 at 70° off its normal):
+   the **axis ratio** and Rosin's **ellipticity** ``A⁴/(16π² det μ)`` (1 for any ellipse). Blobs cut by
+   the image or ROI border are dropped (they are partial dots or pieces of the arm).
+3. **Intensity-weighted centroid**: weights ``background − intensity`` over a disk of radius ``a + 1.5`` px
+   (``a`` the blob's semi-major axis, so an oblique dot is not cut) around the blob, where the background
+   is a plane fitted to the surrounding ring, without the ring pixels far from its median (the arm, the
+   background past the plate's edge), so an illumination gradient adds no ramp to the weights. Negative
+   weights are kept: clipping noise at 0 would bias the estimate toward the mask centre. The mask is
+   centred on an integer pixel and re-centred once, so the result depends on the pixels only, not on
+   which threshold found the blob (ROI and full modes agree).
 4. **Correspondence** by nearest predicted point inside a gate (pixel radius, and optionally the
    Mahalanobis distance for a 2×2 covariance per predicted point), one-to-one, cheapest pairs first.
 
@@ -54,13 +60,19 @@ CHI2_2DOF_99 = 9.21  # MATH §5.4, one image point
 
 @dataclass(frozen=True)
 class DetectorParams:
-    """Settings of :class:`LandmarkDetector`. Areas are contour (polygon) areas in px²."""
+    """Settings of :class:`LandmarkDetector`. Areas are pixel counts of the blob below the half level."""
 
     n_landmarks: int = 8
     dot_diameter_px: float = 10.0  # expected apparent diameter; sets the default area bounds
-    min_area_px: float | None = None  # default 0.2·π(d/2)²
+    min_area_px: float | None = None  # default ½·min_axis_ratio·π(d/2)²: the most oblique dot, farther away
     max_area_px: float | None = None  # default 4·π(d/2)²
-    min_circularity: float = 0.6  # a 10 px digital disk scores ~0.85; a 2:1 ellipse ~0.8
+    # a disk seen obliquely is an ellipse: the shape tests are affine invariant, not circularity (4πA/P²
+    # was 0.41 for a dot seen 77° off its normal on the rendered plate)
+    min_axis_ratio: float = 0.15  # minor/major axis from the second moments: a disk up to ~81° off its normal
+    # Rosin's moment invariant, 1 for any ellipse: ≥ 0.79 on rendered dots (digitised 3 px high), 0.73 for
+    # a triangle, 0.8 for two touching disks, so it rejects only what is far from an ellipse (arcs, bars
+    # with branches); a dot partly hidden is caught by the pattern's fit (order_two_rectangles)
+    min_ellipticity: float = 0.6
     min_contrast: float = 10.0  # grey levels between surface and threshold-free dot depth
     gate_px: float = 8.0  # correspondence gate radius
     chi2_gate: float = CHI2_2DOF_99  # Mahalanobis gate when covariances are given
@@ -73,8 +85,10 @@ class DetectorParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
-        if not (0.0 <= self.min_circularity <= 1.0):
-            raise ValueError(f"min_circularity: expected a value in [0, 1], got {self.min_circularity!r}")
+        for name in ("min_axis_ratio", "min_ellipticity"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"{name}: expected a value in [0, 1], got {v!r}")
         if not (math.isfinite(self.min_contrast) and self.min_contrast >= 0):
             raise ValueError(f"min_contrast: expected a finite number >= 0, got {self.min_contrast!r}")
         lo, hi = self.area_bounds
@@ -86,7 +100,7 @@ class DetectorParams:
     @property
     def area_bounds(self) -> tuple[float, float]:
         a = math.pi * (0.5 * self.dot_diameter_px) ** 2
-        lo = 0.2 * a if self.min_area_px is None else float(self.min_area_px)
+        lo = 0.5 * self.min_axis_ratio * a if self.min_area_px is None else float(self.min_area_px)
         hi = 4.0 * a if self.max_area_px is None else float(self.max_area_px)
         return lo, hi
 
@@ -102,8 +116,8 @@ class Blobs:
     """Accepted blobs of a frame without prediction, sorted by ``(v, u)`` (row-major, top-left first)."""
 
     points: np.ndarray  # M×2 (u, v), sub-pixel
-    area: np.ndarray  # M, contour area [px²]
-    circularity: np.ndarray  # M, 4πA/P²
+    area: np.ndarray  # M, pixels below the half level [px²] (≈ the dot's apparent area)
+    ellipticity: np.ndarray  # M, A⁴/(16π² det μ) of the pixel moments, 1 for an ellipse
     contrast: np.ndarray  # M, background − darkest level [grey levels]
 
     def __len__(self) -> int:
@@ -112,12 +126,12 @@ class Blobs:
 
 @dataclass(frozen=True)
 class Detections:
-    """Landmarks in landmark order. Rows of landmarks not found are ``NaN`` (points, area, circularity,
+    """Landmarks in landmark order. Rows of landmarks not found are ``NaN`` (points, area, ellipticity,
     contrast, distance)."""
 
     points: np.ndarray  # N×2 (u, v)
     area: np.ndarray  # N
-    circularity: np.ndarray  # N
+    ellipticity: np.ndarray  # N
     contrast: np.ndarray  # N
     distance_px: np.ndarray  # N, distance to the predicted point
 
@@ -280,8 +294,9 @@ class _Refiner:
             vin = win[inner]
             dark = float(vin.min())
             med = _median(rv)
-            # ring pixels belonging to another dark object would tilt the plane: drop them and refit
-            bad = rv < med - max(0.25 * (med - dark), 6.0)
+            # ring pixels of another object (the arm, a darker or brighter background past the plate's
+            # edge) would tilt the plane: drop them and refit
+            bad = np.abs(rv - med) > max(0.25 * (med - dark), 6.0)
             if bad.any():
                 keep = ~bad
                 if keep.sum() < 12:
@@ -321,40 +336,60 @@ class LandmarkDetector:
     # -- candidate extraction shared by both modes --
 
     def _candidates(self, gray, binary, ox: int, oy: int, out: list) -> None:
-        """Analyse the external contours of ``binary`` (a window of ``gray`` at offset ``ox, oy``)."""
+        """Analyse the dark blobs of ``binary`` (a window of ``gray`` at offset ``ox, oy``).
+
+        Every blob counts, whatever encloses it: a dot on a bright plate that a dark background surrounds
+        lies in a hole of that background, so the outer boundaries of all levels are taken (RETR_CCOMP's
+        top level), not only the outermost ones."""
         p = self.params
         lo, hi = p.area_bounds
         bh, bw = binary.shape
-        contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        min_len = max(4, int(2.0 * math.sqrt(math.pi * lo)) // 2)
-        max_len = int(4.0 * 2.0 * math.sqrt(math.pi * hi))  # generous: P ≤ 4·(perimeter of the largest disk)
-        for c in contours:
+        contours, hier = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        if hier is None:
+            return
+        # boundary length of a blob of area lo … hi, within a factor 2 (an oblique dot is longer)
+        min_len = max(4, int(math.sqrt(math.pi * lo)))
+        max_len = int(8.0 * math.sqrt(math.pi * hi))
+        ellip = p.min_ellipticity * 16.0 * math.pi * math.pi
+        ratio2 = p.min_axis_ratio * p.min_axis_ratio
+        for c, parent in zip(contours, hier[0, :, 3]):
             n = len(c)
-            if n < min_len or n > max_len:
-                continue
+            if parent >= 0 or n < min_len or n > max_len:
+                continue  # a hole's boundary (the blobs inside a hole are top-level contours), or no dot
             x, y, w, h = cv2.boundingRect(c)
             # cut by the window border: a partial dot or a piece of a large object
-            if x == 0 or y == 0 or x + w == bw or y + h == bh:
+            if x == 0 or y == 0 or x + w == bw or y + h == bh or w * h < lo:
                 continue
-            m = cv2.moments(c)
+            # moments of the blob's pixels, not of the contour polygon (which runs through boundary pixel
+            # centres and degenerates for a dot seen obliquely, 3 pixels high)
+            mask = np.zeros((h, w), np.uint8)
+            cv2.drawContours(mask, (c,), 0, 1, cv2.FILLED, offset=(-x, -y))
+            m = cv2.moments(mask, binaryImage=True)
             a = m["m00"]
             if a < lo or a > hi:
                 continue
-            per = cv2.arcLength(c, True)
-            circ = 4.0 * math.pi * a / (per * per) if per > 0 else 0.0
-            if circ < p.min_circularity:
+            # moments of the pixels' areas (each adds a unit square's 1/12): a dot 2 px high stays a disk
+            mu20, mu02, mu11 = m["mu20"] + a / 12.0, m["mu02"] + a / 12.0, m["mu11"]
+            det = mu20 * mu02 - mu11 * mu11
+            # Rosin's ellipticity A⁴/(16π² det μ) (1 for an ellipse, affine invariant) and the axis ratio
+            if det <= 0.0 or a * a * a * a < ellip * det:
                 continue
-            x0 = m["m10"] / a + ox
-            y0 = m["m01"] / a + oy
-            # contour area runs through boundary pixel centres: add half a pixel for the true radius
-            r_est = math.sqrt(a / math.pi) + 0.5
-            res = self._refiner.refine(gray, x0, y0, r_est)
+            half_tr = 0.5 * (mu20 + mu02)
+            disc = math.sqrt(max(half_tr * half_tr - det, 0.0))
+            if half_tr - disc < ratio2 * (half_tr + disc):
+                continue
+            x0 = m["m10"] / a + x + ox
+            y0 = m["m01"] / a + y + oy
+            # the mask must hold the whole dot, also an oblique one: its semi-major axis (2σ of a uniform
+            # ellipse along it) plus half a pixel for the threshold's edge
+            r_major = 2.0 * math.sqrt((half_tr + disc) / a) + 0.5
+            res = self._refiner.refine(gray, x0, y0, r_major)
             if res is None:
                 continue
             u, v, contrast = res
             if contrast < p.min_contrast:
                 continue
-            out.append((u, v, a, min(circ, 1.0), contrast))
+            out.append((u, v, a, min(a * a * a * a / (16.0 * math.pi * math.pi * det), 1.0), contrast))
 
     def _full_frame_candidates(self, gray) -> list:
         H, W = gray.shape
@@ -424,19 +459,19 @@ class LandmarkDetector:
         n = pred.shape[0]
         pts = np.full((n, 2), np.nan)
         area = np.full(n, np.nan)
-        circ = np.full(n, np.nan)
+        ellip = np.full(n, np.nan)
         contrast = np.full(n, np.nan)
         if not cands:
-            return Detections(pts, area, circ, contrast, np.full(n, np.nan))
+            return Detections(pts, area, ellip, contrast, np.full(n, np.nan))
         arr = np.array(cands, dtype=float)
         idx, dist = match_to_predictions(arr[:, :2], pred, self.params.gate_px, cov, self.params.chi2_gate)
         ok = idx >= 0
         sel = arr[idx[ok]]
         pts[ok] = sel[:, :2]
         area[ok] = sel[:, 2]
-        circ[ok] = sel[:, 3]
+        ellip[ok] = sel[:, 3]
         contrast[ok] = sel[:, 4]
-        return Detections(pts, area, circ, contrast, dist)
+        return Detections(pts, area, ellip, contrast, dist)
 
 
 # --- first-frame association --------------------------------------------------------------------------
@@ -464,105 +499,220 @@ def order_by_homography(points, H, model_xy=None, gate_px: float = 8.0) -> np.nd
     return out
 
 
-def _hull_corners(model: np.ndarray) -> np.ndarray:
-    """Indices of the 4 extreme corners of the model's convex hull, counter-clockwise in (x, y)."""
-    hull = cv2.convexHull(model.astype(np.float32), returnPoints=False, clockwise=False).ravel()
-    if len(hull) != 4:
-        raise ValueError(f"model_xy: the pattern's convex hull must have 4 corners, it has {len(hull)}")
-    return hull
-
-
 @dataclass(frozen=True)
 class PatternOrder:
-    """Result of :func:`order_two_rectangles`: ``points`` in model order, its 180°-rotated twin
-    ``alternative`` (equally consistent with one image, MATH §2.1), the homography and the rms residual."""
+    """Result of :func:`order_two_rectangles`: ``points`` in model order (NaN rows: landmarks not found),
+    ``index`` the row of the input that each landmark took (−1: not found), the 180°-rotated twin
+    ``alternative`` / ``alternative_index`` (equally consistent with one image, MATH §2.1), the least-squares
+    homography of the found points (object ``(x, y)`` [m] → pixel) and its rms residual [px]."""
 
     points: np.ndarray
     alternative: np.ndarray
     H: np.ndarray
     rms_px: float
+    index: np.ndarray
+    alternative_index: np.ndarray
+
+    @property
+    def n_found(self) -> int:
+        return int(np.count_nonzero(self.index >= 0))
 
 
-def order_two_rectangles(points, model_xy=None, max_points: int = 12) -> PatternOrder:
+def order_two_rectangles(points, model_xy=None, max_points: int = 12, min_points: int | None = None,
+                         max_residual_px: float = 1.0) -> PatternOrder:
     """Associate detected blobs with the coplanar pattern without any prior (first frame).
 
-    Hypotheses: 4 detected points as the 4 hull corners of the model, in each cyclic assignment; a
-    homography from those 4 pairs predicts the other points, which are matched inside a gate of 15 % of the
-    smallest model-corner spacing in the image. Best = most matched points, then the smallest rms. Mirror
-    assignments (a view from behind the surface, z_o away from the camera) are rejected by the sign of
-    the homography's Jacobian, which leaves exactly the 180° ambiguity: ``points`` is the solution whose
-    object +x axis points toward increasing ``u`` (then increasing ``v``), ``alternative`` the other; a
-    tracker resolves it with its prediction. Raises ``ValueError`` if fewer than N points are given or no
-    hypothesis explains all N.
+    Hypotheses: 4 detections in convex position as the images of the 4 hull corners of the model, or of
+    the model without up to ``n − min_points`` of its points (a hidden corner changes the hull), in each
+    cyclic assignment; the homography of those 4 pairs predicts the other points, which are matched inside
+    a gate of 15 % of the smallest predicted spacing. Best = most matched points, then the smallest rms.
+    The hull vertices of the detections are tried first (a projective map of points in front of the
+    camera keeps convex hulls); if they do not explain as many landmarks as there can be, every 4-subset
+    is tried (an extra blob outside the pattern can hide a corner). Mirror assignments (a view from
+    behind the surface) are rejected by the sign of the homography's Jacobian, which leaves exactly the
+    180° ambiguity. The winner is refitted by least squares on all its points; a point more than
+    ``max_residual_px`` off the fit (a dot partly hidden, merged with something) is dropped, worst first.
+
+    ``min_points`` (default ``n − 1``): a landmark hidden by the arm or the tool is a normal first frame,
+    so the pattern is accepted with one landmark missing, and the estimator initialises from the others;
+    with fewer the association is less certain and the caller should wait for a better frame.
+    ``points`` is the solution whose object +x axis points toward increasing ``u`` (then increasing
+    ``v``), ``alternative`` the other; a prior resolves it. The points must be free of lens distortion
+    (a homography holds between undistorted points). Raises ``ValueError`` if fewer than ``min_points``
+    blobs are given or no hypothesis explains ``min_points`` landmarks.
     """
     model = _as_points(PAPER_LANDMARKS_O[:, :2] if model_xy is None else model_xy, "model_xy")
     pts = _as_points(points, "points")
     n = len(model)
-    if len(pts) < n:
-        raise ValueError(f"points: need at least {n} blobs to order the pattern, got {len(pts)}")
+    k_min = n - 1 if min_points is None else min_points
+    if not (isinstance(k_min, (int, np.integer)) and 4 <= k_min <= n):
+        raise ValueError(f"min_points: expected an integer in [4, {n}], got {min_points!r}")
+    if not (math.isfinite(max_residual_px) and max_residual_px > 0):
+        raise ValueError(f"max_residual_px: expected a positive finite number, got {max_residual_px!r}")
+    if len(pts) < k_min:
+        raise ValueError(f"points: need at least {k_min} blobs to order the pattern, got {len(pts)}")
     if len(pts) > max_points:
         raise ValueError(f"points: at most {max_points} blobs (filter first), got {len(pts)}")
-    corners = _hull_corners(model)
-    mc = model[corners].astype(np.float32)
-    # the model's hull corners image onto hull vertices of the detections (a projective map of points in
-    # front of the camera keeps convex hulls), so try those first; an extra blob outside the pattern can
-    # hide a corner, then fall back to all 4-subsets
-    hull = sorted(cv2.convexHull(pts.astype(np.float32), returnPoints=False).ravel().tolist())
-    best = _search_quads(pts, model, mc, itertools.combinations(hull, 4))
-    if best is None or -best[0][0] < n:
-        best = _search_quads(pts, model, mc, itertools.combinations(range(len(pts)), 4))
-    if best is None or -best[0][0] < n:
-        raise ValueError("points: no assignment explains all landmarks of the pattern")
-    (_, rms), idx, Hh = best
-    ordered = pts[idx]
+    corners = _corner_sets(model, k_min)
+    # normalised coordinates (centred, unit spread) keep the 8×8 solves well conditioned; the scalings are
+    # positive and isotropic, so they change neither the Jacobian's sign nor any ratio of distances
+    m_c, m_s = model.mean(axis=0), float(np.abs(model - model.mean(axis=0)).max())
+    p_c, p_s = pts.mean(axis=0), max(float(np.abs(pts - pts.mean(axis=0)).max()), 1.0)
+    mn, pn = (model - m_c) / m_s, (pts - p_c) / p_s
+    hull = np.sort(cv2.convexHull(pts.astype(np.float32), returnPoints=False).ravel())
+    want = min(n, len(pts))
+    best = _search(mn, pn, corners, np.array(list(itertools.combinations(hull, 4)), dtype=int).reshape(-1, 4))
+    if best is None or best[0] < want:
+        quads = np.array(list(itertools.combinations(range(len(pts)), 4)), dtype=int)
+        alt = _search(mn, pn, corners, quads)
+        if alt is not None and (best is None or alt[:2] > best[:2]):
+            best = alt
+    if best is None or best[0] < k_min:
+        raise ValueError(f"points: no assignment explains {k_min} of the {n} landmarks of the pattern")
+    idx, H, rms = _refit(model, pts, best[2], p_c, p_s, m_c, m_s, max_residual_px)
+    if np.count_nonzero(idx >= 0) < k_min:
+        raise ValueError(f"points: fewer than {k_min} landmarks fit one homography within {max_residual_px} px")
     # the 180° twin: the model point that the rotation (x, y) → (−x, −y) maps each point onto
     twin = np.array([int(np.argmin(np.sum((model + m) ** 2, axis=1))) for m in model])
-    if not np.allclose(model[twin], -model, atol=1e-9):
-        alt = np.full_like(ordered, np.nan)  # pattern without the 180° symmetry: no twin
+    if np.allclose(model[twin], -model, atol=1e-9):
+        alt_idx = idx[twin]
     else:
-        alt = ordered[twin]
+        alt_idx = np.full(n, -1)  # pattern without the 180° symmetry: no twin
     # canonical choice: object +x toward increasing u
-    J = _jac_h(Hh, model.mean(axis=0))
-    flip = (J[0, 0] < 0) or (J[0, 0] == 0 and J[1, 0] < 0)
-    if flip and np.all(np.isfinite(alt)):
-        ordered, alt = alt, ordered
-        Hh = Hh @ np.diag([-1.0, -1.0, 1.0])
-    return PatternOrder(ordered, alt, Hh, rms)
+    J = _jac_h(H, model.mean(axis=0))
+    if ((J[0, 0] < 0) or (J[0, 0] == 0 and J[1, 0] < 0)) and np.any(alt_idx >= 0):
+        idx, alt_idx = alt_idx, idx
+        H = H @ np.diag([-1.0, -1.0, 1.0])
+
+    def take(ix):
+        out = np.full((n, 2), np.nan)
+        out[ix >= 0] = pts[ix[ix >= 0]]
+        return out
+
+    return PatternOrder(take(idx), take(alt_idx), H, rms, idx, alt_idx)
 
 
-def _search_quads(pts, model, mc, quads):
+def _corner_sets(model: np.ndarray, min_points: int) -> np.ndarray:
+    """Model indices (C×4, counter-clockwise in (x, y)) of the 4 hull corners of the model and of every
+    subset that keeps ≥ ``min_points`` points and whose hull has 4 corners."""
+    n = len(model)
+    sets: dict = {}
+    for k in range(n - min_points + 1):
+        for gone in itertools.combinations(range(n), k):
+            keep = np.setdiff1d(np.arange(n), gone)
+            hull = cv2.convexHull(model[keep].astype(np.float32), returnPoints=False, clockwise=False).ravel()
+            if len(hull) != 4:
+                if k == 0:
+                    raise ValueError(f"model_xy: the pattern's convex hull must have 4 corners, it has {len(hull)}")
+                continue
+            c = keep[hull]
+            c = np.roll(c, -int(np.argmin(c)))
+            sets.setdefault(tuple(c.tolist()), c)
+    return np.array(list(sets.values()), dtype=int)
+
+
+# the 8 cyclic assignments of a quad's vertices to 4 corners: 4 rotations, both directions
+_CYCLIC = np.array([np.roll(np.arange(4), -s) for s in range(4)] + [np.roll(np.arange(4)[::-1], -s) for s in range(4)])
+
+
+def _search(mn: np.ndarray, pn: np.ndarray, corners: np.ndarray, quads: np.ndarray, chunk: int = 4096):
+    """Best hypothesis ``(matched, −rms, H)`` (normalised coordinates) over ``quads`` (Q×4 detection
+    indices) × ``corners`` × the 8 cyclic assignments, or None. Vectorised: one batched 8×8 solve each."""
+    if len(quads) == 0:
+        return None
+    q = pn[quads]  # Q×4×2
+    c = q.mean(axis=1, keepdims=True)
+    order = np.argsort(np.arctan2(q[..., 1] - c[..., 1], q[..., 0] - c[..., 0]), axis=1)
+    q = np.take_along_axis(q, order[..., None], axis=1)  # cyclic order
+    e0 = np.roll(q, -1, axis=1) - q
+    e1 = np.roll(e0, -1, axis=1)
+    cross = e0[..., 0] * e1[..., 1] - e0[..., 1] * e1[..., 0]
+    convex = np.all(cross > 1e-9, axis=1) | np.all(cross < -1e-9, axis=1)
+    q = q[convex]
+    if len(q) == 0:
+        return None
+    dst = q[:, None, :, :][:, :, _CYCLIC].reshape(-1, 4, 2)  # (Q·8)×4×2
+    src = mn[corners]  # C×4×2
+    Q8, C = len(dst), len(src)
+    src = np.broadcast_to(src[None], (Q8, C, 4, 2)).reshape(-1, 4, 2)
+    dst = np.broadcast_to(dst[:, None], (Q8, C, 4, 2)).reshape(-1, 4, 2)
     best = None
-    cen = model.mean(axis=0)
-    for quad in quads:
-        q = pts[list(quad)]
-        c = q.mean(axis=0)
-        ang = np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0])
-        q = q[np.argsort(ang)]  # cyclic order (counter-clockwise in a y-down image = clockwise on screen)
-        e0 = np.roll(q, -1, 0) - q
-        e1 = np.roll(e0, -1, 0)
-        cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
-        if not (np.all(cross > 0) or np.all(cross < 0)):
-            continue  # not a convex quadrilateral
-        for rev in (False, True):
-            qq = q[::-1] if rev else q
-            for shift in range(4):
-                img = np.roll(qq, shift, axis=0).astype(np.float32)
-                Hh = cv2.getPerspectiveTransform(mc, img)
-                # viewed from the front (z_o toward the camera, image v down), det ∂(u,v)/∂(x,y) < 0
-                J = _jac_h(Hh, cen)
-                if np.linalg.det(J) >= 0:
-                    continue
-                pred = _apply_h(Hh, model)
-                if not np.all(np.isfinite(pred)):
-                    continue
-                spacing = _min_spacing(pred)
-                idx, dist = match_to_predictions(pts, pred, 0.15 * spacing)
-                k = int(np.count_nonzero(idx >= 0))
-                rms = float(np.sqrt(np.nanmean(dist**2))) if k else np.inf
-                key = (-k, rms)
-                if best is None or key < best[0]:
-                    best = (key, idx.copy(), Hh)
+    for i in range(0, len(src), chunk):
+        r = _score(mn, pn, src[i : i + chunk], dst[i : i + chunk])
+        if r is not None and (best is None or r[:2] > best[:2]):
+            best = r
     return best
+
+
+def _score(mn, pn, src, dst):
+    N = len(src)
+    x, y, u, v = src[..., 0], src[..., 1], dst[..., 0], dst[..., 1]
+    A = np.zeros((N, 8, 8))
+    A[:, 0::2, 0], A[:, 0::2, 1], A[:, 0::2, 2] = x, y, 1.0
+    A[:, 1::2, 3], A[:, 1::2, 4], A[:, 1::2, 5] = x, y, 1.0
+    A[:, 0::2, 6], A[:, 0::2, 7] = -u * x, -u * y
+    A[:, 1::2, 6], A[:, 1::2, 7] = -v * x, -v * y
+    b = np.empty((N, 8))
+    b[:, 0::2], b[:, 1::2] = u, v
+    ok = np.abs(np.linalg.det(A)) > 1e-12
+    if not ok.any():
+        return None
+    A, b = A[ok], b[ok]
+    h = np.linalg.solve(A, b[..., None])[..., 0]
+    H = np.concatenate([h, np.ones((len(h), 1))], axis=1).reshape(-1, 3, 3)
+    # seen from the front (z_o toward the camera, image v down): det ∂(u,v)/∂(x,y) < 0 at the centre (0, 0)
+    J = H[:, :2, :2] - H[:, :2, 2:3] * H[:, 2:3, :2]
+    front = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0] < 0
+    den = H[:, 2, 0:1] * mn[None, :, 0] + H[:, 2, 1:2] * mn[None, :, 1] + 1.0  # N×n
+    front &= np.all(den > 1e-9, axis=1)  # every model point on the camera's side of the horizon
+    if not front.any():
+        return None
+    H, den = H[front], den[front]
+    pred = (np.einsum("nij,kj->nki", H[:, :2, :2], mn) + H[:, None, :2, 2]) / den[..., None]  # N×n×2
+    dd = pred[:, :, None, :] - pred[:, None, :, :]
+    sp = np.einsum("nijk,nijk->nij", dd, dd)
+    sp[:, np.arange(mn.shape[0]), np.arange(mn.shape[0])] = np.inf
+    gate2 = (0.15 * 0.15) * sp.min(axis=(1, 2))
+    dp = pred[:, :, None, :] - pn[None, None, :, :]
+    d2 = np.einsum("nijk,nijk->nij", dp, dp).min(axis=2)  # N×n: nearest detection of each prediction
+    hit = d2 <= gate2[:, None]
+    k = hit.sum(axis=1)
+    rms = np.sqrt(np.where(hit, d2, 0.0).sum(axis=1) / np.maximum(k, 1))
+    j = int(np.lexsort((rms, -k))[0])
+    return int(k[j]), -float(rms[j]), H[j]
+
+
+def _refit(model, pts, Hn, p_c, p_s, m_c, m_s, max_residual_px):
+    """One-to-one match to the hypothesis ``Hn`` (normalised), then least-squares homography (pixels) of the
+    matched points, dropping the worst point while it is more than ``max_residual_px`` off; then a rematch
+    with the refitted homography, until the set no longer changes."""
+    Tm = np.array([[1.0 / m_s, 0.0, -m_c[0] / m_s], [0.0, 1.0 / m_s, -m_c[1] / m_s], [0.0, 0.0, 1.0]])
+    Tp_inv = np.array([[p_s, 0.0, p_c[0]], [0.0, p_s, p_c[1]], [0.0, 0.0, 1.0]])
+    H = Tp_inv @ Hn @ Tm
+    idx = None
+    for _ in range(4):
+        pred = _apply_h(H, model)
+        new_idx, _ = match_to_predictions(pts, pred, 0.15 * _min_spacing(pred))
+        if idx is not None and np.array_equal(new_idx, idx):
+            break
+        idx = new_idx
+        while np.count_nonzero(idx >= 0) >= 4:
+            ok = np.flatnonzero(idx >= 0)
+            Hf, _ = cv2.findHomography(model[ok], pts[idx[ok]], 0)
+            if Hf is None:
+                idx[:] = -1
+                break
+            H = Hf
+            res = np.linalg.norm(_apply_h(H, model[ok]) - pts[idx[ok]], axis=1)
+            worst = int(np.argmax(res))
+            if res[worst] <= max_residual_px:
+                break
+            idx[ok[worst]] = -1
+        if np.count_nonzero(idx >= 0) < 4:
+            return idx, H, math.inf
+    ok = np.flatnonzero(idx >= 0)
+    res = np.linalg.norm(_apply_h(H, model[ok]) - pts[idx[ok]], axis=1)
+    return idx, H, float(np.sqrt(np.mean(res**2)))
 
 
 def _jac_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
