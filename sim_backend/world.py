@@ -30,7 +30,10 @@ world is added around it):
   more spring-like and keeps the static k, but hits harder: at the paper's touch-down d = 0.2 peaks at
   41 N and d = 0.5 at 16 N, against 13 N here (d = 0.5 also did not bounce); the DESIGN.md recipe stays;
 * a fixed camera (``true_cam``) looking at the object from the side of the arm, one directional light plus
-  a dim headlight, no shadows, multisampling off.
+  a dim headlight, no shadows, multisampling off (``CameraPlacement.multisamples``);
+* around it MuJoCo's black void, or a :class:`Backdrop` (flat sky colour, plain or checkered floor) that
+  detection tests use to vary what surrounds the plate; :meth:`SimWorld.set_object_pose` moves the object
+  without rebuilding the world.
 
 Ground truth accessors: :meth:`object_pose`, :meth:`true_contact_wrench`, :meth:`contact_depth`.
 """
@@ -55,6 +58,7 @@ from sim_backend.servo import JointServo, ServoConfig
 
 __all__ = [
     "CameraPlacement",
+    "Backdrop",
     "FTConfig",
     "CameraConfig",
     "WorldConfig",
@@ -116,6 +120,9 @@ class CameraPlacement:
     fovy: float = math.radians(45.0)
     width: int = 640
     height: int = 480
+    #: offscreen multisamples per pixel: 0 renders hard pixel edges (fast, the default); 4 averages the
+    #: pixel's area like a sensor, which a dot seen 70° off its normal, 3 px high, needs for 0.1 px centroids
+    multisamples: int = 0
 
 
 @dataclass
@@ -147,6 +154,35 @@ class CameraConfig:
 
 
 @dataclass
+class Backdrop:
+    """What the camera sees around the object (to test detection against other surroundings than the
+    default black void): ``sky_rgb`` fills everything behind the scene (a flat skybox; black is MuJoCo's
+    own clear colour), ``floor_rgb`` adds a visual-only floor plane at ``floor_height_m`` (None: no floor),
+    ``checker_rgb`` makes it a checkerboard of ``checker_size_m`` squares in the two colours."""
+
+    sky_rgb: tuple = (0.0, 0.0, 0.0)
+    floor_rgb: tuple | None = None
+    checker_rgb: tuple | None = None
+    floor_height_m: float = 0.0
+    checker_size_m: float = 0.05
+
+    def validate(self) -> None:
+        for key in ("sky_rgb", "floor_rgb", "checker_rgb"):
+            v = getattr(self, key)
+            if v is None and key != "sky_rgb":
+                continue
+            a = np.asarray(v, dtype=float)
+            if a.shape != (3,) or not np.all((a >= 0.0) & (a <= 1.0)):
+                raise ValueError(f"backdrop {key}: expected 3 numbers in [0, 1], got {v!r}")
+        if self.checker_rgb is not None and self.floor_rgb is None:
+            raise ValueError("backdrop checker_rgb: needs floor_rgb (the checker's other colour)")
+        if not math.isfinite(self.floor_height_m):
+            raise ValueError(f"backdrop floor_height_m: expected a finite number, got {self.floor_height_m!r}")
+        if not (math.isfinite(self.checker_size_m) and self.checker_size_m > 0):
+            raise ValueError(f"backdrop checker_size_m: expected > 0 m, got {self.checker_size_m!r}")
+
+
+@dataclass
 class WorldConfig:
     object_kind: str = "plane"  # "plane" | "sphere"
     position_m: tuple = (0.86, 0.0, 0.30)
@@ -164,6 +200,7 @@ class WorldConfig:
     home_height_m: float = 0.05  # home: tip this far above the object origin along z_o, stick along −z_o
     plate_half_size_m: tuple = (0.30, 0.20)
     camera: CameraPlacement = field(default_factory=CameraPlacement)
+    backdrop: Backdrop = field(default_factory=Backdrop)
     servo: ServoConfig = field(default_factory=ServoConfig)
     ft: FTConfig = field(default_factory=FTConfig)
     cam: CameraConfig = field(default_factory=CameraConfig)
@@ -189,6 +226,9 @@ class WorldConfig:
             dome_center_o(self.sphere_radius_m)  # raises with the reason
         if not (self.frequency_hz >= 0 and math.isfinite(self.frequency_hz)):
             raise ValueError(f"frequency_hz: expected >= 0, got {self.frequency_hz}")
+        if not (isinstance(self.camera.multisamples, int) and 0 <= self.camera.multisamples <= 16):
+            raise ValueError(f"camera multisamples: expected an integer 0 … 16, got {self.camera.multisamples!r}")
+        self.backdrop.validate()
         self.servo.validate()
 
 
@@ -245,7 +285,7 @@ class SimWorld:
         cfg = self.cfg
         spec.option.timestep = cfg.timestep_s
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-        spec.visual.quality.offsamples = 0
+        spec.visual.quality.offsamples = int(cfg.camera.multisamples)
         spec.visual.quality.shadowsize = 0
         spec.visual.global_.offwidth = max(640, int(cfg.camera.width))
         spec.visual.global_.offheight = max(480, int(cfg.camera.height))
@@ -364,6 +404,42 @@ class SimWorld:
         light.specular = [0.0, 0.0, 0.0]
         light.castshadow = False
         light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+        self._build_backdrop(spec)
+
+    def _build_backdrop(self, spec: mujoco.MjSpec) -> None:
+        bd = self.cfg.backdrop
+        if any(bd.sky_rgb):
+            sky = spec.add_texture()
+            sky.name = "sky"
+            sky.type = mujoco.mjtTexture.mjTEXTURE_SKYBOX
+            sky.builtin = mujoco.mjtBuiltin.mjBUILTIN_FLAT
+            sky.rgb1 = sky.rgb2 = [float(c) for c in bd.sky_rgb]  # flat: rgb2 is the bottom face
+            sky.width = sky.height = 8
+        if bd.floor_rgb is None:
+            return
+        floor = spec.worldbody.add_geom()
+        floor.name = "floor"
+        floor.type = mujoco.mjtGeom.mjGEOM_PLANE
+        floor.size = [4.0, 4.0, 0.1]
+        floor.pos = [0.0, 0.0, float(bd.floor_height_m)]
+        floor.contype = 0
+        floor.conaffinity = 0
+        floor.rgba = [*(float(c) for c in bd.floor_rgb), 1.0]
+        if bd.checker_rgb is not None:
+            tex = spec.add_texture()
+            tex.name = "floor_checker"
+            tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+            tex.builtin = mujoco.mjtBuiltin.mjBUILTIN_CHECKER  # 2×2 squares per texture repeat
+            tex.rgb1 = [float(c) for c in bd.floor_rgb]
+            tex.rgb2 = [float(c) for c in bd.checker_rgb]
+            tex.width = tex.height = 64
+            mat = spec.add_material()
+            mat.name = "floor_checker"
+            mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_checker"
+            mat.texuniform = True
+            mat.texrepeat = [0.5 / bd.checker_size_m] * 2
+            floor.material = "floor_checker"
+            floor.rgba = [1.0, 1.0, 1.0, 1.0]
 
     def _bind(self) -> None:
         m = self.m
@@ -477,6 +553,19 @@ class SimWorld:
         self._freq = float(frequency_hz)
         self._moving = kind != "static"
         self._pbuf = np.zeros(3)
+
+    def set_object_pose(self, position_m, rpy) -> None:
+        """Move the object to a new initial pose (``position_m`` [m], ``rpy`` [rad]) without rebuilding the
+        world (detection tests render one world at many poses); its motion law now starts from there."""
+        p = np.asarray(position_m, dtype=float)
+        a = np.asarray(rpy, dtype=float)
+        if p.shape != (3,) or a.shape != (3,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(a))):
+            raise ValueError(f"set_object_pose: expected 3 finite numbers each, got {position_m!r}, {rpy!r}")
+        self._p0 = p.copy()
+        self._R0 = rpy_to_rot(a)
+        self._q0 = _rot_to_quat(self._R0)
+        self._update_object(self.time)
+        mujoco.mj_forward(self.m, self.d)
 
     def object_position(self, t: float) -> np.ndarray:
         if self._motion == "constant_velocity":

@@ -184,3 +184,49 @@ def test_sphere_object_has_a_dome_on_the_plate():
     # home is above the top of the dome (0.04 above the plate)
     p, R = w.tip_pose()
     np.testing.assert_allclose(p, [0.86, 0, 0.30 + 0.04 + 0.01 + 0.05], atol=1e-9)
+
+
+def test_backdrop_colours_what_surrounds_the_object():
+    from sim_backend import Backdrop, CameraPlacement
+
+    def corners(backdrop):
+        w = SimWorld(WorldConfig(backdrop=backdrop))
+        cam = SimCamera(w, CameraConfig(mode="rendered"))
+        img = cam.render_now()
+        cam.close()
+        return int(img[2, 320]), int(img[475, 600]), img  # two pixels beside the plate and the arm
+
+    top, low, img = corners(Backdrop())
+    assert top == 0 and low == 0  # MuJoCo's black void, as before
+    top, low, _ = corners(Backdrop(sky_rgb=(1.0, 1.0, 1.0)))
+    assert top == 255 and low == 255  # the flat sky, unlit
+    top, low, _ = corners(Backdrop(sky_rgb=(1.0, 1.0, 1.0), floor_rgb=(0.5, 0.5, 0.5)))
+    assert 40 < top < 220 and 40 < low < 220  # the camera looks down: the lit grey floor fills the view
+    _, _, chk = corners(Backdrop(floor_rgb=(0.9, 0.9, 0.9), checker_rgb=(0.05, 0.05, 0.05), checker_size_m=0.1))
+    row = chk[470].astype(int)
+    assert row.max() - row.min() > 100  # both checker colours on one image row
+    for bad in (dict(sky_rgb=(2.0, 0.0, 0.0)), dict(floor_rgb=(0.5, 0.5)), dict(checker_rgb=(0.1, 0.1, 0.1)),
+                dict(floor_rgb=(0.5, 0.5, 0.5), checker_size_m=0.0)):
+        with pytest.raises(ValueError, match="backdrop"):
+            WorldConfig(backdrop=Backdrop(**bad)).validate()
+    with pytest.raises(ValueError, match="multisamples"):
+        WorldConfig(camera=CameraPlacement(multisamples=-1)).validate()
+
+
+def test_set_object_pose_moves_the_object_and_its_ground_truth():
+    w = SimWorld(WorldConfig())
+    cam = SimCamera(w, CameraConfig(mode="features", pixel_noise_px=0.0))
+    rpy = (0.2, -0.1, 1.9)
+    w.set_object_pose((0.9, 0.05, 0.28), rpy)
+    p, q, R = w.object_pose()
+    from sim_backend.world import rpy_to_rot
+
+    np.testing.assert_allclose(p, [0.9, 0.05, 0.28])
+    np.testing.assert_allclose(R, rpy_to_rot(rpy), atol=1e-12)
+    np.testing.assert_allclose(w.d.xpos[w.object_body], p, atol=1e-12)
+    np.testing.assert_allclose(w.d.xmat[w.object_body].reshape(3, 3), R, atol=1e-9)
+    np.testing.assert_allclose(cam.true_landmarks_base(), p + PAPER_LANDMARKS_O @ R.T, atol=1e-9)
+    w.step(5)  # a static object stays there
+    np.testing.assert_allclose(w.d.mocap_pos[0], p, atol=1e-12)
+    with pytest.raises(ValueError, match="set_object_pose"):
+        w.set_object_pose((0.9, 0.0), rpy)
