@@ -102,6 +102,24 @@ def test_shipped_scenarios_parse():
         load_scenario(p)
 
 
+@pytest.mark.parametrize("path", sorted(scenario_dir().glob("*.toml")), ids=lambda p: p.stem)
+def test_shipped_scenarios_start_from_rendered_images_within_a_second(path):
+    # issue 7: the rendered tilted plane never initialised while every test ran the feature-level camera
+    from scipy.spatial.transform import Rotation
+
+    for name, exp in load_scenario(path).experiment_list():
+        assert exp.camera.render, "shipped scenarios run rendered images"
+        log = run_experiment(exp, name=name, render=True, duration_s=1.2)
+        s = summarise(log)
+        assert log.t_est is not None and log.t_est[0] <= 1.0, (name, s["estimator"])
+        assert s["estimator"]["frames"] >= 25  # and then an estimate from every frame
+        # the start: the pose PnP gives (weak along the ray; the paper's calibration error adds ~15 mm),
+        # in the orientation of the plate, not its 180° twin
+        assert np.linalg.norm(log.o_est[0] - log.o_true[0]) < 0.03, name
+        rot = Rotation.from_quat(log.q_est[0][[1, 2, 3, 0]]).inv() * Rotation.from_quat(log.q_true[0][[1, 2, 3, 0]])
+        assert math.degrees(rot.magnitude()) < 2.0, name
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["tilted_plane", "sphere", "moving_plane", "occlusion", "paper_damping"])
 def test_shipped_scenarios_are_stable_with_fusion(name):

@@ -63,6 +63,13 @@ class ObjectEstimate:
     P: np.ndarray = field(repr=False)
 
 
+def _rows(points: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``points[index]`` with NaN rows where ``index`` is −1."""
+    out = np.full((len(index), 2), np.nan)
+    out[index >= 0] = points[index[index >= 0]]
+    return out
+
+
 class EstimationTask:
     """One EKF step per camera frame (MATH §5.1, §5.3).
 
@@ -71,13 +78,19 @@ class EstimationTask:
     the constraint or the paper's δ_hq, which also needs ``force``)."""
 
     def __init__(self, ekf: ObjectPoseEKF, history: ControlHistory, measurements, detector: LandmarkDetector | None = None,
-                 prior_R_base_obj: np.ndarray | None = None, environment_stiffness: float = 0.0):
+                 prior_R_base_obj: np.ndarray | None = None, environment_stiffness: float = 0.0,
+                 max_init_rms_px: float = 2.0):
         self.ekf = ekf
         self.history = history
         self.measurements = set(measurements)
         self.detector = detector if detector is not None else LandmarkDetector()
         # the cell layout's nominal object orientation: resolves the pattern's 180° ambiguity at start-up
         self.prior_R = np.eye(3) if prior_R_base_obj is None else np.asarray(prior_R_base_obj, dtype=float)
+        # PnP reprojection rms above which a first-frame association is refused (a correct one fits to a
+        # fraction of a pixel even with the calibration errors of the shipped scenarios)
+        if not (math.isfinite(max_init_rms_px) and max_init_rms_px > 0.0):
+            raise ValueError(f"max_init_rms_px: expected a positive number [px], got {max_init_rms_px}")
+        self.max_init_rms_px = float(max_init_rms_px)
         self.last_frame_seq = -1
         self.last_t_ns = None
         self.seq = 0
@@ -106,26 +119,45 @@ class EstimationTask:
             return None
         if self.ekf.initialized:
             return self.detector.track(frame.image, self._predicted_pixels()).points
-        blobs = self.detector.detect_blobs(frame.image)
-        try:
-            order = order_two_rectangles(blobs.points)
-        except ValueError:  # too few or too many blobs, or no consistent assignment: try the next frame
-            return None
-        return self._choose_orientation(order)
+        return self._first_frame_points(frame.image)
 
-    def _choose_orientation(self, order) -> np.ndarray:
-        """Of the pattern's two 180°-symmetric orderings, the one whose PnP pose agrees with the prior."""
-        best, best_score = None, -math.inf
-        for pts in (order.points, order.alternative):
-            if pts is None:
-                continue
+    def _first_frame_points(self, image) -> np.ndarray | None:
+        """The landmarks of a frame without a prediction, or None (try the next frame).
+
+        All blobs of the frame, the pattern's association on their undistorted positions (a homography
+        holds there), then the one of its two 180°-symmetric orderings the prior supports. One landmark
+        may be missing (``order_two_rectangles``' default): the arm or the tool often hides one at
+        start-up, and the arm does not move before the estimator has initialised, so waiting for all
+        eight could wait forever; the missing landmark is tracked as soon as it shows."""
+        blobs = self.detector.detect_blobs(image)
+        if len(blobs) < 4:
+            return None
+        try:
+            order = order_two_rectangles(self.ekf.camera.undistort_points(blobs.points))
+        except ValueError:  # too few or too many blobs, or no consistent assignment
+            return None
+        return self._choose_orientation(_rows(blobs.points, order.index), _rows(blobs.points, order.alternative_index))
+
+    def _choose_orientation(self, *candidates: np.ndarray) -> np.ndarray | None:
+        """Of the pattern's two 180°-symmetric orderings, the one whose PnP pose is nearer the prior.
+
+        Nearer, never "near enough": the prior is the cell's nominal layout (in the simulation the
+        scenario's ``rpy_deg``), which may turn the object by any angle about its normal (90°, 180°, …);
+        the two candidates differ by 180° about the normal, so the true one is the nearer whenever the
+        prior is within 90° of the truth about the normal, and no pose the configuration describes is
+        refused."""
+        best, best_angle = None, math.inf
+        for pts in candidates:
             try:
-                self.ekf.initialize_from_points(pts)
+                rms = self.ekf.initialize_from_points(pts)
             except ValueError:
                 continue
-            score = float(np.trace(self.prior_R.T @ self.ekf.R))
-            if score > best_score:
-                best, best_score = pts, score
+            if not rms <= self.max_init_rms_px:
+                continue  # no rigid pose explains these points: a wrong association, wait for the next frame
+            c = 0.5 * (float(np.trace(self.prior_R.T @ self.ekf.R)) - 1.0)
+            angle = math.acos(min(1.0, max(-1.0, c)))
+            if angle < best_angle:
+                best, best_angle = pts, angle
         self.ekf.initialized = False
         return best
 
