@@ -483,3 +483,15 @@ def test_bad_parameters_raise():
         order_two_rectangles(pts, max_residual_px=0.0)
     with pytest.raises(ValueError, match="image"):
         to_gray(np.zeros((10, 10), dtype=bool))
+
+
+def test_first_frame_benchmark_scene_is_the_issue_7_case():
+    # the benchmark's frame: a dark surround encloses the plate, the tool's sphere is a ninth blob
+    from pbvic.vision.bench import bench_first_frame, first_frame_scene
+
+    img, truth = first_frame_scene()
+    assert img[0, 0] < 20 and np.median(img) < 20  # the surround is darker than the dots' surface
+    r = bench_first_frame(reps=3, warmup=1)  # no timing assertions: shared machine
+    assert r["blobs"] == 9 and r["found"] == 8 and r["p50"] >= r["detect_p50"] > 0.0
+    with pytest.raises(ValueError, match="reps"):
+        bench_first_frame(reps=0)

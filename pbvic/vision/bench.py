@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from pbvic.vision.landmarks import LandmarkDetector
+from pbvic.vision.landmarks import LandmarkDetector, order_two_rectangles
 
-__all__ = ["render_disks", "paper_pattern_pixels", "bench_landmarks"]
+__all__ = ["render_disks", "paper_pattern_pixels", "bench_landmarks", "bench_first_frame", "first_frame_scene"]
 
 
 def render_disks(
@@ -120,6 +120,60 @@ def bench_landmarks(reps: int = 2000, warmup: int = 100, seed: int = 0) -> dict:
         "mean_err_px": float(np.nanmean(err)),
         "max_err_px": float(np.nanmax(err)),
         "found": out.n_found,
+    }
+
+
+def first_frame_scene(seed: int = 0):
+    """A 640×480 first frame as the rendered camera shows it: the 8 dots on a lit plate that a dark
+    background encloses (the dots are holes of a hole), the tool's sphere as a ninth dark disk between
+    the rectangles. Returns ``(image, true centres 8×2)``."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    truth = paper_pattern_pixels(shift_px=(0.37, -0.21))
+    sphere = truth.mean(axis=0) + np.array([2.0, -20.0])
+    img = render_disks(centres=np.r_[np.c_[truth, np.full(8, 10.0)], [[*sphere, 9.0]]], rng=rng)
+    c = truth.mean(axis=0)
+    plate = cv2.convexHull(truth.astype(np.float32)).reshape(-1, 2)
+    plate = c + (plate - c) * 1.4
+    mask = np.zeros(img.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(plate).astype(np.int32)], 1)
+    img[mask == 0] = 12
+    return img, truth
+
+
+def bench_first_frame(reps: int = 300, warmup: int = 20, seed: int = 0) -> dict:
+    """The first-frame path on :func:`first_frame_scene`: full-frame detection (``detect_blobs``) and
+    the pattern's association (``order_two_rectangles``). Returns ``{"p50", "p99"}`` of the whole path
+    [ms], ``detect_p50`` / ``detect_p99`` of the detection alone, and the blobs and landmarks found."""
+    if reps < 1 or warmup < 0:
+        raise ValueError(f"reps >= 1 and warmup >= 0 expected, got {reps}, {warmup}")
+    img, truth = first_frame_scene(seed)
+    det = LandmarkDetector()
+    for _ in range(warmup):
+        order_two_rectangles(det.detect_blobs(img).points)
+    t_det = np.empty(reps)
+    t_all = np.empty(reps)
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for i in range(reps):
+            t0 = time.perf_counter_ns()
+            blobs = det.detect_blobs(img)
+            t1 = time.perf_counter_ns()
+            order = order_two_rectangles(blobs.points)
+            t_all[i] = time.perf_counter_ns() - t0
+            t_det[i] = t1 - t0
+    finally:
+        if gc_was:
+            gc.enable()
+    return {
+        "p50": float(np.percentile(t_all, 50) / 1e6),
+        "p99": float(np.percentile(t_all, 99) / 1e6),
+        "detect_p50": float(np.percentile(t_det, 50) / 1e6),
+        "detect_p99": float(np.percentile(t_det, 99) / 1e6),
+        "blobs": len(blobs),
+        "found": order.n_found,
     }
 
 

@@ -594,12 +594,23 @@ def order_two_rectangles(points, model_xy=None, max_points: int = 12, min_points
 
 def _corner_sets(model: np.ndarray, min_points: int) -> np.ndarray:
     """Model indices (C×4, counter-clockwise in (x, y)) of the 4 hull corners of the model and of every
-    subset that keeps ≥ ``min_points`` points and whose hull has 4 corners."""
+    subset that keeps ≥ ``min_points`` points and whose hull has 4 corners (cached per model)."""
+    key = (model.tobytes(), model.shape, int(min_points))
+    hit = _CORNER_SETS.get(key)
+    if hit is None:
+        hit = _CORNER_SETS[key] = _compute_corner_sets(model, int(min_points))
+    return hit
+
+
+_CORNER_SETS: dict = {}
+
+
+def _compute_corner_sets(model: np.ndarray, min_points: int) -> np.ndarray:
     n = len(model)
     sets: dict = {}
     for k in range(n - min_points + 1):
         for gone in itertools.combinations(range(n), k):
-            keep = np.setdiff1d(np.arange(n), gone)
+            keep = np.array([i for i in range(n) if i not in gone], dtype=int)
             hull = cv2.convexHull(model[keep].astype(np.float32), returnPoints=False, clockwise=False).ravel()
             if len(hull) != 4:
                 if k == 0:
