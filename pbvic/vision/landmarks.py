@@ -352,7 +352,7 @@ class LandmarkDetector:
         max_len = int(8.0 * math.sqrt(math.pi * hi))
         ellip = p.min_ellipticity * 16.0 * math.pi * math.pi
         ratio2 = p.min_axis_ratio * p.min_axis_ratio
-        for c, parent in zip(contours, hier[0, :, 3]):
+        for c, parent in zip(contours, hier[0, :, 3].tolist()):
             n = len(c)
             if parent >= 0 or n < min_len or n > max_len:
                 continue  # a hole's boundary (the blobs inside a hole are top-level contours), or no dot
@@ -362,9 +362,9 @@ class LandmarkDetector:
                 continue
             # moments of the blob's pixels, not of the contour polygon (which runs through boundary pixel
             # centres and degenerates for a dot seen obliquely, 3 pixels high)
-            mask = np.zeros((h, w), np.uint8)
-            cv2.drawContours(mask, (c,), 0, 1, cv2.FILLED, offset=(-x, -y))
-            m = cv2.moments(mask, binaryImage=True)
+            box = np.zeros((h, w), np.uint8)
+            cv2.drawContours(box, (c,), 0, 1, cv2.FILLED, offset=(-x, -y))
+            m = cv2.moments(box, binaryImage=True)
             a = m["m00"]
             if a < lo or a > hi:
                 continue
@@ -381,8 +381,8 @@ class LandmarkDetector:
             x0 = m["m10"] / a + x + ox
             y0 = m["m01"] / a + y + oy
             # the mask must hold the whole dot, also an oblique one: its semi-major axis (2σ of a uniform
-            # ellipse along it) plus half a pixel for the threshold's edge
-            r_major = 2.0 * math.sqrt((half_tr + disc) / a) + 0.5
+            # ellipse along it; the half-level blob has the dot's own size)
+            r_major = 2.0 * math.sqrt((half_tr + disc) / a)
             res = self._refiner.refine(gray, x0, y0, r_major)
             if res is None:
                 continue
@@ -431,7 +431,7 @@ class LandmarkDetector:
                 continue  # prediction (far) outside the image
             win = gray[y0:y1, x0:x1]
             dark = cv2.minMaxLoc(win)[0]
-            light = _median(win.ravel())
+            light = _median(win[::2, ::2].ravel())  # the surface's level: every 4th pixel tells it as well
             if light - dark < self.params.min_contrast:
                 continue
             _, binary = cv2.threshold(win, 0.5 * (light + dark), 1, cv2.THRESH_BINARY_INV)
