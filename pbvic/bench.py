@@ -20,7 +20,7 @@ BENCHMARKS = [
     ("control_step_us", "pbvic.control.bench", "bench_control_step", {"reps": 5000}, {"reps": 300}),
     (None, "pbvic.estimation.bench", "bench_ekf_step", {"reps": 2000}, {"reps": 200}),
     ("landmarks_640x480_ms", "pbvic.vision.bench", "bench_landmarks", {"reps": 2000}, {"reps": 100}),
-    ("landmarks_first_frame_640x480_ms", "pbvic.vision.bench", "bench_first_frame", {"reps": 300}, {"reps": 20}),
+    ("landmarks_first_frame_640x480_ms", "pbvic.vision.bench", "bench_first_frame", {"reps": 2000}, {"reps": 20}),
     (None, "pbvic.bench", "bench_sim", {}, {"quick": True}),
     ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
     (None, "drivers.bench_frames", "bench_frames", {"seconds": 2.0}, {"seconds": 0.5}),

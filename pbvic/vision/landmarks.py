@@ -10,7 +10,8 @@ Pipeline (DESIGN.md "MuJoCo facts"; MATH.md §2.1, §2.4):
    dominated by the background's own spread (an illumination gradient, the arm) and its threshold lands
    inside the background histogram. The half level puts the binary edge on the 50 % coverage line of the
    anti-aliased rim, so the blob area tracks the true disk area whatever the contrast. Full-frame mode uses
-   a per-pixel light level (max-filtered 1/8 downsample), ROI mode the median of each window.
+   a per-pixel light level (max-filtered 1/8 downsample), ROI mode the median of each window (of every
+   4th pixel: as good a surface level, at a quarter of the cost).
 2. **Blobs**: the outer boundary of every dark region at any nesting level (``RETR_CCOMP``'s top level:
    a dot on a bright plate that a dark background encloses lies in a hole of the background, which
    "external contours only" never returned), with **area** bounds and two affine-invariant shape tests on
@@ -700,13 +701,14 @@ def _refit(model, pts, Hn, p_c, p_s, m_c, m_s, max_residual_px):
     Tm = np.array([[1.0 / m_s, 0.0, -m_c[0] / m_s], [0.0, 1.0 / m_s, -m_c[1] / m_s], [0.0, 0.0, 1.0]])
     Tp_inv = np.array([[p_s, 0.0, p_c[0]], [0.0, p_s, p_c[1]], [0.0, 0.0, 1.0]])
     H = Tp_inv @ Hn @ Tm
-    idx = None
+    matched = None
     for _ in range(4):
         pred = _apply_h(H, model)
-        new_idx, _ = match_to_predictions(pts, pred, 0.15 * _min_spacing(pred))
-        if idx is not None and np.array_equal(new_idx, idx):
-            break
-        idx = new_idx
+        new_match, _ = match_to_predictions(pts, pred, 0.15 * _min_spacing(pred))
+        if matched is not None and np.array_equal(new_match, matched):
+            break  # the refitted homography matches the same blobs: idx is final
+        matched = new_match
+        idx = new_match.copy()
         while np.count_nonzero(idx >= 0) >= 4:
             ok = np.flatnonzero(idx >= 0)
             Hf, _ = cv2.findHomography(model[ok], pts[idx[ok]], 0)
