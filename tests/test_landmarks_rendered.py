@@ -241,3 +241,29 @@ def test_the_estimator_starts_on_a_plate_the_configuration_turns(rpy_deg):
     finally:
         for dev in (arm, ft, cam):
             dev.close()
+
+
+def test_orientation_choice_uses_the_prior_and_refuses_what_no_rigid_pose_explains():
+    # without rendering: exact projections of a plate turned by 0…270° about its normal and tilted
+    sc = Scene(Backdrop(), 0)
+    try:
+        for yaw in (0.0, 90.0, 180.0, 270.0):
+            sc.pose(12.0, -8.0, yaw)
+            _, _, R_true = sc.world.object_pose()
+            uv = sc.true.project_true(sc.faces() - sc.top * R_true[:, 2])  # the landmarks' own centres
+            task = _estimation_task(sc, R_true)
+            chosen = task._choose_orientation(uv[TWIN], uv)  # the wrong twin offered first
+            np.testing.assert_array_equal(chosen, uv)
+            # a prior 10° off still picks the right one; one 180° off picks the twin, as it must
+            R_near = Rotation.from_euler("z", 10.0, degrees=True).as_matrix() @ R_true
+            np.testing.assert_array_equal(_estimation_task(sc, R_near)._choose_orientation(uv[TWIN], uv), uv)
+            R_flip = R_true @ np.diag([-1.0, -1.0, 1.0])
+            np.testing.assert_array_equal(_estimation_task(sc, R_flip)._choose_orientation(uv[TWIN], uv), uv[TWIN])
+        # a wrong association (two landmarks swapped) fits no rigid pose: refused (the frame then counts as an
+        # init failure and the next one is tried)
+        bad = uv.copy()
+        bad[[0, 5]] = bad[[5, 0]]
+        assert task._choose_orientation(bad) is None
+        assert task._choose_orientation(bad, uv) is uv
+    finally:
+        sc.close()
