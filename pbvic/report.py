@@ -13,7 +13,7 @@ import numpy as np
 
 from pbvic.spatial import quat_angle, quat_conj, quat_mul
 
-__all__ = ["RunLog", "summarise", "plot_force_moment", "plot_estimate_errors"]
+__all__ = ["RunLog", "summarise", "judge_stability", "contact_losses", "plot_force_moment", "plot_estimate_errors"]
 
 
 @dataclass
@@ -107,6 +107,63 @@ def summarise(log: RunLog) -> dict:
         "real_time_factor": float(log.sim_time_s / log.wall_time_s) if log.wall_time_s > 0 else float("inf"),
         **log.extra,
     }
+
+
+#: the phase code of the retraction in RunLog.phase (pbvic.runtime.lockstep.PHASES)
+RETRACT_CODE = 6
+
+
+def judge_stability(log: RunLog, force_range_N: float, hold_wait_max_s: float) -> tuple[bool, str]:
+    """Measured, not assumed: bounded force, contact kept through the hold, no oscillation in the hold.
+
+    The oscillation is the peak-to-peak of the force minus its 0.2 s moving mean over the last second of
+    the hold: it sees the impedance and contact modes (several Hz) and not the slow wander that the
+    estimate's own noise puts into the force through the planner."""
+    f_exp = log.force_expected_N
+    fn = np.einsum("ij,ij->i", log.f_contact_true, log.n_true)
+    peak = float(fn.max()) if fn.size else 0.0
+    if peak > min(force_range_N, 2.5 * max(f_exp, 1.0)):
+        return False, f"peak force {peak:.1f} N exceeds min(sensor range, 2.5 × expected)"
+    log.extra["contact_losses"] = contact_losses(fn, f_exp)
+    # between touch-down and the start of the retraction: bounces of the press itself
+    retract = np.nonzero(log.phase >= RETRACT_CODE)[0]
+    log.extra["contact_losses_in_press"] = contact_losses(fn[: retract[0] if retract.size else fn.size], f_exp)
+    if log.extra.get("controller_fault"):
+        return False, f"controller fault (held the last safe command): {log.extra['controller_fault']}"
+    if log.extra.get("hold_timeout"):
+        return False, (f"the press did not reach the target and settle within hold_wait_max_s = "
+                       f"{hold_wait_max_s:g} s of the approach's nominal end")
+    t0, t1 = log.hold_window
+    w = (log.t >= t0) & (log.t <= t1)
+    if f_exp > 0 and np.any(w):
+        if fn[w].min() < 0.3 * f_exp:
+            return False, f"contact lost during the hold (min {fn[w].min():.1f} N)"
+        k = 200  # 0.2 s at 1 kHz
+        seg = fn[w]
+        if seg.size > k:
+            mean = np.convolve(seg, np.ones(k) / k, mode="valid")  # centred means where the window fits
+            osc = float(np.ptp(seg[k // 2: k // 2 + mean.size] - mean))
+        else:
+            osc = float(np.ptp(seg))
+        log.extra["hold_oscillation_pp_N"] = osc
+        if osc > 0.1 * f_exp:
+            return False, f"force oscillates {osc:.1f} N p-p in the last second of the hold (> 10 % of expected)"
+    return True, ""
+
+
+def contact_losses(fn: np.ndarray, f_exp: float) -> int:
+    """How often the tip bounced off: the force fell below 2 % of the expected force after it had been
+    above 20 %, before the retraction (counted on the whole run; the retraction ends with one loss)."""
+    hi, lo = 0.2 * f_exp, 0.02 * f_exp
+    armed, losses = False, 0
+    for above, below in zip((fn > hi).tolist(), (fn < lo).tolist()):
+        if above:
+            armed = True
+        elif below and armed:
+            losses += 1
+            armed = False
+    return losses
+
 
 
 def _pyplot():

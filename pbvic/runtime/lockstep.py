@@ -13,18 +13,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbvic.config import Scenario, expected_press_force
-from pbvic.estimation.surfaces import Plane, Sphere
-from pbvic.report import RunLog
+from pbvic.report import RETRACT_CODE, RunLog, judge_stability
 from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
 from pbvic.runtime.bus import MemoryBus
 from pbvic.runtime.links import ControlLink, EstimationLink
-from pbvic.runtime.tasks import ControlTask, EstimationTask
-from pbvic.runtime.simulation import build_world, check_scenario, estimator_camera, task_duration
-from pbvic.spatial import quat_to_rot, rpy_to_rot
+from pbvic.runtime.tasks import ControlTask, EstimationTask, StartGate
+from pbvic.runtime.simulation import (build_world, check_scenario, estimate_error, estimator_camera, task_duration,
+                                     true_normals)
+from pbvic.spatial import rpy_to_rot
 
 __all__ = ["run_experiment", "build_experiment", "Experiment", "check_scenario", "PHASES"]
 
 PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
+assert PHASES.index("retract") == RETRACT_CODE
 #: radius of the tool's sphere [m]; p_q is its centre
 TIP_RADIUS_M = SHIPPED_TOOL.tip_radius_m
 
@@ -103,8 +104,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     phase_code = {p: i for i, p in enumerate(PHASES)}
     wp = controller.wrench
     hold_start = hold_end = None
-    tared = False
-    t_settle = scn.task.settle_s
+    gate = StartGate(controller, scn.task.settle_s)
     bar = _progress(progress, n_ticks)
     wall0 = time.perf_counter()
     stable, reason = True, ""
@@ -127,16 +127,12 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             est = est_step(frame)
             if est is not None:
                 estimation_link.publish(est, estimation.last_report)
-                est_rows.append(_estimate_row(world, surface, est, t))
+                est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
             est = control_link.take_estimate()
-            if est is not None and tared and not wp.tare_pending and t >= t_settle:
-                # the planner starts once the F/T is tared and the filter has had time to converge
+            if est is not None and gate.admits(t):
                 control.estimate = est
         tick()
-        if not tared and t >= 0.1 and wp.accepted > 0:
-            # tare in free space, before the approach (DESIGN: auto-tare on activation), over 0.3 s
-            controller.tare(samples=300)
-            tared = True
+        gate.after_tick(t)
         wstep()
         phase = st.phase
         log_phase(phase_code.get(phase, 0))
@@ -171,7 +167,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     if bar is not None:
         bar.close()
     sl = slice(0, n_ticks)
-    n_true = _true_normals(world, surface, t_log[sl], p_tip_log[sl])
+    n_true = true_normals(world, surface, t_log[sl], p_tip_log[sl])
     log = RunLog(
         name=name or scn.name, scenario=scn.name, measurements=list(scn.estimator.measurements),
         contact_model=scn.estimator.contact_model, force_expected_N=_expected_force(scn),
@@ -203,7 +199,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         "commands_rejected": int(control.commands_rejected),
     }
     if stable:
-        stable, reason = _judge_stability(log, scn)
+        stable, reason = judge_stability(log, scn.ft.range_force_N, scn.task.hold_wait_max_s)
     log.stable, log.unstable_reason = stable, reason
     if recorder is not None:
         _record(recorder, topic_prefix, log, q_log[sl])
@@ -213,91 +209,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
 def _expected_force(scn: Scenario) -> float:
     """The press's steady force: the task's depth against ``K_p`` in series with the object's stiffness."""
     return expected_press_force(scn, scn.object.stiffness_N_per_m)
-
-
-def _true_normals(world, surface, t: np.ndarray, p_tip: np.ndarray) -> np.ndarray:
-    """True outward normal at the surface point under the tip, per row (objects translate, never rotate)."""
-    R = world.object_T(0.0)[:3, :3]
-    o = np.array([world.object_position(float(ti)) for ti in t]) if t.size else np.zeros((0, 3))
-    p_o = (p_tip - o) @ R  # rows of Rᵀ(p − o)
-    if isinstance(surface, Plane):
-        n_o = np.tile([0.0, 0.0, 1.0], (len(t), 1))
-    elif isinstance(surface, Sphere):
-        d = p_o - surface.center_o
-        n_o = d / np.linalg.norm(d, axis=1, keepdims=True)
-    else:
-        n_o = np.array([surface.normal(surface.project(p)) for p in p_o])
-    return n_o @ R.T
-
-
-def _estimate_row(world, surface, est, t: float):
-    """Estimate against ground truth at the frame time: offset of the estimated surface along the true
-    normal at the true surface point under the tip, and the angle between the normals there."""
-    T = world.object_T(t)
-    R, o = T[:3, :3], T[:3, 3]
-    p_tip, _ = world.tip_pose()
-    c_true = o + R @ surface.project(R.T @ (p_tip - o))
-    n_t = R @ surface.normal(R.T @ (c_true - o))
-    R_e = quat_to_rot(est.q)
-    c_in_est = R_e.T @ (c_true - est.p)
-    # the estimated surface lies −(its signed distance of c_true) along its own normal ≈ along the true one
-    offset = -surface.signed_distance(c_in_est)
-    n_e = R_e @ surface.normal(surface.project(c_in_est))
-    ang = math.acos(max(-1.0, min(1.0, float(n_e @ n_t))))
-    _, q_true, _ = world.object_pose(t)
-    return (t, est.p.copy(), est.q.copy(), o.copy(), np.array(q_true), offset, ang)
-
-
-def _judge_stability(log: RunLog, scn: Scenario) -> tuple[bool, str]:
-    """Measured, not assumed: bounded force, contact kept through the hold, no oscillation in the hold.
-
-    The oscillation is the peak-to-peak of the force minus its 0.2 s moving mean over the last second of
-    the hold: it sees the impedance and contact modes (several Hz) and not the slow wander that the
-    estimate's own noise puts into the force through the planner."""
-    f_exp = log.force_expected_N
-    fn = np.einsum("ij,ij->i", log.f_contact_true, log.n_true)
-    peak = float(fn.max()) if fn.size else 0.0
-    if peak > min(scn.ft.range_force_N, 2.5 * max(f_exp, 1.0)):
-        return False, f"peak force {peak:.1f} N exceeds min(sensor range, 2.5 × expected)"
-    log.extra["contact_losses"] = _contact_losses(fn, f_exp)
-    # between touch-down and the start of the retraction: bounces of the press itself
-    retract = np.nonzero(log.phase >= PHASES.index("retract"))[0]
-    log.extra["contact_losses_in_press"] = _contact_losses(fn[: retract[0] if retract.size else fn.size], f_exp)
-    if log.extra.get("controller_fault"):
-        return False, f"controller fault (held the last safe command): {log.extra['controller_fault']}"
-    if log.extra.get("hold_timeout"):
-        return False, (f"the press did not reach the target and settle within hold_wait_max_s = "
-                       f"{scn.task.hold_wait_max_s:g} s of the approach's nominal end")
-    t0, t1 = log.hold_window
-    w = (log.t >= t0) & (log.t <= t1)
-    if f_exp > 0 and np.any(w):
-        if fn[w].min() < 0.3 * f_exp:
-            return False, f"contact lost during the hold (min {fn[w].min():.1f} N)"
-        k = 200  # 0.2 s at 1 kHz
-        seg = fn[w]
-        if seg.size > k:
-            mean = np.convolve(seg, np.ones(k) / k, mode="valid")  # centred means where the window fits
-            osc = float(np.ptp(seg[k // 2: k // 2 + mean.size] - mean))
-        else:
-            osc = float(np.ptp(seg))
-        log.extra["hold_oscillation_pp_N"] = osc
-        if osc > 0.1 * f_exp:
-            return False, f"force oscillates {osc:.1f} N p-p in the last second of the hold (> 10 % of expected)"
-    return True, ""
-
-
-def _contact_losses(fn: np.ndarray, f_exp: float) -> int:
-    """How often the tip bounced off: the force fell below 2 % of the expected force after it had been
-    above 20 %, before the retraction (counted on the whole run; the retraction ends with one loss)."""
-    hi, lo = 0.2 * f_exp, 0.02 * f_exp
-    armed, losses = False, 0
-    for above, below in zip((fn > hi).tolist(), (fn < lo).tolist()):
-        if above:
-            armed = True
-        elif below and armed:
-            losses += 1
-            armed = False
-    return losses
 
 
 def _progress(label: str | None, total: int):

@@ -17,7 +17,8 @@ from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
 from pbvic.runtime.builder import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from pbvic.vision.camera import CameraModel
 
-__all__ = ["world_config", "build_world", "estimator_camera", "task_duration", "check_scenario", "MIN_DOT_WIDTH_PX"]
+__all__ = ["world_config", "build_world", "start_pose", "estimator_camera", "task_duration", "check_scenario",
+           "true_normals", "estimate_error", "MIN_DOT_WIDTH_PX"]
 
 #: smallest apparent width of a landmark dot that the detector can measure [px]
 MIN_DOT_WIDTH_PX = 3.0
@@ -152,3 +153,43 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
                             f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+
+
+# --- ground truth of a run ------------------------------------------------------------------------------
+def true_normals(world, surface, t: np.ndarray, p_tip: np.ndarray) -> np.ndarray:
+    """True outward normal at the surface point under the tip, per row (objects translate, never rotate);
+    ``t`` simulated times [s], ``p_tip`` the tip positions then."""
+    from pbvic.estimation.surfaces import Plane, Sphere
+
+    R = world.object_T(0.0)[:3, :3]
+    o = np.array([world.object_position(float(ti)) for ti in t]) if t.size else np.zeros((0, 3))
+    p_o = (p_tip - o) @ R  # rows of Rᵀ(p − o)
+    if isinstance(surface, Plane):
+        n_o = np.tile([0.0, 0.0, 1.0], (len(t), 1))
+    elif isinstance(surface, Sphere):
+        d = p_o - surface.center_o
+        n_o = d / np.linalg.norm(d, axis=1, keepdims=True)
+    else:
+        n_o = np.array([surface.normal(surface.project(p)) for p in p_o])
+    return n_o @ R.T
+
+
+def estimate_error(world, surface, p_est, q_est, t: float, p_tip) -> tuple:
+    """An estimate against ground truth at simulated time ``t`` with the tip at ``p_tip``: offset of the
+    estimated surface along the true normal at the true surface point under the tip, and the angle between
+    the normals there. Returns ``(t, p_est, q_est, o_true, q_true, offset [m], angle [rad])``."""
+    from pbvic.spatial import quat_to_rot
+
+    T = world.object_T(t)
+    R, o = T[:3, :3], T[:3, 3]
+    p_tip = np.asarray(p_tip, dtype=float)
+    c_true = o + R @ surface.project(R.T @ (p_tip - o))
+    n_t = R @ surface.normal(R.T @ (c_true - o))
+    R_e = quat_to_rot(q_est)
+    c_in_est = R_e.T @ (c_true - np.asarray(p_est))
+    # the estimated surface lies −(its signed distance of c_true) along its own normal ≈ along the true one
+    offset = -surface.signed_distance(c_in_est)
+    n_e = R_e @ surface.normal(surface.project(c_in_est))
+    ang = math.acos(max(-1.0, min(1.0, float(n_e @ n_t))))
+    _, q_true, _ = world.object_pose(t)
+    return (t, np.array(p_est, dtype=float), np.array(q_est, dtype=float), o.copy(), np.array(q_true), offset, ang)

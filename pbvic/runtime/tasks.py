@@ -23,7 +23,7 @@ from pbvic.runtime.history import ControlHistory
 from pbvic.types import CameraFrame, JointCommand, Status
 from pbvic.vision.landmarks import LandmarkDetector, order_two_rectangles
 
-__all__ = ["ControlTask", "EstimationTask", "ObjectEstimate"]
+__all__ = ["ControlTask", "EstimationTask", "ObjectEstimate", "StartGate"]
 
 
 class ControlTask:
@@ -211,3 +211,30 @@ class EstimationTask:
         self.seq += 1
         e = self.ekf
         return ObjectEstimate(t_ns, self.seq, Status.OK, e.o.copy(), e.q.copy(), e.pose_covariance)
+
+
+class StartGate:
+    """The start-up policy every runner follows (lockstep, real time, replay), in one place:
+
+    * tare the F/T in free space at rest — the wrench pipeline averages ``tare_samples`` readings from the
+      first tick at least ``tare_after_s`` into the run with a valid wrench (DESIGN: auto-tare on activation);
+    * hand object estimates to the planner only once the tare is done and ``settle_s`` has passed since the
+      run began (the estimator's filter has converged on the static scene).
+
+    ``t`` is the run's time [s] from its first tick (simulated or from the first arm state)."""
+
+    def __init__(self, controller: Controller, settle_s: float, tare_after_s: float = 0.1, tare_samples: int = 300):
+        self.controller = controller
+        self.settle_s = float(settle_s)
+        self.tare_after_s = float(tare_after_s)
+        self.tare_samples = int(tare_samples)
+        self.tared = False
+
+    def after_tick(self, t: float) -> None:
+        if not self.tared and t >= self.tare_after_s and self.controller.wrench.accepted > 0:
+            self.controller.tare(samples=self.tare_samples)
+            self.tared = True
+
+    def admits(self, t: float) -> bool:
+        """Whether an estimate arriving at ``t`` goes to the planner."""
+        return self.tared and not self.controller.wrench.tare_pending and t >= self.settle_s

@@ -1,0 +1,267 @@
+"""The control process: the 1 ms task on the cell's arm and F/T sensor, talking to the estimator over the bus.
+
+One Python thread does the work (DESIGN "Execution modes", issue: the arm's reply path must not wait on the
+GIL of another task): the arm's state paces the loop (a controller-clocked arm: :class:`DevicePacedLoop`;
+otherwise a :class:`PeriodicLoop` at the arm's period), each cycle takes the newest estimate, ticks the
+:class:`~pbvic.runtime.tasks.ControlTask` (controller, joint command), and hands the control stream's rows to
+the estimator in 10 ms batches. Zenoh's own threads are Rust; the subscriptions are ring channels polled
+from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
+control`` once a second; the process holds the arm if the estimate is older than ``[control]
+estimate_max_age_s`` (the controller's ``estimate_stale`` hold) and never blocks on the network.
+
+Run by the supervisor (``pbvic run``) as ``python -m pbvic.runtime.control_process --config FILE --connect
+ENDPOINT …`` with the JSON-lines protocol of :mod:`pbvic.runtime.process_io`: ``bound`` (the arm's port is
+open), then a ``go`` command with the device overrides a simulation reports (ports), ``ready``, and on a stop
+command, SIGTERM or the task's end the arm is left holding (the C4G driver leaves open mode), ``final``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pbvic.config import ConfigError
+from pbvic.config.deployment import Deployment, load_deployment
+from pbvic.control.planner import PHASES as PLANNER_PHASES
+from pbvic.interfaces import LifecycleState
+from pbvic.runtime.builder import build_control_task
+from pbvic.runtime.bus import Bus
+from pbvic.runtime.devices import build_device
+from pbvic.runtime.links import ControlLink
+from pbvic.runtime.messages import ControlStatus
+from pbvic.runtime.process_io import (CommandReader, emit, scenario_of, shape_of, stack_of, timing_message,
+                                      tool_of)
+from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
+from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
+from pbvic.runtime.tasks import StartGate
+
+__all__ = ["ControlProcess", "LOG_FIELDS", "main"]
+
+log = logging.getLogger("pbvic.control")
+
+#: columns of the per-tick log the process leaves for the run's summary and figure (control_log.npz)
+LOG_FIELDS = ("t_ns", "phase", "in_contact", "held", "hx", "hy", "hz", "fx_s", "fy_s", "fz_s", "mx_s", "my_s", "mz_s")
+_PHASE_CODE = {p: i for i, p in enumerate(("init",) + PLANNER_PHASES)}
+
+
+class ControlProcess:
+    """The control task of a deployment on ``bus``. ``overrides``: per device role, keys that replace the
+    config's (the ports a simulation reports)."""
+
+    def __init__(self, dep: Deployment, bus: Bus, duration_s: float | None = None):
+        self.dep, self.bus = dep, bus
+        self.scn = scenario_of(dep)
+        self.stack = stack_of(dep, self.scn)
+        self.duration_s = duration_s
+        self.arm = build_device("arm", dep.devices.arm)
+        self.ft = None
+        self.control = None
+        self.link = ControlLink(bus)
+        self.final: dict = {}
+        self.rows: list = []
+        self.realtime: dict = {}
+        self.end_reason = ""
+
+    # --- lifecycle ------------------------------------------------------------------------------------------
+    def bind(self) -> dict:
+        """Configure the arm (a controller-clocked arm binds its port: the controller may now call it)."""
+        self.arm.configure()
+        return {"arm_port": getattr(self.arm, "port", None)}
+
+    def activate(self, overrides: dict | None = None, timeout_s: float = 30.0) -> None:
+        """Build and start the F/T sensor (with the ``overrides`` a simulation reports), then the arm
+        (its handshake); build the controller."""
+        o = overrides or {}
+        ft_section = self.dep.devices.ft.model_copy(update=o.get("ft", {}))
+        self.ft = build_device("ft", ft_section)
+        self.ft.configure()
+        self.ft.activate()
+        self.arm.activate()
+        shape = shape_of(self.dep, self.scn)
+        self.control = build_control_task(self.arm, self.ft, self.stack, tool_of(self.dep), shape.contact_o, self.link,
+                                          model_path=self.dep.model)
+
+    # --- the loop -------------------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> dict:
+        """Run until ``stop``, the duration, the task's end (+0.5 s) or an arm fault; returns the final report."""
+        rt = self.dep.realtime
+        self.realtime = apply_realtime(RealtimeSettings(priority=rt.control_priority,
+                                                        cpus=frozenset(rt.control_cpus) if rt.control_cpus else None,
+                                                        lock_memory=rt.lock_memory, freeze_gc=rt.freeze_gc),
+                                       thread="control")
+        arm, control, link = self.arm, self.control, self.link
+        controller = control.controller
+        st, wp = controller.status, controller.wrench
+        gate = StartGate(controller, self.stack.task.settle_s)
+        status_pub = self.bus.publisher("control/status")
+        timing_pub = self.bus.publisher("timing/control")
+        every_status = Every(0.02)
+        end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
+        rows = self.rows
+        add_row = rows.append
+        phase_code = _PHASE_CODE
+        state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
+                 "estimate": None}
+        t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
+
+        def tick(t_ns: int) -> bool:
+            if state["t_first"] is None:
+                state["t_first"] = t_ns
+            t = (t_ns - state["t_first"]) * 1e-9
+            est = link.take_estimate()
+            if est is not None:
+                state["estimate"] = est
+                if gate.admits(t):
+                    control.estimate = est
+            control.tick()
+            gate.after_tick(t)
+            h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
+            add_row((t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
+                     f[0], f[1], f[2], m[0], m[1], m[2]))
+            if every_status.due(t_ns):
+                self._publish_status(status_pub, t_ns, state)
+            if stop.is_set():
+                self.end_reason = "stopped"
+                return False
+            if arm.state is LifecycleState.ERROR or getattr(arm, "fault", None) is not None:
+                self.end_reason = f"arm: {arm.error or arm.fault}"
+                return False
+            if t_wall_end is not None and time.monotonic_ns() >= t_wall_end:
+                self.end_reason = "duration"
+                return False
+            if state["t_end"] is None and st.phase in end_phases:
+                state["t_end"] = t_ns + 500_000_000
+            if state["t_end"] is not None and t_ns >= state["t_end"]:
+                self.end_reason = "task done"
+                return False
+            return True
+
+        def on_window(win):
+            state["timing_seq"] += 1
+            try:
+                timing_pub.put(timing_message("control", win, state["timing_seq"]).encode())
+            except ValueError:
+                pass
+
+        if getattr(arm, "clocked", False):
+            loop = DevicePacedLoop.for_arm(arm, timeout_s=0.1)
+            stats = loop.run(lambda k, s: tick(s.t_ns), stop=stop, on_window=on_window)
+            extra = {"timeouts": loop.timeouts, "restarts": loop.restarts}
+        else:
+            loop = PeriodicLoop(arm.period_s)
+            stats = loop.run(lambda k, t_dl: tick(time.monotonic_ns()), stop=stop, on_window=on_window)
+            extra = {}
+        self.final = self._final(stats, state, extra)
+        return self.final
+
+    def _publish_status(self, pub, t_ns: int, state: dict) -> None:
+        st = self.control.controller.status
+        now = time.monotonic_ns()
+        js, ws, est = self.control.last_joint, self.control.last_wrench, state["estimate"]
+        state["status_seq"] += 1
+        try:
+            msg = ControlStatus(t_ns, state["status_seq"], "running", st.phase, bool(st.in_contact), st.hold_reason,
+                                bool(st.fault), np.asarray(st.p_d, dtype=float), np.asarray(st.p_r, dtype=float),
+                                np.asarray(st.h_e, dtype=float), np.asarray(st.m_e, dtype=float),
+                                (now - js.t_ns) * 1e-6 if js is not None and js.t_ns >= 0 else -1.0,
+                                (now - ws.t_ns) * 1e-6 if ws is not None and ws.t_ns >= 0 else -1.0,
+                                (now - est.t_ns) * 1e-6 if est is not None else -1.0)
+            pub.put(msg.encode())
+        except ValueError:  # a non-finite vector after a latched fault: the status of that tick is skipped
+            state["status_failed"] += 1
+
+    def _final(self, stats: LoopStats, state: dict, extra: dict) -> dict:
+        c = self.control.controller
+        st = c.status
+        return {
+            "end_reason": self.end_reason,
+            "timing": {**stats.snapshot(), **extra},
+            "realtime": self.realtime,
+            "ticks": int(st.ticks),
+            "holds": dict(st.holds),
+            "fault": st.fault,
+            "hold_timeout": bool(c.planner.hold_timeout),
+            "hold_start_s": c.planner.t_hold_start,
+            "phase": st.phase,
+            "estimates_taken": self.link.estimates,
+            "estimate_decode_rejected": self.link.stats.total_rejected,
+            "rows_dropped": self.link.rows_dropped,
+            "commands_rejected": int(self.control.commands_rejected),
+            "status_encode_failed": state["status_failed"],
+            "arm": self.arm.stats() if hasattr(self.arm, "stats") else {},
+        }
+
+    def save_log(self, path: Path) -> None:
+        """The per-tick rows (LOG_FIELDS) for the run's summary and figure."""
+        arr = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(LOG_FIELDS)))
+        np.savez_compressed(path, rows=arr, fields=np.array(LOG_FIELDS))
+
+    def close(self) -> None:
+        """Leave the arm holding its last command (the C4G driver leaves open mode), close the sensor."""
+        for dev in (self.arm, self.ft):
+            if dev is None:
+                continue
+            try:
+                dev.close()
+            except Exception as exc:  # noqa: BLE001 - closing must not hide the run's report
+                log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.control_process")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the supervisor (repeatable)")
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--out", default=None, help="folder for control_log.npz")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="control: %(message)s")
+    commands = CommandReader()
+    stop = commands.stop
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    from pbvic.runtime.bus import ZenohBus
+
+    proc = None
+    try:
+        dep = load_deployment(a.config)
+        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote)
+        alive = bus.alive("control")
+        proc = ControlProcess(dep, bus, a.duration)
+        emit("bound", **proc.bind())
+        commands.go.wait()
+        if stop.is_set():
+            emit("final", end_reason="stopped before start")
+            return 0
+        proc.activate(commands.go_payload.get("overrides"))
+        emit("ready")
+        final = proc.run(stop)
+        if a.out:
+            proc.save_log(Path(a.out) / "control_log.npz")
+        proc.close()
+        alive.close()
+        emit("final", **final)
+        bus.close()
+        return 0 if not final.get("fault") and not final["end_reason"].startswith("arm") else 1
+    except ConfigError as exc:
+        emit("error", reason=str(exc), kind="config")
+        return 2
+    except Exception as exc:  # noqa: BLE001 - reported to the supervisor, the arm left holding
+        log.exception("control process failed")
+        emit("error", reason=f"{type(exc).__name__}: {exc}")
+        return 1
+    finally:
+        if proc is not None:
+            proc.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""What the runtime processes share: the JSON-lines protocol with the supervisor, timing messages, the
+deployment's stack for a simulation, and the cell's tool, object and camera from a deployment config.
+
+A child process (``python -m pbvic.runtime.control_process`` …) prints one JSON object per line on stdout —
+``{"event": "bound" | "ready" | "final" | "error", …}`` — and reads commands the same way on stdin
+(``{"cmd": "go", …}``, ``{"cmd": "stop"}``; end of stdin is a stop). Its logging goes to stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pbvic.config import ConfigError, Scenario, load_scenario
+from pbvic.config.deployment import Deployment
+from pbvic.runtime.builder import ObjectShape, ToolSpec, object_shape
+from pbvic.runtime.messages import Timing
+
+__all__ = ["emit", "CommandReader", "timing_message", "stack_of", "scenario_of", "tool_of", "shape_of",
+           "prior_R_of", "camera_of"]
+
+_emit_lock = threading.Lock()
+
+
+def emit(event: str, **fields) -> None:
+    """One JSON line on stdout for the supervisor."""
+    line = json.dumps({"event": event, **fields}, default=_plain)
+    with _emit_lock:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+
+def _plain(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return str(v)
+
+
+class CommandReader:
+    """Reads the supervisor's command lines on stdin in a daemon thread: the newest ``go`` payload, and
+    ``stop`` (also set at end of input). The thread only blocks on stdin: it takes the GIL once per line."""
+
+    def __init__(self, stream=None):
+        self.stream = stream if stream is not None else sys.stdin
+        self.stop = threading.Event()
+        self.go = threading.Event()
+        self.go_payload: dict = {}
+        self.bad_lines = 0
+        self._thread = threading.Thread(target=self._run, name="supervisor-commands", daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        for line in self.stream:
+            try:
+                msg = json.loads(line)
+                cmd = msg.get("cmd")
+            except (ValueError, AttributeError):
+                self.bad_lines += 1
+                continue
+            if cmd == "go":
+                self.go_payload = msg
+                self.go.set()
+            elif cmd == "stop":
+                break
+            else:
+                self.bad_lines += 1
+        self.stop.set()
+        self.go.set()
+
+
+def timing_message(task: str, snap: dict, seq: int, t_ns: int | None = None) -> Timing:
+    """A Timing message from a LoopStats snapshot (``None`` percentiles before any cycle → 0)."""
+    lat, cmp = snap["lateness_us"], snap["compute_us"]
+
+    def f(v):
+        return float(v) if v is not None else 0.0
+
+    return Timing(time.monotonic_ns() if t_ns is None else t_ns, seq, task[:16], int(snap["cycles"]),
+                  int(snap["missed"]), int(snap["skipped"]), f(lat["p50"]), f(lat["p99"]), f(lat["p999"]),
+                  f(lat["max"]), f(snap["late_pct"]), f(cmp["p50"]), f(cmp["p99"]))
+
+
+# --- the cell, from a deployment -------------------------------------------------------------------------
+def scenario_of(dep: Deployment) -> Scenario | None:
+    return load_scenario(dep.simulation.scenario) if dep.simulation is not None else None
+
+
+def stack_of(dep: Deployment, scn: Scenario | None = None):
+    """The shared sections the stack is built from. A simulation deployment takes the ones its file does
+    not set from its scenario, so ``pbvic run`` and ``pbvic sim`` of one scenario run the same stack."""
+    if scn is None or dep.simulation is None:
+        return dep
+    given = dep.model_fields_set
+    update = {k: getattr(scn, k) for k in ("impedance", "task", "estimator", "control") if k not in given}
+    return dep.model_copy(update=update)
+
+
+def tool_of(dep: Deployment) -> ToolSpec:
+    t = dep.tool
+    return ToolSpec(t.mass_kg, tuple(t.com_m), t.tip_radius_m)
+
+
+def _object(dep: Deployment, scn: Scenario | None):
+    # a simulation deployment without its own [object] knows the scenario's object
+    if scn is not None and "object" not in dep.model_fields_set:
+        o = scn.object
+        return o.kind, o.radius_m, o.position_m, o.rpy_deg
+    o = dep.object
+    return o.kind, o.radius_m, o.position_m, o.rpy_deg
+
+
+def shape_of(dep: Deployment, scn: Scenario | None = None) -> ObjectShape:
+    kind, radius, _, _ = _object(dep, scn)
+    return object_shape(kind, radius)
+
+
+def prior_R_of(dep: Deployment, scn: Scenario | None = None) -> np.ndarray:
+    from pbvic.spatial import rpy_to_rot
+
+    return rpy_to_rot(np.radians(_object(dep, scn)[3]))
+
+
+def object_position_of(dep: Deployment, scn: Scenario | None = None) -> np.ndarray:
+    return np.asarray(_object(dep, scn)[2], dtype=float)
+
+
+def camera_of(dep: Deployment, scn: Scenario | None = None):
+    """The calibrated camera the estimator uses: the deployment's ``[camera]``, or for a simulation without
+    one the simulated world's camera with the scenario's calibration errors (MuJoCo is imported then)."""
+    if dep.camera is not None:
+        return dep.camera.camera_model()
+    if scn is None:
+        raise ConfigError("camera: required (the calibrated camera the estimator uses)")
+    from pbvic.runtime.simulation import build_world, estimator_camera
+
+    world, _ = build_world(scn, render=False)
+    return estimator_camera(world, scn)
+
+
+def resolve_path(p: str | Path) -> Path:
+    return Path(p).expanduser().resolve()
