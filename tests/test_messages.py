@@ -90,7 +90,34 @@ def timings(draw):
                     draw(st.floats(0, 100)), *comp)
 
 
-any_message = st.one_of(arm_states(), control_rows(), estimates(), control_statuses(), timings())
+@st.composite
+def wrench_samples(draw):
+    return m.WrenchSample(draw(stamps), draw(seqs), draw(statuses), draw(vec(3)), draw(vec(3)))
+
+
+@st.composite
+def joint_commands(draw):
+    n = draw(st.integers(1, m.MAX_JOINTS))
+    dq = draw(vec(n)) if draw(st.booleans()) else np.zeros(0)
+    return m.JointCommand(draw(stamps), draw(seqs), draw(vec(n)), dq)
+
+
+@st.composite
+def features(draw):
+    n = draw(st.integers(1, m.MAX_POINTS))
+    pts = np.array(draw(st.lists(st.lists(finite, min_size=2, max_size=2), min_size=n, max_size=n)))
+    unseen = np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n)))
+    pts[unseen] = draw(st.sampled_from([np.nan, -np.nan, float("nan")]))  # any NaN row: encoded canonical
+    return m.Features(draw(stamps), draw(seqs), draw(statuses), pts)
+
+
+@st.composite
+def sim_truths(draw):
+    return m.SimTruth(draw(stamps), draw(seqs), draw(vec(3)), draw(vec(3)), draw(quaternions()))
+
+
+any_message = st.one_of(arm_states(), control_rows(), estimates(), control_statuses(), timings(), wrench_samples(),
+                        joint_commands(), features(), sim_truths())
 
 
 def same(a, b) -> bool:
@@ -145,6 +172,16 @@ def test_sizes_and_layout():
     assert len(st_.encode()) == 152
     assert len(m.Timing(1, 2, "control", 1, 0, 0, 0, 0, 0, 0, 0, 0, 0).encode()) == 120
     assert len(m.ArmState(1, 2, Status.OK, np.zeros(6), np.zeros(6)).encode()) == 32 + 16 * 6
+    assert len(m.WrenchSample(1, 2, Status.OK, np.zeros(3), np.zeros(3)).encode()) == 80
+    assert len(m.JointCommand(1, 2, np.zeros(6)).encode()) == 32 + 16 * 6
+    assert len(m.Features(1, 2, Status.OK, np.zeros((8, 2))).encode()) == 32 + 16 * 8
+    assert len(m.SimTruth(1, 2, np.zeros(3), np.zeros(3), [1, 0, 0, 0]).encode()) == 104
+    w = m.WrenchSample(5, 6, Status.ERROR, [1, 2, 3], [4, 5, 6]).encode()
+    assert struct.unpack_from("<HHQq", w, 4) == (1, 6, 6, 5) and struct.unpack_from("<B7x6d", w, 24) == (3, 1, 2, 3, 4, 5, 6)
+    t = m.SimTruth(5, 6, [1, 2, 3], [4, 5, 6], [0, 1, 0, 0]).encode()
+    assert struct.unpack_from("<H", t, 6) == (9,) and struct.unpack_from("<10d", t, 24) == (1, 2, 3, 4, 5, 6, 0, 1, 0, 0)
+    c = m.JointCommand(5, 6, [0.5, 1.5], [1.0, 2.0]).encode()
+    assert struct.unpack_from("<H", c, 6) == (7,) and struct.unpack_from("<BB6x4d", c, 24) == (2, 1, 0.5, 1.5, 1.0, 2.0)
     b = m.Estimate(123, 7, Status.STALE, [1, 2, 3], [1, 0, 0, 0], np.eye(6), frame_seq=99).encode()
     assert b[:4] == b"PBVM" and struct.unpack_from("<HHQq", b, 4) == (1, 3, 7, 123)
     assert struct.unpack_from("<BBHIQ3d", b, 24) == (1, 0, 0, 0, 99, 1.0, 2.0, 3.0)
@@ -161,6 +198,35 @@ def test_arm_state_without_velocities():
     d = m.ArmState.decode(m.ArmState(5, 0, Status.OK, [0.1, 0.2]).encode())
     assert d.ok and d.value.dq.shape == (0,) and d.value.q.tolist() == [0.1, 0.2]
     assert not d.value.q.flags.writeable
+
+
+def test_features_not_seen_rows():
+    pts = np.array([[10.0, 20.0], [np.nan, np.nan], [-np.nan, -np.nan], [0.0, -3.5]])
+    data = m.Features(7, 41, Status.OK, pts).encode()
+    bits = np.frombuffer(data, "<u8", offset=32).reshape(4, 2)
+    assert (bits[1:3] == 0x7FF8000000000000).all()  # every not-seen row on the wire is the canonical NaN
+    v = m.Features.decode(data).value
+    assert v.seen.tolist() == [True, False, False, True] and v.points[0].tolist() == [10.0, 20.0]
+    doc = v.to_dict()
+    assert doc["points"] == [[10.0, 20.0], None, None, [0.0, -3.5]]
+    assert m.Features.from_dict(json.loads(json.dumps(doc))).encode() == data
+    frame = v.to_frame()
+    assert frame.image is None and frame.seq == 41 and frame.t_ns == 7
+    assert m.Features.from_frame(frame).encode() == data
+
+
+def test_wrench_and_command_bridges():
+    from pbvic.types import JointCommand as Cmd
+    from pbvic.types import WrenchSample as Sample
+
+    s = Sample(9, 4, Status.STALE, np.array([1.0, 2, 3]), np.array([0.1, 0.2, 0.3]))
+    back = m.WrenchSample.decode(m.WrenchSample.from_sample(s).encode()).value.to_sample()
+    assert isinstance(back, Sample) and (back.t_ns, back.seq, back.status) == (9, 4, Status.STALE)
+    assert np.array_equal(back.force, s.force) and np.array_equal(back.torque, s.torque)
+    c = Cmd(11, np.arange(6.0), np.ones(6))
+    msg = m.JointCommand.decode(m.JointCommand.from_command(c, seq=3).encode()).value
+    assert msg.seq == 3 and np.array_equal(msg.to_command().q, c.q) and np.array_equal(msg.to_command().dq, c.dq)
+    assert m.JointCommand.decode(m.JointCommand(1, 0, [0.1]).encode()).value.dq.shape == (0,)
 
 
 def test_estimate_object_estimate_bridge():
@@ -259,6 +325,11 @@ TIMING = m.Timing(10, 1, "control", 100, 1, 2, 1.0, 2.0, 3.0, 4.0, 0.5, 10.0, 20
 ROWS = m.ControlRows(10, 1, np.array([1, 2, 3]), np.zeros((3, 3)), np.ones((3, 3)), np.array([0, 1, 1], bool)).encode()
 ARM = m.ArmState(10, 1, Status.OK, np.zeros(6), np.zeros(6)).encode()
 NAN, INF = float("nan"), float("inf")
+WRENCH = m.WrenchSample(10, 1, Status.OK, [1.0, 2, 3], [0.1, 0.2, 0.3]).encode()
+CMD = m.JointCommand(10, 1, np.zeros(6), np.ones(6)).encode()
+FEAT = m.Features(10, 1, Status.OK, np.array([[1.0, 2.0], [NAN, NAN], [3.0, 4.0]])).encode()
+TRUTH = m.SimTruth(10, 1, [0, 0, -30.0], [0.86, 0, 0.3], [1.0, 0, 0, 0]).encode()
+OTHER_NAN = struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000001))[0]
 
 CASES = [
     ("type", "not bytes"),
@@ -311,6 +382,34 @@ CASES = [
     ("range", _patch(TIMING, 24, "<16s", b"con trol")),
     ("range", _patch(TIMING, 24, "<16s", b"\0control")),
     ("range", _patch(TIMING, 24, "<16s", b"\0" * 16)),
+    ("size", WRENCH[:-1]),
+    ("size", TRUTH + b"\0" * 8),
+    ("size", CMD[:-8]),
+    ("size", FEAT + b"\0" * 16),
+    ("count", _patch(CMD, 24, "<B", 0)),
+    ("count", _patch(CMD, 24, "<B", 13)),
+    ("count", _patch(FEAT, 25, "<B", 0)),
+    ("count", _patch(FEAT, 25, "<B", 65)),
+    ("reserved", _patch(WRENCH, 27, "<B", 1)),
+    ("reserved", _patch(CMD, 25, "<B", 2)),
+    ("reserved", _patch(CMD, 30, "<B", 1)),
+    ("reserved", _patch(m.JointCommand(10, 1, np.zeros(6)).encode(), 32 + 48, "<d", 1.0)),  # dq not sent, not 0
+    ("reserved", _patch(FEAT, 26, "<B", 1)),
+    ("code", _patch(WRENCH, 24, "<B", 4)),
+    ("code", _patch(FEAT, 24, "<B", 9)),
+    ("nonfinite", _patch(WRENCH, 32, "<d", NAN)),
+    ("nonfinite", _patch(WRENCH, 72, "<d", -INF)),
+    ("nonfinite", _patch(CMD, 32 + 8, "<d", NAN)),
+    ("nonfinite", _patch(CMD, 32 + 48, "<d", INF)),
+    ("nonfinite", _patch(FEAT, 32, "<d", NAN)),  # one NaN in a seen row
+    ("nonfinite", _patch(FEAT, 32 + 16 + 8, "<d", 5.0)),  # one number in a not-seen row
+    ("nonfinite", _patch(FEAT, 32 + 32, "<d", INF)),
+    ("nonfinite", _patch(FEAT, 32 + 16, "<2d", OTHER_NAN, OTHER_NAN)),  # a NaN that is not the not-seen one
+    ("nonfinite", _patch(FEAT, 32 + 16, "<2d", -NAN, -NAN)),
+    ("nonfinite", _patch(TRUTH, 24, "<d", NAN)),
+    ("nonfinite", _patch(TRUTH, 72, "<d", INF)),
+    ("quaternion", _patch(TRUTH, 72, "<d", 0.9)),
+    ("msgtype", _patch(TRUTH, 6, "<H", 10)),
 ]
 
 
@@ -362,6 +461,21 @@ def test_quaternion_tolerance():
     (lambda: m.Timing(0, 0, "a-task-name-too-long", 1, 0, 0, 0, 0, 0, 0, 0, 0, 0), "Timing.task"),
     (lambda: m.Timing(0, 0, "ctl", 1, 0, 0, 2, 1, 3, 4, 0, 0, 0), "Timing.lateness"),
     (lambda: m.Timing(0, 0, "ctl", -1, 0, 0, 0, 0, 0, 0, 0, 0, 0), "Timing.cycles"),
+    (lambda: m.WrenchSample(0, 0, Status.OK, [0, 0], [0, 0, 0]), "WrenchSample.force"),
+    (lambda: m.WrenchSample(0, 0, Status.OK, [0, 0, 0], [0, NAN, 0]), "WrenchSample.torque"),
+    (lambda: m.WrenchSample(0, 0, 7, [0, 0, 0], [0, 0, 0]), "WrenchSample.status"),
+    (lambda: m.WrenchSample(-5, 0, Status.OK, [0, 0, 0], [0, 0, 0]), "WrenchSample.t_ns"),
+    (lambda: m.JointCommand(0, 0, np.zeros(0)), "JointCommand.q"),
+    (lambda: m.JointCommand(0, 0, np.zeros(6), np.zeros(3)), "JointCommand.dq"),
+    (lambda: m.JointCommand(0, 0, [0, INF]), "JointCommand.q"),
+    (lambda: m.Features(0, 0, Status.OK, np.zeros((65, 2))), "Features.points"),
+    (lambda: m.Features(0, 0, Status.OK, np.zeros((0, 2))), "Features.points"),
+    (lambda: m.Features(0, 0, Status.OK, np.zeros((8, 3))), "Features.points"),
+    (lambda: m.Features(0, 0, Status.OK, [[1.0, NAN]]), "Features.points"),
+    (lambda: m.Features(0, 0, Status.OK, [[1.0, INF]]), "Features.points"),
+    (lambda: m.SimTruth(0, 0, [0, 0, 0], [0, 0, 0], [1.0, 0, 0, 0.1]), "SimTruth.q_obj"),
+    (lambda: m.SimTruth(0, 0, [0, 0, NAN], [0, 0, 0], [1.0, 0, 0, 0]), "SimTruth.f_contact"),
+    (lambda: m.SimTruth(0, 0, [0, 0, 0], [0, 0], [1.0, 0, 0, 0]), "SimTruth.p_obj"),
 ])
 def test_encoder_errors_name_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

@@ -1,4 +1,5 @@
-"""Versioned binary messages of the runtime bus (arm state, control rows, estimate, control status, timing).
+"""Versioned binary messages of the runtime bus (arm state, control rows, estimate, control status, timing,
+raw wrench, joint command, image features, simulation truth).
 
 Every message is a 24-byte common header followed by a fixed little-endian body of its type. All floats
 are IEEE-754 float64 (a decoded value is bit-identical to the encoded one: replays stay exact), SI units,
@@ -7,7 +8,8 @@ quaternions ``[w, x, y, z]``, ``t_ns`` monotonic-clock nanoseconds (>= 0)::
     off size field     type  meaning
       0   4  magic     4s    b"PBVM"
       4   2  version   u16   layout version of this type (1 for every type here)
-      6   2  type      u16   1 ArmState, 2 ControlRows, 3 Estimate, 4 ControlStatus, 5 Timing
+      6   2  type      u16   1 ArmState, 2 ControlRows, 3 Estimate, 4 ControlStatus, 5 Timing, 6 WrenchSample,
+                             7 JointCommand, 8 Features, 9 SimTruth (append-only: a code's meaning never changes)
       8   8  seq       u64   publisher's message counter (monotonic per key; receivers count gaps as drops)
      16   8  t_ns      i64   the message's stamp (per type below), >= 0
      24   .. body
@@ -37,6 +39,24 @@ Bodies (offsets from the start of the message)::
     Timing (120 bytes): one task's loop statistics (~1 Hz)
      24 16s task (ASCII [A-Za-z0-9_.-], NUL-padded)  40 u64 cycles  48 u64 missed  56 u64 skipped
      64 f64 lateness_us p50, p99, p999, max (ordered)  96 f64 late_pct (0..100)  104 f64 compute_us p50, p99 (>= 0)
+
+    WrenchSample (80 bytes): one raw F/T sample in the sensor frame, as the driver gave it (not tared)
+     24 u8 status  25 7 bytes 0  32 f64 force[3] [N]  56 f64 torque[3] [N·m]
+                                                   t_ns: the sample's time; seq: the sensor's sample counter
+
+    JointCommand (32 + 16 n bytes): the joint set-point sent to the arm
+     24 u8 n_joints 1..12  25 u8 flags (bit 0: dq sent)  26 6 bytes 0
+     32 f64 q[n] [rad]   32+8n f64 dq[n] [rad/s] (zeros when not sent)             t_ns: when it was computed
+
+    Features (32 + 16 n bytes): the landmark points of one camera frame (smart camera, feature-level sim)
+     24 u8 status  25 u8 n_points 1..64  26 6 bytes 0
+     32 f64 points[n][2] [px], one row per landmark of the model; a row of two NaN = not seen. NaN is allowed
+     there and only there, and only as the canonical quiet NaN 0x7FF8000000000000 (JSON: null)
+                                                   t_ns: the frame's exposure time; seq: the frame's number
+
+    SimTruth (104 bytes): ground truth, only in simulation
+     24 f64 f_contact[3] [N] (environment on the tip, base frame)  48 f64 p_obj[3] [m]  72 f64 q_obj[4] (unit
+     within 1e-6)                                                  t_ns: the simulated time of the sample
 
 The code tables (LIFECYCLES, PHASES, HOLD_REASONS) are append-only: a code's meaning never changes.
 
@@ -70,6 +90,8 @@ __all__ = [
     "HOLD_REASONS",
     "MAX_JOINTS",
     "MAX_ROWS",
+    "MAX_POINTS",
+    "NOT_SEEN",
     "QUAT_TOL",
     "Header",
     "Decoded",
@@ -79,6 +101,10 @@ __all__ = [
     "Estimate",
     "ControlStatus",
     "Timing",
+    "WrenchSample",
+    "JointCommand",
+    "Features",
+    "SimTruth",
     "MESSAGE_TYPES",
     "RowBatch",
     "peek_header",
@@ -93,6 +119,7 @@ HEADER_SIZE = HEADER.size
 assert HEADER_SIZE == 24
 MAX_JOINTS = 12
 MAX_ROWS = 256
+MAX_POINTS = 64
 QUAT_TOL = 1e-6  # | |q| - 1 | a decoder accepts
 COV_SYM_TOL = 1e-9  # |P - Pᵀ| <= tol · (1 + max |P|)
 _U64_MAX = (1 << 64) - 1
@@ -105,11 +132,11 @@ REASONS = (
     "version",  # a layout version this decoder does not know
     "msgtype",  # unknown type, or not the type this decoder reads
     "size",  # length inconsistent with the type (and its count)
-    "count",  # n_joints / n_rows outside its range
+    "count",  # n_joints / n_rows / n_points outside its range
     "reserved",  # a reserved byte or flag bit is not 0, or a bool byte is not 0/1
     "code",  # unknown status / lifecycle / phase / hold-reason code, or held inconsistent with its reason
     "timestamp",  # negative t_ns, or row times not strictly increasing
-    "nonfinite",  # NaN or inf in a float field
+    "nonfinite",  # NaN or inf in a float field (Features: a NaN other than a canonical not-seen row)
     "quaternion",  # not unit within QUAT_TOL
     "covariance",  # not symmetric, or a negative variance
     "range",  # a value outside its documented range (ages, percent, percentile order, task name)
@@ -760,7 +787,284 @@ class Timing(_Message):
                    *(d[k] for k in _TIMING_FLOATS))
 
 
-MESSAGE_TYPES: dict[int, type] = {c.TYPE: c for c in (ArmState, ControlRows, Estimate, ControlStatus, Timing)}
+_WRENCH = struct.Struct("<B7x6d")
+assert _WRENCH.size == 56
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class WrenchSample(_Message):
+    """Raw F/T sample in the sensor frame as the driver gave it (bias not removed, tool weight included)."""
+
+    TYPE: ClassVar[int] = 6
+    _T_DOC: ClassVar[str] = "time of the F/T sample [ns, monotonic]"
+    t_ns: int
+    seq: int  # the sensor's own sample counter
+    status: Status
+    force: np.ndarray  # (3,) [N]
+    torque: np.ndarray  # (3,) [N·m]
+
+    def _validated(self) -> "WrenchSample":
+        return WrenchSample(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
+                            _ro(_vec(self.force, 3, "force")), _ro(_vec(self.torque, 3, "torque")))
+
+    def _body(self) -> bytes:
+        return _WRENCH.pack(int(self.status), *self.force.tolist(), *self.torque.tolist())
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "WrenchSample":
+        if len(buf) != HEADER_SIZE + _WRENCH.size:
+            raise _Reject("size", "body", "not the WrenchSample size")
+        status = buf[HEADER_SIZE]
+        _reserved(*buf[HEADER_SIZE + 1: HEADER_SIZE + 8])
+        f = _f64(buf, HEADER_SIZE + 8, 6)
+        return cls(t_ns, seq, _status(status), f[0:3], f[3:6])
+
+    @classmethod
+    def from_sample(cls, s) -> "WrenchSample":
+        """From a :class:`pbvic.types.WrenchSample` (a driver's reading)."""
+        return cls(s.t_ns, s.seq, s.status, s.force, s.torque)
+
+    def to_sample(self):
+        from pbvic.types import WrenchSample as Sample
+
+        return Sample(self.t_ns, self.seq, self.status, self.force, self.torque)
+
+    @classmethod
+    def _props(cls) -> dict:
+        return {"status": {"type": "string", "enum": [s.name for s in Status]},
+                "force": _arr(3, "force in the sensor frame, as measured (not tared) [N]"),
+                "torque": _arr(3, "torque in the sensor frame, as measured (not tared) [N·m]")}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
+                "force": np.asarray(self.force, float).tolist(), "torque": np.asarray(self.torque, float).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WrenchSample":
+        return cls(d["t_ns"], d["seq"], Status[d["status"]], np.asarray(d["force"], float),
+                   np.asarray(d["torque"], float))
+
+
+_CMD_HEAD = struct.Struct("<BB6x")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class JointCommand(_Message):
+    """Joint position set-point sent to the arm (and the feed-forward velocity, if the arm takes one)."""
+
+    TYPE: ClassVar[int] = 7
+    _T_DOC: ClassVar[str] = "when the command was computed [ns, monotonic]"
+    t_ns: int
+    seq: int
+    q: np.ndarray  # (n,) [rad]
+    dq: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) [rad/s]; empty: none sent
+
+    def _validated(self) -> "JointCommand":
+        try:
+            q = np.asarray(self.q, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {self.q!r}") from None
+        n = q.shape[0] if q.ndim == 1 else -1
+        if not 1 <= n <= MAX_JOINTS:
+            raise _Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
+        dq = np.zeros(0) if self.dq is None else self.dq
+        dq = _ro(_vec(dq, n, "dq")) if np.size(dq) else _ro(np.zeros(0))
+        return JointCommand(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _ro(_vec(q, n, "q")), dq)
+
+    def _body(self) -> bytes:
+        n = self.q.shape[0]
+        dq = self.dq if self.dq.size else np.zeros(n)
+        return (_CMD_HEAD.pack(n, 1 if self.dq.size else 0) + self.q.astype("<f8").tobytes()
+                + dq.astype("<f8").tobytes())
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "JointCommand":
+        if len(buf) < HEADER_SIZE + _CMD_HEAD.size:
+            raise _Reject("size", "body", "shorter than the JointCommand head")
+        n, flags = _CMD_HEAD.unpack_from(buf, HEADER_SIZE)
+        if not 1 <= n <= MAX_JOINTS:
+            raise _Reject("count", "n_joints", f"{n}")
+        if len(buf) != HEADER_SIZE + _CMD_HEAD.size + 16 * n:
+            raise _Reject("size", "body", "length does not match n_joints")
+        _reserved(flags & ~1, *buf[HEADER_SIZE + 2: HEADER_SIZE + 8])
+        off = HEADER_SIZE + _CMD_HEAD.size
+        dq = _f64(buf, off + 8 * n, n)
+        if not flags & 1:
+            if dq.any():
+                raise _Reject("reserved", "dq", "dq marked not sent but not zero")
+            dq = np.zeros(0)
+        return cls(t_ns, seq, _f64(buf, off, n), dq)
+
+    @classmethod
+    def from_command(cls, cmd, seq: int) -> "JointCommand":
+        """From a :class:`pbvic.types.JointCommand` (which has no counter: the publisher numbers them)."""
+        return cls(cmd.t_ns, seq, cmd.q, cmd.dq)
+
+    def to_command(self):
+        from pbvic.types import JointCommand as Command
+
+        return Command(self.t_ns, self.q, self.dq)
+
+    @classmethod
+    def _props(cls) -> dict:
+        return {"q": {"type": "array", "items": {"type": "number"}, "description": "joint set-point [rad]"},
+                "dq": {"type": "array", "items": {"type": "number"},
+                       "description": "feed-forward joint velocity [rad/s]; empty: none sent"}}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "q": np.asarray(self.q, float).tolist(),
+                "dq": np.asarray(self.dq, float).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "JointCommand":
+        return cls(d["t_ns"], d["seq"], np.asarray(d["q"], float), np.asarray(d["dq"], float))
+
+
+_FEAT_HEAD = struct.Struct("<BB6x")
+#: the one NaN a Features message carries for "not seen" (the default quiet NaN, sign bit clear); any
+#: other NaN pattern is rejected, so that an accepted message is canonical and its JSON form exact
+NOT_SEEN = struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000000))[0]
+_NOT_SEEN_BITS = 0x7FF8000000000000
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Features(_Message):
+    """Landmark points of one camera frame (a smart camera, or the feature-level simulated camera).
+
+    ``points`` is ``n × 2`` pixel coordinates (OpenCV convention), one row per landmark of the object's
+    model in its order; a landmark not seen is a row of two NaN. NaN is allowed there and only there: a row
+    with one NaN, an infinity, or a NaN anywhere else is rejected ("nonfinite"). On the wire a not-seen row
+    is the canonical quiet NaN (:data:`NOT_SEEN`; the encoder writes it for any NaN row); in JSON it is
+    ``null``."""
+
+    TYPE: ClassVar[int] = 8
+    _T_DOC: ClassVar[str] = "exposure time of the frame [ns, monotonic]"
+    t_ns: int
+    seq: int  # the camera frame's sequence number
+    status: Status
+    points: np.ndarray  # (n, 2) [px], NaN rows: not seen
+
+    @property
+    def seen(self) -> np.ndarray:
+        """(n,) bool: which landmarks were seen."""
+        return ~np.isnan(np.asarray(self.points)[:, 0])
+
+    def _validated(self) -> "Features":
+        try:
+            pts = np.array(self.points, dtype=np.float64)  # a copy: not-seen rows are normalised below
+        except (TypeError, ValueError):
+            raise _Reject("size", "points", f"expected an n×2 array, got {self.points!r}") from None
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise _Reject("size", "points", f"expected shape (n, 2), got {pts.shape}")
+        n = pts.shape[0]
+        if not 1 <= n <= MAX_POINTS:
+            raise _Reject("count", "points", f"expected 1..{MAX_POINTS} points, got {n}")
+        nan = np.isnan(pts)
+        if (nan[:, 0] != nan[:, 1]).any() or np.isinf(pts).any():
+            raise _Reject("nonfinite", "points", "a row is two finite numbers, or two NaN (not seen)")
+        pts[nan[:, 0]] = NOT_SEEN
+        return Features(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status), _ro(pts))
+
+    def _body(self) -> bytes:
+        return _FEAT_HEAD.pack(int(self.status), self.points.shape[0]) + self.points.astype("<f8").tobytes()
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Features":
+        if len(buf) < HEADER_SIZE + _FEAT_HEAD.size:
+            raise _Reject("size", "body", "shorter than the Features head")
+        status, n = _FEAT_HEAD.unpack_from(buf, HEADER_SIZE)
+        if not 1 <= n <= MAX_POINTS:
+            raise _Reject("count", "n_points", f"{n}")
+        if len(buf) != HEADER_SIZE + _FEAT_HEAD.size + 16 * n:
+            raise _Reject("size", "body", "length does not match n_points")
+        _reserved(*buf[HEADER_SIZE + 2: HEADER_SIZE + 8])
+        off = HEADER_SIZE + _FEAT_HEAD.size
+        bits = np.frombuffer(buf, dtype="<u8", count=2 * n, offset=off)
+        pts = _f64(buf, off, 2 * n)
+        nan = np.isnan(pts)
+        if (nan & (bits != _NOT_SEEN_BITS)).any():
+            raise _Reject("nonfinite", "points", "a NaN that is not the canonical not-seen NaN")
+        return cls(t_ns, seq, _status(status), pts.reshape(n, 2))
+
+    @classmethod
+    def from_frame(cls, frame) -> "Features":
+        """From a feature-level :class:`pbvic.types.CameraFrame` (``points`` set; its seq and exposure)."""
+        return cls(frame.t_ns, frame.seq, frame.status, frame.points)
+
+    def to_frame(self):
+        """The :class:`pbvic.types.CameraFrame` (no image) the estimator consumes."""
+        from pbvic.types import CameraFrame
+
+        return CameraFrame(self.t_ns, self.seq, self.status, None, self.points)
+
+    @classmethod
+    def _props(cls) -> dict:
+        point = {"oneOf": [_arr(2, "pixel coordinates (u, v) [px]"), {"type": "null"}]}
+        return {"status": {"type": "string", "enum": [s.name for s in Status]},
+                "points": {"type": "array", "items": point, "minItems": 1, "maxItems": MAX_POINTS,
+                           "description": "one landmark per row in the model's order [px]; null: not seen"}}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
+                "points": [None if math.isnan(u) else [u, v] for u, v in np.asarray(self.points, float).tolist()]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Features":
+        pts = np.array([[NOT_SEEN, NOT_SEEN] if p is None else p for p in d["points"]], float).reshape(-1, 2)
+        return cls(d["t_ns"], d["seq"], Status[d["status"]], pts)
+
+
+_TRUTH = struct.Struct("<10d")
+assert _TRUTH.size == 80
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SimTruth(_Message):
+    """Ground truth of a simulation: the contact force on the tool's tip and the object's true pose."""
+
+    TYPE: ClassVar[int] = 9
+    _T_DOC: ClassVar[str] = "simulated time of the truth sample [ns, the simulation's monotonic clock]"
+    t_ns: int
+    seq: int
+    f_contact: np.ndarray  # (3,) force of the environment on the tip, base frame [N]
+    p_obj: np.ndarray  # (3,) object origin, base frame [m]
+    q_obj: np.ndarray  # (4,) object orientation [w, x, y, z], unit
+
+    def _validated(self) -> "SimTruth":
+        q = _vec(self.q_obj, 4, "q_obj")
+        norm = math.sqrt(sum(x * x for x in q.tolist()))
+        if abs(norm - 1.0) > QUAT_TOL:
+            raise _Reject("quaternion", "q_obj", f"expected a unit quaternion, |q| = {norm!r}")
+        return SimTruth(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"),
+                        _ro(_vec(self.f_contact, 3, "f_contact")), _ro(_vec(self.p_obj, 3, "p_obj")), _ro(q))
+
+    def _body(self) -> bytes:
+        return _TRUTH.pack(*self.f_contact.tolist(), *self.p_obj.tolist(), *self.q_obj.tolist())
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "SimTruth":
+        if len(buf) != HEADER_SIZE + _TRUTH.size:
+            raise _Reject("size", "body", "not the SimTruth size")
+        f = _f64(buf, HEADER_SIZE, 10)
+        return cls(t_ns, seq, f[0:3], f[3:6], f[6:10])
+
+    @classmethod
+    def _props(cls) -> dict:
+        return {"f_contact": _arr(3, "force of the environment on the tip, base frame [N]"),
+                "p_obj": _arr(3, "true object origin, base frame [m]"),
+                "q_obj": _arr(4, "true object orientation, base frame [w, x, y, z]")}
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq), "t_ns": int(self.t_ns), "f_contact": np.asarray(self.f_contact, float).tolist(),
+                "p_obj": np.asarray(self.p_obj, float).tolist(), "q_obj": np.asarray(self.q_obj, float).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimTruth":
+        return cls(d["t_ns"], d["seq"], *(np.asarray(d[k], float) for k in ("f_contact", "p_obj", "q_obj")))
+
+
+MESSAGE_TYPES: dict[int, type] = {c.TYPE: c for c in (ArmState, ControlRows, Estimate, ControlStatus, Timing,
+                                                      WrenchSample, JointCommand, Features, SimTruth)}
 
 
 def decode_any(data, stats: DecodeStats | None = None) -> Decoded:
