@@ -7,6 +7,11 @@ import os
 import sys
 
 from pbvic.config import ConfigError
+from pbvic.runtime.bus import BusError
+
+
+class UsageError(Exception):
+    """A bad command-line value or input file: the message says which; exit status 2."""
 
 
 def _cmd_bench(args) -> int:
@@ -21,6 +26,77 @@ def _cmd_sim(args) -> int:
     from pbvic.sim import main as sim_main
 
     return sim_main(args)
+
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _open_bus(args):
+    """A Zenoh client of the given endpoints (the tools only listen: they declare no token, publish nothing)."""
+    from pbvic.runtime.bus import ZenohBus
+
+    try:
+        return ZenohBus(args.robot, connect=args.connect or [DEFAULT_ENDPOINT], mode="client",
+                        connect_timeout_s=3.0, allow_remote=args.allow_remote)
+    except ValueError as exc:  # a malformed or non-loopback endpoint, a bad robot name
+        raise UsageError(f"{exc}" + (" (--allow-remote)" if "not loopback" in str(exc) else "")) from None
+
+
+def _stop_on_signals():
+    """An event set by SIGINT and SIGTERM, and a function restoring the previous handlers."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    return stop, lambda: [signal.signal(s, h) for s, h in old.items()]
+
+
+def _cmd_record(args) -> int:
+    from pbvic.telemetry.record import record
+
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration: expected a positive number of seconds, got {args.duration}")
+    stop, restore = _stop_on_signals()
+    try:
+        with _open_bus(args) as bus:
+            print(f"pbvic record: recording pbvic/{bus.robot}/** from {', '.join(bus.connect)} into {args.out}"
+                  + (f" for {args.duration:g} s" if args.duration else " until SIGINT/SIGTERM"), file=sys.stderr)
+            report = record(bus, args.out, duration_s=args.duration, images=args.images, stop=stop,
+                            metadata={"endpoints": ",".join(bus.connect)})
+    finally:
+        restore()
+    print(report.text(), file=sys.stderr)
+    return 0
+
+
+def _cmd_monitor(args) -> int:
+    from pbvic.telemetry.monitor import run_monitor
+
+    if not args.window > 0:
+        raise UsageError(f"--window: expected a positive number of seconds, got {args.window}")
+    stop, restore = _stop_on_signals()
+    try:
+        with _open_bus(args) as bus:
+            return run_monitor(bus, once=args.once, window_s=args.window, stop=stop, source=", ".join(bus.connect))
+    finally:
+        restore()
+
+
+def _cmd_plot(args) -> int:
+    from pbvic.telemetry.plot import plot_recording
+
+    written = plot_recording(args.recording, args.out, force_expected_N=args.force_expected)
+    for p in written:
+        print(p)
+    return 0
+
+
+def _bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"zenoh endpoint of a runtime process or router (repeatable; default {DEFAULT_ENDPOINT})")
+    p.add_argument("--robot", default="robot", help="robot name: the key space pbvic/<robot>/ (default: robot)")
+    p.add_argument("--allow-remote", action="store_true", help="allow endpoints that are not loopback")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,6 +115,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--duration", type=float, default=None, help="override the simulated time of every run [s]")
     s.set_defaults(func=_cmd_sim)
+
+    r = sub.add_parser("record", help="record a robot's key space into MCAP (typed JSON schemas, for Foxglove)")
+    r.add_argument("out", metavar="OUT.mcap")
+    _bus_arguments(r)
+    r.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: at SIGINT/SIGTERM)")
+    r.add_argument("--images", action="store_true", help="record camera/frame images too (large)")
+    r.set_defaults(func=_cmd_record)
+
+    mo = sub.add_parser("monitor", help="live read-only terminal view of a running robot")
+    _bus_arguments(mo)
+    mo.add_argument("--once", action="store_true", help="print one snapshot after the collection window and exit")
+    mo.add_argument("--window", type=float, default=1.5, help="collection window of --once [s] (default 1.5)")
+    mo.set_defaults(func=_cmd_monitor)
+
+    pl = sub.add_parser("plot", help="force/moment and estimate-error figures from a recording (sim or live)")
+    pl.add_argument("recording", metavar="REC.mcap")
+    pl.add_argument("--out", default=None, help="output folder (default: beside the recording)")
+    pl.add_argument("--force-expected", type=float, default=None, metavar="N",
+                    help="expected press force [N] to draw, for a live recording that does not carry it")
+    pl.set_defaults(func=_cmd_plot)
     return p
 
 
@@ -49,6 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"pbvic: configuration error\n{exc}", file=sys.stderr)
         return 2
+    except UsageError as exc:
+        print(f"pbvic {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except BusError as exc:  # an endpoint that did not answer (named), a refused declaration
+        print(f"pbvic {args.command}: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

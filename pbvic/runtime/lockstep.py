@@ -279,16 +279,25 @@ def _progress(label: str | None, total: int):
 
 
 def _record(rec, prefix: str, log: RunLog, q: np.ndarray) -> None:
-    """The run's time series into the MCAP recording (1 kHz control rows, estimate rows)."""
+    """The run's time series into the MCAP recording (1 kHz control rows, estimate rows) and one ``run``
+    message with what a plot needs (pbvic.telemetry.topics: the typed schemas)."""
+    from pbvic.telemetry.topics import SIM_CONTROL, SIM_ESTIMATE, SIM_RUN
+
     p = prefix.rstrip("/") + "/" if prefix else ""
+    rec.write(p + "run", 0, {
+        "name": log.name, "scenario": log.scenario, "measurements": list(log.measurements),
+        "contact_model": log.contact_model, "force_expected_N": float(log.force_expected_N),
+        "hold_window_s": [float(x) for x in log.hold_window], "hold_start_s": log.extra.get("hold_start_s"),
+        "stable": bool(log.stable), "unstable_reason": log.unstable_reason,
+    }, schema=SIM_RUN)
     for k in range(log.t.size):
         t_ns = int(round(log.t[k] * 1e9))
         rec.write(p + "control", t_ns, {
             "phase": PHASES[int(log.phase[k])], "q": q[k], "f_sensor": log.f_sensor[k], "m_sensor": log.m_sensor[k],
             "f_contact_true": log.f_contact_true[k], "n_true": log.n_true[k],
-        })
+        }, schema=SIM_CONTROL)
     for k in range(log.t_est.size):
         rec.write(p + "estimate", int(round(log.t_est[k] * 1e9)), {
             "o": log.o_est[k], "q": log.q_est[k], "o_true": log.o_true[k], "q_true": log.q_true[k],
             "offset_error_m": log.offset_err[k], "normal_error_rad": log.normal_err[k],
-        })
+        }, schema=SIM_ESTIMATE)
