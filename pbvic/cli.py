@@ -84,9 +84,12 @@ def _cmd_monitor(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from pbvic.telemetry.plot import plot_recording
+    from pbvic.telemetry.plot import RecordingError, plot_recording
 
-    written = plot_recording(args.recording, args.out, force_expected_N=args.force_expected)
+    try:
+        written = plot_recording(args.recording, args.out, force_expected_N=args.force_expected)
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
     for p in written:
         print(p)
     return 0

@@ -129,7 +129,8 @@ def plot_force_moment(log: RunLog, path, title: str | None = None) -> None:
     for i, c in enumerate("xyz"):
         ax_f.plot(log.t, f[:, i], lw=0.9, label=f"$f_{c}$")
         ax_m.plot(log.t, m[:, i], lw=0.9, label=f"$\\mu_{c}$")
-    ax_f.axhline(-log.force_expected_N, color="k", ls=":", lw=0.8, label=f"−{log.force_expected_N:.1f} N expected")
+    if math.isfinite(log.force_expected_N):  # a live recording may not know it
+        ax_f.axhline(-log.force_expected_N, color="k", ls=":", lw=0.8, label=f"−{log.force_expected_N:.1f} N expected")
     ax_f.set_ylabel("force [N]")
     ax_m.set_ylabel("moment [N·m]")
     ax_m.set_xlabel("time [s]")

@@ -127,7 +127,10 @@ class ChannelInfo:
 def recording_channels(path: str | Path) -> dict[str, ChannelInfo]:
     """Every channel of a recording, from its summary: topic -> :class:`ChannelInfo`."""
     with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
+        try:
+            summary = make_reader(f).get_summary()
+        except Exception as exc:  # noqa: BLE001 - OSError or mcap's own errors on a truncated file
+            raise ValueError(f"{path}: not a complete MCAP file (the recording was not closed?): {exc}") from None
     if summary is None:
         raise ValueError(f"{path}: no MCAP summary (the recording was not closed)")
     counts = summary.statistics.channel_message_counts if summary.statistics else {}
