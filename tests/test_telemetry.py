@@ -204,6 +204,12 @@ def test_monitor_state_shows_every_stream():
         assert needle in text, (needle, text)
     assert state.gaps["arm/state"] == 58 and state.stats["ft/wrench"].rejected == {"magic": 1, "short": 1}
     assert "2 (magic 1, short 1)" in text
+    with open(os.devnull, "w") as sink:  # a wide terminal: control and estimate side by side
+        console = Console(width=200, record=True, file=sink)
+        console.print(state.render(width=200))
+    lines = console.export_text().splitlines()
+    assert any(ln.startswith("Control ") and "Estimate" in ln for ln in lines)
+    assert any("phase" in ln and "position [m]" in ln for ln in lines)
 
 
 def test_monitor_counts_holds_and_faults():

@@ -149,7 +149,8 @@ class MonitorState:
         return sum(s.total_rejected for s in self.stats.values())
 
     # --- view -------------------------------------------------------------------------------------------
-    def render(self, now: float | None = None):
+    def render(self, now: float | None = None, width: int | None = None):
+        """The view: its sections one under the other, or in two columns on a terminal ``width`` ≥ 190."""
         from rich.console import Group
         from rich.table import Table
         from rich.text import Text
@@ -204,7 +205,7 @@ class MonitorState:
         w = self.latest.get("ft/wrench")
         if w is not None:
             ctl.add_row("F/T raw [N, N·m]", f"{_v(w.force, '+.2f')}  {_v(w.torque, '+.4f')}  {w.status.name}"
-                        "  (sensor frame, not tared)")
+                        "  (not tared)")
         parts.append(ctl)
 
         e = self.latest.get("estimator/pose")
@@ -267,7 +268,13 @@ class MonitorState:
         for t, text in list(self.events):
             errs.add_row(f"-{now - t:.1f} s", text)
         parts.append(errs)
-        return Group(*parts)
+        if width is None or width < 190:
+            return Group(*parts)
+        title, procs, ctl, est, loops, streams, errs = parts
+        grid = Table.grid(padding=(0, 4))
+        grid.add_row(ctl, est)
+        grid.add_row(Group(procs, errs), loops)
+        return Group(title, grid, streams)
 
 
 def run_monitor(bus, *, once: bool = False, window_s: float = 1.5, stop: threading.Event | None = None,
@@ -295,16 +302,16 @@ def run_monitor(bus, *, once: bool = False, window_s: float = 1.5, stop: threadi
                 pump()
                 stop.wait(0.02)
             pump()
-            console.print(state.render())
+            console.print(state.render(width=console.width))
             return 0
-        with Live(state.render(), console=console, refresh_per_second=refresh_hz, transient=False,
+        with Live(state.render(width=console.width), console=console, refresh_per_second=refresh_hz, transient=False,
                   redirect_stdout=False, redirect_stderr=False) as live:
             period = 1.0 / refresh_hz
             next_draw = 0.0
             while not stop.is_set():
                 pump()
                 if time.monotonic() >= next_draw:
-                    live.update(state.render())
+                    live.update(state.render(width=console.width))
                     next_draw = time.monotonic() + period
                 stop.wait(0.02)
         return 0

@@ -94,8 +94,8 @@ class Recorder:
         self.count += 1
 
     def add_metadata(self, name: str, values: dict) -> None:
-        """A named metadata record (string values; anything else is written as its JSON)."""
-        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(_plain(v))
+        """A named metadata record of strings: a scalar as ``str(value)``, a list or dict as its JSON."""
+        self._writer.add_metadata(name, {k: json.dumps(_plain(v)) if isinstance(v, (dict, list, tuple)) else str(v)
                                          for k, v in values.items()})
 
     @property
