@@ -75,11 +75,28 @@ def _cmd_monitor(args) -> int:
 
     if not args.window > 0:
         raise UsageError(f"--window: expected a positive number of seconds, got {args.window}")
+    if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
+        raise UsageError(f"--foxglove: expected a TCP port 0..65535 (0: any free one), got {args.foxglove}")
+    if args.foxglove is not None and not args.allow_remote and args.foxglove_host not in ("127.0.0.1", "::1", "localhost"):
+        raise UsageError(f"--foxglove-host {args.foxglove_host} is not loopback (--allow-remote)")
     stop, restore = _stop_on_signals()
+    bridge = None
     try:
         with _open_bus(args) as bus:
-            return run_monitor(bus, once=args.once, window_s=args.window, stop=stop, source=", ".join(bus.connect))
+            if args.foxglove is not None:
+                from pbvic.telemetry.foxglove_bridge import FoxgloveBridge
+
+                try:
+                    bridge = FoxgloveBridge(bus.robot, host=args.foxglove_host, port=args.foxglove)
+                except RuntimeError as exc:
+                    raise UsageError(str(exc)) from None
+                print(f"pbvic monitor: Foxglove WebSocket on ws://{args.foxglove_host}:{bridge.port}",
+                      file=sys.stderr, flush=True)
+            return run_monitor(bus, once=args.once, window_s=args.window, stop=stop, source=", ".join(bus.connect),
+                               bridge=bridge)
     finally:
+        if bridge is not None:
+            bridge.close()
         restore()
 
 
@@ -130,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_arguments(mo)
     mo.add_argument("--once", action="store_true", help="print one snapshot after the collection window and exit")
     mo.add_argument("--window", type=float, default=1.5, help="collection window of --once [s] (default 1.5)")
+    mo.add_argument("--foxglove", type=int, default=None, metavar="PORT",
+                    help="also serve the live data to Foxglove over WebSocket on PORT (needs foxglove-sdk)")
+    mo.add_argument("--foxglove-host", default="127.0.0.1", help="address of the Foxglove server (default 127.0.0.1)")
     mo.set_defaults(func=_cmd_monitor)
 
     pl = sub.add_parser("plot", help="force/moment and estimate-error figures from a recording (sim or live)")

@@ -225,6 +225,58 @@ def test_monitor_counts_holds_and_faults():
     assert "estimate_stale ×2" in text and "controller fault" in text and "held shutdown fault YES" in text
 
 
+def test_monitor_serves_foxglove_over_websocket():
+    """A Foxglove client (the WebSocket protocol, subprotocol foxglove.sdk.v1) sees one channel per key with
+    its schema, the frame transforms and the image channel, and receives the monitor's messages."""
+    import asyncio
+    import struct
+
+    import websockets
+
+    from pbvic.telemetry.foxglove_bridge import FoxgloveBridge
+
+    bridge = FoxgloveBridge("r1", port=0)
+    state = MonitorState("r1", bridge=bridge)
+    try:
+        for key in ALL_KEYS:
+            state.ingest(key, live.message(key, 0, 10**9).encode())
+        est = live.message("estimator/pose", 5, 2_000_000_123)
+
+        async def client():
+            async with websockets.connect(f"ws://127.0.0.1:{bridge.port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+                channels = {}
+                while len(channels) < len(ALL_KEYS) + 2:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+                    if msg["op"] == "advertise":
+                        channels.update({c["topic"]: c for c in msg["channels"]})
+                pose = channels["/pbvic/r1/estimator/pose"]
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": pose["id"]}]}))
+                for _ in range(200):  # until the subscription is in place: then a message arrives
+                    await asyncio.sleep(0.01)
+                    state.ingest("estimator/pose", est.encode())
+                    try:
+                        data = await asyncio.wait_for(ws.recv(), 0.05)
+                    except asyncio.TimeoutError:
+                        continue
+                    if isinstance(data, bytes):
+                        return channels, data
+                raise AssertionError("no message on the subscription")
+
+        channels, data = asyncio.run(client())
+    finally:
+        bridge.close()
+    for key, cls in BUS_KEYS.items():
+        c = channels[f"/pbvic/r1/{key}"]
+        assert c["schemaName"] == f"pbvic.{cls.__name__}" and c["encoding"] == "json"
+        assert json.loads(c["schema"]) == json.loads(json.dumps(cls.json_schema()))
+    assert channels["/pbvic/r1/tf"]["schemaName"] == "foxglove.FrameTransform"
+    assert channels["/pbvic/r1/camera/image"]["schemaName"] == "foxglove.RawImage"
+    op, sub_id, log_time = struct.unpack_from("<BIQ", data)
+    assert (op, sub_id, log_time) == (1, 7, est.t_ns)
+    assert json.loads(data[13:]) == json.loads(json.dumps(est.to_dict()))
+    assert state.bridge_errors == 0 and bridge.logged > len(ALL_KEYS)
+
+
 # --- plot, in process ---------------------------------------------------------------------------------------------
 def test_tare_uses_the_first_free_samples():
     t = np.arange(0, 2, 0.01)
@@ -351,6 +403,10 @@ def test_record_and_monitor_usage_errors_exit_2(tmp_path, capsys):
     assert "bad zenoh endpoint 'nonsense'" in capsys.readouterr().err
     assert cli.main(["monitor", "--robot", "a/b", "--once"]) == 2
     assert "robot name" in capsys.readouterr().err
+    assert cli.main(["monitor", "--once", "--foxglove", "70000"]) == 2
+    assert "--foxglove: expected a TCP port" in capsys.readouterr().err
+    assert cli.main(["monitor", "--once", "--foxglove", "0", "--foxglove-host", "0.0.0.0"]) == 2
+    assert "not loopback" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("command", ["record", "monitor"])
@@ -369,13 +425,15 @@ def test_monitor_session_shows_live_values():
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     pub = publisher(ep, "--malformed", "--images", seconds=6.0)
     try:
-        code, out, err = finish(pbvic("monitor", "--once", "--window", "3", "--connect", ep, "--robot", "live"), 60)
+        code, out, err = finish(pbvic("monitor", "--once", "--window", "3", "--connect", ep, "--robot", "live",
+                                      "--foxglove", "0"), 60)
     finally:
         pub.kill()
         pub.communicate()
     assert code == 0, err
     text = flat(out)
-    for needle in ("robot live", "control up", "estimation up", "phase hold", "contact yes",
+    assert "Foxglove WebSocket on ws://127.0.0.1:" in err
+    for needle in ("robot live", "Foxglove ws://127.0.0.1:", "control up", "estimation up", "phase hold", "contact yes",
                    "|f| = 30.00 N", "F/T raw", "-27.50]", "position [m] [+0.8600, +0.0000, +0.3005]",
                    "σ [mm] [1.00, 2.00, 3.00]", "error vs truth 0.50 mm", "7 of 8 seen", "32×24",
                    "control/status ControlStatus", "ft/wrench: rejected (magic)", "40/300/800/1200"):

@@ -54,8 +54,10 @@ def _ago(dt: float | None) -> str:
 class MonitorState:
     """What the monitor knows of robot ``robot``. ``ingest`` from one thread; ``alive_changed`` from any."""
 
-    def __init__(self, robot: str, source: str = "", clock=time.monotonic):
+    def __init__(self, robot: str, source: str = "", clock=time.monotonic, bridge=None):
         self.robot, self.source, self.clock = robot, source, clock
+        self.bridge = bridge  # a FoxgloveBridge fed with every decoded message (optional)
+        self.bridge_errors = 0
         self.started = clock()
         self.latest: dict[str, object] = {}
         self.last_rx: dict[str, float] = {}
@@ -83,6 +85,7 @@ class MonitorState:
         stats = self.stats.setdefault(key, DecodeStats())
         if key == IMAGE_KEY or payload[:4] == b"PBVF":
             self._frame(key, payload, stats)
+            self._forward("log_frame", payload)
             return
         d = decode_any(payload)
         want = BUS_KEYS.get(key)
@@ -101,6 +104,15 @@ class MonitorState:
         self.latest[key] = d.value
         if key == "control/status":
             self._status(d.value)
+        self._forward("log", key, d.value)
+
+    def _forward(self, method: str, *args) -> None:
+        if self.bridge is None:
+            return
+        try:
+            getattr(self.bridge, method)(*args)
+        except Exception:  # noqa: BLE001 - a viewer's trouble never stops the monitor
+            self.bridge_errors += 1
 
     def _frame(self, key: str, payload: bytes, stats: DecodeStats) -> None:
         try:
@@ -174,8 +186,9 @@ class MonitorState:
             t.add_row = lambda *cells: add(*(Text(c) if isinstance(c, str) else c for c in cells))
             return t
 
+        fox = f" · Foxglove ws://{self.bridge.host}:{self.bridge.port}" if self.bridge is not None else ""
         parts = [Text(f"pbvic monitor · robot {self.robot}" + (f" · {self.source}" if self.source else "")
-                      + f" · {now - self.started:.1f} s · read-only", style="bold")]
+                      + f" · {now - self.started:.1f} s · read-only{fox}", style="bold")]
 
         procs = kv("Processes")
         with self._lock:
@@ -265,6 +278,8 @@ class MonitorState:
         errs.add_row("holds", ", ".join(f"{r} ×{n}" for r, n in self.holds.most_common()) or "none")
         errs.add_row("faults", str(self.faults))
         errs.add_row("decode failures", str(self.decode_failures))
+        if self.bridge_errors:
+            errs.add_row("Foxglove errors", str(self.bridge_errors))
         for t, text in list(self.events):
             errs.add_row(f"-{now - t:.1f} s", text)
         parts.append(errs)
@@ -278,8 +293,9 @@ class MonitorState:
 
 
 def run_monitor(bus, *, once: bool = False, window_s: float = 1.5, stop: threading.Event | None = None,
-                source: str = "", refresh_hz: float = 4.0, console=None) -> int:
-    """Show ``bus``'s robot live until ``stop`` is set, or (``once``) print one snapshot after ``window_s``."""
+                source: str = "", refresh_hz: float = 4.0, console=None, bridge=None) -> int:
+    """Show ``bus``'s robot live until ``stop`` is set, or (``once``) print one snapshot after ``window_s``.
+    ``bridge``: a :class:`pbvic.telemetry.foxglove_bridge.FoxgloveBridge` to serve the same data to."""
     from rich.console import Console
     from rich.live import Live
 
@@ -287,7 +303,7 @@ def run_monitor(bus, *, once: bool = False, window_s: float = 1.5, stop: threadi
     console = console or Console()
     if not console.is_terminal and console.width < 120:
         console = Console(width=140, file=console.file)  # a pipe: wide enough not to wrap the tables
-    state = MonitorState(bus.robot, source)
+    state = MonitorState(bus.robot, source, bridge=bridge)
     q = bus.queue("**", 8192)
     watch = bus.on_alive("**", state.alive_changed)
     try:

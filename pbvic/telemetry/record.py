@@ -25,7 +25,7 @@ from pathlib import Path
 
 from pbvic.runtime.messages import MESSAGE_TYPES, Decoded, DecodeStats, decode_any
 from pbvic.telemetry.recording import Recorder
-from pbvic.telemetry.topics import BUS_KEYS, IMAGE_KEY, RAW_IMAGE, bus_topic
+from pbvic.telemetry.topics import BUS_KEYS, IMAGE_ENCODINGS, IMAGE_KEY, RAW_IMAGE, bus_topic
 
 __all__ = ["ALIVE_SCHEMA", "BusRecorder", "RecordReport", "record"]
 
@@ -37,8 +37,6 @@ ALIVE_SCHEMA = {
     "required": ["name", "alive"],
 }
 _SCHEMAS = {code: cls.json_schema() for code, cls in MESSAGE_TYPES.items()}
-#: frames_codec (channels, dtype code) -> Foxglove RawImage encoding
-_IMAGE_ENCODINGS = {(1, 1): "mono8", (3, 1): "bgr8", (4, 1): "bgra8", (1, 2): "mono16", (1, 3): "32FC1"}
 
 _FRAME_MAGIC = b"PBVF"  # drivers/frames_codec.MAGIC: told apart without importing drivers
 
@@ -144,7 +142,7 @@ class BusRecorder:
         encoding = code = None
         if d.ok:
             code = frames_codec.HEADER.unpack_from(payload, 0)[8]
-            encoding = _IMAGE_ENCODINGS.get((d.channels, code))
+            encoding = IMAGE_ENCODINGS.get((d.channels, code))
             if encoding is None:  # a layout Foxglove's RawImage does not name
                 d = Decoded(False, "encoding")
         self._stats(key).record(d)

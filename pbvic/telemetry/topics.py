@@ -13,7 +13,7 @@ from __future__ import annotations
 from pbvic.runtime import messages as m
 
 __all__ = ["BUS_KEYS", "bus_topic", "split_bus_topic", "SIM_CONTROL", "SIM_ESTIMATE", "SIM_RUN", "RAW_IMAGE",
-           "IMAGE_KEY"]
+           "IMAGE_KEY", "IMAGE_ENCODINGS"]
 
 #: the runtime's key space (relative to ``pbvic/<robot>/``) and the message type on each key
 BUS_KEYS: dict[str, type] = {
@@ -30,6 +30,8 @@ BUS_KEYS: dict[str, type] = {
 }
 #: camera images (drivers/frames_codec.py layout): large, recorded only on request
 IMAGE_KEY = "camera/frame"
+#: frames_codec (channels, dtype code) -> Foxglove RawImage encoding (other layouts are not recorded)
+IMAGE_ENCODINGS = {(1, 1): "mono8", (3, 1): "bgr8", (4, 1): "bgra8", (1, 2): "mono16", (1, 3): "32FC1"}
 
 
 def bus_topic(robot: str, key: str) -> str:
