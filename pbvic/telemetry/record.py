@@ -2,8 +2,8 @@
 
 :class:`BusRecorder` turns ``(key, payload)`` pairs from the bus into recording messages: a pbvic message
 (:mod:`pbvic.runtime.messages`) becomes its ``to_dict()`` on the channel ``pbvic/<robot>/<key>`` with its
-type's JSON schema, log time its ``t_ns``, publish time the receive time (monotonic clock of the recording
-host); camera images (``camera/frame``) become ``foxglove.RawImage`` when asked for, else they are skipped
+type's JSON schema, log time its ``t_ns``, publish time the receive time (when it was drained from the
+subscription, a few ms after its arrival at most; monotonic clock of the recording host); camera images (``camera/frame``) become ``foxglove.RawImage`` when asked for, else they are skipped
 and counted. A payload that does not decode is counted per key and reason (:class:`DecodeStats`) and never
 stops the recording; so is a message of another type than its key carries (``msgtype``: the known keys'
 types are :data:`pbvic.telemetry.topics.BUS_KEYS`, another key keeps the type it carried first) and an
