@@ -77,7 +77,8 @@ def _cmd_monitor(args) -> int:
         raise UsageError(f"--window: expected a positive number of seconds, got {args.window}")
     if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
         raise UsageError(f"--foxglove: expected a TCP port 0..65535 (0: any free one), got {args.foxglove}")
-    if args.foxglove is not None and not args.allow_remote and args.foxglove_host not in ("127.0.0.1", "::1", "localhost"):
+    loopback = args.foxglove_host in ("127.0.0.1", "::1", "localhost")
+    if args.foxglove is not None and not (loopback or args.allow_remote):
         raise UsageError(f"--foxglove-host {args.foxglove_host} is not loopback (--allow-remote)")
     stop, restore = _stop_on_signals()
     bridge = None
@@ -101,8 +102,12 @@ def _cmd_monitor(args) -> int:
 
 
 def _cmd_plot(args) -> int:
+    import math
+
     from pbvic.telemetry.plot import RecordingError, plot_recording
 
+    if args.force_expected is not None and not (math.isfinite(args.force_expected) and args.force_expected > 0):
+        raise UsageError(f"--force-expected: expected a positive force in N, got {args.force_expected}")
     try:
         written = plot_recording(args.recording, args.out, force_expected_N=args.force_expected)
     except RecordingError as exc:

@@ -390,6 +390,8 @@ def test_plot_errors_exit_2(tmp_path, capsys):
         rec.write("something/else", 1, {"a": 1})
     assert cli.main(["plot", str(tmp_path / "empty.mcap")]) == 2
     assert "no run to plot" in capsys.readouterr().err
+    assert cli.main(["plot", str(tmp_path / "empty.mcap"), "--force-expected", "nan"]) == 2
+    assert "--force-expected" in capsys.readouterr().err
 
 
 def test_record_and_monitor_usage_errors_exit_2(tmp_path, capsys):
@@ -407,6 +409,18 @@ def test_record_and_monitor_usage_errors_exit_2(tmp_path, capsys):
     assert "--foxglove: expected a TCP port" in capsys.readouterr().err
     assert cli.main(["monitor", "--once", "--foxglove", "0", "--foxglove-host", "0.0.0.0"]) == 2
     assert "not loopback" in capsys.readouterr().err
+    import socket
+
+    with socket.socket() as busy:  # a port taken: the Foxglove server cannot start, said so
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+        from pbvic.runtime.bus import ZenohBus
+
+        with ZenohBus("fx", listen=[ep]):
+            port = str(busy.getsockname()[1])
+            assert cli.main(["monitor", "--once", "--connect", ep, "--robot", "fx", "--foxglove", port]) == 2
+    assert f"cannot serve Foxglove on 127.0.0.1:{port}" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("command", ["record", "monitor"])

@@ -39,7 +39,10 @@ class FoxgloveBridge:
         self._fg, self._msg = foxglove, messages
         self.robot, self.host = robot, host
         self.prefix = f"/pbvic/{robot}/"
-        self.server = foxglove.start_server(name=f"pbvic {robot}", host=host, port=port)
+        try:
+            self.server = foxglove.start_server(name=f"pbvic {robot}", host=host, port=port)
+        except Exception as exc:  # noqa: BLE001 - the SDK's error for a busy port or a bad address
+            raise RuntimeError(f"cannot serve Foxglove on {host}:{port}: {exc}") from None
         self.port = self.server.port
         self._channels: dict[str, object] = {}
         self._tf = channels.FrameTransformChannel(self.prefix + "tf")
