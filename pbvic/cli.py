@@ -124,6 +124,16 @@ def _bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-remote", action="store_true", help="allow endpoints that are not loopback")
 
 
+def _cmd_run(args) -> int:
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # a simulation deployment renders offscreen
+    from pbvic.runtime.supervisor import run_deployment
+
+    if args.duration is not None and not (args.duration > 0):
+        raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
+    return run_deployment(args.config, args.duration, args.out)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pbvic", description="Position-based visual impedance control.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -163,6 +173,14 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--force-expected", type=float, default=None, metavar="N",
                     help="expected press force [N] to draw, for a live recording that does not carry it")
     pl.set_defaults(func=_cmd_plot)
+
+
+    ru = sub.add_parser("run", help="run a deployment: the control and estimation processes (and a simulation's "
+                                   "hardware) in real time")
+    ru.add_argument("--config", required=True, metavar="FILE.toml", help="deployment config (deploy/config/)")
+    ru.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: the task's end)")
+    ru.add_argument("--out", default="out-run", help="output folder (default: out-run/)")
+    ru.set_defaults(func=_cmd_run)
     return p
 
 

@@ -257,11 +257,10 @@ class RealtimeConfig(_Strict):
 
 class SimulationConfig(_Strict):
     """A simulation deployment: the scenario (a path, relative to this file) whose world the simulation
-    hardware process runs in wall-clock time, serving the devices' protocols on loopback; device ports 0
-    are the ones it reports. ``camera_payload`` makes its camera node send images or landmark points."""
+    hardware process runs in wall-clock time, serving the devices' protocols on loopback (its camera node
+    sends what ``[devices.camera] payload`` asks for); device ports 0 are the ones it reports."""
 
     scenario: str
-    camera_payload: Literal["image", "features"] = "image"
     rt_priority: Priority = 0
 
 

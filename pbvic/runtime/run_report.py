@@ -1,0 +1,177 @@
+"""The report of a ``pbvic run``: the run's :class:`~pbvic.report.RunLog` from what the processes left —
+the control process's per-tick log (control_log.npz), the estimates seen on the bus and, in a simulation,
+the hardware's ground truth — then ``summary.json`` with ``pbvic sim``'s contract per experiment plus
+``timing`` (per task lateness, missed and skipped cycles, compute time, the real-time set-up each process got).
+
+In a simulation the force in the hold is the true contact force along the true normal (as in ``pbvic sim``);
+on a real cell it is the measured ``h_e`` along the estimated normal.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pbvic.config import expected_press_force
+from pbvic.report import RunLog, judge_stability, plot_force_moment, summarise
+from pbvic.runtime.control_process import LOG_FIELDS
+
+__all__ = ["run_log", "write_run_report"]
+
+
+def _load_rows(path: Path) -> np.ndarray:
+    if not path.is_file():
+        return np.zeros((0, len(LOG_FIELDS)))
+    with np.load(path) as z:
+        return z["rows"]
+
+
+def run_log(sup, finals: dict) -> RunLog:
+    from pbvic.runtime.process_io import scenario_of, shape_of, stack_of
+
+    dep = sup.dep
+    scn = scenario_of(dep)
+    stack = stack_of(dep, scn)
+    rows = _load_rows(sup.out / "control_log.npz")
+    col = {f: i for i, f in enumerate(LOG_FIELDS)}
+    t_ns = rows[:, col["t_ns"]].astype(np.int64) if rows.size else np.zeros(0, dtype=np.int64)
+    t0 = int(t_ns[0]) if t_ns.size else 0
+    t = (t_ns - t0) * 1e-9
+    h = rows[:, [col["hx"], col["hy"], col["hz"]]] if rows.size else np.zeros((0, 3))
+    k_e = scn.object.stiffness_N_per_m if scn is not None else dep.estimator.environment_stiffness_N_per_m
+    name = scn.name if scn is not None else dep.robot
+    log = RunLog(name=name, scenario=name, measurements=list(stack.estimator.measurements),
+                 contact_model=stack.estimator.contact_model, force_expected_N=expected_press_force(stack, k_e),
+                 t=t, phase=rows[:, col["phase"]].astype(np.int8) if rows.size else np.zeros(0, dtype=np.int8),
+                 f_sensor=rows[:, [col["fx_s"], col["fy_s"], col["fz_s"]]] if rows.size else np.zeros((0, 3)),
+                 m_sensor=rows[:, [col["mx_s"], col["my_s"], col["mz_s"]]] if rows.size else np.zeros((0, 3)))
+    truth = np.asarray(finals.get("hardware", {}).get("truth") or [], dtype=float)
+    shape = shape_of(dep, scn)
+    world = None
+    if scn is not None:
+        from pbvic.runtime.simulation import build_world
+
+        world, _ = build_world(scn, render=False)
+    if truth.size and t.size:
+        # the hardware stamps its truth on the same monotonic clock: resample onto the control ticks
+        tt = truth[:, 0].astype(np.int64)
+        log.f_contact_true = np.column_stack([np.interp(t_ns, tt, truth[:, i]) for i in (2, 3, 4)])
+        t_sim = np.interp(t_ns, tt, truth[:, 1])
+        R = world.object_T(0.0)[:3, :3]
+        if shape.surface.__class__.__name__ == "Plane":
+            log.n_true = np.tile(R[:, 2], (t.size, 1))
+        else:  # the tip's position is not logged: the sphere's normal at its top (the task presses there)
+            log.n_true = np.tile(R @ np.array([0.0, 0.0, 1.0]), (t.size, 1))
+        est_times = t_sim
+    else:
+        # a real cell: the measured force along the estimated normal
+        log.f_contact_true = h
+        n = np.tile([0.0, 0.0, 1.0], (t.size, 1))
+        if sup.estimates:
+            from pbvic.spatial import quat_to_rot
+
+            n = np.tile(quat_to_rot(sup.estimates[-1].q)[:, 2], (t.size, 1))
+        log.n_true = n
+        est_times = None
+    _estimate_rows(log, sup.estimates, t0, world, shape, est_times, t_ns)
+    hold = np.nonzero(log.phase == 5)[0]  # PHASES.index("hold")
+    if hold.size:
+        log.hold_end_t = float(t[hold[-1]])
+        log.hold_window = (max(float(t[hold[0]]), log.hold_end_t - 1.0), log.hold_end_t)
+    log.sim_time_s = float(t[-1]) if t.size else 0.0
+    log.wall_time_s = log.sim_time_s
+    c = finals.get("control", {})
+    log.extra = {"hold_start_s": float(t[hold[0]]) if hold.size else None, "hold_timeout": bool(c.get("hold_timeout")),
+                 "controller_fault": c.get("fault", ""), "controller_holds": c.get("holds", {}),
+                 "estimator": {k: finals.get("estimation", {}).get(k) for k in ("frames", "estimates", "init_failures")}}
+    log.stable, log.unstable_reason = judge_stability(log, _force_range(dep), stack.task.hold_wait_max_s)
+    if log.stable and not hold.size:
+        log.stable, log.unstable_reason = False, f"the task did not reach the hold ({c.get('end_reason', '?')})"
+    return log
+
+
+def _force_range(dep) -> float:
+    return float(getattr(dep.devices.ft, "range_force_N", 130.0))
+
+
+def _estimate_rows(log: RunLog, estimates, t0: int, world, shape, t_sim_of_ticks, t_ns_ticks) -> None:
+    if not estimates:
+        return
+    if world is None:
+        log.t_est = np.array([(e.t_ns - t0) * 1e-9 for e in estimates])
+        log.o_est = np.array([e.p for e in estimates])
+        log.q_est = np.array([e.q for e in estimates])
+        return
+    from pbvic.runtime.simulation import estimate_error
+
+    rows = []
+    for e in estimates:
+        t_sim = float(np.interp(e.t_ns, t_ns_ticks, t_sim_of_ticks)) if t_sim_of_ticks is not None else 0.0
+        T = world.object_T(t_sim)
+        p_tip = T[:3, 3] + T[:3, :3] @ shape.contact_o  # under the tool: the task's contact point
+        r = estimate_error(world, shape.surface, e.p, e.q, t_sim, p_tip)
+        rows.append(((e.t_ns - t0) * 1e-9, *r[1:]))
+    cols = list(zip(*rows))
+    log.t_est, log.o_est, log.q_est, log.o_true, log.q_true, log.offset_err, log.normal_err = (np.array(c) for c in cols)
+
+
+def _timing(finals: dict, sup) -> dict:
+    c, e = finals.get("control", {}), finals.get("estimation", {})
+    out = {"control": c.get("timing", {}), "estimation": e.get("timing", {}),
+           "fifo": {"control": c.get("realtime", {}), "estimation": e.get("realtime", {}),
+                    "hardware": finals.get("hardware", {}).get("realtime", {})},
+           "estimation_restarts": sup.estimation_restarts}
+    for task in ("control", "estimation"):
+        tm = out[task]
+        if tm.get("cycles"):
+            tm.setdefault("late_pct", None)
+    hw = finals.get("hardware", {})
+    if hw:
+        c4g = hw.get("c4g", {})
+        out["hardware"] = {k: hw.get(k) for k in ("cycles", "late_cycles", "skipped_cycles", "lateness_us", "rate_hz")}
+        out["hardware"]["replies_late_at_controller"] = c4g.get("late_replies")
+        out["hardware"]["replies_missing"] = c4g.get("missing_replies")
+    return out
+
+
+def _json_safe(v):
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def write_run_report(sup, finals: dict) -> bool:
+    """``summary.json`` and the figure into the run's folder; returns whether the run is stable."""
+    log = run_log(sup, finals)
+    entry = summarise(log)
+    entry["figure"] = "force_moment.png"
+    entry["end_reason"] = finals.get("control", {}).get("end_reason")
+    summary = {"experiments": [entry], "config": sup.config_path, "timing": _timing(finals, sup),
+               "errors": sup.errors, "processes": {k: {kk: vv for kk, vv in v.items() if kk != "truth"}
+                                                   for k, v in finals.items()}}
+    (sup.out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2))
+    if log.t.size:
+        plot_force_moment(log, sup.out / entry["figure"])
+    _print_table(entry, summary["timing"])
+    return bool(entry["stable"])
+
+
+def _print_table(e: dict, timing: dict) -> None:
+    import sys
+
+    ss = e["steady_state"]
+    c = timing.get("control", {})
+    lat = c.get("lateness_us", {}) or {}
+    print(f"{e['scenario']}: stable={e['stable']} force {ss['force_normal_N']:.2f} N (expected "
+          f"{ss['force_expected_N']:.2f}, error {ss['force_error_N']:+.2f}, p-p {ss['force_ripple_pp_N']:.2f}); "
+          f"control lateness p50/p99/max {lat.get('p50')}/{lat.get('p99')}/{lat.get('max')} µs, late "
+          f"{c.get('late_pct')} %; {e['unstable_reason']}", file=sys.stderr)
