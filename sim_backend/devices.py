@@ -367,17 +367,7 @@ class SimCamera(FrameGrabber):
             img = self._render(hidden)
             frame = CameraFrame(now, self._seq, Status.OK, image=img, points=None)
         else:
-            uv = uv_true.copy()
-            if self.cfg.pixel_noise_px > 0:
-                uv += self.cfg.pixel_noise_px * self._rng.standard_normal(uv.shape)
-            bad = ~self.camera.in_image(uv_true)
-            for i in hidden:
-                bad[i] = True
-            if self.cfg.ray_occlusion:
-                bad |= self._ray_hidden(P)
-            uv[bad] = np.nan
-            uv.setflags(write=False)
-            frame = CameraFrame(now, self._seq, Status.OK, image=None, points=uv)
+            frame = CameraFrame(now, self._seq, Status.OK, image=None, points=self.feature_points(hidden, P, uv_true))
         if self._latency_ns > 0:
             self._pending.append((now + self._latency_ns, frame))
         else:
@@ -385,6 +375,25 @@ class SimCamera(FrameGrabber):
             self._missed = False
         self.counters.extra["frames"] += 1
         self.counters.received += 1
+
+    def feature_points(self, hidden: set, P: np.ndarray | None = None, uv_true: np.ndarray | None = None) -> np.ndarray:
+        """The feature-level camera's points at the current state: the true projections plus pixel noise,
+        NaN rows for landmarks hidden, outside the image or (``ray_occlusion``) behind the arm."""
+        if P is None:
+            P = self.true_landmarks_base()
+        if uv_true is None:
+            uv_true = self.camera.project_true(P)
+        uv = uv_true.copy()
+        if self.cfg.pixel_noise_px > 0:
+            uv += self.cfg.pixel_noise_px * self._rng.standard_normal(uv.shape)
+        bad = ~self.camera.in_image(uv_true)
+        for i in hidden:
+            bad[i] = True
+        if self.cfg.ray_occlusion:
+            bad |= self._ray_hidden(P)
+        uv[bad] = np.nan
+        uv.setflags(write=False)
+        return uv
 
     def _ray_hidden(self, P: np.ndarray) -> np.ndarray:
         w = self.world

@@ -28,7 +28,8 @@
   snapshot over a pipe; the worker renders the newest snapshot (older ones are dropped and counted) and
   stamps the frame with the wall-clock time of its exposure cycle (``time.monotonic_ns``, the clock the C4G
   driver stamps its states with), so the estimator's history windows line up. ``render=False`` turns the
-  camera off (FramePublisher carries images only, no feature points).
+  camera off; ``camera_features=True`` makes it a smart camera that sends the feature-level camera's
+  landmark points (``Features`` messages on ``pbvic/<robot>/camera/features``) instead of images.
 
 Ground truth: every ``truth_period_ms`` the contact force on the tip (base frame) and the penetration depth
 are recorded with the cycle's wall-clock stamp and returned in the final report (``truth``).
@@ -186,8 +187,34 @@ class WorldC4G(C4GEmulator):
 
 
 # ------------------------------------------------------------------------------------------------ camera
-def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str) -> None:
-    """Camera process: render the newest snapshot (from ``conn``), publish it over Zenoh; status to ``out``."""
+class _FeaturePublisher:
+    """A smart camera's output: ``Features`` messages over Zenoh, listening on ``endpoint``."""
+
+    def __init__(self, robot: str, endpoint: str, connect: tuple = ()):
+        from pbvic.runtime.bus import ZenohBus
+
+        self.bus = ZenohBus(robot, listen=[endpoint], connect=list(connect))
+        self._pub = self.bus.publisher("camera/features", realtime=True, express=True)
+        self.shm_active, self.shm_reason = False, "features"
+        self.stats = {"published": 0}
+
+    def publish(self, points, t_ns: int, seq: int) -> bool:
+        from pbvic.runtime.messages import Features
+        from pbvic.types import Status
+
+        self._pub.put(Features(int(t_ns), int(seq), Status.OK, np.asarray(points, dtype=float)).encode())
+        self.stats["published"] += 1
+        return True
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, features: bool = False,
+                   connect: tuple = ()) -> None:
+    """Camera process: render the newest snapshot (from ``conn``), publish it over Zenoh; status to ``out``.
+    ``features``: a smart camera instead — the feature-level camera's landmark points (true projections plus
+    pixel noise, occlusions applied) as ``Features`` messages on ``pbvic/<robot>/camera/features``."""
     try:
         os.nice(5)
     except OSError:
@@ -205,8 +232,11 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str) -> N
         world = SimWorld(world_cfg)
         world.reset(np.asarray(q_home))
         cam = SimCamera(world, world_cfg.cam)
-        cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
-        pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint]))
+        if features:
+            pub = _FeaturePublisher(robot, endpoint, connect)
+        else:
+            cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
+            pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint], connect=list(connect)))
         m, d = world.m, world.d
         nq = m.nq
         out.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason}))
@@ -234,7 +264,8 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str) -> N
                 continue
             mujoco.mj_kinematics(m, d)
             t0 = time.perf_counter()
-            img = cam._render(cam.hidden_landmarks(t_sim) if world_cfg.cam.occlusions else set())
+            hidden = cam.hidden_landmarks(t_sim) if world_cfg.cam.occlusions else set()
+            img = cam.feature_points(hidden) if features else cam._render(hidden)
             dt = time.perf_counter() - t0
             stats["render_s"] += dt
             stats["render_max_s"] = max(stats["render_max_s"], dt)
@@ -266,19 +297,24 @@ class SimHardware:
     def __init__(self, c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                  robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
                  truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0, strict: bool = False,
-                 c4g_kw: dict | None = None):
+                 c4g_kw: dict | None = None, camera_features: bool = False, zenoh_connect: tuple = ()):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
         self.host = host
         self.scn = _load_scenario(scenario)
-        self.render = bool(render and self.scn.camera.render)
+        self.render = bool(render and self.scn.camera.render) and not camera_features
+        #: the camera node sends the feature-level camera's landmark points instead of images (a smart camera)
+        self.camera_features = bool(camera_features)
         self.world, self.q_home = build_world(self.scn, self.render)
         w = self.world
         self.c4g_port = int(c4g_port)
         self.seconds = float(seconds)
         self.robot = robot
         self.zenoh_port = int(zenoh_port)
+        #: Zenoh endpoints the camera node also connects to (a deployment's router: its processes then get the
+        #: frames through the router, as from a camera on the cell's network)
+        self.zenoh_connect = tuple(zenoh_connect)
         self.spin_us, self.late_threshold_us = spin_us, late_threshold_us
         # F/T reading (SimForceTorque's sign and noise model)
         ft = w.cfg.ft
@@ -360,7 +396,7 @@ class SimHardware:
                 "render": self.render, "zenoh_endpoint": None, "q_home": [float(x) for x in self.q_home],
                 "tool_mass_kg": self.world.tool_mass, "contact_stiffness": self.world.contact_stiffness,
                 "wrench_at_rest": list(self._wrench), "pid": os.getpid()}
-        if self.render:
+        if self.render or self.camera_features:
             import multiprocessing as mp
 
             from drivers.zenoh_frames import free_tcp_port
@@ -374,7 +410,8 @@ class SimHardware:
             snap_r, snap_w = ctx.Pipe(duplex=False)
             stat_r, stat_w = ctx.Pipe(duplex=False)
             self._cam_proc = ctx.Process(target=_camera_worker, args=(snap_r, stat_w, self.world.cfg,
-                                                                      list(self.q_home), ep, self.robot),
+                                                                      list(self.q_home), ep, self.robot,
+                                                                      self.camera_features, self.zenoh_connect),
                                          daemon=True, name="sim-camera")
             self._cam_proc.start()
             snap_r.close()
@@ -608,6 +645,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", help="scenario TOML (default: built-in defaults)")
     ap.add_argument("--scenario-json", help=argparse.SUPPRESS)
     ap.add_argument("--no-render", action="store_true", help="no camera")
+    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                    help="a Zenoh router the camera node also connects to (repeatable)")
+    ap.add_argument("--camera-features", action="store_true",
+                    help="the camera node sends landmark points (Features on camera/features), not images")
     ap.add_argument("--robot", default="sim")
     ap.add_argument("--spin-us", type=float, default=150.0)
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -621,7 +662,7 @@ def main(argv=None) -> int:
     scenario = json.loads(a.scenario_json) if a.scenario_json else a.scenario
     hw = SimHardware(a.c4g_port, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
                      zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority,
-                     strict=a.strict)
+                     strict=a.strict, camera_features=a.camera_features, zenoh_connect=tuple(a.zenoh_connect))
     info = hw.start()
     print(json.dumps({"event": "ready", **info}), flush=True)
     if a.stdin_control:

@@ -175,10 +175,8 @@ class Supervisor:
         return ["-m", module, "--config", self.config_path, "--connect", self.endpoint, *extra]
 
     def _start_estimation(self) -> None:
-        extra = []
-        if self.hardware is not None and self.hardware.info.get("zenoh_endpoint"):
-            extra = ["--connect", self.hardware.info["zenoh_endpoint"]]
-        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.estimation_process", *extra),
+        # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
+        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.estimation_process"),
                                        self.out / "estimation.log")
 
     def start(self) -> None:
@@ -207,7 +205,7 @@ class Supervisor:
         features = getattr(self.dep.devices.camera, "payload", "image") == "features"
         if self.dep.devices.camera.kind != "zenoh":
             raise SupervisorError("simulation: the simulated cell's camera is a Zenoh node: set devices.camera.kind = 'zenoh'")
-        extra = ["--truth"] + (["--camera-features"] if features else [])
+        extra = ["--truth", "--zenoh-connect", self.endpoint] + (["--camera-features"] if features else [])
         try:
             self.hardware = start_hardware_process(int(bound["arm_port"]), scenario=sim.scenario, seconds=seconds,
                                                    render=not features, robot=self.dep.robot,
