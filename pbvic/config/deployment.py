@@ -110,7 +110,8 @@ class C4GArmConfig(_Device):
     velocity_unit: Literal["rotations_per_sample", "rev_per_s"] = "rotations_per_sample"
     deadline_s: PositiveFloat = 0.002
     lost_after_s: PositiveFloat = 0.1
-    handshake_timeout_s: PositiveFloat = 10.0
+    # a controller that does not answer is a clear error within 5 s (the driver's own default waits 10)
+    handshake_timeout_s: PositiveFloat = 5.0
     open_mode_timeout_s: PositiveFloat = 10.0
 
 
@@ -125,7 +126,7 @@ class RSIArmConfig(_Device):
     corr_lower_deg: FiniteFloat = -10.0
     corr_upper_deg: FiniteFloat = 10.0
     lost_after_s: PositiveFloat = 0.1
-    connect_timeout_s: PositiveFloat = 10.0
+    connect_timeout_s: PositiveFloat = 5.0
 
 
 class SimArmConfig(_Device):

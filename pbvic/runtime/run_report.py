@@ -149,6 +149,10 @@ def _json_safe(v):
     return v
 
 
+#: per-process series kept out of the summary (they are in the logs or the figure)
+_LONG = ("truth", "late_reply_seqs", "event")
+
+
 def write_run_report(sup, finals: dict) -> bool:
     """``summary.json`` and the figure into the run's folder; returns whether the run is stable."""
     log = run_log(sup, finals)
@@ -156,7 +160,7 @@ def write_run_report(sup, finals: dict) -> bool:
     entry["figure"] = "force_moment.png"
     entry["end_reason"] = finals.get("control", {}).get("end_reason")
     summary = {"experiments": [entry], "config": sup.config_path, "timing": _timing(finals, sup),
-               "errors": sup.errors, "processes": {k: {kk: vv for kk, vv in v.items() if kk != "truth"}
+               "errors": sup.errors, "processes": {k: {kk: vv for kk, vv in v.items() if kk not in _LONG}
                                                    for k, v in finals.items()}}
     (sup.out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2))
     if log.t.size:

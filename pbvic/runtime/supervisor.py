@@ -111,12 +111,12 @@ class ChildProcess:
 
     def stop(self, timeout_s: float = 15.0) -> dict:
         """Ask for a clean stop and return the ``final`` report ({} if it never came)."""
-        if "final" not in self.events and self.alive:
+        if "final" not in self.events and "error" not in self.events and self.alive:
             self.send(cmd="stop")
             try:
                 self.wait_event("final", timeout_s)
-            except SupervisorError as exc:
-                log.warning("%s", exc)
+            except SupervisorError as exc:  # its log has the details
+                log.warning("%s did not stop cleanly: %s (see %s)", self.name, str(exc).splitlines()[0], self.log_path)
         self.kill(timeout_s=5.0)
         return self.events.get("final", {})
 

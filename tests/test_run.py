@@ -1,0 +1,182 @@
+"""`pbvic run` end to end on the simulated cell (sim_backend/hardware.py): the supervisor, the control
+process (real C4G Open and Net F/T drivers), the estimation process on a smart camera's landmark points, all
+talking over Zenoh on loopback; a clean stop on SIGTERM; the estimator killed in contact and restarted; a
+device that does not answer.
+
+Timing here is real on 2 shared cores: the assertions catch a broken loop, not a slow machine; the figures
+are printed and kept as test properties (the README's table is a separate, quieter run)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pbvic.config import parse_scenario  # noqa: E402
+from pbvic.report import summarise  # noqa: E402
+from pbvic.runtime.bus import ZenohBus  # noqa: E402
+from pbvic.runtime.lockstep import run_experiment  # noqa: E402
+from pbvic.runtime.messages import ControlStatus  # noqa: E402
+from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+# the shortened paper task of the closed-loop tests: 3 cm above, a 3 cm press held 2 s, no retraction
+SCENARIO = """name = "run_press"
+seed = 11
+[task]
+start_height_m = 0.03
+depth_m = 0.03
+cruise_speed_m_per_s = 0.01
+acceleration_m_per_s2 = 0.02
+hold_s = 2.0
+retract = false
+settle_s = 0.3
+[camera.calibration_error]
+translation_mm = [0.0, 0.0, -12.0]
+rotation_deg = [0.3, 0.0, 0.0]
+focal_pct = 1.0
+"""
+
+
+def _deployment(tmp: Path, payload: str = "features") -> tuple[Path, str]:
+    (tmp / "scenario.toml").write_text(SCENARIO)
+    port = free_tcp_port()
+    text = (ROOT / "deploy/config/sim-realtime-features.toml").read_text()
+    text = text.replace('scenario = "../../pbvic/scenarios/paper.toml"', 'scenario = "scenario.toml"')
+    text = text.replace('listen = ["tcp/127.0.0.1:0"]', f'listen = ["tcp/127.0.0.1:{port}"]')
+    text = text.replace('payload = "features"', f'payload = "{payload}"')
+    path = tmp / "deployment.toml"
+    path.write_text(text)
+    return path, f"tcp/127.0.0.1:{port}"
+
+
+def _run(config: Path, out: Path, duration: float, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--duration",
+                             str(duration), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def _statuses(endpoint: str, until, timeout_s: float):
+    """ControlStatus messages from the running stack until ``until(status)`` or the timeout; returns them."""
+    seen = []
+    with ZenohBus("sim", connect=[endpoint], mode="client", connect_timeout_s=10.0) as bus:
+        q = bus.queue("control/status", 4096)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for _, payload in q.drain():
+                d = ControlStatus.decode(payload)
+                if d.ok:
+                    seen.append(d.value)
+                    if until(d.value):
+                        return seen
+            time.sleep(0.02)
+    return seen
+
+
+def test_pbvic_run_presses_over_the_wire(tmp_path, record_property):
+    config, _ = _deployment(tmp_path)
+    out = tmp_path / "out"
+    p = _run(config, out, duration=40.0)
+    stdout, stderr = p.communicate(timeout=240)
+    assert p.returncode == 0, stderr[-3000:]
+    s = _summary(out)
+    (e,) = s["experiments"]
+    assert e["stable"], e["unstable_reason"]
+    ss = e["steady_state"]
+    assert abs(ss["force_error_N"]) <= 1.0, ss
+    t = s["timing"]
+    for task in ("control", "estimation"):
+        for k in ("lateness_us", "late_pct", "missed", "skipped", "compute_us"):
+            assert k in t[task], (task, k)
+    assert t["estimation"]["max_consecutive_frames_without_estimate"] <= 1
+    assert t["control"]["cycles"] > 5000 and e["estimator"]["init_failures"] == 0
+    assert s["processes"]["hardware"]["c4g"]["exit_reason"] == "exit"  # the driver left open mode cleanly
+    assert (out / "force_moment.png").stat().st_size > 10_000
+    # the same scenario in lockstep (feature-level camera, as the smart camera): the same press
+    lock = summarise(run_experiment(parse_scenario(__import__("tomllib").loads(SCENARIO)), render=False))
+    assert abs(ss["force_normal_N"] - lock["steady_state"]["force_normal_N"]) <= 1.0
+    lat = t["control"]["lateness_us"]
+    print(f"\npbvic run: force {ss['force_normal_N']:.2f} N (lockstep {lock['steady_state']['force_normal_N']:.2f}); "
+          f"control lateness p50/p99/p99.9/max {lat}, late {t['control']['late_pct']:.2f} %; "
+          f"FIFO {t['fifo']}")
+    for k in ("p50", "p99", "p999", "max"):
+        record_property(f"control_lateness_{k}_us", lat[k])
+    record_property("control_late_pct", t["control"]["late_pct"])
+
+
+def test_sigterm_stops_the_run_cleanly(tmp_path):
+    config, endpoint = _deployment(tmp_path)
+    out = tmp_path / "out"
+    p = _run(config, out, duration=120.0)
+    try:
+        seen = _statuses(endpoint, lambda st: st.phase in ("goto", "approach"), 120.0)
+        assert seen and seen[-1].phase in ("goto", "approach"), [s.phase for s in seen[-3:]]
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        _, stderr = p.communicate(timeout=60)
+        assert time.monotonic() - t0 < 45.0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    s = _summary(out)
+    assert s["processes"]["control"]["end_reason"] == "stopped"
+    assert s["processes"]["hardware"]["c4g"]["exit_reason"] == "exit"  # open mode left cleanly
+    assert "final" in (out / "control.log").read_text() or s["processes"]["control"]
+
+
+def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_path):
+    config, endpoint = _deployment(tmp_path)
+    out = tmp_path / "out"
+    p = _run(config, out, duration=60.0)
+    try:
+        before = _statuses(endpoint, lambda st: st.in_contact and st.phase in ("settle", "hold"), 150.0)
+        assert before and before[-1].in_contact, [s.phase for s in before[-3:]]
+        pids = subprocess.run(["pgrep", "-f", f"pbvic.runtime.estimation_process --config {config}"],
+                              capture_output=True, text=True).stdout.split()
+        assert len(pids) == 1, pids
+        os.kill(int(pids[0]), signal.SIGKILL)
+        after = _statuses(endpoint, lambda st: False, 6.0)
+        stderr = p.communicate(timeout=150)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    reasons = [st.hold_reason for st in after]
+    assert "estimate_stale" in reasons, reasons[:5]  # held on the stale estimate …
+    assert all(st.in_contact for st in after)  # … without leaving the surface
+    s = _summary(out)
+    assert s["timing"]["estimation_restarts"] == 1, stderr[-2000:]
+    (e,) = s["experiments"]
+    assert e["stable"], e["unstable_reason"]
+    assert abs(e["steady_state"]["force_error_N"]) <= 1.0
+
+
+def test_a_device_that_does_not_answer_is_named(tmp_path):
+    text = (ROOT / "deploy/config/robot-c4g.toml").read_text()
+    closed = free_tcp_port()
+    text = text.replace('host = "192.168.1.1"', f'host = "127.0.0.1"\nhttp_port = {closed}\nrdt_port = {closed}')
+    text = text.replace('host = "0.0.0.0"\nport = 1000', 'host = "127.0.0.1"\nport = 0')
+    text = text.replace('listen = ["tcp/0.0.0.0:7447"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')
+    text = text.replace('source = "/dev/video0"', 'source = "no-camera.mp4"')
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(text)
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(cfg), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode != 0
+    assert "netft" in r.stderr.lower() or "devices.ft" in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    print(f"\nunanswered device reported after {time.monotonic() - t0:.1f} s: {r.stderr.strip().splitlines()[-1]}")
