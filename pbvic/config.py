@@ -157,7 +157,7 @@ class ImpedanceConfig(_Strict):
     M_p: Gain = 40.0
     # The paper's D_p = 26.3 leaves the contact mode almost undamped (ζ ≈ 0.01, MATH §6.4); with the
     # simulated servo's lag (≈ 12 Hz position loop, one cycle of delay) the tool bounces at touch-down.
-    # 450 is MATH §6.4's smallest stable value for ~10 ms of loop delay; paper_damping.toml keeps 26.3.
+    # 450 holds up to 9 ms of extra loop delay (MATH §6.4: 408 needed at 9 ms, 451.6 at 10); paper_damping.toml keeps 26.3.
     D_p: Gain = 450.0
     K_p: Gain = 1020.0
     M_o: Gain = 15.0
