@@ -102,7 +102,7 @@ def test_prediction_and_F_by_finite_differences():
     assert np.linalg.norm(err - F @ d) < 1e-4 * np.linalg.norm(d)
     # covariance: P⁻ = F P Fᵀ + Q_d
     P0 = default_P0(ekf.cfg)
-    assert np.allclose(ekf.P, F @ P0 @ F.T + ekf._Qd)
+    assert np.allclose(ekf.P, F @ P0 @ F.T + ekf._Qd)  # dt = cfg.dt: the paper's Q_d, unchanged
 
 
 def _reference_update(ekf, uv_und, n_meas, p_q, surface, distort=False):

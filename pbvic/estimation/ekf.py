@@ -13,9 +13,38 @@ actually accepts 99.7 %. The default ``"tangent"`` mode expresses the innovation
 the predicted normal (2 rows, gate χ²(2, p) = 9.21 at p = 0.99), which is calibrated and one row cheaper;
 it gives the same update (the radial row of J_h is zero, MATH §3.3). ``"full"`` keeps 3 rows and 11.34.
 
+The tangent residual of a measured normal at angle α from the predicted one has length sin α: it stops
+growing at 90° and falls back to 0 at 180°, so a force direction of the wrong sign (``n_h = −n``) would pass
+the gate and push the normal the wrong way. A measured normal more than ``normal_max_angle`` (45°) away from
+the predicted one is therefore rejected before the gate (``StepReport.n_h_reversed``, counted in
+``ObjectPoseEKF.n_h_reversed``). 45° is over ten times the largest error the filter can legitimately carry (n_h
+noise 1.3°, the §5.7 prior 3°, a camera calibration error of a degree or two), and the angle up to which the
+tangent residual sin α stays within 10 % of α.
+
 More than ``max_contact_rejections`` (3) consecutive rejections of the n_h or contact row means the contact
 model is violated (sliding with friction, lost contact): both contact rows are disabled until a step comes
 without contact data (contact lost, to be re-established) or :meth:`ObjectPoseEKF.reset_contact` is called.
+
+Process noise: ``Q_d`` is given per nominal step ``cfg.dt`` (the paper's values at 38 ms) and scaled with the
+actual interval, ``(dt / cfg.dt) Q_d``: a twist random walk in continuous time (:meth:`ObjectPoseEKF.predict`).
+
+Camera-bias states (``camera_bias``, DECISION): vision sees the object only relative to the camera, the
+contact rows only the object's surface, so with a camera error the filter has directions that nothing
+observes: moving object and camera together (vision only), and, in contact, moving them together within
+the surface's plane (sliding along it, turning about its normal). An EKF keeps them unobserved only if its
+linearisation does not change them from step to step. With base-frame errors it does — the relative-pose
+Jacobian depends on the estimated camera rotation, the contact row on the estimated normal — and each
+correction of the estimate then turns information on the observed directions into false information on
+the unobserved ones (the filter was 20–40 % overconfident on the pose in contact, 2× in the plane).
+The model's error states are therefore ``ζ``, the object's pose error in the object frame, and ``η``, the
+error of the object's pose *relative to the camera* (object frame), with the camera's error their
+composition: vision rows depend on η alone, contact rows on ζ alone, and the unobserved directions are
+fixed sets of those coordinates at every estimate. ``P`` is still kept in the base-frame coordinates
+``[δo, δθ, δb, δv, δω]`` (what the rest of the stack reads), which are a linear map of ``[ζ, η]`` at the
+current estimate (:meth:`ObjectPoseEKF._chart_map`); after each correction ``P`` is re-expressed at the new
+estimate with ``ζ`` and ``η`` held fixed (:meth:`ObjectPoseEKF._chart_reset`), in place of MATH §5.5's
+optional reset. The first image's PnP sees the object through the uncalibrated camera, so its pose is
+correlated with the camera error: :meth:`ObjectPoseEKF.initialize_from_points` gives P that correlation.
 
 Typical use in the 38 ms estimation task::
 
@@ -25,7 +54,7 @@ Typical use in the 38 ms estimation task::
     ekf.predict(dt)                                           # or let step() do it
     uv_pred, S_pred, visible = ekf.predicted_points()         # to match detections to landmarks
     rep = ekf.update(points, n_h=n_h, p_q=p_q)                # n_h/p_q only in established contact
-    o, q, P = ekf.o, ekf.q, ekf.P                             # P is 12×12, pose block P[:6, :6]
+    o, q, P = ekf.o, ekf.q, ekf.pose_covariance               # P: 6×6 over [δo, δθ] (base frame)
 
 Implementation notes: the stacked rows are whitened (divided by their noise σ) so that R = I; the gain comes
 from a Cholesky solve of S against [H P, ν] (no explicit inverse); small 3-vector work is done in Python
@@ -53,6 +82,16 @@ __all__ = ["EKFConfig", "ObjectPoseEKF", "StepReport", "default_P0"]
 
 _I3 = np.eye(3)
 _I12 = np.eye(12)
+
+
+def _exp_quat(tx: float, ty: float, tz: float) -> tuple:
+    """``Exp(θ)`` as a quaternion of Python floats (w, x, y, z)."""
+    a2 = tx * tx + ty * ty + tz * tz
+    if a2 < 1e-16:
+        return 1.0 - a2 / 8.0, 0.5 * tx, 0.5 * ty, 0.5 * tz
+    a = math.sqrt(a2)
+    s = math.sin(0.5 * a) / a
+    return math.cos(0.5 * a), s * tx, s * ty, s * tz
 
 
 def _rotate_quat_in_place(x: np.ndarray, tx: float, ty: float, tz: float):
@@ -108,9 +147,9 @@ def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
 class EKFConfig:
     """Tuning of :class:`ObjectPoseEKF`. Defaults are the paper's values (MATH §9)."""
 
-    dt: float = 0.038  #: nominal step [s] (used when step() gets no dt)
-    q_vel: float = 1e-8  #: Q_d entry of δv per step [m²/s²]
-    q_omega: float = 1e-9  #: Q_d entry of δω per step [rad²/s²]
+    dt: float = 0.038  #: nominal step [s] (used when step() gets no dt); q_vel, q_omega are given per dt
+    q_vel: float = 1e-8  #: Q_d entry of δv per nominal step dt [m²/s²] (scaled with the interval, see predict)
+    q_omega: float = 1e-9  #: Q_d entry of δω per nominal step dt [rad²/s²]
     pixel_var: float = 2.5  #: Π_f per image coordinate [px²]
     normal_var: float = 5e-4  #: Π_h per component of n_h
     contact_var: float = 1e-6  #: Π_c (constraint) or Π_hq (paper) [m²]
@@ -118,6 +157,8 @@ class EKFConfig:
     tip_radius: float = 0.0  #: r_s: 0 if p_q is the contact point, the tip-sphere radius if p_q is its centre
     undistort_first: bool = True  #: undistort the measured points, then use the pure pinhole model
     normal_mode: str = "tangent"  #: "tangent" (2 rows, 2-dof gate) or "full" (3 rows, 3-dof gate)
+    #: a measured n_h further than this from the predicted normal is rejected (wrong sign; module docstring) [rad]
+    normal_max_angle: float = math.radians(45.0)
     gate_prob: float = 0.99  #: chi-square gate probability per item
     gate_contact_rows: bool = True  #: gate n_h and the contact row (False only to reproduce [P], which had no gate)
     max_contact_rejections: int = 3  #: more consecutive rejections than this disable the contact rows
@@ -159,6 +200,9 @@ class EKFConfig:
                 raise ValueError(f"EKFConfig.{name}: expected a positive finite number, got {v!r}")
         if self.normal_mode not in ("tangent", "full"):
             raise ValueError(f"EKFConfig.normal_mode: expected 'tangent' or 'full', got {self.normal_mode!r}")
+        a = self.normal_max_angle
+        if not (isinstance(a, (int, float)) and 0.0 < a <= 0.5 * math.pi):
+            raise ValueError(f"EKFConfig.normal_max_angle: expected 0 < angle ≤ π/2 [rad], got {a!r}")
         if not (0.0 < self.gate_prob < 1.0):
             raise ValueError(f"EKFConfig.gate_prob: expected 0 < p < 1, got {self.gate_prob!r}")
         if not (isinstance(self.max_contact_rejections, int) and self.max_contact_rejections >= 0):
@@ -186,6 +230,7 @@ class StepReport:
     dof: int = 0  #: rows in the joint update
     contact_model: str = "constraint"
     contact_enabled: bool = True  #: False once the contact rows are disabled (after this step)
+    n_h_reversed: bool = False  #: n_h rejected: further than normal_max_angle from the predicted normal
 
     @property
     def n_points(self) -> int:
@@ -221,6 +266,7 @@ class ObjectPoseEKF:
         self._nm = nm = 6 + nb  # error states the measurements see (pose and camera bias)
         self._n = n = 12 + nb
         self._Qd = np.diag(np.r_[np.zeros(nm), np.full(3, self.cfg.q_vel), np.full(3, self.cfg.q_omega)])
+        self._Qd_dt, self._q_dt = self._Qd, self.cfg.dt  # Q_d scaled to the last interval (predict)
         # preallocated work buffers for the stacked update (≤ 2N + 3 + 1 rows)
         mmax = 2 * self.n_landmarks + 4
         self._H = np.zeros((mmax, nm))
@@ -232,6 +278,9 @@ class ObjectPoseEKF:
         self._A = np.eye(n)
         self._I12_6 = np.ascontiguousarray(np.eye(n)[:, :nm])
         self._rhs = np.zeros((mmax, n + 1))
+        self._G = np.eye(n)  # the covariance reset of the camera-bias filter (_chart_reset)
+        self._Rc, self._oc = camera.R_base_cam.copy(), camera.p_base_cam.copy()
+        self._Sp = np.zeros((self.n_landmarks, 3, 3))
         self.b_t = np.zeros(3)  # camera position error (base frame) [m]
         self.R_b = np.eye(3)  # camera rotation error, R_cam,true = R_cam R_b
         mg = self.cfg.image_margin
@@ -246,6 +295,8 @@ class ObjectPoseEKF:
         self.initialized = False
         self._contact_enabled = True
         self._contact_reject_run = 0
+        self.n_h_reversed = 0  # n_h rejected for pointing against the predicted normal (since construction)
+        self._cos_normal_max = math.cos(self.cfg.normal_max_angle)
 
     # --- state access -----------------------------------------------------------------------------------
     @property
@@ -319,7 +370,10 @@ class ObjectPoseEKF:
             # R_b ← R_b Exp(δφ): the camera-frame point changes by S(p_c) δφ, pixels by J_pix S(p_c) δφ
             p_c = (o_eq + self.landmarks_o @ R_eq.T - oc) @ Rc
             J_pix = Jq[..., :3] @ Rc
-            J[..., 9:12] = np.cross(J_pix, p_c[:, None, :])
+            Sp = self._Sp  # S(p_c) per landmark: rows m S(p) = m × p (a batched product beats np.cross here)
+            Sp[:, 0, 1], Sp[:, 0, 2], Sp[:, 1, 2] = -p_c[:, 2], p_c[:, 1], -p_c[:, 0]
+            Sp[:, 1, 0], Sp[:, 2, 0], Sp[:, 2, 1] = p_c[:, 2], -p_c[:, 1], p_c[:, 0]
+            np.matmul(J_pix, Sp, out=J[..., 9:12])
         return uv, J, z
 
     def reset_contact(self) -> None:
@@ -358,7 +412,10 @@ class ObjectPoseEKF:
 
         A single-image planar PnP is weak along the viewing ray: at 1.2 m with 8 points and 2.5 px² it is off
         by 1–3 cm, more than §5.7's 10 mm. ``pose_cov_from_pnp=True`` replaces the pose block of P0 by the
-        PnP's own covariance ``(Jᵀ Π⁻¹ J)⁻¹`` (plus the §5.7 diagonal), which keeps the start consistent."""
+        PnP's own covariance ``(Jᵀ Π⁻¹ J)⁻¹`` (plus the §5.7 diagonal), which keeps the start consistent.
+
+        With camera-bias states (and no ``P0`` given) that pose prior is one on the pose relative to the
+        camera: P starts with the pose correlated with the camera error (:meth:`_correlate_pose_with_bias`)."""
         uv = self._check_points(points_uv)
         ok = np.isfinite(uv).all(axis=1)
         if ok.sum() < 4:
@@ -382,19 +439,50 @@ class ObjectPoseEKF:
             J2 = J.reshape(-1, 6)
             self.P[:6, :6] += np.linalg.inv(J2.T @ J2 / self.cfg.pixel_var)
             self.P = 0.5 * (self.P + self.P.T)
+        if self.nb and P0 is None:
+            self._correlate_pose_with_bias()
         proj, _ = cv2.projectPoints(obj, rvec, tvec, K, np.zeros(5))
         return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - und) ** 2, axis=1))))
 
+    def _correlate_pose_with_bias(self) -> None:
+        """Make the PnP prior what it is with camera-bias states: a prior on the pose *relative to the
+        camera*. The PnP of the first image sees the object through the model camera, so its pose error is
+        the relative-pose error ``δy`` (covariance: the pose block of P) minus what the camera's own error
+        does: ``δx = δy − B δb`` with ``B = ∂y/∂b`` at ``b = 0``, ``δo' = −δb_t + S(o − o_c) R_c δb_θ``,
+        ``δθ' = −R_c δb_θ``. Left block-diagonal, P would claim an absolute-pose prior that no
+        measurement gave, independent of the bias: the pose would come out overconfident by the bias's share."""
+        nb = self.nb
+        cam = self.camera
+        B = np.zeros((6, nb))
+        B[:3, :3] = -_I3
+        if nb == 6:
+            Rc = cam.R_base_cam
+            B[:3, 3:] = _skew(self.x[0:3] - cam.p_base_cam) @ Rc
+            B[3:, 3:] = -Rc
+        T = np.eye(self._n)
+        T[:6, 6:6 + nb] = -B
+        P = T @ self.P @ T.T
+        self.P = 0.5 * (P + P.T)
+
     # --- prediction -------------------------------------------------------------------------------------
     def predict(self, dt: float | None = None) -> None:
-        """Constant-twist prediction (MATH §5.2); ``Q_d`` is added once per call (per step)."""
+        """Constant-twist prediction over ``dt`` seconds (MATH §5.2), ``P⁻ = F P Fᵀ + (dt / cfg.dt) Q_d``.
+
+        ``Q_d`` (``q_vel``, ``q_omega``) is the paper's noise per nominal step ``cfg.dt``, so at
+        ``dt = cfg.dt`` it is added unchanged. In continuous time the twist is a random walk, ``v̇ = w_v``,
+        ``ω̇ = w_ω`` with white noise of spectral density ``q_vel / cfg.dt`` [m²/s³] and ``q_omega / cfg.dt``
+        [rad²/s³]; over an interval dt that adds ``dt · q / cfg.dt`` to the twist's covariance, whatever dt is
+        (a dropped frame doubles it). As in the paper, the share this noise leaves on the pose within the
+        interval (``(q / cfg.dt) dt³/3``) is neglected: 5·10⁻¹² m² over a 38 ms step."""
         dt = self.cfg.dt if dt is None else float(dt)
         if not (math.isfinite(dt) and dt >= 0.0):
             raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
         F = self._F
         _propagate(self.x, dt, F, self._nm)
         P = F @ self.P @ F.T
-        P += self._Qd
+        if dt != self._q_dt:
+            self._Qd_dt, self._q_dt = self._Qd * (dt / self.cfg.dt), dt
+        P += self._Qd_dt
         self.P = P
 
     # --- update -----------------------------------------------------------------------------------------
@@ -580,7 +668,14 @@ class ObjectPoseEKF:
                     thr = self._thr3
                     k = 3
                 d2s["n_h"] = dd
-                if dd <= thr or not cfg.gate_contact_rows:
+                if nm[0] * nx + nm[1] * ny + nm[2] * nz < self._cos_normal_max:
+                    # against the prediction: the tangent residual (length sin α) may still pass the gate
+                    rejected.append("n_h")
+                    rep.n_h_reversed = True
+                    self.n_h_reversed += 1
+                    any_contact_reject = True
+                    nm = None  # nor is it a normal for the paper's δ_hq
+                elif dd <= thr or not cfg.gate_contact_rows:
                     np.multiply(Hn, self._isig_n, out=H[m:m + k, :6])
                     H[m:m + k, 6:] = 0.0  # contact rows do not see the camera
                     np.multiply(nun, self._isig_n, out=nu[m:m + k])
@@ -663,14 +758,68 @@ class ObjectPoseEKF:
         Pn += K @ K.T
         Pn += Pn.T
         Pn *= 0.5
-        self.P = Pn
         dx = K @ nu
         x = self.x
-        x[0:3] += dx[0:3]
-        x[7:13] += dx[nm:nm + 6]
         if self.nb:
+            Pn = self._chart_reset(Pn, dx)
             self.b_t += dx[6:9]
             if self.nb == 6:
                 self.R_b = self.R_b @ _quat_to_rot(_quat_exp(dx[9:12]))
+        self.P = Pn
+        x[0:3] += dx[0:3]
+        x[7:13] += dx[nm:nm + 6]
         # q ← Exp(δθ) ⊗ q, normalised
         _rotate_quat_in_place(x, *dx[3:6].tolist())
+
+    def _chart_map(self) -> np.ndarray:
+        """``T`` with ``[δo, δθ, δb, δφ, δv, δω] = T [ζ, η, δv, δω]`` at the current estimate (camera-bias
+        filter; the identity without bias states). ``ζ``: object pose error in the object frame
+        (``o = ô + R̂ ζ_p``, ``R = R̂ Exp(ζ_θ)``); ``η``: error of the object relative to the camera, object
+        frame (``y = (R_ctᵀ R, R_ctᵀ(o − c))``, ``p_y = p̂_y + R̂_y η_p``, ``R_y = R̂_y Exp(η_θ)``; translation
+        bias: ``η_p`` only). Then ``δo = R̂ζ_p``, ``δθ = R̂ζ_θ``, ``δb = R̂(ζ_p − η_p) + S(ℓ) R̂(ζ_θ − η_θ)``,
+        ``δφ = R̂_y(ζ_θ − η_θ)`` with ``ℓ = ô − ĉ``."""
+        n, nb = self._n, self.nb
+        T = np.eye(n)
+        if not nb:
+            return T
+        R = self.R
+        T[0:3, 0:3] = R
+        T[3:6, 3:6] = R
+        T[6:9, 0:3] = R
+        T[6:9, 6:9] = -R
+        if nb == 6:
+            cam = self.camera
+            ell = self.x[0:3] - cam.p_base_cam - self.b_t
+            SR = _skew(ell) @ R
+            Ry = (cam.R_base_cam @ self.R_b).T @ R
+            T[6:9, 3:6] = SR
+            T[6:9, 9:12] = -SR
+            T[9:12, 3:6] = Ry
+            T[9:12, 9:12] = -Ry
+        return T
+
+    def _chart_reset(self, P: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """``G P Gᵀ`` with ``G = T(x̂⁺) T(x̂)⁻¹`` (:meth:`_chart_map`): the covariance re-expressed at the
+        corrected estimate with ``ζ`` and ``η`` held fixed (module docstring, "camera-bias states").
+
+        With ``ℓ = o − c`` (object relative to the camera, base frame), ``R_ct = R_c R_b``, ``ΔR = Exp(δθ)``
+        and ``ΔΦ = Exp(δφ)`` of this correction, the base-frame errors at the new nominal are
+        ``δo⁺ = ΔR δo``, ``δθ⁺ = ΔR δθ``, ``δb⁺ = ΔR δb + S(ℓ⁺ − ΔR ℓ) ΔR R_ct δφ``,
+        ``δφ⁺ = ΔΦᵀ R_ctᵀ ΔR R_ct δφ`` (translation-only bias: ``δb⁺ = ΔR δb``)."""
+        d = dx.tolist()
+        dR = _quat_to_rot(_exp_quat(d[3], d[4], d[5]))
+        G = self._G
+        G[0:3, 0:3] = dR
+        G[3:6, 3:6] = dR
+        G[6:9, 6:9] = dR
+        if self.nb == 6:
+            Rct = self._Rc @ self.R_b
+            dRct = dR @ Rct
+            lx, ly, lz = (self.x[0:3] - self._oc - self.b_t).tolist()  # ℓ
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = dR.tolist()
+            # ℓ⁺ − ΔR ℓ with ℓ⁺ = ℓ + δo − δb
+            G[6:9, 9:12] = _skew((lx + d[0] - d[6] - (r00 * lx + r01 * ly + r02 * lz),
+                                  ly + d[1] - d[7] - (r10 * lx + r11 * ly + r12 * lz),
+                                  lz + d[2] - d[8] - (r20 * lx + r21 * ly + r22 * lz))) @ dRct
+            G[9:12, 9:12] = _quat_to_rot(_exp_quat(-d[9], -d[10], -d[11])) @ (Rct.T @ dRct)
+        return G @ P @ G.T
