@@ -12,14 +12,15 @@ from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
 from pbvic.estimation.study import O_TRUE, R_TRUE, study_camera
 from pbvic.estimation.surfaces import Plane
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_log, _quat_to_rot, _rot_to_quat, rot_exp, rot_to_quat
+from pbvic.spatial import _quat_exp, _quat_log, _quat_mul, _quat_to_rot, _rot_to_quat, rot_exp, rot_to_quat
 
 # Seeded and deterministic. Each run's error is dominated by its own draw of the camera error and the PnP
 # start, so the runs, not the frames, set the spread: with 100 runs the averages of a consistent filter
-# fall within ±0.07 of 1 over seeds (measured: 0.93–1.09). The filter as it was (no pose–bias correlation
-# at start-up, no chart reset, process noise once per step) averaged 4.7 (pose, bias states) and 2.1 (whole
-# state, every fifth frame) on the same runs. What remains above 1 is mostly the 0.99 gate (about +4 %: it
-# drops the 1 % of good points with the largest innovations) and the transient of the first touch.
+# fall within ±0.1 of 1 over seeds (measured here: 0.93–1.09). The filter as it was (no pose–bias
+# correlation at start-up, no chart reset, process noise once per step) gets, case by case, pose / state:
+# 1.09 / 1.05 (unchanged), 4.66 / 2.38, 1.56 / 2.07 and 4.20 / 2.77, and let 994 of the 1500 reversed force
+# directions into its updates. What remains above 1 is mostly the 0.99 gate (about +4 %: it drops the 1 % of
+# good points with the largest innovations) and the transient of the first touch.
 CASES = {
     "no bias states": (EKFConfig(), dict(n_vision=50, n_contact=150, n_after=50, nees_every=5)),
     "camera-bias states, reversed n_h every 10th contact frame":
@@ -43,8 +44,8 @@ def test_monte_carlo_nees_within_15_percent_of_the_dimension(case):
     assert 0.85 <= state <= 1.15, f"state NEES / {res.n_state} = {state:.3f}"
     if kw.get("reverse_normal_every"):
         # no reversed force direction entered an update; all were rejected as reversed and counted but in
-        # the one run (of 100) whose first touch was beyond the contact row's gate (a 2.6σ camera error):
-        # its contact rows were disabled after 4 rejections, and later ones were dropped as such
+        # the one run (of 100) whose first touch was beyond the contact row's 0.99 gate (d² ≈ 9 > 6.63, a 3σ
+        # camera error): its contact rows were disabled after 4 rejections, later ones dropped as such
         assert res.n_h_reversed_sent == 100 * len(range(0, kw["n_contact"], kw["reverse_normal_every"]))
         assert res.n_h_reversed_used == 0
         assert res.n_h_reversed >= 0.98 * res.n_h_reversed_sent
@@ -74,7 +75,7 @@ def _chart_information(ekf, u):
 
 def test_vision_alone_learns_nothing_about_the_camera_error():
     # the camera error is unobservable from vision alone: its marginal covariance must stay the prior's
-    # (before this branch it shrank by 15 % in log-determinant over 150 frames: false information)
+    # (without the chart reset its log-determinant fell by 0.19 over these 150 frames: false information)
     ekf, uv0, rng = _bias_filter(0)
     P_bb0 = ekf.P[6:12, 6:12].copy()
     assert np.allclose(P_bb0, np.diag([0.02**2] * 3 + [math.radians(1.0) ** 2] * 3))
@@ -101,8 +102,8 @@ def test_contact_learns_nothing_about_sliding_or_turning_in_the_plane():
                        p_q=O_TRUE + rng.normal(0, 1e-3, 3))
     assert "contact" in rep.used and "n_h" in rep.used
     after = [_chart_information(ekf, u) for u in dirs]
-    # only the (tiny) process noise on the twist changes them; before this branch the in-plane information
-    # doubled over such a contact (NEES 1.9 × 2 on those directions)
+    # only the (tiny) process noise on the twist changes them (by 0.2 % here); without the chart reset the
+    # in-plane information grew by 33 % and 73 % over these 100 frames (Monte-Carlo NEES 1.9 × 2 there)
     assert np.allclose(after, before, rtol=0.02), (before, after)
 
 
@@ -129,7 +130,7 @@ def test_chart_map_and_its_reset(bias):
         d[i] = h
         # the true state at chart error d: object o + R ζ_p, R Exp(ζ_θ); relative pose p_y + R_y η_p, R_y Exp(η_θ)
         o2, R2 = o + R @ d[0:3], R @ _quat_to_rot(_quat_exp(d[3:6]))
-        Ry2 = Ry @ _quat_to_rot(_quat_exp(d[9:12])) if nb == 6 else R_ct_inv_R(cam, R2)
+        Ry2 = Ry @ _quat_to_rot(_quat_exp(d[9:12])) if nb == 6 else cam.R_base_cam.T @ R2  # R_y = R_cᵀ R
         py2 = py + Ry @ d[6:9]
         Rct2 = R2 @ Ry2.T
         c2 = o2 - Rct2 @ py2
@@ -139,30 +140,19 @@ def test_chart_map_and_its_reset(bias):
         assert np.allclose(glob / h, T[:6 + nb, i], atol=1e-5), i
     # the closed-form reset against T(x̂⁺) T(x̂)⁻¹ for a finite correction
     dx = np.zeros(ekf._n)
-    dx[:6 + nb] = np.r_[0.004, -0.003, 0.002, 0.01, -0.02, 0.015, 0.003, 0.002, -0.004, *([0.01, 0.005, -0.01][: nb - 3])]
+    dx[:6 + nb] = [0.004, -0.003, 0.002, 0.01, -0.02, 0.015, 0.003, 0.002, -0.004, 0.01, 0.005, -0.01][:6 + nb]
     P = np.eye(ekf._n)
     G = ekf._chart_reset(P, dx)  # G P Gᵀ with P = I: G Gᵀ
     T0 = ekf._chart_map()
     ekf.x[0:3] += dx[0:3]
-    ekf.x[3:7] = _quat_mul_np(_quat_exp(dx[3:6]), ekf.x[3:7])
+    q = _quat_mul(_quat_exp(dx[3:6]), ekf.x[3:7])
+    ekf.x[3:7] = q / np.linalg.norm(q)
     ekf.b_t = ekf.b_t + dx[6:9]
     if nb == 6:
         ekf.R_b = ekf.R_b @ _quat_to_rot(_quat_exp(dx[9:12]))
     Gt = ekf._chart_map() @ np.linalg.inv(T0)
     assert np.allclose(G, Gt @ Gt.T, atol=1e-12)
     assert np.allclose(ekf._G, Gt, atol=1e-12)
-
-
-def R_ct_inv_R(cam, R):
-    """The relative rotation without rotation bias: R_y = R_cᵀ R."""
-    return cam.R_base_cam.T @ R
-
-
-def _quat_mul_np(p, q):
-    from pbvic.spatial import _quat_mul
-
-    out = _quat_mul(np.asarray(p), np.asarray(q))
-    return out / np.linalg.norm(out)
 
 
 def test_the_pose_prior_from_pnp_is_correlated_with_the_camera_error():
