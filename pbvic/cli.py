@@ -134,6 +134,25 @@ def _cmd_run(args) -> int:
     return run_deployment(args.config, args.duration, args.out)
 
 
+def _cmd_replay(args) -> int:
+    import json
+    from pathlib import Path
+
+    from pbvic.runtime.replay import replay_recording, replay_run
+
+    path = Path(args.path)
+    results = replay_run(path) if path.is_dir() else replay_recording(path)
+    results = results if isinstance(results, list) else [results]
+    for r in results:
+        print(json.dumps(r.as_dict()))
+        print(f"{r.prefix}: {r.ticks} ticks, commands max |Δ| {r.max_command_diff_rad:.3g} rad over "
+              f"{r.commands_compared}" + (f"; estimates max |Δp| {r.max_estimate_diff_m:.3g} m, |Δq| "
+                                          f"{r.max_estimate_diff_quat:.3g} over {r.estimates_compared}"
+                                          if r.estimator_replayed else "") + ("; bit-exact" if r.exact else ""),
+              file=sys.stderr)
+    return 0 if all(r.exact for r in results) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pbvic", description="Position-based visual impedance control.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -181,6 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: the task's end)")
     ru.add_argument("--out", default="out-run", help="output folder (default: out-run/)")
     ru.set_defaults(func=_cmd_run)
+
+    rp = sub.add_parser("replay", help="feed a recording's inputs through the controller and estimator again; "
+                                       "report the largest difference from the recorded outputs")
+    rp.add_argument("path", metavar="REC.mcap|RUN_DIR", help="a pbvic sim recording or a pbvic run output folder")
+    rp.set_defaults(func=_cmd_replay)
     return p
 
 

@@ -180,3 +180,18 @@ def test_a_device_that_does_not_answer_is_named(tmp_path):
     assert "netft" in r.stderr.lower() or "devices.ft" in r.stderr, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
     print(f"\nunanswered device reported after {time.monotonic() - t0:.1f} s: {r.stderr.strip().splitlines()[-1]}")
+
+
+def test_a_run_replays_bit_exact_through_the_controller(tmp_path):
+    """The control process's raw inputs and the estimates it took, through the controller again."""
+    from pbvic.runtime.replay import replay_run
+
+    config, _ = _deployment(tmp_path)
+    out = tmp_path / "out"
+    p = _run(config, out, duration=8.0)
+    p.communicate(timeout=180)
+    r = replay_run(out)
+    assert r.ticks > 3000 and r.commands_compared > 3000
+    assert r.max_command_diff_rad == 0.0, r.as_dict()
+    assert subprocess.run([sys.executable, "-m", "pbvic.cli", "replay", str(out)], capture_output=True,
+                          timeout=180, cwd=ROOT).returncode == 0

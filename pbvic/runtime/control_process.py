@@ -68,6 +68,10 @@ class ControlProcess:
         self.link = ControlLink(bus)
         self.final: dict = {}
         self.rows: list = []
+        # the raw inputs of every tick, the command and the estimates taken: what `pbvic replay` runs again
+        self.inputs: list = []
+        self.commands: list = []
+        self.estimates_taken: list = []
         self.realtime: dict = {}
         self.end_reason = ""
 
@@ -107,7 +111,7 @@ class ControlProcess:
         every_status = Every(0.02)
         end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
         rows = self.rows
-        add_row = rows.append
+        add_row, add_input, add_cmd, taken = rows.append, self.inputs.append, self.commands.append, self.estimates_taken
         phase_code = _PHASE_CODE
         state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
                  "estimate": None}
@@ -118,12 +122,19 @@ class ControlProcess:
                 state["t_first"] = t_ns
             t = (t_ns - state["t_first"]) * 1e-9
             est = link.take_estimate()
+            est_i = -1
             if est is not None:
                 state["estimate"] = est
+                est_i = len(taken)
+                taken.append(est)
                 if gate.admits(t):
                     control.estimate = est
-            control.tick()
+            q_cmd = control.tick()
             gate.after_tick(t)
+            js, ws = control.last_joint, control.last_wrench
+            add_input((js.t_ns, js.seq, int(js.status), *js.q.tolist(), ws.t_ns, ws.seq, int(ws.status),
+                       *ws.force.tolist(), *ws.torque.tolist(), est_i))
+            add_cmd(q_cmd)
             h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
             add_row((t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
                      f[0], f[1], f[2], m[0], m[1], m[2]))
@@ -201,9 +212,24 @@ class ControlProcess:
         }
 
     def save_log(self, path: Path) -> None:
-        """The per-tick rows (LOG_FIELDS) for the run's summary and figure."""
+        """The per-tick rows (LOG_FIELDS) for the run's summary and figure, and the raw inputs, commands and
+        estimates taken for ``pbvic replay``."""
         arr = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(LOG_FIELDS)))
-        np.savez_compressed(path, rows=arr, fields=np.array(LOG_FIELDS))
+        n = self.arm.n_joints
+        inputs = np.array(self.inputs, dtype=np.float64) if self.inputs else np.zeros((0, 3 + n + 3 + 6 + 1))
+        cmds = np.array([c if c is not None else np.full(n, np.nan) for c in self.commands]) if self.commands \
+            else np.zeros((0, n))
+        est = self.estimates_taken
+        # stamps exactly (float64 would round them after ~100 days of uptime)
+        js_t = np.array([r[0] for r in self.inputs], dtype=np.int64)
+        ws_t = np.array([r[3 + n] for r in self.inputs], dtype=np.int64)
+        np.savez_compressed(
+            path, rows=arr, fields=np.array(LOG_FIELDS), inputs=inputs, js_t_ns=js_t, ws_t_ns=ws_t, n_joints=n,
+            commands=cmds,
+            est_t_ns=np.array([e.t_ns for e in est], dtype=np.int64), est_seq=np.array([e.seq for e in est], dtype=np.int64),
+            est_status=np.array([int(e.status) for e in est], dtype=np.int64),
+            est_p=np.array([e.p for e in est]).reshape(-1, 3), est_q=np.array([e.q for e in est]).reshape(-1, 4),
+            est_P=np.array([e.P for e in est]).reshape(-1, 6, 6))
 
     def close(self) -> None:
         """Leave the arm holding its last command (the C4G driver leaves open mode), close the sensor."""

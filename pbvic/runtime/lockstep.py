@@ -12,7 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pbvic.config import CONTROL_PERIOD_S as CONTROL_DT_S
 from pbvic.config import Scenario, expected_press_force
+from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.report import RETRACT_CODE, RunLog, judge_stability
 from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
 from pbvic.runtime.bus import MemoryBus
@@ -113,6 +115,8 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     phase_rows, fs_rows, ms_rows, ptip_rows, q_rows = [], [], [], [], []
     log_phase, log_fs, log_ms, log_ptip, log_q = (phase_rows.append, fs_rows.append, ms_rows.append,
                                                   ptip_rows.append, q_rows.append)
+    # the raw inputs of every tick and frame and the outputs, for the recording (pbvic replay runs them again)
+    io_rows, frame_rows, est_out = ([], [], []) if recorder is not None else (None, None, None)
     cam_read, est_step, tick, wstep = cam.read, estimation.step, control.tick, world.step
     true_force = world.true_contact_force
     st = controller.status
@@ -125,13 +129,19 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             control_link.flush(frame.t_ns)
             estimation_link.pull_rows()
             est = est_step(frame)
+            if frame_rows is not None:
+                frame_rows.append(frame)
+                if est is not None:
+                    est_out.append(est)
             if est is not None:
                 estimation_link.publish(est, estimation.last_report)
                 est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
             est = control_link.take_estimate()
             if est is not None and gate.admits(t):
                 control.estimate = est
-        tick()
+        q_cmd = tick()
+        if io_rows is not None:
+            io_rows.append((control.last_joint, control.last_wrench, q_cmd))
         gate.after_tick(t)
         wstep()
         phase = st.phase
@@ -203,6 +213,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     log.stable, log.unstable_reason = stable, reason
     if recorder is not None:
         _record(recorder, topic_prefix, log, q_log[sl])
+        _record_io(recorder, topic_prefix, scn, io_rows, frame_rows, est_out)
     return log
 
 
@@ -242,3 +253,31 @@ def _record(rec, prefix: str, log: RunLog, q: np.ndarray) -> None:
             "o": log.o_est[k], "q": log.q_est[k], "o_true": log.o_true[k], "q_true": log.q_true[k],
             "offset_error_m": log.offset_err[k], "normal_error_rad": log.normal_err[k],
         }, schema=SIM_ESTIMATE)
+
+
+def _record_io(rec, prefix: str, scn: Scenario, io_rows, frames, estimates) -> None:
+    """What ``pbvic replay`` needs to run the experiment again: its scenario, every tick's raw joint state,
+    F/T sample and joint command, every frame's landmark points (feature-level camera; a rendered run's
+    images are not kept: its estimator replays from the estimates) and the estimates, as the bus's typed
+    messages under ``<prefix>/input/…`` and ``<prefix>/output/…``."""
+    from pbvic.runtime import messages as m
+
+    p = prefix.rstrip("/") + "/" if prefix else ""
+    images = any(fr.image is not None for fr in frames)
+    rec.add_metadata(p + "replay", {"scenario": scn.model_dump(mode="json"), "dt_s": CONTROL_DT_S,
+                                    "frames_have_images": images})
+    schema = {cls: cls.json_schema() for cls in (m.ArmState, m.WrenchSample, m.JointCommand, m.Features, m.Estimate)}
+    sj, sw, sc = schema[m.ArmState], schema[m.WrenchSample], schema[m.JointCommand]
+    for k, (js, ws, q_cmd) in enumerate(io_rows):
+        rec.write(p + "input/joint", js.t_ns, m.ArmState(js.t_ns, max(js.seq, 0), js.status, js.q).to_dict(),
+                  schema=sj)
+        rec.write(p + "input/wrench", js.t_ns, m.WrenchSample.from_sample(ws).to_dict(), schema=sw)
+        if q_cmd is not None:
+            rec.write(p + "output/command", js.t_ns, m.JointCommand(js.t_ns, k, q_cmd).to_dict(), schema=sc)
+    sf, se = schema[m.Features], schema[m.Estimate]
+    for fr in frames:  # a rendered frame's points are not seen (its image is not kept)
+        pts = fr.points if fr.points is not None else np.full((len(PAPER_LANDMARKS_O), 2), np.nan)
+        rec.write(p + "input/frame", max(fr.t_ns, 0), m.Features(max(fr.t_ns, 0), max(fr.seq, 0), fr.status, pts).to_dict(),
+                  schema=sf)
+    for e in estimates:
+        rec.write(p + "output/estimate", e.t_ns, m.Estimate.from_object_estimate(e, frame_seq=e.seq).to_dict(), schema=se)

@@ -1,0 +1,249 @@
+"""``pbvic replay``: the recorded inputs of a run fed through the controller and the estimator again, and
+the largest difference from the recorded outputs.
+
+* A ``pbvic sim`` recording (``recording.mcap``) holds per experiment every tick's raw joint state and F/T
+  sample, every frame's landmark points and the scenario (``<prefix>/input/…``, metadata ``<prefix>/replay``).
+  Replay builds the stack from the scenario exactly as the lockstep runner does and runs the same loop —
+  rows to the estimator over a MemoryBus, the estimate back, the start gate — with the recorded samples in
+  place of the simulated devices. The joint commands and the estimates must come out bit-exact. A rendered
+  run's images are not kept: its estimator is not replayed, the recorded estimates go to the controller at
+  the ticks they came.
+* A ``pbvic run`` folder (``control_log.npz``): the control process's raw inputs and the estimates it took,
+  through the controller again (see :func:`replay_run`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pbvic.config import ConfigError, Scenario
+from pbvic.interfaces import Arm, ForceTorqueSensor
+from pbvic.runtime import messages as m
+from pbvic.types import JointCommand
+
+__all__ = ["ReplayResult", "replay_recording", "replay_run", "ReplayArm", "ReplayFT"]
+
+
+class ReplayArm(Arm):
+    """The recorded joint states, one per tick (``advance``); commands are kept."""
+
+    def __init__(self, states):
+        super().__init__("replay-arm")
+        self.states = states
+        self.k = 0
+        self.commands: list = []
+
+    def read(self):
+        return self.states[self.k]
+
+    def write(self, cmd: JointCommand) -> bool:
+        self.commands.append(cmd.q)
+        return True
+
+
+class ReplayFT(ForceTorqueSensor):
+    def __init__(self, samples):
+        super().__init__("replay-ft")
+        self.samples = samples
+        self.k = 0
+
+    def read(self):
+        return self.samples[self.k]
+
+
+@dataclass
+class ReplayResult:
+    prefix: str
+    ticks: int
+    commands_compared: int
+    max_command_diff_rad: float
+    estimates_compared: int = 0
+    max_estimate_diff_m: float = float("nan")
+    max_estimate_diff_quat: float = float("nan")
+    estimator_replayed: bool = False
+    notes: list = field(default_factory=list)
+
+    @property
+    def exact(self) -> bool:
+        est_ok = not self.estimator_replayed or (self.max_estimate_diff_m == 0.0 and self.max_estimate_diff_quat == 0.0)
+        return self.max_command_diff_rad == 0.0 and est_ok
+
+    def as_dict(self) -> dict:
+        return {"prefix": self.prefix, "ticks": self.ticks, "commands_compared": self.commands_compared,
+                "max_command_diff_rad": self.max_command_diff_rad, "estimates_compared": self.estimates_compared,
+                "max_estimate_diff_m": self.max_estimate_diff_m, "max_estimate_diff_quat": self.max_estimate_diff_quat,
+                "estimator_replayed": self.estimator_replayed, "bit_exact": self.exact, "notes": self.notes}
+
+
+def _read(path: Path):
+    from pbvic.telemetry.recording import read_messages, recording_metadata
+
+    meta = recording_metadata(path)
+    prefixes = [name[: -len("replay")] for name in meta if name.endswith("replay")]
+    if not prefixes:
+        raise ConfigError(f"{path}: no replayable experiment (a pbvic sim recording of this version has "
+                          "<scenario>/<experiment>/input/… topics)")
+    data = {p: {"joint": [], "wrench": [], "frame": [], "command": [], "estimate": []} for p in prefixes}
+    for topic, _t, _pub, msg in read_messages(path):
+        for p in prefixes:
+            if topic.startswith(p) and topic[len(p):] in ("input/joint", "input/wrench", "input/frame",
+                                                         "output/command", "output/estimate"):
+                data[p][topic[len(p):].split("/", 1)[1]].append(msg)
+    return meta, data
+
+
+def replay_recording(path) -> list[ReplayResult]:
+    """Replay every experiment of a ``pbvic sim`` recording; see the module docstring."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: cannot read the recording: no such file")
+    from mcap.exceptions import McapError
+
+    try:
+        meta, data = _read(path)
+    except ConfigError:
+        raise
+    except (OSError, ValueError, McapError) as exc:
+        raise ConfigError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+    return [_replay_experiment(p, meta[p + "replay"], data[p]) for p in data]
+
+
+def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
+    from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
+    from pbvic.runtime.bus import MemoryBus
+    from pbvic.runtime.links import ControlLink, EstimationLink
+    from pbvic.runtime.simulation import build_world, estimator_camera
+    from pbvic.runtime.tasks import StartGate
+    from pbvic.spatial import rpy_to_rot
+
+    scn = Scenario.model_validate(json.loads(meta["scenario"]))
+    dt = float(meta["dt_s"])
+    images = meta.get("frames_have_images") == "True"
+    states = [m.ArmState.from_dict(x) for x in d["joint"]]
+    samples = [m.WrenchSample.from_dict(x).to_sample() for x in d["wrench"]]
+    from pbvic.types import JointState
+
+    joint = [JointState(s.t_ns, s.seq, s.status, s.q) for s in states]
+    arm, ft = ReplayArm(joint), ReplayFT(samples)
+    for dev in (arm, ft):
+        dev.configure()
+        dev.activate()
+    period = scn.camera.period_ms * 1e-3
+    shape = object_shape(scn.object.kind, scn.object.radius_m)
+    bus = MemoryBus("replay")
+    control_link = ControlLink(bus)
+    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, control_link)
+    world, _ = build_world(scn, render=False)  # the estimator's camera and the detector's size, as lockstep
+    est_cam = estimator_camera(world, scn)
+    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - world.true_camera().p_base_cam))
+    history = history_for(period)
+    estimation = build_estimation(scn, est_cam, shape, history, period, SHIPPED_TOOL,
+                                  prior_R_base_obj=rpy_to_rot(np.radians(scn.object.rpy_deg)), object_distance_m=dist)
+    estimation_link = EstimationLink(bus, history)
+    gate = StartGate(control.controller, scn.task.settle_s)
+    frames = {f["t_ns"]: m.Features.from_dict(f).to_frame() for f in d["frame"]}
+    recorded_est = {e["t_ns"]: m.Estimate.from_dict(e) for e in d["estimate"]}
+    new_est = []
+    for k, js in enumerate(joint):
+        arm.k = ft.k = k
+        t = k * dt
+        frame = frames.get(js.t_ns)
+        if frame is not None:
+            control_link.flush(frame.t_ns)
+            if images:
+                est = recorded_est.get(frame.t_ns)
+                est_obj = est.to_object_estimate() if est is not None else None
+                if est_obj is not None:
+                    estimation_link.publish(est_obj)
+            else:
+                estimation_link.pull_rows()
+                est_obj = estimation.step(frame)
+                if est_obj is not None:
+                    estimation_link.publish(est_obj, estimation.last_report)
+                    new_est.append(est_obj)
+            taken = control_link.take_estimate()
+            if taken is not None and gate.admits(t):
+                control.estimate = taken
+        control.tick()
+        gate.after_tick(t)
+    rec_cmd = np.array([x["q"] for x in d["command"]]) if d["command"] else np.zeros((0, 6))
+    new_cmd = np.array(arm.commands) if arm.commands else np.zeros((0, 6))
+    n = min(len(rec_cmd), len(new_cmd))
+    notes = []
+    if len(rec_cmd) != len(new_cmd):
+        notes.append(f"{len(new_cmd)} commands replayed against {len(rec_cmd)} recorded")
+    res = ReplayResult(prefix.rstrip("/"), len(joint), n,
+                       float(np.abs(rec_cmd[:n] - new_cmd[:n]).max()) if n else 0.0)
+    if images:
+        res.notes = notes + ["rendered frames: the estimator is not replayed (images are not recorded)"]
+        return res
+    rec_e = [recorded_est[t] for t in sorted(recorded_est)]
+    ne = min(len(rec_e), len(new_est))
+    res.estimator_replayed = True
+    res.estimates_compared = ne
+    if ne:
+        res.max_estimate_diff_m = float(max(np.abs(np.asarray(a.p) - b.p).max() for a, b in zip(rec_e, new_est)))
+        res.max_estimate_diff_quat = float(max(np.abs(np.asarray(a.q) - b.q).max() for a, b in zip(rec_e, new_est)))
+    if len(rec_e) != len(new_est):
+        notes.append(f"{len(new_est)} estimates replayed against {len(rec_e)} recorded")
+    res.notes = notes
+    return res
+
+
+def replay_run(folder) -> ReplayResult:
+    """Replay the controller of a ``pbvic run`` from its folder: the control process's raw inputs of every
+    tick (joint state, F/T sample) and the estimates it took, at the ticks it took them, through the
+    controller built from the run's deployment config. The commands must come out bit-exact: the same code
+    on the same inputs (the estimator is not replayed: its frames are not kept)."""
+    from pbvic.config.deployment import load_deployment
+    from pbvic.runtime.builder import build_control_task
+    from pbvic.runtime.bus import MemoryBus
+    from pbvic.runtime.links import ControlLink
+    from pbvic.runtime.process_io import scenario_of, shape_of, stack_of, tool_of
+    from pbvic.runtime.tasks import ObjectEstimate, StartGate
+    from pbvic.types import JointState, Status, WrenchSample
+
+    folder = Path(folder)
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+        z = dict(np.load(folder / "control_log.npz"))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{folder}: not a pbvic run folder (summary.json and control_log.npz): {exc}") from None
+    dep = load_deployment(summary["config"])
+    scn = scenario_of(dep)
+    stack = stack_of(dep, scn)
+    n = int(z["n_joints"])
+    X = z["inputs"]
+    js_t, ws_t = z["js_t_ns"], z["ws_t_ns"]
+    joint = [JointState(int(js_t[k]), int(X[k, 1]), Status(int(X[k, 2])), X[k, 3:3 + n].copy()) for k in range(len(X))]
+    o = 3 + n
+    wrench = [WrenchSample(int(ws_t[k]), int(X[k, o + 1]), Status(int(X[k, o + 2])), X[k, o + 3:o + 6].copy(),
+                           X[k, o + 6:o + 9].copy()) for k in range(len(X))]
+    est_i = X[:, o + 9].astype(int)
+    ests = [ObjectEstimate(int(t), int(s), Status(int(st)), p, q, P) for t, s, st, p, q, P in
+            zip(z["est_t_ns"], z["est_seq"], z["est_status"], z["est_p"], z["est_q"], z["est_P"])]
+    arm, ft = ReplayArm(joint), ReplayFT(wrench)
+    for dev in (arm, ft):
+        dev.configure()
+        dev.activate()
+    control = build_control_task(arm, ft, stack, tool_of(dep), shape_of(dep, scn).contact_o, ControlLink(MemoryBus("replay")),
+                                 model_path=dep.model)
+    gate = StartGate(control.controller, stack.task.settle_s)
+    t_first = joint[0].t_ns if joint else 0
+    new = []
+    for k, js in enumerate(joint):
+        arm.k = ft.k = k
+        t = (js.t_ns - t_first) * 1e-9
+        if est_i[k] >= 0 and gate.admits(t):
+            control.estimate = ests[est_i[k]]
+        new.append(control.tick())
+        gate.after_tick(t)
+    rec = z["commands"]
+    diffs = [np.abs(a - b).max() for a, b in zip(rec, new) if b is not None and np.all(np.isfinite(a))]
+    res = ReplayResult(str(folder), len(joint), len(diffs), float(max(diffs)) if diffs else 0.0)
+    res.notes = ["the estimator is not replayed from a pbvic run folder (its frames are not kept)"]
+    return res

@@ -1,0 +1,80 @@
+"""`pbvic replay` of a lockstep recording: the recorded raw inputs through the same stack again give the
+same joint commands and estimates, bit for bit (feature-level camera); a rendered run replays its
+controller; bad paths are clear errors."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pbvic.cli import main  # noqa: E402
+from pbvic.config import ConfigError  # noqa: E402
+from pbvic.runtime.replay import replay_recording  # noqa: E402
+
+SCENARIO = """name = "short"
+seed = 11
+[task]
+start_height_m = 0.02
+depth_m = 0.02
+cruise_speed_m_per_s = 0.02
+acceleration_m_per_s2 = 0.05
+hold_s = 1.0
+retract = false
+settle_s = 0.3
+[camera.calibration_error]
+translation_mm = [0.0, 0.0, -12.0]
+rotation_deg = [0.3, 0.0, 0.0]
+focal_pct = 1.0
+[[experiments]]
+name = "vision"
+measurements = ["vision"]
+[[experiments]]
+name = "fusion"
+measurements = ["vision", "force", "joint"]
+"""
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay")
+    (d / "short.toml").write_text(SCENARIO)
+    assert main(["sim", str(d / "short.toml"), "--no-render", "--no-progress", "--out", str(d / "out")]) == 0
+    return d / "out" / "recording.mcap"
+
+
+def test_a_lockstep_recording_replays_bit_exact(recording):
+    results = replay_recording(recording)
+    assert [r.prefix for r in results] == ["short/vision", "short/fusion"]
+    for r in results:
+        assert r.ticks > 3000 and r.commands_compared == r.ticks
+        assert r.estimator_replayed and r.estimates_compared > 100
+        assert r.max_command_diff_rad == 0.0 and r.max_estimate_diff_m == 0.0 and r.max_estimate_diff_quat == 0.0
+        assert r.exact and not r.notes
+
+
+def test_the_command_reports_bit_exact(recording):
+    r = subprocess.run([sys.executable, "-m", "pbvic.cli", "replay", str(recording)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("bit-exact") == 2
+
+
+def test_a_rendered_run_replays_its_controller(tmp_path):
+    (tmp_path / "short.toml").write_text(SCENARIO.split("[[experiments]]")[0])
+    assert main(["sim", str(tmp_path / "short.toml"), "--no-progress", "--duration", "4", "--out", str(tmp_path / "o")]) == 0
+    (r,) = replay_recording(tmp_path / "o" / "recording.mcap")
+    assert not r.estimator_replayed and "not replayed" in r.notes[0]
+    assert r.max_command_diff_rad == 0.0 and r.commands_compared == 4000
+
+
+def test_bad_paths_are_clear_errors(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="no such file"):
+        replay_recording(tmp_path / "none.mcap")
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
+    assert main(["replay", str(tmp_path / "junk.mcap")]) == 2
+    assert "not a readable MCAP recording" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path)]) == 2  # a folder without a run
+    assert "not a pbvic run folder" in capsys.readouterr().err
