@@ -26,6 +26,7 @@ BENCHMARKS = [
     (None, "drivers.bench_frames", "bench_frames", {"seconds": 2.0}, {"seconds": 0.5}),
     (None, "pbvic.runtime.bench_bus", "bench_estimate_latency", {}, {"quick": True}),
     (None, "pbvic.runtime.bench", "bench_loop_lateness", {"cycles": 5000}, {"cycles": 1000}),
+    (None, "pbvic.runtime.bench_run", "bench_exposure_to_command", {}, {"quick": True}),
 ]
 
 

@@ -21,7 +21,6 @@ error that names it, so a section is documented by its driver's docstring.
 
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
 from typing import Annotated, Literal, Union

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
-import os
 import signal
 import sys
 import threading
@@ -72,6 +70,8 @@ class ControlProcess:
         self.inputs: list = []
         self.commands: list = []
         self.estimates_taken: list = []
+        #: from a frame's exposure to the first joint command computed with its estimate [ns]
+        self.exposure_to_command_ns: list = []
         self.realtime: dict = {}
         self.end_reason = ""
 
@@ -115,6 +115,7 @@ class ControlProcess:
         phase_code = _PHASE_CODE
         state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
                  "estimate": None}
+        exposure_to_command = self.exposure_to_command_ns
         t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
 
         def tick(t_ns: int) -> bool:
@@ -123,13 +124,17 @@ class ControlProcess:
             t = (t_ns - state["t_first"]) * 1e-9
             est = link.take_estimate()
             est_i = -1
+            admitted = False
             if est is not None:
                 state["estimate"] = est
                 est_i = len(taken)
                 taken.append(est)
                 if gate.admits(t):
                     control.estimate = est
+                    admitted = True
             q_cmd = control.tick()
+            if admitted and q_cmd is not None:  # the first command computed with this frame's estimate
+                exposure_to_command.append(time.monotonic_ns() - est.t_ns)
             gate.after_tick(t)
             js, ws = control.last_joint, control.last_wrench
             add_input((js.t_ns, js.seq, int(js.status), *js.q.tolist(), ws.t_ns, ws.seq, int(ws.status),
@@ -204,6 +209,7 @@ class ControlProcess:
             "hold_start_s": c.planner.t_hold_start,
             "phase": st.phase,
             "estimates_taken": self.link.estimates,
+            "exposure_to_command_ms": _percentiles_ms(self.exposure_to_command_ns),
             "estimate_decode_rejected": self.link.stats.total_rejected,
             "rows_dropped": self.link.rows_dropped,
             "commands_rejected": int(self.control.commands_rejected),
@@ -240,6 +246,13 @@ class ControlProcess:
                 dev.close()
             except Exception as exc:  # noqa: BLE001 - closing must not hide the run's report
                 log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
+
+
+def _percentiles_ms(ns: list) -> dict:
+    if not ns:
+        return {"p50": None, "p99": None, "n": 0}
+    a = np.asarray(ns, dtype=float) * 1e-6
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
 
 
 def main(argv=None) -> int:

@@ -27,7 +27,6 @@ import threading
 import time
 from pathlib import Path
 
-from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment, load_deployment
 
 __all__ = ["ChildProcess", "SupervisorError", "Supervisor", "run_deployment"]
