@@ -5,8 +5,9 @@ pixels). Large payloads go through Zenoh shared memory when this zenoh wheel has
 at run time; eclipse-zenoh 1.10.2 from PyPI has it) and it works on this host, else as plain bytes. A
 subscriber reads both the same way (``payload.to_bytes()``), so SHM is a transport detail only.
 
-Sessions are loopback-only by default: :func:`zenoh_config` builds a peer config with explicit listen/connect
-endpoints, multicast scouting and gossip off, and refuses non-loopback endpoints unless ``allow_remote``.
+Sessions are loopback-only by default: :func:`zenoh_config` (the runtime's, :mod:`pbvic.runtime.zenoh_config`,
+re-exported here) builds a peer config with explicit listen/connect endpoints, multicast scouting and gossip
+off, and refuses non-loopback endpoints unless ``allow_remote``.
 
 CLI (manual tests)::
 
@@ -18,8 +19,6 @@ CLI (manual tests)::
 from __future__ import annotations
 
 import argparse
-import json
-import socket
 import sys
 import threading
 import time
@@ -29,6 +28,7 @@ import numpy as np
 
 from drivers import frames_codec as codec
 from pbvic.interfaces import Clock, FrameGrabber
+from pbvic.runtime.zenoh_config import free_tcp_port, zenoh_config
 from pbvic.types import CameraFrame, Status
 
 try:
@@ -46,73 +46,11 @@ __all__ = [
     "main",
 ]
 
-_LOOPBACK_HOSTS = ("127.0.0.1", "[::1]", "localhost")
-
 
 def frame_key(robot: str) -> str:
     if not robot or any(c in robot for c in "/*$#?"):
         raise ValueError(f"robot name must be one non-empty key chunk, got {robot!r}")
     return f"pbvic/{robot}/camera/frame"
-
-
-def _is_loopback(endpoint: str) -> bool:
-    # <proto>/<host>:<port>[#...]; unix sockets and shared memory are local by construction
-    proto, _, rest = endpoint.partition("/")
-    if proto in ("unixsock-stream", "unixpipe", "shm"):
-        return True
-    host = rest.split("#", 1)[0].rsplit(":", 1)[0]
-    return host in _LOOPBACK_HOSTS or host.startswith("127.")
-
-
-def zenoh_config(
-    listen: list[str] | tuple[str, ...] = (),
-    connect: list[str] | tuple[str, ...] = (),
-    *,
-    mode: str = "peer",
-    multicast_scouting: bool = False,
-    gossip: bool = False,
-    shared_memory: bool | None = None,
-    allow_remote: bool = False,
-    extra: dict | None = None,
-):
-    """A loopback-safe ``zenoh.Config``.
-
-    listen/connect: explicit endpoints (``tcp/127.0.0.1:7447``); at least one of them is required.
-    multicast_scouting, gossip: discovery, off by default (nothing is found that was not named).
-    shared_memory: force ``transport/shared_memory/enabled``; ``None`` keeps zenoh's default (on in 1.10).
-    allow_remote: allow endpoints that are not loopback (a deployment's explicit choice).
-    extra: further ``{json_path: value}`` entries inserted as JSON5 (e.g. access control).
-    """
-    if zenoh is None:  # pragma: no cover
-        raise RuntimeError("eclipse-zenoh is not installed")
-    listen, connect = list(listen), list(connect)
-    if not listen and not connect:
-        raise ValueError("give explicit listen and/or connect endpoints (no discovery by default)")
-    if mode not in ("peer", "client", "router"):
-        raise ValueError(f"mode must be peer, client or router, got {mode!r}")
-    for ep in listen + connect:
-        if not isinstance(ep, str) or "/" not in ep:
-            raise ValueError(f"bad endpoint {ep!r}; expected e.g. tcp/127.0.0.1:7447")
-        if not allow_remote and not _is_loopback(ep):
-            raise ValueError(f"endpoint {ep!r} is not loopback; pass allow_remote=True to open it")
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("listen/endpoints", json.dumps(listen))
-    c.insert_json5("connect/endpoints", json.dumps(connect))
-    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    c.insert_json5("scouting/gossip/enabled", json.dumps(bool(gossip)))
-    if shared_memory is not None:
-        c.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
-    for k, v in (extra or {}).items():
-        c.insert_json5(k, json.dumps(v))
-    return c
-
-
-def free_tcp_port() -> int:
-    """A TCP port free on 127.0.0.1 right now (tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def shm_supported() -> bool:

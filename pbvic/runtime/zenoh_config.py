@@ -10,7 +10,7 @@ answer in that time: zenoh's own ``connect/timeout_ms`` with ``connect/exit_on_f
 zenoh 1.10.2: with it, peer and client sessions need *every* connect endpoint; without it a peer opens at
 once and keeps retrying in the background, and a client waits ~10 s on a silent listener).
 
-(``drivers/zenoh_frames.py`` has an older copy of the core of this; pbvic never imports drivers.)
+(``drivers/zenoh_frames.py`` re-exports this; pbvic never imports drivers.)
 """
 
 from __future__ import annotations
