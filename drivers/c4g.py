@@ -23,10 +23,13 @@ Protocol facts: PROTOCOLS.md §3.1 (libC4gOpen). Summary of what this module doe
   the others; drive off, the controller leaving open mode otherwise (to a mode other than 504), or any
   driver failure → 505 on every axis, with status byte 1. After a leave or fault reply has been sent the
   driver keeps answering with it until it is closed.
-* A background responder thread answers every packet. For a new cycle it publishes the state, wakes
-  ``wait_state()``, waits at most ``app_wait_s`` for the application's ``write()`` and otherwise answers with
-  the held last command (counted as ``app_late``). The reply therefore goes out before the deadline even
-  when the application is slow.
+* Responder (``responder=``): ``"thread"`` (default) - a background thread answers every packet. For a new
+  cycle it publishes the state, wakes ``wait_state()``, waits at most ``app_wait_s`` for the application's
+  ``write()`` and otherwise answers with the held last command (counted as ``app_late``). The reply therefore
+  goes out before the deadline even when the application is slow. ``"inline"`` - no thread: ``activate()``
+  runs the handshake in the calling thread and ``serve(step, stop)`` answers there, each reply computed by
+  ``step(state)`` right after its state arrived (no hand-over between threads, so no GIL hand-over either:
+  the reply path of a control process whose one thread runs arm, F/T and controller).
 
 [UNVERIFIED] and therefore configuration: wire byte order (``byte_order``, default little-endian); the
 meaning of the open-axes map values (``axis_map_base``: packet record index, 0-based by default); the
@@ -66,7 +69,9 @@ from drivers.udp_cyclic import (
     CyclicUdpServer,
     Malformed,
     check_host,
+    check_responder,
     ClockedStateMixin,
+    InlineResponderMixin,
     wrap_delta,
 )
 
@@ -264,7 +269,7 @@ def transmission_matrix(axes: list[int], tx_rate, kin_infl) -> np.ndarray:
 _SYNC, _CYCLIC = 0, 1
 
 
-class C4GArm(ClockedStateMixin, Arm):
+class C4GArm(InlineResponderMixin, ClockedStateMixin, Arm):
     """Comau C4G Open arm in mode 4 (absolute target position + velocity), PC side (UDP server).
 
     Control loop::
@@ -275,6 +280,16 @@ class C4GArm(ClockedStateMixin, Arm):
             s = arm.wait_state(0.01)        # paced by the controller (1 or 2 ms)
             arm.write(JointCommand(s.t_ns, q_cmd, dq_cmd))
         arm.close()                          # leaves open mode (status byte 1), then releases the socket
+
+    Inline (``responder="inline"``): the reply is computed in the thread that received the state::
+
+        arm = C4GArm(port=1000, responder="inline")
+        arm.configure(); arm.activate()     # the handshake is answered from this thread
+        arm.serve(lambda s: JointCommand(s.t_ns, q_cmd(s)), stop)   # until stop (an Event or a callable)
+        arm.close()                          # leaves open mode, answering from this thread
+
+    In inline mode ``step`` also sees the states of a fault (ERROR) or of a session the controller ended
+    (504); their commands are not used.
     """
 
     clocked = True
@@ -299,10 +314,12 @@ class C4GArm(ClockedStateMixin, Arm):
         open_mode_timeout_s: float = 10.0,
         exit_timeout_s: float = 0.2,
         check_following_error: bool = True,
+        responder: str = "thread",
         clock: Clock | None = None,
     ):
         super().__init__(name, clock)
         check_host(host)
+        self.responder = check_responder(responder)
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port: expected an integer 0..65535, got {port!r}")
         if arm_index not in (1, 2, 3, 4):
@@ -360,6 +377,7 @@ class C4GArm(ClockedStateMixin, Arm):
         self._fe_axes: set[int] = set()
         self._streaming = False
         self._t_write_ns = 0
+        self._init_inline()
         self._state = JointState(-1, -1, Status.LOST, frozen_array(np.zeros(0)), frozen_array(np.zeros(0)))
         self._state_gen = 0
         self.counters.extra["core"] = self.server.counters  # the cyclic core's counters, live
@@ -616,7 +634,8 @@ class C4GArm(ClockedStateMixin, Arm):
         with self._cond:
             self._state = st
             self._state_gen += 1
-            if self._streaming and self._has_cmd and self._exit_mode == 0 and fault is None and not ended:
+            if (self._streaming and self._has_cmd and self._exit_mode == 0 and fault is None and not ended
+                    and self.responder == "thread"):
                 self._written.clear()
                 wait = True
             self._cond.notify_all()
@@ -628,12 +647,13 @@ class C4GArm(ClockedStateMixin, Arm):
                 self._exit_mode = MODE_DRIVE_OFF
             if self.state in (LifecycleState.ACTIVE, LifecycleState.INACTIVE):
                 self.fail(fault)
-            return
-        if fault is not None:
-            return
-        if wait and self._all_mode4:
+        if self._step is not None:  # inline: the application computes here, inside the controller's deadline
+            self._call_step(st)
+        elif wait and self._all_mode4 and fault is None:
             if not self._written.wait(self.app_wait_s):
                 self.app_late += 1
+        if fault is not None:
+            return
         if self._all_mode4 and self._has_cmd and self._exit_mode == 0 and not ended:
             with self._lock:
                 self._tx_pos[:] = self._cmd_pos
@@ -696,10 +716,14 @@ class C4GArm(ClockedStateMixin, Arm):
         self.fault = None
         self._fe_axes = set()
         self.server.open()
-        self.server.start()
+        if self.responder == "thread":
+            self.server.start()
 
     def _wait_for(self, pred, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
+        if self.responder == "inline":  # answer the handshake from this thread until pred or the deadline
+            self.server.serve(lambda: pred() or time.monotonic() >= deadline)
+            return bool(pred())
         with self._cond:
             while not pred():
                 left = deadline - time.monotonic()
@@ -736,24 +760,42 @@ class C4GArm(ClockedStateMixin, Arm):
     def on_error(self) -> None:
         self._streaming = False
         self._request_exit(MODE_DRIVE_OFF)
-        if threading.current_thread() is not self.server._thread:
-            self._wait_exit_sent()
+        self._wait_exit_sent()
+
+    def _answering(self) -> bool:
+        """Someone answers the controller: the responder thread, or (inline) the open socket, which serve()
+        or close() itself answers from."""
+        return self.server.running if self.responder == "thread" else self.server.is_open
 
     def _wait_exit_sent(self) -> None:
-        if not self.server.running or self.init is None:
+        """Until a reply carrying the pending exit has gone out (at most ``exit_timeout_s``, and only while the
+        controller is talking)."""
+        srv = self.server
+        if self.init is None or not self._answering():
             return
-        live = self.server.t_last_ns >= 0 and time.monotonic_ns() - self.server.t_last_ns < self.lost_after_s * 1e9
-        if not live:
-            return
+        if srv.serving_thread is threading.current_thread():
+            return  # called from the reply path itself: the reply being built carries the exit
+        live = srv.t_last_ns >= 0 and time.monotonic_ns() - srv.t_last_ns < self.lost_after_s * 1e9
         n0 = self.exit_replies
         deadline = time.monotonic() + self.exit_timeout_s
-        while self.exit_replies == n0 and time.monotonic() < deadline:
-            time.sleep(0.0005)
+        if srv.serving or self.responder == "thread":  # another thread answers: wait for it
+            if not live:
+                return
+            while self.exit_replies == n0 and time.monotonic() < deadline:
+                time.sleep(0.0005)
+            return
+        # inline, nobody serving: answer from here. Datagrams queued since serve() returned get the exit reply
+        # too; done when one that arrived within the deadline was answered with it.
+        if not (live or srv.pending()):
+            return
+        fresh = srv.deadline_ns
+        srv.serve(lambda: (self.exit_replies > n0 and time.monotonic_ns() - srv.t_last_ns < fresh)
+                  or time.monotonic() >= deadline, timeout_s=max(1e-3, min(0.02, self.exit_timeout_s)))
 
     def on_close(self) -> None:
         self._streaming = False
         try:
-            if self.server.running and not self.session_ended:
+            if self._answering() and not self.session_ended:
                 self._request_exit(_LEAVE)
                 self._wait_exit_sent()
         finally:
@@ -768,6 +810,12 @@ class C4GArm(ClockedStateMixin, Arm):
         return self.state is LifecycleState.ACTIVE and self._streaming and self._all_mode4 and self._exit_mode == 0
 
     def write(self, cmd: JointCommand) -> bool:
+        if not self._set_command(cmd):
+            return False
+        self._written.set()
+        return True
+
+    def _set_command(self, cmd: JointCommand) -> bool:
         if not (self.state is LifecycleState.ACTIVE and self._streaming and self._all_mode4 and self._exit_mode == 0):
             return False
         try:
@@ -794,12 +842,14 @@ class C4GArm(ClockedStateMixin, Arm):
             self._cmd_pos[:] = pos
             self._cmd_vel[:] = vel
             self._has_cmd = True
-        self._written.set()
         return True
 
     def stats(self) -> dict:
         d = self.server.counters.as_dict()
         d.update(
+            responder=self.responder,
+            steps=self.steps,
+            rejected_commands=self.rejected_commands,
             app_late=self.app_late,
             handshakes=self.handshakes,
             syncs_echoed=self.syncs_echoed,

@@ -28,6 +28,10 @@ A new stream is a new RSI start: packets from a new source after the old one wen
 older than the reorder window or an ASPos other than the latched start pose (ASPos is the set-point at RSI
 start: constant within a stream). Then the start pose is latched again from its ASPos, the command is
 reset to AK = 0 until the application writes again, and ``stream_epoch`` counts up.
+Responder (``responder=``): ``"thread"`` (default) - a receive thread answers each packet after waiting at most
+``app_wait_s`` for the application's ``write()`` (``app_late`` otherwise); ``"inline"`` - no thread: the
+application calls ``serve(step, stop)`` and each reply carries ``step(state)``'s command, computed in the
+thread that received the state (as for the C4G driver, :class:`drivers.udp_cyclic.InlineResponderMixin`).
 Close: RSI has no exit message; the driver stops answering and the controller's RSI program is expected to
 end (RSI_OFF) or stop on its Timeout [UNVERIFIED: the recommended KRL side of a PC-initiated stop].
 """
@@ -44,7 +48,15 @@ import numpy as np
 from pbvic.interfaces import Arm, Clock, LifecycleState
 from pbvic.types import JointCommand, JointState, Status, frozen_array
 
-from drivers.udp_cyclic import NEW, CyclicUdpServer, Malformed, check_host, ClockedStateMixin
+from drivers.udp_cyclic import (
+    NEW,
+    CyclicUdpServer,
+    Malformed,
+    check_host,
+    check_responder,
+    ClockedStateMixin,
+    InlineResponderMixin,
+)
 
 __all__ = ["RobPacket", "parse_rob", "format_sen", "parse_sen", "RSIArm", "MAX_RSI_PACKET", "AXES"]
 
@@ -170,7 +182,7 @@ def _limits(x, setting):
     return a
 
 
-class RSIArm(ClockedStateMixin, Arm):
+class RSIArm(InlineResponderMixin, ClockedStateMixin, Arm):
     """KUKA RSI arm, PC side. Control loop::
 
         arm = RSIArm(port=49152, corr_lower_deg=-5, corr_upper_deg=5)
@@ -179,6 +191,10 @@ class RSIArm(ClockedStateMixin, Arm):
             s = arm.wait_state(0.02)             # paced by the controller (4 ms)
             arm.write(JointCommand(s.t_ns, q_cmd))
         arm.close()
+
+    Inline (``responder="inline"``): no thread; ``activate()`` waits for the first ``<Rob>`` answering from the
+    calling thread and ``serve(step, stop)`` computes each reply there (``step(state) -> JointCommand | None``,
+    see :meth:`serve`).
     """
 
     clocked = True
@@ -199,10 +215,12 @@ class RSIArm(ClockedStateMixin, Arm):
         lost_after_s: float = 0.1,
         connect_timeout_s: float = 10.0,
         max_packet: int = MAX_RSI_PACKET,
+        responder: str = "thread",
         clock: Clock | None = None,
     ):
         super().__init__(name, clock)
         check_host(host)
+        self.responder = check_responder(responder)
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port: expected an integer 0..65535, got {port!r}")
         if not (isinstance(period_s, (int, float)) and 0 < period_s < 1):
@@ -246,6 +264,7 @@ class RSIArm(ClockedStateMixin, Arm):
         z = frozen_array(np.zeros(6))
         self._state = JointState(-1, -1, Status.LOST, z, z)
         self._state_gen = 0
+        self._init_inline()
         self.counters.extra["core"] = self.server.counters  # the cyclic core's counters, live
 
     # --- codec ---------------------------------------------------------------------------------------
@@ -303,11 +322,13 @@ class RSIArm(ClockedStateMixin, Arm):
             with self._cond:
                 self._state = st
                 self._state_gen += 1
-                if self._streaming and self._has_cmd:
+                if self._streaming and self._has_cmd and self._step is None and self.responder == "thread":
                     self._written.clear()
                     wait = True
                 self._cond.notify_all()
-            if wait and not self._written.wait(self.app_wait_s):
+            if self._step is not None:  # inline: the application computes here, inside the deadline
+                self._call_step(st)
+            elif wait and not self._written.wait(self.app_wait_s):
                 self.app_late += 1
             with self._lock:
                 if self._has_cmd:
@@ -325,10 +346,13 @@ class RSIArm(ClockedStateMixin, Arm):
 
     def on_configure(self) -> None:
         self.server.open()
-        self.server.start()
+        if self.responder == "thread":
+            self.server.start()
 
     def on_activate(self) -> None:
         deadline = time.monotonic() + self.connect_timeout_s
+        if self.responder == "inline":  # answer from this thread until the first <Rob> latched the start pose
+            self.server.serve(lambda: self.start_deg is not None or time.monotonic() >= deadline)
         with self._cond:
             while self.start_deg is None:
                 left = deadline - time.monotonic()
@@ -352,6 +376,12 @@ class RSIArm(ClockedStateMixin, Arm):
 
     # --- real-time surface ---------------------------------------------------------------------------
     def write(self, cmd: JointCommand) -> bool:
+        if not self._set_command(cmd):
+            return False
+        self._written.set()
+        return True
+
+    def _set_command(self, cmd: JointCommand) -> bool:
         if not (self.state is LifecycleState.ACTIVE and self._streaming and self.start_deg is not None):
             return False
         try:
@@ -364,11 +394,11 @@ class RSIArm(ClockedStateMixin, Arm):
         with self._lock:
             self._cmd_deg[:] = deg
             self._has_cmd = True
-        self._written.set()
         return True
 
     def stats(self) -> dict:
         d = self.server.counters.as_dict()
-        d.update(app_late=self.app_late, clamped=self.clamped, stream_epoch=self.stream_epoch,
+        d.update(responder=self.responder, steps=self.steps, rejected_commands=self.rejected_commands,
+                 app_late=self.app_late, clamped=self.clamped, stream_epoch=self.stream_epoch,
                  ipoc_step=self.ipoc_step, controller_delay=self.controller_delay)
         return d

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import ipaddress
 import math
+import select
 import socket
 import struct
 import sys
@@ -62,7 +63,15 @@ __all__ = [
     "CycleCounters",
     "CyclicCodec",
     "CyclicUdpServer",
+    "ClockedStateMixin",
+    "InlineResponderMixin",
     "check_host",
+    "kernel_stamp_ns",
+    "RESPONDERS",
+    "check_responder",
+    "stop_test",
+    "enable_kernel_stamps",
+    "ANC_SIZE",
     "wrap_delta",
     "percentiles_us",
 ]
@@ -75,6 +84,7 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswit
 _TIMESPEC = struct.Struct("@qq")  # struct timespec on a 64-bit ABI
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
 _MAX_QUEUE_NS = 1_000_000_000  # a "queueing delay" beyond 1 s or below 0 is a realtime clock step
+ANC_SIZE = _ANC_SIZE  # ancillary buffer size for one kernel stamp (``recvmsg``'s second argument)
 
 
 class Malformed(ValueError):
@@ -107,6 +117,50 @@ def percentiles_us(samples_ns, ps=(50, 99)) -> dict:
     out["max"] = xs[-1] / 1e3 if k else float("nan")
     out["n"] = k
     return out
+
+
+def kernel_stamp_ns(anc, t_user_ns: int, rt_now_ns: int, level=socket.SOL_SOCKET, kind=_SO_TIMESTAMPNS,
+                    unpack=_TIMESPEC.unpack_from) -> int | None:
+    """The datagram's kernel receive stamp (``SO_TIMESTAMPNS`` in ``recvmsg``'s ancillary data ``anc``) moved onto
+    the clock of ``t_user_ns`` (taken right after ``recvmsg`` returned, with ``rt_now_ns = time.time_ns()``) by
+    the queueing delay; ``None`` without a usable stamp (none, or a realtime clock step: a delay below 0 or
+    beyond 1 s)."""
+    for lv, ty, data in anc:
+        if lv == level and ty == kind and len(data) >= _TIMESPEC.size:
+            sec, nsec = unpack(data)
+            q = rt_now_ns - (sec * 1_000_000_000 + nsec)
+            return t_user_ns - q if 0 <= q < _MAX_QUEUE_NS else None
+    return None
+
+
+def enable_kernel_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp every datagram of ``sock`` (``SO_TIMESTAMPNS``); whether it could."""
+    if _SO_TIMESTAMPNS is None or not _ANC_SIZE or not hasattr(sock, "recvmsg_into"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+RESPONDERS = ("thread", "inline")
+
+
+def check_responder(responder) -> str:
+    if responder not in RESPONDERS:
+        raise ValueError(f"responder: expected one of {RESPONDERS}, got {responder!r}")
+    return responder
+
+
+def stop_test(stop) -> Callable[[], bool]:
+    """``stop`` (a ``threading.Event`` or a callable returning true to stop) as a callable."""
+    is_set = getattr(stop, "is_set", None)
+    if is_set is not None:
+        return is_set
+    if callable(stop):
+        return stop
+    raise TypeError(f"stop: expected a threading.Event or a callable, got {stop!r}")
 
 
 class SeqTracker:
@@ -210,6 +264,61 @@ class ClockedStateMixin:
         return self.read()
 
 
+class InlineResponderMixin:
+    """``serve`` of a controller-clocked arm driver with ``responder="inline"``: the reply is computed in the
+    thread that received the state. The driver's codec calls :meth:`_call_step` with each new state while
+    :meth:`serve` runs and applies the command with ``self._set_command`` (what ``write`` does)."""
+
+    def _init_inline(self) -> None:
+        self._step = None  # the application's step while serve() runs
+        self._step_error: BaseException | None = None
+        self.steps = 0  # step calls
+        self.rejected_commands = 0  # commands a step returned that were not accepted (see ``write``)
+
+    def serve(self, step, stop, *, timeout_s: float = 0.02, on_timeout=None) -> int:
+        """Answer the controller from the calling thread until ``stop`` (``responder="inline"`` only).
+
+        Per cyclic datagram (kernel stamp, decode and sequence accounting as in thread mode) the new
+        ``JointState`` goes to ``cmd = step(state)`` and the reply leaves at once with ``cmd`` (a
+        ``JointCommand``, accepted as by ``write``; ``None`` keeps the last command): the step runs inside the
+        controller's deadline, so a slow one makes late replies (``late_replies``, by the kernel stamp).
+        ``step`` sees every new state, also while the arm is not commandable (its command is then counted in
+        ``rejected_commands``); duplicates, reordered and handshake packets are answered without it.
+        ``stop``: a ``threading.Event`` or a callable, tested after every datagram and receive timeout. After
+        ``timeout_s`` without a datagram ``on_timeout(state)`` is called with ``read()``'s judged state (``step``
+        is not). Malformed datagrams are counted, never raised. An exception of ``step`` propagates once that
+        cycle's reply has gone out with the last command. Returns the number of ``step`` calls.
+        Call it right after ``activate()`` and again without delay: meanwhile nobody answers."""
+        if self.responder != "inline":
+            raise RuntimeError(f"{self.name}: serve() needs responder='inline' (a responder thread answers now)")
+        if not self.server.is_open:
+            raise RuntimeError(f"{self.name}: serve() before configure() or after close()")
+        if not callable(step):
+            raise TypeError(f"step: expected a callable step(state) -> JointCommand | None, got {step!r}")
+        should_stop = stop_test(stop)
+        tick = None if on_timeout is None else (lambda: on_timeout(self.read()))
+        n0 = self.steps
+        self._step, self._step_error = step, None
+        try:
+            self.server.serve(lambda: should_stop() or self._step_error is not None, tick, timeout_s)
+        finally:
+            self._step = None
+        err, self._step_error = self._step_error, None
+        if err is not None:
+            raise err
+        return self.steps - n0
+
+    def _call_step(self, st) -> None:
+        self.steps += 1
+        try:
+            cmd = self._step(st)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by serve() after this cycle's reply
+            self._step_error = exc
+            return
+        if cmd is not None and not self._set_command(cmd):
+            self.rejected_commands += 1
+
+
 def judged_state(arm, st):
     """``read()`` of a controller-clocked arm driver: the latest ``JointState`` with its status judged now
     (ERROR in the error state, LOST/STALE by age), the device counters mirrored from the server's.
@@ -298,6 +407,8 @@ class CyclicUdpServer:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._serving = False
+        self.serving_thread: threading.Thread | None = None  # the thread in serve() (None when nobody serves)
         self.source: tuple | None = None
         self.t_last_ns = -1  # arrival of the last accepted datagram
         self._t_user_ns = -1  # when recvmsg returned the datagram being handled (-1: same as its stamp)
@@ -321,19 +432,27 @@ class CyclicUdpServer:
                 raise ValueError(f"port: {self.port_requested} is already in use on {self.host}") from None
             raise ValueError(f"host/port: cannot bind {self.host}:{self.port_requested}: {exc}") from None
         s.settimeout(self.recv_timeout_s)
-        self.kernel_stamps = False
-        if self._want_kernel_stamps and _SO_TIMESTAMPNS is not None and _ANC_SIZE and hasattr(s, "recvmsg_into"):
-            try:
-                s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-                self.kernel_stamps = True
-            except OSError:
-                pass
+        self.kernel_stamps = self._want_kernel_stamps and enable_kernel_stamps(s)
         self._sock = s
         return self.port
 
     @property
     def port(self) -> int:
         return self._sock.getsockname()[1] if self._sock is not None else 0
+
+    @property
+    def is_open(self) -> bool:
+        return self._sock is not None
+
+    def pending(self) -> bool:
+        """Whether a datagram waits in the socket (never blocks)."""
+        sock = self._sock
+        if sock is None:
+            return False
+        try:
+            return bool(select.select([sock], [], [], 0)[0])
+        except (OSError, ValueError):
+            return False
 
     @property
     def running(self) -> bool:
@@ -361,13 +480,46 @@ class CyclicUdpServer:
 
     # --- loop --------------------------------------------------------------------------------------------
     def _run(self) -> None:
+        self.serve(self._stop.is_set)
+
+    @property
+    def serving(self) -> bool:
+        """True while :meth:`serve` runs (in the server's thread or in a caller's)."""
+        return self._serving
+
+    def serve(self, should_stop: Callable[[], bool], on_timeout: Callable[[], None] | None = None,
+              timeout_s: float | None = None) -> None:
+        """Receive, stamp, decode and answer datagrams in the *calling* thread until ``should_stop()`` is true
+        (tested after every datagram and every receive timeout). ``on_timeout()`` is called after a receive
+        timeout (``timeout_s``, default ``recv_timeout_s``: the socket's timeout meanwhile). This is the loop
+        of :meth:`start`'s thread; a driver calls it itself to answer from its own thread (inline responder).
+        Datagrams never raise out of it (counters); exceptions of the two callables propagate."""
+        if self._sock is None:
+            raise RuntimeError(f"{self.name}: serve() on a closed socket (open() first)")
+        if self._serving:
+            raise RuntimeError(f"{self.name}: already served by another loop (the responder thread or serve())")
         sock = self._sock
+        if timeout_s is not None:
+            if not (timeout_s > 0 and math.isfinite(timeout_s)):
+                raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")
+            sock.settimeout(timeout_s)
+        self._serving = True
+        self.serving_thread = threading.current_thread()
+        try:
+            self._loop(sock, should_stop, on_timeout)
+        finally:
+            self._serving = False
+            self.serving_thread = None
+            if timeout_s is not None and self._sock is sock:
+                sock.settimeout(self.recv_timeout_s)
+
+    def _loop(self, sock, should_stop, on_timeout) -> None:
         buf = self._buf
         bufs = [buf]
         kernel = self.kernel_stamps
         level, kind, unpack = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack_from
         c = self.counters
-        while not self._stop.is_set():
+        while not should_stop():
             try:
                 if kernel:
                     n, anc, _flags, addr = sock.recvmsg_into(bufs, _ANC_SIZE)
@@ -376,9 +528,11 @@ class CyclicUdpServer:
             except socket.timeout:
                 c.recv_timeouts += 1
                 self._check_lost(time.monotonic_ns())
+                if on_timeout is not None:
+                    on_timeout()
                 continue
             except OSError:
-                if self._stop.is_set():
+                if should_stop() or self._sock is None:
                     break
                 c.recv_errors += 1  # e.g. ECONNREFUSED from an ICMP of an earlier send
                 time.sleep(0.0005)
@@ -386,17 +540,9 @@ class CyclicUdpServer:
             t_user = time.monotonic_ns()
             t_ns = t_user
             if kernel:
-                rt_now = time.time_ns()
-                stamped = False
-                for lv, ty, data in anc:
-                    if lv == level and ty == kind and len(data) >= _TIMESPEC.size:
-                        sec, nsec = unpack(data)
-                        q = rt_now - (sec * 1_000_000_000 + nsec)
-                        if 0 <= q < _MAX_QUEUE_NS:
-                            t_ns = t_user - q
-                            stamped = True
-                        break
-                if not stamped:
+                t_ns = kernel_stamp_ns(anc, t_user, time.time_ns(), level, kind, unpack)
+                if t_ns is None:
+                    t_ns = t_user
                     c.stamp_fallbacks += 1
             self._t_user_ns = t_user
             try:
@@ -513,7 +659,6 @@ class CyclicUdpServer:
 # =====================================================================================================
 
 import os  # noqa: E402
-import select  # noqa: E402
 from dataclasses import fields as _dc_fields  # noqa: E402
 
 
