@@ -12,8 +12,12 @@ Polling (§2.5 recommends request/response at the control rate):
 * ``poll="thread"`` (default): a driver thread sends READ_SG every ``1/rate_hz`` on absolute deadlines; late
   ticks are made up at most ``min_request_gap_s`` apart while fewer than ``max_catch_up`` periods behind,
   further behind they are skipped (``extra["missed_polls"]``) - never a burst of requests.
-* ``poll="read"``: each ``read()`` sends the next request (the control loop clocks the board) and returns the
-  reading answered to the previous one.
+* ``poll="read"``: no Python thread of the driver's (no poll thread, no ``can.Notifier``): each ``read()`` first
+  takes the frames waiting on the bus (``bus.recv(timeout=0)``, at most ``max_drain``; each stamped with its
+  receive time, ``msg.timestamp``, moved onto the monotonic clock, so a reading keeps its age however late the
+  read), then sends the next request (the control loop clocks the board) and returns the reading answered to
+  an earlier one - the previous, when the board answered within the control period. The bus interface itself
+  may run threads of its own (python-can's ``virtual`` bus does not; ``socketcan`` does not).
 
 Replies carry no sample number, so a reply is attributed to the latest request sent before the reply's
 first frame arrived (by the frame's receive timestamp, ``use_rx_timestamps=True``; python-can stamps
@@ -24,7 +28,7 @@ within ``min_request_gap_s`` (half a period) of the previous send's return, so a
 two requests ambiguous. A request whose reply never
 completes is ``lost`` (counted when a later request is answered or ``reply_timeout_s`` passes); a second
 complete reply to one request counts as a duplicate. ``WrenchSample.seq`` is the request number (0, 1, …
-since construction). Received frames go through a ``can.Notifier`` thread.
+since construction). In thread mode received frames go through a ``can.Notifier`` thread.
 
 Bus budget: frames per reading (request DLC 0 + DLC 8 + DLC 6) × worst-case bits per frame (47 + 8·DLC plus
 worst-case stuff bits) × ``rate_hz`` must fit ``max_bus_load × bitrate``, else ``ValueError`` at configure.
@@ -271,9 +275,11 @@ class CanFTSensor(ForceTorqueSensor):
         bias_samples: int = 16,
         bus_kwargs: dict | None = None,
         history: int = 0,
+        max_drain: int = 256,
         clock: Clock | None = None,
     ):
         super().__init__(name, clock)
+        self.max_drain = max_drain
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
@@ -318,7 +324,7 @@ class CanFTSensor(ForceTorqueSensor):
         self.max_catch_up = max_catch_up  # late ticks made up (at most this many periods behind)
         self.min_request_gap_s = min_request_gap_s  # None: half a period (set at configure)
         for k in ("delayed_polls", "requests", "send_errors", "missed_polls", "late_replies", "unmatched_half", "unexpected",
-                  "foreign", "status_errors", "listener_errors"):
+                  "foreign", "status_errors", "listener_errors", "stamp_fallbacks"):
             self.counters.extra[k] = 0
 
     # --- configuration -------------------------------------------------------------------------------
@@ -335,6 +341,8 @@ class CanFTSensor(ForceTorqueSensor):
             raise ValueError(f"{self.name}: setting 'max_bus_load' = {self.max_bus_load!r} must be in (0, 1]")
         if self.poll not in ("thread", "read"):
             raise ValueError(f"{self.name}: setting 'poll' = {self.poll!r} must be 'thread' or 'read'")
+        if isinstance(self.max_drain, bool) or not isinstance(self.max_drain, int) or self.max_drain < 1:
+            raise ValueError(f"{self.name}: setting 'max_drain' = {self.max_drain!r} must be an integer >= 1")
         if self.calibration_index is not None and not (
             isinstance(self.calibration_index, int) and 0 <= self.calibration_index <= 15
         ):
@@ -457,9 +465,9 @@ class CanFTSensor(ForceTorqueSensor):
         # drain what is left from configuration
         while self._bus.recv(timeout=0) is not None:
             pass
-        self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.05)
         self._running = True
         if self.poll == "thread":
+            self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.05)
             self._thread = threading.Thread(target=self._poll_loop, name=f"{self.name}-poll", daemon=True)
             self._thread.start()
         else:
@@ -472,9 +480,11 @@ class CanFTSensor(ForceTorqueSensor):
         th, self._thread = self._thread, None
         if th is not None and th is not threading.current_thread():
             th.join(timeout=1.0)
-        if settle and self._notifier is not None:
+        if settle and (self._notifier is not None or self.poll == "read") and self._bus is not None:
             end = time.monotonic() + (self.reply_timeout_s or 0.005)
             while time.monotonic() < end:
+                if self._notifier is None:
+                    self._drain()
                 with self._lock:
                     if all(e[2] for e in self._outstanding):
                         break
@@ -563,9 +573,32 @@ class CanFTSensor(ForceTorqueSensor):
                 return e
         return None
 
-    # --- receive (Notifier thread) -------------------------------------------------------------------
-    def _on_frame(self, msg) -> None:
-        t_ns = self.clock.now_ns()
+    # --- receive (Notifier thread, or read() in polled mode) ---------------------------------------------
+    def _drain(self) -> None:
+        """Polled mode: hand every frame waiting on the bus to :meth:`_on_frame`, stamped at its reception."""
+        bus = self._bus
+        if bus is None:
+            return
+        clock = self.clock
+        for _ in range(self.max_drain):
+            try:
+                msg = bus.recv(timeout=0)
+            except Exception:  # noqa: BLE001 - a bus error must not escape read()
+                self.counters.extra["listener_errors"] += 1
+                return
+            if msg is None:
+                return
+            t_ns = clock.now_ns()
+            age = time.time() - msg.timestamp  # python-can stamps frames with the wall clock
+            if 0.0 <= age < 1.0:
+                t_ns -= int(age * 1e9)
+            else:
+                self.counters.extra["stamp_fallbacks"] += 1
+            self._on_frame(msg, t_ns)
+
+    def _on_frame(self, msg, t_ns: int | None = None) -> None:
+        if t_ns is None:
+            t_ns = self.clock.now_ns()
         try:
             with self._lock:
                 asm = self._asm
@@ -626,14 +659,15 @@ class CanFTSensor(ForceTorqueSensor):
             self._bias_g = np.zeros(6)
 
     def read(self) -> WrenchSample:
-        latest = self._latest
-        now = self.clock.now_ns()
         active = self.state is LifecycleState.ACTIVE
         if active and self.poll == "read":
+            self._drain()  # the replies that arrived since the last read, then the next request
             if time.monotonic() - self._last_send_done >= self.min_request_gap_s:
                 self._request()
             else:
                 self.counters.extra["delayed_polls"] += 1
+        latest = self._latest
+        now = self.clock.now_ns()
         if latest is None or not active:
             self.counters.stale_reads += 1
             if latest is None:

@@ -19,7 +19,16 @@ Lifecycle (pbvic.interfaces.Device):
   ``last_status_word``, the ``status_threshold`` counter and one log line when it appears.
 * ``deactivate`` / ``close`` / ``on_error``: send STOP (0x0000), stop the thread (close also closes the socket).
 
-Stream supervision (the receive thread, no extra thread): when no record has arrived for
+Polling (``poll=``): ``"thread"`` (default) - a receive thread takes each record as it arrives (stamped when
+``recvfrom`` returned). ``"read"`` - no thread: ``read()`` drains the socket without blocking, every pending
+record parsed and counted exactly as the thread does (at most ``max_drain`` per call; the rest waits for the
+next), each stamped with the kernel's receive time (``SO_TIMESTAMPNS`` as in :mod:`drivers.udp_cyclic`: records
+that waited in the socket between two reads keep their arrival time, so staleness is judged as in thread
+mode), then supervises the stream and returns the newest accepted record. ``activate`` waits for the first
+record in the calling thread; START / STOP / bias are sent from the caller's thread in both modes. This is the
+control process's mode: one thread runs arm, F/T and controller.
+
+Stream supervision (the receive thread, or each ``read()`` in polled mode; no extra thread): when no record has arrived for
 ``stale_after_s`` the stream is counted as stalled once (``extra["stream_stalls"]``) - this is what a second
 client stealing the stream looks like (the sensor answers whoever sent the last START, §1.1). If
 ``reconnect_after_s`` is not ``None`` and the stream has been silent that long, the driver re-sends START,
@@ -49,6 +58,7 @@ import collections
 import ipaddress
 import logging
 import math
+import select
 import socket
 import struct
 import threading
@@ -62,6 +72,8 @@ import numpy as np
 
 from pbvic.interfaces import Clock, ForceTorqueSensor, LifecycleState
 from pbvic.types import Status, WrenchSample, frozen_array
+
+from drivers.udp_cyclic import ANC_SIZE, enable_kernel_stamps, kernel_stamp_ns
 
 __all__ = [
     "RDT_REQ",
@@ -382,9 +394,14 @@ class NetFTSensor(ForceTorqueSensor):
         local_port: int = 0,
         recv_buffer_bytes: int = 1 << 20,
         history: int = 0,
+        poll: str = "thread",
+        max_drain: int = 1024,
         clock: Clock | None = None,
     ):
         super().__init__(name, clock)
+        self.poll = poll
+        self.max_drain = max_drain
+        self.kernel_stamps = False  # polled mode: whether the socket delivers kernel receive stamps
         self.host = host
         self.rdt_port = rdt_port
         self.http_port = http_port
@@ -428,7 +445,8 @@ class NetFTSensor(ForceTorqueSensor):
         self._last_log_ns = -(10**18)
         for k in ("foreign", "stream_stalls", "reconnects", "starts_sent", "stops_sent", "biases_sent",
                   "repeated", "out_of_order", "resyncs", "ft_seq_stalled", "ft_seq_backwards",
-                  "status_threshold", "status_fault", "socket_errors"):
+                  "status_threshold", "status_fault", "socket_errors", "stamp_fallbacks", "drain_capped",
+                  "flushed"):
             self.counters.extra[k] = 0
 
     # --- configuration -------------------------------------------------------------------------------
@@ -450,6 +468,10 @@ class NetFTSensor(ForceTorqueSensor):
         if self.start_command != CMD_START:
             raise ValueError(f"{self.name}: setting 'start_command' = {self.start_command!r}: only 0x0002 (real-time, "
                              "one 36-byte record per datagram) is supported; the buffered layout is unverified")
+        if self.poll not in ("thread", "read"):
+            raise ValueError(f"{self.name}: setting 'poll' = {self.poll!r} must be 'thread' or 'read'")
+        if isinstance(self.max_drain, bool) or not isinstance(self.max_drain, int) or self.max_drain < 1:
+            raise ValueError(f"{self.name}: setting 'max_drain' = {self.max_drain!r} must be an integer >= 1")
         if not isinstance(self.start_retries, int) or self.start_retries < 1:
             raise ValueError(f"{self.name}: setting 'start_retries' = {self.start_retries!r} must be >= 1")
         try:
@@ -511,7 +533,11 @@ class NetFTSensor(ForceTorqueSensor):
                 f"{self.name}: cannot bind UDP {self.local_host}:{self.local_port} (settings 'local_host', "
                 f"'local_port'): {exc}"
             ) from None
-        sock.settimeout(self._poll_timeout())
+        if self.poll == "read":
+            sock.setblocking(False)
+            self.kernel_stamps = enable_kernel_stamps(sock)
+        else:
+            sock.settimeout(self._poll_timeout())
         self._sock = sock
 
     def _poll_timeout(self) -> float:
@@ -560,11 +586,14 @@ class NetFTSensor(ForceTorqueSensor):
         self._stalled = False
         self._first.clear()
         self._running = True
-        self._thread = threading.Thread(target=self._rx_loop, name=f"{self.name}-rx", daemon=True)
-        self._thread.start()
+        if self.poll == "thread":
+            self._thread = threading.Thread(target=self._rx_loop, name=f"{self.name}-rx", daemon=True)
+            self._thread.start()
+        else:
+            self._flush()
         for _ in range(self.start_retries):
             self._send_start()
-            if self._first.wait(self.start_retry_wait_s):
+            if self._wait_first(self.start_retry_wait_s):
                 return
         self._stop_thread()
         self._send_stop()
@@ -573,6 +602,34 @@ class NetFTSensor(ForceTorqueSensor):
             f"{self.start_retries} START requests ({self.start_retry_wait_s:g} s apart); check settings "
             "'host', 'rdt_port' and that RDT is enabled on the sensor"
         )
+
+    def _wait_first(self, timeout_s: float) -> bool:
+        if self.poll == "thread":
+            return self._first.wait(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while not self._first.is_set():  # polled: take the records from this thread
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                select.select([self._sock], [], [], left)
+            except (OSError, ValueError):
+                return False
+            self._drain()
+        return True
+
+    def _flush(self) -> None:
+        """Drop what waits in the socket from an earlier stream (polled mode, before START)."""
+        sock = self._sock
+        while sock is not None:
+            try:
+                sock.recv(256)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self.counters.extra["socket_errors"] += 1
+                return
+            self.counters.extra["flushed"] += 1
 
     def _stop_thread(self) -> None:
         self._running = False
@@ -627,6 +684,40 @@ class NetFTSensor(ForceTorqueSensor):
             except Exception:  # noqa: BLE001 - never let a bad datagram kill the loop
                 self.counters.dropped_malformed += 1
             self._supervise()
+
+    def _drain(self) -> None:
+        """Polled mode: take every record waiting in the socket (at most ``max_drain``), kernel-stamped."""
+        sock = self._sock
+        if sock is None:
+            return
+        addr, x, clock = self._addr, self.counters.extra, self.clock
+        kernel = self.kernel_stamps
+        for _ in range(self.max_drain):
+            try:
+                if kernel:
+                    data, anc, _flags, src = sock.recvmsg(256, ANC_SIZE)
+                else:
+                    data, src = sock.recvfrom(256)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                x["socket_errors"] += 1  # e.g. ECONNREFUSED from an ICMP of an earlier send
+                return
+            t_ns = clock.now_ns()
+            if kernel:
+                t_k = kernel_stamp_ns(anc, t_ns, time.time_ns())
+                if t_k is None:
+                    x["stamp_fallbacks"] += 1
+                else:
+                    t_ns = t_k
+            try:
+                if src[0] != addr[0] or src[1] != addr[1]:
+                    x["foreign"] += 1
+                    continue
+                self._handle(data, t_ns)
+            except Exception:  # noqa: BLE001 - never let a bad datagram escape read()
+                self.counters.dropped_malformed += 1
+        x["drain_capped"] += 1
 
     def _handle(self, data: bytes, t_ns: int) -> None:
         tr = self.tracker
@@ -692,6 +783,9 @@ class NetFTSensor(ForceTorqueSensor):
 
     # --- real-time surface ---------------------------------------------------------------------------
     def read(self) -> WrenchSample:
+        if self.poll == "read" and self._running and self.state is LifecycleState.ACTIVE:
+            self._drain()
+            self._supervise()
         latest = self._latest
         now = self.clock.now_ns()
         if latest is None or self.state is not LifecycleState.ACTIVE:

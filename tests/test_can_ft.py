@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import threading
 import time
 
 import numpy as np
@@ -51,6 +52,11 @@ def sensors():
         s.close()
 
 
+def reading(s, pred):
+    """``pred`` after a ``read()`` (in ``poll="read"`` mode each read takes the replies and sends a request)."""
+    return lambda: (s.read(), pred())[1]
+
+
 def test_bus_budget_arithmetic():
     assert frame_bits(0, False) == 47 and frame_bits(8, False) == 111 and frame_bits(6, False) == 95
     assert frame_bits(0) == 55 and frame_bits(8) == 135 and frame_bits(6) == 115
@@ -91,13 +97,14 @@ def test_streams_5s_at_1khz_exact_values(channel, emulators, sensors):
     assert e["clipped"] == 0
 
 
-def test_faults_counted_exactly(channel, emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_faults_counted_exactly(channel, emulators, sensors, poll):
     f = CanFTFaults(drop_first={100}, drop_second={150}, no_reply={200}, duplicate={250}, corrupt_dlc={300},
                     wrong_id={350}, swap={400}, status={450: 0x8040})
     emu = emulators(channel, faults=f)
-    s = sensors(channel, history=5000)
+    s = sensors(channel, history=5000, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: emu.counters["requests"] >= 600, timeout=10)
+    assert wait_until(reading(s, lambda: emu.counters["requests"] >= 600), timeout=10)
     s.close()
     c, x, e = s.counters, s.counters.extra, emu.counters
     broken = {"dropped_first", "dropped_second", "no_reply", "corrupt_dlc", "wrong_id", "swapped"}
@@ -120,9 +127,10 @@ def test_faults_counted_exactly(channel, emulators, sensors):
         assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
 
 
-def test_stale_when_board_stops_answering_and_recovery(channel, emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_stale_when_board_stops_answering_and_recovery(channel, emulators, sensors, poll):
     emu = emulators(channel)
-    s = sensors(channel, stale_after_s=0.003, lost_after_s=0.2)
+    s = sensors(channel, stale_after_s=0.003, lost_after_s=0.2, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     emu.mute()
@@ -136,64 +144,78 @@ def test_stale_when_board_stops_answering_and_recovery(channel, emulators, senso
     assert wait_until(lambda: s.read().ok, timeout=1.0)
 
 
-def test_bias_under_constant_load(channel, emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_bias_under_constant_load(channel, emulators, sensors, poll):
     load = [15.0, -4.0, 25.0, 0.6, -0.2, 0.1]
     emu = emulators(channel, wrench=load)
-    s = sensors(channel)
+    s = sensors(channel, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     r = s.read()
     bound = 0.5 * np.sum(np.abs(emu.C), axis=1) + 1e-12
     assert np.all(np.abs(np.concatenate([r.force, r.torque]) - load) <= bound)
-    assert wait_until(lambda: len(s._gauges) == s.bias_samples)
+    assert wait_until(reading(s, lambda: len(s._gauges) == s.bias_samples))
     assert s.bias()
-    time.sleep(0.01)
+    n = s.counters.received
+    assert wait_until(reading(s, lambda: s.counters.received >= n + 2))  # a reading requested after the bias
     r = s.read()
     assert r.ok
     assert np.max(np.abs(r.force)) < 1e-9 and np.max(np.abs(r.torque)) < 1e-9
     s.clear_bias()
-    time.sleep(0.01)
+    n = s.counters.received
+    assert wait_until(reading(s, lambda: s.counters.received >= n + 2))
     assert np.allclose(s.read().force, load[:3], atol=0.1)
 
 
 def test_poll_on_read_mode(channel, emulators, sensors):
     emu = emulators(channel)
+    names = {t.name for t in threading.enumerate()}
     s = sensors(channel, poll="read", history=2000)
     s.configure().activate()
+    # no Python thread of the driver's: no poll thread, no can.Notifier (the emulator's thread is the test's)
+    assert s._thread is None and s._notifier is None and {t.name for t in threading.enumerate()} == names
     ok = 0
+    reads = []
     for _ in range(300):
-        ok += s.read().ok
+        t0 = time.monotonic_ns()
+        r = s.read()
+        ok += r.ok
+        reads.append((t0, r))
         time.sleep(0.001)
     s.close()
     assert s.counters.extra["requests"] == emu.counters["requests"] >= 250
     assert s.counters.received >= 0.95 * s.counters.extra["requests"]
-    assert ok > 150
+    assert ok > 150 and s.counters.extra["stamp_fallbacks"] == 0
     for w in s.history:
         assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
+    # a reading is stamped when its frames arrived, before the read that took it
+    assert all(r.t_ns < t0 for t0, r in reads if r.seq >= 0)
 
 
-def test_deactivate_and_activate_again(channel, emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_deactivate_and_activate_again(channel, emulators, sensors, poll):
     emu = emulators(channel)
-    s = sensors(channel, history=3000)
+    s = sensors(channel, history=3000, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: emu.counters["requests"] > 100)
+    assert wait_until(reading(s, lambda: emu.counters["requests"] > 100))
     s.deactivate()
     n = emu.counters["requests"]
     time.sleep(0.02)
     assert emu.counters["requests"] == n and s.read().status is Status.LOST
     s.activate()
-    assert wait_until(lambda: emu.counters["requests"] > n + 100)
+    assert wait_until(reading(s, lambda: emu.counters["requests"] > n + 100))
     s.close()
     assert s.counters.received + s.counters.lost == emu.counters["requests"]
     for w in s.history:  # the sequence continues across activations and still matches the board's
         assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
 
 
-def test_close_stops_polling(channel, emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_close_stops_polling(channel, emulators, sensors, poll):
     emu = emulators(channel)
-    s = sensors(channel)
+    s = sensors(channel, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: emu.counters["requests"] > 50)
+    assert wait_until(reading(s, lambda: emu.counters["requests"] > 50))
     s.close()
     n = emu.counters["requests"]
     time.sleep(0.05)

@@ -7,6 +7,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -51,6 +52,11 @@ def sensors():
     yield make
     for s in made:
         s.close()
+
+
+def reading(s, pred):
+    """``pred`` after a ``read()``: in polled mode (``poll="read"``) the records are taken by ``read``."""
+    return lambda: (s.read(), pred())[1]
 
 
 def free_port(kind=socket.SOCK_STREAM) -> int:
@@ -103,6 +109,59 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     assert max_err_t <= 0.5 / cpt + 1e-12
 
 
+def test_polled_mode_no_thread_every_record_counted_stamped_at_arrival(emulators, sensors):
+    """``poll="read"``: no receive thread; each read() drains the socket. Reads 5 ms apart still give every
+    record (values exact, counters as in thread mode) stamped when it reached the socket, ~1 ms apart."""
+    emu = emulators(seed=5)
+    names = {t.name for t in threading.enumerate()}
+    s = sensors(emu, history=5000, poll="read")
+    s.configure().activate()
+    assert s._thread is None and {t.name for t in threading.enumerate()} == names  # the emulator's own only
+    assert s.kernel_stamps
+    newest = []
+    t_end = time.monotonic() + 1.5
+    while time.monotonic() < t_end:
+        r = s.read()
+        newest.append((r.seq, s.tracker.last_ft))
+        time.sleep(0.005)
+    emu.pause()
+    time.sleep(0.05)
+    s.read()
+    c, sent = s.counters, emu.counters["sent"]
+    assert sent >= 1000 and c.received + c.lost == sent and c.lost / sent < 0.005
+    assert c.duplicates == 0 and c.dropped_malformed == 0 and c.extra["stamp_fallbacks"] == 0
+    hist = list(s.history)
+    assert len(hist) == c.received
+    fs, ts = s.calibration.newton_per_count, s.calibration.newton_metre_per_count
+    for w in hist:
+        counts = np.array(emu.truth_counts(w.seq), dtype=float)
+        assert np.array_equal(w.force, counts[:3] * fs) and np.array_equal(w.torque, counts[3:] * ts)
+    # read() returns the newest record it took
+    assert all(seq == last for seq, last in newest if seq >= 0)
+    # stamped at arrival: about 5 records per read, yet their stamps are 1 ms apart, not bunched at the read
+    dt = np.diff([w.t_ns for w in hist]) * 1e-9
+    assert 0.0008 < float(np.median(dt)) < 0.0012
+    assert float(np.mean(dt < 0.0002)) < 0.2
+
+
+def test_polled_mode_drain_is_bounded(emulators, sensors):
+    emu = emulators()
+    s = sensors(emu, poll="read", max_drain=8)
+    s.configure().activate()
+    time.sleep(0.1)  # ~100 records wait in the socket
+    n0 = s.counters.received
+    s.read()
+    assert s.counters.received - n0 == 8 and s.counters.extra["drain_capped"] == 1
+    emu.pause()
+    time.sleep(0.05)
+    for _ in range(1000):  # the rest, max_drain at a time
+        n = s.counters.received
+        s.read()
+        if s.counters.received == n:
+            break
+    assert s.counters.received + s.counters.lost == emu.counters["sent"] and s.counters.lost == 0
+
+
 def test_unit_conversion_lbf(emulators, sensors):
     emu = emulators(seed=3, counts_per_force=1000, counts_per_torque=1000, force_unit="lbf", torque_unit="lbf-in",
                     wrench=[10.0, -20.0, 30.0, 1.0, -2.0, 0.5])
@@ -124,15 +183,17 @@ def test_extra_unit_strings_by_configuration(emulators, sensors):
     assert s.calibration.newton_per_count == 0.1 and s.calibration.newton_metre_per_count == 0.1
 
 
-def test_faults_counted_exactly(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_faults_counted_exactly(emulators, sensors, poll):
     f = NetFTFaults(drop={100, 300, 301}, duplicate={150}, reorder={200}, stall_ft={250}, ft_jump_back={350: 7},
                     status={400: 0x80010000, 450: 0x20000001}, malformed_after={120, 121, 122, 123, 124})
     emu = emulators(seed=1, faults=f)
-    s = sensors(emu, history=5000)
+    s = sensors(emu, history=5000, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: emu.counters["sent"] >= 600, timeout=10)
+    assert wait_until(reading(s, lambda: emu.counters["sent"] >= 600), timeout=10)
     emu.pause()
     time.sleep(0.05)
+    s.read()
     c, x, e = s.counters, s.counters.extra, emu.counters
     assert e["dropped"] == 3 and e["duplicated"] == 1 and e["reordered"] == 1 and e["malformed"] == 5
     assert c.lost == e["dropped"]
@@ -151,11 +212,12 @@ def test_faults_counted_exactly(emulators, sensors):
     assert s.last_status_word == 0 and s.status_kind == "ok"
 
 
-def test_threshold_warning_distinguished_from_fault(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_threshold_warning_distinguished_from_fault(emulators, sensors, poll):
     emu = emulators(faults=NetFTFaults(status={k: 0x80010000 for k in range(50, 10**6)}))
-    s = sensors(emu)
+    s = sensors(emu, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: s.status_kind == "threshold")
+    assert wait_until(reading(s, lambda: s.status_kind == "threshold"))
     r = s.read()
     # a warning, not a fault: the values are valid and read() says OK, the warning is visible beside it
     assert r.status is Status.OK and s.threshold_warning and s.last_status_word == 0x80010000
@@ -164,23 +226,26 @@ def test_threshold_warning_distinguished_from_fault(emulators, sensors):
     assert np.allclose(r.force, truth[:3], atol=1e-3) and np.allclose(r.torque, truth[3:], atol=1e-3)
 
 
-def test_fault_status_reads_error_warning_reads_ok(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_fault_status_reads_error_warning_reads_ok(emulators, sensors, poll):
     emu = emulators(faults=NetFTFaults(status={k: 0x20000001 for k in range(50, 10**6)}))
-    s = sensors(emu)
+    s = sensors(emu, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: s.status_kind == "fault")
+    assert wait_until(reading(s, lambda: s.status_kind == "fault"))
     assert s.read().status is Status.ERROR and not s.threshold_warning
     assert s.counters.extra["status_fault"] > 0 and s.counters.extra["status_threshold"] == 0
 
 
-def test_rdt_counter_restart_and_wrap(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_rdt_counter_restart_and_wrap(emulators, sensors, poll):
     # starts 40 below the 32-bit wrap; at record 300 the counter steps back by 1000 (a restart)
     emu = emulators(rdt_start=0xFFFFFFFF - 40, faults=NetFTFaults(rdt_jump_back={300: 1000}))
-    s = sensors(emu)
+    s = sensors(emu, poll=poll)
     s.configure().activate()
-    assert wait_until(lambda: emu.counters["sent"] >= 500, timeout=10)
+    assert wait_until(reading(s, lambda: emu.counters["sent"] >= 500), timeout=10)
     emu.pause()
     time.sleep(0.05)
+    s.read()
     c = s.counters
     assert c.extra["resyncs"] == 1
     assert c.lost == 2  # the two records before the restart was recognised (resync_after = 3)
@@ -188,15 +253,16 @@ def test_rdt_counter_restart_and_wrap(emulators, sensors):
     assert s.read().seq == emu.counters["sent"] - 1  # ft_sequence keeps counting from 0
 
 
-def test_stale_within_one_cycle_and_lost(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_stale_within_one_cycle_and_lost(emulators, sensors, poll):
     emu = emulators()
-    s = sensors(emu, stale_after_s=0.003, lost_after_s=0.2, reconnect_after_s=None)
+    s = sensors(emu, stale_after_s=0.003, lost_after_s=0.2, reconnect_after_s=None, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     emu.pause()
     prev, stale = first_stale_read(s, 0.003)
     check_stale_within_one_cycle(prev, stale, 0.003)
-    assert wait_until(lambda: s.counters.extra["stream_stalls"] >= 1, timeout=0.5)
+    assert wait_until(reading(s, lambda: s.counters.extra["stream_stalls"] >= 1), timeout=0.5)
     assert wait_until(lambda: s.read().status is Status.LOST, timeout=1.0)
     assert s.counters.extra["reconnects"] == 0
     emu.resume()  # the sensor kept the target: the stream comes back without a new START
@@ -204,15 +270,16 @@ def test_stale_within_one_cycle_and_lost(emulators, sensors):
     assert s.counters.lost == 0
 
 
-def test_stolen_stream_is_reported_and_reconnected(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_stolen_stream_is_reported_and_reconnected(emulators, sensors, poll):
     emu = emulators()
-    s = sensors(emu, reconnect_after_s=0.05)
+    s = sensors(emu, reconnect_after_s=0.05, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     thief = emu.steal_stream()
-    assert wait_until(lambda: emu.target == thief, timeout=1.0)
+    assert wait_until(reading(s, lambda: emu.target == thief), timeout=1.0)
     assert wait_until(lambda: s.read().status is Status.STALE, timeout=0.5)
-    assert wait_until(lambda: s.counters.extra["stream_stalls"] >= 1, timeout=0.5)
+    assert wait_until(reading(s, lambda: s.counters.extra["stream_stalls"] >= 1), timeout=0.5)
     # after reconnect_after_s of silence the driver re-sends START and takes the stream back
     assert wait_until(lambda: s.read().ok, timeout=2.0)
     assert s.counters.extra["reconnects"] >= 1
@@ -221,9 +288,10 @@ def test_stolen_stream_is_reported_and_reconnected(emulators, sensors):
     assert s.counters.lost == 0  # the new stream restarts rdt_sequence: no false loss
 
 
-def test_stolen_stream_without_reconnect_stays_stale_then_lost(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_stolen_stream_without_reconnect_stays_stale_then_lost(emulators, sensors, poll):
     emu = emulators()
-    s = sensors(emu, reconnect_after_s=None, lost_after_s=0.15)
+    s = sensors(emu, reconnect_after_s=None, lost_after_s=0.15, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     emu.steal_stream()
@@ -233,9 +301,10 @@ def test_stolen_stream_without_reconnect_stays_stale_then_lost(emulators, sensor
     assert emu.counters["starts"] == 1 + 1  # ours and the thief's
 
 
-def test_stop_sent_on_deactivate_and_close(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_stop_sent_on_deactivate_and_close(emulators, sensors, poll):
     emu = emulators()
-    s = sensors(emu)
+    s = sensors(emu, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     addr = s.local_address
@@ -271,16 +340,17 @@ def test_emulator_bias_before_the_first_stream_latches_the_current_load(emulator
     assert np.max(np.abs(r.force)) < 1e-5 and np.max(np.abs(r.torque)) < 1e-5  # tared at the load, not at 0
 
 
-def test_bias_under_constant_load(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_bias_under_constant_load(emulators, sensors, poll):
     load = [12.0, -7.5, 30.0, 0.8, -0.3, 0.15]
     emu = emulators(wrench=load)
-    s = sensors(emu)
+    s = sensors(emu, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     r = s.read()
     assert np.allclose(r.force, load[:3], atol=1e-6) and np.allclose(r.torque, load[3:], atol=1e-6)
     assert s.bias()
-    assert wait_until(lambda: emu.counters["biases"] == 1, timeout=1.0)
+    assert wait_until(reading(s, lambda: emu.counters["biases"] == 1), timeout=1.0)
     time.sleep(0.01)
     r = s.read()
     assert r.ok
@@ -352,7 +422,8 @@ def test_garbled_calibration(emulators, sensors, body, match):
     "kw, key",
     [({"host": ""}, "host"), ({"rdt_port": 70000}, "rdt_port"), ({"http_port": 0}, "http_port"),
      ({"host": "0.0.0.0"}, "host"), ({"stale_after_s": 0}, "stale_after_s"), ({"start_retries": 0}, "start_retries"),
-     ({"start_command": 3}, "start_command"), ({"reconnect_after_s": -1}, "reconnect_after_s")],
+     ({"start_command": 3}, "start_command"), ({"reconnect_after_s": -1}, "reconnect_after_s"),
+     ({"poll": "notifier"}, "poll"), ({"max_drain": 0}, "max_drain")],
 )
 def test_bad_settings_name_the_key(sensors, kw, key):
     s = sensors(**{"host": "127.0.0.1", **kw})
@@ -367,14 +438,15 @@ def test_rate_mismatch_when_required(emulators, sensors):
         s.configure()
 
 
-def test_silent_sensor_start_retries_then_connection_error(sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_silent_sensor_start_retries_then_connection_error(sensors, poll):
     silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     silent.bind(("127.0.0.1", 0))
     silent.settimeout(0.5)
     try:
         cal = NetFTCalibration(1e6, 1e6, "N", "N-m")
         s = sensors(host="127.0.0.1", rdt_port=silent.getsockname()[1], calibration=cal, start_retries=3,
-                    start_retry_wait_s=0.02)
+                    start_retry_wait_s=0.02, poll=poll)
         s.configure()
         with pytest.raises(ConnectionError, match=f"rdt_port {silent.getsockname()[1]}.*3 START"):
             s.activate()
@@ -390,16 +462,17 @@ def test_silent_sensor_start_retries_then_connection_error(sensors):
         silent.close()
 
 
-def test_foreign_datagrams_ignored(emulators, sensors):
+@pytest.mark.parametrize("poll", ["thread", "read"])
+def test_foreign_datagrams_ignored(emulators, sensors, poll):
     emu = emulators()
-    s = sensors(emu)
+    s = sensors(emu, poll=poll)
     s.configure().activate()
     assert wait_until(lambda: s.read().ok)
     other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     other.bind(("127.0.0.1", 0))
     other.sendto(bytes(36), s.local_address)
     other.close()
-    assert wait_until(lambda: s.counters.extra["foreign"] == 1, timeout=1.0)
+    assert wait_until(reading(s, lambda: s.counters.extra["foreign"] == 1), timeout=1.0)
     assert s.counters.dropped_malformed == 0
 
 
