@@ -15,6 +15,11 @@ the driver-side figures, cycles, loss and late / application-late counts. Driver
 ``c4g_busy_app`` is the C4G run with an application thread in the driver's process that computes in pure
 Python half of the time (2 ms bursts, 2 ms pauses) at the interpreter's default switch interval: the GIL
 contention a controller computing in the process adds to the reply path.
+
+``c4g_inline`` / ``c4g_inline_busy_app``: the same two runs with the inline responder
+(``C4GArm(responder="inline")``): no driver thread, the command computed by ``serve``'s step in the thread that
+received the state and sent at once (``states``: the steps with an OK state; ``app_late`` is 0 by
+construction). ``c4g_inline`` is the control process's design: nothing else runs in that interpreter.
 """
 
 from __future__ import annotations
@@ -83,29 +88,56 @@ def _r(d: dict) -> dict:
     return {k: (round(v, 1) if isinstance(v, float) else v) for k, v in d.items()}
 
 
-def _one(kind: str, seconds: float, busy_app: bool = False) -> dict:
+def _serve(arm, seconds: float) -> int:
+    """The inline responder's loop: the same command as :func:`_loop`, computed in ``serve``'s step; stops when
+    the controller went silent after streaming (a receive timeout) or after ``seconds``."""
+    n = [0]
+    q0 = [None]
+    t0 = time.monotonic_ns()
+    t_end = time.monotonic() + seconds
+    stop = threading.Event()
+
+    def step(s):
+        if s.status is not Status.OK:
+            return None
+        if q0[0] is None:
+            q0[0] = s.q.copy()
+        n[0] += 1
+        t = (time.monotonic_ns() - t0) * 1e-9
+        return JointCommand(s.t_ns, q0[0] + 0.01 * math.sin(2 * math.pi * 0.5 * t) * np.ones(len(q0[0])))
+
+    def on_timeout(_state):
+        if n[0] or time.monotonic() > t_end:
+            stop.set()
+
+    arm.serve(step, stop, on_timeout=on_timeout)
+    return n[0]
+
+
+def _one(kind: str, seconds: float, busy_app: bool = False, responder: str = "thread") -> dict:
     from drivers.udp_cyclic import EmulatorProcess
 
     if kind == "c4g":
         from drivers.c4g import C4GArm
         from drivers.emulators.c4g_emulator import C4GEmulator as Emu
 
-        arm = C4GArm(port=0, handshake_timeout_s=20, open_mode_timeout_s=20)
+        arm = C4GArm(port=0, handshake_timeout_s=20, open_mode_timeout_s=20, responder=responder)
     else:
         from drivers.emulators.rsi_emulator import RSIEmulator as Emu
         from drivers.rsi import RSIArm
 
-        arm = RSIArm(port=0, connect_timeout_s=20)
+        arm = RSIArm(port=0, connect_timeout_s=20, responder=responder)
     arm.configure()
     emu = EmulatorProcess(Emu, port=arm.port, seconds=seconds + 0.3, record_truth=False)
     busy = BusyThread() if busy_app else None
+    run = _serve if responder == "inline" else _loop
     try:
         arm.activate()
         if busy is not None:
             with busy:
-                states = _loop(arm, seconds + 5.0)
+                states = run(arm, seconds + 5.0)
         else:
-            states = _loop(arm, seconds + 5.0)
+            states = run(arm, seconds + 5.0)
         res = emu.result()
         split = arm.server.latency_split_us((50, 99, 99.9))
         st = arm.stats()
@@ -129,6 +161,7 @@ def _one(kind: str, seconds: float, busy_app: bool = False) -> dict:
         "queue_us": _r(split["queue"]),
         "driver_late_replies": st["late_replies"],
         "kernel_stamps": arm.server.kernel_stamps,
+        "responder": responder,
     }
     if busy is not None:
         out["busy_app"] = {"burst_ms": busy.burst_s * 1e3, "rest_ms": busy.rest_s * 1e3, "bursts": busy.bursts}
@@ -136,11 +169,13 @@ def _one(kind: str, seconds: float, busy_app: bool = False) -> dict:
 
 
 def bench_arm_drivers(seconds: float = 2.0) -> dict:
-    """Round-trip percentiles [µs] of one read+write cycle per driver (C4G at 1 ms, RSI at 4 ms), and the C4G
-    cycle with a busy application thread in the process. RSI runs four times as long, so that both figures
-    rest on the same number of cycles."""
+    """Round-trip percentiles [µs] of one read+write cycle per driver (C4G at 1 ms, RSI at 4 ms), the C4G
+    cycle with a busy application thread in the process, and both C4G runs with the inline responder. RSI runs
+    four times as long, so that both figures rest on the same number of cycles."""
     return {"c4g": _one("c4g", seconds), "rsi": _one("rsi", 4.0 * seconds),
-            "c4g_busy_app": _one("c4g", seconds, busy_app=True)}
+            "c4g_busy_app": _one("c4g", seconds, busy_app=True),
+            "c4g_inline": _one("c4g", seconds, responder="inline"),
+            "c4g_inline_busy_app": _one("c4g", seconds, busy_app=True, responder="inline")}
 
 
 if __name__ == "__main__":

@@ -22,18 +22,18 @@ Lifecycle (pbvic.interfaces.Device):
 Polling (``poll=``): ``"thread"`` (default) - a receive thread takes each record as it arrives (stamped when
 ``recvfrom`` returned). ``"read"`` - no thread: ``read()`` drains the socket without blocking, every pending
 record parsed and counted exactly as the thread does (at most ``max_drain`` per call; the rest waits for the
-next), each stamped with the kernel's receive time (``SO_TIMESTAMPNS`` as in :mod:`drivers.udp_cyclic`: records
-that waited in the socket between two reads keep their arrival time, so staleness is judged as in thread
-mode), then supervises the stream and returns the newest accepted record. ``activate`` waits for the first
-record in the calling thread; START / STOP / bias are sent from the caller's thread in both modes. This is the
-control process's mode: one thread runs arm, F/T and controller.
+next), each stamped with the kernel's receive time (``SO_TIMESTAMPNS`` as in :mod:`drivers.udp_cyclic`:
+records that waited in the socket between two reads keep their arrival time, so staleness is judged as in
+thread mode), then supervises the stream and returns the newest accepted record. ``activate`` waits for the
+first record in the calling thread. START, STOP and bias are sent by the caller in both modes, a reconnect's
+START by whoever supervises. This is the control process's mode: one thread runs arm, F/T and controller.
 
-Stream supervision (the receive thread, or each ``read()`` in polled mode; no extra thread): when no record has arrived for
-``stale_after_s`` the stream is counted as stalled once (``extra["stream_stalls"]``) - this is what a second
-client stealing the stream looks like (the sensor answers whoever sent the last START, §1.1). If
-``reconnect_after_s`` is not ``None`` and the stream has been silent that long, the driver re-sends START,
-then again every ``reconnect_after_s`` while it stays silent (``extra["reconnects"]`` counts the STARTs sent).
-After a re-START the sensor restarts rdt_sequence, so sequence tracking restarts too (no false loss).
+Stream supervision (the receive thread, or each ``read()`` in polled mode; no extra thread): when no record
+has arrived for ``stale_after_s`` the stream is counted as stalled once (``extra["stream_stalls"]``) - this
+is what a second client stealing the stream looks like (the sensor answers whoever sent the last START,
+§1.1). If ``reconnect_after_s`` is not ``None`` and the stream has been silent that long, the driver re-sends
+START, then again every ``reconnect_after_s`` while it stays silent (``extra["reconnects"]`` counts the STARTs
+sent). After a re-START the sensor restarts rdt_sequence, so sequence tracking restarts too (no false loss).
 
 Sequence accounting on rdt_sequence with a signed 32-bit difference d (wraps at 2**32):
 ``d > 1`` -> ``lost += d-1`` (the missing numbers are remembered in a bounded window); ``d < 1`` -> dropped;

@@ -129,7 +129,7 @@ def test_bench_arm_drivers_keys_old_and_new():
     from drivers.bench_arm import bench_arm_drivers
 
     r = bench_arm_drivers(seconds=0.3)
-    assert set(r) == {"c4g", "rsi", "c4g_busy_app"}
+    assert set(r) == {"c4g", "rsi", "c4g_busy_app", "c4g_inline", "c4g_inline_busy_app"}
     for name, d in r.items():
         for key in ("p50", "p99", "driver_p50", "driver_p99", "cycles", "states", "loss", "late_replies",
                     "missing_replies", "app_late"):
@@ -139,4 +139,51 @@ def test_bench_arm_drivers_keys_old_and_new():
         assert d["kernel_stamps"] is True and d["driver_late_replies"] >= 0 and d["cycles"] > 50
         # every reply's latency from the kernel stamp includes its queueing time
         assert d["socket_to_reply_us"]["max"] >= d["queue_us"]["max"]
-    assert r["c4g_busy_app"]["busy_app"]["bursts"] > 10
+    assert r["c4g_busy_app"]["busy_app"]["bursts"] > 10 and r["c4g_inline_busy_app"]["busy_app"]["bursts"] > 10
+    for name in ("c4g_inline", "c4g_inline_busy_app"):  # the command is computed in the reply path: never late
+        assert r[name]["responder"] == "inline" and r[name]["app_late"] == 0 and r[name]["states"] > 50
+    assert r["c4g"]["responder"] == r["c4g_busy_app"]["responder"] == r["rsi"]["responder"] == "thread"
+
+
+def test_figure_inline_responder_against_thread_mode_with_a_busy_application_thread(record_property):
+    """Issue 9's figure: late replies at the controller (emulator in its own process), C4G at 1 ms, with a
+    pure-Python application thread computing half of the time in the driver's process (``c4g_busy_app``) for
+    the responder thread (the reply waits for the application thread's ``write``) and for the inline responder
+    (the reply computed by ``serve``'s step where the state arrived), and the inline responder alone (the
+    control process's design: nothing else in that interpreter). The runs take turns, three rounds of 2 s, so
+    the load of the shared machine falls on all of them alike.
+
+    Measured in 21 rounds (2 shared cores, load 1.5-2.6): thread mode with the busy thread 3-85 % late -
+    bistable: most rounds fall into a convoy where replies queue ~100 ms (27-85 %), some do not (3-11 %); inline
+    with the same thread 5-57 %, most rounds 5-22 % with the queue's p99 at 2-6 ms; inline alone 0-13 %, most rounds below
+    3 %. A thread computing beside the reply path makes it late whichever thread computes the reply: only an
+    interpreter with nothing else in it keeps the deadline. Asserted only what holds on a loaded machine: in
+    most rounds inline alone has fewer late replies than either busy run, and over the rounds the inline
+    responder has fewer than the thread mode with the same busy thread."""
+    from drivers.bench_arm import _one
+
+    runs = {"thread_busy_app": [], "inline_busy_app": [], "inline": []}
+    for _ in range(3):
+        runs["thread_busy_app"].append(_one("c4g", 2.0, busy_app=True))
+        runs["inline_busy_app"].append(_one("c4g", 2.0, busy_app=True, responder="inline"))
+        runs["inline"].append(_one("c4g", 2.0, responder="inline"))
+    late = {k: [r["late_replies"] for r in v] for k, v in runs.items()}
+    cycles = {k: [r["cycles"] for r in v] for k, v in runs.items()}
+    lines = []
+    for k in runs:
+        share = 100.0 * sum(late[k]) / max(1, sum(cycles[k]))
+        q = [r["queue_us"]["p99"] for r in runs[k]]
+        lines.append(f"{k:16s} late at the controller {late[k]} of {cycles[k]} ({share:.1f} %), driver counted "
+                     f"{[r['driver_late_replies'] for r in runs[k]]}, queue p99 {q} us")
+        record_property(f"late_replies_{k}", late[k])
+        record_property(f"cycles_{k}", cycles[k])
+    print("\n" + "\n".join(lines))
+    for k, v in runs.items():
+        for r in v:
+            assert r["cycles"] > 1000 and r["kernel_stamps"], (k, r)
+    for r in runs["inline_busy_app"] + runs["inline"]:
+        assert r["app_late"] == 0 and r["states"] > 0, r  # the command is computed in the reply path
+    rounds = list(zip(late["thread_busy_app"], late["inline_busy_app"], late["inline"]))
+    assert sum(il < tb for tb, _, il in rounds) >= 2, rounds
+    assert sum(il < ib for _, ib, il in rounds) >= 2, rounds
+    assert sum(late["inline_busy_app"]) < sum(late["thread_busy_app"]), rounds
