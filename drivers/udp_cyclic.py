@@ -271,11 +271,12 @@ class InlineResponderMixin:
 
     def _init_inline(self) -> None:
         self._step = None  # the application's step while serve() runs
+        self._stepped = None  # the state the step saw in the datagram being handled (for after_reply)
         self._step_error: BaseException | None = None
         self.steps = 0  # step calls
         self.rejected_commands = 0  # commands a step returned that were not accepted (see ``write``)
 
-    def serve(self, step, stop, *, timeout_s: float = 0.02, on_timeout=None) -> int:
+    def serve(self, step, stop, *, timeout_s: float = 0.02, on_timeout=None, after_reply=None) -> int:
         """Answer the controller from the calling thread until ``stop`` (``responder="inline"`` only).
 
         Per cyclic datagram (kernel stamp, decode and sequence accounting as in thread mode) the new
@@ -286,8 +287,11 @@ class InlineResponderMixin:
         ``rejected_commands``); duplicates, reordered and handshake packets are answered without it.
         ``stop``: a ``threading.Event`` or a callable, tested after every datagram and receive timeout. After
         ``timeout_s`` without a datagram ``on_timeout(state)`` is called with ``read()``'s judged state (``step``
-        is not). Malformed datagrams are counted, never raised. An exception of ``step`` propagates once that
-        cycle's reply has gone out with the last command. Returns the number of ``step`` calls.
+        is not). ``after_reply(state)`` is called once the reply of a stepped cycle has gone out: the place for
+        work that must not delay it (publishing, telemetry); it delays the next cycle's reply only when it runs
+        past the next datagram's arrival. Malformed datagrams are counted, never raised. An exception of ``step``
+        propagates once that cycle's reply has gone out with the last command (of ``after_reply``, at once).
+        Returns the number of ``step`` calls.
         Call it right after ``activate()`` and again without delay: meanwhile nobody answers."""
         if self.responder != "inline":
             raise RuntimeError(f"{self.name}: serve() needs responder='inline' (a responder thread answers now)")
@@ -296,20 +300,32 @@ class InlineResponderMixin:
         if not callable(step):
             raise TypeError(f"step: expected a callable step(state) -> JointCommand | None, got {step!r}")
         should_stop = stop_test(stop)
+        if after_reply is not None and not callable(after_reply):
+            raise TypeError(f"after_reply: expected a callable after_reply(state) or None, got {after_reply!r}")
         tick = None if on_timeout is None else (lambda: on_timeout(self.read()))
+        after = None if after_reply is None else (lambda: self._after(after_reply))
         n0 = self.steps
-        self._step, self._step_error = step, None
+        self._step, self._stepped, self._step_error = step, None, None
         try:
-            self.server.serve(lambda: should_stop() or self._step_error is not None, tick, timeout_s)
+            self.server.serve(lambda: should_stop() or self._step_error is not None, tick, timeout_s, after)
         finally:
-            self._step = None
+            self._step = self._stepped = None
         err, self._step_error = self._step_error, None
         if err is not None:
             raise err
         return self.steps - n0
 
+    def _after(self, after_reply) -> None:
+        st, self._stepped = self._stepped, None
+        if st is not None and self._step_error is None:
+            try:
+                after_reply(st)
+            except BaseException as exc:  # noqa: BLE001 - re-raised by serve()
+                self._step_error = exc
+
     def _call_step(self, st) -> None:
         self.steps += 1
+        self._stepped = st
         try:
             cmd = self._step(st)
         except BaseException as exc:  # noqa: BLE001 - re-raised by serve() after this cycle's reply
@@ -488,12 +504,13 @@ class CyclicUdpServer:
         return self._serving
 
     def serve(self, should_stop: Callable[[], bool], on_timeout: Callable[[], None] | None = None,
-              timeout_s: float | None = None) -> None:
+              timeout_s: float | None = None, after: Callable[[], None] | None = None) -> None:
         """Receive, stamp, decode and answer datagrams in the *calling* thread until ``should_stop()`` is true
         (tested after every datagram and every receive timeout). ``on_timeout()`` is called after a receive
-        timeout (``timeout_s``, default ``recv_timeout_s``: the socket's timeout meanwhile). This is the loop
-        of :meth:`start`'s thread; a driver calls it itself to answer from its own thread (inline responder).
-        Datagrams never raise out of it (counters); exceptions of the two callables propagate."""
+        timeout (``timeout_s``, default ``recv_timeout_s``: the socket's timeout meanwhile), ``after()`` once
+        each datagram was handled (its reply sent). This is the loop of :meth:`start`'s thread; a driver calls
+        it itself to answer from its own thread (inline responder). Datagrams never raise out of it (counters);
+        exceptions of the callables propagate."""
         if self._sock is None:
             raise RuntimeError(f"{self.name}: serve() on a closed socket (open() first)")
         if self._serving:
@@ -506,14 +523,14 @@ class CyclicUdpServer:
         self._serving = True
         self.serving_thread = threading.current_thread()
         try:
-            self._loop(sock, should_stop, on_timeout)
+            self._loop(sock, should_stop, on_timeout, after)
         finally:
             self._serving = False
             self.serving_thread = None
             if timeout_s is not None and self._sock is sock:
                 sock.settimeout(self.recv_timeout_s)
 
-    def _loop(self, sock, should_stop, on_timeout) -> None:
+    def _loop(self, sock, should_stop, on_timeout, after) -> None:
         buf = self._buf
         bufs = [buf]
         kernel = self.kernel_stamps
@@ -549,6 +566,8 @@ class CyclicUdpServer:
                 self.handle(n, addr, t_ns)
             except Exception:  # noqa: BLE001 - the loop never dies on a codec bug
                 c.handler_errors += 1
+            if after is not None:
+                after()
 
     def _check_lost(self, t_ns: int) -> None:
         if self.t_last_ns >= 0 and not self._lost_flag and t_ns - self.t_last_ns > self.lost_after_ns:

@@ -18,7 +18,7 @@ from drivers.emulators.rsi_emulator import RSIEmulator
 from drivers.rsi import RSIArm
 from drivers.udp_cyclic import EmulatorProcess, FaultPlan
 from pbvic.interfaces import LifecycleState
-from pbvic.runtime.scheduler import DevicePacedLoop
+from pbvic.runtime.scheduler import DevicePacedLoop, Every
 from pbvic.types import JointCommand, Status
 
 
@@ -119,7 +119,8 @@ def test_c4g_inline_close_after_a_pause_answers_the_queued_packets_and_leaves_op
 
 
 def test_c4g_inline_with_the_scheduler_loop_faults_counted_duplicates_answered_without_a_step():
-    """``DevicePacedLoop.on_state`` wraps the step: the loop's statistics of the states the step saw."""
+    """``DevicePacedLoop.on_state`` wraps the step: the loop's statistics of the states the step saw; the work
+    that must not delay the reply (here the loop's window, as a process publishes it) goes in ``after_reply``."""
     plan = FaultPlan(drop={150, 260}, duplicate={180, 330}, reorder={210, 400}, malformed={160, 300, 500},
                      truncated={190, 360}, steal={230, 430, 630})
     arm = _c4g()
@@ -127,6 +128,17 @@ def test_c4g_inline_with_the_scheduler_loop_faults_counted_duplicates_answered_w
     wave = Wave()
     silent = []
     stop = threading.Event()
+    sent_at_step, sent_after, windows = {}, {}, []
+    every = Every(0.2)
+
+    def step(k, state):
+        sent_at_step[state.seq] = arm.server.counters.replies_sent
+        return wave(state)
+
+    def after_reply(state):
+        sent_after[state.seq] = arm.server.counters.replies_sent
+        if every.due(time.monotonic_ns()):
+            windows.append(loop.stats.take_window())
 
     def on_timeout(state):  # the controller went silent (its run ended): the step is not called meanwhile
         silent.append((arm.steps, state.status))
@@ -136,8 +148,8 @@ def test_c4g_inline_with_the_scheduler_loop_faults_counted_duplicates_answered_w
     try:
         arm.activate()
         loop = DevicePacedLoop(None, arm.period_s, seq_delta=arm.delta)
-        n = arm.serve(lambda s: loop.on_state(s, lambda k, state: wave(state)), stop, timeout_s=0.05,
-                      on_timeout=on_timeout)
+        n = arm.serve(lambda s: loop.on_state(s, step), stop, timeout_s=0.05, on_timeout=on_timeout,
+                      after_reply=after_reply)
         res = emu.result()
         c = arm.stats()
     finally:
@@ -156,12 +168,16 @@ def test_c4g_inline_with_the_scheduler_loop_faults_counted_duplicates_answered_w
     assert loop.stats.missed == inj["drop"] + inj["reorder"] and loop.restarts == 0
     snap = loop.stats.snapshot()
     assert snap["lateness_us"]["p50"] >= 0 and snap["compute_us"]["p50"] >= 0
+    # after_reply: once per step, after that state's reply went out
+    assert sent_after.keys() == sent_at_step.keys() and len(sent_after) == n
+    assert all(sent_after[seq] == sent_at_step[seq] + 1 for seq in sent_after)
+    assert len(windows) >= 2 and sum(w["cycles"] for w in windows) <= snap["cycles"] == n
     # silence: on_timeout with the judged state, no step
     assert len(silent) == 3 and len({k for k, _ in silent}) == 1 and silent[0][0] == n
     assert all(status in (Status.STALE, Status.LOST) for _, status in silent)
 
 
-def test_c4g_inline_step_exception_propagates_after_its_reply_then_close_leaves_open_mode():
+def test_c4g_inline_step_exception_propagates_after_its_reply_serve_again_close_leaves_open_mode():
     arm = _c4g()
     emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=4.0, seed=5)
     wave = Wave()
@@ -180,6 +196,19 @@ def test_c4g_inline_step_exception_propagates_after_its_reply_then_close_leaves_
             arm.serve(step, _after(10.0))
         sent = arm.server.counters.replies_sent
         assert arm.state is LifecycleState.ACTIVE and arm.steps == 100
+        # serve again (the arm is still active); an exception of after_reply propagates too
+        calls = []
+
+        def after_reply(state):
+            calls.append(state.seq)
+            if len(calls) == 10:
+                raise KeyError("publisher")
+
+        with pytest.raises(KeyError, match="publisher"):
+            arm.serve(wave, _after(10.0), after_reply=after_reply)
+        assert arm.steps == 110 and len(calls) == 10
+        with pytest.raises(TypeError, match="after_reply"):
+            arm.serve(wave, _after(0.1), after_reply=3)
         arm.close()
         res = emu.result()
     finally:
