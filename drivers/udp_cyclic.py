@@ -384,7 +384,8 @@ class CyclicCodec:
 
 
 class CyclicUdpServer:
-    """Bind, receive, stamp, decode, reply, count. One thread; ``start``/``stop`` are idempotent."""
+    """Bind, receive, stamp, decode, reply, count. One loop, in the server's thread (``start``/``stop``,
+    idempotent) or in the caller's (:meth:`serve`: the inline responder)."""
 
     def __init__(
         self,
