@@ -106,7 +106,10 @@ class C4GArmConfig(_Device):
     byte_order: Literal["little", "big"] = "little"
     axis_map_base: Literal[0, 1] = 0
     motor_per_joint_rad: list[FiniteFloat] | None = None
-    velocity_unit: Literal["rotations_per_sample", "rev_per_s"] = "rotations_per_sample"
+    velocity_unit: Literal["rotations_per_sample", "rotations_per_second"] = "rotations_per_sample"
+    #: "inline": the control process computes each reply in the thread that received the state (no receive
+    #: thread competing for the GIL); "thread": the driver's own responder thread answers with the last command
+    responder: Literal["inline", "thread"] = "inline"
     deadline_s: PositiveFloat = 0.002
     lost_after_s: PositiveFloat = 0.1
     # a controller that does not answer is a clear error within 5 s (the driver's own default waits 10)
@@ -124,6 +127,7 @@ class RSIArmConfig(_Device):
     sen_type: str = "ImFree"
     corr_lower_deg: FiniteFloat = -10.0
     corr_upper_deg: FiniteFloat = 10.0
+    responder: Literal["inline", "thread"] = "inline"  # as for the C4G
     lost_after_s: PositiveFloat = 0.1
     connect_timeout_s: PositiveFloat = 5.0
 
@@ -147,6 +151,9 @@ class NetFTConfig(_Device):
     rate_hz: PositiveFloat = 1000.0
     local_host: str = "0.0.0.0"
     local_port: Port = 0
+    #: "read": the control thread drains the socket on each read (no receive thread); "thread": a thread takes
+    #: each record as it arrives
+    poll: Literal["read", "thread"] = "read"
     stale_after_s: PositiveFloat = 0.003
     lost_after_s: PositiveFloat = 0.5
     range_force_N: PositiveFloat = 130.0
@@ -160,9 +167,9 @@ class CanFTConfig(_Device):
     interface: str = "socketcan"
     channel: str = "can0"
     bitrate: Annotated[int, Field(gt=0)] = 1_000_000
-    base_id: Annotated[int, Field(ge=0, le=0x7FF)] = 0x20
+    base_id: Annotated[int, Field(ge=0, le=0x7F)] = 0x20
     rate_hz: PositiveFloat = 1000.0
-    poll: Literal["thread", "read"] = "thread"
+    poll: Literal["read", "thread"] = "read"  # as for the Net F/T
     stale_after_s: PositiveFloat = 0.003
     lost_after_s: PositiveFloat = 0.5
     range_force_N: PositiveFloat = 130.0

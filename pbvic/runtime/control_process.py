@@ -118,7 +118,8 @@ class ControlProcess:
         exposure_to_command = self.exposure_to_command_ns
         t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
 
-        def tick(t_ns: int) -> bool:
+        def tick(t_ns: int) -> None:
+            """The cycle's work before the reply: estimate, controller, joint command, the rows."""
             if state["t_first"] is None:
                 state["t_first"] = t_ns
             t = (t_ns - state["t_first"]) * 1e-9
@@ -143,13 +144,21 @@ class ControlProcess:
             h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
             add_row((t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
                      f[0], f[1], f[2], m[0], m[1], m[2]))
+
+        def after(t_ns: int) -> bool:
+            """What may wait until the reply is out: telemetry, timing, the end of the run."""
             if every_status.due(t_ns):
                 self._publish_status(status_pub, t_ns, state)
+            if every_window.due(t_ns):
+                on_window(stats.take_window())
             if stop.is_set():
                 self.end_reason = "stopped"
                 return False
             if arm.state is LifecycleState.ERROR or getattr(arm, "fault", None) is not None:
                 self.end_reason = f"arm: {arm.error or arm.fault}"
+                return False
+            if getattr(arm, "session_ended", False):
+                self.end_reason = "arm: the controller ended the session"
                 return False
             if t_wall_end is not None and time.monotonic_ns() >= t_wall_end:
                 self.end_reason = "duration"
@@ -168,14 +177,46 @@ class ControlProcess:
             except ValueError:
                 pass
 
-        if getattr(arm, "clocked", False):
+        every_window = Every(1.0)
+        if getattr(arm, "responder", "thread") == "inline":
+            # the reply computed in the thread that received the state, the telemetry after it went out
+            loop = DevicePacedLoop(None, arm.period_s, timeout_s=0.1, seq_delta=getattr(arm, "delta", None))
+            stats = loop.stats
+            done = threading.Event()
+
+            def step(s):
+                loop.on_state(s, lambda k, s_: tick(s_.t_ns))
+                return None  # the command was written by the task (arm.write)
+
+            def after_reply(s):
+                if not after(s.t_ns):
+                    done.set()
+
+            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, after_reply=after_reply)
+            if stop.is_set() and not self.end_reason:
+                self.end_reason = "stopped"
+            extra = {"timeouts": loop.timeouts, "restarts": loop.restarts, "responder": "inline"}
+        elif getattr(arm, "clocked", False):
             loop = DevicePacedLoop.for_arm(arm, timeout_s=0.1)
-            stats = loop.run(lambda k, s: tick(s.t_ns), stop=stop, on_window=on_window)
-            extra = {"timeouts": loop.timeouts, "restarts": loop.restarts}
+            stats = loop.stats
+
+            def paced(k, s):
+                tick(s.t_ns)
+                return after(s.t_ns)
+
+            loop.run(paced, stop=stop)
+            extra = {"timeouts": loop.timeouts, "restarts": loop.restarts, "responder": "thread"}
         else:
             loop = PeriodicLoop(arm.period_s)
-            stats = loop.run(lambda k, t_dl: tick(time.monotonic_ns()), stop=stop, on_window=on_window)
-            extra = {}
+            stats = loop.stats
+
+            def periodic(k, t_dl):
+                now = time.monotonic_ns()
+                tick(now)
+                return after(now)
+
+            loop.run(periodic, stop=stop)
+            extra = {"responder": "periodic"}
         self.final = self._final(stats, state, extra)
         return self.final
 
