@@ -53,7 +53,8 @@ def _deployment(tmp: Path, payload: str = "features") -> tuple[Path, str]:
     port = free_tcp_port()
     text = (ROOT / "deploy/config/sim-realtime-features.toml").read_text()
     text = text.replace('scenario = "../../pbvic/scenarios/paper.toml"', 'scenario = "scenario.toml"')
-    text = text.replace('listen = ["tcp/127.0.0.1:0"]', f'listen = ["tcp/127.0.0.1:{port}"]')
+    text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]')
+    assert f":{port}" in text
     text = text.replace('payload = "features"', f'payload = "{payload}"')
     path = tmp / "deployment.toml"
     path.write_text(text)

@@ -37,7 +37,7 @@ def bench_exposure_to_command(quick: bool = False) -> dict:
         (d / "scenario.toml").write_text(SCENARIO)
         text = (ROOT / "deploy/config/sim-realtime-features.toml").read_text()
         text = text.replace('scenario = "../../pbvic/scenarios/paper.toml"', 'scenario = "scenario.toml"')
-        text = text.replace('listen = ["tcp/127.0.0.1:0"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')
+        text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')
         (d / "deployment.toml").write_text(text)
         rc = run_deployment(d / "deployment.toml", 8.0 if quick else 20.0, d / "out")
         s = json.loads((d / "out" / "summary.json").read_text())

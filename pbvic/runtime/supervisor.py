@@ -180,6 +180,8 @@ class Supervisor:
 
     def start(self) -> None:
         self._open_bus()
+        print(f"pbvic run: robot {self.dep.robot!r} on Zenoh {self.endpoint} (watch it: pbvic monitor --connect "
+              f"{self.endpoint} --robot {self.dep.robot}); logs and summary in {self.out}/", file=sys.stderr, flush=True)
         dur = [] if self.duration_s is None else ["--duration", str(self.duration_s)]
         self.control = ChildProcess("control", self._child_args("pbvic.runtime.control_process", *dur, "--out",
                                                                 str(self.out)), self.out / "control.log")
