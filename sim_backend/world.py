@@ -196,6 +196,10 @@ class WorldConfig:
     velocity_mps: tuple = (0.0, 0.0, 0.0)  # constant_velocity
     amplitude_m: tuple = (0.0, 0.0, 0.0)  # sinusoid
     frequency_hz: float = 0.0  # sinusoid
+    #: the motion law runs from motion_start_s to motion_end_s (None: for ever) and the object rests at its
+    #: ends outside that window (a push into the tool during the hold, for the safety tests)
+    motion_start_s: float = 0.0
+    motion_end_s: float | None = None
     timestep_s: float = 0.001
     home_height_m: float = 0.05  # home: tip this far above the object origin along z_o, stick along −z_o
     plate_half_size_m: tuple = (0.30, 0.20)
@@ -226,6 +230,12 @@ class WorldConfig:
             dome_center_o(self.sphere_radius_m)  # raises with the reason
         if not (self.frequency_hz >= 0 and math.isfinite(self.frequency_hz)):
             raise ValueError(f"frequency_hz: expected >= 0, got {self.frequency_hz}")
+        if not (math.isfinite(self.motion_start_s) and self.motion_start_s >= 0):
+            raise ValueError(f"motion_start_s: expected a time >= 0 s, got {self.motion_start_s}")
+        if self.motion_end_s is not None and not (math.isfinite(self.motion_end_s)
+                                                  and self.motion_end_s > self.motion_start_s):
+            raise ValueError(f"motion_end_s: expected a time after motion_start_s ({self.motion_start_s} s) or "
+                             f"None, got {self.motion_end_s}")
         if not (isinstance(self.camera.multisamples, int) and 0 <= self.camera.multisamples <= 16):
             raise ValueError(f"camera multisamples: expected an integer 0 … 16, got {self.camera.multisamples!r}")
         self.backdrop.validate()
@@ -271,7 +281,8 @@ class SimWorld:
         self._p0 = np.asarray(cfg.position_m, dtype=float).copy()
         self._R0 = rpy_to_rot(cfg.rpy)
         self._q0 = _rot_to_quat(self._R0)
-        self.set_object_motion(cfg.motion, cfg.velocity_mps, cfg.amplitude_m, cfg.frequency_hz)
+        self.set_object_motion(cfg.motion, cfg.velocity_mps, cfg.amplitude_m, cfg.frequency_hz,
+                               cfg.motion_start_s, cfg.motion_end_s)
         self.d.mocap_pos[self._mocap] = self._p0
         self.d.mocap_quat[self._mocap] = self._q0
         self.home_q = self.home_configuration(cfg.home_height_m)
@@ -543,10 +554,17 @@ class SimWorld:
 
     # ------------------------------------------------------------------ object motion / ground truth
     def set_object_motion(self, kind: str = "static", velocity_mps=(0.0, 0.0, 0.0), amplitude_m=(0.0, 0.0, 0.0),
-                          frequency_hz: float = 0.0) -> None:
-        """Object translation ``p(t)`` (orientation fixed): static; ``p0 + v t``; ``p0 + A sin(2π f t)``."""
+                          frequency_hz: float = 0.0, start_s: float = 0.0, end_s: float | None = None) -> None:
+        """Object translation ``p(t)`` (orientation fixed): static; ``p0 + v τ``; ``p0 + A sin(2π f τ)``, with
+        ``τ = clamp(t − start_s, 0, end_s − start_s)`` (``τ = t`` by default)."""
         if kind not in ("static", "constant_velocity", "sinusoid"):
             raise ValueError(f"motion: expected static|constant_velocity|sinusoid, got {kind!r}")
+        end = math.inf if end_s is None else float(end_s)
+        if not (0.0 <= start_s < end):
+            raise ValueError(f"motion window: expected 0 <= start_s < end_s, got {start_s}, {end_s}")
+        self._t_start = float(start_s)
+        self._t_span = end - self._t_start
+        self._windowed = self._t_start > 0.0 or end < math.inf
         self._motion = kind
         self._vel = np.asarray(velocity_mps, dtype=float).copy()
         self._amp = np.asarray(amplitude_m, dtype=float).copy()
@@ -567,7 +585,14 @@ class SimWorld:
         self._update_object(self.time)
         mujoco.mj_forward(self.m, self.d)
 
+    def _motion_time(self, t: float) -> float:
+        """``τ`` of the motion law at time ``t`` (``t`` itself without a window: the same floats as ever)."""
+        if not self._windowed:
+            return t
+        return min(max(t - self._t_start, 0.0), self._t_span)
+
     def object_position(self, t: float) -> np.ndarray:
+        t = self._motion_time(t)
         if self._motion == "constant_velocity":
             return self._p0 + self._vel * t
         if self._motion == "sinusoid":
@@ -587,6 +612,7 @@ class SimWorld:
         return T
 
     def _update_object(self, t: float) -> None:
+        t = self._motion_time(t)
         mp = self.d.mocap_pos[self._mocap]
         if self._motion == "constant_velocity":
             np.multiply(self._vel, t, out=self._pbuf)

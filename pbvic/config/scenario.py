@@ -21,12 +21,22 @@ __all__ = ["MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConf
 
 
 class MotionConfig(_Strict):
-    """How the object moves: ``static``, ``constant_velocity`` or ``sinusoid`` (about its start pose)."""
+    """How the object moves: ``static``, ``constant_velocity`` or ``sinusoid`` (about its start pose), from
+    ``start_s`` to ``end_s`` (default: the whole run); it rests outside that window, e.g. a push of
+    ``velocity_m_per_s · (end_s − start_s)`` into the tool during the hold."""
 
     kind: Literal["static", "constant_velocity", "sinusoid"] = "static"
     velocity_m_per_s: Vec3 = (0.0, 0.0, 0.0)
     amplitude_m: Vec3 = (0.0, 0.0, 0.0)
     frequency_hz: PositiveFloat = 0.1
+    start_s: NonNegFloat = 0.0
+    end_s: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _window(self):
+        if self.end_s is not None and self.end_s <= self.start_s:
+            raise ValueError(f"end_s ({self.end_s}) must be after start_s ({self.start_s})")
+        return self
 
 
 class ObjectConfig(_Strict):

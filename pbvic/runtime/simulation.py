@@ -45,6 +45,8 @@ def world_config(scn: Scenario, render: bool):
         velocity_mps=tuple(m.velocity_m_per_s),
         amplitude_m=tuple(m.amplitude_m),
         frequency_hz=m.frequency_hz if m.kind == "sinusoid" else 0.0,
+        motion_start_s=m.start_s,
+        motion_end_s=m.end_s,
         home_height_m=scn.task.start_height_m,
         camera=CameraPlacement(width=scn.camera.width, height=scn.camera.height),
         servo=ServoConfig(position_gain=2.0 * math.pi * s.position_loop_hz,
