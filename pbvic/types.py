@@ -20,6 +20,7 @@ __all__ = [
     "JointCommand",
     "WrenchSample",
     "CameraFrame",
+    "EstimatorVerdict",
     "frozen_array",
 ]
 
@@ -31,6 +32,18 @@ class Status(enum.IntEnum):
     STALE = 1  # the latest valid sample, but older than the stream's age limit: do not act on it
     LOST = 2  # no sample yet, or the stream is gone (timeout, disconnect)
     ERROR = 3  # the device reports a fault (status bits, error state); the values are not trusted
+
+
+class EstimatorVerdict(enum.IntEnum):
+    """The estimator's health as the safety supervisor acts on it (a small int: one byte in a message).
+
+    ``DEGRADED``: the estimate rides on the measurements still trusted (fewer than 4 landmarks for longer
+    than the configured time: the contact rows and the prediction carry it); ``FAILED``: the filter is not
+    to be trusted (innovation statistics or covariance out of bounds)."""
+
+    OK = 0
+    DEGRADED = 1
+    FAILED = 2
 
 
 def frozen_array(x, dtype=float) -> np.ndarray:
