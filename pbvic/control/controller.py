@@ -14,7 +14,11 @@ Before the first object estimate the controller holds the pose measured on its f
 Fault: if the integration itself goes wrong — a non-finite value in the impedance or CLIK state (gains the
 1 ms step cannot integrate, a numerical blow-up) or an exception inside the tick — the controller latches a
 fault (``status.fault`` says where), keeps returning the last safe command (reason ``state_nonfinite``)
-and integrates nothing until :meth:`Controller.clear_fault`. It never raises out of the tick.
+and integrates nothing until :meth:`Controller.clear_fault` — it still measures (the tip pose, the wrench,
+the contact), so the safety supervisor keeps watching the force. It never raises out of the tick.
+
+Run-time gain changes (:meth:`Controller.set_impedance`) are ramped (bumpless); after a safety stop
+:meth:`Controller.restart_at` starts the task over from the held pose.
 
 Time: ``t`` [s] stamps the status and times the contact detector; all integrators (impedance, CLIK, planner
 clock) advance by the fixed ``dt`` per integrated tick, so a hold pauses the task instead of making the
@@ -32,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.control.clik import Clik, ClikParams, rot_to_quat_floats
-from pbvic.control.impedance import ImpedanceParams, ImpedanceState, _impedance_step
+from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, _impedance_step
 from pbvic.control.planner import PlannerParams, TaskPlanner
 from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
 from pbvic.kinematics import Kinematics
@@ -92,7 +96,7 @@ class ControllerStatus:
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
                  "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "fault", "measured", "_ctl")
     # read from the components on access (not copied every tick)
-    _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited")
+    _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited", "h_e_raw", "m_sensor")
 
     def __init__(self, ctl=None):
         self._ctl = ctl
@@ -130,6 +134,18 @@ class ControllerStatus:
     def pos_limited(self) -> int:
         return self._ctl.clik.pos_limited
 
+    @property
+    def h_e_raw(self) -> list:
+        """``h_e`` of the last measured tick before the low-pass (the live list): what the force limit
+        watches, one cycle earlier than the filtered value."""
+        return self._ctl.wrench.h_e_unfiltered
+
+    @property
+    def m_sensor(self) -> list:
+        """The compensated moment about the sensor's origin, sensor axes (the live list): what the sensor's
+        torque range bounds."""
+        return self._ctl.wrench.m_s_comp
+
     def snapshot(self) -> dict:
         """A copy of every field (for telemetry and logs; allocates)."""
         d = {}
@@ -163,7 +179,9 @@ class Controller:
                                    sensor_frame=self.kin.sensor_frame)
         self.n = self.kin.nq
         self.imp_params = cfg.impedance
-        self._g = cfg.impedance._g
+        # the kernel's gains: a copy, which a ramp (set_impedance) rewrites in place
+        self._g = dict(cfg.impedance._g)
+        self._ramp: GainRamp | None = None
         self.imp = ImpedanceState()
         self.planner = TaskPlanner(cfg.planner)
         self.wrench = WrenchPipeline(cfg.wrench)
@@ -186,6 +204,41 @@ class Controller:
         """Take the compensated F/T reading as bias (tool at rest in free space), averaged over the next
         ``samples`` readings when ``samples > 1`` (see WrenchPipeline.tare)."""
         self.wrench.tare(samples)
+
+    def set_impedance(self, params: ImpedanceParams, ramp_s: float = 0.0) -> None:
+        """Change the impedance gains at run time, ramped linearly over ``ramp_s`` seconds of integrated
+        ticks (0: at the next tick) from the gains in force now — also from the middle of another ramp.
+        The impedance state is kept, so the compliant frame stays continuous (bumpless)."""
+        if not isinstance(params, ImpedanceParams):
+            raise ValueError("params: expected an ImpedanceParams")
+        try:
+            ramp = float(ramp_s)
+        except (TypeError, ValueError):
+            raise ValueError(f"ramp_s: expected a time ≥ 0 [s], got {ramp_s!r}") from None
+        if not (math.isfinite(ramp) and ramp >= 0.0):
+            raise ValueError(f"ramp_s: expected a time ≥ 0 [s], got {ramp_s!r}")
+        start = self.impedance_matrices()
+        self._ramp = GainRamp(self._g, start, params, max(1, int(round(ramp / self.dt))))
+        self.imp_params = params
+
+    def impedance_matrices(self) -> dict:
+        """The impedance matrices in force (the ramp's current ones while a gain change is ramping)."""
+        r = self._ramp
+        return r.matrices() if r is not None else self.imp_params.matrices()
+
+    @property
+    def gains_ramping(self) -> bool:
+        return self._ramp is not None
+
+    def restart_at(self, q) -> None:
+        """Start over from the joint position ``q`` (after a safety stop, once recovered): the CLIK state
+        is put there, the impedance at rest, the planner waits for its start again (the next tick with an
+        estimate starts the task from this pose, a goto first) and a latched fault is cleared."""
+        self.clik.reset(q)
+        self.imp.reset()
+        self.planner.started = False
+        self.status.fault = ""
+        self._last_cmd = self.clik.q_c.copy()
 
     # --- the tick ---------------------------------------------------------------------------------------------
     def _hold(self, reason: str):
@@ -264,7 +317,11 @@ class Controller:
             self._last_est = est  # taken (and aged): the next tick does not parse it again
             new_est = None
         # ---- all inputs valid from here: integrate ---------------------------------------------------------------
-        if st.fault:
+        if st.fault:  # still measured: the safety supervisor keeps watching the force
+            try:
+                self._measure(t, q, ql, fl, tl)
+            except (ArithmeticError, ValueError, IndexError):
+                pass
             return self._hold("state_nonfinite")
         try:
             return self._integrate(t, q, ql, fl, tl, est, new_est, stale)
@@ -278,16 +335,8 @@ class Controller:
         if not st.initialised:  # hold the measured pose until the first reference
             self.clik.reset(q)
             st.initialised = True
-        km = self.kin_meas
-        if q.flags.c_contiguous:
-            km.update_poses(q)
-        else:
-            self._q_meas[:] = ql
-            km.update_poses(self._q_meas)
+        self._measure(t, q, ql, fl, tl)
         wp = self.wrench
-        wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
-        st.in_contact = self.contact.update(t, wp.h_e)
-        st.measured = True
         if stale:  # measured (the estimator still gets the control stream), nothing integrated
             return self._hold("estimate_stale")
         pl = self.planner
@@ -307,6 +356,11 @@ class Controller:
         self.task_time += self.dt
         st.phase = pl.step(self.task_time, wp.h_e)
         imp = self.imp
+        ramp = self._ramp
+        if ramp is not None:
+            ramp.step()
+            if ramp.done:
+                self._ramp = None
         _impedance_step(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
         pr, qr = imp.p_r, imp.q_r
         if not math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3]):
@@ -318,6 +372,20 @@ class Controller:
         st.integrated += 1
         self._last_cmd = cmd = clik.q_c.copy()
         return cmd
+
+    def _measure(self, t, q, ql, fl, tl) -> None:
+        """FK at the measured joints, the wrench pipeline and the contact detector (no integrator)."""
+        st = self.status
+        km = self.kin_meas
+        if q.flags.c_contiguous:
+            km.update_poses(q)
+        else:
+            self._q_meas[:] = ql
+            km.update_poses(self._q_meas)
+        wp = self.wrench
+        wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
+        st.in_contact = self.contact.update(t, wp.h_e)
+        st.measured = True
 
     def _latch_fault(self, where: str):
         """Latch the fault, put the CLIK state back on the last safe command and hold it."""

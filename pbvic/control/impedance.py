@@ -32,6 +32,7 @@ __all__ = [
     "ImpedanceParams",
     "PAPER_IMPEDANCE",
     "ImpedanceState",
+    "GainRamp",
     "impedance_step",
     "translational_energy",
     "rotational_energy",
@@ -88,30 +89,99 @@ class ImpedanceParams:
     _g: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        mats = {n: _spd3(getattr(self, n), n) for n in ("M_p", "D_p", "K_p", "M_o", "D_o", "K_o")}
+        mats = {n: _spd3(getattr(self, n), n) for n in _NAMES}
         for n, a in mats.items():
             a.setflags(write=False)
             object.__setattr__(self, n, a)
-        Mpi = np.linalg.inv(mats["M_p"])
-        Moi = np.linalg.inv(mats["M_o"])
+        object.__setattr__(self, "_g", _gains(mats))
+
+    def matrices(self) -> dict:
+        """The six 3×3 matrices by name (read-only arrays)."""
+        return {n: getattr(self, n) for n in _NAMES}
+
+
+_NAMES = ("M_p", "D_p", "K_p", "M_o", "D_o", "K_o")
+
+
+def _isotropic(mats: dict) -> bool:
+    return all(np.array_equal(a, a[0, 0] * np.eye(3)) for a in mats.values())
+
+
+def _gains(mats: dict) -> dict:
+    """The kernel's flattened gains of the six matrices."""
+    Mpi = np.linalg.inv(mats["M_p"])
+    Moi = np.linalg.inv(mats["M_o"])
+    return {
         # isotropic (all scalar multiples of I, the paper's case): the kernel takes a scalar fast path
-        iso = all(np.array_equal(a, a[0, 0] * np.eye(3)) for a in mats.values())
-        g = {
-            "iso": iso,
-            "mpi": float(Mpi[0, 0]),
-            "mpid": float((Mpi @ mats["D_p"])[0, 0]),
-            "mpik": float((Mpi @ mats["K_p"])[0, 0]),
-            "moi": float(Moi[0, 0]),
-            "moid": float((Moi @ mats["D_o"])[0, 0]),
-            "ko": float(mats["K_o"][0, 0]),
-            "Mpi": _flat(Mpi),
-            "MpiD": _flat(Mpi @ mats["D_p"]),
-            "MpiK": _flat(Mpi @ mats["K_p"]),
-            "Moi": _flat(Moi),
-            "MoiD": _flat(Moi @ mats["D_o"]),
-            "Ko": _flat(mats["K_o"]),
-        }
-        object.__setattr__(self, "_g", g)
+        "iso": _isotropic(mats),
+        "mpi": float(Mpi[0, 0]),
+        "mpid": float((Mpi @ mats["D_p"])[0, 0]),
+        "mpik": float((Mpi @ mats["K_p"])[0, 0]),
+        "moi": float(Moi[0, 0]),
+        "moid": float((Moi @ mats["D_o"])[0, 0]),
+        "ko": float(mats["K_o"][0, 0]),
+        "Mpi": _flat(Mpi),
+        "MpiD": _flat(Mpi @ mats["D_p"]),
+        "MpiK": _flat(Mpi @ mats["K_p"]),
+        "Moi": _flat(Moi),
+        "MoiD": _flat(Moi @ mats["D_o"]),
+        "Ko": _flat(mats["K_o"]),
+    }
+
+
+class GainRamp:
+    """Bumpless change of the impedance gains: the six matrices go linearly from ``start`` (a dict of 3×3
+    arrays, the gains in force now) to ``target`` over ``ticks`` steps, written into the kernel's gain
+    dict ``g`` in place before each step; the impedance state (``e``, ``ė``, ``Q_rd``, ``Δω``) is left
+    alone, so the compliant frame moves continuously while its dynamics change. A convex combination of
+    SPD matrices is SPD: every intermediate set is a valid impedance. The last step writes the target's
+    own gains (the same floats as an impedance built with them). Isotropic start and target take a scalar
+    path (a few float operations per tick); otherwise each tick inverts two 3×3 matrices."""
+
+    __slots__ = ("g", "start", "target", "ticks", "k", "_iso", "_s0", "_s1")
+
+    def __init__(self, g: dict, start: dict, target: ImpedanceParams, ticks: int):
+        if not isinstance(target, ImpedanceParams):
+            raise ValueError("target: expected an ImpedanceParams")
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
+            raise ValueError(f"ticks: expected an integer ≥ 1, got {ticks!r}")
+        self.g, self.target, self.ticks, self.k = g, target, ticks, 0
+        self.start = {n: np.array(start[n], dtype=float) for n in _NAMES}
+        tm = target.matrices()
+        self._iso = _isotropic(self.start) and _isotropic(tm)
+        self._s0 = [float(self.start[n][0, 0]) for n in _NAMES]
+        self._s1 = [float(tm[n][0, 0]) for n in _NAMES]
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.ticks
+
+    @property
+    def fraction(self) -> float:
+        return min(1.0, self.k / self.ticks)
+
+    def matrices(self) -> dict:
+        """The matrices in force after the last step."""
+        s, tm = self.fraction, self.target.matrices()
+        return {n: self.start[n] + s * (tm[n] - self.start[n]) for n in _NAMES}
+
+    def step(self) -> None:
+        """Advance one tick and write the gains of the new fraction into ``g``."""
+        if self.k >= self.ticks:
+            return
+        self.k += 1
+        g = self.g
+        if self.k == self.ticks:
+            g.update(self.target._g)
+            return
+        s = self.k / self.ticks
+        if self._iso:
+            m, d, k, mo, do, ko = (a + s * (b - a) for a, b in zip(self._s0, self._s1))
+            g["iso"] = True
+            g["mpi"], g["mpid"], g["mpik"] = 1.0 / m, d / m, k / m
+            g["moi"], g["moid"], g["ko"] = 1.0 / mo, do / mo, ko
+        else:
+            g.update(_gains(self.matrices()))
 
 
 class ImpedanceState:
