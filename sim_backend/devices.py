@@ -137,7 +137,10 @@ class SimForceTorque(ForceTorqueSensor):
     subtree); this class negates it. Then ``+ bias + N(0, σ²)`` per axis, clipped to ``±force_range`` /
     ``±torque_range``: a sample with a clipped axis has ``Status.ERROR`` and ``saturated`` (6 bools) set.
     During a scheduled dropout no new sample arrives: ``read`` returns the last sample, ``STALE`` (``LOST``
-    after ``lost_after_s`` or if there is none).
+    after ``lost_after_s`` or if there is none). During a scheduled packet loss each new sample is lost
+    with its probability (drawn from a generator of its own, which leaves the noise generator's sequence
+    alone): ``read`` returns the last sample that arrived, as a network sensor's driver does, ``STALE``
+    once it is older than ``stale_after_s``.
     """
 
     def __init__(self, world: SimWorld, cfg: FTConfig | None = None, clock: Clock | None = None, name: str = "sim_ft"):
@@ -154,6 +157,8 @@ class SimForceTorque(ForceTorqueSensor):
         self._rng = np.random.default_rng(cfg.seed)
         self._range = np.array([cfg.force_range] * 3 + [cfg.torque_range] * 3, dtype=float)
         self._dropouts = tuple(cfg.dropouts)
+        self._losses = tuple(cfg.packet_loss)
+        self._loss_rng = np.random.default_rng(cfg.seed + 1_000_003)
         if self._ta != self._fa + 3:
             raise ValueError("F/T sensor pair: torque data must follow the force data")
         self._sig = np.concatenate([self._sf, self._st])
@@ -163,6 +168,8 @@ class SimForceTorque(ForceTorqueSensor):
         self._offset = self._bias.copy()
         self._last: WrenchSample | None = None
         self._last_seq_step = -1
+        self._loss_step = -1  # the step whose loss draw _loss_now holds
+        self._loss_now = False
         self.saturated = np.zeros(6, dtype=bool)
         self._lost = WrenchSample(-1, -1, Status.LOST, frozen_array(np.full(3, np.nan)), frozen_array(np.full(3, np.nan)))
         self._seq = 0
@@ -171,7 +178,7 @@ class SimForceTorque(ForceTorqueSensor):
         # the values k calls of standard_normal(6) would give (same sequence per seed), for one call per k.
         self._noise = np.empty((self._NOISE_BLOCK, 6))
         self._noise_i = self._NOISE_BLOCK
-        self.counters.extra.update(saturated=0, dropout_reads=0)
+        self.counters.extra.update(saturated=0, dropout_reads=0, packets_lost=0)
 
     _NOISE_BLOCK = 1000
 
@@ -208,6 +215,8 @@ class SimForceTorque(ForceTorqueSensor):
             return last
         if self._last is not None and self._last_seq_step == w.steps:
             return self._last
+        if self._losses and self._lost_now(now):
+            return self._last_or_stale(now)
         x = np.subtract(self._offset, w.d.sensordata[self._fa:self._fa + 6])  # = −raw + bias − tare
         if self._noisy:
             i = self._noise_i
@@ -240,6 +249,30 @@ class SimForceTorque(ForceTorqueSensor):
         self._last_seq_step = w.steps
         self.counters.received += 1
         return s
+
+
+    def _lost_now(self, now: int) -> bool:
+        """This step's sample is lost (drawn once per step)."""
+        w = self.world
+        if self._loss_step == w.steps:
+            return self._loss_now
+        self._loss_step = w.steps
+        t = now * 1e-9
+        p = next((iv[2] for iv in self._losses if iv[0] <= t < iv[1]), 0.0)
+        self._loss_now = p > 0.0 and self._loss_rng.random() < p
+        if self._loss_now:
+            self.counters.extra["packets_lost"] += 1
+            self.counters.lost += 1
+        return self._loss_now
+
+    def _last_or_stale(self, now: int) -> WrenchSample:
+        last = self._last
+        if last is None or now - last.t_ns > int(self.lost_after_s * 1e9):
+            return self._lost
+        if last.status is Status.OK and now - last.t_ns > int(self.stale_after_s * 1e9):
+            last = WrenchSample(last.t_ns, last.seq, Status.STALE, last.force, last.torque)
+            self._last = last
+        return last
 
 
 class SimCamera(FrameGrabber):

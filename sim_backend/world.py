@@ -136,6 +136,7 @@ class FTConfig:
     force_range: float = 130.0  # N, per axis
     torque_range: float = 10.0  # N·m, per axis
     dropouts: tuple = ()  # ((t0_s, t1_s), ...): no new sample in [t0, t1)
+    packet_loss: tuple = ()  # ((t0_s, t1_s, p), ...): each new sample in [t0, t1) lost with probability p
     seed: int = 1
 
 

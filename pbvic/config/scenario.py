@@ -99,12 +99,14 @@ class ForceTorqueConfig(_Strict):
 
 
 class FaultConfig(_Strict):
-    """A scheduled fault: ``occlusion`` (hide ``landmarks`` by index), ``camera_dropout``, ``ft_dropout``."""
+    """A scheduled fault: ``occlusion`` (hide ``landmarks`` by index), ``camera_dropout`` (no new frame),
+    ``ft_dropout`` (no new F/T sample), ``ft_packet_loss`` (each F/T sample lost with ``probability``)."""
 
-    kind: Literal["occlusion", "camera_dropout", "ft_dropout"]
+    kind: Literal["occlusion", "camera_dropout", "ft_dropout", "ft_packet_loss"]
     start_s: NonNegFloat
     end_s: PositiveFloat
     landmarks: list[Annotated[int, Field(ge=0, le=7)]] = []
+    probability: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -112,6 +114,9 @@ class FaultConfig(_Strict):
             raise ValueError(f"end_s ({self.end_s}) must be after start_s ({self.start_s})")
         if self.kind == "occlusion" and not self.landmarks:
             raise ValueError("an occlusion needs the indices of the hidden landmarks in 'landmarks'")
+        if (self.kind == "ft_packet_loss") != (self.probability is not None):
+            raise ValueError("'probability' (the share of F/T samples lost, 0 < p ≤ 1) goes with kind = "
+                             "\"ft_packet_loss\" and only with it")
         return self
 
 
@@ -176,7 +181,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source)) from None
     problems = stack_problems(scn, scn.object.stiffness_N_per_m, scn.ft.range_force_N, "ft.range_force_N",
-                              "object.stiffness_N_per_m")
+                              "object.stiffness_N_per_m", scn.ft.range_torque_Nm, "ft.range_torque_Nm")
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
     return scn

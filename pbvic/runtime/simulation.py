@@ -33,6 +33,7 @@ def world_config(scn: Scenario, render: bool):
     occl = tuple((f.start_s, f.end_s, tuple(f.landmarks)) for f in faults if f.kind == "occlusion")
     cam_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "camera_dropout")
     ft_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "ft_dropout")
+    ft_loss = tuple((f.start_s, f.end_s, f.probability) for f in faults if f.kind == "ft_packet_loss")
     ft, s = scn.ft, scn.servo
     return WorldConfig(
         object_kind=o.kind,
@@ -55,6 +56,7 @@ def world_config(scn: Scenario, render: bool):
         ft=FTConfig(noise_force_std=ft.noise_force_N, noise_torque_std=ft.noise_torque_Nm,
                     bias_force=tuple(ft.bias_force_N), bias_torque=tuple(ft.bias_torque_Nm),
                     force_range=ft.range_force_N, torque_range=ft.range_torque_Nm, dropouts=ft_drop,
+                    packet_loss=ft_loss,
                     seed=scn.seed * 7 + 1),
         cam=CameraConfig(mode="rendered" if render else "features", period_s=scn.camera.period_ms * 1e-3,
                          pixel_noise_px=scn.camera.pixel_noise_px, occlusions=occl, dropouts=cam_drop,
