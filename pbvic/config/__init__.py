@@ -28,9 +28,11 @@ from .stack import (
     MAX_DAMPING_DT,
     MAX_FORCE_SHARE_OF_RANGE,
     MAX_OMEGA_DT,
+    MAX_PRESS_SHARE_OF_LIMIT,
     ControlConfig,
     EstimatorConfig,
     ImpedanceConfig,
+    SafetyConfig,
     StackConfig,
     TaskConfig,
     expected_press_force,
@@ -39,7 +41,8 @@ from .stack import (
 
 __all__ = [
     "ConfigError", "format_validation_error", "read_toml",
-    "StackConfig", "ImpedanceConfig", "TaskConfig", "EstimatorConfig", "ControlConfig", "stack_problems",
+    "StackConfig", "ImpedanceConfig", "TaskConfig", "EstimatorConfig", "ControlConfig", "SafetyConfig",
+    "stack_problems", "MAX_PRESS_SHARE_OF_LIMIT",
     "expected_press_force", "CONTROL_PERIOD_S", "MAX_OMEGA_DT", "MAX_DAMPING_DT", "MAX_FORCE_SHARE_OF_RANGE",
     "MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConfig", "ServoConfig", "ForceTorqueConfig",
     "FaultConfig", "ExperimentConfig", "Scenario", "parse_scenario", "load_scenario",

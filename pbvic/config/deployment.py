@@ -135,10 +135,11 @@ class SimArmConfig(_Device):
 
 
 class NetFTConfig(_Device):
-    """ATI Net F/T (drivers/netft.py): RDT over UDP, calibration over HTTP. ``range_force_N`` is the
-    sensor's calibrated range (the press must stay well inside it), not a driver argument."""
+    """ATI Net F/T (drivers/netft.py): RDT over UDP, calibration over HTTP. ``range_force_N`` and
+    ``range_torque_Nm`` are the sensor's calibrated ranges (the press and the safety limits must stay inside
+    them), not driver arguments."""
 
-    _not_kwargs = ("kind", "range_force_N")
+    _not_kwargs = ("kind", "range_force_N", "range_torque_Nm")
     kind: Literal["netft"]
     host: str = "192.168.1.1"
     rdt_port: Port = 49152
@@ -150,12 +151,13 @@ class NetFTConfig(_Device):
     stale_after_s: PositiveFloat = 0.003
     lost_after_s: PositiveFloat = 0.5
     range_force_N: PositiveFloat = 130.0
+    range_torque_Nm: PositiveFloat = 10.0
 
 
 class CanFTConfig(_Device):
     """ATI Net CANbus OEM F/T (drivers/can_ft.py) on any python-can interface."""
 
-    _not_kwargs = ("kind", "range_force_N")
+    _not_kwargs = ("kind", "range_force_N", "range_torque_Nm")
     kind: Literal["can_ft"]
     interface: str = "socketcan"
     channel: str = "can0"
@@ -166,12 +168,14 @@ class CanFTConfig(_Device):
     stale_after_s: PositiveFloat = 0.003
     lost_after_s: PositiveFloat = 0.5
     range_force_N: PositiveFloat = 130.0
+    range_torque_Nm: PositiveFloat = 10.0
 
 
 class SimFTConfig(_Device):
-    _not_kwargs = ("kind", "range_force_N")
+    _not_kwargs = ("kind", "range_force_N", "range_torque_Nm")
     kind: Literal["sim"]
     range_force_N: PositiveFloat = 130.0
+    range_torque_Nm: PositiveFloat = 10.0
 
 
 class OpenCVCameraConfig(_Device):
@@ -320,7 +324,8 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
         updates["simulation"] = dep.simulation.model_copy(update={"scenario": str(p)})
     ft = dep.devices.ft
     problems += stack_problems(dep, _k_e(dep), ft.range_force_N, "devices.ft.range_force_N",
-                               "estimator.environment_stiffness_N_per_m")
+                               "estimator.environment_stiffness_N_per_m", ft.range_torque_Nm,
+                               "devices.ft.range_torque_Nm")
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
     return dep.model_copy(update=updates)

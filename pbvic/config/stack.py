@@ -1,9 +1,10 @@
 """The shared part: what the controller and the estimator need, the same in a simulation scenario and in a
-deployment (``[impedance]``, ``[task]``, ``[estimator]``, ``[control]``).
+deployment (``[impedance]``, ``[task]``, ``[estimator]``, ``[control]``, ``[safety]``).
 
 Every default here is the library's own (``library_default``): the control and estimation parameter classes
-define each knob's default once. What no single key can check — that the 1 ms step integrates the impedance
-and that the F/T sensor can measure the press — is :func:`stack_problems`.
+define each knob's default once. What no single key can check — that the 1 ms step integrates the impedance,
+that the F/T sensor can measure the press and that the safety limits lie between the press and the
+sensor's range — is :func:`stack_problems`.
 """
 
 from __future__ import annotations
@@ -12,19 +13,21 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import BeforeValidator, Field, field_validator, model_validator
 
 from pbvic.control.controller import ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
+from pbvic.control.safety import ESTIMATOR_ACTIONS, SafetyParams
 from pbvic.control.wrench import WrenchParams
 from pbvic.estimation.ekf import EKFConfig
+from pbvic.estimation.health import HealthParams
 
 from .base import Gain, NonNegFloat, PositiveFloat, _Strict, library_default, spd_matrix
 
-__all__ = ["Measurement", "EstimatorConfig", "ImpedanceConfig", "TaskConfig", "ControlConfig", "StackConfig",
-           "expected_press_force",
-           "stack_problems", "CONTROL_PERIOD_S", "MAX_OMEGA_DT", "MAX_DAMPING_DT", "MAX_FORCE_SHARE_OF_RANGE"]
+__all__ = ["Measurement", "EstimatorConfig", "ImpedanceConfig", "TaskConfig", "ControlConfig", "SafetyConfig",
+           "StackConfig", "expected_press_force", "stack_problems", "CONTROL_PERIOD_S", "MAX_OMEGA_DT",
+           "MAX_DAMPING_DT", "MAX_FORCE_SHARE_OF_RANGE", "MAX_PRESS_SHARE_OF_LIMIT"]
 
 Measurement = Literal["vision", "force", "joint"]
 _P = PlannerParams
@@ -122,6 +125,82 @@ class ControlConfig(_Strict):
         return self
 
 
+_S = SafetyParams
+_H = HealthParams
+
+
+def _joint_limit(v):
+    """One positive number for every joint, or one per joint of the 6-joint arm."""
+    vals = v if isinstance(v, (list, tuple)) else [v]
+    ok = len(vals) in (1, 6) if isinstance(v, (list, tuple)) else True
+    for x in vals:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not (math.isfinite(x) and x > 0):
+            ok = False
+    if not ok:
+        raise ValueError("expected a positive number, or 6 of them (one per joint)")
+    return float(v) if not isinstance(v, (list, tuple)) else [float(x) for x in v]
+
+
+JointLimit = Annotated[float | list[float], BeforeValidator(_joint_limit)]
+
+
+class SafetyConfig(_Strict):
+    """The safety supervisor between the controller and the arm (pbvic.control.safety) and the estimator's
+    health bounds (pbvic.estimation.health). Defaults: :class:`~pbvic.control.safety.SafetyParams` and
+    :class:`~pbvic.estimation.health.HealthParams`."""
+
+    #: trip on ‖h_e‖ (tared, tool weight removed), and on the moment about the sensor's origin
+    force_limit_N: PositiveFloat = library_default(_S, "force_limit")
+    moment_limit_Nm: PositiveFloat = library_default(_S, "moment_limit")
+    #: after a force, moment or F/T-fault trip: retract along the contact normal, or hold the measured pose
+    force_action: Literal["retract", "hold"] = library_default(_S, "force_action")
+    retract_distance_m: PositiveFloat = library_default(_S, "retract_distance")
+    retract_speed_m_per_s: PositiveFloat = library_default(_S, "retract_speed")
+    retract_acceleration_m_per_s2: PositiveFloat = library_default(_S, "retract_acceleration")
+    retract_min_force_N: NonNegFloat = library_default(_S, "retract_min_force")
+    joint_margin_rad: NonNegFloat = library_default(_S, "joint_margin")
+    joint_velocity_limit_rad_per_s: JointLimit = library_default(_S, "joint_velocity_limit")
+    joint_acceleration_limit_rad_per_s2: JointLimit = library_default(_S, "joint_acceleration_limit")
+    command_step_limit_rad: PositiveFloat = library_default(_S, "command_step_limit")
+    #: a command breaking a joint limit is clamped (and counted) or stops the arm
+    limit_action: Literal["clamp", "hold"] = library_default(_S, "limit_action")
+    #: stream watchdogs: a trip when the newest valid sample is older than this
+    ft_max_age_s: PositiveFloat = library_default(_S, "ft_max_age")
+    arm_max_age_s: PositiveFloat = library_default(_S, "arm_max_age")
+    estimate_max_age_s: PositiveFloat = library_default(_S, "estimate_max_age")
+    stale_action: Literal["hold", "retract"] = library_default(_S, "stale_action")
+    #: a DEGRADED estimate (fewer than 4 landmarks for landmark_loss_s): ride on it, or stop
+    estimator_action: Literal[ESTIMATOR_ACTIONS] = library_default(_S, "estimator_action")
+    estimator_window_s: PositiveFloat = library_default(_H, "window")
+    estimator_nis_max: PositiveFloat = library_default(_H, "nis_max")
+    estimator_rejected_max: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = library_default(
+        _H, "rejected_max")
+    estimator_position_std_max_mm: PositiveFloat = 1e3 * library_default(_H, "position_std_max")
+    estimator_orientation_std_max_deg: PositiveFloat = math.degrees(library_default(_H, "orientation_std_max"))
+    landmark_loss_s: PositiveFloat = library_default(_H, "landmark_loss_time")
+    #: run-time gain changes are ramped over this time (bumpless)
+    gain_ramp_s: NonNegFloat = library_default(_S, "gain_ramp")
+
+    def params(self, dt: float) -> SafetyParams:
+        return SafetyParams(
+            force_limit=self.force_limit_N, moment_limit=self.moment_limit_Nm, force_action=self.force_action,
+            retract_distance=self.retract_distance_m, retract_speed=self.retract_speed_m_per_s,
+            retract_acceleration=self.retract_acceleration_m_per_s2, retract_min_force=self.retract_min_force_N,
+            joint_margin=self.joint_margin_rad, joint_velocity_limit=self.joint_velocity_limit_rad_per_s,
+            joint_acceleration_limit=self.joint_acceleration_limit_rad_per_s2,
+            command_step_limit=self.command_step_limit_rad, limit_action=self.limit_action,
+            ft_max_age=self.ft_max_age_s, arm_max_age=self.arm_max_age_s, estimate_max_age=self.estimate_max_age_s,
+            stale_action=self.stale_action, estimator_action=self.estimator_action, gain_ramp=self.gain_ramp_s,
+            dt=dt)
+
+    def health_params(self) -> HealthParams:
+        return HealthParams(window=self.estimator_window_s, nis_max=self.estimator_nis_max,
+                            rejected_max=self.estimator_rejected_max,
+                            position_std_max=self.estimator_position_std_max_mm * 1e-3,
+                            orientation_std_max=math.radians(self.estimator_orientation_std_max_deg),
+                            landmark_loss_time=self.landmark_loss_s)
+
+
 class StackConfig(_Strict):
     """The sections the controller and the estimator are built from (pbvic.runtime.builder)."""
 
@@ -129,6 +208,7 @@ class StackConfig(_Strict):
     task: TaskConfig = TaskConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     control: ControlConfig = ControlConfig()
+    safety: SafetyConfig = SafetyConfig()
 
 
 #: period of the control tick [s] (the controller and its integrators)
@@ -139,6 +219,8 @@ MAX_OMEGA_DT = 0.5
 MAX_DAMPING_DT = 0.5
 #: the steady press may use this share of the F/T range: touch-down and the approach's overshoot add to it
 MAX_FORCE_SHARE_OF_RANGE = 0.8
+#: ... and this share of the safety force limit (the touch-down's overshoot must not trip it)
+MAX_PRESS_SHARE_OF_LIMIT = 0.8
 
 
 def _impedance_problems(stack: StackConfig, k_e: float) -> list[str]:
@@ -171,9 +253,10 @@ def expected_press_force(stack: StackConfig, k_e: float) -> float:
 
 
 def stack_problems(stack: StackConfig, k_e: float, force_range_N: float, range_key: str,
-                   stiffness_key: str) -> list[str]:
+                   stiffness_key: str, torque_range_Nm: float | None = None, torque_range_key: str = "") -> list[str]:
     """Problems of the shared part no key shows alone, each naming the keys: ``k_e`` the contact stiffness,
-    ``force_range_N`` the F/T sensor's range (``range_key`` and ``stiffness_key`` name them in the file)."""
+    ``force_range_N`` and ``torque_range_Nm`` the F/T sensor's ranges (``range_key``, ``torque_range_key``
+    and ``stiffness_key`` name them in the file)."""
     out = _impedance_problems(stack, k_e)
     f = expected_press_force(stack, k_e)
     limit = MAX_FORCE_SHARE_OF_RANGE * force_range_N
@@ -182,4 +265,16 @@ def stack_problems(stack: StackConfig, k_e: float, force_range_N: float, range_k
                    f"impedance.K_p in series with {stiffness_key}), more than the F/T sensor can measure with "
                    f"margin ({MAX_FORCE_SHARE_OF_RANGE:.0%} of {range_key} = {force_range_N:g} N is "
                    f"{limit:.0f} N): reduce task.depth_m or impedance.K_p")
+    sf = stack.safety
+    if sf.force_limit_N >= force_range_N:
+        out.append(f"safety.force_limit_N: must be below the F/T sensor's range ({range_key} = {force_range_N:g} N), "
+                   f"got {sf.force_limit_N:g} N: the sensor saturates before the limit is seen")
+    elif f > MAX_PRESS_SHARE_OF_LIMIT * sf.force_limit_N:
+        out.append(f"safety.force_limit_N: the press asks for {f:.0f} N, more than {MAX_PRESS_SHARE_OF_LIMIT:.0%} "
+                   f"of safety.force_limit_N = {sf.force_limit_N:g} N (the touch-down's overshoot would trip "
+                   f"it): raise safety.force_limit_N (below {range_key} = {force_range_N:g} N) or reduce "
+                   f"task.depth_m")
+    if torque_range_Nm is not None and sf.moment_limit_Nm >= torque_range_Nm:
+        out.append(f"safety.moment_limit_Nm: must be below the F/T sensor's torque range ({torque_range_key} = "
+                   f"{torque_range_Nm:g} N·m), got {sf.moment_limit_Nm:g} N·m")
     return out

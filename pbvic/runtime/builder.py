@@ -17,8 +17,11 @@ from pbvic.config import StackConfig
 from pbvic.control.controller import Controller, ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
+from pbvic.control.safety import SafetySupervisor
 from pbvic.control.wrench import WrenchParams
 from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
+from pbvic.estimation.health import EstimatorHealth
+from pbvic.kinematics import Kinematics
 from pbvic.estimation.surfaces import Plane, Sphere, Surface
 from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O, dome_center_o
 from pbvic.runtime.history import ControlHistory
@@ -27,7 +30,8 @@ from pbvic.vision.camera import CameraModel
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
 
 __all__ = ["ToolSpec", "SHIPPED_TOOL", "R_OBJ_TIP", "ObjectShape", "object_shape", "controller_config",
-           "build_controller", "ekf_config", "build_estimation", "build_control_task", "history_for"]
+           "build_controller", "build_supervisor", "ekf_config", "build_estimation", "build_control_task",
+           "history_for"]
 
 #: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
 #: from its home pose without turning the flange half a turn
@@ -113,10 +117,19 @@ def build_controller(stack: StackConfig, tool: ToolSpec, contact_o, model_path=N
     return Controller(cfg, kinematics=kinematics)
 
 
+def build_supervisor(stack: StackConfig, controller: Controller) -> SafetySupervisor:
+    """The safety supervisor of ``[safety]`` on the controller's arm model (its own kinematics data)."""
+    k = controller.kin
+    kin = Kinematics(model=k.model, tip_frame=k.tip_frame, sensor_frame=k.sensor_frame, flange_frame=k.flange_frame)
+    return SafetySupervisor(stack.safety.params(controller.dt), kin)
+
+
 def build_control_task(arm, ft, stack: StackConfig, tool: ToolSpec, contact_o, rows, model_path=None) -> ControlTask:
-    """The 1 ms task: the controller on ``arm`` and ``ft``; ``rows`` receives the control stream's rows for
-    the estimator (a :class:`~pbvic.runtime.links.ControlLink`, or a ControlHistory in one thread)."""
-    return ControlTask(arm, ft, build_controller(stack, tool, contact_o, model_path), rows)
+    """The 1 ms task: the controller on ``arm`` and ``ft`` and the safety supervisor between it and the
+    arm; ``rows`` receives the control stream's rows for the estimator (a
+    :class:`~pbvic.runtime.links.ControlLink`, or a ControlHistory in one thread)."""
+    controller = build_controller(stack, tool, contact_o, model_path)
+    return ControlTask(arm, ft, controller, rows, build_supervisor(stack, controller))
 
 
 def history_for(camera_period_s: float) -> ControlHistory:
@@ -145,4 +158,5 @@ def build_estimation(stack: StackConfig, camera: CameraModel, shape: ObjectShape
     dot = DetectorParams().dot_diameter_px if object_distance_m is None else camera.fx * LANDMARK_DIAMETER_M / object_distance_m
     detector = LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O), dot_diameter_px=dot))
     return EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R_base_obj,
-                          environment_stiffness=est.environment_stiffness_N_per_m)
+                          environment_stiffness=est.environment_stiffness_N_per_m,
+                          health=EstimatorHealth(stack.safety.health_params()))

@@ -114,20 +114,26 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     log_phase, log_fs, log_ms, log_ptip, log_q = (phase_rows.append, fs_rows.append, ms_rows.append,
                                                   ptip_rows.append, q_rows.append)
     cam_read, est_step, tick, wstep = cam.read, estimation.step, control.tick, world.step
+    coast_due, est_coast = estimation.coast_due, estimation.step_without_image
+    health = estimation.health
     true_force = world.true_contact_force
     st = controller.status
     for k in range(n_ticks):
         t = k * dt
         # camera: a new frame is processed at its exposure tick; the estimate reaches the planner next tick
         frame = cam_read()
-        if frame.seq != estimation.last_frame_seq:
-            # over the bus, as between the real-time processes: the rows up to the frame, then the estimate
-            control_link.flush(frame.t_ns)
+        new_frame = frame.seq != estimation.last_frame_seq
+        if new_frame or coast_due(world.time_ns):
+            # over the bus, as between the real-time processes: the rows up to the frame, then the estimate;
+            # without a new frame for 1.5 periods (a frozen camera) a step on the control stream alone
+            t_ns = frame.t_ns if new_frame else world.time_ns
+            control_link.flush(t_ns)
             estimation_link.pull_rows()
-            est = est_step(frame)
+            est = est_step(frame) if new_frame else est_coast(t_ns)
             if est is not None:
                 estimation_link.publish(est, estimation.last_report)
                 est_rows.append(_estimate_row(world, surface, est, t))
+            control.estimator_verdict = health.verdict  # directly (over the bus: the lead's message field)
             est = control_link.take_estimate()
             if est is not None and tared and not wp.tare_pending and t >= t_settle:
                 # the planner starts once the F/T is tared and the filter has had time to converge
@@ -199,9 +205,18 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             "frames": int(estimation.seq),
             "frames_skipped": int(estimation.frames_skipped),
             "init_failures": int(estimation.init_failures),
+            "steps_without_image": int(estimation.steps_without_image),
+            "health": estimation.health.snapshot(),
         },
         "commands_rejected": int(control.commands_rejected),
     }
+    sup = control.supervisor
+    if sup is not None:
+        # the safety supervisor's trips, clamps and holds (pbvic.control.safety.SafetyStatus.snapshot)
+        log.extra["safety"] = sup.status.snapshot()
+        trip = sup.status.last_trip
+        if stable and trip is not None:  # a run the supervisor had to stop is not a success
+            stable, reason = False, f"safety trip at t = {trip.t:.3f} s: {trip.detail} ({trip.action})"
     if stable:
         stable, reason = _judge_stability(log, scn)
     log.stable, log.unstable_reason = stable, reason

@@ -1,7 +1,7 @@
 """The two tasks of the stack, independent of how they are scheduled (lockstep, real time, replay).
 
-* :class:`ControlTask` — the 1 ms tick: arm and F/T in, controller, joint set-point out, one row of
-  :class:`~pbvic.runtime.history.ControlHistory` for the estimator.
+* :class:`ControlTask` — the 1 ms tick: arm and F/T in, controller, the safety supervisor, joint
+  set-point out, one row of :class:`~pbvic.runtime.history.ControlHistory` for the estimator.
 * :class:`EstimationTask` — one step per camera frame: landmarks (from the image, or the feature-level
   camera's points), the force direction and tip position of the control stream over the frame interval,
   one EKF step; the estimate it returns is what the controller's planner consumes.
@@ -17,38 +17,84 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.control.controller import Controller
+from pbvic.control.impedance import ImpedanceParams
+from pbvic.control.safety import SafetySupervisor
 from pbvic.estimation.ekf import ObjectPoseEKF, StepReport
+from pbvic.estimation.health import EstimatorHealth
 from pbvic.interfaces import Arm, ForceTorqueSensor
 from pbvic.runtime.history import ControlHistory
-from pbvic.types import CameraFrame, JointCommand, Status
+from pbvic.types import CameraFrame, EstimatorVerdict, JointCommand, Status
 from pbvic.vision.landmarks import LandmarkDetector, order_two_rectangles
 
 __all__ = ["ControlTask", "EstimationTask", "ObjectEstimate"]
 
 
 class ControlTask:
-    """One control tick per call of :meth:`tick`."""
+    """One control tick per call of :meth:`tick`: ``controller.step``, then the safety supervisor (when
+    there is one) decides what ``arm.write`` gets. The tick's time for the stream ages is the arm's clock
+    (the samples' clock; the simulated one in lockstep)."""
 
-    def __init__(self, arm: Arm, ft: ForceTorqueSensor, controller: Controller, history: ControlHistory):
+    def __init__(self, arm: Arm, ft: ForceTorqueSensor, controller: Controller, history: ControlHistory,
+                 supervisor: SafetySupervisor | None = None):
         self.arm, self.ft, self.controller, self.history = arm, ft, controller, history
+        self.supervisor = supervisor
         self.estimate = None  # latest ObjectEstimate, set by whoever runs the estimation task
+        #: the estimator's health verdict, set by whoever runs the estimation task
+        self.estimator_verdict = EstimatorVerdict.OK
         self.commands_rejected = 0
         self.last_joint = None
         self.last_wrench = None
+        self.last_proposal = None  # the controller's command of the last tick (before the supervisor)
         self._n = arm.n_joints
+        self._now_ns = arm.clock.now_ns
 
     def tick(self) -> np.ndarray | None:
         js = self.arm.read()
         ws = self.ft.read()
         self.last_joint, self.last_wrench = js, ws
         c = self.controller
-        q_cmd = c.step(js.t_ns * 1e-9, js, ws, self.estimate)
+        est = self.estimate
+        q_cmd = c.step(js.t_ns * 1e-9, js, ws, est)
+        sup = self.supervisor
+        if sup is not None:
+            self.last_proposal = q_cmd
+            q_cmd = sup.step(self._now_ns(), js, ws, q_cmd, c.status, getattr(est, "t_ns", None),
+                             self.estimator_verdict)
         if q_cmd is not None and not self.arm.write(JointCommand(js.t_ns, q_cmd)):
             self.commands_rejected += 1
         st = c.status
         if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
             self.history.append(js.t_ns, c.kin_meas.p_tip, st.h_e, st.in_contact)
         return q_cmd
+
+    # --- operator actions (outside the tick) -----------------------------------------------------------------
+    def ready_to_activate(self) -> tuple[bool, str]:
+        """Whether the streams are fresh enough to activate (the supervisor's check on the devices' newest
+        samples); ``(True, "")`` without a supervisor."""
+        if self.supervisor is None:
+            return True, ""
+        est = self.estimate
+        return self.supervisor.ready_to_activate(self._now_ns(), self.arm.read(), self.ft.read(),
+                                                 getattr(est, "t_ns", None), self.estimator_verdict)
+
+    def recover(self) -> tuple[bool, str]:
+        """Leave a safety trip: the supervisor's :meth:`~SafetySupervisor.recover` (refused, with the reason,
+        while the cause persists), then the controller starts over from the held pose."""
+        sup = self.supervisor
+        if sup is None or not sup.status.tripped:
+            return True, "not tripped"
+        q = sup.held_command
+        ok, reason = sup.recover()
+        if ok and q is not None:
+            self.controller.restart_at(q)
+        return ok, reason
+
+    def set_impedance(self, params: ImpedanceParams, ramp_s: float | None = None) -> None:
+        """Change the impedance gains at run time, ramped over ``ramp_s`` (default: the supervisor's
+        ``gain_ramp``, else 0) so the compliant frame does not jump."""
+        if ramp_s is None:
+            ramp_s = self.supervisor.params.gain_ramp if self.supervisor is not None else 0.0
+        self.controller.set_impedance(params, ramp_s)
 
 
 @dataclass(frozen=True)
@@ -75,11 +121,18 @@ class EstimationTask:
 
     ``measurements`` selects the rows: ``vision`` (image points), ``force`` (the force direction ``n_h`` in
     established contact) and ``joint`` (the tip point from the measured joints, used by the contact row:
-    the constraint or the paper's δ_hq, which also needs ``force``)."""
+    the constraint or the paper's δ_hq, which also needs ``force``).
+
+    Without images (a frozen or lost camera) :meth:`step_without_image` steps the filter on the control
+    stream alone once no frame has come for ``coast_after`` camera periods: in contact the force direction
+    and the joints keep the surface estimate fresh; out of contact it is the prediction, and the estimate
+    keeps the stamp of its newest measurement, so it ages (and the controller holds) as without the step.
+    Every step feeds ``health`` (:class:`~pbvic.estimation.health.EstimatorHealth`), whose ``verdict``
+    goes to the safety supervisor."""
 
     def __init__(self, ekf: ObjectPoseEKF, history: ControlHistory, measurements, detector: LandmarkDetector | None = None,
                  prior_R_base_obj: np.ndarray | None = None, environment_stiffness: float = 0.0,
-                 max_init_rms_px: float = 2.0):
+                 max_init_rms_px: float = 2.0, health: EstimatorHealth | None = None, coast_after: float = 1.5):
         self.ekf = ekf
         self.history = history
         self.measurements = set(measurements)
@@ -105,6 +158,12 @@ class EstimationTask:
         self.contact_onsets = 0
         self.last_report: StepReport | None = None
         self.last_points: np.ndarray | None = None
+        self.health = health if health is not None else EstimatorHealth()
+        if not (math.isfinite(coast_after) and coast_after >= 1.0):
+            raise ValueError(f"coast_after: expected a number of camera periods ≥ 1, got {coast_after}")
+        self._coast_ns = int(round(coast_after * ekf.cfg.dt * 1e9))
+        self.t_measured_ns = None  # stamp of the newest measurement in the estimate (the published t_ns)
+        self.steps_without_image = 0
 
     # --- landmarks ----------------------------------------------------------------------------------------
     def _predicted_pixels(self) -> np.ndarray:
@@ -181,11 +240,29 @@ class EstimationTask:
             except ValueError:
                 self.init_failures += 1
                 return None
-            self.last_t_ns = frame.t_ns
+            self.last_t_ns = self.t_measured_ns = frame.t_ns
+            self.health.reset()
             return self._publish(frame.t_ns)
-        dt = (frame.t_ns - self.last_t_ns) * 1e-9
-        window = self.history.window(self.last_t_ns, frame.t_ns)
-        self.last_t_ns = frame.t_ns
+        return self._update(frame.t_ns, points, True)
+
+    def coast_due(self, t_ns: int) -> bool:
+        """No frame (or step) for ``coast_after`` camera periods: time for :meth:`step_without_image`."""
+        return self.ekf.initialized and self.last_t_ns is not None and t_ns - self.last_t_ns >= self._coast_ns
+
+    def step_without_image(self, t_ns: int) -> ObjectEstimate | None:
+        """One EKF step at ``t_ns`` on the control stream alone (the rows since the last step); ``None``
+        before the filter is initialised or when ``t_ns`` is not after the last step."""
+        if not self.ekf.initialized or self.last_t_ns is None or t_ns <= self.last_t_ns:
+            return None
+        self.last_points = None
+        self.steps_without_image += 1
+        return self._update(t_ns, None, False)
+
+    def _update(self, t_ns: int, points, from_image: bool) -> ObjectEstimate:
+        ekf = self.ekf
+        dt = (t_ns - self.last_t_ns) * 1e-9
+        window = self.history.window(self.last_t_ns, t_ns)
+        self.last_t_ns = t_ns
         n_h = p_q = None
         contact = window is not None and window.in_contact
         self.contact_onsets += contact and not self.in_contact
@@ -201,11 +278,14 @@ class EstimationTask:
                     p_q = p_q + (self.inv_stiffness * nh) * (h / nh)
         if ekf.cfg.contact_model == "paper" and n_h is None:
             p_q = None  # δ_hq = n_hᵀ p_q needs the measured normal
-        self.last_report = ekf.step(points if "vision" in self.measurements else None, n_h, p_q, dt=dt)
+        rep = self.last_report = ekf.step(points if "vision" in self.measurements else None, n_h, p_q, dt=dt)
         if window is None or not window.in_contact:
             if not ekf.contact_enabled:
                 ekf.reset_contact()  # a new contact starts with the contact rows enabled again
-        return self._publish(frame.t_ns)
+        if from_image or rep.dof > 0:  # a prediction alone measures nothing: the stamp stays
+            self.t_measured_ns = t_ns
+        self.health.update(t_ns * 1e-9, rep, ekf.pose_covariance)
+        return self._publish(self.t_measured_ns)
 
     def _publish(self, t_ns: int) -> ObjectEstimate:
         self.seq += 1
