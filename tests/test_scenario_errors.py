@@ -45,6 +45,18 @@ CASES = {
     "focal_error_out_of_range": ('[camera.calibration_error]\nfocal_pct = 80\n', "camera.calibration_error.focal_pct"),
     "settle_window_zero": ('[task]\nhold_settle_window_s = 0\n', "task.hold_settle_window_s"),
     "negative_wait": ('[task]\nhold_wait_max_s = -1\n', "task.hold_wait_max_s"),
+    "force_limit_above_the_sensor_range": ('[safety]\nforce_limit_N = 150\n',
+                                           "safety.force_limit_N: must be below the F/T sensor's range"),
+    "force_limit_below_the_press": ('[safety]\nforce_limit_N = 40\n', "safety.force_limit_N: the press asks for"),
+    "unknown_force_action": ('[safety]\nforce_action = "run"\n', "safety.force_action"),
+    "packet_loss_without_probability": ('[[faults]]\nkind = "ft_packet_loss"\nstart_s = 1\nend_s = 2\n',
+                                        "faults.0: 'probability'"),
+    "probability_on_a_dropout": ('[[faults]]\nkind = "ft_dropout"\nstart_s = 1\nend_s = 2\nprobability = 0.1\n',
+                                 "faults.0: 'probability'"),
+    "loss_probability_above_one": ('[[faults]]\nkind = "ft_packet_loss"\nstart_s = 1\nend_s = 2\nprobability = 2\n',
+                                   "faults.0.probability"),
+    "motion_window_reversed": ('[object.motion]\nkind = "constant_velocity"\nstart_s = 3\nend_s = 2\n',
+                               "object.motion: end_s (2.0) must be after start_s (3.0)"),
 }
 
 
