@@ -18,6 +18,7 @@ import numpy as np
 #: (key in the JSON document, module, function, keyword arguments for a full run, for a --quick run)
 BENCHMARKS = [
     ("control_step_us", "pbvic.control.bench", "bench_control_step", {"reps": 5000}, {"reps": 300}),
+    ("safety_step_us", "pbvic.control.bench", "bench_safety_step", {"reps": 5000}, {"reps": 300}),
     (None, "pbvic.estimation.bench", "bench_ekf_step", {"reps": 2000}, {"reps": 200}),
     ("landmarks_640x480_ms", "pbvic.vision.bench", "bench_landmarks", {"reps": 2000}, {"reps": 100}),
     ("landmarks_first_frame_640x480_ms", "pbvic.vision.bench", "bench_first_frame", {"reps": 2000}, {"reps": 20}),

@@ -474,3 +474,112 @@ def test_set_impedance_keeps_the_state_and_ramps_from_the_gains_in_force():
     # the shipped params object is not changed by a ramp
     assert ControllerConfig().impedance._g == ImpedanceParams()._g
     assert replace(ControllerConfig()).impedance._g["mpik"] == pytest.approx(1020.0 / 40.0)
+
+
+# --- the control task: supervisor wired between the controller and the arm; recovery -----------------------------
+class Clock:
+    def __init__(self):
+        self.t_ns = 0
+
+    def now_ns(self):
+        return self.t_ns
+
+
+class IdealArm:
+    """Measured joints = the last command (an ideal servo)."""
+
+    n_joints = 6
+
+    def __init__(self, clock, q):
+        self.clock, self.q, self.writes = clock, np.array(q, dtype=float), 0
+
+    def read(self):
+        return JointState(self.clock.t_ns, self.writes, Status.OK, frozen_array(self.q))
+
+    def write(self, cmd):
+        self.q = np.array(cmd.q)
+        self.writes += 1
+        return True
+
+
+class PressFT:
+    """The tool's weight plus ``f_contact`` (base frame) on the shipped tool."""
+
+    def __init__(self, clock, arm):
+        self.clock, self.arm, self.f_contact, self.k = clock, arm, np.zeros(3), 0
+        self.kin = Kinematics()
+
+    def read(self):
+        self.kin.update(self.arm.q)
+        R_s = self.kin.R_sensor
+        g = 0.6 * np.array([0.0, 0.0, -9.81])
+        force = R_s.T @ (g + self.f_contact)
+        torque = np.cross([0.0, 0.0, 0.07], R_s.T @ g) + np.cross([0.0, 0.0, 0.15], R_s.T @ self.f_contact)
+        self.k += 1
+        return WrenchSample(self.clock.t_ns, self.k, Status.OK, frozen_array(force), frozen_array(torque))
+
+
+class Rows:
+    def append(self, *row):
+        pass
+
+
+def _task(params):
+    from pbvic.runtime.tasks import ControlTask
+
+    clock = Clock()
+    arm = IdealArm(clock, Q0)
+    ft = PressFT(clock, arm)
+    ctl = Controller(ControllerConfig())
+    task = ControlTask(arm, ft, ctl, Rows(), SafetySupervisor(params, Kinematics()))
+    p_tip, _ = KIN.tip_pose(Q0)
+    task.estimate = (p_tip - np.array([0.0, 0.0, 0.2]), np.array([1.0, 0.0, 0.0, 0.0]))  # the plane 20 cm below
+
+    def run(n):
+        out = None
+        for _ in range(n):
+            out = task.tick()
+            clock.t_ns += MS
+        return out
+
+    return task, arm, ft, run
+
+
+def test_the_control_task_sends_what_the_supervisor_decides_and_recovers_from_a_trip():
+    task, arm, ft, run = _task(SafetyParams(force_limit=60.0, retract_distance=0.005, retract_speed=0.01))
+    run(300)
+    sup = task.supervisor.status
+    assert sup.state == "active" and task.controller.status.phase in ("goto", "approach")
+    ft.f_contact = np.array([0.0, 0.0, 70.0])  # something pushes the tool up, hard
+    q_before = arm.q.copy()
+    out = run(1)
+    assert sup.trip.reason == "force"
+    np.testing.assert_array_equal(out, q_before)  # frozen at the measured pose on that tick
+    assert not np.array_equal(task.last_proposal, out)  # while the controller went on
+    ok, why = task.recover()
+    assert not ok and "retract" in why
+    run(1500)
+    assert sup.retract_done
+    ok, why = task.recover()
+    assert not ok and "force is still 70.0 N" in why
+    ft.f_contact = np.zeros(3)
+    run(1)
+    held = task.supervisor.held_command
+    assert task.recover() == (True, "")
+    assert sup.state == "guard" and sup.recoveries == 1
+    # the controller starts over from the held pose: the first commands continue from there, no jump
+    outs = [run(1) for _ in range(50)]
+    assert sup.state == "active" and not sup.tripped
+    np.testing.assert_allclose(outs[0], held, atol=1e-5)  # one step of the goto from rest
+    assert np.abs(np.diff(np.array([held] + outs), axis=0)).max() < 1e-4
+    assert task.controller.status.phase == "goto"
+
+
+def test_ready_to_activate_and_set_impedance_through_the_task():
+    task, arm, ft, run = _task(SafetyParams(gain_ramp=0.25))
+    run(5)
+    assert task.ready_to_activate() == (True, "")
+    task.set_impedance(ImpedanceParams(K_p=1500.0))
+    assert task.controller._ramp.ticks == 250
+    task.set_impedance(ImpedanceParams(), ramp_s=0.0)
+    assert task.controller._ramp.ticks == 1

@@ -197,3 +197,15 @@ def test_joint_rate_limits_clamp_the_command_and_count(monkeypatch):
     sent = np.array([r[4] for r in ticks.rows])
     rate = np.abs(np.diff(sent, axis=0)).max(axis=1) / 1e-3
     assert rate.max() <= 0.03 * (1 + 1e-9)
+
+
+def test_a_frozen_camera_in_free_space_is_not_ridden_on_the_prediction():
+    # during the goto/approach (no contact): the steps on the control stream have nothing to measure, the
+    # estimate keeps the stamp of its last frame, ages, and the controller holds until the camera is back
+    log = run_experiment(short(duration_s=4.0, faults=[{"kind": "camera_dropout", "start_s": 1.0, "end_s": 2.5}]))
+    s = summarise(log)
+    assert s["estimator"]["steps_without_image"] >= 20
+    held = s["controller_holds"]["estimate_stale"]
+    assert 900 <= held <= 1100  # from 0.5 s after the last frame (estimate_max_age_s) to the next frame
+    assert not s["safety"]["tripped"]  # 1.5 s < safety.estimate_max_age_s (2 s)
+    assert s["safety"]["peak_force_N"] < 1.0  # still in free space

@@ -1,4 +1,5 @@
-"""Benchmark of the whole 1 ms control tick (``Controller.step``) on the shipped 6-DOF arm.
+"""Benchmark of the whole 1 ms control tick (``Controller.step``) on the shipped 6-DOF arm, and of the
+safety supervisor's step that follows it (``SafetySupervisor.step``).
 
 Contact-like conditions: the planner is in its hold phase against a plane, the F/T sample carries the tool
 weight plus a ≈ 50 N contact force, the joints follow the command (ideal servo). Only ``step`` is timed
@@ -17,11 +18,12 @@ import numpy as np
 from pbvic.control.controller import Controller, ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
+from pbvic.control.safety import SafetySupervisor
 from pbvic.kinematics import Kinematics
 from pbvic.spatial import quat_exp
 from pbvic.types import JointState, Status, WrenchSample, frozen_array
 
-__all__ = ["bench_control_step"]
+__all__ = ["bench_control_step", "bench_safety_step"]
 
 _Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])
 
@@ -56,11 +58,22 @@ def python_ref_us(n: int = 20000) -> float:
 def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     """Percentiles [µs] of ``Controller.step``: ``{"p50", "p90", "p99", "max", "mean", "reps", "cpu_p50",
     "cpu_p99", "python_ref_us", "phase", "in_contact"}`` (wall-clock figures from ``perf_counter_ns``)."""
+    return _bench(reps, warmup, safety=False)
+
+
+def bench_safety_step(reps: int = 2000, warmup: int = 200) -> dict:
+    """The same figures for ``SafetySupervisor.step`` after each ``Controller.step`` of the same run (all
+    its checks on the controller's proposal, which it passes through), plus its ``clamps`` and ``state``."""
+    return _bench(reps, warmup, safety=True)
+
+
+def _bench(reps: int, warmup: int, safety: bool) -> dict:
     reps, warmup = int(reps), int(warmup)
     if reps < 1 or warmup < 0:
         raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
     ref_before = python_ref_us()
     ctl, kin, o, q_o = _setup()
+    sup = SafetySupervisor(kinematics=Kinematics(model=kin.model)) if safety else None
     sense = Kinematics(model=kin.model)
     est = (o, q_o)
     g = np.array([0.0, 0.0, -9.81])
@@ -84,11 +97,22 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
             js = JointState(t_ns, k, Status.OK, frozen_array(q))
             ws = WrenchSample(t_ns, k, Status.OK, frozen_array(force), frozen_array(torque))
             t = k * 1e-3
-            c0 = time.thread_time_ns()
-            t0 = time.perf_counter_ns()
-            q_cmd = ctl.step(t, js, ws, est)
-            t1 = time.perf_counter_ns()
-            c1 = time.thread_time_ns()
+            if sup is None:
+                c0 = time.thread_time_ns()
+                t0 = time.perf_counter_ns()
+                q_cmd = ctl.step(t, js, ws, est)
+                t1 = time.perf_counter_ns()
+                c1 = time.thread_time_ns()
+            else:
+                q_prop = ctl.step(t, js, ws, est)
+                c0 = time.thread_time_ns()
+                t0 = time.perf_counter_ns()
+                q_cmd = sup.step(t_ns, js, ws, q_prop, ctl.status)
+                t1 = time.perf_counter_ns()
+                c1 = time.thread_time_ns()
+            if k == warmup and sup is not None:
+                # the bench's contact force starts as a step: the first ticks' accelerations are the bench's
+                clamps0 = sum(sup.status.clamps.values())
             if k >= warmup:
                 times[k - warmup] = t1 - t0
                 cpu[k - warmup] = c1 - c0
@@ -99,8 +123,12 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
             gc.enable()
     if sum(ctl.status.holds.values()):
         raise RuntimeError(f"bench: the controller held ({ctl.status.holds}); the figures would be wrong")
+    clamps = sum(sup.status.clamps.values()) - clamps0 if sup is not None else 0
+    if sup is not None and (sup.status.state != "active" or clamps or sup.status.tripped):
+        raise RuntimeError(f"bench: the supervisor did not pass the commands through ({sup.status.snapshot()})")
     us = times / 1000.0
     cpu_us = cpu / 1000.0
+    extra = {} if sup is None else {"state": sup.status.state, "clamps": clamps}
     return {
         "p50": float(np.percentile(us, 50)),
         "p90": float(np.percentile(us, 90)),
@@ -116,6 +144,7 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
         "python_ref_us": min(ref_before, python_ref_us()),
         "phase": ctl.status.phase,
         "in_contact": bool(ctl.status.in_contact),
+        **extra,
     }
 
 

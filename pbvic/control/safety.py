@@ -409,6 +409,21 @@ class SafetySupervisor:
             dtc = P.dt
         step_max = self._step_max
         vmax, amax, lo, hi = self._vmax, self._amax, self._lo, self._hi
+        vp = self._v_prev
+        # the common case in one pass: every limit holds, the proposal goes through untouched
+        inv = 1.0 / dtc
+        v_new = []
+        for i in range(self.n):
+            x = qc[i]
+            vi = (x - prev[i]) * inv
+            if (vi > vmax[i] or -vi > vmax[i] or abs(vi - vp[i]) > amax[i] * dtc or x < lo[i] or x > hi[i]
+                    or abs(x - prev[i]) > step_max):
+                break
+            v_new.append(vi)
+        else:
+            self._v_prev = v_new
+            self._sent, self._sent_arr, self._t_sent = qc, q_cmd, t
+            return q_cmd
         d = [a - b for a, b in zip(qc, prev)]
         broke = None  # (reason, joint, value, limit) of the first limit broken
         # velocity and per-cycle step: one common scale, so the joint-space direction is kept
@@ -427,7 +442,6 @@ class SafetySupervisor:
             k = 1.0 / r
             d = [k * a for a in d]
         # acceleration: each joint's step within a·dt² of the previous step's velocity
-        vp = self._v_prev
         acc_hit = None
         for i in range(self.n):
             c = vp[i] * dtc
