@@ -259,6 +259,20 @@ def test_a_stale_stream_trips_once_older_than_its_limit(stream):
     np.testing.assert_array_equal(out, held)
 
 
+def test_recover_from_a_stale_stream_waits_for_it():
+    rig = Rig(SafetyParams(ft_max_age=0.01))
+    rig.start()
+    rig.ft_t_ns, rig.ft_status = rig.now_ns, Status.STALE
+    for _ in range(12):
+        rig.tick(None)
+    assert rig.sup.status.trip.reason == "ft_stale"
+    ok, why = rig.sup.recover(rig.now_ns)
+    assert not ok and "F/T stream is still stale" in why
+    rig.ft_t_ns, rig.ft_status = None, Status.OK
+    rig.tick(None)  # a fresh sample again
+    assert rig.sup.recover(rig.now_ns) == (True, "")
+
+
 def test_a_stale_ft_stream_in_contact_retracts_when_configured():
     rig = Rig(SafetyParams(ft_max_age=0.01, stale_action="retract"))
     rig.start()

@@ -584,15 +584,21 @@ class SafetySupervisor:
         """What a tripped supervisor sends (its frozen or retracted pose; None when not tripped)."""
         return None if self.status.trip is None else (self._hold_arr.copy() if self._hold_arr is not None else None)
 
-    def recover(self) -> tuple[bool, str]:
-        """Leave a trip: refused, with the reason, while the retract still moves or the force or moment is
-        still above its limit. On success the supervisor guards the held pose again (until the controller
-        — restarted from that pose, :meth:`Controller.restart_at` — proposes a command that starts there)."""
+    def recover(self, now_ns: int | None = None) -> tuple[bool, str]:
+        """Leave a trip: refused, with the reason, while the retract still moves, the force or moment is
+        still above its limit or (given the time ``now_ns``) the arm or F/T stream is still stale. On success
+        the supervisor guards the held pose again (until the controller — restarted from that pose,
+        :meth:`Controller.restart_at` — proposes a command that starts there)."""
         st = self.status
         if st.trip is None:
             return True, "not tripped"
         if self._retract is not None:
             return False, "the retract is still moving"
+        if now_ns is not None:
+            P = self.params
+            for name, t_ok, limit in (("arm", self._arm_ok_ns, P.arm_max_age), ("F/T", self._ft_ok_ns, P.ft_max_age)):
+                if t_ok is not None and (now_ns - t_ok) * 1e-9 > limit:
+                    return False, f"the {name} stream is still stale ({(now_ns - t_ok) * 1e-9:.3f} s > {limit:g} s)"
         f2, m2 = self._last_f2, self._last_m2
         if f2 > self._flim2:
             return False, f"the force is still {math.sqrt(f2):.1f} N > force_limit {self._flim:g} N"

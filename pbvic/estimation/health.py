@@ -139,5 +139,5 @@ class EstimatorHealth:
     def snapshot(self) -> dict:
         """The summary's view (plain values)."""
         return {"verdict": self.verdict.name, "reason": self.reason, "worst": self.worst.name,
-                "worst_reason": self.worst_reason, "steps": dict(self.counts),
+                "worst_reason": self.worst_reason, "steps_by_verdict": dict(self.counts),
                 "nis_per_row": self.nis_per_row, "rejected_share": self.rejected_share}

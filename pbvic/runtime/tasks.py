@@ -84,7 +84,7 @@ class ControlTask:
         if sup is None or not sup.status.tripped:
             return True, "not tripped"
         q = sup.held_command
-        ok, reason = sup.recover()
+        ok, reason = sup.recover(self._now_ns())
         if ok and q is not None:
             self.controller.restart_at(q)
         return ok, reason
