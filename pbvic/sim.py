@@ -90,6 +90,14 @@ def _table(entries: list[dict]) -> str:
             f"{ss['force_ripple_pp_N']:>6.2f}{ss['moment_norm_Nm']:>10.4f}{est['surface_offset_error_mm']:>12.2f}"
             f"{est['normal_error_deg']:>11.3f}{_hold_at(e):>12}{e['real_time_factor']:>6.1f}"
         )
+    for e in entries:  # what the safety supervisor did, where it did anything
+        sf = e.get("safety") or {}
+        clamps = {k: v for k, v in sf.get("clamps", {}).items() if v}
+        if sf.get("trip") or clamps:
+            trip = sf.get("trip")
+            what = (f"tripped at t = {trip['t_s']:.3f} s: {trip['detail']} ({trip['action']}, {trip['pose']} pose)"
+                    if trip else "no trip")
+            rows.append(f"safety {e['scenario']}/{e['name']}: {what}" + (f"; clamped {clamps}" if clamps else ""))
     return "\n".join(rows)
 
 
