@@ -152,6 +152,19 @@ def test_a_force_over_the_limit_freezes_the_measured_pose_in_the_same_cycle(acti
     assert np.linalg.norm(R1 - R0) < 1e-5  # no rotation
 
 
+def test_an_error_during_the_retract_holds_where_it_got_to(monkeypatch):
+    rig = Rig(SafetyParams(force_limit=60.0, retract_speed=0.02))
+    rig.start()
+    _press(rig, 70.0)
+    rig.tick(rig.q)
+    last = [rig.tick(rig.q) for _ in range(100)][-1]
+    monkeypatch.setattr(rig.sup.kin, "update", lambda q: 1 / 0)
+    out = rig.tick(rig.q)
+    np.testing.assert_array_equal(out, last)
+    np.testing.assert_array_equal(rig.tick(rig.q), last)
+    assert rig.sup.status.trip.reason == "force"  # the first trip stays the record
+
+
 def test_a_moment_over_the_limit_trips_and_a_retract_without_a_contact_force_holds():
     rig = Rig(SafetyParams(moment_limit=2.0))
     rig.start()

@@ -257,7 +257,7 @@ class SafetySupervisor:
         self._ft_ok_ns = None
         self._hold_q: list | None = None  # tripped: the frozen pose
         self._hold_arr: np.ndarray | None = None
-        self._retract = None  # (t0, profile, q0, dq per metre) while retracting
+        self._retract = None  # (t0, profile, p0, R0, normal, last command) while retracting
         self._last_f2 = 0.0  # ‖h_e‖² and ‖m_sensor‖² of the last measured tick
         self._last_m2 = 0.0
 
@@ -279,6 +279,11 @@ class SafetySupervisor:
             if st.trip is None:
                 return self._trip(now_ns * 1e-9 if isinstance(now_ns, (int, float)) else math.nan, "internal_error",
                                   math.nan, math.nan, "hold", None, None, f"{type(exc).__name__}: {exc}")
+            r = self._retract
+            if r is not None:  # the retract failed: hold where it got to, not back at its start
+                self._retract = None
+                self._hold_q = r[5].tolist()
+                self._hold_arr = _frozen(self._hold_q)
             return self._hold_arr
 
     def _step(self, now_ns, js, ws, q_cmd, ctl, est_t_ns, verdict):
