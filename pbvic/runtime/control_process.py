@@ -70,6 +70,7 @@ class ControlProcess:
         self.inputs: list = []
         self.commands: list = []
         self.estimates_taken: list = []
+        self.verdicts_taken: list = []
         #: from a frame's exposure to the first joint command computed with its estimate [ns]
         self.exposure_to_command_ns: list = []
         self.realtime: dict = {}
@@ -112,6 +113,7 @@ class ControlProcess:
         end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
         rows = self.rows
         add_row, add_input, add_cmd, taken = rows.append, self.inputs.append, self.commands.append, self.estimates_taken
+        verdicts = self.verdicts_taken
         phase_code = _PHASE_CODE
         state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
                  "estimate": None}
@@ -130,6 +132,8 @@ class ControlProcess:
                 state["estimate"] = est
                 est_i = len(taken)
                 taken.append(est)
+                control.estimator_verdict = link.verdict  # the estimate's health: the safety supervisor acts on it
+                verdicts.append(int(link.verdict))
                 if gate.admits(t):
                     control.estimate = est
                     admitted = True
@@ -139,7 +143,7 @@ class ControlProcess:
             gate.after_tick(t)
             js, ws = control.last_joint, control.last_wrench
             add_input((js.t_ns, js.seq, int(js.status), *js.q.tolist(), ws.t_ns, ws.seq, int(ws.status),
-                       *ws.force.tolist(), *ws.torque.tolist(), est_i))
+                       *ws.force.tolist(), *ws.torque.tolist(), est_i, control.last_now_ns))
             add_cmd(q_cmd)
             h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
             add_row((t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
@@ -263,18 +267,21 @@ class ControlProcess:
         estimates taken for ``pbvic replay``."""
         arr = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(LOG_FIELDS)))
         n = self.arm.n_joints
-        inputs = np.array(self.inputs, dtype=np.float64) if self.inputs else np.zeros((0, 3 + n + 3 + 6 + 1))
+        inputs = np.array(self.inputs, dtype=np.float64) if self.inputs else np.zeros((0, 3 + n + 3 + 6 + 2))
         cmds = np.array([c if c is not None else np.full(n, np.nan) for c in self.commands]) if self.commands \
             else np.zeros((0, n))
         est = self.estimates_taken
         # stamps exactly (float64 would round them after ~100 days of uptime)
         js_t = np.array([r[0] for r in self.inputs], dtype=np.int64)
         ws_t = np.array([r[3 + n] for r in self.inputs], dtype=np.int64)
+        now_t = np.array([r[-1] for r in self.inputs], dtype=np.int64)
         np.savez_compressed(
-            path, rows=arr, fields=np.array(LOG_FIELDS), inputs=inputs, js_t_ns=js_t, ws_t_ns=ws_t, n_joints=n,
+            path, rows=arr, fields=np.array(LOG_FIELDS), inputs=inputs, js_t_ns=js_t, ws_t_ns=ws_t, now_ns=now_t,
+            n_joints=n,
             commands=cmds,
             est_t_ns=np.array([e.t_ns for e in est], dtype=np.int64), est_seq=np.array([e.seq for e in est], dtype=np.int64),
             est_status=np.array([int(e.status) for e in est], dtype=np.int64),
+            est_verdict=np.array(self.verdicts_taken, dtype=np.int64),
             est_p=np.array([e.p for e in est]).reshape(-1, 3), est_q=np.array([e.q for e in est]).reshape(-1, 4),
             est_P=np.array([e.P for e in est]).reshape(-1, 6, 6))
 

@@ -131,7 +131,7 @@ class EstimationProcess:
             t1 = time.monotonic_ns()
             stats.record(t_start - fr.t_ns, t1 - t0)
             if est is not None:
-                link.publish(est, task.last_report)
+                link.publish(est, task.last_report, task.health.verdict)
                 estimates += 1
                 run_without = 0
             else:

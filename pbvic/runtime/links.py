@@ -19,6 +19,7 @@ from __future__ import annotations
 from pbvic.runtime.bus import Bus
 from pbvic.runtime.history import ControlHistory
 from pbvic.runtime.messages import ControlRows, DecodeStats, Estimate, RowBatch
+from pbvic.types import EstimatorVerdict
 
 __all__ = ["ROWS_KEY", "ESTIMATE_KEY", "ControlLink", "EstimationLink"]
 
@@ -36,6 +37,8 @@ class ControlLink:
         self._estimate = bus.latest(ESTIMATE_KEY)
         self.stats = DecodeStats()
         self.estimates = 0
+        #: the health verdict of the newest estimate taken (the safety supervisor acts on it)
+        self.verdict = EstimatorVerdict.OK
 
     def append(self, t_ns: int, p_tip, h_e, in_contact: bool) -> None:
         """One row of the control stream (ControlTask's rows sink); sent when the batch is full."""
@@ -56,7 +59,8 @@ class ControlLink:
         return self._batch.rejected + self._batch.overflow
 
     def take_estimate(self):
-        """The newest estimate not taken yet as an ObjectEstimate, or ``None``."""
+        """The newest estimate not taken yet as an ObjectEstimate, or ``None``; its health verdict is then
+        in :attr:`verdict`."""
         payload = self._estimate.take()
         if payload is None:
             return None
@@ -64,6 +68,7 @@ class ControlLink:
         if not d.ok:
             return None
         self.estimates += 1
+        self.verdict = EstimatorVerdict(d.value.verdict)
         return d.value.to_object_estimate()
 
 
@@ -93,9 +98,10 @@ class EstimationLink:
         """Batches lost on the way (the queue's drop count: evicted or missing by sequence number)."""
         return self._rows.dropped
 
-    def publish(self, est, report=None) -> None:
-        """Send ``est`` (an ObjectEstimate), with the frame's statistics from the EKF's step report."""
+    def publish(self, est, report=None, verdict=EstimatorVerdict.OK) -> None:
+        """Send ``est`` (an ObjectEstimate), with the frame's statistics from the EKF's step report and the
+        estimator's health verdict."""
         points = report.n_points if report is not None else 0
         contact = sum(1 for u in report.used if u in ("n_h", "contact")) if report is not None else 0
         self._pub.put(Estimate.from_object_estimate(est, frame_seq=est.seq, points_used=points,
-                                                    contact_rows=contact).encode())
+                                                    contact_rows=contact, verdict=int(verdict)).encode())

@@ -522,9 +522,12 @@ assert _EST.size == 360
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Estimate(_Message):
-    """Object pose in the base frame and its covariance, as the estimator publishes it."""
+    """Object pose in the base frame and its covariance, as the estimator publishes it, with the estimator's
+    health verdict (pbvic.types.EstimatorVerdict: 0 OK, 1 DEGRADED, 2 FAILED; version 2 carries it where
+    version 1 had a reserved word)."""
 
     TYPE: ClassVar[int] = 3
+    VERSION: ClassVar[int] = 2
     _T_DOC: ClassVar[str] = "exposure time of the frame the estimate is for [ns, monotonic]"
     t_ns: int
     seq: int
@@ -535,6 +538,7 @@ class Estimate(_Message):
     frame_seq: int = 0  # the camera frame's sequence number
     points_used: int = 0  # landmark points in the update
     contact_rows: int = 0  # control rows in the contact window (0: no contact measurement)
+    verdict: int = 0  # the estimator's health (EstimatorVerdict)
 
     def _validated(self) -> "Estimate":
         q = _vec(self.q, 4, "q")
@@ -560,25 +564,29 @@ class Estimate(_Message):
         return Estimate(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
                         _ro(_vec(self.p, 3, "p")), _ro(q), _ro(P), _int(self.frame_seq, 0, _U64_MAX, "frame_seq"),
                         _int(self.points_used, 0, 255, "points_used"),
-                        _int(self.contact_rows, 0, 65535, "contact_rows"))
+                        _int(self.contact_rows, 0, 65535, "contact_rows"), _int(self.verdict, 0, 2, "verdict"))
 
     def _body(self) -> bytes:
-        return _EST.pack(int(self.status), self.points_used, self.contact_rows, 0, self.frame_seq,
+        return _EST.pack(int(self.status), self.points_used, self.contact_rows, int(self.verdict), self.frame_seq,
                          *self.p.tolist(), *self.q.tolist(), *self.P.ravel().tolist())
 
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Estimate":
         if len(buf) != HEADER_SIZE + _EST.size:
             raise _Reject("size", "body", "not the Estimate size")
-        status, points, rows, r0, frame_seq = struct.unpack_from("<BBHIQ", buf, HEADER_SIZE)
-        _reserved(r0)
+        status, points, rows, word, frame_seq = struct.unpack_from("<BBHIQ", buf, HEADER_SIZE)
+        _reserved(word >> 8)  # the verdict is the word's low byte, the rest reserved
+        if (word & 0xFF) > 2:
+            raise _Reject("range", "verdict", f"expected 0..2, got {word & 0xFF}")
         f = _f64(buf, HEADER_SIZE + 16, 43)
-        return cls(t_ns, seq, _status(status), f[0:3], f[3:7], f[7:43].reshape(6, 6), frame_seq, points, rows)
+        return cls(t_ns, seq, _status(status), f[0:3], f[3:7], f[7:43].reshape(6, 6), frame_seq, points, rows,
+                   word & 0xFF)
 
     @classmethod
-    def from_object_estimate(cls, e, *, frame_seq: int = 0, points_used: int = 0, contact_rows: int = 0) -> "Estimate":
+    def from_object_estimate(cls, e, *, frame_seq: int = 0, points_used: int = 0, contact_rows: int = 0,
+                             verdict: int = 0) -> "Estimate":
         """From a :class:`pbvic.runtime.tasks.ObjectEstimate` (its ``seq`` becomes the message's)."""
-        return cls(e.t_ns, e.seq, e.status, e.p, e.q, e.P, frame_seq, points_used, contact_rows)
+        return cls(e.t_ns, e.seq, e.status, e.p, e.q, e.P, frame_seq, points_used, contact_rows, int(verdict))
 
     def to_object_estimate(self):
         """The :class:`pbvic.runtime.tasks.ObjectEstimate` the controller consumes."""
@@ -595,18 +603,21 @@ class Estimate(_Message):
                       "description": "6×6 covariance of [δp; δθ] (m², rad²)"},
                 "frame_seq": {"type": "integer", "minimum": 0},
                 "points_used": {"type": "integer", "minimum": 0},
-                "contact_rows": {"type": "integer", "minimum": 0}}
+                "contact_rows": {"type": "integer", "minimum": 0},
+                "verdict": {"type": "integer", "minimum": 0, "maximum": 2,
+                            "description": "estimator health: 0 OK, 1 DEGRADED, 2 FAILED"}}
 
     def to_dict(self) -> dict:
         return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
                 "p": np.asarray(self.p, float).tolist(), "q": np.asarray(self.q, float).tolist(),
                 "P": np.asarray(self.P, float).tolist(), "frame_seq": int(self.frame_seq),
-                "points_used": int(self.points_used), "contact_rows": int(self.contact_rows)}
+                "points_used": int(self.points_used), "contact_rows": int(self.contact_rows),
+                "verdict": int(self.verdict)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Estimate":
         return cls(d["t_ns"], d["seq"], Status[d["status"]], np.asarray(d["p"], float), np.asarray(d["q"], float),
-                   np.asarray(d["P"], float), d["frame_seq"], d["points_used"], d["contact_rows"])
+                   np.asarray(d["P"], float), d["frame_seq"], d["points_used"], d["contact_rows"], d.get("verdict", 0))
 
 
 _STATUS = struct.Struct("<BBBBI15d")

@@ -28,11 +28,21 @@ from pbvic.types import JointCommand
 __all__ = ["ReplayResult", "replay_recording", "replay_run", "ReplayArm", "ReplayFT"]
 
 
+class _ReplayClock:
+    """The recorded time of the tick being replayed (what the safety supervisor judges ages by)."""
+
+    def __init__(self):
+        self.t_ns = 0
+
+    def now_ns(self) -> int:
+        return self.t_ns
+
+
 class ReplayArm(Arm):
-    """The recorded joint states, one per tick (``advance``); commands are kept."""
+    """The recorded joint states, one per tick (``k``); commands are kept; ``clock`` is the recorded time."""
 
     def __init__(self, states):
-        super().__init__("replay-arm")
+        super().__init__("replay-arm", _ReplayClock())
         self.states = states
         self.k = 0
         self.commands: list = []
@@ -112,6 +122,15 @@ def replay_recording(path) -> list[ReplayResult]:
     return [_replay_experiment(p, meta[p + "replay"], data[p]) for p in data]
 
 
+def _take(control_link, control, gate, t: float) -> None:
+    """As the lockstep runner: the newest estimate and its verdict to the controller, through the gate."""
+    taken = control_link.take_estimate()
+    if taken is not None:
+        control.estimator_verdict = control_link.verdict
+        if gate.admits(t):
+            control.estimate = taken
+
+
 def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
     from pbvic.runtime.bus import MemoryBus
@@ -150,24 +169,31 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     new_est = []
     for k, js in enumerate(joint):
         arm.k = ft.k = k
+        arm.clock.t_ns = js.t_ns  # lockstep's clock: the world's time, the samples' stamp
         t = k * dt
         frame = frames.get(js.t_ns)
-        if frame is not None:
+        coast = frame is None and not images and estimation.coast_due(js.t_ns)
+        if coast:
+            control_link.flush(js.t_ns)
+            estimation_link.pull_rows()
+            est_obj = estimation.step_without_image(js.t_ns)
+            if est_obj is not None:
+                estimation_link.publish(est_obj, estimation.last_report, estimation.health.verdict)
+                new_est.append(est_obj)
+            _take(control_link, control, gate, t)
+        elif frame is not None:
             control_link.flush(frame.t_ns)
-            if images:
+            if images:  # the recorded estimate, with its verdict
                 est = recorded_est.get(frame.t_ns)
-                est_obj = est.to_object_estimate() if est is not None else None
-                if est_obj is not None:
-                    estimation_link.publish(est_obj)
+                if est is not None:
+                    estimation_link.publish(est.to_object_estimate(), None, est.verdict)
             else:
                 estimation_link.pull_rows()
                 est_obj = estimation.step(frame)
                 if est_obj is not None:
-                    estimation_link.publish(est_obj, estimation.last_report)
+                    estimation_link.publish(est_obj, estimation.last_report, estimation.health.verdict)
                     new_est.append(est_obj)
-            taken = control_link.take_estimate()
-            if taken is not None and gate.admits(t):
-                control.estimate = taken
+            _take(control_link, control, gate, t)
         control.tick()
         gate.after_tick(t)
     rec_cmd = np.array([x["q"] for x in d["command"]]) if d["command"] else np.zeros((0, 6))
@@ -205,7 +231,7 @@ def replay_run(folder) -> ReplayResult:
     from pbvic.runtime.links import ControlLink
     from pbvic.runtime.process_io import scenario_of, shape_of, stack_of, tool_of
     from pbvic.runtime.tasks import ObjectEstimate, StartGate
-    from pbvic.types import JointState, Status, WrenchSample
+    from pbvic.types import EstimatorVerdict, JointState, Status, WrenchSample
 
     folder = Path(folder)
     try:
@@ -223,7 +249,7 @@ def replay_run(folder) -> ReplayResult:
     o = 3 + n
     wrench = [WrenchSample(int(ws_t[k]), int(X[k, o + 1]), Status(int(X[k, o + 2])), X[k, o + 3:o + 6].copy(),
                            X[k, o + 6:o + 9].copy()) for k in range(len(X))]
-    est_i = X[:, o + 9].astype(int)
+    est_i = X[:, o + 9].astype(int)  # column o + 10 is the tick's clock (now_ns, kept exactly apart)
     ests = [ObjectEstimate(int(t), int(s), Status(int(st)), p, q, P) for t, s, st, p, q, P in
             zip(z["est_t_ns"], z["est_seq"], z["est_status"], z["est_p"], z["est_q"], z["est_P"])]
     arm, ft = ReplayArm(joint), ReplayFT(wrench)
@@ -235,11 +261,16 @@ def replay_run(folder) -> ReplayResult:
     gate = StartGate(control.controller, stack.task.settle_s)
     t_first = joint[0].t_ns if joint else 0
     new = []
+    now = z["now_ns"]
+    verdicts = z["est_verdict"]
     for k, js in enumerate(joint):
         arm.k = ft.k = k
+        arm.clock.t_ns = int(now[k])
         t = (js.t_ns - t_first) * 1e-9
-        if est_i[k] >= 0 and gate.admits(t):
-            control.estimate = ests[est_i[k]]
+        if est_i[k] >= 0:
+            control.estimator_verdict = EstimatorVerdict(int(verdicts[est_i[k]]))
+            if gate.admits(t):
+                control.estimate = ests[est_i[k]]
         new.append(control.tick())
         gate.after_tick(t)
     rec = z["commands"]
