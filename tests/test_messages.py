@@ -67,7 +67,8 @@ def control_rows(draw):
 @st.composite
 def estimates(draw):
     return m.Estimate(draw(stamps), draw(seqs), draw(statuses), draw(vec(3)), draw(quaternions()),
-                      draw(covariances()), draw(seqs), draw(st.integers(0, 255)), draw(st.integers(0, 65535)))
+                      draw(covariances()), draw(seqs), draw(st.integers(0, 255)), draw(st.integers(0, 65535)),
+                      draw(st.integers(0, 2)))
 
 
 ages = st.one_of(st.just(-1.0), st.floats(0, 1e9))
@@ -158,7 +159,7 @@ def test_roundtrip_exact_and_canonical(msg):
     assert d.value.encode() == data  # every accepted message is canonical
     assert m.decode_any(data).ok and m.decode_any(bytearray(data)).ok and m.decode_any(memoryview(data)).ok
     h = m.peek_header(data)
-    assert (h.type, h.seq, h.t_ns, h.version) == (type(msg).TYPE, msg.seq, msg.t_ns, 1)
+    assert (h.type, h.seq, h.t_ns, h.version) == (type(msg).TYPE, msg.seq, msg.t_ns, type(msg).VERSION)
     # JSON: valid against the type's schema, and back to the same bytes (float repr round-trips exactly)
     doc = json.loads(json.dumps(m.to_dict(d.value)))
     jsonschema.validate(doc, m.json_schema(type(msg)))
@@ -182,9 +183,12 @@ def test_sizes_and_layout():
     assert struct.unpack_from("<H", t, 6) == (9,) and struct.unpack_from("<10d", t, 24) == (1, 2, 3, 4, 5, 6, 0, 1, 0, 0)
     c = m.JointCommand(5, 6, [0.5, 1.5], [1.0, 2.0]).encode()
     assert struct.unpack_from("<H", c, 6) == (7,) and struct.unpack_from("<BB6x4d", c, 24) == (2, 1, 0.5, 1.5, 1.0, 2.0)
-    b = m.Estimate(123, 7, Status.STALE, [1, 2, 3], [1, 0, 0, 0], np.eye(6), frame_seq=99).encode()
-    assert b[:4] == b"PBVM" and struct.unpack_from("<HHQq", b, 4) == (1, 3, 7, 123)
-    assert struct.unpack_from("<BBHIQ3d", b, 24) == (1, 0, 0, 0, 99, 1.0, 2.0, 3.0)
+    b = m.Estimate(123, 7, Status.STALE, [1, 2, 3], [1, 0, 0, 0], np.eye(6), frame_seq=99, verdict=1).encode()
+    assert b[:4] == b"PBVM" and struct.unpack_from("<HHQq", b, 4) == (2, 3, 7, 123)  # version 2: the verdict
+    assert struct.unpack_from("<BBHIQ3d", b, 24) == (1, 0, 0, 1, 99, 1.0, 2.0, 3.0)
+    v1 = bytearray(b)
+    struct.pack_into("<H", v1, 4, 1)
+    assert m.Estimate.decode(bytes(v1)).reason == "version"  # an estimator of the older layout is refused
 
 
 def test_schemas_are_valid_json_schema():
@@ -272,7 +276,8 @@ def test_random_body_behind_a_valid_header(body, mtype, version):
         assert d.value.encode() == data
     else:
         rejected(d)
-        if version != 1:
+        cls = m.MESSAGE_TYPES.get(mtype)
+        if cls is not None and version != cls.VERSION:
             assert d.reason == "version"
 
 
@@ -335,7 +340,7 @@ CASES = [
     ("type", "not bytes"),
     ("short", EST[:23]),
     ("magic", b"PBVF" + EST[4:]),
-    ("version", _patch(EST, 4, "<H", 2)),
+    ("version", _patch(EST, 4, "<H", 1)),  # the estimate is at version 2
     ("msgtype", _patch(EST, 6, "<H", 77)),
     ("timestamp", _patch(EST, 16, "<q", -1)),
     ("size", EST + b"\0"),
@@ -348,7 +353,8 @@ CASES = [
     ("count", _patch(ROWS, 24, "<H", 257)),
     ("reserved", _patch(ARM, 26, "<B", 2)),
     ("reserved", _patch(m.ArmState(10, 1, Status.OK, np.zeros(6)).encode(), 32 + 48, "<d", 1.0)),  # dq not valid, not 0
-    ("reserved", _patch(EST, 28, "<I", 1)),
+    ("reserved", _patch(EST, 28, "<I", 0x100)),  # the verdict is the low byte; the rest is reserved
+    ("range", _patch(EST, 28, "<I", 3)),  # a verdict beyond FAILED
     ("reserved", _patch(ROWS, 32 + 57, "<B", 1)),  # row padding
     ("reserved", _patch(ROWS, 32 + 56, "<B", 2)),  # in_contact not 0/1
     ("reserved", _patch(STATUS, 27, "<B", 8)),

@@ -352,7 +352,11 @@ def test_sim_recording_is_typed_and_carries_the_run(sim_recording):
     ch = recording_channels(path)
     assert {t: c.schema_name for t, c in ch.items()} == {
         "short/fusion/run": "pbvic.sim.Run", "short/fusion/control": "pbvic.sim.Control",
-        "short/fusion/estimate": "pbvic.sim.Estimate"}
+        "short/fusion/estimate": "pbvic.sim.Estimate",
+        # what pbvic replay runs again: the raw inputs and the outputs, as the bus's typed messages
+        "short/fusion/input/joint": "pbvic.ArmState", "short/fusion/input/wrench": "pbvic.WrenchSample",
+        "short/fusion/input/frame": "pbvic.Features", "short/fusion/output/command": "pbvic.JointCommand",
+        "short/fusion/output/estimate": "pbvic.Estimate"}
     assert ch["short/fusion/control"].message_count == log.t.size == 9000
     (_, t, run), = read_recording(path, topics=["short/fusion/run"])
     assert t == 0 and run["name"] == "fusion" and run["measurements"] == ["vision", "force", "joint"]
