@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 
+from pbvic.calibration import CalibrationError
 from pbvic.config import ConfigError
 
 
@@ -39,13 +40,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--duration", type=float, default=None, help="override the simulated time of every run [s]")
     s.set_defaults(func=_cmd_sim)
+
+    from pbvic.calibration.cli import add_parser as add_calibrate
+
+    add_calibrate(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "calibrate" and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # the simulated cell renders offscreen
     try:
         return int(args.func(args) or 0)
+    except CalibrationError as exc:
+        print(f"pbvic: calibration refused\n{exc}", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         print(f"pbvic: configuration error\n{exc}", file=sys.stderr)
         return 2

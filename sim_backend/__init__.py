@@ -11,12 +11,13 @@ _os.environ.setdefault("MUJOCO_GL", "egl")
 from sim_backend.camera import TrueCamera, true_camera
 from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque
 from sim_backend.servo import JointServo, ServoConfig
-from sim_backend.world import Backdrop, CameraConfig, CameraPlacement, FTConfig, SimWorld, WorldConfig
+from sim_backend.world import Backdrop, CalibrationTarget, CameraConfig, CameraPlacement, FTConfig, SimWorld, WorldConfig
 
 __all__ = [
     "WorldConfig",
     "CameraPlacement",
     "Backdrop",
+    "CalibrationTarget",
     "CameraConfig",
     "FTConfig",
     "ServoConfig",

@@ -33,7 +33,10 @@ world is added around it):
   a dim headlight, no shadows, multisampling off (``CameraPlacement.multisamples``);
 * around it MuJoCo's black void, or a :class:`Backdrop` (flat sky colour, plain or checkered floor) that
   detection tests use to vary what surrounds the plate; :meth:`SimWorld.set_object_pose` moves the object
-  without rebuilding the world.
+  without rebuilding the world;
+* for calibration, a :class:`CalibrationTarget`: a printed board (any grey image, e.g. a checkerboard) on a
+  thin visual-only box, free in the world (moved by :meth:`SimWorld.set_target_pose`) or fixed on the tool;
+  ``tool_mass_kg`` / ``tool_com_m`` give the tool another load than the shipped stick's.
 
 Ground truth accessors: :meth:`object_pose`, :meth:`true_contact_wrench`, :meth:`contact_depth`.
 """
@@ -59,6 +62,7 @@ from sim_backend.servo import JointServo, ServoConfig
 __all__ = [
     "CameraPlacement",
     "Backdrop",
+    "CalibrationTarget",
     "FTConfig",
     "CameraConfig",
     "WorldConfig",
@@ -183,6 +187,49 @@ class Backdrop:
 
 
 @dataclass
+class CalibrationTarget:
+    """A flat printed target: ``image`` (grey uint8, H×W, top row first) printed at ``pixel_size_m`` per pixel
+    on a 1 mm box, visual only. Its frame (the image frame) has its origin at the image's top-left corner,
+    x along the image rows (to the right), y down the image, z into the target (the printed face looks along
+    −z). ``mount = "world"``: a free (mocap) target whose frame is at ``position_m``/``rpy`` in the base,
+    moved by :meth:`SimWorld.set_target_pose`; ``mount = "tool"``: fixed on the tool body, ``position_m``/``rpy``
+    in the tool (= F/T sensor) frame, without mass (the tool's inertia is given explicitly)."""
+
+    image: np.ndarray
+    pixel_size_m: float
+    mount: str = "world"
+    position_m: tuple = (0.0, 0.0, 0.0)
+    rpy: tuple = (0.0, 0.0, 0.0)  # radians
+
+    def validate(self) -> None:
+        img = np.asarray(self.image)
+        if img.ndim != 2 or img.dtype != np.uint8 or min(img.shape) < 2:
+            raise ValueError(f"target image: expected a 2-D uint8 grey image, got {img.dtype} {img.shape}")
+        if not (math.isfinite(self.pixel_size_m) and 0.0 < self.pixel_size_m < 0.1):
+            raise ValueError(f"target pixel_size_m: expected 0 < size < 0.1 m, got {self.pixel_size_m!r}")
+        if self.mount not in ("world", "tool"):
+            raise ValueError(f"target mount: expected 'world' or 'tool', got {self.mount!r}")
+        for key in ("position_m", "rpy"):
+            v = np.asarray(getattr(self, key), dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"target {key}: expected 3 finite numbers, got {getattr(self, key)!r}")
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        """(width, height) of the printed image [m]."""
+        h, w = np.asarray(self.image).shape
+        return w * self.pixel_size_m, h * self.pixel_size_m
+
+
+#: half thickness of the target's box [m]; its printed face is the target plane
+_TARGET_HALF_THICKNESS = 5e-4
+#: the box's axes in the target frame (its centre lies half its thickness behind the printed face): x along
+#: the image rows, y up the image (MuJoCo maps the texture's top row to the face's +y edge), z out of the
+#: printed face
+_R_TARGET_BOX = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass
 class WorldConfig:
     object_kind: str = "plane"  # "plane" | "sphere"
     position_m: tuple = (0.86, 0.0, 0.30)
@@ -204,6 +251,10 @@ class WorldConfig:
     servo: ServoConfig = field(default_factory=ServoConfig)
     ft: FTConfig = field(default_factory=FTConfig)
     cam: CameraConfig = field(default_factory=CameraConfig)
+    target: CalibrationTarget | None = None
+    #: the tool's load on the F/T sensor (None: the shipped stick's, 0.6 kg at (0, 0, 0.07) m in the sensor frame)
+    tool_mass_kg: float | None = None
+    tool_com_m: tuple | None = None
 
     def validate(self) -> None:
         if self.object_kind not in ("plane", "sphere"):
@@ -230,6 +281,14 @@ class WorldConfig:
             raise ValueError(f"camera multisamples: expected an integer 0 … 16, got {self.camera.multisamples!r}")
         self.backdrop.validate()
         self.servo.validate()
+        if self.target is not None:
+            self.target.validate()
+        if self.tool_mass_kg is not None and not (math.isfinite(self.tool_mass_kg) and 0.0 < self.tool_mass_kg <= 20.0):
+            raise ValueError(f"tool_mass_kg: expected 0 < mass <= 20 kg, got {self.tool_mass_kg!r}")
+        if self.tool_com_m is not None:
+            c = np.asarray(self.tool_com_m, dtype=float)
+            if c.shape != (3,) or not np.all(np.isfinite(c)) or np.linalg.norm(c) > 1.0:
+                raise ValueError(f"tool_com_m: expected 3 finite numbers within 1 m, got {self.tool_com_m!r}")
 
 
 def arm_xml_path() -> str:
@@ -293,6 +352,12 @@ class SimWorld:
         spec.visual.headlight.diffuse = [0.25, 0.25, 0.25]
         spec.visual.headlight.specular = [0.0, 0.0, 0.0]
         spec.visual.map.znear = 0.01
+
+        tool = spec.body("tool")
+        if cfg.tool_mass_kg is not None:
+            tool.mass = float(cfg.tool_mass_kg)
+        if cfg.tool_com_m is not None:
+            tool.ipos = [float(c) for c in cfg.tool_com_m]
 
         # only the tool sphere touches the object, through explicit pairs
         tip = spec.geom("tip_sphere")
@@ -405,6 +470,51 @@ class SimWorld:
         light.castshadow = False
         light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
         self._build_backdrop(spec)
+        if cfg.target is not None:
+            self._build_target(spec, cfg.target)
+
+    def _build_target(self, spec: mujoco.MjSpec, tg: CalibrationTarget) -> None:
+        img = np.asarray(tg.image)
+        tex = spec.add_texture()
+        tex.name = "calibration_target"
+        tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+        tex.height, tex.width = img.shape
+        tex.nchannel = 3
+        tex.data = np.repeat(img[:, :, None], 3, axis=2).tobytes()
+        mat = spec.add_material()
+        mat.name = "calibration_target"
+        mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "calibration_target"
+        mat.texuniform = False
+        mat.texrepeat = [1.0, 1.0]  # the whole image once on each face
+        mat.specular = 0.0
+        mat.shininess = 0.0
+        if tg.mount == "world":
+            body = spec.worldbody.add_body()
+            body.name = "calibration_target"
+            body.mocap = True
+            body.pos, body.quat = (list(v) for v in self._target_box_pose(tg.position_m, tg.rpy))
+            pos, quat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
+        else:
+            body = spec.body("tool")
+            pos, quat = (list(v) for v in self._target_box_pose(tg.position_m, tg.rpy))
+        w, h = tg.size_m
+        g = body.add_geom()
+        g.name = "calibration_target"
+        g.type = mujoco.mjtGeom.mjGEOM_BOX
+        g.size = [0.5 * w, 0.5 * h, _TARGET_HALF_THICKNESS]
+        g.pos, g.quat = pos, quat
+        g.material = "calibration_target"
+        g.rgba = [1.0, 1.0, 1.0, 1.0]
+        g.contype = 0
+        g.conaffinity = 0
+        g.mass = 0.0
+
+    def _target_box_pose(self, position_m, rpy) -> tuple[np.ndarray, np.ndarray]:
+        """Pose ``(pos, quat)`` of the target's box centre for a target frame at ``position_m``/``rpy``."""
+        R = rpy_to_rot(rpy)
+        w, h = self.cfg.target.size_m
+        centre = np.asarray(position_m, dtype=float) + R @ np.array([0.5 * w, 0.5 * h, _TARGET_HALF_THICKNESS])
+        return centre, _rot_to_quat(R @ _R_TARGET_BOX)
 
     def _build_backdrop(self, spec: mujoco.MjSpec) -> None:
         bd = self.cfg.backdrop
@@ -469,6 +579,9 @@ class SimWorld:
             mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"landmark_{i}") for i in range(len(PAPER_LANDMARKS_O))
         ]
         self.camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "true_cam")
+        self.target_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "calibration_target")
+        tb = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "calibration_target")
+        self._target_mocap = int(m.body_mocapid[tb]) if tb >= 0 else -1
         self.pair_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_PAIR, n) for n in self._pair_names]
         fs = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")
         ts = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")
@@ -584,6 +697,32 @@ class SimWorld:
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = p
+        return T
+
+    def set_target_pose(self, position_m, rpy) -> None:
+        """Move the free calibration target: its frame (:class:`CalibrationTarget`) to ``position_m`` [m],
+        ``rpy`` [rad] in the base."""
+        if self._target_mocap < 0:
+            raise ValueError("set_target_pose: the world has no free calibration target (target mount 'world')")
+        p = np.asarray(position_m, dtype=float)
+        a = np.asarray(rpy, dtype=float)
+        if p.shape != (3,) or a.shape != (3,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(a))):
+            raise ValueError(f"set_target_pose: expected 3 finite numbers each, got {position_m!r}, {rpy!r}")
+        pos, quat = self._target_box_pose(p, a)
+        self.d.mocap_pos[self._target_mocap] = pos
+        self.d.mocap_quat[self._target_mocap] = quat
+        mujoco.mj_forward(self.m, self.d)
+
+    def target_T(self) -> np.ndarray:
+        """Ground truth: the calibration target's frame in the base (4×4) at the current state."""
+        if self.target_geom < 0:
+            raise ValueError("target_T: the world has no calibration target")
+        R_box = self.d.geom_xmat[self.target_geom].reshape(3, 3)
+        R = R_box @ _R_TARGET_BOX.T
+        w, h = self.cfg.target.size_m
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = self.d.geom_xpos[self.target_geom] - R @ np.array([0.5 * w, 0.5 * h, _TARGET_HALF_THICKNESS])
         return T
 
     def _update_object(self, t: float) -> None:

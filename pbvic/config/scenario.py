@@ -14,6 +14,7 @@ from typing import Annotated, Literal
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from .base import ConfigError, NonNegFloat, PositiveFloat, Vec3, _Strict, format_validation_error, read_toml
+from .deployment import CameraCalibrationConfig
 from .stack import Measurement, StackConfig, stack_problems
 
 __all__ = ["MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConfig", "ServoConfig",
@@ -58,12 +59,27 @@ class CalibrationErrorConfig(_Strict):
 
 
 class CameraConfig(_Strict):
+    """The camera the world renders with (its true model is the world's) and the model the estimator is
+    handed: the true one with ``calibration_error``, or ``calibrated``, a deployment-style ``[camera]``
+    section as ``pbvic calibrate`` writes it (its ``period_ms`` is not used: this section's is)."""
+
     width: Annotated[int, Field(ge=64, le=4096)] = 640
     height: Annotated[int, Field(ge=48, le=4096)] = 480
     render: bool = True
     pixel_noise_px: NonNegFloat = math.sqrt(2.5)  # feature-level mode; the paper's Π_f = 2.5 px²
     period_ms: Annotated[int, Field(ge=5, le=1000)] = 38
     calibration_error: CalibrationErrorConfig = CalibrationErrorConfig()
+    calibrated: CameraCalibrationConfig | None = None
+
+    @model_validator(mode="after")
+    def _one_estimator_camera(self):
+        if self.calibrated is not None:
+            if self.calibration_error != CalibrationErrorConfig():
+                raise ValueError("calibrated and calibration_error both give the estimator's camera: keep one")
+            if (self.calibrated.width, self.calibrated.height) != (self.width, self.height):
+                raise ValueError(f"calibrated is for {self.calibrated.width}×{self.calibrated.height} images, the "
+                                 f"camera renders {self.width}×{self.height}")
+        return self
 
 
 class ServoConfig(_Strict):

@@ -81,8 +81,11 @@ def build_world(scn: Scenario, render: bool):
 
 
 def estimator_camera(world, scn: Scenario) -> CameraModel:
-    """The camera model the estimator is handed: the world's true camera with the scenario's calibration
-    errors (the world renders with the true one)."""
+    """The camera model the estimator is handed: the scenario's ``[camera.calibrated]`` section if it has
+    one, else the world's true camera with the scenario's calibration errors (the world renders with the
+    true one)."""
+    if scn.camera.calibrated is not None:
+        return scn.camera.calibrated.camera_model()
     true_cam = world.true_camera()
     cal = scn.camera.calibration_error
     exact = CameraModel(true_cam.fx, true_cam.fy, true_cam.cx, true_cam.cy, true_cam.width, true_cam.height,
