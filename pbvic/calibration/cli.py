@@ -174,9 +174,9 @@ def _intrinsics(args) -> int:
     else:
         if not args.board:
             raise CalibrationError("give --board SPEC (e.g. checkerboard:10x7:30): the board the images show")
+        board = parse_board(args.board)
         if not args.images:
             raise CalibrationError("no images given: pass the images of the board")
-        board = parse_board(args.board)
         distortion = args.distortion
         images = [(Path(p).stem, load_image_file(p)) for p in args.images]
         rec = Recording.create(args.record or default_recording_dir("intrinsics"), "intrinsics", board=board.spec,
@@ -232,17 +232,16 @@ def _extrinsics(args) -> int:
             raise CalibrationError("--from-recording takes the board and the poses from the recording: give neither")
         rec = Recording.open(args.from_recording, "extrinsics")
         board = parse_board(rec.field("board", str))
-        cam_keys, cam_from = _intrinsics_keys(args, dep, rec.manifest.get("camera"))
         views_in = rec.field("views", list)
     else:
         if not args.board:
             raise CalibrationError("give --board SPEC: the board the robot carries (e.g. checkerboard:10x7:30)")
         board = parse_board(args.board)
-        cam_keys, cam_from = _intrinsics_keys(args, dep, None)
     if not board.orientation_unique:
         raise CalibrationError(
             f"{board.describe()} looks the same turned by 180°, so the views cannot agree on where it sits on the "
             "robot: use a checkerboard with an even and an odd number of squares (e.g. 10x7) or a ChArUco board")
+    cam_keys, cam_from = _intrinsics_keys(args, dep, rec.manifest.get("camera") if args.from_recording else None)
     if not args.from_recording:
         cell = open_cell(dep, board)
         try:
