@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pbvic.calibration import CalibrationError
 from pbvic.types import JointCommand, Status
 from sim_backend.world import CalibrationTarget, SimWorld, rpy_to_rot
 
@@ -51,7 +52,8 @@ def _T(R, p) -> np.ndarray:
     return T
 
 
-def _board_T_target(board, offset: float) -> np.ndarray:
+def _board_T_target(offset: float) -> np.ndarray:
+    """The printed image's frame in the board frame (the board's origin lies ``offset`` into the image)."""
     return _T(np.eye(3), [-offset, -offset, 0.0])
 
 
@@ -62,26 +64,26 @@ def board_target(board, mount: str = "world", px_per_square: int = 40) -> Calibr
     img, pixel, offset = board.image(px_per_square)
     if mount == "tool":
         w, h = board.size_m
-        T = TOOL_T_BOARD_CENTRE @ _T(np.eye(3), [-0.5 * w, -0.5 * h, 0.0]) @ _board_T_target(board, offset)
+        T = TOOL_T_BOARD_CENTRE @ _T(np.eye(3), [-0.5 * w, -0.5 * h, 0.0]) @ _board_T_target(offset)
         return CalibrationTarget(img, pixel, "tool", tuple(T[:3, 3]), _rpy(T[:3, :3]))
     return CalibrationTarget(img, pixel, "world")
 
 
 def place_board(world: SimWorld, board, base_T_board: np.ndarray) -> None:
     """Put the free target's board frame at ``base_T_board``."""
-    T = base_T_board @ _board_T_target(board, board.margin_m)
+    T = base_T_board @ _board_T_target(board.margin_m)
     world.set_target_pose(T[:3, 3], _rpy(T[:3, :3]))
 
 
 def board_T(world: SimWorld, board) -> np.ndarray:
     """Ground truth: the board frame in the base."""
-    return world.target_T() @ np.linalg.inv(_board_T_target(board, board.margin_m))
+    return world.target_T() @ np.linalg.inv(_board_T_target(board.margin_m))
 
 
 def intrinsics_board_poses(camera, board) -> list[np.ndarray]:
     """``cam_T_board`` (OpenCV camera frame) of 13 views that cover the image and tilt the board by 25–40°
-    about both image axes, for a board that fills roughly half the image width at 0.5–0.8 m from a 640×480,
-    45° camera (distances scale with the board and the focal length)."""
+    about both image axes, for a board that fills roughly half the image width at 0.45–0.75 m from a
+    640×480, 45° camera (distances scale with the board and the focal length)."""
     f, cx, cy = camera.fx, camera.cx, camera.cy
     W, H = camera.width, camera.height
     bw, bh = board.size_m
@@ -122,9 +124,6 @@ class SimCalibrationCell:
     reached when every joint has rested (|q̇| < 1e-4 rad/s) for ``settle_s``."""
 
     def __init__(self, world: SimWorld, board=None, max_joint_speed: float = 0.8, settle_s: float = 0.2):
-        from pbvic.calibration import CalibrationError
-
-        self._error = CalibrationError
         self.world = world
         self.board = board
         self.max_joint_speed = float(max_joint_speed)
@@ -156,7 +155,7 @@ class SimCalibrationCell:
         if q.shape != (6,) or not np.all(np.isfinite(q)):
             raise ValueError(f"move_to: expected 6 finite joint positions, got {q!r}")
         if np.any(q < w.q_lower) or np.any(q > w.q_upper):
-            raise self._error(f"pose {np.round(np.degrees(q), 2).tolist()}°: outside the joint limits")
+            raise CalibrationError(f"pose {np.round(np.degrees(q), 2).tolist()}°: outside the joint limits")
         q0 = self.joint_positions()
         n = max(1, int(math.ceil(np.max(np.abs(q - q0)) / self.max_joint_speed / w.m.opt.timestep)))
         for k in range(1, n + 1):
@@ -171,8 +170,8 @@ class SimCalibrationCell:
             still = still + 1 if np.max(np.abs(w.dq())) < 1e-4 else 0
             if still >= rest_steps:
                 return
-        raise self._error(f"the simulated arm did not come to rest at {np.round(np.degrees(q), 2).tolist()}° "
-                          "within 10 s")
+        raise CalibrationError(f"the simulated arm did not come to rest at {np.round(np.degrees(q), 2).tolist()}° "
+                               "within 10 s")
 
     def wrench_samples(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         f, t = np.empty((n, 3)), np.empty((n, 3))
@@ -237,9 +236,10 @@ class SimCalibrationCell:
         return out
 
     def _extrinsics_poses(self) -> list[np.ndarray]:
-        """The board's centre ~0.75 m in front of the camera facing it, moved by up to 8 cm and turned by
-        up to 25° about its x and y axes and 30° about its normal; poses where the arm cannot go or the
-        planning view does not hold the whole board are dropped."""
+        """The board's centre 0.75 m along the camera's optical axis, facing it, moved by up to 10 cm and
+        turned by up to 25° about its x and y axes and 45° about its normal; poses the arm cannot reach or
+        whose board the camera would not see whole are dropped (planned with the simulated camera: a real
+        cell's pose set comes from a file)."""
         w = self.world
         cam = w.true_camera()
         base_T_cam = np.array(cam.base_T_cam)
@@ -247,8 +247,7 @@ class SimCalibrationCell:
         c0 = base_T_cam[:3, 3] + 0.75 * axis
         # facing the camera: board z along the optical axis, board x along the image's x
         R0 = base_T_cam[:3, :3]
-        tool_T_tip = np.eye(4)
-        tool_T_tip[2, 3] = 0.15
+        tool_T_tip = _T(np.eye(3), w.m.site_pos[w.tip_site])  # the tip site is not rotated in the tool body
         tip_T_centre = np.linalg.inv(tool_T_tip) @ TOOL_T_BOARD_CENTRE
         bw, bh = self.board.size_m
         offsets = [(0, 0, 0, 0, 0, 0), (0.06, 0, 0, 0, 25, 0), (-0.06, 0, 0, 0, -25, 0), (0, 0.05, 0, -25, 0, 0),
@@ -269,8 +268,9 @@ class SimCalibrationCell:
         return self._ik_chain(poses)
 
     def _ft_poses(self) -> list[np.ndarray]:
-        """The tip 0.3 m above the object with the stick pointing down, tilted by 45° four ways, horizontal
-        three ways, each turned about the stick: gravity takes directions all over the sensor frame."""
+        """The tip 0.35 m above the object's start (0.2 m nearer the base), the stick pointing down, tilted by
+        45° four ways, 60° once, horizontal three ways, turned about itself: gravity takes directions all over
+        the sensor frame."""
         w = self.world
         p_obj = w.object_T(0.0)[:3, 3]
         p_tip = p_obj + np.array([-0.2, 0.0, 0.35])

@@ -221,10 +221,7 @@ def _config_camera(config) -> dict | None:
 # --- extrinsics ------------------------------------------------------------------------------------------------
 def _extrinsics(args) -> int:
     from .board import parse_board
-    from .cell import open_cell
-    from .handeye import solve_eye_to_hand
-    from .intrinsics import detect_views
-    from .recording import Recording, default_recording_dir
+    from .recording import Recording
 
     dep = _load_deployment(args.config)
     if args.from_recording:
@@ -232,7 +229,6 @@ def _extrinsics(args) -> int:
             raise CalibrationError("--from-recording takes the board and the poses from the recording: give neither")
         rec = Recording.open(args.from_recording, "extrinsics")
         board = parse_board(rec.field("board", str))
-        views_in = rec.field("views", list)
     else:
         if not args.board:
             raise CalibrationError("give --board SPEC: the board the robot carries (e.g. checkerboard:10x7:30)")
@@ -243,35 +239,55 @@ def _extrinsics(args) -> int:
             "robot: use a checkerboard with an even and an odd number of squares (e.g. 10x7) or a ChArUco board")
     cam_keys, cam_from = _intrinsics_keys(args, dep, rec.manifest.get("camera") if args.from_recording else None)
     if not args.from_recording:
-        cell = open_cell(dep, board)
-        try:
-            poses = _read_poses(args.poses) if args.poses else cell.default_poses("extrinsics")
-            rec = Recording.create(args.record or default_recording_dir("extrinsics"), "extrinsics", board=board.spec,
-                                   gripper_frame="flange", camera=cam_keys, config=str(Path(args.config).resolve()))
-            views_in = []
-            for k, q in enumerate(poses):
-                cell.move_to(q)
-                name = f"pose_{k:03d}"
-                views_in.append({"name": name, "image": rec.add_image(name, cell.image()),
-                                 "q": cell.joint_positions().tolist()})
-                _say(f"  {name}: captured")
-            rec.manifest["views"] = views_in
+        rec = _capture_extrinsics(args, dep, board, cam_keys)
+    result = _solve_extrinsics(rec, dep, board, cam_keys, cam_from)
+    if not args.from_recording:
+        rec.write_result({**result.to_dict(), "intrinsics": cam_keys, "intrinsics_from": cam_from})
+    print(f"intrinsics from {cam_from}")
+    print(result.report())
+    _finish(args, "camera", {**cam_keys, **result.camera_keys()}, "extrinsics", rec.path)
+    return 0
+
+
+def _capture_extrinsics(args, dep, board, cam_keys):
+    """Drive the cell through the pose set, recording an image and the joint positions at each pose (the
+    manifest is saved after every pose, so an interrupted run leaves a usable recording)."""
+    from .cell import open_cell
+    from .recording import Recording, default_recording_dir
+
+    cell = open_cell(dep, board)
+    try:
+        poses = _read_poses(args.poses) if args.poses else cell.default_poses("extrinsics")
+        rec = Recording.create(args.record or default_recording_dir("extrinsics"), "extrinsics", board=board.spec,
+                               gripper_frame="flange", camera=cam_keys, config=str(Path(args.config).resolve()),
+                               views=[])
+        for k, q in enumerate(poses):
+            cell.move_to(q)
+            name = f"pose_{k:03d}"
+            rec.manifest["views"].append({"name": name, "image": rec.add_image(name, cell.image()),
+                                          "q": cell.joint_positions().tolist()})
             rec.save()
-        finally:
-            cell.close()
-        _say(f"recorded the inputs in {rec.path}")
+            _say(f"  {name}: captured")
+    finally:
+        cell.close()
+    _say(f"recorded the inputs in {rec.path}")
+    return rec
+
+
+def _solve_extrinsics(rec, dep, board, cam_keys, cam_from):
+    from .handeye import solve_eye_to_hand
+    from .intrinsics import detect_views
 
     kin = None
     names, B, images = [], [], []
-    for k, v in enumerate(views_in):
+    for k, v in enumerate(rec.field("views", list)):
         where = f"views[{k}]"
         if not isinstance(v, dict) or "image" not in v or ("q" not in v and "base_T_gripper" not in v):
             raise CalibrationError(f"{rec.path / 'manifest.json'}: {where}: expected image and q (or base_T_gripper)")
         names.append(str(v.get("name", f"view_{k:03d}")))
         if "q" in v:
             kin = kin or _kinematics(dep)
-            q = rec.matrix(v["q"], (kin.nq,), f"{where}.q")
-            p, R = kin.frame_pose(q, "flange")
+            p, R = kin.frame_pose(rec.matrix(v["q"], (kin.nq,), f"{where}.q"), "flange")
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, p
         else:
@@ -285,23 +301,14 @@ def _extrinsics(args) -> int:
         raise CalibrationError(f"the images are {size[0]}×{size[1]} px, but the intrinsics ({cam_from}) are for "
                                f"{cam_keys['width']}×{cam_keys['height']}")
     by_name = dict(found)
-    views = [by_name.get(n) for n in names]
     K = np.array([[cam_keys["fx"], 0.0, cam_keys["cx"]], [0.0, cam_keys["fy"], cam_keys["cy"]], [0.0, 0.0, 1.0]])
-    result = solve_eye_to_hand(B, views, K, np.array(cam_keys["distortion"]), board.spec, "flange", names)
-    if not args.from_recording:
-        rec.write_result({**result.to_dict(), "intrinsics": cam_keys, "intrinsics_from": cam_from})
-    print(f"intrinsics from {cam_from}")
-    print(result.report())
-    keys = {**cam_keys, **result.camera_keys()}
-    _finish(args, "camera", keys, "extrinsics", rec.path)
-    return 0
+    return solve_eye_to_hand(B, [by_name.get(n) for n in names], K, np.array(cam_keys["distortion"]), board.spec,
+                             "flange", names)
 
 
 # --- F/T -----------------------------------------------------------------------------------------------------
 def _ft(args) -> int:
-    from .cell import open_cell
-    from .recording import Recording, default_recording_dir
-    from .toolload import GRAVITY, solve_tool_load
+    from .recording import Recording
 
     dep = _load_deployment(args.config)
     if args.from_recording:
@@ -311,26 +318,45 @@ def _ft(args) -> int:
     else:
         if args.samples < 10:
             raise CalibrationError(f"--samples {args.samples}: average at least 10 samples per pose")
-        cell = open_cell(dep)
-        try:
-            poses = _read_poses(args.poses) if args.poses else cell.default_poses("ft")
-            rec = Recording.create(args.record or default_recording_dir("ft"), "ft", sensor_frame="ft_site",
-                                   gravity=list(GRAVITY), samples="samples.npz",
-                                   config=str(Path(args.config).resolve()))
-            entries, forces, torques = [], [], []
-            for k, q in enumerate(poses):
-                cell.move_to(q)
-                f, t = cell.wrench_samples(args.samples)
-                entries.append({"name": f"pose_{k:03d}", "q": cell.joint_positions().tolist()})
-                forces.append(f)
-                torques.append(t)
-                _say(f"  pose_{k:03d}: {args.samples} samples")
-            rec.manifest["poses"] = entries
-            rec.save_arrays("samples.npz", force=np.array(forces), torque=np.array(torques))
-            rec.save()
-        finally:
-            cell.close()
-        _say(f"recorded the inputs in {rec.path}")
+        rec = _capture_ft(args, dep)
+    result = _solve_ft(rec, dep)
+    if not args.from_recording:
+        rec.write_result(result.to_dict())
+    print(result.report())
+    _finish(args, "tool", result.tool_keys(), "ft", rec.path)
+    return 0
+
+
+def _capture_ft(args, dep):
+    """Drive the cell through the pose set, recording the joint positions and the F/T samples at rest."""
+    from .cell import open_cell
+    from .recording import Recording, default_recording_dir
+    from .toolload import GRAVITY
+
+    cell = open_cell(dep)
+    try:
+        poses = _read_poses(args.poses) if args.poses else cell.default_poses("ft")
+        rec = Recording.create(args.record or default_recording_dir("ft"), "ft", sensor_frame="ft_site",
+                               gravity=list(GRAVITY), samples="samples.npz", config=str(Path(args.config).resolve()))
+        entries, forces, torques = [], [], []
+        for k, q in enumerate(poses):
+            cell.move_to(q)
+            f, t = cell.wrench_samples(args.samples)
+            entries.append({"name": f"pose_{k:03d}", "q": cell.joint_positions().tolist()})
+            forces.append(f)
+            torques.append(t)
+            _say(f"  pose_{k:03d}: {args.samples} samples")
+    finally:
+        cell.close()
+    rec.manifest["poses"] = entries
+    rec.save_arrays("samples.npz", force=np.array(forces), torque=np.array(torques))
+    rec.save()
+    _say(f"recorded the inputs in {rec.path}")
+    return rec
+
+
+def _solve_ft(rec, dep):
+    from .toolload import GRAVITY, solve_tool_load
 
     poses_in = rec.field("poses", list)
     arrays = rec.load_arrays(str(rec.field("samples", str)), "force", "torque")
@@ -357,10 +383,5 @@ def _ft(args) -> int:
                                "again")
     f_mean = np.array([F[k][valid[k]].mean(axis=0) for k in range(len(names))])
     t_mean = np.array([T[k][valid[k]].mean(axis=0) for k in range(len(names))])
-    gravity = rec.manifest.get("gravity", list(GRAVITY))
-    result = solve_tool_load(np.array(Rs), f_mean, t_mean, gravity=rec.matrix(gravity, (3,), "gravity"), names=names)
-    if not args.from_recording:
-        rec.write_result(result.to_dict())
-    print(result.report())
-    _finish(args, "tool", result.tool_keys(), "ft", rec.path)
-    return 0
+    gravity = rec.matrix(rec.manifest.get("gravity", list(GRAVITY)), (3,), "gravity")
+    return solve_tool_load(np.array(Rs), f_mean, t_mean, gravity=gravity, names=names)
