@@ -399,3 +399,81 @@ def test_a_scenario_hands_the_estimator_a_calibrated_camera():
 def test_a_calibrated_camera_that_cannot_be_used_is_a_config_error(camera, says):
     with pytest.raises(ConfigError, match=says):
         parse_scenario({"camera": camera})
+
+
+# --- malformed recordings, pose files and results ---------------------------------------------------------
+_json = st.recursive(st.none() | st.booleans() | st.integers(-10, 10) | st.floats(allow_nan=True) | st.text(max_size=8),
+                     lambda c: st.lists(c, max_size=5) | st.dictionaries(st.sampled_from(["q", "image", "name",
+                                                                                         "base_T_gripper",
+                                                                                         "R_base_sensor"]), c,
+                                                                        max_size=4), max_leaves=20)
+
+
+@pytest.fixture(scope="module")
+def sim_deployment():
+    from pathlib import Path
+
+    from pbvic.config.deployment import load_deployment
+
+    return load_deployment(Path(__file__).parent / "data" / "calibration" / "sim-deployment.toml")
+
+
+@settings(max_examples=150, deadline=None)
+@given(views=_json, camera=_json, board=_json)
+def test_malformed_extrinsics_recordings_are_calibration_errors(tmp_path_factory, sim_deployment, views, camera,
+                                                                 board):
+    from pbvic.calibration.cli import _solve_extrinsics
+
+    rec = Recording.create(tmp_path_factory.mktemp("rec"), "extrinsics", views=views, camera=camera, board=board)
+    keys = {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 319.5, "cy": 239.5, "distortion": [0.0] * 5}
+    with pytest.raises(CalibrationError):  # there is no image to show the board, whatever the manifest says
+        _solve_extrinsics(Recording.open(rec.path, "extrinsics"), sim_deployment, CHECKER, keys, "test")
+
+
+@settings(max_examples=150, deadline=None)
+@given(poses=_json, samples=_json, gravity=_json, arrays=st.sampled_from(["none", "wrong", "good"]))
+def test_malformed_ft_recordings_are_calibration_errors(tmp_path_factory, sim_deployment, poses, samples, gravity,
+                                                         arrays):
+    from pbvic.calibration.cli import _solve_ft
+
+    fields = {"poses": poses, "samples": samples if arrays == "none" else "samples.npz", "gravity": gravity}
+    rec = Recording.create(tmp_path_factory.mktemp("rec"), "ft", **fields)
+    if arrays != "none":
+        n = len(poses) if isinstance(poses, list) else 1
+        shape = (n, 20, 3) if arrays == "good" else (n, 3)
+        rec.save_arrays("samples.npz", force=np.zeros(shape), torque=np.zeros(shape))
+    try:
+        r = _solve_ft(Recording.open(rec.path, "ft"), sim_deployment)
+    except CalibrationError:
+        return
+    assert np.isfinite(r.mass_kg) and np.all(np.isfinite(r.com_m))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.text(max_size=80))
+def test_malformed_pose_files_are_calibration_errors(tmp_path_factory, text):
+    from pbvic.calibration.cli import _read_poses
+
+    p = tmp_path_factory.mktemp("poses") / "p.toml"
+    p.write_text(text)
+    try:
+        qs = _read_poses(p)
+    except CalibrationError:
+        return
+    assert all(q.shape == (6,) and np.all(np.isfinite(q)) for q in qs)
+
+
+_RESULT_KEYS = ["width", "height", "fx", "fy", "cx", "cy", "distortion", "views", "skipped", "std", "board", "rms_px",
+                "coverage", "distortion_model", "warnings"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.fixed_dictionaries({k: _json | st.just(1.0) | st.lists(st.floats(), min_size=5, max_size=5)
+                              for k in _RESULT_KEYS}), st.sets(st.sampled_from(_RESULT_KEYS), max_size=3))
+def test_malformed_intrinsics_results_are_calibration_errors(d, drop):
+    d = {k: v for k, v in d.items() if k not in drop}
+    try:
+        r = IntrinsicsResult.from_dict(d)
+    except CalibrationError:
+        return
+    assert len(r.distortion) == 5

@@ -89,6 +89,9 @@ class IntrinsicsResult:
             d["views"] = [ViewReport(**v) for v in d.get("views", [])]
             d["skipped"] = [tuple(s) for s in d.get("skipped", [])]
             d["distortion"] = tuple(float(k) for k in d["distortion"])
+            for k in ("fx", "fy", "cx", "cy", "rms_px", "coverage"):
+                d[k] = float(d[k])
+            d["width"], d["height"] = int(d["width"]), int(d["height"])
             r = cls(**d)
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"intrinsics result: not a result of `pbvic calibrate intrinsics` ({exc})") from None
