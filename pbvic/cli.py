@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 
+from pbvic.calibration import CalibrationError
 from pbvic.config import ConfigError
 from pbvic.runtime.bus import BusError
 
@@ -205,13 +206,22 @@ def build_parser() -> argparse.ArgumentParser:
                                        "report the largest difference from the recorded outputs")
     rp.add_argument("path", metavar="REC.mcap|RUN_DIR", help="a pbvic sim recording or a pbvic run output folder")
     rp.set_defaults(func=_cmd_replay)
+
+    from pbvic.calibration.cli import add_parser as add_calibrate
+
+    add_calibrate(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "calibrate" and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # the simulated cell renders offscreen
     try:
         return int(args.func(args) or 0)
+    except CalibrationError as exc:
+        print(f"pbvic: calibration refused\n{exc}", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         print(f"pbvic: configuration error\n{exc}", file=sys.stderr)
         return 2
