@@ -83,26 +83,28 @@ class ControlProcess:
         return {"arm_port": getattr(self.arm, "port", None)}
 
     def activate(self, overrides: dict | None = None, timeout_s: float = 30.0) -> None:
-        """Build and start the F/T sensor (with the ``overrides`` a simulation reports), then the arm
-        (its handshake); build the controller."""
+        """Build and start the F/T sensor (with the ``overrides`` a simulation reports), build the controller,
+        apply the real-time set-up to this thread, then start the arm (its handshake): from there on the loop
+        must answer at once — nothing slow (the GC freeze, building the stack) may come between."""
         o = overrides or {}
         ft_section = self.dep.devices.ft.model_copy(update=o.get("ft", {}))
         self.ft = build_device("ft", ft_section)
         self.ft.configure()
         self.ft.activate()
-        self.arm.activate()
         shape = shape_of(self.dep, self.scn)
         self.control = build_control_task(self.arm, self.ft, self.stack, tool_of(self.dep), shape.contact_o, self.link,
                                           model_path=self.dep.model)
-
-    # --- the loop -------------------------------------------------------------------------------------------
-    def run(self, stop: threading.Event) -> dict:
-        """Run until ``stop``, the duration, the task's end (+0.5 s) or an arm fault; returns the final report."""
         rt = self.dep.realtime
         self.realtime = apply_realtime(RealtimeSettings(priority=rt.control_priority,
                                                         cpus=frozenset(rt.control_cpus) if rt.control_cpus else None,
                                                         lock_memory=rt.lock_memory, freeze_gc=rt.freeze_gc),
                                        thread="control")
+        self.arm.activate()
+
+    # --- the loop -------------------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> dict:
+        """Run until ``stop``, the duration, the task's end (+0.5 s) or an arm fault; returns the final report.
+        Call it right after :meth:`activate` (an inline responder answers only while it runs)."""
         arm, control, link = self.arm, self.control, self.link
         controller = control.controller
         st, wp = controller.status, controller.wrench
