@@ -67,6 +67,10 @@ def _run(config: Path, out: Path, duration: float, **kw) -> subprocess.Popen:
                             text=True, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
 
 
+def _pids(out: Path) -> dict:
+    return json.loads((out / "processes.json").read_text())
+
+
 def _summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
@@ -146,10 +150,7 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
     try:
         before = _statuses(endpoint, lambda st: st.in_contact and st.phase in ("settle", "hold"), 150.0)
         assert before and before[-1].in_contact, [s.phase for s in before[-3:]]
-        pids = subprocess.run(["pgrep", "-f", f"pbvic.runtime.estimation_process --config {config}"],
-                              capture_output=True, text=True).stdout.split()
-        assert len(pids) == 1, pids
-        os.kill(int(pids[0]), signal.SIGKILL)
+        os.kill(_pids(out)["estimation"], signal.SIGKILL)
         after = _statuses(endpoint, lambda st: False, 6.0)
         stderr = p.communicate(timeout=150)[1]
     finally:
@@ -196,3 +197,26 @@ def test_a_run_replays_bit_exact_through_the_controller(tmp_path):
     assert r.max_command_diff_rad == 0.0, r.as_dict()
     assert subprocess.run([sys.executable, "-m", "pbvic.cli", "replay", str(out)], capture_output=True,
                           timeout=180, cwd=ROOT).returncode == 0
+
+
+def test_a_lost_arm_stream_ends_the_run_with_the_reason(tmp_path):
+    """The simulated controller dies mid-run: the control process sees its stream lost, closes the driver and
+    the run ends with an error naming it (no hang, non-zero exit)."""
+    config, endpoint = _deployment(tmp_path)
+    out = tmp_path / "out"
+    p = _run(config, out, duration=120.0)
+    try:
+        seen = _statuses(endpoint, lambda st: st.phase in ("goto", "approach"), 120.0)
+        assert seen, "the run did not start"
+        t0 = time.monotonic()
+        os.kill(_pids(out)["hardware"], signal.SIGKILL)
+        _, stderr = p.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode != 0
+    assert "stream is lost" in stderr, stderr[-2000:]
+    s = _summary(out)
+    assert "stream is lost" in s["processes"]["control"]["end_reason"] and s["errors"]
+    print(f"\narm stream lost: the run ended {took:.1f} s after the controller died")

@@ -41,6 +41,7 @@ from pbvic.runtime.process_io import (CommandReader, emit, scenario_of, shape_of
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
 from pbvic.runtime.tasks import StartGate
+from pbvic.types import Status
 
 __all__ = ["ControlProcess", "LOG_FIELDS", "main"]
 
@@ -198,7 +199,14 @@ class ControlProcess:
                 if not after(s.t_ns):
                     done.set()
 
-            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, after_reply=after_reply)
+            def on_timeout(s):  # no datagram for 0.1 s: the controller may be gone
+                if s.status is Status.LOST or s.t_ns < 0:
+                    self.end_reason = "arm: the controller's stream is lost (no state for "
+                    self.end_reason += f"{arm.lost_after_s:g} s)"
+                    done.set()
+
+            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, after_reply=after_reply,
+                      on_timeout=on_timeout)
             if stop.is_set() and not self.end_reason:
                 self.end_reason = "stopped"
             extra = {"timeouts": loop.timeouts, "restarts": loop.restarts, "responder": "inline"}

@@ -193,6 +193,14 @@ class Supervisor:
         self.control.send(cmd="go", overrides=overrides)
         self.control.wait_event("ready", 60.0)
         self.estimation.wait_event("ready", 120.0)
+        self._write_pids()
+
+    def _write_pids(self) -> None:
+        """``<out>/processes.json``: the processes of the run (for an operator, a service manager, tests)."""
+        pids = {"supervisor": os.getpid(), "control": self.control.proc.pid, "estimation": self.estimation.proc.pid}
+        if self.hardware is not None:
+            pids["hardware"] = self.hardware.proc.pid
+        (self.out / "processes.json").write_text(json.dumps(pids))
 
     def _start_simulation(self, bound: dict) -> dict:
         from sim_backend.hardware import start_hardware_process
@@ -231,6 +239,7 @@ class Supervisor:
                 log.warning("estimation process ended (status %s): restart %d", self.estimation.proc.returncode,
                             self.estimation_restarts)
                 self._start_estimation()
+                self._write_pids()
             time.sleep(0.05)
 
     def _take_estimates(self) -> None:
@@ -277,5 +286,9 @@ def run_deployment(config_path, duration_s: float | None = None, out_dir="out-ru
             signal.signal(s, h)
     if sup.errors and not finals.get("control"):
         return 1
+    end = finals.get("control", {}).get("end_reason", "")
+    if end.startswith("arm"):  # the arm stopped the run: say so, it is an error of the run
+        sup.errors.append(f"control process: {end}")
+        print(f"pbvic run: error: {end}", file=sys.stderr)
     ok = write_run_report(sup, finals)
     return 0 if ok and not sup.errors else 1
