@@ -151,6 +151,7 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
         before = _statuses(endpoint, lambda st: st.in_contact and st.phase in ("settle", "hold"), 150.0)
         assert before and before[-1].in_contact, [s.phase for s in before[-3:]]
         os.kill(_pids(out)["estimation"], signal.SIGKILL)
+        t_kill = time.monotonic_ns()
         after = _statuses(endpoint, lambda st: False, 6.0)
         stderr = p.communicate(timeout=150)[1]
     finally:
@@ -159,11 +160,21 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
     reasons = [st.hold_reason for st in after]
     assert "estimate_stale" in reasons, reasons[:5]  # held on the stale estimate …
     assert all(st.in_contact for st in after)  # … without leaving the surface
+    held = [st for st in after if st.hold_reason == "estimate_stale"]
+    # the hold begins as the estimate's age passes estimate_max_age (0.5 s): the status (50 Hz) shows it within
+    # its own period of that
+    assert min(st.age_estimate_ms for st in held) < 500.0 + 40.0
+    resumed = [st for st in after if st.t_ns > held[-1].t_ns]
+    print(f"\nestimator killed: held from {(held[0].t_ns - t_kill) / 1e6:.0f} ms after the kill (estimate "
+          f"{held[0].age_estimate_ms:.0f} ms old) for {(held[-1].t_ns - held[0].t_ns) / 1e6:.0f} ms, in contact "
+          f"throughout; {len(resumed)} statuses after the restart")
     s = _summary(out)
     assert s["timing"]["estimation_restarts"] == 1, stderr[-2000:]
     (e,) = s["experiments"]
     assert e["stable"], e["unstable_reason"]
     assert abs(e["steady_state"]["force_error_N"]) <= 1.0
+    print(f"restarts {s['timing']['estimation_restarts']}, force in the hold {e['steady_state']['force_normal_N']:.2f} N "
+          f"(error {e['steady_state']['force_error_N']:+.2f} N)")
 
 
 def test_a_device_that_does_not_answer_is_named(tmp_path):
