@@ -68,7 +68,6 @@ import urllib.request
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-import numpy as np
 
 from pbvic.interfaces import Clock, ForceTorqueSensor, LifecycleState
 from pbvic.types import Status, WrenchSample, frozen_array

@@ -20,7 +20,7 @@ import numpy as np
 from pbvic.interfaces import Arm, Clock, ForceTorqueSensor, FrameGrabber, LifecycleState
 from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.types import CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array
-from sim_backend.camera import TrueCamera, true_camera
+from sim_backend.camera import TrueCamera
 from sim_backend.world import SURFACE_RGBA, CameraConfig, FTConfig, SimWorld
 
 __all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera"]

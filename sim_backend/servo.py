@@ -34,7 +34,7 @@ penetration in steady state, within 0.5 % after 1.5 s for T_i = 50 ms); the dyna
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_log, _quat_mul, _quat_to_rot, _rot_to_quat, quat_conj
+from pbvic.spatial import _quat_exp, _quat_log, _quat_mul, _quat_to_rot, _rot_to_quat
 
 from .ekf import EKFConfig, ObjectPoseEKF
 from .study import O_TRUE, R_TRUE, study_camera

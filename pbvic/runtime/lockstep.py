@@ -76,7 +76,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     """Run one experiment of ``scn`` and return its log (see :class:`pbvic.report.RunLog`)."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
     ex = build_experiment(scn, render)
-    world, (arm, ft, cam), control, estimation, surface = ex.world, ex.devices, ex.control, ex.estimation, ex.surface
+    world, (arm, _, cam), control, estimation, surface = ex.world, ex.devices, ex.control, ex.estimation, ex.surface
     control_link, estimation_link = ex.control_link, ex.estimation_link
     controller = control.controller
     t_hold_end_nominal, t_end = task_duration(scn)
