@@ -13,7 +13,9 @@ Example (the paper's cell, ``deploy/config/robot-c4g.toml``)::
     [devices.ft]         kind = "netft"    host = "192.168.1.1"
     [devices.camera]     kind = "opencv"   source = "/dev/video0"
     [zenoh]              listen = ["tcp/0.0.0.0:7447"]  allow_remote = true
+                         acl_file = "../zenoh/access-control.json5"  users_file = "../zenoh/users.example.txt"
     [realtime]           control_priority = 80  control_cpus = [1]  lock_memory = true
+    [lifecycle]          mode = "service"  start = "inactive"
 
 Device sections name the driver's own keyword arguments (drivers/…): a key the driver does not have is an
 error that names it, so a section is documented by its driver's docstring.
@@ -34,8 +36,9 @@ from .stack import StackConfig, stack_problems
 
 __all__ = ["ToolConfig", "CameraCalibrationConfig", "ObjectModelConfig", "C4GArmConfig", "RSIArmConfig",
            "SimArmConfig", "NetFTConfig", "CanFTConfig", "SimFTConfig", "OpenCVCameraConfig", "ZenohCameraConfig",
-           "SimCameraConfig", "DevicesConfig", "ZenohConfig", "RealtimeConfig", "SimulationConfig", "Deployment",
-           "parse_deployment", "load_deployment"]
+           "SimCameraConfig", "DevicesConfig", "ZenohConfig", "RealtimeConfig", "SimulationConfig", "LifecycleConfig",
+           "Deployment",
+           "parse_deployment", "load_deployment", "read_password"]
 
 Port = Annotated[int, Field(ge=0, le=65535)]
 Priority = Annotated[int, Field(ge=0, le=99)]
@@ -222,7 +225,13 @@ class DevicesConfig(_Strict):
 
 class ZenohConfig(_Strict):
     """The deployment's Zenoh session: explicit endpoints only (no multicast scouting); endpoints that leave
-    the host must be allowed explicitly."""
+    the host must be allowed explicitly.
+
+    Access (pbvic/config/access.py, deploy/zenoh/): ``users_file`` makes the supervisor's listener accept
+    only sessions that authenticate with a user and password of that file (the stack's own processes get
+    the reserved user ``pbvic``); ``acl_file`` then says what each identity may do. ``user`` and
+    ``password_file`` (a file holding the password) are what this deployment's sessions present to a
+    router that checks them (one its ``connect`` endpoints name). Paths are relative to the config file."""
 
     mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = ["tcp/127.0.0.1:7447"]
@@ -230,6 +239,8 @@ class ZenohConfig(_Strict):
     allow_remote: bool = False
     user: str | None = None
     password_file: str | None = None
+    users_file: str | None = None
+    acl_file: str | None = None
 
     @field_validator("listen", "connect")
     @classmethod
@@ -237,6 +248,13 @@ class ZenohConfig(_Strict):
         for e in v:
             if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", e):
                 raise ValueError(f"bad endpoint {e!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+        return v
+
+    @field_validator("user")
+    @classmethod
+    def _user(cls, v):
+        if v is not None and (not v or ":" in v or any(c.isspace() for c in v)):
+            raise ValueError("expected a user name without ':' or white space")
         return v
 
     @model_validator(mode="after")
@@ -248,6 +266,13 @@ class ZenohConfig(_Strict):
                 host = e.split("/", 1)[1].rsplit(":", 1)[0]
                 if not (host.startswith("127.") or host in ("[::1]", "localhost") or e.startswith("unixsock")):
                     raise ValueError(f"endpoint {e!r} leaves this host: set allow_remote = true to open it")
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("user and password_file: give both (the credentials this deployment presents) or "
+                             "neither")
+        if self.acl_file is not None and self.users_file is None:
+            raise ValueError("acl_file needs users_file: access control by user name needs authenticated users")
+        if self.users_file is not None and not self.listen:
+            raise ValueError("users_file needs listen endpoints: it says who may connect to this session")
         return self
 
 
@@ -271,6 +296,28 @@ class SimulationConfig(_Strict):
     rt_priority: Priority = 0
 
 
+class LifecycleConfig(_Strict):
+    """How ``pbvic run`` goes through the lifecycle (pbvic/runtime/lifecycle.py).
+
+    ``mode = "run"`` (the default): it configures, activates and starts the task by itself and ends with
+    the task, ``--duration`` or a stop. ``mode = "service"`` (the systemd unit): it brings the deployment to
+    ``start`` (``unconfigured``, ``inactive`` or ``active``), the task waits for a ``start_task`` command,
+    and it runs until ``stop``/SIGTERM, holding the arm between tasks."""
+
+    mode: Literal["run", "service"] = "run"
+    start: Literal["unconfigured", "inactive", "active"] | None = None
+
+    @model_validator(mode="after")
+    def _start_for_service(self):
+        if self.start is not None and self.mode != "service":
+            raise ValueError("start: only for mode = 'service' (a run starts its task by itself)")
+        return self
+
+    @property
+    def start_state(self) -> str:
+        return self.start or ("inactive" if self.mode == "service" else "active")
+
+
 _ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
@@ -284,6 +331,7 @@ class Deployment(StackConfig):
     zenoh: ZenohConfig = ZenohConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     simulation: SimulationConfig | None = None
+    lifecycle: LifecycleConfig = LifecycleConfig()
 
     @field_validator("robot")
     @classmethod
@@ -324,12 +372,57 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
         if not p.is_file():
             problems.append(f"simulation.scenario: file not found: {p}")
         updates["simulation"] = dep.simulation.model_copy(update={"scenario": str(p)})
+    z = dep.zenoh
+    zu = {}
+    for key in ("password_file", "users_file", "acl_file"):
+        if getattr(z, key) is not None:
+            p = (base / getattr(z, key)).resolve()
+            zu[key] = str(p)
+            if not p.is_file():
+                problems.append(f"zenoh.{key}: file not found: {p}")
+    problems += _access_problems(zu)
+    if zu:
+        updates["zenoh"] = z.model_copy(update=zu)
     ft = dep.devices.ft
     problems += stack_problems(dep, _k_e(dep), ft.range_force_N, "devices.ft.range_force_N",
                                "estimator.environment_stiffness_N_per_m")
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
     return dep.model_copy(update=updates)
+
+
+def _access_problems(paths: dict) -> list[str]:
+    from .access import read_acl, read_users
+
+    problems = []
+    if "users_file" in paths and Path(paths["users_file"]).is_file():
+        try:
+            read_users(paths["users_file"])
+        except ValueError as exc:
+            problems.append(f"zenoh.users_file: {exc}")
+    if "acl_file" in paths and Path(paths["acl_file"]).is_file():
+        try:
+            read_acl(paths["acl_file"])
+        except ValueError as exc:
+            problems.append(f"zenoh.acl_file: {exc}")
+    if "password_file" in paths and Path(paths["password_file"]).is_file():
+        try:
+            read_password(paths["password_file"])
+        except ValueError as exc:
+            problems.append(f"zenoh.password_file: {exc}")
+    return problems
+
+
+def read_password(path: str | Path) -> str:
+    """The password in a password file: its first line, trimmed; ValueError if empty or unreadable."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    password = lines[0].strip() if lines else ""
+    if not password:
+        raise ValueError(f"{path}: empty (expected the password on its first line)")
+    return password
 
 
 def load_deployment(path: str | Path) -> Deployment:

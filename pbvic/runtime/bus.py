@@ -15,6 +15,12 @@ may use Zenoh's wildcards as whole chunks: ``*`` (one chunk) and ``**`` (any num
     bus.queryable("cmd/mode", lambda key, payload: b"ok")   # raise in the handler: an error reply
     bus.query("cmd/mode", b"hold", timeout_s=1.0)  # -> reply bytes, BusError if none or an error reply
 
+A queryable's handler may return a ``concurrent.futures.Future`` instead of the reply: the reply goes out
+when the future completes (its exception: an error reply), and the handler's thread is free meanwhile —
+for a command that takes seconds while other queries must still be answered. A query that nothing
+answered raises :class:`NoAnswer` (a BusError): no queryable, or access control denied it (both look the
+same to the querier, RUNTIME.md §1).
+
 ``drain()`` always returns ``(key, payload)`` pairs (key relative to the prefix), oldest first, whether or
 not the subscription has wildcards. A queue is bounded: when full the oldest sample is dropped and counted
 in ``dropped``. Every handle (publisher, subscription, token, watch, queryable) has ``close()``; closing the
@@ -43,12 +49,14 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 
 from pbvic.runtime.messages import peek_header
 from pbvic.runtime.zenoh_config import zenoh_config
 
 __all__ = [
     "BusError",
+    "NoAnswer",
     "Bus",
     "Publisher",
     "Latest",
@@ -67,6 +75,10 @@ _PROBE_S = 1.0
 
 class BusError(RuntimeError):
     """A bus operation failed in a way the caller must see (session not opened, query not answered)."""
+
+
+class NoAnswer(BusError):
+    """A query that nothing answered: no queryable on the key, not reachable, or denied by access control."""
 
 
 def check_key(key: str, *, wildcards: bool = False, what: str = "key") -> str:
@@ -234,13 +246,13 @@ class Bus(abc.ABC):
 
     @abc.abstractmethod
     def queryable(self, key: str, handler: Callable[[str, bytes], bytes]) -> Handle:
-        """Answer queries on ``key`` (wildcards allowed) with ``handler(relative key, payload) -> reply``; an
-        exception in the handler becomes an error reply carrying its message."""
+        """Answer queries on ``key`` (wildcards allowed) with ``handler(relative key, payload) -> reply`` (or
+        a Future of it); an exception in the handler becomes an error reply carrying its message."""
 
     @abc.abstractmethod
     def query(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> bytes:
-        """The first reply to a query on ``key``; BusError (naming the key) on an error reply, or when no
-        queryable answered within ``timeout_s`` (access control denying it looks the same)."""
+        """The first reply to a query on ``key``; BusError (naming the key) on an error reply, NoAnswer when
+        no queryable answered within ``timeout_s`` (access control denying it looks the same)."""
 
     @abc.abstractmethod
     def close(self) -> None: ...
@@ -427,9 +439,14 @@ class MemoryBus(Bus):
         with self._lock:
             handlers = [h for p, h in self._queryables if key_matches(p, key)]
         if self.closed or not handlers:
-            raise BusError(f"bus query {self.prefix}{key}: no queryable answered")
+            raise NoAnswer(f"bus query {self.prefix}{key}: no queryable answered")
         try:
-            return _payload(handlers[0](key, data))
+            reply = handlers[0](key, data)
+            if isinstance(reply, Future):
+                reply = reply.result(timeout=timeout_s)
+            return _payload(reply)
+        except TimeoutError:
+            raise BusError(f"bus query {self.prefix}{key}: error reply: Timeout") from None
         except Exception as exc:  # noqa: BLE001 - the handler's error is the reply
             raise BusError(f"bus query {self.prefix}{key}: error reply: {exc}") from None
 
@@ -675,20 +692,38 @@ class ZenohBus(Bus):
     def queryable(self, key: str, handler: Callable[[str, bytes], bytes]) -> Handle:
         plen = len(self.prefix)
 
+        def answer(query, reply=None, error: Exception | None = None) -> None:
+            try:
+                if error is None:
+                    query.reply(query.key_expr, _payload(reply))
+                    return
+            except Exception as exc:  # noqa: BLE001 - e.g. a reply that is not bytes: an error reply
+                error = exc
+            try:
+                query.reply_err(f"{type(error).__name__}: {error}".encode())
+            except Exception:  # noqa: BLE001
+                self.callback_errors += 1
+
         def on_query(query) -> None:
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                reply = _payload(handler(str(query.key_expr)[plen:], payload))
+                reply = handler(str(query.key_expr)[plen:], payload)
             except Exception as exc:  # noqa: BLE001 - the handler's error is the reply
+                answer(query, error=exc)
+                return
+            if not isinstance(reply, Future):
+                answer(query, reply)
+                return
+
+            def done(fut: Future) -> None:  # a deferred reply; dropping the query ends the querier's stream
+                exc = fut.exception()
+                answer(query, None if exc is not None else fut.result(), exc)
                 try:
-                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                    query.drop()
                 except Exception:  # noqa: BLE001
                     self.callback_errors += 1
-                return
-            try:
-                query.reply(query.key_expr, reply)
-            except Exception:  # noqa: BLE001
-                self.callback_errors += 1
+
+            reply.add_done_callback(done)
 
         full = self.key(key, wildcards=True)
         q = self._declare(f"a queryable on {full}", lambda: self.session.declare_queryable(full, on_query))
@@ -706,7 +741,7 @@ class ZenohBus(Bus):
             raise
         except Exception as exc:  # noqa: BLE001 - closed session etc.
             raise BusError(f"bus query {full}: {exc}") from None
-        raise BusError(f"bus query {full}: no queryable answered within {timeout_s:g} s (none declared, "
+        raise NoAnswer(f"bus query {full}: no queryable answered within {timeout_s:g} s (none declared, "
                        f"not reachable, or denied by access control)")
 
     def close(self) -> None:

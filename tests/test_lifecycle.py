@@ -1,0 +1,220 @@
+"""The lifecycle's command table (pbvic/runtime/lifecycle.py), the command queryable and its client
+(pbvic/runtime/commands.py) on a memory bus and over Zenoh, and the shipped access control
+(deploy/zenoh/) with its three identities on a live Zenoh router (no simulation: tests/test_service.py runs
+the whole stack)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from pbvic.config.access import read_acl
+from pbvic.runtime.bus import BusError, MemoryBus, ZenohBus
+from pbvic.runtime.commands import CommandServer, NotAccepted, send_command
+from pbvic.runtime.lifecycle import COMMANDS, STATES, Lifecycle
+from pbvic.runtime.zenoh_config import free_tcp_port
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: the documented table: the states each command applies in
+APPLIES = {"configure": {"unconfigured"}, "activate": {"inactive"}, "deactivate": {"active"},
+           "tare": {"inactive", "active"}, "start_task": {"active"}, "stop": {"inactive", "active", "error"},
+           "recover": {"error"}, "status": set(STATES)}
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("state", STATES)
+def test_which_command_applies_in_which_state(command, state):
+    refusal = Lifecycle.refusal(command, state)
+    if state in APPLIES[command]:
+        assert refusal is None
+    else:
+        assert command in refusal and state in refusal and "applies in" in refusal
+
+
+def test_unknown_commands_are_refused_by_name():
+    for name in ("frobnicate", "STOP", "", "start-task"):
+        r = Lifecycle.refusal(name, "active")
+        assert r.startswith("unknown command") and "start_task" in r
+
+
+def test_an_error_keeps_its_reason_until_left():
+    life = Lifecycle()
+    life.to("inactive")
+    life.to("error", "arm: the controller ended the session")
+    snap = life.snapshot()
+    assert snap["state"] == "error" and snap["reason"] == "arm: the controller ended the session"
+    life.to("unconfigured")
+    snap = life.snapshot()
+    assert snap["reason"] == "" and snap["last_error"] == "arm: the controller ended the session"
+    assert snap["transitions"] == 3 and [h[1] for h in life.history] == ["unconfigured", "inactive", "error",
+                                                                        "unconfigured"]
+    with pytest.raises(ValueError, match="lifecycle state"):
+        life.to("running")
+
+
+class FakeSupervisor:
+    """The supervisor's side of the server: the lifecycle table, and a command that can be made to block."""
+
+    def __init__(self):
+        self.life = Lifecycle()
+        self.release = threading.Event()
+        self.release.set()
+        self.started = threading.Event()
+        self.executed: list[str] = []
+
+    def execute(self, command, args):
+        refusal = self.life.check(command)
+        if refusal:
+            return False, refusal
+        self.started.set()
+        self.release.wait(10.0)
+        self.executed.append(command)
+        nxt = {"configure": "inactive", "activate": "active", "deactivate": "inactive", "stop": "unconfigured"}
+        if command in nxt:
+            self.life.to(nxt[command])
+        return True, f"did {command}"
+
+    def serve(self, bus):
+        return CommandServer(bus, self.execute, lambda: {"answered": "now"}, lambda: self.life.state)
+
+
+def test_commands_over_a_memory_bus():
+    sup = FakeSupervisor()
+    bus = MemoryBus("r")
+    server = sup.serve(bus)
+    try:
+        r = send_command(bus, "status")
+        assert r["state"] == "unconfigured" and r["status"] == {"answered": "now"}
+        for refused in ("activate", "frobnicate", "start_task"):
+            with pytest.raises(NotAccepted, match="not accepted") as exc:
+                send_command(bus, refused)
+            assert exc.value.reply["state"] == "unconfigured" and not exc.value.reply["accepted"]
+        assert sup.executed == [] and sup.life.state == "unconfigured"  # refusals changed nothing
+        assert send_command(bus, "configure")["state"] == "inactive"
+        assert send_command(bus, "activate")["result"] == "did activate"
+        assert sup.executed == ["configure", "activate"]
+    finally:
+        server.close()
+
+
+def test_a_malformed_payload_is_refused_and_changes_nothing():
+    sup = FakeSupervisor()
+    bus = MemoryBus("r")
+    server = sup.serve(bus)
+    try:
+        for payload in (b"[1]", b"{not json", b"\xff\xfe", b'"stop"'):
+            reply = json.loads(bus.query("cmd/configure", payload))
+            assert not reply["accepted"] and "payload" in reply["reason"]
+        assert sup.life.state == "unconfigured" and sup.executed == []
+    finally:
+        server.close()
+
+
+def test_over_zenoh_status_is_answered_while_a_long_command_runs_and_a_second_is_refused_busy():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    sup = FakeSupervisor()
+    with ZenohBus("r", listen=[ep], mode="router") as a, ZenohBus("r", connect=[ep], mode="client") as b:
+        server = sup.serve(a)
+        try:
+            sup.release.clear()  # configure blocks until released
+            result = {}
+            t = threading.Thread(target=lambda: result.update(send_command(b, "configure", timeout_s=20.0)))
+            t.start()
+            assert sup.started.wait(10.0)
+            t0 = time.monotonic()
+            assert send_command(b, "status", timeout_s=5.0)["state"] == "unconfigured"
+            status_s = time.monotonic() - t0
+            with pytest.raises(NotAccepted, match="busy: configure is in progress"):
+                send_command(b, "stop", timeout_s=5.0)
+            sup.release.set()
+            t.join(20.0)
+            assert result["accepted"] and result["state"] == "inactive"
+            assert status_s < 2.0, status_s  # not queued behind the configure
+            assert sup.executed == ["configure"]
+        finally:
+            server.close()
+
+
+def test_nothing_answering_is_reported_as_not_accepted():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with ZenohBus("r", listen=[ep], mode="router"), ZenohBus("nobody", connect=[ep], mode="client") as b:
+        with pytest.raises(NotAccepted, match="no answer: denied by access control or no such robot"):
+            send_command(b, "stop", timeout_s=2.0)
+
+
+# --- the shipped access control -----------------------------------------------------------------------------
+@pytest.fixture
+def secured(tmp_path):
+    """A router with the shipped ACL, the users operator/monitor/pbvic and the command server."""
+    users = tmp_path / "users"
+    users.write_text("operator:op-secret\nmonitor:mon-secret\npbvic:stack-secret\n")
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    acl = read_acl(ROOT / "deploy/zenoh/access-control.json5")
+    sup = FakeSupervisor()
+    router = ZenohBus("cell", listen=[ep], mode="router", dictionary_file=str(users), extra={"access_control": acl})
+    server = sup.serve(router)
+    clients = []
+
+    def connect(user, password):
+        bus = ZenohBus("cell", connect=[ep], mode="client", user=user, password=password, connect_timeout_s=2.0)
+        clients.append(bus)
+        return bus
+
+    yield sup, router, connect, ep
+    for c in clients:
+        c.close()
+    server.close()
+    router.close()
+
+
+def test_the_monitor_reads_but_cannot_command(secured):
+    sup, router, connect, _ = secured
+    sup.life.to("active")
+    monitor = connect("monitor", "mon-secret")
+    stack = connect("pbvic", "stack-secret")
+    assert send_command(monitor, "status")["state"] == "active"
+    for command in ("stop", "start_task", "deactivate", "frobnicate"):
+        with pytest.raises(NotAccepted, match="no answer: denied by access control"):
+            send_command(monitor, command, timeout_s=2.0)
+    assert sup.executed == [] and sup.life.state == "active"  # the monitor's commands had no effect
+    # it receives what the stack publishes, but what it publishes reaches nobody
+    seen = monitor.queue("control/status", 16)
+    pub = stack.publisher("control/status")
+    assert pub.matched(5.0)
+    heard = router.queue("control/**", 16)
+    deadline = time.monotonic() + 5.0
+    got = []
+    while not got and time.monotonic() < deadline:
+        pub.put(b"status")
+        time.sleep(0.05)
+        got = seen.drain()
+    assert got and got[0][1] == b"status"
+    spoof = monitor.publisher("control/spoof")
+    for _ in range(10):
+        spoof.put(b"x")
+        time.sleep(0.02)
+    time.sleep(0.3)
+    assert all(k != "control/spoof" for k, _ in heard.drain())
+
+
+def test_the_operator_commands(secured):
+    sup, _, connect, _ = secured
+    operator = connect("operator", "op-secret")
+    assert send_command(operator, "configure")["state"] == "inactive"
+    with pytest.raises(NotAccepted, match="not accepted: unknown command"):
+        send_command(operator, "frobnicate")
+    assert send_command(operator, "stop")["state"] == "unconfigured"
+    assert sup.executed == ["configure", "stop"]
+
+
+@pytest.mark.parametrize("user, password", [("operator", "wrong"), ("monitor", "op-secret"), ("nobody", "x"),
+                                            (None, None)])
+def test_without_valid_credentials_no_session_opens(secured, user, password):
+    _, _, connect, ep = secured
+    with pytest.raises(BusError, match=ep):
+        connect(user, password)
