@@ -31,14 +31,29 @@ def _cmd_sim(args) -> int:
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+def _credentials(args) -> dict:
+    """``--user`` and the password in ``--password-file`` (both or neither)."""
+    from pbvic.config.deployment import read_password
+
+    user, path = getattr(args, "user", None), getattr(args, "password_file", None)
+    if (user is None) != (path is None):
+        raise UsageError("--user and --password-file go together (the identity this tool presents)")
+    if user is None:
+        return {}
+    try:
+        return {"user": user, "password": read_password(path)}
+    except ValueError as exc:
+        raise UsageError(f"--password-file: {exc}") from None
+
+
 def _open_bus(args):
-    """A Zenoh client of the given endpoints (the tools only listen: they declare no token, publish nothing)."""
+    """A Zenoh client of the given endpoints (the read-only tools declare no token and publish nothing)."""
     from pbvic.runtime.bus import ZenohBus
 
     try:
         return ZenohBus(args.robot, connect=args.connect or [DEFAULT_ENDPOINT], mode="client",
-                        connect_timeout_s=3.0, allow_remote=args.allow_remote)
-    except ValueError as exc:  # a malformed or non-loopback endpoint, a bad robot name
+                        connect_timeout_s=3.0, allow_remote=args.allow_remote, **_credentials(args))
+    except ValueError as exc:  # a malformed or non-loopback endpoint, a bad robot name, bad credentials
         raise UsageError(f"{exc}" + (" (--allow-remote)" if "not loopback" in str(exc) else "")) from None
 
 
@@ -122,6 +137,57 @@ def _bus_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"zenoh endpoint of a runtime process or router (repeatable; default {DEFAULT_ENDPOINT})")
     p.add_argument("--robot", default="robot", help="robot name: the key space pbvic/<robot>/ (default: robot)")
     p.add_argument("--allow-remote", action="store_true", help="allow endpoints that are not loopback")
+    p.add_argument("--user", default=None, help="the Zenoh user to authenticate as (a router with a users file)")
+    p.add_argument("--password-file", default=None, metavar="FILE", help="the file holding --user's password")
+
+
+def _cmd_ctl(args) -> int:
+    import json
+
+    from pbvic.runtime.bus import check_key
+    from pbvic.runtime.commands import NotAccepted, send_command
+
+    name = args.name
+    try:
+        check_key(name, what="command")
+        if "/" in name or "*" in name:
+            raise ValueError("one key chunk without '/' or '*'")
+    except ValueError as exc:
+        raise UsageError(f"command {name!r}: {exc}") from None
+    if args.timeout is not None and not args.timeout > 0:
+        raise UsageError(f"--timeout: expected a positive number of seconds, got {args.timeout}")
+    with _open_bus(args) as bus:
+        try:
+            reply = send_command(bus, name, timeout_s=args.timeout)
+        except NotAccepted as exc:
+            print(f"pbvic ctl: {exc}", file=sys.stderr)
+            if args.json and exc.reply is not None:
+                print(json.dumps(exc.reply))
+            return 1
+    if args.json:
+        print(json.dumps(reply))
+    elif name == "status":
+        st = reply.get("status", {})
+        c = st.get("control") or {}
+        print(f"{st.get('robot')}: {reply['state']}" + (f" ({st['reason']})" if st.get("reason") else "")
+              + (f", {st['busy']} in progress" if st.get("busy") else "")
+              + (f"; phase {c.get('phase')}" + (", in contact" if c.get("in_contact") else "")
+                 + (f", held ({c['hold_reason']})" if c.get("hold_reason") else "") if c else ""))
+        print(json.dumps(st, indent=2))
+    else:
+        print(f"{name}: {reply.get('result')} (state: {reply['state']})")
+    return 0
+
+
+def _cmd_install_service(args) -> int:
+    from pbvic.runtime.install_service import InstallError, install_service
+
+    try:
+        for line in install_service(args.prefix):
+            print(line)
+    except InstallError as exc:
+        raise UsageError(str(exc)) from None
+    return 0
 
 
 def _cmd_run(args) -> int:
@@ -200,6 +266,24 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: the task's end)")
     ru.add_argument("--out", default="out-run", help="output folder (default: out-run/)")
     ru.set_defaults(func=_cmd_run)
+
+    ct = sub.add_parser("ctl", help="send a lifecycle command to a running deployment (pbvic/<robot>/cmd/)",
+                        description="Commands: configure, activate, deactivate, tare, start_task, stop, recover, "
+                                    "status. Exit status 0 when the command was accepted, 1 when it was refused, "
+                                    "denied or not answered (the reason is printed).")
+    ct.add_argument("name", metavar="COMMAND", help="configure | activate | deactivate | tare | start_task | stop | "
+                                                   "recover | status")
+    _bus_arguments(ct)
+    ct.add_argument("--timeout", type=float, default=None, help="seconds to wait for the answer (default: per "
+                                                               "command, 240 for configure)")
+    ct.add_argument("--json", action="store_true", help="print the answer as JSON")
+    ct.set_defaults(func=_cmd_ctl)
+
+    ins = sub.add_parser("install-service", help="install the systemd unit, the robot config and the Zenoh "
+                                                 "access files (root; or into --prefix DIR)")
+    ins.add_argument("--prefix", default=None, metavar="DIR",
+                     help="install under DIR instead of / (paths inside point into DIR; no user, no systemctl)")
+    ins.set_defaults(func=_cmd_install_service)
 
     rp = sub.add_parser("replay", help="feed a recording's inputs through the controller and estimator again; "
                                        "report the largest difference from the recorded outputs")

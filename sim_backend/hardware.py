@@ -193,7 +193,10 @@ class _FeaturePublisher:
     def __init__(self, robot: str, endpoint: str, connect: tuple = ()):
         from pbvic.runtime.bus import ZenohBus
 
-        self.bus = ZenohBus(robot, listen=[endpoint], connect=list(connect))
+        from pbvic.runtime.zenoh_config import credentials_from_env
+
+        # a deployment's router may check who connects: present the identity its supervisor gave this process
+        self.bus = ZenohBus(robot, listen=[endpoint], connect=list(connect), **credentials_from_env())
         self._pub = self.bus.publisher("camera/features", realtime=True, express=True)
         self.shm_active, self.shm_reason = False, "features"
         self.stats = {"published": 0}
@@ -236,7 +239,10 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
             pub = _FeaturePublisher(robot, endpoint, connect)
         else:
             cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
-            pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint], connect=list(connect)))
+            from pbvic.runtime.zenoh_config import credentials_from_env
+
+            pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint], connect=list(connect),
+                                                            **credentials_from_env()))
         m, d = world.m, world.d
         nq = m.nq
         out.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason}))
@@ -602,16 +608,17 @@ class HardwareProcess:
 
 def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                            robot: str = "sim", zenoh_port: int = 0, ready_timeout_s: float = 60.0,
-                           rt_priority: int = 0, extra_args: tuple = ()) -> HardwareProcess:
+                           rt_priority: int = 0, extra_args: tuple = (), env: dict | None = None) -> HardwareProcess:
     """Start ``python -m sim_backend.hardware`` for the C4G driver listening on ``c4g_port`` (127.0.0.1).
 
     ``scenario``: a :class:`pbvic.config.Scenario`, a dict, a TOML path or None (defaults). Returns once
     the process has printed its ready line (``handle.info``: ``netft_rdt_port``, ``netft_http_port``,
-    ``zenoh_endpoint``, ``q_home``, ...); the C4G handshake starts right after it."""
+    ``zenoh_endpoint``, ``q_home``, ...); the C4G handshake starts right after it. ``env``: the process's
+    environment (default: this one's)."""
     from pbvic.config import Scenario
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ)
+    env = dict(os.environ if env is None else env)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("MUJOCO_GL", "egl")
     env["PYTHONUNBUFFERED"] = "1"

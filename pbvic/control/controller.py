@@ -16,6 +16,10 @@ Fault: if the integration itself goes wrong — a non-finite value in the impeda
 fault (``status.fault`` says where), keeps returning the last safe command (reason ``state_nonfinite``)
 and integrates nothing until :meth:`Controller.clear_fault`. It never raises out of the tick.
 
+Operator hold: while ``hold_request`` names a reason (the service's ``deactivated``), every tick measures
+as usual (wrench, contact, the estimator's control stream, a tare) and holds the last command, integrating
+nothing, so the task pauses where it is and resumes without a jump when the request is cleared.
+
 Time: ``t`` [s] stamps the status and times the contact detector; all integrators (impedance, CLIK, planner
 clock) advance by the fixed ``dt`` per integrated tick, so a hold pauses the task instead of making the
 desired pose jump when the data come back.
@@ -49,6 +53,7 @@ HOLD_REASONS = (
     "estimate_invalid",  # object estimate with wrong shape or non-finite values
     "state_nonfinite",  # latched fault: the controller's own state went non-finite (status.fault says where)
     "estimate_stale",  # the newest object estimate (its exposure stamp t_ns) is older than estimate_max_age
+    "deactivated",  # hold_request: the service's lifecycle holds the arm (inactive)
 )
 
 _OK = Status.OK
@@ -180,6 +185,8 @@ class Controller:
         self._est_max_age = float(cfg.estimate_max_age)
         self._q_meas = np.zeros(self.n)
         self._zero3 = (0.0, 0.0, 0.0)
+        #: a hold reason (of HOLD_REASONS) set from outside the tick: measure, hold, integrate nothing
+        self.hold_request = ""
 
     # --- operator actions (outside the tick) ------------------------------------------------------------------
     def tare(self, samples: int = 1) -> None:
@@ -288,6 +295,8 @@ class Controller:
         wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
         st.in_contact = self.contact.update(t, wp.h_e)
         st.measured = True
+        if self.hold_request:  # measured, nothing integrated: the task pauses
+            return self._hold(self.hold_request)
         if stale:  # measured (the estimator still gets the control stream), nothing integrated
             return self._hold("estimate_stale")
         pl = self.planner

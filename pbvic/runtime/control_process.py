@@ -13,6 +13,15 @@ Run by the supervisor (``pbvic run``) as ``python -m pbvic.runtime.control_proce
 ENDPOINT …`` with the JSON-lines protocol of :mod:`pbvic.runtime.process_io`: ``bound`` (the arm's port is
 open), then a ``go`` command with the device overrides a simulation reports (ports), ``ready``, and on a stop
 command, SIGTERM or the task's end the arm is left holding (the C4G driver leaves open mode), ``final``.
+
+The supervisor's lifecycle commands arrive as requests on stdin and are answered from the loop, after the
+cycle's reply went out (:meth:`ControlProcess.serve_request`): ``hold`` (on: the controller holds its command,
+reason ``deactivated``; off: it commands again, refused while a stream is stale or a fault is latched),
+``tare`` (refused in contact or while the task moves), ``start_task`` (refused without a fresh estimate or
+while a task runs; after a finished task it starts a new one) and ``recover`` (clears a latched controller
+fault, holding). A fault the controller latches is reported at once (a ``fault`` event). With ``--service``
+the process starts holding, its task waits for ``start_task``, it does not end with the task, and it keeps
+no per-tick log (a service runs for days; ``pbvic replay`` is for runs).
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -37,10 +47,11 @@ from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import ControlLink
 from pbvic.runtime.messages import ControlStatus
 from pbvic.runtime.process_io import (CommandReader, emit, scenario_of, shape_of, stack_of, timing_message,
-                                      tool_of)
+                                      tool_of, zenoh_credentials)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
 from pbvic.runtime.tasks import StartGate
+from pbvic.types import Status
 
 __all__ = ["ControlProcess", "LOG_FIELDS", "main"]
 
@@ -55,11 +66,12 @@ class ControlProcess:
     """The control task of a deployment on ``bus``. ``overrides``: per device role, keys that replace the
     config's (the ports a simulation reports)."""
 
-    def __init__(self, dep: Deployment, bus: Bus, duration_s: float | None = None):
+    def __init__(self, dep: Deployment, bus: Bus, duration_s: float | None = None, service: bool = False):
         self.dep, self.bus = dep, bus
         self.scn = scenario_of(dep)
         self.stack = stack_of(dep, self.scn)
         self.duration_s = duration_s
+        self.service = bool(service)
         self.arm = build_device("arm", dep.devices.arm)
         self.ft = None
         self.control = None
@@ -71,7 +83,9 @@ class ControlProcess:
         self.commands: list = []
         self.estimates_taken: list = []
         #: from a frame's exposure to the first joint command computed with its estimate [ns]
-        self.exposure_to_command_ns: list = []
+        self.exposure_to_command_ns = deque(maxlen=100_000) if service else []
+        self.gate: StartGate | None = None
+        self.requests_served = 0
         self.realtime: dict = {}
         self.end_reason = ""
 
@@ -93,10 +107,15 @@ class ControlProcess:
         shape = shape_of(self.dep, self.scn)
         self.control = build_control_task(self.arm, self.ft, self.stack, tool_of(self.dep), shape.contact_o, self.link,
                                           model_path=self.dep.model)
+        self.gate = StartGate(self.control.controller, self.stack.task.settle_s)
+        if self.service:  # inactive until activated; the task waits for start_task
+            self.control.controller.hold_request = "deactivated"
+            self.gate.task_allowed = False
 
     # --- the loop -------------------------------------------------------------------------------------------
-    def run(self, stop: threading.Event) -> dict:
-        """Run until ``stop``, the duration, the task's end (+0.5 s) or an arm fault; returns the final report."""
+    def run(self, stop: threading.Event, requests: deque | None = None) -> dict:
+        """Run until ``stop``, the duration, the task's end (+0.5 s; not in a service) or an arm fault, answering
+        ``requests`` (one per cycle); returns the final report."""
         rt = self.dep.realtime
         self.realtime = apply_realtime(RealtimeSettings(priority=rt.control_priority,
                                                         cpus=frozenset(rt.control_cpus) if rt.control_cpus else None,
@@ -105,16 +124,25 @@ class ControlProcess:
         arm, control, link = self.arm, self.control, self.link
         controller = control.controller
         st, wp = controller.status, controller.wrench
-        gate = StartGate(controller, self.stack.task.settle_s)
+        gate = self.gate
+        requests = requests if requests is not None else deque()
         status_pub = self.bus.publisher("control/status")
         timing_pub = self.bus.publisher("timing/control")
         every_status = Every(0.02)
         end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
         rows = self.rows
         add_row, add_input, add_cmd, taken = rows.append, self.inputs.append, self.commands.append, self.estimates_taken
+        if self.service:  # no per-tick log: it would grow without end
+
+            def add_row(_):
+                pass
+
+            add_input = add_cmd = add_row
+            taken = _Discard()
         phase_code = _PHASE_CODE
         state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
-                 "estimate": None}
+                 "estimate": None, "fault_reported": False}
+        service = self.service
         exposure_to_command = self.exposure_to_command_ns
         t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
 
@@ -151,6 +179,13 @@ class ControlProcess:
                 self._publish_status(status_pub, t_ns, state)
             if every_window.due(t_ns):
                 on_window(stats.take_window())
+            if requests:
+                self.serve_request(requests.popleft(), state)
+            if st.fault and not state["fault_reported"]:
+                state["fault_reported"] = True
+                emit("fault", reason=st.fault)
+            elif not st.fault:
+                state["fault_reported"] = False
             if stop.is_set():
                 self.end_reason = "stopped"
                 return False
@@ -163,6 +198,8 @@ class ControlProcess:
             if t_wall_end is not None and time.monotonic_ns() >= t_wall_end:
                 self.end_reason = "duration"
                 return False
+            if service:
+                return True
             if state["t_end"] is None and st.phase in end_phases:
                 state["t_end"] = t_ns + 500_000_000
             if state["t_end"] is not None and t_ns >= state["t_end"]:
@@ -219,6 +256,90 @@ class ControlProcess:
             extra = {"responder": "periodic"}
         self.final = self._final(stats, state, extra)
         return self.final
+
+    # --- the supervisor's requests (in the control thread, after the reply went out) ---------------------------
+    def serve_request(self, req: dict, state: dict) -> None:
+        """Answer one request with a ``reply`` event: ``ok`` and ``result``, or the ``reason`` of a refusal."""
+        cmd = req.get("cmd")
+        handler = {"hold": self._req_hold, "tare": self._req_tare, "start_task": self._req_start_task,
+                   "recover": self._req_recover}.get(cmd)
+        try:
+            ok, text = handler(req, state) if handler is not None else (False, f"unknown request {cmd!r}")
+        except Exception as exc:  # noqa: BLE001 - a request never ends the loop
+            log.exception("request %r failed", cmd)
+            ok, text = False, f"{type(exc).__name__}: {exc}"
+        self.requests_served += 1
+        emit("reply", id=req.get("id"), ok=ok, **({"result": text} if ok else {"reason": text}))
+
+    def _stale_inputs(self) -> str:
+        """Why the arm's or the F/T's stream is not fresh enough to command on ("" if both are)."""
+        now = time.monotonic_ns()
+        max_age_ns = int(max(0.02, 10.0 * self.arm.period_s) * 1e9)
+        problems = []
+        for name, s in (("arm", self.control.last_joint), ("F/T", self.control.last_wrench)):
+            if s is None or s.status is not Status.OK:
+                problems.append(f"{name}: no valid sample (status {getattr(s, 'status', None)})")
+            elif now - s.t_ns > max_age_ns:
+                problems.append(f"{name}: the newest sample is {(now - s.t_ns) * 1e-6:.0f} ms old")
+        return "; ".join(problems)
+
+    def _req_hold(self, req: dict, state: dict):
+        c = self.control.controller
+        if req.get("on", True):
+            c.hold_request = "deactivated"
+            return True, "holding the arm's command (the task pauses)"
+        if c.status.fault:
+            return False, f"the controller has a latched fault ({c.status.fault}): recover first"
+        stale = self._stale_inputs()
+        if stale:
+            return False, f"a stream is stale: {stale}"
+        c.hold_request = ""
+        return True, "commanding the arm"
+
+    def _moving(self) -> str:
+        """The planner's phase if a task is under way, else ""."""
+        pl = self.control.controller.planner
+        return pl.phase if pl.started and pl.phase != "done" else ""
+
+    def _req_tare(self, req: dict, state: dict):
+        c = self.control.controller
+        if c.status.in_contact:
+            return False, "in contact: the tare needs the tool in free space, at rest"
+        if self._moving():
+            return False, f"the task is under way (phase {self._moving()}): tare at rest"
+        c.tare(samples=self.gate.tare_samples)
+        self.gate.tared = True
+        return True, f"taring: the mean of the next {self.gate.tare_samples} F/T readings"
+
+    def _req_start_task(self, req: dict, state: dict):
+        c = self.control.controller
+        if c.hold_request:
+            return False, "the arm is held (inactive): activate first"
+        if c.status.fault:
+            return False, f"the controller has a latched fault ({c.status.fault}): recover first"
+        if self._moving():
+            return False, f"a task is under way (phase {self._moving()})"
+        est = state["estimate"]
+        if est is None:
+            return False, "no object estimate yet (is the estimation process running and the object in view?)"
+        age = (time.monotonic_ns() - est.t_ns) * 1e-9
+        if age > self.stack.control.estimate_max_age_s:
+            return False, f"the newest object estimate is {age:.2f} s old (limit {self.stack.control.estimate_max_age_s:g} s)"
+        if not self.gate.tared or c.wrench.tare_pending:
+            return False, "the F/T tare is not done yet"
+        if c.planner.started:  # the last task is done: the next estimate starts a new one from here
+            c.planner.started = False
+        self.gate.task_allowed = True
+        return True, "task started: the planner starts with the next object estimate"
+
+    def _req_recover(self, req: dict, state: dict):
+        c = self.control.controller
+        if not c.status.fault:
+            return False, "the controller has no latched fault"
+        fault = c.status.fault
+        c.clear_fault()
+        c.hold_request = "deactivated"
+        return True, f"cleared the controller fault ({fault}); holding (inactive)"
 
     def _publish_status(self, pub, t_ns: int, state: dict) -> None:
         st = self.control.controller.status
@@ -289,7 +410,17 @@ class ControlProcess:
                 log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
 
 
-def _percentiles_ms(ns: list) -> dict:
+class _Discard:
+    """A list that keeps nothing (a service's estimates taken)."""
+
+    def __len__(self) -> int:
+        return 0
+
+    def append(self, _) -> None:
+        pass
+
+
+def _percentiles_ms(ns) -> dict:
     if not ns:
         return {"p50": None, "p99": None, "n": 0}
     a = np.asarray(ns, dtype=float) * 1e-6
@@ -302,6 +433,8 @@ def main(argv=None) -> int:
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the supervisor (repeatable)")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--out", default=None, help="folder for control_log.npz")
+    ap.add_argument("--service", action="store_true",
+                    help="start holding, start the task on request, run until stopped, keep no per-tick log")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="control: %(message)s")
     commands = CommandReader()
@@ -313,9 +446,10 @@ def main(argv=None) -> int:
     proc = None
     try:
         dep = load_deployment(a.config)
-        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote)
+        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote,
+                       **zenoh_credentials(dep))
         alive = bus.alive("control")
-        proc = ControlProcess(dep, bus, a.duration)
+        proc = ControlProcess(dep, bus, a.duration, service=a.service)
         emit("bound", **proc.bind())
         commands.go.wait()
         if stop.is_set():
@@ -323,8 +457,8 @@ def main(argv=None) -> int:
             return 0
         proc.activate(commands.go_payload.get("overrides"))
         emit("ready")
-        final = proc.run(stop)
-        if a.out:
+        final = proc.run(stop, commands.requests)
+        if a.out and not a.service:
             proc.save_log(Path(a.out) / "control_log.npz")
         proc.close()
         alive.close()

@@ -32,7 +32,7 @@ from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import EstimationLink
 from pbvic.runtime.messages import DecodeStats, Features
 from pbvic.runtime.process_io import (CommandReader, camera_of, emit, object_position_of, prior_R_of, scenario_of,
-                                      shape_of, stack_of, timing_message, tool_of)
+                                      shape_of, stack_of, timing_message, tool_of, zenoh_credentials)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
 from pbvic.types import CameraFrame, Status
@@ -174,7 +174,8 @@ def main(argv=None) -> int:
     proc = None
     try:
         dep = load_deployment(a.config)
-        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote)
+        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote,
+                       **zenoh_credentials(dep))
         alive = bus.alive("estimation")
         proc = EstimationProcess(dep, bus)
         proc.activate()

@@ -149,7 +149,7 @@ LIFECYCLES = ("starting", "running", "stopping", "stopped", "failed")
 PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
 #: why the command is held: "" (not held), the controller's HOLD_REASONS, then process-level reasons
 HOLD_REASONS = ("", "time_invalid", "joint_status", "joint_invalid", "wrench_status", "wrench_invalid",
-                "estimate_invalid", "state_nonfinite", "estimate_stale", "shutdown")
+                "estimate_invalid", "state_nonfinite", "estimate_stale", "shutdown", "deactivated")
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,8 +2,14 @@
 deployment's stack for a simulation, and the cell's tool, object and camera from a deployment config.
 
 A child process (``python -m pbvic.runtime.control_process`` …) prints one JSON object per line on stdout —
-``{"event": "bound" | "ready" | "final" | "error", …}`` — and reads commands the same way on stdin
-(``{"cmd": "go", …}``, ``{"cmd": "stop"}``; end of stdin is a stop). Its logging goes to stderr.
+``{"event": "bound" | "ready" | "final" | "error" | "fault", …}`` — and reads commands the same way on stdin
+(``{"cmd": "go", …}``, ``{"cmd": "stop"}``; end of stdin is a stop). Its logging goes to stderr. Any other
+command carries an ``id`` and is a request the child answers with ``{"event": "reply", "id": …, "ok": …,
+"result" | "reason": …}`` (the supervisor's lifecycle commands: hold, tare, start_task, recover).
+
+The children present the Zenoh credentials :func:`zenoh_credentials` finds: the identity the supervisor
+gave them (``PBVIC_ZENOH_USER`` and ``PBVIC_ZENOH_PASSWORD_FILE`` in their environment), else the
+deployment's ``[zenoh] user`` and ``password_file``.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +30,7 @@ from pbvic.runtime.builder import ObjectShape, ToolSpec, object_shape
 from pbvic.runtime.messages import Timing
 
 __all__ = ["emit", "CommandReader", "timing_message", "stack_of", "scenario_of", "tool_of", "shape_of",
-           "prior_R_of", "camera_of"]
+           "prior_R_of", "camera_of", "zenoh_credentials"]
 
 _emit_lock = threading.Lock()
 
@@ -46,15 +53,31 @@ def _plain(v):
     return str(v)
 
 
+def zenoh_credentials(dep: Deployment, environ: dict | None = None) -> dict:
+    """``{"user": …, "password": …}`` for a child's ZenohBus (both None: no authentication)."""
+    from pbvic.config.deployment import read_password
+    from pbvic.runtime.zenoh_config import credentials_from_env
+
+    try:
+        cred = credentials_from_env(environ)
+        if cred["user"] is None and dep.zenoh.user is not None:
+            cred = {"user": dep.zenoh.user, "password": read_password(dep.zenoh.password_file)}
+    except ValueError as exc:
+        raise ConfigError(f"zenoh credentials: {exc}") from None
+    return cred
+
+
 class CommandReader:
-    """Reads the supervisor's command lines on stdin in a daemon thread: the newest ``go`` payload, and
-    ``stop`` (also set at end of input). The thread only blocks on stdin: it takes the GIL once per line."""
+    """Reads the supervisor's command lines on stdin in a daemon thread: the newest ``go`` payload,
+    ``stop`` (also set at end of input), and the requests (commands with an ``id``) in ``requests``, oldest
+    first, for the process's loop to answer. The thread only blocks on stdin: it takes the GIL once per line."""
 
     def __init__(self, stream=None):
         self.stream = stream if stream is not None else sys.stdin
         self.stop = threading.Event()
         self.go = threading.Event()
         self.go_payload: dict = {}
+        self.requests: deque = deque(maxlen=64)
         self.bad_lines = 0
         self._thread = threading.Thread(target=self._run, name="supervisor-commands", daemon=True)
         self._thread.start()
@@ -72,6 +95,8 @@ class CommandReader:
                 self.go.set()
             elif cmd == "stop":
                 break
+            elif isinstance(cmd, str) and "id" in msg:
+                self.requests.append(msg)
             else:
                 self.bad_lines += 1
         self.stop.set()

@@ -12,6 +12,35 @@ the ports the simulation reports, starts the estimation process, and then watche
 
 It writes ``summary.json`` (``pbvic sim``'s contract per experiment plus ``timing``) and the force/moment figure
 into ``--out``, and returns non-zero if a task failed. Each child's stderr goes to ``<out>/<name>.log``.
+
+**Lifecycle** (pbvic/runtime/lifecycle.py) and how it maps onto the processes:
+
+* ``configure``: the deployment file is read again and the processes started as above; the control loop
+  runs and answers the arm every cycle, holding (``inactive``). It is done when the first ``control/status``
+  of the loop has arrived.
+* ``activate`` / ``deactivate``: the control process releases / sets the controller's hold (stdin request
+  ``hold``); the task pauses while held. ``tare``, ``start_task`` go to the control process the same way.
+* ``stop``: the processes are stopped as on SIGTERM (the arm held, open mode left): ``unconfigured``.
+* ``error``: the control process ended on its own (an arm fault, a device, a crash: the others are stopped)
+  or the controller latched a fault (the loop still runs, holding). ``recover`` clears a latched fault
+  (``inactive``) or, when the loop had ended, cleans up (``unconfigured``).
+
+The commands come over Zenoh (pbvic/runtime/commands.py, ``pbvic ctl``), one at a time in a lifecycle
+thread, while the main thread keeps watching. ``[lifecycle] mode = "run"`` (the default) configures,
+activates and lets the task start by itself, and the run ends with the control process, as above;
+``mode = "service"`` brings the deployment to ``start`` and runs until SIGTERM, the task waiting for
+``start_task``.
+
+**systemd** (pbvic/runtime/notify.py): ``READY=1`` once the start state is reached (the devices active and
+the control loop's first status received, unless the start state is ``unconfigured``), ``STATUS=`` with
+the state and phase, ``STOPPING=1`` when it shuts down. ``WATCHDOG=1`` while the control loop should run
+only when its ``control/status`` is fresh; where no loop should run (``unconfigured``, ``error`` after the
+loop ended, during ``configure`` or ``stop``) it follows the supervisor's own main loop.
+
+**Access** (pbvic/config/access.py): with ``[zenoh] users_file`` the session accepts only authenticated
+sessions; the supervisor writes a private copy of the dictionary (``$RUNTIME_DIRECTORY`` or a temporary
+folder, mode 0600) adding the user ``pbvic`` with a new random password, and hands it to its children
+(``PBVIC_ZENOH_USER``, ``PBVIC_ZENOH_PASSWORD_FILE``); ``acl_file`` loads the access control.
 """
 
 from __future__ import annotations
@@ -20,18 +49,29 @@ import json
 import logging
 import os
 import queue
+import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
-from pbvic.config.deployment import Deployment, load_deployment
+from pbvic.config import ConfigError
+from pbvic.config.access import STACK_USER, placeholders, read_acl, read_users
+from pbvic.config.deployment import Deployment, load_deployment, read_password
+from pbvic.runtime.lifecycle import Lifecycle
+from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
 __all__ = ["ChildProcess", "SupervisorError", "Supervisor", "run_deployment"]
 
 log = logging.getLogger("pbvic.run")
+
+#: how long the control loop's first status may take after its process said ready [s]
+_FIRST_STATUS_S = 30.0
 
 
 class SupervisorError(RuntimeError):
@@ -40,14 +80,14 @@ class SupervisorError(RuntimeError):
 
 class ChildProcess:
     """A child speaking the JSON-lines protocol (pbvic.runtime.process_io) on stdout/stdin; its stderr goes
-    to ``log_path``."""
+    to ``log_path``. It never gets the systemd notify variables (only the supervisor speaks to systemd)."""
 
     def __init__(self, name: str, args: list[str], log_path: Path, env: dict | None = None):
         self.name = name
         self.log_path = log_path
         self._log = open(log_path, "a", buffering=1)
         root = str(Path(__file__).resolve().parents[2])
-        env = dict(os.environ if env is None else env)
+        env = child_environment(dict(os.environ if env is None else env))
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("MUJOCO_GL", "egl")
@@ -55,6 +95,12 @@ class ChildProcess:
                                      stderr=self._log, text=True, bufsize=1, env=env, cwd=root)
         self._lines: queue.Queue = queue.Queue()
         self.events: dict[str, dict] = {}
+        #: ``fault`` events not yet taken by the supervisor
+        self.notices: deque = deque(maxlen=64)
+        self._replies: dict[int, dict] = {}
+        self._replied = threading.Condition()
+        self._next_id = 0
+        self._eof = False
         threading.Thread(target=self._read, daemon=True, name=f"{name}-stdout").start()
 
     def _read(self) -> None:
@@ -63,9 +109,20 @@ class ChildProcess:
                 msg = json.loads(line)
             except ValueError:
                 continue
-            if isinstance(msg, dict) and "event" in msg:
-                self.events[msg["event"]] = msg
-                self._lines.put(msg)
+            if not isinstance(msg, dict) or "event" not in msg:
+                continue
+            if msg["event"] == "reply":
+                with self._replied:
+                    self._replies[msg.get("id")] = msg
+                    self._replied.notify_all()
+                continue
+            if msg["event"] == "fault":
+                self.notices.append(msg)
+            self.events[msg["event"]] = msg
+            self._lines.put(msg)
+        with self._replied:
+            self._eof = True
+            self._replied.notify_all()
         self._lines.put(None)
 
     def stderr_tail(self, n: int = 25) -> str:
@@ -74,8 +131,9 @@ class ChildProcess:
         except OSError:
             return ""
 
-    def wait_event(self, event: str, timeout_s: float) -> dict:
-        """The ``event`` line, or SupervisorError naming this process (an ``error`` line, its exit, timeout)."""
+    def wait_event(self, event: str, timeout_s: float, cancel: threading.Event | None = None) -> dict:
+        """The ``event`` line, or SupervisorError naming this process (an ``error`` line, its exit, timeout,
+        ``cancel`` set)."""
         if event in self.events:
             return self.events[event]
         deadline = time.monotonic() + timeout_s
@@ -83,8 +141,10 @@ class ChildProcess:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise SupervisorError(f"{self.name} process: no {event!r} within {timeout_s:g} s\n{self.stderr_tail()}")
+            if cancel is not None and cancel.is_set():
+                raise SupervisorError(f"{self.name} process: stopped while waiting for {event!r}")
             try:
-                msg = self._lines.get(timeout=left)
+                msg = self._lines.get(timeout=min(left, 0.2))
             except queue.Empty:
                 continue
             if msg is None:
@@ -104,9 +164,40 @@ class ChildProcess:
         except (OSError, ValueError):
             pass
 
+    def request(self, cmd: str, timeout_s: float = 10.0, **fields) -> tuple[bool, str]:
+        """Send a request and wait for its reply: ``(ok, result or reason)``; not answered is a refusal."""
+        with self._replied:
+            self._next_id += 1
+            rid = self._next_id
+        self.send(cmd=cmd, id=rid, **fields)
+        deadline = time.monotonic() + timeout_s
+        with self._replied:
+            while rid not in self._replies:
+                left = deadline - time.monotonic()
+                if self._eof:
+                    return False, f"the {self.name} process has ended"
+                if left <= 0:
+                    return False, f"the {self.name} process did not answer {cmd!r} within {timeout_s:g} s"
+                self._replied.wait(min(left, 0.2))
+            r = self._replies.pop(rid)
+        ok = bool(r.get("ok"))
+        return ok, str(r.get("result" if ok else "reason", ""))
+
     @property
     def alive(self) -> bool:
         return self.proc.poll() is None
+
+    @property
+    def ended(self) -> bool:
+        """Exited, or reported its final or an error."""
+        return not self.alive or "final" in self.events or "error" in self.events
+
+    def end_reason(self) -> str:
+        if "error" in self.events:
+            return str(self.events["error"].get("reason"))
+        if "final" in self.events:
+            return str(self.events["final"].get("end_reason"))
+        return f"exited with status {self.proc.returncode}"
 
     def stop(self, timeout_s: float = 15.0) -> dict:
         """Ask for a clean stop and return the ``final`` report ({} if it never came)."""
@@ -137,27 +228,54 @@ class ChildProcess:
 
 
 class Supervisor:
-    """Starts and watches the processes of one deployment run (see the module docstring)."""
+    """Starts and watches the processes of one deployment (see the module docstring)."""
 
-    def __init__(self, config_path: str | Path, duration_s: float | None = None, out_dir: str | Path = "out-run"):
+    def __init__(self, config_path: str | Path, duration_s: float | None = None, out_dir: str | Path = "out-run",
+                 notifier: Notifier | None = None):
         self.config_path = str(Path(config_path).resolve())
         self.dep: Deployment = load_deployment(self.config_path)
+        self._access = _access_of(self.dep)  # before anything starts: a placeholder password is a config error
+        self.service = self.dep.lifecycle.mode == "service"
         self.duration_s = duration_s
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.stop_event = threading.Event()
+        self.life = Lifecycle()
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.watchdog = Watchdog(self.notifier)
+        # fresh: a status within a quarter of the watchdog timeout, at most 0.5 s (25 of the loop's statuses)
+        wd = self.notifier.watchdog_s
+        self.freshness = StatusFreshness(min(0.5, wd / 4.0) if wd else 0.5)
+        self.lock = threading.RLock()  # the processes: the lifecycle thread changes them, the watch loop reads
+        self._status_lock = threading.Lock()
+        self.last_status = None  # the newest ControlStatus
+        self._loop_running = False  # the control loop has published and should go on doing so
         self.bus = None
+        self.server = None
         self.endpoint = None
         self.control = self.estimation = self.hardware = None
         self.estimation_restarts = 0
         self.estimation_finals: list[dict] = []
-        self.estimates: list = []
+        self.estimates: list = []  # a run's estimates, for its report (a service keeps none)
         self.errors: list[str] = []
+        self.runs: list[dict] = []  # the processes' final reports of each configure … stop
+        self._runtime_dir: Path | None = None
+        self._own_runtime_dir = False
+        self._child_env: dict | None = None
 
-    # --- start-up -------------------------------------------------------------------------------------------
+    # --- the session --------------------------------------------------------------------------------------
+    def open(self) -> None:
+        """The Zenoh session, the control status watch and the command queryable."""
+        from pbvic.runtime.commands import CommandServer
+
+        self._open_bus()
+        self._status_q = self.bus.queue("control/status", 256)
+        self._est_queue = self.bus.queue("estimator/pose", 4096)
+        self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state)
+
     def _open_bus(self) -> None:
         from pbvic.runtime.bus import ZenohBus
-        from pbvic.runtime.zenoh_config import free_tcp_port
+        from pbvic.runtime.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port
 
         z = self.dep.zenoh
         listen = []
@@ -165,34 +283,108 @@ class Supervisor:
             if e.startswith("tcp/") and e.endswith(":0"):
                 e = f"{e[:-2]}:{free_tcp_port()}"
             listen.append(e)
+        kw: dict = {}
+        env = dict(os.environ)
+        users, acl, password = self._access
+        if users is not None:
+            dictionary, password_file = self._write_identity(users)
+            kw["dictionary_file"] = str(dictionary)
+            env[USER_ENV], env[PASSWORD_FILE_ENV] = STACK_USER, str(password_file)
+        if acl is not None:
+            kw["extra"] = {"access_control": acl}
+        if password is not None:
+            kw["user"], kw["password"] = z.user, password
+        self._child_env = env
         self.bus = ZenohBus(self.dep.robot, listen=listen, connect=z.connect, mode="router",
-                            allow_remote=z.allow_remote)
-        self.endpoint = listen[0] if listen else z.connect[0]
-        self._est_queue = self.bus.queue("estimator/pose", 4096)
+                            allow_remote=z.allow_remote, **kw)
+        self.endpoint = _local(listen[0]) if listen else z.connect[0]
 
+    def _write_identity(self, users: dict) -> tuple[Path, Path]:
+        """The private dictionary (the users and ``pbvic`` with a new password) and that password's file."""
+        run_dir = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
+        if run_dir and Path(run_dir).is_dir():
+            self._runtime_dir = Path(run_dir)
+        else:
+            self._runtime_dir, self._own_runtime_dir = Path(tempfile.mkdtemp(prefix="pbvic-run-")), True
+        password = secrets.token_urlsafe(24)
+        dictionary = self._runtime_dir / "zenoh-users"
+        password_file = self._runtime_dir / "pbvic.password"
+        for path, text in ((dictionary, "".join(f"{u}:{p}\n" for u, p in {**users, STACK_USER: password}.items())),
+                           (password_file, password + "\n")):
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.chmod(path, 0o600)  # also when it existed with other modes
+        return dictionary, password_file
+
+    def _remove_identity(self) -> None:
+        if self._runtime_dir is None:
+            return
+        if self._own_runtime_dir:
+            shutil.rmtree(self._runtime_dir, ignore_errors=True)
+        else:
+            for name in ("zenoh-users", "pbvic.password"):
+                try:
+                    (self._runtime_dir / name).unlink()
+                except OSError:
+                    pass
+        self._runtime_dir = None
+
+    # --- the processes ------------------------------------------------------------------------------------
     def _child_args(self, module: str, *extra: str) -> list[str]:
         return ["-m", module, "--config", self.config_path, "--connect", self.endpoint, *extra]
 
     def _start_estimation(self) -> None:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
         self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.estimation_process"),
-                                       self.out / "estimation.log")
+                                       self.out / "estimation.log", env=self._child_env)
 
     def start(self) -> None:
-        self._open_bus()
+        """Start the processes: the control loop running (in a service holding, the task waiting); returns
+        once its first status has arrived. SupervisorError naming the process that failed."""
+        try:
+            self._start_processes()
+        except SupervisorError:
+            self._stop_processes()
+            raise
+
+    def _start_processes(self) -> None:
+        if self.bus is None:
+            self.open()
         print(f"pbvic run: robot {self.dep.robot!r} on Zenoh {self.endpoint} (watch it: pbvic monitor --connect "
               f"{self.endpoint} --robot {self.dep.robot}); logs and summary in {self.out}/", file=sys.stderr, flush=True)
-        dur = [] if self.duration_s is None else ["--duration", str(self.duration_s)]
-        self.control = ChildProcess("control", self._child_args("pbvic.runtime.control_process", *dur, "--out",
-                                                                str(self.out)), self.out / "control.log")
-        bound = self.control.wait_event("bound", 60.0)
+        dur = [] if self.duration_s is None or self.service else ["--duration", str(self.duration_s)]
+        extra = [*dur, "--out", str(self.out)] + (["--service"] if self.service else [])
+        self.control = ChildProcess("control", self._child_args("pbvic.runtime.control_process", *extra),
+                                    self.out / "control.log", env=self._child_env)
+        bound = self.control.wait_event("bound", 60.0, self.stop_event)
         overrides = {}
         if self.dep.simulation is not None:
             overrides = self._start_simulation(bound)
         self._start_estimation()
+        t_go = time.monotonic_ns()
         self.control.send(cmd="go", overrides=overrides)
-        self.control.wait_event("ready", 60.0)
-        self.estimation.wait_event("ready", 120.0)
+        self.control.wait_event("ready", 60.0, self.stop_event)
+        self.estimation.wait_event("ready", 120.0, self.stop_event)
+        self._wait_first_status(t_go)
+        self._loop_running = True
+
+    def _wait_first_status(self, after_ns: int) -> None:
+        """Until a status of this loop (stamped after ``after_ns``) arrived, whichever thread took it."""
+        deadline = time.monotonic() + _FIRST_STATUS_S
+        while True:
+            self._take_statuses()
+            st = self.last_status
+            if st is not None and st.t_ns >= after_ns:
+                return
+            if self.control.ended:
+                raise SupervisorError(f"control process ended before its loop ran: {self.control.end_reason()}"
+                                      f"\n{self.control.stderr_tail()}")
+            if self.stop_event.is_set():
+                raise SupervisorError("control process: stopped while waiting for its loop")
+            if time.monotonic() > deadline:
+                raise SupervisorError(f"control process: no control/status from its loop within {_FIRST_STATUS_S:g} s")
+            time.sleep(0.02)
 
     def _start_simulation(self, bound: dict) -> dict:
         from sim_backend.hardware import start_hardware_process
@@ -202,7 +394,8 @@ class Supervisor:
             raise SupervisorError("simulation: the simulated cell serves a C4G Open arm: set devices.arm.kind = 'c4g'")
         if self.dep.devices.ft.kind != "netft":
             raise SupervisorError("simulation: the simulated cell serves an ATI Net F/T: set devices.ft.kind = 'netft'")
-        seconds = min(600.0, (self.duration_s or 120.0) + 60.0)
+        # a service's world runs for the longest the hardware process allows
+        seconds = 600.0 if self.service else min(600.0, (self.duration_s or 120.0) + 60.0)
         features = getattr(self.dep.devices.camera, "payload", "image") == "features"
         if self.dep.devices.camera.kind != "zenoh":
             raise SupervisorError("simulation: the simulated cell's camera is a Zenoh node: set devices.camera.kind = 'zenoh'")
@@ -210,38 +403,17 @@ class Supervisor:
         try:
             self.hardware = start_hardware_process(int(bound["arm_port"]), scenario=sim.scenario, seconds=seconds,
                                                    render=not features, robot=self.dep.robot,
-                                                   rt_priority=sim.rt_priority, extra_args=tuple(extra))
+                                                   rt_priority=sim.rt_priority, extra_args=tuple(extra),
+                                                   env=child_environment(self._child_env or dict(os.environ)))
         except (TimeoutError, RuntimeError) as exc:
             raise SupervisorError(f"simulation hardware process: {exc}") from None
         info = self.hardware.info
         return {"ft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "rdt_port": info["netft_rdt_port"],
                        "http_port": info["netft_http_port"]}}
 
-    # --- the run --------------------------------------------------------------------------------------------
-    def watch(self) -> None:
-        """Until the control process ends or a stop is asked for: keep the estimator running."""
-        while not self.stop_event.is_set():
-            self._take_estimates()
-            if not self.control.alive or "final" in self.control.events:
-                break
-            if not self.estimation.alive:
-                self.estimation_finals.append(self.estimation.events.get("final", {}))
-                self.estimation.kill()
-                self.estimation_restarts += 1
-                log.warning("estimation process ended (status %s): restart %d", self.estimation.proc.returncode,
-                            self.estimation_restarts)
-                self._start_estimation()
-            time.sleep(0.05)
-
-    def _take_estimates(self) -> None:
-        from pbvic.runtime.messages import Estimate
-
-        for _key, payload in self._est_queue.drain():
-            d = Estimate.decode(payload)
-            if d.ok:
-                self.estimates.append(d.value)
-
-    def stop(self) -> dict:
+    def _stop_processes(self) -> dict:
+        """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
+        self._loop_running = False
         finals = {"control": self.control.stop(30.0) if self.control else {}}
         if self.estimation is not None:
             self.estimation_finals.append(self.estimation.stop(15.0))
@@ -253,29 +425,309 @@ class Supervisor:
                 finals["hardware"] = {"error": str(exc)}
                 self.hardware.kill()
         self._take_estimates()
+        self.control = self.estimation = self.hardware = None
+        return finals
+
+    # --- what arrives on the bus ----------------------------------------------------------------------------
+    def _take_statuses(self):
+        """Drain ``control/status``: the newest is kept and feeds the freshness; returns it (None if none)."""
+        from pbvic.runtime.messages import ControlStatus
+
+        newest = None
+        with self._status_lock:
+            for _key, payload in self._status_q.drain():
+                d = ControlStatus.decode(payload)
+                if d.ok:
+                    newest = d.value
+            if newest is not None:
+                self.last_status = newest
+                self.freshness.feed()
+        return newest
+
+    def _take_estimates(self) -> None:
+        from pbvic.runtime.messages import Estimate
+
+        for _key, payload in self._est_queue.drain():
+            if self.service:
+                continue  # a service runs for days: its report does not need them
+            d = Estimate.decode(payload)
+            if d.ok:
+                self.estimates.append(d.value)
+
+    # --- the lifecycle commands (the lifecycle thread, one at a time) -----------------------------------------
+    def execute(self, command: str, args: dict) -> tuple[bool, str]:
+        """Run a lifecycle command: ``(accepted, result or reason)``; a refusal changes nothing."""
+        with self.lock:
+            refusal = self.life.check(command)
+            if refusal:
+                return False, refusal
+            return getattr(self, f"_cmd_{command}")(args)
+
+    def _cmd_status(self, args) -> tuple[bool, str]:
+        return True, json.dumps(self.status())
+
+    def _cmd_configure(self, args) -> tuple[bool, str]:
+        try:
+            dep = load_deployment(self.config_path)  # the file as it is now
+        except ConfigError as exc:
+            return False, f"the deployment config does not validate: {exc}"
+        if (dep.robot, dep.zenoh, dep.lifecycle.mode) != (self.dep.robot, self.dep.zenoh, self.dep.lifecycle.mode):
+            return False, "robot, [zenoh] or [lifecycle] mode changed in the config: they apply at start (restart pbvic run)"
+        self.dep = dep
+        try:
+            self._start_processes()
+        except SupervisorError as exc:
+            self._stop_processes()
+            reason = f"configure failed: {str(exc).splitlines()[0]}"
+            self.life.to("error", reason)
+            self.errors.append(str(exc))
+            return False, reason
+        self.life.to("inactive" if self.service else "active")
+        return True, "configured: the devices are active, the control loop holds the arm"
+
+    def _control_request(self, cmd: str, **fields) -> tuple[bool, str]:
+        if self.control is None or self.control.ended:
+            return False, "the control process is not running"
+        return self.control.request(cmd, 10.0, **fields)
+
+    def _cmd_activate(self, args) -> tuple[bool, str]:
+        ok, text = self._control_request("hold", on=False)
+        if ok:
+            self.life.to("active")
+        return ok, text
+
+    def _cmd_deactivate(self, args) -> tuple[bool, str]:
+        ok, text = self._control_request("hold", on=True)
+        if ok:
+            self.life.to("inactive")
+        return ok, text
+
+    def _cmd_tare(self, args) -> tuple[bool, str]:
+        return self._control_request("tare")
+
+    def _cmd_start_task(self, args) -> tuple[bool, str]:
+        return self._control_request("start_task")
+
+    def _cmd_stop(self, args) -> tuple[bool, str]:
+        was = self.life.state
+        self.runs.append(self._stop_processes())
+        self.life.to("unconfigured")
+        return True, "stopped: the arm was left holding and the processes ended" + (
+            f" (the error was: {self.life.last_error})" if was == "error" else "")
+
+    def _cmd_recover(self, args) -> tuple[bool, str]:
+        if self.control is not None and not self.control.ended:
+            ok, text = self._control_request("recover")
+            if ok:
+                self.life.to("inactive")
+            return ok, text
+        self.runs.append(self._stop_processes())
+        self.life.to("unconfigured")
+        return True, f"cleaned up after: {self.life.last_error}; configure to start again"
+
+    # --- the watch loop ---------------------------------------------------------------------------------------
+    def watch(self) -> None:
+        """Until a stop is asked for (or, for a run, the control process ends): keep the estimator running,
+        see the control process end or fault, feed the watchdog and the status."""
+        deadline = time.monotonic() + self.duration_s if self.service and self.duration_s else None
+        while not self.stop_event.is_set():
+            self._take_statuses()
+            self._take_estimates()
+            if self.lock.acquire(blocking=False):  # not while a command changes the processes
+                try:
+                    ended = self._supervise()
+                finally:
+                    self.lock.release()
+                if ended:
+                    break
+            self._notify()
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+
+    def _supervise(self) -> bool:
+        """One look at the processes; True when a run is over."""
+        c = self.control
+        if c is None:
+            return not self.service
+        while c.notices:
+            self.life.to("error", f"controller fault: {c.notices.popleft().get('reason')}")
+        if c.ended:
+            if not self.service:
+                return True
+            reason = f"control process ended: {c.end_reason()}"
+            log.warning("%s", reason)
+            self.runs.append(self._stop_processes())
+            self.life.to("error", reason)
+            return False
+        if self.estimation is not None and not self.estimation.alive:
+            self.estimation_finals.append(self.estimation.events.get("final", {}))
+            self.estimation.kill()
+            self.estimation_restarts += 1
+            log.warning("estimation process ended (status %s): restart %d", self.estimation.proc.returncode,
+                        self.estimation_restarts)
+            self._start_estimation()
+        return False
+
+    def _notify(self) -> None:
+        now = time.monotonic()
+        loop = self._loop_running
+        healthy = self.freshness.fresh(now) if loop else True
+        self.watchdog.tick(healthy, now)
+        self.notifier.status(self.status_line(healthy))
+
+    def status_line(self, healthy: bool = True) -> str:
+        """One line for systemd's STATUS: the state and what the control loop does."""
+        snap = self.life.snapshot()
+        busy = self.server.running if self.server is not None else None
+        text = snap["state"] + (f" ({busy} in progress)" if busy else "")
+        st = self.last_status
+        if snap["state"] == "error":
+            text += f": {snap['reason']}"
+        elif st is not None and self._loop_running:
+            text += f": {st.phase}" + (", in contact" if st.in_contact else "") + (
+                f", held ({st.hold_reason})" if st.hold_reason else "")
+        if self._loop_running and not healthy:
+            age = self.freshness.age()
+            text += f"; control loop stalled (no status for {age:.1f} s)" if age is not None else ""
+        return text
+
+    def status(self) -> dict:
+        """What ``cmd/status`` answers."""
+        st = self.last_status
+        age = self.freshness.age()
+        control = None
+        if st is not None and self._loop_running:
+            control = {"phase": st.phase, "in_contact": st.in_contact, "hold_reason": st.hold_reason,
+                       "fault": st.fault, "status_age_s": round(age, 3) if age is not None else None,
+                       "force_N": [round(float(x), 3) for x in st.h_e]}
+        procs = {name: (p is not None and p.proc.poll() is None) for name, p in
+                 (("control", self.control), ("estimation", self.estimation), ("hardware", self.hardware))}
+        return {"robot": self.dep.robot, "mode": self.dep.lifecycle.mode, **self.life.snapshot(),
+                "busy": self.server.running if self.server is not None else None,
+                "control": control, "processes": procs, "estimation_restarts": self.estimation_restarts,
+                "watchdog": {"enabled": self.watchdog.enabled, "pings": self.watchdog.pings,
+                             "withheld": self.watchdog.withheld}}
+
+    # --- the end --------------------------------------------------------------------------------------------
+    def stop(self) -> dict:
+        """Stop the processes (a command in progress is cancelled or waited for) and close the session; the
+        final reports."""
+        self.stop_event.set()
+        with self.lock:
+            finals = self._stop_processes()
+        if self.server is not None:
+            self.server.close()
         if self.bus is not None:
             self.bus.close()
+        self._remove_identity()
+        self.notifier.close()
         return finals
 
 
+def _access_of(dep: Deployment) -> tuple[dict | None, dict | None, str | None]:
+    """The users, the ACL and the password this deployment's session presents, read now (the files may have
+    changed since the config was checked); ConfigError naming the key."""
+    z = dep.zenoh
+    try:
+        users = read_users(z.users_file) if z.users_file is not None else None
+        acl = read_acl(z.acl_file) if z.acl_file is not None else None
+        password = read_password(z.password_file) if z.password_file is not None else None
+    except ValueError as exc:
+        raise ConfigError(f"zenoh: {exc}") from None
+    bad = placeholders(users or {})
+    if bad:
+        raise ConfigError(f"zenoh.users_file: {z.users_file}: {', '.join(repr(u) for u in bad)} still "
+                          f"{'has' if len(bad) == 1 else 'have'} the example's placeholder password (CHANGE-ME…): "
+                          "set real ones (README, 'Running as a service')")
+    return users, acl, password
+
+
+def _local(endpoint: str) -> str:
+    """Where this host's children reach a listener: a wildcard address becomes the loopback one."""
+    for wildcard, loopback in (("/0.0.0.0:", "/127.0.0.1:"), ("/[::]:", "/[::1]:")):
+        if wildcard in endpoint:
+            return endpoint.replace(wildcard, loopback, 1)
+    return endpoint
+
+
+def _signals(sup: Supervisor) -> dict:
+    return {s: signal.signal(s, lambda *_: sup.stop_event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
 def run_deployment(config_path, duration_s: float | None = None, out_dir="out-run") -> int:
-    """``pbvic run``: start, watch, stop; write the summary and figure. Returns the exit status."""
+    """``pbvic run``: start, watch, stop; write the summary (and a run's figure). Returns the exit status."""
+    sup = Supervisor(config_path, duration_s, out_dir)  # a config error raises before anything starts
+    previous = _signals(sup)
+    try:
+        if sup.service:
+            return _run_service(sup)
+        return _run_task(sup)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _run_task(sup: Supervisor) -> int:
     from pbvic.runtime.run_report import write_run_report
 
-    sup = Supervisor(config_path, duration_s, out_dir)  # a config error raises before anything starts
-    previous = {s: signal.signal(s, lambda *_: sup.stop_event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     finals = {}
     try:
+        sup.open()
         sup.start()
+        sup.life.to("active")
+        sup.notifier.ready(sup.status_line())
         sup.watch()
     except SupervisorError as exc:
         sup.errors.append(str(exc))
+        sup.life.to("error", str(exc).splitlines()[0])
         print(f"pbvic run: {exc}", file=sys.stderr)
     finally:
+        sup.notifier.stopping()
         finals = sup.stop()
-        for s, h in previous.items():
-            signal.signal(s, h)
+    if sup.runs and not finals.get("control"):  # stopped by a command: its reports
+        finals = sup.runs[-1]
     if sup.errors and not finals.get("control"):
         return 1
     ok = write_run_report(sup, finals)
     return 0 if ok and not sup.errors else 1
+
+
+def _run_service(sup: Supervisor) -> int:
+    """A service: reach the start state, answer commands until SIGTERM (or ``--duration``); exit 0 unless
+    the start-up failed."""
+    start = sup.dep.lifecycle.start_state
+    status = 0
+    try:
+        sup.open()
+        steps = {"unconfigured": (), "inactive": ("configure",), "active": ("configure", "activate")}[start]
+        for command in steps:
+            reply = json.loads(sup.server.submit(command).result())
+            if not reply["accepted"]:
+                raise SupervisorError(f"start-up: {command}: {reply['reason']}")
+        print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
+              f"(pbvic ctl status --connect {sup.endpoint} --robot {sup.dep.robot})", file=sys.stderr, flush=True)
+        sup.notifier.ready(sup.status_line())
+        sup.watch()
+    except SupervisorError as exc:
+        sup.errors.append(str(exc))
+        print(f"pbvic run: {exc}", file=sys.stderr)
+        status = 1
+    finally:
+        sup.notifier.stopping(f"stopping ({sup.life.state})")
+        finals = sup.stop()
+        if finals.get("control") or finals.get("estimation"):
+            sup.runs.append(finals)
+        _write_service_summary(sup)
+    return status
+
+
+def _write_service_summary(sup: Supervisor) -> None:
+    from pbvic.runtime.run_report import _LONG, _json_safe
+
+    summary = {"mode": "service", "config": sup.config_path, "lifecycle": {
+        **sup.life.snapshot(), "history": [{"t": t, "state": s, "reason": r} for t, s, r in sup.life.history]},
+        "estimation_restarts": sup.estimation_restarts, "errors": sup.errors,
+        "watchdog": {"pings": sup.watchdog.pings, "withheld": sup.watchdog.withheld},
+        "runs": [{k: {kk: vv for kk, vv in v.items() if kk not in _LONG} for k, v in r.items()} for r in sup.runs]}
+    (sup.out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2))

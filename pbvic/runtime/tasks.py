@@ -219,7 +219,8 @@ class StartGate:
     * tare the F/T in free space at rest — the wrench pipeline averages ``tare_samples`` readings from the
       first tick at least ``tare_after_s`` into the run with a valid wrench (DESIGN: auto-tare on activation);
     * hand object estimates to the planner only once the tare is done and ``settle_s`` has passed since the
-      run began (the estimator's filter has converged on the static scene).
+      run began (the estimator's filter has converged on the static scene), and while ``task_allowed``
+      (a service clears it until its ``start_task`` command: no estimate, no task).
 
     ``t`` is the run's time [s] from its first tick (simulated or from the first arm state)."""
 
@@ -229,6 +230,7 @@ class StartGate:
         self.tare_after_s = float(tare_after_s)
         self.tare_samples = int(tare_samples)
         self.tared = False
+        self.task_allowed = True
 
     def after_tick(self, t: float) -> None:
         if not self.tared and t >= self.tare_after_s and self.controller.wrench.accepted > 0:
@@ -237,4 +239,4 @@ class StartGate:
 
     def admits(self, t: float) -> bool:
         """Whether an estimate arriving at ``t`` goes to the planner."""
-        return self.tared and not self.controller.wrench.tare_pending and t >= self.settle_s
+        return self.task_allowed and self.tared and not self.controller.wrench.tare_pending and t >= self.settle_s

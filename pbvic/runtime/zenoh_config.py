@@ -10,6 +10,9 @@ answer in that time: zenoh's own ``connect/timeout_ms`` with ``connect/exit_on_f
 zenoh 1.10.2: with it, peer and client sessions need *every* connect endpoint; without it a peer opens at
 once and keeps retrying in the background, and a client waits ~10 s on a silent listener).
 
+:func:`credentials_from_env` reads the identity a supervisor hands its children (``PBVIC_ZENOH_USER`` and
+``PBVIC_ZENOH_PASSWORD_FILE``, the file holding the password on its first line).
+
 (``drivers/zenoh_frames.py`` re-exports this; pbvic never imports drivers.)
 """
 
@@ -17,10 +20,34 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 from collections.abc import Sequence
 
-__all__ = ["MODES", "zenoh_config", "is_loopback", "check_endpoint", "free_tcp_port"]
+__all__ = ["MODES", "zenoh_config", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
+           "USER_ENV", "PASSWORD_FILE_ENV"]
+
+USER_ENV = "PBVIC_ZENOH_USER"
+PASSWORD_FILE_ENV = "PBVIC_ZENOH_PASSWORD_FILE"
+
+
+def credentials_from_env(environ=None) -> dict:
+    """``{"user": …, "password": …}`` from the environment (both None if ``PBVIC_ZENOH_USER`` is unset);
+    ValueError if the password file is unreadable or empty."""
+    env = os.environ if environ is None else environ
+    user = env.get(USER_ENV)
+    if not user:
+        return {"user": None, "password": None}
+    path = env.get(PASSWORD_FILE_ENV, "")
+    try:
+        with open(path, encoding="utf-8") as f:
+            password = f.readline().strip()
+    except OSError as exc:
+        raise ValueError(f"{PASSWORD_FILE_ENV}={path!r}: cannot read the password of user {user!r}: "
+                         f"{exc.strerror}") from None
+    if not password:
+        raise ValueError(f"{PASSWORD_FILE_ENV}={path!r}: empty password for user {user!r}")
+    return {"user": user, "password": password}
 
 MODES = ("peer", "client", "router")
 _LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "shm", "vsock")
