@@ -172,6 +172,11 @@ def test_a_device_that_does_not_answer_is_named(tmp_path):
     text = text.replace('host = "0.0.0.0"\nport = 1000', 'host = "127.0.0.1"\nport = 0')
     text = text.replace('listen = ["tcp/0.0.0.0:7447"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')
     text = text.replace('source = "/dev/video0"', 'source = "no-camera.mp4"')
+    # the shipped config is a secured service: its access files, with passwords of this test's own
+    (tmp_path / "users.txt").write_text("operator:op-secret\nmonitor:mon-secret\n")
+    text = text.replace('acl_file = "../zenoh/access-control.json5"',
+                        f'acl_file = "{ROOT / "deploy/zenoh/access-control.json5"}"')
+    text = text.replace('users_file = "../zenoh/users.example.txt"', 'users_file = "users.txt"')
     cfg = tmp_path / "robot.toml"
     cfg.write_text(text)
     t0 = time.monotonic()

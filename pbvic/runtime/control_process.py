@@ -12,7 +12,9 @@ estimate_max_age_s`` (the controller's ``estimate_stale`` hold) and never blocks
 Run by the supervisor (``pbvic run``) as ``python -m pbvic.runtime.control_process --config FILE --connect
 ENDPOINT …`` with the JSON-lines protocol of :mod:`pbvic.runtime.process_io`: ``bound`` (the arm's port is
 open), then a ``go`` command with the device overrides a simulation reports (ports), ``ready``, and on a stop
-command, SIGTERM or the task's end the arm is left holding (the C4G driver leaves open mode), ``final``.
+command, SIGTERM or the task's end the arm is left holding (the C4G driver leaves open mode), ``final``. A
+controller-clocked arm that stops calling for ``ARM_SILENCE_END_S`` ends the loop too (end reason ``arm: the
+state stream is lost``), so the supervisor can report it.
 
 The supervisor's lifecycle commands arrive as requests on stdin and are answered from the loop, after the
 cycle's reply went out (:meth:`ControlProcess.serve_request`): ``hold`` (on: the controller holds its command,
@@ -60,6 +62,10 @@ log = logging.getLogger("pbvic.control")
 #: columns of the per-tick log the process leaves for the run's summary and figure (control_log.npz)
 LOG_FIELDS = ("t_ns", "phase", "in_contact", "held", "hx", "hy", "hz", "fx_s", "fy_s", "fz_s", "mx_s", "my_s", "mz_s")
 _PHASE_CODE = {p: i for i, p in enumerate(("init",) + PLANNER_PHASES)}
+#: a controller-clocked arm silent for this long ends the loop [s]: its stream is lost (the controller stopped
+#: calling; it holds or stops the arm by itself), and the supervisor reports why. Short gaps (a loaded
+#: machine, a late datagram) are ridden out holding, as the driver's LOST status makes the controller do.
+ARM_SILENCE_END_S = 1.0
 
 
 class ControlProcess:
@@ -186,6 +192,19 @@ class ControlProcess:
                 emit("fault", reason=st.fault)
             elif not st.fault:
                 state["fault_reported"] = False
+            if not going_on():
+                return False
+            if service:
+                return True
+            if state["t_end"] is None and st.phase in end_phases:
+                state["t_end"] = t_ns + 500_000_000
+            if state["t_end"] is not None and t_ns >= state["t_end"]:
+                self.end_reason = "task done"
+                return False
+            return True
+
+        def going_on() -> bool:
+            """False (with the end reason) when stopped, the arm failed or ended, or the duration is over."""
             if stop.is_set():
                 self.end_reason = "stopped"
                 return False
@@ -198,12 +217,18 @@ class ControlProcess:
             if t_wall_end is not None and time.monotonic_ns() >= t_wall_end:
                 self.end_reason = "duration"
                 return False
-            if service:
-                return True
-            if state["t_end"] is None and st.phase in end_phases:
-                state["t_end"] = t_ns + 500_000_000
-            if state["t_end"] is not None and t_ns >= state["t_end"]:
-                self.end_reason = "task done"
+            return True
+
+        silence_ns = int(max(ARM_SILENCE_END_S, getattr(arm, "lost_after_s", 0.0)) * 1e9)
+
+        def silent(s) -> bool:
+            """A receive timeout without a new arm state: end as :func:`going_on` says, or when the stream is
+            lost (the newest state LOST and older than ARM_SILENCE_END_S)."""
+            if not going_on():
+                return False
+            age = time.monotonic_ns() - s.t_ns if s is not None and s.t_ns >= 0 else 0
+            if s is not None and s.status is Status.LOST and age > silence_ns:
+                self.end_reason = f"arm: the state stream is lost (no state for {age * 1e-9:.2f} s)"
                 return False
             return True
 
@@ -229,7 +254,12 @@ class ControlProcess:
                 if not after(s.t_ns):
                     done.set()
 
-            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, after_reply=after_reply)
+            def on_timeout(s):
+                if not silent(s):
+                    done.set()
+
+            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, on_timeout=on_timeout,
+                      after_reply=after_reply)
             if stop.is_set() and not self.end_reason:
                 self.end_reason = "stopped"
             extra = {"timeouts": loop.timeouts, "restarts": loop.restarts, "responder": "inline"}
@@ -241,7 +271,7 @@ class ControlProcess:
                 tick(s.t_ns)
                 return after(s.t_ns)
 
-            loop.run(paced, stop=stop)
+            loop.run(paced, stop=stop, on_timeout=silent)
             extra = {"timeouts": loop.timeouts, "restarts": loop.restarts, "responder": "thread"}
         else:
             loop = PeriodicLoop(arm.period_s)

@@ -414,10 +414,10 @@ class Supervisor:
     def _stop_processes(self) -> dict:
         """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
         self._loop_running = False
-        finals = {"control": self.control.stop(30.0) if self.control else {}}
+        finals = {"control": self.control.stop(30.0) if self.control else {}, "estimation": {}}
         if self.estimation is not None:
-            self.estimation_finals.append(self.estimation.stop(15.0))
-        finals["estimation"] = self.estimation_finals[-1] if self.estimation_finals else {}
+            finals["estimation"] = self.estimation.stop(15.0)
+            self.estimation_finals.append(finals["estimation"])
         if self.hardware is not None:
             try:
                 finals["hardware"] = self.hardware.stop(30.0)
@@ -521,9 +521,10 @@ class Supervisor:
             if ok:
                 self.life.to("inactive")
             return ok, text
-        self.runs.append(self._stop_processes())
+        if self.estimation is not None or self.hardware is not None:
+            self.runs.append(self._stop_processes())
         self.life.to("unconfigured")
-        return True, f"cleaned up after: {self.life.last_error}; configure to start again"
+        return True, f"recovered from: {self.life.last_error}; configure to start again"
 
     # --- the watch loop ---------------------------------------------------------------------------------------
     def watch(self) -> None:
@@ -704,7 +705,7 @@ def _run_service(sup: Supervisor) -> int:
         for command in steps:
             reply = json.loads(sup.server.submit(command).result())
             if not reply["accepted"]:
-                raise SupervisorError(f"start-up: {command}: {reply['reason']}")
+                raise SupervisorError(f"start-up: {reply['reason']}")
         print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
               f"(pbvic ctl status --connect {sup.endpoint} --robot {sup.dep.robot})", file=sys.stderr, flush=True)
         sup.notifier.ready(sup.status_line())

@@ -1,0 +1,309 @@
+"""`pbvic run` as systemd runs it, on the simulated cell (sim_backend/hardware.py), with a notify socket of
+the test's own: READY once the control loop runs, WATCHDOG only while its status is fresh (it stops while
+the control process is SIGSTOPped), STOPPING at the end; and a secured service (the shipped access control)
+driven through its lifecycle by the operator while the monitor's commands are denied.
+
+Real time on 2 shared cores: the bounds are systemd's (a gap between pings above WatchdogSec would restart
+the service), not the machine's speed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pbvic.cli import main  # noqa: E402
+from pbvic.runtime.bus import BusError, ZenohBus  # noqa: E402
+from pbvic.runtime.commands import NotAccepted, send_command  # noqa: E402
+from pbvic.runtime.messages import ControlStatus  # noqa: E402
+from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+# the shortened paper task (as tests/test_run.py): 3 cm above, a 3 cm press held 2 s
+SCENARIO = """name = "service_press"
+seed = 11
+[task]
+start_height_m = 0.03
+depth_m = 0.03
+cruise_speed_m_per_s = 0.01
+acceleration_m_per_s2 = 0.02
+hold_s = 2.0
+settle_s = 0.3
+"""
+WATCHDOG_S = 2.0  # WATCHDOG_USEC the test sets: a ping every 1 s, a status fresh for 0.5 s
+
+
+class NotifySocket:
+    """An AF_UNIX datagram socket as systemd's NOTIFY_SOCKET: every datagram's lines with its arrival time."""
+
+    def __init__(self):
+        self.dir = tempfile.mkdtemp(prefix="pbvic-notify-")  # short: sun_path holds 108 bytes
+        self.path = os.path.join(self.dir, "notify")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.2)
+        self.messages: list[tuple[float, list[str]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except socket.timeout:
+                continue
+            self.messages.append((time.monotonic(), data.decode().split("\n")))
+
+    def times(self, line: str, since: float = 0.0) -> list[float]:
+        return [t for t, lines in list(self.messages) if line in lines and t >= since]
+
+    def statuses(self, since: float = 0.0) -> list[str]:
+        return [ln[7:] for t, lines in list(self.messages) if t >= since for ln in lines if ln.startswith("STATUS=")]
+
+    def wait(self, line: str, timeout_s: float, since: float = 0.0) -> float | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            got = self.times(line, since)
+            if got:
+                return got[0]
+            time.sleep(0.05)
+        return None
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+        try:
+            os.unlink(self.path)
+            os.rmdir(self.dir)
+        except OSError:
+            pass
+
+
+def _deployment(tmp: Path, extra_zenoh: str = "", lifecycle: str = "") -> tuple[Path, str]:
+    (tmp / "scenario.toml").write_text(SCENARIO)
+    port = free_tcp_port()
+    text = (ROOT / "deploy/config/sim-realtime-features.toml").read_text()
+    for old, new in (('scenario = "../../pbvic/scenarios/paper.toml"', 'scenario = "scenario.toml"'),
+                     ('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]{extra_zenoh}')):
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp / "deployment.toml"
+    path.write_text(text + lifecycle)
+    return path, f"tcp/127.0.0.1:{port}"
+
+
+def _start(config: Path, out: Path, notify: NotifySocket, duration: float | None = None) -> subprocess.Popen:
+    env = {**os.environ, "MUJOCO_GL": "egl", "NOTIFY_SOCKET": notify.path,
+           "WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
+    env.pop("WATCHDOG_PID", None)
+    args = [sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--out", str(out)]
+    if duration is not None:
+        args += ["--duration", str(duration)]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+
+
+def _control_pid(config: Path) -> int:
+    pids = subprocess.run(["pgrep", "-f", f"pbvic.runtime.control_process --config {config}"],
+                          capture_output=True, text=True).stdout.split()
+    assert len(pids) == 1, pids
+    return int(pids[0])
+
+
+def _stop(p: subprocess.Popen, timeout_s: float = 90.0) -> tuple[int, str]:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    try:
+        _, err = p.communicate(timeout=timeout_s)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return p.returncode, err
+
+
+def test_a_run_notifies_ready_watchdog_while_the_loop_runs_and_stopping(tmp_path, record_property):
+    config, _ = _deployment(tmp_path)
+    notify = NotifySocket()
+    p = _start(config, tmp_path / "out", notify, duration=90.0)
+    try:
+        t_ready = notify.wait("READY=1", 180.0)
+        assert t_ready is not None, p.stderr.read() if p.poll() is not None else "no READY"
+        assert not notify.times("WATCHDOG=1", 0.0) or notify.times("WATCHDOG=1")[0] >= t_ready
+        assert any(s.startswith("active") for s in notify.statuses())
+        time.sleep(4.0)
+        pings = notify.times("WATCHDOG=1", t_ready)
+        gaps = [b - a for a, b in zip(pings, pings[1:])]
+        assert len(pings) >= 3 and max(gaps) < WATCHDOG_S, pings  # systemd would not have fired
+        # the control loop stalls: no status, no ping
+        pid = _control_pid(config)
+        os.kill(pid, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        time.sleep(4.0)
+        t_cont = time.monotonic()
+        os.kill(pid, signal.SIGCONT)
+        during = [t for t in notify.times("WATCHDOG=1", t_stop) if t < t_cont]
+        assert all(t < t_stop + 0.7 for t in during), [round(t - t_stop, 2) for t in during]
+        stalled = [s for t, lines in notify.messages if t_stop < t < t_cont for s in lines if "stalled" in s]
+        assert stalled, notify.statuses(t_stop)
+        resumed = notify.wait("WATCHDOG=1", 10.0, since=t_cont)  # the loop runs again: so do the pings
+        assert resumed is not None and resumed - t_cont < WATCHDOG_S, resumed
+        record_property("watchdog_resumed_after_s", round(resumed - t_cont, 2))
+        print(f"\nwatchdog: {len(pings)} pings in 4 s before (max gap {max(gaps):.2f} s), "
+              f"{len(during)} in the 4 s stall (the last {max(during, default=t_stop) - t_stop:.2f} s after "
+              f"SIGSTOP), {stalled[0]!r}; resumed after {resumed - t_cont:.2f} s")
+    finally:
+        t_term = time.monotonic()
+        rc, err = _stop(p)
+        notify.close()
+    assert notify.times("STOPPING=1", t_term), notify.messages[-5:]
+    assert Path(tmp_path / "out" / "summary.json").is_file(), err[-2000:]
+
+
+USERS = "operator:op-secret-1\nmonitor:mon-secret-2\n"
+
+
+@pytest.fixture
+def secured_service(tmp_path):
+    (tmp_path / "users.txt").write_text(USERS)
+    (tmp_path / "op.pw").write_text("op-secret-1\n")
+    (tmp_path / "mon.pw").write_text("mon-secret-2\n")
+    (tmp_path / "bad.pw").write_text("op-secret-2\n")
+    acl = ROOT / "deploy/zenoh/access-control.json5"
+    config, endpoint = _deployment(tmp_path, f'\nacl_file = "{acl}"\nusers_file = "users.txt"',
+                                   '\n[lifecycle]\nmode = "service"\nstart = "inactive"\n')
+    notify = NotifySocket()
+    p = _start(config, tmp_path / "out", notify)
+    yield p, notify, config, endpoint, tmp_path
+    _stop(p)
+    notify.close()
+
+
+def _ctl(capsys, endpoint, tmp, command, who="operator", pw=None):
+    argv = ["ctl", command, "--connect", endpoint, "--robot", "sim"]
+    if who is not None:
+        argv += ["--user", who, "--password-file", str(tmp / (pw or {"operator": "op.pw", "monitor": "mon.pw"}[who]))]
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _statuses(bus, seconds: float) -> list:
+    q = bus.queue("control/status", 1024)
+    time.sleep(seconds)
+    return [d.value for d in (ControlStatus.decode(pl) for _, pl in q.drain()) if d.ok]
+
+
+def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
+    p, notify, config, endpoint, tmp = secured_service
+    t_ready = notify.wait("READY=1", 240.0)
+    assert t_ready is not None, p.stderr.read() if p.poll() is not None else "no READY"
+    assert notify.statuses()[-1].startswith("inactive"), notify.statuses()
+    operator = ZenohBus("sim", connect=[endpoint], mode="client", user="operator", password="op-secret-1")
+    monitor = ZenohBus("sim", connect=[endpoint], mode="client", user="monitor", password="mon-secret-2")
+    try:
+        def state():
+            return send_command(operator, "status")["state"]
+
+        # inactive: the arm held, the task waiting
+        held = _statuses(monitor, 0.5)  # the monitor subscribes
+        assert held and all(s.hold_reason == "deactivated" and s.phase in ("init", "wait") for s in held), held[-1:]
+        # the monitor reads the status but its commands are denied: no effect, and ctl says so
+        rc, out, _ = _ctl(capsys, endpoint, tmp, "status", "monitor")
+        assert rc == 0 and out.startswith("sim: inactive")
+        for command in ("stop", "start_task", "activate"):
+            rc, _, err = _ctl(capsys, endpoint, tmp, command, "monitor")
+            assert rc == 1 and "no answer: denied by access control or no such robot" in err, err
+        assert state() == "inactive"
+        # no session without the right password
+        for who, pw in (("operator", "bad.pw"), (None, None)):
+            rc, _, err = _ctl(capsys, endpoint, tmp, "status", who, pw)
+            assert rc == 1 and endpoint in err, err
+        with pytest.raises(BusError):
+            ZenohBus("sim", connect=[endpoint], mode="client", user="operator", password="op-secret-2").close()
+        # refused and unknown commands change nothing
+        for command, why in (("configure", "already configured"), ("start_task", "activate first"),
+                             ("deactivate", "already inactive"), ("recover", "no error"),
+                             ("frobnicate", "unknown command")):
+            rc, _, err = _ctl(capsys, endpoint, tmp, command)
+            assert rc == 1 and "was not accepted" in err and why in err, err
+            assert state() == "inactive"
+        # the operator's commands work
+        rc, out, err = _ctl(capsys, endpoint, tmp, "tare")
+        assert rc == 0 and "taring" in out, err
+        rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
+        assert rc == 0 and "(state: active)" in out, err
+        assert all(s.hold_reason == "" for s in _statuses(monitor, 0.3)[2:])
+        rc, out, err = _ctl(capsys, endpoint, tmp, "start_task")
+        assert rc == 0 and "task started" in out, err
+        deadline = time.monotonic() + 30.0
+        moving = []
+        while not moving and time.monotonic() < deadline:
+            moving = [s for s in _statuses(monitor, 0.3) if s.phase in ("goto", "approach")]
+        assert moving, "the task did not start"
+        rc, _, err = _ctl(capsys, endpoint, tmp, "start_task")
+        assert rc == 1 and "a task is under way" in err, err
+        # deactivate: held where it is, the task paused (the desired pose does not move)
+        rc, out, err = _ctl(capsys, endpoint, tmp, "deactivate")
+        assert rc == 0 and "(state: inactive)" in out, err
+        paused = _statuses(monitor, 1.0)[3:]
+        assert paused and all(s.hold_reason == "deactivated" for s in paused)
+        assert max(abs(a - b) for s in paused for a, b in zip(s.p_d, paused[0].p_d)) == 0.0
+        assert len({s.phase for s in paused}) == 1
+        rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
+        assert rc == 0, err
+        # stop: the processes end, the service stays up and answers
+        rc, out, err = _ctl(capsys, endpoint, tmp, "stop")
+        assert rc == 0 and "(state: unconfigured)" in out, err
+        st = send_command(operator, "status")["status"]
+        assert st["state"] == "unconfigured" and not any(st["processes"].values()), st
+        with pytest.raises(NotAccepted, match="nothing runs"):
+            send_command(operator, "stop")
+        assert not notify.times("STOPPING=1")  # a stop command is not the service's shutdown
+        t_unconf = time.monotonic()
+        assert notify.wait("WATCHDOG=1", WATCHDOG_S, since=t_unconf)  # no loop to watch: the supervisor's own
+        # configure again, then the arm's stream is lost (the simulated controller killed): error, its reason
+        rc, out, err = _ctl(capsys, endpoint, tmp, "configure")
+        assert rc == 0 and "(state: inactive)" in out, err
+        hw = subprocess.run(["pgrep", "-P", str(p.pid), "-f", "sim_backend.hardware"], capture_output=True,
+                            text=True).stdout.split()
+        assert len(hw) == 1, hw
+        os.kill(int(hw[0]), signal.SIGKILL)
+        deadline = time.monotonic() + 30.0
+        while state() != "error" and time.monotonic() < deadline:
+            time.sleep(0.2)
+        st = send_command(operator, "status")["status"]
+        assert st["state"] == "error" and st["reason"].startswith("control process ended: arm"), st
+        assert notify.statuses()[-1].startswith("error: control process ended: arm"), notify.statuses()[-3:]
+        rc, _, err = _ctl(capsys, endpoint, tmp, "activate")
+        assert rc == 1 and "recover first" in err, err
+        rc, out, err = _ctl(capsys, endpoint, tmp, "recover")
+        assert rc == 0 and "(state: unconfigured)" in out, err
+    finally:
+        operator.close()
+        monitor.close()
+    t_term = time.monotonic()
+    rc, err = _stop(p)
+    assert rc == 0, err[-3000:]
+    assert notify.times("STOPPING=1", t_term)
+    summary = json.loads((tmp / "out" / "summary.json").read_text())
+    states = [h["state"] for h in summary["lifecycle"]["history"]]
+    assert states == ["unconfigured", "inactive", "active", "inactive", "active", "unconfigured", "inactive", "error",
+                      "unconfigured"], states
+    first, lost = summary["runs"]
+    assert first["control"]["end_reason"] == "stopped"
+    assert first["hardware"]["c4g"]["exit_reason"] == "exit"  # open mode left cleanly
+    assert lost["control"]["end_reason"].startswith("arm"), lost["control"]
