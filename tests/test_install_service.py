@@ -46,7 +46,7 @@ def test_the_shipped_unit_is_a_notify_service_with_a_watchdog_real_time_limits_a
     u = _unit(UNIT)
     one = {k: v[-1] for k, v in u.items()}
     assert one["Type"] == "notify" and one["NotifyAccess"] == "main" and one["WatchdogSec"] == "2s"
-    assert one["Restart"] == "on-failure" and one["KillMode"] == "mixed"
+    assert one["Restart"] == "on-failure" and one["RestartPreventExitStatus"] == "2" and one["KillMode"] == "mixed"
     assert one["ExecStart"] == "/usr/local/bin/pbvic run --config /etc/pbvic/robot.toml --out /var/lib/pbvic"
     assert one["User"] == "pbvic" and one["NoNewPrivileges"] == "yes"
     assert set(one["AmbientCapabilities"].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK", "CAP_NET_BIND_SERVICE"}

@@ -275,7 +275,7 @@ class Supervisor:
 
     def _open_bus(self) -> None:
         from pbvic.runtime.bus import ZenohBus
-        from pbvic.runtime.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port
+        from pbvic.runtime.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port, is_loopback
 
         z = self.dep.zenoh
         listen = []
@@ -295,9 +295,15 @@ class Supervisor:
         if password is not None:
             kw["user"], kw["password"] = z.user, password
         self._child_env = env
+        # the children connect over loopback (the ACL's stack identity is for this host's lo only): to a
+        # loopback or wildcard listener, else to one added for them
+        local = [_local(e) for e in listen if is_loopback(_local(e))]
+        if listen and not local:
+            local = [f"tcp/127.0.0.1:{free_tcp_port()}"]
+            listen.append(local[0])
         self.bus = ZenohBus(self.dep.robot, listen=listen, connect=z.connect, mode="router",
                             allow_remote=z.allow_remote, **kw)
-        self.endpoint = _local(listen[0]) if listen else z.connect[0]
+        self.endpoint = local[0] if local else z.connect[0]
 
     def _write_identity(self, users: dict) -> tuple[Path, Path]:
         """The private dictionary (the users and ``pbvic`` with a new password) and that password's file."""
@@ -458,6 +464,8 @@ class Supervisor:
     def execute(self, command: str, args: dict) -> tuple[bool, str]:
         """Run a lifecycle command: ``(accepted, result or reason)``; a refusal changes nothing."""
         with self.lock:
+            if self.stop_event.is_set():
+                return False, "pbvic run is shutting down"
             refusal = self.life.check(command)
             if refusal:
                 return False, refusal
@@ -615,10 +623,10 @@ class Supervisor:
         """Stop the processes (a command in progress is cancelled or waited for) and close the session; the
         final reports."""
         self.stop_event.set()
+        if self.server is not None:  # no new command; one in progress ends (a configure is cancelled)
+            self.server.close()
         with self.lock:
             finals = self._stop_processes()
-        if self.server is not None:
-            self.server.close()
         if self.bus is not None:
             self.bus.close()
         self._remove_identity()
@@ -703,7 +711,9 @@ def _run_service(sup: Supervisor) -> int:
         sup.open()
         steps = {"unconfigured": (), "inactive": ("configure",), "active": ("configure", "activate")}[start]
         for command in steps:
-            reply = json.loads(sup.server.submit(command).result())
+            fut = sup.server.submit(command)
+            sup.notifier.status(sup.status_line())
+            reply = json.loads(fut.result())
             if not reply["accepted"]:
                 raise SupervisorError(f"start-up: {reply['reason']}")
         print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
