@@ -53,6 +53,8 @@ def test_an_error_keeps_its_reason_until_left():
     assert snap["reason"] == "" and snap["last_error"] == "arm: the controller ended the session"
     assert snap["transitions"] == 3 and [h[1] for h in life.history] == ["unconfigured", "inactive", "error",
                                                                         "unconfigured"]
+    life.failed("configure failed: netft did not answer")  # no transition, the reason kept
+    assert life.state == "unconfigured" and life.snapshot()["last_error"] == "configure failed: netft did not answer"
     with pytest.raises(ValueError, match="lifecycle state"):
         life.to("running")
 

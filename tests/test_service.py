@@ -173,6 +173,26 @@ def test_a_run_notifies_ready_watchdog_while_the_loop_runs_and_stopping(tmp_path
     assert Path(tmp_path / "out" / "summary.json").is_file(), err[-2000:]
 
 
+def test_a_run_answers_commands_and_ends_on_stop(tmp_path, capsys):
+    """`mode = "run"` (the shipped sim configs, no access control): the commands work too; stop ends the run."""
+    config, endpoint = _deployment(tmp_path)
+    notify = NotifySocket()
+    p = _start(config, tmp_path / "out", notify, duration=90.0)
+    try:
+        assert notify.wait("READY=1", 180.0) is not None
+        argv = ["--connect", endpoint, "--robot", "sim"]
+        assert main(["ctl", "status", *argv]) == 0 and capsys.readouterr().out.startswith("sim: active")
+        assert main(["ctl", "configure", *argv]) == 1 and "already configured" in capsys.readouterr().err
+        assert main(["ctl", "stop", *argv]) == 0 and "(state: unconfigured)" in capsys.readouterr().out
+        _, err = p.communicate(timeout=60)
+    finally:
+        _stop(p)
+        notify.close()
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["processes"]["control"]["end_reason"] == "stopped", err[-2000:]
+    assert summary["processes"]["hardware"]["c4g"]["exit_reason"] == "exit"
+
+
 USERS = "operator:op-secret-1\nmonitor:mon-secret-2\n"
 
 

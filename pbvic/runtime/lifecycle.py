@@ -15,7 +15,9 @@ processes).
 * ``active``: the controller's commands go to the arm; with no task it keeps the pose it holds, and
   ``start_task`` starts the planner's task. ``deactivate`` pauses it where it is (a hold integrates
   nothing, so ``activate`` resumes it without a jump).
-* ``error``: something failed (the reason says what); the arm holds if the control loop still runs.
+* ``error``: something failed while running (the reason says what); the arm holds if the control loop
+  still runs. A ``configure`` that fails stops what it started and leaves the state ``unconfigured`` (its
+  reason is the reply and ``last_error``).
 
 ``status`` is answered in every state. A command that does not apply in the current state, an unknown
 command, and a command the processes refuse (``activate`` on a stale stream, ``start_task`` without an
@@ -103,6 +105,11 @@ class Lifecycle:
                 self.last_error = reason
             self.transitions += 1
             self.history.append((time.time(), state, self.reason))
+
+    def failed(self, reason: str) -> None:
+        """A command failed without changing the state (e.g. a configure whose processes did not start)."""
+        with self._lock:
+            self.last_error = reason
 
     def snapshot(self) -> dict:
         with self._lock:

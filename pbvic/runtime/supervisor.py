@@ -23,7 +23,8 @@ into ``--out``, and returns non-zero if a task failed. Each child's stderr goes 
 * ``stop``: the processes are stopped as on SIGTERM (the arm held, open mode left): ``unconfigured``.
 * ``error``: the control process ended on its own (an arm fault, a device, a crash: the others are stopped)
   or the controller latched a fault (the loop still runs, holding). ``recover`` clears a latched fault
-  (``inactive``) or, when the loop had ended, cleans up (``unconfigured``).
+  (``inactive``) or, when the loop had ended, cleans up (``unconfigured``). A ``configure`` that fails
+  stops what it started: still ``unconfigured``, the reason in its reply and ``last_error``.
 
 The commands come over Zenoh (pbvic/runtime/commands.py, ``pbvic ctl``), one at a time in a lifecycle
 thread, while the main thread keeps watching. ``[lifecycle] mode = "run"`` (the default) configures,
@@ -484,10 +485,10 @@ class Supervisor:
         self.dep = dep
         try:
             self._start_processes()
-        except SupervisorError as exc:
+        except SupervisorError as exc:  # what started is stopped again: still unconfigured
             self._stop_processes()
             reason = f"configure failed: {str(exc).splitlines()[0]}"
-            self.life.to("error", reason)
+            self.life.failed(reason)
             self.errors.append(str(exc))
             return False, reason
         self.life.to("inactive" if self.service else "active")
