@@ -20,6 +20,10 @@ the contact), so the safety supervisor keeps watching the force. It never raises
 Run-time gain changes (:meth:`Controller.set_impedance`) are ramped (bumpless); after a safety stop
 :meth:`Controller.restart_at` starts the task over from the held pose.
 
+Operator hold: while ``hold_request`` names a reason (the service's ``deactivated``), every tick measures
+as usual (wrench, contact, the estimator's control stream, a tare) and holds the last command, integrating
+nothing, so the task pauses where it is and resumes without a jump when the request is cleared.
+
 Time: ``t`` [s] stamps the status and times the contact detector; all integrators (impedance, CLIK, planner
 clock) advance by the fixed ``dt`` per integrated tick, so a hold pauses the task instead of making the
 desired pose jump when the data come back.
@@ -53,6 +57,7 @@ HOLD_REASONS = (
     "estimate_invalid",  # object estimate with wrong shape or non-finite values
     "state_nonfinite",  # latched fault: the controller's own state went non-finite (status.fault says where)
     "estimate_stale",  # the newest object estimate (its exposure stamp t_ns) is older than estimate_max_age
+    "deactivated",  # hold_request: the service's lifecycle holds the arm (inactive)
 )
 
 _OK = Status.OK
@@ -198,6 +203,8 @@ class Controller:
         self._est_max_age = float(cfg.estimate_max_age)
         self._q_meas = np.zeros(self.n)
         self._zero3 = (0.0, 0.0, 0.0)
+        #: a hold reason (of HOLD_REASONS) set from outside the tick: measure, hold, integrate nothing
+        self.hold_request = ""
 
     # --- operator actions (outside the tick) ------------------------------------------------------------------
     def tare(self, samples: int = 1) -> None:
@@ -337,6 +344,8 @@ class Controller:
             st.initialised = True
         self._measure(t, q, ql, fl, tl)
         wp = self.wrench
+        if self.hold_request:  # measured, nothing integrated: the task pauses
+            return self._hold(self.hold_request)
         if stale:  # measured (the estimator still gets the control stream), nothing integrated
             return self._hold("estimate_stale")
         pl = self.planner
