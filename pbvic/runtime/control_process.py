@@ -193,10 +193,13 @@ class ControlProcess:
                 on_window(stats.take_window())
             if requests:
                 self.serve_request(requests.popleft(), state)
-            if st.fault and not state["fault_reported"]:
+            sup = control.supervisor
+            trip = sup.status.trip if sup is not None and sup.status.tripped else None
+            fault = st.fault or (f"safety trip: {trip.detail} ({trip.action})" if trip is not None else "")
+            if fault and not state["fault_reported"]:  # the lifecycle goes to error with the reason
                 state["fault_reported"] = True
-                emit("fault", reason=st.fault)
-            elif not st.fault:
+                emit("fault", reason=fault)
+            elif not fault:
                 state["fault_reported"] = False
             if not going_on():
                 return False
@@ -329,6 +332,12 @@ class ControlProcess:
         stale = self._stale_inputs()
         if stale:
             return False, f"a stream is stale: {stale}"
+        ok, reason = self.control.ready_to_activate()  # the safety supervisor's start check
+        if not ok:
+            return False, f"the safety supervisor refuses: {reason}"
+        sup = self.control.supervisor
+        if sup is not None and sup.status.tripped:
+            return False, f"the safety supervisor has tripped ({sup.status.trip.detail}): recover first"
         c.hold_request = ""
         return True, "commanding the arm"
 
@@ -370,12 +379,23 @@ class ControlProcess:
 
     def _req_recover(self, req: dict, state: dict):
         c = self.control.controller
-        if not c.status.fault:
-            return False, "the controller has no latched fault"
-        fault = c.status.fault
-        c.clear_fault()
+        sup = self.control.supervisor
+        tripped = sup is not None and sup.status.tripped
+        if not c.status.fault and not tripped:
+            return False, "neither a controller fault nor a safety trip to recover from"
+        done = []
+        if tripped:
+            detail = sup.status.trip.detail
+            ok, reason = self.control.recover()  # refused while the cause persists (force, a stale stream)
+            if not ok:
+                return False, f"the safety trip ({detail}) persists: {reason}"
+            done.append(f"the safety trip ({detail})")
+        if c.status.fault:
+            done.append(f"the controller fault ({c.status.fault})")
+            c.clear_fault()
         c.hold_request = "deactivated"
-        return True, f"cleared the controller fault ({fault}); holding (inactive)"
+        state["fault_reported"] = False
+        return True, f"cleared {' and '.join(done)}; holding (inactive)"
 
     def _publish_status(self, pub, t_ns: int, state: dict) -> None:
         st = self.control.controller.status
