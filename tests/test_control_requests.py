@@ -85,7 +85,8 @@ class _Proc:
         self.capsys = capsys
         self.p = ControlProcess.__new__(ControlProcess)
         ctl = _controller()
-        self.p.control = SimpleNamespace(controller=ctl, last_joint=None, last_wrench=None)
+        self.p.control = SimpleNamespace(controller=ctl, last_joint=None, last_wrench=None, supervisor=None,
+                                         ready_to_activate=lambda: (True, ""))  # a ControlTask without a supervisor
         self.p.arm = SimpleNamespace(period_s=0.002)
         self.p.stack = SimpleNamespace(control=SimpleNamespace(estimate_max_age_s=0.5))
         self.p.gate = StartGate(ctl, 0.3)

@@ -382,7 +382,7 @@ class ControlProcess:
         sup = self.control.supervisor
         tripped = sup is not None and sup.status.tripped
         if not c.status.fault and not tripped:
-            return False, "neither a controller fault nor a safety trip to recover from"
+            return False, "no latched fault (of the controller) and no safety trip to recover from"
         done = []
         if tripped:
             detail = sup.status.trip.detail
