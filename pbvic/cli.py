@@ -191,6 +191,14 @@ def _cmd_install_service(args) -> int:
     return 0
 
 
+def _cmd_estimate(args) -> int:
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from pbvic.runtime.estimation_process import main as estimation_main
+
+    return estimation_main(["--config", args.config, "--standalone"] + [x for e in args.connect for x in ("--connect", e)])
+
+
 def _cmd_run(args) -> int:
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # a simulation deployment renders offscreen
@@ -285,6 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--prefix", default=None, metavar="DIR",
                      help="install under DIR instead of / (paths inside point into DIR; no user, no systemctl)")
     ins.set_defaults(func=_cmd_install_service)
+
+    es = sub.add_parser("estimate", help="run a deployment's estimation process here, joining its pbvic run on "
+                                         "another host ([processes] estimation = \"remote\")")
+    es.add_argument("--config", required=True, metavar="FILE.toml", help="the deployment config")
+    es.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                    help="the robot PC's Zenoh endpoint, e.g. tcp/robot-pc:7447 (repeatable)")
+    es.set_defaults(func=_cmd_estimate)
 
     rp = sub.add_parser("replay", help="feed a recording's inputs through the controller and estimator again; "
                                        "report the largest difference from the recorded outputs")

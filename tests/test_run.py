@@ -236,3 +236,27 @@ def test_a_lost_arm_stream_ends_the_run_with_the_reason(tmp_path):
     s = _summary(out)
     assert "stream is lost" in s["processes"]["control"]["end_reason"] and s["errors"]
     print(f"\narm stream lost: the run ended {took:.1f} s after the controller died")
+
+
+def test_the_estimator_on_another_host_joins_by_its_endpoint(tmp_path):
+    """[processes] estimation = "remote": pbvic run starts no estimator; `pbvic estimate` started apart (as on
+    another host) joins the run's router only by its explicit TCP endpoint, and the press completes."""
+    config, endpoint = _deployment(tmp_path)
+    config.write_text(config.read_text() + '\n[processes]\nestimation = "remote"\n')
+    out = tmp_path / "out"
+    p = _run(config, out, duration=40.0)
+    est = None
+    try:
+        # the run waits for its first control status, then the remote estimator may come at any time
+        _statuses(endpoint, lambda st: st.phase == "wait", 120.0)
+        assert "estimation" not in _pids(out)
+        est = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "estimate", "--config", str(config), "--connect",
+                                endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        stdout, stderr = p.communicate(timeout=240)
+    finally:
+        for proc in (p, est):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+    assert p.returncode == 0, stderr[-3000:]
+    (e,) = _summary(out)["experiments"]
+    assert e["stable"] and abs(e["steady_state"]["force_error_N"]) <= 1.0, e

@@ -37,6 +37,7 @@ from .stack import StackConfig, stack_problems
 __all__ = ["ToolConfig", "CameraCalibrationConfig", "ObjectModelConfig", "C4GArmConfig", "RSIArmConfig",
            "SimArmConfig", "NetFTConfig", "CanFTConfig", "SimFTConfig", "OpenCVCameraConfig", "ZenohCameraConfig",
            "SimCameraConfig", "DevicesConfig", "ZenohConfig", "RealtimeConfig", "SimulationConfig", "LifecycleConfig",
+           "ProcessesConfig",
            "Deployment",
            "parse_deployment", "load_deployment", "read_password"]
 
@@ -325,6 +326,15 @@ class LifecycleConfig(_Strict):
 _ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
+class ProcessesConfig(_Strict):
+    """Where the processes run. ``estimation = "remote"``: ``pbvic run`` does not start the estimation process;
+    it runs on another host (``pbvic estimate --config FILE --connect tcp/<this host>:7447``), joining the
+    deployment's Zenoh router by its explicit endpoint (``[zenoh] listen`` must then be reachable from there,
+    and in a secured deployment the ACL must give its identity what the stack's own processes may do)."""
+
+    estimation: Literal["local", "remote"] = "local"
+
+
 class Deployment(StackConfig):
     robot: str = "robot"
     model: str | None = None  # MJCF or URDF of the arm (relative to this file); None: the shipped arm6.xml
@@ -336,6 +346,7 @@ class Deployment(StackConfig):
     realtime: RealtimeConfig = RealtimeConfig()
     simulation: SimulationConfig | None = None
     lifecycle: LifecycleConfig = LifecycleConfig()
+    processes: ProcessesConfig = ProcessesConfig()
 
     @field_validator("robot")
     @classmethod

@@ -163,10 +163,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.estimation_process")
     ap.add_argument("--config", required=True)
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
+    ap.add_argument("--standalone", action="store_true",
+                    help="not a child of pbvic run (pbvic estimate on another host): stop on SIGINT/SIGTERM only")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="estimation: %(message)s")
-    commands = CommandReader()
-    stop = commands.stop
+    stop = threading.Event() if a.standalone else CommandReader().stop
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     from pbvic.runtime.bus import ZenohBus

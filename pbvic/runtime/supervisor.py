@@ -368,18 +368,22 @@ class Supervisor:
         overrides = {}
         if self.dep.simulation is not None:
             overrides = self._start_simulation(bound)
-        self._start_estimation()
+        if self.dep.processes.estimation == "local":  # else it runs on another host and joins the router
+            self._start_estimation()
         t_go = time.monotonic_ns()
         self.control.send(cmd="go", overrides=overrides)
         self.control.wait_event("ready", 60.0, self.stop_event)
-        self.estimation.wait_event("ready", 120.0, self.stop_event)
+        if self.estimation is not None:
+            self.estimation.wait_event("ready", 120.0, self.stop_event)
         self._wait_first_status(t_go)
         self._loop_running = True
         self._write_pids()
 
     def _write_pids(self) -> None:
         """``<out>/processes.json``: the processes of the run (for an operator, a service manager, tests)."""
-        pids = {"supervisor": os.getpid(), "control": self.control.proc.pid, "estimation": self.estimation.proc.pid}
+        pids = {"supervisor": os.getpid(), "control": self.control.proc.pid}
+        if self.estimation is not None:
+            pids["estimation"] = self.estimation.proc.pid
         if self.hardware is not None:
             pids["hardware"] = self.hardware.proc.pid
         (self.out / "processes.json").write_text(json.dumps(pids))
