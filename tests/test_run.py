@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -24,7 +25,7 @@ from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.report import summarise  # noqa: E402
 from pbvic.runtime.bus import ZenohBus  # noqa: E402
 from pbvic.runtime.lockstep import run_experiment  # noqa: E402
-from pbvic.runtime.messages import ControlStatus  # noqa: E402
+from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample  # noqa: E402
 from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,6 +93,21 @@ def _statuses(endpoint: str, until, timeout_s: float):
     return seen
 
 
+def _raw_streams(endpoint: str, seconds: float) -> dict:
+    """The raw streams a monitor or a recording reads, decoded, over ``seconds``: {key: [message]}."""
+    codecs = {"arm/state": ArmState, "ft/wrench": WrenchSample, "arm/command": JointCommand}
+    got = {k: [] for k in codecs}
+    with ZenohBus("sim", connect=[endpoint], mode="client", connect_timeout_s=10.0) as bus:
+        qs = {k: bus.queue(k, 4096) for k in codecs}
+        time.sleep(seconds)
+        for k, q in qs.items():
+            for _, payload in q.drain():
+                d = codecs[k].decode(payload)
+                assert d.ok, (k, d.reason)
+                got[k].append(d.value)
+    return got
+
+
 def test_pbvic_run_presses_over_the_wire(tmp_path, record_property):
     config, _ = _deployment(tmp_path)
     out = tmp_path / "out"
@@ -130,6 +146,11 @@ def test_sigterm_stops_the_run_cleanly(tmp_path):
     try:
         seen = _statuses(endpoint, lambda st: st.phase in ("goto", "approach"), 120.0)
         assert seen and seen[-1].phase in ("goto", "approach"), [s.phase for s in seen[-3:]]
+        raw = _raw_streams(endpoint, 2.0)
+        for k, msgs in raw.items():  # 50 Hz each
+            assert 60 <= len(msgs) <= 110, (k, len(msgs))
+        assert all(m.q.shape == (6,) for m in raw["arm/state"] + raw["arm/command"])
+        assert all(np.all(np.isfinite(m.force)) for m in raw["ft/wrench"])
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         _, stderr = p.communicate(timeout=60)

@@ -47,7 +47,7 @@ from pbvic.runtime.builder import build_control_task
 from pbvic.runtime.bus import Bus
 from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import ControlLink
-from pbvic.runtime.messages import ControlStatus
+from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample
 from pbvic.runtime.process_io import (CommandReader, emit, scenario_of, shape_of, stack_of, timing_message,
                                       tool_of, zenoh_credentials)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
@@ -138,6 +138,10 @@ class ControlProcess:
         status_pub = self.bus.publisher("control/status")
         timing_pub = self.bus.publisher("timing/control")
         every_status = Every(0.02)
+        # the raw streams for monitors and recordings, 50 Hz each, a quarter period apart from the status and
+        # from each other so that no cycle carries more than one publication
+        raw_pubs = (self.bus.publisher("arm/state"), self.bus.publisher("ft/wrench"), self.bus.publisher("arm/command"))
+        raw_phase = {"k": 0, "seq": [0, 0, 0]}
         end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
         rows = self.rows
         add_row, add_input, add_cmd, taken = rows.append, self.inputs.append, self.commands.append, self.estimates_taken
@@ -189,6 +193,11 @@ class ControlProcess:
             """What may wait until the reply is out: telemetry, timing, the end of the run."""
             if every_status.due(t_ns):
                 self._publish_status(status_pub, t_ns, state)
+            else:
+                raw_phase["k"] += 1
+                i = raw_phase["k"] % 20
+                if i in (5, 10, 15):
+                    self._publish_raw(raw_pubs, i // 5 - 1, raw_phase["seq"])
             if every_window.due(t_ns):
                 on_window(stats.take_window())
             if requests:
@@ -396,6 +405,24 @@ class ControlProcess:
         c.hold_request = "deactivated"
         state["fault_reported"] = False
         return True, f"cleared {' and '.join(done)}; holding (inactive)"
+
+    def _publish_raw(self, pubs, which: int, seqs: list) -> None:
+        """One of the raw streams: the arm's state (0), the F/T sample (1), the joint command (2)."""
+        c = self.control
+        seqs[which] += 1
+        try:
+            if which == 0 and c.last_joint is not None:
+                js = c.last_joint
+                msg = ArmState(max(js.t_ns, 0), max(js.seq, 0), js.status, js.q, js.dq)
+            elif which == 1 and c.last_wrench is not None:
+                msg = WrenchSample.from_sample(c.last_wrench)
+            elif which == 2 and c.last_command is not None:
+                msg = JointCommand(max(c.last_joint.t_ns, 0), seqs[which], c.last_command)
+            else:
+                return
+            pubs[which].put(msg.encode())
+        except ValueError:  # a sample the codec refuses (non-finite while a stream is lost): skipped
+            pass
 
     def _publish_status(self, pub, t_ns: int, state: dict) -> None:
         st = self.control.controller.status

@@ -45,6 +45,7 @@ class ControlTask:
         self.last_joint = None
         self.last_wrench = None
         self.last_proposal = None  # the controller's command of the last tick (before the supervisor)
+        self.last_command = None  # what the last tick sent to the arm
         self.last_now_ns = -1  # the clock's time the supervisor judged the last tick by (replay needs it)
         self._n = arm.n_joints
         self._now_ns = arm.clock.now_ns
@@ -63,6 +64,7 @@ class ControlTask:
             q_cmd = sup.step(now, js, ws, q_cmd, c.status, getattr(est, "t_ns", None), self.estimator_verdict)
         if q_cmd is not None and not self.arm.write(JointCommand(js.t_ns, q_cmd)):
             self.commands_rejected += 1
+        self.last_command = q_cmd
         st = c.status
         if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
             self.history.append(js.t_ns, c.kin_meas.p_tip, st.h_e, st.in_contact)
