@@ -68,8 +68,13 @@ def _run(config: Path, out: Path, duration: float, **kw) -> subprocess.Popen:
                             text=True, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
 
 
-def _pids(out: Path) -> dict:
-    return json.loads((out / "processes.json").read_text())
+def _pids(out: Path, timeout_s: float = 30.0) -> dict:
+    """The run's processes.json; the supervisor writes it just after the loop's first status, so a test that
+    saw that status may have to wait a moment for it."""
+    path, deadline = out / "processes.json", time.monotonic() + timeout_s
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return json.loads(path.read_text())
 
 
 def _summary(out: Path) -> dict:

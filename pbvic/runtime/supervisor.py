@@ -386,7 +386,9 @@ class Supervisor:
             pids["estimation"] = self.estimation.proc.pid
         if self.hardware is not None:
             pids["hardware"] = self.hardware.proc.pid
-        (self.out / "processes.json").write_text(json.dumps(pids))
+        tmp = self.out / "processes.json.tmp"
+        tmp.write_text(json.dumps(pids))
+        tmp.replace(self.out / "processes.json")  # atomic: a reader never sees half a file
 
     def _wait_first_status(self, after_ns: int) -> None:
         """Until a status of this loop (stamped after ``after_ns``) arrived, whichever thread took it."""
