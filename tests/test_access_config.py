@@ -16,30 +16,12 @@ from pbvic.cli import main
 from pbvic.config.access import read_acl, read_users
 from pbvic.config.deployment import load_deployment
 
+from deployment_text import CELL_WITHOUT_ZENOH
+
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_ACL = (ROOT / "deploy/zenoh/access-control.json5").read_text()
 
-BASE = """robot = "cell"
-[camera]
-width = 640
-height = 480
-fx = 579.4
-fy = 579.4
-cx = 319.5
-cy = 239.5
-position_m = [0.86, -0.92, 1.07]
-rpy_deg = [-130.0, 0.0, 0.0]
-[devices.arm]
-kind = "c4g"
-host = "127.0.0.1"
-port = 0
-[devices.ft]
-kind = "netft"
-host = "127.0.0.1"
-[devices.camera]
-kind = "opencv"
-source = "video.mp4"
-"""
+BASE = CELL_WITHOUT_ZENOH
 ZENOH = '[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\nusers_file = "users.txt"\nacl_file = "acl.json5"\n'
 USERS = "operator:a-real-secret\nmonitor:another-one\n"
 

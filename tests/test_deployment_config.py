@@ -12,30 +12,12 @@ from pbvic.cli import main
 from pbvic.config import ConfigError
 from pbvic.config.deployment import load_deployment
 
+from deployment_text import CELL_WITHOUT_ZENOH
+
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "deploy" / "config").glob("*.toml"))
 
-BASE = """robot = "cell"
-[camera]
-width = 640
-height = 480
-fx = 579.4
-fy = 579.4
-cx = 319.5
-cy = 239.5
-position_m = [0.86, -0.92, 1.07]
-rpy_deg = [-130.0, 0.0, 0.0]
-[devices.arm]
-kind = "c4g"
-host = "127.0.0.1"
-port = 0
-[devices.ft]
-kind = "netft"
-host = "127.0.0.1"
-[devices.camera]
-kind = "opencv"
-source = "video.mp4"
-[zenoh]
+BASE = CELL_WITHOUT_ZENOH + """[zenoh]
 listen = ["tcp/127.0.0.1:0"]
 """
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -40,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.config import ConfigError
-from pbvic.config.deployment import Deployment, load_deployment
+from pbvic.config.deployment import Deployment
 from pbvic.control.planner import PHASES as PLANNER_PHASES
 from pbvic.interfaces import LifecycleState
 from pbvic.runtime.builder import build_control_task
@@ -48,8 +47,8 @@ from pbvic.runtime.bus import Bus
 from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import ControlLink
 from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample
-from pbvic.runtime.process_io import (CommandReader, emit, scenario_of, shape_of, stack_of, timing_message,
-                                      tool_of, zenoh_credentials)
+from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, shape_of, stack_of,
+                                      stop_on_signals, timing_message, tool_of)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
 from pbvic.runtime.tasks import StartGate
@@ -525,16 +524,10 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="control: %(message)s")
     commands = CommandReader()
     stop = commands.stop
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    from pbvic.runtime.bus import ZenohBus
-
+    stop_on_signals(stop)
     proc = None
     try:
-        dep = load_deployment(a.config)
-        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote,
-                       **zenoh_credentials(dep))
-        alive = bus.alive("control")
+        dep, bus, alive = open_child_bus(a.config, a.connect, "control")
         proc = ControlProcess(dep, bus, a.duration, service=a.service)
         emit("bound", **proc.bind())
         commands.go.wait()

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -25,14 +24,14 @@ import time
 import numpy as np
 
 from pbvic.config import ConfigError
-from pbvic.config.deployment import Deployment, load_deployment
+from pbvic.config.deployment import Deployment
 from pbvic.runtime.builder import build_estimation, history_for
 from pbvic.runtime.bus import Bus
 from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import EstimationLink
 from pbvic.runtime.messages import DecodeStats, Features
-from pbvic.runtime.process_io import (CommandReader, camera_of, emit, object_position_of, prior_R_of, scenario_of,
-                                      shape_of, stack_of, timing_message, tool_of, zenoh_credentials)
+from pbvic.runtime.process_io import (CommandReader, camera_of, emit, object_position_of, open_child_bus, prior_R_of,
+                                      scenario_of, shape_of, stack_of, stop_on_signals, timing_message, tool_of)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
 from pbvic.types import CameraFrame, Status
@@ -168,16 +167,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="estimation: %(message)s")
     stop = threading.Event() if a.standalone else CommandReader().stop
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    from pbvic.runtime.bus import ZenohBus
-
+    stop_on_signals(stop)
     proc = None
     try:
-        dep = load_deployment(a.config)
-        bus = ZenohBus(dep.robot, connect=a.connect, mode="client", allow_remote=dep.zenoh.allow_remote,
-                       **zenoh_credentials(dep))
-        alive = bus.alive("estimation")
+        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation")
         proc = EstimationProcess(dep, bus)
         proc.activate()
         emit("ready")

@@ -350,6 +350,20 @@ def _arr(n: int, desc: str) -> dict:
     return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n, "description": desc}
 
 
+def _joint_vectors(q, dq) -> tuple[np.ndarray, np.ndarray]:
+    """Validated read-only joint vectors: ``q`` of 1..MAX_JOINTS numbers, ``dq`` as many or empty (none)."""
+    try:
+        q = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {q!r}") from None
+    n = q.shape[0] if q.ndim == 1 else -1
+    if not 1 <= n <= MAX_JOINTS:
+        raise _Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
+    dq = np.zeros(0) if dq is None else dq
+    dq = _ro(_vec(dq, n, "dq")) if np.size(dq) else _ro(np.zeros(0))
+    return _ro(_vec(q, n, "q")), dq
+
+
 _ARM_HEAD = struct.Struct("<BBBBI")
 
 
@@ -366,17 +380,8 @@ class ArmState(_Message):
     dq: np.ndarray = field(default_factory=lambda: np.zeros(0))  # empty: not measured
 
     def _validated(self) -> "ArmState":
-        try:
-            q = np.asarray(self.q, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise _Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {self.q!r}") from None
-        n = q.shape[0] if q.ndim == 1 else -1
-        if not 1 <= n <= MAX_JOINTS:
-            raise _Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
-        dq = np.zeros(0) if self.dq is None else self.dq
-        dq = _ro(_vec(dq, n, "dq")) if np.size(dq) else _ro(np.zeros(0))
-        return ArmState(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
-                        _ro(_vec(q, n, "q")), dq)
+        q, dq = _joint_vectors(self.q, self.dq)
+        return ArmState(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status), q, dq)
 
     def _body(self) -> bytes:
         n = self.q.shape[0]
@@ -871,16 +876,8 @@ class JointCommand(_Message):
     dq: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) [rad/s]; empty: none sent
 
     def _validated(self) -> "JointCommand":
-        try:
-            q = np.asarray(self.q, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise _Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {self.q!r}") from None
-        n = q.shape[0] if q.ndim == 1 else -1
-        if not 1 <= n <= MAX_JOINTS:
-            raise _Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
-        dq = np.zeros(0) if self.dq is None else self.dq
-        dq = _ro(_vec(dq, n, "dq")) if np.size(dq) else _ro(np.zeros(0))
-        return JointCommand(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _ro(_vec(q, n, "q")), dq)
+        q, dq = _joint_vectors(self.q, self.dq)
+        return JointCommand(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), q, dq)
 
     def _body(self) -> bytes:
         n = self.q.shape[0]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import sys
 import threading
 import time
@@ -29,7 +30,7 @@ from pbvic.config.deployment import Deployment
 from pbvic.runtime.builder import ObjectShape, ToolSpec, object_shape
 from pbvic.runtime.messages import Timing
 
-__all__ = ["emit", "CommandReader", "timing_message", "stack_of", "scenario_of", "tool_of", "shape_of",
+__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "timing_message", "stack_of", "scenario_of", "tool_of", "shape_of",
            "prior_R_of", "camera_of", "zenoh_credentials"]
 
 _emit_lock = threading.Lock()
@@ -65,6 +66,24 @@ def zenoh_credentials(dep: Deployment, environ: dict | None = None) -> dict:
     except ValueError as exc:
         raise ConfigError(f"zenoh credentials: {exc}") from None
     return cred
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT set ``stop``: the process's loop ends at its next cycle and closes its devices."""
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+
+
+def open_child_bus(config: str, connect: list[str], name: str):
+    """A child process's deployment, its Zenoh client session to the run's router and its liveliness token
+    ``name`` (the supervisor watches it): ``(dep, bus, alive)``. ConfigError for a bad config."""
+    from pbvic.config.deployment import load_deployment
+    from pbvic.runtime.bus import ZenohBus
+
+    dep = load_deployment(config)
+    bus = ZenohBus(dep.robot, connect=connect, mode="client", allow_remote=dep.zenoh.allow_remote,
+                   **zenoh_credentials(dep))
+    return dep, bus, bus.alive(name)
 
 
 class CommandReader:
