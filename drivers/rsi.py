@@ -130,7 +130,7 @@ def parse_rob(data) -> RobPacket:
     ai = _attrs6(body, b"AIPos")
     asp = _attrs6(body, b"ASPos")
     im = _RE_IPOC.findall(body)
-    if len(im) != 1:
+    if len(im) != 1 or body.count(b"<IPOC") != 1:  # an empty or non-numeric second IPOC is a repeat too
         raise Malformed("IPOC missing or repeated")
     ipoc_b = im[0]
     ipoc = int(ipoc_b)
@@ -166,7 +166,7 @@ def parse_sen(data, partial: bool = False):
     tm = _RE_TYPE.search(m.group(1) or b"")
     body = m.group(2)
     im = _RE_IPOC.findall(body)
-    if len(im) != 1:
+    if len(im) != 1 or body.count(b"<IPOC") != 1:  # an empty or non-numeric second IPOC is a repeat too
         raise Malformed("IPOC missing or repeated")
     ak = _attrs6(body, b"AK", required=False, partial=partial)
     return (tm.group(1) if tm else None), ak, im[0]

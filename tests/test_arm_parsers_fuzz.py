@@ -6,7 +6,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 from drivers.c4g import MAX_ABS_VALUE, C4GArm, C4GFormats, decode_init
 from drivers.emulators.c4g_emulator import C4GEmulator
@@ -168,6 +168,7 @@ _num = st.one_of(
 @given(st.lists(_num, min_size=12, max_size=12),
        st.one_of(st.integers(0, 2**70).map(str), st.sampled_from(["", "-1", "1.5", "0001", " 7 ", "9" * 20])),
        st.sampled_from(["exact", "truncate", "extend", "dup_ipoc"]), st.integers(1, 400))
+@example(nums=["0.0"] * 12, ipoc="", how="dup_ipoc", cut=1)  # an empty IPOC beside a valid one (found by CI)
 def test_rsi_mutated_valid_packets_accepted_exactly_when_valid(rsi, nums, ipoc, how, cut):
     data = _TEMPLATE.format(*nums, ipoc).encode()
     if how == "truncate":

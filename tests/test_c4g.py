@@ -56,13 +56,14 @@ def _arm(**kw):
     return arm
 
 
-def stream(arm, seconds, amp=0.05, freq=0.5, slow=None, stop_on_bad=True):
-    """Control loop: wait_state -> write a slow sinusoid around the first state. Returns (seq, q) records."""
+def stream(arm, seconds, amp=0.05, freq=0.5, slow=None, stop_on_bad=True, until_states=None):
+    """Control loop: wait_state -> write a slow sinusoid around the first state, for ``seconds`` or until
+    ``until_states`` states were answered, whichever comes first. Returns (seq, q) records."""
     rec = []
     q0 = t0 = None
     t_end = time.monotonic() + seconds
     i = 0
-    while time.monotonic() < t_end:
+    while time.monotonic() < t_end and (until_states is None or len(rec) < until_states):
         s = arm.wait_state(0.05)
         if s.status is not Status.OK:
             if stop_on_bad and (s.status is not Status.STALE or not arm.active):
@@ -122,11 +123,13 @@ def test_transmission_matrix_matches_the_emulators_explicit_formulas():
 # --- 5 s streaming (the one long run) ----------------------------------------------------------------
 def test_streams_5s_at_1khz_exact_conversion_every_cycle_answered_and_clean_exit():
     arm = _arm()
-    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=9.0, seed=1)
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=14.0, seed=1)
     try:
         arm.activate()
         assert arm._all_mode4 and arm.period_s == 0.001
-        rec = stream(arm, 5.0)
+        # 5000 cycles (5 s at 1 kHz), given up to 10 s: a stall of the shared machine (CI saw one of 0.23 s)
+        # delays the emulator's cycles; it is not what this test is about
+        rec = stream(arm, 10.0, until_states=5000)
         st = arm.stats()
         arm.close()  # emulator still streaming: status byte EXIT_FROM_OPEN (modes echoed) must reach it
         res = emu.result()
@@ -136,7 +139,7 @@ def test_streams_5s_at_1khz_exact_conversion_every_cycle_answered_and_clean_exit
     loss = st["missed"] / res["cycles"]
     print(f"\nC4G 5 s: cycles {res['cycles']}, states {len(rec)}, driver missed {st['missed']}, loss {loss:.4%}, "
           f"emulator latency {res.get('latency_us')}, late {res['late_replies']}, app_late {st['app_late']}")
-    assert res["cycles"] >= 4500 and len(rec) >= 0.9 * (res["cycles"] - 100)
+    assert len(rec) == 5000 and res["cycles"] >= 5000 and len(rec) >= 0.9 * (res["cycles"] - 100)
     assert loss < 0.005
     # every emulated cycle answered (exit replies included), nothing invalid in any reply
     assert res["missing_replies"] == 0 and res["replies"] == res["cycles"]

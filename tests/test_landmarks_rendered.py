@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O  # noqa: E402
 from pbvic.runtime.lockstep import build_experiment  # noqa: E402
+from pbvic.runtime.simulation import landmarks_hidden, start_pose  # noqa: E402
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector, order_two_rectangles  # noqa: E402
 from sim_backend import Backdrop, CameraConfig, CameraPlacement, SimCamera, SimWorld, WorldConfig  # noqa: E402
 
@@ -225,7 +226,8 @@ def test_landmark_partly_hidden_by_the_tool_is_a_normal_first_frame(multisamples
         sc.close()
 
 
-@pytest.mark.parametrize("rpy_deg", [[0, 0, 90], [0, 0, 180], [15, -10, 135], [-12, 8, 225], [20, 0, 200]])
+@pytest.mark.parametrize("rpy_deg", [[0, 0, 90], [0, 0, 180], [0, 0, 270], [0, 0, 300], [15, -10, 135], [-12, 8, 225],
+                                     [20, 0, 200]])
 def test_the_estimator_starts_on_a_plate_the_configuration_turns(rpy_deg):
     # the shipped wiring (lockstep.build_experiment): the orientation prior comes from the scenario's
     # rpy_deg and resolves the pattern's 180° symmetry; a plate turned about its normal by the
@@ -239,6 +241,32 @@ def test_the_estimator_starts_on_a_plate_the_configuration_turns(rpy_deg):
         _, _, R_true = world.object_pose()
         assert _rotation_error_deg(estimation.ekf.R, R_true) < 1.0
         assert np.linalg.norm(est.p - world.object_T()[:3, 3]) < 0.02
+    finally:
+        for dev in (arm, ft, cam):
+            dev.close()
+
+
+@pytest.mark.parametrize("yaw", [180.0, 270.0])
+def test_the_start_pose_leaves_the_pattern_in_sight_and_the_ray_test_agrees_with_the_image(yaw):
+    # a plate turned about its normal turns the wrist with it: from the home seed the arm covers two
+    # landmarks there (the estimator needs seven); the start pose is the wrist branch that covers at most one
+    scn = parse_scenario({"name": "turned", "object": {"rpy_deg": [0, 0, yaw]}})
+    ex = build_experiment(scn, render=True)  # the world at its start pose, the camera and detector as shipped
+    world, (arm, ft, cam) = ex.world, ex.devices
+    try:
+        q = np.array(world.d.qpos[world.qpos_adr])  # the start configuration build_world chose
+        p, R = start_pose(world, scn)
+        q_first, _ = world.ik(p, R, world.home_q)
+        assert landmarks_hidden(world, q_first).sum() >= 2  # the case this guards against
+        hidden = landmarks_hidden(world, q)  # (and the world back at q)
+        assert hidden.sum() <= 1
+        g = world.landmark_geoms[0]
+        top = float(world.m.geom_pos[g][2] + world.m.geom_size[g][1])
+        o, _, R_o = world.object_pose()
+        uv = world.true_camera().project_true(o + np.c_[PAPER_LANDMARKS_O[:, :2], np.full(8, top)] @ R_o.T)
+        found = ex.estimation.detector.detect_blobs(cam.render_now()).points
+        for i in np.flatnonzero(~hidden):  # every landmark the rays see is found where it projects
+            assert np.min(np.linalg.norm(found - uv[i], axis=1)) < 0.3, i
     finally:
         for dev in (arm, ft, cam):
             dev.close()
