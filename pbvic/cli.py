@@ -73,6 +73,8 @@ def _cmd_record(args) -> int:
 
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration: expected a positive number of seconds, got {args.duration}")
+    if os.path.exists(args.out) and not args.force:
+        raise UsageError(f"{args.out} exists: a recording is not overwritten without --force")
     stop, restore = _stop_on_signals()
     try:
         with _open_bus(args) as bus:
@@ -250,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_arguments(r)
     r.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: at SIGINT/SIGTERM)")
     r.add_argument("--images", action="store_true", help="record camera/frame images too (large)")
+    r.add_argument("--force", action="store_true", help="overwrite OUT.mcap if it exists")
     r.set_defaults(func=_cmd_record)
 
     mo = sub.add_parser("monitor", help="live read-only terminal view of a running robot")
@@ -332,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # the reader of our output went away (`pbvic bench | head`): no traceback
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail again
+        return 1
 
 
 if __name__ == "__main__":

@@ -407,6 +407,11 @@ def test_record_and_monitor_usage_errors_exit_2(tmp_path, capsys):
     assert "not loopback" in capsys.readouterr().err and not (tmp_path / "x.mcap").exists()
     assert cli.main(["record", str(tmp_path / "x.mcap"), "--connect", "nonsense"]) == 2
     assert "bad zenoh endpoint 'nonsense'" in capsys.readouterr().err
+    kept = tmp_path / "kept.mcap"
+    kept.write_bytes(b"an earlier recording")
+    assert cli.main(["record", str(kept), "--duration", "1"]) == 2
+    assert "not overwritten without --force" in capsys.readouterr().err
+    assert kept.read_bytes() == b"an earlier recording"
     assert cli.main(["monitor", "--robot", "a/b", "--once"]) == 2
     assert "robot name" in capsys.readouterr().err
     assert cli.main(["monitor", "--once", "--foxglove", "70000"]) == 2
