@@ -316,7 +316,6 @@ class SimCamera(FrameGrabber):
         self.counters.extra.update(frames=0, dropped_exposures=0, render_s=0.0)
         self._lm_o = np.asarray(PAPER_LANDMARKS_O, dtype=float)
         self._cam_pos = np.array(self.camera.p_base_cam)
-        self._gid = np.zeros(1, dtype=np.int32)
         world.add_step_hook(self._on_step)
 
     # --- lifecycle -----------------------------------------------------------------------------------
@@ -423,20 +422,10 @@ class SimCamera(FrameGrabber):
         for i in hidden:
             bad[i] = True
         if self.cfg.ray_occlusion:
-            bad |= self._ray_hidden(P)
+            bad |= self.world.occluded(self._cam_pos, P)
         uv[bad] = np.nan
         uv.setflags(write=False)
         return uv
-
-    def _ray_hidden(self, P: np.ndarray) -> np.ndarray:
-        w = self.world
-        out = np.zeros(P.shape[0], dtype=bool)
-        for i, p in enumerate(P):
-            v = p - self._cam_pos
-            dist = float(np.linalg.norm(v))
-            x = mujoco.mj_ray(w.m, w.d, self._cam_pos, v / dist, None, 1, w.object_body, self._gid)
-            out[i] = 0.0 <= x < dist - 1e-4
-        return out
 
     def _render(self, hidden: set) -> np.ndarray:
         import time

@@ -59,6 +59,8 @@ from pbvic.objects import (
 )
 from sim_backend.servo import JointServo, ServoConfig
 
+_RENDERED_GROUPS = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # what MuJoCo's renderer draws by default
+
 __all__ = [
     "CameraPlacement",
     "Backdrop",
@@ -892,6 +894,19 @@ class SimWorld:
     def grav_torque(self) -> np.ndarray:
         """Gravity torque the servo feeds forward at the current state [N·m]."""
         return self.d.qfrc_gravcomp[self.dof_ids].copy()
+
+    def occluded(self, eye: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(n,) bool: which of ``points`` (base frame) something other than the object hides from ``eye``, at
+        the current state; rays against the geoms the renderer draws (groups 0-2)."""
+        eye = np.asarray(eye, dtype=float)
+        geom = np.zeros(1, dtype=np.int32)
+        out = np.zeros(len(points), dtype=bool)
+        for i, p in enumerate(points):
+            v = p - eye
+            dist = float(np.linalg.norm(v))
+            x = mujoco.mj_ray(self.m, self.d, eye, v / dist, _RENDERED_GROUPS, 1, self.object_body, geom)
+            out[i] = 0.0 <= x < dist - 1e-4
+        return out
 
     def true_camera(self):
         """The true camera (OpenCV convention), see sim_backend.camera.TrueCamera."""

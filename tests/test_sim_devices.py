@@ -325,7 +325,7 @@ def test_feature_camera_marks_landmarks_outside_the_image_and_behind_the_arm():
     cam2 = SimCamera(w2, CameraConfig(mode="features"))
     _active(cam2)
     pts = cam2.read().points
-    hidden = cam2._ray_hidden(cam2.true_landmarks_base())
+    hidden = w2.occluded(cam2.camera.p_base_cam, cam2.true_landmarks_base())
     assert hidden.any()
     assert np.all(np.isnan(pts[hidden])) and np.all(np.isfinite(pts[~hidden]))
     cam3 = SimCamera(w2, CameraConfig(mode="features", ray_occlusion=False))

@@ -30,8 +30,8 @@ from pbvic.config.deployment import Deployment
 from pbvic.runtime.builder import ObjectShape, ToolSpec, object_shape
 from pbvic.runtime.messages import Timing
 
-__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "timing_message", "stack_of", "scenario_of", "tool_of", "shape_of",
-           "prior_R_of", "camera_of", "zenoh_credentials"]
+__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "timing_message", "stack_of", "scenario_of",
+           "tool_of", "shape_of", "prior_R_of", "camera_of", "zenoh_credentials"]
 
 _emit_lock = threading.Lock()
 

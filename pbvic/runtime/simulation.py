@@ -17,8 +17,8 @@ from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
 from pbvic.runtime.builder import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from pbvic.vision.camera import CameraModel
 
-__all__ = ["world_config", "build_world", "start_pose", "landmarks_hidden", "estimator_camera", "task_duration", "check_scenario",
-           "true_normals", "estimate_error", "MIN_DOT_WIDTH_PX"]
+__all__ = ["world_config", "build_world", "start_pose", "landmarks_hidden", "estimator_camera", "task_duration",
+           "check_scenario", "true_normals", "estimate_error", "MIN_DOT_WIDTH_PX"]
 
 #: smallest apparent width of a landmark dot that the detector can measure [px]
 MIN_DOT_WIDTH_PX = 3.0
@@ -97,12 +97,14 @@ def _start_configuration(world, p: np.ndarray, R: np.ndarray) -> np.ndarray:
     The arm does not move before the estimator has started, so a start pose covering the pattern would never
     start (a plate turned about its normal turns the wrist with it); and which branch the solver falls into
     from one seed differs between library versions, the visibility does not."""
-    best, best_hidden = None, math.inf
+    first = best = None
+    best_hidden = math.inf
     for d4, d6 in _WRIST_TURNS:
         seed = np.array(world.home_q, dtype=float)
         seed[3] += d4
         seed[5] += d6
         q, residual = world.ik(p, R, seed)
+        first = q if first is None else first  # the home seed's solution, reachable or not (as before)
         if residual > 1e-7:
             continue
         n_hidden = int(landmarks_hidden(world, q).sum())
@@ -110,37 +112,21 @@ def _start_configuration(world, p: np.ndarray, R: np.ndarray) -> np.ndarray:
             return q
         if n_hidden < best_hidden:
             best, best_hidden = q, n_hidden
-    return best if best is not None else world.ik(p, R, world.home_q)[0]
-
-
-_RENDERED_GROUPS = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # what MuJoCo's renderer shows by default
+    return best if best is not None else first
 
 
 def landmarks_hidden(world, q: np.ndarray, clearance: float = 0.5) -> np.ndarray:
     """(n,) bool: which landmarks the arm at ``q`` (object at its t = 0 pose) hides from the true camera, in
-    part or within ``clearance`` dot diameters of the dot's edge (a dot touching the arm's silhouette
-    merges with it in the image). Rays from the camera to the dot's centre and to 8 points around it;
-    leaves the world reset to ``q``."""
-    import mujoco
-
+    part or within ``clearance`` dot diameters of the dot's edge (a dot touching the arm's silhouette merges
+    with it in the image): rays to the dot's centre and to 8 points around it. Leaves the world reset to ``q``."""
     world.reset(q)
-    m, d = world.m, world.d
-    cam = np.array(d.cam_xpos[world.camera_id])
     R_o = world.object_T(0.0)[:3, :3]
     r = LANDMARK_DIAMETER_M * (0.5 + clearance)
-    ring = [np.zeros(3)] + [r * (math.cos(a) * R_o[:, 0] + math.sin(a) * R_o[:, 1])
-                            for a in np.linspace(0.0, 2.0 * math.pi, 8, endpoint=False)]
-    geom = np.zeros(1, dtype=np.int32)
-    hidden = np.zeros(len(world.landmark_geoms), dtype=bool)
-    for i, g in enumerate(world.landmark_geoms):
-        for offset in ring:
-            v = d.geom_xpos[g] + offset - cam
-            dist = float(np.linalg.norm(v))
-            x = mujoco.mj_ray(m, d, cam, v / dist, _RENDERED_GROUPS, 1, world.object_body, geom)
-            if 0.0 <= x < dist - 1e-4:
-                hidden[i] = True
-                break
-    return hidden
+    a = np.linspace(0.0, 2.0 * math.pi, 8, endpoint=False)
+    ring = np.vstack([np.zeros(3), r * (np.cos(a)[:, None] * R_o[:, 0] + np.sin(a)[:, None] * R_o[:, 1])])
+    centres = np.array(world.d.geom_xpos[world.landmark_geoms])
+    points = (centres[:, None, :] + ring[None, :, :]).reshape(-1, 3)
+    return world.occluded(world.d.cam_xpos[world.camera_id], points).reshape(len(centres), -1).any(axis=1)
 
 
 def estimator_camera(world, scn: Scenario) -> CameraModel:
