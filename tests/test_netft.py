@@ -76,8 +76,10 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     assert s.calibration.counts_per_force == cpf and s.calibration.counts_per_torque == cpt
     assert s.rdt_rate_hz == 1000.0
     ok_reads = n_reads = 0
-    t_end = time.monotonic() + 5.0
-    while time.monotonic() < t_end:
+    # 5000 records (5 s at 1 kHz), given up to 10 s: a stall of the shared machine delays the emulator's
+    # records (CI saw 4840 in 5 s); the rate is `pbvic bench`'s to measure, this test is about the values
+    t_end = time.monotonic() + 10.0
+    while time.monotonic() < t_end and emu.counters["sent"] < 5000:
         ok_reads += s.read().status is Status.OK
         n_reads += 1
         time.sleep(0.001)
@@ -85,7 +87,7 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     time.sleep(0.05)
     c = s.counters
     sent = emu.counters["sent"]
-    assert sent >= 4900, f"emulator sent {sent} records in 5 s"
+    assert sent >= 5000, f"emulator sent {sent} records in 10 s"
     # every record is either received or counted lost (kernel drops included), nothing else
     assert c.received + c.lost == sent
     assert c.lost / sent < 0.005
