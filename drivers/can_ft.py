@@ -313,6 +313,7 @@ class CanFTSensor(ForceTorqueSensor):
         self._asm: OemGaugeAssembler | None = None
         self._lock = threading.Lock()
         self._outstanding: collections.deque = collections.deque()  # [seq, t_send_wall, answered]
+        self._max_outstanding = 64
         self._seq = -1
         self._latest = None  # (t_ns, seq, valid, force, torque)
         self._gauges = collections.deque(maxlen=max(1, bias_samples))
@@ -357,6 +358,8 @@ class CanFTSensor(ForceTorqueSensor):
             )
         if self.reply_timeout_s is None:
             self.reply_timeout_s = max(0.005, 5.0 / self.rate_hz)
+        # requests awaiting a reply: as many as the timeout spans (a bound, so a silent board costs no memory)
+        self._max_outstanding = max(64, math.ceil(self.reply_timeout_s * self.rate_hz) + 8)
         if self.min_request_gap_s is None:
             self.min_request_gap_s = 0.5 / self.rate_hz
 
@@ -557,7 +560,7 @@ class CanFTSensor(ForceTorqueSensor):
 
     def _expire(self, now: float) -> None:
         out = self._outstanding
-        while out and (now - out[0][1] > self.reply_timeout_s or len(out) > 64):
+        while out and (now - out[0][1] > self.reply_timeout_s or len(out) > self._max_outstanding):
             e = out.popleft()
             if not e[2]:
                 self.counters.lost += 1

@@ -66,8 +66,12 @@ def test_bus_budget_arithmetic():
 
 def test_streams_5s_at_1khz_exact_values(channel, emulators, sensors):
     emu = emulators(channel, seed=11)
-    s = sensors(channel, history=20_000)
+    # the emulator is a thread of this process: a stall of the shared machine or the GIL can hold its reply, or
+    # the driver's handling of it, past the 5 ms default (CI once: 89 of 5000). A real board answers in 0.3 ms;
+    # here a reply counts as lost only if it never comes (the default timeout is tested with the faults below)
+    s = sensors(channel, history=20_000, reply_timeout_s=0.5)
     s.configure()
+    assert s._max_outstanding > 500  # the bound on pending requests follows the timeout
     assert s.serial == "FT12345" and s.firmware == (2, 1, 7)
     assert np.array_equal(s.C, emu.C)
     s.activate()

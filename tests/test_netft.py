@@ -94,8 +94,8 @@ def test_streams_5s_at_1khz_exact_values(emulators, sensors):
     assert c.duplicates == 0 and c.dropped_malformed == 0
     hist = list(s.history)
     assert len(hist) == c.received
-    t = np.array([w.t_ns for w in hist])
-    period = (t[-1] - t[0]) / (len(t) - 1) * 1e-9
+    # stamped ~1 ms apart (the median: a stall of the machine stretches the span, not the spacing)
+    period = float(np.median(np.diff([w.t_ns for w in hist]))) * 1e-9
     assert 0.0009 < period < 0.0011
     assert ok_reads > 0.5 * n_reads  # most reads fresh (3 ms budget) even on a busy machine
     fs, ts = 1.0 / cpf, 1.0 / cpt
