@@ -542,19 +542,20 @@ class LibC4gOpenLike:
     20 axis records) with the stale bytes of earlier packets behind the header; the init packet is echoed;
     cyclic replies carry status 0 and functionality 0, every received mode echoed, zero targets in mode 0,
     and in mode 4 TestMode4's cosine (``amp_deg`` at ``freq_hz`` about the first actual position) with the
-    target's change per sample as targetVelocity. After ``seconds`` of mode 4 it leaves open mode with the
-    status byte of arm 1 set to 1; on 504 it stops without answering."""
+    target's change per sample as targetVelocity. After ``cycles`` commanded cycles of mode 4 (or ``max_seconds``
+    of it, whichever first) it leaves open mode with the status byte of arm 1 set to 1; on 504 it stops without
+    answering."""
 
     TX_SIZE = 12 + 36 * 20
 
-    def __init__(self, seconds=5.0, amp_deg=5.0, freq_hz=0.25):
+    def __init__(self, cycles=5000, max_seconds=10.0, amp_deg=5.0, freq_hz=0.25):
         import socket
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(2.0)
         self.port = self.sock.getsockname()[1]
-        self.seconds, self.amp_deg, self.freq_hz = seconds, amp_deg, freq_hz
+        self.cycles, self.max_seconds, self.amp_deg, self.freq_hz = cycles, max_seconds, amp_deg, freq_hz
         self.fmt = C4GFormats("little")
         self.stats = {"sync_echoes": 0, "init_echoes": 0, "cycles": 0, "mode4_cycles": 0, "exit_sent": 0,
                       "mode4_s": 0.0}
@@ -603,7 +604,8 @@ class LibC4gOpenLike:
                 drive_on = rx[4] == 5
                 if mode == 4 and t_mode4 is None:
                     t_mode4 = time.monotonic()
-                if t_mode4 is not None and time.monotonic() - t_mode4 > self.seconds:
+                if t_mode4 is not None and (self.stats["mode4_cycles"] >= self.cycles
+                                            or time.monotonic() - t_mode4 > self.max_seconds):
                     out[4] = 1  # exitFromOpen(1)
                     leaving = True
                     self.stats["exit_sent"] += 1
@@ -637,9 +639,9 @@ class LibC4gOpenLike:
 
 
 def test_emulator_accepts_what_libc4gopen_sends_handshake_and_5s_of_mode4():
-    pc = LibC4gOpenLike(seconds=5.0)
+    pc = LibC4gOpenLike(cycles=5000, max_seconds=10.0)
     pc.th.start()
-    emu = EmulatorProcess(C4GEmulator, port=pc.port, seconds=8.0, seed=6, record_truth=False)
+    emu = EmulatorProcess(C4GEmulator, port=pc.port, seconds=14.0, seed=6, record_truth=False)
     try:
         res = emu.result()
     finally:
@@ -648,8 +650,9 @@ def test_emulator_accepts_what_libc4gopen_sends_handshake_and_5s_of_mode4():
     print(f"\nlibC4gOpen-like PC: {pc.stats}; emulator: cycles {res['cycles']}, applied {res['applied']}, late "
           f"{res['late_replies']}, latency {res.get('latency_us')}")
     assert pc.stats["sync_echoes"] == 11 and pc.stats["init_echoes"] == 1 and res["handshakes"] == 1
-    # 5 s of mode 4 (fewer than 5000 cycles where the loaded machine made the controller resynchronise)
-    assert pc.stats["mode4_s"] >= 5.0 and pc.stats["mode4_cycles"] >= 4000
+    # 5000 commanded cycles of mode 4 (5 s at 1 kHz), given up to 10 s: a stall of the shared machine makes the
+    # controller resynchronise, which is not what this test is about
+    assert pc.stats["mode4_cycles"] >= 5000, pc.stats
     assert res["validation_failures"] == 0, res["failures"]  # no reply flagged in 5 s of streaming
     assert res["exit_reason"] == "exit" and res["exit_reply"]["status"][0] == 1
     assert res["applied"] >= pc.stats["mode4_cycles"] - 5 and res["first_command_k"] is not None
