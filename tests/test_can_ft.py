@@ -71,7 +71,6 @@ def test_streams_5s_at_1khz_exact_values(channel, emulators, sensors):
     # here a reply counts as lost only if it never comes (the default timeout is tested with the faults below)
     s = sensors(channel, history=20_000, reply_timeout_s=0.5)
     s.configure()
-    assert s._max_outstanding > 500  # the bound on pending requests follows the timeout
     assert s.serial == "FT12345" and s.firmware == (2, 1, 7)
     assert np.array_equal(s.C, emu.C)
     s.activate()
@@ -129,6 +128,32 @@ def test_faults_counted_exactly(channel, emulators, sensors, poll):
         "drivers.can_ft", fromlist=["decode_status"]).decode_status(0x8040)
     lost_seqs = {100, 150, 200, 300, 350, 400}
     assert lost_seqs.isdisjoint(w.seq for w in s.history)
+    for w in s.history:
+        assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
+
+
+@pytest.mark.parametrize("reply_timeout_s", [None, 0.5])
+def test_replies_held_back_are_late_with_the_default_timeout_and_matched_within_a_long_one(
+        channel, emulators, sensors, reply_timeout_s):
+    # the answers to ~100 requests reach the driver 0.1 s late in a burst, stamped when they were on the bus
+    # (a preempted receiver): with the 5 ms default every one older than that is lost and counted late, none
+    # matched to a newer request; with a 0.5 s timeout each is matched to its own request (the bound on
+    # pending requests follows the timeout: a fixed 64 lost ~36 of them)
+    emu = emulators(channel, faults=CanFTFaults(hold={100: 0.1}))
+    s = sensors(channel, history=5000, reply_timeout_s=reply_timeout_s)
+    s.configure().activate()
+    assert wait_until(lambda: emu.counters["requests"] >= 400, timeout=10)
+    s.close()
+    c, x, e = s.counters, s.counters.extra, emu.counters
+    assert e["held"] == 1
+    assert c.received + c.lost == x["requests"] == e["requests"]
+    assert c.lost == e["requests"] - e["replies"] + x["late_replies"]
+    if reply_timeout_s is None:
+        assert x["late_replies"] >= 50, x
+    else:
+        assert c.lost == 0 and x["late_replies"] == 0, (c, x)
+    assert c.duplicates == 0 and x["unmatched_half"] == 0
+    assert len(s.history) == c.received
     for w in s.history:
         assert np.array_equal(np.concatenate([w.force, w.torque]), emu.expected_wrench(w.seq))
 

@@ -18,7 +18,9 @@ the wire time at ``bitrate`` (47 + 8·DLC bits a frame, no stuffing).
 Fault knobs (``CanFTFaults``, keyed by request number n), each counted in ``counters``:
 ``drop_first`` / ``drop_second`` (one frame of the pair not sent), ``no_reply`` (neither), ``duplicate``
 (the pair sent twice), ``corrupt_dlc`` (first frame with DLC 7), ``wrong_id`` (first frame on opcode 0xA
-instead of 0x0), ``swap`` (second frame before the first), ``status`` {n: word}; calibration faults:
+instead of 0x0), ``swap`` (second frame before the first), ``status`` {n: word}, ``hold`` {n: seconds} (the
+answers from request n on reach the driver ``seconds`` late, in a burst, each stamped when it was on the bus:
+a receiving process preempted while the kernel queues stamped frames); calibration faults:
 ``nan_matrix``, ``zero_cpu``, ``unit_codes`` (override), ``silent_calibration`` (no answers to calibration
 queries). ``mute()`` / ``unmute()`` stop answering READ_SG.
 """
@@ -52,6 +54,7 @@ class CanFTFaults:
     wrong_id: set = field(default_factory=set)
     swap: set = field(default_factory=set)
     status: dict = field(default_factory=dict)
+    hold: dict = field(default_factory=dict)
     nan_matrix: bool = False
     zero_cpu: bool = False
     unit_codes: tuple | None = None
@@ -62,7 +65,7 @@ def _counters() -> dict:
     return {k: 0 for k in (
         "requests", "replies", "dropped_first", "dropped_second", "no_reply", "duplicated", "corrupt_dlc",
         "wrong_id", "swapped", "status_injected", "muted_requests", "calibration_queries", "clipped",
-        "unknown_requests",
+        "unknown_requests", "held",
     )}
 
 
@@ -258,6 +261,9 @@ class CanFTEmulator:
             c["muted_requests"] += 1
             return
         f = self.faults
+        if n in f.hold:
+            c["held"] += 1
+            time.sleep(f.hold[n])  # requests queue meanwhile; their answers keep the bus stamps
         status = f.status.get(n, 0)
         g = self.gauges_for(self.truth_wrench(n))
         if self.reply_log is not None:
