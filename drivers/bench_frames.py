@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from pbvic.stats import percentiles
 from drivers.zenoh_frames import FramePublisher, ZenohFrameGrabber, free_tcp_port, zenoh_config
 
 __all__ = ["bench_frames"]
@@ -110,7 +111,7 @@ def bench_frames(seconds: float = 2.0, mode: str = "process", rate_hz: float = 2
                 proc.kill()
     a = np.asarray(lat) if lat else np.asarray([np.nan])
     return {
-        "zenoh_frame_640x480_ms": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))},
+        "zenoh_frame_640x480_ms": percentiles(lat, with_n=False),
         "zenoh_frame_640x480_info": {
             "mode": mode, "samples": len(lat), "lost": int(lost), "received": int(received),
             "published": published, "shm": shm, "rate_hz": rate_hz, "max_ms": float(np.max(a)),

@@ -26,14 +26,13 @@ import time
 
 import numpy as np
 
+from pbvic.stats import percentiles
+
 __all__ = ["bench_ft_drivers", "bench_netft", "bench_can_ft"]
 
 
 def _stats(prefix: str, us) -> dict:
-    a = np.asarray(us, dtype=float)
-    if a.size == 0:
-        return {f"{prefix}p50": None, f"{prefix}p99": None}
-    return {f"{prefix}p50": round(float(np.percentile(a, 50)), 1), f"{prefix}p99": round(float(np.percentile(a, 99)), 1)}
+    return percentiles(us, prefix=prefix, with_n=False, digits=1)
 
 
 def _consume(sensor, seconds: float):

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field, asdict
 from typing import Callable
 
 from pbvic.interfaces import LifecycleState
+from pbvic.stats import percentiles
 from pbvic.types import JointState, Status
 
 __all__ = [
@@ -110,13 +111,8 @@ def wrap_delta(seq: int, last: int, lo: int, hi: int) -> int:
 
 
 def percentiles_us(samples_ns, ps=(50, 99)) -> dict:
-    """``{"p<p>": µs, ..., "max": µs, "n": count}`` of a sequence of nanosecond values (NaN when empty)."""
-    xs = sorted(samples_ns)
-    k = len(xs)
-    out = {f"p{p}": (xs[min(k - 1, int(round(p / 100 * (k - 1))))] / 1e3 if k else float("nan")) for p in ps}
-    out["max"] = xs[-1] / 1e3 if k else float("nan")
-    out["n"] = k
-    return out
+    """``{"p50": µs, ..., "max": µs, "n": count}`` of a sequence of nanosecond values (pbvic.stats.percentiles)."""
+    return percentiles(samples_ns, ps, scale=1e-3, with_max=True)
 
 
 def kernel_stamp_ns(anc, t_user_ns: int, rt_now_ns: int, level=socket.SOL_SOCKET, kind=_SO_TIMESTAMPNS,

@@ -31,12 +31,6 @@ BENCHMARKS = [
 ]
 
 
-def percentiles(samples, scale: float = 1.0) -> dict:
-    """``{"p50", "p99", "n"}`` of ``samples`` multiplied by ``scale``."""
-    a = np.asarray(samples, dtype=float) * scale
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
-
-
 def bench_sim(quick: bool = False) -> dict:
     """Real-time factor of the lockstep simulation (the paper's experiment 2: contact, fusion), rendered
     at 640×480 and with the feature-level camera. Each figure is simulated time over wall time of one run

@@ -5,8 +5,10 @@ Conventions (DESIGN.md, MATH.md §0.2): ``q = [w, x, y, z]``; ``R(q) = (η² −
 converted only through :func:`to_xyzw` / :func:`from_xyzw`.
 
 Every public function checks shape and finiteness and raises ``ValueError`` with a clear message. The
-few kernels the 1 kHz tick needs have unchecked twins with a leading underscore; callers on the hot path
-validate their inputs once at the boundary and then use those.
+few kernels the 1 kHz tick needs have unchecked twins, public but outside ``__all__``: ``*_unchecked`` on numpy
+arrays, ``*_floats`` on float tuples (one quaternion-from-rotation, :func:`rot_to_quat_floats`, and one slerp,
+:func:`quat_slerp_floats`, for all of pbvic); callers on the hot path validate their inputs once at the
+boundary and then use those.
 """
 
 from __future__ import annotations
@@ -74,7 +76,7 @@ def _as_scalar(x, name: str) -> float:
     return v
 
 
-def _as_quat(q, name: str = "quaternion") -> np.ndarray:
+def as_quat(q, name: str = "quaternion") -> np.ndarray:
     a = as_vector(q, 4, name)
     n = math.sqrt(float(a @ a))
     if n < 1e-9:
@@ -85,20 +87,20 @@ def _as_quat(q, name: str = "quaternion") -> np.ndarray:
 # --- skew and the paper's block matrices -------------------------------------------------------------
 
 
-def _skew(a: np.ndarray) -> np.ndarray:
+def skew_unchecked(a: np.ndarray) -> np.ndarray:
     x, y, z = a
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def skew(a) -> np.ndarray:
     """``S(a)`` with ``S(a) b = a × b``."""
-    return _skew(as_vector(a, 3, "skew argument"))
+    return skew_unchecked(as_vector(a, 3, "skew argument"))
 
 
 def E_matrix(eta: float, eps) -> np.ndarray:
     """``E(η, ε) = η I − S(ε)`` (MATH §1.3, §6.2)."""
     eta = _as_scalar(eta, "E_matrix eta")
-    return eta * _I3 - _skew(as_vector(eps, 3, "E_matrix eps"))
+    return eta * _I3 - skew_unchecked(as_vector(eps, 3, "E_matrix eps"))
 
 
 def E_omega(q) -> np.ndarray:
@@ -106,7 +108,7 @@ def E_omega(q) -> np.ndarray:
     q = quat_normalize(q)
     out = np.empty((3, 4))
     out[:, 0] = -q[1:]
-    out[:, 1:] = q[0] * _I3 + _skew(q[1:])
+    out[:, 1:] = q[0] * _I3 + skew_unchecked(q[1:])
     return out
 
 
@@ -136,7 +138,7 @@ def L_matrix(q) -> np.ndarray:
 # --- quaternions --------------------------------------------------------------------------------------
 
 
-def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+def quat_mul_unchecked(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     pw, px, py, pz = p
     qw, qx, qy, qz = q
     return np.array(
@@ -151,21 +153,21 @@ def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def quat_mul(p, q) -> np.ndarray:
     """Hamilton product ``p ⊗ q``; ``R(p ⊗ q) = R(p) R(q)``. Any quaternions (pure ones too, e.g. ``(0, ω)``)."""
-    return _quat_mul(as_vector(p, 4, "quat_mul p"), as_vector(q, 4, "quat_mul q"))
+    return quat_mul_unchecked(as_vector(p, 4, "quat_mul p"), as_vector(q, 4, "quat_mul q"))
 
 
 def quat_conj(q) -> np.ndarray:
     """Conjugate ``{η, −ε}``, the inverse of a unit quaternion."""
-    q = _as_quat(q, "quat_conj q")
+    q = as_quat(q, "quat_conj q")
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
 def quat_normalize(q) -> np.ndarray:
-    q = _as_quat(q, "quat_normalize q")
+    q = as_quat(q, "quat_normalize q")
     return q / math.sqrt(float(q @ q))
 
 
-def _quat_to_rot(q: np.ndarray) -> np.ndarray:
+def quat_to_rot_unchecked(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
@@ -181,27 +183,36 @@ def _quat_to_rot(q: np.ndarray) -> np.ndarray:
 
 def quat_to_rot(q) -> np.ndarray:
     """Rotation matrix of a unit quaternion (normalised first, MATH §1.3 pitfall)."""
-    return _quat_to_rot(quat_normalize(q))
+    return quat_to_rot_unchecked(quat_normalize(q))
 
 
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    # Shepperd's method: pick the largest of the four squared components for conditioning.
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > max(R[0, 0], R[1, 1], R[2, 2]):
+def rot_to_quat_floats(R) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(w, x, y, z)`` (``w ≥ 0``) of a 3×3 rotation given as nested lists (``R.tolist()``), as
+    floats: the one quaternion-from-rotation of pbvic (Shepperd's method: the largest of the four squared
+    components for conditioning), unchecked, for the hot paths."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tr = r00 + r11 + r22
+    if tr > r00 and tr > r11 and tr > r22:
         s = 2.0 * math.sqrt(1.0 + tr)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    elif R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 1e-300))
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
-    elif R[1, 1] >= R[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 1e-300))
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300))
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 >= r22:
+        s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300))
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
     else:
-        s = 2.0 * math.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 1e-300))
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    if q[0] < 0.0:
-        q = -q
-    return q / math.sqrt(float(q @ q))
+        s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300))
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return w * n, x * n, y * n, z * n
+
+
+def rot_to_quat_unchecked(R: np.ndarray) -> np.ndarray:
+    """:func:`rot_to_quat_floats` of a numpy rotation, as an array (no check that ``R`` is a rotation)."""
+    return np.array(rot_to_quat_floats(R.tolist()))
 
 
 def rot_to_quat(R) -> np.ndarray:
@@ -209,10 +220,10 @@ def rot_to_quat(R) -> np.ndarray:
     R = _as_matrix(R, (3, 3), "rot_to_quat R")
     if np.abs(R.T @ R - _I3).max() > 1e-6 or np.linalg.det(R) < 0.0:
         raise ValueError("rot_to_quat R: expected a proper rotation matrix (RᵀR = I, det R = +1)")
-    return _rot_to_quat(R)
+    return rot_to_quat_unchecked(R)
 
 
-def _quat_exp(phi: np.ndarray) -> np.ndarray:
+def quat_exp_unchecked(phi: np.ndarray) -> np.ndarray:
     th = math.sqrt(float(phi @ phi))
     if th < 1e-8:
         # second-order series keeps the result unit to machine precision
@@ -223,10 +234,10 @@ def _quat_exp(phi: np.ndarray) -> np.ndarray:
 
 def quat_exp(phi) -> np.ndarray:
     """``Exp(φ) = {cos(|φ|/2), sin(|φ|/2) φ/|φ|}``."""
-    return _quat_exp(as_vector(phi, 3, "quat_exp phi"))
+    return quat_exp_unchecked(as_vector(phi, 3, "quat_exp phi"))
 
 
-def _quat_log(q: np.ndarray) -> np.ndarray:
+def quat_log_unchecked(q: np.ndarray) -> np.ndarray:
     if q[0] < 0.0:
         q = -q  # shortest rotation: angle in [0, π]
     v = q[1:]
@@ -238,7 +249,7 @@ def _quat_log(q: np.ndarray) -> np.ndarray:
 
 def quat_log(q) -> np.ndarray:
     """Rotation vector ``φ`` with ``Exp(φ) = ±q`` and ``|φ| ≤ π``."""
-    return _quat_log(quat_normalize(q))
+    return quat_log_unchecked(quat_normalize(q))
 
 
 def quat_angle(q) -> float:
@@ -249,8 +260,8 @@ def quat_angle(q) -> float:
 
 def quat_hemisphere(q, ref) -> np.ndarray:
     """Return ``q`` or ``−q``, whichever lies in the hemisphere of ``ref`` (``q·ref ≥ 0``)."""
-    q = _as_quat(q, "quat_hemisphere q")
-    ref = _as_quat(ref, "quat_hemisphere ref")
+    q = as_quat(q, "quat_hemisphere q")
+    ref = as_quat(ref, "quat_hemisphere ref")
     return q if float(q @ ref) >= 0.0 else -q
 
 
@@ -261,34 +272,42 @@ def quat_slerp(q0, q1, t: float) -> np.ndarray:
     t = _as_scalar(t, "quat_slerp t")
     if not -1e-12 <= t <= 1.0 + 1e-12:
         raise ValueError(f"quat_slerp t: expected a number in [0, 1], got {t}")
-    return _quat_slerp(q0, q1, t)
+    return quat_slerp_unchecked(q0, q1, t)
 
 
-def _quat_slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    d = float(q0 @ q1)
+def quat_slerp_floats(q0, q1, t: float) -> tuple[float, float, float, float]:
+    """Slerp of two unit quaternions given as 4 floats each, along the shorter arc, as floats: the one slerp of
+    pbvic, unchecked, for the hot paths (the planner's filter and path)."""
+    w0, x0, y0, z0 = q0
+    w1, x1, y1, z1 = q1
+    d = w0 * w1 + x0 * x1 + y0 * y1 + z0 * z1
     if d < 0.0:
-        q1, d = -q1, -d
+        w1, x1, y1, z1, d = -w1, -x1, -y1, -z1, -d
     # θ from atan2 stays accurate for small arcs, where acos(d) loses half the digits
-    perp = q1 - d * q0
-    sn = math.sqrt(float(perp @ perp))
+    pw, px, py, pz = w1 - d * w0, x1 - d * x0, y1 - d * y0, z1 - d * z0
+    sn = math.sqrt(pw * pw + px * px + py * py + pz * pz)
     if sn < 1e-15:
-        return q0.copy()
+        return w0, x0, y0, z0
     th = math.atan2(sn, d)
-    q = math.cos(t * th) * q0 + (math.sin(t * th) / sn) * perp
-    return q / math.sqrt(float(q @ q))
+    a, b = math.cos(t * th), math.sin(t * th) / sn
+    w, x, y, z = a * w0 + b * pw, a * x0 + b * px, a * y0 + b * py, a * z0 + b * pz
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return w * n, x * n, y * n, z * n
 
 
-# --- rotation matrices ------------------------------------------------------------------------------------
+def quat_slerp_unchecked(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    """:func:`quat_slerp_floats` of two numpy unit quaternions, as an array."""
+    return np.array(quat_slerp_floats(q0.tolist(), q1.tolist(), t))
 
 
 def rot_exp(phi) -> np.ndarray:
     """Rotation matrix ``exp(S(φ))`` (Rodrigues)."""
-    return _quat_to_rot(quat_exp(phi))
+    return quat_to_rot_unchecked(quat_exp(phi))
 
 
 def rot_log(R) -> np.ndarray:
     """Rotation vector of a rotation matrix."""
-    return _quat_log(rot_to_quat(R))
+    return quat_log_unchecked(rot_to_quat(R))
 
 
 def rpy_to_rot(rpy) -> np.ndarray:
@@ -329,11 +348,11 @@ def inv_T(T) -> np.ndarray:
 
 def to_xyzw(q) -> np.ndarray:
     """``[w, x, y, z]`` → ``(x, y, z, w)`` as Pinocchio (``pin.Quaternion(coeffs)``) and SciPy store it."""
-    q = _as_quat(q, "to_xyzw q")
+    q = as_quat(q, "to_xyzw q")
     return np.array([q[1], q[2], q[3], q[0]])
 
 
 def from_xyzw(q) -> np.ndarray:
     """``(x, y, z, w)`` (Pinocchio, SciPy) → ``[w, x, y, z]``."""
-    q = _as_quat(q, "from_xyzw q")
+    q = as_quat(q, "from_xyzw q")
     return np.array([q[3], q[0], q[1], q[2]])

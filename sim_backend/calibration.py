@@ -28,7 +28,8 @@ from scipy.spatial.transform import Rotation
 
 from pbvic.calibration import CalibrationError
 from pbvic.types import JointCommand, Status
-from sim_backend.world import CalibrationTarget, SimWorld, rpy_to_rot
+from pbvic.spatial import rpy_to_rot
+from sim_backend.world import CalibrationTarget, SimWorld
 
 __all__ = ["board_target", "intrinsics_board_poses", "render_board_views", "SimCalibrationCell",
            "TOOL_T_BOARD_CENTRE", "main"]

@@ -57,6 +57,7 @@ from pbvic.objects import (
     PAPER_LANDMARKS_O,
     dome_center_o,
 )
+from pbvic.spatial import rot_to_quat, rpy_to_rot
 from sim_backend.servo import JointServo, ServoConfig
 
 _RENDERED_GROUPS = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # what MuJoCo's renderer draws by default
@@ -69,7 +70,6 @@ __all__ = [
     "CameraConfig",
     "WorldConfig",
     "SimWorld",
-    "rpy_to_rot",
     "ARM_JOINTS",
 ]
 
@@ -79,25 +79,6 @@ ARM_JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
 CONTACT_SOLIMP = (0.95, 0.95, 0.001, 0.5, 2.0)
 SURFACE_RGBA = (0.85, 0.85, 0.82, 1.0)
 LANDMARK_RGBA = (0.04, 0.04, 0.04, 1.0)
-
-
-def rpy_to_rot(rpy) -> np.ndarray:
-    """Roll-pitch-yaw (fixed x, y, z), radians: ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (as pbvic.spatial)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
-    return q
 
 
 def _look_at(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -342,7 +323,7 @@ class SimWorld:
         # initial object pose and the home configuration
         self._p0 = np.asarray(cfg.position_m, dtype=float).copy()
         self._R0 = rpy_to_rot(cfg.rpy)
-        self._q0 = _rot_to_quat(self._R0)
+        self._q0 = rot_to_quat(self._R0)
         self.set_object_motion(cfg.motion, cfg.velocity_mps, cfg.amplitude_m, cfg.frequency_hz,
                                cfg.motion_start_s, cfg.motion_end_s)
         self.d.mocap_pos[self._mocap] = self._p0
@@ -412,7 +393,7 @@ class SimWorld:
         obj.name = "object"
         obj.mocap = True
         obj.pos = list(cfg.position_m)
-        obj.quat = list(_rot_to_quat(rpy_to_rot(cfg.rpy)))
+        obj.quat = list(rot_to_quat(rpy_to_rot(cfg.rpy)))
         hx, hy = cfg.plate_half_size_m
         t = 0.01
         plate = obj.add_geom()
@@ -472,7 +453,7 @@ class SimWorld:
         cam = wb.add_camera()
         cam.name = "true_cam"
         cam.pos = list(cam_pos)
-        cam.quat = list(_rot_to_quat(R_cam))
+        cam.quat = list(rot_to_quat(R_cam))
         cam.fovy = math.degrees(cp.fovy)
         light = wb.add_light()
         light.name = "key_light"
@@ -528,7 +509,7 @@ class SimWorld:
         R = rpy_to_rot(rpy)
         w, h = self.cfg.target.size_m
         centre = np.asarray(position_m, dtype=float) + R @ np.array([0.5 * w, 0.5 * h, _TARGET_HALF_THICKNESS])
-        return centre, _rot_to_quat(R @ _R_TARGET_BOX)
+        return centre, rot_to_quat(R @ _R_TARGET_BOX)
 
     def _build_backdrop(self, spec: mujoco.MjSpec) -> None:
         bd = self.cfg.backdrop
@@ -697,7 +678,7 @@ class SimWorld:
             raise ValueError(f"set_object_pose: expected 3 finite numbers each, got {position_m!r}, {rpy!r}")
         self._p0 = p.copy()
         self._R0 = rpy_to_rot(a)
-        self._q0 = _rot_to_quat(self._R0)
+        self._q0 = rot_to_quat(self._R0)
         self._update_object(self.time)
         mujoco.mj_forward(self.m, self.d)
 

@@ -10,7 +10,6 @@ times every reply from its own send.
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from drivers.c4g import C4GArm
@@ -80,7 +79,7 @@ def test_gil_holding_application_thread_makes_replies_late_and_the_driver_counts
             res = emu.result()
         split = arm.server.latency_split_us((50, 99, 99.9))
         c = arm.server.counters
-        drv = {s for s in arm.server.late_seqs if s >= case["first_cyclic_seq"]}
+        drv = {s for s in tuple(arm.server.late_seqs) if s >= case["first_cyclic_seq"]}
     finally:
         arm.close()
         emu.kill()
@@ -113,7 +112,7 @@ def test_without_kernel_stamps_the_same_late_replies_go_unnoticed():
         arm.activate()
         with GilHog(0.006, 0.010):
             res = emu.result()
-        drv = {s for s in arm.server.late_seqs if s >= 13}
+        drv = {s for s in tuple(arm.server.late_seqs) if s >= 13}
     finally:
         arm.close()
         emu.kill()
@@ -135,7 +134,7 @@ def test_bench_arm_drivers_keys_old_and_new():
                     "missing_replies", "app_late"):
             assert key in d, (name, key)
         for key in ("socket_to_reply_us", "queue_us"):
-            assert set(d[key]) == {"p50", "p99", "p99.9", "max", "n"} and d[key]["n"] > 0
+            assert set(d[key]) == {"p50", "p99", "p999", "max", "n"} and d[key]["n"] > 0
         assert d["kernel_stamps"] is True and d["driver_late_replies"] >= 0 and d["cycles"] > 50
         # every reply's latency from the kernel stamp includes its queueing time
         assert d["socket_to_reply_us"]["max"] >= d["queue_us"]["max"]

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from pbvic.control.clik import Clik, ClikParams, rot_to_quat_floats
+from pbvic.control.clik import Clik, ClikParams
+from pbvic.spatial import rot_to_quat_floats
 from pbvic.kinematics import Kinematics
 from pbvic.spatial import quat_exp, quat_mul, rot_to_quat
 
@@ -108,7 +109,6 @@ def test_through_the_wrist_singularity_stays_bounded(kin):
     c = Clik(kin, q0=qa)
     pa, Qa = _pose(kin, qa)
     pb, Qb = _pose(kin, qb)
-    phi = 2 * np.arctan2(np.linalg.norm(quat_mul(Qb, Qa * [1, -1, -1, -1])[1:]), 1)
     qs, dqs, lam = [], [], []
     n = 1500
     for k in range(n + 500):

@@ -10,7 +10,7 @@ from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF, default_P0
 from pbvic.estimation.study import O_TRUE, R_TRUE, study_camera
 from pbvic.estimation.surfaces import Plane
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_to_rot, rot_exp, rot_to_quat
+from pbvic.spatial import quat_exp_unchecked, quat_to_rot_unchecked, rot_exp
 
 
 def make(bias: str, cam=None):
@@ -34,10 +34,10 @@ def test_point_jacobian_with_bias_columns_matches_finite_differences(seed):
         d[i] = h
 
         def at(sign):
-            o2, R2 = o + sign * d[:3], _quat_to_rot(_quat_exp(sign * d[3:6])) @ R
+            o2, R2 = o + sign * d[:3], quat_to_rot_unchecked(quat_exp_unchecked(sign * d[3:6])) @ R
             bt, Rb = ekf.b_t.copy(), ekf.R_b.copy()
             ekf.b_t = bt + sign * d[6:9]
-            ekf.R_b = Rb @ _quat_to_rot(_quat_exp(sign * d[9:12]))
+            ekf.R_b = Rb @ quat_to_rot_unchecked(quat_exp_unchecked(sign * d[9:12]))
             out = ekf._points_model(o2, R2, True)[0]
             ekf.b_t, ekf.R_b = bt, Rb
             return out

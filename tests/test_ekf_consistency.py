@@ -12,7 +12,7 @@ from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
 from pbvic.estimation.study import O_TRUE, R_TRUE, study_camera
 from pbvic.estimation.surfaces import Plane
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_log, _quat_mul, _quat_to_rot, _rot_to_quat, rot_exp, rot_to_quat
+from pbvic.spatial import quat_exp_unchecked, quat_log_unchecked, quat_mul_unchecked, quat_to_rot_unchecked, rot_to_quat_unchecked, rot_exp, rot_to_quat
 
 # Seeded and deterministic. Each run's error is dominated by its own draw of the camera error and the PnP
 # start, so the runs, not the frames, set the spread: with 100 runs the averages of a consistent filter
@@ -129,14 +129,14 @@ def test_chart_map_and_its_reset(bias):
         d = np.zeros(6 + nb)
         d[i] = h
         # the true state at chart error d: object o + R ζ_p, R Exp(ζ_θ); relative pose p_y + R_y η_p, R_y Exp(η_θ)
-        o2, R2 = o + R @ d[0:3], R @ _quat_to_rot(_quat_exp(d[3:6]))
-        Ry2 = Ry @ _quat_to_rot(_quat_exp(d[9:12])) if nb == 6 else cam.R_base_cam.T @ R2  # R_y = R_cᵀ R
+        o2, R2 = o + R @ d[0:3], R @ quat_to_rot_unchecked(quat_exp_unchecked(d[3:6]))
+        Ry2 = Ry @ quat_to_rot_unchecked(quat_exp_unchecked(d[9:12])) if nb == 6 else cam.R_base_cam.T @ R2  # R_y = R_cᵀ R
         py2 = py + Ry @ d[6:9]
         Rct2 = R2 @ Ry2.T
         c2 = o2 - Rct2 @ py2
-        glob = np.r_[o2 - o, _quat_log(_rot_to_quat(R2 @ R.T)), c2 - c]
+        glob = np.r_[o2 - o, quat_log_unchecked(rot_to_quat_unchecked(R2 @ R.T)), c2 - c]
         if nb == 6:
-            glob = np.r_[glob, _quat_log(_rot_to_quat(Rct.T @ Rct2))]
+            glob = np.r_[glob, quat_log_unchecked(rot_to_quat_unchecked(Rct.T @ Rct2))]
         assert np.allclose(glob / h, T[:6 + nb, i], atol=1e-5), i
     # the closed-form reset against T(x̂⁺) T(x̂)⁻¹ for a finite correction
     dx = np.zeros(ekf._n)
@@ -145,11 +145,11 @@ def test_chart_map_and_its_reset(bias):
     G = ekf._chart_reset(P, dx)  # G P Gᵀ with P = I: G Gᵀ
     T0 = ekf._chart_map()
     ekf.x[0:3] += dx[0:3]
-    q = _quat_mul(_quat_exp(dx[3:6]), ekf.x[3:7])
+    q = quat_mul_unchecked(quat_exp_unchecked(dx[3:6]), ekf.x[3:7])
     ekf.x[3:7] = q / np.linalg.norm(q)
     ekf.b_t = ekf.b_t + dx[6:9]
     if nb == 6:
-        ekf.R_b = ekf.R_b @ _quat_to_rot(_quat_exp(dx[9:12]))
+        ekf.R_b = ekf.R_b @ quat_to_rot_unchecked(quat_exp_unchecked(dx[9:12]))
     Gt = ekf._chart_map() @ np.linalg.inv(T0)
     assert np.allclose(G, Gt @ Gt.T, atol=1e-12)
     assert np.allclose(ekf._G, Gt, atol=1e-12)

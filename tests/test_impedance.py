@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pbvic.control.impedance import (
-    _impedance_step,
+    impedance_step_unchecked,
     PAPER_IMPEDANCE,
     ImpedanceParams,
     ImpedanceState,
@@ -44,7 +44,7 @@ def test_translational_steady_state_is_K_inverse_h():
     h_e = np.array([3.0, -7.0, 20.0])
     p_d = np.array([0.5, 0.1, 0.3])
     for _ in range(20000):
-        _impedance_step(st, par._g, T, p_d, QI, Z3, Z3, h_e, Z3)
+        impedance_step_unchecked(st, par._g, T, p_d, QI, Z3, Z3, h_e, Z3)
     p_r, q_r, v_r, w_r = impedance_step(st, par, T, p_d, QI, Z3, Z3, h_e, Z3)
     e = p_d - p_r
     np.testing.assert_allclose(e, np.linalg.solve(K, -h_e), rtol=1e-9, atol=1e-12)
@@ -52,7 +52,7 @@ def test_translational_steady_state_is_K_inverse_h():
     par_iso = ImpedanceParams(D_p=2.0 * math.sqrt(40.0 * 1020.0))  # critically damped
     st = ImpedanceState()
     for _ in range(8000):
-        _impedance_step(st, par_iso._g, T, Z3, QI, Z3, Z3, [0, 0, 51.0], Z3)
+        impedance_step_unchecked(st, par_iso._g, T, Z3, QI, Z3, Z3, [0, 0, 51.0], Z3)
     p_r, *_ = impedance_step(st, par_iso, T, Z3, QI, Z3, Z3, [0, 0, 51.0], Z3)
     assert p_r[2] == pytest.approx(51.0 / 1020.0, rel=1e-9)
 
@@ -62,7 +62,7 @@ def test_rotational_steady_state_asin_m_over_k():
     st = ImpedanceState()
     # constant moment of the robot on the environment m = −m_e = 0.1 N·m about z (R_d = I, so ^r m ∥ z)
     for _ in range(45000):  # slow pole 0.21 s⁻¹ (MATH §6.4): residual ≈ 1.5e-4°
-        _impedance_step(st, par._g, T, Z3, QI, Z3, Z3, Z3, [0, 0, -0.1])
+        impedance_step_unchecked(st, par._g, T, Z3, QI, Z3, Z3, Z3, [0, 0, -0.1])
     p_r, q_r, v_r, w_r = impedance_step(st, par, T, Z3, QI, Z3, Z3, Z3, [0, 0, -0.1])
     phi = rot_log(quat_to_rot(q_r))
     assert math.degrees(np.linalg.norm(phi)) == pytest.approx(math.degrees(math.asin(0.1 / 3.0)), abs=5e-4)
@@ -118,7 +118,7 @@ def test_free_response_energy_decays_monotonically():
     Et = [translational_energy(st, par)]
     Er = [rotational_energy(st, par)]
     for _ in range(8000):
-        _impedance_step(st, par._g, T, Z3, QI, Z3, Z3, Z3, Z3)
+        impedance_step_unchecked(st, par._g, T, Z3, QI, Z3, Z3, Z3, Z3)
         Et.append(translational_energy(st, par))
         Er.append(rotational_energy(st, par))
     Et, Er = np.array(Et), np.array(Er)
@@ -156,7 +156,7 @@ def test_anisotropic_steady_state_balances_the_moment_in_the_compliant_frame():
     q_d = quat_exp([0.2, -0.4, 0.3])
     m_e = np.array([0.08, -0.05, 0.12])
     for _ in range(40000):
-        _impedance_step(st, par._g, T, Z3, q_d, Z3, Z3, Z3, m_e)
+        impedance_step_unchecked(st, par._g, T, Z3, q_d, Z3, Z3, Z3, m_e)
     _, q_r, _, _ = impedance_step(st, par, T, Z3, q_d, Z3, Z3, Z3, m_e)
     R_r = quat_to_rot(q_r)
     r_m = R_r.T @ (-m_e)
@@ -263,7 +263,7 @@ def test_paper_task_1d_bounded_and_about_50N():
         s, sd = prof.eval(min(t, prof.t_f))
         p_d, v_d = 0.05 - s, -sd
         h = K_E * max(0.0, -p_r)  # environment pushes up on the tool when it is below the surface
-        _impedance_step(st, par._g, T, (0, 0, p_d), QI, (0, 0, v_d), Z3, (0, 0, h), Z3)
+        impedance_step_unchecked(st, par._g, T, (0, 0, p_d), QI, (0, 0, v_d), Z3, (0, 0, h), Z3)
         p_r = st.p_r[2]
         forces.append(h)
     f = np.array(forces)
@@ -283,8 +283,8 @@ def test_isotropic_fast_path_equals_the_general_path():
     for k in range(300):
         h = rng.standard_normal(3) * 20
         m = rng.standard_normal(3) * 0.2
-        _impedance_step(a, par._g, T, [0.1, 0.2, 0.3], q_d, Z3, Z3, h, m)
-        _impedance_step(b, g_general, T, [0.1, 0.2, 0.3], q_d, Z3, Z3, h, m)
+        impedance_step_unchecked(a, par._g, T, [0.1, 0.2, 0.3], q_d, Z3, Z3, h, m)
+        impedance_step_unchecked(b, g_general, T, [0.1, 0.2, 0.3], q_d, Z3, Z3, h, m)
     np.testing.assert_allclose(a.p_r, b.p_r, atol=1e-14)
     np.testing.assert_allclose(a.q_r, b.q_r, atol=1e-14)
     np.testing.assert_allclose(a.w_r, b.w_r, atol=1e-14)

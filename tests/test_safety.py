@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pbvic.control.controller import Controller, ControllerConfig
-from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, _impedance_step
+from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, impedance_step_unchecked
 from pbvic.control.safety import CLAMP_REASONS, SafetyParams, SafetySupervisor
 from pbvic.kinematics import Kinematics
 from pbvic.types import EstimatorVerdict, JointState, Status, WrenchSample, frozen_array
@@ -457,7 +457,7 @@ def _press_response(change, ticks=6000):
             ramp = change(g, p0.matrices(), p1)
         if ramp is not None:
             ramp.step()
-        _impedance_step(st, g, DT, z, q, z, z, h, z)
+        impedance_step_unchecked(st, g, DT, z, q, z, z, h, z)
         pz.append(st.p_r[2])
     return np.array(pz), g, p1
 

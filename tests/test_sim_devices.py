@@ -13,7 +13,7 @@ from scipy import signal
 
 from pbvic.interfaces import LifecycleState
 from pbvic.types import JointCommand, Status
-from sim_backend import CameraConfig, FTConfig, SimArm, SimCamera, SimForceTorque, SimWorld, WorldConfig
+from sim_backend import CameraConfig, FTConfig, SimCamera, SimForceTorque, SimWorld, WorldConfig
 from sim_backend.servo import ServoConfig
 
 G = 9.81

@@ -231,7 +231,7 @@ def test_set_object_pose_moves_the_object_and_its_ground_truth():
     rpy = (0.2, -0.1, 1.9)
     w.set_object_pose((0.9, 0.05, 0.28), rpy)
     p, q, R = w.object_pose()
-    from sim_backend.world import rpy_to_rot
+    from pbvic.spatial import rpy_to_rot
 
     np.testing.assert_allclose(p, [0.9, 0.05, 0.28])
     np.testing.assert_allclose(R, rpy_to_rot(rpy), atol=1e-12)

@@ -194,7 +194,7 @@ def test_omega_from_quaternion_rate_by_finite_differences(q0, omega):
     np.testing.assert_allclose(2.0 * sp.E_omega(Q(t)) @ qdot, omega, atol=2e-8 * (1 + np.linalg.norm(omega)))
     np.testing.assert_allclose(0.5 * sp.E_omega(Q(t)).T @ omega, qdot, atol=1e-8 * (1 + np.linalg.norm(omega)))
     # Q̇ = ½ (0, ω) ⊗ Q  (unchecked kernel: the public quat_mul refuses a pure quaternion with |ω| < 1e-9)
-    np.testing.assert_allclose(0.5 * sp._quat_mul(np.r_[0.0, omega], Q(t)), qdot, atol=1e-8 * (1 + np.linalg.norm(omega)))
+    np.testing.assert_allclose(0.5 * sp.quat_mul_unchecked(np.r_[0.0, omega], Q(t)), qdot, atol=1e-8 * (1 + np.linalg.norm(omega)))
 
 
 @given(vec3, vec3)
@@ -347,6 +347,22 @@ BAD_CALLS = {
 def test_every_public_function_is_covered():
     covered = {k.split()[0] for k in BAD_CALLS}
     assert set(sp.__all__) - covered == set()
+
+
+def test_the_hot_path_kernels_are_the_checked_functions_without_the_checks():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        q0, q1 = (sp.quat_normalize(rng.normal(size=4)) for _ in range(2))
+        t = float(rng.uniform())
+        np.testing.assert_allclose(sp.quat_slerp_floats(q0.tolist(), q1.tolist(), t), sp.quat_slerp(q0, q1, t),
+                                   atol=1e-15)
+        R = sp.quat_to_rot(q0)
+        np.testing.assert_allclose(sp.rot_to_quat_floats(R.tolist()), sp.rot_to_quat(R), atol=1e-15)
+    # nearly equal quaternions (the planner's converged filter): no loss of accuracy, no division by ~0
+    q = sp.quat_exp([0.1, -0.2, 0.3])
+    q_near = sp.quat_mul(sp.quat_exp([1e-9, 0.0, 0.0]), q)
+    mid = sp.quat_slerp_floats(q.tolist(), q_near.tolist(), 0.5)
+    np.testing.assert_allclose(mid, sp.quat_mul(sp.quat_exp([0.5e-9, 0.0, 0.0]), q), atol=1e-15)
 
 
 @pytest.mark.parametrize("name", sorted(BAD_CALLS))

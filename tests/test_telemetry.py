@@ -32,7 +32,6 @@ from pbvic.telemetry.record import BusRecorder
 from pbvic.telemetry.recording import (UNTYPED_SCHEMA, Recorder, read_messages, read_recording, recording_channels,
                                        recording_metadata)
 from pbvic.telemetry.topics import BUS_KEYS, SIM_CONTROL, SIM_ESTIMATE, SIM_RUN
-from pbvic.types import Status
 
 ROOT = Path(__file__).resolve().parents[1]
 PUBLISHER = str(Path(live.__file__).resolve())

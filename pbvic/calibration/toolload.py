@@ -30,7 +30,7 @@ MAX_CONDITION = 30.0
 MIN_MASS_KG = 0.01
 
 
-def _skew(a) -> np.ndarray:
+def skew_unchecked(a) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
@@ -99,7 +99,7 @@ def solve_tool_load(R_base_sensor, force, torque, gravity=GRAVITY, names=None) -
         A_f[3 * i:3 * i + 3, :3] = np.eye(3)
         A_f[3 * i:3 * i + 3, 3] = u[i]
         A_t[3 * i:3 * i + 3, :3] = np.eye(3)
-        A_t[3 * i:3 * i + 3, 3:] = -_skew(u[i])
+        A_t[3 * i:3 * i + 3, 3:] = -skew_unchecked(u[i])
     cond_f, cond_t = float(np.linalg.cond(A_f)), float(np.linalg.cond(A_t))
     mean_u = u.mean(axis=0)
     mean_u /= max(np.linalg.norm(mean_u), 1e-12)

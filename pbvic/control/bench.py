@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from pbvic.control.controller import Controller, ControllerConfig
+from pbvic.stats import percentiles
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
 from pbvic.control.safety import SafetySupervisor
@@ -130,15 +131,11 @@ def _bench(reps: int, warmup: int, safety: bool) -> dict:
     cpu_us = cpu / 1000.0
     extra = {} if sup is None else {"state": sup.status.state, "clamps": clamps}
     return {
-        "p50": float(np.percentile(us, 50)),
-        "p90": float(np.percentile(us, 90)),
-        "p99": float(np.percentile(us, 99)),
-        "max": float(us.max()),
+        **percentiles(us, (50, 90, 99), with_max=True, with_n=False),
         "mean": float(us.mean()),
         "reps": reps,
         # thread CPU time of the same calls: excludes preemption by other processes on the shared cores
-        "cpu_p50": float(np.percentile(cpu_us, 50)),
-        "cpu_p99": float(np.percentile(cpu_us, 99)),
+        **percentiles(cpu_us, prefix="cpu_", with_n=False),
         # speed reference of this interpreter right now (sum(range(100)), µs; ≈ 0.6–0.8 on an idle modern
         # core), so figures taken under load can be compared
         "python_ref_us": min(ref_before, python_ref_us()),

@@ -32,8 +32,9 @@ import numpy as np
 from scipy.linalg import lapack
 
 from pbvic.kinematics import Kinematics
+from pbvic.spatial import rot_to_quat_floats
 
-__all__ = ["ClikParams", "Clik", "rot_to_quat_floats"]
+__all__ = ["ClikParams", "Clik"]
 
 _dposv = lapack.dposv
 _dsyev = lapack.dsyev
@@ -75,28 +76,6 @@ class ClikParams:
         if self.dt * self.K_P >= 2.0 or self.dt * self.K_O / 2.0 >= 2.0:
             raise ValueError(f"K_P, K_O: discrete stability needs dt·K_P < 2 and dt·K_O/2 < 2 (MATH §7), "
                              f"got dt={self.dt}, K_P={self.K_P}, K_O={self.K_O}")
-
-
-def rot_to_quat_floats(R) -> tuple[float, float, float, float]:
-    """Shepperd's method on a nested-list / array 3×3 rotation, returning [w,x,y,z] floats (w ≥ 0)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
-    tr = r00 + r11 + r22
-    if tr > r00 and tr > r11 and tr > r22:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    elif r00 >= r11 and r00 >= r22:
-        s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300))
-        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    elif r11 >= r22:
-        s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300))
-        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300))
-        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-    return w * n, x * n, y * n, z * n
 
 
 class Clik:
@@ -180,26 +159,7 @@ class Clik:
         kin = self.kin
         J = kin.update_tip_jacobian(self.q_c)
         pe0, pe1, pe2 = kin.p_tip.tolist()
-        # Q_e from R_e (Shepperd, inline: this runs every tick)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = kin.R_tip.tolist()
-        tr = r00 + r11 + r22
-        if tr > r00 and tr > r11 and tr > r22:
-            s = 2.0 * math.sqrt(1.0 + tr)
-            ew, ex, ey, ez = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-        else:  # rot_to_quat_floats, inlined: this branch is the common one for a tool pointing down
-            if r00 >= r11 and r00 >= r22:
-                s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300))
-                ew, ex, ey, ez = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-            elif r11 >= r22:
-                s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300))
-                ew, ex, ey, ez = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-            else:
-                s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300))
-                ew, ex, ey, ez = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
-            if ew < 0.0:
-                ew, ex, ey, ez = -ew, -ex, -ey, -ez
-            s = 1.0 / math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
-            ew, ex, ey, ez = ew * s, ex * s, ey * s, ez * s
+        ew, ex, ey, ez = rot_to_quat_floats(kin.R_tip.tolist())
         rw, rx, ry, rz = q_r
         if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
             rw, rx, ry, rz = -rw, -rx, -ry, -rz

@@ -39,8 +39,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.control.clik import Clik, ClikParams, rot_to_quat_floats
-from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, _impedance_step
+from pbvic.control.clik import Clik, ClikParams
+from pbvic.spatial import rot_to_quat_floats
+from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, impedance_step_unchecked
 from pbvic.control.planner import PlannerParams, TaskPlanner
 from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
 from pbvic.kinematics import Kinematics
@@ -370,7 +371,7 @@ class Controller:
             ramp.step()
             if ramp.done:
                 self._ramp = None
-        _impedance_step(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+        impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
         pr, qr = imp.p_r, imp.q_r
         if not math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3]):
             return self._latch_fault("impedance: the compliant frame went non-finite")

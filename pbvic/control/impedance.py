@@ -16,7 +16,7 @@ angular velocity of d relative to r expressed in r (``d/dt ^rR_d = S(Δω) ^rR_d
 
 ``impedance_step`` is a plain step function with explicit state (``ImpedanceState``). The state holds plain
 Python floats: on 3-vectors and quaternions inline float math is several times cheaper than numpy calls,
-which dominate at 1 kHz. ``_impedance_step`` is the unchecked kernel the controller calls every tick.
+which dominate at 1 kHz. ``impedance_step_unchecked`` is the unchecked kernel the controller calls every tick.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.spatial import _quat_to_rot, _rot_to_quat
+from pbvic.spatial import quat_to_rot_unchecked, rot_to_quat_unchecked
 
 __all__ = [
     "ImpedanceParams",
@@ -211,7 +211,7 @@ class ImpedanceState:
         self.dw[:] = (0.0, 0.0, 0.0)
 
     def R_r(self) -> np.ndarray:
-        return _quat_to_rot(np.array(self.q_r))
+        return quat_to_rot_unchecked(np.array(self.q_r))
 
 
 def _mv(A: tuple, x0: float, x1: float, x2: float) -> tuple[float, float, float]:
@@ -222,7 +222,7 @@ def _mv(A: tuple, x0: float, x1: float, x2: float) -> tuple[float, float, float]
     )
 
 
-def _impedance_step(st: ImpedanceState, g: dict, dt: float, p_d, q_d, v_d, w_d, h_e, m_e) -> None:
+def impedance_step_unchecked(st: ImpedanceState, g: dict, dt: float, p_d, q_d, v_d, w_d, h_e, m_e) -> None:
     """Unchecked kernel: every vector argument is an indexable of floats (list, tuple); ``q_d`` unit."""
     # --- translation (§6.1): velocity first, then position with the new velocity -----------------------
     e, de = st.e, st.de
@@ -333,7 +333,7 @@ def _orientation(x, name: str) -> np.ndarray:
     if a.shape == (3, 3):
         if not np.all(np.isfinite(a)) or np.abs(a.T @ a - np.eye(3)).max() > 1e-6 or np.linalg.det(a) < 0:
             raise ValueError(f"{name}: expected a finite proper rotation matrix")
-        return _rot_to_quat(a)
+        return rot_to_quat_unchecked(a)
     a = _vec(a, 4, name)
     nrm = math.sqrt(float(a @ a))
     if abs(nrm - 1.0) > 1e-6:
@@ -360,7 +360,7 @@ def impedance_step(state: ImpedanceState, params: ImpedanceParams, dt: float, p_
         _vec(h_e, 3, "h_e").tolist(),
         _vec(m_e, 3, "m_e").tolist(),
     ]
-    _impedance_step(state, params._g, dt, *args)
+    impedance_step_unchecked(state, params._g, dt, *args)
     return np.array(state.p_r), np.array(state.q_r), np.array(state.v_r), np.array(state.w_r)
 
 

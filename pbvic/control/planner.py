@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.spatial import _rot_to_quat
+from pbvic.spatial import quat_slerp_floats, rot_to_quat_unchecked
 
 __all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "PHASES"]
 
@@ -156,7 +156,7 @@ class PlannerParams:
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
             raise ValueError(f"R_o_d: expected a proper rotation matrix, got {self.R_o_d!r}")
         object.__setattr__(self, "R_o_d", tuple(map(tuple, R.tolist())))
-        object.__setattr__(self, "_q_o_d", tuple(_rot_to_quat(R).tolist()))
+        object.__setattr__(self, "_q_o_d", tuple(rot_to_quat_unchecked(R).tolist()))
 
 
 def _qmul(a, b):
@@ -176,22 +176,6 @@ def _qrot(q, v0, v1, v2):
     ty = 2.0 * (z * v0 - x * v2)
     tz = 2.0 * (x * v1 - y * v0)
     return v0 + w * tx + (y * tz - z * ty), v1 + w * ty + (z * tx - x * tz), v2 + w * tz + (x * ty - y * tx)
-
-
-def _slerp(q0, q1, t):
-    d = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
-    if d < 0.0:
-        q1 = (-q1[0], -q1[1], -q1[2], -q1[3])
-        d = -d
-    if d > 0.9995:
-        a, b = 1.0 - t, t
-    else:
-        th = math.acos(min(d, 1.0))
-        s = math.sin(th)
-        a, b = math.sin((1.0 - t) * th) / s, math.sin(t * th) / s
-    w, x, y, z = a * q0[0] + b * q1[0], a * q0[1] + b * q1[1], a * q0[2] + b * q1[2], a * q0[3] + b * q1[3]
-    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-    return (w * n, x * n, y * n, z * n)
 
 
 def _qlog(q):
@@ -302,7 +286,7 @@ class TaskPlanner:
             m[1] += a * (r[1] - m[1])
             m[2] += a * (r[2] - m[2])
             if self._mid_q != rq:
-                self._mid_q = _slerp(self._mid_q, rq, a)
+                self._mid_q = quat_slerp_floats(self._mid_q, rq, a)
             r, rq = m, self._mid_q
         d0, d1, d2 = a * (r[0] - p[0]), a * (r[1] - p[1]), a * (r[2] - p[2])
         dd = d0 * d0 + d1 * d1 + d2 * d2
@@ -316,7 +300,7 @@ class TaskPlanner:
         p[2] += d2
         q0 = self.filt_q
         if q0 != rq:  # tuples: equal once converged, then slerp is the identity
-            self.filt_q = _slerp(q0, rq, a)
+            self.filt_q = quat_slerp_floats(q0, rq, a)
 
     # --- task ---------------------------------------------------------------------------------------------------
     def _target_start(self):
@@ -439,7 +423,7 @@ class TaskPlanner:
             d = pt[i] - p0[i]
             self.p_d[i] = p0[i] + sig * d
             self.v_d[i] = dsig * d
-        self.q_d[:] = _slerp(self._q0, qt, sig)
+        self.q_d[:] = quat_slerp_floats(self._q0, qt, sig)
         ph, w = self._goto_phi, self.w_d
         w[0], w[1], w[2] = dsig * ph[0], dsig * ph[1], dsig * ph[2]
         self.s = sig

@@ -18,10 +18,11 @@ import time
 import numpy as np
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_mul, _quat_to_rot, rot_to_quat
+from pbvic.spatial import quat_exp_unchecked, quat_mul_unchecked, quat_to_rot_unchecked, rot_to_quat
+from pbvic.stats import percentiles
 
-from .ekf import EKFConfig, ObjectPoseEKF, _propagate
-from .measurements import _constraint_row, _force_normal, _image_points
+from .ekf import EKFConfig, ObjectPoseEKF, propagate_unchecked
+from .measurements import constraint_row_unchecked, force_normal_unchecked, image_points_unchecked
 from .study import O_TRUE, R_TRUE, study_camera
 from .surfaces import Plane
 
@@ -58,21 +59,21 @@ class _FilterpyStep:
         cfg, kf, x = self.cfg, self.kf, self.x
         # nominal propagation and F (as in ObjectPoseEKF.predict)
         F = self.F
-        _propagate(x, dt, F)
+        propagate_unchecked(x, dt, F)
         kf.F = F
         kf.x = np.zeros(12)
         kf.predict()
         P = kf.P[:6, :6]
-        o, R = x[0:3], _quat_to_rot(x[3:7])
+        o, R = x[0:3], quat_to_rot_unchecked(x[3:7])
         # models and Jacobians (same kernels), gates (same formulas)
         meas = self.cam._undistort(uv)
-        pred, J, z = _image_points(o, R, self.lm, self.cam, False)
+        pred, J, z = image_points_unchecked(o, R, self.lm, self.cam, False)
         nu = meas - pred
         S = J @ P @ J.transpose(0, 2, 1) + cfg.pixel_var * np.eye(2)
         d2 = np.einsum("ni,nij,nj->n", nu, np.linalg.inv(S), nu)
         acc = (d2 <= self.thr2) & (z > cfg.z_min)
         rows, zs, hs, rv = [J[acc].reshape(-1, 6)], [meas[acc].ravel()], [pred[acc].ravel()], [np.full(2 * acc.sum(), cfg.pixel_var)]
-        n_pred, Jh, r, _ = _force_normal(o, R, p_q, self.surf)
+        n_pred, Jh, r, _ = force_normal_unchecked(o, R, p_q, self.surf)
         B = np.linalg.svd(n_pred[None, :])[2][1:]
         Hn = B @ Jh
         Sn = Hn @ P @ Hn.T + cfg.normal_var * np.eye(2)
@@ -82,7 +83,7 @@ class _FilterpyStep:
             zs.append(B @ n_meas)
             hs.append(B @ n_pred)
             rv.append(np.full(2, cfg.normal_var))
-        hc = _constraint_row(n_pred, r)
+        hc = constraint_row_unchecked(n_pred, r)
         g = self.surf._signed_distance(R.T @ r)
         if (cfg.tip_radius - g) ** 2 / (hc @ P @ hc + cfg.contact_var) <= self.thr1:
             rows.append(hc[None, :])
@@ -97,7 +98,7 @@ class _FilterpyStep:
         dx = kf.x
         x[0:3] += dx[0:3]
         x[7:13] += dx[6:12]
-        q = _quat_mul(_quat_exp(dx[3:6]), x[3:7])
+        q = quat_mul_unchecked(quat_exp_unchecked(dx[3:6]), x[3:7])
         x[3:7] = q / np.linalg.norm(q)
 
 
@@ -135,12 +136,8 @@ def _run_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
 def bench_ekf_step(reps: int = 2000, warmup: int = 200) -> dict:
     """``{"ekf_step_us": {"p50","p99"}, "ekf_step_filterpy_us": {"p50","p99"}}`` (plus ``n``)."""
     ours, fp, _, _ = _run_both(int(reps), int(warmup))
-
-    def pct(a):
-        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
-
-    return {"ekf_step_us": pct(ours), "ekf_step_filterpy_us": pct(fp),
-            "ekf_step_camera_bias_us": pct(_time_camera_bias(int(reps), int(warmup)))}
+    return {"ekf_step_us": percentiles(ours), "ekf_step_filterpy_us": percentiles(fp),
+            "ekf_step_camera_bias_us": percentiles(_time_camera_bias(int(reps), int(warmup)))}
 
 
 def _time_camera_bias(reps: int, warmup: int) -> np.ndarray:

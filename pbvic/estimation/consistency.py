@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_exp, _quat_log, _quat_mul, _quat_to_rot, _rot_to_quat
+from pbvic.spatial import quat_exp_unchecked, quat_log_unchecked, quat_mul_unchecked, quat_to_rot_unchecked, rot_to_quat_unchecked
 
 from .ekf import EKFConfig, ObjectPoseEKF
 from .study import O_TRUE, R_TRUE, study_camera
@@ -68,7 +68,7 @@ class MonteCarloResult:
 def _errors(ekf: ObjectPoseEKF, o, R, v, w, b_t, R_b) -> tuple[np.ndarray, np.ndarray]:
     """(pose error in base-frame coordinates, whole error in the filter's coordinates), both exact."""
     Rh = ekf.R
-    pose = np.r_[o - ekf.x[0:3], _quat_log(_rot_to_quat(R @ Rh.T))]  # R = Exp(δθ) R̂
+    pose = np.r_[o - ekf.x[0:3], quat_log_unchecked(rot_to_quat_unchecked(R @ Rh.T))]  # R = Exp(δθ) R̂
     twist = np.r_[v - ekf.x[7:10], w - ekf.x[10:13]]
     if not ekf.nb:
         return pose, np.r_[pose, twist]
@@ -78,9 +78,9 @@ def _errors(ekf: ObjectPoseEKF, o, R, v, w, b_t, R_b) -> tuple[np.ndarray, np.nd
     Ry_h = Rct_h.T @ Rh
     py_h = Rct_h.T @ (ekf.x[0:3] - cam.p_base_cam - ekf.b_t)
     py = Rct.T @ (o - cam.p_base_cam - b_t)
-    e = [Rh.T @ (o - ekf.x[0:3]), _quat_log(_rot_to_quat(Rh.T @ R)), Ry_h.T @ (py - py_h)]
+    e = [Rh.T @ (o - ekf.x[0:3]), quat_log_unchecked(rot_to_quat_unchecked(Rh.T @ R)), Ry_h.T @ (py - py_h)]
     if ekf.nb == 6:
-        e.append(_quat_log(_rot_to_quat(Ry_h.T @ (Rct.T @ R))))
+        e.append(quat_log_unchecked(rot_to_quat_unchecked(Ry_h.T @ (Rct.T @ R))))
     return pose, np.concatenate([*e, twist])
 
 
@@ -121,14 +121,14 @@ def run_monte_carlo(runs: int = 50, seed: int = 0, config: EKFConfig | None = No
         b_t = rng.normal(0.0, cfg.bias_pos_std, 3) if nb else np.zeros(3)
         phi = rng.normal(0.0, cfg.bias_ang_std, 3) if nb == 6 else np.zeros(3)
         cam_true = cam_model.perturbed(b_t, phi)
-        R_b = _quat_to_rot(_quat_exp(phi))
-        o, q = O_TRUE.copy(), _rot_to_quat(R_TRUE)
+        R_b = quat_to_rot_unchecked(quat_exp_unchecked(phi))
+        o, q = O_TRUE.copy(), rot_to_quat_unchecked(R_TRUE)
         v = rng.normal(0.0, math.sqrt(cfg.p0_vel_var), 3)
         w = rng.normal(0.0, math.sqrt(cfg.p0_omega_var), 3)
         ekf = ObjectPoseEKF(cam_model, Plane(), PAPER_LANDMARKS_O, cfg)
 
         def image():
-            uv = cam_true.project(o + PAPER_LANDMARKS_O @ _quat_to_rot(q).T)
+            uv = cam_true.project(o + PAPER_LANDMARKS_O @ quat_to_rot_unchecked(q).T)
             return uv + rng.normal(0.0, sig_px, uv.shape)
 
         ekf.initialize_from_points(image())
@@ -136,14 +136,14 @@ def run_monte_carlo(runs: int = 50, seed: int = 0, config: EKFConfig | None = No
         for k in range(1, n_frames):
             dv, dw = L_v @ rng.normal(size=(2, 3)), L_w @ rng.normal(size=(2, 3))
             o = o + T * v + dv[0]
-            q = _quat_mul(_quat_exp(T * w + dw[0]), q)
+            q = quat_mul_unchecked(quat_exp_unchecked(T * w + dw[0]), q)
             q /= np.linalg.norm(q)
             v, w = v + dv[1], w + dw[1]
             if k not in seen:
                 continue
             uv = image()
             if n_vision <= k < n_vision + n_contact:
-                nm = _quat_to_rot(q)[:, 2] + rng.normal(0.0, sig_n, 3)
+                nm = quat_to_rot_unchecked(q)[:, 2] + rng.normal(0.0, sig_n, 3)
                 flip = bool(reverse_normal_every) and (k - n_vision) % reverse_normal_every == 0
                 if flip:
                     nm = -nm
@@ -156,7 +156,7 @@ def run_monte_carlo(runs: int = 50, seed: int = 0, config: EKFConfig | None = No
             last = k
             if k not in col:
                 continue
-            e_pose, e = _errors(ekf, o, _quat_to_rot(q), v, w, b_t, R_b)
+            e_pose, e = _errors(ekf, o, quat_to_rot_unchecked(q), v, w, b_t, R_b)
             Tm = ekf._chart_map()
             P = np.linalg.solve(Tm, np.linalg.solve(Tm, ekf.P).T)  # T⁻¹ P T⁻ᵀ (P is symmetric)
             i = col[k]

@@ -72,10 +72,10 @@ from scipy.linalg.lapack import dposv as _dposv
 from scipy.stats import chi2
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _as_quat, _quat_exp, _quat_to_rot, _rot_to_quat, _skew, as_vector
+from pbvic.spatial import as_quat, quat_exp_unchecked, quat_to_rot_unchecked, rot_to_quat_unchecked, skew_unchecked, as_vector
 from pbvic.vision.camera import CameraModel
 
-from .measurements import _force_normal, _image_points
+from .measurements import force_normal_unchecked, image_points_unchecked
 from .surfaces import Surface
 
 __all__ = ["EKFConfig", "ObjectPoseEKF", "StepReport", "default_P0"]
@@ -113,7 +113,7 @@ def _rotate_quat_in_place(x: np.ndarray, tx: float, ty: float, tz: float):
     return ew, ex, ey, ez
 
 
-def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
+def propagate_unchecked(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
     """Constant-twist propagation of the nominal state ``x = [o, q, v, ω]`` in place, and the error-state
     transition ``F`` (written in place; MATH §5.2 with the exact left Jacobian). ``iv`` is the index of δv
     in the error state (6, or 6 + the camera-bias states)."""
@@ -129,7 +129,7 @@ def _propagate(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) -> None:
         F[3:6, iv + 3:iv + 6] = dt * _I3
     else:
         # Exp(Tω) = R(eq), and the left Jacobian of SO(3): δθ⁻ = Exp(Tω) δθ + T J_l(Tω) δω
-        F[3:6, 3:6] = _quat_to_rot((ew, ex, ey, ez))
+        F[3:6, 3:6] = quat_to_rot_unchecked((ew, ex, ey, ez))
         if a < 1e-4:
             c1, c2 = 0.5, 1.0 / 6.0
         else:
@@ -319,7 +319,7 @@ class ObjectPoseEKF:
 
     @property
     def R(self) -> np.ndarray:
-        return _quat_to_rot(self.x[3:7])
+        return quat_to_rot_unchecked(self.x[3:7])
 
     @property
     def base_T_obj(self) -> np.ndarray:
@@ -342,7 +342,7 @@ class ObjectPoseEKF:
         detections to landmarks (nearest neighbour inside the gate, MATH §2.1): ``(uv N×2, S N×2×2, visible N)``.
         ``distort=True`` gives raw-image pixels (compare with raw detections). Call after :meth:`predict`
         to match the image of the coming update."""
-        R = _quat_to_rot(self.x[3:7].tolist())
+        R = quat_to_rot_unchecked(self.x[3:7].tolist())
         uv, J, z = self._points_model(self.x[0:3], R, bool(distort))
         nm = self._nm
         S = J @ self.P[:nm, :nm] @ J.transpose(0, 2, 1) + self._pixR
@@ -355,12 +355,12 @@ class ObjectPoseEKF:
         ``o' = o_c + E(o − o_c − b_t)``, ``R' = E R`` with ``E = R_c R_bᵀ R_cᵀ``."""
         cam = self.camera
         if not self.nb:
-            return _image_points(o, R, self.landmarks_o, cam, distort)
+            return image_points_unchecked(o, R, self.landmarks_o, cam, distort)
         Rc, oc = cam.R_base_cam, cam.p_base_cam
         E = Rc @ self.R_b.T @ Rc.T
         o_eq = oc + E @ (o - oc - self.b_t)
         R_eq = E @ R
-        uv, Jq, z = _image_points(o_eq, R_eq, self.landmarks_o, cam, distort)
+        uv, Jq, z = image_points_unchecked(o_eq, R_eq, self.landmarks_o, cam, distort)
         n = Jq.shape[0]
         J = np.empty((n, 2, self._nm))
         np.matmul(Jq[..., :3], E, out=J[..., :3])  # δo' = E δo, δθ' = E δθ
@@ -385,7 +385,7 @@ class ObjectPoseEKF:
     def initialize(self, o, q, v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0), P0=None) -> None:
         x = np.empty(13)
         x[0:3] = as_vector(o, 3, "initialize o")
-        qq = _as_quat(q, "initialize q")
+        qq = as_quat(q, "initialize q")
         x[3:7] = qq / math.sqrt(float(qq @ qq))
         x[7:10] = as_vector(v, 3, "initialize v")
         x[10:13] = as_vector(w, 3, "initialize w")
@@ -433,9 +433,9 @@ class ObjectPoseEKF:
         R_bc = cam.R_base_cam
         base_R_obj = R_bc @ cam_R_obj
         o = R_bc @ tvec.ravel() + cam.p_base_cam
-        self.initialize(o, _rot_to_quat(base_R_obj), P0=P0)
+        self.initialize(o, rot_to_quat_unchecked(base_R_obj), P0=P0)
         if pose_cov_from_pnp:
-            _, J, _ = _image_points(self.x[0:3], base_R_obj, obj, cam, False)
+            _, J, _ = image_points_unchecked(self.x[0:3], base_R_obj, obj, cam, False)
             J2 = J.reshape(-1, 6)
             self.P[:6, :6] += np.linalg.inv(J2.T @ J2 / self.cfg.pixel_var)
             self.P = 0.5 * (self.P + self.P.T)
@@ -457,7 +457,7 @@ class ObjectPoseEKF:
         B[:3, :3] = -_I3
         if nb == 6:
             Rc = cam.R_base_cam
-            B[:3, 3:] = _skew(self.x[0:3] - cam.p_base_cam) @ Rc
+            B[:3, 3:] = skew_unchecked(self.x[0:3] - cam.p_base_cam) @ Rc
             B[3:, 3:] = -Rc
         T = np.eye(self._n)
         T[:6, 6:6 + nb] = -B
@@ -478,7 +478,7 @@ class ObjectPoseEKF:
         if not (math.isfinite(dt) and dt >= 0.0):
             raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
         F = self._F
-        _propagate(self.x, dt, F, self._nm)
+        propagate_unchecked(self.x, dt, F, self._nm)
         P = F @ self.P @ F.T
         if dt != self._q_dt:
             self._Qd_dt, self._q_dt = self._Qd * (dt / self.cfg.dt), dt
@@ -529,7 +529,7 @@ class ObjectPoseEKF:
 
         x = self.x
         o = x[0:3]
-        R = _quat_to_rot(x[3:7].tolist())  # floats: faster than numpy scalars
+        R = quat_to_rot_unchecked(x[3:7].tolist())  # floats: faster than numpy scalars
         P = self.P
         Ppp = P[:6, :6]
         H, nu = self._H, self._nu  # rows are stored whitened (divided by their noise σ): R = I
@@ -621,7 +621,7 @@ class ObjectPoseEKF:
                 Jh = None
                 nx, ny, nz = R[:, 2].tolist()  # n_h = R_o e3, J^ν_h = [0, −S(n_h)]
             else:
-                n_arr, Jh, _, _ = _force_normal(o, R, p_q, surf)
+                n_arr, Jh, _, _ = force_normal_unchecked(o, R, p_q, surf)
                 nx, ny, nz = n_arr.tolist()
             any_contact_reject = False
             if nm is not None:
@@ -659,7 +659,7 @@ class ObjectPoseEKF:
                 else:
                     if Jh is None:
                         Jh = np.zeros((3, 6))
-                        Jh[:, 3:] = -_skew(np.array((nx, ny, nz)))
+                        Jh[:, 3:] = -skew_unchecked(np.array((nx, ny, nz)))
                     Hn = Jh
                     nun = (nm[0] - nx, nm[1] - ny, nm[2] - nz)
                     Sn = Hn @ Ppp @ Hn.T
@@ -764,7 +764,7 @@ class ObjectPoseEKF:
             Pn = self._chart_reset(Pn, dx)
             self.b_t += dx[6:9]
             if self.nb == 6:
-                self.R_b = self.R_b @ _quat_to_rot(_quat_exp(dx[9:12]))
+                self.R_b = self.R_b @ quat_to_rot_unchecked(quat_exp_unchecked(dx[9:12]))
         self.P = Pn
         x[0:3] += dx[0:3]
         x[7:13] += dx[nm:nm + 6]
@@ -790,7 +790,7 @@ class ObjectPoseEKF:
         if nb == 6:
             cam = self.camera
             ell = self.x[0:3] - cam.p_base_cam - self.b_t
-            SR = _skew(ell) @ R
+            SR = skew_unchecked(ell) @ R
             Ry = (cam.R_base_cam @ self.R_b).T @ R
             T[6:9, 3:6] = SR
             T[6:9, 9:12] = -SR
@@ -807,7 +807,7 @@ class ObjectPoseEKF:
         ``δo⁺ = ΔR δo``, ``δθ⁺ = ΔR δθ``, ``δb⁺ = ΔR δb + S(ℓ⁺ − ΔR ℓ) ΔR R_ct δφ``,
         ``δφ⁺ = ΔΦᵀ R_ctᵀ ΔR R_ct δφ`` (translation-only bias: ``δb⁺ = ΔR δb``)."""
         d = dx.tolist()
-        dR = _quat_to_rot(_exp_quat(d[3], d[4], d[5]))
+        dR = quat_to_rot_unchecked(_exp_quat(d[3], d[4], d[5]))
         G = self._G
         G[0:3, 0:3] = dR
         G[3:6, 3:6] = dR
@@ -818,8 +818,8 @@ class ObjectPoseEKF:
             lx, ly, lz = (self.x[0:3] - self._oc - self.b_t).tolist()  # ℓ
             (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = dR.tolist()
             # ℓ⁺ − ΔR ℓ with ℓ⁺ = ℓ + δo − δb
-            G[6:9, 9:12] = _skew((lx + d[0] - d[6] - (r00 * lx + r01 * ly + r02 * lz),
+            G[6:9, 9:12] = skew_unchecked((lx + d[0] - d[6] - (r00 * lx + r01 * ly + r02 * lz),
                                   ly + d[1] - d[7] - (r10 * lx + r11 * ly + r12 * lz),
                                   lz + d[2] - d[8] - (r20 * lx + r21 * ly + r22 * lz))) @ dRct
-            G[9:12, 9:12] = _quat_to_rot(_exp_quat(-d[9], -d[10], -d[11])) @ (Rct.T @ dRct)
+            G[9:12, 9:12] = quat_to_rot_unchecked(_exp_quat(-d[9], -d[10], -d[11])) @ (Rct.T @ dRct)
         return G @ P @ G.T

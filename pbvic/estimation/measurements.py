@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pbvic.spatial import L_matrix, _as_quat, _quat_to_rot, _skew, as_vector
-from pbvic.vision.camera import CameraModel, _project_cam
+from pbvic.spatial import L_matrix, as_quat, quat_to_rot_unchecked, skew_unchecked, as_vector
+from pbvic.vision.camera import CameraModel, project_cam_unchecked
 
 from .surfaces import Surface
 
@@ -51,7 +51,7 @@ def _homog(lm_o: np.ndarray) -> np.ndarray:
     return h[1]
 
 
-def _image_points(o, R, lm_o, cam: CameraModel, distort: bool):
+def image_points_unchecked(o, R, lm_o, cam: CameraModel, distort: bool):
     """uv (N×2), J^ν (N×2×6), camera-frame depth z (N). Rows with z ≤ 0 are garbage; the caller masks them."""
     n = lm_o.shape[0]
     if not distort or not any(cam.dist_coeffs):
@@ -77,7 +77,7 @@ def _image_points(o, R, lm_o, cam: CameraModel, distort: bool):
     pc[:, 2] = np.where(z > 1e-9, z, 1.0)
     J = np.empty((n, 2, 6))
     M = J[:, :, :3]  # ∂uv/∂p_base = J_pix R_cᵀ
-    uv, Jpix = _project_cam(pc, cam.fx, cam.fy, cam.cx, cam.cy, cam._dist, True)
+    uv, Jpix = project_cam_unchecked(pc, cam.fx, cam.fy, cam.cx, cam.cy, cam._dist, True)
     np.matmul(Jpix, cam._R_cb, out=M)
     # rows of −M S(a): for a row m, −mᵀS(a) = (a × m)ᵀ
     ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
@@ -94,14 +94,14 @@ def _cross3(a, b) -> np.ndarray:
     return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
 
-def _force_normal(o, R, p_q, surf: Surface):
+def force_normal_unchecked(o, R, p_q, surf: Surface):
     """n_h (3) and J^ν_h (3×6) = −[N, S(n_h) − N S(p_q − o)]; also returns r = p_q − o and N (base)."""
     r = p_q - o
     p_o = R.T @ r
     n_o, N_o = surf._normal_and_N(p_o)
     n = R @ n_o
     J = np.empty((3, 6))
-    Sn = _skew(n)
+    Sn = skew_unchecked(n)
     if surf.flat:
         J[:, :3] = 0.0
         J[:, 3:] = -Sn
@@ -109,11 +109,11 @@ def _force_normal(o, R, p_q, surf: Surface):
     else:
         N = R @ N_o @ R.T
         J[:, :3] = -N
-        J[:, 3:] = N @ _skew(r) - Sn
+        J[:, 3:] = N @ skew_unchecked(r) - Sn
     return n, J, r, N
 
 
-def _constraint_row(n, r):
+def constraint_row_unchecked(n, r):
     """J^ν_c = n_hᵀ [−I₃, S(p_q − o)]  (nᵀS(r) = (n × r)ᵀ)."""
     J = np.empty(6)
     J[:3] = -n
@@ -126,9 +126,9 @@ def _constraint_row(n, r):
 
 def _pose(o, q):
     o = as_vector(o, 3, "object position o")
-    q = _as_quat(q, "object quaternion q")
+    q = as_quat(q, "object quaternion q")
     q = q / np.sqrt(q @ q)  # always evaluate models at Q/|Q| (MATH §1.3 pitfall)
-    return o, _quat_to_rot(q), q
+    return o, quat_to_rot_unchecked(q), q
 
 
 def image_points(o, q, landmarks_o, camera: CameraModel, distort: bool = True):
@@ -143,7 +143,7 @@ def image_points(o, q, landmarks_o, camera: CameraModel, distort: bool = True):
         raise ValueError(f"landmarks_o: expected a finite N×3 array, got shape {lm.shape}")
     if not isinstance(camera, CameraModel):
         raise ValueError("camera: expected a CameraModel")
-    uv, J, z = _image_points(o, R, lm, camera, bool(distort))
+    uv, J, z = image_points_unchecked(o, R, lm, camera, bool(distort))
     if np.any(z <= 1e-9):
         raise ValueError("image_points: a landmark lies behind the camera")
     return uv, J, z
@@ -154,7 +154,7 @@ def force_normal(o, q, p_q, surface: Surface):
     o, R, _ = _pose(o, q)
     p_q = as_vector(p_q, 3, "tip point p_q")
     surface._checked(R.T @ (p_q - o), "force_normal: tip point in the object frame")
-    n, J, _, _ = _force_normal(o, R, p_q, surface)
+    n, J, _, _ = force_normal_unchecked(o, R, p_q, surface)
     return n, J
 
 
@@ -168,11 +168,11 @@ def contact_constraint(o, q, p_q, surface: Surface):
     p_o = surface._checked(R.T @ (p_q - o), "contact_constraint: tip point in the object frame")
     g = float(surface._signed_distance(p_o))
     n = R @ surface._normal(p_o)
-    return g, _constraint_row(n, p_q - o)
+    return g, constraint_row_unchecked(n, p_q - o)
 
 
 def _paper_dhq(o, R, p_q, surf: Surface, r_s: float):
-    n, Jh, r, _ = _force_normal(o, R, p_q, surf)
+    n, Jh, r, _ = force_normal_unchecked(o, R, p_q, surf)
     # eq. 26 in screw form: p_qᵀ J^ν_h + n_hᵀ Λ(p_q − o_o), Λ(r) = [I, −S(r)], nᵀ(−S(r)) = (r × n)ᵀ
     J = p_q @ Jh
     J[:3] += n

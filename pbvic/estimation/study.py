@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.spatial import _quat_log, quat_conj, quat_mul, rot_exp, rot_to_quat
+from pbvic.spatial import quat_log_unchecked, quat_conj, quat_mul, rot_exp, rot_to_quat
 from pbvic.vision.camera import CameraModel
 
 from .ekf import EKFConfig, ObjectPoseEKF
@@ -135,7 +135,7 @@ def run_plane_study(mode: str = "constraint", seed: int = 0, n_frames: int = 200
         hist[k] = _offset_error(ekf)[0]
     res.offset_err_m, res.offset_sigma_m = _offset_error(ekf)
     res.tilt_err_rad = math.acos(min(1.0, float(ekf.R[:, 2] @ n_true)))
-    dth = _quat_log(quat_mul(rot_to_quat(R_TRUE), quat_conj(ekf.q)))  # R_true = Exp(δθ) R̂
+    dth = quat_log_unchecked(quat_mul(rot_to_quat(R_TRUE), quat_conj(ekf.q)))  # R_true = Exp(δθ) R̂
     e = np.r_[O_TRUE - ekf.o, dth]
     res.nees_final = float(e @ np.linalg.solve(ekf.P[:6, :6], e))
     res.offset_err_hist_m = hist

@@ -35,6 +35,7 @@ import numpy as np
 from pbvic.runtime.bus import ZenohBus
 from pbvic.runtime.messages import Estimate
 from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.stats import percentiles
 from pbvic.types import Status
 
 __all__ = ["bench_estimate_latency", "expected_estimate", "END", "KEY"]
@@ -110,9 +111,7 @@ def spawn_publisher(connect: str, phases: str, robot: str = "bench") -> subproce
 
 
 def _stats(us: list[float]) -> dict:
-    a = np.asarray(us) if us else np.asarray([np.nan])
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": len(us),
-            "max": float(np.max(a))}
+    return percentiles(us, with_max=True)
 
 
 def bench_estimate_latency(quick: bool = False, warmup: int = 200, samples: int = 2000, rate_hz: float = 500.0,

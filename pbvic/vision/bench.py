@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from pbvic.vision.landmarks import LandmarkDetector, order_two_rectangles
+from pbvic.stats import percentiles
 
 __all__ = ["render_disks", "paper_pattern_pixels", "bench_landmarks", "bench_first_frame", "first_frame_scene"]
 
@@ -115,8 +116,7 @@ def bench_landmarks(reps: int = 2000, warmup: int = 100, seed: int = 0) -> dict:
             gc.enable()
     err = np.linalg.norm(out.points - truth, axis=1)
     return {
-        "p50": float(np.percentile(times, 50) / 1e6),
-        "p99": float(np.percentile(times, 99) / 1e6),
+        **percentiles(times, scale=1e-6, with_n=False),
         "mean_err_px": float(np.nanmean(err)),
         "max_err_px": float(np.nanmax(err)),
         "found": out.n_found,
@@ -168,10 +168,8 @@ def bench_first_frame(reps: int = 300, warmup: int = 20, seed: int = 0) -> dict:
         if gc_was:
             gc.enable()
     return {
-        "p50": float(np.percentile(t_all, 50) / 1e6),
-        "p99": float(np.percentile(t_all, 99) / 1e6),
-        "detect_p50": float(np.percentile(t_det, 50) / 1e6),
-        "detect_p99": float(np.percentile(t_det, 99) / 1e6),
+        **percentiles(t_all, scale=1e-6, with_n=False),
+        **percentiles(t_det, scale=1e-6, prefix="detect_", with_n=False),
         "blobs": len(blobs),
         "found": order.n_found,
     }

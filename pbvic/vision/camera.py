@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from pbvic.spatial import _quat_exp, _quat_to_rot, as_vector
+from pbvic.spatial import quat_exp_unchecked, quat_to_rot_unchecked, as_vector
 
 __all__ = ["CameraModel", "camera_from_mujoco", "R_MJ_TO_CV"]
 
@@ -39,7 +39,7 @@ def _as_points(x, dim: int, name: str, allow_nan_rows: bool = False) -> np.ndarr
     return a
 
 
-def _project_cam(pc: np.ndarray, fx, fy, cx, cy, dist: np.ndarray, want_jac: bool):
+def project_cam_unchecked(pc: np.ndarray, fx, fy, cx, cy, dist: np.ndarray, want_jac: bool):
     """Project camera-frame points ``pc`` (N×3). Returns ``uv`` (N×2) and, if asked, ``J_pix`` (N×2×3).
 
     Unchecked kernel: the caller guarantees z > 0 where it uses the result."""
@@ -177,7 +177,7 @@ class CameraModel:
         pc = self.to_camera(p_base)
         if np.any(pc[:, 2] <= 1e-9):
             raise ValueError("project: a point lies behind or on the camera plane (z ≤ 0)")
-        uv, _ = _project_cam(pc, self.fx, self.fy, self.cx, self.cy, self._dist if distort else self._nodist, False)
+        uv, _ = project_cam_unchecked(pc, self.fx, self.fy, self.cx, self.cy, self._dist if distort else self._nodist, False)
         return uv
 
     def project_with_jacobian(self, p_base, distort: bool = True):
@@ -187,7 +187,7 @@ class CameraModel:
         pc = self.to_camera(p_base)
         if np.any(pc[:, 2] <= 1e-9):
             raise ValueError("project_with_jacobian: a point lies behind or on the camera plane (z ≤ 0)")
-        uv, J = _project_cam(pc, self.fx, self.fy, self.cx, self.cy, self._dist if distort else self._nodist, True)
+        uv, J = project_cam_unchecked(pc, self.fx, self.fy, self.cx, self.cy, self._dist if distort else self._nodist, True)
         return uv, J, pc
 
     def undistort_points(self, uv) -> np.ndarray:
@@ -233,7 +233,7 @@ class CameraModel:
         if not math.isfinite(f) or f <= -100.0:
             raise ValueError(f"perturbed focal_pct: expected a finite number > −100, got {focal_pct}")
         T = np.array(self.base_T_cam)
-        T[:3, :3] = T[:3, :3] @ _quat_to_rot(_quat_exp(phi))
+        T[:3, :3] = T[:3, :3] @ quat_to_rot_unchecked(quat_exp_unchecked(phi))
         T[:3, 3] = T[:3, 3] + t
         s = 1.0 + f / 100.0
         return CameraModel(self.fx * s, self.fy * s, self.cx, self.cy, self.width, self.height, T, self.dist_coeffs)
