@@ -547,25 +547,36 @@ class PressFT:
 
 
 class Rows:
+    """A control link with no estimate to give; the rows go nowhere."""
+
+    verdict = None
+
     def append(self, *row):
         pass
 
+    def take_estimate(self):
+        return None
+
 
 def _task(params):
-    from pbvic.runtime.tasks import ControlTask
+    from pbvic.runtime.session import ControlSession
 
     clock = Clock()
     arm = IdealArm(clock, Q0)
     ft = PressFT(clock, arm)
     ctl = Controller(ControllerConfig())
-    task = ControlTask(arm, ft, ctl, Rows(), SafetySupervisor(params, Kinematics()))
+    task = ControlSession(ctl, Rows(), clock.now_ns, 0.0, SafetySupervisor(params, Kinematics()))
+    task.gate.tared = True  # no auto-tare: the test's F/T has no bias, and the contact comes within its window
     p_tip, _ = KIN.tip_pose(Q0)
     task.estimate = (p_tip - np.array([0.0, 0.0, 0.2]), np.array([1.0, 0.0, 0.0, 0.0]))  # the plane 20 cm below
 
     def run(n):
         out = None
         for _ in range(n):
-            out = task.tick()
+            cmd = task.step(arm.read(), ft.read())  # the caller reads the devices and sends the command
+            if cmd is not None:
+                arm.write(cmd)
+            out = task.last_command
             clock.t_ns += MS
         return out
 

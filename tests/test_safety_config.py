@@ -3,13 +3,14 @@ deployment), the limits checked against the press and the sensor's ranges."""
 
 import math
 
+import numpy as np
 import pytest
 
 from pbvic.config import ConfigError, parse_scenario
 from pbvic.config.deployment import parse_deployment
 from pbvic.control.safety import SafetyParams
 from pbvic.estimation.health import HealthParams
-from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_supervisor, build_controller
+from pbvic.runtime.builder import SHIPPED_TOOL, build_control_session, build_supervisor, build_controller
 
 
 def test_the_defaults_are_the_librarys():
@@ -90,13 +91,10 @@ def test_a_deployment_checks_the_limits_against_its_sensor():
 
 
 def test_the_control_task_is_built_with_its_supervisor():
-    class Dev:
-        n_joints = 6
+    from pbvic.runtime.builder import object_shape
+    from pbvic.runtime.cell import Cell
 
-        class clock:
-            @staticmethod
-            def now_ns():
-                return 0
-
-    task = build_control_task(Dev(), Dev(), parse_scenario({}), SHIPPED_TOOL, (0.0, 0.0, 0.0), rows=None)
+    cell = Cell(SHIPPED_TOOL, object_shape("plane"), None, 0.04, np.eye(3), (0.0, 0.0, 0.0))
+    task = build_control_session(cell, parse_scenario({}), link=None, clock=lambda: 0)
     assert task.supervisor is not None and task.supervisor.params == SafetyParams()
+    assert task.sub_steps == 1

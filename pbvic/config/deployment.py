@@ -227,6 +227,19 @@ class DevicesConfig(_Strict):
     ft: _device(NetFTConfig, CanFTConfig, SimFTConfig)
     camera: _device(OpenCVCameraConfig, ZenohCameraConfig, SimCameraConfig)
 
+    @model_validator(mode="after")
+    def _buildable(self):
+        # a kind is accepted only if the device registry builds it (pbvic.runtime.devices, imported here
+        # lazily: the registry imports pbvic.config)
+        from pbvic.runtime.devices import REGISTRY
+
+        for role in ("arm", "ft", "camera"):
+            kind = getattr(self, role).kind
+            if (role, kind) not in REGISTRY:
+                known = ", ".join(sorted(k for r, k in REGISTRY if r == role))
+                raise ValueError(f"{role}.kind: no driver for {kind!r} in the device registry (known: {known})")
+        return self
+
 
 class ZenohConfig(_Strict):
     """The deployment's Zenoh session: explicit endpoints only (no multicast scouting); endpoints that leave

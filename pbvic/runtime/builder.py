@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pbvic.config import StackConfig
+from pbvic.config import CONTROL_PERIOD_S, StackConfig
 from pbvic.control.controller import Controller, ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
@@ -25,13 +25,14 @@ from pbvic.kinematics import Kinematics
 from pbvic.estimation.surfaces import Plane, Sphere, Surface
 from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O, dome_center_o
 from pbvic.runtime.history import ControlHistory
-from pbvic.runtime.tasks import ControlTask, EstimationTask
+from pbvic.runtime.session import ControlSession, EstimationSession
+from pbvic.runtime.tasks import EstimationTask
 from pbvic.vision.camera import CameraModel
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
 
 __all__ = ["ToolSpec", "SHIPPED_TOOL", "R_OBJ_TIP", "ObjectShape", "object_shape", "controller_config",
-           "build_controller", "build_supervisor", "ekf_config", "build_estimation", "build_control_task",
-           "history_for"]
+           "build_controller", "build_supervisor", "ekf_config", "build_estimation", "build_control_session",
+           "build_estimation_session", "sub_steps_for", "history_for"]
 
 #: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
 #: from its home pose without turning the flange half a turn
@@ -117,19 +118,43 @@ def build_controller(stack: StackConfig, tool: ToolSpec, contact_o, model_path=N
     return Controller(cfg, kinematics=kinematics)
 
 
-def build_supervisor(stack: StackConfig, controller: Controller) -> SafetySupervisor:
-    """The safety supervisor of ``[safety]`` on the controller's arm model (its own kinematics data)."""
+def build_supervisor(stack: StackConfig, controller: Controller, period_s: float | None = None) -> SafetySupervisor:
+    """The safety supervisor of ``[safety]`` on the controller's arm model (its own kinematics data), judging
+    one command per ``period_s`` (the arm's cycle; default the controller's tick)."""
     k = controller.kin
     kin = Kinematics(model=k.model, tip_frame=k.tip_frame, sensor_frame=k.sensor_frame, flange_frame=k.flange_frame)
-    return SafetySupervisor(stack.safety.params(controller.dt), kin)
+    return SafetySupervisor(stack.safety.params(controller.dt if period_s is None else period_s), kin)
 
 
-def build_control_task(arm, ft, stack: StackConfig, tool: ToolSpec, contact_o, rows, model_path=None) -> ControlTask:
-    """The 1 ms task: the controller on ``arm`` and ``ft`` and the safety supervisor between it and the
-    arm; ``rows`` receives the control stream's rows for the estimator (a
-    :class:`~pbvic.runtime.links.ControlLink`, or a ControlHistory in one thread)."""
-    controller = build_controller(stack, tool, contact_o, model_path)
-    return ControlTask(arm, ft, controller, rows, build_supervisor(stack, controller))
+def sub_steps_for(arm_period_s: float, control_period_s: float = CONTROL_PERIOD_S) -> int:
+    """Controller steps per arm state: the arm's cycle in 1 ms control ticks (KUKA RSI's 4 ms: 4). A cycle
+    that is not a whole number of ticks (within 5 %) is refused."""
+    n = int(round(arm_period_s / control_period_s))
+    if n < 1 or abs(arm_period_s - n * control_period_s) > 0.05 * control_period_s:
+        raise ValueError(f"arm period {arm_period_s * 1e3:g} ms: expected a whole multiple of the "
+                         f"{control_period_s * 1e3:g} ms control tick")
+    return n
+
+
+def build_control_session(cell, stack: StackConfig, link, clock, arm_period_s: float = CONTROL_PERIOD_S) -> ControlSession:
+    """The arm-cycle task of ``cell`` (a :class:`~pbvic.runtime.cell.Cell`): the controller with the cell's
+    tool and pressed point and the safety supervisor between it and the arm, sub-stepped for an arm cycle of
+    ``arm_period_s``; ``link`` gives the estimates and takes the rows (a ControlLink); ``clock`` the
+    supervisor's time [ns]."""
+    controller = build_controller(stack, cell.tool, cell.contact_o, cell.model_path)
+    n = sub_steps_for(arm_period_s, controller.dt)
+    supervisor = build_supervisor(stack, controller, None if n == 1 else n * controller.dt)
+    return ControlSession(controller, link, clock, stack.task.settle_s, supervisor, sub_steps=n)
+
+
+def build_estimation_session(cell, stack: StackConfig, bus) -> EstimationSession:
+    """The camera-rate task of ``cell`` with its link on ``bus`` (rows in, estimates out)."""
+    from pbvic.runtime.links import EstimationLink
+
+    history = history_for(cell.camera_period_s)
+    task = build_estimation(stack, cell.camera, cell.shape, history, cell.camera_period_s, cell.tool,
+                            prior_R_base_obj=cell.prior_R, object_distance_m=cell.object_distance_m)
+    return EstimationSession(task, EstimationLink(bus, history))
 
 
 def history_for(camera_period_s: float) -> ControlHistory:

@@ -42,15 +42,17 @@ from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment
 from pbvic.control.planner import PHASES as PLANNER_PHASES
 from pbvic.interfaces import LifecycleState
-from pbvic.runtime.builder import build_control_task
+from pbvic.runtime.builder import build_control_session
 from pbvic.runtime.bus import Bus
+from pbvic.runtime.cell import Cell
 from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import ControlLink
 from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample
-from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, shape_of, stack_of,
-                                      stop_on_signals, timing_message, tool_of)
+from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
+                                      timing_message)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
+from pbvic.runtime.session import ControlSession
 from pbvic.runtime.tasks import StartGate
 from pbvic.types import Status
 
@@ -79,7 +81,7 @@ class ControlProcess:
         self.service = bool(service)
         self.arm = build_device("arm", dep.devices.arm)
         self.ft = None
-        self.control = None
+        self.control: ControlSession | None = None
         self.link = ControlLink(bus)
         self.final: dict = {}
         self.rows: list = []
@@ -110,10 +112,9 @@ class ControlProcess:
         self.ft = build_device("ft", ft_section)
         self.ft.configure()
         self.ft.activate()
-        shape = shape_of(self.dep, self.scn)
-        self.control = build_control_task(self.arm, self.ft, self.stack, tool_of(self.dep), shape.contact_o, self.link,
-                                          model_path=self.dep.model)
-        self.gate = StartGate(self.control.controller, self.stack.task.settle_s)
+        cell = Cell.of_deployment(self.dep, self.scn)
+        self.control = build_control_session(cell, self.stack, self.link, self.arm.clock.now_ns, cell.arm_period_s)
+        self.gate = self.control.gate
         if self.service:  # inactive until activated; the task waits for start_task
             self.control.controller.hold_request = "deactivated"
             self.gate.task_allowed = False
@@ -129,10 +130,9 @@ class ControlProcess:
         """Run until ``stop``, the duration, the task's end (+0.5 s; not in a service) or an arm fault, answering
         ``requests`` (one per cycle); returns the final report. Call it right after :meth:`activate` (an inline
         responder answers only while it runs)."""
-        arm, control, link = self.arm, self.control, self.link
+        arm, control = self.arm, self.control
         controller = control.controller
         st, wp = controller.status, controller.wrench
-        gate = self.gate
         requests = requests if requests is not None else deque()
         status_pub = self.bus.publisher("control/status")
         timing_pub = self.bus.publisher("timing/control")
@@ -153,40 +153,40 @@ class ControlProcess:
             add_input = add_cmd = add_row
             taken = verdicts = _Discard()
         phase_code = _PHASE_CODE
-        state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
+        state = {"t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
                  "estimate": None, "fault_reported": False}
         service = self.service
         exposure_to_command = self.exposure_to_command_ns
         t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
 
-        def tick(t_ns: int) -> None:
-            """The cycle's work before the reply: estimate, controller, joint command, the rows."""
-            if state["t_first"] is None:
-                state["t_first"] = t_ns
-            t = (t_ns - state["t_first"]) * 1e-9
-            est = link.take_estimate()
+        arm_read, ft_read, arm_write, step = arm.read, self.ft.read, arm.write, control.step
+
+        def tick(js):
+            """The cycle's work before the reply: the session's step on the arm's state ``js`` and the newest
+            F/T sample (the newest estimate, controller, supervisor, the rows); returns the command."""
+            ws = ft_read()
+            cmd = step(js, ws)
+            est = control.taken
             est_i = -1
-            admitted = False
             if est is not None:
                 state["estimate"] = est
                 est_i = len(taken)
                 taken.append(est)
-                control.estimator_verdict = link.verdict  # the estimate's health: the safety supervisor acts on it
-                verdicts.append(int(link.verdict))
-                if gate.admits(t):
-                    control.estimate = est
-                    admitted = True
-            q_cmd = control.tick()
-            if admitted and q_cmd is not None:  # the first command computed with this frame's estimate
-                exposure_to_command.append(time.monotonic_ns() - est.t_ns)
-            gate.after_tick(t)
-            js, ws = control.last_joint, control.last_wrench
+                verdicts.append(int(control.estimator_verdict))
+                if control.admitted and cmd is not None:  # the first command computed with this frame's estimate
+                    exposure_to_command.append(time.monotonic_ns() - est.t_ns)
             add_input((js.t_ns, js.seq, int(js.status), *js.q.tolist(), ws.t_ns, ws.seq, int(ws.status),
                        *ws.force.tolist(), *ws.torque.tolist(), est_i, control.last_now_ns))
-            add_cmd(q_cmd)
+            add_cmd(control.last_command)
             h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
-            add_row((t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
+            add_row((js.t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
                      f[0], f[1], f[2], m[0], m[1], m[2]))
+            return cmd
+
+        def tick_and_send(js) -> None:
+            cmd = tick(js)
+            if cmd is not None and not arm_write(cmd):
+                control.commands_rejected += 1
 
         def after(t_ns: int) -> bool:
             """What may wait until the reply is out: telemetry, timing, the end of the run."""
@@ -263,9 +263,10 @@ class ControlProcess:
             stats = loop.stats
             done = threading.Event()
 
-            def step(s):
-                loop.on_state(s, lambda k, s_: tick(s_.t_ns))
-                return None  # the command was written by the task (arm.write)
+            def inline_step(s):
+                out = []
+                loop.on_state(s, lambda k, s_: out.append(tick(s_)))
+                return out[0] if out else None  # the reply carries the session's command
 
             def after_reply(s):
                 if not after(s.t_ns):
@@ -275,7 +276,7 @@ class ControlProcess:
                 if not silent(s):
                     done.set()
 
-            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, on_timeout=on_timeout,
+            arm.serve(inline_step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, on_timeout=on_timeout,
                       after_reply=after_reply)
             if stop.is_set() and not self.end_reason:
                 self.end_reason = "stopped"
@@ -285,7 +286,7 @@ class ControlProcess:
             stats = loop.stats
 
             def paced(k, s):
-                tick(s.t_ns)
+                tick_and_send(arm_read())
                 return after(s.t_ns)
 
             loop.run(paced, stop=stop, on_timeout=silent)
@@ -295,9 +296,8 @@ class ControlProcess:
             stats = loop.stats
 
             def periodic(k, t_dl):
-                now = time.monotonic_ns()
-                tick(now)
-                return after(now)
+                tick_and_send(arm_read())
+                return after(time.monotonic_ns())
 
             loop.run(periodic, stop=stop)
             extra = {"responder": "periodic"}
@@ -456,7 +456,8 @@ class ControlProcess:
             "exposure_to_command_ms": _percentiles_ms(self.exposure_to_command_ns),
             "estimate_decode_rejected": self.link.stats.total_rejected,
             "rows_dropped": self.link.rows_dropped,
-            "commands_rejected": int(self.control.commands_rejected),
+            # not sent: refused by write(), or (inline) by the driver when the reply was built
+            "commands_rejected": int(self.control.commands_rejected) + int(getattr(self.arm, "rejected_commands", 0)),
             "status_encode_failed": state["status_failed"],
             "arm": self.arm.stats() if hasattr(self.arm, "stats") else {},
         }

@@ -3,8 +3,9 @@ it is built (DESIGN.md "Composition": ``pbvic`` never imports ``drivers`` or ``s
 
 ``build_device("arm", section)`` makes the driver from its typed config section (pbvic.config.deployment):
 the section's keys are the driver's keyword arguments; what the composition root adds (a Zenoh session for a
-camera on the bus, the robot's name) comes as ``extra``. ``kind = "sim"`` devices live in a MuJoCo world the
-lockstep runner owns; they are not built here.
+camera on the bus, the robot's name; for ``kind = "sim"`` the MuJoCo world the lockstep runner owns, its
+simulated clock and the device's part of the world's config) comes as ``extra``. The deployment schema
+accepts only the kinds listed here.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("ft", "can_ft"): "drivers.can_ft:CanFTSensor",
     ("camera", "opencv"): "drivers.opencv_grabber:OpenCVGrabber",
     ("camera", "zenoh"): "drivers.zenoh_frames:ZenohFrameGrabber",
+    # the lockstep simulation's devices: built with extra world=, clock= (and cfg= for the F/T and camera)
+    ("arm", "sim"): "sim_backend.devices:SimArm",
+    ("ft", "sim"): "sim_backend.devices:SimForceTorque",
+    ("camera", "sim"): "sim_backend.devices:SimCamera",
 }
 
 
@@ -32,8 +37,7 @@ def driver_class(role: str, kind: str):
         target = REGISTRY[(role, kind)]
     except KeyError:
         known = sorted(k for r, k in REGISTRY if r == role)
-        raise ConfigError(f"devices.{role}.kind: no driver for {kind!r} here (known: {', '.join(known)}; "
-                          "'sim' devices run in the lockstep simulation)") from None
+        raise ConfigError(f"devices.{role}.kind: no driver for {kind!r} here (known: {', '.join(known)})") from None
     module, _, name = target.partition(":")
     return getattr(importlib.import_module(module), name)
 

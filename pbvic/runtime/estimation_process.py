@@ -21,17 +21,16 @@ import sys
 import threading
 import time
 
-import numpy as np
 
 from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment
-from pbvic.runtime.builder import build_estimation, history_for
+from pbvic.runtime.builder import build_estimation_session
 from pbvic.runtime.bus import Bus
+from pbvic.runtime.cell import Cell
 from pbvic.runtime.devices import build_device
-from pbvic.runtime.links import EstimationLink
 from pbvic.runtime.messages import DecodeStats, Features
-from pbvic.runtime.process_io import (CommandReader, camera_of, emit, object_position_of, open_child_bus, prior_R_of,
-                                      scenario_of, shape_of, stack_of, stop_on_signals, timing_message, tool_of)
+from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
+                                      timing_message)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
 from pbvic.types import CameraFrame, Status
@@ -74,8 +73,8 @@ class EstimationProcess:
         self.dep, self.bus = dep, bus
         self.scn = scenario_of(dep)
         stack = stack_of(dep, self.scn)
-        self.period_s = (dep.camera.period_ms if dep.camera is not None else self.scn.camera.period_ms) * 1e-3
-        camera_model = camera_of(dep, self.scn)
+        self.cell = Cell.of_deployment(dep, self.scn)
+        self.period_s = self.cell.camera_period_s
         cam_cfg = dep.devices.camera
         if cam_cfg.kind == "zenoh" and getattr(cam_cfg, "payload", "image") == "features":
             self.camera = BusFeatureCamera(bus)
@@ -84,12 +83,9 @@ class EstimationProcess:
                                        rate_hz=1.0 / self.period_s)
         else:
             self.camera = build_device("camera", cam_cfg)
-        self.history = history_for(self.period_s)
-        shape = shape_of(dep, self.scn)
-        dist = float(np.linalg.norm(object_position_of(dep, self.scn) - camera_model.p_base_cam))
-        self.task = build_estimation(stack, camera_model, shape, self.history, self.period_s, tool_of(dep),
-                                     prior_R_base_obj=prior_R_of(dep, self.scn), object_distance_m=dist)
-        self.link = EstimationLink(bus, self.history)
+        self.session = build_estimation_session(self.cell, stack, bus)
+        self.task, self.link = self.session.task, self.session.link
+        self.history = self.task.history
         self.realtime: dict = {}
         self.final: dict = {}
 
@@ -103,7 +99,7 @@ class EstimationProcess:
         self.realtime = apply_realtime(RealtimeSettings(priority=rt.estimation_priority,
                                                         cpus=frozenset(rt.estimation_cpus) if rt.estimation_cpus else None,
                                                         freeze_gc=False), thread="estimation")
-        task, link, cam = self.task, self.link, self.camera
+        session, task, link, cam = self.session, self.task, self.link, self.camera
         stats = LoopStats(self.period_s)
         timing_pub = self.bus.publisher("timing/estimation")
         every = Every(1.0)
@@ -126,11 +122,10 @@ class EstimationProcess:
                     link.pull_rows()
                 waited_out += link.t_rows_ns < fr.t_ns
             t0 = time.monotonic_ns()
-            est = task.step(fr)
+            est = session.step(fr)  # the rows that came meanwhile, the EKF step, the estimate published
             t1 = time.monotonic_ns()
             stats.record(t_start - fr.t_ns, t1 - t0)
             if est is not None:
-                link.publish(est, task.last_report, task.health.verdict)
                 estimates += 1
                 run_without = 0
             else:

@@ -16,15 +16,16 @@ from pbvic.config import CONTROL_PERIOD_S as CONTROL_DT_S
 from pbvic.config import Scenario, expected_press_force
 from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.report import RETRACT_CODE, RunLog, judge_stability
-from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
+from pbvic.runtime.builder import SHIPPED_TOOL, build_control_session, build_estimation_session
 from pbvic.runtime.bus import MemoryBus
+from pbvic.runtime.cell import Cell
+from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import ControlLink, EstimationLink
-from pbvic.runtime.tasks import ControlTask, EstimationTask, StartGate
-from pbvic.runtime.simulation import (build_world, check_scenario, estimate_error, estimator_camera, task_duration,
-                                     true_normals)
-from pbvic.spatial import rpy_to_rot
+from pbvic.runtime.session import ControlSession, EstimationSession
+from pbvic.runtime.tasks import EstimationTask
+from pbvic.runtime.simulation import build_world, check_scenario, estimate_error, task_duration, true_normals
 
-__all__ = ["run_experiment", "build_experiment", "Experiment", "check_scenario", "PHASES"]
+__all__ = ["run_experiment", "build_experiment", "Experiment", "sim_devices", "check_scenario", "PHASES"]
 
 PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
 assert PHASES.index("retract") == RETRACT_CODE
@@ -34,50 +35,79 @@ TIP_RADIUS_M = SHIPPED_TOOL.tip_radius_m
 
 @dataclass
 class Experiment:
-    """One experiment ready to run: the world and its devices, the two tasks, and the in-memory bus with
-    the links they talk through (as the real-time processes do over Zenoh)."""
+    """One experiment ready to run: the world and its devices, the cell, the two sessions, and the in-memory
+    bus with the links they talk through (as the real-time processes do over Zenoh)."""
 
     world: object
     devices: tuple  # arm, ft, camera
-    control: ControlTask
-    estimation: EstimationTask
-    surface: object
-    contact_o: np.ndarray
+    cell: Cell
+    control: ControlSession
+    estimation_session: EstimationSession
     bus: MemoryBus
-    control_link: ControlLink
-    estimation_link: EstimationLink
+
+    @property
+    def estimation(self) -> EstimationTask:
+        return self.estimation_session.task
+
+    @property
+    def control_link(self) -> ControlLink:
+        return self.control.link
+
+    @property
+    def estimation_link(self) -> EstimationLink:
+        return self.estimation_session.link
+
+    @property
+    def surface(self):
+        return self.cell.shape.surface
+
+    @property
+    def contact_o(self) -> np.ndarray:
+        return self.cell.contact_o
 
 
-def build_experiment(scn: Scenario, render: bool, robot: str = "sim") -> Experiment:
-    """World, devices and tasks of one experiment, ready to run: the simulated cell of ``scn``
-    (pbvic.runtime.simulation) and the stack built from its shared part (pbvic.runtime.builder), with the
-    shipped model's tool, talking over a MemoryBus."""
+def sim_devices(scn: Scenario):
+    """The device sections of the lockstep simulation (kind ``sim``, built through the device registry)."""
+    from pbvic.config.deployment import DevicesConfig
+
+    return DevicesConfig.model_validate({"arm": {"kind": "sim"}, "camera": {"kind": "sim"},
+                                         "ft": {"kind": "sim", "range_force_N": scn.ft.range_force_N,
+                                                "range_torque_Nm": scn.ft.range_torque_Nm}})
+
+
+def build_experiment(scn: Scenario, render: bool, robot: str = "sim", arm_period_s: float = CONTROL_DT_S) -> Experiment:
+    """World, devices and sessions of one experiment, ready to run: the simulated cell of ``scn``
+    (pbvic.runtime.simulation, :meth:`Cell.of_scenario`), its devices through the device registry, and the
+    stack built from its shared part (pbvic.runtime.builder), talking over a MemoryBus. ``arm_period_s``:
+    the arm's cycle (a multiple of the 1 ms tick: the control session sub-steps)."""
+    from sim_backend.devices import SimClock
+
     world, _ = build_world(scn, render)
-    shape = object_shape(scn.object.kind, scn.object.radius_m)
-    clock, arm, ft, cam = world.make_devices()
+    cell = Cell.of_scenario(scn, world)
+    cell.devices = sim_devices(scn)
+    clock = SimClock(world)
+    arm = build_device("arm", cell.devices.arm, world=world, clock=clock)
+    ft = build_device("ft", cell.devices.ft, world=world, cfg=world.cfg.ft, clock=clock)
+    cam = build_device("camera", cell.devices.camera, world=world, cfg=world.cfg.cam, clock=clock)
     for dev in (arm, ft, cam):
         dev.configure()
         dev.activate()
-    period = scn.camera.period_ms * 1e-3
     bus = MemoryBus(robot)
-    control_link = ControlLink(bus)
-    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, control_link)
-    # expected landmark size in the image, from the nominal distance: sizes the detector's area filter
-    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - world.true_camera().p_base_cam))
-    history = history_for(period)
-    estimation = build_estimation(scn, estimator_camera(world, scn), shape, history, period, SHIPPED_TOOL,
-                                  prior_R_base_obj=rpy_to_rot(np.radians(scn.object.rpy_deg)), object_distance_m=dist)
-    return Experiment(world, (arm, ft, cam), control, estimation, shape.surface, shape.contact_o, bus, control_link,
-                      EstimationLink(bus, history))
+    control = build_control_session(cell, scn, ControlLink(bus), clock.now_ns, arm_period_s)
+    return Experiment(world, (arm, ft, cam), cell, control, build_estimation_session(cell, scn, bus), bus)
 
 
 def run_experiment(scn: Scenario, name: str | None = None, render: bool | None = None, duration_s: float | None = None,
-                   recorder=None, topic_prefix: str = "", progress: str | None = None) -> RunLog:
-    """Run one experiment of ``scn`` and return its log (see :class:`pbvic.report.RunLog`)."""
+                   recorder=None, topic_prefix: str = "", progress: str | None = None,
+                   arm_period_s: float = CONTROL_DT_S) -> RunLog:
+    """Run one experiment of ``scn`` and return its log (see :class:`pbvic.report.RunLog`). ``arm_period_s``:
+    the simulated arm's cycle — a state read and a command sent every ``round(arm_period_s / 1 ms)`` ticks of
+    the world (as a 4 ms KUKA RSI controller does), the controller sub-stepped at 1 ms within it."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
-    ex = build_experiment(scn, render)
-    world, (arm, _, cam), control, estimation, surface = ex.world, ex.devices, ex.control, ex.estimation, ex.surface
-    control_link, estimation_link = ex.control_link, ex.estimation_link
+    ex = build_experiment(scn, render, arm_period_s=arm_period_s)
+    world, (arm, ft, cam), control, est_session, surface = ex.world, ex.devices, ex.control, ex.estimation_session, ex.surface
+    estimation = est_session.task
+    control_link = control.link
     controller = control.controller
     t_hold_end_nominal, t_end = task_duration(scn)
     fixed_duration = scn.duration_s is not None or duration_s is not None
@@ -106,7 +136,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     phase_code = {p: i for i, p in enumerate(PHASES)}
     wp = controller.wrench
     hold_start = hold_end = None
-    gate = StartGate(controller, scn.task.settle_s)
     bar = _progress(progress, n_ticks)
     wall0 = time.perf_counter()
     stable, reason = True, ""
@@ -117,9 +146,10 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
                                                   ptip_rows.append, q_rows.append)
     # the raw inputs of every tick and frame and the outputs, for the recording (pbvic replay runs them again)
     io_rows, frame_rows, est_out = ([], [], []) if recorder is not None else (None, None, None)
-    cam_read, est_step, tick, wstep = cam.read, estimation.step, control.tick, world.step
-    coast_due, est_coast = estimation.coast_due, estimation.step_without_image
-    health = estimation.health
+    cam_read, est_step, step, wstep = cam.read, est_session.step, control.step, world.step
+    coast_due, est_coast = est_session.coast_due, est_session.coast
+    arm_read, ft_read, arm_write = arm.read, ft.read, arm.write
+    n_sub = control.sub_steps  # world ticks per arm cycle
     true_force = world.true_contact_force
     st = controller.status
     for k in range(n_ticks):
@@ -132,7 +162,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             # without a new frame for 1.5 periods (a frozen camera) a step on the control stream alone
             t_ns = frame.t_ns if new_frame else world.time_ns
             control_link.flush(t_ns)
-            estimation_link.pull_rows()
             est = est_step(frame) if new_frame else est_coast(t_ns)
             if frame_rows is not None:
                 if new_frame:
@@ -140,17 +169,14 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
                 if est is not None:
                     est_out.append(est)
             if est is not None:
-                estimation_link.publish(est, estimation.last_report, health.verdict)
                 est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
-            est = control_link.take_estimate()
-            if est is not None:
-                control.estimator_verdict = control_link.verdict  # the estimate's health, over the bus
-                if gate.admits(t):
-                    control.estimate = est
-        q_cmd = tick()
-        if io_rows is not None:
-            io_rows.append((control.last_joint, control.last_wrench, q_cmd))
-        gate.after_tick(t)
+        if k % n_sub == 0:  # an arm cycle: its state and F/T sample in, the session's command out
+            js, ws = arm_read(), ft_read()
+            cmd = step(js, ws, t)
+            if cmd is not None and not arm_write(cmd):
+                control.commands_rejected += 1
+            if io_rows is not None:
+                io_rows.append((js, ws, cmd.q if cmd is not None else None))
         wstep()
         phase = st.phase
         log_phase(phase_code.get(phase, 0))

@@ -1,5 +1,5 @@
-"""What the runtime processes share: the JSON-lines protocol with the supervisor, timing messages, the
-deployment's stack for a simulation, and the cell's tool, object and camera from a deployment config.
+"""What the runtime processes share: the JSON-lines protocol with the supervisor, timing messages and the
+deployment's stack for a simulation (the cell's tool, object and camera: pbvic.runtime.cell).
 
 A child process (``python -m pbvic.runtime.control_process`` …) prints one JSON object per line on stdout —
 ``{"event": "bound" | "ready" | "final" | "error" | "fault", …}`` — and reads commands the same way on stdin
@@ -27,11 +27,10 @@ import numpy as np
 
 from pbvic.config import ConfigError, Scenario, load_scenario
 from pbvic.config.deployment import Deployment
-from pbvic.runtime.builder import ObjectShape, ToolSpec, object_shape
 from pbvic.runtime.messages import Timing
 
 __all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "timing_message", "stack_of", "scenario_of",
-           "tool_of", "shape_of", "prior_R_of", "camera_of", "zenoh_credentials"]
+           "zenoh_credentials"]
 
 _emit_lock = threading.Lock()
 
@@ -134,7 +133,7 @@ def timing_message(task: str, snap: dict, seq: int, t_ns: int | None = None) -> 
                   f(lat["max"]), f(snap["late_pct"]), f(cmp["p50"]), f(cmp["p99"]))
 
 
-# --- the cell, from a deployment -------------------------------------------------------------------------
+# --- the stack of a deployment --------------------------------------------------------------------------
 def scenario_of(dep: Deployment) -> Scenario | None:
     return load_scenario(dep.simulation.scenario) if dep.simulation is not None else None
 
@@ -147,48 +146,6 @@ def stack_of(dep: Deployment, scn: Scenario | None = None):
     given = dep.model_fields_set
     update = {k: getattr(scn, k) for k in ("impedance", "task", "estimator", "control") if k not in given}
     return dep.model_copy(update=update)
-
-
-def tool_of(dep: Deployment) -> ToolSpec:
-    t = dep.tool
-    return ToolSpec(t.mass_kg, tuple(t.com_m), t.tip_radius_m)
-
-
-def _object(dep: Deployment, scn: Scenario | None):
-    # a simulation deployment without its own [object] knows the scenario's object
-    if scn is not None and "object" not in dep.model_fields_set:
-        o = scn.object
-        return o.kind, o.radius_m, o.position_m, o.rpy_deg
-    o = dep.object
-    return o.kind, o.radius_m, o.position_m, o.rpy_deg
-
-
-def shape_of(dep: Deployment, scn: Scenario | None = None) -> ObjectShape:
-    kind, radius, _, _ = _object(dep, scn)
-    return object_shape(kind, radius)
-
-
-def prior_R_of(dep: Deployment, scn: Scenario | None = None) -> np.ndarray:
-    from pbvic.spatial import rpy_to_rot
-
-    return rpy_to_rot(np.radians(_object(dep, scn)[3]))
-
-
-def object_position_of(dep: Deployment, scn: Scenario | None = None) -> np.ndarray:
-    return np.asarray(_object(dep, scn)[2], dtype=float)
-
-
-def camera_of(dep: Deployment, scn: Scenario | None = None):
-    """The calibrated camera the estimator uses: the deployment's ``[camera]``, or for a simulation without
-    one the simulated world's camera with the scenario's calibration errors (MuJoCo is imported then)."""
-    if dep.camera is not None:
-        return dep.camera.camera_model()
-    if scn is None:
-        raise ConfigError("camera: required (the calibrated camera the estimator uses)")
-    from pbvic.runtime.simulation import build_world, estimator_camera
-
-    world, _ = build_world(scn, render=False)
-    return estimator_camera(world, scn)
 
 
 def resolve_path(p: str | Path) -> Path:

@@ -3,9 +3,9 @@ the largest difference from the recorded outputs.
 
 * A ``pbvic sim`` recording (``recording.mcap``) holds per experiment every tick's raw joint state and F/T
   sample, every frame's landmark points and the scenario (``<prefix>/input/…``, metadata ``<prefix>/replay``).
-  Replay builds the stack from the scenario exactly as the lockstep runner does and runs the same loop —
-  rows to the estimator over a MemoryBus, the estimate back, the start gate — with the recorded samples in
-  place of the simulated devices. The joint commands and the estimates must come out bit-exact. A rendered
+  Replay builds the cell and the sessions from the scenario exactly as the lockstep runner does and runs the
+  same loop — rows to the estimator over a MemoryBus, the estimate back, the control session's step — with
+  the recorded samples in place of the simulated devices. The joint commands and the estimates must come out bit-exact. A rendered
   run's images are not kept: its estimator is not replayed, the recorded estimates go to the controller at
   the ticks they came.
 * A ``pbvic run`` folder (``control_log.npz``): the control process's raw inputs and the estimates it took,
@@ -21,11 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.config import ConfigError, Scenario
-from pbvic.interfaces import Arm, ForceTorqueSensor
 from pbvic.runtime import messages as m
-from pbvic.types import JointCommand
 
-__all__ = ["ReplayResult", "replay_recording", "replay_run", "ReplayArm", "ReplayFT"]
+__all__ = ["ReplayResult", "replay_recording", "replay_run", "RecordedEstimates"]
 
 
 class _ReplayClock:
@@ -36,33 +34,6 @@ class _ReplayClock:
 
     def now_ns(self) -> int:
         return self.t_ns
-
-
-class ReplayArm(Arm):
-    """The recorded joint states, one per tick (``k``); commands are kept; ``clock`` is the recorded time."""
-
-    def __init__(self, states):
-        super().__init__("replay-arm", _ReplayClock())
-        self.states = states
-        self.k = 0
-        self.commands: list = []
-
-    def read(self):
-        return self.states[self.k]
-
-    def write(self, cmd: JointCommand) -> bool:
-        self.commands.append(cmd.q)
-        return True
-
-
-class ReplayFT(ForceTorqueSensor):
-    def __init__(self, samples):
-        super().__init__("replay-ft")
-        self.samples = samples
-        self.k = 0
-
-    def read(self):
-        return self.samples[self.k]
 
 
 @dataclass
@@ -122,82 +93,54 @@ def replay_recording(path) -> list[ReplayResult]:
     return [_replay_experiment(p, meta[p + "replay"], data[p]) for p in data]
 
 
-def _take(control_link, control, gate, t: float) -> None:
-    """As the lockstep runner: the newest estimate and its verdict to the controller, through the gate."""
-    taken = control_link.take_estimate()
-    if taken is not None:
-        control.estimator_verdict = control_link.verdict
-        if gate.admits(t):
-            control.estimate = taken
-
-
 def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
-    from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
+    from pbvic.runtime.builder import build_control_session, build_estimation_session
     from pbvic.runtime.bus import MemoryBus
-    from pbvic.runtime.links import ControlLink, EstimationLink
-    from pbvic.runtime.simulation import build_world, estimator_camera
-    from pbvic.runtime.tasks import StartGate
-    from pbvic.spatial import rpy_to_rot
+    from pbvic.runtime.cell import Cell
+    from pbvic.runtime.links import ControlLink
+    from pbvic.runtime.simulation import build_world
+    from pbvic.types import JointState
 
     scn = Scenario.model_validate(json.loads(meta["scenario"]))
     dt = float(meta["dt_s"])
     images = meta.get("frames_have_images") == "True"
     states = [m.ArmState.from_dict(x) for x in d["joint"]]
     samples = [m.WrenchSample.from_dict(x).to_sample() for x in d["wrench"]]
-    from pbvic.types import JointState
-
     joint = [JointState(s.t_ns, s.seq, s.status, s.q) for s in states]
-    arm, ft = ReplayArm(joint), ReplayFT(samples)
-    for dev in (arm, ft):
-        dev.configure()
-        dev.activate()
-    period = scn.camera.period_ms * 1e-3
-    shape = object_shape(scn.object.kind, scn.object.radius_m)
-    bus = MemoryBus("replay")
-    control_link = ControlLink(bus)
-    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, control_link)
     world, _ = build_world(scn, render=False)  # the estimator's camera and the detector's size, as lockstep
-    est_cam = estimator_camera(world, scn)
-    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - world.true_camera().p_base_cam))
-    history = history_for(period)
-    estimation = build_estimation(scn, est_cam, shape, history, period, SHIPPED_TOOL,
-                                  prior_R_base_obj=rpy_to_rot(np.radians(scn.object.rpy_deg)), object_distance_m=dist)
-    estimation_link = EstimationLink(bus, history)
-    gate = StartGate(control.controller, scn.task.settle_s)
+    cell = Cell.of_scenario(scn, world)
+    clock = _ReplayClock()
+    bus = MemoryBus("replay")
+    control = build_control_session(cell, scn, ControlLink(bus), clock.now_ns)
+    estimation = build_estimation_session(cell, scn, bus)
     frames = {f["t_ns"]: m.Features.from_dict(f).to_frame() for f in d["frame"]}
     recorded_est = {e["t_ns"]: m.Estimate.from_dict(e) for e in d["estimate"]}
-    new_est = []
+    new_est, new_cmd = [], []
+    control_link, step = control.link, control.step
     for k, js in enumerate(joint):
-        arm.k = ft.k = k
-        arm.clock.t_ns = js.t_ns  # lockstep's clock: the world's time, the samples' stamp
+        clock.t_ns = js.t_ns  # lockstep's clock: the world's time, the samples' stamp
         t = k * dt
         frame = frames.get(js.t_ns)
-        coast = frame is None and not images and estimation.coast_due(js.t_ns)
-        if coast:
+        if frame is None and not images and estimation.coast_due(js.t_ns):
             control_link.flush(js.t_ns)
-            estimation_link.pull_rows()
-            est_obj = estimation.step_without_image(js.t_ns)
+            est_obj = estimation.coast(js.t_ns)
             if est_obj is not None:
-                estimation_link.publish(est_obj, estimation.last_report, estimation.health.verdict)
                 new_est.append(est_obj)
-            _take(control_link, control, gate, t)
         elif frame is not None:
             control_link.flush(frame.t_ns)
             if images:  # the recorded estimate, with its verdict
                 est = recorded_est.get(frame.t_ns)
                 if est is not None:
-                    estimation_link.publish(est.to_object_estimate(), None, est.verdict)
+                    estimation.link.publish(est.to_object_estimate(), None, est.verdict)
             else:
-                estimation_link.pull_rows()
                 est_obj = estimation.step(frame)
                 if est_obj is not None:
-                    estimation_link.publish(est_obj, estimation.last_report, estimation.health.verdict)
                     new_est.append(est_obj)
-            _take(control_link, control, gate, t)
-        control.tick()
-        gate.after_tick(t)
+        cmd = step(js, samples[k], t)
+        if cmd is not None:
+            new_cmd.append(cmd.q)
     rec_cmd = np.array([x["q"] for x in d["command"]]) if d["command"] else np.zeros((0, 6))
-    new_cmd = np.array(arm.commands) if arm.commands else np.zeros((0, 6))
+    new_cmd = np.array(new_cmd) if new_cmd else np.zeros((0, 6))
     n = min(len(rec_cmd), len(new_cmd))
     notes = []
     if len(rec_cmd) != len(new_cmd):
@@ -220,17 +163,35 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     return res
 
 
+class RecordedEstimates:
+    """A ControlLink's estimate side played back: at step ``k`` the estimate the run took then (or None) and
+    its verdict; the rows go nowhere (the estimator is not replayed)."""
+
+    def __init__(self, estimates: list, verdicts: list):
+        self.estimates, self.verdicts = estimates, verdicts
+        self.k = 0
+        self.verdict = None
+
+    def take_estimate(self):
+        est = self.estimates[self.k]
+        if est is not None:
+            self.verdict = self.verdicts[self.k]
+        return est
+
+    def append(self, t_ns, p_tip, h_e, in_contact) -> None:
+        pass
+
+
 def replay_run(folder) -> ReplayResult:
     """Replay the controller of a ``pbvic run`` from its folder: the control process's raw inputs of every
     tick (joint state, F/T sample) and the estimates it took, at the ticks it took them, through the
     controller built from the run's deployment config. The commands must come out bit-exact: the same code
     on the same inputs (the estimator is not replayed: its frames are not kept)."""
     from pbvic.config.deployment import load_deployment
-    from pbvic.runtime.builder import build_control_task
-    from pbvic.runtime.bus import MemoryBus
-    from pbvic.runtime.links import ControlLink
-    from pbvic.runtime.process_io import scenario_of, shape_of, stack_of, tool_of
-    from pbvic.runtime.tasks import ObjectEstimate, StartGate
+    from pbvic.runtime.builder import build_control_session
+    from pbvic.runtime.cell import Cell
+    from pbvic.runtime.process_io import scenario_of, stack_of
+    from pbvic.runtime.tasks import ObjectEstimate
     from pbvic.types import EstimatorVerdict, JointState, Status, WrenchSample
 
     folder = Path(folder)
@@ -252,27 +213,18 @@ def replay_run(folder) -> ReplayResult:
     est_i = X[:, o + 9].astype(int)  # column o + 10 is the tick's clock (now_ns, kept exactly apart)
     ests = [ObjectEstimate(int(t), int(s), Status(int(st)), p, q, P) for t, s, st, p, q, P in
             zip(z["est_t_ns"], z["est_seq"], z["est_status"], z["est_p"], z["est_q"], z["est_P"])]
-    arm, ft = ReplayArm(joint), ReplayFT(wrench)
-    for dev in (arm, ft):
-        dev.configure()
-        dev.activate()
-    control = build_control_task(arm, ft, stack, tool_of(dep), shape_of(dep, scn).contact_o, ControlLink(MemoryBus("replay")),
-                                 model_path=dep.model)
-    gate = StartGate(control.controller, stack.task.settle_s)
-    t_first = joint[0].t_ns if joint else 0
+    clock = _ReplayClock()
+    link = RecordedEstimates([ests[i] if i >= 0 else None for i in est_i],
+                             [EstimatorVerdict(int(z["est_verdict"][i])) if i >= 0 else None for i in est_i])
+    cell = Cell.of_deployment(dep, scn)
+    control = build_control_session(cell, stack, link, clock.now_ns, cell.arm_period_s)
     new = []
     now = z["now_ns"]
-    verdicts = z["est_verdict"]
     for k, js in enumerate(joint):
-        arm.k = ft.k = k
-        arm.clock.t_ns = int(now[k])
-        t = (js.t_ns - t_first) * 1e-9
-        if est_i[k] >= 0:
-            control.estimator_verdict = EstimatorVerdict(int(verdicts[est_i[k]]))
-            if gate.admits(t):
-                control.estimate = ests[est_i[k]]
-        new.append(control.tick())
-        gate.after_tick(t)
+        link.k = k
+        clock.t_ns = int(now[k])
+        cmd = control.step(js, wrench[k])
+        new.append(cmd.q if cmd is not None else None)
     rec = z["commands"]
     diffs = [np.abs(a - b).max() for a, b in zip(rec, new) if b is not None and np.all(np.isfinite(a))]
     res = ReplayResult(str(folder), len(joint), len(diffs), float(max(diffs)) if diffs else 0.0)

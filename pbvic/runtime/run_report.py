@@ -30,7 +30,8 @@ def _load_rows(path: Path) -> np.ndarray:
 
 
 def run_log(sup, finals: dict) -> RunLog:
-    from pbvic.runtime.process_io import scenario_of, shape_of, stack_of
+    from pbvic.runtime.cell import Cell
+    from pbvic.runtime.process_io import scenario_of, stack_of
 
     dep = sup.dep
     scn = scenario_of(dep)
@@ -49,7 +50,7 @@ def run_log(sup, finals: dict) -> RunLog:
                  f_sensor=rows[:, [col["fx_s"], col["fy_s"], col["fz_s"]]] if rows.size else np.zeros((0, 3)),
                  m_sensor=rows[:, [col["mx_s"], col["my_s"], col["mz_s"]]] if rows.size else np.zeros((0, 3)))
     truth = np.asarray(finals.get("hardware", {}).get("truth") or [], dtype=float)
-    shape = shape_of(dep, scn)
+    shape = Cell.of_deployment(dep, scn).shape
     world = None
     if scn is not None:
         from pbvic.runtime.simulation import build_world

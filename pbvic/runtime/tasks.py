@@ -1,7 +1,6 @@
-"""The two tasks of the stack, independent of how they are scheduled (lockstep, real time, replay).
+"""The estimation task and the start-up policy, independent of how they are scheduled (lockstep, real time,
+replay); pbvic.runtime.session runs them (the control side's step is :class:`~pbvic.runtime.session.ControlSession`).
 
-* :class:`ControlTask` — the 1 ms tick: arm and F/T in, controller, the safety supervisor, joint
-  set-point out, one row of :class:`~pbvic.runtime.history.ControlHistory` for the estimator.
 * :class:`EstimationTask` — one step per camera frame: landmarks (from the image, or the feature-level
   camera's points), the force direction and tip position of the control stream over the frame interval,
   one EKF step; the estimate it returns is what the controller's planner consumes.
@@ -17,87 +16,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.control.controller import Controller
-from pbvic.control.impedance import ImpedanceParams
-from pbvic.control.safety import SafetySupervisor
 from pbvic.estimation.ekf import ObjectPoseEKF, StepReport
 from pbvic.estimation.health import EstimatorHealth
-from pbvic.interfaces import Arm, ForceTorqueSensor
 from pbvic.runtime.history import ControlHistory
-from pbvic.types import CameraFrame, EstimatorVerdict, JointCommand, Status
+from pbvic.types import CameraFrame, Status
 from pbvic.vision.landmarks import LandmarkDetector, order_two_rectangles
 
-__all__ = ["ControlTask", "EstimationTask", "ObjectEstimate", "StartGate"]
-
-
-class ControlTask:
-    """One control tick per call of :meth:`tick`: ``controller.step``, then the safety supervisor (when
-    there is one) decides what ``arm.write`` gets. The tick's time for the stream ages is the arm's clock
-    (the samples' clock; the simulated one in lockstep)."""
-
-    def __init__(self, arm: Arm, ft: ForceTorqueSensor, controller: Controller, history: ControlHistory,
-                 supervisor: SafetySupervisor | None = None):
-        self.arm, self.ft, self.controller, self.history = arm, ft, controller, history
-        self.supervisor = supervisor
-        self.estimate = None  # latest ObjectEstimate, set by whoever runs the estimation task
-        #: the estimator's health verdict, set by whoever runs the estimation task
-        self.estimator_verdict = EstimatorVerdict.OK
-        self.commands_rejected = 0
-        self.last_joint = None
-        self.last_wrench = None
-        self.last_proposal = None  # the controller's command of the last tick (before the supervisor)
-        self.last_command = None  # what the last tick sent to the arm
-        self.last_now_ns = -1  # the clock's time the supervisor judged the last tick by (replay needs it)
-        self._n = arm.n_joints
-        self._now_ns = arm.clock.now_ns
-
-    def tick(self) -> np.ndarray | None:
-        js = self.arm.read()
-        ws = self.ft.read()
-        self.last_joint, self.last_wrench = js, ws
-        c = self.controller
-        est = self.estimate
-        q_cmd = c.step(js.t_ns * 1e-9, js, ws, est)
-        sup = self.supervisor
-        if sup is not None:
-            self.last_proposal = q_cmd
-            self.last_now_ns = now = self._now_ns()
-            q_cmd = sup.step(now, js, ws, q_cmd, c.status, getattr(est, "t_ns", None), self.estimator_verdict)
-        if q_cmd is not None and not self.arm.write(JointCommand(js.t_ns, q_cmd)):
-            self.commands_rejected += 1
-        self.last_command = q_cmd
-        st = c.status
-        if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
-            self.history.append(js.t_ns, c.kin_meas.p_tip, st.h_e, st.in_contact)
-        return q_cmd
-
-    # --- operator actions (outside the tick) -----------------------------------------------------------------
-    def ready_to_activate(self) -> tuple[bool, str]:
-        """Whether the streams are fresh enough to activate (the supervisor's check on the devices' newest
-        samples); ``(True, "")`` without a supervisor."""
-        if self.supervisor is None:
-            return True, ""
-        est = self.estimate
-        return self.supervisor.ready_to_activate(self._now_ns(), self.arm.read(), self.ft.read(),
-                                                 getattr(est, "t_ns", None), self.estimator_verdict)
-
-    def recover(self) -> tuple[bool, str]:
-        """Leave a safety trip: the supervisor's :meth:`~SafetySupervisor.recover` (refused, with the reason,
-        while the cause persists), then the controller starts over from the held pose."""
-        sup = self.supervisor
-        if sup is None or not sup.status.tripped:
-            return True, "not tripped"
-        q = sup.held_command
-        ok, reason = sup.recover(self._now_ns())
-        if ok and q is not None:
-            self.controller.restart_at(q)
-        return ok, reason
-
-    def set_impedance(self, params: ImpedanceParams, ramp_s: float | None = None) -> None:
-        """Change the impedance gains at run time, ramped over ``ramp_s`` (default: the supervisor's
-        ``gain_ramp``, else 0) so the compliant frame does not jump."""
-        if ramp_s is None:
-            ramp_s = self.supervisor.params.gain_ramp if self.supervisor is not None else 0.0
-        self.controller.set_impedance(params, ramp_s)
+__all__ = ["EstimationTask", "ObjectEstimate", "StartGate"]
 
 
 @dataclass(frozen=True)
