@@ -3,7 +3,7 @@
 One Python thread does the work (DESIGN "Execution modes", issue: the arm's reply path must not wait on the
 GIL of another task): the arm's state paces the loop (a controller-clocked arm: :class:`DevicePacedLoop`;
 otherwise a :class:`PeriodicLoop` at the arm's period), each cycle takes the newest estimate, ticks the
-:class:`~pbvic.runtime.tasks.ControlTask` (controller, joint command), and hands the control stream's rows to
+:class:`~pbvic.runtime.session.ControlSession` (controller, supervisor, joint command), and hands the control stream's rows to
 the estimator in 10 ms batches. Zenoh's own threads are Rust; the subscriptions are ring channels polled
 from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
 control`` once a second; the process holds the arm if the estimate is older than ``[control]
@@ -40,7 +40,6 @@ import numpy as np
 
 from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment
-from pbvic.control.planner import PHASES as PLANNER_PHASES
 from pbvic.interfaces import LifecycleState
 from pbvic.runtime.builder import build_control_session
 from pbvic.runtime.bus import Bus
@@ -51,18 +50,16 @@ from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, Wrench
 from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
                                       timing_message)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
+from pbvic.runtime.run_recording import StepLog
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
 from pbvic.runtime.session import ControlSession
 from pbvic.runtime.tasks import StartGate
 from pbvic.types import Status
 
-__all__ = ["ControlProcess", "LOG_FIELDS", "main"]
+__all__ = ["ControlProcess", "main"]
 
 log = logging.getLogger("pbvic.control")
 
-#: columns of the per-tick log the process leaves for the run's summary and figure (control_log.npz)
-LOG_FIELDS = ("t_ns", "phase", "in_contact", "held", "hx", "hy", "hz", "fx_s", "fy_s", "fz_s", "mx_s", "my_s", "mz_s")
-_PHASE_CODE = {p: i for i, p in enumerate(("init",) + PLANNER_PHASES)}
 #: a controller-clocked arm silent for this long ends the loop [s]: its stream is lost (the controller stopped
 #: calling; it holds or stops the arm by itself), and the supervisor reports why. Short gaps (a loaded
 #: machine, a late datagram) are ridden out holding, as the driver's LOST status makes the controller do.
@@ -84,12 +81,9 @@ class ControlProcess:
         self.control: ControlSession | None = None
         self.link = ControlLink(bus)
         self.final: dict = {}
-        self.rows: list = []
-        # the raw inputs of every tick, the command and the estimates taken: what `pbvic replay` runs again
-        self.inputs: list = []
-        self.commands: list = []
-        self.estimates_taken: list = []
-        self.verdicts_taken: list = []
+        # the raw inputs of every step, the estimates taken, the commands and the control rows: the run's
+        # recording (its report, and what `pbvic replay` runs again)
+        self.log = StepLog()
         #: from a frame's exposure to the first joint command computed with its estimate [ns]
         self.exposure_to_command_ns = deque(maxlen=100_000) if service else []
         self.gate: StartGate | None = None
@@ -132,7 +126,7 @@ class ControlProcess:
         responder answers only while it runs)."""
         arm, control = self.arm, self.control
         controller = control.controller
-        st, wp = controller.status, controller.wrench
+        st = controller.status
         requests = requests if requests is not None else deque()
         status_pub = self.bus.publisher("control/status")
         timing_pub = self.bus.publisher("timing/control")
@@ -142,17 +136,12 @@ class ControlProcess:
         raw_pubs = (self.bus.publisher("arm/state"), self.bus.publisher("ft/wrench"), self.bus.publisher("arm/command"))
         raw_phase = {"k": 0, "seq": [0, 0, 0]}
         end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
-        rows = self.rows
-        add_row, add_input, add_cmd, taken = rows.append, self.inputs.append, self.commands.append, self.estimates_taken
-        verdicts = self.verdicts_taken
-        if self.service:  # no per-tick log: it would grow without end
+        add_step = self.log.add
+        if self.service:  # no per-step log: it would grow without end
 
-            def add_row(_):
+            def add_step(_):
                 pass
 
-            add_input = add_cmd = add_row
-            taken = verdicts = _Discard()
-        phase_code = _PHASE_CODE
         state = {"t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
                  "estimate": None, "fault_reported": False}
         service = self.service
@@ -167,20 +156,11 @@ class ControlProcess:
             ws = ft_read()
             cmd = step(js, ws)
             est = control.taken
-            est_i = -1
             if est is not None:
                 state["estimate"] = est
-                est_i = len(taken)
-                taken.append(est)
-                verdicts.append(int(control.estimator_verdict))
                 if control.admitted and cmd is not None:  # the first command computed with this frame's estimate
                     exposure_to_command.append(time.monotonic_ns() - est.t_ns)
-            add_input((js.t_ns, js.seq, int(js.status), *js.q.tolist(), ws.t_ns, ws.seq, int(ws.status),
-                       *ws.force.tolist(), *ws.torque.tolist(), est_i, control.last_now_ns))
-            add_cmd(control.last_command)
-            h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
-            add_row((js.t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
-                     f[0], f[1], f[2], m[0], m[1], m[2]))
+            add_step(control)
             return cmd
 
         def tick_and_send(js) -> None:
@@ -462,28 +442,10 @@ class ControlProcess:
             "arm": self.arm.stats() if hasattr(self.arm, "stats") else {},
         }
 
-    def save_log(self, path: Path) -> None:
-        """The per-tick rows (LOG_FIELDS) for the run's summary and figure, and the raw inputs, commands and
-        estimates taken for ``pbvic replay``."""
-        arr = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(LOG_FIELDS)))
-        n = self.arm.n_joints
-        inputs = np.array(self.inputs, dtype=np.float64) if self.inputs else np.zeros((0, 3 + n + 3 + 6 + 2))
-        cmds = np.array([c if c is not None else np.full(n, np.nan) for c in self.commands]) if self.commands \
-            else np.zeros((0, n))
-        est = self.estimates_taken
-        # stamps exactly (float64 would round them after ~100 days of uptime)
-        js_t = np.array([r[0] for r in self.inputs], dtype=np.int64)
-        ws_t = np.array([r[3 + n] for r in self.inputs], dtype=np.int64)
-        now_t = np.array([r[-1] for r in self.inputs], dtype=np.int64)
-        np.savez_compressed(
-            path, rows=arr, fields=np.array(LOG_FIELDS), inputs=inputs, js_t_ns=js_t, ws_t_ns=ws_t, now_ns=now_t,
-            n_joints=n,
-            commands=cmds,
-            est_t_ns=np.array([e.t_ns for e in est], dtype=np.int64), est_seq=np.array([e.seq for e in est], dtype=np.int64),
-            est_status=np.array([int(e.status) for e in est], dtype=np.int64),
-            est_verdict=np.array(self.verdicts_taken, dtype=np.int64),
-            est_p=np.array([e.p for e in est]).reshape(-1, 3), est_q=np.array([e.q for e in est]).reshape(-1, 4),
-            est_P=np.array([e.P for e in est]).reshape(-1, 6, 6))
+    def save_recording(self, path: Path, config: str) -> None:
+        """The run's raw inputs, the estimates taken, the commands and the control rows as the versioned MCAP
+        ``pbvic sim`` writes (pbvic.runtime.run_recording): for the run's report and ``pbvic replay``."""
+        self.log.write(path, str(Path(config).resolve()), self.arm.period_s)
 
     def close(self) -> None:
         """Leave the arm holding its last command (the C4G driver leaves open mode), close the sensor."""
@@ -494,16 +456,6 @@ class ControlProcess:
                 dev.close()
             except Exception as exc:  # noqa: BLE001 - closing must not hide the run's report
                 log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
-
-
-class _Discard:
-    """A list that keeps nothing (a service's estimates taken)."""
-
-    def __len__(self) -> int:
-        return 0
-
-    def append(self, _) -> None:
-        pass
 
 
 def _percentiles_ms(ns) -> dict:
@@ -518,7 +470,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the supervisor (repeatable)")
     ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--out", default=None, help="folder for control_log.npz")
+    ap.add_argument("--out", default=None, help="folder for run.mcap (the run's inputs and outputs)")
     ap.add_argument("--service", action="store_true",
                     help="start holding, start the task on request, run until stopped, keep no per-tick log")
     a = ap.parse_args(argv)
@@ -538,9 +490,9 @@ def main(argv=None) -> int:
         proc.activate(commands.go_payload.get("overrides"))
         emit("ready")
         final = proc.run(stop, commands.requests)
+        proc.close()  # the arm left holding first: writing the recording takes a while
         if a.out and not a.service:
-            proc.save_log(Path(a.out) / "control_log.npz")
-        proc.close()
+            proc.save_recording(Path(a.out) / "run.mcap", a.config)
         alive.close()
         emit("final", **final)
         bus.close()

@@ -307,8 +307,10 @@ def _record_io(rec, prefix: str, scn: Scenario, io_rows, frames, estimates) -> N
 
     p = prefix.rstrip("/") + "/" if prefix else ""
     images = any(fr.image is not None for fr in frames)
-    rec.add_metadata(p + "replay", {"scenario": scn.model_dump(mode="json"), "dt_s": CONTROL_DT_S,
-                                    "frames_have_images": images})
+    from pbvic.runtime.run_recording import IO_FORMAT
+
+    rec.add_metadata(p + "replay", {"format": IO_FORMAT, "runner": "sim", "scenario": scn.model_dump(mode="json"),
+                                    "dt_s": CONTROL_DT_S, "frames_have_images": images})
     schema = {cls: cls.json_schema() for cls in (m.ArmState, m.WrenchSample, m.JointCommand, m.Features, m.Estimate)}
     sj, sw, sc = schema[m.ArmState], schema[m.WrenchSample], schema[m.JointCommand]
     for k, (js, ws, q_cmd) in enumerate(io_rows):

@@ -8,8 +8,8 @@ the largest difference from the recorded outputs.
   the recorded samples in place of the simulated devices. The joint commands and the estimates must come out bit-exact. A rendered
   run's images are not kept: its estimator is not replayed, the recorded estimates go to the controller at
   the ticks they came.
-* A ``pbvic run`` folder (``control_log.npz``): the control process's raw inputs and the estimates it took,
-  through the controller again (see :func:`replay_run`).
+* A ``pbvic run`` recording (``run.mcap``, the same format under ``run/``): the control process's raw inputs
+  and the estimates it took, through the control session again (see :func:`replay_run`).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 
 from pbvic.config import ConfigError, Scenario
 from pbvic.runtime import messages as m
+from pbvic.runtime.run_recording import check_format
 
 __all__ = ["ReplayResult", "replay_recording", "replay_run", "RecordedEstimates"]
 
@@ -64,7 +65,7 @@ def _read(path: Path):
     from pbvic.telemetry.recording import read_messages, recording_metadata
 
     meta = recording_metadata(path)
-    prefixes = [name[: -len("replay")] for name in meta if name.endswith("replay")]
+    prefixes = [name[: -len("replay")] for name in meta if name.endswith("replay") and meta[name].get("runner") != "run"]
     if not prefixes:
         raise ConfigError(f"{path}: no replayable experiment (a pbvic sim recording of this version has "
                           "<scenario>/<experiment>/input/… topics)")
@@ -78,18 +79,26 @@ def _read(path: Path):
 
 
 def replay_recording(path) -> list[ReplayResult]:
-    """Replay every experiment of a ``pbvic sim`` recording; see the module docstring."""
+    """Replay every experiment of a ``pbvic sim`` recording, or the run of a ``pbvic run`` one; see the module
+    docstring."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: cannot read the recording: no such file")
     from mcap.exceptions import McapError
 
+    from pbvic.runtime.run_recording import RUN_PREFIX
+    from pbvic.telemetry.recording import recording_metadata
+
     try:
+        if recording_metadata(path).get(RUN_PREFIX + "replay", {}).get("runner") == "run":
+            return [replay_run(path)]
         meta, data = _read(path)
     except ConfigError:
         raise
     except (OSError, ValueError, McapError) as exc:
         raise ConfigError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+    for p in data:
+        check_format(path, meta[p + "replay"])
     return [_replay_experiment(p, meta[p + "replay"], data[p]) for p in data]
 
 
@@ -182,51 +191,42 @@ class RecordedEstimates:
         pass
 
 
-def replay_run(folder) -> ReplayResult:
-    """Replay the controller of a ``pbvic run`` from its folder: the control process's raw inputs of every
-    tick (joint state, F/T sample) and the estimates it took, at the ticks it took them, through the
-    controller built from the run's deployment config. The commands must come out bit-exact: the same code
-    on the same inputs (the estimator is not replayed: its frames are not kept)."""
+def replay_run(path) -> ReplayResult:
+    """Replay the controller of a ``pbvic run`` from its recording (``run.mcap``, or the run's folder holding
+    it): every step's raw joint state and F/T sample, the supervisor's clock and the estimates the control
+    session took, at the steps it took them, through the control session built from the run's deployment
+    config. The commands must come out bit-exact: the same code on the same inputs (the estimator is not
+    replayed: its frames are not kept)."""
     from pbvic.config.deployment import load_deployment
     from pbvic.runtime.builder import build_control_session
     from pbvic.runtime.cell import Cell
     from pbvic.runtime.process_io import scenario_of, stack_of
-    from pbvic.runtime.tasks import ObjectEstimate
-    from pbvic.types import EstimatorVerdict, JointState, Status, WrenchSample
+    from pbvic.runtime.run_recording import read_run_recording
+    from pbvic.types import EstimatorVerdict
 
-    folder = Path(folder)
-    try:
-        summary = json.loads((folder / "summary.json").read_text())
-        z = dict(np.load(folder / "control_log.npz"))
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{folder}: not a pbvic run folder (summary.json and control_log.npz): {exc}") from None
-    dep = load_deployment(summary["config"])
+    path = Path(path)
+    file = path / "run.mcap" if path.is_dir() else path
+    if not file.is_file():
+        raise ConfigError(f"{path}: not a pbvic run recording (no {file.name})")
+    io = read_run_recording(file)
+    dep = load_deployment(io.config)
     scn = scenario_of(dep)
     stack = stack_of(dep, scn)
-    n = int(z["n_joints"])
-    X = z["inputs"]
-    js_t, ws_t = z["js_t_ns"], z["ws_t_ns"]
-    joint = [JointState(int(js_t[k]), int(X[k, 1]), Status(int(X[k, 2])), X[k, 3:3 + n].copy()) for k in range(len(X))]
-    o = 3 + n
-    wrench = [WrenchSample(int(ws_t[k]), int(X[k, o + 1]), Status(int(X[k, o + 2])), X[k, o + 3:o + 6].copy(),
-                           X[k, o + 6:o + 9].copy()) for k in range(len(X))]
-    est_i = X[:, o + 9].astype(int)  # column o + 10 is the tick's clock (now_ns, kept exactly apart)
-    ests = [ObjectEstimate(int(t), int(s), Status(int(st)), p, q, P) for t, s, st, p, q, P in
-            zip(z["est_t_ns"], z["est_seq"], z["est_status"], z["est_p"], z["est_q"], z["est_P"])]
     clock = _ReplayClock()
-    link = RecordedEstimates([ests[i] if i >= 0 else None for i in est_i],
-                             [EstimatorVerdict(int(z["est_verdict"][i])) if i >= 0 else None for i in est_i])
+    link = RecordedEstimates([io.estimates[i] if i >= 0 else None for i in io.estimate_index],
+                             [EstimatorVerdict(io.verdicts[i]) if i >= 0 else None for i in io.estimate_index])
     cell = Cell.of_deployment(dep, scn)
     control = build_control_session(cell, stack, link, clock.now_ns, cell.arm_period_s)
-    new = []
-    now = z["now_ns"]
-    for k, js in enumerate(joint):
+    diffs = []
+    for k, js in enumerate(io.joint):
         link.k = k
-        clock.t_ns = int(now[k])
-        cmd = control.step(js, wrench[k])
-        new.append(cmd.q if cmd is not None else None)
-    rec = z["commands"]
-    diffs = [np.abs(a - b).max() for a, b in zip(rec, new) if b is not None and np.all(np.isfinite(a))]
-    res = ReplayResult(str(folder), len(joint), len(diffs), float(max(diffs)) if diffs else 0.0)
-    res.notes = ["the estimator is not replayed from a pbvic run folder (its frames are not kept)"]
+        clock.t_ns = io.now_ns[k]
+        cmd = control.step(js, io.wrench[k])
+        rec = io.command[k]
+        if (cmd is None) != (rec is None):
+            diffs.append(float("inf"))  # one had a command, the other none
+        elif cmd is not None:
+            diffs.append(float(np.abs(rec - cmd.q).max()))
+    res = ReplayResult(str(path), len(io.joint), len(diffs), float(max(diffs)) if diffs else 0.0)
+    res.notes = ["the estimator is not replayed from a pbvic run (its frames are not kept)"]
     return res

@@ -1,5 +1,5 @@
 """The report of a ``pbvic run``: the run's :class:`~pbvic.report.RunLog` from what the processes left —
-the control process's per-tick log (control_log.npz), the estimates seen on the bus and, in a simulation,
+the control process's recording (run.mcap: its steps' phase and wrench), the estimates seen on the bus and, in a simulation,
 the hardware's ground truth — then ``summary.json`` with ``pbvic sim``'s contract per experiment plus
 ``timing`` (per task lateness, missed and skipped cycles, compute time, the real-time set-up each process got).
 
@@ -17,16 +17,18 @@ import numpy as np
 
 from pbvic.config import expected_press_force
 from pbvic.report import RunLog, judge_stability, plot_force_moment, summarise
-from pbvic.runtime.control_process import LOG_FIELDS
+from pbvic.runtime.run_recording import read_run_recording
 
 __all__ = ["run_log", "write_run_report"]
 
 
-def _load_rows(path: Path) -> np.ndarray:
+def _control_rows(path: Path):
+    """``(t_ns, phase, h_e, f_sensor, m_sensor)`` of the run's control steps from its recording (empty if the
+    control process left none)."""
     if not path.is_file():
-        return np.zeros((0, len(LOG_FIELDS)))
-    with np.load(path) as z:
-        return z["rows"]
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
+    io = read_run_recording(path)
+    return io.t_ns, io.phase, io.h_e, io.f_sensor, io.m_sensor
 
 
 def run_log(sup, finals: dict) -> RunLog:
@@ -36,19 +38,14 @@ def run_log(sup, finals: dict) -> RunLog:
     dep = sup.dep
     scn = scenario_of(dep)
     stack = stack_of(dep, scn)
-    rows = _load_rows(sup.out / "control_log.npz")
-    col = {f: i for i, f in enumerate(LOG_FIELDS)}
-    t_ns = rows[:, col["t_ns"]].astype(np.int64) if rows.size else np.zeros(0, dtype=np.int64)
+    t_ns, phase, h, f_sensor, m_sensor = _control_rows(sup.out / "run.mcap")
     t0 = int(t_ns[0]) if t_ns.size else 0
     t = (t_ns - t0) * 1e-9
-    h = rows[:, [col["hx"], col["hy"], col["hz"]]] if rows.size else np.zeros((0, 3))
     k_e = scn.object.stiffness_N_per_m if scn is not None else dep.estimator.environment_stiffness_N_per_m
     name = scn.name if scn is not None else dep.robot
     log = RunLog(name=name, scenario=name, measurements=list(stack.estimator.measurements),
                  contact_model=stack.estimator.contact_model, force_expected_N=expected_press_force(stack, k_e),
-                 t=t, phase=rows[:, col["phase"]].astype(np.int8) if rows.size else np.zeros(0, dtype=np.int8),
-                 f_sensor=rows[:, [col["fx_s"], col["fy_s"], col["fz_s"]]] if rows.size else np.zeros((0, 3)),
-                 m_sensor=rows[:, [col["mx_s"], col["my_s"], col["mz_s"]]] if rows.size else np.zeros((0, 3)))
+                 t=t, phase=phase, f_sensor=f_sensor, m_sensor=m_sensor)
     truth = np.asarray(finals.get("hardware", {}).get("truth") or [], dtype=float)
     shape = Cell.of_deployment(dep, scn).shape
     world = None
