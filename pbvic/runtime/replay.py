@@ -207,7 +207,8 @@ def replay_run(path) -> ReplayResult:
     path = Path(path)
     file = path / "run.mcap" if path.is_dir() else path
     if not file.is_file():
-        raise ConfigError(f"{path}: not a pbvic run recording (no {file.name})")
+        what = "folder" if path.is_dir() else "recording"
+        raise ConfigError(f"{path}: not a pbvic run {what} (no {file.name}: cannot read it)")
     io = read_run_recording(file)
     dep = load_deployment(io.config)
     scn = scenario_of(dep)
