@@ -274,3 +274,11 @@ def test_a_recording_of_another_format_is_refused_by_name(tmp_path):
         rec.write("paper/e1/input/joint", 0, {"t_ns": 0})
     with pytest.raises(ConfigError, match="recording format 99; this pbvic replays format 1"):
         replay_recording(tmp_path / "x.mcap")
+
+
+def test_a_sim_device_outside_the_lockstep_simulation_is_a_named_config_error():
+    from pbvic.config.deployment import SimArmConfig
+
+    with pytest.raises(ConfigError, match=r"devices.arm.kind: 'sim' is a device of the lockstep simulation's world"
+                                          r".*\(c4g, rsi\)"):
+        registry.build_device("arm", SimArmConfig(kind="sim"))

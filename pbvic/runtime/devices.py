@@ -45,6 +45,10 @@ def driver_class(role: str, kind: str):
 def build_device(role: str, section, **extra):
     """The driver for ``section`` (a device config with ``kind`` and the driver's keyword arguments), built
     but not configured. A driver that refuses its arguments is a :class:`ConfigError` naming the section."""
+    if section.kind == "sim" and "world" not in extra:
+        real = ", ".join(sorted(k for r, k in REGISTRY if r == role and k != "sim"))
+        raise ConfigError(f"devices.{role}.kind: 'sim' is a device of the lockstep simulation's world (pbvic sim); "
+                          f"here it needs a device with a driver ({real})")
     cls = driver_class(role, section.kind)
     kwargs = section.driver_kwargs()
     kwargs.update(extra)
