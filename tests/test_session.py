@@ -249,7 +249,8 @@ def test_a_run_recording_replays_bit_exact_and_pbvic_replay_reads_it(tmp_path):
     log.write(path, str(config), 0.001)
     assert recording_metadata(path)["run/replay"]["format"] == str(IO_FORMAT)
     io = read_run_recording(path)
-    assert len(io.joint) == 1500 and io.t_ns.size == 1500 and sum(i >= 0 for i in io.estimate_index) == len(log.estimates)
+    assert len(io.joint) == 1500 and io.t_ns.size == 1500
+    assert sum(i >= 0 for i in io.estimate_index) == len(log.estimates)
     assert list(io.phase) == [r[0] for r in log.rows]
     np.testing.assert_array_equal(io.f_sensor, np.array([r[4] for r in log.rows]))
     r = replay_run(tmp_path)  # the run's folder, or the file itself

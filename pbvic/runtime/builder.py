@@ -136,7 +136,8 @@ def sub_steps_for(arm_period_s: float, control_period_s: float = CONTROL_PERIOD_
     return n
 
 
-def build_control_session(cell, stack: StackConfig, link, clock, arm_period_s: float = CONTROL_PERIOD_S) -> ControlSession:
+def build_control_session(cell, stack: StackConfig, link, clock,
+                          arm_period_s: float = CONTROL_PERIOD_S) -> ControlSession:
     """The arm-cycle task of ``cell`` (a :class:`~pbvic.runtime.cell.Cell`): the controller with the cell's
     tool and pressed point and the safety supervisor between it and the arm, sub-stepped for an arm cycle of
     ``arm_period_s``; ``link`` gives the estimates and takes the rows (a ControlLink); ``clock`` the

@@ -2,10 +2,11 @@
 
 One Python thread does the work (DESIGN "Execution modes", issue: the arm's reply path must not wait on the
 GIL of another task): the arm's state paces the loop (a controller-clocked arm: :class:`DevicePacedLoop`;
-otherwise a :class:`PeriodicLoop` at the arm's period), each cycle takes the newest estimate, ticks the
-:class:`~pbvic.runtime.session.ControlSession` (controller, supervisor, joint command), and hands the control stream's rows to
-the estimator in 10 ms batches. Zenoh's own threads are Rust; the subscriptions are ring channels polled
-from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
+otherwise a :class:`PeriodicLoop` at the arm's period), each cycle steps the
+:class:`~pbvic.runtime.session.ControlSession` on the arm's state and the newest F/T sample (the newest estimate,
+controller, supervisor, joint command; the control stream's rows go to the estimator in 10 ms batches) and sends
+its command (an inline arm driver replies with it). Zenoh's own threads are Rust; the subscriptions are ring
+channels polled from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
 control`` once a second; the process holds the arm if the estimate is older than ``[control]
 estimate_max_age_s`` (the controller's ``estimate_stale`` hold) and never blocks on the network.
 

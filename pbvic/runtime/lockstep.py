@@ -105,7 +105,8 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     the world (as a 4 ms KUKA RSI controller does), the controller sub-stepped at 1 ms within it."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
     ex = build_experiment(scn, render, arm_period_s=arm_period_s)
-    world, (arm, ft, cam), control, est_session, surface = ex.world, ex.devices, ex.control, ex.estimation_session, ex.surface
+    world, (arm, ft, cam), control, surface = ex.world, ex.devices, ex.control, ex.surface
+    est_session = ex.estimation_session
     estimation = est_session.task
     control_link = control.link
     controller = control.controller

@@ -5,7 +5,8 @@ the largest difference from the recorded outputs.
   sample, every frame's landmark points and the scenario (``<prefix>/input/…``, metadata ``<prefix>/replay``).
   Replay builds the cell and the sessions from the scenario exactly as the lockstep runner does and runs the
   same loop — rows to the estimator over a MemoryBus, the estimate back, the control session's step — with
-  the recorded samples in place of the simulated devices. The joint commands and the estimates must come out bit-exact. A rendered
+  the recorded samples in place of the simulated devices. The joint commands and the estimates must come out
+  bit-exact. A rendered
   run's images are not kept: its estimator is not replayed, the recorded estimates go to the controller at
   the ticks they came.
 * A ``pbvic run`` recording (``run.mcap``, the same format under ``run/``): the control process's raw inputs
@@ -65,7 +66,8 @@ def _read(path: Path):
     from pbvic.telemetry.recording import read_messages, recording_metadata
 
     meta = recording_metadata(path)
-    prefixes = [name[: -len("replay")] for name in meta if name.endswith("replay") and meta[name].get("runner") != "run"]
+    prefixes = [name[: -len("replay")] for name in meta
+                if name.endswith("replay") and meta[name].get("runner") != "run"]
     if not prefixes:
         raise ConfigError(f"{path}: no replayable experiment (a pbvic sim recording of this version has "
                           "<scenario>/<experiment>/input/… topics)")

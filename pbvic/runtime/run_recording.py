@@ -6,11 +6,10 @@ Under the prefix ``run/``, as a ``pbvic sim`` experiment under ``<scenario>/<exp
 * metadata ``run/replay``: ``format`` (:data:`IO_FORMAT`), ``runner = "run"``, ``config`` (the deployment
   file, absolute), ``dt_s``;
 * ``input/joint`` (``pbvic.ArmState``) and ``input/wrench`` (``pbvic.WrenchSample``): every step's samples;
-* ``input/clock`` (``pbvic.run.Clock``): the time the safety supervisor judged the step by;
 * ``input/estimate`` (``pbvic.Estimate``, with its verdict): the estimates the control session took;
 * ``output/command`` (``pbvic.JointCommand``): the command of every step that had one;
-* ``output/control`` (``pbvic.run.Control``): the step's phase, contact, hold and the measured wrench, for
-  the report and its figure.
+* ``output/step`` (``pbvic.run.Step``): the time the safety supervisor judged the step by (an input of the
+  replay) and the step's phase, contact, hold and measured wrench (for the report and its figure).
 
 Every per-step message has log time = the arm state's stamp and publish time = the step's index (stamps of a
 periodic arm may repeat: the index orders them).
@@ -27,33 +26,25 @@ from pbvic.config import ConfigError
 from pbvic.control.planner import PHASES as PLANNER_PHASES
 from pbvic.runtime import messages as m
 
-__all__ = ["IO_FORMAT", "RUN_PREFIX", "RUN_CLOCK", "RUN_CONTROL", "PHASE_CODE", "StepLog", "RunIO",
-           "write_run_recording", "read_run_recording", "check_format"]
+__all__ = ["IO_FORMAT", "RUN_PREFIX", "RUN_STEP", "PHASE_CODE", "StepLog", "RunIO",
+           "write_run_recording", "read_run_recording", "read_run_steps", "check_format"]
 
 #: the layout of the replayable input/output topics (``pbvic sim`` and ``pbvic run`` alike); a recording
 #: without one is of the first layout
 IO_FORMAT = 1
 RUN_PREFIX = "run/"
 
-RUN_CLOCK = {
-    "title": "pbvic.run.Clock",
-    "description": "one control step of a pbvic run: its index and the clock the safety supervisor judged it by",
-    "type": "object",
-    "properties": {"k": {"type": "integer"}, "now_ns": {"type": "integer", "description": "[ns, monotonic]"}},
-    "required": ["k", "now_ns"],
-}
-
-
 def _vec3(desc: str) -> dict:
     return {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3, "description": desc}
 
 
-RUN_CONTROL = {
-    "title": "pbvic.run.Control",
+RUN_STEP = {
+    "title": "pbvic.run.Step",
     "description": "one control step of a pbvic run as the controller saw it (log time: the arm state's stamp)",
     "type": "object",
     "properties": {
         "k": {"type": "integer"},
+        "now_ns": {"type": "integer", "description": "the clock the safety supervisor judged the step by [ns]"},
         "phase": {"type": "integer", "description": "index in ('init',) + the planner's phases"},
         "in_contact": {"type": "boolean"},
         "held": {"type": "boolean"},
@@ -61,7 +52,7 @@ RUN_CONTROL = {
         "f_sensor": _vec3("force in the sensor frame, tared and gravity-compensated [N]"),
         "m_sensor": _vec3("moment in the sensor frame, tared and gravity-compensated [N·m]"),
     },
-    "required": ["k", "phase", "in_contact", "held", "h_e", "f_sensor", "m_sensor"],
+    "required": ["k", "now_ns", "phase", "in_contact", "held", "h_e", "f_sensor", "m_sensor"],
 }
 
 
@@ -129,73 +120,113 @@ def write_run_recording(path, config: str, dt_s: float, steps, commands, rows, e
     p = RUN_PREFIX
     with Recorder(path) as rec:
         rec.add_metadata(p + "replay", {"format": IO_FORMAT, "runner": "run", "config": str(config), "dt_s": dt_s})
+        write = rec.write
         for k, ((js, ws, est_i, now_ns), q, row) in enumerate(zip(steps, commands, rows)):
             t = max(js.t_ns, 0)
-            rec.write(p + "input/joint", t, m.ArmState(t, max(js.seq, 0), js.status, js.q).to_dict(),
-                      schema=schema[m.ArmState], publish_ns=k)
-            rec.write(p + "input/wrench", t, m.WrenchSample.from_sample(ws).to_dict(), schema=schema[m.WrenchSample],
-                      publish_ns=k)
-            rec.write(p + "input/clock", t, {"k": k, "now_ns": int(now_ns)}, schema=RUN_CLOCK, publish_ns=k)
+            write(p + "input/joint", t, m.ArmState(t, max(js.seq, 0), js.status, js.q).to_dict(),
+                  schema=schema[m.ArmState], publish_ns=k, plain=True)
+            write(p + "input/wrench", t, m.WrenchSample.from_sample(ws).to_dict(), schema=schema[m.WrenchSample],
+                  publish_ns=k, plain=True)
             if est_i >= 0:
                 e = estimates[est_i]
-                rec.write(p + "input/estimate", t, m.Estimate.from_object_estimate(
-                    e, frame_seq=e.seq, verdict=int(verdicts[est_i])).to_dict(), schema=schema[m.Estimate], publish_ns=k)
+                msg = m.Estimate.from_object_estimate(e, frame_seq=e.seq, verdict=int(verdicts[est_i])).to_dict()
+                write(p + "input/estimate", t, msg, schema=schema[m.Estimate], publish_ns=k, plain=True)
             if q is not None:
-                rec.write(p + "output/command", t, m.JointCommand(t, k, q).to_dict(), schema=schema[m.JointCommand],
-                          publish_ns=k)
+                write(p + "output/command", t, m.JointCommand(t, k, q).to_dict(), schema=schema[m.JointCommand],
+                      publish_ns=k, plain=True)
             phase, in_contact, held, h, f, mo = row
-            rec.write(p + "output/control", t, {"k": k, "phase": int(phase), "in_contact": bool(in_contact),
-                                                 "held": bool(held), "h_e": list(h), "f_sensor": list(f),
-                                                 "m_sensor": list(mo)}, schema=RUN_CONTROL, publish_ns=k)
+            write(p + "output/step", t, {"k": k, "now_ns": int(now_ns), "phase": int(phase),
+                                         "in_contact": bool(in_contact), "held": bool(held), "h_e": [*map(float, h)],
+                                         "f_sensor": [*map(float, f)], "m_sensor": [*map(float, mo)]},
+                  schema=RUN_STEP, publish_ns=k, plain=True)
 
 
-def read_run_recording(path) -> RunIO:
-    """The run's recording at ``path`` (a ``run.mcap``), or a ConfigError naming what is wrong."""
+def _topics(path: Path, names) -> dict:
+    """``{name: [(step index, log time, message)]}`` of the run's topics ``names``, in the order written (one per step,
+    the step's order: no log-time sort needed, and stamps of a periodic arm may repeat)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    out = {n: [] for n in names}
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(
+                topics=[RUN_PREFIX + n for n in names], log_time_order=False):
+            out[channel.topic[len(RUN_PREFIX):]].append((message.publish_time, message.log_time,
+                                                          json.loads(message.data)))
+    for v in out.values():
+        v.sort(key=lambda km: km[0])
+    return out
+
+
+def _metadata(path: Path) -> dict:
+    from pbvic.telemetry.recording import recording_metadata
+
+    meta = recording_metadata(path).get(RUN_PREFIX + "replay")
+    if meta is None or meta.get("runner") != "run":
+        raise ConfigError(f"{path}: not a pbvic run recording (no {RUN_PREFIX}replay metadata)")
+    check_format(path, meta)
+    return meta
+
+
+def _readable(fn):
+    """``fn(path)`` with an unreadable file a ConfigError naming it."""
     from mcap.exceptions import McapError
 
-    from pbvic.telemetry.recording import read_messages, recording_metadata
+    def wrapped(path):
+        path = Path(path)
+        try:
+            return fn(path)
+        except ConfigError:
+            raise
+        except (OSError, ValueError, KeyError, McapError) as exc:
+            raise ConfigError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+
+    wrapped.__doc__ = fn.__doc__
+    return wrapped
+
+
+@_readable
+def read_run_steps(path) -> tuple:
+    """``(t_ns, phase, h_e, f_sensor, m_sensor)`` of every step (what the run's report needs), read alone."""
+    _metadata(path)
+    rows = _topics(path, ("output/step",))["output/step"]
+    return _step_arrays([x for _, _, x in rows], np.array([t for _, t, _ in rows], dtype=np.int64))
+
+
+def _step_arrays(ctl, t_ns):
+    vec = lambda key: np.array([x[key] for x in ctl], dtype=float).reshape(-1, 3)  # noqa: E731
+    return t_ns, np.array([x["phase"] for x in ctl], dtype=np.int8), vec("h_e"), vec("f_sensor"), vec("m_sensor")
+
+
+@_readable
+def read_run_recording(path) -> RunIO:
+    """The run's recording at ``path`` (a ``run.mcap``), or a ConfigError naming what is wrong."""
     from pbvic.types import JointState
 
-    path = Path(path)
-    try:
-        meta = recording_metadata(path).get(RUN_PREFIX + "replay")
-        if meta is None or meta.get("runner") != "run":
-            raise ConfigError(f"{path}: not a pbvic run recording (no {RUN_PREFIX}replay metadata)")
-        check_format(path, meta)
-        topics = {}
-        for topic, _t, k, msg in read_messages(path):
-            if topic.startswith(RUN_PREFIX):
-                topics.setdefault(topic[len(RUN_PREFIX):], []).append((k, msg))
-    except ConfigError:
-        raise
-    except (OSError, ValueError, McapError) as exc:
-        raise ConfigError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
-    for v in topics.values():
-        v.sort(key=lambda km: km[0])  # the step's index: stamps of a periodic arm may repeat
-    states = [m.ArmState.from_dict(x) for _, x in topics.get("input/joint", [])]
+    meta = _metadata(path)
+    topics = _topics(path, ("input/joint", "input/wrench", "input/estimate", "output/command", "output/step"))
+    states = [m.ArmState.from_dict(x) for _, _, x in topics["input/joint"]]
     n = len(states)
     joint = [JointState(s.t_ns, s.seq, s.status, s.q) for s in states]
-    wrench = [m.WrenchSample.from_dict(x).to_sample() for _, x in topics.get("input/wrench", [])]
-    now = [int(x["now_ns"]) for _, x in topics.get("input/clock", [])]
-    if not (len(wrench) == len(now) == n):
-        raise ConfigError(f"{path}: {n} joint states, {len(wrench)} F/T samples and {len(now)} clock stamps: "
-                          "a run recording has one of each per step")
+    wrench = [m.WrenchSample.from_dict(x).to_sample() for _, _, x in topics["input/wrench"]]
+    ctl = [x for _, _, x in topics["output/step"]]
+    if not (len(wrench) == len(ctl) == n):
+        raise ConfigError(f"{path}: {n} joint states, {len(wrench)} F/T samples and {len(ctl)} steps: a run "
+                          "recording has one of each per step")
     est_index = [-1] * n
     estimates, verdicts = [], []
-    for k, x in topics.get("input/estimate", []):
+    for k, _, x in topics["input/estimate"]:
         e = m.Estimate.from_dict(x)
         est_index[k] = len(estimates)
         estimates.append(e.to_object_estimate())
         verdicts.append(int(e.verdict))
     command = [None] * n
-    for k, x in topics.get("output/command", []):
+    for k, _, x in topics["output/command"]:
         command[k] = np.asarray(x["q"], dtype=float)
-    ctl = [x for _, x in topics.get("output/control", [])]
-    vec = lambda key: np.array([x[key] for x in ctl], dtype=float).reshape(-1, 3)  # noqa: E731
-    t_ns = np.array([s.t_ns for s in states][:len(ctl)], dtype=np.int64)
-    return RunIO(meta.get("config", ""), float(meta.get("dt_s", "0.001")), joint, wrench, now, est_index, estimates,
-                 verdicts, command, t_ns, np.array([x["phase"] for x in ctl], dtype=np.int8),
-                 vec("h_e"), vec("f_sensor"), vec("m_sensor"))
+    t_ns, phase, h, f, mo = _step_arrays(ctl, np.array([s.t_ns for s in states], dtype=np.int64))
+    return RunIO(meta.get("config", ""), float(meta.get("dt_s", "0.001")), joint, wrench,
+                 [int(x["now_ns"]) for x in ctl], est_index, estimates, verdicts, command, t_ns, phase, h, f, mo)
 
 
 def check_format(path, meta: dict) -> None:

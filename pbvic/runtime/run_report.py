@@ -1,6 +1,6 @@
 """The report of a ``pbvic run``: the run's :class:`~pbvic.report.RunLog` from what the processes left —
-the control process's recording (run.mcap: its steps' phase and wrench), the estimates seen on the bus and, in a simulation,
-the hardware's ground truth — then ``summary.json`` with ``pbvic sim``'s contract per experiment plus
+the control process's recording (run.mcap: its steps' phase and wrench), the estimates seen on the bus and,
+in a simulation, the hardware's ground truth — then ``summary.json`` with ``pbvic sim``'s contract per experiment plus
 ``timing`` (per task lateness, missed and skipped cycles, compute time, the real-time set-up each process got).
 
 In a simulation the force in the hold is the true contact force along the true normal (as in ``pbvic sim``);
@@ -17,7 +17,7 @@ import numpy as np
 
 from pbvic.config import expected_press_force
 from pbvic.report import RunLog, judge_stability, plot_force_moment, summarise
-from pbvic.runtime.run_recording import read_run_recording
+from pbvic.runtime.run_recording import read_run_steps
 
 __all__ = ["run_log", "write_run_report"]
 
@@ -26,9 +26,9 @@ def _control_rows(path: Path):
     """``(t_ns, phase, h_e, f_sensor, m_sensor)`` of the run's control steps from its recording (empty if the
     control process left none)."""
     if not path.is_file():
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
-    io = read_run_recording(path)
-    return io.t_ns, io.phase, io.h_e, io.f_sensor, io.m_sensor
+        z3 = np.zeros((0, 3))
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8), z3, z3, z3
+    return read_run_steps(path)
 
 
 def run_log(sup, finals: dict) -> RunLog:

@@ -82,12 +82,13 @@ class Recorder:
         return cid
 
     def write(self, topic: str, t_ns: int, message: dict, *, schema: dict | None = None,
-              publish_ns: int | None = None) -> None:
-        """One message on ``topic`` at log time ``t_ns`` (publish time ``publish_ns``, default ``t_ns``)."""
+              publish_ns: int | None = None, plain: bool = False) -> None:
+        """One message on ``topic`` at log time ``t_ns`` (publish time ``publish_ns``, default ``t_ns``).
+        ``plain``: the message holds only JSON types already (a message's ``to_dict()``): not converted."""
         entry = self._channels.get(topic)
         cid = entry[0] if entry is not None and (schema is None or schema is entry[1]) else self.channel(topic, schema)
         self._seq[topic] += 1
-        data = json.dumps(_plain(message), separators=(",", ":")).encode()
+        data = json.dumps(message if plain else _plain(message), separators=(",", ":")).encode()
         self._writer.add_message(cid, log_time=int(t_ns), data=data,
                                  publish_time=int(t_ns if publish_ns is None else publish_ns),
                                  sequence=self._seq[topic] & 0xFFFFFFFF)
