@@ -2,10 +2,11 @@
 
 One Python thread does the work (DESIGN "Execution modes", issue: the arm's reply path must not wait on the
 GIL of another task): the arm's state paces the loop (a controller-clocked arm: :class:`DevicePacedLoop`;
-otherwise a :class:`PeriodicLoop` at the arm's period), each cycle takes the newest estimate, ticks the
-:class:`~pbvic.runtime.tasks.ControlTask` (controller, joint command), and hands the control stream's rows to
-the estimator in 10 ms batches. Zenoh's own threads are Rust; the subscriptions are ring channels polled
-from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
+otherwise a :class:`PeriodicLoop` at the arm's period), each cycle steps the
+:class:`~pbvic.runtime.session.ControlSession` on the arm's state and the newest F/T sample (the newest estimate,
+controller, supervisor, joint command; the control stream's rows go to the estimator in 10 ms batches) and sends
+its command (an inline arm driver replies with it). Zenoh's own threads are Rust; the subscriptions are ring
+channels polled from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
 control`` once a second; the process holds the arm if the estimate is older than ``[control]
 estimate_max_age_s`` (the controller's ``estimate_stale`` hold) and never blocks on the network.
 
@@ -40,27 +41,26 @@ import numpy as np
 
 from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment
-from pbvic.control.planner import PHASES as PLANNER_PHASES
 from pbvic.interfaces import LifecycleState
-from pbvic.runtime.builder import build_control_task
+from pbvic.runtime.builder import build_control_session
 from pbvic.runtime.bus import Bus
+from pbvic.runtime.cell import Cell
 from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import ControlLink
 from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample
-from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, shape_of, stack_of,
-                                      stop_on_signals, timing_message, tool_of)
+from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
+                                      timing_message)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
+from pbvic.runtime.run_recording import StepLog
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
+from pbvic.runtime.session import ControlSession
 from pbvic.runtime.tasks import StartGate
 from pbvic.types import Status
 
-__all__ = ["ControlProcess", "LOG_FIELDS", "main"]
+__all__ = ["ControlProcess", "main"]
 
 log = logging.getLogger("pbvic.control")
 
-#: columns of the per-tick log the process leaves for the run's summary and figure (control_log.npz)
-LOG_FIELDS = ("t_ns", "phase", "in_contact", "held", "hx", "hy", "hz", "fx_s", "fy_s", "fz_s", "mx_s", "my_s", "mz_s")
-_PHASE_CODE = {p: i for i, p in enumerate(("init",) + PLANNER_PHASES)}
 #: a controller-clocked arm silent for this long ends the loop [s]: its stream is lost (the controller stopped
 #: calling; it holds or stops the arm by itself), and the supervisor reports why. Short gaps (a loaded
 #: machine, a late datagram) are ridden out holding, as the driver's LOST status makes the controller do.
@@ -79,15 +79,12 @@ class ControlProcess:
         self.service = bool(service)
         self.arm = build_device("arm", dep.devices.arm)
         self.ft = None
-        self.control = None
+        self.control: ControlSession | None = None
         self.link = ControlLink(bus)
         self.final: dict = {}
-        self.rows: list = []
-        # the raw inputs of every tick, the command and the estimates taken: what `pbvic replay` runs again
-        self.inputs: list = []
-        self.commands: list = []
-        self.estimates_taken: list = []
-        self.verdicts_taken: list = []
+        # the raw inputs of every step, the estimates taken, the commands and the control rows: the run's
+        # recording (its report, and what `pbvic replay` runs again)
+        self.log = StepLog()
         #: from a frame's exposure to the first joint command computed with its estimate [ns]
         self.exposure_to_command_ns = deque(maxlen=100_000) if service else []
         self.gate: StartGate | None = None
@@ -110,10 +107,9 @@ class ControlProcess:
         self.ft = build_device("ft", ft_section)
         self.ft.configure()
         self.ft.activate()
-        shape = shape_of(self.dep, self.scn)
-        self.control = build_control_task(self.arm, self.ft, self.stack, tool_of(self.dep), shape.contact_o, self.link,
-                                          model_path=self.dep.model)
-        self.gate = StartGate(self.control.controller, self.stack.task.settle_s)
+        cell = Cell.of_deployment(self.dep, self.scn)
+        self.control = build_control_session(cell, self.stack, self.link, self.arm.clock.now_ns, cell.arm_period_s)
+        self.gate = self.control.gate
         if self.service:  # inactive until activated; the task waits for start_task
             self.control.controller.hold_request = "deactivated"
             self.gate.task_allowed = False
@@ -129,10 +125,9 @@ class ControlProcess:
         """Run until ``stop``, the duration, the task's end (+0.5 s; not in a service) or an arm fault, answering
         ``requests`` (one per cycle); returns the final report. Call it right after :meth:`activate` (an inline
         responder answers only while it runs)."""
-        arm, control, link = self.arm, self.control, self.link
+        arm, control = self.arm, self.control
         controller = control.controller
-        st, wp = controller.status, controller.wrench
-        gate = self.gate
+        st = controller.status
         requests = requests if requests is not None else deque()
         status_pub = self.bus.publisher("control/status")
         timing_pub = self.bus.publisher("timing/control")
@@ -142,51 +137,37 @@ class ControlProcess:
         raw_pubs = (self.bus.publisher("arm/state"), self.bus.publisher("ft/wrench"), self.bus.publisher("arm/command"))
         raw_phase = {"k": 0, "seq": [0, 0, 0]}
         end_phases = ("done",) if self.stack.task.retract else ("retract", "done")
-        rows = self.rows
-        add_row, add_input, add_cmd, taken = rows.append, self.inputs.append, self.commands.append, self.estimates_taken
-        verdicts = self.verdicts_taken
-        if self.service:  # no per-tick log: it would grow without end
+        add_step = self.log.add
+        if self.service:  # no per-step log: it would grow without end
 
-            def add_row(_):
+            def add_step(_):
                 pass
 
-            add_input = add_cmd = add_row
-            taken = verdicts = _Discard()
-        phase_code = _PHASE_CODE
-        state = {"t_first": None, "t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
+        state = {"t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
                  "estimate": None, "fault_reported": False}
         service = self.service
         exposure_to_command = self.exposure_to_command_ns
         t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
 
-        def tick(t_ns: int) -> None:
-            """The cycle's work before the reply: estimate, controller, joint command, the rows."""
-            if state["t_first"] is None:
-                state["t_first"] = t_ns
-            t = (t_ns - state["t_first"]) * 1e-9
-            est = link.take_estimate()
-            est_i = -1
-            admitted = False
+        arm_read, ft_read, arm_write, step = arm.read, self.ft.read, arm.write, control.step
+
+        def tick(js):
+            """The cycle's work before the reply: the session's step on the arm's state ``js`` and the newest
+            F/T sample (the newest estimate, controller, supervisor, the rows); returns the command."""
+            ws = ft_read()
+            cmd = step(js, ws)
+            est = control.taken
             if est is not None:
                 state["estimate"] = est
-                est_i = len(taken)
-                taken.append(est)
-                control.estimator_verdict = link.verdict  # the estimate's health: the safety supervisor acts on it
-                verdicts.append(int(link.verdict))
-                if gate.admits(t):
-                    control.estimate = est
-                    admitted = True
-            q_cmd = control.tick()
-            if admitted and q_cmd is not None:  # the first command computed with this frame's estimate
-                exposure_to_command.append(time.monotonic_ns() - est.t_ns)
-            gate.after_tick(t)
-            js, ws = control.last_joint, control.last_wrench
-            add_input((js.t_ns, js.seq, int(js.status), *js.q.tolist(), ws.t_ns, ws.seq, int(ws.status),
-                       *ws.force.tolist(), *ws.torque.tolist(), est_i, control.last_now_ns))
-            add_cmd(q_cmd)
-            h, f, m = st.h_e, wp.f_s_comp, wp.m_s_comp
-            add_row((t_ns, phase_code.get(st.phase, 0), st.in_contact, st.held, h[0], h[1], h[2],
-                     f[0], f[1], f[2], m[0], m[1], m[2]))
+                if control.admitted and cmd is not None:  # the first command computed with this frame's estimate
+                    exposure_to_command.append(time.monotonic_ns() - est.t_ns)
+            add_step(control)
+            return cmd
+
+        def tick_and_send(js) -> None:
+            cmd = tick(js)
+            if cmd is not None and not arm_write(cmd):
+                control.commands_rejected += 1
 
         def after(t_ns: int) -> bool:
             """What may wait until the reply is out: telemetry, timing, the end of the run."""
@@ -263,9 +244,10 @@ class ControlProcess:
             stats = loop.stats
             done = threading.Event()
 
-            def step(s):
-                loop.on_state(s, lambda k, s_: tick(s_.t_ns))
-                return None  # the command was written by the task (arm.write)
+            def inline_step(s):
+                out = []
+                loop.on_state(s, lambda k, s_: out.append(tick(s_)))
+                return out[0] if out else None  # the reply carries the session's command
 
             def after_reply(s):
                 if not after(s.t_ns):
@@ -275,7 +257,7 @@ class ControlProcess:
                 if not silent(s):
                     done.set()
 
-            arm.serve(step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, on_timeout=on_timeout,
+            arm.serve(inline_step, lambda: done.is_set() or stop.is_set(), timeout_s=0.1, on_timeout=on_timeout,
                       after_reply=after_reply)
             if stop.is_set() and not self.end_reason:
                 self.end_reason = "stopped"
@@ -285,7 +267,7 @@ class ControlProcess:
             stats = loop.stats
 
             def paced(k, s):
-                tick(s.t_ns)
+                tick_and_send(arm_read())
                 return after(s.t_ns)
 
             loop.run(paced, stop=stop, on_timeout=silent)
@@ -295,9 +277,8 @@ class ControlProcess:
             stats = loop.stats
 
             def periodic(k, t_dl):
-                now = time.monotonic_ns()
-                tick(now)
-                return after(now)
+                tick_and_send(arm_read())
+                return after(time.monotonic_ns())
 
             loop.run(periodic, stop=stop)
             extra = {"responder": "periodic"}
@@ -456,33 +437,16 @@ class ControlProcess:
             "exposure_to_command_ms": _percentiles_ms(self.exposure_to_command_ns),
             "estimate_decode_rejected": self.link.stats.total_rejected,
             "rows_dropped": self.link.rows_dropped,
-            "commands_rejected": int(self.control.commands_rejected),
+            # not sent: refused by write(), or (inline) by the driver when the reply was built
+            "commands_rejected": int(self.control.commands_rejected) + int(getattr(self.arm, "rejected_commands", 0)),
             "status_encode_failed": state["status_failed"],
             "arm": self.arm.stats() if hasattr(self.arm, "stats") else {},
         }
 
-    def save_log(self, path: Path) -> None:
-        """The per-tick rows (LOG_FIELDS) for the run's summary and figure, and the raw inputs, commands and
-        estimates taken for ``pbvic replay``."""
-        arr = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(LOG_FIELDS)))
-        n = self.arm.n_joints
-        inputs = np.array(self.inputs, dtype=np.float64) if self.inputs else np.zeros((0, 3 + n + 3 + 6 + 2))
-        cmds = np.array([c if c is not None else np.full(n, np.nan) for c in self.commands]) if self.commands \
-            else np.zeros((0, n))
-        est = self.estimates_taken
-        # stamps exactly (float64 would round them after ~100 days of uptime)
-        js_t = np.array([r[0] for r in self.inputs], dtype=np.int64)
-        ws_t = np.array([r[3 + n] for r in self.inputs], dtype=np.int64)
-        now_t = np.array([r[-1] for r in self.inputs], dtype=np.int64)
-        np.savez_compressed(
-            path, rows=arr, fields=np.array(LOG_FIELDS), inputs=inputs, js_t_ns=js_t, ws_t_ns=ws_t, now_ns=now_t,
-            n_joints=n,
-            commands=cmds,
-            est_t_ns=np.array([e.t_ns for e in est], dtype=np.int64), est_seq=np.array([e.seq for e in est], dtype=np.int64),
-            est_status=np.array([int(e.status) for e in est], dtype=np.int64),
-            est_verdict=np.array(self.verdicts_taken, dtype=np.int64),
-            est_p=np.array([e.p for e in est]).reshape(-1, 3), est_q=np.array([e.q for e in est]).reshape(-1, 4),
-            est_P=np.array([e.P for e in est]).reshape(-1, 6, 6))
+    def save_recording(self, path: Path, config: str) -> None:
+        """The run's raw inputs, the estimates taken, the commands and the control rows as the versioned MCAP
+        ``pbvic sim`` writes (pbvic.runtime.run_recording): for the run's report and ``pbvic replay``."""
+        self.log.write(path, str(Path(config).resolve()), self.arm.period_s)
 
     def close(self) -> None:
         """Leave the arm holding its last command (the C4G driver leaves open mode), close the sensor."""
@@ -493,16 +457,6 @@ class ControlProcess:
                 dev.close()
             except Exception as exc:  # noqa: BLE001 - closing must not hide the run's report
                 log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
-
-
-class _Discard:
-    """A list that keeps nothing (a service's estimates taken)."""
-
-    def __len__(self) -> int:
-        return 0
-
-    def append(self, _) -> None:
-        pass
 
 
 def _percentiles_ms(ns) -> dict:
@@ -517,7 +471,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the supervisor (repeatable)")
     ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--out", default=None, help="folder for control_log.npz")
+    ap.add_argument("--out", default=None, help="folder for run.mcap (the run's inputs and outputs)")
     ap.add_argument("--service", action="store_true",
                     help="start holding, start the task on request, run until stopped, keep no per-tick log")
     a = ap.parse_args(argv)
@@ -537,9 +491,9 @@ def main(argv=None) -> int:
         proc.activate(commands.go_payload.get("overrides"))
         emit("ready")
         final = proc.run(stop, commands.requests)
+        proc.close()  # the arm left holding first: writing the recording takes a while
         if a.out and not a.service:
-            proc.save_log(Path(a.out) / "control_log.npz")
-        proc.close()
+            proc.save_recording(Path(a.out) / "run.mcap", a.config)
         alive.close()
         emit("final", **final)
         bus.close()

@@ -3,13 +3,14 @@ the largest difference from the recorded outputs.
 
 * A ``pbvic sim`` recording (``recording.mcap``) holds per experiment every tick's raw joint state and F/T
   sample, every frame's landmark points and the scenario (``<prefix>/input/…``, metadata ``<prefix>/replay``).
-  Replay builds the stack from the scenario exactly as the lockstep runner does and runs the same loop —
-  rows to the estimator over a MemoryBus, the estimate back, the start gate — with the recorded samples in
-  place of the simulated devices. The joint commands and the estimates must come out bit-exact. A rendered
+  Replay builds the cell and the sessions from the scenario exactly as the lockstep runner does and runs the
+  same loop — rows to the estimator over a MemoryBus, the estimate back, the control session's step — with
+  the recorded samples in place of the simulated devices. The joint commands and the estimates must come out
+  bit-exact. A rendered
   run's images are not kept: its estimator is not replayed, the recorded estimates go to the controller at
   the ticks they came.
-* A ``pbvic run`` folder (``control_log.npz``): the control process's raw inputs and the estimates it took,
-  through the controller again (see :func:`replay_run`).
+* A ``pbvic run`` recording (``run.mcap``, the same format under ``run/``): the control process's raw inputs
+  and the estimates it took, through the control session again (see :func:`replay_run`).
 """
 
 from __future__ import annotations
@@ -21,11 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.config import ConfigError, Scenario
-from pbvic.interfaces import Arm, ForceTorqueSensor
 from pbvic.runtime import messages as m
-from pbvic.types import JointCommand
+from pbvic.runtime.run_recording import check_format
 
-__all__ = ["ReplayResult", "replay_recording", "replay_run", "ReplayArm", "ReplayFT"]
+__all__ = ["ReplayResult", "replay_recording", "replay_run", "RecordedEstimates"]
 
 
 class _ReplayClock:
@@ -36,33 +36,6 @@ class _ReplayClock:
 
     def now_ns(self) -> int:
         return self.t_ns
-
-
-class ReplayArm(Arm):
-    """The recorded joint states, one per tick (``k``); commands are kept; ``clock`` is the recorded time."""
-
-    def __init__(self, states):
-        super().__init__("replay-arm", _ReplayClock())
-        self.states = states
-        self.k = 0
-        self.commands: list = []
-
-    def read(self):
-        return self.states[self.k]
-
-    def write(self, cmd: JointCommand) -> bool:
-        self.commands.append(cmd.q)
-        return True
-
-
-class ReplayFT(ForceTorqueSensor):
-    def __init__(self, samples):
-        super().__init__("replay-ft")
-        self.samples = samples
-        self.k = 0
-
-    def read(self):
-        return self.samples[self.k]
 
 
 @dataclass
@@ -93,7 +66,8 @@ def _read(path: Path):
     from pbvic.telemetry.recording import read_messages, recording_metadata
 
     meta = recording_metadata(path)
-    prefixes = [name[: -len("replay")] for name in meta if name.endswith("replay")]
+    prefixes = [name[: -len("replay")] for name in meta
+                if name.endswith("replay") and meta[name].get("runner") != "run"]
     if not prefixes:
         raise ConfigError(f"{path}: no replayable experiment (a pbvic sim recording of this version has "
                           "<scenario>/<experiment>/input/… topics)")
@@ -107,97 +81,77 @@ def _read(path: Path):
 
 
 def replay_recording(path) -> list[ReplayResult]:
-    """Replay every experiment of a ``pbvic sim`` recording; see the module docstring."""
+    """Replay every experiment of a ``pbvic sim`` recording, or the run of a ``pbvic run`` one; see the module
+    docstring."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: cannot read the recording: no such file")
     from mcap.exceptions import McapError
 
+    from pbvic.runtime.run_recording import RUN_PREFIX
+    from pbvic.telemetry.recording import recording_metadata
+
     try:
+        if recording_metadata(path).get(RUN_PREFIX + "replay", {}).get("runner") == "run":
+            return [replay_run(path)]
         meta, data = _read(path)
     except ConfigError:
         raise
     except (OSError, ValueError, McapError) as exc:
         raise ConfigError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+    for p in data:
+        check_format(path, meta[p + "replay"])
     return [_replay_experiment(p, meta[p + "replay"], data[p]) for p in data]
 
 
-def _take(control_link, control, gate, t: float) -> None:
-    """As the lockstep runner: the newest estimate and its verdict to the controller, through the gate."""
-    taken = control_link.take_estimate()
-    if taken is not None:
-        control.estimator_verdict = control_link.verdict
-        if gate.admits(t):
-            control.estimate = taken
-
-
 def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
-    from pbvic.runtime.builder import SHIPPED_TOOL, build_control_task, build_estimation, history_for, object_shape
+    from pbvic.runtime.builder import build_control_session, build_estimation_session
     from pbvic.runtime.bus import MemoryBus
-    from pbvic.runtime.links import ControlLink, EstimationLink
-    from pbvic.runtime.simulation import build_world, estimator_camera
-    from pbvic.runtime.tasks import StartGate
-    from pbvic.spatial import rpy_to_rot
+    from pbvic.runtime.cell import Cell
+    from pbvic.runtime.links import ControlLink
+    from pbvic.runtime.simulation import build_world
+    from pbvic.types import JointState
 
     scn = Scenario.model_validate(json.loads(meta["scenario"]))
     dt = float(meta["dt_s"])
     images = meta.get("frames_have_images") == "True"
     states = [m.ArmState.from_dict(x) for x in d["joint"]]
     samples = [m.WrenchSample.from_dict(x).to_sample() for x in d["wrench"]]
-    from pbvic.types import JointState
-
     joint = [JointState(s.t_ns, s.seq, s.status, s.q) for s in states]
-    arm, ft = ReplayArm(joint), ReplayFT(samples)
-    for dev in (arm, ft):
-        dev.configure()
-        dev.activate()
-    period = scn.camera.period_ms * 1e-3
-    shape = object_shape(scn.object.kind, scn.object.radius_m)
-    bus = MemoryBus("replay")
-    control_link = ControlLink(bus)
-    control = build_control_task(arm, ft, scn, SHIPPED_TOOL, shape.contact_o, control_link)
     world, _ = build_world(scn, render=False)  # the estimator's camera and the detector's size, as lockstep
-    est_cam = estimator_camera(world, scn)
-    dist = float(np.linalg.norm(world.object_T(0.0)[:3, 3] - world.true_camera().p_base_cam))
-    history = history_for(period)
-    estimation = build_estimation(scn, est_cam, shape, history, period, SHIPPED_TOOL,
-                                  prior_R_base_obj=rpy_to_rot(np.radians(scn.object.rpy_deg)), object_distance_m=dist)
-    estimation_link = EstimationLink(bus, history)
-    gate = StartGate(control.controller, scn.task.settle_s)
+    cell = Cell.of_scenario(scn, world)
+    clock = _ReplayClock()
+    bus = MemoryBus("replay")
+    control = build_control_session(cell, scn, ControlLink(bus), clock.now_ns)
+    estimation = build_estimation_session(cell, scn, bus)
     frames = {f["t_ns"]: m.Features.from_dict(f).to_frame() for f in d["frame"]}
     recorded_est = {e["t_ns"]: m.Estimate.from_dict(e) for e in d["estimate"]}
-    new_est = []
+    new_est, new_cmd = [], []
+    control_link, step = control.link, control.step
     for k, js in enumerate(joint):
-        arm.k = ft.k = k
-        arm.clock.t_ns = js.t_ns  # lockstep's clock: the world's time, the samples' stamp
+        clock.t_ns = js.t_ns  # lockstep's clock: the world's time, the samples' stamp
         t = k * dt
         frame = frames.get(js.t_ns)
-        coast = frame is None and not images and estimation.coast_due(js.t_ns)
-        if coast:
+        if frame is None and not images and estimation.coast_due(js.t_ns):
             control_link.flush(js.t_ns)
-            estimation_link.pull_rows()
-            est_obj = estimation.step_without_image(js.t_ns)
+            est_obj = estimation.coast(js.t_ns)
             if est_obj is not None:
-                estimation_link.publish(est_obj, estimation.last_report, estimation.health.verdict)
                 new_est.append(est_obj)
-            _take(control_link, control, gate, t)
         elif frame is not None:
             control_link.flush(frame.t_ns)
             if images:  # the recorded estimate, with its verdict
                 est = recorded_est.get(frame.t_ns)
                 if est is not None:
-                    estimation_link.publish(est.to_object_estimate(), None, est.verdict)
+                    estimation.link.publish(est.to_object_estimate(), None, est.verdict)
             else:
-                estimation_link.pull_rows()
                 est_obj = estimation.step(frame)
                 if est_obj is not None:
-                    estimation_link.publish(est_obj, estimation.last_report, estimation.health.verdict)
                     new_est.append(est_obj)
-            _take(control_link, control, gate, t)
-        control.tick()
-        gate.after_tick(t)
+        cmd = step(js, samples[k], t)
+        if cmd is not None:
+            new_cmd.append(cmd.q)
     rec_cmd = np.array([x["q"] for x in d["command"]]) if d["command"] else np.zeros((0, 6))
-    new_cmd = np.array(arm.commands) if arm.commands else np.zeros((0, 6))
+    new_cmd = np.array(new_cmd) if new_cmd else np.zeros((0, 6))
     n = min(len(rec_cmd), len(new_cmd))
     notes = []
     if len(rec_cmd) != len(new_cmd):
@@ -220,61 +174,62 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     return res
 
 
-def replay_run(folder) -> ReplayResult:
-    """Replay the controller of a ``pbvic run`` from its folder: the control process's raw inputs of every
-    tick (joint state, F/T sample) and the estimates it took, at the ticks it took them, through the
-    controller built from the run's deployment config. The commands must come out bit-exact: the same code
-    on the same inputs (the estimator is not replayed: its frames are not kept)."""
-    from pbvic.config.deployment import load_deployment
-    from pbvic.runtime.builder import build_control_task
-    from pbvic.runtime.bus import MemoryBus
-    from pbvic.runtime.links import ControlLink
-    from pbvic.runtime.process_io import scenario_of, shape_of, stack_of, tool_of
-    from pbvic.runtime.tasks import ObjectEstimate, StartGate
-    from pbvic.types import EstimatorVerdict, JointState, Status, WrenchSample
+class RecordedEstimates:
+    """A ControlLink's estimate side played back: at step ``k`` the estimate the run took then (or None) and
+    its verdict; the rows go nowhere (the estimator is not replayed)."""
 
-    folder = Path(folder)
-    try:
-        summary = json.loads((folder / "summary.json").read_text())
-        z = dict(np.load(folder / "control_log.npz"))
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{folder}: not a pbvic run folder (summary.json and control_log.npz): {exc}") from None
-    dep = load_deployment(summary["config"])
+    def __init__(self, estimates: list, verdicts: list):
+        self.estimates, self.verdicts = estimates, verdicts
+        self.k = 0
+        self.verdict = None
+
+    def take_estimate(self):
+        est = self.estimates[self.k]
+        if est is not None:
+            self.verdict = self.verdicts[self.k]
+        return est
+
+    def append(self, t_ns, p_tip, h_e, in_contact) -> None:
+        pass
+
+
+def replay_run(path) -> ReplayResult:
+    """Replay the controller of a ``pbvic run`` from its recording (``run.mcap``, or the run's folder holding
+    it): every step's raw joint state and F/T sample, the supervisor's clock and the estimates the control
+    session took, at the steps it took them, through the control session built from the run's deployment
+    config. The commands must come out bit-exact: the same code on the same inputs (the estimator is not
+    replayed: its frames are not kept)."""
+    from pbvic.config.deployment import load_deployment
+    from pbvic.runtime.builder import build_control_session
+    from pbvic.runtime.cell import Cell
+    from pbvic.runtime.process_io import scenario_of, stack_of
+    from pbvic.runtime.run_recording import read_run_recording
+    from pbvic.types import EstimatorVerdict
+
+    path = Path(path)
+    file = path / "run.mcap" if path.is_dir() else path
+    if not file.is_file():
+        what = "folder" if path.is_dir() else "recording"
+        raise ConfigError(f"{path}: not a pbvic run {what} (no {file.name}: cannot read it)")
+    io = read_run_recording(file)
+    dep = load_deployment(io.config)
     scn = scenario_of(dep)
     stack = stack_of(dep, scn)
-    n = int(z["n_joints"])
-    X = z["inputs"]
-    js_t, ws_t = z["js_t_ns"], z["ws_t_ns"]
-    joint = [JointState(int(js_t[k]), int(X[k, 1]), Status(int(X[k, 2])), X[k, 3:3 + n].copy()) for k in range(len(X))]
-    o = 3 + n
-    wrench = [WrenchSample(int(ws_t[k]), int(X[k, o + 1]), Status(int(X[k, o + 2])), X[k, o + 3:o + 6].copy(),
-                           X[k, o + 6:o + 9].copy()) for k in range(len(X))]
-    est_i = X[:, o + 9].astype(int)  # column o + 10 is the tick's clock (now_ns, kept exactly apart)
-    ests = [ObjectEstimate(int(t), int(s), Status(int(st)), p, q, P) for t, s, st, p, q, P in
-            zip(z["est_t_ns"], z["est_seq"], z["est_status"], z["est_p"], z["est_q"], z["est_P"])]
-    arm, ft = ReplayArm(joint), ReplayFT(wrench)
-    for dev in (arm, ft):
-        dev.configure()
-        dev.activate()
-    control = build_control_task(arm, ft, stack, tool_of(dep), shape_of(dep, scn).contact_o, ControlLink(MemoryBus("replay")),
-                                 model_path=dep.model)
-    gate = StartGate(control.controller, stack.task.settle_s)
-    t_first = joint[0].t_ns if joint else 0
-    new = []
-    now = z["now_ns"]
-    verdicts = z["est_verdict"]
-    for k, js in enumerate(joint):
-        arm.k = ft.k = k
-        arm.clock.t_ns = int(now[k])
-        t = (js.t_ns - t_first) * 1e-9
-        if est_i[k] >= 0:
-            control.estimator_verdict = EstimatorVerdict(int(verdicts[est_i[k]]))
-            if gate.admits(t):
-                control.estimate = ests[est_i[k]]
-        new.append(control.tick())
-        gate.after_tick(t)
-    rec = z["commands"]
-    diffs = [np.abs(a - b).max() for a, b in zip(rec, new) if b is not None and np.all(np.isfinite(a))]
-    res = ReplayResult(str(folder), len(joint), len(diffs), float(max(diffs)) if diffs else 0.0)
-    res.notes = ["the estimator is not replayed from a pbvic run folder (its frames are not kept)"]
+    clock = _ReplayClock()
+    link = RecordedEstimates([io.estimates[i] if i >= 0 else None for i in io.estimate_index],
+                             [EstimatorVerdict(io.verdicts[i]) if i >= 0 else None for i in io.estimate_index])
+    cell = Cell.of_deployment(dep, scn)
+    control = build_control_session(cell, stack, link, clock.now_ns, cell.arm_period_s)
+    diffs = []
+    for k, js in enumerate(io.joint):
+        link.k = k
+        clock.t_ns = io.now_ns[k]
+        cmd = control.step(js, io.wrench[k])
+        rec = io.command[k]
+        if (cmd is None) != (rec is None):
+            diffs.append(float("inf"))  # one had a command, the other none
+        elif cmd is not None:
+            diffs.append(float(np.abs(rec - cmd.q).max()))
+    res = ReplayResult(str(path), len(io.joint), len(diffs), float(max(diffs)) if diffs else 0.0)
+    res.notes = ["the estimator is not replayed from a pbvic run (its frames are not kept)"]
     return res
