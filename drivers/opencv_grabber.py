@@ -1,11 +1,12 @@
 """Frame grabber on OpenCV's ``VideoCapture``: V4L2 devices, GStreamer pipelines (where the build has it),
-video files and image sequences, behind :class:`pbvic.interfaces.FrameGrabber`.
+network streams (IP cameras), video files and image sequences, behind :class:`pbvic.interfaces.FrameGrabber`.
 
 Sources (``kind="auto"`` guesses from ``source``)::
 
     OpenCVGrabber(0)                                   # V4L2 device index      -> kind "v4l2"
     OpenCVGrabber("/dev/video2")                       # V4L2 device path       -> kind "v4l2"
     OpenCVGrabber("videotestsrc ! videoconvert ! appsink")   # contains "!"     -> kind "gstreamer"
+    OpenCVGrabber("http://cam.local/video.mjpg", latency_s=0.03)  # a URL    -> kind "stream"
     OpenCVGrabber("run.avi", playback="realtime")      # existing file           -> kind "file"
     OpenCVGrabber("f_%04d.png", timestamps_csv="t.csv")  # printf pattern       -> kind "images"
 
@@ -16,6 +17,10 @@ Time stamps (``CameraFrame.t_ns`` = exposure time on ``self.clock``, monotonic n
   :class:`~pbvic.interfaces.MonotonicClock`). A zero/implausible stamp falls back to the grab time
   (counted in ``counters.extra["ts_fallback"]``).
 * GStreamer: buffer PTS relative to the first frame, anchored at the first frame's arrival.
+* Network streams (``http://`` MJPEG, ``rtsp://``, … through FFmpeg): the arrival time (when ``grab``
+  returned) minus ``latency_s``, the camera's exposure-to-network delay (measure it once, e.g. film a
+  clock; default 0). FFmpeg's ``CAP_PROP_POS_MSEC`` means nothing here: the ``mpjpeg`` demuxer invents
+  a 25 fps PTS (0, 40, 80 ms …) whatever the camera's rate [tested].
 * Files: the frame's PTS plus a start stamp (``start_ns``, default ``clock.now_ns()`` at ``activate``).
 * Image sequences: the sidecar CSV (``timestamps_csv``), relative to its first row plus the start stamp,
   or taken as they are with ``absolute_timestamps=True``; without a CSV, ``index / fps``.
@@ -27,8 +32,17 @@ Playback of files and image sequences:
 * ``playback="fast"`` ("as fast as read", for replays): no thread; every ``read`` decodes the next frame
   and returns it ``OK`` with its recorded stamp; age is not judged.
 
-Live sources (V4L2, GStreamer) always use the grab thread with ``CAP_PROP_BUFFERSIZE=1`` (OpenCV's V4L2
-backend queues 4 buffers otherwise, PROTOCOLS.md §4.3), so the latest frame is never older than a period.
+Live sources (V4L2, GStreamer, streams) always use the grab thread with ``CAP_PROP_BUFFERSIZE=1`` (OpenCV's
+V4L2 backend queues 4 buffers otherwise, PROTOCOLS.md §4.3), so the latest frame is never older than a period.
+A network stream has no such property: what a reader leaves unread waits in the TCP buffers (measured
+with the MJPEG emulator: a reader idle for 1 s then gets the frame of 1 s ago, not the newest), so the grab
+thread reads every frame as it comes and ``read`` gives the newest. A stream that ends or breaks is
+opened again (every ``reconnect_s``, counted in ``extra["reconnects"]``); meanwhile ``read`` ages the last
+frame out (STALE, then LOST). The open and each read time out after ``timeout_s`` (FFmpeg's own default
+is 30 s).
+
+``wait_for(after_seq, timeout_s)`` (the :class:`~pbvic.interfaces.FrameGrabber` method) sleeps until the
+grab thread has stored a newer frame; with ``playback="fast"`` each call decodes the next frame.
 
 Dropped frames: a gap of more than 1.5 nominal periods between consecutive stamps counts
 ``round(gap/period) - 1`` lost frames; where a frame counter exists (the CSV's ``frame`` column) the counter
@@ -72,7 +86,9 @@ __all__ = [
     "read_timestamps_csv",
 ]
 
-KINDS = ("auto", "v4l2", "gstreamer", "file", "images")
+KINDS = ("auto", "v4l2", "gstreamer", "stream", "file", "images")
+#: sources FFmpeg opens as network streams (kind "stream")
+STREAM_SCHEMES = ("http://", "https://", "rtsp://", "rtsps://", "rtmp://", "tcp://", "udp://", "srt://")
 PLAYBACKS = ("realtime", "fast")
 _PATTERN = re.compile(r"%0?\d*d")
 
@@ -158,8 +174,8 @@ def read_timestamps_csv(path: str) -> tuple[list[int], list[int] | None]:
 class OpenCVGrabber(FrameGrabber):
     """See the module docstring. Parameters:
 
-    source: V4L2 index/path, GStreamer pipeline, video file path, or image pattern (``f_%04d.png``).
-    kind: ``"auto"`` | ``"v4l2"`` | ``"gstreamer"`` | ``"file"`` | ``"images"``.
+    source: V4L2 index/path, GStreamer pipeline, stream URL, video file path, or image pattern (``f_%04d.png``).
+    kind: ``"auto"`` | ``"v4l2"`` | ``"gstreamer"`` | ``"stream"`` | ``"file"`` | ``"images"``.
     grayscale: convert colour frames to ``H×W`` grey.
     playback: ``"realtime"`` (paced, freshest frame) or ``"fast"`` (next frame per ``read``); files/images.
     loop: restart files/sequences at the end instead of reporting ``LOST``.
@@ -171,6 +187,8 @@ class OpenCVGrabber(FrameGrabber):
     stale_after_s: age at which ``read`` says ``STALE`` (default 2.5 periods).
     lost_after_s: age at which ``read`` says ``LOST`` (default 1 s).
     start_ns: time base of files/sequences (default ``clock.now_ns()`` at ``activate``).
+    latency_s: streams: exposure-to-arrival delay subtracted from the arrival stamp (default 0).
+    timeout_s: streams: open and read timeout (default 5 s). reconnect_s: streams: wait before reopening.
     """
 
     def __init__(
@@ -192,6 +210,9 @@ class OpenCVGrabber(FrameGrabber):
         stale_after_s: float | None = None,
         lost_after_s: float = 1.0,
         start_ns: int | None = None,
+        latency_s: float | None = None,
+        timeout_s: float = 5.0,
+        reconnect_s: float = 0.5,
     ):
         super().__init__(name, clock)
         if kind not in KINDS:
@@ -213,11 +234,20 @@ class OpenCVGrabber(FrameGrabber):
         self._stale_arg = stale_after_s
         self.lost_after_s = lost_after_s
         self._start_arg = start_ns
+        latency_s = 0.0 if latency_s is None else float(latency_s)
+        if not (math.isfinite(latency_s) and 0.0 <= latency_s <= 1.0):
+            raise CaptureConfigError(f"latency_s must be in [0, 1] s, got {latency_s}")
+        if latency_s and self.kind != "stream":
+            raise CaptureConfigError("latency_s applies to network streams only (V4L2 and files carry their stamps)")
+        if not (timeout_s > 0 and reconnect_s >= 0):
+            raise CaptureConfigError(f"timeout_s must be > 0 and reconnect_s >= 0, got {timeout_s}, {reconnect_s}")
+        self.latency_ns = int(round(latency_s * 1e9))
+        self.timeout_s, self.reconnect_s = float(timeout_s), float(reconnect_s)
         if self.live and playback == "fast":
             self.playback = "realtime"  # a live camera cannot be read faster than it runs
         self.counters.extra.update(
             overwritten=0, dropped_ts_gap=0, dropped_counter=0, grab_failures=0, ts_fallback=0,
-            nonmonotonic=0, loops=0, eof=False,
+            nonmonotonic=0, loops=0, eof=False, reconnects=0,
         )
         self._cap = None
         self._lock = threading.Lock()
@@ -235,7 +265,7 @@ class OpenCVGrabber(FrameGrabber):
     # --- properties ---------------------------------------------------------------------------------
     @property
     def live(self) -> bool:
-        return self.kind in ("v4l2", "gstreamer")
+        return self.kind in ("v4l2", "gstreamer", "stream")
 
     @property
     def period_ns(self) -> int:
@@ -257,6 +287,8 @@ class OpenCVGrabber(FrameGrabber):
         if isinstance(source, (int, np.integer)):
             return "v4l2"
         s = str(source)
+        if s.lower().startswith(STREAM_SCHEMES):
+            return "stream"
         if "!" in s:
             return "gstreamer"
         if s.startswith("/dev/video"):
@@ -288,7 +320,7 @@ class OpenCVGrabber(FrameGrabber):
             raise CaptureConfigError("timestamps_csv applies to image sequences only")
         self._cap = self._open()
         fps = self._fps_arg
-        if fps is None and self.kind in ("file", "v4l2", "gstreamer"):
+        if fps is None and self.kind in ("file", "v4l2", "gstreamer"):  # a stream's CAP_PROP_FPS is made up
             f = self._cap.get(cv2.CAP_PROP_FPS)
             fps = f if math.isfinite(f) and 0 < f < 10_000 else None
         if fps is not None:
@@ -324,6 +356,14 @@ class OpenCVGrabber(FrameGrabber):
                 cap.release()
                 raise CaptureOpenError(f"GStreamer pipeline did not start: {src!r}")
             self._set_live_props(cap)
+            return cap
+        if self.kind == "stream":
+            ms = int(self.timeout_s * 1000)
+            cap = cv2.VideoCapture(str(src), cv2.CAP_FFMPEG,
+                                   [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
+            if not cap.isOpened():
+                cap.release()
+                raise CaptureOpenError(f"OpenCV/FFMPEG cannot open the stream {src!r} within {self.timeout_s:g} s")
             return cap
         if self.kind == "file":
             if not os.path.isfile(str(src)):
@@ -379,11 +419,16 @@ class OpenCVGrabber(FrameGrabber):
             self._thread = threading.Thread(target=self._run, name=f"{self.name}-grab", daemon=True)
             self._thread.start()
 
+    @property
+    def _join_s(self) -> float:
+        # the grab thread may sit in a stream's read until its timeout: the capture is released only after it
+        return 2.0 + (self.timeout_s if self.kind == "stream" else 0.0)
+
     def on_deactivate(self) -> None:
         self._stop.set()
         t, self._thread = self._thread, None
         if t is not None:
-            t.join(timeout=2.0)
+            t.join(timeout=self._join_s)
 
     def on_error(self) -> None:
         self._stop.set()
@@ -392,7 +437,7 @@ class OpenCVGrabber(FrameGrabber):
         self._stop.set()
         t, self._thread = self._thread, None
         if t is not None and t is not threading.current_thread():
-            t.join(timeout=2.0)
+            t.join(timeout=self._join_s)
         cap, self._cap = self._cap, None
         if cap is not None:
             try:
@@ -416,6 +461,22 @@ class OpenCVGrabber(FrameGrabber):
         self._cap = self._open()
         return True
 
+    def _reconnect(self) -> None:
+        """A stream ended or broke: open it again (every ``reconnect_s``) until it is back or we stop."""
+        while not self._stop.wait(self.reconnect_s):
+            try:
+                cap = self._open()
+            except (CaptureOpenError, OSError):
+                continue
+            old, self._cap = self._cap, cap
+            try:
+                old.release()
+            except Exception:  # noqa: BLE001
+                pass
+            self.counters.extra["reconnects"] += 1
+            self._last_t = None  # the time the stream was away is not a run of dropped frames
+            return
+
     def _next(self) -> tuple[np.ndarray, int, int | None] | None:
         """Decode the next frame: (image, t_ns, frame counter or None); None at the end of a file."""
         cap = self._cap
@@ -428,6 +489,8 @@ class OpenCVGrabber(FrameGrabber):
             if not ok or img is None:
                 self.counters.extra["grab_failures"] += 1
                 return None
+            if self.kind == "stream":
+                return img, t_grab - self.latency_ns, None
             pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
             if self.kind == "v4l2":
                 t = int(pos_ms * 1e6) + self._mono_offset if math.isfinite(pos_ms) and pos_ms > 0 else -1
@@ -518,6 +581,7 @@ class OpenCVGrabber(FrameGrabber):
             self._latest = frame
             self._latest_read = False
         self.counters.received += 1
+        self.notify_frame()
         return True
 
     def _run(self) -> None:
@@ -525,7 +589,10 @@ class OpenCVGrabber(FrameGrabber):
             while not self._stop.is_set():
                 if self.live:
                     if not self._take():
-                        self._stop.wait(0.005)  # device hiccup: retry; read() ages the last frame out
+                        if self.kind == "stream":
+                            self._reconnect()
+                        else:
+                            self._stop.wait(0.005)  # device hiccup: retry; read() ages the last frame out
                     continue
                 if self._pending is not None:  # the frame being paced when we were deactivated
                     img, rel, counter = self._pending
@@ -544,6 +611,7 @@ class OpenCVGrabber(FrameGrabber):
                             self._stop.wait(min(wait, 0.05))
                     self._eof = True
                     self.counters.extra["eof"] = True
+                    self.notify_frame()  # a waiter learns that nothing more comes
                     return
                 img, t, counter = nxt
                 img = self._convert(img)
@@ -563,10 +631,14 @@ class OpenCVGrabber(FrameGrabber):
                     self._latest = (t, seq, img)
                     self._latest_read = False
                 self.counters.received += 1
+                self.notify_frame()
         except Exception as exc:  # noqa: BLE001 - the thread reports through the lifecycle, never dies silently
             self.fail(f"grab thread: {exc}")
 
     # --- real-time surface --------------------------------------------------------------------------
+    def frames_may_come(self) -> bool:
+        return super().frames_may_come() and not self._eof
+
     def read(self) -> CameraFrame:
         """Latest frame: OK / STALE / LOST (never raises, never blocks; ``playback="fast"`` decodes one
         frame per call)."""

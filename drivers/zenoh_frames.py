@@ -5,6 +5,11 @@ pixels). Large payloads go through Zenoh shared memory when this zenoh wheel has
 at run time; eclipse-zenoh 1.10.2 from PyPI has it) and it works on this host, else as plain bytes. A
 subscriber reads both the same way (``payload.to_bytes()``), so SHM is a transport detail only.
 
+A smart camera (one that finds the landmarks itself) publishes ``Features`` messages
+(:mod:`pbvic.runtime.messages`) on ``pbvic/<robot>/camera/features`` instead: :class:`ZenohFeatureCamera`
+is its grabber. Both grabbers are devices of the registry (``[devices.camera] kind = "zenoh"``,
+``payload = "image"`` or ``"features"``) and are waited on with ``FrameGrabber.wait_for``.
+
 Sessions are loopback-only by default: :func:`zenoh_config` (the runtime's, :mod:`pbvic.runtime.zenoh_config`,
 re-exported here) builds a peer config with explicit listen/connect endpoints, multicast scouting and gossip
 off, and refuses non-loopback endpoints unless ``allow_remote``.
@@ -20,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from collections import Counter
 
@@ -38,11 +42,13 @@ except ImportError:  # pragma: no cover
 
 __all__ = [
     "frame_key",
+    "features_key",
     "zenoh_config",
     "free_tcp_port",
     "shm_supported",
     "FramePublisher",
     "ZenohFrameGrabber",
+    "ZenohFeatureCamera",
     "main",
 ]
 
@@ -51,6 +57,11 @@ def frame_key(robot: str) -> str:
     if not robot or any(c in robot for c in "/*$#?"):
         raise ValueError(f"robot name must be one non-empty key chunk, got {robot!r}")
     return f"pbvic/{robot}/camera/frame"
+
+
+def features_key(robot: str) -> str:
+    """The key a smart camera publishes its landmark points (``Features``) on."""
+    return frame_key(robot).rsplit("/", 1)[0] + "/features"
 
 
 def shm_supported() -> bool:
@@ -253,7 +264,6 @@ class ZenohFrameGrabber(FrameGrabber):
         self.stale_after_s = stale_after_s if stale_after_s is not None else 2.5 / self.rate_hz
         self.lost_after_s = lost_after_s
         self.restart_window = restart_window
-        self._cond = threading.Condition()
         self._latest: tuple[int, int, np.ndarray] | None = None
         self._last_seq: int | None = None
         self.counters.extra.update(rejected=Counter(), restarts=0, arrival_ns=-1, callback_errors=0)
@@ -287,6 +297,15 @@ class ZenohFrameGrabber(FrameGrabber):
                 pass
         self.session = None
 
+    # --- what a payload carries (the features camera overrides these two) --------------------------
+    def _decode(self, data: bytes):
+        """``(t_ns, seq, value)`` of a payload, or the reason it is rejected (a str)."""
+        d = codec.decode(data, self.expect_shape)
+        return (d.t_ns, d.seq, d.image) if d.ok else d.reason
+
+    def _frame(self, t_ns: int, seq: int, status: Status, value) -> CameraFrame:
+        return CameraFrame(t_ns=t_ns, seq=seq, status=status, image=None if status is Status.LOST else value)
+
     # --- subscriber callback (zenoh's thread) --------------------------------------------------------
     def _reject(self, reason: str) -> None:
         self.counters.dropped_malformed += 1
@@ -300,25 +319,26 @@ class ZenohFrameGrabber(FrameGrabber):
             except Exception:  # noqa: BLE001
                 self._reject("type")
                 return
-            d = codec.decode(data, self.expect_shape)
-            if not d.ok:
-                self._reject(d.reason)
+            decoded = self._decode(data)
+            if isinstance(decoded, str):
+                self._reject(decoded)
                 return
-            with self._cond:
+            t_ns, seq, value = decoded
+            with self._frame_cond:  # wait_for reads under it: a frame and its wake-up are one step
                 last = self._last_seq
                 if last is not None:
-                    if d.seq == last or (d.seq < last and d.seq != 0 and last - d.seq <= self.restart_window):
+                    if seq == last or (seq < last and seq != 0 and last - seq <= self.restart_window):
                         self.counters.duplicates += 1
                         return
-                    if d.seq < last:
+                    if seq < last:
                         self.counters.extra["restarts"] += 1
-                    elif d.seq > last + 1:
-                        self.counters.lost += d.seq - last - 1
-                self._last_seq = d.seq
-                self._latest = (d.t_ns, d.seq, d.image)
+                    elif seq > last + 1:
+                        self.counters.lost += seq - last - 1
+                self._last_seq = seq
+                self._latest = (t_ns, seq, value)
                 self.counters.received += 1
                 self.counters.extra["arrival_ns"] = arrival
-                self._cond.notify_all()
+                self._frame_cond.notify_all()
         except Exception:  # noqa: BLE001 - never into zenoh's callback thread
             self.counters.extra["callback_errors"] += 1
 
@@ -330,32 +350,47 @@ class ZenohFrameGrabber(FrameGrabber):
             if latest is None:
                 self.counters.stale_reads += 1
                 return CameraFrame(t_ns=-1, seq=-1, status=Status.LOST)
-            t, seq, img = latest
+            t, seq, value = latest
             if not self.active:
                 self.counters.stale_reads += 1
                 return CameraFrame(t_ns=t, seq=seq, status=Status.ERROR if self.error else Status.LOST)
             age = self.clock.now_ns() - t
             if age > self.lost_after_s * 1e9:
                 self.counters.stale_reads += 1
-                return CameraFrame(t_ns=t, seq=seq, status=Status.LOST)
+                return self._frame(t, seq, Status.LOST, value)
             if age > self.stale_after_s * 1e9:
                 self.counters.stale_reads += 1
-                return CameraFrame(t_ns=t, seq=seq, status=Status.STALE, image=img)
-            return CameraFrame(t_ns=t, seq=seq, status=Status.OK, image=img)
+                return self._frame(t, seq, Status.STALE, value)
+            return self._frame(t, seq, Status.OK, value)
         except Exception:  # noqa: BLE001
             return CameraFrame(t_ns=-1, seq=-1, status=Status.ERROR)
 
-    def wait_for(self, after_seq: int = -1, timeout_s: float = 1.0) -> CameraFrame:
-        """Block until a frame with ``seq > after_seq`` arrived (or timeout), then ``read()``. For tests,
-        tools and an estimator that wants to be paced by the camera; not for the 1 kHz loop."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while self._latest is None or self._latest[1] <= after_seq:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-        return self.read()
+
+class ZenohFeatureCamera(ZenohFrameGrabber):
+    """A smart camera's landmark points: subscribes to ``pbvic/<robot>/camera/features`` (``Features``
+    messages of :mod:`pbvic.runtime.messages`, what the simulated cell's smart camera and any camera node that
+    finds the landmarks itself publish) and keeps the newest frame (``CameraFrame.points``, no image).
+
+    The same device as :class:`ZenohFrameGrabber` (session, lifecycle, counters, seq gaps/duplicates/restarts,
+    ages, ``wait_for``); a message is rejected by its decode reason (``extra["rejected"]``). A frame the
+    camera itself marked not OK keeps the worse of its status and the age's."""
+
+    def __init__(self, robot: str = "robot", *, key: str | None = None, **kw):
+        kw.pop("expect_shape", None)
+        super().__init__(robot, key=key or features_key(robot), **kw)
+
+    def _decode(self, data: bytes):
+        from pbvic.runtime.messages import Features
+
+        d = Features.decode(data)
+        if not d.ok:
+            return d.reason
+        f = d.value
+        return f.t_ns, f.seq, (Status(f.status), f.points)
+
+    def _frame(self, t_ns: int, seq: int, status: Status, value) -> CameraFrame:
+        own, points = value
+        return CameraFrame(t_ns=t_ns, seq=seq, status=max(status, own), image=None, points=points)
 
 
 # --- CLI ------------------------------------------------------------------------------------------------

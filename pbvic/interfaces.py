@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import abc
 import enum
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -225,13 +226,48 @@ class ForceTorqueSensor(Device):
 
 
 class FrameGrabber(Device):
-    """Camera behind a frame grabber (or a feature-level camera): ``read`` gives the latest frame."""
+    """Camera behind a frame grabber (or a feature-level camera): ``read`` gives the latest frame,
+    ``wait_for`` blocks until a newer one has come (what the estimation process is paced by).
+
+    Implementations store each new frame where ``read`` finds it, then call :meth:`notify_frame` (from their
+    capture thread or subscriber callback): ``wait_for`` sleeps on that condition, it never polls."""
 
     width: int = 640
     height: int = 480
     rate_hz: float = 26.0
     stale_after_s: float = 0.1  # 2.5 frame periods at 26 Hz
 
+    def __init__(self, name: str, clock: Clock | None = None):
+        super().__init__(name, clock)
+        self._frame_cond = threading.Condition()
+
     @abc.abstractmethod
     def read(self) -> CameraFrame:
         """Latest frame, stamped with its exposure time. Never raises, never blocks."""
+
+    def notify_frame(self) -> None:
+        """A new frame is readable: wake :meth:`wait_for`. Called by the grabber's producer after storing it."""
+        with self._frame_cond:
+            self._frame_cond.notify_all()
+
+    def frames_may_come(self) -> bool:
+        """Whether waiting can bring a new frame: active (a file grabber adds: not at its end)."""
+        return self.state is LifecycleState.ACTIVE
+
+    def wait_for(self, after_seq: int = -1, timeout_s: float = 1.0) -> CameraFrame:
+        """The newest frame with ``seq > after_seq``, as soon as it is readable; at ``timeout_s`` (or at once
+        when :meth:`frames_may_come` says nothing will) the newest frame as :meth:`read` judges it (LOST
+        when there is none). Sleeps on the producer's notification: no core burnt, one ``CameraFrame`` per
+        wake-up. For the estimation loop, tools and tests; never for the 1 kHz loop."""
+        deadline = None
+        with self._frame_cond:
+            while True:
+                frame = self.read()
+                if frame.seq > after_seq or not self.frames_may_come():
+                    return frame
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + timeout_s
+                if now >= deadline:
+                    return frame
+                self._frame_cond.wait(deadline - now)

@@ -361,6 +361,7 @@ class SimCamera(FrameGrabber):
             else:
                 self._last = frame
                 self._missed = False
+                self.notify_frame()
 
     def hidden_landmarks(self, t_s: float) -> set:
         hidden = set()
@@ -405,6 +406,7 @@ class SimCamera(FrameGrabber):
         else:
             self._last = frame
             self._missed = False
+            self.notify_frame()  # wait_for of a thread other than the one stepping the world
         self.counters.extra["frames"] += 1
         self.counters.received += 1
 

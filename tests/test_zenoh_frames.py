@@ -149,7 +149,8 @@ def test_malformed_payloads_dropped_and_counted(pair):
     n_bad = sum(len(v) for v in bad.values()) + 1
     assert wait_until(lambda: g.counters.dropped_malformed >= n_bad, 10.0), g.counters
     assert g.read().status is Status.LOST  # nothing valid yet
-    assert pub.publish_raw(good)
+    # stamped now: the malformed ones above may take longer than the 0.1 s staleness on a loaded machine
+    assert pub.publish_raw(codec.encode(expected(1), seq=1, t_ns=time.monotonic_ns()))
     f = g.wait_for(-1, timeout_s=5.0)
     assert f.status is Status.OK and f.seq == 1 and np.array_equal(f.image, expected(1))
     time.sleep(0.05)

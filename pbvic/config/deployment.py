@@ -96,6 +96,10 @@ class _Device(_Strict):
     #: keys of a section that are not the driver's keyword arguments
     _not_kwargs: tuple = ("kind",)
 
+    def driver_key(self) -> str:
+        """The section's entry in the device registry (pbvic/runtime/devices.py): its kind."""
+        return self.kind
+
     def driver_kwargs(self) -> dict:
         return {k: v for k, v in self.model_dump().items() if k not in self._not_kwargs and v is not None}
 
@@ -191,17 +195,19 @@ class SimFTConfig(_Device):
 
 class OpenCVCameraConfig(_Device):
     """A frame grabber through OpenCV (drivers/opencv_grabber.py): a device index, a V4L2 path, a video
-    file or a GStreamer pipeline."""
+    file, a GStreamer pipeline or a network stream (an IP camera's ``http://…`` MJPEG, ``rtsp://…``);
+    ``latency_s``: a network stream's frames are stamped at arrival minus this (the camera's own delay)."""
 
     kind: Literal["opencv"]
     source: int | str
     grayscale: bool = True
-    playback: Literal["realtime", "asap"] = "realtime"
+    playback: Literal["realtime", "fast"] = "realtime"
     loop: bool = False
     fps: PositiveFloat | None = None
     width: Annotated[int, Field(gt=0)] | None = None
     height: Annotated[int, Field(gt=0)] | None = None
     lost_after_s: PositiveFloat = 1.0
+    latency_s: Annotated[float, Field(ge=0, le=1.0)] | None = None
 
 
 class ZenohCameraConfig(_Device):
@@ -212,6 +218,9 @@ class ZenohCameraConfig(_Device):
     kind: Literal["zenoh"]
     payload: Literal["image", "features"] = "image"
     lost_after_s: PositiveFloat = 1.0
+
+    def driver_key(self) -> str:
+        return "zenoh" if self.payload == "image" else "zenoh_features"
 
 
 class SimCameraConfig(_Device):

@@ -23,6 +23,8 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("ft", "can_ft"): "drivers.can_ft:CanFTSensor",
     ("camera", "opencv"): "drivers.opencv_grabber:OpenCVGrabber",
     ("camera", "zenoh"): "drivers.zenoh_frames:ZenohFrameGrabber",
+    # kind "zenoh" with payload = "features" (a smart camera's landmark points): see ZenohCameraConfig.driver_key
+    ("camera", "zenoh_features"): "drivers.zenoh_frames:ZenohFeatureCamera",
 }
 
 
@@ -41,7 +43,7 @@ def driver_class(role: str, kind: str):
 def build_device(role: str, section, **extra):
     """The driver for ``section`` (a device config with ``kind`` and the driver's keyword arguments), built
     but not configured. A driver that refuses its arguments is a :class:`ConfigError` naming the section."""
-    cls = driver_class(role, section.kind)
+    cls = driver_class(role, section.driver_key())
     kwargs = section.driver_kwargs()
     kwargs.update(extra)
     try:

@@ -29,44 +29,15 @@ from pbvic.runtime.builder import build_estimation, history_for
 from pbvic.runtime.bus import Bus
 from pbvic.runtime.devices import build_device
 from pbvic.runtime.links import EstimationLink
-from pbvic.runtime.messages import DecodeStats, Features
 from pbvic.runtime.process_io import (CommandReader, camera_of, emit, object_position_of, open_child_bus, prior_R_of,
                                       scenario_of, shape_of, stack_of, stop_on_signals, timing_message, tool_of)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
-from pbvic.types import CameraFrame, Status
+from pbvic.types import Status
 
-__all__ = ["EstimationProcess", "BusFeatureCamera", "main"]
+__all__ = ["EstimationProcess", "main"]
 
 log = logging.getLogger("pbvic.estimation")
-FEATURES_KEY = "camera/features"
-
-
-class BusFeatureCamera:
-    """A smart camera's landmark points from ``camera/features`` (the newest frame; older ones it skipped
-    are counted by their sequence numbers)."""
-
-    def __init__(self, bus: Bus):
-        self._latest = bus.latest(FEATURES_KEY)
-        self.stats = DecodeStats()
-        self._frame = CameraFrame(-1, -1, Status.LOST)
-        self.frames = 0
-
-    def wait_for(self, after_seq: int, timeout_s: float) -> CameraFrame:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            payload = self._latest.take()
-            if payload is not None:
-                d = Features.decode(payload, self.stats)
-                if d.ok:
-                    self._frame = d.value.to_frame()
-                    self.frames += 1
-            if self._frame.seq > after_seq or time.monotonic() >= deadline:
-                return self._frame
-            time.sleep(0.001)
-
-    def close(self) -> None:
-        self._latest.close()
 
 
 class EstimationProcess:
@@ -77,9 +48,7 @@ class EstimationProcess:
         self.period_s = (dep.camera.period_ms if dep.camera is not None else self.scn.camera.period_ms) * 1e-3
         camera_model = camera_of(dep, self.scn)
         cam_cfg = dep.devices.camera
-        if cam_cfg.kind == "zenoh" and getattr(cam_cfg, "payload", "image") == "features":
-            self.camera = BusFeatureCamera(bus)
-        elif cam_cfg.kind == "zenoh":
+        if cam_cfg.kind == "zenoh":  # images or a smart camera's points, on this process's session
             self.camera = build_device("camera", cam_cfg, robot=dep.robot, session=bus.session,
                                        rate_hz=1.0 / self.period_s)
         else:
