@@ -29,7 +29,11 @@
   stamps the frame with the wall-clock time of its exposure cycle (``time.monotonic_ns``, the clock the C4G
   driver stamps its states with), so the estimator's history windows line up. ``render=False`` turns the
   camera off; ``camera_features=True`` makes it a smart camera that sends the feature-level camera's
-  landmark points (``Features`` messages on ``pbvic/<robot>/camera/features``) instead of images.
+  landmark points (``Features`` messages on ``pbvic/<robot>/camera/features``) instead of images;
+  ``camera_mjpeg=True`` makes it an IP camera instead: the rendered frames as an MJPEG-over-HTTP stream
+  (:class:`drivers.emulators.mjpeg_camera.MjpegCamera`, served by the camera worker on 127.0.0.1) that an
+  OpenCV ``VideoCapture`` opens live; its URL is ``camera_url`` in the ready line. Such a stream carries no
+  exposure stamps: the grabber stamps a frame at its arrival minus its configured ``latency_s``.
 
 Ground truth: every ``truth_period_ms`` the contact force on the tip (base frame) and the penetration depth
 are recorded with the cycle's wall-clock stamp and returned in the final report (``truth``).
@@ -39,6 +43,7 @@ Command line (prints one JSON line ``{"event": "ready", ...}`` with the ports, t
 
     python -m sim_backend.hardware --c4g-port P [--seconds S (<= 600)] [--scenario FILE.toml] [--no-render]
                                    [--zenoh-port Z] [--robot NAME] [--rt-priority N] [--strict]
+                                   [--camera-features | --camera-mjpeg [--mjpeg-port M]]
 
 ``--rt-priority N`` puts the 1 ms loop and the RDT sender under ``SCHED_FIFO`` where permitted (measured
 here: late cycles ~1 % → ~0.1 %, p99 lateness ~1.3 ms → ~30 µs); ``--strict`` makes the emulated controller
@@ -213,10 +218,11 @@ class _FeaturePublisher:
 
 
 def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, features: bool = False,
-                   connect: tuple = ()) -> None:
+                   connect: tuple = (), mjpeg_port: int | None = None) -> None:
     """Camera process: render the newest snapshot (from ``conn``), publish it over Zenoh; status to ``out``.
     ``features``: a smart camera instead — the feature-level camera's landmark points (true projections plus
-    pixel noise, occlusions applied) as ``Features`` messages on ``pbvic/<robot>/camera/features``."""
+    pixel noise, occlusions applied) as ``Features`` messages on ``pbvic/<robot>/camera/features``.
+    ``mjpeg_port``: an IP camera instead — the rendered frames as an MJPEG stream on 127.0.0.1 (0: a free port)."""
     try:
         os.nice(5)
     except OSError:
@@ -236,6 +242,11 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
         cam = SimCamera(world, world_cfg.cam)
         if features:
             pub = _FeaturePublisher(robot, endpoint, connect)
+        elif mjpeg_port is not None:
+            from drivers.emulators.mjpeg_camera import MjpegCamera
+
+            cam.render_now()
+            pub = MjpegCamera(port=mjpeg_port, quality=95).start()
         else:
             cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
             from pbvic.runtime.zenoh_config import credentials_from_env
@@ -244,7 +255,7 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
                                                             **credentials_from_env()))
         m, d = world.m, world.d
         nq = m.nq
-        out.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason}))
+        out.send(("ready", {"shm": pub.shm_active, "shm_reason": pub.shm_reason, "url": getattr(pub, "url", None)}))
         while True:
             try:
                 msg = conn.recv_bytes()
@@ -302,7 +313,8 @@ class SimHardware:
     def __init__(self, c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                  robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
                  truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0, strict: bool = False,
-                 c4g_kw: dict | None = None, camera_features: bool = False, zenoh_connect: tuple = ()):
+                 c4g_kw: dict | None = None, camera_features: bool = False, zenoh_connect: tuple = (),
+                 camera_mjpeg: bool = False, mjpeg_port: int = 0):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
@@ -311,6 +323,10 @@ class SimHardware:
         self.render = bool(render and self.scn.camera.render) and not camera_features
         #: the camera node sends the feature-level camera's landmark points instead of images (a smart camera)
         self.camera_features = bool(camera_features)
+        if camera_features and camera_mjpeg:
+            raise ValueError("the camera is a smart camera (features) or an IP camera (MJPEG), not both")
+        #: the rendered frames go out as an MJPEG-over-HTTP stream on this port (0: free) instead of over Zenoh
+        self.mjpeg_port = int(mjpeg_port) if camera_mjpeg else None
         self.world, self.q_home = build_world(self.scn, self.render)
         w = self.world
         self.c4g_port = int(c4g_port)
@@ -416,7 +432,8 @@ class SimHardware:
             stat_r, stat_w = ctx.Pipe(duplex=False)
             self._cam_proc = ctx.Process(target=_camera_worker, args=(snap_r, stat_w, self.world.cfg,
                                                                       list(self.q_home), ep, self.robot,
-                                                                      self.camera_features, self.zenoh_connect),
+                                                                      self.camera_features, self.zenoh_connect,
+                                                                      self.mjpeg_port),
                                          daemon=True, name="sim-camera")
             self._cam_proc.start()
             snap_r.close()
@@ -429,8 +446,11 @@ class SimHardware:
             os.set_blocking(snap_w.fileno(), False)
             self._cam_conn = snap_w
             self._cam_status = stat_r
-            info["zenoh_endpoint"] = ep
             info["camera"] = payload
+            if self.mjpeg_port is not None:
+                info["camera_url"] = payload["url"]
+            else:
+                info["zenoh_endpoint"] = ep
         self.c4g = WorldC4G(self.c4g_port, self, host=self.host, seconds=self.seconds, spin_us=self.spin_us,
                             late_threshold_us=self.late_threshold_us, **self.c4g_kw)
         if self._stop_requested:
@@ -655,6 +675,9 @@ def main(argv=None) -> int:
                     help="a Zenoh router the camera node also connects to (repeatable)")
     ap.add_argument("--camera-features", action="store_true",
                     help="the camera node sends landmark points (Features on camera/features), not images")
+    ap.add_argument("--camera-mjpeg", action="store_true",
+                    help="the camera is an IP camera: rendered frames as MJPEG over HTTP (URL in the ready line)")
+    ap.add_argument("--mjpeg-port", type=int, default=0, help="TCP port of the MJPEG stream (0: free)")
     ap.add_argument("--robot", default="sim")
     ap.add_argument("--spin-us", type=float, default=150.0)
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -668,7 +691,8 @@ def main(argv=None) -> int:
     scenario = json.loads(a.scenario_json) if a.scenario_json else a.scenario
     hw = SimHardware(a.c4g_port, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
                      zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority,
-                     strict=a.strict, camera_features=a.camera_features, zenoh_connect=tuple(a.zenoh_connect))
+                     strict=a.strict, camera_features=a.camera_features, zenoh_connect=tuple(a.zenoh_connect),
+                     camera_mjpeg=a.camera_mjpeg, mjpeg_port=a.mjpeg_port)
     info = hw.start()
     print(json.dumps({"event": "ready", **info}), flush=True)
     if a.stdin_control:

@@ -16,6 +16,7 @@ JSON-lines protocol of :mod:`pbvic.runtime.process_io` (``ready`` once the camer
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import threading
@@ -41,13 +42,16 @@ log = logging.getLogger("pbvic.estimation")
 
 
 class EstimationProcess:
-    def __init__(self, dep: Deployment, bus: Bus):
+    """``overrides``: per device role, keys that replace the config's (``{"camera": {"source": URL}}``: the
+    simulated cell's IP camera), as the control process takes them."""
+
+    def __init__(self, dep: Deployment, bus: Bus, overrides: dict | None = None):
         self.dep, self.bus = dep, bus
         self.scn = scenario_of(dep)
         stack = stack_of(dep, self.scn)
         self.period_s = (dep.camera.period_ms if dep.camera is not None else self.scn.camera.period_ms) * 1e-3
         camera_model = camera_of(dep, self.scn)
-        cam_cfg = dep.devices.camera
+        cam_cfg = dep.devices.camera.model_copy(update=(overrides or {}).get("camera", {}))
         if cam_cfg.kind == "zenoh":  # images or a smart camera's points, on this process's session
             self.camera = build_device("camera", cam_cfg, robot=dep.robot, session=bus.session,
                                        rate_hz=1.0 / self.period_s)
@@ -131,6 +135,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.estimation_process")
     ap.add_argument("--config", required=True)
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
+    ap.add_argument("--overrides", type=json.loads, default=None, metavar="JSON",
+                    help='device keys replacing the config\'s, e.g. {"camera": {"source": "http://127.0.0.1:8080/video.mjpg"}}')
     ap.add_argument("--standalone", action="store_true",
                     help="not a child of pbvic run (pbvic estimate on another host): stop on SIGINT/SIGTERM only")
     a = ap.parse_args(argv)
@@ -140,7 +146,7 @@ def main(argv=None) -> int:
     proc = None
     try:
         dep, bus, alive = open_child_bus(a.config, a.connect, "estimation")
-        proc = EstimationProcess(dep, bus)
+        proc = EstimationProcess(dep, bus, a.overrides)
         proc.activate()
         emit("ready")
         final = proc.run(stop)

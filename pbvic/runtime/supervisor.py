@@ -255,6 +255,9 @@ class Supervisor:
         self.server = None
         self.endpoint = None
         self.control = self.estimation = self.hardware = None
+        #: the device overrides a simulation reports (ports, the camera's URL): the control process gets them with
+        #: ``go``, the estimation process (also when restarted) as ``--overrides``
+        self.overrides: dict = {}
         self.estimation_restarts = 0
         self.estimation_finals: list[dict] = []
         self.estimates: list = []  # a run's estimates, for its report (a service keeps none)
@@ -343,7 +346,8 @@ class Supervisor:
 
     def _start_estimation(self) -> None:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
-        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.estimation_process"),
+        extra = ["--overrides", json.dumps(self.overrides)] if self.overrides.get("camera") else []
+        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.estimation_process", *extra),
                                        self.out / "estimation.log", env=self._child_env)
 
     def start(self) -> None:
@@ -365,9 +369,9 @@ class Supervisor:
         self.control = ChildProcess("control", self._child_args("pbvic.runtime.control_process", *extra),
                                     self.out / "control.log", env=self._child_env)
         bound = self.control.wait_event("bound", 60.0, self.stop_event)
-        overrides = {}
+        overrides = self.overrides = {}
         if self.dep.simulation is not None:
-            overrides = self._start_simulation(bound)
+            overrides = self.overrides = self._start_simulation(bound)
         if self.dep.processes.estimation == "local":  # else it runs on another host and joins the router
             self._start_estimation()
         t_go = time.monotonic_ns()
@@ -418,9 +422,13 @@ class Supervisor:
         # a service's world runs for the longest the hardware process allows
         seconds = 600.0 if self.service else min(600.0, (self.duration_s or 120.0) + 60.0)
         features = getattr(self.dep.devices.camera, "payload", "image") == "features"
-        if self.dep.devices.camera.kind != "zenoh":
-            raise SupervisorError("simulation: the simulated cell's camera is a Zenoh node: set devices.camera.kind = 'zenoh'")
+        camera_kind = self.dep.devices.camera.kind
+        if camera_kind not in ("zenoh", "opencv"):
+            raise SupervisorError("simulation: the simulated cell's camera is a Zenoh node or an IP camera (MJPEG over "
+                                  "HTTP): set devices.camera.kind = 'zenoh' or 'opencv'")
         extra = ["--truth", "--zenoh-connect", self.endpoint] + (["--camera-features"] if features else [])
+        if camera_kind == "opencv":  # an IP camera: the estimator's VideoCapture opens the cell's stream
+            extra.append("--camera-mjpeg")
         try:
             self.hardware = start_hardware_process(int(bound["arm_port"]), scenario=sim.scenario, seconds=seconds,
                                                    render=not features, robot=self.dep.robot,
@@ -429,8 +437,11 @@ class Supervisor:
         except (TimeoutError, RuntimeError) as exc:
             raise SupervisorError(f"simulation hardware process: {exc}") from None
         info = self.hardware.info
-        return {"ft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "rdt_port": info["netft_rdt_port"],
-                       "http_port": info["netft_http_port"]}}
+        overrides = {"ft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "rdt_port": info["netft_rdt_port"],
+                            "http_port": info["netft_http_port"]}}
+        if camera_kind == "opencv":  # never the configured source (a device of the robot PC)
+            overrides["camera"] = {"source": info["camera_url"]}
+        return overrides
 
     def _stop_processes(self) -> dict:
         """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
