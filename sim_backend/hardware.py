@@ -245,8 +245,10 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
         elif mjpeg_port is not None:
             from drivers.emulators.mjpeg_camera import MjpegCamera
 
-            cam.render_now()
             pub = MjpegCamera(port=mjpeg_port, quality=95).start()
+            # a live camera streams from power-on: the start pose as frame 0, so a client can open the stream
+            # (FFmpeg probes its first frame) before the arm's controller starts the world's clock
+            pub.publish(cam.render_now(), time.monotonic_ns(), 0)
         else:
             cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
             from pbvic.runtime.zenoh_config import credentials_from_env
