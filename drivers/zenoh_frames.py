@@ -377,6 +377,10 @@ class ZenohFeatureCamera(ZenohFrameGrabber):
 
     def __init__(self, robot: str = "robot", *, key: str | None = None, **kw):
         kw.pop("expect_shape", None)
+        # STALE only when the stream is gone (default ``lost_after_s``), not after 2.5 periods: the points are
+        # stamped with their exposure and the estimator places a late frame in its history itself; judged
+        # stale, every frame of a smart camera behind a loaded link (> 95 ms) would be thrown away
+        kw.setdefault("stale_after_s", kw.get("lost_after_s", 1.0))
         super().__init__(robot, key=key or features_key(robot), **kw)
 
     def _decode(self, data: bytes):

@@ -138,7 +138,7 @@ def test_features_camera_through_the_registry_wait_for_statuses_and_malformed():
     with ZenohBus("t", listen=[ep]) as pub_bus, ZenohBus("t", connect=[ep]) as sub_bus:
         g = build_device("camera", cfg, robot="t", session=sub_bus.session, rate_hz=26.0)
         assert isinstance(g, ZenohFeatureCamera) and g.key == features_key("t") == "pbvic/t/camera/features"
-        assert g.lost_after_s == 1.0 and abs(g.stale_after_s - 2.5 / 26.0) < 1e-12
+        assert g.lost_after_s == 1.0 and g.stale_after_s == 1.0  # late points are still points: LOST, not STALE
         try:
             g.configure().activate()
             pub = pub_bus.publisher("camera/features", realtime=True, express=True)

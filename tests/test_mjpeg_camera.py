@@ -213,3 +213,35 @@ def test_refused_url_is_a_clear_open_error_and_latency_only_for_streams():
         OpenCVGrabber("/tmp/x.avi", latency_s=0.01)
     with pytest.raises(CaptureConfigError, match="latency_s"):
         OpenCVGrabber("http://127.0.0.1:1/v.mjpg", latency_s=2.0)
+
+
+def test_the_simulated_cell_serves_its_rendered_frames_as_an_ip_camera():
+    """``sim_backend/hardware.py --camera-mjpeg``: the camera worker streams the rendered start pose from
+    power-on (before any controller connects); it is the frame the lockstep world renders there."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from pbvic.config import parse_scenario
+    from pbvic.runtime.simulation import build_world
+    from sim_backend.hardware import start_hardware_process
+
+    scn = parse_scenario({"name": "ipcam", "seed": 2})
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a C4G port nobody answers on: no arm
+        s.bind(("127.0.0.1", 0))
+        c4g_port = s.getsockname()[1]
+    with start_hardware_process(c4g_port, scenario=scn, seconds=30.0, extra_args=("--camera-mjpeg",)) as hw:
+        url = hw.info["camera_url"]
+        assert url.startswith("http://127.0.0.1:") and hw.info["zenoh_endpoint"] is None
+        with OpenCVGrabber(url, grayscale=True) as g:
+            g.configure().activate()
+            f = g.wait_for(-1, 20.0)
+            assert f.status is Status.OK and f.image.shape == (480, 640)
+            img = f.image.astype(int)
+    world, _ = build_world(scn, render=True)
+    _, _, _, cam = world.make_devices()
+    try:
+        ref = cam.render_now().astype(int)
+    finally:
+        cam.close()
+    assert np.abs(img - ref).mean() < 2.0  # JPEG at quality 95 of the same render
+    assert np.abs(img - ref).max() < 80 and img.std() > 10  # a scene, not a blank
