@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import logging
 import math
 import os
 import re
@@ -85,6 +86,8 @@ __all__ = [
     "gstreamer_available",
     "read_timestamps_csv",
 ]
+
+log = logging.getLogger("pbvic.camera")
 
 KINDS = ("auto", "v4l2", "gstreamer", "stream", "file", "images")
 #: sources FFmpeg opens as network streams (kind "stream")
@@ -463,6 +466,8 @@ class OpenCVGrabber(FrameGrabber):
 
     def _reconnect(self) -> None:
         """A stream ended or broke: open it again (every ``reconnect_s``) until it is back or we stop."""
+        log.warning("%s: the stream %s ended or broke (no frame within %g s): opening it again", self.name,
+                    self.source, self.timeout_s)
         while not self._stop.wait(self.reconnect_s):
             try:
                 cap = self._open()
@@ -611,7 +616,6 @@ class OpenCVGrabber(FrameGrabber):
                             self._stop.wait(min(wait, 0.05))
                     self._eof = True
                     self.counters.extra["eof"] = True
-                    self.notify_frame()  # a waiter learns that nothing more comes
                     return
                 img, t, counter = nxt
                 img = self._convert(img)
@@ -633,12 +637,10 @@ class OpenCVGrabber(FrameGrabber):
                 self.counters.received += 1
                 self.notify_frame()
         except Exception as exc:  # noqa: BLE001 - the thread reports through the lifecycle, never dies silently
+            log.exception("%s: grab thread failed", self.name)
             self.fail(f"grab thread: {exc}")
 
     # --- real-time surface --------------------------------------------------------------------------
-    def frames_may_come(self) -> bool:
-        return super().frames_may_come() and not self._eof
-
     def read(self) -> CameraFrame:
         """Latest frame: OK / STALE / LOST (never raises, never blocks; ``playback="fast"`` decodes one
         frame per call)."""

@@ -250,20 +250,17 @@ class FrameGrabber(Device):
         with self._frame_cond:
             self._frame_cond.notify_all()
 
-    def frames_may_come(self) -> bool:
-        """Whether waiting can bring a new frame: active (a file grabber adds: not at its end)."""
-        return self.state is LifecycleState.ACTIVE
-
     def wait_for(self, after_seq: int = -1, timeout_s: float = 1.0) -> CameraFrame:
-        """The newest frame with ``seq > after_seq``, as soon as it is readable; at ``timeout_s`` (or at once
-        when :meth:`frames_may_come` says nothing will) the newest frame as :meth:`read` judges it (LOST
-        when there is none). Sleeps on the producer's notification: no core burnt, one ``CameraFrame`` per
-        wake-up. For the estimation loop, tools and tests; never for the 1 kHz loop."""
+        """The newest frame with ``seq > after_seq``, as soon as it is readable; else at ``timeout_s`` the
+        newest frame as :meth:`read` judges it (LOST when there is none). Sleeps on the producer's
+        notification: no core burnt, one ``CameraFrame`` per wake-up. It waits out the timeout also when
+        nothing can come (not active, a file at its end, a failed device): a caller's loop around it never
+        spins. For the estimation loop, tools and tests; never for the 1 kHz loop."""
         deadline = None
         with self._frame_cond:
             while True:
                 frame = self.read()
-                if frame.seq > after_seq or not self.frames_may_come():
+                if frame.seq > after_seq:
                     return frame
                 now = time.monotonic()
                 if deadline is None:

@@ -2,7 +2,7 @@
 grabber kind: the OpenCV grabber (a video file paced in real time, and "as fast as read"), the Zenoh image
 grabber, the features camera (a smart camera's ``Features`` on ``camera/features``, built by the device
 registry) and the simulation camera. Each wakes on its frame (it does not poll: ``read`` is counted), gives
-the newest frame with a larger seq, and returns at the timeout, or at once when nothing can come."""
+the newest frame with a larger seq, and returns at the timeout, also when nothing can come (no spinning)."""
 
 from __future__ import annotations
 
@@ -64,8 +64,8 @@ def test_opencv_file_realtime_wakes_per_frame_and_returns_at_its_end(video):
             seq = f.seq
             levels.append(int(np.median(f.image)))
         t0 = time.monotonic()
-        f = g.wait_for(seq, 5.0)  # the file has ended: nothing will come
-        assert time.monotonic() - t0 < 1.0 and f.status is Status.LOST and g.eof
+        f = g.wait_for(seq, 0.5)  # the file has ended: the timeout is waited out (a caller's loop never spins)
+        assert time.monotonic() - t0 >= 0.5 and f.status is Status.LOST and g.eof
     assert seq == 11 and all(abs(lv - (10 + 20 * i)) <= 3 for i, lv in enumerate(levels)), levels
     # paced at 26 fps, woken by each frame: about one read per frame (a 1 ms poll: ~38 per frame)
     assert len(reads) <= 3 * 13
@@ -77,14 +77,16 @@ def test_opencv_fast_playback_gives_the_next_frame_per_call(video):
         seqs = [g.wait_for(s - 1, 5.0).seq for s in range(12)]
         assert seqs == list(range(12))
         t0 = time.monotonic()
-        assert g.wait_for(11, 5.0).status is Status.LOST and time.monotonic() - t0 < 1.0
+        assert g.wait_for(11, 0.3).status is Status.LOST and time.monotonic() - t0 >= 0.3
 
 
-def test_an_inactive_grabber_returns_at_once(video):
+def test_an_inactive_grabber_waits_out_the_timeout_without_spinning(video):
     g = OpenCVGrabber(video)
+    reads = count_reads(g)
     t0 = time.monotonic()
-    f = g.wait_for(-1, 5.0)
-    assert f.status is Status.LOST and f.seq == -1 and time.monotonic() - t0 < 1.0
+    f = g.wait_for(-1, 0.5)
+    assert f.status is Status.LOST and f.seq == -1 and time.monotonic() - t0 >= 0.5
+    assert len(reads) <= 3
 
 
 @pytest.fixture
