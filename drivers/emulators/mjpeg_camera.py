@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import sys
 import threading
 import time
@@ -46,11 +47,13 @@ class MjpegCamera:
 
     ``source``: optional callable giving the next image (H×W grey or H×W×3 BGR uint8), called every
     ``1/fps`` s by the server's own thread; without it, frames come from :meth:`publish`. ``quality``: JPEG
-    quality 1..100. ``path``: the stream's path. ``url`` is what a client opens. ``start()`` / ``stop()``.
+    quality 1..100. ``path``: the stream's path. ``send_buffer``: the socket's send buffer per client (bytes,
+    0: the kernel's; 64 KB like a camera's: a client that stops reading holds up at most a frame or two here).
+    ``url`` is what a client opens. ``start()`` / ``stop()``.
     """
 
     def __init__(self, source=None, *, fps: float = 26.0, host: str = "127.0.0.1", port: int = 0,
-                 path: str = "/video.mjpg", quality: int = 90):
+                 path: str = "/video.mjpg", quality: int = 90, send_buffer: int = 64 * 1024):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
@@ -61,6 +64,7 @@ class MjpegCamera:
         if not path.startswith("/"):
             raise ValueError(f"path must start with '/', got {path!r}")
         self.source, self.fps, self.host, self.path, self.quality = source, float(fps), host, path, int(quality)
+        self.send_buffer = int(send_buffer)
         self._port = int(port)
         self._cond = threading.Condition()
         self._latest: tuple[int, int, bytes] | None = None  # (seq, t_ns, jpeg)
@@ -163,6 +167,8 @@ class MjpegCamera:
         return self
 
     def _stream(self, h: BaseHTTPRequestHandler) -> None:
+        if self.send_buffer:  # a camera's small buffers: a slow client waits for the newest frame, not a backlog
+            h.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer)
         h.send_response(200)
         h.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
         h.send_header("Cache-Control", "no-cache, no-store")
