@@ -139,3 +139,18 @@ def test_estimation_process_with_a_live_ip_camera_stream(tmp_path, paper_frames)
     check_plate(estimates, final, p_true)
     # stamped at arrival minus the latency: each estimate is for a frame that came before it was published
     assert all(0 < time.monotonic_ns() - e.t_ns < 60e9 for e in estimates)
+
+
+def test_camera_config_keys_are_checked_and_reach_the_driver(tmp_path):
+    from pbvic.config import ConfigError
+    from pbvic.runtime.devices import build_device
+
+    dep = deployment(tmp_path, 'kind = "opencv"\nsource = "rtsp://127.0.0.1:8554/cam"\nlatency_s = 0.04\nfps = 25\n')
+    g = build_device("camera", dep.devices.camera)
+    assert isinstance(g, OpenCVGrabber) and g.kind == "stream" and g.latency_ns == 40_000_000 and g.grayscale
+    for bad, key in (('latency_s = 2.0', "latency_s"), ('playback = "asap"', "playback")):
+        with pytest.raises(ConfigError, match=key):
+            deployment(tmp_path, f'kind = "opencv"\nsource = "x.avi"\n{bad}\n')
+    dep = deployment(tmp_path, 'kind = "opencv"\nsource = "x.avi"\nlatency_s = 0.01\n')
+    with pytest.raises(ConfigError, match="latency_s applies to network streams"):
+        build_device("camera", dep.devices.camera)
