@@ -440,6 +440,9 @@ class Supervisor:
         overrides = {"ft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "rdt_port": info["netft_rdt_port"],
                             "http_port": info["netft_http_port"]}}
         if camera_kind == "opencv":  # never the configured source (a device of the robot PC)
+            if not info.get("camera_url"):
+                raise SupervisorError("simulation: the cell serves no camera stream (the scenario's [camera] "
+                                      "render = false?): an OpenCV camera needs rendered frames")
             overrides["camera"] = {"source": info["camera_url"]}
         return overrides
 
