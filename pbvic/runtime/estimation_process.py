@@ -53,8 +53,10 @@ class EstimationProcess:
         camera_model = camera_of(dep, self.scn)
         cam_cfg = dep.devices.camera.model_copy(update=(overrides or {}).get("camera", {}))
         if cam_cfg.kind == "zenoh":  # images or a smart camera's points, on this process's session
+            # a frame that came late is still stamped with its exposure (the EKF places it in its history):
+            # STALE only when the stream is gone, else a loaded link (> 2.5 periods) loses every frame
             self.camera = build_device("camera", cam_cfg, robot=dep.robot, session=bus.session,
-                                       rate_hz=1.0 / self.period_s)
+                                       rate_hz=1.0 / self.period_s, stale_after_s=cam_cfg.lost_after_s)
         else:
             self.camera = build_device("camera", cam_cfg)
         self.history = history_for(self.period_s)
