@@ -24,6 +24,8 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("ft", "can_ft"): "drivers.can_ft:CanFTSensor",
     ("camera", "opencv"): "drivers.opencv_grabber:OpenCVGrabber",
     ("camera", "zenoh"): "drivers.zenoh_frames:ZenohFrameGrabber",
+    # kind "zenoh" with payload = "features" (a smart camera's landmark points): see ZenohCameraConfig.driver_key
+    ("camera", "zenoh_features"): "drivers.zenoh_frames:ZenohFeatureCamera",
     # the lockstep simulation's devices: built with extra world=, clock= (and cfg= for the F/T and camera)
     ("arm", "sim"): "sim_backend.devices:SimArm",
     ("ft", "sim"): "sim_backend.devices:SimForceTorque",
@@ -46,10 +48,10 @@ def build_device(role: str, section, **extra):
     """The driver for ``section`` (a device config with ``kind`` and the driver's keyword arguments), built
     but not configured. A driver that refuses its arguments is a :class:`ConfigError` naming the section."""
     if section.kind == "sim" and "world" not in extra:
-        real = ", ".join(sorted(k for r, k in REGISTRY if r == role and k != "sim"))
+        real = ", ".join(sorted(k for r, k in REGISTRY if r == role and k not in ("sim", "zenoh_features")))
         raise ConfigError(f"devices.{role}.kind: 'sim' is a device of the lockstep simulation's world (pbvic sim); "
                           f"here it needs a device with a driver ({real})")
-    cls = driver_class(role, section.kind)
+    cls = driver_class(role, section.driver_key())
     kwargs = section.driver_kwargs()
     kwargs.update(extra)
     try:

@@ -16,6 +16,7 @@ JSON-lines protocol of :mod:`pbvic.runtime.process_io` (``ready`` once the camer
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import threading
@@ -28,59 +29,33 @@ from pbvic.runtime.builder import build_estimation_session
 from pbvic.runtime.bus import Bus
 from pbvic.runtime.cell import Cell
 from pbvic.runtime.devices import build_device
-from pbvic.runtime.messages import DecodeStats, Features
 from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
                                       timing_message)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
-from pbvic.types import CameraFrame, Status
+from pbvic.types import Status
 
-__all__ = ["EstimationProcess", "BusFeatureCamera", "main"]
+__all__ = ["EstimationProcess", "main"]
 
 log = logging.getLogger("pbvic.estimation")
-FEATURES_KEY = "camera/features"
-
-
-class BusFeatureCamera:
-    """A smart camera's landmark points from ``camera/features`` (the newest frame; older ones it skipped
-    are counted by their sequence numbers)."""
-
-    def __init__(self, bus: Bus):
-        self._latest = bus.latest(FEATURES_KEY)
-        self.stats = DecodeStats()
-        self._frame = CameraFrame(-1, -1, Status.LOST)
-        self.frames = 0
-
-    def wait_for(self, after_seq: int, timeout_s: float) -> CameraFrame:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            payload = self._latest.take()
-            if payload is not None:
-                d = Features.decode(payload, self.stats)
-                if d.ok:
-                    self._frame = d.value.to_frame()
-                    self.frames += 1
-            if self._frame.seq > after_seq or time.monotonic() >= deadline:
-                return self._frame
-            time.sleep(0.001)
-
-    def close(self) -> None:
-        self._latest.close()
 
 
 class EstimationProcess:
-    def __init__(self, dep: Deployment, bus: Bus):
+    """``overrides``: per device role, keys that replace the config's (``{"camera": {"source": URL}}``: the
+    simulated cell's IP camera), as the control process takes them."""
+
+    def __init__(self, dep: Deployment, bus: Bus, overrides: dict | None = None):
         self.dep, self.bus = dep, bus
         self.scn = scenario_of(dep)
         stack = stack_of(dep, self.scn)
         self.cell = Cell.of_deployment(dep, self.scn)
         self.period_s = self.cell.camera_period_s
-        cam_cfg = dep.devices.camera
-        if cam_cfg.kind == "zenoh" and getattr(cam_cfg, "payload", "image") == "features":
-            self.camera = BusFeatureCamera(bus)
-        elif cam_cfg.kind == "zenoh":
+        cam_cfg = dep.devices.camera.model_copy(update=(overrides or {}).get("camera", {}))
+        if cam_cfg.kind == "zenoh":  # images or a smart camera's points, on this process's session
+            # a frame that came late is still stamped with its exposure (the EKF places it in its history):
+            # STALE only when the stream is gone, else a loaded link (> 2.5 periods) loses every frame
             self.camera = build_device("camera", cam_cfg, robot=dep.robot, session=bus.session,
-                                       rate_hz=1.0 / self.period_s)
+                                       rate_hz=1.0 / self.period_s, stale_after_s=cam_cfg.lost_after_s)
         else:
             self.camera = build_device("camera", cam_cfg)
         self.session = build_estimation_session(self.cell, stack, bus)
@@ -157,6 +132,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.estimation_process")
     ap.add_argument("--config", required=True)
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
+    ap.add_argument("--overrides", type=json.loads, default=None, metavar="JSON",
+                    help='device keys replacing the config\'s, e.g. {"camera": {"source": "http://127.0.0.1:8080/video.mjpg"}}')
     ap.add_argument("--standalone", action="store_true",
                     help="not a child of pbvic run (pbvic estimate on another host): stop on SIGINT/SIGTERM only")
     a = ap.parse_args(argv)
@@ -166,7 +143,7 @@ def main(argv=None) -> int:
     proc = None
     try:
         dep, bus, alive = open_child_bus(a.config, a.connect, "estimation")
-        proc = EstimationProcess(dep, bus)
+        proc = EstimationProcess(dep, bus, a.overrides)
         proc.activate()
         emit("ready")
         final = proc.run(stop)

@@ -1,7 +1,7 @@
 """What the control and the estimation task exchange, over any :class:`~pbvic.runtime.bus.Bus`
 (DESIGN.md data flow): the control stream's rows one way, the object estimate the other.
 
-* :class:`ControlLink` (control side): a rows sink for :class:`~pbvic.runtime.tasks.ControlTask` (one row per
+* :class:`ControlLink` (control side): a rows sink for :class:`~pbvic.runtime.session.ControlSession` (one row per
   tick into a preallocated :class:`~pbvic.runtime.messages.RowBatch`), sent as ``control/rows`` every
   ``batch_rows`` rows or when flushed; :meth:`ControlLink.take_estimate` returns the newest
   ``estimator/pose`` not taken yet, decoded, or ``None``.
@@ -41,7 +41,7 @@ class ControlLink:
         self.verdict = EstimatorVerdict.OK
 
     def append(self, t_ns: int, p_tip, h_e, in_contact: bool) -> None:
-        """One row of the control stream (ControlTask's rows sink); sent when the batch is full."""
+        """One row of the control stream (ControlSession's rows sink); sent when the batch is full."""
         b = self._batch
         b.append(t_ns, p_tip, h_e, in_contact)
         if len(b) >= self.batch_rows:
