@@ -15,11 +15,20 @@
   send against the absolute schedule is measured (``late_cycles``: > ``late_threshold_us``); when the loop
   falls more than 5 cycles behind the emulator resynchronises (``skipped_cycles`` counts the lost time).
   Simulated time advances one step per cycle sent, so it lags the wall clock by the skipped cycles only.
+* **Arm = a KUKA RSI controller** (PROTOCOLS.md §3.2), the other choice (``--arm rsi``): :class:`WorldRSI`
+  subclasses :class:`drivers.emulators.rsi_emulator.RSIEmulator` the same way (its ``<Rob>`` packets, IPOC,
+  reply validation, AXISCORR clamping, late-packet counter and timeout are reused): every 4 ms the set-point
+  start + AK goes to the world's servo, the world steps 4 × 1 ms, and AIPos carries the simulated axes.
 * **F/T = an ATI Net F/T**: :class:`drivers.emulators.netft_emulator.NetFTEmulator` (RDT stream at 1 kHz,
   bias command, the calibration XML over HTTP) with its wrench source fed by the world after every step:
   the F/T site reading with :class:`sim_backend.devices.SimForceTorque`'s sign (the wrench the tool side
   applies to the sensor: at rest the tool's weight) plus the scenario's bias and Gaussian noise
   (saturation is not modelled here; the counts carry the value).
+* **F/T = an ATI Net CANbus F/T**, the other choice (``--ft can_ft``):
+  :class:`drivers.emulators.can_ft_emulator.CanFTEmulator` on a python-can ``virtual`` bus of this process,
+  served over loopback TCP by a socketcand server (:mod:`drivers.emulators.socketcand_server`, channel
+  ``can0``): the driver uses python-can's ``socketcand`` interface, as it would against socketcand on the
+  robot's CAN adapter. Its wrench source is the same world reading.
 * **Camera = a Zenoh camera node**: frames published with :class:`drivers.zenoh_frames.FramePublisher` on
   ``pbvic/<robot>/camera/frame`` every ``period_ms`` (38 ms, 26 Hz) of simulated time, rendered 640×480
   grey by :meth:`sim_backend.devices.SimCamera._render` (scheduled occlusions and dropouts of the scenario
@@ -37,7 +46,7 @@ are recorded with the cycle's wall-clock stamp and returned in the final report 
 Command line (prints one JSON line ``{"event": "ready", ...}`` with the ports, then
 ``{"event": "final", ...}`` with the counters; a line ``stop`` on stdin stops it early)::
 
-    python -m sim_backend.hardware --c4g-port P [--seconds S (<= 600)] [--scenario FILE.toml] [--no-render]
+    python -m sim_backend.hardware --arm-port P [--arm c4g|rsi] [--ft netft|can_ft] [--seconds S (<= 600)] [--scenario FILE.toml] [--no-render]
                                    [--zenoh-port Z] [--robot NAME] [--rt-priority N] [--strict]
 
 ``--rt-priority N`` puts the 1 ms loop and the RDT sender under ``SCHED_FIFO`` where permitted (measured
@@ -53,6 +62,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import queue
 import struct
@@ -64,8 +74,10 @@ import time
 import numpy as np
 
 from drivers.emulators.c4g_emulator import C4GEmulator
+from drivers.emulators.rsi_emulator import RSIEmulator
 
-__all__ = ["SimHardware", "WorldC4G", "HardwareProcess", "start_hardware_process", "build_world", "set_fifo", "main"]
+__all__ = ["SimHardware", "WorldC4G", "WorldRSI", "ARM_KINDS", "FT_KINDS", "CAN_CHANNEL", "HardwareProcess",
+           "start_hardware_process", "build_world", "set_fifo", "main"]
 
 _SNAP_HDR = struct.Struct("<qqd")  # seq, exposure t_ns (wall clock), simulated time [s]
 
@@ -105,21 +117,18 @@ def build_world(scn, render: bool = True):
     return build(scn, render)
 
 
-# ------------------------------------------------------------------------------------------------ C4G
-class WorldC4G(C4GEmulator):
-    """The C4G emulator with the MuJoCo world as its servo and mechanics (see the module docstring)."""
+# ------------------------------------------------------------------------------------------------ arms
+class _WorldSchedule:
+    """What both simulated controllers add to their emulator: the wait before each send (``select`` until
+    ``spin_us`` before the deadline, then a busy spin on a non-blocking receive) and the lateness of every
+    send against the absolute schedule (``late_cycles``, ``skipped_cycles`` when the base resynchronised)."""
 
-    def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
-                 late_threshold_us: float = 500.0, **kw):
-        w = hardware.world
-        kw.setdefault("record_truth", False)
-        super().__init__(port, q0=[float(x) for x in w.q()], tau_s=1e-3, **kw)
-        self.alpha = 1.0  # the base's servo line becomes "q = q_target": fed with the world's q below
+    def _init_schedule(self, hardware: "SimHardware", spin_us: float, late_threshold_us: float) -> None:
         self.hw = hardware
         self.spin_ns = int(spin_us * 1e3)
         self.late_ns = int(late_threshold_us * 1e3)
         self.period_ns = int(round(self.period_s * 1e9))
-        self.steps_per_cycle = max(1, int(round(self.period_s / w.m.opt.timestep)))
+        self.steps_per_cycle = max(1, int(round(self.period_s / hardware.world.m.opt.timestep)))
         self._t0 = None
         self._k0 = 0
         self._overruns_seen = 0
@@ -127,12 +136,7 @@ class WorldC4G(C4GEmulator):
         self._n_lat = 0
         self.stats.update(late_cycles=0, skipped_cycles=0, max_lateness_us=0.0, cycle_work_us_max=0.0)
 
-    def new_stream(self) -> None:
-        super().new_stream()
-        self._t0 = None
-
     def pump(self, until_ns: int) -> None:
-        # sleep (select) until spin_us before the deadline, then spin on a non-blocking receive
         super().pump(until_ns - self.spin_ns)
         sock, buf = self.sock, self._rbuf
         while time.monotonic_ns() < until_ns:
@@ -144,7 +148,8 @@ class WorldC4G(C4GEmulator):
                 return
             self._handle_reply(memoryview(buf)[:n], time.monotonic_ns())
 
-    def build(self, k: int):
+    def _schedule(self, k: int) -> int:
+        """Account cycle ``k``'s lateness; returns the send time (monotonic ns)."""
         now = time.monotonic_ns()
         st = self.stats
         if self._t0 is None:
@@ -161,6 +166,38 @@ class WorldC4G(C4GEmulator):
             st["max_lateness_us"] = lateness / 1e3
         self._lateness[self._n_lat % self._lateness.size] = lateness
         self._n_lat += 1
+        return now
+
+    def _work_done(self, t_ph: float) -> None:
+        dt = (time.perf_counter() - t_ph) * 1e6
+        if dt > self.stats["cycle_work_us_max"]:
+            self.stats["cycle_work_us_max"] = dt
+
+    def lateness_percentiles_us(self) -> dict:
+        n = min(self._n_lat, self._lateness.size)
+        if n == 0:
+            return {}
+        x = np.sort(self._lateness[:n]) / 1e3
+        return {"p50": float(x[n // 2]), "p99": float(x[int(0.99 * (n - 1))]),
+                "p999": float(x[int(0.999 * (n - 1))]), "max": float(x[-1])}
+
+
+class WorldC4G(_WorldSchedule, C4GEmulator):
+    """The C4G emulator with the MuJoCo world as its servo and mechanics (see the module docstring)."""
+
+    def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
+                 late_threshold_us: float = 500.0, **kw):
+        kw.setdefault("record_truth", False)
+        super().__init__(port, q0=[float(x) for x in hardware.world.q()], tau_s=1e-3, **kw)
+        self.alpha = 1.0  # the base's servo line becomes "q = q_target": fed with the world's q below
+        self._init_schedule(hardware, spin_us, late_threshold_us)
+
+    def new_stream(self) -> None:
+        super().new_stream()
+        self._t0 = None
+
+    def build(self, k: int):
+        now = self._schedule(k)
         # the world is the servo: set-point = the last accepted mode-4 targets (joint space)
         t_ph = time.perf_counter()
         target = self.q_target
@@ -171,18 +208,47 @@ class WorldC4G(C4GEmulator):
             out = super().build(k)
         finally:
             self.q_target = target
-        dt = (time.perf_counter() - t_ph) * 1e6
-        if dt > st["cycle_work_us_max"]:
-            st["cycle_work_us_max"] = dt
+        self._work_done(t_ph)
         return out
 
-    def lateness_percentiles_us(self) -> dict:
-        n = min(self._n_lat, self._lateness.size)
-        if n == 0:
-            return {}
-        x = np.sort(self._lateness[:n]) / 1e3
-        return {"p50": float(x[n // 2]), "p99": float(x[int(0.99 * (n - 1))]),
-                "p999": float(x[int(0.999 * (n - 1))]), "max": float(x[-1])}
+
+class WorldRSI(_WorldSchedule, RSIEmulator):
+    """The KUKA RSI emulator with the MuJoCo world as its servo: every ``period_s`` (4 ms) the set-point
+    start + AK (the last accepted, AXISCORR-clamped corrections, degrees) goes to the world's joint servo,
+    the world steps ``period_s`` (4 × 1 ms), and the ``<Rob>`` packet carries the simulated axes as AIPos.
+    ASPos (the RSI start pose) is the world's start pose. The RSI timeout counts *consecutive* late packets
+    by default here (whether the real counter resets after a good reply is [UNVERIFIED]; a long run on a
+    shared machine would otherwise end on late packets spread over minutes)."""
+
+    def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
+                 late_threshold_us: float = 500.0, **kw):
+        kw.setdefault("record_truth", False)
+        kw.setdefault("timeout_mode", "consecutive")
+        start = [math.degrees(float(x)) for x in hardware.world.q()]
+        super().__init__(port, start_deg=start, **kw)
+        self.alpha = 1.0  # the base's servo line becomes "q = start + ak": fed with the world's q below
+        self._init_schedule(hardware, spin_us, late_threshold_us)
+
+    def build(self, k: int):
+        now = self._schedule(k)
+        t_ph = time.perf_counter()
+        ak = self.ak
+        target = np.radians([s + a for s, a in zip(self.start, ak)])
+        self.hw.step_world(target, self.steps_per_cycle, now)
+        q_deg = np.degrees(self.hw.world.d.qpos[self.hw.world.qpos_slice])
+        self.ak = [float(x) - s for x, s in zip(q_deg, self.start)]  # with alpha = 1: AIPos = the world's axes
+        try:
+            out = super().build(k)
+        finally:
+            self.ak = ak
+        self._work_done(t_ph)
+        return out
+
+
+ARM_KINDS = ("c4g", "rsi")
+FT_KINDS = ("netft", "can_ft")
+#: the name the cell's socketcand server gives its CAN bus (what a client opens)
+CAN_CHANNEL = "can0"
 
 
 # ------------------------------------------------------------------------------------------------ camera
@@ -297,15 +363,28 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
 # ------------------------------------------------------------------------------------------------ hardware
 class SimHardware:
     """The world as the cell's hardware (in this process). ``start()`` → ports; ``run()`` blocks until the
-    C4G stream ends (``seconds``, ``stop()``, the driver's exit) and returns the final counters."""
+    arm's stream ends (``seconds``, ``stop()``, the driver's exit) and returns the final counters.
 
-    def __init__(self, c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
+    ``arm``: ``"c4g"`` (:class:`WorldC4G`) or ``"rsi"`` (:class:`WorldRSI`, ``rsi_kw`` its emulator's
+    settings: ``period_s``, ``corr_lower_deg`` / ``corr_upper_deg``, ``sen_type``, ``timeout``), calling the
+    driver on ``arm_port``; ``ft``: ``"netft"`` or ``"can_ft"`` (the CAN F/T emulator on a ``virtual`` bus
+    of this process, served over loopback TCP by :class:`drivers.emulators.socketcand_server.SocketcandServer`
+    as channel ``can0``)."""
+
+    def __init__(self, arm_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                  robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
                  truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0, strict: bool = False,
-                 c4g_kw: dict | None = None, camera_features: bool = False, zenoh_connect: tuple = ()):
+                 c4g_kw: dict | None = None, camera_features: bool = False, zenoh_connect: tuple = (),
+                 arm: str = "c4g", ft: str = "netft", rsi_kw: dict | None = None):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
+        if arm not in ARM_KINDS:
+            raise ValueError(f"arm: expected one of {ARM_KINDS}, got {arm!r}")
+        if ft not in FT_KINDS:
+            raise ValueError(f"ft: expected one of {FT_KINDS}, got {ft!r}")
+        self.arm_kind, self.ft_kind = arm, ft
+        self.rsi_kw = dict(rsi_kw or {})
         self.host = host
         self.scn = _load_scenario(scenario)
         self.render = bool(render and self.scn.camera.render) and not camera_features
@@ -313,7 +392,7 @@ class SimHardware:
         self.camera_features = bool(camera_features)
         self.world, self.q_home = build_world(self.scn, self.render)
         w = self.world
-        self.c4g_port = int(c4g_port)
+        self.arm_port = int(arm_port)
         self.seconds = float(seconds)
         self.robot = robot
         self.zenoh_port = int(zenoh_port)
@@ -343,7 +422,8 @@ class SimHardware:
         self.truth_every = max(1, int(truth_period_ms))
         self.truth: list = []
         self.netft = None
-        self.c4g = None
+        self.can_ft = self.socketcand = None
+        self.arm = None
         self.info: dict = {}
         self._stop_requested = False
         self.rt_priority = int(rt_priority)
@@ -369,9 +449,10 @@ class SimHardware:
         w.step(n_steps)
         self._wrench = tuple(self._ft_reading().tolist())  # one reference swap: read by the RDT thread
         steps = w.steps
-        if self._cam_conn is not None and steps % self.cam_period_steps == 0:
+        # a boundary crossed within the n steps (an RSI cycle steps 4 at a time)
+        if self._cam_conn is not None and steps // self.cam_period_steps != (steps - n_steps) // self.cam_period_steps:
             self._send_snapshot(t_ns)
-        if steps % self.truth_every == 0:
+        if steps // self.truth_every != (steps - n_steps) // self.truth_every:
             f, _ = w.true_contact_wrench()
             self.truth.append((int(t_ns), float(w.time), float(f[0]), float(f[1]), float(f[2]),
                                float(w.contact_depth())))
@@ -391,16 +472,32 @@ class SimHardware:
     def wrench_now(self, t: float = 0.0):
         return self._wrench
 
+    def _start_ft(self, info: dict) -> None:
+        if self.ft_kind == "netft":
+            from drivers.emulators.netft_emulator import NetFTEmulator
+
+            self.netft = NetFTEmulator(rate_hz=1000.0, wrench=self.wrench_now, host=self.host).start()
+            info.update(netft_rdt_port=self.netft.rdt_port, netft_http_port=self.netft.http_port)
+            return
+        from drivers.emulators.can_ft_emulator import CanFTEmulator
+        from drivers.emulators.socketcand_server import SocketcandServer
+
+        bus = f"pbvic-cell-{os.getpid()}"  # the virtual bus of this process the board sits on
+        self.can_ft = CanFTEmulator(bus, interface="virtual", wrench=self.wrench_now, log_replies=False).start()
+        self.socketcand = SocketcandServer(bus, channel=CAN_CHANNEL, host=self.host).start()
+        info.update(can_interface="socketcand", can_channel=CAN_CHANNEL, can_host=self.host,
+                    can_port=self.socketcand.port)
+
     # --- lifecycle --------------------------------------------------------------------------------
     def start(self) -> dict:
-        from drivers.emulators.netft_emulator import NetFTEmulator
-
-        self.netft = NetFTEmulator(rate_hz=1000.0, wrench=self.wrench_now, host=self.host).start()
-        info = {"c4g_port": self.c4g_port, "netft_rdt_port": self.netft.rdt_port,
-                "netft_http_port": self.netft.http_port, "host": self.host, "robot": self.robot,
+        info = {"arm": self.arm_kind, "ft": self.ft_kind, "arm_port": self.arm_port, "host": self.host,
+                "robot": self.robot,
                 "render": self.render, "zenoh_endpoint": None, "q_home": [float(x) for x in self.q_home],
                 "tool_mass_kg": self.world.tool_mass, "contact_stiffness": self.world.contact_stiffness,
                 "wrench_at_rest": list(self._wrench), "pid": os.getpid()}
+        if self.arm_kind == "c4g":
+            info["c4g_port"] = self.arm_port
+        self._start_ft(info)
         if self.render or self.camera_features:
             import multiprocessing as mp
 
@@ -431,37 +528,42 @@ class SimHardware:
             self._cam_status = stat_r
             info["zenoh_endpoint"] = ep
             info["camera"] = payload
-        self.c4g = WorldC4G(self.c4g_port, self, host=self.host, seconds=self.seconds, spin_us=self.spin_us,
-                            late_threshold_us=self.late_threshold_us, **self.c4g_kw)
+        kind, kw = (WorldC4G, self.c4g_kw) if self.arm_kind == "c4g" else (WorldRSI, self.rsi_kw)
+        self.arm = kind(self.arm_port, self, host=self.host, seconds=self.seconds, spin_us=self.spin_us,
+                        late_threshold_us=self.late_threshold_us, **kw)
         if self._stop_requested:
-            self.c4g.stop("stop_requested")
+            self.arm.stop("stop_requested")
         self.info = info
         return info
 
     def stop(self) -> None:
-        """Ask the C4G loop to end (thread-safe); ``run`` then returns."""
+        """Ask the arm's loop to end (thread-safe); ``run`` then returns."""
         self._stop_requested = True
-        if self.c4g is not None:
-            self.c4g.stop("stop_requested")
+        if self.arm is not None:
+            self.arm.stop("stop_requested")
 
     def run(self) -> dict:
-        if self.c4g is None:
+        if self.arm is None:
             self.start()
         if self.rt_priority > 0:
-            # the 1 ms loop (this thread) and the RDT sender; the camera worker stays SCHED_OTHER, niced
-            self.realtime["c4g_loop"] = set_fifo(self.rt_priority)
-            for th in self.netft._threads:
-                if th.name == "netft-emu-tx" and th.native_id is not None:
-                    self.realtime["netft_tx"] = set_fifo(max(1, self.rt_priority - 1), th.native_id)
+            # the arm's loop (this thread) and the F/T's sender; the camera worker stays SCHED_OTHER, niced
+            self.realtime[f"{self.arm_kind}_loop"] = set_fifo(self.rt_priority)
+            if self.netft is not None:
+                tx = [th for th in self.netft._threads if th.name == "netft-emu-tx"]
+            else:
+                tx = [self.can_ft._thread]  # the board answers each request from this thread
+            for th in tx:
+                if th.native_id is not None:
+                    self.realtime[f"{self.ft_kind}_tx"] = set_fifo(max(1, self.rt_priority - 1), th.native_id)
         t0 = time.monotonic()
-        c4g_res = self.c4g.run()
+        arm_res = self.arm.run()
         wall = time.monotonic() - t0
-        return self._finish(c4g_res, wall)
+        return self._finish(arm_res, wall)
 
-    def _finish(self, c4g_res: dict, wall: float) -> dict:
+    def _finish(self, arm_res: dict, wall: float) -> dict:
         for key in ("truth_keys", "truth_q"):
-            c4g_res.pop(key, None)
-        late_keys = c4g_res.pop("late_keys", [])
+            arm_res.pop(key, None)
+        late_keys = arm_res.pop("late_keys", [])
         cam = None
         snap, stat = self._cam_conn, self._cam_status
         self._cam_conn = None
@@ -486,26 +588,33 @@ class SimHardware:
             if self._cam_proc.is_alive():
                 self._cam_proc.kill()
                 self._cam_proc.join(2.0)
-        netft = None
+        netft = can_ft = None
         if self.netft is not None:
             netft = dict(self.netft.counters)
             self.netft.stop()
-        cycles = int(c4g_res.get("cycles", 0))
+        if self.can_ft is not None:
+            self.socketcand.stop()
+            self.can_ft.stop()
+            can_ft = {**self.can_ft.counters, "socketcand": dict(self.socketcand.counters)}
+        arm_res.pop("ak_trace", None)
+        cycles = int(arm_res.get("cycles", 0))
         return {
             "realtime": dict(self.realtime),
             "wall_s": wall,
             "sim_time_s": self.world.time,
             "cycles": cycles,
             "rate_hz": cycles / wall if wall > 0 else 0.0,
-            "late_cycles": int(c4g_res.get("late_cycles", 0)),
-            "skipped_cycles": int(c4g_res.get("skipped_cycles", 0)),
-            "lateness_us": self.c4g.lateness_percentiles_us(),
-            "c4g": c4g_res,
+            "late_cycles": int(arm_res.get("late_cycles", 0)),
+            "skipped_cycles": int(arm_res.get("skipped_cycles", 0)),
+            "lateness_us": self.arm.lateness_percentiles_us(),
+            "arm": self.arm_kind,
+            self.arm_kind: arm_res,  # the controller's counters, under its kind ("c4g" / "rsi")
             "late_reply_count": len(late_keys),
-            # C4G sequence numbers of the packets answered late (= JointState.seq on the driver side; they
-            # start at 13 after the handshake and wrap after 0x7FFF cycles)
+            # sequence numbers of the packets answered late (= JointState.seq on the driver side; C4G: they
+            # start at 13 after the handshake and wrap after 0x7FFF cycles; RSI: the IPOC)
             "late_reply_seqs": [int(x) for x in late_keys[:20000]],
             "netft": netft,
+            "can_ft": can_ft,
             "camera": cam,
             "snapshots_sent": self.snapshots_sent,
             "snapshots_blocked": self.snapshots_blocked,
@@ -605,14 +714,17 @@ class HardwareProcess:
             self.kill()
 
 
-def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
+def start_hardware_process(arm_port: int, scenario=None, seconds: float = 30.0, render: bool = True,
                            robot: str = "sim", zenoh_port: int = 0, ready_timeout_s: float = 60.0,
-                           rt_priority: int = 0, extra_args: tuple = (), env: dict | None = None) -> HardwareProcess:
-    """Start ``python -m sim_backend.hardware`` for the C4G driver listening on ``c4g_port`` (127.0.0.1).
+                           rt_priority: int = 0, extra_args: tuple = (), env: dict | None = None,
+                           arm: str = "c4g", ft: str = "netft") -> HardwareProcess:
+    """Start ``python -m sim_backend.hardware`` for the ``arm`` driver (``"c4g"`` or ``"rsi"``) listening on
+    ``arm_port`` (127.0.0.1), with the F/T of kind ``ft`` (``"netft"`` or ``"can_ft"``).
 
     ``scenario``: a :class:`pbvic.config.Scenario`, a dict, a TOML path or None (defaults). Returns once
-    the process has printed its ready line (``handle.info``: ``netft_rdt_port``, ``netft_http_port``,
-    ``zenoh_endpoint``, ``q_home``, ...); the C4G handshake starts right after it. ``env``: the process's
+    the process has printed its ready line (``handle.info``: ``netft_rdt_port`` / ``netft_http_port`` or
+    ``can_port`` / ``can_channel``, ``zenoh_endpoint``, ``q_home``, ...); the arm's stream starts right
+    after it. ``env``: the process's
     environment (default: this one's)."""
     from pbvic.config import Scenario
 
@@ -621,7 +733,8 @@ def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, 
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("MUJOCO_GL", "egl")
     env["PYTHONUNBUFFERED"] = "1"
-    args = [sys.executable, "-m", "sim_backend.hardware", "--c4g-port", str(int(c4g_port)), "--seconds",
+    args = [sys.executable, "-m", "sim_backend.hardware", "--arm", arm, "--arm-port", str(int(arm_port)),
+            "--ft", ft, "--seconds",
             str(float(seconds)), "--robot", robot, "--zenoh-port", str(int(zenoh_port)), "--stdin-control",
             "--rt-priority", str(int(rt_priority))]
     if scenario is not None:
@@ -643,8 +756,17 @@ def start_hardware_process(c4g_port: int, scenario=None, seconds: float = 30.0, 
 
 # ------------------------------------------------------------------------------------------------ CLI
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="The MuJoCo world as C4G / Net F/T / Zenoh-camera hardware (loopback)")
-    ap.add_argument("--c4g-port", type=int, required=True, help="UDP port of the C4GArm driver on 127.0.0.1")
+    ap = argparse.ArgumentParser(description="The MuJoCo world as the cell's hardware on loopback: a C4G Open or "
+                                             "KUKA RSI controller, a Net F/T or Net CANbus F/T, a Zenoh camera")
+    ap.add_argument("--arm", choices=ARM_KINDS, default="c4g", help="the controller the arm's driver talks to")
+    ap.add_argument("--arm-port", "--c4g-port", dest="arm_port", type=int, required=True,
+                    help="UDP port of the arm driver (C4GArm / RSIArm) on 127.0.0.1")
+    ap.add_argument("--ft", choices=FT_KINDS, default="netft",
+                    help="netft: RDT + HTTP on ephemeral ports; can_ft: the CAN board over socketcand (TCP)")
+    ap.add_argument("--rsi-period-s", type=float, default=0.004, help="RSI cycle [s] (4 ms on KR C4)")
+    ap.add_argument("--rsi-corr-deg", type=float, nargs=2, default=(-20.0, 20.0), metavar=("LOWER", "UPPER"),
+                    help="the RSI AXISCORR limits of the corrections [deg]")
+    ap.add_argument("--rsi-sen-type", default="ImFree", help="the <Sen Type> the RSI object expects")
     ap.add_argument("--netft-port", type=int, default=0, help="only 0: the Net F/T ports are ephemeral, reported")
     ap.add_argument("--zenoh-port", type=int, default=0, help="TCP port of the camera's Zenoh listener (0: free)")
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -666,7 +788,13 @@ def main(argv=None) -> int:
     if a.netft_port != 0:
         ap.error("--netft-port: the Net F/T emulator binds ephemeral ports; pass 0 and read them from the ready line")
     scenario = json.loads(a.scenario_json) if a.scenario_json else a.scenario
-    hw = SimHardware(a.c4g_port, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
+    if not 0.001 <= a.rsi_period_s <= 0.012:
+        ap.error("--rsi-period-s: expected 0.001..0.012 s (4 ms on KR C4, 12 ms on KR C2)")
+    if a.rsi_corr_deg[0] >= a.rsi_corr_deg[1]:
+        ap.error("--rsi-corr-deg: LOWER must be below UPPER")
+    rsi_kw = {"period_s": a.rsi_period_s, "corr_lower_deg": a.rsi_corr_deg[0], "corr_upper_deg": a.rsi_corr_deg[1],
+              "sen_type": a.rsi_sen_type}
+    hw = SimHardware(a.arm_port, arm=a.arm, ft=a.ft, rsi_kw=rsi_kw, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
                      zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority,
                      strict=a.strict, camera_features=a.camera_features, zenoh_connect=tuple(a.zenoh_connect))
     info = hw.start()
