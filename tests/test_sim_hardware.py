@@ -149,3 +149,73 @@ def test_hardware_smoke():
 # The contact loop over the wire — the real drivers, the controller and the estimator in its own process
 # against this hardware — is the product now: `pbvic run` (pbvic/runtime/supervisor.py), tested end to end
 # in tests/test_run.py.
+
+
+def test_hardware_rsi_and_can_ft():
+    """The other arm and F/T kinds: the real RSIArm answering the simulated KUKA controller (4 ms, IPOC, AK
+    corrections) and the real CanFTSensor over python-can's socketcand interface to the cell's CAN board."""
+    from drivers.can_ft import CanFTSensor
+    from drivers.rsi import RSIArm
+    from pbvic.types import JointCommand
+
+    scn = _scenario()
+    ex = build_experiment(scn, render=False)
+    q_home = ex.world.q()
+    arm = RSIArm(port=0, connect_timeout_s=30.0)
+    arm.configure()
+    hw = start_hardware_process(arm.port, scenario=scn, seconds=30.0, render=False, robot=ROBOT, arm="rsi",
+                                ft="can_ft", rt_priority=RT_PRIORITY)
+    info = hw.info
+    assert info["arm"] == "rsi" and info["ft"] == "can_ft" and info["can_interface"] == "socketcand"
+    ft = CanFTSensor(interface=info["can_interface"], channel=info["can_channel"], poll="thread",
+                     bus_kwargs={"host": info["can_host"], "port": info["can_port"], "tcp_tune": True})
+    try:
+        ft.configure()
+        ft.activate()
+        arm.activate()
+        seqs = []
+        for _ in range(100):
+            s = arm.wait_state(0.1)
+            seqs.append(s.seq)
+        assert s.status is Status.OK
+        assert np.abs(np.asarray(s.q) - q_home).max() < 1e-5  # AIPos = the world's start pose (degrees on the wire)
+        assert np.allclose(arm.start_deg, np.degrees(q_home), atol=1e-5)  # ASPos
+        assert arm.ipoc_step == 4  # the emulator's IPOC counts milliseconds, one 4 ms cycle apart
+        # a correction moves the simulated arm: joint 1 by 0.05 rad, joint 6 by -0.1 rad (AK in degrees)
+        target = np.array(q_home, dtype=float)
+        target[0] += 0.05
+        target[5] -= 0.1
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            assert arm.write(JointCommand(time.monotonic_ns(), target))
+            s = arm.wait_state(0.1)
+            if np.abs(np.asarray(s.q) - target).max() < 2e-3:
+                break
+        assert np.abs(np.asarray(s.q) - target).max() < 2e-3, (s.q, target)
+        # the F/T over TCP: the tool's weight as the world reads it
+        deadline = time.monotonic() + 10.0
+        while ft.counters.received < 300 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        w = ft.read()
+        assert ft.counters.received >= 300, ft.counters
+        f = np.asarray(w.force)
+        weight = ex.world.tool_mass * 9.81
+        assert abs(np.linalg.norm(f) - weight) < 0.15 * weight and f[2] > 0.9 * weight, f
+        arm_stats = arm.stats()
+    finally:
+        for dev in (arm, ft):
+            try:
+                dev.close()
+            except Exception:  # noqa: BLE001
+                pass
+        final = hw.stop()
+        hw.kill()
+    r = final["rsi"]
+    print(f"\nRSI cell: {final['cycles']} cycles in {final['wall_s']:.2f} s ({final['rate_hz']:.0f} Hz), late packets "
+          f"{r['late_packets']}, replies {r['replies']}, applied {r['applied']}, max AK {r['max_ak_deg']}; driver "
+          f"{arm_stats}; CAN {final['can_ft']}")
+    assert final["arm"] == "rsi" and 200 < final["rate_hz"] < 300
+    assert r["validation_failures"] == 0, r["failures"]
+    assert r["applied"] > 100 and r["max_ak_deg"][0] > 2.0 and r["max_ak_deg"][5] > 5.0  # 0.05 rad, 0.1 rad
+    assert final["can_ft"]["calibration_queries"] >= 9 and final["can_ft"]["requests"] >= 300
+    assert final["can_ft"]["socketcand"]["malformed"] == 0
