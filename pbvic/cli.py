@@ -208,7 +208,7 @@ def _cmd_run(args) -> int:
 
     if args.duration is not None and not (args.duration > 0):
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
-    return run_deployment(args.config, args.duration, args.out)
+    return run_deployment(args.config, args.duration, args.out, simulate=args.simulate)
 
 
 def _cmd_replay(args) -> int:
@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--config", required=True, metavar="FILE.toml", help="deployment config (deploy/config/)")
     ru.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: the task's end)")
     ru.add_argument("--out", default="out-run", help="output folder (default: out-run/)")
+    ru.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
+                    help="dry run: this robot's deployment as it is against the scenario's simulated cell, which "
+                         "serves the device kinds the config names on loopback in place of its addresses")
     ru.set_defaults(func=_cmd_run)
 
     ct = sub.add_parser("ctl", help="send a lifecycle command to a running deployment (pbvic/<robot>/cmd/)",

@@ -37,7 +37,7 @@ from .stack import StackConfig, stack_problems
 __all__ = ["ToolConfig", "CameraCalibrationConfig", "ObjectModelConfig", "C4GArmConfig", "RSIArmConfig",
            "SimArmConfig", "NetFTConfig", "CanFTConfig", "SimFTConfig", "OpenCVCameraConfig", "ZenohCameraConfig",
            "SimCameraConfig", "DevicesConfig", "ZenohConfig", "RealtimeConfig", "SimulationConfig", "LifecycleConfig",
-           "ProcessesConfig",
+           "ProcessesConfig", "SIM_ADDRESSES",
            "Deployment",
            "parse_deployment", "load_deployment", "read_password"]
 
@@ -166,12 +166,17 @@ class NetFTConfig(_Device):
 
 
 class CanFTConfig(_Device):
-    """ATI Net CANbus OEM F/T (drivers/can_ft.py) on any python-can interface."""
+    """ATI Net CANbus OEM F/T (drivers/can_ft.py) on any python-can interface: ``interface`` and ``channel``
+    as python-can names them (``socketcan`` / ``can0`` on the robot PC's adapter). ``interface =
+    "socketcand"`` reaches a bus served over TCP by socketcand (another host's adapter, or the simulated
+    cell): ``host`` and ``port`` are then the server's address."""
 
-    _not_kwargs = ("kind", "range_force_N", "range_torque_Nm")
+    _not_kwargs = ("kind", "range_force_N", "range_torque_Nm", "host", "port")
     kind: Literal["can_ft"]
     interface: str = "socketcan"
     channel: str = "can0"
+    host: str | None = None
+    port: Port | None = None
     bitrate: Annotated[int, Field(gt=0)] = 1_000_000
     base_id: Annotated[int, Field(ge=0, le=0x7F)] = 0x20
     rate_hz: PositiveFloat = 1000.0
@@ -180,6 +185,20 @@ class CanFTConfig(_Device):
     lost_after_s: PositiveFloat = 0.5
     range_force_N: PositiveFloat = 130.0
     range_torque_Nm: PositiveFloat = 10.0
+
+    @model_validator(mode="after")
+    def _server_for_socketcand(self):
+        if self.interface == "socketcand" and (self.host is None or self.port is None):
+            raise ValueError("interface 'socketcand': give host and port (the socketcand server's address)")
+        if self.interface != "socketcand" and (self.host is not None or self.port is not None):
+            raise ValueError(f"host, port: only for interface = 'socketcand' (interface is {self.interface!r})")
+        return self
+
+    def driver_kwargs(self) -> dict:
+        kw = super().driver_kwargs()
+        if self.interface == "socketcand":  # low-latency TCP both ways (TCP_NODELAY, TCP_QUICKACK)
+            kw["bus_kwargs"] = {"host": self.host, "port": self.port, "tcp_tune": True}
+        return kw
 
 
 class SimFTConfig(_Device):
@@ -295,7 +314,8 @@ class RealtimeConfig(_Strict):
 class SimulationConfig(_Strict):
     """A simulation deployment: the scenario (a path, relative to this file) whose world the simulation
     hardware process runs in wall-clock time, serving the devices' protocols on loopback (its camera node
-    sends what ``[devices.camera] payload`` asks for); device ports 0 are the ones it reports."""
+    sends what ``[devices.camera] payload`` asks for). A device section needs only its ``kind``: its
+    addresses default to loopback (:data:`SIM_ADDRESSES`) and its ports to the free ones the cell hands over."""
 
     scenario: str
     rt_priority: Priority = 0
@@ -359,14 +379,62 @@ class Deployment(StackConfig):
 
 _TAGGED = ("devices.arm", "devices.ft", "devices.camera")
 
+#: per device kind, the keys that address it and their values against the simulated cell: loopback, and port 0
+#: (the arm binds a free port and tells the cell; the F/T's ports are the ones the cell reports at start)
+SIM_ADDRESSES = {
+    "c4g": {"host": "127.0.0.1", "port": 0},
+    "rsi": {"host": "127.0.0.1", "port": 0},
+    "netft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "local_port": 0, "rdt_port": 0, "http_port": 0},
+    "can_ft": {"interface": "socketcand", "channel": "can0", "host": "127.0.0.1", "port": 0},
+}
+
+
+def _simulation_addresses(data: dict, replace: bool) -> dict:
+    """``data`` with every device address of :data:`SIM_ADDRESSES` set for the simulated cell: only where not
+    given (a ``[simulation]`` deployment), or everywhere (``replace``: a robot's config dry-run with
+    ``--simulate``, which must never reach a configured address)."""
+    devices = data.get("devices")
+    if not isinstance(devices, dict):
+        return data
+    out = dict(devices)
+    for role, section in devices.items():
+        if not isinstance(section, dict):
+            continue
+        addr = SIM_ADDRESSES.get(section.get("kind"), {})
+        out[role] = {**section, **addr} if replace else {**addr, **section}
+    return {**data, "devices": out}
+
 
 def _k_e(dep: Deployment) -> float:
     return dep.estimator.environment_stiffness_N_per_m
 
 
-def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | None = None) -> Deployment:
+def _simulated_camera(data: dict) -> dict:
+    """A dry run's camera: the simulated cell's camera node is a Zenoh one, so an OpenCV camera (a device on
+    the robot PC, never opened in a dry run) is dry-run as the cell's Zenoh camera sending images."""
+    devices = data.get("devices")
+    cam = devices.get("camera") if isinstance(devices, dict) else None
+    if not (isinstance(cam, dict) and cam.get("kind") == "opencv"):
+        return data
+    zenoh = {"kind": "zenoh", "payload": "image"}
+    if "lost_after_s" in cam:
+        zenoh["lost_after_s"] = cam["lost_after_s"]
+    return {**data, "devices": {**devices, "camera": zenoh}}
+
+
+def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | None = None,
+                     simulate: str | Path | None = None) -> Deployment:
     """Validate ``data`` into a :class:`Deployment`; paths (model, scenario) are made absolute against
-    ``base_dir`` (the config file's folder) and must exist."""
+    ``base_dir`` (the config file's folder) and must exist.
+
+    ``simulate``: a scenario file (absolute, or relative to the working directory) to dry-run this robot's
+    deployment against: it becomes the ``[simulation]`` (keeping a configured ``rt_priority``) and every
+    device address is replaced by the simulated cell's (:data:`SIM_ADDRESSES`); the rest is the robot's."""
+    if simulate is not None:
+        sim = data.get("simulation") if isinstance(data.get("simulation"), dict) else {}
+        data = _simulated_camera({**data, "simulation": {**sim, "scenario": str(Path(simulate).resolve())}})
+    if isinstance(data.get("simulation"), dict):
+        data = _simulation_addresses(data, replace=simulate is not None)
     try:
         dep = Deployment.model_validate(data)
     except ValidationError as exc:
@@ -441,6 +509,8 @@ def read_password(path: str | Path) -> str:
     return password
 
 
-def load_deployment(path: str | Path) -> Deployment:
+def load_deployment(path: str | Path, simulate: str | Path | None = None) -> Deployment:
+    """The deployment in ``path``; ``simulate``: dry-run against that scenario's cell (see
+    :func:`parse_deployment`)."""
     path = Path(path)
-    return parse_deployment(read_toml(path, "deployment"), str(path), path.parent)
+    return parse_deployment(read_toml(path, "deployment"), str(path), path.parent, simulate)

@@ -515,6 +515,8 @@ def _percentiles_ms(ns) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.control_process")
     ap.add_argument("--config", required=True)
+    ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
+                    help="dry run against this scenario's simulated cell (as the supervisor was told)")
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the supervisor (repeatable)")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--out", default=None, help="folder for control_log.npz")
@@ -527,7 +529,7 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     proc = None
     try:
-        dep, bus, alive = open_child_bus(a.config, a.connect, "control")
+        dep, bus, alive = open_child_bus(a.config, a.connect, "control", a.simulate)
         proc = ControlProcess(dep, bus, a.duration, service=a.service)
         emit("bound", **proc.bind())
         commands.go.wait()

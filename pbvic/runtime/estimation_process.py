@@ -161,6 +161,8 @@ class EstimationProcess:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.estimation_process")
     ap.add_argument("--config", required=True)
+    ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
+                    help="dry run against this scenario's simulated cell (as the supervisor was told)")
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
     ap.add_argument("--standalone", action="store_true",
                     help="not a child of pbvic run (pbvic estimate on another host): stop on SIGINT/SIGTERM only")
@@ -170,7 +172,7 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     proc = None
     try:
-        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation")
+        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate)
         proc = EstimationProcess(dep, bus)
         proc.activate()
         emit("ready")

@@ -130,10 +130,11 @@ def _timing(finals: dict, sup) -> dict:
             tm.setdefault("late_pct", None)
     hw = finals.get("hardware", {})
     if hw:
-        c4g = hw.get("c4g", {})
-        out["hardware"] = {k: hw.get(k) for k in ("cycles", "late_cycles", "skipped_cycles", "lateness_us", "rate_hz")}
-        out["hardware"]["replies_late_at_controller"] = c4g.get("late_replies")
-        out["hardware"]["replies_missing"] = c4g.get("missing_replies")
+        ctl = hw.get(hw.get("arm", "c4g")) or {}  # the simulated controller's counters, under its kind
+        out["hardware"] = {k: hw.get(k) for k in ("arm", "cycles", "late_cycles", "skipped_cycles", "lateness_us",
+                                                  "rate_hz")}
+        out["hardware"]["replies_late_at_controller"] = ctl.get("late_replies")
+        out["hardware"]["replies_missing"] = ctl.get("missing_replies")
     return out
 
 

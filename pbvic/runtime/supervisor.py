@@ -67,12 +67,22 @@ from pbvic.config.deployment import Deployment, load_deployment, read_password
 from pbvic.runtime.lifecycle import Lifecycle
 from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
-__all__ = ["ChildProcess", "SupervisorError", "Supervisor", "run_deployment"]
+__all__ = ["ChildProcess", "SupervisorError", "Supervisor", "run_deployment", "ft_overrides"]
 
 log = logging.getLogger("pbvic.run")
 
 #: how long the control loop's first status may take after its process said ready [s]
 _FIRST_STATUS_S = 30.0
+
+
+def ft_overrides(kind: str, info: dict) -> dict:
+    """Every address key of the F/T section, from the simulated cell's ready line ``info``: the cell's
+    loopback ports, never a configured address."""
+    if kind == "netft":
+        return {"host": info["host"], "local_host": info["host"], "local_port": 0, "rdt_port": info["netft_rdt_port"],
+                "http_port": info["netft_http_port"]}
+    return {"interface": info["can_interface"], "channel": info["can_channel"], "host": info["can_host"],
+            "port": info["can_port"]}
 
 
 class SupervisorError(RuntimeError):
@@ -232,9 +242,11 @@ class Supervisor:
     """Starts and watches the processes of one deployment (see the module docstring)."""
 
     def __init__(self, config_path: str | Path, duration_s: float | None = None, out_dir: str | Path = "out-run",
-                 notifier: Notifier | None = None):
+                 notifier: Notifier | None = None, simulate: str | Path | None = None):
         self.config_path = str(Path(config_path).resolve())
-        self.dep: Deployment = load_deployment(self.config_path)
+        #: a dry run: the robot's deployment against this scenario's simulated cell (every device address replaced)
+        self.simulate = str(Path(simulate).resolve()) if simulate is not None else None
+        self.dep: Deployment = load_deployment(self.config_path, self.simulate)
         self._access = _access_of(self.dep)  # before anything starts: a placeholder password is a config error
         self.service = self.dep.lifecycle.mode == "service"
         self.duration_s = duration_s
@@ -339,7 +351,8 @@ class Supervisor:
 
     # --- the processes ------------------------------------------------------------------------------------
     def _child_args(self, module: str, *extra: str) -> list[str]:
-        return ["-m", module, "--config", self.config_path, "--connect", self.endpoint, *extra]
+        sim = ["--simulate", self.simulate] if self.simulate is not None else []
+        return ["-m", module, "--config", self.config_path, *sim, "--connect", self.endpoint, *extra]
 
     def _start_estimation(self) -> None:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
@@ -410,27 +423,34 @@ class Supervisor:
     def _start_simulation(self, bound: dict) -> dict:
         from sim_backend.hardware import start_hardware_process
 
+        from sim_backend.hardware import ARM_KINDS, FT_KINDS
+
         sim = self.dep.simulation
-        if bound.get("arm_port") is None or self.dep.devices.arm.kind != "c4g":
-            raise SupervisorError("simulation: the simulated cell serves a C4G Open arm: set devices.arm.kind = 'c4g'")
-        if self.dep.devices.ft.kind != "netft":
-            raise SupervisorError("simulation: the simulated cell serves an ATI Net F/T: set devices.ft.kind = 'netft'")
+        arm, ft = self.dep.devices.arm, self.dep.devices.ft
+        if bound.get("arm_port") is None or arm.kind not in ARM_KINDS:
+            raise SupervisorError(f"simulation: the simulated cell serves a C4G Open or KUKA RSI arm: set "
+                                  f"devices.arm.kind to one of {', '.join(ARM_KINDS)}")
+        if ft.kind not in FT_KINDS:
+            raise SupervisorError(f"simulation: the simulated cell serves an ATI Net F/T or Net CANbus F/T: set "
+                                  f"devices.ft.kind to one of {', '.join(FT_KINDS)}")
         # a service's world runs for the longest the hardware process allows
         seconds = 600.0 if self.service else min(600.0, (self.duration_s or 120.0) + 60.0)
         features = getattr(self.dep.devices.camera, "payload", "image") == "features"
         if self.dep.devices.camera.kind != "zenoh":
             raise SupervisorError("simulation: the simulated cell's camera is a Zenoh node: set devices.camera.kind = 'zenoh'")
         extra = ["--truth", "--zenoh-connect", self.endpoint] + (["--camera-features"] if features else [])
+        if arm.kind == "rsi":  # the controller's RSI object as the robot's config describes it
+            extra += ["--rsi-period-s", str(arm.period_s), "--rsi-sen-type", arm.sen_type,
+                      "--rsi-corr-deg", str(arm.corr_lower_deg), str(arm.corr_upper_deg)]
         try:
             self.hardware = start_hardware_process(int(bound["arm_port"]), scenario=sim.scenario, seconds=seconds,
                                                    render=not features, robot=self.dep.robot,
                                                    rt_priority=sim.rt_priority, extra_args=tuple(extra),
-                                                   env=child_environment(self._child_env or dict(os.environ)))
+                                                   env=child_environment(self._child_env or dict(os.environ)),
+                                                   arm=arm.kind, ft=ft.kind)
         except (TimeoutError, RuntimeError) as exc:
             raise SupervisorError(f"simulation hardware process: {exc}") from None
-        info = self.hardware.info
-        return {"ft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "rdt_port": info["netft_rdt_port"],
-                       "http_port": info["netft_http_port"]}}
+        return {"ft": ft_overrides(ft.kind, self.hardware.info)}
 
     def _stop_processes(self) -> dict:
         """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
@@ -491,7 +511,7 @@ class Supervisor:
 
     def _cmd_configure(self, args) -> tuple[bool, str]:
         try:
-            dep = load_deployment(self.config_path)  # the file as it is now
+            dep = load_deployment(self.config_path, self.simulate)  # the file as it is now
         except ConfigError as exc:
             return False, f"the deployment config does not validate: {exc}"
         if (dep.robot, dep.zenoh, dep.lifecycle.mode) != (self.dep.robot, self.dep.zenoh, self.dep.lifecycle.mode):
@@ -680,9 +700,10 @@ def _signals(sup: Supervisor) -> dict:
     return {s: signal.signal(s, lambda *_: sup.stop_event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
-def run_deployment(config_path, duration_s: float | None = None, out_dir="out-run") -> int:
-    """``pbvic run``: start, watch, stop; write the summary (and a run's figure). Returns the exit status."""
-    sup = Supervisor(config_path, duration_s, out_dir)  # a config error raises before anything starts
+def run_deployment(config_path, duration_s: float | None = None, out_dir="out-run", simulate=None) -> int:
+    """``pbvic run``: start, watch, stop; write the summary (and a run's figure). Returns the exit status.
+    ``simulate``: a scenario file: dry-run the deployment against its simulated cell."""
+    sup = Supervisor(config_path, duration_s, out_dir, simulate=simulate)  # a config error raises before anything starts
     previous = _signals(sup)
     try:
         if sup.service:
