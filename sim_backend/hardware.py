@@ -216,18 +216,30 @@ class WorldRSI(_WorldSchedule, RSIEmulator):
     """The KUKA RSI emulator with the MuJoCo world as its servo: every ``period_s`` (4 ms) the set-point
     start + AK (the last accepted, AXISCORR-clamped corrections, degrees) goes to the world's joint servo,
     the world steps ``period_s`` (4 × 1 ms), and the ``<Rob>`` packet carries the simulated axes as AIPos.
-    ASPos (the RSI start pose) is the world's start pose. The RSI timeout counts *consecutive* late packets
-    by default here (whether the real counter resets after a good reply is [UNVERIFIED]; a long run on a
-    shared machine would otherwise end on late packets spread over minutes)."""
+    ASPos (the RSI start pose) is the world's start pose. Late packets are counted (RSI's Delay); like the
+    C4G cell's open mode, RSI stops on them only when ``strict``: then at the real default, 100 *consecutive*
+    late packets (whether the real counter resets after a good reply is [UNVERIFIED]); otherwise a stall of
+    the shared machine is counted and the stream goes on."""
 
     def __init__(self, port: int, hardware: "SimHardware", spin_us: float = 150.0,
-                 late_threshold_us: float = 500.0, **kw):
+                 late_threshold_us: float = 500.0, rsi_on: threading.Event | None = None, strict: bool = False,
+                 **kw):
         kw.setdefault("record_truth", False)
         kw.setdefault("timeout_mode", "consecutive")
+        kw.setdefault("timeout", 100 if strict else 1 << 62)
+        #: the KRL program reaches RSI_ON (the stream starts) when this is set; None: at once
+        self.rsi_on = rsi_on
         start = [math.degrees(float(x)) for x in hardware.world.q()]
         super().__init__(port, start_deg=start, **kw)
         self.alpha = 1.0  # the base's servo line becomes "q = start + ak": fed with the world's q below
         self._init_schedule(hardware, spin_us, late_threshold_us)
+
+    def handshake(self, t_end: float) -> bool:
+        """RSI has none: the program reaches RSI_ON (an operator starts it once the robot PC listens)."""
+        while self.rsi_on is not None and not self.rsi_on.wait(0.05):
+            if self._stop_flag or time.monotonic() >= t_end:
+                return False
+        return True
 
     def build(self, k: int):
         now = self._schedule(k)
@@ -375,7 +387,7 @@ class SimHardware:
                  robot: str = "sim", zenoh_port: int = 0, spin_us: float = 150.0, late_threshold_us: float = 500.0,
                  truth_period_ms: int = 10, host: str = "127.0.0.1", rt_priority: int = 0, strict: bool = False,
                  c4g_kw: dict | None = None, camera_features: bool = False, zenoh_connect: tuple = (),
-                 arm: str = "c4g", ft: str = "netft", rsi_kw: dict | None = None):
+                 arm: str = "c4g", ft: str = "netft", rsi_kw: dict | None = None, rsi_wait_on: bool = False):
         from drivers.udp_cyclic import check_loopback
 
         check_loopback(host)
@@ -385,6 +397,10 @@ class SimHardware:
             raise ValueError(f"ft: expected one of {FT_KINDS}, got {ft!r}")
         self.arm_kind, self.ft_kind = arm, ft
         self.rsi_kw = dict(rsi_kw or {})
+        #: with rsi_wait_on the RSI stream starts at rsi_start() (the supervisor's "the driver now listens")
+        self.rsi_on = threading.Event() if rsi_wait_on else None
+        if arm == "rsi":
+            self.rsi_kw.update(rsi_on=self.rsi_on, strict=bool(strict))
         self.host = host
         self.scn = _load_scenario(scenario)
         self.render = bool(render and self.scn.camera.render) and not camera_features
@@ -484,7 +500,12 @@ class SimHardware:
 
         bus = f"pbvic-cell-{os.getpid()}"  # the virtual bus of this process the board sits on
         self.can_ft = CanFTEmulator(bus, interface="virtual", wrench=self.wrench_now, log_replies=False).start()
-        self.socketcand = SocketcandServer(bus, channel=CAN_CHANNEL, host=self.host).start()
+        prio = max(1, self.rt_priority - 1)
+        setup = None
+        if self.rt_priority > 0:  # the server's threads relay each request and answer: as the RDT sender
+            def setup():
+                self.realtime["socketcand"] = set_fifo(prio)
+        self.socketcand = SocketcandServer(bus, channel=CAN_CHANNEL, host=self.host, thread_setup=setup).start()
         info.update(can_interface="socketcand", can_channel=CAN_CHANNEL, can_host=self.host,
                     can_port=self.socketcand.port)
 
@@ -535,6 +556,11 @@ class SimHardware:
             self.arm.stop("stop_requested")
         self.info = info
         return info
+
+    def rsi_start(self) -> None:
+        """The RSI program reaches RSI_ON: the controller starts its stream (thread-safe)."""
+        if self.rsi_on is not None:
+            self.rsi_on.set()
 
     def stop(self) -> None:
         """Ask the arm's loop to end (thread-safe); ``run`` then returns."""
@@ -671,6 +697,14 @@ class HardwareProcess:
             if msg.get("event") == event:
                 return msg
 
+    def rsi_start(self) -> None:
+        """Start the RSI stream of a process started with ``--rsi-wait-on`` (``rsi_on`` on stdin)."""
+        try:
+            self.proc.stdin.write("rsi_on\n")
+            self.proc.stdin.flush()
+        except (OSError, ValueError):
+            pass
+
     def stop(self, timeout_s: float = 20.0) -> dict:
         """Ask for a clean stop (``stop`` on stdin) and return the final counters."""
         if self.final is not None:
@@ -767,6 +801,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rsi-corr-deg", type=float, nargs=2, default=(-20.0, 20.0), metavar=("LOWER", "UPPER"),
                     help="the RSI AXISCORR limits of the corrections [deg]")
     ap.add_argument("--rsi-sen-type", default="ImFree", help="the <Sen Type> the RSI object expects")
+    ap.add_argument("--rsi-wait-on", action="store_true",
+                    help="the RSI stream starts at an 'rsi_on' line on stdin (with --stdin-control), as a KRL "
+                         "program is started once the robot PC listens")
     ap.add_argument("--netft-port", type=int, default=0, help="only 0: the Net F/T ports are ephemeral, reported")
     ap.add_argument("--zenoh-port", type=int, default=0, help="TCP port of the camera's Zenoh listener (0: free)")
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -781,7 +818,7 @@ def main(argv=None) -> int:
     ap.add_argument("--spin-us", type=float, default=150.0)
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the 1 ms loop and the RDT sender (0: off; where permitted)")
-    ap.add_argument("--strict", action="store_true", help="leave open mode at the first late/missing reply")
+    ap.add_argument("--strict", action="store_true", help="C4G: leave open mode at the first late/missing reply; RSI: stop at 100 consecutive late packets")
     ap.add_argument("--stdin-control", action="store_true", help="stop on a 'stop' line or EOF on stdin")
     ap.add_argument("--truth", action="store_true", help="keep the ground-truth series in the CLI's final line")
     a = ap.parse_args(argv)
@@ -794,7 +831,9 @@ def main(argv=None) -> int:
         ap.error("--rsi-corr-deg: LOWER must be below UPPER")
     rsi_kw = {"period_s": a.rsi_period_s, "corr_lower_deg": a.rsi_corr_deg[0], "corr_upper_deg": a.rsi_corr_deg[1],
               "sen_type": a.rsi_sen_type}
-    hw = SimHardware(a.arm_port, arm=a.arm, ft=a.ft, rsi_kw=rsi_kw, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
+    if a.rsi_wait_on and not (a.stdin_control and a.arm == "rsi"):
+        ap.error("--rsi-wait-on: only with --arm rsi and --stdin-control")
+    hw = SimHardware(a.arm_port, arm=a.arm, ft=a.ft, rsi_kw=rsi_kw, rsi_wait_on=a.rsi_wait_on, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
                      zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority,
                      strict=a.strict, camera_features=a.camera_features, zenoh_connect=tuple(a.zenoh_connect))
     info = hw.start()
@@ -802,6 +841,9 @@ def main(argv=None) -> int:
     if a.stdin_control:
         def _watch():
             for line in sys.stdin:
+                if line.strip() == "rsi_on":
+                    hw.rsi_start()
+                    continue
                 if line.strip() == "stop":
                     break
             hw.stop()  # a stop line or EOF (the parent went away)

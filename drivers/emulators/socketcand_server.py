@@ -116,11 +116,13 @@ class SocketcandParser:
 
 class SocketcandServer:
     """socketcand on ``host:port`` (0: a free port, see ``port``) serving the python-can bus ``interface`` /
-    ``bus_channel`` of this process under the name ``channel`` (what a client opens, e.g. ``can0``)."""
+    ``bus_channel`` of this process under the name ``channel`` (what a client opens, e.g. ``can0``).
+    ``thread_setup``: called first in each of its threads (e.g. a real-time priority for the cell's threads)."""
 
     def __init__(self, bus_channel: str, channel: str = "can0", host: str = "127.0.0.1", port: int = 0,
-                 interface: str = "virtual"):
+                 interface: str = "virtual", thread_setup=None):
         check_loopback(host)
+        self.thread_setup = thread_setup
         self.bus_channel, self.channel, self.interface = bus_channel, channel, interface
         self._lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -156,7 +158,12 @@ class SocketcandServer:
             th.join(timeout=2.0)
 
     def _spawn(self, target, name, *args) -> None:
-        th = threading.Thread(target=target, args=args, name=name, daemon=True)
+        def run():
+            if self.thread_setup is not None:
+                self.thread_setup()
+            target(*args)
+
+        th = threading.Thread(target=run, name=name, daemon=True)
         self._threads.append(th)
         th.start()
 

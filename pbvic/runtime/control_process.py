@@ -101,10 +101,11 @@ class ControlProcess:
         self.arm.configure()
         return {"arm_port": getattr(self.arm, "port", None)}
 
-    def activate(self, overrides: dict | None = None, timeout_s: float = 30.0) -> None:
+    def activate(self, overrides: dict | None = None, timeout_s: float = 30.0, before_arm=None) -> None:
         """Build and start the F/T sensor (with the ``overrides`` a simulation reports), build the controller,
         apply the real-time set-up to this thread, then start the arm (its handshake): from there on the loop
-        must answer at once — nothing slow (the GC freeze, building the stack) may come between."""
+        must answer at once — nothing slow (the GC freeze, building the stack) may come between. ``before_arm``:
+        called just before (the supervisor of a simulated KUKA cell then has its RSI program started)."""
         o = overrides or {}
         ft_section = self.dep.devices.ft.model_copy(update=o.get("ft", {}))
         self.ft = build_device("ft", ft_section)
@@ -122,6 +123,8 @@ class ControlProcess:
                                                         cpus=frozenset(rt.control_cpus) if rt.control_cpus else None,
                                                         lock_memory=rt.lock_memory, freeze_gc=rt.freeze_gc),
                                        thread="control")
+        if before_arm is not None:
+            before_arm()
         self.arm.activate()
 
     # --- the loop -------------------------------------------------------------------------------------------
@@ -536,7 +539,7 @@ def main(argv=None) -> int:
         if stop.is_set():
             emit("final", end_reason="stopped before start")
             return 0
-        proc.activate(commands.go_payload.get("overrides"))
+        proc.activate(commands.go_payload.get("overrides"), before_arm=lambda: emit("arm_activating"))
         emit("ready")
         final = proc.run(stop, commands.requests)
         if a.out and not a.service:

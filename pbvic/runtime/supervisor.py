@@ -385,6 +385,10 @@ class Supervisor:
             self._start_estimation()
         t_go = time.monotonic_ns()
         self.control.send(cmd="go", overrides=overrides)
+        if self.hardware is not None and self.dep.devices.arm.kind == "rsi":
+            # RSI has no handshake: the simulated KRL program reaches RSI_ON once the driver is about to answer
+            self.control.wait_event("arm_activating", 60.0, self.stop_event)
+            self.hardware.rsi_start()
         self.control.wait_event("ready", 60.0, self.stop_event)
         if self.estimation is not None:
             self.estimation.wait_event("ready", 120.0, self.stop_event)
@@ -440,7 +444,7 @@ class Supervisor:
             raise SupervisorError("simulation: the simulated cell's camera is a Zenoh node: set devices.camera.kind = 'zenoh'")
         extra = ["--truth", "--zenoh-connect", self.endpoint] + (["--camera-features"] if features else [])
         if arm.kind == "rsi":  # the controller's RSI object as the robot's config describes it
-            extra += ["--rsi-period-s", str(arm.period_s), "--rsi-sen-type", arm.sen_type,
+            extra += ["--rsi-wait-on", "--rsi-period-s", str(arm.period_s), "--rsi-sen-type", arm.sen_type,
                       "--rsi-corr-deg", str(arm.corr_lower_deg), str(arm.corr_upper_deg)]
         try:
             self.hardware = start_hardware_process(int(bound["arm_port"]), scenario=sim.scenario, seconds=seconds,
