@@ -24,16 +24,20 @@ listen = ["tcp/127.0.0.1:0"]
 
 def test_the_shipped_deployment_configs_validate():
     names = {p.stem for p in SHIPPED}
-    assert {"sim-realtime", "sim-realtime-features", "robot-c4g"} <= names
+    assert {"sim-realtime", "sim-realtime-features", "robot-c4g", "robot-rsi"} <= names
     for p in SHIPPED:
         dep = load_deployment(p)
-        assert dep.devices.arm.kind == "c4g" and dep.devices.ft.kind == "netft"
+        if p.stem != "robot-rsi":
+            assert dep.devices.arm.kind == "c4g" and dep.devices.ft.kind == "netft"
         if dep.simulation is not None:
             assert Path(dep.simulation.scenario).is_file()
     feats = load_deployment(ROOT / "deploy/config/sim-realtime-features.toml")
     assert feats.devices.camera.payload == "features"
     robot = load_deployment(ROOT / "deploy/config/robot-c4g.toml")
     assert robot.camera is not None and robot.zenoh.allow_remote and robot.realtime.control_priority > 0
+    kuka = load_deployment(ROOT / "deploy/config/robot-rsi.toml")
+    assert (kuka.devices.arm.kind, kuka.devices.ft.kind, kuka.devices.camera.kind) == ("rsi", "can_ft", "opencv")
+    assert kuka.devices.ft.driver_kwargs()["interface"] == "socketcan" and kuka.lifecycle.mode == "service"
 
 
 def _replace(text: str, old: str, new: str) -> str:
@@ -110,3 +114,83 @@ def test_the_command_exits_2_without_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(path)], capture_output=True,
                        text=True, timeout=120, env={**os.environ, "MUJOCO_GL": "egl"})
     assert r.returncode == 2 and "devices.arm.prot: unknown key" in r.stderr and "Traceback" not in r.stderr
+
+
+SIM_KINDS_ONLY = """robot = "sim"
+[simulation]
+scenario = "scenario.toml"
+[devices.arm]
+kind = "ARM"
+[devices.ft]
+kind = "FT"
+[devices.camera]
+kind = "zenoh"
+"""
+
+
+@pytest.mark.parametrize("arm,ft", [("c4g", "netft"), ("rsi", "can_ft")])
+def test_a_simulation_device_section_needs_only_its_kind(tmp_path, arm, ft):
+    from pbvic.config.deployment import SIM_ADDRESSES
+
+    (tmp_path / "scenario.toml").write_text('name = "s"\n')
+    path = tmp_path / "d.toml"
+    path.write_text(SIM_KINDS_ONLY.replace("ARM", arm).replace("FT", ft))
+    dep = load_deployment(path)
+    for section in (dep.devices.arm, dep.devices.ft):
+        for key, value in SIM_ADDRESSES[section.kind].items():
+            assert getattr(section, key) == value, (section.kind, key)
+    if ft == "can_ft":  # the driver reaches the cell's socketcand server
+        kw = dep.devices.ft.driver_kwargs()
+        assert kw["interface"] == "socketcand" and kw["bus_kwargs"]["host"] == "127.0.0.1"
+    # a section's own keys are kept in a [simulation] deployment (the cell still hands over the F/T's ports)
+    path.write_text(SIM_KINDS_ONLY.replace("ARM", arm).replace("FT", ft).replace(
+        f'kind = "{arm}"', f'kind = "{arm}"\nport = 3456'))
+    assert load_deployment(path).devices.arm.port == 3456
+
+
+@pytest.mark.parametrize("name", ["robot-c4g", "robot-rsi"])
+def test_simulate_replaces_every_configured_device_address(name):
+    """--simulate never falls back to a configured address: every address key is the simulated cell's."""
+    import tomllib
+
+    from pbvic.config.deployment import SIM_ADDRESSES
+
+    path = ROOT / "deploy/config" / f"{name}.toml"
+    raw = tomllib.loads(path.read_text())
+    robot = load_deployment(path)
+    dry = load_deployment(path, simulate=ROOT / "pbvic/scenarios/paper.toml")
+    assert dry.simulation is not None and Path(dry.simulation.scenario) == ROOT / "pbvic/scenarios/paper.toml"
+    for role in ("arm", "ft"):
+        section = getattr(dry.devices, role)
+        assert section.kind == raw["devices"][role]["kind"]
+        for key, value in SIM_ADDRESSES[section.kind].items():
+            assert getattr(section, key) == value, (role, key)
+        for key in set(raw["devices"][role]) & {"host", "port", "local_host", "rdt_port", "http_port", "channel",
+                                                "interface"}:
+            assert getattr(section, key) == SIM_ADDRESSES[section.kind][key], (role, key)  # replaced, not kept
+    # everything else is the robot's own deployment
+    assert (dry.robot, dry.tool, dry.camera, dry.lifecycle, dry.realtime, dry.zenoh) == \
+           (robot.robot, robot.tool, robot.camera, robot.lifecycle, robot.realtime, robot.zenoh)
+    assert dry.devices.ft.range_force_N == robot.devices.ft.range_force_N
+    if name == "robot-rsi":
+        assert (dry.devices.arm.period_s, dry.devices.arm.corr_upper_deg) == (0.004, 10.0)
+        assert dry.devices.ft.stale_after_s == robot.devices.ft.stale_after_s
+
+
+def test_simulate_with_a_missing_scenario_names_it(tmp_path):
+    with pytest.raises(ConfigError, match="simulation.scenario: file not found"):
+        load_deployment(ROOT / "deploy/config/robot-rsi.toml", simulate=tmp_path / "nope.toml")
+
+
+@pytest.mark.parametrize("section,match", [
+    ('interface = "socketcand"\n', "give host and port"),
+    ('host = "127.0.0.1"\nport = 29536\n', "only for interface = 'socketcand'"),
+])
+def test_can_ft_socketcand_address_is_checked(tmp_path, section, match):
+    text = BASE.replace('[devices.ft]\nkind = "netft"\nhost = "127.0.0.1"\n', f'[devices.ft]\nkind = "can_ft"\n{section}')
+    assert 'kind = "can_ft"' in text
+    path = tmp_path / "d.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match) as exc:
+        load_deployment(path)
+    assert "devices.ft" in str(exc.value)
