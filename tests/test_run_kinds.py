@@ -148,10 +148,11 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
                 state = send_command(operator, "status")["state"]
             except Exception:  # noqa: BLE001 - not up yet
                 state = None
-            if state == "inactive":
+            if state in ("inactive", "error"):
                 break
             time.sleep(0.5)
-        assert state == "inactive", p.stderr.read() if p.poll() is not None else state
+        assert state == "inactive", (p.stderr.read() if p.poll() is not None else
+                                     send_command(operator, "status")["status"].get("last_error"))
         # the monitor identity is refused
         for command in ("activate", "start_task", "stop"):
             rc, _, err = _ctl(capsys, endpoint, tmp_path, robot, command, "monitor")

@@ -409,6 +409,10 @@ def _k_e(dep: Deployment) -> float:
     return dep.estimator.environment_stiffness_N_per_m
 
 
+#: the simulated cell's real-time priority in a dry run (its 1 ms / 4 ms loop and the F/T sender)
+DRY_RUN_CELL_PRIORITY = 20
+
+
 def _simulated_camera(data: dict) -> dict:
     """A dry run's camera: the simulated cell's camera node is a Zenoh one, so an OpenCV camera (a device on
     the robot PC, never opened in a dry run) is dry-run as the cell's Zenoh camera sending images."""
@@ -429,9 +433,12 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
 
     ``simulate``: a scenario file (absolute, or relative to the working directory) to dry-run this robot's
     deployment against: it becomes the ``[simulation]`` (keeping a configured ``rt_priority``) and every
-    device address is replaced by the simulated cell's (:data:`SIM_ADDRESSES`); the rest is the robot's."""
+    device address is replaced by the simulated cell's (:data:`SIM_ADDRESSES`); the rest is the robot's. The
+    cell's own loops get ``SCHED_FIFO`` 20 where permitted (:data:`DRY_RUN_CELL_PRIORITY`), as the shipped
+    simulation configs give them, unless a ``[simulation] rt_priority`` says otherwise."""
     if simulate is not None:
         sim = data.get("simulation") if isinstance(data.get("simulation"), dict) else {}
+        sim = {"rt_priority": DRY_RUN_CELL_PRIORITY, **sim}
         data = _simulated_camera({**data, "simulation": {**sim, "scenario": str(Path(simulate).resolve())}})
     if isinstance(data.get("simulation"), dict):
         data = _simulation_addresses(data, replace=simulate is not None)
