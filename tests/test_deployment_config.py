@@ -194,3 +194,16 @@ def test_can_ft_socketcand_address_is_checked(tmp_path, section, match):
     with pytest.raises(ConfigError, match=match) as exc:
         load_deployment(path)
     assert "devices.ft" in str(exc.value)
+
+
+@pytest.mark.parametrize("kind", ["netft", "can_ft"])
+def test_the_cell_overrides_every_ft_address_key(kind):
+    """What the supervisor hands the control process from the cell's ready line covers every address key."""
+    from pbvic.config.deployment import SIM_ADDRESSES
+    from pbvic.runtime.supervisor import ft_overrides
+
+    info = {"host": "127.0.0.1", "netft_rdt_port": 40001, "netft_http_port": 40002, "can_interface": "socketcand",
+            "can_channel": "can0", "can_host": "127.0.0.1", "can_port": 40003}
+    o = ft_overrides(kind, info)
+    assert set(SIM_ADDRESSES[kind]) <= set(o)
+    assert all(v == "127.0.0.1" for k, v in o.items() if "host" in k)
