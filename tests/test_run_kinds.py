@@ -159,7 +159,7 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
             assert rc == 1 and "denied" in err, err
         rc, out_, err = _ctl(capsys, endpoint, tmp_path, robot, "activate")
         assert rc == 0 and "(state: active)" in out_, err
-        statuses = operator.queue("control/status", 100_000)
+        statuses = operator.queue("control/status", 8192)
         rc, out_, err = _ctl(capsys, endpoint, tmp_path, robot, "start_task")
         assert rc == 0 and "task started" in out_, err
         hold, deadline = [], time.monotonic() + 180.0
