@@ -46,8 +46,9 @@ are recorded with the cycle's wall-clock stamp and returned in the final report 
 Command line (prints one JSON line ``{"event": "ready", ...}`` with the ports, then
 ``{"event": "final", ...}`` with the counters; a line ``stop`` on stdin stops it early)::
 
-    python -m sim_backend.hardware --arm-port P [--arm c4g|rsi] [--ft netft|can_ft] [--seconds S (<= 600)] [--scenario FILE.toml] [--no-render]
-                                   [--zenoh-port Z] [--robot NAME] [--rt-priority N] [--strict]
+    python -m sim_backend.hardware --arm-port P [--arm c4g|rsi] [--ft netft|can_ft] [--seconds S (<= 600)]
+                                   [--scenario FILE.toml] [--no-render] [--zenoh-port Z] [--robot NAME]
+                                   [--rt-priority N] [--strict] [--rsi-period-s S] [--rsi-corr-deg LO HI]
 
 ``--rt-priority N`` puts the 1 ms loop and the RDT sender under ``SCHED_FIFO`` where permitted (measured
 here: late cycles ~1 % → ~0.1 %, p99 lateness ~1.3 ms → ~30 µs); ``--strict`` makes the emulated controller
@@ -818,7 +819,8 @@ def main(argv=None) -> int:
     ap.add_argument("--spin-us", type=float, default=150.0)
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the 1 ms loop and the RDT sender (0: off; where permitted)")
-    ap.add_argument("--strict", action="store_true", help="C4G: leave open mode at the first late/missing reply; RSI: stop at 100 consecutive late packets")
+    ap.add_argument("--strict", action="store_true", help="C4G: leave open mode at the first late/missing reply; RSI: stop at 100 consecutive late "
+                         "packets")
     ap.add_argument("--stdin-control", action="store_true", help="stop on a 'stop' line or EOF on stdin")
     ap.add_argument("--truth", action="store_true", help="keep the ground-truth series in the CLI's final line")
     a = ap.parse_args(argv)
@@ -833,7 +835,8 @@ def main(argv=None) -> int:
               "sen_type": a.rsi_sen_type}
     if a.rsi_wait_on and not (a.stdin_control and a.arm == "rsi"):
         ap.error("--rsi-wait-on: only with --arm rsi and --stdin-control")
-    hw = SimHardware(a.arm_port, arm=a.arm, ft=a.ft, rsi_kw=rsi_kw, rsi_wait_on=a.rsi_wait_on, scenario=scenario, seconds=a.seconds, render=not a.no_render, robot=a.robot,
+    hw = SimHardware(a.arm_port, arm=a.arm, ft=a.ft, rsi_kw=rsi_kw, rsi_wait_on=a.rsi_wait_on, scenario=scenario,
+                     seconds=a.seconds, render=not a.no_render, robot=a.robot,
                      zenoh_port=a.zenoh_port, spin_us=a.spin_us, rt_priority=a.rt_priority,
                      strict=a.strict, camera_features=a.camera_features, zenoh_connect=tuple(a.zenoh_connect))
     info = hw.start()

@@ -88,7 +88,8 @@ def test_pbvic_run_presses_with_every_arm_and_ft_kind(tmp_path, arm, ft, record_
     assert e["stable"], e["unstable_reason"]
     assert abs(ss["force_error_N"]) <= 1.0, ss
     assert abs(ss["force_normal_N"] - _lockstep_force(SCENARIO)) <= 1.0
-    assert hw["arm"] == arm and (hw["netft"] if ft == "netft" else hw["can_ft"])["requests" if ft == "can_ft" else "sent"] > 1000
+    ft_counts = hw["netft"]["sent"] if ft == "netft" else hw["can_ft"]["requests"]
+    assert hw["arm"] == arm and ft_counts > 1000
     assert t["control"]["period_us"] == (4000.0 if arm == "rsi" else 1000.0)
     if ft == "can_ft":
         assert hw["can_ft"]["socketcand"]["malformed"] == 0 and hw["can_ft"]["calibration_queries"] >= 9

@@ -707,7 +707,7 @@ def _signals(sup: Supervisor) -> dict:
 def run_deployment(config_path, duration_s: float | None = None, out_dir="out-run", simulate=None) -> int:
     """``pbvic run``: start, watch, stop; write the summary (and a run's figure). Returns the exit status.
     ``simulate``: a scenario file: dry-run the deployment against its simulated cell."""
-    sup = Supervisor(config_path, duration_s, out_dir, simulate=simulate)  # a config error raises before anything starts
+    sup = Supervisor(config_path, duration_s, out_dir, simulate=simulate)  # a config error: before anything starts
     previous = _signals(sup)
     try:
         if sup.service:
