@@ -171,7 +171,9 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
                     hold.append(d.value)
             if hold and (hold[-1].t_ns - hold[0].t_ns) > 1.8e9:
                 break
-            time.sleep(0.1)
+            st = send_command(operator, "status")
+            assert st["state"] == "active", st["status"].get("last_error")
+            time.sleep(0.2)
         assert hold, "no hold phase"
         last = [s for s in hold if s.t_ns > hold[-1].t_ns - 1.0e9]
         force = float(np.mean([np.linalg.norm(s.h_e) for s in last]))
