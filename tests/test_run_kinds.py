@@ -161,7 +161,12 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
         rc, out_, err = _ctl(capsys, endpoint, tmp_path, robot, "activate")
         assert rc == 0 and "(state: active)" in out_, err
         statuses = operator.queue("control/status", 8192)
-        rc, out_, err = _ctl(capsys, endpoint, tmp_path, robot, "start_task")
+        deadline = time.monotonic() + 120.0  # the operator starts the task once the object is in view
+        while True:
+            rc, out_, err = _ctl(capsys, endpoint, tmp_path, robot, "start_task")
+            if rc == 0 or "no object estimate yet" not in err or time.monotonic() > deadline:
+                break
+            time.sleep(2.0)
         assert rc == 0 and "task started" in out_, err
         hold, deadline = [], time.monotonic() + 180.0
         while time.monotonic() < deadline:
