@@ -207,3 +207,11 @@ def test_the_cell_overrides_every_ft_address_key(kind):
     o = ft_overrides(kind, info)
     assert set(SIM_ADDRESSES[kind]) <= set(o)
     assert all(v == "127.0.0.1" for k, v in o.items() if "host" in k)
+
+
+def test_pbvic_run_simulate_with_a_missing_scenario_exits_2(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(ROOT / "deploy/config/robot-rsi.toml"),
+                        "--simulate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 2 and "simulation.scenario: file not found" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr and not (tmp_path / "out" / "control.log").exists()
