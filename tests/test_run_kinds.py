@@ -167,7 +167,7 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
             if rc == 0 or "no object estimate yet" not in err or time.monotonic() > deadline:
                 break
             time.sleep(2.0)
-        assert rc == 0 and "task started" in out_, err
+        assert rc == 0 and "task started" in out_, (err, send_command(operator, "status")["status"].get("last_error"))
         hold, deadline = [], time.monotonic() + 180.0
         while time.monotonic() < deadline:
             for _, payload in statuses.drain():
