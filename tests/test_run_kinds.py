@@ -3,8 +3,8 @@ F/T}, the real drivers in the control process against sim_backend/hardware.py (t
 socketcand interface), a simulation deployment whose device sections name only their kind; and the shipped
 robot configs dry-run with ``--simulate`` as a secured service, driven by the operator with ``pbvic ctl``.
 
-Each press is judged as tests/test_run.py judges it: within 1 N of the expected force (2 N where the cell
-renders images), against the same scenario in lockstep."""
+Each press is judged as tests/test_run.py judges it: within 1 N of the expected force (the matrix also
+against the same scenario in lockstep)."""
 
 from __future__ import annotations
 
@@ -193,7 +193,7 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
             p.communicate(timeout=90)
         except subprocess.TimeoutExpired:
             p.kill()
-    # the press the stack asks for (MATH §6.4: depth · K_p K_e / (K_p + K_e)); the cell renders: within 2 N
+    # the press the stack asks for (MATH §6.4: depth · K_p K_e / (K_p + K_e)), within 1 N
     from pbvic.config.deployment import load_deployment
     from pbvic.config.stack import expected_press_force
     from pbvic.runtime.process_io import scenario_of, stack_of
@@ -202,4 +202,4 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
     scn = scenario_of(dep)
     expected = expected_press_force(stack_of(dep, scn), scn.object.stiffness_N_per_m)
     print(f"\n{name} --simulate paper: hold force {force:.2f} N, expected {expected:.2f} N")
-    assert abs(force - expected) <= 2.0
+    assert abs(force - expected) <= 1.0

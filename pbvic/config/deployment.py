@@ -415,12 +415,14 @@ DRY_RUN_CELL_PRIORITY = 20
 
 def _simulated_camera(data: dict) -> dict:
     """A dry run's camera: the simulated cell's camera node is a Zenoh one, so an OpenCV camera (a device on
-    the robot PC, never opened in a dry run) is dry-run as the cell's Zenoh camera sending images."""
+    the robot PC, never opened in a dry run) is dry-run as the cell's Zenoh camera node sending the landmark
+    points it sees (rendering 640×480 images beside the robot's real-time processes starved the renderer on
+    a 2-core machine: estimates 2 s old, a safety trip)."""
     devices = data.get("devices")
     cam = devices.get("camera") if isinstance(devices, dict) else None
     if not (isinstance(cam, dict) and cam.get("kind") == "opencv"):
         return data
-    zenoh = {"kind": "zenoh", "payload": "image"}
+    zenoh = {"kind": "zenoh", "payload": "features"}
     if "lost_after_s" in cam:
         zenoh["lost_after_s"] = cam["lost_after_s"]
     return {**data, "devices": {**devices, "camera": zenoh}}
