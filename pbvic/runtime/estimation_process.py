@@ -131,6 +131,8 @@ class EstimationProcess:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.estimation_process")
     ap.add_argument("--config", required=True)
+    ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
+                    help="dry run against this scenario's simulated cell (as the supervisor was told)")
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
     ap.add_argument("--overrides", type=json.loads, default=None, metavar="JSON",
                     help='device keys replacing the config\'s, e.g. {"camera": {"source": "http://127.0.0.1:8080/video.mjpg"}}')
@@ -142,7 +144,7 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     proc = None
     try:
-        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation")
+        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate)
         proc = EstimationProcess(dep, bus, a.overrides)
         proc.activate()
         emit("ready")
