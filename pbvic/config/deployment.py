@@ -191,9 +191,12 @@ class SimFTConfig(_Device):
 
 class OpenCVCameraConfig(_Device):
     """A frame grabber through OpenCV (drivers/opencv_grabber.py): a device index, a V4L2 path, a video
-    file or a GStreamer pipeline."""
+    file or a GStreamer pipeline. ``stamps``: the clock of its frames' stamps (pbvic/runtime/timebase.py):
+    grabbed by the estimation process, they are in its host's clock ("local")."""
 
+    _not_kwargs = ("kind", "stamps")
     kind: Literal["opencv"]
+    stamps: Literal["robot", "local"] = "local"
     source: int | str
     grayscale: bool = True
     playback: Literal["realtime", "asap"] = "realtime"
@@ -206,11 +209,14 @@ class OpenCVCameraConfig(_Device):
 
 class ZenohCameraConfig(_Device):
     """A camera node publishing on ``pbvic/<robot>/camera/…`` (drivers/zenoh_frames.py): ``payload`` says
-    whether it sends images or the landmark points it found (a smart camera)."""
+    whether it sends images or the landmark points it found (a smart camera). ``stamps``: the clock of its
+    stamps (pbvic/runtime/timebase.py): "robot" for a node on the robot PC (the simulated cell's), "local"
+    for one on the estimation host."""
 
-    _not_kwargs = ("kind", "payload")
+    _not_kwargs = ("kind", "payload", "stamps")
     kind: Literal["zenoh"]
     payload: Literal["image", "features"] = "image"
+    stamps: Literal["robot", "local"] = "robot"
     lost_after_s: PositiveFloat = 1.0
 
 
