@@ -80,7 +80,7 @@ class ControlProcess:
         self.arm = build_device("arm", dep.devices.arm)
         self.ft = None
         self.control = None
-        self.link = ControlLink(bus)
+        self.link = ControlLink(bus, clock=self.arm.clock)  # estimates stamped ahead of the arm's clock: refused
         self.final: dict = {}
         self.rows: list = []
         # the raw inputs of every tick, the command and the estimates taken: what `pbvic replay` runs again
@@ -455,6 +455,8 @@ class ControlProcess:
             "estimates_taken": self.link.estimates,
             "exposure_to_command_ms": _percentiles_ms(self.exposure_to_command_ns),
             "estimate_decode_rejected": self.link.stats.total_rejected,
+            "estimates_future_rejected": self.link.future_rejected,
+            "estimate_max_future_lead_ms": self.link.max_future_lead_ns * 1e-6,
             "rows_dropped": self.link.rows_dropped,
             "commands_rejected": int(self.control.commands_rejected),
             "status_encode_failed": state["status_failed"],

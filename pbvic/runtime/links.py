@@ -4,7 +4,11 @@
 * :class:`ControlLink` (control side): a rows sink for :class:`~pbvic.runtime.tasks.ControlTask` (one row per
   tick into a preallocated :class:`~pbvic.runtime.messages.RowBatch`), sent as ``control/rows`` every
   ``batch_rows`` rows or when flushed; :meth:`ControlLink.take_estimate` returns the newest
-  ``estimator/pose`` not taken yet, decoded, or ``None``.
+  ``estimator/pose`` not taken yet, decoded, or ``None``. Given the clock the control side judges ages by
+  (``clock``: the arm's, the robot PC's), an estimate stamped more than ``future_tolerance_ns`` ahead of it
+  is rejected and counted (``future_rejected``), never taken: its age would read negative — fresh for ever —
+  to the controller's and the safety supervisor's staleness checks (an estimator on another host without
+  its time base, :mod:`pbvic.runtime.timebase`).
 * :class:`EstimationLink` (estimation side): :meth:`EstimationLink.pull_rows` appends what arrived to the
   estimator's own :class:`~pbvic.runtime.history.ControlHistory`; :meth:`EstimationLink.publish` sends an
   estimate (express, real-time priority).
@@ -21,17 +25,27 @@ from pbvic.runtime.history import ControlHistory
 from pbvic.runtime.messages import ControlRows, DecodeStats, Estimate, RowBatch
 from pbvic.types import EstimatorVerdict
 
-__all__ = ["ROWS_KEY", "ESTIMATE_KEY", "ControlLink", "EstimationLink"]
+__all__ = ["ROWS_KEY", "ESTIMATE_KEY", "FUTURE_TOLERANCE_NS", "ControlLink", "EstimationLink"]
 
 ROWS_KEY = "control/rows"
 ESTIMATE_KEY = "estimator/pose"
+#: how far ahead of the control clock an estimate's stamp may be [ns]: an exposure is always in the past, so
+#: this only covers the time base's uncertainty (≤ 2.5 ms, RTT/2 of its best round trip) and its drift
+FUTURE_TOLERANCE_NS = 5_000_000
 
 
 class ControlLink:
-    def __init__(self, bus: Bus, batch_rows: int = 10):
+    def __init__(self, bus: Bus, batch_rows: int = 10, clock=None, future_tolerance_ns: int = FUTURE_TOLERANCE_NS):
         if not 1 <= batch_rows <= 256:
             raise ValueError(f"batch_rows: expected 1..256, got {batch_rows}")
+        if future_tolerance_ns < 0:
+            raise ValueError(f"future_tolerance_ns: expected >= 0, got {future_tolerance_ns}")
         self.batch_rows = batch_rows
+        self._now_ns = clock.now_ns if clock is not None else None
+        self.future_tolerance_ns = int(future_tolerance_ns)
+        #: estimates rejected for a stamp ahead of the clock, and the largest lead seen [ns]
+        self.future_rejected = 0
+        self.max_future_lead_ns = 0
         self._batch = RowBatch(256)
         self._rows = bus.publisher(ROWS_KEY)
         self._estimate = bus.latest(ESTIMATE_KEY)
@@ -67,6 +81,12 @@ class ControlLink:
         d = Estimate.decode(payload, self.stats)
         if not d.ok:
             return None
+        if self._now_ns is not None:
+            lead = d.value.t_ns - self._now_ns()
+            if lead > self.future_tolerance_ns:
+                self.future_rejected += 1
+                self.max_future_lead_ns = max(self.max_future_lead_ns, lead)
+                return None
         self.estimates += 1
         self.verdict = EstimatorVerdict(d.value.verdict)
         return d.value.to_object_estimate()
