@@ -1,7 +1,8 @@
 """The estimation process: frame grabber (or a smart camera's landmark points), landmarks, EKF on the control
 rows of each frame's exposure interval; the estimate, stamped with the exposure time, goes out on
 ``estimator/pose`` (express, real-time priority). It may run on another host: its Zenoh endpoints come from
-the command line / config (``--connect``).
+the command line / config (``--connect``), and its frames and estimates are then put in the robot PC's clock
+by the offset it measures (:mod:`pbvic.runtime.timebase`; no estimate before the offset is known).
 
 Each frame waits (at most ``rows_wait_s``) until the control stream's rows up to its exposure have arrived,
 so the contact rows of a frame are the same as in the lockstep simulation; the first frame (PnP) needs none.
@@ -34,6 +35,7 @@ from pbvic.runtime.process_io import (CommandReader, camera_of, emit, object_pos
                                       scenario_of, shape_of, stack_of, stop_on_signals, timing_message, tool_of)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
+from pbvic.runtime.timebase import FrameTimes, frame_times_for
 from pbvic.types import CameraFrame, Status
 
 __all__ = ["EstimationProcess", "BusFeatureCamera", "main"]
@@ -70,8 +72,10 @@ class BusFeatureCamera:
 
 
 class EstimationProcess:
-    def __init__(self, dep: Deployment, bus: Bus):
+    def __init__(self, dep: Deployment, bus: Bus, times: FrameTimes | None = None):
         self.dep, self.bus = dep, bus
+        #: the frames' stamps in robot time (one clock on the robot PC; measured on another host)
+        self.times = times if times is not None else frame_times_for(dep, standalone=False)
         self.scn = scenario_of(dep)
         stack = stack_of(dep, self.scn)
         self.period_s = (dep.camera.period_ms if dep.camera is not None else self.scn.camera.period_ms) * 1e-3
@@ -81,9 +85,9 @@ class EstimationProcess:
             self.camera = BusFeatureCamera(bus)
         elif cam_cfg.kind == "zenoh":
             self.camera = build_device("camera", cam_cfg, robot=dep.robot, session=bus.session,
-                                       rate_hz=1.0 / self.period_s)
+                                       rate_hz=1.0 / self.period_s, clock=self.times.camera_clock)
         else:
-            self.camera = build_device("camera", cam_cfg)
+            self.camera = build_device("camera", cam_cfg, clock=self.times.camera_clock)
         self.history = history_for(self.period_s)
         shape = shape_of(dep, self.scn)
         dist = float(np.linalg.norm(object_position_of(dep, self.scn) - camera_model.p_base_cam))
@@ -94,6 +98,7 @@ class EstimationProcess:
         self.final: dict = {}
 
     def activate(self) -> None:
+        self.times.start(self.bus)
         if hasattr(self.camera, "configure"):
             self.camera.configure()
             self.camera.activate()
@@ -116,8 +121,11 @@ class EstimationProcess:
             if fr.status is not Status.OK or fr.seq == seq or fr.seq < 0:
                 continue
             seq = fr.seq
+            fr = self.times.to_robot(fr)
+            if fr is None:  # the offset to the robot PC's clock is not known yet: no estimate
+                continue
             frames += 1
-            t_start = time.monotonic_ns()
+            t_start = self.times.robot_now_ns()
             link.pull_rows()
             if task.ekf.initialized:  # the rows up to the exposure, so a frame's contact rows are complete
                 deadline = time.monotonic() + rows_wait_s
@@ -139,7 +147,8 @@ class EstimationProcess:
             if every.due(t1):
                 timing_seq += 1
                 try:
-                    timing_pub.put(timing_message("estimation", stats.take_window(), timing_seq).encode())
+                    timing_pub.put(timing_message("estimation", stats.take_window(), timing_seq,
+                                                  self.times.robot_now_ns()).encode())
                 except ValueError:
                     pass
         self.final = {
@@ -148,10 +157,12 @@ class EstimationProcess:
             "frames": frames, "estimates": estimates, "init_failures": int(task.init_failures),
             "frames_skipped": int(task.frames_skipped), "rows_waited_out": waited_out,
             "rows_batches_dropped": link.rows_dropped, "rows_decode_rejected": link.stats.total_rejected,
+            "time_base": self.times.report(),
         }
         return self.final
 
     def close(self) -> None:
+        self.times.stop()
         try:
             self.camera.close()
         except Exception as exc:  # noqa: BLE001
@@ -171,7 +182,7 @@ def main(argv=None) -> int:
     proc = None
     try:
         dep, bus, alive = open_child_bus(a.config, a.connect, "estimation")
-        proc = EstimationProcess(dep, bus)
+        proc = EstimationProcess(dep, bus, frame_times_for(dep, standalone=a.standalone))
         proc.activate()
         emit("ready")
         final = proc.run(stop)

@@ -268,11 +268,13 @@ class Supervisor:
     def open(self) -> None:
         """The Zenoh session, the control status watch and the command queryable."""
         from pbvic.runtime.commands import CommandServer
+        from pbvic.runtime.timebase import serve_clock
 
         self._open_bus()
         self._status_q = self.bus.queue("control/status", 256)
         self._est_queue = self.bus.queue("estimator/pose", 4096)
         self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state)
+        self._clock = serve_clock(self.bus)  # the robot PC's clock, for an estimator on another host
 
     def _open_bus(self) -> None:
         from pbvic.runtime.bus import ZenohBus
