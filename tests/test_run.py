@@ -23,7 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.report import summarise  # noqa: E402
-from pbvic.runtime.bus import ZenohBus  # noqa: E402
+from pbvic.runtime.bus import BusError, ZenohBus  # noqa: E402
 from pbvic.runtime.lockstep import run_experiment  # noqa: E402
 from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample  # noqa: E402
 from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
@@ -286,3 +286,96 @@ def test_the_estimator_on_another_host_joins_by_its_endpoint(tmp_path):
     assert p.returncode == 0, stderr[-3000:]
     (e,) = _summary(out)["experiments"]
     assert e["stable"] and abs(e["steady_state"]["force_error_N"]) <= 1.0, e
+
+
+def _remote_deployment(tmp_path: Path) -> tuple[Path, str]:
+    """The run with its estimator on "another host" whose camera stamps that host's clock: the simulated
+    cell's smart camera declared ``stamps = "local"`` (with the clock-shift aid its frames are restamped as
+    a camera on the shifted host would stamp them; pbvic/runtime/timebase.py)."""
+    config, endpoint = _deployment(tmp_path)
+    text = config.read_text().replace('payload = "features"', 'payload = "features"\nstamps = "local"', 1)
+    config.write_text(text + '\n[processes]\nestimation = "remote"\n')
+    return config, endpoint
+
+
+def _run_with_remote_estimator(config: Path, endpoint: str, out: Path, duration: float, aids: dict,
+                               during=None) -> tuple[subprocess.Popen, dict, list]:
+    """``pbvic run`` with ``pbvic estimate`` started apart under the simulation ``aids`` (environment); returns
+    the run, the estimator's final report and what ``during(endpoint)`` returned (statuses; the run is then
+    stopped). ``duration`` bounds the run; a task's run ends with the task."""
+    p = _run(config, out, duration=duration)
+    est, seen = None, []
+    try:
+        deadline = time.monotonic() + 180.0
+        while time.monotonic() < deadline and p.poll() is None:  # the router comes up late on a loaded machine
+            try:
+                if _statuses(endpoint, lambda st: st.phase == "wait", 120.0):
+                    break
+            except BusError:
+                time.sleep(1.0)
+        est = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "estimate", "--config", str(config), "--connect",
+                                endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               env={**os.environ, "MUJOCO_GL": "egl", **aids})
+        if during is not None:  # once the estimator streams (its start takes long on a loaded machine)
+            for line in est.stdout:
+                if '"ready"' in line:
+                    break
+            seen = during(endpoint)
+            p.send_signal(signal.SIGTERM)
+        run_err = p.communicate(timeout=240)[1]
+        est.send_signal(signal.SIGTERM)
+        est_out, est_err = est.communicate(timeout=60)
+        out.mkdir(parents=True, exist_ok=True)  # for a failure's diagnosis
+        (out / "remote-estimation.log").write_text(est_err)
+        (out / "run-stderr.log").write_text(run_err)
+    finally:
+        for proc in (p, est):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    finals = [json.loads(line) for line in est_out.splitlines() if line.startswith("{") and '"final"' in line]
+    assert finals, est_err[-3000:]
+    return p, finals[-1], seen
+
+
+def test_the_estimator_on_another_host_5_s_ahead_works_in_robot_time(tmp_path):
+    """The remote estimator's clock reads 5 s ahead of the robot PC's (PBVIC_SIM_CLOCK_SHIFT_S): it measures
+    the offset over Zenoh, puts its camera's frames and its estimates in robot time, and the press completes;
+    the control side refused none of its estimates."""
+    config, endpoint = _remote_deployment(tmp_path)
+    out = tmp_path / "out"
+    p, fin, _ = _run_with_remote_estimator(config, endpoint, out, 120.0, {"PBVIC_SIM_CLOCK_SHIFT_S": "5"})
+    assert p.returncode == 0, (out / "run-stderr.log").read_text()[-3000:]
+    tb = fin["time_base"]
+    assert tb["measured"] and tb["known"] and tb["jumps"] == 0, tb
+    assert abs(tb["offset_s"] + 5.0) * 1e3 <= tb["uncertainty_ms"] + 0.5, tb  # robot = local - 5 s
+    assert fin["estimates"] > 100, fin
+    s = _summary(out)
+    (e,) = s["experiments"]
+    assert e["stable"] and abs(e["steady_state"]["force_error_N"]) <= 1.0, e
+    control = s["processes"]["control"]
+    assert control["estimates_future_rejected"] == 0 and control["estimates_taken"] > 100, control
+    print(f"\nremote estimator 5 s ahead: offset {tb['offset_s']:+.6f} s ± {tb['uncertainty_ms']:.3f} ms "
+          f"({tb['refreshes']} refreshes, drift {tb['drift_ppm']} ppm); force error "
+          f"{e['steady_state']['force_error_N']:+.2f} N; {fin['time_base']['frames_without_time_base']} frames "
+          f"before the offset was known")
+
+
+def test_the_estimator_on_another_host_without_its_time_base_is_refused_and_the_arm_held(tmp_path):
+    """The same estimator 5 s ahead with its time base off (PBVIC_SIM_NO_TIMEBASE): every estimate comes
+    stamped 5 s in the future; the control process refuses and counts each one, never takes one as fresh,
+    and the controller holds the arm where it is (the task never starts)."""
+    config, endpoint = _remote_deployment(tmp_path)
+    out = tmp_path / "out"
+    p, fin, seen = _run_with_remote_estimator(
+        config, endpoint, out, 200.0, {"PBVIC_SIM_CLOCK_SHIFT_S": "5", "PBVIC_SIM_NO_TIMEBASE": "1"},
+        during=lambda ep: _statuses(ep, lambda st: False, 12.0))
+    assert fin["time_base"]["measured"] is False and fin["estimates"] > 50, fin
+    control = _summary(out)["processes"]["control"]
+    assert control["estimates_taken"] == 0, control
+    assert control["estimates_future_rejected"] >= 100, control  # 26 Hz over the 12 s watched
+    assert 4900.0 <= control["estimate_max_future_lead_ms"] <= 5100.0, control
+    assert len(seen) > 200  # 50 Hz statuses over 12 s of the estimator running
+    assert all(st.phase == "wait" and not st.in_contact and st.age_estimate_ms == -1.0 for st in seen), \
+        {(st.phase, st.in_contact, st.age_estimate_ms) for st in seen}
+    print(f"\nremote estimator 5 s ahead without a time base: {control['estimates_future_rejected']} estimates "
+          f"refused (lead up to {control['estimate_max_future_lead_ms']:.0f} ms), none taken; the arm held")

@@ -127,7 +127,7 @@ def test_refresh_over_a_memory_bus_measures_a_shifted_server_clock():
     bus = MemoryBus("r1")
     shift = 7 * 10**9
     serve_clock(bus, lambda: time.monotonic_ns() + shift)
-    tb = TimeBase(burst=4)
+    tb = TimeBase(burst=4, spacing_s=0.0)
     assert tb.refresh(bus)
     assert abs(tb.offset_ns - shift) <= tb.uncertainty_ns
     assert tb.uncertainty_ns < 2 * MS
@@ -135,7 +135,7 @@ def test_refresh_over_a_memory_bus_measures_a_shifted_server_clock():
 
 def test_refresh_without_a_server_leaves_it_unknown_and_start_keeps_trying():
     bus = MemoryBus("r1")
-    tb = TimeBase(burst=2, timeout_s=0.05)
+    tb = TimeBase(burst=2, spacing_s=0.0, timeout_s=0.05)
     assert not tb.refresh(bus) and tb.failures == 1 and "no queryable" in tb.last_error
     tb.start(bus, period_s=0.05, retry_s=0.01)
     try:
@@ -153,7 +153,7 @@ def test_refresh_without_a_server_leaves_it_unknown_and_start_keeps_trying():
 def test_a_malformed_reply_is_not_a_sample():
     bus = MemoryBus("r1")
     bus.queryable(CLOCK_KEY, lambda k, p: b"not a clock")
-    tb = TimeBase(burst=3)
+    tb = TimeBase(burst=3, spacing_s=0.0)
     assert not tb.refresh(bus) and not tb.known and "clock reply" in tb.last_error
 
 

@@ -8,8 +8,9 @@ runs on the robot PC and answers that clock on the queryable ``pbvic/<robot>/clo
 
 **The estimation host** (``[processes] estimation = "remote"``, ``pbvic estimate``) has its own
 ``CLOCK_MONOTONIC``, unrelated to the robot PC's (each counts from its own boot). :class:`TimeBase` measures
-the offset by round trips over Zenoh, NTP-style: a burst of ``burst`` queries, each stamped locally at send
-and receipt; the one with the smallest round-trip time gives ``offset = t_server − (t_send + t_recv)/2``
+the offset by round trips over Zenoh, NTP-style: a burst of ``burst`` queries ``spacing_s`` apart (spread
+over 0.15 s, so that some fall where no other thread of the process holds the GIL — Python's switch interval
+is 5 ms, which would stretch a round trip), each stamped locally at send and receipt; the one with the smallest round-trip time gives ``offset = t_server − (t_send + t_recv)/2``
 with ``uncertainty = RTT/2`` (the true offset lies within it whatever the asymmetry of the two legs), so
 ``robot_ns = local_ns + offset``. It is measured at start and every ``period_s`` while running; a new offset
 that differs from the last by more than both uncertainties plus ``jump_tolerance_ns`` is a *jump* (counted,
@@ -157,13 +158,13 @@ class TimeBase:
     """The offset of the robot PC's clock to this host's (``robot_ns = local_ns + offset_ns``), measured over
     the bus (:meth:`refresh`, :meth:`start`) or known to be 0 (:meth:`same_clock`)."""
 
-    def __init__(self, local_ns: Callable[[], int] = time.monotonic_ns, *, burst: int = 8,
+    def __init__(self, local_ns: Callable[[], int] = time.monotonic_ns, *, burst: int = 16, spacing_s: float = 0.01,
                  timeout_s: float = 0.5, jump_tolerance_ns: int = 2_000_000, drift_tolerance_ppm: float = 200.0,
                  max_uncertainty_ns: int = 2_500_000):
         if burst < 1:
             raise ValueError(f"burst: expected at least 1 query, got {burst}")
         self._local_ns = local_ns
-        self.burst, self.timeout_s = int(burst), float(timeout_s)
+        self.burst, self.spacing_s, self.timeout_s = int(burst), float(spacing_s), float(timeout_s)
         self.jump_tolerance_ns, self.drift_tolerance_ppm = int(jump_tolerance_ns), float(drift_tolerance_ppm)
         self.max_uncertainty_ns = int(max_uncertainty_ns)
         self.measured = True
@@ -262,7 +263,9 @@ class TimeBase:
         from pbvic.runtime.bus import BusError
 
         samples = []
-        for _ in range(self.burst):
+        for i in range(self.burst):
+            if i and self.spacing_s > 0:
+                time.sleep(self.spacing_s)
             t0 = self._local_ns()
             try:
                 reply = bus.query(CLOCK_KEY, b"", timeout_s=self.timeout_s)
