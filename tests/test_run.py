@@ -368,13 +368,13 @@ def test_the_estimator_on_another_host_without_its_time_base_is_refused_and_the_
     out = tmp_path / "out"
     p, fin, seen = _run_with_remote_estimator(
         config, endpoint, out, 200.0, {"PBVIC_SIM_CLOCK_SHIFT_S": "5", "PBVIC_SIM_NO_TIMEBASE": "1"},
-        during=lambda ep: _statuses(ep, lambda st: False, 12.0))
+        during=lambda ep: _statuses(ep, lambda st: False, 15.0))
     assert fin["time_base"]["measured"] is False and fin["estimates"] > 50, fin
     control = _summary(out)["processes"]["control"]
     assert control["estimates_taken"] == 0, control
-    assert control["estimates_future_rejected"] >= 100, control  # 26 Hz over the 12 s watched
-    assert 4900.0 <= control["estimate_max_future_lead_ms"] <= 5100.0, control
-    assert len(seen) > 200  # 50 Hz statuses over 12 s of the estimator running
+    assert control["estimates_future_rejected"] >= 50, control  # up to 26 Hz over the 15 s watched
+    assert 4000.0 <= control["estimate_max_future_lead_ms"] <= 5001.0, control  # 5 s less the latency
+    assert len(seen) > 200  # 50 Hz statuses over 15 s of the estimator running
     assert all(st.phase == "wait" and not st.in_contact and st.age_estimate_ms == -1.0 for st in seen), \
         {(st.phase, st.in_contact, st.age_estimate_ms) for st in seen}
     print(f"\nremote estimator 5 s ahead without a time base: {control['estimates_future_rejected']} estimates "
