@@ -344,15 +344,16 @@ def test_the_estimator_on_another_host_5_s_ahead_works_in_robot_time(tmp_path):
     config, endpoint = _remote_deployment(tmp_path)
     out = tmp_path / "out"
     p, fin, _ = _run_with_remote_estimator(config, endpoint, out, 120.0, {"PBVIC_SIM_CLOCK_SHIFT_S": "5"})
-    assert p.returncode == 0, (out / "run-stderr.log").read_text()[-3000:]
+    s = _summary(out)
+    control = s["processes"]["control"]
+    why = {k: control.get(k) for k in ("end_reason", "phase", "holds", "estimates_taken", "estimates_future_rejected")}
+    assert p.returncode == 0, ((out / "run-stderr.log").read_text()[-2000:], why, s["timing"]["control"]["late_pct"])
     tb = fin["time_base"]
     assert tb["measured"] and tb["known"] and tb["jumps"] == 0, tb
     assert abs(tb["offset_s"] + 5.0) * 1e3 <= tb["uncertainty_ms"] + 0.5, tb  # robot = local - 5 s
     assert fin["estimates"] > 100, fin
-    s = _summary(out)
     (e,) = s["experiments"]
     assert e["stable"] and abs(e["steady_state"]["force_error_N"]) <= 1.0, e
-    control = s["processes"]["control"]
     assert control["estimates_future_rejected"] == 0 and control["estimates_taken"] > 100, control
     print(f"\nremote estimator 5 s ahead: offset {tb['offset_s']:+.6f} s ± {tb['uncertainty_ms']:.3f} ms "
           f"({tb['refreshes']} refreshes, drift {tb['drift_ppm']} ppm); force error "

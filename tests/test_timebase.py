@@ -220,6 +220,19 @@ def test_which_clock_a_camera_stamps_in():
     assert shifted.timebase.local_now_ns() - time.monotonic_ns() == pytest.approx(5e9, abs=0.5e9)
 
 
+def test_an_opencv_camera_stamps_local_time_only(tmp_path):
+    from pbvic.config import ConfigError
+    from pbvic.config.deployment import load_deployment
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    text = (root / "deploy/config/robot-c4g.toml").read_text()
+    assert 'source = "/dev/video0"' in text
+    text = text.replace('"../zenoh/', f'"{root}/deploy/zenoh/')  # the shipped access files
+    (tmp_path / "r.toml").write_text(text.replace('source = "/dev/video0"', 'source = "/dev/video0"\nstamps = "robot"'))
+    with pytest.raises(ConfigError, match="devices.camera.stamps"):
+        load_deployment(tmp_path / "r.toml")
+
+
 def test_a_bad_simulation_aid_is_a_config_error():
     from pbvic.config import ConfigError
 

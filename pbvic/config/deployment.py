@@ -192,11 +192,11 @@ class SimFTConfig(_Device):
 class OpenCVCameraConfig(_Device):
     """A frame grabber through OpenCV (drivers/opencv_grabber.py): a device index, a V4L2 path, a video
     file or a GStreamer pipeline. ``stamps``: the clock of its frames' stamps (pbvic/runtime/timebase.py):
-    grabbed by the estimation process, they are in its host's clock ("local")."""
+    grabbed by the estimation process, they are in its host's clock, always ("local")."""
 
     _not_kwargs = ("kind", "stamps")
     kind: Literal["opencv"]
-    stamps: Literal["robot", "local"] = "local"
+    stamps: Literal["local"] = "local"
     source: int | str
     grayscale: bool = True
     playback: Literal["realtime", "asap"] = "realtime"

@@ -28,8 +28,8 @@ measured offset is good to RTT/2 (≤ 0.5 ms on a LAN, well inside the 38 ms cam
 
 **Which clock a camera stamps in** is the camera section's ``stamps`` key: ``"robot"`` (the default for
 kind ``zenoh``: a camera node on the robot PC — the simulated cell's, ``python -m drivers.zenoh_frames
-publish`` there — stamps the robot PC's clock) or ``"local"`` (the default for kind ``opencv``: a camera the
-estimation process grabs itself stamps its host's clock). :class:`FrameTimes` puts each frame in robot time
+publish`` there — stamps the robot PC's clock) or ``"local"`` (for kind ``opencv``, always: a camera the
+estimation process grabs itself stamps its host's clock; a Zenoh node on the estimation host too). :class:`FrameTimes` puts each frame in robot time
 before the rows are windowed, so the estimates go out in robot time. An estimation process on the robot PC
 (a child of ``pbvic run``) uses :meth:`TimeBase.same_clock`: one clock, offset 0 exactly.
 
