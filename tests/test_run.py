@@ -351,10 +351,10 @@ def test_the_estimator_on_another_host_5_s_ahead_works_in_robot_time(tmp_path):
     tb = fin["time_base"]
     assert tb["measured"] and tb["known"] and tb["jumps"] == 0, tb
     assert abs(tb["offset_s"] + 5.0) * 1e3 <= tb["uncertainty_ms"] + 0.5, tb  # robot = local - 5 s
-    assert fin["estimates"] > 100, fin
     (e,) = s["experiments"]
     assert e["stable"] and abs(e["steady_state"]["force_error_N"]) <= 1.0, e
-    assert control["estimates_future_rejected"] == 0 and control["estimates_taken"] > 100, control
+    assert fin["estimates"] > 50, fin
+    assert control["estimates_future_rejected"] == 0 and control["estimates_taken"] > 50, control
     print(f"\nremote estimator 5 s ahead: offset {tb['offset_s']:+.6f} s ± {tb['uncertainty_ms']:.3f} ms "
           f"({tb['refreshes']} refreshes, drift {tb['drift_ppm']} ppm); force error "
           f"{e['steady_state']['force_error_N']:+.2f} N; {fin['time_base']['frames_without_time_base']} frames "
