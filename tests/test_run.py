@@ -356,7 +356,7 @@ def test_the_estimator_on_another_host_5_s_ahead_works_in_robot_time(tmp_path):
     assert fin["estimates"] > 50, fin
     assert control["estimates_future_rejected"] == 0 and control["estimates_taken"] > 50, control
     print(f"\nremote estimator 5 s ahead: offset {tb['offset_s']:+.6f} s ± {tb['uncertainty_ms']:.3f} ms "
-          f"({tb['refreshes']} refreshes, drift {tb['drift_ppm']} ppm); force error "
+          f"({tb['refreshes']} refreshes, {tb['too_uncertain']} bursts too uncertain); force error "
           f"{e['steady_state']['force_error_N']:+.2f} N; {fin['time_base']['frames_without_time_base']} frames "
           f"before the offset was known")
 
