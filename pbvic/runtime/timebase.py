@@ -10,9 +10,9 @@ runs on the robot PC and answers that clock on the queryable ``pbvic/<robot>/clo
 ``CLOCK_MONOTONIC``, unrelated to the robot PC's (each counts from its own boot). :class:`TimeBase` measures
 the offset by round trips over Zenoh, NTP-style: a burst of ``burst`` queries ``spacing_s`` apart (spread
 over 0.15 s, so that some fall where no other thread of the process holds the GIL — Python's switch interval
-is 5 ms, which would stretch a round trip), each stamped locally at send and receipt; the one with the smallest round-trip time gives ``offset = t_server − (t_send + t_recv)/2``
-with ``uncertainty = RTT/2`` (the true offset lies within it whatever the asymmetry of the two legs), so
-``robot_ns = local_ns + offset``. It is measured at start and every ``period_s`` while running; a new offset
+is 5 ms, which would stretch a round trip), each stamped locally at send and receipt; the one with the
+smallest round-trip time gives ``offset = t_server − (t_send + t_recv)/2`` with ``uncertainty = RTT/2`` (the
+true offset lies within it whatever the asymmetry of the two legs), so ``robot_ns = local_ns + offset``. It is measured at start and every ``period_s`` while running; a new offset
 that differs from the last by more than both uncertainties plus ``jump_tolerance_ns`` is a *jump* (counted,
 logged: a host suspended, the robot PC rebooted), a slower change beyond ``drift_tolerance_ppm`` a *drift*
 (counted, logged); both are adopted — the newest measurement is the best knowledge. A burst whose best
@@ -24,14 +24,15 @@ clocks are monotonic and only their offset (and its slow drift, tens of ppm for 
 a fraction of a millisecond between refreshes) matters. The alternative for sub-100 µs agreement is a
 clock both sides discipline — ``CLOCK_REALTIME``/``CLOCK_TAI`` with PTP (``ptp4l`` + ``phc2sys``) or
 chrony — which pbvic does *not* use: its stamps stay monotonic (never stepped by a time daemon), and the
-measured offset is good to RTT/2 (≤ 0.5 ms on a LAN, well inside the 38 ms camera period).
+measured offset is good to RTT/2 (measured over loopback Zenoh: ±0.25 ms on a quiet machine, ±0.4–2.3 ms
+during a run on a loaded one; a LAN adds its own round trip), well inside the 38 ms camera period.
 
 **Which clock a camera stamps in** is the camera section's ``stamps`` key: ``"robot"`` (the default for
 kind ``zenoh``: a camera node on the robot PC — the simulated cell's, ``python -m drivers.zenoh_frames
 publish`` there — stamps the robot PC's clock) or ``"local"`` (for kind ``opencv``, always: a camera the
-estimation process grabs itself stamps its host's clock; a Zenoh node on the estimation host too). :class:`FrameTimes` puts each frame in robot time
-before the rows are windowed, so the estimates go out in robot time. An estimation process on the robot PC
-(a child of ``pbvic run``) uses :meth:`TimeBase.same_clock`: one clock, offset 0 exactly.
+estimation process grabs itself stamps its host's clock; so does a Zenoh node on the estimation host).
+:class:`FrameTimes` puts each frame in robot time before the rows are windowed, so the estimates go out in
+robot time. An estimation process on the robot PC (a child of ``pbvic run``) uses :meth:`TimeBase.same_clock`: one clock, offset 0 exactly.
 
 Simulation aids (for tests; only in a standalone estimation process — ``pbvic estimate``):
 
