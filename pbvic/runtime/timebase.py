@@ -12,7 +12,8 @@ the offset by round trips over Zenoh, NTP-style: a burst of ``burst`` queries ``
 over 0.15 s, so that some fall where no other thread of the process holds the GIL — Python's switch interval
 is 5 ms, which would stretch a round trip), each stamped locally at send and receipt; the one with the
 smallest round-trip time gives ``offset = t_server − (t_send + t_recv)/2`` with ``uncertainty = RTT/2`` (the
-true offset lies within it whatever the asymmetry of the two legs), so ``robot_ns = local_ns + offset``. It is measured at start and every ``period_s`` while running; a new offset
+true offset lies within it whatever the asymmetry of the two legs), so ``robot_ns = local_ns + offset``.
+It is measured at start and every ``period_s`` while running; a new offset
 that differs from the last by more than both uncertainties plus ``jump_tolerance_ns`` is a *jump* (counted,
 logged: a host suspended, the robot PC rebooted), a slower change beyond ``drift_tolerance_ppm`` a *drift*
 (counted, logged); both are adopted — the newest measurement is the best knowledge. A burst whose best
@@ -32,7 +33,8 @@ kind ``zenoh``: a camera node on the robot PC — the simulated cell's, ``python
 publish`` there — stamps the robot PC's clock) or ``"local"`` (for kind ``opencv``, always: a camera the
 estimation process grabs itself stamps its host's clock; so does a Zenoh node on the estimation host).
 :class:`FrameTimes` puts each frame in robot time before the rows are windowed, so the estimates go out in
-robot time. An estimation process on the robot PC (a child of ``pbvic run``) uses :meth:`TimeBase.same_clock`: one clock, offset 0 exactly.
+robot time. An estimation process on the robot PC (a child of ``pbvic run``) uses
+:meth:`TimeBase.same_clock`: one clock, offset 0 exactly.
 
 Simulation aids (for tests; only in a standalone estimation process — ``pbvic estimate``):
 
