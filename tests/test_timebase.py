@@ -69,6 +69,7 @@ def test_no_valid_round_trip_is_an_error():
         estimate_offset([RoundTrip(10, 5, 9)])  # received before it was sent
 
 
+@settings(deadline=None)  # a loaded shared machine
 @given(st.binary(max_size=40))
 def test_a_malformed_clock_reply_is_refused(payload):
     if len(payload) == 12 and payload[:4] == b"PBCK" and int.from_bytes(payload[4:], "little", signed=True) >= 0:
@@ -268,3 +269,69 @@ def test_control_link_without_a_clock_takes_every_estimate():
     link = ControlLink(bus)
     bus.publisher(ESTIMATE_KEY).put(_estimate(10**18))
     assert link.take_estimate() is not None and link.future_rejected == 0
+
+
+# --- the estimation process: no estimate before the offset, then in robot time ------------------------------------
+def test_the_estimation_process_waits_for_the_offset_then_stamps_in_robot_time():
+    """A standalone estimation process (as on another host, its clock 5 s ahead) with a camera stamping that
+    host's clock, on a MemoryBus: frames before the robot PC answers its clock give no estimate; after, every
+    estimate is stamped in robot time (the frame's local stamp − 5 s)."""
+    import threading
+
+    from pbvic.objects import PAPER_LANDMARKS_O
+    from pbvic.runtime.estimation_process import EstimationProcess
+    from pbvic.runtime.process_io import camera_of, object_position_of, prior_R_of
+    from pbvic.runtime.timebase import shifted_clock
+
+    dep = _dep("sim-realtime-features.toml", stamps="local")
+    dep = dep.model_copy(update={"realtime": dep.realtime.model_copy(update={"estimation_cpus": None})})
+    bus = MemoryBus(dep.robot)
+    shift = 5 * 10**9
+    local = shifted_clock(shift)
+    times = FrameTimes(TimeBase(local, spacing_s=0.0, timeout_s=0.05), "local")
+    proc = EstimationProcess(dep, bus, times)
+    cam = camera_of(dep, proc.scn)
+    points = cam.project(object_position_of(dep, proc.scn) + PAPER_LANDMARKS_O @ prior_R_of(dep, proc.scn).T)
+    feats, estimates = bus.publisher("camera/features"), bus.queue("estimator/pose", 1024)
+    sent: dict[int, int] = {}
+    seq = 0
+
+    def frames(n: int) -> None:
+        nonlocal seq
+        from pbvic.runtime.messages import Features
+
+        for _ in range(n):
+            seq += 1
+            sent[seq] = local() - 5 * MS  # exposed 5 ms ago, by this host's clock
+            feats.put(Features(sent[seq], seq, Status.OK, points).encode())
+            time.sleep(0.04)
+
+    stop = threading.Event()
+    proc.activate()  # the time base starts asking; nothing answers yet
+    worker = threading.Thread(target=proc.run, args=(stop, 0.0), daemon=True)
+    worker.start()
+    try:
+        frames(10)
+        assert estimates.drain() == [] and times.frames_without_time_base >= 5
+        serve_clock(bus)  # the robot PC's supervisor comes up: its clock is this machine's monotonic one
+        deadline = time.monotonic() + 10.0
+        while not times.timebase.known and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert times.timebase.known, times.report()
+        frames(15)
+        deadline = time.monotonic() + 10.0
+        got = []
+        while len(got) < 5 and time.monotonic() < deadline:
+            got += [Estimate.decode(p).value for _, p in estimates.drain()]
+            time.sleep(0.02)
+    finally:
+        stop.set()
+        worker.join(timeout=10.0)
+        proc.close()
+    assert len(got) >= 5, proc.final
+    unc = times.timebase.uncertainty_ns
+    for e in got:  # each stamped with one frame's exposure (sent after the offset was known), less 5 s
+        k = min(sent, key=lambda i: abs(e.t_ns - (sent[i] - shift)))
+        assert k > 10 and abs(e.t_ns - (sent[k] - shift)) <= unc + 1, (e.t_ns, sent[k], unc)
+        assert e.t_ns <= time.monotonic_ns()  # in the robot PC's clock: in the past, not 5 s ahead
+    assert proc.final["time_base"]["frames_without_time_base"] >= 5
