@@ -336,7 +336,9 @@ class ProcessesConfig(_Strict):
     """Where the processes run. ``estimation = "remote"``: ``pbvic run`` does not start the estimation process;
     it runs on another host (``pbvic estimate --config FILE --connect tcp/<this host>:7447``), joining the
     deployment's Zenoh router by its explicit endpoint (``[zenoh] listen`` must then be reachable from there,
-    and in a secured deployment the ACL must give its identity what the stack's own processes may do)."""
+    and in a secured deployment the ACL must give its identity what the stack's own processes may do). Its
+    clock's offset to the robot PC's is measured over Zenoh; its estimates go out in robot time
+    (pbvic/runtime/timebase.py)."""
 
     estimation: Literal["local", "remote"] = "local"
 
