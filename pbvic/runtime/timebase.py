@@ -236,6 +236,9 @@ class TimeBase:
         if unc > self.max_uncertainty_ns:
             self.too_uncertain += 1
             self.last_error = f"best round trip {2 * unc * 1e-6:.2f} ms: offset too uncertain"
+            if self._state is None and self.too_uncertain in (1, 10, 100):  # why no estimate goes out yet
+                log.warning("no offset to the robot PC's clock yet: %s (limit ±%.2f ms)", self.last_error,
+                            self.max_uncertainty_ns * 1e-6)
             return False
         now = self._local_ns()
         old = self._state
