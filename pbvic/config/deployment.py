@@ -215,9 +215,13 @@ class SimFTConfig(_Device):
 class OpenCVCameraConfig(_Device):
     """A frame grabber through OpenCV (drivers/opencv_grabber.py): a device index, a V4L2 path, a video
     file, a GStreamer pipeline or a network stream (an IP camera's ``http://…`` MJPEG, ``rtsp://…``);
-    ``latency_s``: a network stream's frames are stamped at arrival minus this (the camera's own delay)."""
+    ``latency_s``: a network stream's frames are stamped at arrival minus this (the camera's own delay).
+    ``stamps``: the clock of its frames' stamps (pbvic/runtime/timebase.py): grabbed by the estimation
+    process, they are in its host's clock, always ("local")."""
 
+    _not_kwargs = ("kind", "stamps")
     kind: Literal["opencv"]
+    stamps: Literal["local"] = "local"
     source: int | str
     grayscale: bool = True
     playback: Literal["realtime", "fast"] = "realtime"
@@ -231,11 +235,14 @@ class OpenCVCameraConfig(_Device):
 
 class ZenohCameraConfig(_Device):
     """A camera node publishing on ``pbvic/<robot>/camera/…`` (drivers/zenoh_frames.py): ``payload`` says
-    whether it sends images or the landmark points it found (a smart camera)."""
+    whether it sends images or the landmark points it found (a smart camera). ``stamps``: the clock of its
+    stamps (pbvic/runtime/timebase.py): "robot" for a node on the robot PC (the simulated cell's), "local"
+    for one on the estimation host."""
 
-    _not_kwargs = ("kind", "payload")
+    _not_kwargs = ("kind", "payload", "stamps")
     kind: Literal["zenoh"]
     payload: Literal["image", "features"] = "image"
+    stamps: Literal["robot", "local"] = "robot"
     lost_after_s: PositiveFloat = 1.0
 
     def driver_key(self) -> str:
@@ -372,7 +379,9 @@ class ProcessesConfig(_Strict):
     """Where the processes run. ``estimation = "remote"``: ``pbvic run`` does not start the estimation process;
     it runs on another host (``pbvic estimate --config FILE --connect tcp/<this host>:7447``), joining the
     deployment's Zenoh router by its explicit endpoint (``[zenoh] listen`` must then be reachable from there,
-    and in a secured deployment the ACL must give its identity what the stack's own processes may do)."""
+    and in a secured deployment the ACL must give its identity what the stack's own processes may do). Its
+    clock's offset to the robot PC's is measured over Zenoh; its estimates go out in robot time
+    (pbvic/runtime/timebase.py)."""
 
     estimation: Literal["local", "remote"] = "local"
 

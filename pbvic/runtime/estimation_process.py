@@ -1,7 +1,8 @@
 """The estimation process: frame grabber (or a smart camera's landmark points), landmarks, EKF on the control
 rows of each frame's exposure interval; the estimate, stamped with the exposure time, goes out on
 ``estimator/pose`` (express, real-time priority). It may run on another host: its Zenoh endpoints come from
-the command line / config (``--connect``).
+the command line / config (``--connect``), and its frames and estimates are then put in the robot PC's clock
+by the offset it measures (:mod:`pbvic.runtime.timebase`; no estimate before the offset is known).
 
 Each frame waits (at most ``rows_wait_s``) until the control stream's rows up to its exposure have arrived,
 so the contact rows of a frame are the same as in the lockstep simulation; the first frame (PnP) needs none.
@@ -33,6 +34,7 @@ from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scena
                                       timing_message)
 from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
 from pbvic.runtime.scheduler import Every, LoopStats
+from pbvic.runtime.timebase import FrameTimes, frame_times_for
 from pbvic.types import Status
 
 __all__ = ["EstimationProcess", "main"]
@@ -42,10 +44,13 @@ log = logging.getLogger("pbvic.estimation")
 
 class EstimationProcess:
     """``overrides``: per device role, keys that replace the config's (``{"camera": {"source": URL}}``: the
-    simulated cell's IP camera), as the control process takes them."""
+    simulated cell's IP camera), as the control process takes them. ``times``: the frames' stamps in robot
+    time (default: this process runs on the robot PC)."""
 
-    def __init__(self, dep: Deployment, bus: Bus, overrides: dict | None = None):
+    def __init__(self, dep: Deployment, bus: Bus, overrides: dict | None = None, times: FrameTimes | None = None):
         self.dep, self.bus = dep, bus
+        #: the frames' stamps in robot time (one clock on the robot PC; measured on another host)
+        self.times = times if times is not None else frame_times_for(dep, standalone=False)
         self.scn = scenario_of(dep)
         stack = stack_of(dep, self.scn)
         self.cell = Cell.of_deployment(dep, self.scn)
@@ -55,9 +60,10 @@ class EstimationProcess:
             # a frame that came late is still stamped with its exposure (the EKF places it in its history):
             # STALE only when the stream is gone, else a loaded link (> 2.5 periods) loses every frame
             self.camera = build_device("camera", cam_cfg, robot=dep.robot, session=bus.session,
-                                       rate_hz=1.0 / self.period_s, stale_after_s=cam_cfg.lost_after_s)
+                                       rate_hz=1.0 / self.period_s, stale_after_s=cam_cfg.lost_after_s,
+                                       clock=self.times.camera_clock)
         else:
-            self.camera = build_device("camera", cam_cfg)
+            self.camera = build_device("camera", cam_cfg, clock=self.times.camera_clock)
         self.session = build_estimation_session(self.cell, stack, bus)
         self.task, self.link = self.session.task, self.session.link
         self.history = self.task.history
@@ -65,6 +71,7 @@ class EstimationProcess:
         self.final: dict = {}
 
     def activate(self) -> None:
+        self.times.start(self.bus)
         if hasattr(self.camera, "configure"):
             self.camera.configure()
             self.camera.activate()
@@ -87,8 +94,11 @@ class EstimationProcess:
             if fr.status is not Status.OK or fr.seq == seq or fr.seq < 0:
                 continue
             seq = fr.seq
+            fr = self.times.to_robot(fr)
+            if fr is None:  # the offset to the robot PC's clock is not known yet: no estimate
+                continue
             frames += 1
-            t_start = time.monotonic_ns()
+            t_start = self.times.robot_now_ns()
             link.pull_rows()
             if task.ekf.initialized:  # the rows up to the exposure, so a frame's contact rows are complete
                 deadline = time.monotonic() + rows_wait_s
@@ -109,7 +119,8 @@ class EstimationProcess:
             if every.due(t1):
                 timing_seq += 1
                 try:
-                    timing_pub.put(timing_message("estimation", stats.take_window(), timing_seq).encode())
+                    timing_pub.put(timing_message("estimation", stats.take_window(), timing_seq,
+                                                  self.times.robot_now_ns()).encode())
                 except ValueError:
                     pass
         self.final = {
@@ -118,10 +129,12 @@ class EstimationProcess:
             "frames": frames, "estimates": estimates, "init_failures": int(task.init_failures),
             "frames_skipped": int(task.frames_skipped), "rows_waited_out": waited_out,
             "rows_batches_dropped": link.rows_dropped, "rows_decode_rejected": link.stats.total_rejected,
+            "time_base": self.times.report(),
         }
         return self.final
 
     def close(self) -> None:
+        self.times.stop()
         try:
             self.camera.close()
         except Exception as exc:  # noqa: BLE001
@@ -145,7 +158,7 @@ def main(argv=None) -> int:
     proc = None
     try:
         dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate)
-        proc = EstimationProcess(dep, bus, a.overrides)
+        proc = EstimationProcess(dep, bus, a.overrides, frame_times_for(dep, standalone=a.standalone))
         proc.activate()
         emit("ready")
         final = proc.run(stop)
