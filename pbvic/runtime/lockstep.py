@@ -93,7 +93,7 @@ def build_experiment(scn: Scenario, render: bool, robot: str = "sim", arm_period
         dev.configure()
         dev.activate()
     bus = MemoryBus(robot)
-    control = build_control_session(cell, scn, ControlLink(bus), clock.now_ns, arm_period_s)
+    control = build_control_session(cell, scn, ControlLink(bus, clock=clock), clock.now_ns, arm_period_s)
     return Experiment(world, (arm, ft, cam), cell, control, build_estimation_session(cell, scn, bus), bus)
 
 
