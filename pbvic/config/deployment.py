@@ -23,6 +23,7 @@ error that names it, so a section is documented by its driver's docstring.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -228,6 +229,10 @@ class DevicesConfig(_Strict):
     camera: _device(OpenCVCameraConfig, ZenohCameraConfig, SimCameraConfig)
 
 
+#: the Zenoh protocols whose address is <host>:<port>
+_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
 class ZenohConfig(_Strict):
     """The deployment's Zenoh session: explicit endpoints only (no multicast scouting); endpoints that leave
     the host must be allowed explicitly.
@@ -253,6 +258,12 @@ class ZenohConfig(_Strict):
         for e in v:
             if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", e):
                 raise ValueError(f"bad endpoint {e!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+            proto, _, address = e.partition("/")
+            if proto in _PORT_PROTOCOLS:  # host:port — zenoh would only say so when the session opens
+                port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")[2]  # before metadata/config
+                if not port.isdigit() or int(port) > 65535:
+                    raise ValueError(f"bad endpoint {e!r}: expected <host>:<port> with a port 0..65535 "
+                                     f"(0: a free one), got {port!r}")
         return v
 
     @field_validator("user")
@@ -398,6 +409,7 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
     problems += _access_problems(zu)
     if zu:
         updates["zenoh"] = z.model_copy(update=zu)
+    problems += _cell_problems(dep)
     ft = dep.devices.ft
     problems += stack_problems(dep, _k_e(dep), ft.range_force_N, "devices.ft.range_force_N",
                                "estimator.environment_stiffness_N_per_m", ft.range_torque_Nm,
@@ -405,6 +417,47 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
     return dep.model_copy(update=updates)
+
+
+G = 9.81  # [m/s²], for the tool's weight on the sensor
+
+
+def _cell_problems(dep: Deployment) -> list[str]:
+    """What a cell cannot do though each key is valid alone: CPUs this machine does not have, a principal
+    point outside the image, a tool the F/T sensor cannot weigh, inverted RSI correction limits."""
+    out = []
+    n_cpus = os.cpu_count() or 1
+    rt = dep.realtime
+    cpus = [("control_cpus", rt.control_cpus)]
+    if dep.processes.estimation == "local":  # a remote estimator's CPUs are another host's
+        cpus.append(("estimation_cpus", rt.estimation_cpus))
+    for key, ids in cpus:
+        missing = sorted({c for c in ids or () if c >= n_cpus})
+        if missing:
+            out.append(f"realtime.{key}: CPU {', '.join(map(str, missing))} not on this machine (it has {n_cpus}: "
+                       f"0..{n_cpus - 1})")
+    cam = dep.camera
+    if cam is not None:
+        for key, size_key in (("cx", "width"), ("cy", "height")):
+            v, size = getattr(cam, key), getattr(cam, size_key)
+            if not 0.0 <= v < size:
+                out.append(f"camera.{key}: the principal point must be inside the image (0 <= {key} < camera."
+                           f"{size_key} = {size}), got {v:g}")
+    ft = dep.devices.ft
+    weight = dep.tool.mass_kg * G
+    if weight > ft.range_force_N:
+        out.append(f"tool.mass_kg: the tool weighs {weight:.1f} N ({dep.tool.mass_kg:g} kg), more than the F/T "
+                   f"sensor's range (devices.ft.range_force_N = {ft.range_force_N:g} N): it saturates at rest")
+    arm = dep.devices.arm
+    if arm.kind == "rsi":
+        lo, hi = arm.corr_lower_deg, arm.corr_upper_deg
+        if lo >= hi:
+            out.append(f"devices.arm.corr_lower_deg: must be below devices.arm.corr_upper_deg (the AXISCORR "
+                       f"limits), got {lo:g} >= {hi:g}")
+        elif not lo <= 0.0 <= hi:
+            out.append(f"devices.arm.corr_lower_deg/corr_upper_deg: the start pose (a correction of 0°) must be "
+                       f"inside the limits, got [{lo:g}, {hi:g}]")
+    return out
 
 
 def _access_problems(paths: dict) -> list[str]:

@@ -45,6 +45,7 @@ whose connect endpoint does not answer raises :class:`BusError` naming the endpo
 from __future__ import annotations
 
 import abc
+import re
 import threading
 import time
 from collections import deque
@@ -585,8 +586,10 @@ class ZenohBus(Bus):
     def _open_error(self, exc: Exception, timeout_s: float, waited_s: float) -> str:
         msg = str(exc).split(" at /", 1)[0]  # zenoh appends its source location
         where = f"zenoh {self.mode} session for robot {self.robot!r}"
-        if "listener" in msg:
-            return f"{where}: cannot listen on {', '.join(self.listen)}: {msg}"
+        if "listener" in msg:  # zenoh names the endpoint it could not bind (a port in use, an address not here)
+            failed = [e for e in self.listen if re.search(re.escape(e.split("/", 1)[1]) + r"(?!\d)", msg)]
+            failed = failed or self.listen
+            return f"{where}: cannot listen on {', '.join(failed)}: {msg}"
         if self.connect and "connect" in msg:
             silent = self.connect
             if len(self.connect) > 1:  # zenoh names them all: find which did not answer

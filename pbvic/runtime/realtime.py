@@ -1,7 +1,8 @@
 """Real-time set-up of a task's thread and process, and a true absolute sleep.
 
 :func:`apply_realtime` asks the kernel for what :class:`RealtimeSettings` names and reports, item by item,
-what it got: ``"ok"``, ``"off"`` (not asked for) or ``"refused: EPERM"`` (the errno name). A refusal is
+what it got: ``"ok"``, ``"off"`` (not asked for) or ``"refused: EPERM"`` (the errno name). :func:`probe_realtime` tells
+what a process would get without keeping it (``pbvic run --check``). A refusal is
 logged (one line) and the set-up goes on: the same code runs as root on the robot PC, as a user on a laptop
 and in CI. Scope of each item (Linux):
 
@@ -25,7 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-__all__ = ["RealtimeSettings", "apply_realtime", "sleep_until_ns", "AbsoluteSleeper"]
+__all__ = ["RealtimeSettings", "apply_realtime", "probe_realtime", "sleep_until_ns", "AbsoluteSleeper"]
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +90,12 @@ def _mlockall() -> None:
         raise OSError(e, os.strerror(e))
 
 
+def _munlockall() -> None:
+    if _libc.munlockall() != 0:
+        e = ctypes.get_errno()
+        raise OSError(e, os.strerror(e))
+
+
 def _freeze_gc() -> None:
     gc.collect()
     gc.freeze()
@@ -126,6 +133,46 @@ def apply_realtime(settings: RealtimeSettings, thread: str = "control", tid: int
             got[key] = _refusal(exc)
             log.warning("%s: %s %s (%s)", thread, what, got[key], exc)
     return {k: got[k] for k in ("priority", "cpus", "lock_memory", "freeze_gc", "switch_interval_s")}
+
+
+def probe_realtime(settings: RealtimeSettings) -> dict:
+    """What :func:`apply_realtime` would get for ``priority``, ``cpus`` and ``lock_memory``, without keeping
+    it: priority and affinity are asked for by a short-lived thread of this process (the kernel's answer
+    depends on the process's limits and capabilities, RLIMIT_RTPRIO, CAP_SYS_NICE, its allowed CPUs), the
+    memory is locked and unlocked again. Never raises, logs nothing; ``{"priority", "cpus", "lock_memory"}``
+    each ``"ok"``, ``"off"`` or ``"refused: <ERRNO>"``."""
+    import threading
+
+    s = settings
+    got: dict = {}
+
+    def ask() -> None:
+        for key, wanted, apply in (
+                ("cpus", s.cpus is not None, lambda: os.sched_setaffinity(0, s.cpus)),
+                ("priority", s.priority > 0,
+                 lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(s.priority)))):
+            try:
+                if wanted:
+                    apply()
+                got[key] = "ok" if wanted else "off"
+            except Exception as exc:  # noqa: BLE001 - a refusal is the answer
+                got[key] = _refusal(exc)
+
+    t = threading.Thread(target=ask, name="realtime-probe", daemon=True)
+    t.start()
+    t.join(5.0)
+    got.setdefault("cpus", "refused: no answer")
+    got.setdefault("priority", "refused: no answer")
+    if s.lock_memory:
+        try:
+            _mlockall()
+            got["lock_memory"] = "ok"
+            _munlockall()
+        except Exception as exc:  # noqa: BLE001
+            got["lock_memory"] = _refusal(exc)
+    else:
+        got["lock_memory"] = "off"
+    return {k: got[k] for k in ("priority", "cpus", "lock_memory")}
 
 
 # ------------------------------------------------------------------------------------------- absolute sleep

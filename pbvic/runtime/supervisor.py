@@ -67,7 +67,7 @@ from pbvic.config.deployment import Deployment, load_deployment, read_password
 from pbvic.runtime.lifecycle import Lifecycle
 from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
-__all__ = ["ChildProcess", "SupervisorError", "Supervisor", "run_deployment"]
+__all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment"]
 
 log = logging.getLogger("pbvic.run")
 
@@ -77,6 +77,11 @@ _FIRST_STATUS_S = 30.0
 
 class SupervisorError(RuntimeError):
     """A process of the run could not be started or answered wrongly; the message names it."""
+
+
+class ChildConfigError(SupervisorError):
+    """A process of the run found a configuration error (its ``error`` event of kind ``config``, the key
+    named): ``pbvic run`` exits with status 2, which systemd does not restart (RestartPreventExitStatus=2)."""
 
 
 class ChildProcess:
@@ -153,8 +158,9 @@ class ChildProcess:
                 raise SupervisorError(f"{self.name} process exited (status {self.proc.returncode}) before {event!r}"
                                       f"\n{self.stderr_tail()}")
             if msg["event"] == "error":
-                kind = "configuration error" if msg.get("kind") == "config" else "error"
-                raise SupervisorError(f"{self.name} process: {kind}: {msg.get('reason')}")
+                if msg.get("kind") == "config":
+                    raise ChildConfigError(f"{self.name} process: configuration error: {msg.get('reason')}")
+                raise SupervisorError(f"{self.name} process: error: {msg.get('reason')}")
             if msg["event"] == event:
                 return msg
 
@@ -263,19 +269,24 @@ class Supervisor:
         self._runtime_dir: Path | None = None
         self._own_runtime_dir = False
         self._child_env: dict | None = None
+        #: why the last configure failed, when it was a configuration error (a service's start-up exits 2)
+        self.config_error: str | None = None
 
     # --- the session --------------------------------------------------------------------------------------
     def open(self) -> None:
         """The Zenoh session, the control status watch and the command queryable."""
         from pbvic.runtime.commands import CommandServer
 
-        self._open_bus()
+        self.open_bus()
         self._status_q = self.bus.queue("control/status", 256)
         self._est_queue = self.bus.queue("estimator/pose", 4096)
         self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state)
 
-    def _open_bus(self) -> None:
-        from pbvic.runtime.bus import ZenohBus
+    def open_bus(self) -> None:
+        """The deployment's Zenoh session (router) on its ``[zenoh]`` endpoints, with the access control and
+        the stack's own identity; ``endpoint`` is where this host's children connect. A listener that cannot
+        be opened (a port in use) is a BusError naming ``zenoh.listen`` and the endpoint."""
+        from pbvic.runtime.bus import BusError, ZenohBus
         from pbvic.runtime.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port, is_loopback
 
         z = self.dep.zenoh
@@ -302,8 +313,12 @@ class Supervisor:
         if listen and not local:
             local = [f"tcp/127.0.0.1:{free_tcp_port()}"]
             listen.append(local[0])
-        self.bus = ZenohBus(self.dep.robot, listen=listen, connect=z.connect, mode="router",
-                            allow_remote=z.allow_remote, **kw)
+        try:
+            self.bus = ZenohBus(self.dep.robot, listen=listen, connect=z.connect, mode="router",
+                                allow_remote=z.allow_remote, **kw)
+        except BusError as exc:
+            key = "zenoh.listen" if "cannot listen" in str(exc) else "zenoh.connect" if z.connect else "zenoh"
+            raise BusError(f"{key}: {exc}") from None
         self.endpoint = local[0] if local else z.connect[0]
 
     def _write_identity(self, users: dict) -> tuple[Path, Path]:
@@ -407,6 +422,12 @@ class Supervisor:
                 raise SupervisorError(f"control process: no control/status from its loop within {_FIRST_STATUS_S:g} s")
             time.sleep(0.02)
 
+    def start_cell(self, arm_port: int) -> dict:
+        """A simulation deployment's simulated cell (sim_backend/hardware.py), its controller calling the arm
+        driver bound on ``arm_port``: the device overrides it reports (per role, e.g. the F/T's ports).
+        ``pbvic run --check`` reaches the devices through it; ``stop()`` ends it."""
+        return self._start_simulation({"arm_port": arm_port})
+
     def _start_simulation(self, bound: dict) -> dict:
         from sim_backend.hardware import start_hardware_process
 
@@ -493,6 +514,7 @@ class Supervisor:
         try:
             dep = load_deployment(self.config_path)  # the file as it is now
         except ConfigError as exc:
+            self.config_error = str(exc)
             return False, f"the deployment config does not validate: {exc}"
         if (dep.robot, dep.zenoh, dep.lifecycle.mode) != (self.dep.robot, self.dep.zenoh, self.dep.lifecycle.mode):
             return False, "robot, [zenoh] or [lifecycle] mode changed in the config: they apply at start (restart pbvic run)"
@@ -500,6 +522,7 @@ class Supervisor:
         try:
             self._start_processes()
         except SupervisorError as exc:  # what started is stopped again: still unconfigured
+            self.config_error = str(exc) if isinstance(exc, ChildConfigError) else None
             self._stop_processes()
             reason = f"configure failed: {str(exc).splitlines()[0]}"
             self.life.failed(reason)
@@ -697,6 +720,7 @@ def _run_task(sup: Supervisor) -> int:
     from pbvic.runtime.run_report import write_run_report
 
     finals = {}
+    config_error = False
     try:
         sup.open()
         sup.start()
@@ -707,9 +731,12 @@ def _run_task(sup: Supervisor) -> int:
         sup.errors.append(str(exc))
         sup.life.to("error", str(exc).splitlines()[0])
         print(f"pbvic run: {exc}", file=sys.stderr)
+        config_error = isinstance(exc, ChildConfigError)
     finally:
         sup.notifier.stopping()
         finals = sup.stop()
+    if config_error:  # a child found it: the same exit status as one found here (no restart by systemd)
+        return 2
     if sup.runs and not finals.get("control"):  # stopped by a command: its reports
         finals = sup.runs[-1]
     if sup.errors and not finals.get("control"):
@@ -735,7 +762,7 @@ def _run_service(sup: Supervisor) -> int:
             sup.notifier.status(sup.status_line())
             reply = json.loads(fut.result())
             if not reply["accepted"]:
-                raise SupervisorError(f"start-up: {reply['reason']}")
+                raise (ChildConfigError if sup.config_error else SupervisorError)(f"start-up: {reply['reason']}")
         print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
               f"(pbvic ctl status --connect {sup.endpoint} --robot {sup.dep.robot})", file=sys.stderr, flush=True)
         sup.notifier.ready(sup.status_line())
@@ -743,7 +770,7 @@ def _run_service(sup: Supervisor) -> int:
     except SupervisorError as exc:
         sup.errors.append(str(exc))
         print(f"pbvic run: {exc}", file=sys.stderr)
-        status = 1
+        status = 2 if isinstance(exc, ChildConfigError) else 1
     finally:
         sup.notifier.stopping(f"stopping ({sup.life.state})")
         finals = sup.stop()
