@@ -206,6 +206,10 @@ def _cmd_run(args) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")  # a simulation deployment renders offscreen
     from pbvic.runtime.supervisor import run_deployment
 
+    if getattr(args, "check", False):  # preflight: nothing moves, nothing is written
+        from pbvic.runtime.preflight import run_check
+
+        return run_check(args.config)
     if args.duration is not None and not (args.duration > 0):
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
     return run_deployment(args.config, args.duration, args.out)
@@ -277,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--config", required=True, metavar="FILE.toml", help="deployment config (deploy/config/)")
     ru.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: the task's end)")
     ru.add_argument("--out", default="out-run", help="output folder (default: out-run/)")
+    ru.add_argument("--check", action="store_true",
+                    help="preflight, nothing moves: validate the config, open the Zenoh endpoints, reach every "
+                         "device (handshake, first sample, first frame), probe the real-time set-up; print a "
+                         "table; exit 0 all good, 1 a device or endpoint did not answer, 2 a configuration error")
     ru.set_defaults(func=_cmd_run)
 
     ct = sub.add_parser("ctl", help="send a lifecycle command to a running deployment (pbvic/<robot>/cmd/)",

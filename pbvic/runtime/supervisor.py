@@ -260,6 +260,7 @@ class Supervisor:
         self.bus = None
         self.server = None
         self.endpoint = None
+        self._status_q = self._est_queue = None  # open() subscribes (open_bus alone: pbvic run --check)
         self.control = self.estimation = self.hardware = None
         self.estimation_restarts = 0
         self.estimation_finals: list[dict] = []
@@ -489,6 +490,8 @@ class Supervisor:
     def _take_estimates(self) -> None:
         from pbvic.runtime.messages import Estimate
 
+        if self._est_queue is None:
+            return
         for _key, payload in self._est_queue.drain():
             if self.service:
                 continue  # a service runs for days: its report does not need them
