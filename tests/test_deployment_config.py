@@ -76,6 +76,26 @@ CASES = {
     "unknown_shared_section_key": (BASE + "[estimator]\ncamera_bias = \"both\"\n", "estimator.camera_bias"),
     "object_kind": (BASE + '[object]\nkind = "cube"\n', "object.kind"),
     "not_toml": ("robot = \n", "not valid TOML"),
+    # what a cell cannot do though each key is valid alone
+    "cpu_the_machine_does_not_have": (BASE + f"[realtime]\ncontrol_cpus = [{os.cpu_count()}]\n",
+                                      "realtime.control_cpus: CPU"),
+    "estimation_cpu_the_machine_does_not_have": (BASE + "[realtime]\nestimation_cpus = [0, 4096]\n",
+                                                 "realtime.estimation_cpus: CPU 4096 not on this machine"),
+    "principal_point_right_of_the_image": (_replace(BASE, "cx = 319.5", "cx = 640.0"), "camera.cx: the principal point"),
+    "principal_point_above_the_image": (_replace(BASE, "cy = 239.5", "cy = -3.0"), "camera.cy: the principal point"),
+    "tool_heavier_than_the_sensor_range": (BASE + "[tool]\nmass_kg = 20.0\n", "tool.mass_kg: the tool weighs 196.2 N"),
+    "rsi_correction_limits_inverted": (_replace(BASE, 'kind = "c4g"\nhost = "127.0.0.1"\nport = 0',
+                                                'kind = "rsi"\nhost = "127.0.0.1"\nport = 0\n'
+                                                'corr_lower_deg = 5.0\ncorr_upper_deg = -5.0'),
+                                       "devices.arm.corr_lower_deg: must be below devices.arm.corr_upper_deg"),
+    "rsi_correction_limits_exclude_the_start_pose": (
+        _replace(BASE, 'kind = "c4g"\nhost = "127.0.0.1"\nport = 0',
+                 'kind = "rsi"\nhost = "127.0.0.1"\nport = 0\ncorr_lower_deg = 1.0\ncorr_upper_deg = 5.0'),
+        "the start pose"),
+    "listen_port_out_of_range": (_replace(BASE, 'listen = ["tcp/127.0.0.1:0"]', 'listen = ["tcp/127.0.0.1:70000"]'),
+                                 "zenoh.listen: bad endpoint 'tcp/127.0.0.1:70000'"),
+    "connect_port_not_a_number": (_replace(BASE, "[zenoh]\n", '[zenoh]\nconnect = ["tcp/127.0.0.1:http"]\n'),
+                                  "zenoh.connect: bad endpoint"),
 }
 
 

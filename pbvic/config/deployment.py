@@ -110,7 +110,7 @@ class C4GArmConfig(_Device):
     arm_index: Annotated[int, Field(ge=1, le=4)] = 1
     byte_order: Literal["little", "big"] = "little"
     axis_map_base: Literal[0, 1] = 0
-    motor_per_joint_rad: list[FiniteFloat] | None = None
+    motor_per_joint_rad: list[list[FiniteFloat]] | None = None  # the motor/joint matrix (rows: axes)
     velocity_unit: Literal["rotations_per_sample", "rotations_per_second"] = "rotations_per_sample"
     #: "inline": the control process computes each reply in the thread that received the state (no receive
     #: thread competing for the GIL); "thread": the driver's own responder thread answers with the last command
