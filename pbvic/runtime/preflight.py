@@ -5,16 +5,16 @@ One row per check (what, result, detail), in this order:
 * **config**: the file validates (every refusal names its key) and the access files are usable;
 * **zenoh**: the session opens on the configured ``listen`` / ``connect`` endpoints as ``pbvic run`` opens it
   (router, access control, the stack's identity), and is closed at the end;
-* **real time**: what the control (and a local estimation) process would get — ``SCHED_FIFO`` at the
-  configured priority, the configured CPUs, the memory lock (:func:`pbvic.runtime.realtime.probe_realtime`);
-  a refusal is a warning (the run goes on without it, as ``pbvic run`` does), not a failure;
 * **simulation** (a ``[simulation]`` deployment): the simulated cell is started and the devices are reached
   through it, on loopback;
 * **devices**, through their real drivers: the arm's handshake and first state (the C4G and RSI controllers
-  call the PC: the driver's responder thread answers every cycle with a hold — the controller's own target
-  until mode 4, then the position it holds, an RSI correction of 0 — and at the end the C4G leaves open mode
-  the way ``pbvic run`` does), the F/T sensor's first sample, the camera's first frame (its size against
-  ``[camera]``).
+  call the PC: a thread at the control loop's real-time settings answers every cycle with a hold — the
+  controller's own target until mode 4, then the position it holds, an RSI correction of 0 — while the
+  other devices are checked, and at the end the C4G leaves open mode the way ``pbvic run`` does), the F/T
+  sensor's first sample, the camera's first frame (its size against ``[camera]``);
+* **real time**: what the control (and a local estimation) process would get — ``SCHED_FIFO`` at the
+  configured priority, the configured CPUs, the memory lock (:func:`pbvic.runtime.realtime.probe_realtime`);
+  a refusal is a warning (the run goes on without it, as ``pbvic run`` does), not a failure.
 
 Exit status: 0 all good, 1 a device or endpoint did not answer (named), 2 a configuration error (the key
 named). Each check waits at most the driver's own timeouts (the arm's ``handshake_timeout_s`` and
@@ -385,8 +385,8 @@ def preflight(config_path: str | Path, frame_timeout_s: float = 10.0) -> Preflig
                              f"{dep.devices.camera.kind}; lifecycle {dep.lifecycle.mode}"
                              + (f", simulated cell {Path(dep.simulation.scenario).name}" if dep.simulation else ""))
         bus_ok = _open_zenoh(pf, sup)
-        _check_realtime(pf, dep)
         _check_devices(pf, sup, bus_ok, frame_timeout_s)
+        _check_realtime(pf, dep)  # last: locking the memory faults every page in, nothing to wait on meanwhile
         return pf
     finally:
         if sup is not None:
