@@ -319,3 +319,34 @@ def test_a_malformed_robot_config_exits_2_naming_the_key(path, name, tmp_path, c
     assert "FAILED" in row and expected in text, text
     assert "result: configuration error: config" in text and "Traceback" not in text
     assert "arm (" not in text  # nothing was reached
+
+
+def _rsi_can_variant(tmp: Path) -> Path:
+    """robot-c4g.toml with a KUKA RSI arm and an ATI Net CANbus F/T: the other kinds a robot config may name."""
+    data = tomllib.loads((ROOT / "deploy/config/robot-c4g.toml").read_text())
+    data["devices"]["arm"] = {"kind": "rsi", "host": "127.0.0.1", "port": 49152}
+    data["devices"]["ft"] = {"kind": "can_ft", "interface": "socketcan", "channel": "can0", "range_force_N": 130.0}
+    data["zenoh"]["users_file"] = str((ROOT / "deploy/config" / data["zenoh"]["users_file"]).resolve())
+    data["zenoh"]["acl_file"] = str((ROOT / "deploy/config" / data["zenoh"]["acl_file"]).resolve())
+    data["zenoh"]["listen"] = ["tcp/127.0.0.1:7447"]
+    data["devices"]["camera"]["source"] = "/dev/video0"
+    path = tmp / "variant" / "robot-rsi-can.toml"
+    path.parent.mkdir()
+    return _write(data, path)
+
+
+def test_check_of_an_rsi_arm_and_a_can_ft_against_their_emulators(tmp_path, capsys):
+    cell = Cell(_rsi_can_variant(tmp_path), tmp_path)
+    try:
+        rc, text = _check_in_process(cell.config(), cell, capsys)
+        arm = cell.arm_emulator.result(timeout_s=90.0)
+    finally:
+        cell.close()
+    assert rc == 0, text
+    assert " ok " in _row(text, f"arm (rsi) udp 127.0.0.1:{cell.arm_port}") and "4 ms cycle" in text, text
+    ft = _row(text, "ft (can_ft) virtual pbvic-check-")
+    fz = float(re.search(r"first sample: force \[([^\]]*)\]", ft).group(1).split(",")[2])
+    assert math.isclose(fz, TOOL_WEIGHT_N, abs_tol=0.05), ft
+    q = np.asarray(arm["truth_q"], dtype=float)  # RSI: a correction of 0 every cycle, the start pose held
+    assert len(q) > 10 and np.abs(q - q[0]).max() < 1e-6, arm
+    assert arm["validation_failures"] == 0, arm["failures"]
