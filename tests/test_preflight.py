@@ -117,7 +117,7 @@ class Cell:
     """The loopback emulators a robot config is pointed at: the arm's controller (a process of its own,
     started once the driver bound its port: the controller calls the PC), the F/T sensor, a video file."""
 
-    def __init__(self, path: Path, tmp: Path, *, arm: bool = True, ft: bool = True):
+    def __init__(self, path: Path, tmp: Path, *, arm: bool = True, ft: bool = True, video_size=None):
         self.data = tomllib.loads(path.read_text())
         self.tmp = tmp
         devs = self.data["devices"]
@@ -146,7 +146,8 @@ class Cell:
         if self.camera_kind != "opencv":
             pytest.fail(f"{path.name}: no loopback source here for a camera of kind {self.camera_kind!r}")
         cam = self.data["camera"]
-        devs["camera"].update(source=str(_video(tmp / "camera.avi", cam["width"], cam["height"])), loop=True)
+        size = video_size or (cam["width"], cam["height"])
+        devs["camera"].update(source=str(_video(tmp / "camera.avi", *size)), loop=True)
         if "model" in self.data:
             self.data["model"] = str((path.parent / self.data["model"]).resolve())
         _zenoh_on_loopback(self.data, path.parent, tmp)
@@ -272,6 +273,19 @@ def test_devices_that_do_not_answer_exit_1_naming_them(path, tmp_path, capsys):
     assert "result: did not answer or could not be opened: arm (" in text and "Traceback" not in text
 
 
+@pytest.mark.parametrize("path", ROBOTS, ids=lambda p: p.stem)
+def test_a_camera_that_is_not_the_calibrated_one_is_a_configuration_error(path, tmp_path, capsys):
+    cell = Cell(path, tmp_path, arm=False, video_size=(320, 240))
+    try:
+        rc, text = _check_in_process(cell.config(), cell, capsys)
+    finally:
+        cell.close()
+    assert rc == 2, text
+    cam = _row(text, "camera (opencv)")
+    assert "FAILED" in cam and "camera.width/camera.height" in cam and "delivers 320×240" in cam, text
+    assert "result: configuration error: camera (opencv)" in text
+
+
 # --- malformed configs: exit 2, the key named, nothing reached ----------------------------------------------
 def _edit(key: str, value):
     def apply(data: dict) -> None:
@@ -350,3 +364,38 @@ def test_check_of_an_rsi_arm_and_a_can_ft_against_their_emulators(tmp_path, caps
     q = np.asarray(arm["truth_q"], dtype=float)  # RSI: a correction of 0 every cycle, the start pose held
     assert len(q) > 10 and np.abs(q - q[0]).max() < 1e-6, arm
     assert arm["validation_failures"] == 0, arm["failures"]
+
+
+# --- the parts ----------------------------------------------------------------------------------------------
+def test_the_realtime_probe_answers_like_the_kernel_and_keeps_nothing():
+    from pbvic.runtime.realtime import RealtimeSettings, probe_realtime
+
+    affinity, policy = os.sched_getaffinity(0), os.sched_getscheduler(0)
+    cpu = min(affinity)
+    got = probe_realtime(RealtimeSettings(priority=10, cpus=frozenset({cpu}), lock_memory=True))
+    assert set(got) == {"priority", "cpus", "lock_memory"}
+    assert got["cpus"] == "ok"  # an allowed CPU
+    for key in ("priority", "lock_memory"):  # granted or refused by the kernel, named by its errno
+        assert got[key] == "ok" or re.fullmatch(r"refused: E[A-Z]+", got[key]), got
+    assert os.sched_getaffinity(0) == affinity and os.sched_getscheduler(0) == policy  # this thread unchanged
+    with open("/proc/self/status") as f:
+        assert next(line for line in f if line.startswith("VmLck:")).split()[1] == "0"  # unlocked again
+    assert probe_realtime(RealtimeSettings(cpus=frozenset({4096}))) == {
+        "priority": "off", "cpus": "refused: EINVAL", "lock_memory": "off"}
+
+
+def test_the_verdict_and_the_table():
+    from pbvic.runtime.preflight import FAILED, OK, WARN, Preflight, format_table
+
+    pf = Preflight("robot.toml")
+    pf.add("config", OK, "robot 'r'")
+    pf.add("real time: control", WARN, "SCHED_FIFO 80: refused: EPERM\nthe run goes on without it")
+    assert pf.status == 0 and pf.summary() == "all good (warnings: real time: control)"
+    table = format_table(pf).splitlines()
+    assert table[0].split() == ["CHECK", "RESULT", "DETAIL"]
+    assert table[2].startswith("real time: control  warn    SCHED_FIFO 80")
+    assert table[3].strip() == "the run goes on without it" and table[3].index("the") == table[2].index("SCHED")
+    pf.add("ft (netft) 127.0.0.1:1", FAILED, "no RDT record")
+    assert pf.status == 1 and pf.summary() == "did not answer or could not be opened: ft (netft) 127.0.0.1:1"
+    pf.add("camera (opencv) cam.avi", FAILED, "camera.width/camera.height: …", config=True)
+    assert pf.status == 2 and pf.summary() == "configuration error: camera (opencv) cam.avi"

@@ -197,7 +197,7 @@ class OpenCVCameraConfig(_Device):
     kind: Literal["opencv"]
     source: int | str
     grayscale: bool = True
-    playback: Literal["realtime", "asap"] = "realtime"
+    playback: Literal["realtime", "fast"] = "realtime"  # the driver's names (drivers/opencv_grabber.py)
     loop: bool = False
     fps: PositiveFloat | None = None
     width: Annotated[int, Field(gt=0)] | None = None

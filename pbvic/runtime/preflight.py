@@ -271,7 +271,9 @@ def _check_devices(pf: Preflight, sup, bus_ok: bool, frame_timeout_s: float) -> 
             pf.add(what, FAILED, str(exc), config=True)
             arm = None
         except Exception as exc:  # noqa: BLE001 - a port that cannot be bound, named
-            pf.add(what, FAILED, f"cannot open the driver's port: {_error_text(exc)}")
+            hint = " (a port below 1024 needs CAP_NET_BIND_SERVICE, which the systemd unit gives)" \
+                if isinstance(exc, PermissionError) else ""
+            pf.add(what, FAILED, f"cannot open the driver's port: {_error_text(exc)}{hint}")
             if arm is not None:
                 _close(arm)
             arm = None
@@ -333,6 +335,9 @@ def _check_devices(pf: Preflight, sup, bus_ok: bool, frame_timeout_s: float) -> 
         cam_section = devs.camera.model_copy(update=overrides.get("camera", {}))
         what = f"camera ({devs.camera.kind}" + (f", {cam_section.payload}" if devs.camera.kind == "zenoh" else "") \
             + f") {_where(cam_section)}".rstrip()
+        if dep.processes.estimation == "remote":
+            pf.add(what, SKIPPED, "the estimation host's camera: check it there (pbvic estimate on that host)")
+            return
         try:
             cam = _camera(dep, sup.bus if bus_ok else None, cam_section)
             opened.append(cam)
