@@ -514,6 +514,7 @@ class Supervisor:
         return True, json.dumps(self.status())
 
     def _cmd_configure(self, args) -> tuple[bool, str]:
+        self.config_error = None
         try:
             dep = load_deployment(self.config_path)  # the file as it is now
         except ConfigError as exc:
@@ -525,7 +526,8 @@ class Supervisor:
         try:
             self._start_processes()
         except SupervisorError as exc:  # what started is stopped again: still unconfigured
-            self.config_error = str(exc) if isinstance(exc, ChildConfigError) else None
+            if isinstance(exc, ChildConfigError):
+                self.config_error = str(exc)
             self._stop_processes()
             reason = f"configure failed: {str(exc).splitlines()[0]}"
             self.life.failed(reason)
