@@ -253,109 +253,133 @@ def _close(device) -> None:
 
 
 def _check_devices(pf: Preflight, sup, bus_ok: bool, frame_timeout_s: float) -> None:
-    from pbvic.runtime.devices import build_device
-
+    """The arm (bound first: the controller calls it; held until the end), the simulated cell of a
+    simulation deployment, the F/T sensor, the camera; everything opened is closed again, the arm last."""
     dep = sup.dep
-    devs = dep.devices
-    opened: list = []  # closed in reverse order: the arm last
-    arm = None
+    opened: list = []
     try:
-        # the arm: bound first (the controller calls it), answered with a hold throughout (_HeldArm)
-        what = f"arm ({devs.arm.kind}) {_where(devs.arm)}"
-        try:
-            section = devs.arm.model_copy(update={"responder": "inline"})
-            arm = build_device("arm", section)
-            arm.configure()
-            what = f"arm ({devs.arm.kind}) udp {devs.arm.host}:{arm.port}"
-        except ConfigError as exc:
-            pf.add(what, FAILED, str(exc), config=True)
-            arm = None
-        except Exception as exc:  # noqa: BLE001 - a port that cannot be bound, named
-            hint = " (a port below 1024 needs CAP_NET_BIND_SERVICE, which the systemd unit gives)" \
-                if isinstance(exc, PermissionError) else ""
-            pf.add(what, FAILED, f"cannot open the driver's port: {_error_text(exc)}{hint}")
-            if arm is not None:
-                _close(arm)
-            arm = None
+        arm, what = _bind_arm(pf, dep)
+        if arm is not None:
+            opened.append(arm)
         overrides: dict = {}
         if dep.simulation is not None:
-            from pbvic.runtime.supervisor import SupervisorError
-
-            if arm is None or not bus_ok:
-                pf.add("simulation", SKIPPED, "needs the arm's port and the Zenoh session (see above)")
-                if arm is not None:
-                    _close(arm)
+            overrides = _start_cell(pf, sup, arm, bus_ok)
+            if overrides is None:
                 return
-            try:
-                overrides = sup.start_cell(arm.port)
-            except (SupervisorError, ConfigError) as exc:
-                pf.add("simulation", FAILED, str(exc).splitlines()[0], config=isinstance(exc, ConfigError))
-                _close(arm)
-                return
-            pf.add("simulation", OK, f"the simulated cell of {Path(dep.simulation.scenario).name} serves the "
-                                     "devices on loopback")
+            frame_timeout_s = max(frame_timeout_s, 30.0)  # the cell's camera worker starts its renderer
         if arm is not None:
-            from pbvic.runtime.realtime import RealtimeSettings
-
-            rt = dep.realtime
-            held = _HeldArm(arm, RealtimeSettings(priority=rt.control_priority, cpus=frozenset(rt.control_cpus)
-                                                  if rt.control_cpus else None)).start()
-            opened.append(held)
-            timeout = getattr(arm, "handshake_timeout_s", 0.0) + getattr(arm, "open_mode_timeout_s", 0.0) \
-                + getattr(arm, "connect_timeout_s", 0.0) + 5.0
-            st = held.wait_first(timeout)
-            if st is not None:
-                q = ", ".join(f"{x:.3f}" for x in st.q)
-                pf.add(what, OK, f"handshake in {held.t_handshake_s:.1f} s, {len(st.q)} joints, "
-                                 f"{arm.period_s * 1e3:g} ms cycle; first state q = [{q}] rad; answered with a hold")
-            else:
-                why = _error_text(held.error) if held.error is not None else \
-                    f"no valid state within {timeout:g} s of the handshake"
-                hint = "" if dep.simulation is not None else \
-                    f"\nis the controller's program running and calling this PC on udp {_where(devs.arm)}?"
-                pf.add(what, FAILED, why + hint)
-        # the F/T sensor
-        ft_section = devs.ft.model_copy(update=overrides.get("ft", {}))
-        what = f"ft ({devs.ft.kind}) {_where(ft_section)}"
-        try:
-            ft = build_device("ft", ft_section)
-            opened.append(ft)
-            ft.configure()
-            ft.activate()
-            s = _first_sample(ft, 1.0)
-            if s.status is not Status.OK:
-                raise TimeoutError(f"no sample within 1 s of the stream's start (status {s.status.name})")
-            f = ", ".join(f"{x:.2f}" for x in s.force)
-            pf.add(what, OK, f"first sample: force [{f}] N")
-        except ConfigError as exc:
-            pf.add(what, FAILED, str(exc), config=True)
-        except Exception as exc:  # noqa: BLE001
-            pf.add(what, FAILED, _error_text(exc))
-        # the camera
-        cam_section = devs.camera.model_copy(update=overrides.get("camera", {}))
-        what = f"camera ({devs.camera.kind}" + (f", {cam_section.payload}" if devs.camera.kind == "zenoh" else "") \
-            + f") {_where(cam_section)}".rstrip()
-        if dep.processes.estimation == "remote":
-            pf.add(what, SKIPPED, "the estimation host's camera: check it there (pbvic estimate on that host)")
-            return
-        try:
-            cam = _camera(dep, sup.bus if bus_ok else None, cam_section)
-            opened.append(cam)
-            if hasattr(cam, "configure"):
-                cam.configure()
-                cam.activate()
-            fr = _first_frame(cam, frame_timeout_s)
-            # a frame that came is the camera answering; how fresh frames are is the run's (timing/estimation)
-            if fr.status not in (Status.OK, Status.STALE) or fr.seq < 0:
-                raise TimeoutError(f"no frame within {frame_timeout_s:g} s (status {fr.status.name})")
-            _frame_row(pf, what, dep, fr)
-        except ConfigError as exc:
-            pf.add(what, FAILED, str(exc), config=True)
-        except Exception as exc:  # noqa: BLE001
-            pf.add(what, FAILED, _error_text(exc))
+            opened[-1] = _hold_arm(pf, dep, arm, what)
+        _check_ft(pf, dep, overrides, opened)
+        _check_camera(pf, dep, sup.bus if bus_ok else None, overrides, opened, frame_timeout_s)
     finally:
         for d in reversed(opened):  # the arm last: it leaves open mode after the others are closed
             _close(d)
+
+
+def _bind_arm(pf: Preflight, dep):
+    """The arm's driver with its port bound (inline responder: :class:`_HeldArm` answers); ``(None, what)``
+    and a failed row if it cannot be built or bound."""
+    from pbvic.runtime.devices import build_device
+
+    section = dep.devices.arm
+    what = f"arm ({section.kind}) {_where(section)}"
+    arm = None
+    try:
+        arm = build_device("arm", section.model_copy(update={"responder": "inline"}))
+        arm.configure()
+        return arm, f"arm ({section.kind}) udp {section.host}:{arm.port}"
+    except ConfigError as exc:
+        pf.add(what, FAILED, str(exc), config=True)
+    except Exception as exc:  # noqa: BLE001 - a port that cannot be bound, named
+        hint = " (a port below 1024 needs CAP_NET_BIND_SERVICE, which the systemd unit gives)" \
+            if isinstance(exc, PermissionError) else ""
+        pf.add(what, FAILED, f"cannot open the driver's port: {_error_text(exc)}{hint}")
+        if arm is not None:
+            _close(arm)
+    return None, what
+
+
+def _start_cell(pf: Preflight, sup, arm, bus_ok: bool) -> dict | None:
+    """The simulated cell, calling ``arm``: the device overrides it reports (None: it did not start)."""
+    from pbvic.runtime.supervisor import SupervisorError
+
+    if arm is None or not bus_ok:
+        pf.add("simulation", SKIPPED, "needs the arm's port and the Zenoh session (see above)")
+        return None
+    try:
+        overrides = sup.start_cell(arm.port)
+    except (SupervisorError, ConfigError) as exc:
+        pf.add("simulation", FAILED, str(exc).splitlines()[0], config=isinstance(exc, ConfigError))
+        return None
+    pf.add("simulation", OK, f"the simulated cell of {Path(sup.dep.simulation.scenario).name} serves the devices "
+                             "on loopback")
+    return overrides
+
+
+def _hold_arm(pf: Preflight, dep, arm, what: str) -> "_HeldArm":
+    from pbvic.runtime.realtime import RealtimeSettings
+
+    rt = dep.realtime
+    held = _HeldArm(arm, RealtimeSettings(priority=rt.control_priority,
+                                          cpus=frozenset(rt.control_cpus) if rt.control_cpus else None)).start()
+    timeout = getattr(arm, "handshake_timeout_s", 0.0) + getattr(arm, "open_mode_timeout_s", 0.0) \
+        + getattr(arm, "connect_timeout_s", 0.0) + 5.0
+    st = held.wait_first(timeout)
+    if st is not None:
+        q = ", ".join(f"{x:.3f}" for x in st.q)
+        pf.add(what, OK, f"handshake in {held.t_handshake_s:.1f} s, {len(st.q)} joints, {arm.period_s * 1e3:g} ms "
+                         f"cycle; first state q = [{q}] rad; answered with a hold")
+    else:
+        why = _error_text(held.error) if held.error is not None else \
+            f"no valid state within {timeout:g} s of the handshake"
+        hint = "" if dep.simulation is not None else \
+            f"\nis the controller's program running and calling this PC on udp {_where(dep.devices.arm)}?"
+        pf.add(what, FAILED, why + hint)
+    return held
+
+
+def _check_ft(pf: Preflight, dep, overrides: dict, opened: list) -> None:
+    from pbvic.runtime.devices import build_device
+
+    section = dep.devices.ft.model_copy(update=overrides.get("ft", {}))
+    what = f"ft ({section.kind}) {_where(section)}"
+    try:
+        ft = build_device("ft", section)
+        opened.append(ft)
+        ft.configure()
+        ft.activate()
+        s = _first_sample(ft, 1.0)
+        if s.status is not Status.OK:
+            raise TimeoutError(f"no sample within 1 s of the stream's start (status {s.status.name})")
+        pf.add(what, OK, f"first sample: force [{', '.join(f'{x:.2f}' for x in s.force)}] N")
+    except ConfigError as exc:
+        pf.add(what, FAILED, str(exc), config=True)
+    except Exception as exc:  # noqa: BLE001 - named in the row
+        pf.add(what, FAILED, _error_text(exc))
+
+
+def _check_camera(pf: Preflight, dep, bus, overrides: dict, opened: list, timeout_s: float) -> None:
+    section = dep.devices.camera.model_copy(update=overrides.get("camera", {}))
+    what = f"camera ({section.kind}" + (f", {section.payload}" if section.kind == "zenoh" else "") \
+        + f") {_where(section)}".rstrip()
+    if dep.processes.estimation == "remote":
+        pf.add(what, SKIPPED, "the estimation host's camera: check it there (pbvic estimate on that host)")
+        return
+    try:
+        cam = _camera(dep, bus, section)
+        opened.append(cam)
+        if hasattr(cam, "configure"):
+            cam.configure()
+            cam.activate()
+        fr = _first_frame(cam, timeout_s)
+        # a frame that came is the camera answering; how fresh frames are is the run's (timing/estimation)
+        if fr.status not in (Status.OK, Status.STALE) or fr.seq < 0:
+            raise TimeoutError(f"no frame within {timeout_s:g} s (status {fr.status.name})")
+        _frame_row(pf, what, dep, fr)
+    except ConfigError as exc:
+        pf.add(what, FAILED, str(exc), config=True)
+    except Exception as exc:  # noqa: BLE001 - named in the row
+        pf.add(what, FAILED, _error_text(exc))
 
 
 def _frame_row(pf: Preflight, what: str, dep, fr) -> None:
