@@ -97,3 +97,39 @@ def test_a_listen_port_out_of_range_is_a_configuration_error(tmp_path):
         assert "zenoh.listen: bad endpoint 'tcp/127.0.0.1:65536'" in r.stdout + r.stderr, r.stdout + r.stderr
         assert "Traceback" not in r.stdout + r.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_an_estimator_restarted_on_a_broken_config_is_not_restarted_again_and_the_run_exits_2(tmp_path):
+    """The file edited into an invalid one during a run, then the estimation process crashes: its restart
+    reads the file, finds the error, and the supervisor ends the run with status 2 instead of restarting it
+    in a loop."""
+    import json
+    import signal
+    import time
+
+    config = _sim_deployment(tmp_path)
+    out = tmp_path / "out"
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:  # a file: a pipe nobody reads meanwhile could fill and block the supervisor
+        p = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--out", str(out),
+                              "--duration", "600"], stdout=subprocess.DEVNULL, stderr=stderr, text=True, cwd=ROOT,
+                             env={**os.environ, "MUJOCO_GL": "egl"})
+    try:
+        deadline = time.monotonic() + 300.0
+        while not (out / "processes.json").exists():
+            assert p.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        pids = json.loads((out / "processes.json").read_text())
+        config.write_text(config.read_text().replace('kind = "netft"', 'kind = "netft"\nrange_N = 1'))
+        os.kill(pids["estimation"], signal.SIGKILL)
+        p.wait(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    err = log.read_text()
+    assert p.returncode == 2, err[-3000:]
+    assert "estimation process: configuration error" in err and "devices.ft.range_N: unknown key" in err, err[-3000:]
+    assert "restart 1" in err and "restart 2" not in err, err[-3000:]
+    assert "Traceback" not in err

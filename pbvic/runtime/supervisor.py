@@ -194,6 +194,17 @@ class ChildProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def wait_output(self, timeout_s: float) -> bool:
+        """Until every line the process wrote has been read (its stdout closed); whether it was."""
+        deadline = time.monotonic() + timeout_s
+        with self._replied:
+            while not self._eof:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._replied.wait(left)
+        return True
+
     @property
     def ended(self) -> bool:
         """Exited, or reported its final or an error."""
@@ -613,6 +624,18 @@ class Supervisor:
             self.life.to("error", reason)
             return False
         if self.estimation is not None and not self.estimation.alive:
+            self.estimation.wait_output(2.0)  # its last lines (an error event) may still be on the way
+            err = self.estimation.events.get("error", {})
+            if err.get("kind") == "config" or self.estimation.proc.returncode == 2:
+                # the file changed since the start: restarting cannot fix it (status 2: a configuration error)
+                reason = f"estimation process: configuration error: {err.get('reason', 'exit status 2')}"
+                self.errors.append(reason)
+                self.config_error = reason
+                if not self.service:
+                    return True
+                self.runs.append(self._stop_processes())
+                self.life.to("error", reason)
+                return False
             self.estimation_finals.append(self.estimation.events.get("final", {}))
             self.estimation.kill()
             self.estimation_restarts += 1
@@ -740,7 +763,9 @@ def _run_task(sup: Supervisor) -> int:
     finally:
         sup.notifier.stopping()
         finals = sup.stop()
-    if config_error:  # a child found it: the same exit status as one found here (no restart by systemd)
+    if config_error or sup.config_error:  # a child found it: the exit status of one found here (no restart)
+        if not config_error:
+            print(f"pbvic run: {sup.config_error}", file=sys.stderr)
         return 2
     if sup.runs and not finals.get("control"):  # stopped by a command: its reports
         finals = sup.runs[-1]
