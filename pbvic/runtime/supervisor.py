@@ -5,7 +5,9 @@ the control process (which opens the arm's port), for a simulation deployment th
 on loopback (sim_backend/hardware.py: C4G Open controller, Net F/T, Zenoh camera), hands the control process
 the ports the simulation reports, starts the estimation process, and then watches them:
 
-* a crashed estimation process is restarted (the control process holds on the stale estimate meanwhile);
+* a crashed estimation process is restarted (the control process holds on the stale estimate meanwhile),
+  unless it ended on a configuration error (the file changed since the start: a run ends with status 2, a
+  service goes to ``error``); a child's configuration error at the start makes ``pbvic run`` exit 2 too;
 * SIGINT / SIGTERM stop everything cleanly: the control loop ends with the arm holding its last command and
   the C4G driver leaving open mode, then the estimator, then the simulation;
 * the run ends when the control process ends (the task done, ``--duration`` elapsed, an arm fault).
