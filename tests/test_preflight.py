@@ -286,6 +286,30 @@ def test_a_camera_that_is_not_the_calibrated_one_is_a_configuration_error(path, 
     assert "result: configuration error: camera (opencv)" in text
 
 
+@pytest.mark.parametrize("path", ROBOTS, ids=lambda p: p.stem)
+def test_the_zenoh_connect_endpoints_are_opened_as_configured(path, tmp_path, capsys):
+    from pbvic.runtime.bus import ZenohBus
+
+    router = f"tcp/127.0.0.1:{free_tcp_port()}"
+    silent = f"tcp/127.0.0.1:{free_tcp_port()}"  # nothing listens there
+    with ZenohBus("other", listen=[router], mode="router"):
+        for connect, rc_expected in (([router], 0), ([silent], 1)):
+            cell = Cell(path, tmp_path, arm=connect == [router])
+            cell.data["zenoh"]["connect"] = connect
+            try:
+                rc, text = _check_in_process(cell.config(f"robot-{rc_expected}.toml"), cell, capsys)
+                if cell.arm_emulator is not None:
+                    cell.arm_emulator.result(timeout_s=90.0)
+            finally:
+                cell.close()
+            assert rc == rc_expected, text
+            if rc_expected == 0:
+                assert " ok " in _row(text, f"zenoh connect {router}"), text
+            else:
+                row = _row(text, "zenoh ")
+                assert "FAILED" in row and "zenoh.connect:" in row and silent in row and "did not answer" in row, text
+
+
 # --- malformed configs: exit 2, the key named, nothing reached ----------------------------------------------
 def _edit(key: str, value):
     def apply(data: dict) -> None:
