@@ -147,7 +147,8 @@ class Cell:
             pytest.fail(f"{path.name}: no loopback source here for a camera of kind {self.camera_kind!r}")
         cam = self.data["camera"]
         size = video_size or (cam["width"], cam["height"])
-        devs["camera"].update(source=str(_video(tmp / "camera.avi", *size)), loop=True)
+        # lost_after_s: generous on this shared machine (a frame decoded late is still the camera answering)
+        devs["camera"].update(source=str(_video(tmp / "camera.avi", *size)), loop=True, lost_after_s=5.0)
         if "model" in self.data:
             self.data["model"] = str((path.parent / self.data["model"]).resolve())
         _zenoh_on_loopback(self.data, path.parent, tmp)

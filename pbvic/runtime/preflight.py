@@ -374,7 +374,9 @@ def _check_camera(pf: Preflight, dep, bus, overrides: dict, opened: list, timeou
         fr = _first_frame(cam, timeout_s)
         # a frame that came is the camera answering; how fresh frames are is the run's (timing/estimation)
         if fr.status not in (Status.OK, Status.STALE) or fr.seq < 0:
-            raise TimeoutError(f"no frame within {timeout_s:g} s (status {fr.status.name})")
+            seen = f"the newest (seq {fr.seq}) older than its lost_after_s" if fr.seq >= 0 else "none"
+            raise TimeoutError(f"no frame within {timeout_s:g} s (status {fr.status.name}: {seen}; "
+                               f"received {getattr(getattr(cam, 'counters', None), 'received', '?')})")
         _frame_row(pf, what, dep, fr)
     except ConfigError as exc:
         pf.add(what, FAILED, str(exc), config=True)
