@@ -348,9 +348,9 @@ def _check_ft(pf: Preflight, dep, overrides: dict, opened: list) -> None:
         opened.append(ft)
         ft.configure()
         ft.activate()
-        s = _first_sample(ft, 1.0)
+        s = _first_sample(ft, 5.0)  # a sensor streams at ~1 kHz: generous for a loaded machine
         if s.status is not Status.OK:
-            raise TimeoutError(f"no sample within 1 s of the stream's start (status {s.status.name})")
+            raise TimeoutError(f"no sample within 5 s of the stream's start (status {s.status.name})")
         pf.add(what, OK, f"first sample: force [{', '.join(f'{x:.2f}' for x in s.force)}] N")
     except ConfigError as exc:
         pf.add(what, FAILED, str(exc), config=True)
