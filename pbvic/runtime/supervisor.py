@@ -626,7 +626,8 @@ class Supervisor:
             self.life.to("error", reason)
             return False
         if self.estimation is not None and not self.estimation.alive:
-            self.estimation.wait_output(2.0)  # its last lines (an error event) may still be on the way
+            if self.estimation.proc.returncode == 2:  # its error event (the reason) may still be on the way
+                self.estimation.wait_output(2.0)
             err = self.estimation.events.get("error", {})
             if err.get("kind") == "config" or self.estimation.proc.returncode == 2:
                 # the file changed since the start: restarting cannot fix it (status 2: a configuration error)
