@@ -5,7 +5,9 @@ the control process (which opens the arm's port), for a simulation deployment th
 on loopback (sim_backend/hardware.py: C4G Open controller, Net F/T, Zenoh camera), hands the control process
 the ports the simulation reports, starts the estimation process, and then watches them:
 
-* a crashed estimation process is restarted (the control process holds on the stale estimate meanwhile);
+* a crashed estimation process is restarted (the control process holds on the stale estimate meanwhile),
+  unless it ended on a configuration error (the file changed since the start: a run ends with status 2, a
+  service goes to ``error``); a child's configuration error at the start makes ``pbvic run`` exit 2 too;
 * SIGINT / SIGTERM stop everything cleanly: the control loop ends with the arm holding its last command and
   the C4G driver leaving open mode, then the estimator, then the simulation;
 * the run ends when the control process ends (the task done, ``--duration`` elapsed, an arm fault).
@@ -67,7 +69,7 @@ from pbvic.config.deployment import Deployment, load_deployment, read_password
 from pbvic.runtime.lifecycle import Lifecycle
 from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
-__all__ = ["ChildProcess", "SupervisorError", "Supervisor", "run_deployment", "ft_overrides"]
+__all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides"]
 
 log = logging.getLogger("pbvic.run")
 
@@ -87,6 +89,11 @@ def ft_overrides(kind: str, info: dict) -> dict:
 
 class SupervisorError(RuntimeError):
     """A process of the run could not be started or answered wrongly; the message names it."""
+
+
+class ChildConfigError(SupervisorError):
+    """A process of the run found a configuration error (its ``error`` event of kind ``config``, the key
+    named): ``pbvic run`` exits with status 2, which systemd does not restart (RestartPreventExitStatus=2)."""
 
 
 class ChildProcess:
@@ -163,8 +170,9 @@ class ChildProcess:
                 raise SupervisorError(f"{self.name} process exited (status {self.proc.returncode}) before {event!r}"
                                       f"\n{self.stderr_tail()}")
             if msg["event"] == "error":
-                kind = "configuration error" if msg.get("kind") == "config" else "error"
-                raise SupervisorError(f"{self.name} process: {kind}: {msg.get('reason')}")
+                if msg.get("kind") == "config":
+                    raise ChildConfigError(f"{self.name} process: configuration error: {msg.get('reason')}")
+                raise SupervisorError(f"{self.name} process: error: {msg.get('reason')}")
             if msg["event"] == event:
                 return msg
 
@@ -197,6 +205,17 @@ class ChildProcess:
     @property
     def alive(self) -> bool:
         return self.proc.poll() is None
+
+    def wait_output(self, timeout_s: float) -> bool:
+        """Until every line the process wrote has been read (its stdout closed); whether it was."""
+        deadline = time.monotonic() + timeout_s
+        with self._replied:
+            while not self._eof:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._replied.wait(left)
+        return True
 
     @property
     def ended(self) -> bool:
@@ -266,6 +285,7 @@ class Supervisor:
         self.bus = None
         self.server = None
         self.endpoint = None
+        self._status_q = self._est_queue = None  # open() subscribes (open_bus alone: pbvic run --check)
         self.control = self.estimation = self.hardware = None
         #: the device overrides a simulation reports (ports, the camera's URL): the control process gets them with
         #: ``go``, the estimation process (also when restarted) as ``--overrides``
@@ -278,6 +298,8 @@ class Supervisor:
         self._runtime_dir: Path | None = None
         self._own_runtime_dir = False
         self._child_env: dict | None = None
+        #: why the last configure failed, when it was a configuration error (a service's start-up exits 2)
+        self.config_error: str | None = None
 
     # --- the session --------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -285,14 +307,17 @@ class Supervisor:
         from pbvic.runtime.commands import CommandServer
         from pbvic.runtime.timebase import serve_clock
 
-        self._open_bus()
+        self.open_bus()
         self._status_q = self.bus.queue("control/status", 256)
         self._est_queue = self.bus.queue("estimator/pose", 4096)
         self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state)
         self._clock = serve_clock(self.bus)  # the robot PC's clock, for an estimator on another host
 
-    def _open_bus(self) -> None:
-        from pbvic.runtime.bus import ZenohBus
+    def open_bus(self) -> None:
+        """The deployment's Zenoh session (router) on its ``[zenoh]`` endpoints, with the access control and
+        the stack's own identity; ``endpoint`` is where this host's children connect. A listener that cannot
+        be opened (a port in use) is a BusError naming ``zenoh.listen`` and the endpoint."""
+        from pbvic.runtime.bus import BusError, ZenohBus
         from pbvic.runtime.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port, is_loopback
 
         z = self.dep.zenoh
@@ -319,8 +344,12 @@ class Supervisor:
         if listen and not local:
             local = [f"tcp/127.0.0.1:{free_tcp_port()}"]
             listen.append(local[0])
-        self.bus = ZenohBus(self.dep.robot, listen=listen, connect=z.connect, mode="router",
-                            allow_remote=z.allow_remote, **kw)
+        try:
+            self.bus = ZenohBus(self.dep.robot, listen=listen, connect=z.connect, mode="router",
+                                allow_remote=z.allow_remote, **kw)
+        except BusError as exc:
+            key = "zenoh.listen" if "cannot listen" in str(exc) else "zenoh.connect" if z.connect else "zenoh"
+            raise BusError(f"{key}: {exc}") from None
         self.endpoint = local[0] if local else z.connect[0]
 
     def _write_identity(self, users: dict) -> tuple[Path, Path]:
@@ -430,6 +459,16 @@ class Supervisor:
                 raise SupervisorError(f"control process: no control/status from its loop within {_FIRST_STATUS_S:g} s")
             time.sleep(0.02)
 
+    def start_cell(self, arm_port: int) -> dict:
+        """A simulation deployment's simulated cell (sim_backend/hardware.py), its controller calling the arm
+        driver bound on ``arm_port``: the device overrides it reports (per role, e.g. the F/T's ports).
+        ``pbvic run --check`` reaches the devices through it (its arm driver listens already: a simulated RSI
+        controller starts its stream at once); ``stop()`` ends it."""
+        overrides = self._start_simulation({"arm_port": arm_port})
+        if self.dep.devices.arm.kind == "rsi":
+            self.hardware.rsi_start()
+        return overrides
+
     def _start_simulation(self, bound: dict) -> dict:
         from sim_backend.hardware import start_hardware_process
 
@@ -509,6 +548,8 @@ class Supervisor:
     def _take_estimates(self) -> None:
         from pbvic.runtime.messages import Estimate
 
+        if self._est_queue is None:
+            return
         for _key, payload in self._est_queue.drain():
             if self.service:
                 continue  # a service runs for days: its report does not need them
@@ -531,9 +572,11 @@ class Supervisor:
         return True, json.dumps(self.status())
 
     def _cmd_configure(self, args) -> tuple[bool, str]:
+        self.config_error = None
         try:
             dep = load_deployment(self.config_path, self.simulate)  # the file as it is now
         except ConfigError as exc:
+            self.config_error = str(exc)
             return False, f"the deployment config does not validate: {exc}"
         if (dep.robot, dep.zenoh, dep.lifecycle.mode) != (self.dep.robot, self.dep.zenoh, self.dep.lifecycle.mode):
             return False, "robot, [zenoh] or [lifecycle] mode changed in the config: they apply at start (restart pbvic run)"
@@ -541,6 +584,8 @@ class Supervisor:
         try:
             self._start_processes()
         except SupervisorError as exc:  # what started is stopped again: still unconfigured
+            if isinstance(exc, ChildConfigError):
+                self.config_error = str(exc)
             self._stop_processes()
             reason = f"configure failed: {str(exc).splitlines()[0]}"
             self.life.failed(reason)
@@ -626,6 +671,19 @@ class Supervisor:
             self.life.to("error", reason)
             return False
         if self.estimation is not None and not self.estimation.alive:
+            if self.estimation.proc.returncode == 2:  # its error event (the reason) may still be on the way
+                self.estimation.wait_output(2.0)
+            err = self.estimation.events.get("error", {})
+            if err.get("kind") == "config" or self.estimation.proc.returncode == 2:
+                # the file changed since the start: restarting cannot fix it (status 2: a configuration error)
+                reason = f"estimation process: configuration error: {err.get('reason', 'exit status 2')}"
+                self.errors.append(reason)
+                self.config_error = reason
+                if not self.service:
+                    return True
+                self.runs.append(self._stop_processes())
+                self.life.to("error", reason)
+                return False
             self.estimation_finals.append(self.estimation.events.get("final", {}))
             self.estimation.kill()
             self.estimation_restarts += 1
@@ -739,6 +797,7 @@ def _run_task(sup: Supervisor) -> int:
     from pbvic.runtime.run_report import write_run_report
 
     finals = {}
+    config_error = False
     try:
         sup.open()
         sup.start()
@@ -749,9 +808,14 @@ def _run_task(sup: Supervisor) -> int:
         sup.errors.append(str(exc))
         sup.life.to("error", str(exc).splitlines()[0])
         print(f"pbvic run: {exc}", file=sys.stderr)
+        config_error = isinstance(exc, ChildConfigError)
     finally:
         sup.notifier.stopping()
         finals = sup.stop()
+    if config_error or sup.config_error:  # a child found it: the exit status of one found here (no restart)
+        if not config_error:
+            print(f"pbvic run: {sup.config_error}", file=sys.stderr)
+        return 2
     if sup.runs and not finals.get("control"):  # stopped by a command: its reports
         finals = sup.runs[-1]
     if sup.errors and not finals.get("control"):
@@ -777,7 +841,7 @@ def _run_service(sup: Supervisor) -> int:
             sup.notifier.status(sup.status_line())
             reply = json.loads(fut.result())
             if not reply["accepted"]:
-                raise SupervisorError(f"start-up: {reply['reason']}")
+                raise (ChildConfigError if sup.config_error else SupervisorError)(f"start-up: {reply['reason']}")
         print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
               f"(pbvic ctl status --connect {sup.endpoint} --robot {sup.dep.robot})", file=sys.stderr, flush=True)
         sup.notifier.ready(sup.status_line())
@@ -785,7 +849,7 @@ def _run_service(sup: Supervisor) -> int:
     except SupervisorError as exc:
         sup.errors.append(str(exc))
         print(f"pbvic run: {exc}", file=sys.stderr)
-        status = 1
+        status = 2 if isinstance(exc, ChildConfigError) else 1
     finally:
         sup.notifier.stopping(f"stopping ({sup.life.state})")
         finals = sup.stop()
