@@ -218,17 +218,6 @@ def _first_sample(ft, timeout_s: float):
         time.sleep(0.002)
 
 
-def _first_frame(cam, timeout_s: float):
-    if hasattr(cam, "wait_for"):
-        return cam.wait_for(-1, timeout_s)
-    deadline = time.monotonic() + timeout_s
-    while True:
-        fr = cam.read()
-        if fr.status is Status.OK or time.monotonic() >= deadline:
-            return fr
-        time.sleep(0.005)
-
-
 def _camera(dep, bus, section):
     from pbvic.runtime.devices import build_device
     from pbvic.runtime.process_io import scenario_of
@@ -237,10 +226,6 @@ def _camera(dep, bus, section):
         return build_device("camera", section)
     if bus is None:
         raise ConnectionError("no Zenoh session (see the zenoh row): a camera on the bus cannot be reached")
-    if getattr(section, "payload", "image") == "features":
-        from pbvic.runtime.estimation_process import BusFeatureCamera
-
-        return BusFeatureCamera(bus)
     period_ms = dep.camera.period_ms if dep.camera is not None else scenario_of(dep).camera.period_ms
     return build_device("camera", section, robot=dep.robot, session=bus.session, rate_hz=1000.0 / period_ms)
 
@@ -368,10 +353,9 @@ def _check_camera(pf: Preflight, dep, bus, overrides: dict, opened: list, timeou
     try:
         cam = _camera(dep, bus, section)
         opened.append(cam)
-        if hasattr(cam, "configure"):
-            cam.configure()
-            cam.activate()
-        fr = _first_frame(cam, timeout_s)
+        cam.configure()
+        cam.activate()
+        fr = cam.wait_for(-1, timeout_s)  # every FrameGrabber waits the same way
         # a frame that came is the camera answering; how fresh frames are is the run's (timing/estimation)
         if fr.status not in (Status.OK, Status.STALE) or fr.seq < 0:
             seen = f"the newest (seq {fr.seq}) older than its lost_after_s" if fr.seq >= 0 else "none"
