@@ -72,6 +72,8 @@ from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_envi
 __all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides"]
 
 log = logging.getLogger("pbvic.run")
+#: control steps a run records per second (the 1 ms loop)
+_RECORDED_STEPS_PER_S = 1000
 
 #: how long the control loop's first status may take after its process said ready [s]
 _FIRST_STATUS_S = 30.0
@@ -515,7 +517,10 @@ class Supervisor:
     def _stop_processes(self) -> dict:
         """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
         self._loop_running = False
-        finals = {"control": self.control.stop(30.0) if self.control else {}, "estimation": {}}
+        # a run's control process writes its recording (run.mcap) before its final report: ~0.3 ms per step on
+        # an idle 2-core machine, several times that under load; a service keeps none
+        stop_s = 30.0 if self.service else 30.0 + 2e-3 * _RECORDED_STEPS_PER_S * (self.duration_s or 120.0)
+        finals = {"control": self.control.stop(stop_s) if self.control else {}, "estimation": {}}
         if self.estimation is not None:
             finals["estimation"] = self.estimation.stop(15.0)
             self.estimation_finals.append(finals["estimation"])
