@@ -180,12 +180,10 @@ class _WorldSchedule:
             self.stats["cycle_work_us_max"] = dt
 
     def lateness_percentiles_us(self) -> dict:
-        n = min(self._n_lat, self._lateness.size)
-        if n == 0:
-            return {}
-        x = np.sort(self._lateness[:n]) / 1e3
-        return {"p50": float(x[n // 2]), "p99": float(x[int(0.99 * (n - 1))]),
-                "p999": float(x[int(0.999 * (n - 1))]), "max": float(x[-1])}
+        from pbvic.stats import percentiles
+
+        return percentiles(self._lateness[:min(self._n_lat, self._lateness.size)], (50, 99, 99.9), scale=1e-3,
+                           with_max=True, with_n=False)
 
 
 class WorldC4G(_WorldSchedule, C4GEmulator):

@@ -55,6 +55,7 @@ from pbvic.runtime.run_recording import StepLog
 from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
 from pbvic.runtime.session import ControlSession
 from pbvic.runtime.tasks import StartGate
+from pbvic.stats import percentiles
 from pbvic.types import Status
 
 __all__ = ["ControlProcess", "main"]
@@ -437,7 +438,7 @@ class ControlProcess:
             "hold_start_s": c.planner.t_hold_start,
             "phase": st.phase,
             "estimates_taken": self.link.estimates,
-            "exposure_to_command_ms": _percentiles_ms(self.exposure_to_command_ns),
+            "exposure_to_command_ms": percentiles(self.exposure_to_command_ns, scale=1e-6),
             "estimate_decode_rejected": self.link.stats.total_rejected,
             "estimates_future_rejected": self.link.future_rejected,
             "estimate_max_future_lead_ms": self.link.max_future_lead_ns * 1e-6,
@@ -462,13 +463,6 @@ class ControlProcess:
                 dev.close()
             except Exception as exc:  # noqa: BLE001 - closing must not hide the run's report
                 log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
-
-
-def _percentiles_ms(ns) -> dict:
-    if not ns:
-        return {"p50": None, "p99": None, "n": 0}
-    a = np.asarray(ns, dtype=float) * 1e-6
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
 
 
 def main(argv=None) -> int:
