@@ -17,26 +17,12 @@ from pathlib import Path
 import pytest
 
 from pbvic.runtime.zenoh_config import free_tcp_port
+from deployment_text import press_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
-# the shortened paper task of tests/test_run.py: 3 cm above, a 3 cm press held 2 s, no retraction
-SCENARIO = """name = "run_press_opencv"
-seed = 11
-[task]
-start_height_m = 0.03
-depth_m = 0.03
-cruise_speed_m_per_s = 0.01
-acceleration_m_per_s2 = 0.02
-hold_s = 2.0
-retract = false
-settle_s = 0.3
-[camera.calibration_error]
-translation_mm = [0.0, 0.0, -12.0]
-rotation_deg = [0.3, 0.0, 0.0]
-focal_pct = 1.0
-"""
+SCENARIO = press_scenario("run_press_opencv")  # the shortened paper press (tests/deployment_text.py)
 
 
 def test_pbvic_run_presses_with_an_opencv_ip_camera(tmp_path):

@@ -21,27 +21,13 @@ from pbvic.runtime.cell import Cell  # noqa: E402
 from pbvic.runtime.process_io import scenario_of  # noqa: E402
 from pbvic.runtime.tasks import ObjectEstimate  # noqa: E402
 from pbvic.types import EstimatorVerdict, JointCommand, JointState, Status, WrenchSample, frozen_array  # noqa: E402
+from deployment_text import press_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])
 MS = 1_000_000
 
-# the shortened paper task of the closed-loop tests (as tests/test_run.py): 3 cm above, a 3 cm press held 2 s
-PRESS = """name = "session_press"
-seed = 11
-[task]
-start_height_m = 0.03
-depth_m = 0.03
-cruise_speed_m_per_s = 0.01
-acceleration_m_per_s2 = 0.02
-hold_s = 2.0
-retract = false
-settle_s = 0.3
-[camera.calibration_error]
-translation_mm = [0.0, 0.0, -12.0]
-rotation_deg = [0.3, 0.0, 0.0]
-focal_pct = 1.0
-"""
+PRESS = press_scenario("session_press")  # the shortened paper press (tests/deployment_text.py)
 
 
 class Link:
