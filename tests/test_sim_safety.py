@@ -110,7 +110,7 @@ def test_an_object_pushed_into_the_tool_trips_the_force_limit_and_the_tool_retra
 
 
 def test_the_same_push_without_the_supervisor_presses_far_harder(monkeypatch):
-    monkeypatch.setattr(builder, "build_supervisor", lambda stack, controller: None)
+    monkeypatch.setattr(builder, "build_supervisor", lambda stack, controller, period_s=None: None)
     log = run_experiment(short(duration_s=10.0, object=PUSH))
     assert normal_force(log).max() > 100.0  # what the 50 N limit and the retract kept off the tool
 

@@ -274,24 +274,23 @@ def test_control_link_without_a_clock_takes_every_estimate():
 # --- the estimation process: no estimate before the offset, then in robot time ------------------------------------
 def test_the_estimation_process_waits_for_the_offset_then_stamps_in_robot_time():
     """A standalone estimation process (as on another host, its clock 5 s ahead) with a camera stamping that
-    host's clock, on a MemoryBus: frames before the robot PC answers its clock give no estimate; after, every
+    host's clock, on a loopback Zenoh session (the smart camera is a Zenoh device): frames before the robot PC answers its clock give no estimate; after, every
     estimate is stamped in robot time (the frame's local stamp − 5 s)."""
     import threading
 
     from pbvic.objects import PAPER_LANDMARKS_O
     from pbvic.runtime.estimation_process import EstimationProcess
-    from pbvic.runtime.process_io import camera_of, object_position_of, prior_R_of
     from pbvic.runtime.timebase import shifted_clock
 
     dep = _dep("sim-realtime-features.toml", stamps="local")
     dep = dep.model_copy(update={"realtime": dep.realtime.model_copy(update={"estimation_cpus": None})})
-    bus = MemoryBus(dep.robot)
+    bus = ZenohBus(dep.robot, listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], mode="peer")
     shift = 5 * 10**9
     local = shifted_clock(shift)
     times = FrameTimes(TimeBase(local, spacing_s=0.0, timeout_s=0.05), "local")
     proc = EstimationProcess(dep, bus, times=times)
-    cam = camera_of(dep, proc.scn)
-    points = cam.project(object_position_of(dep, proc.scn) + PAPER_LANDMARKS_O @ prior_R_of(dep, proc.scn).T)
+    cell = proc.cell
+    points = cell.camera.project(cell.object_position_m + PAPER_LANDMARKS_O @ cell.prior_R.T)
     feats, estimates = bus.publisher("camera/features"), bus.queue("estimator/pose", 1024)
     sent: dict[int, int] = {}
     seq = 0
@@ -328,6 +327,7 @@ def test_the_estimation_process_waits_for_the_offset_then_stamps_in_robot_time()
         stop.set()
         worker.join(timeout=10.0)
         proc.close()
+        bus.close()
     assert len(got) >= 5, proc.final
     unc = times.timebase.uncertainty_ns
     for e in got:  # each stamped with one frame's exposure (sent after the offset was known), less 5 s
