@@ -334,9 +334,13 @@ class FrameTimes:
 
     @property
     def camera_clock(self) -> Clock:
-        """The clock the camera's driver stamps and judges ages by: the clock of the stamps it sees (robot time
-        for a restamped simulated camera, whose node is the simulated cell's)."""
-        if self.stamps == "local" and not self.restamp_ns:
+        """The clock the camera's driver stamps and judges ages by: the clock of the stamps it sees. A restamped
+        simulated camera's node is the simulated cell, on this machine: its stamps are this machine's clock
+        without the simulated shift, whatever the time base says (also when it is switched off)."""
+        if self.restamp_ns:
+            local, shift = self.timebase.local_now_ns, self.restamp_ns
+            return _FnClock(lambda: local() - shift)
+        if self.stamps == "local":
             return _FnClock(self.timebase.local_now_ns)
         return self.timebase.robot_clock()
 
