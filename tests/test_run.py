@@ -173,9 +173,14 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
     assert "estimate_stale" in reasons, reasons[:5]  # held on the stale estimate …
     assert all(st.in_contact for st in after)  # … without leaving the surface
     held = [st for st in after if st.hold_reason == "estimate_stale"]
-    # the hold begins as the estimate's age passes estimate_max_age (0.5 s): the status (50 Hz) shows it within
-    # its own period of that
-    assert min(st.age_estimate_ms for st in held) < 500.0 + 40.0
+    # the hold begins as the estimate's age passes estimate_max_age (0.5 s): no status (each a snapshot of one
+    # tick) shows a tick that judged an estimate older than that, plus the tick, without the hold (the ages are
+    # taken when the status goes out: the estimate's age at the tick is its age less the arm state's). When the
+    # first held status comes is the publisher's timing on a shared machine (seen 520-555 ms), not the
+    # controller's.
+    acting_on_stale = [(st.age_estimate_ms, st.age_arm_ms, st.hold_reason) for st in after
+                       if st.age_estimate_ms - st.age_arm_ms > 500.0 + 1.0 and st.hold_reason != "estimate_stale"]
+    assert not acting_on_stale, acting_on_stale[:5]
     resumed = [st for st in after if st.t_ns > held[-1].t_ns]
     print(f"\nestimator killed: held from {(held[0].t_ns - t_kill) / 1e6:.0f} ms after the kill (estimate "
           f"{held[0].age_estimate_ms:.0f} ms old) for {(held[-1].t_ns - held[0].t_ns) / 1e6:.0f} ms, in contact "
