@@ -192,7 +192,13 @@ def test_hardware_rsi_and_can_ft():
             if np.abs(np.asarray(s.q) - target).max() < 2e-3:
                 break
         assert np.abs(np.asarray(s.q) - target).max() < 2e-3, (s.q, target)
-        # the F/T over TCP: the tool's weight as the world reads it
+        # the F/T over TCP: the tool's weight as the world reads it, once the arm is at rest (while it still
+        # moves the tool's inertia is in the reading: 11 N seen right after the correction)
+        deadline, still = time.monotonic() + 10.0, 0
+        while still < 50 and time.monotonic() < deadline:
+            s = arm.wait_state(0.1)
+            still = still + 1 if np.abs(np.asarray(s.dq)).max() < 1e-3 else 0
+        assert still >= 50, s.dq
         deadline = time.monotonic() + 10.0
         while ft.counters.received < 300 and time.monotonic() < deadline:
             time.sleep(0.01)
