@@ -1,4 +1,4 @@
-"""Helpers shared by the F/T driver tests: polling, and the "stale within one cycle" check."""
+"""Helpers shared by the stream tests: polling, the F/T drivers' "stale within one cycle" check, counting a grabber's reads."""
 
 import time
 
@@ -41,3 +41,17 @@ def check_stale_within_one_cycle(prev, stale, budget_s, cycle_s=0.001):
         assert age_s - budget_s <= gap_s + cycle_s
     # and in absolute terms within the budget plus one cycle, with slack for a descheduled test thread
     assert age_s <= budget_s + cycle_s + 0.01
+
+
+def count_reads(g) -> list:
+    """Count ``g.read`` calls from now on (a polling wait would call it hundreds of times a second): the list
+    grows by one per call."""
+    calls = []
+    orig = g.read
+
+    def read():
+        calls.append(1)
+        return orig()
+
+    g.read = read
+    return calls

@@ -24,19 +24,8 @@ from pbvic.runtime.bus import ZenohBus  # noqa: E402
 from pbvic.runtime.devices import build_device  # noqa: E402
 from pbvic.runtime.messages import Features  # noqa: E402
 from pbvic.types import Status  # noqa: E402
+from stream_checks import count_reads  # noqa: E402
 
-
-def count_reads(g) -> list:
-    """Count ``g.read`` calls (a polling wait would call it hundreds of times a second)."""
-    calls = []
-    orig = g.read
-
-    def read():
-        calls.append(1)
-        return orig()
-
-    g.read = read
-    return calls
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ import pytest
 
 from drivers.emulators.mjpeg_camera import BOUNDARY, MjpegCamera
 from drivers.opencv_grabber import CaptureConfigError, CaptureOpenError, OpenCVGrabber
+from stream_checks import count_reads
 from pbvic.types import Status
 
 H, W = 240, 320
@@ -164,14 +165,7 @@ def test_wait_for_sleeps_until_the_grab_thread_stores_a_frame(numbered_stream):
     with OpenCVGrabber(cam.url, grayscale=True) as g:
         g.configure().activate()
         f = g.wait_for(-1, 10.0)
-        reads = []
-        orig = g.read
-
-        def counting_read():
-            reads.append(1)
-            return orig()
-
-        g.read = counting_read
+        reads = count_reads(g)
         f2 = g.wait_for(f.seq, 5.0)
         assert f2.seq > f.seq and f2.status is Status.OK
         assert len(reads) <= 3  # woken by the frame, not polling (a 1 ms poll would read ~38 times)
