@@ -36,9 +36,12 @@ from test_run import SCENARIO  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
-#: the device sections of a simulation deployment: the kind only (and what the RSI cycle asks of a CAN poll)
+#: the device sections of a simulation deployment: the kind only (and the simulated CAN board's staleness)
 FT_SECTION = {"netft": 'kind = "netft"\n', "can_ft": 'kind = "can_ft"\n'}
-RSI_CAN = 'stale_after_s = 0.006\n'  # polled once per 4 ms RSI cycle: a reading is one cycle old
+# the simulated CAN board answers over socketcand (TCP, Python on both ends): its reply comes a few ms after the
+# request, where a real board on a real adapter answers in ~0.3 ms; polled once per RSI cycle it is one 4 ms
+# cycle old. The default 3 ms staleness held a C4G press on 15 000 stale readings: 6 ms for both arms here.
+CAN_STALE = 'stale_after_s = 0.006\n'
 
 
 def _kinds_deployment(tmp: Path, arm: str, ft: str) -> Path:
@@ -47,7 +50,7 @@ def _kinds_deployment(tmp: Path, arm: str, ft: str) -> Path:
     text = text.replace('scenario = "../../pbvic/scenarios/paper.toml"', 'scenario = "scenario.toml"')
     text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')
     text = re.sub(r"\[devices\.arm\][^\[]*", f'[devices.arm]\nkind = "{arm}"\n\n', text)
-    ft_text = FT_SECTION[ft] + (RSI_CAN if (arm, ft) == ("rsi", "can_ft") else "")
+    ft_text = FT_SECTION[ft] + (CAN_STALE if ft == "can_ft" else "")
     text = re.sub(r"\[devices\.ft\][^\[]*", f"[devices.ft]\n{ft_text}\n", text)
     assert "host" not in text.split("[devices.arm]")[1].split("[zenoh]")[0]  # no address: the cell's defaults
     path = tmp / "deployment.toml"
