@@ -248,10 +248,11 @@ class ControlProcess:
             stats = loop.stats
             done = threading.Event()
 
+            def paced_tick(_k, s):
+                return tick(s)
+
             def inline_step(s):
-                out = []
-                loop.on_state(s, lambda k, s_: out.append(tick(s_)))
-                return out[0] if out else None  # the reply carries the session's command
+                return loop.on_state(s, paced_tick)  # the reply carries the session's command (None: a repeat)
 
             def after_reply(s):
                 if not after(s.t_ns):
