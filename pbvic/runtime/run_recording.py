@@ -25,6 +25,7 @@ import numpy as np
 from pbvic.config import ConfigError
 from pbvic.control.planner import PHASES as PLANNER_PHASES
 from pbvic.runtime import messages as m
+from pbvic.telemetry.topics import vec_schema
 
 __all__ = ["IO_FORMAT", "RUN_PREFIX", "RUN_STEP", "PHASE_CODE", "StepLog", "RunIO",
            "write_run_recording", "read_run_recording", "read_run_steps", "check_format"]
@@ -33,10 +34,6 @@ __all__ = ["IO_FORMAT", "RUN_PREFIX", "RUN_STEP", "PHASE_CODE", "StepLog", "RunI
 #: without one is of the first layout
 IO_FORMAT = 1
 RUN_PREFIX = "run/"
-
-def _vec3(desc: str) -> dict:
-    return {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3, "description": desc}
-
 
 RUN_STEP = {
     "title": "pbvic.run.Step",
@@ -48,9 +45,9 @@ RUN_STEP = {
         "phase": {"type": "integer", "description": "index in ('init',) + the planner's phases"},
         "in_contact": {"type": "boolean"},
         "held": {"type": "boolean"},
-        "h_e": _vec3("contact force, base frame [N]"),
-        "f_sensor": _vec3("force in the sensor frame, tared and gravity-compensated [N]"),
-        "m_sensor": _vec3("moment in the sensor frame, tared and gravity-compensated [N·m]"),
+        "h_e": vec_schema(3, "contact force, base frame [N]"),
+        "f_sensor": vec_schema(3, "force in the sensor frame, tared and gravity-compensated [N]"),
+        "m_sensor": vec_schema(3, "moment in the sensor frame, tared and gravity-compensated [N·m]"),
     },
     "required": ["k", "now_ns", "phase", "in_contact", "held", "h_e", "f_sensor", "m_sensor"],
 }

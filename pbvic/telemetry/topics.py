@@ -47,7 +47,7 @@ def split_bus_topic(topic: str) -> tuple[str, str] | None:
     return None
 
 
-def _vec(n: int, desc: str) -> dict:
+def vec_schema(n: int, desc: str) -> dict:
     return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n, "description": desc}
 
 
@@ -58,10 +58,10 @@ SIM_CONTROL = {
     "properties": {
         "phase": {"type": "string", "enum": list(m.PHASES)},
         "q": {"type": "array", "items": {"type": "number"}, "description": "joint positions [rad]"},
-        "f_sensor": _vec(3, "force in the sensor frame, tared and gravity-compensated [N]"),
-        "m_sensor": _vec(3, "moment in the sensor frame, tared and gravity-compensated [N·m]"),
-        "f_contact_true": _vec(3, "true contact force, environment on the robot, base frame [N]"),
-        "n_true": _vec(3, "true outward surface normal under the tip, base frame"),
+        "f_sensor": vec_schema(3, "force in the sensor frame, tared and gravity-compensated [N]"),
+        "m_sensor": vec_schema(3, "moment in the sensor frame, tared and gravity-compensated [N·m]"),
+        "f_contact_true": vec_schema(3, "true contact force, environment on the robot, base frame [N]"),
+        "n_true": vec_schema(3, "true outward surface normal under the tip, base frame"),
     },
     "required": ["phase", "q", "f_sensor", "m_sensor", "f_contact_true", "n_true"],
 }
@@ -71,10 +71,10 @@ SIM_ESTIMATE = {
     "description": "the object estimate of one camera frame against ground truth (log time: exposure)",
     "type": "object",
     "properties": {
-        "o": _vec(3, "estimated object origin, base frame [m]"),
-        "q": _vec(4, "estimated object orientation [w, x, y, z]"),
-        "o_true": _vec(3, "true object origin [m]"),
-        "q_true": _vec(4, "true object orientation [w, x, y, z]"),
+        "o": vec_schema(3, "estimated object origin, base frame [m]"),
+        "q": vec_schema(4, "estimated object orientation [w, x, y, z]"),
+        "o_true": vec_schema(3, "true object origin [m]"),
+        "q_true": vec_schema(4, "true object orientation [w, x, y, z]"),
         "offset_error_m": {"type": "number", "description": "estimated surface along the true normal [m]"},
         "normal_error_rad": {"type": "number", "description": "angle between estimated and true normal [rad]"},
     },
@@ -91,7 +91,7 @@ SIM_RUN = {
         "measurements": {"type": "array", "items": {"type": "string"}},
         "contact_model": {"type": "string"},
         "force_expected_N": {"type": "number", "description": "the press's expected steady force [N]"},
-        "hold_window_s": _vec(2, "the last second of the hold [s]"),
+        "hold_window_s": vec_schema(2, "the last second of the hold [s]"),
         "hold_start_s": {"type": ["number", "null"], "description": "when the hold began [s]; null: never"},
         "stable": {"type": "boolean"},
         "unstable_reason": {"type": "string"},
