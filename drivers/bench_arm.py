@@ -33,7 +33,7 @@ import numpy as np
 
 from pbvic.types import JointCommand, Status
 
-__all__ = ["bench_arm_drivers", "BusyThread"]
+__all__ = ["bench_arm_drivers", "measure_stream", "BusyThread"]
 
 
 class BusyThread:
@@ -114,7 +114,7 @@ def _serve(arm, seconds: float) -> int:
     return n[0]
 
 
-def _one(kind: str, seconds: float, busy_app: bool = False, responder: str = "thread") -> dict:
+def measure_stream(kind: str, seconds: float, busy_app: bool = False, responder: str = "thread") -> dict:
     from drivers.udp_cyclic import EmulatorProcess
 
     if kind == "c4g":
@@ -172,10 +172,10 @@ def bench_arm_drivers(seconds: float = 2.0) -> dict:
     """Round-trip percentiles [µs] of one read+write cycle per driver (C4G at 1 ms, RSI at 4 ms), the C4G
     cycle with a busy application thread in the process, and both C4G runs with the inline responder. RSI runs
     four times as long, so that both figures rest on the same number of cycles."""
-    return {"c4g": _one("c4g", seconds), "rsi": _one("rsi", 4.0 * seconds),
-            "c4g_busy_app": _one("c4g", seconds, busy_app=True),
-            "c4g_inline": _one("c4g", seconds, responder="inline"),
-            "c4g_inline_busy_app": _one("c4g", seconds, busy_app=True, responder="inline")}
+    return {"c4g": measure_stream("c4g", seconds), "rsi": measure_stream("rsi", 4.0 * seconds),
+            "c4g_busy_app": measure_stream("c4g", seconds, busy_app=True),
+            "c4g_inline": measure_stream("c4g", seconds, responder="inline"),
+            "c4g_inline_busy_app": measure_stream("c4g", seconds, busy_app=True, responder="inline")}
 
 
 if __name__ == "__main__":

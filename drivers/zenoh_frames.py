@@ -6,11 +6,11 @@ at run time; eclipse-zenoh 1.10.2 from PyPI has it) and it works on this host, e
 subscriber reads both the same way (``payload.to_bytes()``), so SHM is a transport detail only.
 
 A smart camera (one that finds the landmarks itself) publishes ``Features`` messages
-(:mod:`pbvic.runtime.messages`) on ``pbvic/<robot>/camera/features`` instead: :class:`ZenohFeatureCamera`
+(:mod:`pbvic.wire.messages`) on ``pbvic/<robot>/camera/features`` instead: :class:`ZenohFeatureCamera`
 is its grabber. Both grabbers are devices of the registry (``[devices.camera] kind = "zenoh"``,
 ``payload = "image"`` or ``"features"``) and are waited on with ``FrameGrabber.wait_for``.
 
-Sessions are loopback-only by default: :func:`zenoh_config` (the runtime's, :mod:`pbvic.runtime.zenoh_config`,
+Sessions are loopback-only by default: :func:`zenoh_config` (the runtime's, :mod:`pbvic.wire.zenoh_config`,
 re-exported here) builds a peer config with explicit listen/connect endpoints, multicast scouting and gossip
 off, and refuses non-loopback endpoints unless ``allow_remote``.
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from drivers import frames_codec as codec
 from pbvic.interfaces import Clock, FrameGrabber
-from pbvic.runtime.zenoh_config import free_tcp_port, zenoh_config
+from pbvic.wire.zenoh_config import free_tcp_port, zenoh_config
 from pbvic.types import CameraFrame, Status
 
 try:
@@ -368,7 +368,7 @@ class ZenohFrameGrabber(FrameGrabber):
 
 class ZenohFeatureCamera(ZenohFrameGrabber):
     """A smart camera's landmark points: subscribes to ``pbvic/<robot>/camera/features`` (``Features``
-    messages of :mod:`pbvic.runtime.messages`, what the simulated cell's smart camera and any camera node that
+    messages of :mod:`pbvic.wire.messages`, what the simulated cell's smart camera and any camera node that
     finds the landmarks itself publish) and keeps the newest frame (``CameraFrame.points``, no image).
 
     The same device as :class:`ZenohFrameGrabber` (session, lifecycle, counters, seq gaps/duplicates/restarts,
@@ -384,7 +384,7 @@ class ZenohFeatureCamera(ZenohFrameGrabber):
         super().__init__(robot, key=key or features_key(robot), **kw)
 
     def _decode(self, data: bytes):
-        from pbvic.runtime.messages import Features
+        from pbvic.wire.messages import Features
 
         d = Features.decode(data)
         if not d.ok:

@@ -25,9 +25,9 @@ BENCHMARKS = [
     (None, "pbvic.bench", "bench_sim", {}, {"quick": True}),
     ("driver_cycle_us", "pbvic.bench", "bench_drivers", {}, {"quick": True}),
     (None, "drivers.bench_frames", "bench_frames", {"seconds": 2.0}, {"seconds": 0.5}),
-    (None, "pbvic.runtime.bench_bus", "bench_estimate_latency", {}, {"quick": True}),
-    (None, "pbvic.runtime.bench", "bench_loop_lateness", {"cycles": 5000}, {"cycles": 1000}),
-    (None, "pbvic.runtime.bench_run", "bench_exposure_to_command", {}, {"quick": True}),
+    (None, "pbvic.wire.bench_bus", "bench_estimate_latency", {}, {"quick": True}),
+    (None, "pbvic.runtime.processes.bench_scheduler", "bench_loop_lateness", {"cycles": 5000}, {"cycles": 1000}),
+    (None, "pbvic.runtime.processes.bench_run", "bench_exposure_to_command", {}, {"quick": True}),
 ]
 
 
@@ -39,7 +39,7 @@ def bench_sim(quick: bool = False) -> dict:
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from pbvic.runtime.lockstep import run_experiment
-    from pbvic.sim import default_scenario_path
+    from pbvic.config import default_scenario_path
     from pbvic.config import load_scenario
 
     _, scn = load_scenario(default_scenario_path()).experiment_list()[1]

@@ -8,7 +8,7 @@ import sys
 
 from pbvic.calibration import CalibrationError
 from pbvic.config import ConfigError
-from pbvic.runtime.bus import BusError
+from pbvic.wire.bus import BusError
 
 
 class UsageError(Exception):
@@ -49,7 +49,7 @@ def _credentials(args) -> dict:
 
 def _open_bus(args):
     """A Zenoh client of the given endpoints (the read-only tools declare no token and publish nothing)."""
-    from pbvic.runtime.bus import ZenohBus
+    from pbvic.wire.bus import ZenohBus
 
     try:
         return ZenohBus(args.robot, connect=args.connect or [DEFAULT_ENDPOINT], mode="client",
@@ -147,8 +147,8 @@ def _bus_arguments(p: argparse.ArgumentParser) -> None:
 def _cmd_ctl(args) -> int:
     import json
 
-    from pbvic.runtime.bus import check_key
-    from pbvic.runtime.commands import NotAccepted, send_command
+    from pbvic.wire.bus import check_key
+    from pbvic.runtime.service.commands import NotAccepted, send_command
 
     name = args.name
     try:
@@ -183,7 +183,7 @@ def _cmd_ctl(args) -> int:
 
 
 def _cmd_install_service(args) -> int:
-    from pbvic.runtime.install_service import InstallError, install_service
+    from pbvic.runtime.service.install import InstallError, install_service
 
     try:
         for line in install_service(args.prefix):
@@ -196,7 +196,7 @@ def _cmd_install_service(args) -> int:
 def _cmd_estimate(args) -> int:
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")
-    from pbvic.runtime.estimation_process import main as estimation_main
+    from pbvic.runtime.processes.estimation_process import main as estimation_main
 
     return estimation_main(["--config", args.config, "--standalone"] + [x for e in args.connect for x in ("--connect", e)])
 
@@ -204,10 +204,10 @@ def _cmd_estimate(args) -> int:
 def _cmd_run(args) -> int:
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # a simulation deployment renders offscreen
-    from pbvic.runtime.supervisor import run_deployment
+    from pbvic.runtime.processes.supervisor import run_deployment
 
     if getattr(args, "check", False):  # preflight: nothing moves, nothing is written
-        from pbvic.runtime.preflight import run_check
+        from pbvic.runtime.processes.preflight import run_check
 
         return run_check(args.config, simulate=args.simulate)
     if args.duration is not None and not (args.duration > 0):

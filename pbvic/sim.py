@@ -9,20 +9,11 @@ from __future__ import annotations
 import json
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 
-from pbvic.config import Scenario, load_scenario
+from pbvic.config import Scenario, default_scenario_path, load_scenario, scenario_dir
 
 __all__ = ["main", "scenario_dir", "default_scenario_path"]
-
-
-def scenario_dir() -> Path:
-    return Path(str(resources.files("pbvic") / "scenarios"))
-
-
-def default_scenario_path() -> Path:
-    return scenario_dir() / "paper.toml"
 
 
 def _figure_name(scenario: str, exp_name: str, measurements: list[str], default_run: bool) -> str:

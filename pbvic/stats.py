@@ -2,7 +2,7 @@
 :func:`percentiles`, so ``p50``/``p99``/``p999`` mean the same thing (numpy's linear interpolation between
 order statistics) in every report.
 
-The real-time loops do not keep their samples: :class:`pbvic.runtime.scheduler.LoopStats` bins them in a
+The real-time loops do not keep their samples: :class:`pbvic.runtime.processes.scheduler.LoopStats` bins them in a
 log histogram and reads its percentiles from there (a bound of the bin, not an interpolation).
 """
 

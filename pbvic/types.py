@@ -21,6 +21,7 @@ __all__ = [
     "WrenchSample",
     "CameraFrame",
     "EstimatorVerdict",
+    "ObjectEstimate",
     "frozen_array",
 ]
 
@@ -115,3 +116,15 @@ class CameraFrame:
     @property
     def ok(self) -> bool:
         return self.status is Status.OK
+
+
+@dataclass(frozen=True)
+class ObjectEstimate:
+    """What the estimator publishes: pose of the object in the base frame and its covariance."""
+
+    t_ns: int
+    seq: int
+    status: Status
+    p: np.ndarray
+    q: np.ndarray
+    P: np.ndarray = field(repr=False)

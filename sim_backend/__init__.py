@@ -9,7 +9,7 @@ import os as _os
 _os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sim_backend.camera import TrueCamera, true_camera
-from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque
+from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque, make_devices
 from sim_backend.servo import JointServo, ServoConfig
 from sim_backend.world import Backdrop, CalibrationTarget, CameraConfig, CameraPlacement, FTConfig, SimWorld, WorldConfig
 
@@ -27,6 +27,7 @@ __all__ = [
     "SimArm",
     "SimForceTorque",
     "SimCamera",
+    "make_devices",
     "TrueCamera",
     "true_camera",
 ]

@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from pbvic.calibration import CalibrationError
 from pbvic.types import JointCommand, Status
 from pbvic.spatial import rpy_to_rot
+from sim_backend.devices import make_devices
 from sim_backend.world import CalibrationTarget, SimWorld
 
 __all__ = ["board_target", "intrinsics_board_poses", "render_board_views", "SimCalibrationCell",
@@ -108,7 +109,7 @@ def intrinsics_board_poses(camera, board) -> list[np.ndarray]:
 
 def render_board_views(world: SimWorld, board, cam_T_boards) -> list[np.ndarray]:
     """Grey images of the free board at each ``cam_T_board`` (seen by the world's camera)."""
-    _, _, _, cam = world.make_devices()
+    _, _, _, cam = make_devices(world)
     base_T_cam = np.array(world.true_camera().base_T_cam)
     try:
         images = []
@@ -129,7 +130,7 @@ class SimCalibrationCell:
         self.board = board
         self.max_joint_speed = float(max_joint_speed)
         self.settle_s = float(settle_s)
-        _, self.arm, self.ft, self.cam = world.make_devices()
+        _, self.arm, self.ft, self.cam = make_devices(world)
         for dev in (self.arm, self.ft):
             dev.configure()
             dev.activate()
@@ -139,7 +140,7 @@ class SimCalibrationCell:
     def from_scenario_file(cls, path, board=None) -> "SimCalibrationCell":
         """The cell of a scenario's world, carrying ``board`` on the tool if given."""
         from pbvic.config import load_scenario
-        from pbvic.runtime.simulation import world_config
+        from sim_backend.scenario import world_config
 
         cfg = world_config(load_scenario(path), render=True)
         if board is not None:
@@ -293,8 +294,8 @@ def main(argv=None) -> int:
 
     from pbvic.calibration.board import parse_board
     from pbvic.config import load_scenario
-    from pbvic.runtime.simulation import world_config
-    from pbvic.sim import default_scenario_path
+    from sim_backend.scenario import world_config
+    from pbvic.config import default_scenario_path
 
     p = argparse.ArgumentParser(prog="python -m sim_backend.calibration",
                                 description="Render calibration images in the simulated cell.")

@@ -23,10 +23,10 @@ from pbvic.types import CameraFrame, JointCommand, JointState, Status, WrenchSam
 from sim_backend.camera import TrueCamera
 from sim_backend.world import SURFACE_RGBA, CameraConfig, FTConfig, SimWorld
 
-__all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera"]
+__all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera", "make_devices", "in_intervals"]
 
 
-def _in_intervals(t_s: float, intervals) -> bool:
+def in_intervals(t_s: float, intervals) -> bool:
     for iv in intervals:
         if iv[0] <= t_s < iv[1]:
             return True
@@ -203,7 +203,7 @@ class SimForceTorque(ForceTorqueSensor):
             return self._lost
         w = self.world
         now = w.time_ns
-        if self._dropouts and _in_intervals(now * 1e-9, self._dropouts):
+        if self._dropouts and in_intervals(now * 1e-9, self._dropouts):
             self.counters.extra["dropout_reads"] += 1
             self.counters.stale_reads += 1
             last = self._last
@@ -383,7 +383,7 @@ class SimCamera(FrameGrabber):
         while self._next_ns <= now:
             self._next_ns += self.period_ns
         t_s = now * 1e-9
-        if self.cfg.dropouts and _in_intervals(t_s, self.cfg.dropouts):
+        if self.cfg.dropouts and in_intervals(t_s, self.cfg.dropouts):
             self.counters.extra["dropped_exposures"] += 1
             self.counters.lost += 1
             if self._latency_ns > 0:
@@ -474,3 +474,9 @@ class SimCamera(FrameGrabber):
             self.counters.stale_reads += 1
             return CameraFrame(f.t_ns, f.seq, st, f.image, f.points)
         return f
+
+
+def make_devices(world: SimWorld, clock: SimClock | None = None):
+    """``(clock, arm, ft, camera)`` of ``world``, sharing its simulated clock (or ``clock``)."""
+    clock = clock if clock is not None else SimClock(world)
+    return clock, SimArm(world, clock), SimForceTorque(world, world.cfg.ft, clock), SimCamera(world, world.cfg.cam, clock)

@@ -1,7 +1,7 @@
 """The simulation as hardware: the MuJoCo world in wall-clock time, serving the real wire protocols on loopback.
 
 ``SimHardware`` runs a :class:`sim_backend.world.SimWorld` built exactly as the lockstep runner builds it
-(``pbvic.runtime.simulation``: the same world and start pose) and makes it look like the cell's devices:
+(``sim_backend.scenario``: the same world and start pose) and makes it look like the cell's devices:
 
 * **Arm = a Comau C4G Open controller** (PROTOCOLS.md §3.1): the UDP client and clock master of the real
   :class:`drivers.c4g.C4GArm` driver. :class:`WorldC4G` subclasses the loopback emulator
@@ -117,8 +117,8 @@ def _load_scenario(scenario):
 
 def build_world(scn, render: bool = True):
     """The world of ``scn`` at the start pose, exactly as the lockstep runner builds it
-    (``pbvic.runtime.simulation.build_world``). Returns ``(world, q_home)``."""
-    from pbvic.runtime.simulation import build_world as build
+    (``sim_backend.scenario.build_world``). Returns ``(world, q_home)``."""
+    from sim_backend.scenario import build_world as build
 
     return build(scn, render)
 
@@ -272,9 +272,9 @@ class _FeaturePublisher:
     """A smart camera's output: ``Features`` messages over Zenoh, listening on ``endpoint``."""
 
     def __init__(self, robot: str, endpoint: str, connect: tuple = ()):
-        from pbvic.runtime.bus import ZenohBus
+        from pbvic.wire.bus import ZenohBus
 
-        from pbvic.runtime.zenoh_config import credentials_from_env
+        from pbvic.wire.zenoh_config import credentials_from_env
 
         # a deployment's router may check who connects: present the identity its supervisor gave this process
         self.bus = ZenohBus(robot, listen=[endpoint], connect=list(connect), **credentials_from_env())
@@ -283,7 +283,7 @@ class _FeaturePublisher:
         self.stats = {"published": 0}
 
     def publish(self, points, t_ns: int, seq: int) -> bool:
-        from pbvic.runtime.messages import Features
+        from pbvic.wire.messages import Features
         from pbvic.types import Status
 
         self._pub.put(Features(int(t_ns), int(seq), Status.OK, np.asarray(points, dtype=float)).encode())
@@ -311,7 +311,7 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
         import mujoco
 
         from drivers.zenoh_frames import FramePublisher, zenoh_config
-        from sim_backend.devices import SimCamera, _in_intervals
+        from sim_backend.devices import SimCamera, in_intervals
         from sim_backend.world import SimWorld
 
         world = SimWorld(world_cfg)
@@ -328,7 +328,7 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
             pub.publish(cam.render_now(), time.monotonic_ns(), 0)
         else:
             cam.render_now()  # creates the renderer (EGL context in this process) and warms it up
-            from pbvic.runtime.zenoh_config import credentials_from_env
+            from pbvic.wire.zenoh_config import credentials_from_env
 
             pub = FramePublisher(robot, config=zenoh_config(listen=[endpoint], connect=list(connect),
                                                             **credentials_from_env()))
@@ -354,7 +354,7 @@ def _camera_worker(conn, out, world_cfg, q_home, endpoint: str, robot: str, feat
             d.qpos[:] = arr[:nq]
             d.mocap_pos[:] = arr[nq:nq + 3 * m.nmocap].reshape(-1, 3)
             d.mocap_quat[:] = arr[nq + 3 * m.nmocap:nq + 7 * m.nmocap].reshape(-1, 4)
-            if world_cfg.cam.dropouts and _in_intervals(t_sim, world_cfg.cam.dropouts):
+            if world_cfg.cam.dropouts and in_intervals(t_sim, world_cfg.cam.dropouts):
                 stats["dropouts"] += 1
                 continue
             mujoco.mj_kinematics(m, d)

@@ -305,7 +305,7 @@ class SimWorld:
     Typical use (lockstep)::
 
         world = SimWorld(WorldConfig())
-        clock, arm, ft, cam = world.make_devices()
+        clock, arm, ft, cam = make_devices(world)  # sim_backend.devices
         ...  arm.write(cmd); world.step()  ...
     """
 
@@ -900,14 +900,3 @@ class SimWorld:
         if not hasattr(self, "_dcam"):
             self._dcam = mujoco.MjData(self.m)
         return self._dcam
-
-    # ------------------------------------------------------------------ devices
-    def make_devices(self, clock=None):
-        """``(clock, arm, ft, camera)`` sharing this world's simulated clock (see devices.py)."""
-        from sim_backend.devices import SimArm, SimCamera, SimClock, SimForceTorque
-
-        clock = clock if clock is not None else SimClock(self)
-        arm = SimArm(self, clock)
-        ft = SimForceTorque(self, self.cfg.ft, clock)
-        cam = SimCamera(self, self.cfg.cam, clock)
-        return clock, arm, ft, cam

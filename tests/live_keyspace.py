@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pbvic.runtime import messages as m  # noqa: E402
+from pbvic.wire import messages as m  # noqa: E402
 from pbvic.types import Status  # noqa: E402
 
 #: key -> rate [Hz]
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--malformed", action="store_true")
     ap.add_argument("--images", action="store_true")
     a = ap.parse_args(argv)
-    from pbvic.runtime.bus import ZenohBus
+    from pbvic.wire.bus import ZenohBus
 
     with ZenohBus(a.robot, listen=[a.listen]) as bus:
         tokens = [bus.alive("control"), bus.alive("estimation")]

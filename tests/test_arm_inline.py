@@ -18,7 +18,7 @@ from drivers.emulators.rsi_emulator import RSIEmulator
 from drivers.rsi import RSIArm
 from drivers.udp_cyclic import EmulatorProcess, FaultPlan
 from pbvic.interfaces import LifecycleState
-from pbvic.runtime.scheduler import DevicePacedLoop, Every
+from pbvic.runtime.processes.scheduler import DevicePacedLoop, Every
 from pbvic.types import JointCommand, Status
 
 

@@ -159,13 +159,13 @@ def test_figure_inline_responder_against_thread_mode_with_a_busy_application_thr
     interpreter with nothing else in it keeps the deadline. Asserted only what holds on a loaded machine: in
     most rounds inline alone has fewer late replies than either busy run, and over the rounds the inline
     responder has fewer than the thread mode with the same busy thread."""
-    from drivers.bench_arm import _one
+    from drivers.bench_arm import measure_stream
 
     runs = {"thread_busy_app": [], "inline_busy_app": [], "inline": []}
     for _ in range(3):
-        runs["thread_busy_app"].append(_one("c4g", 2.0, busy_app=True))
-        runs["inline_busy_app"].append(_one("c4g", 2.0, busy_app=True, responder="inline"))
-        runs["inline"].append(_one("c4g", 2.0, responder="inline"))
+        runs["thread_busy_app"].append(measure_stream("c4g", 2.0, busy_app=True))
+        runs["inline_busy_app"].append(measure_stream("c4g", 2.0, busy_app=True, responder="inline"))
+        runs["inline"].append(measure_stream("c4g", 2.0, responder="inline"))
     late = {k: [r["late_replies"] for r in v] for k, v in runs.items()}
     cycles = {k: [r["cycles"] for r in v] for k, v in runs.items()}
     lines = []

@@ -14,10 +14,10 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbvic.runtime import messages as m
-from pbvic.runtime.bench_bus import END, KEY, expected_estimate, spawn_publisher
-from pbvic.runtime.bus import BusError, MemoryBus, ZenohBus, check_key, key_matches
-from pbvic.runtime.zenoh_config import free_tcp_port, is_loopback, zenoh_config
+from pbvic.wire import messages as m
+from pbvic.wire.bench_bus import END, KEY, expected_estimate, spawn_publisher
+from pbvic.wire.bus import BusError, MemoryBus, ZenohBus, check_key, key_matches
+from pbvic.wire.zenoh_config import free_tcp_port, is_loopback, zenoh_config
 from pbvic.types import Status
 
 
@@ -435,7 +435,7 @@ def test_connector_reconnects_when_the_listener_restarts():
 
 
 def test_bench_estimate_latency_smoke():
-    from pbvic.runtime.bench_bus import bench_estimate_latency
+    from pbvic.wire.bench_bus import bench_estimate_latency
 
     r = bench_estimate_latency(warmup=10, samples=100, samples_26hz=5)  # no timing assertions: shared machine
     lat, info = r["zenoh_estimate_latency_us"], r["zenoh_estimate_latency_info"]

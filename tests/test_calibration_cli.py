@@ -39,7 +39,7 @@ def _run(argv, capsys):
 
 def _true_camera(d: Path):
     from pbvic.config import load_scenario
-    from pbvic.runtime.simulation import world_config
+    from sim_backend.scenario import world_config
     from sim_backend import SimWorld
 
     return SimWorld(world_config(load_scenario(d / "scenario.toml"), render=False)).true_camera()

@@ -382,7 +382,7 @@ CAL = {"width": 640, "height": 480, "fx": 579.2, "fy": 579.3, "cx": 319.2, "cy":
 
 
 def test_a_scenario_hands_the_estimator_a_calibrated_camera():
-    from pbvic.runtime.simulation import estimator_camera
+    from pbvic.runtime.stack.simulation import estimator_camera
 
     scn = parse_scenario({"camera": {"calibrated": CAL}})
     cam = estimator_camera(None, scn)  # the world's true camera is not consulted
@@ -422,19 +422,19 @@ def sim_deployment():
 @given(views=_json, camera=_json, board=_json)
 def test_malformed_extrinsics_recordings_are_calibration_errors(tmp_path_factory, sim_deployment, views, camera,
                                                                  board):
-    from pbvic.calibration.cli import _solve_extrinsics
+    from pbvic.calibration.cli import solve_extrinsics
 
     rec = Recording.create(tmp_path_factory.mktemp("rec"), "extrinsics", views=views, camera=camera, board=board)
     keys = {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 319.5, "cy": 239.5, "distortion": [0.0] * 5}
     with pytest.raises(CalibrationError):  # there is no image to show the board, whatever the manifest says
-        _solve_extrinsics(Recording.open(rec.path, "extrinsics"), sim_deployment, CHECKER, keys, "test")
+        solve_extrinsics(Recording.open(rec.path, "extrinsics"), sim_deployment, CHECKER, keys, "test")
 
 
 @settings(max_examples=150, deadline=None)
 @given(poses=_json, samples=_json, gravity=_json, arrays=st.sampled_from(["none", "wrong", "good"]))
 def test_malformed_ft_recordings_are_calibration_errors(tmp_path_factory, sim_deployment, poses, samples, gravity,
                                                          arrays):
-    from pbvic.calibration.cli import _solve_ft
+    from pbvic.calibration.cli import solve_ft
 
     fields = {"poses": poses, "samples": samples if arrays == "none" else "samples.npz", "gravity": gravity}
     rec = Recording.create(tmp_path_factory.mktemp("rec"), "ft", **fields)
@@ -443,7 +443,7 @@ def test_malformed_ft_recordings_are_calibration_errors(tmp_path_factory, sim_de
         shape = (n, 20, 3) if arrays == "good" else (n, 3)
         rec.save_arrays("samples.npz", force=np.zeros(shape), torque=np.zeros(shape))
     try:
-        r = _solve_ft(Recording.open(rec.path, "ft"), sim_deployment)
+        r = solve_ft(Recording.open(rec.path, "ft"), sim_deployment)
     except CalibrationError:
         return
     assert np.isfinite(r.mass_kg) and np.all(np.isfinite(r.com_m))
@@ -452,12 +452,12 @@ def test_malformed_ft_recordings_are_calibration_errors(tmp_path_factory, sim_de
 @settings(max_examples=200, deadline=None)
 @given(st.text(max_size=80))
 def test_malformed_pose_files_are_calibration_errors(tmp_path_factory, text):
-    from pbvic.calibration.cli import _read_poses
+    from pbvic.calibration.cli import read_poses
 
     p = tmp_path_factory.mktemp("poses") / "p.toml"
     p.write_text(text)
     try:
-        qs = _read_poses(p)
+        qs = read_poses(p)
     except CalibrationError:
         return
     assert all(q.shape == (6,) and np.all(np.isfinite(q)) for q in qs)

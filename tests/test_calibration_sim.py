@@ -16,8 +16,8 @@ from pbvic.calibration.intrinsics import calibrate_intrinsics
 from pbvic.calibration.toolload import solve_tool_load
 from pbvic.config import load_scenario, parse_scenario
 from pbvic.kinematics import Kinematics
-from pbvic.runtime.simulation import world_config
-from pbvic.sim import default_scenario_path
+from sim_backend.scenario import world_config
+from pbvic.config import default_scenario_path
 from sim_backend import SimWorld
 from sim_backend.calibration import (SimCalibrationCell, TOOL_T_BOARD_CENTRE, board_T, board_target,
                                      intrinsics_board_poses, place_board, render_board_views)

@@ -17,8 +17,8 @@ from pbvic.control.controller import Controller, ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
 from pbvic.kinematics import Kinematics
-from pbvic.runtime.control_process import ControlProcess
-from pbvic.runtime.tasks import StartGate
+from pbvic.runtime.processes.control_process import ControlProcess
+from pbvic.runtime.stack.tasks import StartGate
 from pbvic.types import JointState, Status, WrenchSample, frozen_array
 
 Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])  # stick pointing down

@@ -121,11 +121,8 @@ def test_binary_and_missing_deployment_files(tmp_path, capsys):
     b.write_bytes(bytes(range(256)))
     assert main(["run", "--config", str(b)]) == 2 and "not a text file" in capsys.readouterr().err
     assert main(["run", "--config", str(tmp_path / "none.toml")]) == 2 and "cannot read" in capsys.readouterr().err
-    with pytest.raises(ConfigError, match="--duration"):
-        from pbvic.cli import _cmd_run
-        import argparse
-
-        _cmd_run(argparse.Namespace(config=str(tmp_path / "none.toml"), duration=-1.0, out=str(tmp_path)))
+    assert main(["run", "--config", str(tmp_path / "none.toml"), "--duration", "-1"]) == 2
+    assert "--duration: expected a positive number" in capsys.readouterr().err
 
 
 def test_the_command_exits_2_without_traceback(tmp_path):
@@ -220,7 +217,7 @@ def test_can_ft_socketcand_address_is_checked(tmp_path, section, match):
 def test_the_cell_overrides_every_ft_address_key(kind):
     """What the supervisor hands the control process from the cell's ready line covers every address key."""
     from pbvic.config.deployment import SIM_ADDRESSES
-    from pbvic.runtime.supervisor import ft_overrides
+    from pbvic.runtime.processes.supervisor import ft_overrides
 
     info = {"host": "127.0.0.1", "netft_rdt_port": 40001, "netft_http_port": 40002, "can_interface": "socketcand",
             "can_channel": "can0", "can_host": "127.0.0.1", "can_port": 40003}

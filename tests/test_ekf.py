@@ -236,9 +236,9 @@ def test_paper_model_rows():
 
 
 def test_bench_runs_the_same_update_as_filterpy():
-    from pbvic.estimation.bench import _run_both, bench_ekf_step
+    from pbvic.estimation.bench import time_both, bench_ekf_step
 
-    ours, fp, (x_ours, x_fp), (P_ours, P_fp) = _run_both(reps=30, warmup=5)
+    ours, fp, (x_ours, x_fp), (P_ours, P_fp) = time_both(reps=30, warmup=5)
     assert ours.shape == fp.shape == (30,) and np.all(ours > 0) and np.all(fp > 0)
     assert np.abs(x_ours - x_fp).max() < 1e-12
     assert np.abs(P_ours - P_fp).max() < 1e-12 * np.abs(P_ours).max()

@@ -1,4 +1,4 @@
-"""The estimation process (pbvic/runtime/estimation_process.py) with an OpenCV camera, built by the device
+"""The estimation process (pbvic/runtime/processes/estimation_process.py) with an OpenCV camera, built by the device
 registry as on the robot PC: from a video file of rendered frames of the paper's plate (cv2.VideoWriter), and
 live from an IP camera (the MJPEG-over-HTTP emulator on 127.0.0.1 serving the same rendered frames, opened by
 FFmpeg's VideoCapture). The process runs its real loop (``camera.wait_for``) on a memory bus; the estimates it
@@ -22,9 +22,9 @@ from drivers.emulators.mjpeg_camera import MjpegCamera  # noqa: E402
 from drivers.opencv_grabber import OpenCVGrabber  # noqa: E402
 from pbvic.config import load_scenario  # noqa: E402
 from pbvic.config.deployment import load_deployment  # noqa: E402
-from pbvic.runtime.bus import MemoryBus  # noqa: E402
-from pbvic.runtime.estimation_process import EstimationProcess  # noqa: E402
-from pbvic.runtime.messages import Estimate  # noqa: E402
+from pbvic.wire.bus import MemoryBus  # noqa: E402
+from pbvic.runtime.processes.estimation_process import EstimationProcess  # noqa: E402
+from pbvic.wire.messages import Estimate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "pbvic/scenarios/paper.toml"
@@ -34,10 +34,11 @@ PAPER = ROOT / "pbvic/scenarios/paper.toml"
 def paper_frames():
     """24 rendered 640×480 grey frames of the paper's scenario at its start (arm held at the start pose), and
     the plate's true position in the base frame."""
-    from pbvic.runtime.simulation import build_world
+    from sim_backend.devices import make_devices
+    from sim_backend.scenario import build_world
 
     world, _ = build_world(load_scenario(PAPER), render=True)
-    _, _, _, cam = world.make_devices()
+    _, _, _, cam = make_devices(world)
     cam.configure()
     cam.activate()
     frames, seq = [], -1
@@ -143,7 +144,7 @@ def test_estimation_process_with_a_live_ip_camera_stream(tmp_path, paper_frames)
 
 def test_camera_config_keys_are_checked_and_reach_the_driver(tmp_path):
     from pbvic.config import ConfigError
-    from pbvic.runtime.devices import build_device
+    from pbvic.devices import build_device
 
     dep = deployment(tmp_path, 'kind = "opencv"\nsource = "rtsp://127.0.0.1:8554/cam"\nlatency_s = 0.04\nfps = 25\n')
     g = build_device("camera", dep.devices.camera)

@@ -20,9 +20,9 @@ from drivers.opencv_grabber import OpenCVGrabber  # noqa: E402
 from drivers.zenoh_frames import (FramePublisher, ZenohFeatureCamera, ZenohFrameGrabber, features_key,  # noqa: E402
                                   free_tcp_port)
 from pbvic.config.deployment import ZenohCameraConfig  # noqa: E402
-from pbvic.runtime.bus import ZenohBus  # noqa: E402
-from pbvic.runtime.devices import build_device  # noqa: E402
-from pbvic.runtime.messages import Features  # noqa: E402
+from pbvic.wire.bus import ZenohBus  # noqa: E402
+from pbvic.devices import build_device  # noqa: E402
+from pbvic.wire.messages import Features  # noqa: E402
 from pbvic.types import Status  # noqa: E402
 from stream_checks import count_reads  # noqa: E402
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pbvic.runtime.history import ControlHistory
+from pbvic.estimation.history import ControlHistory
 
 
 def test_window_and_at_across_wrap():

@@ -16,7 +16,7 @@ import pytest
 
 from pbvic.config.access import read_acl, read_users
 from pbvic.config.deployment import load_deployment
-from pbvic.runtime import install_service as inst
+from pbvic.runtime.service import install as inst
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "deploy/systemd/pbvic.service"

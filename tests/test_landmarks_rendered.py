@@ -1,7 +1,7 @@
 """First-frame landmark detection on images rendered by the MuJoCo world (pbvic/vision/landmarks.py):
 the plate tilted up to ±20° about x and y and turned by any angle about its normal, in front of several
 backgrounds, cut by the image border, a landmark partly hidden by the tool; and the estimator's start-up
-(pbvic/runtime/tasks.py) on the shipped wiring for plates the configuration turns by 90° or 180°.
+(pbvic/runtime/stack/tasks.py) on the shipped wiring for plates the configuration turns by 90° or 180°.
 
 Ground truth: the true camera's projection (OpenCV pixel-index convention, sim_backend/camera.py) of the
 centre of each disk's visible face, which lies ``LANDMARK_TOP`` above the plate (the disk is 0.2 mm thick
@@ -25,7 +25,8 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O  # noqa: E402
 from pbvic.runtime.lockstep import build_experiment  # noqa: E402
-from pbvic.runtime.simulation import landmarks_hidden, start_pose  # noqa: E402
+from sim_backend.scenario import start_pose  # noqa: E402
+from sim_backend.scenario import landmarks_hidden
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector, order_two_rectangles  # noqa: E402
 from sim_backend import Backdrop, CameraConfig, CameraPlacement, SimCamera, SimWorld, WorldConfig  # noqa: E402
 
@@ -182,8 +183,8 @@ def _tool_over(sc: Scene, k: int, offset_o) -> None:
 def _estimation_task(sc: Scene, prior_R):
     from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
     from pbvic.estimation.surfaces import Plane
-    from pbvic.runtime.history import ControlHistory
-    from pbvic.runtime.tasks import EstimationTask
+    from pbvic.estimation.history import ControlHistory
+    from pbvic.runtime.stack.tasks import EstimationTask
     from pbvic.vision.camera import CameraModel
 
     t = sc.true

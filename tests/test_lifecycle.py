@@ -1,5 +1,5 @@
-"""The lifecycle's command table (pbvic/runtime/lifecycle.py), the command queryable and its client
-(pbvic/runtime/commands.py) on a memory bus and over Zenoh, and the shipped access control
+"""The lifecycle's command table (pbvic/runtime/service/lifecycle.py), the command queryable and its client
+(pbvic/runtime/service/commands.py) on a memory bus and over Zenoh, and the shipped access control
 (deploy/zenoh/) with its three identities on a live Zenoh router (no simulation: tests/test_service.py runs
 the whole stack)."""
 
@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 
 from pbvic.config.access import read_acl
-from pbvic.runtime.bus import BusError, MemoryBus, ZenohBus
-from pbvic.runtime.commands import CommandServer, NotAccepted, send_command
-from pbvic.runtime.lifecycle import COMMANDS, STATES, Lifecycle
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.bus import BusError, MemoryBus, ZenohBus
+from pbvic.runtime.service.commands import CommandServer, NotAccepted, send_command
+from pbvic.runtime.service.lifecycle import COMMANDS, STATES, Lifecycle
+from pbvic.wire.zenoh_config import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

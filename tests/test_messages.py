@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 
 from pbvic.control.controller import HOLD_REASONS as CONTROLLER_HOLD_REASONS
 from pbvic.control.planner import PHASES as PLANNER_PHASES
-from pbvic.runtime import messages as m
-from pbvic.runtime.history import ControlHistory
-from pbvic.runtime.tasks import ObjectEstimate
+from pbvic.wire import messages as m
+from pbvic.estimation.history import ControlHistory
+from pbvic.types import ObjectEstimate
 from pbvic.types import Status
 
 FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])

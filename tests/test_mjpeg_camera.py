@@ -216,7 +216,8 @@ def test_the_simulated_cell_serves_its_rendered_frames_as_an_ip_camera():
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from pbvic.config import parse_scenario
-    from pbvic.runtime.simulation import build_world
+    from sim_backend.devices import make_devices
+    from sim_backend.scenario import build_world
     from sim_backend.hardware import start_hardware_process
 
     scn = parse_scenario({"name": "ipcam", "seed": 2})
@@ -232,7 +233,7 @@ def test_the_simulated_cell_serves_its_rendered_frames_as_an_ip_camera():
             assert f.status is Status.OK and f.image.shape == (480, 640)
             img = f.image.astype(int)
     world, _ = build_world(scn, render=True)
-    _, _, _, cam = world.make_devices()
+    _, _, _, cam = make_devices(world)
     try:
         ref = cam.render_now().astype(int)
     finally:

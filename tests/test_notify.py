@@ -1,4 +1,4 @@
-"""The sd_notify protocol without libsystemd (pbvic/runtime/notify.py): datagrams on a socket of the test's
+"""The sd_notify protocol without libsystemd (pbvic/runtime/service/notify.py): datagrams on a socket of the test's
 own, the WATCHDOG_USEC / WATCHDOG_PID rules, and the watchdog that pings only while the watched loop is healthy."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_environment
+from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
 
 @pytest.fixture

@@ -29,7 +29,7 @@ from drivers.emulators.rsi_emulator import RSIEmulator
 from drivers.udp_cyclic import EmulatorProcess
 from pbvic.calibration.config_edit import toml_value
 from pbvic.cli import main
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.zenoh_config import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "deploy" / "config").glob("*.toml"))
@@ -289,7 +289,7 @@ def test_a_camera_that_is_not_the_calibrated_one_is_a_configuration_error(path, 
 
 @pytest.mark.parametrize("path", ROBOTS, ids=lambda p: p.stem)
 def test_the_zenoh_connect_endpoints_are_opened_as_configured(path, tmp_path, capsys):
-    from pbvic.runtime.bus import ZenohBus
+    from pbvic.wire.bus import ZenohBus
 
     router = f"tcp/127.0.0.1:{free_tcp_port()}"
     silent = f"tcp/127.0.0.1:{free_tcp_port()}"  # nothing listens there
@@ -393,7 +393,7 @@ def test_check_of_an_rsi_arm_and_a_can_ft_against_their_emulators(tmp_path, caps
 
 # --- the parts ----------------------------------------------------------------------------------------------
 def test_the_realtime_probe_answers_like_the_kernel_and_keeps_nothing():
-    from pbvic.runtime.realtime import RealtimeSettings, probe_realtime
+    from pbvic.runtime.processes.realtime import RealtimeSettings, probe_realtime
 
     affinity, policy = os.sched_getaffinity(0), os.sched_getscheduler(0)
     cpu = min(affinity)
@@ -410,7 +410,7 @@ def test_the_realtime_probe_answers_like_the_kernel_and_keeps_nothing():
 
 
 def test_the_verdict_and_the_table():
-    from pbvic.runtime.preflight import FAILED, OK, WARN, Preflight, format_table
+    from pbvic.runtime.processes.preflight import FAILED, OK, WARN, Preflight, format_table
 
     pf = Preflight("robot.toml")
     pf.add("config", OK, "robot 'r'")

@@ -23,10 +23,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.report import summarise  # noqa: E402
-from pbvic.runtime.bus import BusError, ZenohBus  # noqa: E402
+from pbvic.wire.bus import BusError, ZenohBus  # noqa: E402
 from pbvic.runtime.lockstep import run_experiment  # noqa: E402
-from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample  # noqa: E402
-from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
+from pbvic.wire.messages import ArmState, ControlStatus, JointCommand, WrenchSample  # noqa: E402
+from pbvic.wire.zenoh_config import free_tcp_port  # noqa: E402
 from deployment_text import press_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -282,7 +282,7 @@ def test_the_estimator_on_another_host_joins_by_its_endpoint(tmp_path):
 def _remote_deployment(tmp_path: Path) -> tuple[Path, str]:
     """The run with its estimator on "another host" whose camera stamps that host's clock: the simulated
     cell's smart camera declared ``stamps = "local"`` (with the clock-shift aid its frames are restamped as
-    a camera on the shifted host would stamp them; pbvic/runtime/timebase.py)."""
+    a camera on the shifted host would stamp them; pbvic/wire/timebase.py)."""
     config, endpoint = _deployment(tmp_path)
     text = config.read_text().replace('payload = "features"', 'payload = "features"\nstamps = "local"', 1)
     config.write_text(text + '\n[processes]\nestimation = "remote"\n')

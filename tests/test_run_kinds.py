@@ -25,11 +25,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from pbvic.cli import main  # noqa: E402
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.report import summarise  # noqa: E402
-from pbvic.runtime.bus import ZenohBus  # noqa: E402
-from pbvic.runtime.commands import send_command  # noqa: E402
+from pbvic.wire.bus import ZenohBus  # noqa: E402
+from pbvic.runtime.service.commands import send_command  # noqa: E402
 from pbvic.runtime.lockstep import run_experiment  # noqa: E402
-from pbvic.runtime.messages import ControlStatus  # noqa: E402
-from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
+from pbvic.wire.messages import ControlStatus  # noqa: E402
+from pbvic.wire.zenoh_config import free_tcp_port  # noqa: E402
 
 from test_run import SCENARIO  # noqa: E402
 
@@ -199,7 +199,7 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
     # the press the stack asks for (MATH §6.4: depth · K_p K_e / (K_p + K_e)), within 1 N
     from pbvic.config.deployment import load_deployment
     from pbvic.config.stack import expected_press_force
-    from pbvic.runtime.process_io import scenario_of, stack_of
+    from pbvic.runtime.processes.process_io import scenario_of, stack_of
 
     dep = load_deployment(config, simulate=scenario)
     scn = scenario_of(dep)

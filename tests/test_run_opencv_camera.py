@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.zenoh_config import free_tcp_port
 from deployment_text import press_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

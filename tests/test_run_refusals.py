@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.zenoh_config import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "deploy/config/sim-realtime-features.toml"

@@ -559,7 +559,7 @@ class Rows:
 
 
 def _task(params):
-    from pbvic.runtime.session import ControlSession
+    from pbvic.runtime.stack.session import ControlSession
 
     clock = Clock()
     arm = IdealArm(clock, Q0)

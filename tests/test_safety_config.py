@@ -10,7 +10,8 @@ from pbvic.config import ConfigError, parse_scenario
 from pbvic.config.deployment import parse_deployment
 from pbvic.control.safety import SafetyParams
 from pbvic.estimation.health import HealthParams
-from pbvic.runtime.builder import SHIPPED_TOOL, build_control_session, build_supervisor, build_controller
+from pbvic.shapes import SHIPPED_TOOL
+from pbvic.runtime.stack.builder import build_control_session, build_supervisor, build_controller
 
 
 def test_the_defaults_are_the_librarys():
@@ -91,8 +92,8 @@ def test_a_deployment_checks_the_limits_against_its_sensor():
 
 
 def test_the_control_task_is_built_with_its_supervisor():
-    from pbvic.runtime.builder import object_shape
-    from pbvic.runtime.cell import Cell
+    from pbvic.shapes import object_shape
+    from pbvic.runtime.stack.cell import Cell
 
     cell = Cell(SHIPPED_TOOL, object_shape("plane"), None, 0.04, np.eye(3), (0.0, 0.0, 0.0))
     task = build_control_session(cell, parse_scenario({}), link=None, clock=lambda: 0)

@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from pbvic.runtime.realtime import AbsoluteSleeper, RealtimeSettings, apply_realtime, sleep_until_ns
-from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
+from pbvic.runtime.processes.realtime import AbsoluteSleeper, RealtimeSettings, apply_realtime, sleep_until_ns
+from pbvic.runtime.processes.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
 
 MS = 1_000_000
 
@@ -115,7 +115,7 @@ def _as_nobody():
         def emit(self, record):
             lines.append(record.getMessage())
 
-    logging.getLogger("pbvic.runtime.realtime").addHandler(Catch())
+    logging.getLogger("pbvic.runtime.processes.realtime").addHandler(Catch())
     got = apply_realtime(RealtimeSettings(priority=80, cpus={0}, lock_memory=True), thread="ctl")
     return {"got": got, "lines": lines, "policy": os.sched_getscheduler(0)}
 
@@ -134,7 +134,7 @@ def test_refusals_of_an_unprivileged_user_are_reported_by_errno_and_logged_never
 
 def test_an_impossible_cpu_set_is_refused_by_the_kernel_and_logged(caplog):
     before = os.sched_getaffinity(0)
-    with caplog.at_level(logging.WARNING, logger="pbvic.runtime.realtime"):
+    with caplog.at_level(logging.WARNING, logger="pbvic.runtime.processes.realtime"):
         got = apply_realtime(RealtimeSettings(cpus={4095}), thread="est")
     assert got["cpus"] == "refused: EINVAL" and got["priority"] == "off"
     assert os.sched_getaffinity(0) == before

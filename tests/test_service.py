@@ -24,10 +24,10 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pbvic.cli import main  # noqa: E402
-from pbvic.runtime.bus import BusError, ZenohBus  # noqa: E402
-from pbvic.runtime.commands import NotAccepted, send_command  # noqa: E402
-from pbvic.runtime.messages import ControlStatus  # noqa: E402
-from pbvic.runtime.zenoh_config import free_tcp_port  # noqa: E402
+from pbvic.wire.bus import BusError, ZenohBus  # noqa: E402
+from pbvic.runtime.service.commands import NotAccepted, send_command  # noqa: E402
+from pbvic.wire.messages import ControlStatus  # noqa: E402
+from pbvic.wire.zenoh_config import free_tcp_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -118,7 +118,7 @@ def _start(config: Path, out: Path, notify: NotifySocket, duration: float | None
 
 
 def _control_pid(config: Path) -> int:
-    pids = subprocess.run(["pgrep", "-f", f"pbvic.runtime.control_process --config {config}"],
+    pids = subprocess.run(["pgrep", "-f", f"pbvic.runtime.processes.control_process --config {config}"],
                           capture_output=True, text=True).stdout.split()
     assert len(pids) == 1, pids
     return int(pids[0])

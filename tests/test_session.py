@@ -1,4 +1,4 @@
-"""The sessions every runner steps (pbvic.runtime.session), the cell they are built from (pbvic.runtime.cell),
+"""The sessions every runner steps (pbvic.runtime.stack.session), the cell they are built from (pbvic.runtime.stack.cell),
 and the sub-stepped control of an arm whose cycle is a multiple of the 1 ms tick (KUKA RSI: 4 ms)."""
 
 from __future__ import annotations
@@ -15,11 +15,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pbvic.config import ConfigError, load_scenario, parse_scenario  # noqa: E402
 from pbvic.config.deployment import load_deployment, parse_deployment  # noqa: E402
-from pbvic.runtime import devices as registry  # noqa: E402
-from pbvic.runtime.builder import SHIPPED_TOOL, build_control_session, object_shape, sub_steps_for  # noqa: E402
-from pbvic.runtime.cell import Cell  # noqa: E402
-from pbvic.runtime.process_io import scenario_of  # noqa: E402
-from pbvic.runtime.tasks import ObjectEstimate  # noqa: E402
+from pbvic import devices as registry  # noqa: E402
+from pbvic.shapes import SHIPPED_TOOL, object_shape  # noqa: E402
+from pbvic.runtime.stack.builder import build_control_session, sub_steps_for  # noqa: E402
+from pbvic.runtime.stack.cell import Cell  # noqa: E402
+from pbvic.runtime.processes.process_io import scenario_of  # noqa: E402
+from pbvic.types import ObjectEstimate  # noqa: E402
 from pbvic.types import EstimatorVerdict, JointCommand, JointState, Status, WrenchSample, frozen_array  # noqa: E402
 from deployment_text import press_scenario  # noqa: E402
 
@@ -160,7 +161,7 @@ def test_the_estimation_session_steps_a_frame_and_the_control_session_takes_its_
 
 
 def test_a_simulation_deployment_and_its_scenario_give_the_same_cell():
-    from pbvic.runtime.simulation import build_world
+    from sim_backend.scenario import build_world
 
     dep = load_deployment(ROOT / "deploy/config/sim-realtime-features.toml")
     scn = scenario_of(dep)
@@ -202,12 +203,12 @@ def test_a_run_recording_replays_bit_exact_and_pbvic_replay_reads_it(tmp_path):
     """The control process's loop in miniature on the simulated devices (the deployment's control session,
     its StepLog), written as the run's MCAP, read back (the report's rows) and replayed through a new session."""
     from pbvic.cli import main
-    from pbvic.runtime.builder import build_control_session
-    from pbvic.runtime.links import ControlLink
+    from pbvic.runtime.stack.builder import build_control_session
+    from pbvic.wire.links import ControlLink
     from pbvic.runtime.lockstep import build_experiment
-    from pbvic.runtime.process_io import stack_of
+    from pbvic.runtime.processes.process_io import stack_of
     from pbvic.runtime.replay import replay_recording, replay_run
-    from pbvic.runtime.run_recording import IO_FORMAT, StepLog, read_run_recording
+    from pbvic.runtime.processes.run_recording import IO_FORMAT, StepLog, read_run_recording
     from pbvic.telemetry.recording import recording_metadata
 
     config = ROOT / "deploy/config/sim-realtime-features.toml"

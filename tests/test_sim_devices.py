@@ -13,7 +13,7 @@ from scipy import signal
 
 from pbvic.interfaces import LifecycleState
 from pbvic.types import JointCommand, Status
-from sim_backend import CameraConfig, FTConfig, SimCamera, SimForceTorque, SimWorld, WorldConfig
+from sim_backend import CameraConfig, FTConfig, SimCamera, SimForceTorque, SimWorld, WorldConfig, make_devices
 from sim_backend.servo import ServoConfig
 
 G = 9.81
@@ -29,7 +29,7 @@ def _active(*devs):
 # ------------------------------------------------------------------------------------------ arm + clock
 def test_clock_and_arm_lifecycle_read_write_and_rejections():
     w = SimWorld()
-    clock, arm, ft, cam = w.make_devices()
+    clock, arm, ft, cam = make_devices(w)
     assert arm.clocked and arm.period_s == 0.001
     assert arm.read().status is Status.LOST
     assert arm.write(JointCommand(0, w.home_q)) is False
@@ -212,7 +212,7 @@ def test_ft_noise_bias_clipping_and_dropout():
     from dataclasses import replace
 
     w = SimWorld(WorldConfig(ft=replace(cfg, dropouts=())))
-    _, _, ft, _ = w.make_devices()
+    _, _, ft, _ = make_devices(w)
     assert ft.read().status is Status.LOST  # not active
     _active(ft)
     ideal = ft.true_wrench_s()
@@ -268,7 +268,7 @@ def test_feature_camera_timing_noise_occlusion_and_dropout():
     cfg = CameraConfig(mode="features", pixel_noise_px=0.7, occlusions=((0.2, 0.4, (1, 6)),),
                        dropouts=((0.6, 0.7),), seed=5)
     w = SimWorld(WorldConfig(cam=cfg))
-    _, _, _, cam = w.make_devices()
+    _, _, _, cam = make_devices(w)
     assert cam.read().status is Status.LOST
     _active(cam)
     frames = {}
@@ -310,7 +310,7 @@ def test_feature_camera_timing_noise_occlusion_and_dropout():
 
 def test_feature_camera_marks_landmarks_outside_the_image_and_behind_the_arm():
     w = SimWorld(WorldConfig(cam=CameraConfig(mode="features")))
-    _, _, _, cam = w.make_devices()
+    _, _, _, cam = make_devices(w)
     _active(cam)
     assert np.all(np.isfinite(cam.read().points))  # the default view sees all 8 beside the stick
     # move the object far sideways: the landmarks leave the image
@@ -336,7 +336,7 @@ def test_feature_camera_marks_landmarks_outside_the_image_and_behind_the_arm():
 def test_rendered_camera_occlusion_hides_the_disks():
     cfg = CameraConfig(mode="rendered", occlusions=((0.03, 0.05, (2, 5)),))
     w = SimWorld(WorldConfig(cam=cfg))
-    _, _, _, cam = w.make_devices()
+    _, _, _, cam = make_devices(w)
     _active(cam)
     f0 = cam.read()
     uv = np.round(cam.last_true_points).astype(int)
@@ -398,7 +398,7 @@ def test_servo_with_pi_velocity_loop_removes_the_static_compliance_and_matches_i
 def test_camera_latency_delays_availability_not_the_exposure_stamp():
     cfg = CameraConfig(mode="features", latency_s=0.012, dropouts=((0.07, 0.08),))
     w = SimWorld(WorldConfig(cam=cfg))
-    _, _, _, cam = w.make_devices()
+    _, _, _, cam = make_devices(w)
     _active(cam)
     assert cam.read().status is Status.LOST  # exposed at 0, readable at 12 ms
     w.step(11)

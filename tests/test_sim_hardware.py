@@ -147,7 +147,7 @@ def test_hardware_smoke():
 
 
 # The contact loop over the wire — the real drivers, the controller and the estimator in its own process
-# against this hardware — is the product now: `pbvic run` (pbvic/runtime/supervisor.py), tested end to end
+# against this hardware — is the product now: `pbvic run` (pbvic/runtime/processes/supervisor.py), tested end to end
 # in tests/test_run.py.
 
 

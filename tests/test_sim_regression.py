@@ -1,5 +1,5 @@
 """`pbvic sim` gives the same numbers as before the runtime's restructuring (the lockstep runner now builds
-its stack through pbvic.runtime.builder and its two tasks talk over the in-memory bus): the paper scenario's
+its stack through pbvic.runtime.stack.builder and its two tasks talk over the in-memory bus): the paper scenario's
 summary, rendered as a user runs it, against the one recorded before (tests/data/, with the commit).
 
 The reference is a regression guard, not a target: an intended change of the numbers (a better estimator,

@@ -9,7 +9,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import pbvic.runtime.builder as builder  # noqa: E402
+import pbvic.runtime.stack.builder as builder  # noqa: E402
 from pbvic.config import parse_scenario  # noqa: E402
 from pbvic.control.safety import SafetySupervisor  # noqa: E402
 from pbvic.kinematics import Kinematics  # noqa: E402

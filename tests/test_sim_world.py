@@ -187,9 +187,9 @@ def test_sphere_object_has_a_dome_on_the_plate():
 
 
 def test_the_shipped_tool_spec_is_the_models_tool():
-    """The controller of a simulation is configured from pbvic.runtime.builder.SHIPPED_TOOL (the deployment
+    """The controller of a simulation is configured from pbvic.runtime.stack.builder.SHIPPED_TOOL (the deployment
     config's [tool] on a real cell), never from the MuJoCo model: both must describe the same tool."""
-    from pbvic.runtime.builder import SHIPPED_TOOL
+    from pbvic.shapes import SHIPPED_TOOL
 
     w = SimWorld(WorldConfig())
     tool = w.m.body("tool")

@@ -24,8 +24,8 @@ from rich.console import Console
 
 import live_keyspace as live
 from pbvic import cli
-from pbvic.runtime import messages as m
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire import messages as m
+from pbvic.wire.zenoh_config import free_tcp_port
 from pbvic.telemetry.monitor import MonitorState
 from pbvic.telemetry.plot import load_runs, plot_recording, tare
 from pbvic.telemetry.record import BusRecorder
@@ -423,7 +423,7 @@ def test_record_and_monitor_usage_errors_exit_2(tmp_path, capsys):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-        from pbvic.runtime.bus import ZenohBus
+        from pbvic.wire.bus import ZenohBus
 
         with ZenohBus("fx", listen=[ep]):
             port = str(busy.getsockname()[1])

@@ -1,4 +1,4 @@
-"""The time base across hosts (pbvic/runtime/timebase.py): the offset from round trips, its jumps and drift,
+"""The time base across hosts (pbvic/wire/timebase.py): the offset from round trips, its jumps and drift,
 the clock queryable over a MemoryBus and over Zenoh on loopback, the frames put in robot time, and the
 control side's refusal of an estimate stamped in the future (ControlLink)."""
 
@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbvic.runtime.bus import MemoryBus, ZenohBus
-from pbvic.runtime.links import ESTIMATE_KEY, ControlLink
-from pbvic.runtime.messages import Estimate
-from pbvic.runtime.tasks import ObjectEstimate
-from pbvic.runtime.timebase import (CLOCK_KEY, FrameTimes, RoundTrip, TimeBase, decode_clock_reply,
+from pbvic.wire.bus import MemoryBus, ZenohBus
+from pbvic.wire.links import ESTIMATE_KEY, ControlLink
+from pbvic.wire.messages import Estimate
+from pbvic.types import ObjectEstimate
+from pbvic.wire.timebase import (CLOCK_KEY, FrameTimes, RoundTrip, TimeBase, decode_clock_reply,
                                     encode_clock_reply, estimate_offset, frame_times_for, serve_clock)
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.zenoh_config import free_tcp_port
 from pbvic.types import CameraFrame, Status
 
 MS = 1_000_000
@@ -279,8 +279,8 @@ def test_the_estimation_process_waits_for_the_offset_then_stamps_in_robot_time()
     import threading
 
     from pbvic.objects import PAPER_LANDMARKS_O
-    from pbvic.runtime.estimation_process import EstimationProcess
-    from pbvic.runtime.timebase import shifted_clock
+    from pbvic.runtime.processes.estimation_process import EstimationProcess
+    from pbvic.wire.timebase import shifted_clock
 
     dep = _dep("sim-realtime-features.toml", stamps="local")
     dep = dep.model_copy(update={"realtime": dep.realtime.model_copy(update={"estimation_cpus": None})})
@@ -297,7 +297,7 @@ def test_the_estimation_process_waits_for_the_offset_then_stamps_in_robot_time()
 
     def frames(n: int) -> None:
         nonlocal seq
-        from pbvic.runtime.messages import Features
+        from pbvic.wire.messages import Features
 
         for _ in range(n):
             seq += 1

@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from pbvic.runtime.bus import ZenohBus
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.bus import ZenohBus
+from pbvic.wire.zenoh_config import free_tcp_port
 
-ROUTER = "from pbvic.runtime.bus import ZenohBus; import sys, time; b = ZenohBus('sim', listen=[sys.argv[1]], mode='router'); print('up', flush=True); time.sleep(120)"
+ROUTER = "from pbvic.wire.bus import ZenohBus; import sys, time; b = ZenohBus('sim', listen=[sys.argv[1]], mode='router'); print('up', flush=True); time.sleep(120)"
 
 
 def _router(endpoint: str) -> subprocess.Popen:

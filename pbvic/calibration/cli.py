@@ -21,7 +21,7 @@ import numpy as np
 
 from . import CalibrationError
 
-__all__ = ["add_parser"]
+__all__ = ["add_parser", "solve_extrinsics", "solve_ft", "read_poses"]
 
 
 def add_parser(sub) -> None:
@@ -95,7 +95,7 @@ def _load_deployment(path):
     return load_deployment(path)
 
 
-def _read_poses(path) -> list[np.ndarray]:
+def read_poses(path) -> list[np.ndarray]:
     try:
         data = tomllib.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
@@ -240,7 +240,7 @@ def _extrinsics(args) -> int:
     cam_keys, cam_from = _intrinsics_keys(args, dep, rec.manifest.get("camera") if args.from_recording else None)
     if not args.from_recording:
         rec = _capture_extrinsics(args, dep, board, cam_keys)
-    result = _solve_extrinsics(rec, dep, board, cam_keys, cam_from)
+    result = solve_extrinsics(rec, dep, board, cam_keys, cam_from)
     if not args.from_recording:
         rec.write_result({**result.to_dict(), "intrinsics": cam_keys, "intrinsics_from": cam_from})
     print(f"intrinsics from {cam_from}")
@@ -257,7 +257,7 @@ def _capture_extrinsics(args, dep, board, cam_keys):
 
     cell = open_cell(dep, board)
     try:
-        poses = _read_poses(args.poses) if args.poses else cell.default_poses("extrinsics")
+        poses = read_poses(args.poses) if args.poses else cell.default_poses("extrinsics")
         rec = Recording.create(args.record or default_recording_dir("extrinsics"), "extrinsics", board=board.spec,
                                gripper_frame="flange", camera=cam_keys, config=str(Path(args.config).resolve()),
                                views=[])
@@ -274,7 +274,7 @@ def _capture_extrinsics(args, dep, board, cam_keys):
     return rec
 
 
-def _solve_extrinsics(rec, dep, board, cam_keys, cam_from):
+def solve_extrinsics(rec, dep, board, cam_keys, cam_from):
     from .handeye import solve_eye_to_hand
     from .intrinsics import detect_views
 
@@ -319,7 +319,7 @@ def _ft(args) -> int:
         if args.samples < 10:
             raise CalibrationError(f"--samples {args.samples}: average at least 10 samples per pose")
         rec = _capture_ft(args, dep)
-    result = _solve_ft(rec, dep)
+    result = solve_ft(rec, dep)
     if not args.from_recording:
         rec.write_result(result.to_dict())
     print(result.report())
@@ -335,7 +335,7 @@ def _capture_ft(args, dep):
 
     cell = open_cell(dep)
     try:
-        poses = _read_poses(args.poses) if args.poses else cell.default_poses("ft")
+        poses = read_poses(args.poses) if args.poses else cell.default_poses("ft")
         rec = Recording.create(args.record or default_recording_dir("ft"), "ft", sensor_frame="ft_site",
                                gravity=list(GRAVITY), samples="samples.npz", config=str(Path(args.config).resolve()))
         entries, forces, torques = [], [], []
@@ -355,7 +355,7 @@ def _capture_ft(args, dep):
     return rec
 
 
-def _solve_ft(rec, dep):
+def solve_ft(rec, dep):
     from .toolload import GRAVITY, solve_tool_load
 
     poses_in = rec.field("poses", list)

@@ -20,8 +20,10 @@ from .scenario import (
     ObjectConfig,
     Scenario,
     ServoConfig,
+    default_scenario_path,
     load_scenario,
     parse_scenario,
+    scenario_dir,
 )
 from .stack import (
     CONTROL_PERIOD_S,
@@ -45,5 +47,5 @@ __all__ = [
     "stack_problems", "MAX_PRESS_SHARE_OF_LIMIT",
     "expected_press_force", "CONTROL_PERIOD_S", "MAX_OMEGA_DT", "MAX_DAMPING_DT", "MAX_FORCE_SHARE_OF_RANGE",
     "MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConfig", "ServoConfig", "ForceTorqueConfig",
-    "FaultConfig", "ExperimentConfig", "Scenario", "parse_scenario", "load_scenario",
+    "FaultConfig", "ExperimentConfig", "Scenario", "parse_scenario", "load_scenario", "scenario_dir", "default_scenario_path",
 ]

@@ -47,7 +47,7 @@ Priority = Annotated[int, Field(ge=0, le=99)]
 
 
 class ToolConfig(_Strict):
-    """The tool on the F/T sensor (defaults: the shipped model's stick, pbvic.runtime.builder.SHIPPED_TOOL):
+    """The tool on the F/T sensor (defaults: the shipped model's stick, pbvic.runtime.stack.builder.SHIPPED_TOOL):
     mass and centre of gravity in the sensor frame for the gravity compensation, the tip sphere's radius."""
 
     mass_kg: NonNegFloat = 0.6
@@ -98,7 +98,7 @@ class _Device(_Strict):
     _not_kwargs: tuple = ("kind",)
 
     def driver_key(self) -> str:
-        """The section's entry in the device registry (pbvic/runtime/devices.py): its kind."""
+        """The section's entry in the device registry (pbvic/devices.py): its kind."""
         return self.kind
 
     def driver_kwargs(self) -> dict:
@@ -217,7 +217,7 @@ class OpenCVCameraConfig(_Device):
     """A frame grabber through OpenCV (drivers/opencv_grabber.py): a device index, a V4L2 path, a video
     file, a GStreamer pipeline or a network stream (an IP camera's ``http://…`` MJPEG, ``rtsp://…``);
     ``latency_s``: a network stream's frames are stamped at arrival minus this (the camera's own delay).
-    ``stamps``: the clock of its frames' stamps (pbvic/runtime/timebase.py): grabbed by the estimation
+    ``stamps``: the clock of its frames' stamps (pbvic/wire/timebase.py): grabbed by the estimation
     process, they are in its host's clock, always ("local")."""
 
     _not_kwargs = ("kind", "stamps")
@@ -237,7 +237,7 @@ class OpenCVCameraConfig(_Device):
 class ZenohCameraConfig(_Device):
     """A camera node publishing on ``pbvic/<robot>/camera/…`` (drivers/zenoh_frames.py): ``payload`` says
     whether it sends images or the landmark points it found (a smart camera). ``stamps``: the clock of its
-    stamps (pbvic/runtime/timebase.py): "robot" for a node on the robot PC (the simulated cell's), "local"
+    stamps (pbvic/wire/timebase.py): "robot" for a node on the robot PC (the simulated cell's), "local"
     for one on the estimation host."""
 
     _not_kwargs = ("kind", "payload", "stamps")
@@ -265,9 +265,9 @@ class DevicesConfig(_Strict):
 
     @model_validator(mode="after")
     def _buildable(self):
-        # a kind is accepted only if the device registry builds it (pbvic.runtime.devices, imported here
+        # a kind is accepted only if the device registry builds it (pbvic.devices, imported here
         # lazily: the registry imports pbvic.config)
-        from pbvic.runtime.devices import REGISTRY
+        from pbvic.devices import REGISTRY
 
         for role in ("arm", "ft", "camera"):
             kind = getattr(self, role).kind
@@ -362,7 +362,7 @@ class SimulationConfig(_Strict):
 
 
 class LifecycleConfig(_Strict):
-    """How ``pbvic run`` goes through the lifecycle (pbvic/runtime/lifecycle.py).
+    """How ``pbvic run`` goes through the lifecycle (pbvic/runtime/service/lifecycle.py).
 
     ``mode = "run"`` (the default): it configures, activates and starts the task by itself and ends with
     the task, ``--duration`` or a stop. ``mode = "service"`` (the systemd unit): it brings the deployment to
@@ -392,7 +392,7 @@ class ProcessesConfig(_Strict):
     deployment's Zenoh router by its explicit endpoint (``[zenoh] listen`` must then be reachable from there,
     and in a secured deployment the ACL must give its identity what the stack's own processes may do). Its
     clock's offset to the robot PC's is measured over Zenoh; its estimates go out in robot time
-    (pbvic/runtime/timebase.py)."""
+    (pbvic/wire/timebase.py)."""
 
     estimation: Literal["local", "remote"] = "local"
 

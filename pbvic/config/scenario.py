@@ -8,6 +8,7 @@ Every key a file leaves out takes the paper's value, so a scenario can be a few 
 from __future__ import annotations
 
 import math
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -18,7 +19,8 @@ from .deployment import CameraCalibrationConfig
 from .stack import Measurement, StackConfig, stack_problems
 
 __all__ = ["MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConfig", "ServoConfig",
-           "ForceTorqueConfig", "FaultConfig", "ExperimentConfig", "Scenario", "parse_scenario", "load_scenario"]
+           "ForceTorqueConfig", "FaultConfig", "ExperimentConfig", "Scenario", "parse_scenario", "load_scenario",
+           "scenario_dir", "default_scenario_path"]
 
 
 class MotionConfig(_Strict):
@@ -205,3 +207,13 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
 def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(read_toml(path, "scenario"), str(path))
+
+
+def scenario_dir() -> Path:
+    """The folder of the shipped scenarios (pbvic/scenarios)."""
+    return Path(str(resources.files("pbvic") / "scenarios"))
+
+
+def default_scenario_path() -> Path:
+    """The paper's scenario, what ``pbvic sim`` runs without arguments."""
+    return scenario_dir() / "paper.toml"

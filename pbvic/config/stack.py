@@ -202,7 +202,7 @@ class SafetyConfig(_Strict):
 
 
 class StackConfig(_Strict):
-    """The sections the controller and the estimator are built from (pbvic.runtime.builder)."""
+    """The sections the controller and the estimator are built from (pbvic.runtime.stack.builder)."""
 
     impedance: ImpedanceConfig = ImpedanceConfig()
     task: TaskConfig = TaskConfig()

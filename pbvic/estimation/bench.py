@@ -26,7 +26,7 @@ from .measurements import constraint_row_unchecked, force_normal_unchecked, imag
 from .study import O_TRUE, R_TRUE, study_camera
 from .surfaces import Plane
 
-__all__ = ["bench_ekf_step"]
+__all__ = ["bench_ekf_step", "time_both"]
 
 
 def _measurements(n: int, seed: int = 0):
@@ -102,7 +102,7 @@ class _FilterpyStep:
         x[3:7] = q / np.linalg.norm(q)
 
 
-def _run_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
+def time_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
     """Time both steps on the same sequence; returns (ours µs, filterpy µs, final states, final Ps)."""
     n = reps + warmup
     cam, uv0, uv, nh, pq = _measurements(n, seed)
@@ -135,7 +135,7 @@ def _run_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
 
 def bench_ekf_step(reps: int = 2000, warmup: int = 200) -> dict:
     """``{"ekf_step_us": {"p50","p99"}, "ekf_step_filterpy_us": {"p50","p99"}}`` (plus ``n``)."""
-    ours, fp, _, _ = _run_both(int(reps), int(warmup))
+    ours, fp, _, _ = time_both(int(reps), int(warmup))
     return {"ekf_step_us": percentiles(ours), "ekf_step_filterpy_us": percentiles(fp),
             "ekf_step_camera_bias_us": percentiles(_time_camera_bias(int(reps), int(warmup)))}
 

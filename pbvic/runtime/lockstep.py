@@ -1,7 +1,7 @@
 """Lockstep simulation: the control task (1 ms) and the estimation task (camera period) driven by the
 simulated clock of a MuJoCo world, in one process, deterministic for a seed, as fast as the machine allows.
 
-A composition root: with pbvic.runtime.simulation the only place in ``pbvic`` that imports ``sim_backend`` (lazily).
+A composition root: it imports ``sim_backend`` inside the functions that build the world (DESIGN.md "Composition").
 """
 
 from __future__ import annotations
@@ -16,14 +16,15 @@ from pbvic.config import CONTROL_PERIOD_S as CONTROL_DT_S
 from pbvic.config import Scenario, expected_press_force
 from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.report import RETRACT_CODE, RunLog, judge_stability
-from pbvic.runtime.builder import SHIPPED_TOOL, build_control_session, build_estimation_session
-from pbvic.runtime.bus import MemoryBus
-from pbvic.runtime.cell import Cell
-from pbvic.runtime.devices import build_device
-from pbvic.runtime.links import ControlLink, EstimationLink
-from pbvic.runtime.session import ControlSession, EstimationSession
-from pbvic.runtime.tasks import EstimationTask
-from pbvic.runtime.simulation import build_world, check_scenario, estimate_error, task_duration, true_normals
+from pbvic.shapes import SHIPPED_TOOL
+from pbvic.runtime.stack.builder import build_control_session, build_estimation_session
+from pbvic.wire.bus import MemoryBus
+from pbvic.runtime.stack.cell import Cell
+from pbvic.devices import build_device
+from pbvic.wire.links import ControlLink, EstimationLink
+from pbvic.runtime.stack.session import ControlSession, EstimationSession
+from pbvic.runtime.stack.tasks import EstimationTask
+from pbvic.runtime.stack.simulation import check_scenario, estimate_error, task_duration, true_normals
 
 __all__ = ["run_experiment", "build_experiment", "Experiment", "sim_devices", "check_scenario", "PHASES"]
 
@@ -77,10 +78,11 @@ def sim_devices(scn: Scenario):
 
 def build_experiment(scn: Scenario, render: bool, robot: str = "sim", arm_period_s: float = CONTROL_DT_S) -> Experiment:
     """World, devices and sessions of one experiment, ready to run: the simulated cell of ``scn``
-    (pbvic.runtime.simulation, :meth:`Cell.of_scenario`), its devices through the device registry, and the
-    stack built from its shared part (pbvic.runtime.builder), talking over a MemoryBus. ``arm_period_s``:
+    (pbvic.runtime.stack.simulation, :meth:`Cell.of_scenario`), its devices through the device registry, and the
+    stack built from its shared part (pbvic.runtime.stack.builder), talking over a MemoryBus. ``arm_period_s``:
     the arm's cycle (a multiple of the 1 ms tick: the control session sub-steps)."""
     from sim_backend.devices import SimClock
+    from sim_backend.scenario import build_world
 
     world, _ = build_world(scn, render)
     cell = Cell.of_scenario(scn, world)
@@ -304,11 +306,11 @@ def _record_io(rec, prefix: str, scn: Scenario, io_rows, frames, estimates) -> N
     F/T sample and joint command, every frame's landmark points (feature-level camera; a rendered run's
     images are not kept: its estimator replays from the estimates) and the estimates, as the bus's typed
     messages under ``<prefix>/input/…`` and ``<prefix>/output/…``."""
-    from pbvic.runtime import messages as m
+    from pbvic.wire import messages as m
 
     p = prefix.rstrip("/") + "/" if prefix else ""
     images = any(fr.image is not None for fr in frames)
-    from pbvic.runtime.run_recording import IO_FORMAT
+    from pbvic.runtime.processes.run_recording import IO_FORMAT
 
     rec.add_metadata(p + "replay", {"format": IO_FORMAT, "runner": "sim", "scenario": scn.model_dump(mode="json"),
                                     "dt_s": CONTROL_DT_S, "frames_have_images": images})

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.config import ConfigError, Scenario
-from pbvic.runtime import messages as m
-from pbvic.runtime.run_recording import check_format
+from pbvic.wire import messages as m
+from pbvic.runtime.processes.run_recording import check_format
 
 __all__ = ["ReplayResult", "replay_recording", "replay_run", "RecordedEstimates"]
 
@@ -88,7 +88,7 @@ def replay_recording(path) -> list[ReplayResult]:
         raise ConfigError(f"{path}: cannot read the recording: no such file")
     from mcap.exceptions import McapError
 
-    from pbvic.runtime.run_recording import RUN_PREFIX
+    from pbvic.runtime.processes.run_recording import RUN_PREFIX
     from pbvic.telemetry.recording import recording_metadata
 
     try:
@@ -105,11 +105,11 @@ def replay_recording(path) -> list[ReplayResult]:
 
 
 def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
-    from pbvic.runtime.builder import build_control_session, build_estimation_session
-    from pbvic.runtime.bus import MemoryBus
-    from pbvic.runtime.cell import Cell
-    from pbvic.runtime.links import ControlLink
-    from pbvic.runtime.simulation import build_world
+    from pbvic.runtime.stack.builder import build_control_session, build_estimation_session
+    from pbvic.wire.bus import MemoryBus
+    from pbvic.runtime.stack.cell import Cell
+    from pbvic.wire.links import ControlLink
+    from sim_backend.scenario import build_world
     from pbvic.types import JointState
 
     scn = Scenario.model_validate(json.loads(meta["scenario"]))
@@ -200,10 +200,10 @@ def replay_run(path) -> ReplayResult:
     config. The commands must come out bit-exact: the same code on the same inputs (the estimator is not
     replayed: its frames are not kept)."""
     from pbvic.config.deployment import load_deployment
-    from pbvic.runtime.builder import build_control_session
-    from pbvic.runtime.cell import Cell
-    from pbvic.runtime.process_io import scenario_of, stack_of
-    from pbvic.runtime.run_recording import read_run_recording
+    from pbvic.runtime.stack.builder import build_control_session
+    from pbvic.runtime.stack.cell import Cell
+    from pbvic.runtime.processes.process_io import scenario_of, stack_of
+    from pbvic.runtime.processes.run_recording import read_run_recording
     from pbvic.types import EstimatorVerdict
 
     path = Path(path)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 
-from pbvic.runtime.messages import Estimate, SimTruth
+from pbvic.wire.messages import Estimate, SimTruth
 from pbvic.telemetry.topics import IMAGE_ENCODINGS
 
 __all__ = ["FoxgloveBridge", "foxglove_available"]

@@ -24,7 +24,7 @@ from collections import Counter, deque
 
 import numpy as np
 
-from pbvic.runtime.messages import Decoded, DecodeStats, decode_any, peek_header
+from pbvic.wire.messages import Decoded, DecodeStats, decode_any, peek_header
 from pbvic.spatial import quat_angle, quat_conj, quat_mul, quat_to_rot
 from pbvic.telemetry.topics import BUS_KEYS, IMAGE_KEY
 

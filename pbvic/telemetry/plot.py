@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.report import RunLog, plot_estimate_errors, plot_force_moment
-from pbvic.runtime.messages import PHASES
+from pbvic.wire.messages import PHASES
 from pbvic.spatial import quat_to_rot
 from pbvic.telemetry.recording import read_messages
 from pbvic.telemetry.topics import split_bus_topic

@@ -1,7 +1,7 @@
 """`pbvic record`: everything on a robot's key space into an MCAP file with typed schemas.
 
 :class:`BusRecorder` turns ``(key, payload)`` pairs from the bus into recording messages: a pbvic message
-(:mod:`pbvic.runtime.messages`) becomes its ``to_dict()`` on the channel ``pbvic/<robot>/<key>`` with its
+(:mod:`pbvic.wire.messages`) becomes its ``to_dict()`` on the channel ``pbvic/<robot>/<key>`` with its
 type's JSON schema, log time its ``t_ns``, publish time the receive time (when it was drained from the
 subscription, a few ms after its arrival at most; monotonic clock of the recording host); camera images (``camera/frame``) become ``foxglove.RawImage`` when asked for, else they are skipped
 and counted. A payload that does not decode is counted per key and reason (:class:`DecodeStats`) and never
@@ -23,7 +23,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pbvic.runtime.messages import MESSAGE_TYPES, Decoded, DecodeStats, decode_any
+from pbvic.wire.messages import MESSAGE_TYPES, Decoded, DecodeStats, decode_any
 from pbvic.telemetry.recording import Recorder
 from pbvic.telemetry.topics import BUS_KEYS, IMAGE_ENCODINGS, IMAGE_KEY, RAW_IMAGE, bus_topic
 

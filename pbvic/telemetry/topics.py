@@ -2,7 +2,7 @@
 
 A live recording (``pbvic record``) has one channel per bus key, its topic the full Zenoh key
 ``pbvic/<robot>/<key>`` and its schema the message type's (``pbvic.ArmState``, ``pbvic.Estimate``, …,
-:func:`pbvic.runtime.messages.json_schema`); camera images, on request, are ``foxglove.RawImage``. A
+:func:`pbvic.wire.messages.json_schema`); camera images, on request, are ``foxglove.RawImage``. A
 ``pbvic sim`` recording has per experiment ``<scenario>/<experiment>/control`` (1 kHz, ``pbvic.sim.Control``),
 ``…/estimate`` (per frame, ``pbvic.sim.Estimate``) and ``…/run`` (one message at log time 0,
 ``pbvic.sim.Run``: what a plot needs to label the run and draw the expected force).
@@ -10,7 +10,7 @@ A live recording (``pbvic record``) has one channel per bus key, its topic the f
 
 from __future__ import annotations
 
-from pbvic.runtime import messages as m
+from pbvic.wire import messages as m
 
 __all__ = ["BUS_KEYS", "bus_topic", "split_bus_topic", "SIM_CONTROL", "SIM_ESTIMATE", "SIM_RUN", "RAW_IMAGE",
            "IMAGE_KEY", "IMAGE_ENCODINGS"]

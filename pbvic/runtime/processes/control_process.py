@@ -3,15 +3,15 @@
 One Python thread does the work (DESIGN "Execution modes", issue: the arm's reply path must not wait on the
 GIL of another task): the arm's state paces the loop (a controller-clocked arm: :class:`DevicePacedLoop`;
 otherwise a :class:`PeriodicLoop` at the arm's period), each cycle steps the
-:class:`~pbvic.runtime.session.ControlSession` on the arm's state and the newest F/T sample (the newest estimate,
+:class:`~pbvic.runtime.stack.session.ControlSession` on the arm's state and the newest F/T sample (the newest estimate,
 controller, supervisor, joint command; the control stream's rows go to the estimator in 10 ms batches) and sends
 its command (an inline arm driver replies with it). Zenoh's own threads are Rust; the subscriptions are ring
 channels polled from the loop, so no Python callback competes for the GIL. Telemetry: ``control/status`` at 50 Hz, ``timing/
 control`` once a second; the process holds the arm if the estimate is older than ``[control]
 estimate_max_age_s`` (the controller's ``estimate_stale`` hold) and never blocks on the network.
 
-Run by the supervisor (``pbvic run``) as ``python -m pbvic.runtime.control_process --config FILE --connect
-ENDPOINT …`` with the JSON-lines protocol of :mod:`pbvic.runtime.process_io`: ``bound`` (the arm's port is
+Run by the supervisor (``pbvic run``) as ``python -m pbvic.runtime.processes.control_process --config FILE --connect
+ENDPOINT …`` with the JSON-lines protocol of :mod:`pbvic.runtime.processes.process_io`: ``bound`` (the arm's port is
 open), then a ``go`` command with the device overrides a simulation reports (ports), ``ready``, and on a stop
 command, SIGTERM or the task's end the arm is left holding (the C4G driver leaves open mode), ``final``. A
 controller-clocked arm that stops calling for ``ARM_SILENCE_END_S`` ends the loop too (end reason ``arm: the
@@ -42,19 +42,19 @@ import numpy as np
 from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment
 from pbvic.interfaces import LifecycleState
-from pbvic.runtime.builder import build_control_session
-from pbvic.runtime.bus import Bus
-from pbvic.runtime.cell import Cell
-from pbvic.runtime.devices import build_device
-from pbvic.runtime.links import ControlLink
-from pbvic.runtime.messages import ArmState, ControlStatus, JointCommand, WrenchSample
-from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
+from pbvic.runtime.stack.builder import build_control_session
+from pbvic.wire.bus import Bus
+from pbvic.runtime.stack.cell import Cell
+from pbvic.devices import build_device
+from pbvic.wire.links import ControlLink
+from pbvic.wire.messages import ArmState, ControlStatus, JointCommand, WrenchSample
+from pbvic.runtime.processes.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
                                       timing_message)
-from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
-from pbvic.runtime.run_recording import StepLog
-from pbvic.runtime.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
-from pbvic.runtime.session import ControlSession
-from pbvic.runtime.tasks import StartGate
+from pbvic.runtime.processes.realtime import RealtimeSettings, apply_realtime
+from pbvic.runtime.processes.run_recording import StepLog
+from pbvic.runtime.processes.scheduler import DevicePacedLoop, Every, LoopStats, PeriodicLoop
+from pbvic.runtime.stack.session import ControlSession
+from pbvic.runtime.stack.tasks import StartGate
 from pbvic.stats import percentiles
 from pbvic.types import Status
 
@@ -452,7 +452,7 @@ class ControlProcess:
 
     def save_recording(self, path: Path, config: str) -> None:
         """The run's raw inputs, the estimates taken, the commands and the control rows as the versioned MCAP
-        ``pbvic sim`` writes (pbvic.runtime.run_recording): for the run's report and ``pbvic replay``."""
+        ``pbvic sim`` writes (pbvic.runtime.processes.run_recording): for the run's report and ``pbvic replay``."""
         self.log.write(path, str(Path(config).resolve()), self.arm.period_s)
 
     def close(self) -> None:
@@ -467,7 +467,7 @@ class ControlProcess:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.control_process")
+    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.processes.control_process")
     ap.add_argument("--config", required=True)
     ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
                     help="dry run against this scenario's simulated cell (as the supervisor was told)")

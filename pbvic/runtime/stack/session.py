@@ -7,7 +7,7 @@
   then the safety supervisor, and appends the control stream's row for the estimator. It never reads a
   device nor writes the arm: the caller passes the samples and sends the command it returns.
 * :class:`EstimationSession` — one camera frame: ``step(frame)`` pulls the control rows from its link,
-  steps the :class:`~pbvic.runtime.tasks.EstimationTask` and publishes the estimate with the EKF's step
+  steps the :class:`~pbvic.runtime.stack.tasks.EstimationTask` and publishes the estimate with the EKF's step
   report and the health verdict; ``coast(t_ns)`` is the step without a frame (a frozen or lost camera).
 
 Neither knows about MuJoCo, Zenoh or a wall clock: the supervisor's time comes from ``clock`` (the arm's
@@ -19,15 +19,15 @@ from __future__ import annotations
 from pbvic.control.controller import Controller
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.safety import SafetySupervisor
-from pbvic.runtime.tasks import EstimationTask, ObjectEstimate, StartGate
-from pbvic.types import EstimatorVerdict, JointCommand
+from pbvic.runtime.stack.tasks import EstimationTask, StartGate
+from pbvic.types import EstimatorVerdict, JointCommand, ObjectEstimate
 
 __all__ = ["ControlSession", "EstimationSession"]
 
 
 class ControlSession:
     """The control task of one runner. ``link`` gives the estimates (``take_estimate()`` and the taken one's
-    ``verdict``: a :class:`~pbvic.runtime.links.ControlLink`) and receives the rows (``append``); ``clock``
+    ``verdict``: a :class:`~pbvic.wire.links.ControlLink`) and receives the rows (``append``); ``clock``
     is the time the safety supervisor judges the streams' ages by [ns]; ``settle_s`` is the start gate's
     (``[task] settle_s``); ``sub_steps`` controller steps per arm state (round(arm period / 1 ms))."""
 
@@ -120,7 +120,7 @@ class ControlSession:
 
 class EstimationSession:
     """The estimation task of one runner: ``link`` brings the control rows (``pull_rows()`` into the task's
-    history) and takes the estimates (``publish``): an :class:`~pbvic.runtime.links.EstimationLink`."""
+    history) and takes the estimates (``publish``): an :class:`~pbvic.wire.links.EstimationLink`."""
 
     def __init__(self, task: EstimationTask, link):
         self.task, self.link = task, link

@@ -28,14 +28,14 @@ bus closes them all.
 
 :class:`MemoryBus` delivers synchronously inside ``put`` (deterministic: lockstep simulation, replay,
 tests). :class:`ZenohBus` is a Zenoh session (peer, client or router) opened on explicit endpoints only
-(multicast scouting off, loopback unless ``allow_remote``; see :mod:`pbvic.runtime.zenoh_config`).
+(multicast scouting off, loopback unless ``allow_remote``; see :mod:`pbvic.wire.zenoh_config`).
 Publishers use congestion control DROP, priority ``REAL_TIME`` when ``realtime`` (else ``DATA``), express as
 asked. ``latest`` is a ``RingChannel(1)`` and ``queue`` a ``RingChannel(capacity)`` handler: ``take`` and
 ``drain`` are non-blocking ``try_recv`` calls, no Python callback thread is involved. A ``FifoChannel``
 would block Zenoh's receive thread when full, stalling every other subscription of the session (the
 control process's estimate among them); a ring never does. The ring drops the oldest sample out of our
 sight, so a Zenoh queue counts drops from the gaps in the sequence numbers of pbvic messages
-(:mod:`pbvic.runtime.messages` header, per key, from the first sample drained; a sequence going back is a
+(:mod:`pbvic.wire.messages` header, per key, from the first sample drained; a sequence going back is a
 restarted publisher), which also counts what congestion dropped on the way. Liveliness watches and
 queryables run their callbacks on Zenoh's callback thread (not for the 1 kHz path). Opening a session
 whose connect endpoint does not answer raises :class:`BusError` naming the endpoint within
@@ -52,8 +52,8 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 
-from pbvic.runtime.messages import peek_header
-from pbvic.runtime.zenoh_config import zenoh_config
+from pbvic.wire.messages import peek_header
+from pbvic.wire.zenoh_config import zenoh_config
 
 __all__ = [
     "BusError",

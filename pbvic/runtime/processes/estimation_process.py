@@ -2,7 +2,7 @@
 rows of each frame's exposure interval; the estimate, stamped with the exposure time, goes out on
 ``estimator/pose`` (express, real-time priority). It may run on another host: its Zenoh endpoints come from
 the command line / config (``--connect``), and its frames and estimates are then put in the robot PC's clock
-by the offset it measures (:mod:`pbvic.runtime.timebase`; no estimate before the offset is known).
+by the offset it measures (:mod:`pbvic.wire.timebase`; no estimate before the offset is known).
 
 Each frame waits (at most ``rows_wait_s``) until the control stream's rows up to its exposure have arrived,
 so the contact rows of a frame are the same as in the lockstep simulation; the first frame (PnP) needs none.
@@ -10,8 +10,8 @@ Timing of the task (``timing/estimation``, once a second, and in the final repor
 processing − exposure, compute = the step; ``max_consecutive_frames_without_estimate`` counts frames that
 came and gave no estimate in a row.
 
-Run by the supervisor as ``python -m pbvic.runtime.estimation_process --config FILE --connect E …`` with the
-JSON-lines protocol of :mod:`pbvic.runtime.process_io` (``ready`` once the camera streams, ``final``).
+Run by the supervisor as ``python -m pbvic.runtime.processes.estimation_process --config FILE --connect E …`` with the
+JSON-lines protocol of :mod:`pbvic.runtime.processes.process_io` (``ready`` once the camera streams, ``final``).
 """
 
 from __future__ import annotations
@@ -26,15 +26,15 @@ import time
 
 from pbvic.config import ConfigError
 from pbvic.config.deployment import Deployment
-from pbvic.runtime.builder import build_estimation_session
-from pbvic.runtime.bus import Bus
-from pbvic.runtime.cell import Cell
-from pbvic.runtime.devices import build_device
-from pbvic.runtime.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
+from pbvic.runtime.stack.builder import build_estimation_session
+from pbvic.wire.bus import Bus
+from pbvic.runtime.stack.cell import Cell
+from pbvic.devices import build_device
+from pbvic.runtime.processes.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
                                       timing_message)
-from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
-from pbvic.runtime.scheduler import Every, LoopStats
-from pbvic.runtime.timebase import FrameTimes, frame_times_for
+from pbvic.runtime.processes.realtime import RealtimeSettings, apply_realtime
+from pbvic.runtime.processes.scheduler import Every, LoopStats
+from pbvic.wire.timebase import FrameTimes, frame_times_for
 from pbvic.types import Status
 
 __all__ = ["EstimationProcess", "main"]
@@ -142,7 +142,7 @@ class EstimationProcess:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.estimation_process")
+    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.processes.estimation_process")
     ap.add_argument("--config", required=True)
     ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
                     help="dry run against this scenario's simulated cell (as the supervisor was told)")

@@ -8,7 +8,7 @@ A query on ``cmd/<command>`` (payload empty or a JSON object) is answered with o
     {"command": "status",   "accepted": true,  "state": "active",   "status": {…}}
 
 ``status`` is answered at once from the handler's thread. Every other command runs in the supervisor's
-lifecycle thread, one at a time; the reply goes out when it is done (a deferred reply, pbvic.runtime.bus), and
+lifecycle thread, one at a time; the reply goes out when it is done (a deferred reply, pbvic.wire.bus), and
 a command that arrives while another runs is refused (``busy``). An unknown command, a malformed payload
 and a command the current state does not take are refused with the reason and change nothing.
 
@@ -23,8 +23,8 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
-from pbvic.runtime.bus import Bus, BusError, NoAnswer
-from pbvic.runtime.lifecycle import COMMANDS, Lifecycle
+from pbvic.wire.bus import Bus, BusError, NoAnswer
+from pbvic.runtime.service.lifecycle import COMMANDS, Lifecycle
 
 __all__ = ["CommandServer", "NotAccepted", "send_command", "COMMAND_TIMEOUT_S"]
 

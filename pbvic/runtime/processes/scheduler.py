@@ -1,7 +1,7 @@
 """Periodic loops for the real-time tasks, and their timing statistics.
 
 * :class:`PeriodicLoop`: deadlines on the absolute grid ``t0 + k·T`` (never ``sleep(T)``: no drift); sleep
-  with :class:`~pbvic.runtime.realtime.AbsoluteSleeper` until ``spin_us`` before the deadline, then spin on
+  with :class:`~pbvic.runtime.processes.realtime.AbsoluteSleeper` until ``spin_us`` before the deadline, then spin on
   ``time.monotonic_ns()``. Overrun policy (as ros2_control): when a step ends after one or more following
   deadlines, those cycles are skipped and counted, and the loop goes on at the next deadline of the grid; no
   catch-up burst.
@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from pbvic.runtime.realtime import AbsoluteSleeper
+from pbvic.runtime.processes.realtime import AbsoluteSleeper
 
 __all__ = ["LoopStats", "PeriodicLoop", "DevicePacedLoop", "Every"]
 

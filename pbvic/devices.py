@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import importlib
 
-from pbvic.config import ConfigError
+from pbvic.config.base import ConfigError
 
 __all__ = ["REGISTRY", "build_device", "driver_class"]
 

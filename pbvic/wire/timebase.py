@@ -266,7 +266,7 @@ class TimeBase:
     def refresh(self, bus) -> bool:
         """One burst of round trips over ``bus`` to :func:`serve_clock`; False if none was answered (or the
         offset was not adopted)."""
-        from pbvic.runtime.bus import BusError
+        from pbvic.wire.bus import BusError
 
         samples = []
         for i in range(self.burst):

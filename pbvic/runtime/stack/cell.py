@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 
 from pbvic.config import CONTROL_PERIOD_S, ConfigError, Scenario
-from pbvic.runtime.builder import SHIPPED_TOOL, ObjectShape, ToolSpec, object_shape
+from pbvic.shapes import SHIPPED_TOOL, ObjectShape, ToolSpec, object_shape
 from pbvic.spatial import rpy_to_rot
 
 __all__ = ["Cell"]
@@ -60,10 +60,10 @@ class Cell:
 
     @classmethod
     def of_scenario(cls, scn: Scenario, world) -> Cell:
-        """The simulated cell of ``scn`` in ``world`` (pbvic.runtime.simulation.build_world): the shipped tool,
+        """The simulated cell of ``scn`` in ``world`` (pbvic.runtime.stack.simulation.build_world): the shipped tool,
         the estimator camera of the scenario (its ``[camera.calibrated]`` or the world's true camera with the
         calibration errors), the nominal distance from the true camera to the object."""
-        from pbvic.runtime.simulation import estimator_camera
+        from pbvic.runtime.stack.simulation import estimator_camera
 
         o = scn.object
         p_obj = world.object_T(0.0)[:3, 3]
@@ -97,7 +97,8 @@ def _deployment_camera(dep, scn):
         return dep.camera.camera_model()
     if scn is None:
         raise ConfigError("camera: required (the calibrated camera the estimator uses)")
-    from pbvic.runtime.simulation import build_world, estimator_camera
+    from pbvic.runtime.stack.simulation import estimator_camera
+    from sim_backend.scenario import build_world
 
     world, _ = build_world(scn, render=False)
     return estimator_camera(world, scn)

@@ -1,28 +1,28 @@
-"""What the control and the estimation task exchange, over any :class:`~pbvic.runtime.bus.Bus`
+"""What the control and the estimation task exchange, over any :class:`~pbvic.wire.bus.Bus`
 (DESIGN.md data flow): the control stream's rows one way, the object estimate the other.
 
-* :class:`ControlLink` (control side): a rows sink for :class:`~pbvic.runtime.session.ControlSession` (one row per
-  tick into a preallocated :class:`~pbvic.runtime.messages.RowBatch`), sent as ``control/rows`` every
+* :class:`ControlLink` (control side): a rows sink for :class:`~pbvic.runtime.stack.session.ControlSession` (one row per
+  tick into a preallocated :class:`~pbvic.wire.messages.RowBatch`), sent as ``control/rows`` every
   ``batch_rows`` rows or when flushed; :meth:`ControlLink.take_estimate` returns the newest
   ``estimator/pose`` not taken yet, decoded, or ``None``. Given the clock the control side judges ages by
   (``clock``: the arm's, the robot PC's), an estimate stamped more than ``future_tolerance_ns`` ahead of it
   is rejected and counted (``future_rejected``), never taken: its age would read negative — fresh for ever —
   to the controller's and the safety supervisor's staleness checks (an estimator on another host without
-  its time base, :mod:`pbvic.runtime.timebase`).
+  its time base, :mod:`pbvic.wire.timebase`).
 * :class:`EstimationLink` (estimation side): :meth:`EstimationLink.pull_rows` appends what arrived to the
-  estimator's own :class:`~pbvic.runtime.history.ControlHistory`; :meth:`EstimationLink.publish` sends an
+  estimator's own :class:`~pbvic.estimation.history.ControlHistory`; :meth:`EstimationLink.publish` sends an
   estimate (express, real-time priority).
 
-The same links run the lockstep simulation on a :class:`~pbvic.runtime.bus.MemoryBus` (synchronous: the
+The same links run the lockstep simulation on a :class:`~pbvic.wire.bus.MemoryBus` (synchronous: the
 estimator sees every row up to the frame once the control side has flushed) and the real-time processes on
-a :class:`~pbvic.runtime.bus.ZenohBus`. A payload that does not decode is counted (``stats``), never raised.
+a :class:`~pbvic.wire.bus.ZenohBus`. A payload that does not decode is counted (``stats``), never raised.
 """
 
 from __future__ import annotations
 
-from pbvic.runtime.bus import Bus
-from pbvic.runtime.history import ControlHistory
-from pbvic.runtime.messages import ControlRows, DecodeStats, Estimate, RowBatch
+from pbvic.wire.bus import Bus
+from pbvic.estimation.history import ControlHistory
+from pbvic.wire.messages import ControlRows, DecodeStats, Estimate, RowBatch
 from pbvic.types import EstimatorVerdict
 
 __all__ = ["ROWS_KEY", "ESTIMATE_KEY", "FUTURE_TOLERANCE_NS", "ControlLink", "EstimationLink"]

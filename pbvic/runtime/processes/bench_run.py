@@ -29,8 +29,8 @@ settle_s = 0.3
 
 
 def bench_exposure_to_command(quick: bool = False) -> dict:
-    from pbvic.runtime.supervisor import run_deployment
-    from pbvic.runtime.zenoh_config import free_tcp_port
+    from pbvic.runtime.processes.supervisor import run_deployment
+    from pbvic.wire.zenoh_config import free_tcp_port
 
     with tempfile.TemporaryDirectory(prefix="pbvic-bench-run-") as d:
         d = Path(d)

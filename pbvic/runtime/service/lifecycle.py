@@ -1,5 +1,5 @@
 """The lifecycle of a deployment as the supervisor holds it: states, commands and which command applies in
-which state (the supervisor does the work; :mod:`pbvic.runtime.supervisor` says how each maps onto the
+which state (the supervisor does the work; :mod:`pbvic.runtime.processes.supervisor` says how each maps onto the
 processes).
 
     unconfigured --configure--> inactive --activate--> active

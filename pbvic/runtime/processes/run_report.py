@@ -17,9 +17,9 @@ import numpy as np
 
 from pbvic.config import expected_press_force
 from pbvic.report import RunLog, judge_stability, plot_force_moment, summarise
-from pbvic.runtime.run_recording import read_run_steps
+from pbvic.runtime.processes.run_recording import read_run_steps
 
-__all__ = ["run_log", "write_run_report"]
+__all__ = ["run_log", "write_run_report", "json_safe", "LONG_FIELDS"]
 
 
 def _control_rows(path: Path):
@@ -32,8 +32,8 @@ def _control_rows(path: Path):
 
 
 def run_log(sup, finals: dict) -> RunLog:
-    from pbvic.runtime.cell import Cell
-    from pbvic.runtime.process_io import scenario_of, stack_of
+    from pbvic.runtime.stack.cell import Cell
+    from pbvic.runtime.processes.process_io import scenario_of, stack_of
 
     dep = sup.dep
     scn = scenario_of(dep)
@@ -50,7 +50,7 @@ def run_log(sup, finals: dict) -> RunLog:
     shape = Cell.of_deployment(dep, scn).shape
     world = None
     if scn is not None:
-        from pbvic.runtime.simulation import build_world
+        from sim_backend.scenario import build_world
 
         world, _ = build_world(scn, render=False)
     if truth.size and t.size:
@@ -103,7 +103,7 @@ def _estimate_rows(log: RunLog, estimates, t0: int, world, shape, t_sim_of_ticks
         log.o_est = np.array([e.p for e in estimates])
         log.q_est = np.array([e.q for e in estimates])
         return
-    from pbvic.runtime.simulation import estimate_error
+    from pbvic.runtime.stack.simulation import estimate_error
 
     rows = []
     for e in estimates:
@@ -136,11 +136,11 @@ def _timing(finals: dict, sup) -> dict:
     return out
 
 
-def _json_safe(v):
+def json_safe(v):
     if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
+        return {k: json_safe(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
+        return [json_safe(x) for x in v]
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, (np.floating, np.integer)):
@@ -149,7 +149,7 @@ def _json_safe(v):
 
 
 #: per-process series kept out of the summary (they are in the logs or the figure)
-_LONG = ("truth", "late_reply_seqs", "event")
+LONG_FIELDS = ("truth", "late_reply_seqs", "event")
 
 
 def write_run_report(sup, finals: dict) -> bool:
@@ -159,9 +159,9 @@ def write_run_report(sup, finals: dict) -> bool:
     entry["figure"] = "force_moment.png"
     entry["end_reason"] = finals.get("control", {}).get("end_reason")
     summary = {"experiments": [entry], "config": sup.config_path, "timing": _timing(finals, sup),
-               "errors": sup.errors, "processes": {k: {kk: vv for kk, vv in v.items() if kk not in _LONG}
+               "errors": sup.errors, "processes": {k: {kk: vv for kk, vv in v.items() if kk not in LONG_FIELDS}
                                                    for k, v in finals.items()}}
-    (sup.out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2))
+    (sup.out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2))
     if log.t.size:
         plot_force_moment(log, sup.out / entry["figure"])
     _print_table(entry, summary["timing"])

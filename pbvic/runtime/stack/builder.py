@@ -9,7 +9,6 @@ here imports MuJoCo, the drivers or Zenoh; what the cell contributes comes in as
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,64 +21,16 @@ from pbvic.control.wrench import WrenchParams
 from pbvic.estimation.ekf import EKFConfig, ObjectPoseEKF
 from pbvic.estimation.health import EstimatorHealth
 from pbvic.kinematics import Kinematics
-from pbvic.estimation.surfaces import Plane, Sphere, Surface
-from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O, dome_center_o
-from pbvic.runtime.history import ControlHistory
-from pbvic.runtime.session import ControlSession, EstimationSession
-from pbvic.runtime.tasks import EstimationTask
+from pbvic.estimation.history import ControlHistory
+from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
+from pbvic.runtime.stack.session import ControlSession, EstimationSession
+from pbvic.runtime.stack.tasks import EstimationTask
+from pbvic.shapes import R_OBJ_TIP, ObjectShape, ToolSpec
 from pbvic.vision.camera import CameraModel
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector
 
-__all__ = ["ToolSpec", "SHIPPED_TOOL", "R_OBJ_TIP", "ObjectShape", "object_shape", "controller_config",
-           "build_controller", "build_supervisor", "ekf_config", "build_estimation", "build_control_session",
+__all__ = ["controller_config", "build_controller", "build_supervisor", "ekf_config", "build_estimation", "build_control_session",
            "build_estimation_session", "sub_steps_for", "history_for"]
-
-#: stick orientation in the object frame: z along −z_o (MATH §6.3); x chosen so the shipped arm reaches it
-#: from its home pose without turning the flange half a turn
-R_OBJ_TIP = np.diag([-1.0, 1.0, -1.0])
-R_OBJ_TIP.setflags(write=False)
-
-
-@dataclass(frozen=True)
-class ToolSpec:
-    """The tool on the F/T sensor: its mass [kg], centre of gravity in the sensor frame [m] (for the
-    wrench pipeline's gravity compensation) and the radius of its tip sphere [m] (``p_q`` is the sphere's
-    centre, MATH §4.2's ``r_s``)."""
-
-    mass_kg: float
-    com_m: tuple[float, float, float]
-    tip_radius_m: float
-
-    def __post_init__(self):
-        com = tuple(float(c) for c in self.com_m)
-        if not (math.isfinite(self.mass_kg) and self.mass_kg >= 0.0 and len(com) == 3
-                and all(map(math.isfinite, com)) and math.isfinite(self.tip_radius_m) and self.tip_radius_m >= 0.0):
-            raise ValueError(f"ToolSpec: expected mass ≥ 0, a finite 3-vector COM and a radius ≥ 0, got {self}")
-        object.__setattr__(self, "com_m", com)
-
-
-#: the tool of the shipped model (pbvic/models/arm6.xml, body "tool" and geom "tip_sphere"; a test checks
-#: these against the MuJoCo model)
-SHIPPED_TOOL = ToolSpec(mass_kg=0.6, com_m=(0.0, 0.0, 0.07), tip_radius_m=0.01)
-
-
-@dataclass(frozen=True)
-class ObjectShape:
-    """The object's known shape: its surface model and the surface point the task presses on (object frame)."""
-
-    surface: Surface
-    contact_o: np.ndarray
-
-
-def object_shape(kind: str, radius_m: float = 0.1) -> ObjectShape:
-    """``"plane"``: the landmark plane, pressed at its origin; ``"sphere"``: the dome of ``radius_m`` on the
-    landmark plate (pbvic.objects), pressed at its top."""
-    if kind == "plane":
-        return ObjectShape(Plane(), np.zeros(3))
-    if kind == "sphere":
-        c = dome_center_o(radius_m)
-        return ObjectShape(Sphere(c, radius_m), c + np.array([0.0, 0.0, radius_m]))
-    raise ValueError(f"object kind: expected 'plane' or 'sphere', got {kind!r}")
 
 
 def controller_config(stack: StackConfig, tool: ToolSpec, contact_o) -> ControllerConfig:
@@ -138,7 +89,7 @@ def sub_steps_for(arm_period_s: float, control_period_s: float = CONTROL_PERIOD_
 
 def build_control_session(cell, stack: StackConfig, link, clock,
                           arm_period_s: float = CONTROL_PERIOD_S) -> ControlSession:
-    """The arm-cycle task of ``cell`` (a :class:`~pbvic.runtime.cell.Cell`): the controller with the cell's
+    """The arm-cycle task of ``cell`` (a :class:`~pbvic.runtime.stack.cell.Cell`): the controller with the cell's
     tool and pressed point and the safety supervisor between it and the arm, sub-stepped for an arm cycle of
     ``arm_period_s``; ``link`` gives the estimates and takes the rows (a ControlLink); ``clock`` the
     supervisor's time [ns]."""
@@ -150,7 +101,7 @@ def build_control_session(cell, stack: StackConfig, link, clock,
 
 def build_estimation_session(cell, stack: StackConfig, bus) -> EstimationSession:
     """The camera-rate task of ``cell`` with its link on ``bus`` (rows in, estimates out)."""
-    from pbvic.runtime.links import EstimationLink
+    from pbvic.wire.links import EstimationLink
 
     history = history_for(cell.camera_period_s)
     task = build_estimation(stack, cell.camera, cell.shape, history, cell.camera_period_s, cell.tool,

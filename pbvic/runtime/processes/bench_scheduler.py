@@ -1,4 +1,4 @@
-"""Benchmark of the scheduler: a 1 ms :class:`~pbvic.runtime.scheduler.PeriodicLoop` with a trivial step
+"""Benchmark of the scheduler: a 1 ms :class:`~pbvic.runtime.processes.scheduler.PeriodicLoop` with a trivial step
 against the naive loop ``while True: step(); time.sleep(period)``, taking turns by 500 cycles in the same
 run, first with the calling thread's scheduling, then (where permitted) in a ``SCHED_FIFO`` thread.
 
@@ -15,8 +15,8 @@ import os
 import threading
 import time
 
-from pbvic.runtime.realtime import RealtimeSettings, apply_realtime
-from pbvic.runtime.scheduler import LoopStats, PeriodicLoop
+from pbvic.runtime.processes.realtime import RealtimeSettings, apply_realtime
+from pbvic.runtime.processes.scheduler import LoopStats, PeriodicLoop
 
 __all__ = ["bench_loop_lateness"]
 

@@ -15,7 +15,7 @@ the ports the simulation reports, starts the estimation process, and then watche
 It writes ``summary.json`` (``pbvic sim``'s contract per experiment plus ``timing``) and the force/moment figure
 into ``--out``, and returns non-zero if a task failed. Each child's stderr goes to ``<out>/<name>.log``.
 
-**Lifecycle** (pbvic/runtime/lifecycle.py) and how it maps onto the processes:
+**Lifecycle** (pbvic/runtime/service/lifecycle.py) and how it maps onto the processes:
 
 * ``configure``: the deployment file is read again and the processes started as above; the control loop
   runs and answers the arm every cycle, holding (``inactive``). It is done when the first ``control/status``
@@ -28,13 +28,13 @@ into ``--out``, and returns non-zero if a task failed. Each child's stderr goes 
   (``inactive``) or, when the loop had ended, cleans up (``unconfigured``). A ``configure`` that fails
   stops what it started: still ``unconfigured``, the reason in its reply and ``last_error``.
 
-The commands come over Zenoh (pbvic/runtime/commands.py, ``pbvic ctl``), one at a time in a lifecycle
+The commands come over Zenoh (pbvic/runtime/service/commands.py, ``pbvic ctl``), one at a time in a lifecycle
 thread, while the main thread keeps watching. ``[lifecycle] mode = "run"`` (the default) configures,
 activates and lets the task start by itself, and the run ends with the control process, as above;
 ``mode = "service"`` brings the deployment to ``start`` and runs until SIGTERM, the task waiting for
 ``start_task``.
 
-**systemd** (pbvic/runtime/notify.py): ``READY=1`` once the start state is reached (the devices active and
+**systemd** (pbvic/runtime/service/notify.py): ``READY=1`` once the start state is reached (the devices active and
 the control loop's first status received, unless the start state is ``unconfigured``), ``STATUS=`` with
 the state and phase, ``STOPPING=1`` when it shuts down. ``WATCHDOG=1`` while the control loop should run
 only when its ``control/status`` is fresh; where no loop should run (``unconfigured``, ``error`` after the
@@ -66,8 +66,8 @@ from pathlib import Path
 from pbvic.config import ConfigError
 from pbvic.config.access import STACK_USER, placeholders, read_acl, read_users
 from pbvic.config.deployment import Deployment, load_deployment, read_password
-from pbvic.runtime.lifecycle import Lifecycle
-from pbvic.runtime.notify import Notifier, StatusFreshness, Watchdog, child_environment
+from pbvic.runtime.service.lifecycle import Lifecycle
+from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
 __all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides"]
 
@@ -99,7 +99,7 @@ class ChildConfigError(SupervisorError):
 
 
 class ChildProcess:
-    """A child speaking the JSON-lines protocol (pbvic.runtime.process_io) on stdout/stdin; its stderr goes
+    """A child speaking the JSON-lines protocol (pbvic.runtime.processes.process_io) on stdout/stdin; its stderr goes
     to ``log_path``. It never gets the systemd notify variables (only the supervisor speaks to systemd)."""
 
     def __init__(self, name: str, args: list[str], log_path: Path, env: dict | None = None):
@@ -306,8 +306,8 @@ class Supervisor:
     # --- the session --------------------------------------------------------------------------------------
     def open(self) -> None:
         """The Zenoh session, the control status watch and the command queryable."""
-        from pbvic.runtime.commands import CommandServer
-        from pbvic.runtime.timebase import serve_clock
+        from pbvic.runtime.service.commands import CommandServer
+        from pbvic.wire.timebase import serve_clock
 
         self.open_bus()
         self._status_q = self.bus.queue("control/status", 256)
@@ -319,8 +319,8 @@ class Supervisor:
         """The deployment's Zenoh session (router) on its ``[zenoh]`` endpoints, with the access control and
         the stack's own identity; ``endpoint`` is where this host's children connect. A listener that cannot
         be opened (a port in use) is a BusError naming ``zenoh.listen`` and the endpoint."""
-        from pbvic.runtime.bus import BusError, ZenohBus
-        from pbvic.runtime.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port, is_loopback
+        from pbvic.wire.bus import BusError, ZenohBus
+        from pbvic.wire.zenoh_config import PASSWORD_FILE_ENV, USER_ENV, free_tcp_port, is_loopback
 
         z = self.dep.zenoh
         listen = []
@@ -393,7 +393,7 @@ class Supervisor:
     def _start_estimation(self) -> None:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
         extra = ["--overrides", json.dumps(self.overrides)] if self.overrides.get("camera") else []
-        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.estimation_process", *extra),
+        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.processes.estimation_process", *extra),
                                        self.out / "estimation.log", env=self._child_env)
 
     def start(self) -> None:
@@ -412,7 +412,7 @@ class Supervisor:
               f"{self.endpoint} --robot {self.dep.robot}); logs and summary in {self.out}/", file=sys.stderr, flush=True)
         dur = [] if self.duration_s is None or self.service else ["--duration", str(self.duration_s)]
         extra = [*dur, "--out", str(self.out)] + (["--service"] if self.service else [])
-        self.control = ChildProcess("control", self._child_args("pbvic.runtime.control_process", *extra),
+        self.control = ChildProcess("control", self._child_args("pbvic.runtime.processes.control_process", *extra),
                                     self.out / "control.log", env=self._child_env)
         bound = self.control.wait_event("bound", 60.0, self.stop_event)
         overrides = self.overrides = {}
@@ -537,7 +537,7 @@ class Supervisor:
     # --- what arrives on the bus ----------------------------------------------------------------------------
     def _take_statuses(self):
         """Drain ``control/status``: the newest is kept and feeds the freshness; returns it (None if none)."""
-        from pbvic.runtime.messages import ControlStatus
+        from pbvic.wire.messages import ControlStatus
 
         newest = None
         with self._status_lock:
@@ -551,7 +551,7 @@ class Supervisor:
         return newest
 
     def _take_estimates(self) -> None:
-        from pbvic.runtime.messages import Estimate
+        from pbvic.wire.messages import Estimate
 
         if self._est_queue is None:
             return
@@ -799,7 +799,7 @@ def run_deployment(config_path, duration_s: float | None = None, out_dir="out-ru
 
 
 def _run_task(sup: Supervisor) -> int:
-    from pbvic.runtime.run_report import write_run_report
+    from pbvic.runtime.processes.run_report import write_run_report
 
     finals = {}
     config_error = False
@@ -865,11 +865,11 @@ def _run_service(sup: Supervisor) -> int:
 
 
 def _write_service_summary(sup: Supervisor) -> None:
-    from pbvic.runtime.run_report import _LONG, _json_safe
+    from pbvic.runtime.processes.run_report import LONG_FIELDS, json_safe
 
     summary = {"mode": "service", "config": sup.config_path, "lifecycle": {
         **sup.life.snapshot(), "history": [{"t": t, "state": s, "reason": r} for t, s, r in sup.life.history]},
         "estimation_restarts": sup.estimation_restarts, "errors": sup.errors,
         "watchdog": {"pings": sup.watchdog.pings, "withheld": sup.watchdog.withheld},
-        "runs": [{k: {kk: vv for kk, vv in v.items() if kk not in _LONG} for k, v in r.items()} for r in sup.runs]}
-    (sup.out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2))
+        "runs": [{k: {kk: vv for kk, vv in v.items() if kk not in LONG_FIELDS} for k, v in r.items()} for r in sup.runs]}
+    (sup.out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2))

@@ -1,5 +1,5 @@
 """The estimation task and the start-up policy, independent of how they are scheduled (lockstep, real time,
-replay); pbvic.runtime.session runs them (the control side's step is :class:`~pbvic.runtime.session.ControlSession`).
+replay); pbvic.runtime.stack.session runs them (the control side's step is :class:`~pbvic.runtime.stack.session.ControlSession`).
 
 * :class:`EstimationTask` — one step per camera frame: landmarks (from the image, or the feature-level
   camera's points), the force direction and tip position of the control stream over the frame interval,
@@ -11,30 +11,17 @@ Neither task knows about MuJoCo, Zenoh or a clock other than the samples' ``t_ns
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from pbvic.control.controller import Controller
 from pbvic.estimation.ekf import ObjectPoseEKF, StepReport
 from pbvic.estimation.health import EstimatorHealth
-from pbvic.runtime.history import ControlHistory
-from pbvic.types import CameraFrame, Status
+from pbvic.estimation.history import ControlHistory
+from pbvic.types import CameraFrame, ObjectEstimate, Status
 from pbvic.vision.landmarks import LandmarkDetector, order_two_rectangles
 
-__all__ = ["EstimationTask", "ObjectEstimate", "StartGate"]
-
-
-@dataclass(frozen=True)
-class ObjectEstimate:
-    """What the estimator publishes: pose of the object in the base frame and its covariance."""
-
-    t_ns: int
-    seq: int
-    status: Status
-    p: np.ndarray
-    q: np.ndarray
-    P: np.ndarray = field(repr=False)
+__all__ = ["EstimationTask", "StartGate"]
 
 
 def _rows(points: np.ndarray, index: np.ndarray) -> np.ndarray:

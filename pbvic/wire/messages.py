@@ -25,7 +25,7 @@ Bodies (offsets from the start of the message)::
      32 + 64 i: i64 t_ns  f64 p_tip[3] [m]  f64 h_e[3] [N]  u8 in_contact (0/1)  7 bytes 0
      row times strictly increasing                                               t_ns: when the batch was sent
 
-    Estimate (384 bytes): the object pose the estimator publishes (pbvic.runtime.tasks.ObjectEstimate)
+    Estimate (384 bytes): the object pose the estimator publishes (pbvic.types.ObjectEstimate)
      24 u8 status  25 u8 points_used  26 u16 contact_rows  28 u32 0  32 u64 frame_seq
      40 f64 p[3] [m]  64 f64 q[4] (unit within 1e-6)  96 f64 P[36] (6×6 row-major, [δp; δθ], symmetric within
      1e-9 relative, diagonal >= 0)        t_ns: the frame's exposure time; seq: the estimator's estimate number
@@ -78,7 +78,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from pbvic.types import Status
+from pbvic.types import ObjectEstimate, Status
 
 __all__ = [
     "MAGIC",
@@ -493,7 +493,7 @@ class ControlRows(_Message):
         return cls(t_ns, seq, rows["t_ns"], rows["p_tip"], rows["h_e"], rows["in_contact"].astype(bool))
 
     def append_to(self, history) -> None:
-        """Append every row to a :class:`pbvic.runtime.history.ControlHistory`."""
+        """Append every row to a :class:`pbvic.estimation.history.ControlHistory`."""
         t, p, h, c = self.rows_t_ns, self.p_tip, self.h_e, self.in_contact
         for i in range(len(self)):
             history.append(int(t[i]), p[i], h[i], bool(c[i]))
@@ -590,13 +590,11 @@ class Estimate(_Message):
     @classmethod
     def from_object_estimate(cls, e, *, frame_seq: int = 0, points_used: int = 0, contact_rows: int = 0,
                              verdict: int = 0) -> "Estimate":
-        """From a :class:`pbvic.runtime.tasks.ObjectEstimate` (its ``seq`` becomes the message's)."""
+        """From a :class:`pbvic.types.ObjectEstimate` (its ``seq`` becomes the message's)."""
         return cls(e.t_ns, e.seq, e.status, e.p, e.q, e.P, frame_seq, points_used, contact_rows, int(verdict))
 
     def to_object_estimate(self):
-        """The :class:`pbvic.runtime.tasks.ObjectEstimate` the controller consumes."""
-        from pbvic.runtime.tasks import ObjectEstimate
-
+        """The :class:`pbvic.types.ObjectEstimate` the controller consumes."""
         return ObjectEstimate(self.t_ns, self.seq, self.status, self.p, self.q, self.P)
 
     @classmethod

@@ -1,7 +1,7 @@
 """What the runtime processes share: the JSON-lines protocol with the supervisor, timing messages and the
-deployment's stack for a simulation (the cell's tool, object and camera: pbvic.runtime.cell).
+deployment's stack for a simulation (the cell's tool, object and camera: pbvic.runtime.stack.cell).
 
-A child process (``python -m pbvic.runtime.control_process`` …) prints one JSON object per line on stdout —
+A child process (``python -m pbvic.runtime.processes.control_process`` …) prints one JSON object per line on stdout —
 ``{"event": "bound" | "ready" | "final" | "error" | "fault", …}`` — and reads commands the same way on stdin
 (``{"cmd": "go", …}``, ``{"cmd": "stop"}``; end of stdin is a stop). Its logging goes to stderr. Any other
 command carries an ``id`` and is a request the child answers with ``{"event": "reply", "id": …, "ok": …,
@@ -27,7 +27,7 @@ import numpy as np
 
 from pbvic.config import ConfigError, Scenario, load_scenario
 from pbvic.config.deployment import Deployment
-from pbvic.runtime.messages import Timing
+from pbvic.wire.messages import Timing
 
 __all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "timing_message", "stack_of", "scenario_of",
            "zenoh_credentials"]
@@ -56,7 +56,7 @@ def _plain(v):
 def zenoh_credentials(dep: Deployment, environ: dict | None = None) -> dict:
     """``{"user": …, "password": …}`` for a child's ZenohBus (both None: no authentication)."""
     from pbvic.config.deployment import read_password
-    from pbvic.runtime.zenoh_config import credentials_from_env
+    from pbvic.wire.zenoh_config import credentials_from_env
 
     try:
         cred = credentials_from_env(environ)
@@ -78,7 +78,7 @@ def open_child_bus(config: str, connect: list[str], name: str, simulate: str | N
     ``name`` (the supervisor watches it): ``(dep, bus, alive)``. ConfigError for a bad config. ``simulate``:
     the scenario of a dry run (``pbvic run --simulate``), applied as the supervisor applied it."""
     from pbvic.config.deployment import load_deployment
-    from pbvic.runtime.bus import ZenohBus
+    from pbvic.wire.bus import ZenohBus
 
     dep = load_deployment(config, simulate)
     bus = ZenohBus(dep.robot, connect=connect, mode="client", allow_remote=dep.zenoh.allow_remote,

@@ -1,7 +1,7 @@
-"""One-way latency of an Estimate message between two processes over :class:`~pbvic.runtime.bus.ZenohBus`.
+"""One-way latency of an Estimate message between two processes over :class:`~pbvic.wire.bus.ZenohBus`.
 
-A child process (``python -m pbvic.runtime.bench_bus publish``) connects to this process's listening bus on
-``tcp/127.0.0.1:<ephemeral>`` and publishes :class:`~pbvic.runtime.messages.Estimate` messages on
+A child process (``python -m pbvic.wire.bench_bus publish``) connects to this process's listening bus on
+``tcp/127.0.0.1:<ephemeral>`` and publishes :class:`~pbvic.wire.messages.Estimate` messages on
 ``estimator/pose`` as the estimation process does (express, ``realtime`` priority, congestion DROP). Each
 message is stamped ``t_ns = time.monotonic_ns()`` just before it is encoded and put. Here a thread blocks in
 the receive of a ``RingChannel`` subscriber on the bus's session (the handler type ``latest()`` polls without
@@ -14,8 +14,8 @@ samples after 200 warm-up messages in 4 s; a full run then sends 210 at the came
 it (``info.at_26hz``: higher on this VM, where idle threads and cores take longer to wake). Lost messages
 are counted from the sequence numbers.
 
-    python -m pbvic.runtime.bench_bus [--quick]                     # the benchmark, JSON on stdout
-    python -m pbvic.runtime.bench_bus publish --connect EP --phases 200@500,2000@500 [--robot R]
+    python -m pbvic.wire.bench_bus [--quick]                     # the benchmark, JSON on stdout
+    python -m pbvic.wire.bench_bus publish --connect EP --phases 200@500,2000@500 [--robot R]
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ import time
 
 import numpy as np
 
-from pbvic.runtime.bus import ZenohBus
-from pbvic.runtime.messages import Estimate
-from pbvic.runtime.zenoh_config import free_tcp_port
+from pbvic.wire.bus import ZenohBus
+from pbvic.wire.messages import Estimate
+from pbvic.wire.zenoh_config import free_tcp_port
 from pbvic.stats import percentiles
 from pbvic.types import Status
 
@@ -65,7 +65,7 @@ def _parse_phases(text: str) -> list[tuple[int, float]]:
 
 def publish_main(argv: list[str] | None = None) -> int:
     """The child: connect (or listen), wait for a subscriber, send the phases, then END three times."""
-    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.bench_bus publish")
+    ap = argparse.ArgumentParser(prog="python -m pbvic.wire.bench_bus publish")
     ap.add_argument("--connect", action="append", default=[])
     ap.add_argument("--listen", action="append", default=[])
     ap.add_argument("--robot", default="bench")
@@ -105,7 +105,7 @@ def _child_env() -> dict:
 
 def spawn_publisher(connect: str, phases: str, robot: str = "bench") -> subprocess.Popen:
     """Start the publishing child (connects to ``connect``)."""
-    cmd = [sys.executable, "-m", "pbvic.runtime.bench_bus", "publish", "--connect", connect, "--robot", robot,
+    cmd = [sys.executable, "-m", "pbvic.wire.bench_bus", "publish", "--connect", connect, "--robot", robot,
            "--phases", phases]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_child_env())
 
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "publish":
         return publish_main(argv[1:])
-    ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.bench_bus")
+    ap = argparse.ArgumentParser(prog="python -m pbvic.wire.bench_bus")
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
     print(json.dumps(bench_estimate_latency(quick=a.quick), indent=2))

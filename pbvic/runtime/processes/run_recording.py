@@ -24,7 +24,7 @@ import numpy as np
 
 from pbvic.config import ConfigError
 from pbvic.control.planner import PHASES as PLANNER_PHASES
-from pbvic.runtime import messages as m
+from pbvic.wire import messages as m
 from pbvic.telemetry.topics import vec_schema
 
 __all__ = ["IO_FORMAT", "RUN_PREFIX", "RUN_STEP", "PHASE_CODE", "StepLog", "RunIO",
@@ -69,7 +69,7 @@ class StepLog:
         self.verdicts: list = []
 
     def add(self, session) -> None:
-        """The step a :class:`~pbvic.runtime.session.ControlSession` has just made."""
+        """The step a :class:`~pbvic.runtime.stack.session.ControlSession` has just made."""
         est_i = -1
         if session.taken is not None:
             est_i = len(self.estimates)

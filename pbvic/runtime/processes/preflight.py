@@ -13,7 +13,7 @@ One row per check (what, result, detail), in this order:
   other devices are checked, and at the end the C4G leaves open mode the way ``pbvic run`` does), the F/T
   sensor's first sample, the camera's first frame (its size against ``[camera]``);
 * **real time**: what the control (and a local estimation) process would get — ``SCHED_FIFO`` at the
-  configured priority, the configured CPUs, the memory lock (:func:`pbvic.runtime.realtime.probe_realtime`);
+  configured priority, the configured CPUs, the memory lock (:func:`pbvic.runtime.processes.realtime.probe_realtime`);
   a refusal is a warning (the run goes on without it, as ``pbvic run`` does), not a failure.
 
 Exit status: 0 all good, 1 a device or endpoint did not answer (named), 2 a configuration error (the key
@@ -112,7 +112,7 @@ def _where(section) -> str:
 
 # --- the checks ---------------------------------------------------------------------------------------------
 def _check_realtime(pf: Preflight, dep) -> None:
-    from pbvic.runtime.realtime import RealtimeSettings, probe_realtime
+    from pbvic.runtime.processes.realtime import RealtimeSettings, probe_realtime
 
     rt = dep.realtime
     procs = [("control", rt.control_priority, rt.control_cpus, rt.lock_memory)]
@@ -136,7 +136,7 @@ def _check_realtime(pf: Preflight, dep) -> None:
 
 
 def _open_zenoh(pf: Preflight, sup) -> bool:
-    from pbvic.runtime.bus import BusError
+    from pbvic.wire.bus import BusError
 
     z = sup.dep.zenoh
     try:
@@ -185,7 +185,7 @@ class _HeldArm:
         return None
 
     def _run(self) -> None:
-        from pbvic.runtime.realtime import apply_realtime
+        from pbvic.runtime.processes.realtime import apply_realtime
 
         apply_realtime(self._realtime, thread="check: arm")
         t0 = time.monotonic()
@@ -219,8 +219,8 @@ def _first_sample(ft, timeout_s: float):
 
 
 def _camera(dep, bus, section):
-    from pbvic.runtime.devices import build_device
-    from pbvic.runtime.process_io import scenario_of
+    from pbvic.devices import build_device
+    from pbvic.runtime.processes.process_io import scenario_of
 
     if section.kind != "zenoh":
         return build_device("camera", section)
@@ -264,7 +264,7 @@ def _check_devices(pf: Preflight, sup, bus_ok: bool, frame_timeout_s: float) -> 
 def _bind_arm(pf: Preflight, dep):
     """The arm's driver with its port bound (inline responder: :class:`_HeldArm` answers); ``(None, what)``
     and a failed row if it cannot be built or bound."""
-    from pbvic.runtime.devices import build_device
+    from pbvic.devices import build_device
 
     section = dep.devices.arm
     what = f"arm ({section.kind}) {_where(section)}"
@@ -286,7 +286,7 @@ def _bind_arm(pf: Preflight, dep):
 
 def _start_cell(pf: Preflight, sup, arm, bus_ok: bool) -> dict | None:
     """The simulated cell, calling ``arm``: the device overrides it reports (None: it did not start)."""
-    from pbvic.runtime.supervisor import SupervisorError
+    from pbvic.runtime.processes.supervisor import SupervisorError
 
     if arm is None or not bus_ok:
         pf.add("simulation", SKIPPED, "needs the arm's port and the Zenoh session (see above)")
@@ -302,7 +302,7 @@ def _start_cell(pf: Preflight, sup, arm, bus_ok: bool) -> dict | None:
 
 
 def _hold_arm(pf: Preflight, dep, arm, what: str) -> "_HeldArm":
-    from pbvic.runtime.realtime import RealtimeSettings
+    from pbvic.runtime.processes.realtime import RealtimeSettings
 
     rt = dep.realtime
     held = _HeldArm(arm, RealtimeSettings(priority=rt.control_priority,
@@ -324,7 +324,7 @@ def _hold_arm(pf: Preflight, dep, arm, what: str) -> "_HeldArm":
 
 
 def _check_ft(pf: Preflight, dep, overrides: dict, opened: list) -> None:
-    from pbvic.runtime.devices import build_device
+    from pbvic.devices import build_device
 
     section = dep.devices.ft.model_copy(update=overrides.get("ft", {}))
     what = f"ft ({section.kind}) {_where(section)}"
@@ -385,7 +385,7 @@ def _frame_row(pf: Preflight, what: str, dep, fr) -> None:
 def preflight(config_path: str | Path, frame_timeout_s: float = 10.0, simulate: str | Path | None = None) -> Preflight:
     """Run every check of the deployment at ``config_path`` (see the module docstring); ``simulate``: against
     that scenario's simulated cell, every device address replaced (``pbvic run --check --simulate``)."""
-    from pbvic.runtime.supervisor import Supervisor
+    from pbvic.runtime.processes.supervisor import Supervisor
 
     pf = Preflight(config_path)
     out = Path(tempfile.mkdtemp(prefix="pbvic-check-"))  # the simulated cell's logs; nothing is kept
