@@ -16,7 +16,7 @@ from pbvic.cli import main
 from pbvic.config.access import read_acl, read_users
 from pbvic.config.deployment import load_deployment
 
-from deployment_text import CELL_WITHOUT_ZENOH
+from conftest import CELL_WITHOUT_ZENOH
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_ACL = (ROOT / "deploy/zenoh/access-control.json5").read_text()

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, example, given, settings, strategies as st
 from drivers.c4g import MAX_ABS_VALUE, C4GArm, C4GFormats, decode_init
 from drivers.emulators.c4g_emulator import C4GEmulator
 from drivers.rsi import MAX_ABS_DEG, Malformed, RSIArm, parse_rob, parse_sen
-from arm_harness import Harness
+from conftest import Harness
 
 FUZZ = settings(max_examples=1500, deadline=None, suppress_health_check=list(HealthCheck))
 FUZZ_SLOW = settings(max_examples=1000, deadline=None, suppress_health_check=list(HealthCheck))

@@ -19,15 +19,7 @@ from pbvic.wire.bench_bus import END, KEY, expected_estimate, spawn_publisher
 from pbvic.wire.bus import BusError, MemoryBus, ZenohBus, check_key, key_matches
 from pbvic.wire.zenoh_config import free_tcp_port, is_loopback, zenoh_config
 from pbvic.types import Status
-
-
-def wait_until(pred, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
+from conftest import wait_until
 
 
 def timing(seq: int) -> bytes:

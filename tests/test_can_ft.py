@@ -14,7 +14,7 @@ from drivers.emulators.can_ft_emulator import CanFTEmulator, CanFTFaults
 from pbvic.interfaces import LifecycleState
 from pbvic.types import Status
 
-from stream_checks import check_stale_within_one_cycle, first_stale_read, wait_until
+from conftest import check_stale_within_one_cycle, first_stale_read, wait_until
 
 _ids = itertools.count()
 

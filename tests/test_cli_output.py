@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
+from conftest import sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_a_closed_stdout_ends_the_command_without_a_traceback():
     p = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "bench", "--quick", "--only", "safety_step_us"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
-                         env={**os.environ, "MUJOCO_GL": "egl"})
+                         env=sim_env())
     p.stdout.close()  # the reader is gone before the JSON document is written
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 1, err

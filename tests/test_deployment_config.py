@@ -12,7 +12,7 @@ from pbvic.cli import main
 from pbvic.config import ConfigError
 from pbvic.config.deployment import load_deployment
 
-from deployment_text import CELL_WITHOUT_ZENOH
+from conftest import CELL_WITHOUT_ZENOH, sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "deploy" / "config").glob("*.toml"))
@@ -129,7 +129,7 @@ def test_the_command_exits_2_without_traceback(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text(CASES["misspelt_arm_key"][0])
     r = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(path)], capture_output=True,
-                       text=True, timeout=120, env={**os.environ, "MUJOCO_GL": "egl"})
+                       text=True, timeout=120, env=sim_env())
     assert r.returncode == 2 and "devices.arm.prot: unknown key" in r.stderr and "Traceback" not in r.stderr
 
 

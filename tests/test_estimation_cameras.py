@@ -7,24 +7,22 @@ so the estimate carries the calibration error the scenario gives the camera, ~16
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import cv2
+import numpy as np
+import pytest
 
-from drivers.emulators.mjpeg_camera import MjpegCamera  # noqa: E402
-from drivers.opencv_grabber import OpenCVGrabber  # noqa: E402
-from pbvic.config import load_scenario  # noqa: E402
-from pbvic.config.deployment import load_deployment  # noqa: E402
-from pbvic.wire.bus import MemoryBus  # noqa: E402
-from pbvic.runtime.processes.estimation_process import EstimationProcess  # noqa: E402
-from pbvic.wire.messages import Estimate  # noqa: E402
+from drivers.emulators.mjpeg_camera import MjpegCamera
+from drivers.opencv_grabber import OpenCVGrabber
+from pbvic.config import load_scenario
+from pbvic.config.deployment import load_deployment
+from pbvic.wire.bus import MemoryBus
+from pbvic.runtime.processes.estimation_process import EstimationProcess
+from pbvic.wire.messages import Estimate
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "pbvic/scenarios/paper.toml"

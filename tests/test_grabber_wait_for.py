@@ -6,25 +6,23 @@ the newest frame with a larger seq, and returns at the timeout, also when nothin
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import cv2
+import numpy as np
+import pytest
 
-from drivers.opencv_grabber import OpenCVGrabber  # noqa: E402
-from drivers.zenoh_frames import (FramePublisher, ZenohFeatureCamera, ZenohFrameGrabber, features_key,  # noqa: E402
+from drivers.opencv_grabber import OpenCVGrabber
+from drivers.zenoh_frames import (FramePublisher, ZenohFeatureCamera, ZenohFrameGrabber, features_key,
                                   free_tcp_port)
-from pbvic.config.deployment import ZenohCameraConfig  # noqa: E402
-from pbvic.wire.bus import ZenohBus  # noqa: E402
-from pbvic.devices import build_device  # noqa: E402
-from pbvic.wire.messages import Features  # noqa: E402
-from pbvic.types import Status  # noqa: E402
-from stream_checks import count_reads  # noqa: E402
+from pbvic.config.deployment import ZenohCameraConfig
+from pbvic.wire.bus import ZenohBus
+from pbvic.devices import build_device
+from pbvic.wire.messages import Features
+from pbvic.types import Status
+from conftest import count_reads
 
 
 

@@ -13,22 +13,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
 
-from pbvic.config import parse_scenario  # noqa: E402
-from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O  # noqa: E402
-from pbvic.runtime.lockstep import build_experiment  # noqa: E402
-from sim_backend.scenario import start_pose  # noqa: E402
+from pbvic.config import parse_scenario
+from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
+from pbvic.runtime.lockstep import build_experiment
+from sim_backend.scenario import start_pose
 from sim_backend.scenario import landmarks_hidden
-from pbvic.vision.landmarks import DetectorParams, LandmarkDetector, order_two_rectangles  # noqa: E402
-from sim_backend import Backdrop, CameraConfig, CameraPlacement, SimCamera, SimWorld, WorldConfig  # noqa: E402
+from pbvic.vision.landmarks import DetectorParams, LandmarkDetector, order_two_rectangles
+from sim_backend import Backdrop, CameraConfig, CameraPlacement, SimCamera, SimWorld, WorldConfig
 
 TWIN = np.array([int(np.argmin(np.sum((PAPER_LANDMARKS_O + m) ** 2, axis=1))) for m in PAPER_LANDMARKS_O])
 

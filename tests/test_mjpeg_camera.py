@@ -15,7 +15,7 @@ import pytest
 
 from drivers.emulators.mjpeg_camera import BOUNDARY, MjpegCamera
 from drivers.opencv_grabber import CaptureConfigError, CaptureOpenError, OpenCVGrabber
-from stream_checks import count_reads
+from conftest import count_reads
 from pbvic.types import Status
 
 H, W = 240, 320

@@ -18,7 +18,7 @@ from drivers.netft import NetFTCalibration, NetFTSensor
 from pbvic.interfaces import LifecycleState
 from pbvic.types import Status
 
-from stream_checks import check_stale_within_one_cycle, first_stale_read, wait_until
+from conftest import check_stale_within_one_cycle, first_stale_read, wait_until
 
 
 @pytest.fixture

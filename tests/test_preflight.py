@@ -30,6 +30,7 @@ from drivers.udp_cyclic import EmulatorProcess
 from pbvic.calibration.config_edit import toml_value
 from pbvic.cli import main
 from pbvic.wire.zenoh_config import free_tcp_port
+from conftest import sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "deploy" / "config").glob("*.toml"))
@@ -219,7 +220,7 @@ def _row(text: str, prefix: str) -> str:
 def test_check_of_a_simulation_deployment_against_its_simulated_cell(path, tmp_path):
     config = _simulation_on_loopback(path, tmp_path)
     r = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--check", "--config", str(config)],
-                       capture_output=True, text=True, timeout=300, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"})
+                       capture_output=True, text=True, timeout=300, cwd=ROOT, env=sim_env())
     assert r.returncode == 0, r.stdout + r.stderr
     dep = tomllib.loads(config.read_text())
     for prefix in ("config", "zenoh listen tcp/127.0.0.1:", "real time: control", "simulation",

@@ -2,17 +2,15 @@
 same joint commands and estimates, bit for bit (feature-level camera); a rendered run replays its
 controller; bad paths are clear errors."""
 
-import os
 import subprocess
 import sys
 
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.cli import main  # noqa: E402
-from pbvic.config import ConfigError  # noqa: E402
-from pbvic.runtime.replay import replay_recording  # noqa: E402
+from pbvic.cli import main
+from pbvic.config import ConfigError
+from pbvic.runtime.replay import replay_recording
 
 SCENARIO = """name = "short"
 seed = 11

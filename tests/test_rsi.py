@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers.emulators.rsi_emulator import EmulatorProcess, FaultPlan, RSIEmulator
-from arm_harness import Harness
+from conftest import Harness
 from drivers.rsi import Malformed, RSIArm, format_sen, parse_rob, parse_sen
 from pbvic.interfaces import LifecycleState, MonotonicClock
 from pbvic.types import JointCommand, Status

@@ -19,20 +19,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.config import parse_scenario  # noqa: E402
-from pbvic.report import summarise  # noqa: E402
-from pbvic.wire.bus import BusError, ZenohBus  # noqa: E402
-from pbvic.runtime.lockstep import run_experiment  # noqa: E402
-from pbvic.wire.messages import ArmState, ControlStatus, JointCommand, WrenchSample  # noqa: E402
-from pbvic.wire.zenoh_config import free_tcp_port  # noqa: E402
-from deployment_text import press_scenario  # noqa: E402
+from pbvic.config import parse_scenario
+from pbvic.report import summarise
+from pbvic.wire.bus import BusError, ZenohBus
+from pbvic.runtime.lockstep import run_experiment
+from pbvic.wire.messages import ArmState, ControlStatus, JointCommand, WrenchSample
+from pbvic.wire.zenoh_config import free_tcp_port
+from conftest import press_scenario, sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
-SCENARIO = press_scenario("run_press")  # the shortened paper press (tests/deployment_text.py)
+SCENARIO = press_scenario("run_press")  # the shortened paper press (tests/conftest.py)
 
 
 def _deployment(tmp: Path, payload: str = "features") -> tuple[Path, str]:
@@ -51,7 +50,7 @@ def _deployment(tmp: Path, payload: str = "features") -> tuple[Path, str]:
 def _run(config: Path, out: Path, duration: float, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--duration",
                              str(duration), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
+                            text=True, cwd=ROOT, env=sim_env(), **kw)
 
 
 def _pids(out: Path, timeout_s: float = 30.0) -> dict:
@@ -306,7 +305,7 @@ def _run_with_remote_estimator(config: Path, endpoint: str, out: Path, duration:
                 time.sleep(1.0)
         est = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "estimate", "--config", str(config), "--connect",
                                 endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                               env={**os.environ, "MUJOCO_GL": "egl", **aids})
+                               env=sim_env(**aids))
         if during is not None:  # once the estimator streams (its start takes long on a loaded machine)
             for line in est.stdout:
                 if '"ready"' in line:

@@ -9,7 +9,6 @@ against the same scenario in lockstep)."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -20,18 +19,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.cli import main  # noqa: E402
-from pbvic.config import parse_scenario  # noqa: E402
-from pbvic.report import summarise  # noqa: E402
-from pbvic.wire.bus import ZenohBus  # noqa: E402
-from pbvic.runtime.service.commands import send_command  # noqa: E402
-from pbvic.runtime.lockstep import run_experiment  # noqa: E402
-from pbvic.wire.messages import ControlStatus  # noqa: E402
-from pbvic.wire.zenoh_config import free_tcp_port  # noqa: E402
+from pbvic.cli import main
+from pbvic.config import parse_scenario
+from pbvic.report import summarise
+from pbvic.wire.bus import ZenohBus
+from pbvic.runtime.service.commands import send_command
+from pbvic.runtime.lockstep import run_experiment
+from pbvic.wire.messages import ControlStatus
+from pbvic.wire.zenoh_config import free_tcp_port
 
-from test_run import SCENARIO  # noqa: E402
+from test_run import SCENARIO
+from conftest import sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -77,7 +76,7 @@ def test_pbvic_run_presses_with_every_arm_and_ft_kind(tmp_path, arm, ft, record_
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--duration", "40",
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300,
-                       env={**os.environ, "MUJOCO_GL": "egl"})
+                       env=sim_env())
     s = json.loads((out / "summary.json").read_text())
     (e,) = s["experiments"]
     hw = s["processes"]["hardware"]
@@ -140,7 +139,7 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--simulate",
                           str(scenario), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"})
+                         text=True, cwd=ROOT, env=sim_env())
     operator = None
     try:
         operator = ZenohBus(robot, connect=[endpoint], mode="client", user="operator", password="op-secret-1",

@@ -9,7 +9,6 @@ Timing is real on 2 shared cores: the assertions catch a broken loop, not a slow
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,12 +16,12 @@ from pathlib import Path
 import pytest
 
 from pbvic.wire.zenoh_config import free_tcp_port
-from deployment_text import press_scenario  # noqa: E402
+from conftest import press_scenario, sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
-SCENARIO = press_scenario("run_press_opencv")  # the shortened paper press (tests/deployment_text.py)
+SCENARIO = press_scenario("run_press_opencv")  # the shortened paper press (tests/conftest.py)
 
 
 def test_pbvic_run_presses_with_an_opencv_ip_camera(tmp_path):
@@ -41,7 +40,7 @@ def test_pbvic_run_presses_with_an_opencv_ip_camera(tmp_path):
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--duration", "40",
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300,
-                       env={**os.environ, "MUJOCO_GL": "egl"})
+                       env=sim_env())
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     (e,) = s["experiments"]

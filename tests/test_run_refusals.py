@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from pbvic.wire.zenoh_config import free_tcp_port
+from conftest import sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "deploy/config/sim-realtime-features.toml"
@@ -36,7 +37,7 @@ def _sim_deployment(tmp: Path, *, listen: str | None = None, arm: str = "", extr
 
 def _pbvic(*args: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "pbvic.cli", *args], capture_output=True, text=True, timeout=timeout,
-                          cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"})
+                          cwd=ROOT, env=sim_env())
 
 
 # the C4G driver refuses a singular motor/joint matrix; the schema only knows it is a matrix of numbers
@@ -114,7 +115,7 @@ def test_an_estimator_restarted_on_a_broken_config_is_not_restarted_again_and_th
     with open(log, "w") as stderr:  # a file: a pipe nobody reads meanwhile could fill and block the supervisor
         p = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--out", str(out),
                               "--duration", "600"], stdout=subprocess.DEVNULL, stderr=stderr, text=True, cwd=ROOT,
-                             env={**os.environ, "MUJOCO_GL": "egl"})
+                             env=sim_env())
     try:
         deadline = time.monotonic() + 300.0
         while not (out / "processes.json").exists():

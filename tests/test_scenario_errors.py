@@ -1,15 +1,13 @@
 """Malformed and impossible scenario files: each is a configuration error that names the key, exit status
 2, no traceback, and nothing is run (README: "A wrong key or value is an error that names it")."""
 
-import os
 import subprocess
 import sys
 
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.cli import main  # noqa: E402
+from pbvic.cli import main
 
 # name: (file contents, text the error must contain: the key, and what to change)
 CASES = {

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.cli import main  # noqa: E402
-from pbvic.wire.bus import BusError, ZenohBus  # noqa: E402
-from pbvic.runtime.service.commands import NotAccepted, send_command  # noqa: E402
-from pbvic.wire.messages import ControlStatus  # noqa: E402
-from pbvic.wire.zenoh_config import free_tcp_port  # noqa: E402
+from pbvic.cli import main
+from pbvic.wire.bus import BusError, ZenohBus
+from pbvic.runtime.service.commands import NotAccepted, send_command
+from pbvic.wire.messages import ControlStatus
+from pbvic.wire.zenoh_config import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow

@@ -4,31 +4,29 @@ and the sub-stepped control of an arm whose cycle is a multiple of the 1 ms tick
 from __future__ import annotations
 
 import math
-import os
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.config import ConfigError, load_scenario, parse_scenario  # noqa: E402
-from pbvic.config.deployment import load_deployment, parse_deployment  # noqa: E402
-from pbvic import devices as registry  # noqa: E402
-from pbvic.shapes import SHIPPED_TOOL, object_shape  # noqa: E402
-from pbvic.runtime.stack.builder import build_control_session, sub_steps_for  # noqa: E402
-from pbvic.runtime.stack.cell import Cell  # noqa: E402
-from pbvic.runtime.processes.process_io import scenario_of  # noqa: E402
-from pbvic.types import ObjectEstimate  # noqa: E402
-from pbvic.types import EstimatorVerdict, JointCommand, JointState, Status, WrenchSample, frozen_array  # noqa: E402
-from deployment_text import press_scenario  # noqa: E402
+from pbvic.config import ConfigError, load_scenario, parse_scenario
+from pbvic.config.deployment import load_deployment, parse_deployment
+from pbvic import devices as registry
+from pbvic.shapes import SHIPPED_TOOL, object_shape
+from pbvic.runtime.stack.builder import build_control_session, sub_steps_for
+from pbvic.runtime.stack.cell import Cell
+from pbvic.runtime.processes.process_io import scenario_of
+from pbvic.types import ObjectEstimate
+from pbvic.types import EstimatorVerdict, JointCommand, JointState, Status, WrenchSample, frozen_array
+from conftest import press_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])
 MS = 1_000_000
 
-PRESS = press_scenario("session_press")  # the shortened paper press (tests/deployment_text.py)
+PRESS = press_scenario("session_press")  # the shortened paper press (tests/conftest.py)
 
 
 class Link:

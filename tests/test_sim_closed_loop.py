@@ -2,19 +2,17 @@
 
 import json
 import math
-import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.config import Scenario, load_scenario, parse_scenario  # noqa: E402
-from pbvic.report import summarise  # noqa: E402
-from pbvic.runtime.lockstep import PHASES, run_experiment  # noqa: E402
-from pbvic.config import scenario_dir  # noqa: E402
+from pbvic.config import Scenario, load_scenario, parse_scenario
+from pbvic.report import summarise
+from pbvic.runtime.lockstep import PHASES, run_experiment
+from pbvic.config import scenario_dir
 
 # a shortened paper task: 3 cm above (more than vision's error, so the arm does not hit the surface while
 # it moves to the start), 3 cm press at the paper's 1 cm/s, 2 s hold, no retraction

@@ -3,9 +3,7 @@ force with the environment-on-robot sign, impact at the task speed without bounc
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest

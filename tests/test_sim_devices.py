@@ -3,9 +3,7 @@ feature noise, occlusion, dropout), servo bandwidth and series compliance."""
 
 from __future__ import annotations
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest

@@ -11,17 +11,16 @@ from __future__ import annotations
 import os
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from drivers.c4g import C4GArm  # noqa: E402
-from drivers.netft import NetFTSensor  # noqa: E402
-from drivers.zenoh_frames import ZenohFrameGrabber, zenoh_config  # noqa: E402
-from pbvic.config import parse_scenario  # noqa: E402
-from pbvic.runtime.lockstep import build_experiment  # noqa: E402
-from pbvic.types import Status  # noqa: E402
-from sim_backend.hardware import set_fifo, start_hardware_process  # noqa: E402
+from drivers.c4g import C4GArm
+from drivers.netft import NetFTSensor
+from drivers.zenoh_frames import ZenohFrameGrabber, zenoh_config
+from pbvic.config import parse_scenario
+from pbvic.runtime.lockstep import build_experiment
+from pbvic.types import Status
+from sim_backend.hardware import set_fifo, start_hardware_process
 
 ROBOT = "simhw"
 #: GIL switch interval during the contact loop (default 5 ms: a thread holding the GIL would delay the C4G

@@ -6,14 +6,12 @@ The reference is a regression guard, not a target: an intended change of the num
 a new default) updates the file in the same commit and says why."""
 
 import json
-import os
 from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pbvic.cli import main  # noqa: E402
+from pbvic.cli import main
 
 REFERENCE = Path(__file__).parent / "data" / "paper_summary_before_runtime.json"
 #: what "within noise" means here: the estimator's and the contact's own jitter over the hold

@@ -2,19 +2,17 @@
 in one cycle and retracts or holds, F/T stalls and packet loss, a frozen camera in contact, the start
 guard, clamped joint rates, and the default task untouched."""
 
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-import pbvic.runtime.stack.builder as builder  # noqa: E402
-from pbvic.config import parse_scenario  # noqa: E402
-from pbvic.control.safety import SafetySupervisor  # noqa: E402
-from pbvic.kinematics import Kinematics  # noqa: E402
-from pbvic.report import summarise  # noqa: E402
-from pbvic.runtime.lockstep import run_experiment  # noqa: E402
+import pbvic.runtime.stack.builder as builder
+from pbvic.config import parse_scenario
+from pbvic.control.safety import SafetySupervisor
+from pbvic.kinematics import Kinematics
+from pbvic.report import summarise
+from pbvic.runtime.lockstep import run_experiment
 
 # the shortened paper task of test_sim_closed_loop (30 N press), held 3 s: the hold runs from about 6.7 s
 SHORT_TASK = {"start_height_m": 0.03, "depth_m": 0.03, "cruise_speed_m_per_s": 0.01,

@@ -4,9 +4,7 @@ object motion ground truth."""
 from __future__ import annotations
 
 import math
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import numpy as np

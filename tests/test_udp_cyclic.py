@@ -20,6 +20,7 @@ from drivers.udp_cyclic import (
     wrap_delta,
 )
 from drivers.c4g import SEQ_MAX, next_seq, seq_delta
+from conftest import wait_until
 
 
 class EchoCodec:
@@ -80,15 +81,6 @@ def _client():
     return c
 
 
-def _wait(pred, timeout=2.0):
-    t = time.monotonic() + timeout
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.002)
-    return pred()
-
-
 def test_server_counts_malformed_foreign_late_and_suppressed():
     codec = EchoCodec()
     srv = CyclicUdpServer(codec, "127.0.0.1", 0, deadline_s=0.002, lost_after_s=0.5)
@@ -106,12 +98,12 @@ def test_server_counts_malformed_foreign_late_and_suppressed():
             if s != 6:
                 assert a.recv(16) == s.to_bytes(4, "big")  # reply goes to the source address
             time.sleep(0.003)
-        assert _wait(lambda: srv.counters.received == 8)
+        assert wait_until(lambda: srv.counters.received == 8)
         c = srv.counters
         assert (c.malformed, c.foreign, c.missed, c.duplicates) == (2, 1, 0, 0)
         assert c.late_replies >= 1 and c.suppressed_replies == 1 and c.replies_sent == 7
         # silence > lost_after_s: reported (on_lost); then another client (b) takes over: a new stream
-        assert _wait(lambda: codec.lost == 1, 2.0)
+        assert wait_until(lambda: codec.lost == 1, 2.0)
         b.sendto((100).to_bytes(4, "big"), addr)
         assert b.recv(16) == (100).to_bytes(4, "big")
         assert c.stream_starts == 2 and codec.resets == 2 and c.missed == 0 and c.streams_lost == 1
@@ -163,13 +155,13 @@ def test_a_pause_from_the_same_source_continues_the_stream_a_restarted_sequence_
         for s in range(1, 6):
             send(s)
         c = srv.counters
-        assert _wait(lambda: codec.lost == 1, 2.0)  # silent: reported once, not reset
+        assert wait_until(lambda: codec.lost == 1, 2.0)  # silent: reported once, not reset
         send(6)  # the pause ends: the same stream, nothing missed
         assert (c.stream_starts, codec.resets, c.silences, c.missed) == (1, 1, 1, 0)
-        assert _wait(lambda: codec.lost == 2, 2.0)
+        assert wait_until(lambda: codec.lost == 2, 2.0)
         send(1000)  # the sequence counted on through the pause: the same stream, the gap is missed cycles
         assert (c.stream_starts, codec.resets, c.silences, c.missed) == (1, 1, 2, 993)
-        assert _wait(lambda: codec.lost == 3, 2.0)
+        assert wait_until(lambda: codec.lost == 3, 2.0)
         send(3)  # far behind the window after a silence: the controller restarted its sequence
         assert (c.stream_starts, codec.resets, c.streams_lost, c.too_old) == (2, 2, 1, 0)
         send(960)
@@ -194,7 +186,7 @@ def test_arrival_is_the_kernel_stamp_time_queued_in_the_socket_counts():
         time.sleep(0.03)
         srv.start()
         assert a.recv(16) == (1).to_bytes(4, "big")
-        assert _wait(lambda: srv.counters.replies_sent == 1)
+        assert wait_until(lambda: srv.counters.replies_sent == 1)
         c = srv.counters
         assert c.late_replies == 1 and list(srv.late_seqs) == [1] and c.stamp_fallbacks == 0
         assert 0.025e9 < c.max_queue_ns <= c.max_latency_ns < 2e9
@@ -208,7 +200,7 @@ def test_arrival_is_the_kernel_stamp_time_queued_in_the_socket_counts():
         time.sleep(0.03)
         srv2.start()
         assert a.recv(16) == (1).to_bytes(4, "big")
-        assert _wait(lambda: srv2.counters.replies_sent == 1)
+        assert wait_until(lambda: srv2.counters.replies_sent == 1)
         assert not srv2.kernel_stamps and srv2.counters.late_replies == 0
         srv2.close()
     finally:

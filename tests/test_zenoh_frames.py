@@ -20,6 +20,7 @@ from drivers.zenoh_frames import (  # noqa: E402
     zenoh_config,
 )
 from pbvic.types import Status  # noqa: E402
+from conftest import wait_until
 
 H, W = 480, 640
 
@@ -46,15 +47,6 @@ def pair(request):
     yield make
     for m in reversed(made):
         m.close()
-
-
-def wait_until(pred, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 def test_stream_26hz_no_loss_exact_pixels(pair):
