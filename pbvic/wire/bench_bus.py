@@ -32,6 +32,7 @@ import time
 
 import numpy as np
 
+from pbvic import SOURCE_ROOT
 from pbvic.wire.bus import ZenohBus
 from pbvic.wire.messages import Estimate
 from pbvic.wire.zenoh_config import free_tcp_port
@@ -98,7 +99,7 @@ def publish_main(argv: list[str] | None = None) -> int:
 
 def _child_env() -> dict:
     env = dict(os.environ)
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    root = str(SOURCE_ROOT)
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     return env
 

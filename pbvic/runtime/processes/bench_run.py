@@ -11,10 +11,11 @@ from __future__ import annotations
 import json
 import tempfile
 from pathlib import Path
+from pbvic import SOURCE_ROOT
 
 __all__ = ["bench_exposure_to_command"]
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = SOURCE_ROOT
 SCENARIO = """name = "bench_press"
 seed = 5
 [task]

@@ -63,6 +63,7 @@ import time
 from collections import deque
 from pathlib import Path
 
+from pbvic import SOURCE_ROOT
 from pbvic.config import ConfigError
 from pbvic.config.access import STACK_USER, placeholders, read_acl, read_users
 from pbvic.config.deployment import Deployment, load_deployment, read_password
@@ -106,7 +107,7 @@ class ChildProcess:
         self.name = name
         self.log_path = log_path
         self._log = open(log_path, "a", buffering=1)
-        root = str(Path(__file__).resolve().parents[2])
+        root = str(SOURCE_ROOT)
         env = child_environment(dict(os.environ if env is None else env))
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["PYTHONUNBUFFERED"] = "1"

@@ -23,9 +23,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pbvic import SOURCE_ROOT
+
 __all__ = ["InstallError", "install_service", "pbvic_command", "SOURCE"]
 
-SOURCE = Path(__file__).resolve().parents[2]
+SOURCE = SOURCE_ROOT
 _UNIT_EXE = "/usr/local/bin/pbvic"
 _ACCESS_PATHS = {'acl_file = "../zenoh/access-control.json5"': 'acl_file = "zenoh-acl.json5"',
                  'users_file = "../zenoh/users.example.txt"': 'users_file = "zenoh-users.txt"'}
