@@ -209,10 +209,11 @@ def _cmd_run(args) -> int:
     if getattr(args, "check", False):  # preflight: nothing moves, nothing is written
         from pbvic.runtime.processes.preflight import run_check
 
-        return run_check(args.config, simulate=args.simulate)
+        return run_check(args.config, simulate=args.simulate, render_camera=args.render_camera)
     if args.duration is not None and not (args.duration > 0):
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
-    return run_deployment(args.config, args.duration, args.out, simulate=args.simulate)
+    return run_deployment(args.config, args.duration, args.out, simulate=args.simulate,
+                          render_camera=args.render_camera)
 
 
 def _cmd_replay(args) -> int:
@@ -284,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
                     help="dry run: this robot's deployment as it is against the scenario's simulated cell, which "
                          "serves the device kinds the config names on loopback in place of its addresses")
+    ru.add_argument("--render-camera", action="store_true",
+                    help="with --simulate: serve an OpenCV camera as the cell's rendered frames over MJPEG (the "
+                         "configured grabber opens them; needs cores to spare), not as a smart camera's points")
     ru.add_argument("--check", action="store_true",
                     help="preflight, nothing moves: validate the config, open the Zenoh endpoints, reach every "
                          "device (handshake, first sample, first frame), probe the real-time set-up; print a "

@@ -194,6 +194,28 @@ def test_simulate_replaces_every_configured_device_address(name):
         assert dry.devices.ft.stale_after_s == robot.devices.ft.stale_after_s
 
 
+@pytest.mark.parametrize("name", ["robot-c4g", "robot-rsi"])
+def test_a_dry_runs_opencv_camera_is_the_cells_smart_camera_unless_it_renders(name):
+    path = ROOT / "deploy/config" / f"{name}.toml"
+    paper = ROOT / "pbvic/scenarios/paper.toml"
+    robot = load_deployment(path).devices.camera
+    assert robot.kind == "opencv"
+    points = load_deployment(path, simulate=paper).devices.camera
+    assert (points.kind, points.payload) == ("zenoh", "features")
+    rendered = load_deployment(path, simulate=paper, render_camera=True).devices.camera
+    assert rendered == robot  # the robot's own grabber; the cell's stream replaces its source at run time
+    with pytest.raises(ConfigError, match="--render-camera: only with --simulate"):
+        load_deployment(path, render_camera=True)
+
+
+def test_pbvic_run_render_camera_without_simulate_exits_2(tmp_path, capsys):
+    assert main(["run", "--config", str(ROOT / "deploy/config/robot-c4g.toml"), "--render-camera",
+                 "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "--render-camera: only with --simulate" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
 def test_simulate_with_a_missing_scenario_names_it(tmp_path):
     with pytest.raises(ConfigError, match="simulation.scenario: file not found"):
         load_deployment(ROOT / "deploy/config/robot-rsi.toml", simulate=tmp_path / "nope.toml")

@@ -231,6 +231,39 @@ def test_check_of_a_simulation_deployment_against_its_simulated_cell(path, tmp_p
     assert "first state q = [" in _row(r.stdout, "arm (") and "first sample: force [" in _row(r.stdout, "ft (")
 
 
+def _robot_on_loopback(path: Path, tmp: Path) -> Path:
+    """A shipped robot config as it is, every device address and the Zenoh listener rewritten to loopback first
+    (``--simulate`` replaces the devices' addresses anyway; a test never names the cell's)."""
+    data = tomllib.loads(path.read_text())
+    _zenoh_on_loopback(data, path.parent, tmp)
+    for section in data["devices"].values():
+        for key, value in section.items():
+            if key.endswith("host") and isinstance(value, str):
+                section[key] = "127.0.0.1"
+    return _write(data, tmp / path.name)
+
+
+@pytest.mark.parametrize("path,render", [(p, False) for p in ROBOTS] + [(ROOT / "deploy/config/robot-c4g.toml", True)],
+                         ids=lambda v: v.stem if isinstance(v, Path) else ("rendered" if v else "points"))
+def test_check_of_a_robot_config_against_its_simulated_cell(path, render, tmp_path):
+    """``pbvic run --check --simulate``: the robot's own config against the scenario's simulated cell; with
+    ``--render-camera`` the robot's OpenCV grabber opens the cell's rendered MJPEG stream."""
+    config = _robot_on_loopback(path, tmp_path)
+    args = ["run", "--check", "--config", str(config), "--simulate", str(ROOT / "pbvic/scenarios/paper.toml")]
+    r = subprocess.run([sys.executable, "-m", "pbvic.cli", *args, *(["--render-camera"] if render else [])],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT, env=sim_env())
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "result: all good" in r.stdout and "Traceback" not in r.stdout + r.stderr
+    dep = tomllib.loads(config.read_text())
+    for prefix in ("config", "simulation", f"arm ({dep['devices']['arm']['kind']}) udp 127.0.0.1:",
+                   f"ft ({dep['devices']['ft']['kind']})"):
+        assert re.search(r"\s(ok|warn)\s", _row(r.stdout, prefix)), r.stdout
+    camera = _row(r.stdout, "camera (opencv)" if render else "camera (zenoh, features)")
+    assert " ok " in camera, r.stdout
+    if render:
+        assert f"first frame: {dep['camera']['width']}×{dep['camera']['height']}" in camera, camera
+
+
 @pytest.mark.parametrize("path", ROBOTS, ids=lambda p: p.stem)
 def test_check_of_a_robot_config_against_the_loopback_emulators(path, tmp_path, capsys):
     cell = Cell(path, tmp_path)

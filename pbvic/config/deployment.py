@@ -471,7 +471,7 @@ def _simulated_camera(data: dict) -> dict:
 
 
 def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | None = None,
-                     simulate: str | Path | None = None) -> Deployment:
+                     simulate: str | Path | None = None, render_camera: bool = False) -> Deployment:
     """Validate ``data`` into a :class:`Deployment`; paths (model, scenario) are made absolute against
     ``base_dir`` (the config file's folder) and must exist.
 
@@ -479,11 +479,16 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
     deployment against: it becomes the ``[simulation]`` (keeping a configured ``rt_priority``) and every
     device address is replaced by the simulated cell's (:data:`SIM_ADDRESSES`); the rest is the robot's. The
     cell's own loops get ``SCHED_FIFO`` 20 where permitted (:data:`DRY_RUN_CELL_PRIORITY`), as the shipped
-    simulation configs give them, unless a ``[simulation] rt_priority`` says otherwise."""
+    simulation configs give them, unless a ``[simulation] rt_priority`` says otherwise. An OpenCV camera is
+    dry-run as the cell's smart camera (:func:`_simulated_camera`) unless ``render_camera``: then the cell
+    serves its rendered frames as an IP camera (MJPEG over HTTP) that the configured OpenCV grabber opens."""
+    if render_camera and simulate is None:
+        raise ConfigError(f"{source}: --render-camera: only with --simulate (a dry run's camera)")
     if simulate is not None:
         sim = data.get("simulation") if isinstance(data.get("simulation"), dict) else {}
         sim = {"rt_priority": DRY_RUN_CELL_PRIORITY, **sim}
-        data = _simulated_camera({**data, "simulation": {**sim, "scenario": str(Path(simulate).resolve())}})
+        data = {**data, "simulation": {**sim, "scenario": str(Path(simulate).resolve())}}
+        data = data if render_camera else _simulated_camera(data)
     if isinstance(data.get("simulation"), dict):
         data = _simulation_addresses(data, replace=simulate is not None)
     try:
@@ -602,8 +607,8 @@ def read_password(path: str | Path) -> str:
     return password
 
 
-def load_deployment(path: str | Path, simulate: str | Path | None = None) -> Deployment:
-    """The deployment in ``path``; ``simulate``: dry-run against that scenario's cell (see
-    :func:`parse_deployment`)."""
+def load_deployment(path: str | Path, simulate: str | Path | None = None, render_camera: bool = False) -> Deployment:
+    """The deployment in ``path``; ``simulate``: dry-run against that scenario's cell, ``render_camera``: with
+    its rendered frames for an OpenCV camera (see :func:`parse_deployment`)."""
     path = Path(path)
-    return parse_deployment(read_toml(path, "deployment"), str(path), path.parent, simulate)
+    return parse_deployment(read_toml(path, "deployment"), str(path), path.parent, simulate, render_camera)

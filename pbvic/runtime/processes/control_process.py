@@ -471,6 +471,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
                     help="dry run against this scenario's simulated cell (as the supervisor was told)")
+    ap.add_argument("--render-camera", action="store_true", help="the dry run's camera renders (as the supervisor was told)")
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the supervisor (repeatable)")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--out", default=None, help="folder for run.mcap (the run's inputs and outputs)")
@@ -483,7 +484,7 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     proc = None
     try:
-        dep, bus, alive = open_child_bus(a.config, a.connect, "control", a.simulate)
+        dep, bus, alive = open_child_bus(a.config, a.connect, "control", a.simulate, a.render_camera)
         proc = ControlProcess(dep, bus, a.duration, service=a.service)
         emit("bound", **proc.bind())
         commands.go.wait()

@@ -146,6 +146,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--simulate", default=None, metavar="SCENARIO.toml",
                     help="dry run against this scenario's simulated cell (as the supervisor was told)")
+    ap.add_argument("--render-camera", action="store_true", help="the dry run's camera renders (as the supervisor was told)")
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint (repeatable)")
     ap.add_argument("--overrides", type=json.loads, default=None, metavar="JSON",
                     help='device keys replacing the config\'s, e.g. {"camera": {"source": "http://127.0.0.1:8080/video.mjpg"}}')
@@ -157,7 +158,7 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     proc = None
     try:
-        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate)
+        dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate, a.render_camera)
         proc = EstimationProcess(dep, bus, a.overrides, frame_times_for(dep, standalone=a.standalone))
         proc.activate()
         emit("ready")

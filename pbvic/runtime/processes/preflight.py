@@ -382,7 +382,8 @@ def _frame_row(pf: Preflight, what: str, dep, fr) -> None:
     pf.add(what, OK, f"first frame: {w}×{h}" + (" grey" if fr.image.ndim == 2 else " colour"))
 
 
-def preflight(config_path: str | Path, frame_timeout_s: float = 10.0, simulate: str | Path | None = None) -> Preflight:
+def preflight(config_path: str | Path, frame_timeout_s: float = 10.0, simulate: str | Path | None = None,
+              render_camera: bool = False) -> Preflight:
     """Run every check of the deployment at ``config_path`` (see the module docstring); ``simulate``: against
     that scenario's simulated cell, every device address replaced (``pbvic run --check --simulate``)."""
     from pbvic.runtime.processes.supervisor import Supervisor
@@ -392,7 +393,7 @@ def preflight(config_path: str | Path, frame_timeout_s: float = 10.0, simulate: 
     sup = None
     try:
         try:
-            sup = Supervisor(config_path, None, out, simulate=simulate)
+            sup = Supervisor(config_path, None, out, simulate=simulate, render_camera=render_camera)
         except ConfigError as exc:
             pf.add("config", FAILED, str(exc), config=True)
             return pf
@@ -410,12 +411,13 @@ def preflight(config_path: str | Path, frame_timeout_s: float = 10.0, simulate: 
         shutil.rmtree(out, ignore_errors=True)
 
 
-def run_check(config_path: str | Path, stream=None, simulate: str | Path | None = None) -> int:
+def run_check(config_path: str | Path, stream=None, simulate: str | Path | None = None,
+              render_camera: bool = False) -> int:
     """``pbvic run --check``: the checks, their table and the verdict on ``stream`` (stdout); the exit status."""
     stream = stream if stream is not None else sys.stdout
     against = f" against the simulated cell of {simulate}" if simulate else ""
     print(f"pbvic run --check: {config_path}{against} (nothing moves)", file=stream, flush=True)
-    pf = preflight(config_path, simulate=simulate)
+    pf = preflight(config_path, simulate=simulate, render_camera=render_camera)
     print(format_table(pf), file=stream)
     print(f"result: {pf.summary()}", file=stream, flush=True)
     return pf.status

@@ -73,14 +73,15 @@ def stop_on_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
 
 
-def open_child_bus(config: str, connect: list[str], name: str, simulate: str | None = None):
+def open_child_bus(config: str, connect: list[str], name: str, simulate: str | None = None,
+                   render_camera: bool = False):
     """A child process's deployment, its Zenoh client session to the run's router and its liveliness token
     ``name`` (the supervisor watches it): ``(dep, bus, alive)``. ConfigError for a bad config. ``simulate``:
-    the scenario of a dry run (``pbvic run --simulate``), applied as the supervisor applied it."""
+    the scenario of a dry run (``pbvic run --simulate``, ``--render-camera``), applied as the supervisor did."""
     from pbvic.config.deployment import load_deployment
     from pbvic.wire.bus import ZenohBus
 
-    dep = load_deployment(config, simulate)
+    dep = load_deployment(config, simulate, render_camera)
     bus = ZenohBus(dep.robot, connect=connect, mode="client", allow_remote=dep.zenoh.allow_remote,
                    **zenoh_credentials(dep))
     return dep, bus, bus.alive(name)

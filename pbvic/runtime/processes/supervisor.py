@@ -264,11 +264,12 @@ class Supervisor:
     """Starts and watches the processes of one deployment (see the module docstring)."""
 
     def __init__(self, config_path: str | Path, duration_s: float | None = None, out_dir: str | Path = "out-run",
-                 notifier: Notifier | None = None, simulate: str | Path | None = None):
+                 notifier: Notifier | None = None, simulate: str | Path | None = None, render_camera: bool = False):
         self.config_path = str(Path(config_path).resolve())
         #: a dry run: the robot's deployment against this scenario's simulated cell (every device address replaced)
         self.simulate = str(Path(simulate).resolve()) if simulate is not None else None
-        self.dep: Deployment = load_deployment(self.config_path, self.simulate)
+        self.render_camera = render_camera  # a dry run's OpenCV camera on the cell's rendered MJPEG stream
+        self.dep: Deployment = load_deployment(self.config_path, self.simulate, render_camera)
         self._access = _access_of(self.dep)  # before anything starts: a placeholder password is a config error
         self.service = self.dep.lifecycle.mode == "service"
         self.duration_s = duration_s
@@ -389,6 +390,7 @@ class Supervisor:
     # --- the processes ------------------------------------------------------------------------------------
     def _child_args(self, module: str, *extra: str) -> list[str]:
         sim = ["--simulate", self.simulate] if self.simulate is not None else []
+        sim += ["--render-camera"] if self.render_camera else []
         return ["-m", module, "--config", self.config_path, *sim, "--connect", self.endpoint, *extra]
 
     def _start_estimation(self) -> None:
@@ -785,10 +787,12 @@ def _signals(sup: Supervisor) -> dict:
     return {s: signal.signal(s, lambda *_: sup.stop_event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
-def run_deployment(config_path, duration_s: float | None = None, out_dir="out-run", simulate=None) -> int:
+def run_deployment(config_path, duration_s: float | None = None, out_dir="out-run", simulate=None,
+                   render_camera: bool = False) -> int:
     """``pbvic run``: start, watch, stop; write the summary (and a run's figure). Returns the exit status.
-    ``simulate``: a scenario file: dry-run the deployment against its simulated cell."""
-    sup = Supervisor(config_path, duration_s, out_dir, simulate=simulate)  # a config error: before anything starts
+    ``simulate``: a scenario file: dry-run the deployment against its simulated cell (``render_camera``: an
+    OpenCV camera on the cell's rendered MJPEG stream)."""
+    sup = Supervisor(config_path, duration_s, out_dir, simulate=simulate, render_camera=render_camera)  # a config error: before anything starts
     previous = _signals(sup)
     try:
         if sup.service:
