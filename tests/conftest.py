@@ -5,6 +5,7 @@
 * ``wait_until`` (polling with a deadline), the F/T drivers' "stale within one cycle" check and a grabber's
   read counter (the stream tests).
 * ``Harness``: an arm driver whose cyclic server is bound but not running (parser tests inject datagrams).
+* ``run_figures``: the one line of a ``pbvic run`` summary that the README's tables quote (``pytest -s``).
 * ``CELL_WITHOUT_ZENOH`` (the smallest valid deployment of a real cell, the base the configuration tests
   vary) and ``press_scenario`` (the shortened paper press of the closed-loop, session and ``pbvic run`` tests).
 
@@ -85,6 +86,23 @@ def count_reads(g) -> list:
 
     g.read = read
     return calls
+
+
+def run_figures(label: str, s: dict) -> str:
+    """The figures of a ``pbvic run`` summary that the README's tables quote, as one line."""
+    (e,) = s["experiments"]
+    ss, c, est = e["steady_state"], s["timing"]["control"], s["timing"]["estimation"]
+    fin = s["processes"]["estimation"]
+
+    def pct(d, k):
+        return "-" if not d or d.get(k) is None else f"{d[k]:.0f}"
+
+    return (f"FIGURES {label}: force {ss['force_normal_N']:.2f} N (expected {ss['force_expected_N']:.2f}, error "
+            f"{ss['force_error_N']:+.2f}); frames {fin.get('frames')} estimates {fin.get('estimates')}; estimation "
+            f"lateness p50/p99 {pct(est.get('lateness_us'), 'p50')}/{pct(est.get('lateness_us'), 'p99')} us, compute "
+            f"p50/p99 {pct(est.get('compute_us'), 'p50')}/{pct(est.get('compute_us'), 'p99')} us; control lateness "
+            f"p50/p99/max {pct(c.get('lateness_us'), 'p50')}/{pct(c.get('lateness_us'), 'p99')}/"
+            f"{pct(c.get('lateness_us'), 'max')} us, late {c.get('late_pct') or 0:.2f} %")
 
 
 # --- arm parsers -------------------------------------------------------------------------------------------

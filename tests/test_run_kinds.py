@@ -30,7 +30,7 @@ from pbvic.wire.messages import ControlStatus
 from pbvic.wire.zenoh_config import free_tcp_port
 
 from test_run import SCENARIO
-from conftest import sim_env
+from conftest import run_figures, sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -98,6 +98,32 @@ def test_pbvic_run_presses_with_every_arm_and_ft_kind(tmp_path, arm, ft, record_
     for k in ("p50", "p99", "max"):
         record_property(f"{arm}_{ft}_control_lateness_{k}_us", t["control"]["lateness_us"][k])
     record_property(f"{arm}_{ft}_force_error_N", ss["force_error_N"])
+    print(run_figures(f"{arm} x {ft}, zenoh features", s))
+
+
+def test_pbvic_run_presses_with_rendered_zenoh_images(tmp_path):
+    """The shipped default, deploy/config/sim-realtime.toml: the cell's Zenoh camera node sends rendered
+    640×480 images, the estimation process detects the landmarks in them. Within 2 N (rendered frames)."""
+    (tmp_path / "scenario.toml").write_text(SCENARIO)
+    text = (ROOT / "deploy/config/sim-realtime.toml").read_text()
+    text = text.replace('scenario = "../../pbvic/scenarios/paper.toml"', 'scenario = "scenario.toml"')
+    text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')
+    assert '[devices.camera]\nkind = "zenoh"\n\n' in text and "payload" not in text  # images
+    config = tmp_path / "deployment.toml"
+    config.write_text(text)
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--duration", "40",
+                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300, env=sim_env())
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    (e,) = s["experiments"]
+    print(run_figures("c4g x netft, zenoh images", s))
+    assert e["stable"], e["unstable_reason"]
+    assert abs(e["steady_state"]["force_error_N"]) <= 2.0, e["steady_state"]
+    assert e["estimator"]["init_failures"] == 0 and s["errors"] == []
+    est = s["processes"]["estimation"]
+    assert est["frames"] >= 30 and est["estimates"] >= 0.9 * est["frames"], est
+    assert s["timing"]["estimation"]["max_consecutive_frames_without_estimate"] <= 3
 
 
 # --- a robot's own config dry-run as a secured service ------------------------------------------------------

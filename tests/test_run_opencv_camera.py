@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from pbvic.wire.zenoh_config import free_tcp_port
-from conftest import press_scenario, sim_env
+from conftest import press_scenario, run_figures, sim_env
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -44,6 +44,7 @@ def test_pbvic_run_presses_with_an_opencv_ip_camera(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     (e,) = s["experiments"]
+    print(run_figures("c4g x netft, opencv (MJPEG)", s))
     assert e["stable"], e["unstable_reason"]
     ss = e["steady_state"]
     assert abs(ss["force_error_N"]) <= 2.0, ss
