@@ -290,6 +290,9 @@ class C4GArm(InlineResponderMixin, ClockedStateMixin, Arm):
 
     In inline mode ``step`` also sees the states of a fault (ERROR) or of a session the controller ended
     (504); their commands are not used.
+
+    ``controller_host`` (optionally ``controller_port``): the C4G's address, the only sender answered; every
+    datagram from another is dropped and counted (``refused_sources``, drivers/udp_cyclic.py).
     """
 
     clocked = True
@@ -316,6 +319,8 @@ class C4GArm(InlineResponderMixin, ClockedStateMixin, Arm):
         check_following_error: bool = True,
         responder: str = "thread",
         clock: Clock | None = None,
+        controller_host: str | None = None,
+        controller_port: int | None = None,
     ):
         super().__init__(name, clock)
         check_host(host)
@@ -357,7 +362,8 @@ class C4GArm(InlineResponderMixin, ClockedStateMixin, Arm):
         self.exit_timeout_s = exit_timeout_s
         self.check_following_error = check_following_error
         self.server = CyclicUdpServer(
-            self, host, port, deadline_s=deadline_s, lost_after_s=lost_after_s, max_packet=INIT_SIZE, name=name
+            self, host, port, deadline_s=deadline_s, lost_after_s=lost_after_s, max_packet=INIT_SIZE, name=name,
+            controller_host=controller_host, controller_port=controller_port,
         )
         self._reply = bytearray(INIT_SIZE)
         self._lock = threading.Lock()

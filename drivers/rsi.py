@@ -195,6 +195,9 @@ class RSIArm(InlineResponderMixin, ClockedStateMixin, Arm):
     Inline (``responder="inline"``): no thread; ``activate()`` waits for the first ``<Rob>`` answering from the
     calling thread and ``serve(step, stop)`` computes each reply there (``step(state) -> JointCommand | None``,
     see :meth:`serve`).
+
+    ``controller_host`` (optionally ``controller_port``): the robot controller's address, the only sender
+    answered; every datagram from another is dropped and counted (``refused_sources``, drivers/udp_cyclic.py).
     """
 
     clocked = True
@@ -217,6 +220,8 @@ class RSIArm(InlineResponderMixin, ClockedStateMixin, Arm):
         max_packet: int = MAX_RSI_PACKET,
         responder: str = "thread",
         clock: Clock | None = None,
+        controller_host: str | None = None,
+        controller_port: int | None = None,
     ):
         super().__init__(name, clock)
         check_host(host)
@@ -243,7 +248,8 @@ class RSIArm(InlineResponderMixin, ClockedStateMixin, Arm):
         self._ipoc_step_cfg = ipoc_step
         self.ipoc_step = ipoc_step
         self.server = CyclicUdpServer(
-            self, host, port, deadline_s=self.deadline_s, lost_after_s=lost_after_s, max_packet=max_packet, name=name
+            self, host, port, deadline_s=self.deadline_s, lost_after_s=lost_after_s, max_packet=max_packet, name=name,
+            controller_host=controller_host, controller_port=controller_port,
         )
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)

@@ -5,7 +5,8 @@ datagram per cycle and expects one answer, sent to the datagram's source address
 module owns the socket and the per-cycle bookkeeping; a protocol *codec* owns the bytes:
 
     recvmsg_into (blocking, timeout) -> t_ns = the kernel's receive stamp (SO_TIMESTAMPNS), monotonic
-      -> source check (lock to one client; others are counted as ``foreign`` and dropped)
+      -> source check (only ``controller_host[:controller_port]``, others ``refused_sources``; then lock to one
+         client, others are counted as ``foreign`` and dropped)
       -> codec.decode(view, t_ns) -> seq  (raises / returns None: malformed, counted, dropped, no reply)
       -> SeqTracker.classify(seq)          (new / duplicate / reordered / too old; gaps = missed cycles)
       -> codec.reply(kind, t_ns) -> bytes-like or None
@@ -21,6 +22,12 @@ corrupt it by more than the step itself during that one datagram (such stamps ar
 stamp is used for every datagram (``kernel_stamps`` is False).
 
 The loop never raises: every failure is a counter.
+
+Who may talk: C4G Open and RSI have no authentication, so the controller's address is the only control.
+With ``controller_host`` (and optionally ``controller_port``) every datagram from another address is dropped
+before it is decoded and counted in ``refused_sources``, whatever the stream does - also after a silence:
+only the controller's host can start a new stream. Without it (a loopback bind, the simulated cell) the first
+sender is adopted and another one only after a silence.
 
 Streams: a stream is one sequence from one source. It ends when the controller ends it - a new source takes
 over after the old one went silent for ``lost_after_s``, or the same source restarts its sequence (a number
@@ -51,6 +58,7 @@ from dataclasses import dataclass, field, asdict
 from typing import Callable
 
 from pbvic.interfaces import LifecycleState
+from pbvic.netaddr import is_loopback_host
 from pbvic.stats import percentiles
 from pbvic.types import JointState, Status
 
@@ -67,6 +75,8 @@ __all__ = [
     "ClockedStateMixin",
     "InlineResponderMixin",
     "check_host",
+    "check_controller",
+    "check_loopback",
     "kernel_stamp_ns",
     "RESPONDERS",
     "check_responder",
@@ -101,6 +111,23 @@ def check_host(host: str, setting: str = "host") -> str:
     except ValueError:
         raise ValueError(f"{setting}: {host!r} is not an IPv4 address (e.g. '127.0.0.1')") from None
     return host
+
+
+def check_controller(controller_host, controller_port=None) -> tuple[str | None, int | None]:
+    """Validate the controller's address: ``controller_host`` an IPv4 literal that can send (not 0.0.0.0, not
+    multicast) or None, ``controller_port`` 1..65535 or None (any port of that host; needs the host)."""
+    if controller_host is not None:
+        check_host(controller_host, "controller_host")
+        ip = ipaddress.IPv4Address(controller_host)
+        if ip.is_unspecified or ip.is_multicast:
+            raise ValueError(f"controller_host: expected the controller's own address, got {controller_host!r}")
+        controller_host = str(ip)
+    if controller_port is not None:
+        if controller_host is None:
+            raise ValueError("controller_port: needs controller_host (the controller's address)")
+        if type(controller_port) is not int or not 1 <= controller_port <= 65535:
+            raise ValueError(f"controller_port: expected an integer 1..65535, got {controller_port!r}")
+    return controller_host, controller_port
 
 
 def wrap_delta(seq: int, last: int, lo: int, hi: int) -> int:
@@ -219,6 +246,7 @@ class CycleCounters:
     received: int = 0  # datagrams from the locked source that decoded
     malformed: int = 0  # rejected by the codec (size, content, non-finite)
     foreign: int = 0  # datagrams from another source while a stream is live (a second client)
+    refused_sources: int = 0  # datagrams from an address other than controller_host[:controller_port]
     duplicates: int = 0
     reordered: int = 0  # arrived after a newer one, filled its gap
     too_old: int = 0  # older than the reorder window
@@ -395,8 +423,11 @@ class CyclicUdpServer:
         reorder_window: int = 64,
         kernel_stamps: bool = True,
         name: str = "udp-cyclic",
+        controller_host: str | None = None,
+        controller_port: int | None = None,
     ):
         check_host(host)
+        self.controller_host, self.controller_port = check_controller(controller_host, controller_port)
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port: expected an integer 0..65535, got {port!r}")
         if not (deadline_s > 0 and math.isfinite(deadline_s)):
@@ -585,6 +616,10 @@ class CyclicUdpServer:
         c = self.counters
         t_user = self._t_user_ns if self._t_user_ns >= 0 else t_ns
         self._t_user_ns = -1
+        ch = self.controller_host
+        if ch is not None and (addr[0] != ch or (self.controller_port is not None and addr[1] != self.controller_port)):
+            c.refused_sources += 1
+            return
         silent = self.t_last_ns < 0 or t_ns - self.t_last_ns > self.lost_after_ns
         if self.source is not None and addr != self.source and not silent:
             c.foreign += 1
@@ -732,8 +767,9 @@ class FaultPlan:
 
 
 def check_loopback(host: str, setting: str = "host") -> str:
+    """``host`` if it is an IPv4 loopback literal (what the emulators bind and send to), else ValueError."""
     check_host(host, setting)
-    if not ipaddress.IPv4Address(host).is_loopback:
+    if not is_loopback_host(host):
         raise ValueError(f"{setting}: emulators only talk to loopback (127.0.0.0/8), got {host!r}")
     return host
 
@@ -746,8 +782,15 @@ class CyclicEmulator:
 
     def __init__(self, port: int, host: str = "127.0.0.1", seconds: float = 2.0, faults: FaultPlan | None = None,
                  seed: int = 0, stop_at: int | None = None, restart_after_s: float | None = None,
-                 record_truth: bool = True):
+                 record_truth: bool = True, source_host: str | None = None, source_port: int = 0):
+        """``host``/``port``: the driver's (server's) address; ``source_host``/``source_port``: what this
+        controller sends from (default ``host`` and a free port), e.g. another loopback address to play a
+        second sender, or a fixed port for a driver that accepts only that one."""
         check_loopback(host)
+        source_host = host if source_host is None else check_loopback(source_host, "source_host")
+        if not isinstance(source_port, int) or not 0 <= source_port <= 65535:
+            raise ValueError(f"source_port: expected 0..65535 (0: a free one), got {source_port!r}")
+        self.source = (source_host, source_port)
         if not isinstance(port, int) or not 1 <= port <= 65535:
             raise ValueError(f"port: expected the driver's port 1..65535, got {port!r}")
         if not 0 < seconds <= 600:
@@ -816,7 +859,7 @@ class CyclicEmulator:
         if self.sock is not None:
             self.sock.close()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((self.addr[0], 0))
+        self.sock.bind(self.source)
         self.sock.setblocking(False)
 
     def send(self, data, key=None) -> None:
@@ -942,7 +985,7 @@ class CyclicEmulator:
                     inj["steal"] += 1
                     if self.thief is None:
                         self.thief = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                        self.thief.bind((self.addr[0], 0))
+                        self.thief.bind((self.source[0], 0))
                     self.thief.sendto(pkt, self.addr)
                     self.stats["sent"] += 1
                 if k in fp.delay:

@@ -95,8 +95,9 @@ def _cmd_monitor(args) -> int:
         raise UsageError(f"--window: expected a positive number of seconds, got {args.window}")
     if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
         raise UsageError(f"--foxglove: expected a TCP port 0..65535 (0: any free one), got {args.foxglove}")
-    loopback = args.foxglove_host in ("127.0.0.1", "::1", "localhost")
-    if args.foxglove is not None and not (loopback or args.allow_remote):
+    from pbvic.netaddr import is_loopback_host
+
+    if args.foxglove is not None and not (is_loopback_host(args.foxglove_host) or args.allow_remote):
         raise UsageError(f"--foxglove-host {args.foxglove_host} is not loopback (--allow-remote)")
     stop, restore = _stop_on_signals()
     bridge = None

@@ -124,7 +124,7 @@ class Cell:
         devs = self.data["devices"]
         self.arm_kind, self.ft_kind, self.camera_kind = devs["arm"]["kind"], devs["ft"]["kind"], devs["camera"]["kind"]
         self.arm_port = free_udp_port()
-        devs["arm"].update(host="127.0.0.1", port=self.arm_port)
+        devs["arm"].update(host="127.0.0.1", port=self.arm_port, controller_host="127.0.0.1")  # the emulator's
         if arm:  # the emulator starts once the port is bound: generous on this shared machine
             devs["arm"]["handshake_timeout_s" if self.arm_kind == "c4g" else "connect_timeout_s"] = 60.0
         self.emulate_arm = arm

@@ -106,7 +106,8 @@ USERS = "operator:op-secret-1\nmonitor:mon-secret-2\n"
 
 def _robot_copy(tmp: Path, name: str) -> tuple[Path, str]:
     """The shipped robot config, as it is, beside its access files with real passwords; only the Zenoh listener
-    is moved to a free loopback port (the test machine's 7447 may be taken, and no test listens off loopback)."""
+    is moved to a free loopback port (the test machine's 7447 may be taken, and no test listens off loopback)
+    and the arm's controller_host to loopback (no test names another address)."""
     port = free_tcp_port()
     zen = tmp / "zenoh"
     zen.mkdir()
@@ -120,6 +121,9 @@ def _robot_copy(tmp: Path, name: str) -> tuple[Path, str]:
     old = 'listen = ["tcp/0.0.0.0:7447"]'
     assert old in text
     text = text.replace(old, f'listen = ["tcp/127.0.0.1:{port}"]')
+    controller = 'controller_host = "192.168.1.2"'  # the cell's address: loopback here (--simulate replaces it too)
+    assert controller in text
+    text = text.replace(controller, 'controller_host = "127.0.0.1"')
     path = conf / f"{name}.toml"
     path.write_text(text)
     return path, f"tcp/127.0.0.1:{port}"

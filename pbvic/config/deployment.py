@@ -9,7 +9,7 @@ Example (the paper's cell, ``deploy/config/robot-c4g.toml``)::
     robot = "comau"
     [tool]               mass_kg = 0.6   com_m = [0, 0, 0.07]   tip_radius_m = 0.01
     [camera]             width = 640  height = 480  fx = 579.4 ... position_m = [...]  rpy_deg = [...]
-    [devices.arm]        kind = "c4g"      port = 1000
+    [devices.arm]        kind = "c4g"      port = 1000   controller_host = "192.168.1.2"
     [devices.ft]         kind = "netft"    host = "192.168.1.1"
     [devices.camera]     kind = "opencv"   source = "/dev/video0"
     [zenoh]              listen = ["tcp/0.0.0.0:7447"]  allow_remote = true
@@ -34,6 +34,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 from .base import (ConfigError, FiniteFloat, NonNegFloat, PositiveFloat, Vec3, _Strict, format_validation_error,
                    read_toml)
 from .stack import StackConfig, stack_problems
+from pbvic.netaddr import ip_literal, is_loopback_endpoint, is_loopback_host
 
 __all__ = ["ToolConfig", "CameraCalibrationConfig", "ObjectModelConfig", "C4GArmConfig", "RSIArmConfig",
            "SimArmConfig", "NetFTConfig", "CanFTConfig", "SimFTConfig", "OpenCVCameraConfig", "ZenohCameraConfig",
@@ -43,6 +44,7 @@ __all__ = ["ToolConfig", "CameraCalibrationConfig", "ObjectModelConfig", "C4GArm
            "parse_deployment", "load_deployment", "read_password"]
 
 Port = Annotated[int, Field(ge=0, le=65535)]
+SourcePort = Annotated[int, Field(ge=1, le=65535)]  # a sender's port (0 is nobody's)
 Priority = Annotated[int, Field(ge=0, le=99)]
 
 
@@ -105,11 +107,31 @@ class _Device(_Strict):
         return {k: v for k, v in self.model_dump().items() if k not in self._not_kwargs and v is not None}
 
 
-class C4GArmConfig(_Device):
+class _ControllerClockedArm(_Device):
+    """An arm whose controller calls this PC (UDP, no authentication): ``host``/``port`` are what the PC binds,
+    ``controller_host`` (an IPv4 literal) and optionally ``controller_port`` the only sender it answers; every
+    datagram from another address is dropped and counted (``refused_sources``). Listening on a wildcard
+    address without ``controller_host`` is refused (parse_deployment), outside a simulation."""
+
+    host: str = "0.0.0.0"
+    controller_host: str | None = None
+    controller_port: SourcePort | None = None
+
+    @field_validator("controller_host")
+    @classmethod
+    def _controller_host(cls, v):
+        if v is None:
+            return v
+        ip = ip_literal(v)
+        if ip is None or ip.version != 4 or ip.is_unspecified or ip.is_multicast:
+            raise ValueError(f"expected the controller's IPv4 address (e.g. '192.168.1.2'), got {v!r}")
+        return str(ip)
+
+
+class C4GArmConfig(_ControllerClockedArm):
     """Comau C4G Open (drivers/c4g.py, PROTOCOLS.md §3.1): the PC is the UDP server the controller calls."""
 
     kind: Literal["c4g"]
-    host: str = "0.0.0.0"
     port: Port = 1000
     arm_index: Annotated[int, Field(ge=1, le=4)] = 1
     byte_order: Literal["little", "big"] = "little"
@@ -126,11 +148,10 @@ class C4GArmConfig(_Device):
     open_mode_timeout_s: PositiveFloat = 10.0
 
 
-class RSIArmConfig(_Device):
+class RSIArmConfig(_ControllerClockedArm):
     """KUKA RSI (drivers/rsi.py, PROTOCOLS.md §3.2): the PC answers the controller's <Rob> every 4 ms."""
 
     kind: Literal["rsi"]
-    host: str = "0.0.0.0"
     port: Port = 49152
     period_s: Annotated[float, Field(gt=0, le=0.012)] = 0.004
     sen_type: str = "ImFree"
@@ -327,8 +348,7 @@ class ZenohConfig(_Strict):
             raise ValueError("give listen and/or connect endpoints (nothing is discovered)")
         if not self.allow_remote:
             for e in self.listen + self.connect:
-                host = e.split("/", 1)[1].rsplit(":", 1)[0]
-                if not (host.startswith("127.") or host in ("[::1]", "localhost") or e.startswith("unixsock")):
+                if not is_loopback_endpoint(e):
                     raise ValueError(f"endpoint {e!r} leaves this host: set allow_remote = true to open it")
         if (self.user is None) != (self.password_file is None):
             raise ValueError("user and password_file: give both (the credentials this deployment presents) or "
@@ -422,10 +442,11 @@ class Deployment(StackConfig):
 _TAGGED = ("devices.arm", "devices.ft", "devices.camera")
 
 #: per device kind, the keys that address it and their values against the simulated cell: loopback, and port 0
-#: (the arm binds a free port and tells the cell; the F/T's ports are the ones the cell reports at start)
+#: (the arm binds a free port and tells the cell; the F/T's ports are the ones the cell reports at start); the
+#: cell's arm controller sends from 127.0.0.1, from a port of its own
 SIM_ADDRESSES = {
-    "c4g": {"host": "127.0.0.1", "port": 0},
-    "rsi": {"host": "127.0.0.1", "port": 0},
+    "c4g": {"host": "127.0.0.1", "port": 0, "controller_host": "127.0.0.1", "controller_port": None},
+    "rsi": {"host": "127.0.0.1", "port": 0, "controller_host": "127.0.0.1", "controller_port": None},
     "netft": {"host": "127.0.0.1", "local_host": "127.0.0.1", "local_port": 0, "rdt_port": 0, "http_port": 0},
     "can_ft": {"interface": "socketcand", "channel": "can0", "host": "127.0.0.1", "port": 0},
 }
@@ -557,6 +578,7 @@ def _cell_problems(dep: Deployment) -> list[str]:
         out.append(f"tool.mass_kg: the tool weighs {weight:.1f} N ({dep.tool.mass_kg:g} kg), more than the F/T "
                    f"sensor's range (devices.ft.range_force_N = {ft.range_force_N:g} N): it saturates at rest")
     arm = dep.devices.arm
+    out += _arm_source_problems(arm, dep.simulation is not None)
     if arm.kind == "rsi":
         lo, hi = arm.corr_lower_deg, arm.corr_upper_deg
         if lo >= hi:
@@ -566,6 +588,23 @@ def _cell_problems(dep: Deployment) -> list[str]:
             out.append(f"devices.arm.corr_lower_deg/corr_upper_deg: the start pose (a correction of 0°) must be "
                        f"inside the limits, got [{lo:g}, {hi:g}]")
     return out
+
+
+def _arm_source_problems(arm, simulation: bool) -> list[str]:
+    """An arm that would answer anyone: it listens beyond loopback (C4G Open and RSI have no authentication,
+    the controller's address is the only control) and no ``controller_host`` says whom to answer. A simulated
+    cell's arm is on loopback, its controller 127.0.0.1."""
+    if arm.kind not in ("c4g", "rsi"):
+        return []
+    if arm.controller_port is not None and arm.controller_host is None:
+        return ["devices.arm.controller_port: needs devices.arm.controller_host (the controller's address)"]
+    if simulation or arm.controller_host is not None:
+        return []
+    if is_loopback_host(arm.host):
+        return []
+    return [f"devices.arm.controller_host: required: devices.arm.host = {arm.host!r} listens beyond loopback; "
+            f"give the {arm.kind.upper()} controller's IPv4 address (datagrams from any other address are "
+            f"dropped)"]
 
 
 def _access_problems(paths: dict) -> list[str]:

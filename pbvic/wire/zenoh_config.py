@@ -24,6 +24,8 @@ import os
 import socket
 from collections.abc import Sequence
 
+from pbvic.netaddr import is_loopback_endpoint
+
 __all__ = ["MODES", "zenoh_config", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
            "USER_ENV", "PASSWORD_FILE_ENV"]
 
@@ -49,9 +51,8 @@ def credentials_from_env(environ=None) -> dict:
         raise ValueError(f"{PASSWORD_FILE_ENV}={path!r}: empty password for user {user!r}")
     return {"user": user, "password": password}
 
+
 MODES = ("peer", "client", "router")
-_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "shm", "vsock")
-_LOOPBACK_HOSTS = ("[::1]", "localhost")
 
 
 def check_endpoint(endpoint: str) -> str:
@@ -63,11 +64,7 @@ def check_endpoint(endpoint: str) -> str:
 
 def is_loopback(endpoint: str) -> bool:
     """Whether ``endpoint`` stays on this host (loopback address, unix socket, shared memory)."""
-    proto, _, rest = check_endpoint(endpoint).partition("/")
-    if proto in _LOCAL_PROTOCOLS:
-        return True
-    host = rest.split("#", 1)[0].rsplit(":", 1)[0]
-    return host in _LOOPBACK_HOSTS or host.startswith("127.")
+    return is_loopback_endpoint(check_endpoint(endpoint))
 
 
 def free_tcp_port() -> int:
