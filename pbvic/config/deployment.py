@@ -110,8 +110,9 @@ class _Device(_Strict):
 class _ControllerClockedArm(_Device):
     """An arm whose controller calls this PC (UDP, no authentication): ``host``/``port`` are what the PC binds,
     ``controller_host`` (an IPv4 literal) and optionally ``controller_port`` the only sender it answers; every
-    datagram from another address is dropped and counted (``refused_sources``). Listening on a wildcard
-    address without ``controller_host`` is refused (parse_deployment), outside a simulation."""
+    datagram from another address is dropped and counted (``refused_sources``). Listening beyond loopback
+    (a wildcard or a network address) without ``controller_host`` is refused outside a simulation
+    (:func:`parse_deployment`)."""
 
     host: str = "0.0.0.0"
     controller_host: str | None = None
