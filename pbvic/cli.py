@@ -186,9 +186,20 @@ def _cmd_install_service(args) -> int:
     from pbvic.runtime.service.install import InstallError, install_service
 
     try:
-        for line in install_service(args.prefix):
+        for line in install_service(args.prefix, force=args.force):
             print(line)
     except InstallError as exc:
+        raise UsageError(str(exc)) from None
+    return 0
+
+
+def _cmd_certs(args) -> int:
+    from pbvic.runtime.service.certs import CertError, make_certs
+
+    try:
+        for line in make_certs(args.dir, args.host, args.client):
+            print(line)
+    except CertError as exc:
         raise UsageError(str(exc)) from None
     return 0
 
@@ -306,7 +317,19 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "access files (root; or into --prefix DIR)")
     ins.add_argument("--prefix", default=None, metavar="DIR",
                      help="install under DIR instead of / (paths inside point into DIR; no user, no systemctl)")
+    ins.add_argument("--force", action="store_true",
+                     help="replace an existing unit and config (else kept; the users file is always kept)")
     ins.set_defaults(func=_cmd_install_service)
+
+    ce = sub.add_parser("certs", help="make a cell's TLS CA and certificates for Zenoh's tls/ endpoints")
+    ce_sub = ce.add_subparsers(dest="certs_command", required=True)
+    cm = ce_sub.add_parser("make", help="make (or reuse) DIR/ca.pem and a certificate per --host/--client")
+    cm.add_argument("dir", metavar="DIR", help="where the CA and the certificates go (created mode 0700)")
+    cm.add_argument("--host", action="append", default=[], metavar="NAME", required=True,
+                    help="a server's host name or address (the robot PC), once per host")
+    cm.add_argument("--client", action="append", default=[], metavar="NAME",
+                    help="a client certificate for mutual TLS (tls_client_auth), once per client")
+    cm.set_defaults(func=_cmd_certs)
 
     es = sub.add_parser("estimate", help="run a deployment's estimation process here, joining its pbvic run on "
                                          "another host ([processes] estimation = \"remote\")")

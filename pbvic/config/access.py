@@ -10,6 +10,9 @@ stack's own processes that identity with a new password at each start. A passwor
 ACL file: the JSON5 object of Zenoh's ``access_control`` (``deploy/zenoh/access-control.json5``), checked
 here field by field; it must enable access control, and a subject must name the user ``pbvic``, or the
 stack's own processes would be denied.
+
+A users file (like a password file, pbvic/config/deployment.py ``read_password``) is refused when group or
+others may read it: ``chmod 600`` (pbvic/config/secret_files.py).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Annotated, Literal
 from pydantic import Field, ValidationError, model_validator
 
 from .base import _Strict, format_validation_error
+from .secret_files import check_private_file
 
 __all__ = ["STACK_USER", "PLACEHOLDER", "MESSAGES", "read_users", "placeholders", "read_acl", "AccessControl"]
 
@@ -35,9 +39,13 @@ MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable",
 _NonEmpty = Annotated[str, Field(min_length=1)]
 
 
-def read_users(path: str | Path) -> dict[str, str]:
-    """``{user: password}`` of a users file; ValueError naming the file and line."""
+def read_users(path: str | Path, *, private: bool = True) -> dict[str, str]:
+    """``{user: password}`` of a users file; ValueError naming the file and line. ``private``: also refuse a
+    file that group or others may read (:func:`~pbvic.config.secret_files.check_private_file`), as every use
+    does; only a config check of the text (the shipped example's mode is git's) leaves it out."""
     path = Path(path)
+    if private:
+        check_private_file(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:

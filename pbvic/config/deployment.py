@@ -289,7 +289,17 @@ class ZenohConfig(_Strict):
     only sessions that authenticate with a user and password of that file (the stack's own processes get
     the reserved user ``pbvic``); ``acl_file`` then says what each identity may do. ``user`` and
     ``password_file`` (a file holding the password) are what this deployment's sessions present to a
-    router that checks them (one its ``connect`` endpoints name). Paths are relative to the config file."""
+    router that checks them (one its ``connect`` endpoints name). Paths are relative to the config file.
+
+    A session that listens beyond loopback needs both ``users_file`` and ``acl_file``, and ``users_file``
+    needs ``acl_file`` (authenticated users with no rules would all be allowed everything), unless
+    ``insecure = true`` says so explicitly (the supervisor then warns at every start, :meth:`warnings`).
+
+    TLS (``tls/<host>:<port>`` endpoints, Zenoh's ``transport/link/tls``; ``pbvic certs make`` makes a cell's
+    CA and certificates): a ``tls/`` listener needs ``tls_certificate`` and ``tls_private_key`` (the
+    server's, signed by the cell CA); a ``tls/`` connector needs ``tls_root_ca`` (the cell CA that signed
+    the server); ``tls_client_auth = true`` (mutual TLS) makes the listener accept only clients whose
+    certificate the cell CA signed, and this session present its own certificate when it connects."""
 
     mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = ["tcp/127.0.0.1:7447"]
@@ -299,6 +309,11 @@ class ZenohConfig(_Strict):
     password_file: str | None = None
     users_file: str | None = None
     acl_file: str | None = None
+    insecure: bool = False
+    tls_root_ca: str | None = None
+    tls_certificate: str | None = None
+    tls_private_key: str | None = None
+    tls_client_auth: bool = False
 
     @field_validator("listen", "connect")
     @classmethod
@@ -337,7 +352,63 @@ class ZenohConfig(_Strict):
             raise ValueError("acl_file needs users_file: access control by user name needs authenticated users")
         if self.users_file is not None and not self.listen:
             raise ValueError("users_file needs listen endpoints: it says who may connect to this session")
+        if not self.insecure:
+            remote = self.remote_listeners()
+            if remote and (self.users_file is None or self.acl_file is None):
+                missing = " and ".join(k for k in ("users_file", "acl_file") if getattr(self, k) is None)
+                raise ValueError(f"listen {remote[0]!r} leaves this host without access control: give "
+                                 f"{missing} (deploy/zenoh/), or set insecure = true to run it open")
+            if self.users_file is not None and self.acl_file is None:
+                raise ValueError("users_file needs acl_file: without rules every authenticated user may do "
+                                 "everything (give acl_file, or set insecure = true to run it so)")
+        self._tls_consistent()
         return self
+
+    def _tls_consistent(self) -> None:
+        if (self.tls_certificate is None) != (self.tls_private_key is None):
+            raise ValueError("tls_certificate and tls_private_key: give both (this host's certificate and its "
+                             "key) or neither")
+        if any(e.startswith("tls/") for e in self.listen) and self.tls_certificate is None:
+            raise ValueError("a tls/ listen endpoint needs tls_certificate and tls_private_key (pbvic certs make)")
+        if any(e.startswith("tls/") for e in self.connect) and self.tls_root_ca is None:
+            raise ValueError("a tls/ connect endpoint needs tls_root_ca: the cell CA that signed the server's "
+                             "certificate (else any public CA would do)")
+        if self.tls_client_auth and (self.tls_root_ca is None or self.tls_certificate is None):
+            raise ValueError("tls_client_auth needs tls_root_ca (to check the clients' certificates) and "
+                             "tls_certificate/tls_private_key (the one this session presents)")
+
+    def tls_extra(self) -> dict:
+        """The Zenoh ``transport/link/tls`` entries of this session (empty without TLS keys); ValueError if the
+        private key's file is readable by group or others (chmod 600)."""
+        from pbvic.wire.zenoh_config import tls_entries
+
+        from .secret_files import check_private_file
+
+        if self.tls_private_key is not None:
+            check_private_file(self.tls_private_key)
+        return tls_entries(self.tls_root_ca, self.tls_certificate, self.tls_private_key, self.tls_client_auth)
+
+    def remote_listeners(self) -> list[str]:
+        """The listen endpoints that are not loopback (wildcards included)."""
+        from pbvic.wire.zenoh_config import is_loopback
+
+        return [e for e in self.listen if not is_loopback(e)]
+
+    def warnings(self) -> list[str]:
+        """What this session leaves open, said at every start: ``insecure`` and plain-text endpoints that
+        leave the host."""
+        out = []
+        if self.insecure:
+            what = "no access control" if self.acl_file is None else "access control"
+            what += "" if self.users_file is not None else ", no authentication"
+            out.append(f"zenoh.insecure = true: {what} on {', '.join(self.listen) or 'no listener'}")
+        from pbvic.wire.zenoh_config import is_loopback
+
+        plain = [e for e in self.listen + self.connect if not is_loopback(e) and not e.startswith(("tls/", "quic/"))]
+        if plain:
+            out.append(f"zenoh: {', '.join(plain)} leave(s) this host unencrypted (use tls/ endpoints with "
+                       "tls_certificate/tls_private_key, README 'Running as a service')")
+        return out
 
 
 class RealtimeConfig(_Strict):
@@ -508,7 +579,7 @@ def parse_deployment(data: dict, source: str = "<deployment>", base_dir: Path | 
         updates["simulation"] = dep.simulation.model_copy(update={"scenario": str(p)})
     z = dep.zenoh
     zu = {}
-    for key in ("password_file", "users_file", "acl_file"):
+    for key in ("password_file", "users_file", "acl_file", "tls_root_ca", "tls_certificate", "tls_private_key"):
         if getattr(z, key) is not None:
             p = (base / getattr(z, key)).resolve()
             zu[key] = str(p)
@@ -574,7 +645,7 @@ def _access_problems(paths: dict) -> list[str]:
     problems = []
     if "users_file" in paths and Path(paths["users_file"]).is_file():
         try:
-            read_users(paths["users_file"])
+            read_users(paths["users_file"], private=False)  # the mode: when it is used
         except ValueError as exc:
             problems.append(f"zenoh.users_file: {exc}")
     if "acl_file" in paths and Path(paths["acl_file"]).is_file():
@@ -584,14 +655,19 @@ def _access_problems(paths: dict) -> list[str]:
             problems.append(f"zenoh.acl_file: {exc}")
     if "password_file" in paths and Path(paths["password_file"]).is_file():
         try:
-            read_password(paths["password_file"])
+            read_password(paths["password_file"], private=False)
         except ValueError as exc:
             problems.append(f"zenoh.password_file: {exc}")
     return problems
 
 
-def read_password(path: str | Path) -> str:
-    """The password in a password file: its first line, trimmed; ValueError if empty or unreadable."""
+def read_password(path: str | Path, *, private: bool = True) -> str:
+    """The password in a password file: its first line, trimmed; ValueError if empty or unreadable, or
+    (``private``) if group or others may read it (chmod 600, as ssh wants of a key)."""
+    from .secret_files import check_private_file
+
+    if private:
+        check_private_file(path)
     try:
         lines = Path(path).read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as exc:

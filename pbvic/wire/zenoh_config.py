@@ -24,7 +24,7 @@ import os
 import socket
 from collections.abc import Sequence
 
-__all__ = ["MODES", "zenoh_config", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
+__all__ = ["MODES", "zenoh_config", "tls_entries", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
            "USER_ENV", "PASSWORD_FILE_ENV"]
 
 USER_ENV = "PBVIC_ZENOH_USER"
@@ -145,3 +145,31 @@ def zenoh_config(
     for k, v in entries.items():
         cfg.insert_json5(k, json.dumps(v))
     return cfg
+
+
+def tls_entries(root_ca: str | None = None, certificate: str | None = None, private_key: str | None = None,
+                client_auth: bool = False) -> dict:
+    """The ``transport/link/tls`` entries of a session with ``tls/`` endpoints, for :func:`zenoh_config`'s
+    ``extra`` (zenoh 1.10.2 keys, checked on loopback: tests/test_tls.py).
+
+    root_ca: the CA a connector checks the server's certificate against (and, with ``client_auth``, a
+      listener the clients'); certificate, private_key: what this session presents, as a listener (the server
+      certificate) and, with ``client_auth``, as a connector too; client_auth: mutual TLS.
+    """
+    if (certificate is None) != (private_key is None):
+        raise ValueError("zenoh tls: give both the certificate and its private key, or neither")
+    if client_auth and (root_ca is None or certificate is None):
+        raise ValueError("zenoh tls client_auth: needs the root CA and this session's certificate and key")
+    base = "transport/link/tls/"
+    out: dict = {}
+    if root_ca is not None:
+        out[base + "root_ca_certificate"] = str(root_ca)
+    if certificate is not None:
+        out[base + "listen_certificate"] = str(certificate)
+        out[base + "listen_private_key"] = str(private_key)
+        if client_auth:
+            out[base + "connect_certificate"] = str(certificate)
+            out[base + "connect_private_key"] = str(private_key)
+    if client_auth:
+        out[base + "enable_mtls"] = True
+    return out

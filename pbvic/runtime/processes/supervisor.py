@@ -67,6 +67,7 @@ from pbvic import SOURCE_ROOT
 from pbvic.config import ConfigError
 from pbvic.config.access import STACK_USER, placeholders, read_acl, read_users
 from pbvic.config.deployment import Deployment, load_deployment, read_password
+from pbvic.config.secret_files import write_private
 from pbvic.runtime.service.lifecycle import Lifecycle
 from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, child_environment
 
@@ -336,14 +337,17 @@ class Supervisor:
             dictionary, password_file = self._write_identity(users)
             kw["dictionary_file"] = str(dictionary)
             env[USER_ENV], env[PASSWORD_FILE_ENV] = STACK_USER, str(password_file)
-        if acl is not None:
-            kw["extra"] = {"access_control": acl}
+        kw["extra"] = {"access_control": acl} if acl is not None else {}
+        kw["extra"].update(z.tls_extra())  # the TLS keys (checked in _access_of)
+        for warning in z.warnings():  # insecure = true, plain-text endpoints off this host: at every start
+            log.warning("%s", warning)
+            print(f"pbvic run: WARNING {warning}", file=sys.stderr, flush=True)
         if password is not None:
             kw["user"], kw["password"] = z.user, password
         self._child_env = env
         # the children connect over loopback (the ACL's stack identity is for this host's lo only): to a
         # loopback or wildcard listener, else to one added for them
-        local = [_local(e) for e in listen if is_loopback(_local(e))]
+        local = [_local(e) for e in listen if is_loopback(_local(e)) and not e.startswith("tls/")]
         if listen and not local:
             local = [f"tcp/127.0.0.1:{free_tcp_port()}"]
             listen.append(local[0])
@@ -365,12 +369,11 @@ class Supervisor:
         password = secrets.token_urlsafe(24)
         dictionary = self._runtime_dir / "zenoh-users"
         password_file = self._runtime_dir / "pbvic.password"
-        for path, text in ((dictionary, "".join(f"{u}:{p}\n" for u, p in {**users, STACK_USER: password}.items())),
-                           (password_file, password + "\n")):
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.chmod(path, 0o600)  # also when it existed with other modes
+        try:  # new files only (O_EXCL | O_NOFOLLOW) in a directory checked to be the service's own
+            write_private(dictionary, "".join(f"{u}:{p}\n" for u, p in {**users, STACK_USER: password}.items()))
+            write_private(password_file, password + "\n")
+        except (ValueError, OSError) as exc:
+            raise ConfigError(f"the runtime directory (RUNTIME_DIRECTORY): {exc}") from None
         return dictionary, password_file
 
     def _remove_identity(self) -> None:
@@ -759,12 +762,17 @@ def _access_of(dep: Deployment) -> tuple[dict | None, dict | None, str | None]:
     """The users, the ACL and the password this deployment's session presents, read now (the files may have
     changed since the config was checked); ConfigError naming the key."""
     z = dep.zenoh
+    key = "zenoh.users_file"
     try:
         users = read_users(z.users_file) if z.users_file is not None else None
+        key = "zenoh.acl_file"
         acl = read_acl(z.acl_file) if z.acl_file is not None else None
+        key = "zenoh.password_file"
         password = read_password(z.password_file) if z.password_file is not None else None
+        key = "zenoh.tls_private_key"
+        z.tls_extra()
     except ValueError as exc:
-        raise ConfigError(f"zenoh: {exc}") from None
+        raise ConfigError(f"{key}: {exc}") from None
     bad = placeholders(users or {})
     if bad:
         raise ConfigError(f"zenoh.users_file: {z.users_file}: {', '.join(repr(u) for u in bad)} still "
