@@ -3,11 +3,18 @@ and user dictionary, and the service user, from this source tree's ``deploy/``.
 
 Into ``/`` (root only)::
 
-    /etc/systemd/system/pbvic.service   deploy/systemd/pbvic.service, ExecStart naming this pbvic (replaced)
-    /etc/pbvic/robot.toml               deploy/config/robot-c4g.toml, its access paths made local (kept if present)
-    /etc/pbvic/zenoh-acl.json5          deploy/zenoh/access-control.json5 (kept if present)
-    /etc/pbvic/zenoh-users.txt          deploy/zenoh/users.example.txt, mode 0640 root:pbvic (kept if present)
+    /etc/systemd/system/pbvic.service   deploy/systemd/pbvic.service, ExecStart naming this pbvic
+    /etc/pbvic/robot.toml               deploy/config/robot-c4g.toml, its access paths made local
+    /etc/pbvic/zenoh-acl.json5          deploy/zenoh/access-control.json5
+    /etc/pbvic/zenoh-users.txt          deploy/zenoh/users.example.txt, mode 0600 pbvic:pbvic (always kept)
     /etc/sysusers.d/pbvic.conf          the system user pbvic (created now with systemd-sysusers or useradd)
+
+An existing file is kept unless ``--force`` (the users file always is); nothing is written through a
+symbolic link (an existing one is refused), and files are created new (``O_EXCL | O_NOFOLLOW``). The code
+the unit starts (its pbvic, the interpreter, this source tree's packages, and the folders above them) must
+be owned by root and writable by neither group nor others, or the service user or another account could
+change what runs with the unit's capabilities: refused otherwise (:func:`code_problems`; a ``--prefix``
+install only warns).
 
 then ``systemctl daemon-reload`` where systemd runs. Enabling and starting is left to the administrator
 (the passwords must be set first: the service refuses the example's placeholders). With ``--prefix DIR``
@@ -19,13 +26,14 @@ from __future__ import annotations
 
 import os
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
 
 from pbvic import SOURCE_ROOT
 
-__all__ = ["InstallError", "install_service", "pbvic_command", "SOURCE"]
+__all__ = ["InstallError", "install_service", "pbvic_command", "code_problems", "SOURCE"]
 
 SOURCE = SOURCE_ROOT
 _UNIT_EXE = "/usr/local/bin/pbvic"
@@ -47,14 +55,66 @@ def pbvic_command() -> str:
 
 
 def _write(path: Path, text: str, mode: int, replace: bool, done: list[str]) -> bool:
+    for p in (path.parent, path):
+        if p.is_symlink():
+            raise InstallError(f"{p} is a symbolic link: refusing to write through it (remove it first)")
     if path.exists() and not replace:
-        done.append(f"kept     {path} (exists)")
+        done.append(f"kept     {path} (exists; --force replaces it)")
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    os.chmod(path, mode)
+    if path.exists():
+        path.unlink()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, mode)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, mode)  # the umask may have taken bits off
     done.append(f"wrote    {path}")
     return True
+
+
+def _unsafe(path: Path) -> str | None:
+    """Why ``path`` (not followed if a link) is not root's alone, else None. A sticky folder of root (/tmp)
+    lets others add files but not replace root's, so it is accepted as a folder above the code."""
+    st = path.lstat()
+    mode = stat.S_IMODE(st.st_mode)
+    if st.st_uid != 0:
+        return f"{path}: owned by uid {st.st_uid}, not root"
+    if mode & 0o022 and not stat.S_ISLNK(st.st_mode) and not (stat.S_ISDIR(st.st_mode) and mode & stat.S_ISVTX):
+        return f"{path}: writable by group or others (mode {mode:04o})"
+    return None
+
+
+def code_problems(paths: list[Path]) -> list[str]:
+    """What makes the code at ``paths`` changeable by another account than root: each path not owned by
+    root or writable by group/others, the folders above it (to /), and a folder's whole tree."""
+    seen: set[Path] = set()
+    out: list[str] = []
+
+    def check(p: Path) -> None:
+        if p not in seen:
+            seen.add(p)
+            why = _unsafe(p)
+            if why:
+                out.append(why)
+
+    for path in paths:
+        path = Path(os.path.abspath(path))
+        for p in (path, *path.parents):
+            check(p)
+        real = Path(os.path.realpath(path))
+        for p in (real, *real.parents):
+            check(p)
+        if real.is_dir():
+            for top, dirs, files in os.walk(real):
+                dirs[:] = [d for d in dirs if d != "__pycache__"]
+                for name in dirs + files:
+                    check(Path(top) / name)
+    return out
+
+
+def _code_paths() -> list[Path]:
+    exe = pbvic_command().split()[0]
+    return [Path(exe), Path(sys.executable)] + [SOURCE / d for d in ("pbvic", "drivers", "sim_backend")]
 
 
 def _unit_text(root: Path, prefixed: bool) -> str:
@@ -78,8 +138,9 @@ def _robot_text() -> str:
     return text
 
 
-def install_service(prefix: str | Path | None = None) -> list[str]:
-    """Install (see the module docstring); returns what was done, one line each."""
+def install_service(prefix: str | Path | None = None, force: bool = False) -> list[str]:
+    """Install (see the module docstring); returns what was done, one line each. ``force``: replace an
+    existing unit, config and ACL (never the users file, which holds the passwords)."""
     if not (SOURCE / "deploy/systemd/pbvic.service").is_file():
         raise InstallError(f"{SOURCE / 'deploy'}: not found (install-service runs from a pbvic source tree)")
     prefixed = prefix is not None
@@ -87,19 +148,27 @@ def install_service(prefix: str | Path | None = None) -> list[str]:
     if not prefixed and os.geteuid() != 0:
         raise InstallError("installing into / needs root (or give --prefix DIR to install into a folder)")
     done: list[str] = []
+    unsafe = code_problems(_code_paths())
+    if unsafe and not prefixed:
+        raise InstallError("the code the unit would start is not root's alone (another account could change what "
+                           "runs with the unit's capabilities): " + "; ".join(unsafe[:5])
+                           + (f"; and {len(unsafe) - 5} more" if len(unsafe) > 5 else "")
+                           + ". Install pbvic under /opt as root (chown -R root:root, chmod -R go-w)")
+    for why in unsafe[:5]:
+        done.append(f"WARNING  {why} (refused when installing into /)")
     etc = root / "etc/pbvic"
-    _write(root / "etc/systemd/system/pbvic.service", _unit_text(root, prefixed), 0o644, True, done)
-    _write(etc / "robot.toml", _robot_text(), 0o644, False, done)
-    _write(etc / "zenoh-acl.json5", (SOURCE / "deploy/zenoh/access-control.json5").read_text(), 0o644, False, done)
+    _write(root / "etc/systemd/system/pbvic.service", _unit_text(root, prefixed), 0o644, force, done)
+    _write(etc / "robot.toml", _robot_text(), 0o644, force, done)
+    _write(etc / "zenoh-acl.json5", (SOURCE / "deploy/zenoh/access-control.json5").read_text(), 0o644, force, done)
     users = etc / "zenoh-users.txt"
-    new_users = _write(users, (SOURCE / "deploy/zenoh/users.example.txt").read_text(), 0o640, False, done)
-    _write(root / "etc/sysusers.d/pbvic.conf", SYSUSERS, 0o644, True, done)
+    new_users = _write(users, (SOURCE / "deploy/zenoh/users.example.txt").read_text(), 0o600, False, done)
+    _write(root / "etc/sysusers.d/pbvic.conf", SYSUSERS, 0o644, force, done)
     if prefixed:
         (root / "var/lib/pbvic").mkdir(parents=True, exist_ok=True)
         return done
     _create_user(root / "etc/sysusers.d/pbvic.conf", done)
     if new_users:
-        shutil.chown(users, "root", "pbvic")
+        shutil.chown(users, "pbvic", "pbvic")  # the service reads it; it refuses a file others may read
     if Path("/run/systemd/system").is_dir():
         subprocess.run(["systemctl", "daemon-reload"], check=False)
         done.append("ran      systemctl daemon-reload")
