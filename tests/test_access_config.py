@@ -6,6 +6,8 @@ ctl's own usage errors."""
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -79,6 +81,8 @@ def test_bad_access_config_names_the_key_and_exits_2(name, tmp_path, capsys):
     (tmp_path / "users.txt").write_text(users)
     (tmp_path / "acl.json5").write_text(acl)
     (tmp_path / "empty.pw").write_text("\n")
+    for name in ("users.txt", "empty.pw"):  # private, as secret files must be
+        os.chmod(tmp_path / name, 0o600)
     path = tmp_path / "robot.toml"
     path.write_text(BASE + zenoh)
     rc = main(["run", "--config", str(path), "--out", str(tmp_path / "out")])
@@ -93,6 +97,8 @@ def test_a_good_access_config_loads_with_its_paths_resolved(tmp_path):
     (tmp_path / "users.txt").write_text("# comment\n\n operator : a secret with spaces \nmonitor:x\n")
     (tmp_path / "acl.json5").write_text(SHIPPED_ACL)
     (tmp_path / "op.pw").write_text("pw\n")
+    for name in ("users.txt", "op.pw"):
+        os.chmod(tmp_path / name, 0o600)
     path = tmp_path / "robot.toml"
     path.write_text(BASE + ZENOH + 'user = "operator"\npassword_file = "op.pw"\n[lifecycle]\nmode = "service"\n')
     dep = load_deployment(path)
@@ -104,10 +110,19 @@ def test_a_good_access_config_loads_with_its_paths_resolved(tmp_path):
     json.dumps(acl)  # what goes into the Zenoh config
 
 
-def test_the_shipped_robot_config_refuses_the_example_passwords(capsys):
-    rc = main(["run", "--config", str(ROOT / "deploy/config/robot-c4g.toml"), "--out", "/nonexistent/never"])
+def test_the_shipped_robot_config_refuses_the_example_passwords(tmp_path, capsys):
+    # the shipped tree as installed: the example users file private (git keeps no modes but x)
+    shutil.copytree(ROOT / "deploy/zenoh", tmp_path / "zenoh")
+    (tmp_path / "config").mkdir()
+    shutil.copy(ROOT / "deploy/config/robot-c4g.toml", tmp_path / "config")
+    os.chmod(tmp_path / "zenoh/users.example.txt", 0o600)
+    rc = main(["run", "--config", str(tmp_path / "config/robot-c4g.toml"), "--out", "/nonexistent/never"])
     err = capsys.readouterr().err
     assert rc == 2 and "placeholder password" in err and "users.example.txt" in err, err
+    os.chmod(tmp_path / "zenoh/users.example.txt", 0o644)  # and readable by others: refused for that first
+    rc = main(["run", "--config", str(tmp_path / "config/robot-c4g.toml"), "--out", "/nonexistent/never"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "zenoh.users_file" in err and "chmod 600" in err and "Traceback" not in err, err
 
 
 @settings(max_examples=200, deadline=None)
@@ -115,6 +130,7 @@ def test_the_shipped_robot_config_refuses_the_example_passwords(capsys):
 def test_users_files_of_any_text_are_read_or_refused_with_a_reason(tmp_path_factory, text):
     path = tmp_path_factory.mktemp("u") / "users.txt"
     path.write_text(text, encoding="utf-8")
+    os.chmod(path, 0o600)
     try:
         users = read_users(path)
     except ValueError as exc:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import re
 import subprocess
 import sys
@@ -88,11 +89,13 @@ def _zenoh_on_loopback(data: dict, base: Path, tmp: Path) -> None:
     z["connect"] = []
     if "users_file" in z:
         (tmp / "users.txt").write_text(USERS)
+        os.chmod(tmp / "users.txt", 0o600)  # secret files must be private
         z["users_file"] = str(tmp / "users.txt")
     if "acl_file" in z:
         z["acl_file"] = str((base / z["acl_file"]).resolve())
     if "password_file" in z:
         (tmp / "own.pw").write_text("op-secret-1\n")
+        os.chmod(tmp / "own.pw", 0o600)
         z["user"], z["password_file"] = "operator", str(tmp / "own.pw")
 
 
@@ -347,7 +350,9 @@ def test_a_malformed_robot_config_exits_2_naming_the_key(path, name, tmp_path, c
     cell = Cell(path, tmp_path, arm=False, ft=False)
     try:
         if edit is None:  # the shipped example's users file, its passwords still placeholders
-            cell.data["zenoh"]["users_file"] = str(ROOT / "deploy/zenoh/users.example.txt")
+            example = shutil.copy(ROOT / "deploy/zenoh/users.example.txt", tmp_path / "users.example.txt")
+            os.chmod(example, 0o600)  # private, as installed: refused for its placeholders
+            cell.data["zenoh"]["users_file"] = str(example)
         else:
             edit(cell.data)
         rc = main(["run", "--check", "--config", str(cell.config())])

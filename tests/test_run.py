@@ -202,6 +202,7 @@ def test_a_device_that_does_not_answer_is_named(tmp_path):
     text = text.replace('source = "/dev/video0"', 'source = "no-camera.mp4"')
     # the shipped config is a secured service: its access files, with passwords of this test's own
     (tmp_path / "users.txt").write_text("operator:op-secret\nmonitor:mon-secret\n")
+    os.chmod(tmp_path / "users.txt", 0o600)  # secret files must be private
     text = text.replace('acl_file = "../zenoh/access-control.json5"',
                         f'acl_file = "{ROOT / "deploy/zenoh/access-control.json5"}"')
     text = text.replace('users_file = "../zenoh/users.example.txt"', 'users_file = "users.txt"')

@@ -114,6 +114,8 @@ def _robot_copy(tmp: Path, name: str) -> tuple[Path, str]:
     (zen / "users.example.txt").write_text(USERS)
     (tmp / "op.pw").write_text("op-secret-1\n")
     (tmp / "mon.pw").write_text("mon-secret-2\n")
+    for f in (zen / "users.example.txt", tmp / "op.pw", tmp / "mon.pw"):
+        f.chmod(0o600)  # secret files must be private
     conf = tmp / "config"
     conf.mkdir()
     text = (ROOT / "deploy/config" / f"{name}.toml").read_text()

@@ -201,6 +201,8 @@ def secured_service(tmp_path):
     (tmp_path / "op.pw").write_text("op-secret-1\n")
     (tmp_path / "mon.pw").write_text("mon-secret-2\n")
     (tmp_path / "bad.pw").write_text("op-secret-2\n")
+    for name in ("users.txt", "op.pw", "mon.pw", "bad.pw"):
+        os.chmod(tmp_path / name, 0o600)  # secret files must be private
     acl = ROOT / "deploy/zenoh/access-control.json5"
     config, endpoint = _deployment(tmp_path, f'\nacl_file = "{acl}"\nusers_file = "users.txt"',
                                    '\n[lifecycle]\nmode = "service"\nstart = "inactive"\n')
