@@ -47,13 +47,32 @@ def _credentials(args) -> dict:
         raise UsageError(f"--password-file: {exc}") from None
 
 
+def _tls(args) -> dict:
+    """``--tls-ca`` (the cell CA a tls/ endpoint's server must be signed by) and, for mutual TLS,
+    ``--tls-certificate``/``--tls-key`` (this client's; the key private, chmod 600)."""
+    from pbvic.config.secret_files import check_private_file
+    from pbvic.wire.zenoh_config import tls_entries
+
+    ca, cert, key = (getattr(args, k, None) for k in ("tls_ca", "tls_certificate", "tls_key"))
+    if (cert is None) != (key is None):
+        raise UsageError("--tls-certificate and --tls-key go together (this client's certificate for mutual TLS)")
+    if any(e.startswith("tls/") for e in getattr(args, "connect", []) or []) and ca is None:
+        raise UsageError("--tls-ca: a tls/ endpoint needs the cell CA that signed the robot's certificate")
+    try:
+        if key is not None:
+            check_private_file(key)
+        return tls_entries(ca, cert, key, client_auth=cert is not None)
+    except ValueError as exc:
+        raise UsageError(f"--tls-key: {exc}") from None
+
+
 def _open_bus(args):
     """A Zenoh client of the given endpoints (the read-only tools declare no token and publish nothing)."""
     from pbvic.wire.bus import ZenohBus
 
     try:
         return ZenohBus(args.robot, connect=args.connect or [DEFAULT_ENDPOINT], mode="client",
-                        connect_timeout_s=3.0, allow_remote=args.allow_remote, **_credentials(args))
+                        connect_timeout_s=3.0, allow_remote=args.allow_remote, extra=_tls(args), **_credentials(args))
     except ValueError as exc:  # a malformed or non-loopback endpoint, a bad robot name, bad credentials
         raise UsageError(f"{exc}" + (" (--allow-remote)" if "not loopback" in str(exc) else "")) from None
 
@@ -142,6 +161,10 @@ def _bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-remote", action="store_true", help="allow endpoints that are not loopback")
     p.add_argument("--user", default=None, help="the Zenoh user to authenticate as (a router with a users file)")
     p.add_argument("--password-file", default=None, metavar="FILE", help="the file holding --user's password")
+    p.add_argument("--tls-ca", default=None, metavar="FILE", help="for tls/ endpoints: the cell CA (ca.pem of "
+                                                                  "pbvic certs make)")
+    p.add_argument("--tls-certificate", default=None, metavar="FILE", help="this client's certificate (mutual TLS)")
+    p.add_argument("--tls-key", default=None, metavar="FILE", help="its private key (mode 0600)")
 
 
 def _cmd_ctl(args) -> int:

@@ -84,8 +84,7 @@ def secured(tmp_path, certs):
     def start(client_auth=False):
         port = free_tcp_port()
         sup = Supervisor(_deployment(tmp_path, certs, port, client_auth), out_dir=tmp_path / "out")
-        sup.open_bus()
-        sup.bus.queryable("cmd/status", lambda key, payload: b'{"state": "inactive"}')
+        sup.open()  # the session as `pbvic run` opens it, with the command server (no process started)
         started.append(sup)
         return sup, f"tls/127.0.0.1:{port}"
 
@@ -95,17 +94,28 @@ def secured(tmp_path, certs):
         sup.stop()
 
 
-def test_a_client_with_the_cell_ca_gets_an_answer_over_tls_and_others_cannot_connect(secured, certs):
+def test_a_client_with_the_cell_ca_gets_an_answer_over_tls_and_others_cannot_connect(secured, certs, capsys):
     import zenoh
 
     sup, endpoint = secured()
     assert sup.dep.zenoh.warnings() == []  # nothing leaves the host in plain text
     assert sup.endpoint.startswith("tcp/127.0.0.1:")  # the children: a plain loopback listener of their own
     with _client(endpoint, root_ca=str(certs / "cell/ca.pem")) as s:
-        assert _status(s) == [b'{"state": "inactive"}']
+        assert b'"unconfigured"' in b"".join(_status(s))
     for tls in ({"root_ca": str(certs / "other/ca.pem")}, {}):  # another cell's CA; the public roots
         with pytest.raises(zenoh.ZError):
             _client(endpoint, **tls)
+    # pbvic ctl with the CA; without it, it cannot connect
+    pw = certs / "op.pw"
+    if not pw.exists():
+        pw.write_text("op-secret-1\n")
+        os.chmod(pw, 0o600)
+    argv = ["ctl", "status", "--connect", endpoint, "--robot", "comau", "--user", "operator", "--password-file",
+            str(pw), "--timeout", "10"]
+    assert main(argv + ["--tls-ca", str(certs / "cell/ca.pem")]) == 0
+    assert "unconfigured" in capsys.readouterr().out
+    assert main(argv + ["--tls-ca", str(certs / "other/ca.pem")]) != 0
+    assert main(argv) == 2 and "--tls-ca" in capsys.readouterr().err
     # the users still apply over TLS: a wrong password is refused
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_config(connect=[endpoint], mode="client", user="operator", password="wrong",
@@ -124,7 +134,7 @@ def test_with_client_auth_a_client_needs_a_certificate_of_the_cell(secured, cert
                 private_key=str(other / "localhost.key"), client_auth=True)
     with _client(endpoint, root_ca=str(cell / "ca.pem"), certificate=str(cell / "operator.pem"),
                  private_key=str(cell / "operator.key"), client_auth=True) as s:
-        assert _status(s) == [b'{"state": "inactive"}']
+        assert b'"unconfigured"' in b"".join(_status(s))
 
 
 @pytest.mark.parametrize("extra, message", [
