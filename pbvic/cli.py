@@ -47,13 +47,32 @@ def _credentials(args) -> dict:
         raise UsageError(f"--password-file: {exc}") from None
 
 
+def _tls(args) -> dict:
+    """``--tls-ca`` (the cell CA a tls/ endpoint's server must be signed by) and, for mutual TLS,
+    ``--tls-certificate``/``--tls-key`` (this client's; the key private, chmod 600)."""
+    from pbvic.config.secret_files import check_private_file
+    from pbvic.wire.zenoh_config import tls_entries
+
+    ca, cert, key = (getattr(args, k, None) for k in ("tls_ca", "tls_certificate", "tls_key"))
+    if (cert is None) != (key is None):
+        raise UsageError("--tls-certificate and --tls-key go together (this client's certificate for mutual TLS)")
+    if any(e.startswith("tls/") for e in getattr(args, "connect", []) or []) and ca is None:
+        raise UsageError("--tls-ca: a tls/ endpoint needs the cell CA that signed the robot's certificate")
+    try:
+        if key is not None:
+            check_private_file(key)
+        return tls_entries(ca, cert, key, client_auth=cert is not None)
+    except ValueError as exc:
+        raise UsageError(f"--tls-key: {exc}") from None
+
+
 def _open_bus(args):
     """A Zenoh client of the given endpoints (the read-only tools declare no token and publish nothing)."""
     from pbvic.wire.bus import ZenohBus
 
     try:
         return ZenohBus(args.robot, connect=args.connect or [DEFAULT_ENDPOINT], mode="client",
-                        connect_timeout_s=3.0, allow_remote=args.allow_remote, **_credentials(args))
+                        connect_timeout_s=3.0, allow_remote=args.allow_remote, extra=_tls(args), **_credentials(args))
     except ValueError as exc:  # a malformed or non-loopback endpoint, a bad robot name, bad credentials
         raise UsageError(f"{exc}" + (" (--allow-remote)" if "not loopback" in str(exc) else "")) from None
 
@@ -143,6 +162,10 @@ def _bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-remote", action="store_true", help="allow endpoints that are not loopback")
     p.add_argument("--user", default=None, help="the Zenoh user to authenticate as (a router with a users file)")
     p.add_argument("--password-file", default=None, metavar="FILE", help="the file holding --user's password")
+    p.add_argument("--tls-ca", default=None, metavar="FILE", help="for tls/ endpoints: the cell CA (ca.pem of "
+                                                                  "pbvic certs make)")
+    p.add_argument("--tls-certificate", default=None, metavar="FILE", help="this client's certificate (mutual TLS)")
+    p.add_argument("--tls-key", default=None, metavar="FILE", help="its private key (mode 0600)")
 
 
 def _cmd_ctl(args) -> int:
@@ -187,9 +210,20 @@ def _cmd_install_service(args) -> int:
     from pbvic.runtime.service.install import InstallError, install_service
 
     try:
-        for line in install_service(args.prefix):
+        for line in install_service(args.prefix, force=args.force):
             print(line)
     except InstallError as exc:
+        raise UsageError(str(exc)) from None
+    return 0
+
+
+def _cmd_certs(args) -> int:
+    from pbvic.runtime.service.certs import CertError, make_certs
+
+    try:
+        for line in make_certs(args.dir, args.host, args.client):
+            print(line)
+    except CertError as exc:
         raise UsageError(str(exc)) from None
     return 0
 
@@ -311,7 +345,19 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "access files (root; or into --prefix DIR)")
     ins.add_argument("--prefix", default=None, metavar="DIR",
                      help="install under DIR instead of / (paths inside point into DIR; no user, no systemctl)")
+    ins.add_argument("--force", action="store_true",
+                     help="replace an existing unit and config (else kept; the users file is always kept)")
     ins.set_defaults(func=_cmd_install_service)
+
+    ce = sub.add_parser("certs", help="make a cell's TLS CA and certificates for Zenoh's tls/ endpoints")
+    ce_sub = ce.add_subparsers(dest="certs_command", required=True)
+    cm = ce_sub.add_parser("make", help="make (or reuse) DIR/ca.pem and a certificate per --host/--client")
+    cm.add_argument("dir", metavar="DIR", help="where the CA and the certificates go (created mode 0700)")
+    cm.add_argument("--host", action="append", default=[], metavar="NAME", required=True,
+                    help="a server's host name or address (the robot PC), once per host")
+    cm.add_argument("--client", action="append", default=[], metavar="NAME",
+                    help="a client certificate for mutual TLS (tls_client_auth), once per client")
+    cm.set_defaults(func=_cmd_certs)
 
     es = sub.add_parser("estimate", help="run a deployment's estimation process here, joining its pbvic run on "
                                          "another host ([processes] estimation = \"remote\")")
