@@ -39,7 +39,7 @@ def _under(module: str, *prefixes: str) -> bool:
 #: simulated cell, never below them
 LOWER = ("pbvic.wire", "pbvic.estimation", "pbvic.control", "pbvic.vision", "pbvic.config", "pbvic.telemetry",
          "pbvic.types", "pbvic.spatial", "pbvic.objects", "pbvic.shapes", "pbvic.interfaces", "pbvic.devices",
-         "pbvic.kinematics", "pbvic.stats", "drivers", "sim_backend")
+         "pbvic.kinematics", "pbvic.stats", "pbvic.netaddr", "drivers", "sim_backend")
 
 
 def test_lower_layers_never_import_the_runtime_or_the_commands():
