@@ -72,7 +72,8 @@ from pbvic.runtime.processes.process_io import image_pixels
 from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, WatchdogThread, child_environment
 from pbvic.wire.zenoh_config import message_size_limit
 
-__all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides"]
+__all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides",
+           "start_steps", "is_restart", "RUNNING_MARKER"]
 
 log = logging.getLogger("pbvic.run")
 #: control steps a run records per second (the 1 ms loop)
@@ -946,21 +947,21 @@ def _marker_path(sup: Supervisor) -> Path:
     return (Path(state_dir) if state_dir and Path(state_dir).is_dir() else sup.out) / RUNNING_MARKER
 
 
-def _is_restart(marker: Path) -> bool:
+def is_restart(marker: Path, environ=None) -> bool:
     """Whether this start follows a run that did not end cleanly: its marker is still there, or systemd
     counts restarts (``$NRESTARTS``, set by newer versions)."""
+    env = os.environ if environ is None else environ
     try:
-        if int(os.environ.get("NRESTARTS", "0")) > 0:
+        if int(env.get("NRESTARTS", "0")) > 0:
             return True
     except ValueError:
         pass
     return marker.exists()
 
 
-def _start_steps(sup: Supervisor, restarted: bool) -> tuple[str, ...]:
-    """The commands that bring a service to its start state; after a crash restart, ``start = "active"``
-    stops at ``inactive`` unless ``[lifecycle] reactivate_after_restart = true``."""
-    lc = sup.dep.lifecycle
+def start_steps(lc, restarted: bool) -> tuple[str, ...]:
+    """The commands that bring a service to its start state (``lc``: its LifecycleConfig); after a crash
+    restart, ``start = "active"`` stops at ``inactive`` unless ``[lifecycle] reactivate_after_restart``."""
     steps = {"unconfigured": (), "inactive": ("configure",), "active": ("configure", "activate")}[lc.start_state]
     if restarted and "activate" in steps and not lc.reactivate_after_restart:
         steps = ("configure",)
@@ -972,15 +973,15 @@ def _run_service(sup: Supervisor) -> int:
     the start-up failed."""
     status = 0
     marker = _marker_path(sup)
-    sup.restarted = _is_restart(marker)
+    sup.restarted = is_restart(marker)
     try:
         marker.write_text(f"{os.getpid()}\n")
     except OSError as exc:
         log.warning("cannot write %s (a crash restart will not be recognised): %s", marker, exc)
     try:
         sup.open()
-        steps = _start_steps(sup, sup.restarted)
-        if sup.restarted and steps != _start_steps(sup, False):
+        steps = start_steps(sup.dep.lifecycle, sup.restarted)
+        if sup.restarted and steps != start_steps(sup.dep.lifecycle, False):
             sup.held_after_restart = True
             print("pbvic run: restarted after a run that did not end cleanly: the arm is not re-activated "
                   "without an operator's activate ([lifecycle] reactivate_after_restart)", file=sys.stderr, flush=True)
