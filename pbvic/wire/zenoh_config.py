@@ -30,8 +30,8 @@ import os
 import socket
 from collections.abc import Sequence
 
-__all__ = ["MODES", "zenoh_config", "message_size_limit", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
-           "USER_ENV", "PASSWORD_FILE_ENV"]
+__all__ = ["MODES", "zenoh_config", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
+           "USER_ENV", "PASSWORD_FILE_ENV", "message_size_limit"]
 
 USER_ENV = "PBVIC_ZENOH_USER"
 PASSWORD_FILE_ENV = "PBVIC_ZENOH_PASSWORD_FILE"
@@ -56,16 +56,6 @@ def credentials_from_env(environ=None) -> dict:
     return {"user": user, "password": password}
 
 MODES = ("peer", "client", "router")
-
-
-def message_size_limit(frame_pixels: int = 0) -> dict:
-    """``{"transport/link/rx/max_message_size": bytes}`` (for ``zenoh_config(extra=…)``) for a session that
-    carries camera frames of at most ``frame_pixels`` (width × height; 0: no images): one frame of 4 bytes a
-    pixel (the most the frame codec sends in practice, BGRA or float32 grey) and its 40-byte header, rounded
-    up to a KiB; at least one batch (64 KiB), below which zenoh does not fragment and the limit has no say."""
-    need = 40 + 4 * int(frame_pixels)
-    return {"transport/link/rx/max_message_size": max(65536, -(-need // 1024) * 1024)}
-
 _LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "shm", "vsock")
 _LOOPBACK_HOSTS = ("[::1]", "localhost")
 
@@ -161,3 +151,12 @@ def zenoh_config(
     for k, v in entries.items():
         cfg.insert_json5(k, json.dumps(v))
     return cfg
+
+
+def message_size_limit(frame_pixels: int = 0) -> dict:
+    """``{"transport/link/rx/max_message_size": bytes}`` (for ``zenoh_config(extra=…)``) for a session that
+    carries camera frames of at most ``frame_pixels`` (width × height; 0: no images): one frame of 4 bytes a
+    pixel (the most the frame codec sends in practice, BGRA or float32 grey) and its 40-byte header, rounded
+    up to a KiB; at least one batch (64 KiB), below which zenoh does not fragment and the limit has no say."""
+    need = 40 + 4 * int(frame_pixels)
+    return {"transport/link/rx/max_message_size": max(65536, -(-need // 1024) * 1024)}

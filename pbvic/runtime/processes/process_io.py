@@ -30,8 +30,8 @@ from pbvic.config.deployment import Deployment
 from pbvic.wire.messages import Timing
 from pbvic.wire.zenoh_config import message_size_limit
 
-__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "image_pixels", "timing_message", "stack_of", "scenario_of",
-           "zenoh_credentials"]
+__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "image_pixels", "timing_message", "stack_of",
+           "scenario_of", "zenoh_credentials"]
 
 _emit_lock = threading.Lock()
 

@@ -342,12 +342,17 @@ class Supervisor:
         self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state,
                                     cancel_configure=self.cancel_event.set)
         self._clock = serve_clock(self.bus)  # the robot PC's clock, for an estimator on another host
-        self.pinger.start()
 
     # --- the watchdog's health -------------------------------------------------------------------------------
     def beat(self) -> None:
         """The main thread is alive (its loop calls this)."""
         self._beat = time.monotonic()
+
+    def ready(self) -> None:
+        """``READY=1``, and from now on the watchdog thread pings (none before: the start has its own timeouts)."""
+        self.beat()
+        self.notifier.ready(self.status_line())
+        self.pinger.start()
 
     def healthy(self) -> bool:
         """Whether a ``WATCHDOG=1`` may go out (asked by the watchdog thread): the main thread beats (or is in
@@ -911,7 +916,7 @@ def _run_task(sup: Supervisor) -> int:
         sup.open()
         sup.start()
         sup.life.to("active")
-        sup.notifier.ready(sup.status_line())
+        sup.ready()
         sup.watch()
     except SupervisorError as exc:
         sup.errors.append(str(exc))
@@ -996,7 +1001,7 @@ def _run_service(sup: Supervisor) -> int:
                 raise (ChildConfigError if sup.config_error else SupervisorError)(f"start-up: {reply['reason']}")
         print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
               f"(pbvic ctl status --connect {sup.endpoint} --robot {sup.dep.robot})", file=sys.stderr, flush=True)
-        sup.notifier.ready(sup.status_line())
+        sup.ready()
         sup.watch()
     except SupervisorError as exc:
         sup.errors.append(str(exc))
