@@ -5,8 +5,10 @@ the control process (which opens the arm's port), for a simulation deployment th
 on loopback (sim_backend/hardware.py: C4G Open controller, Net F/T, Zenoh camera), hands the control process
 the ports the simulation reports, starts the estimation process, and then watches them:
 
-* a crashed estimation process is restarted (the control process holds on the stale estimate meanwhile),
-  unless it ended on a configuration error (the file changed since the start: a run ends with status 2, a
+* a crashed estimation process is restarted after a backoff (``[lifecycle] estimation_backoff_s``, doubling
+  with each crash; the control process holds on the stale estimate meanwhile); ``estimation_failures``
+  crashes within ``estimation_window_s`` end a run (a service: ``error``) with that reason; nor is it
+  restarted when it ended on a configuration error (the file changed since the start: a run ends with status 2, a
   service goes to ``error``); a child's configuration error at the start makes ``pbvic run`` exit 2 too;
 * SIGINT / SIGTERM stop everything cleanly: the control loop ends with the arm holding its last command and
   the C4G driver leaving open mode, then the estimator, then the simulation;
@@ -36,9 +38,16 @@ activates and lets the task start by itself, and the run ends with the control p
 
 **systemd** (pbvic/runtime/service/notify.py): ``READY=1`` once the start state is reached (the devices active and
 the control loop's first status received, unless the start state is ``unconfigured``), ``STATUS=`` with
-the state and phase, ``STOPPING=1`` when it shuts down. ``WATCHDOG=1`` while the control loop should run
-only when its ``control/status`` is fresh; where no loop should run (``unconfigured``, ``error`` after the
-loop ended, during ``configure`` or ``stop``) it follows the supervisor's own main loop.
+the state and phase, ``STOPPING=1`` when it shuts down. ``WATCHDOG=1`` comes from a thread of its own (from
+READY on, at a quarter of the interval), so neither a command nor a stop on another thread delays it: it
+goes out while the main thread beats (or runs a shutdown, for at most the processes' own stop timeouts)
+and, while the control loop should run, its ``control/status`` is fresh. The arm's stream lost: ``error``
+with the reason first, then the other processes are stopped, the pings going on.
+
+A service that starts while the marker of its previous run (``$STATE_DIRECTORY/pbvic-running``, else in
+``--out``) is still there, or with ``$NRESTARTS`` > 0, follows a run that did not end cleanly (systemd's
+``Restart=``): ``start = "active"`` then stops at ``inactive`` unless ``[lifecycle]
+reactivate_after_restart = true``.
 
 **Access** (pbvic/config/access.py): with ``[zenoh] users_file`` the session accepts only authenticated
 sessions; the supervisor writes a private copy of the dictionary (``$RUNTIME_DIRECTORY`` or a temporary
