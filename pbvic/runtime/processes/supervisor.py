@@ -802,6 +802,7 @@ class Supervisor:
 
     def _estimation_gives_up(self, reason: str) -> bool:
         """The estimation cannot go on: a run ends with ``reason``, a service goes to ``error``."""
+        log.error("%s", reason)
         self.errors.append(reason)
         if not self.service:
             return True
