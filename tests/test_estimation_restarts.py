@@ -73,4 +73,4 @@ def test_the_estimator_is_restarted_after_a_backoff_and_the_run_ends_after_n_fai
     assert "estimation process failed 2 times within 600 s" in err, err[-3000:]
     assert "restart 1" in err and "restart 2" not in err and "Traceback" not in err, err[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["estimation_restarts"] == 1, summary.get("estimation_restarts")
+    assert summary["timing"]["estimation_restarts"] == 1, summary.get("timing")
