@@ -28,7 +28,6 @@ import numpy as np
 from pbvic.config import ConfigError, Scenario, load_scenario
 from pbvic.config.deployment import Deployment
 from pbvic.wire.messages import Timing
-from pbvic.wire.zenoh_config import message_size_limit
 
 __all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "image_pixels", "timing_message", "stack_of",
            "scenario_of", "zenoh_credentials"]
@@ -82,9 +81,9 @@ def open_child_bus(config: str, connect: list[str], name: str, simulate: str | N
     from pbvic.wire.bus import ZenohBus
 
     dep = load_deployment(config, simulate)
-    # the largest message it takes: the estimation process's camera frames, else one batch (RUNTIME.md §1)
-    limit = message_size_limit(image_pixels(dep) if name == "estimation" else 0)
-    bus = ZenohBus(dep.robot, connect=connect, mode="client", allow_remote=dep.zenoh.allow_remote, extra=limit,
+    # zenoh's default largest message: with one of a batch, a secured service's estimation process never got
+    # ready (not understood yet); the commands arrive at the supervisor's router, which has the bound
+    bus = ZenohBus(dep.robot, connect=connect, mode="client", allow_remote=dep.zenoh.allow_remote,
                    **zenoh_credentials(dep))
     return dep, bus, bus.alive(name)
 
