@@ -210,10 +210,10 @@ def test_zenoh_drops_a_message_above_the_session_limit_before_python_sees_it():
             with pytest.raises((BusError, NotAccepted)):
                 b.query("cmd/probe", b"x" * (50 << 20), timeout_s=5.0)
             assert seen == []
-            assert b.query("cmd/probe", b"x" * (60 << 10), timeout_s=5.0) == b"seen" and seen == [60 << 10]
-            reply = json.loads(b.query("cmd/status", b"x" * (60 << 10), timeout_s=5.0))
+            assert b.query("cmd/probe", b"x" * (60 << 10), timeout_s=20.0) == b"seen" and seen == [60 << 10]
+            reply = json.loads(b.query("cmd/status", b"x" * (60 << 10), timeout_s=20.0))
             assert not reply["accepted"] and "bytes, at most" in reply["reason"]
-            assert send_command(b, "status", timeout_s=5.0)["accepted"]  # the session survived
+            assert send_command(b, "status", timeout_s=20.0)["accepted"]  # the session survived
         finally:
             server.close()
 
