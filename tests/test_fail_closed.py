@@ -128,7 +128,8 @@ def test_a_non_finite_force_or_moment_trips_the_force_limit(values, bad, data):
     sup.step(t + MS, *_samples(t + MS, force, torque), Q0.copy(), ctl)
     ok, why = sup.recover(t + MS)
     assert not ok and "non-finite" in why
-    ok, why = sup.ready_to_activate(t + MS, *_samples(t + MS, force, torque))
+    fresh = SafetySupervisor(SafetyParams(), KIN)
+    ok, why = fresh.ready_to_activate(t + MS, *_samples(t + MS, force, torque))
     assert not ok and "non-finite" in why
 
 

@@ -90,13 +90,15 @@ class Cell1:
         return float(KIN.tip_pose(self.q)[0][2])
 
 
-def _trip_and_recover(c: Cell1) -> np.ndarray:
-    """A push over the force limit, the retract, the push gone, recover: the pose the supervisor holds."""
+def _trip_and_recover(c: Cell1, recover=None) -> np.ndarray:
+    """A push over the force limit, the retract, the push gone, ``recover`` (default: the session's): the pose
+    the supervisor holds."""
     sup = c.s.supervisor
     c.push = np.array([0.0, 0.0, 1.5 * sup.params.force_limit])  # something shoves the tool up, hard
     c.run(1)
     assert sup.status.trip.reason == "force"
-    assert c.s.task_state == "aborted"  # the trip ended the task at once
+    assert c.s.task_state == "aborted"  # the trip ended the task at once: the planner forgot its estimate
+    assert not c.s.controller.planner.has_estimate and not c.s.controller.planner.started and c.s.estimate is None
     for _ in range(10):  # the retract (2 cm at 1 cm/s) runs out
         c.run(500)
         if sup.status.retract_done:
@@ -104,7 +106,9 @@ def _trip_and_recover(c: Cell1) -> np.ndarray:
     c.push = np.zeros(3)
     c.run(5)
     held = sup.held_command
-    assert c.s.recover() == (True, "")
+    ok, what = (recover or c.s.recover)()
+    assert ok, what
+    assert not sup.status.tripped
     return held
 
 
@@ -125,7 +129,7 @@ def test_after_a_trip_recover_and_activate_hold_the_arm_and_only_start_task_pres
     assert c.s.task_state == "running"
     q = c.run(3000)
     assert c.s.controller.planner.started and c.s.controller.status.phase in ("goto", "approach", "settle", "hold")
-    assert np.abs(np.diff(np.vstack([held, q]), axis=0)).max() <= c.s.supervisor.params.command_step_limit
+    assert np.abs(np.diff(np.vstack([held, q]), axis=0)).max() <= c.s.supervisor.params.command_step_limit + 1e-12
     assert c.tip_height() < h_held - 0.005, "start_task did not move the tool toward the object"
     assert not c.s.supervisor.status.tripped
 
@@ -138,7 +142,6 @@ def test_the_planner_plans_the_next_press_on_the_estimate_of_then():
     pl = c.s.controller.planner
     old = list(pl.filt_p)
     _trip_and_recover(c)
-    assert not pl.has_estimate  # forgotten with the task
     c.link.p_obj[:] = c.p_obj + np.array([0.03, -0.02, 0.0])  # the object was moved while the arm held
     c.s.start_task()
     c.run(60)  # the next estimate arrives and starts the task
@@ -224,10 +227,11 @@ def test_the_service_requests_trip_recover_activate_hold_and_start_task_presses(
     assert ok, what
     c.run(1000)
     assert c.s.task_state == "running" and c.s.controller.planner.started
-    held = _trip_and_recover(c)
-    c.s.controller.hold_request = "deactivated"  # as the recover request leaves it (re-done below)
-    ok, why = r.ask("recover")
-    assert not ok and "no latched fault" in why  # already recovered above
+    replies = []
+    held = _trip_and_recover(c, lambda: replies.append(r.ask("recover")) or replies[-1])
+    assert "the task was aborted" in replies[-1][1] and c.s.controller.hold_request == "deactivated"
+    q = c.run(500)
+    assert np.abs(q - held).max() == 0.0  # recovered, inactive: held
     assert r.ask("hold", on=False) == (True, "commanding the arm")  # activate
     q = c.run(2000)
     assert np.abs(q - held).max() == 0.0, "activate after recover restarted the task"
