@@ -30,6 +30,8 @@ from pbvic.wire.messages import ControlStatus
 Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])  # stick pointing down
 MS = 1_000_000
 KIN = Kinematics()
+#: the shipped defaults, but a short retract after the force trip (5 mm at 2 cm/s: the test's ticks are slow)
+STACK = parse_scenario({"safety": {"retract_distance_m": 0.005, "retract_speed_m_per_s": 0.02}})
 
 
 class Link:
@@ -62,7 +64,7 @@ class Cell1:
         self.p_obj = p_tip - np.array([0.0, 0.0, 0.1])  # the plane 10 cm below the tip
         cell = Cell(SHIPPED_TOOL, object_shape("plane"), None, 0.04, np.eye(3), tuple(self.p_obj))
         self.link = Link(lambda: self.t, self.p_obj)
-        self.s = build_control_session(cell, parse_scenario({}), self.link, lambda: self.t, 0.001)
+        self.s = build_control_session(cell, STACK, self.link, lambda: self.t, 0.001)
         self.k = 0
 
     def samples(self):
@@ -99,8 +101,8 @@ def _trip_and_recover(c: Cell1, recover=None) -> np.ndarray:
     assert sup.status.trip.reason == "force"
     assert c.s.task_state == "aborted"  # the trip ended the task at once: the planner forgot its estimate
     assert not c.s.controller.planner.has_estimate and not c.s.controller.planner.started and c.s.estimate is None
-    for _ in range(10):  # the retract (2 cm at 1 cm/s) runs out
-        c.run(500)
+    for _ in range(20):  # the retract runs out
+        c.run(100)
         if sup.status.retract_done:
             break
     c.push = np.zeros(3)
@@ -114,12 +116,12 @@ def _trip_and_recover(c: Cell1, recover=None) -> np.ndarray:
 
 def test_after_a_trip_recover_and_activate_hold_the_arm_and_only_start_task_presses_again():
     c = Cell1()
-    c.run(1500)  # tare, settle, the first estimates: the task runs (goto toward the approach start)
+    c.run(800)  # tare, settle, the first estimates: the task runs (goto toward the approach start)
     assert c.s.task_state == "running" and c.s.controller.status.phase in ("goto", "approach")
     held = _trip_and_recover(c)
     h_held = c.tip_height()
-    # recovered (and, in this runner, commanding: no hold request): the arm holds, for two seconds
-    q = c.run(2000)
+    # recovered (and, in this runner, commanding: no hold request): the arm holds, for a second
+    q = c.run(1000)
     assert np.abs(q - held).max() == 0.0, "the arm moved after recover without a start_task"
     assert c.s.task_state == "aborted" and c.s.controller.status.phase == "wait"
     assert not c.s.controller.planner.started
@@ -127,7 +129,7 @@ def test_after_a_trip_recover_and_activate_hold_the_arm_and_only_start_task_pres
     # start_task: the press starts from the held pose, planned on a new estimate, and goes to the plane
     c.s.start_task()
     assert c.s.task_state == "running"
-    q = c.run(3000)
+    q = c.run(1500)
     assert c.s.controller.planner.started and c.s.controller.status.phase in ("goto", "approach", "settle", "hold")
     assert np.abs(np.diff(np.vstack([held, q]), axis=0)).max() <= c.s.supervisor.params.command_step_limit + 1e-12
     assert c.tip_height() < h_held - 0.005, "start_task did not move the tool toward the object"
@@ -138,7 +140,7 @@ def test_the_planner_plans_the_next_press_on_the_estimate_of_then():
     """An aborted task forgets its estimate: after the object has moved the next press goes to the new
     pose, its filter starting there (not at the estimate the old task had filtered)."""
     c = Cell1()
-    c.run(1500)
+    c.run(800)
     pl = c.s.controller.planner
     old = list(pl.filt_p)
     _trip_and_recover(c)
@@ -158,7 +160,7 @@ def test_start_task_refuses_a_running_task_and_an_idle_controller_holds():
         c.s.start_task()
     c.s.wait_for_start()
     assert ctl.task_state == "idle" and not c.s.gate.task_allowed
-    q = c.run(1500)  # estimates come, none reaches the planner: no task, the arm holds
+    q = c.run(700)  # estimates come, none reaches the planner: no task, the arm holds
     assert not ctl.planner.started and ctl.status.phase == "wait" and np.abs(q - Q0).max() == 0.0
     c.s.start_task()
     c.run(100)
@@ -218,29 +220,29 @@ class _Proc:
 def test_the_service_requests_trip_recover_activate_hold_and_start_task_presses(capsys):
     c = Cell1(t0_ns=time.monotonic_ns() // (38 * MS) * (38 * MS) + 38 * MS)  # stamps near the real clock
     r = _Proc(capsys, c)
-    c.run(1500)  # tared, estimates offered: none admitted, the arm held
+    c.run(600)  # tared, estimates offered: none admitted, the arm held
     assert r.ask("hold", on=False) == (True, "commanding the arm")
-    q = c.run(500)
+    q = c.run(200)
     assert np.abs(q - Q0).max() == 0.0 and c.s.task_state == "idle"  # active, no task: the arm holds
     r.fresh_estimate()
     ok, what = r.ask("start_task")
     assert ok, what
-    c.run(1000)
+    c.run(300)
     assert c.s.task_state == "running" and c.s.controller.planner.started
     replies = []
     held = _trip_and_recover(c, lambda: replies.append(r.ask("recover")) or replies[-1])
     assert "the task was aborted" in replies[-1][1] and c.s.controller.hold_request == "deactivated"
-    q = c.run(500)
+    q = c.run(200)
     assert np.abs(q - held).max() == 0.0  # recovered, inactive: held
     assert r.ask("hold", on=False) == (True, "commanding the arm")  # activate
-    q = c.run(2000)
+    q = c.run(1000)
     assert np.abs(q - held).max() == 0.0, "activate after recover restarted the task"
     assert c.s.task_state == "aborted"
     r.fresh_estimate()
     ok, what = r.ask("start_task")
     assert ok, what
     h = c.tip_height()
-    c.run(3000)
+    c.run(1500)
     assert c.s.task_state == "running" and c.tip_height() < h - 0.005
     ok, why = r.ask("start_task")
     assert not ok and "under way" in why
