@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,6 +20,7 @@ from pbvic.control.controller import Controller, ControllerConfig
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
 from pbvic.kinematics import Kinematics
+from pbvic.runtime.processes import control_process
 from pbvic.runtime.processes.control_process import ControlProcess
 from pbvic.runtime.stack.builder import build_control_session
 from pbvic.runtime.stack.cell import Cell
@@ -56,8 +57,8 @@ class Link:
 class Cell1:
     """The session, an ideal arm and a weighed tool, stepped 1 ms at a time on a simulated clock."""
 
-    def __init__(self, t0_ns: int = 0):
-        self.t = t0_ns
+    def __init__(self):
+        self.t = 0
         self.q = Q0.copy()
         self.push = np.zeros(3)  # a force on the tool, base frame [N]
         p_tip, _ = KIN.tip_pose(Q0)
@@ -145,8 +146,10 @@ def test_the_planner_plans_the_next_press_on_the_estimate_of_then():
     old = list(pl.filt_p)
     _trip_and_recover(c)
     c.link.p_obj[:] = c.p_obj + np.array([0.03, -0.02, 0.0])  # the object was moved while the arm held
+    c.run(100)  # its new estimates come (the planner holds them, no task)
+    assert not pl.started
     c.s.start_task()
-    c.run(60)  # the next estimate arrives and starts the task
+    c.run(5)  # the next tick starts the task, on the newest estimate
     assert pl.started
     np.testing.assert_allclose(pl.filt_p, c.link.p_obj, atol=1e-9)
     assert np.linalg.norm(np.array(pl.filt_p) - old) > 0.03
@@ -193,10 +196,12 @@ def test_a_finished_press_is_done_and_a_new_start_task_presses_again():
 
 # --- through the control process's request handlers ----------------------------------------------------------
 class _Proc:
-    """A ControlProcess around the session of a Cell1 (no devices): its requests as the supervisor sends them."""
+    """A ControlProcess around the session of a Cell1 (no devices): its requests as the supervisor sends them.
+    The simulated clock is the process's clock too (its checks of the streams' and the estimate's ages)."""
 
-    def __init__(self, capsys, cell: Cell1):
+    def __init__(self, capsys, monkeypatch, cell: Cell1):
         self.capsys, self.c = capsys, cell
+        monkeypatch.setattr(control_process, "time", SimpleNamespace(monotonic_ns=lambda: cell.t))
         p = self.p = ControlProcess.__new__(ControlProcess)
         p.control, p.gate, p.requests_served = cell.s, cell.s.gate, 0
         p.arm = type("Arm", (), {"period_s": 0.001})()
@@ -213,13 +218,13 @@ class _Proc:
         return reply["ok"], reply.get("result") or reply.get("reason")
 
     def fresh_estimate(self):
-        self.state["estimate"] = ObjectEstimate(time.monotonic_ns(), 1, Status.OK, self.c.p_obj, np.array([1.0, 0, 0, 0]),
+        self.state["estimate"] = ObjectEstimate(self.c.t, 1, Status.OK, self.c.p_obj, np.array([1.0, 0, 0, 0]),
                                                 np.eye(6) * 1e-6)
 
 
-def test_the_service_requests_trip_recover_activate_hold_and_start_task_presses(capsys):
-    c = Cell1(t0_ns=time.monotonic_ns() // (38 * MS) * (38 * MS) + 38 * MS)  # stamps near the real clock
-    r = _Proc(capsys, c)
+def test_the_service_requests_trip_recover_activate_hold_and_start_task_presses(capsys, monkeypatch):
+    c = Cell1()
+    r = _Proc(capsys, monkeypatch, c)
     c.run(600)  # tared, estimates offered: none admitted, the arm held
     assert r.ask("hold", on=False) == (True, "commanding the arm")
     q = c.run(200)
@@ -248,12 +253,12 @@ def test_the_service_requests_trip_recover_activate_hold_and_start_task_presses(
     assert not ok and "under way" in why
 
 
-def test_start_task_refuses_an_estimate_stamped_in_the_future(capsys):
-    c = Cell1(t0_ns=time.monotonic_ns())
-    r = _Proc(capsys, c)
+def test_start_task_refuses_an_estimate_stamped_in_the_future(capsys, monkeypatch):
+    c = Cell1()
+    r = _Proc(capsys, monkeypatch, c)
     c.run(500)
     assert r.ask("hold", on=False)[0]
-    r.state["estimate"] = ObjectEstimate(time.monotonic_ns() + 50 * MS, 1, Status.OK, c.p_obj,
+    r.state["estimate"] = ObjectEstimate(c.t + 50 * MS, 1, Status.OK, c.p_obj,
                                          np.array([1.0, 0, 0, 0]), np.eye(6) * 1e-6)
     ok, why = r.ask("start_task")
     assert not ok and "in the future" in why and c.s.task_state == "idle"
