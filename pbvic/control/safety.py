@@ -58,8 +58,8 @@ never raises out of the tick (an internal error is itself a trip).
   measurements still trusted (``DEGRADED``: the contact rows and the prediction) and holds on ``FAILED``;
   ``"hold"``/``"retract"`` stop on either.
 
-*Fail closed*: every age goes through :func:`pbvic.control.freshness.is_fresh` (a stamp more than 5 ms in
-the future is not fresh); an F/T sample with a non-finite force or moment does not refresh the F/T
+*Fail closed*: the estimate's age in the tick and every age :meth:`ready_to_activate` checks go through
+:func:`pbvic.control.freshness.is_fresh` (a stamp more than 5 ms in the future is not fresh); an F/T sample with a non-finite force or moment does not refresh the F/T
 watchdog and trips the force (or moment) limit — a limit that cannot be checked counts as broken.
 
 Watchdogs arm on their stream's first valid sample (before it, :meth:`ready_to_activate` is the gate);
@@ -632,9 +632,9 @@ class SafetySupervisor:
         if self._ft_nonfinite:
             return False, "the F/T sensor still sends a non-finite force or moment"
         f2, m2 = self._last_f2, self._last_m2
-        if f2 > self._flim2:
+        if not f2 <= self._flim2:
             return False, f"the force is still {math.sqrt(f2):.1f} N > force_limit {self._flim:g} N"
-        if m2 > self._mlim2:
+        if not m2 <= self._mlim2:
             return False, f"the sensor moment is still {math.sqrt(m2):.2f} N·m > moment_limit {self._mlim:g} N·m"
         q = self._hold_q
         st.trip = None
