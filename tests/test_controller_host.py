@@ -91,12 +91,14 @@ def test_every_loopback_check_agrees(endpoint, loopback):
     """The Zenoh session's check, the deployment's and the emulators' are one function."""
     assert is_loopback_endpoint(endpoint) is loopback
     assert is_loopback(endpoint) is loopback
+    # a tls/ listener needs its certificate; one beyond loopback needs the access files or insecure = true
+    tls = {"tls_certificate": "cell.pem", "tls_private_key": "cell.key"} if endpoint.startswith("tls/") else {}
     if loopback:
-        ZenohConfig(listen=[endpoint])
+        ZenohConfig(listen=[endpoint], **tls)
     else:
         with pytest.raises(ValueError, match="allow_remote"):
-            ZenohConfig(listen=[endpoint])
-        ZenohConfig(listen=[endpoint], allow_remote=True)
+            ZenohConfig(listen=[endpoint], **tls)
+        ZenohConfig(listen=[endpoint], allow_remote=True, insecure=True, **tls)
 
 
 @pytest.mark.parametrize("host", ["127.example.com", "127.0.0.1.evil", "0.0.0.0", "::1", "localhost", "10.0.0.1"])
