@@ -179,6 +179,7 @@ def test_a_real_cell_is_calibrated_from_recordings(tmp_path, capsys):
     cfg = tmp_path / "robot.toml"
     cfg.write_text('robot = "cell"\n[camera]\nwidth = 640\nheight = 480\nfx = 600.0\nfy = 600.0\ncx = 319.5\n'
                    'cy = 239.5\nposition_m = [1, 0, 1]\nrpy_deg = [180, 0, 0]\n[devices.arm]\nkind = "c4g"\n'
+                   'controller_host = "127.0.0.1"\n'
                    '[devices.ft]\nkind = "netft"\n[devices.camera]\nkind = "opencv"\nsource = 0\n')
     rc, _, err = _run(["calibrate", "ft", "--config", str(cfg), "--record", str(tmp_path / "r")], capsys)
     assert rc == 2 and "needs the real-time control stack" in err and "--from-recording" in err

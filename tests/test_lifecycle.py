@@ -204,13 +204,14 @@ def test_zenoh_drops_a_message_above_the_session_limit_before_python_sees_it():
     seen: list[int] = []
     with ZenohBus("r", listen=[ep], mode="router", extra=message_size_limit(0)) as a, \
             ZenohBus("r", connect=[ep], mode="client") as b:
-        a.queryable("cmd/probe", lambda key, payload: seen.append(len(payload)) or b"seen")
+        # outside cmd/: the command server answers every cmd/* key too, and the first reply would be a race
+        a.queryable("probe/size", lambda key, payload: seen.append(len(payload)) or b"seen")
         server = sup.serve(a)
         try:
             with pytest.raises((BusError, NotAccepted)):
-                b.query("cmd/probe", b"x" * (50 << 20), timeout_s=5.0)
+                b.query("probe/size", b"x" * (50 << 20), timeout_s=5.0)
             assert seen == []
-            assert b.query("cmd/probe", b"x" * (60 << 10), timeout_s=20.0) == b"seen" and seen == [60 << 10]
+            assert b.query("probe/size", b"x" * (60 << 10), timeout_s=20.0) == b"seen" and seen == [60 << 10]
             reply = json.loads(b.query("cmd/status", b"x" * (60 << 10), timeout_s=20.0))
             assert not reply["accepted"] and "bytes, at most" in reply["reason"]
             assert send_command(b, "status", timeout_s=20.0)["accepted"]  # the session survived
