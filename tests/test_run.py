@@ -177,8 +177,9 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
     # taken when the status goes out: the estimate's age at the tick is its age less the arm state's). When the
     # first held status comes is the publisher's timing on a shared machine (seen 520-555 ms), not the
     # controller's.
+    # (held for another reason meanwhile — a late F/T sample, ``wrench_status`` — is holding too, not acting)
     acting_on_stale = [(st.age_estimate_ms, st.age_arm_ms, st.hold_reason) for st in after
-                       if st.age_estimate_ms - st.age_arm_ms > 500.0 + 1.0 and st.hold_reason != "estimate_stale"]
+                       if st.age_estimate_ms - st.age_arm_ms > 500.0 + 1.0 and not st.hold_reason]
     assert not acting_on_stale, acting_on_stale[:5]
     resumed = [st for st in after if st.t_ns > held[-1].t_ns]
     print(f"\nestimator killed: held from {(held[0].t_ns - t_kill) / 1e6:.0f} ms after the kill (estimate "
