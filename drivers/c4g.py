@@ -24,8 +24,9 @@ Protocol facts: PROTOCOLS.md §3.1 (libC4gOpen). Summary of what this module doe
   driver failure → 505 on every axis, with status byte 1. After a leave or fault reply has been sent the
   driver keeps answering with it until it is closed.
 * Responder (``responder=``): ``"thread"`` (default) - a background thread answers every packet. For a new
-  cycle it publishes the state, wakes ``wait_state()``, waits at most ``app_wait_s`` for the application's
-  ``write()`` and otherwise answers with the held last command (counted as ``app_late``). The reply therefore
+  cycle it publishes the state, wakes ``wait_state()``, waits for the application's ``write()`` until
+  ``app_wait_s`` after the packet arrived (its kernel stamp: a packet queued behind a stall is answered at
+  once) and otherwise answers with the held last command (counted as ``app_late``). The reply therefore
   goes out before the deadline even when the application is slow. ``"inline"`` - no thread: ``activate()``
   runs the handshake in the calling thread and ``serve(step, stop)`` answers there, each reply computed by
   ``step(state)`` right after its state arrived (no hand-over between threads, so no GIL hand-over either:
@@ -72,6 +73,7 @@ from drivers.udp_cyclic import (
     check_responder,
     ClockedStateMixin,
     InlineResponderMixin,
+    wait_written,
     wrap_delta,
 )
 
@@ -656,7 +658,7 @@ class C4GArm(InlineResponderMixin, ClockedStateMixin, Arm):
         if self._step is not None:  # inline: the application computes here, inside the controller's deadline
             self._call_step(st)
         elif wait and self._all_mode4 and fault is None:
-            if not self._written.wait(self.app_wait_s):
+            if not wait_written(self._written, t_ns, self.app_wait_s):
                 self.app_late += 1
         if fault is not None:
             return

@@ -28,9 +28,9 @@ A new stream is a new RSI start: packets from a new source after the old one wen
 older than the reorder window or an ASPos other than the latched start pose (ASPos is the set-point at RSI
 start: constant within a stream). Then the start pose is latched again from its ASPos, the command is
 reset to AK = 0 until the application writes again, and ``stream_epoch`` counts up.
-Responder (``responder=``): ``"thread"`` (default) - a receive thread answers each packet after waiting at most
-``app_wait_s`` for the application's ``write()`` (``app_late`` otherwise); ``"inline"`` - no thread: the
-application calls ``serve(step, stop)`` and each reply carries ``step(state)``'s command, computed in the
+Responder (``responder=``): ``"thread"`` (default) - a receive thread answers each packet after waiting for the
+application's ``write()`` until ``app_wait_s`` after the packet arrived (``app_late`` otherwise); ``"inline"`` -
+no thread: the application calls ``serve(step, stop)`` and each reply carries ``step(state)``'s command, computed in the
 thread that received the state (as for the C4G driver, :class:`drivers.udp_cyclic.InlineResponderMixin`).
 Close: RSI has no exit message; the driver stops answering and the controller's RSI program is expected to
 end (RSI_OFF) or stop on its Timeout [UNVERIFIED: the recommended KRL side of a PC-initiated stop].
@@ -56,6 +56,7 @@ from drivers.udp_cyclic import (
     check_responder,
     ClockedStateMixin,
     InlineResponderMixin,
+    wait_written,
 )
 
 __all__ = ["RobPacket", "parse_rob", "format_sen", "parse_sen", "RSIArm", "MAX_RSI_PACKET", "AXES"]
@@ -334,7 +335,7 @@ class RSIArm(InlineResponderMixin, ClockedStateMixin, Arm):
                 self._cond.notify_all()
             if self._step is not None:  # inline: the application computes here, inside the deadline
                 self._call_step(st)
-            elif wait and not self._written.wait(self.app_wait_s):
+            elif wait and not wait_written(self._written, t_ns, self.app_wait_s):
                 self.app_late += 1
             with self._lock:
                 if self._has_cmd:

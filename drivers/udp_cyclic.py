@@ -75,6 +75,7 @@ __all__ = [
     "ClockedStateMixin",
     "InlineResponderMixin",
     "check_host",
+    "wait_written",
     "check_controller",
     "check_loopback",
     "kernel_stamp_ns",
@@ -128,6 +129,15 @@ def check_controller(controller_host, controller_port=None) -> tuple[str | None,
         if type(controller_port) is not int or not 1 <= controller_port <= 65535:
             raise ValueError(f"controller_port: expected an integer 1..65535, got {controller_port!r}")
     return controller_host, controller_port
+
+
+def wait_written(written, t_ns: int, budget_s: float) -> bool:
+    """Wait for the application's ``write()`` (``written``, a ``threading.Event``) until ``budget_s`` after the
+    datagram arrived (``t_ns``, its receive stamp, monotonic). A datagram that already waited in the socket's
+    queue - a backlog after a stall - is answered at once with the held command: waiting the full budget for
+    every queued cycle again would keep the driver one backlog behind the controller for good."""
+    left = budget_s - (time.monotonic_ns() - t_ns) * 1e-9
+    return left > 0 and written.wait(left)
 
 
 def wrap_delta(seq: int, last: int, lo: int, hi: int) -> int:

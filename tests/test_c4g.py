@@ -222,6 +222,37 @@ def test_slow_application_is_answered_with_the_held_command_and_counted():
     assert res["validation_failures"] == 0, res["failures"]
 
 
+def test_a_backlog_behind_a_stalled_receive_thread_is_answered_at_once_and_drains():
+    """A stall of the receive thread (a GC pause, another thread holding the GIL) leaves datagrams queued in
+    the socket; the application, which rightly does not command from stale states, does not write for them.
+    Waiting the full ``app_wait_s`` for each queued one again would keep the driver a backlog behind the
+    controller for good (seen on a slow machine: every state 90 ms old, no command ever written)."""
+    arm = _arm(app_wait_s=0.0008)  # most of the 1 ms cycle: the old wait would drain 0.2 ms per cycle
+    arm.server.reply_delay_fn = lambda seq: 0.06 if seq == 300 else 0.0
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=2.0, seed=5)
+    fresh_after = []
+    try:
+        arm.activate()
+        t_end = time.monotonic() + 4.0
+        while time.monotonic() < t_end:
+            s = arm.wait_state(0.05)
+            if s.status is Status.OK:  # a controller commands from fresh states only
+                arm.write(JointCommand(s.t_ns, s.q))
+                if s.seq > 301:
+                    fresh_after.append(s.seq)
+            elif not arm.active:
+                break
+        res = emu.result()
+    finally:
+        arm.close()
+        emu.kill()
+    assert fresh_after, "no fresh state after the stall"
+    # ~60 datagrams queued behind the 60 ms stall; they are answered at once, so the states are fresh again
+    # a few cycles after the queue (with the old wait: ~300 cycles later)
+    assert fresh_after[0] < 301 + 60 + 40, fresh_after[0]
+    assert res["missing_replies"] == 0 and res["validation_failures"] == 0, res["failures"]
+
+
 # --- faults end open mode ----------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "knob,reason,emu_reason",
