@@ -5,6 +5,7 @@
 * ``wait_until`` (polling with a deadline), the F/T drivers' "stale within one cycle" check and a grabber's
   read counter (the stream tests).
 * ``Harness``: an arm driver whose cyclic server is bound but not running (parser tests inject datagrams).
+* ``pytest_report_header``: the machine's speed (``python_ref_us``) at the top of every run's log.
 * ``run_figures``: the one line of a ``pbvic run`` summary that the README's tables quote (``pytest -s``).
 * ``CELL_WITHOUT_ZENOH`` (the smallest valid deployment of a real cell, the base the configuration tests
   vary) and ``press_scenario`` (the shortened paper press of the closed-loop, session and ``pbvic run`` tests).
@@ -27,6 +28,15 @@ from pbvic.types import Status  # noqa: E402
 
 #: the repository's root
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def pytest_report_header(config):
+    """The interpreter's speed on this machine now (``pbvic bench``'s reference): the real-time tests (1 kHz
+    loops, ``pbvic run``) hold their timing on a machine as fast as the README's figures were measured on
+    (``python_ref_us`` 0.6-0.9 us); a CI log of failures starts with how fast the machine was."""
+    from pbvic.control.bench import python_ref_us
+
+    return f"python_ref_us {python_ref_us():.2f} (README figures: 0.63-0.84; larger is slower), {os.cpu_count()} CPUs"
 
 
 def sim_env(**extra: str) -> dict:

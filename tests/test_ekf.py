@@ -263,3 +263,14 @@ def test_predicted_points_and_undistorted_input():
     r1 = ekf.step(uv)
     r2 = ekf2.step(cam.undistort_points(uv), points_undistorted=True)
     assert r1.used == r2.used and np.allclose(ekf.x, ekf2.x) and np.allclose(ekf.P, ekf2.P)
+
+
+def test_the_gates_chi2_quantile_is_scipy_stats_chi2_ppf():
+    # the EKF takes the quantile from scipy.special (scipy.stats costs 2 s at every process start)
+    from scipy.stats import chi2
+
+    from pbvic.estimation.ekf import chi2_quantile
+
+    for p in (0.5, 0.9, 0.99, 0.999, 0.9999):
+        for k in (1, 2, 3, 6):
+            assert chi2_quantile(p, k) == pytest.approx(chi2.ppf(p, k), rel=1e-12)

@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
-from scipy.stats import chi2
+from scipy.special import gammaincinv  # chi2's quantile without importing scipy.stats (2 s at start)
 
 from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.spatial import as_quat, quat_exp_unchecked, quat_to_rot_unchecked, rot_to_quat_unchecked, skew_unchecked, as_vector
@@ -78,7 +78,7 @@ from pbvic.vision.camera import CameraModel
 from .measurements import force_normal_unchecked, image_points_unchecked
 from .surfaces import Surface
 
-__all__ = ["EKFConfig", "ObjectPoseEKF", "StepReport", "default_P0"]
+__all__ = ["EKFConfig", "ObjectPoseEKF", "StepReport", "chi2_quantile", "default_P0"]
 
 _I3 = np.eye(3)
 _I12 = np.eye(12)
@@ -142,6 +142,11 @@ def propagate_unchecked(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) ->
             (dt * (c2 * tz * tx - c1 * ty), dt * (c2 * tz * ty + c1 * tx), dt * (d0 + c2 * tz * tz)),
         )
 
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    """The ``p`` quantile of the chi-square distribution with ``dof`` degrees of freedom (scipy.stats.chi2.ppf)."""
+    return float(2.0 * gammaincinv(0.5 * dof, p))
 
 @dataclass
 class EKFConfig:
@@ -261,7 +266,7 @@ class ObjectPoseEKF:
         self.n_landmarks = lm.shape[0]
         self._pt_names = [f"pt{j}" for j in range(self.n_landmarks)]
         p = self.cfg.gate_prob
-        self._thr1, self._thr2, self._thr3 = (float(chi2.ppf(p, k)) for k in (1, 2, 3))
+        self._thr1, self._thr2, self._thr3 = (chi2_quantile(p, k) for k in (1, 2, 3))
         self.nb = nb = self.cfg.n_bias
         self._nm = nm = 6 + nb  # error states the measurements see (pose and camera bias)
         self._n = n = 12 + nb
