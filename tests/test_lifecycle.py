@@ -14,9 +14,13 @@ import pytest
 
 from pbvic.config.access import read_acl
 from pbvic.wire.bus import BusError, MemoryBus, ZenohBus
-from pbvic.runtime.service.commands import CommandServer, NotAccepted, send_command
+import pbvic.runtime.service.commands as commands_module
+from pbvic.config import ConfigError
+from pbvic.config.deployment import LifecycleConfig, load_deployment
+from pbvic.runtime.processes.supervisor import RUNNING_MARKER, is_restart, start_steps
+from pbvic.runtime.service.commands import MAX_PAYLOAD_BYTES, CommandServer, NotAccepted, send_command
 from pbvic.runtime.service.lifecycle import COMMANDS, STATES, Lifecycle
-from pbvic.wire.zenoh_config import free_tcp_port
+from pbvic.wire.zenoh_config import free_tcp_port, message_size_limit
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,8 +85,9 @@ class FakeSupervisor:
             self.life.to(nxt[command])
         return True, f"did {command}"
 
-    def serve(self, bus):
-        return CommandServer(bus, self.execute, lambda: {"answered": "now"}, lambda: self.life.state)
+    def serve(self, bus, cancel_configure=None):
+        return CommandServer(bus, self.execute, lambda: {"answered": "now"}, lambda: self.life.state,
+                             cancel_configure=cancel_configure)
 
 
 def test_commands_over_a_memory_bus():
@@ -132,7 +137,7 @@ def test_over_zenoh_status_is_answered_while_a_long_command_runs_and_a_second_is
             assert send_command(b, "status", timeout_s=5.0)["state"] == "unconfigured"
             status_s = time.monotonic() - t0
             with pytest.raises(NotAccepted, match="busy: configure is in progress"):
-                send_command(b, "stop", timeout_s=5.0)
+                send_command(b, "activate", timeout_s=5.0)
             sup.release.set()
             t.join(20.0)
             assert result["accepted"] and result["state"] == "inactive"
@@ -140,6 +145,169 @@ def test_over_zenoh_status_is_answered_while_a_long_command_runs_and_a_second_is
             assert sup.executed == ["configure"]
         finally:
             server.close()
+
+
+class _CountingJson:
+    """json with its ``loads`` calls counted (what the command server parses)."""
+
+    def __init__(self):
+        self.loads_calls = 0
+
+    def loads(self, data):
+        self.loads_calls += 1
+        return json.loads(data)
+
+    def __getattr__(self, name):
+        return getattr(json, name)
+
+
+def test_an_oversized_payload_is_refused_by_its_length_and_never_parsed(monkeypatch):
+    spy = _CountingJson()
+    monkeypatch.setattr(commands_module, "json", spy)
+    sup = FakeSupervisor()
+    bus = MemoryBus("r")
+    server = sup.serve(bus)
+    try:
+        for size in (MAX_PAYLOAD_BYTES + 1, 10 << 20, 50 << 20):
+            payload = b"[" * size  # json.loads of it would recurse / take long: it must not be called
+            for command in ("status", "stop", "configure", "frobnicate"):
+                reply = json.loads(bus.query(f"cmd/{command}", payload))
+                assert not reply["accepted"] and reply["reason"] == (
+                    f"payload: {size} bytes, at most {MAX_PAYLOAD_BYTES}"), reply
+        assert spy.loads_calls == 0
+        assert server.counts["oversized"] == 12 and server.counts["refused"] == 12
+        ok = b'{"x": "' + b"a" * (MAX_PAYLOAD_BYTES - 9) + b'"}'
+        assert len(ok) == MAX_PAYLOAD_BYTES
+        assert json.loads(bus.query("cmd/status", ok))["accepted"] and spy.loads_calls == 1
+        assert sup.life.state == "unconfigured" and sup.executed == []
+    finally:
+        server.close()
+
+
+def test_a_flood_of_commands_is_answered_or_refused_and_counted():
+    sup = FakeSupervisor()
+    bus = MemoryBus("r")
+    server = sup.serve(bus)
+    try:
+        for i in range(2000):
+            bus.query("cmd/status" if i % 2 else "cmd/recover", b"")
+        assert server.counts == {"accepted": 1000, "refused": 1000, "oversized": 0}
+    finally:
+        server.close()
+
+
+def test_zenoh_drops_a_message_above_the_session_limit_before_python_sees_it():
+    """The router's ``transport/link/rx/max_message_size`` (one batch without images): a 50 MB query never
+    reaches the handler; one of 60 KiB does and is refused by its length."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    sup = FakeSupervisor()
+    seen: list[int] = []
+    with ZenohBus("r", listen=[ep], mode="router", extra=message_size_limit(0)) as a, \
+            ZenohBus("r", connect=[ep], mode="client") as b:
+        # outside cmd/: the command server answers every cmd/* key too, and the first reply would be a race
+        a.queryable("probe/size", lambda key, payload: seen.append(len(payload)) or b"seen")
+        server = sup.serve(a)
+        try:
+            with pytest.raises((BusError, NotAccepted)):
+                b.query("probe/size", b"x" * (50 << 20), timeout_s=5.0)
+            assert seen == []
+            assert b.query("probe/size", b"x" * (60 << 10), timeout_s=20.0) == b"seen" and seen == [60 << 10]
+            reply = json.loads(b.query("cmd/status", b"x" * (60 << 10), timeout_s=20.0))
+            assert not reply["accepted"] and "bytes, at most" in reply["reason"]
+            assert send_command(b, "status", timeout_s=20.0)["accepted"]  # the session survived
+        finally:
+            server.close()
+
+
+def test_message_size_limit_is_one_batch_or_one_frame():
+    key = "transport/link/rx/max_message_size"
+    assert message_size_limit(0) == {key: 65536}
+    assert message_size_limit(100) == {key: 65536}
+    assert message_size_limit(640 * 480)[key] == 1229824  # 40 + 4 * 307200 bytes, rounded up to a KiB
+    assert message_size_limit(640 * 480)[key] >= 40 + 640 * 480 * 3  # a BGR frame passes
+
+
+def test_stop_cancels_a_configure_in_progress():
+    sup = FakeSupervisor()
+    cancelled = threading.Event()
+
+    def cancel():  # as the supervisor's: the configure's waits end, what it started is stopped
+        cancelled.set()
+        sup.release.set()
+
+    execute = sup.execute
+
+    def execute_cancellable(command, args):
+        ok, text = execute(command, args)
+        if command == "configure" and cancelled.is_set():
+            sup.life.to("unconfigured")
+            return False, "configure cancelled by a stop command"
+        return ok, text
+
+    sup.execute = execute_cancellable
+    bus = MemoryBus("r")
+    server = sup.serve(bus, cancel_configure=cancel)
+    try:
+        sup.release.clear()
+        result = {}
+        t = threading.Thread(target=lambda: result.update(json.loads(bus.query("cmd/configure", b"", 20.0))))
+        t.start()
+        assert sup.started.wait(10.0)
+        reply = send_command(bus, "stop", timeout_s=20.0)  # accepted, not "busy"
+        assert cancelled.is_set()
+        assert reply["state"] == "unconfigured" and "cancelled" in reply["result"], reply
+        t.join(20.0)
+        assert not result["accepted"] and "cancelled" in result["reason"]
+        assert sup.life.state == "unconfigured" and sup.executed == ["configure"]
+        cancelled.clear()  # as the supervisor clears its cancel at each configure
+        assert send_command(bus, "configure", timeout_s=20.0)["state"] == "inactive"  # it can start again
+        sup.release.clear()
+        sup.started.clear()
+        t = threading.Thread(target=lambda: bus.query("cmd/stop", b"", 20.0))
+        t.start()  # a stop that runs: a second stop is busy, not a cancel
+        assert sup.started.wait(10.0)
+        with pytest.raises(NotAccepted, match="busy: stop is in progress"):
+            send_command(bus, "stop", timeout_s=5.0)
+        sup.release.set()
+        t.join(20.0)
+    finally:
+        sup.release.set()
+        server.close()
+
+
+def test_a_crash_restart_does_not_reactivate_the_arm_unless_the_config_says_so(tmp_path):
+    active = LifecycleConfig(mode="service", start="active")
+    assert start_steps(active, restarted=False) == ("configure", "activate")
+    assert start_steps(active, restarted=True) == ("configure",)  # the operator activates
+    again = LifecycleConfig(mode="service", start="active", reactivate_after_restart=True)
+    assert start_steps(again, restarted=True) == ("configure", "activate")
+    assert start_steps(LifecycleConfig(mode="service"), restarted=True) == ("configure",)
+    assert start_steps(LifecycleConfig(mode="service", start="unconfigured"), restarted=True) == ()
+    marker = tmp_path / RUNNING_MARKER
+    assert not is_restart(marker, {})
+    assert is_restart(marker, {"NRESTARTS": "2"}) and not is_restart(marker, {"NRESTARTS": "0"})
+    assert not is_restart(marker, {"NRESTARTS": "x"})
+    marker.write_text("123\n")  # left by a run that did not end cleanly
+    assert is_restart(marker, {})
+
+
+@pytest.mark.parametrize("lines, key", [
+    ('estimation_failures = 0', "estimation_failures"),
+    ('estimation_failures = "five"', "estimation_failures"),
+    ('estimation_window_s = 0', "estimation_window_s"),
+    ('estimation_backoff_s = -1', "estimation_backoff_s"),
+    ('reactivate_after_restart = "maybe"', "reactivate_after_restart"),
+    ('mode = "run"\nreactivate_after_restart = true', "reactivate_after_restart"),
+])
+def test_lifecycle_keys_are_validated_by_name(tmp_path, lines, key):
+    text = (ROOT / "deploy/config/sim-realtime-features.toml").read_text()
+    text = text.replace('scenario = "../../pbvic/scenarios/paper.toml"',
+                        f'scenario = "{ROOT / "pbvic/scenarios/paper.toml"}"')
+    mode = "" if "mode =" in lines else 'mode = "service"\n'
+    path = tmp_path / "d.toml"
+    path.write_text(text + f"\n[lifecycle]\n{mode}{lines}\n")
+    with pytest.raises(ConfigError, match=key):
+        load_deployment(path)
 
 
 def test_nothing_answering_is_reported_as_not_accepted():

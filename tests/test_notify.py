@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
+import time
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, child_environment
+from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, WatchdogThread, child_environment
 
 
 @pytest.fixture
@@ -83,17 +85,56 @@ def test_malformed_watchdog_variables_never_raise(usec, pid):
     assert n.watchdog_s is None or n.watchdog_s > 0
 
 
-def test_the_watchdog_pings_at_half_the_interval_only_while_healthy(notify_socket):
+def test_the_watchdog_pings_at_a_quarter_of_the_interval_only_while_healthy(notify_socket):
     s, path = notify_socket
     wd = Watchdog(Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"}))
-    assert wd.enabled and wd.interval_s == 0.5
+    assert wd.enabled and wd.interval_s == 0.25  # a gap between pings stays well under half the interval
     assert wd.tick(True, now=10.0) and _recv(s) == ["WATCHDOG=1"]
-    assert not wd.tick(True, now=10.3)  # not due yet
-    assert not wd.tick(False, now=10.6) and wd.withheld == 1  # due, but the loop is not healthy
+    assert not wd.tick(True, now=10.2)  # not due yet
+    assert not wd.tick(False, now=10.3) and wd.withheld == 1  # due, but the loop is not healthy
     assert not wd.tick(False, now=12.0)
     assert wd.tick(True, now=12.05) and _recv(s) == ["WATCHDOG=1"]  # health back: one ping, no burst
     assert not wd.tick(True, now=12.1)
-    assert wd.pings == 2
+    assert wd.pings == 2 and wd.max_gap_s == pytest.approx(2.05)
+
+
+def test_the_watchdog_thread_pings_while_the_caller_is_busy_and_only_while_healthy(notify_socket):
+    s, path = notify_socket
+    healthy = threading.Event()
+    healthy.set()
+    wd = Watchdog(Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}))  # a ping every 0.1 s
+    th = WatchdogThread(wd, healthy.is_set).start()
+    try:
+        time.sleep(1.0)  # this thread does something long: the pings go on
+        assert wd.pings >= 3, wd.pings
+        healthy.clear()
+        time.sleep(0.2)
+        n = wd.pings
+        time.sleep(0.6)
+        assert wd.pings == n and wd.withheld >= 1  # unhealthy: no ping
+        healthy.set()
+        deadline = time.monotonic() + 5.0
+        while wd.pings == n and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert wd.pings > n
+    finally:
+        th.stop()
+    n = wd.pings
+    time.sleep(0.3)
+    assert wd.pings == n  # stopped
+
+
+def test_the_watchdog_thread_counts_a_failing_health_question_as_unhealthy(notify_socket):
+    _, path = notify_socket
+    wd = Watchdog(Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}))
+    th = WatchdogThread(wd, lambda: 1 / 0).start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while th.errors < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert th.errors >= 3 and wd.pings == 0
+    finally:
+        th.stop()
 
 
 def test_no_watchdog_without_the_variables(notify_socket):

@@ -328,3 +328,125 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
     assert first["control"]["end_reason"] == "stopped"
     assert first["hardware"]["c4g"]["exit_reason"] == "exit"  # open mode left cleanly
     assert lost["control"]["end_reason"].startswith("arm"), lost["control"]
+
+
+def _gaps(times: list[float]) -> list[float]:
+    return [b - a for a, b in zip(times, times[1:])]
+
+
+def _wait_state(bus, state: str, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    st = {}
+    while time.monotonic() < deadline:
+        st = send_command(bus, "status", timeout_s=5.0)["status"]
+        if st["state"] == state:
+            return st
+        time.sleep(0.2)
+    raise AssertionError(f"not {state} within {timeout_s:g} s: {st}")
+
+
+def test_no_command_delays_the_watchdog_and_every_shutdown_keeps_pinging(secured_service, record_property):
+    """The secured service with the unit's WatchdogSec: 50 MB payloads and a 1 kHz flood on cmd/status from
+    the read-only monitor never gap the pings past half the interval (refusals counted); a stop during a
+    configure cancels it; through a stop command, the arm's stream lost and SIGTERM the pings go on."""
+    p, notify, config, endpoint, tmp = secured_service
+    t_ready = notify.wait("READY=1", 240.0)
+    assert t_ready is not None, p.stderr.read() if p.poll() is not None else "no READY"
+    operator = ZenohBus("sim", connect=[endpoint], mode="client", user="operator", password="op-secret-1")
+    monitor = ZenohBus("sim", connect=[endpoint], mode="client", user="monitor", password="mon-secret-2")
+    measured = {}
+    try:
+        # --- the flood: 1 kHz status queries, 60 KiB (refused by length) and 50 MB (dropped by zenoh) ---
+        replies = {"n": 0}
+        stop_flood = threading.Event()
+        key = "pbvic/sim/cmd/status"
+
+        def flood():
+            t_next = time.monotonic()
+            while not stop_flood.is_set():
+                monitor.session.get(key, lambda r: replies.__setitem__("n", replies["n"] + 1))
+                t_next += 1e-3
+                time.sleep(max(0.0, t_next - time.monotonic()))
+
+        def big():
+            for size in (60 << 10, 50 << 20) * 4:
+                if stop_flood.is_set():
+                    return
+                try:
+                    monitor.query("cmd/status", b"{" * size, timeout_s=2.0)
+                except (BusError, NotAccepted):
+                    pass  # the 50 MB ones never arrive: zenoh dropped them
+        threads = [threading.Thread(target=flood, daemon=True), threading.Thread(target=big, daemon=True)]
+        t_flood = time.monotonic()
+        for t in threads:
+            t.start()
+        time.sleep(15.0)
+        stop_flood.set()
+        for t in threads:
+            t.join(30.0)
+        t_end = time.monotonic()
+        pings = notify.times("WATCHDOG=1", t_flood)
+        gaps = _gaps([t_flood] + [t for t in pings if t <= t_end])
+        measured["flood_max_gap_s"] = round(max(gaps), 3)
+        st = send_command(operator, "status", timeout_s=10.0)["status"]
+        counts = st["commands"]
+        assert max(gaps) < WATCHDOG_S / 2, (max(gaps), counts)
+        assert counts["oversized"] >= 4, counts  # the 60 KiB ones, refused by their length
+        assert replies["n"] >= 1000, replies  # the flood was answered
+        assert st["state"] == "inactive" and st["watchdog"]["withheld"] == 0, st
+        measured["flood_queries_answered"] = replies["n"]
+
+        # --- stop while configure runs: the configure is cancelled, what it started stopped ---
+        send_command(operator, "stop", timeout_s=120.0)
+        result = {}
+        t_conf = threading.Thread(target=lambda: result.update(
+            json.loads(operator.query("cmd/configure", b"", timeout_s=240.0))))
+        t_conf.start()
+        time.sleep(1.0)
+        t_stop = time.monotonic()
+        reply = send_command(operator, "stop", timeout_s=120.0)
+        t_conf.join(240.0)
+        assert reply["state"] == "unconfigured" and ("cancelled" in reply["result"] or "stopped" in reply["result"])
+        assert not result["accepted"] and "cancelled" in result["reason"], result
+        st = send_command(operator, "status")["status"]
+        assert st["state"] == "unconfigured" and not any(st["processes"].values()), st
+        measured["stop_max_gap_s"] = round(max(_gaps([t_stop] + notify.times("WATCHDOG=1", t_stop))), 3)
+
+        # --- the arm's stream lost: error with the reason, the others stopped, the pings on ---
+        assert send_command(operator, "configure", timeout_s=240.0)["state"] == "inactive"
+        hw = subprocess.run(["pgrep", "-P", str(p.pid), "-f", "sim_backend.hardware"], capture_output=True,
+                            text=True).stdout.split()
+        assert len(hw) == 1, hw
+        t_lost = time.monotonic()
+        os.kill(int(hw[0]), signal.SIGKILL)
+        st = _wait_state(operator, "error", 60.0)
+        assert st["reason"].startswith("control process ended: arm"), st
+        deadline = time.monotonic() + 120.0
+        while any(st["processes"].values()) and time.monotonic() < deadline:
+            time.sleep(0.3)
+            st = send_command(operator, "status")["status"]
+        assert not any(st["processes"].values()), st
+        time.sleep(2.0)
+        measured["arm_lost_max_gap_s"] = round(max(_gaps([t_lost] + notify.times("WATCHDOG=1", t_lost))), 3)
+        assert send_command(operator, "recover", timeout_s=120.0)["state"] == "unconfigured"
+        assert send_command(operator, "configure", timeout_s=240.0)["state"] == "inactive"
+    finally:
+        operator.close()
+        monitor.close()
+    # --- SIGTERM: the processes stopped cleanly, the pings on until the end ---
+    t_term = time.monotonic()
+    rc, err = _stop(p)
+    t_exit = time.monotonic()
+    assert rc == 0, err[-3000:]
+    term = notify.times("WATCHDOG=1", t_term)
+    measured["sigterm_max_gap_s"] = round(max(_gaps([t_term] + term)), 3)
+    record_property("ping_gaps", measured)
+    print(f"\nwatchdog ping gaps (WatchdogSec {WATCHDOG_S:g} s, a ping due every {WATCHDOG_S / 4:g} s): {measured}")
+    assert measured["stop_max_gap_s"] < WATCHDOG_S / 2, measured
+    assert measured["arm_lost_max_gap_s"] < WATCHDOG_S, measured  # the loop's last statuses: at most one miss
+    assert measured["sigterm_max_gap_s"] < WATCHDOG_S / 2 and t_exit - max(term, default=t_term) < WATCHDOG_S, measured
+    summary = json.loads((tmp / "out" / "summary.json").read_text())
+    lost, last = summary["runs"][-2:]
+    assert lost["control"]["end_reason"].startswith("arm"), lost["control"]
+    assert last["control"]["end_reason"] == "stopped" and last["hardware"]["c4g"]["exit_reason"] == "exit"
+    assert summary["commands"]["oversized"] >= 4 and summary["watchdog"]["max_gap_s"] < WATCHDOG_S

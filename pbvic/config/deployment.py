@@ -463,11 +463,21 @@ class LifecycleConfig(_Strict):
 
     mode: Literal["run", "service"] = "run"
     start: Literal["unconfigured", "inactive", "active"] | None = None
+    #: after a restart the previous run did not end cleanly (systemd's Restart=), ``start = "active"`` stops
+    #: at ``inactive``: the arm waits for an operator's ``activate`` unless this says otherwise
+    reactivate_after_restart: bool = False
+    #: the estimation process is restarted after a crash, first after ``estimation_backoff_s``, doubling each
+    #: time; ``estimation_failures`` crashes within ``estimation_window_s`` end the run (a service: ``error``)
+    estimation_failures: Annotated[int, Field(ge=1, le=1000)] = 5
+    estimation_window_s: Annotated[float, Field(gt=0, le=86400)] = 60.0
+    estimation_backoff_s: Annotated[float, Field(ge=0, le=60)] = 0.5
 
     @model_validator(mode="after")
     def _start_for_service(self):
         if self.start is not None and self.mode != "service":
             raise ValueError("start: only for mode = 'service' (a run starts its task by itself)")
+        if self.reactivate_after_restart and self.mode != "service":
+            raise ValueError("reactivate_after_restart: only for mode = 'service'")
         return self
 
     @property

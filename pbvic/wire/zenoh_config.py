@@ -13,6 +13,12 @@ once and keeps retrying in the background, and a client waits ~10 s on a silent 
 :func:`credentials_from_env` reads the identity a supervisor hands its children (``PBVIC_ZENOH_USER`` and
 ``PBVIC_ZENOH_PASSWORD_FILE``, the file holding the password on its first line).
 
+:func:`message_size_limit` is the ``extra`` entry that bounds what a session accepts: zenoh's
+``transport/link/rx/max_message_size`` is the defragmentation buffer (default 1 GiB), and a larger message is
+dropped by zenoh before any Python code sees it. A message up to one batch (64 KiB) is never fragmented and
+always passes; pbvic's largest own message is ``ControlRows`` (16 KiB); a session that carries or routes
+camera images needs one frame.
+
 (``drivers/zenoh_frames.py`` re-exports this; pbvic never imports drivers.)
 """
 
@@ -27,7 +33,7 @@ from collections.abc import Sequence
 from pbvic.netaddr import is_loopback_endpoint
 
 __all__ = ["MODES", "zenoh_config", "tls_entries", "is_loopback", "check_endpoint", "free_tcp_port", "credentials_from_env",
-           "USER_ENV", "PASSWORD_FILE_ENV"]
+           "USER_ENV", "PASSWORD_FILE_ENV", "message_size_limit"]
 
 USER_ENV = "PBVIC_ZENOH_USER"
 PASSWORD_FILE_ENV = "PBVIC_ZENOH_PASSWORD_FILE"
@@ -170,3 +176,12 @@ def tls_entries(root_ca: str | None = None, certificate: str | None = None, priv
     if client_auth:
         out[base + "enable_mtls"] = True
     return out
+
+
+def message_size_limit(frame_pixels: int = 0) -> dict:
+    """``{"transport/link/rx/max_message_size": bytes}`` (for ``zenoh_config(extra=…)``) for a session that
+    carries camera frames of at most ``frame_pixels`` (width × height; 0: no images): one frame of 4 bytes a
+    pixel (the most the frame codec sends in practice, BGRA or float32 grey) and its 40-byte header, rounded
+    up to a KiB; at least one batch (64 KiB), below which zenoh does not fragment and the limit has no say."""
+    need = 40 + 4 * int(frame_pixels)
+    return {"transport/link/rx/max_message_size": max(65536, -(-need // 1024) * 1024)}

@@ -29,8 +29,8 @@ from pbvic.config import ConfigError, Scenario, load_scenario
 from pbvic.config.deployment import Deployment
 from pbvic.wire.messages import Timing
 
-__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "timing_message", "stack_of", "scenario_of",
-           "zenoh_credentials"]
+__all__ = ["emit", "CommandReader", "stop_on_signals", "open_child_bus", "image_pixels", "timing_message", "stack_of",
+           "scenario_of", "zenoh_credentials"]
 
 _emit_lock = threading.Lock()
 
@@ -82,9 +82,23 @@ def open_child_bus(config: str, connect: list[str], name: str, simulate: str | N
     from pbvic.wire.bus import ZenohBus
 
     dep = load_deployment(config, simulate, render_camera)
+    # zenoh's default largest message: with one of a batch, a secured service's estimation process never got
+    # ready (not understood yet); the commands arrive at the supervisor's router, which has the bound
     bus = ZenohBus(dep.robot, connect=connect, mode="client", allow_remote=dep.zenoh.allow_remote,
                    **zenoh_credentials(dep))
     return dep, bus, bus.alive(name)
+
+
+def image_pixels(dep) -> int:
+    """Width × height of the images the deployment's Zenoh camera node sends (0: it sends none over Zenoh:
+    landmark points, or an OpenCV camera): what a session carrying them must accept."""
+    cam = dep.devices.camera
+    if cam.kind != "zenoh" or getattr(cam, "payload", "image") != "image":
+        return 0
+    if dep.simulation is not None:  # the world's camera renders them
+        c = load_scenario(dep.simulation.scenario).camera
+        return int(c.width) * int(c.height)
+    return int(dep.camera.width) * int(dep.camera.height)
 
 
 class CommandReader:

@@ -5,8 +5,10 @@ the control process (which opens the arm's port), for a simulation deployment th
 on loopback (sim_backend/hardware.py: C4G Open controller, Net F/T, Zenoh camera), hands the control process
 the ports the simulation reports, starts the estimation process, and then watches them:
 
-* a crashed estimation process is restarted (the control process holds on the stale estimate meanwhile),
-  unless it ended on a configuration error (the file changed since the start: a run ends with status 2, a
+* a crashed estimation process is restarted after a backoff (``[lifecycle] estimation_backoff_s``, doubling
+  with each crash; the control process holds on the stale estimate meanwhile); ``estimation_failures``
+  crashes within ``estimation_window_s`` end a run (a service: ``error``) with that reason; nor is it
+  restarted when it ended on a configuration error (the file changed since the start: a run ends with status 2, a
   service goes to ``error``); a child's configuration error at the start makes ``pbvic run`` exit 2 too;
 * SIGINT / SIGTERM stop everything cleanly: the control loop ends with the arm holding its last command and
   the C4G driver leaving open mode, then the estimator, then the simulation;
@@ -36,9 +38,16 @@ activates and lets the task start by itself, and the run ends with the control p
 
 **systemd** (pbvic/runtime/service/notify.py): ``READY=1`` once the start state is reached (the devices active and
 the control loop's first status received, unless the start state is ``unconfigured``), ``STATUS=`` with
-the state and phase, ``STOPPING=1`` when it shuts down. ``WATCHDOG=1`` while the control loop should run
-only when its ``control/status`` is fresh; where no loop should run (``unconfigured``, ``error`` after the
-loop ended, during ``configure`` or ``stop``) it follows the supervisor's own main loop.
+the state and phase, ``STOPPING=1`` when it shuts down. ``WATCHDOG=1`` comes from a thread of its own (from
+READY on, at a quarter of the interval), so neither a command nor a stop on another thread delays it: it
+goes out while the main thread beats (or runs a shutdown, for at most the processes' own stop timeouts)
+and, while the control loop should run, its ``control/status`` is fresh. The arm's stream lost: ``error``
+with the reason first, then the other processes are stopped, the pings going on.
+
+A service that starts while the marker of its previous run (``$STATE_DIRECTORY/pbvic-running``, else in
+``--out``) is still there, or with ``$NRESTARTS`` > 0, follows a run that did not end cleanly (systemd's
+``Restart=``): ``start = "active"`` then stops at ``inactive`` unless ``[lifecycle]
+reactivate_after_restart = true``.
 
 **Access** (pbvic/config/access.py): with ``[zenoh] users_file`` the session accepts only authenticated
 sessions; the supervisor writes a private copy of the dictionary (``$RUNTIME_DIRECTORY`` or a temporary
@@ -69,9 +78,12 @@ from pbvic.config.access import STACK_USER, placeholders, read_acl, read_users
 from pbvic.config.deployment import Deployment, load_deployment, read_password
 from pbvic.config.secret_files import write_private
 from pbvic.runtime.service.lifecycle import Lifecycle
-from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, child_environment
+from pbvic.runtime.processes.process_io import image_pixels
+from pbvic.runtime.service.notify import Notifier, StatusFreshness, Watchdog, WatchdogThread, child_environment
+from pbvic.wire.zenoh_config import message_size_limit
 
-__all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides"]
+__all__ = ["ChildProcess", "SupervisorError", "ChildConfigError", "Supervisor", "run_deployment", "ft_overrides",
+           "start_steps", "is_restart", "RUNNING_MARKER"]
 
 log = logging.getLogger("pbvic.run")
 #: control steps a run records per second (the 1 ms loop)
@@ -79,6 +91,16 @@ _RECORDED_STEPS_PER_S = 1000
 
 #: how long the control loop's first status may take after its process said ready [s]
 _FIRST_STATUS_S = 30.0
+
+
+class _Either:
+    """``is_set()`` of any of some events (a wait cancelled by a shutdown or by a stop command)."""
+
+    def __init__(self, *events: threading.Event):
+        self.events = events
+
+    def is_set(self) -> bool:
+        return any(e.is_set() for e in self.events)
 
 
 def ft_overrides(kind: str, info: dict) -> dict:
@@ -277,12 +299,20 @@ class Supervisor:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.stop_event = threading.Event()
+        self.cancel_event = threading.Event()  # a stop command cancels the configure in progress
+        self._cancelled = _Either(self.stop_event, self.cancel_event)
         self.life = Lifecycle()
         self.notifier = notifier if notifier is not None else Notifier()
         self.watchdog = Watchdog(self.notifier)
         # fresh: a status within a quarter of the watchdog timeout, at most 0.5 s (25 of the loop's statuses)
         wd = self.notifier.watchdog_s
         self.freshness = StatusFreshness(min(0.5, wd / 4.0) if wd else 0.5)
+        # the pings come from a thread of their own (nothing the others do delays them), on self.healthy()
+        self.pinger = WatchdogThread(self.watchdog, self.healthy)
+        #: the main thread's latest beat (monotonic), and until when a bounded shutdown may keep it busy
+        self._beat = time.monotonic()
+        self._busy_until = 0.0
+        self._beat_stale_s = wd / 2.0 if wd else 1.0
         self.lock = threading.RLock()  # the processes: the lifecycle thread changes them, the watch loop reads
         self._status_lock = threading.Lock()
         self.last_status = None  # the newest ControlStatus
@@ -296,6 +326,8 @@ class Supervisor:
         #: ``go``, the estimation process (also when restarted) as ``--overrides``
         self.overrides: dict = {}
         self.estimation_restarts = 0
+        self._estimation_failures: deque[float] = deque()  # when it crashed (monotonic), within the window
+        self._estimation_restart_at: float | None = None  # a restart waits for its backoff
         self.estimation_finals: list[dict] = []
         self.estimates: list = []  # a run's estimates, for its report (a service keeps none)
         self.errors: list[str] = []
@@ -305,6 +337,9 @@ class Supervisor:
         self._child_env: dict | None = None
         #: why the last configure failed, when it was a configuration error (a service's start-up exits 2)
         self.config_error: str | None = None
+        #: a service started after a run that did not end cleanly; its arm was then left inactive
+        self.restarted = False
+        self.held_after_restart = False
 
     # --- the session --------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -315,8 +350,38 @@ class Supervisor:
         self.open_bus()
         self._status_q = self.bus.queue("control/status", 256)
         self._est_queue = self.bus.queue("estimator/pose", 4096)
-        self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state)
+        self.server = CommandServer(self.bus, self.execute, self.status, lambda: self.life.state,
+                                    cancel_configure=self.cancel_event.set)
         self._clock = serve_clock(self.bus)  # the robot PC's clock, for an estimator on another host
+
+    # --- the watchdog's health -------------------------------------------------------------------------------
+    def beat(self) -> None:
+        """The main thread is alive (its loop calls this)."""
+        self._beat = time.monotonic()
+
+    def ready(self) -> None:
+        """``READY=1``, and from now on the watchdog thread pings (none before: the start has its own timeouts)."""
+        self.beat()
+        self.notifier.ready(self.status_line())
+        self.pinger.start()
+
+    def healthy(self) -> bool:
+        """Whether a ``WATCHDOG=1`` may go out (asked by the watchdog thread): the main thread beats (or is in
+        a shutdown of bounded length) and, while the control loop should run, its status is fresh."""
+        now = time.monotonic()
+        alive = now - self._beat <= self._beat_stale_s or now < self._busy_until
+        return alive and (self.freshness.fresh(now) if self._loop_running else True)
+
+    def _stopping(self, reason: str) -> dict:
+        """``_stop_processes`` on the main thread, the pings going on meanwhile for as long as the stop can
+        take at most (each process's own timeouts)."""
+        log.info("stopping the processes: %s", reason)
+        self._busy_until = time.monotonic() + self._stop_budget_s()
+        try:
+            return self._stop_processes()
+        finally:
+            self._busy_until = 0.0
+            self.beat()
 
     def open_bus(self) -> None:
         """The deployment's Zenoh session (router) on its ``[zenoh]`` endpoints, with the access control and
@@ -338,7 +403,10 @@ class Supervisor:
             dictionary, password_file = self._write_identity(users)
             kw["dictionary_file"] = str(dictionary)
             env[USER_ENV], env[PASSWORD_FILE_ENV] = STACK_USER, str(password_file)
-        kw["extra"] = {"access_control": acl} if acl is not None else {}
+        # the largest message it takes: one batch, or the camera frames it routes to the estimator
+        kw["extra"] = message_size_limit(image_pixels(self.dep))
+        if acl is not None:
+            kw["extra"]["access_control"] = acl
         kw["extra"].update(z.tls_extra())  # the TLS keys (checked in _access_of)
         for warning in z.warnings():  # insecure = true, plain-text endpoints off this host: at every start
             log.warning("%s", warning)
@@ -420,21 +488,23 @@ class Supervisor:
         extra = [*dur, "--out", str(self.out)] + (["--service"] if self.service else [])
         self.control = ChildProcess("control", self._child_args("pbvic.runtime.processes.control_process", *extra),
                                     self.out / "control.log", env=self._child_env)
-        bound = self.control.wait_event("bound", 60.0, self.stop_event)
+        bound = self.control.wait_event("bound", 60.0, self._cancelled)
         overrides = self.overrides = {}
         if self.dep.simulation is not None:
             overrides = self.overrides = self._start_simulation(bound)
+        if self._cancelled.is_set():
+            raise SupervisorError("stopped while starting the processes")
         if self.dep.processes.estimation == "local":  # else it runs on another host and joins the router
             self._start_estimation()
         t_go = time.monotonic_ns()
         self.control.send(cmd="go", overrides=overrides)
         if self.hardware is not None and self.dep.devices.arm.kind == "rsi":
             # RSI has no handshake: the simulated KRL program reaches RSI_ON once the driver is about to answer
-            self.control.wait_event("arm_activating", 60.0, self.stop_event)
+            self.control.wait_event("arm_activating", 60.0, self._cancelled)
             self.hardware.rsi_start()
-        self.control.wait_event("ready", 60.0, self.stop_event)
+        self.control.wait_event("ready", 60.0, self._cancelled)
         if self.estimation is not None:
-            self.estimation.wait_event("ready", 120.0, self.stop_event)
+            self.estimation.wait_event("ready", 120.0, self._cancelled)
         self._wait_first_status(t_go)
         self._loop_running = True
         self._write_pids()
@@ -461,7 +531,7 @@ class Supervisor:
             if self.control.ended:
                 raise SupervisorError(f"control process ended before its loop ran: {self.control.end_reason()}"
                                       f"\n{self.control.stderr_tail()}")
-            if self.stop_event.is_set():
+            if self._cancelled.is_set():
                 raise SupervisorError("control process: stopped while waiting for its loop")
             if time.monotonic() > deadline:
                 raise SupervisorError(f"control process: no control/status from its loop within {_FIRST_STATUS_S:g} s")
@@ -520,12 +590,21 @@ class Supervisor:
             overrides["camera"] = {"source": info["camera_url"]}
         return overrides
 
+    def _control_stop_s(self) -> float:
+        # a run's control process writes its recording (run.mcap) before its final report: ~0.3 ms per step on
+        # an idle 2-core machine, several times that under load; a service keeps none
+        return 30.0 if self.service else 30.0 + 2e-3 * _RECORDED_STEPS_PER_S * (self.duration_s or 120.0)
+
+    def _stop_budget_s(self) -> float:
+        """The longest :meth:`_stop_processes` takes: each process's stop, kill and terminate timeouts."""
+        return self._control_stop_s() + 9.0 + 15.0 + 9.0 + 30.0 + 9.0 + 5.0
+
     def _stop_processes(self) -> dict:
         """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
         self._loop_running = False
-        # a run's control process writes its recording (run.mcap) before its final report: ~0.3 ms per step on
-        # an idle 2-core machine, several times that under load; a service keeps none
-        stop_s = 30.0 if self.service else 30.0 + 2e-3 * _RECORDED_STEPS_PER_S * (self.duration_s or 120.0)
+        stop_s = self._control_stop_s()
+        self._estimation_restart_at = None
+        self._estimation_failures.clear()
         finals = {"control": self.control.stop(stop_s) if self.control else {}, "estimation": {}}
         if self.estimation is not None:
             finals["estimation"] = self.estimation.stop(15.0)
@@ -584,6 +663,7 @@ class Supervisor:
 
     def _cmd_configure(self, args) -> tuple[bool, str]:
         self.config_error = None
+        self.cancel_event.clear()  # a stop from now on cancels this configure
         try:
             dep = load_deployment(self.config_path, self.simulate)  # the file as it is now
         except ConfigError as exc:
@@ -598,6 +678,8 @@ class Supervisor:
             if isinstance(exc, ChildConfigError):
                 self.config_error = str(exc)
             self._stop_processes()
+            if self.cancel_event.is_set() and not self.stop_event.is_set():
+                return False, "configure cancelled by a stop command: what it had started was stopped"
             reason = f"configure failed: {str(exc).splitlines()[0]}"
             self.life.failed(reason)
             self.errors.append(str(exc))
@@ -652,6 +734,7 @@ class Supervisor:
         see the control process end or fault, feed the watchdog and the status."""
         deadline = time.monotonic() + self.duration_s if self.service and self.duration_s else None
         while not self.stop_event.is_set():
+            self.beat()
             self._take_statuses()
             self._take_estimates()
             if self.lock.acquire(blocking=False):  # not while a command changes the processes
@@ -678,8 +761,10 @@ class Supervisor:
                 return True
             reason = f"control process ended: {c.end_reason()}"
             log.warning("%s", reason)
-            self.runs.append(self._stop_processes())
+            self._loop_running = False  # no loop to watch: the pings follow this thread (and the bounded stop)
             self.life.to("error", reason)
+            self._notify()  # the reason reaches systemd's STATUS before the others are stopped
+            self.runs.append(self._stopping(reason))
             return False
         if self.estimation is not None and not self.estimation.alive:
             if self.estimation.proc.returncode == 2:  # its error event (the reason) may still be on the way
@@ -688,27 +773,53 @@ class Supervisor:
             if err.get("kind") == "config" or self.estimation.proc.returncode == 2:
                 # the file changed since the start: restarting cannot fix it (status 2: a configuration error)
                 reason = f"estimation process: configuration error: {err.get('reason', 'exit status 2')}"
-                self.errors.append(reason)
                 self.config_error = reason
-                if not self.service:
-                    return True
-                self.runs.append(self._stop_processes())
-                self.life.to("error", reason)
-                return False
-            self.estimation_finals.append(self.estimation.events.get("final", {}))
-            self.estimation.kill()
+                return self._estimation_gives_up(reason)
+            return self._estimation_crashed()
+        if self._estimation_restart_at is not None and time.monotonic() >= self._estimation_restart_at:
+            self._estimation_restart_at = None
             self.estimation_restarts += 1
-            log.warning("estimation process ended (status %s): restart %d", self.estimation.proc.returncode,
-                        self.estimation_restarts)
+            log.warning("estimation process: restart %d", self.estimation_restarts)
             self._start_estimation()
             self._write_pids()
         return False
 
-    def _notify(self) -> None:
+    def _estimation_crashed(self) -> bool:
+        """The estimation process ended: restart it after a backoff that doubles with each crash in the
+        window, or, the ``estimation_failures``-th crash within ``estimation_window_s``, give up."""
+        lc = self.dep.lifecycle
         now = time.monotonic()
-        loop = self._loop_running
-        healthy = self.freshness.fresh(now) if loop else True
-        self.watchdog.tick(healthy, now)
+        status = self.estimation.proc.returncode
+        self.estimation_finals.append(self.estimation.events.get("final", {}))
+        self.estimation.kill()
+        self.estimation = None
+        failures = self._estimation_failures
+        failures.append(now)
+        while failures and now - failures[0] > lc.estimation_window_s:
+            failures.popleft()
+        if len(failures) >= lc.estimation_failures:
+            return self._estimation_gives_up(
+                f"estimation process failed {len(failures)} times within {lc.estimation_window_s:g} s "
+                f"([lifecycle] estimation_failures, estimation_window_s); last exit status {status}")
+        delay = min(lc.estimation_backoff_s * 2 ** (len(failures) - 1), 30.0)
+        self._estimation_restart_at = now + delay
+        log.warning("estimation process ended (status %s): restarting in %.1f s", status, delay)
+        return False
+
+    def _estimation_gives_up(self, reason: str) -> bool:
+        """The estimation cannot go on: a run ends with ``reason``, a service goes to ``error``."""
+        log.error("%s", reason)
+        self.errors.append(reason)
+        if not self.service:
+            return True
+        self.life.to("error", reason)
+        self._notify()
+        self.runs.append(self._stopping(reason))
+        return False
+
+    def _notify(self) -> None:
+        """systemd's STATUS (the pings are the watchdog thread's)."""
+        healthy = self.freshness.fresh() if self._loop_running else True
         self.notifier.status(self.status_line(healthy))
 
     def status_line(self, healthy: bool = True) -> str:
@@ -741,20 +852,28 @@ class Supervisor:
         return {"robot": self.dep.robot, "mode": self.dep.lifecycle.mode, **self.life.snapshot(),
                 "busy": self.server.running if self.server is not None else None,
                 "control": control, "processes": procs, "estimation_restarts": self.estimation_restarts,
+                "restarted": self.restarted, "held_after_restart": self.held_after_restart,
+                "commands": dict(self.server.counts) if self.server is not None else {},
                 "watchdog": {"enabled": self.watchdog.enabled, "pings": self.watchdog.pings,
-                             "withheld": self.watchdog.withheld}}
+                             "withheld": self.watchdog.withheld, "max_gap_s": round(self.watchdog.max_gap_s, 3)}}
 
     # --- the end --------------------------------------------------------------------------------------------
     def stop(self) -> dict:
         """Stop the processes (a command in progress is cancelled or waited for) and close the session; the
         final reports."""
         self.stop_event.set()
-        if self.server is not None:  # no new command; one in progress ends (a configure is cancelled)
-            self.server.close()
-        with self.lock:
-            finals = self._stop_processes()
-        if self.bus is not None:
-            self.bus.close()
+        # the pings go on meanwhile: a command in progress ends within its timeouts, then the processes stop
+        self._busy_until = time.monotonic() + 2.0 * self._stop_budget_s() + 60.0
+        try:
+            if self.server is not None:  # no new command; one in progress ends (a configure is cancelled)
+                self.server.close()
+            with self.lock:
+                finals = self._stop_processes()
+            if self.bus is not None:
+                self.bus.close()
+        finally:
+            self.pinger.stop()
+            self._busy_until = 0.0
         self._remove_identity()
         self.notifier.close()
         return finals
@@ -820,7 +939,7 @@ def _run_task(sup: Supervisor) -> int:
         sup.open()
         sup.start()
         sup.life.to("active")
-        sup.notifier.ready(sup.status_line())
+        sup.ready()
         sup.watch()
     except SupervisorError as exc:
         sup.errors.append(str(exc))
@@ -846,23 +965,66 @@ def _run_task(sup: Supervisor) -> int:
     return 0 if ok and not sup.errors else 1
 
 
+#: the marker of a service that runs (in ``$STATE_DIRECTORY``, else ``--out``): found at a start, the last run
+#: did not end cleanly (systemd's Restart= after a crash, a watchdog abort, a kill)
+RUNNING_MARKER = "pbvic-running"
+
+
+def _marker_path(sup: Supervisor) -> Path:
+    state_dir = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    return (Path(state_dir) if state_dir and Path(state_dir).is_dir() else sup.out) / RUNNING_MARKER
+
+
+def is_restart(marker: Path, environ=None) -> bool:
+    """Whether this start follows a run that did not end cleanly: its marker is still there, or systemd
+    counts restarts (``$NRESTARTS``, set by newer versions)."""
+    env = os.environ if environ is None else environ
+    try:
+        if int(env.get("NRESTARTS", "0")) > 0:
+            return True
+    except ValueError:
+        pass
+    return marker.exists()
+
+
+def start_steps(lc, restarted: bool) -> tuple[str, ...]:
+    """The commands that bring a service to its start state (``lc``: its LifecycleConfig); after a crash
+    restart, ``start = "active"`` stops at ``inactive`` unless ``[lifecycle] reactivate_after_restart``."""
+    steps = {"unconfigured": (), "inactive": ("configure",), "active": ("configure", "activate")}[lc.start_state]
+    if restarted and "activate" in steps and not lc.reactivate_after_restart:
+        steps = ("configure",)
+    return steps
+
+
 def _run_service(sup: Supervisor) -> int:
     """A service: reach the start state, answer commands until SIGTERM (or ``--duration``); exit 0 unless
     the start-up failed."""
-    start = sup.dep.lifecycle.start_state
     status = 0
+    marker = _marker_path(sup)
+    sup.restarted = is_restart(marker)
+    try:
+        marker.write_text(f"{os.getpid()}\n")
+    except OSError as exc:
+        log.warning("cannot write %s (a crash restart will not be recognised): %s", marker, exc)
     try:
         sup.open()
-        steps = {"unconfigured": (), "inactive": ("configure",), "active": ("configure", "activate")}[start]
+        steps = start_steps(sup.dep.lifecycle, sup.restarted)
+        if sup.restarted and steps != start_steps(sup.dep.lifecycle, False):
+            sup.held_after_restart = True
+            print("pbvic run: restarted after a run that did not end cleanly: the arm is not re-activated "
+                  "without an operator's activate ([lifecycle] reactivate_after_restart)", file=sys.stderr, flush=True)
         for command in steps:
             fut = sup.server.submit(command)
             sup.notifier.status(sup.status_line())
+            while not fut.done():  # this thread beats meanwhile: the watchdog thread pings on it
+                sup.beat()
+                time.sleep(0.05)
             reply = json.loads(fut.result())
             if not reply["accepted"]:
                 raise (ChildConfigError if sup.config_error else SupervisorError)(f"start-up: {reply['reason']}")
         print(f"pbvic run: service {sup.dep.robot!r} {sup.life.state}; commands on pbvic/{sup.dep.robot}/cmd/* "
               f"(pbvic ctl status --connect {sup.endpoint} --robot {sup.dep.robot})", file=sys.stderr, flush=True)
-        sup.notifier.ready(sup.status_line())
+        sup.ready()
         sup.watch()
     except SupervisorError as exc:
         sup.errors.append(str(exc))
@@ -874,6 +1036,10 @@ def _run_service(sup: Supervisor) -> int:
         if finals.get("control") or finals.get("estimation"):
             sup.runs.append(finals)
         _write_service_summary(sup)
+        try:  # a clean end: the next start is not a crash restart
+            marker.unlink()
+        except OSError:
+            pass
     return status
 
 
@@ -883,6 +1049,9 @@ def _write_service_summary(sup: Supervisor) -> None:
     summary = {"mode": "service", "config": sup.config_path, "lifecycle": {
         **sup.life.snapshot(), "history": [{"t": t, "state": s, "reason": r} for t, s, r in sup.life.history]},
         "estimation_restarts": sup.estimation_restarts, "errors": sup.errors,
-        "watchdog": {"pings": sup.watchdog.pings, "withheld": sup.watchdog.withheld},
+        "restarted": sup.restarted, "held_after_restart": sup.held_after_restart,
+        "commands": dict(sup.server.counts) if sup.server is not None else {},
+        "watchdog": {"pings": sup.watchdog.pings, "withheld": sup.watchdog.withheld,
+                     "max_gap_s": round(sup.watchdog.max_gap_s, 3)},
         "runs": [{k: {kk: vv for kk, vv in v.items() if kk not in LONG_FIELDS} for k, v in r.items()} for r in sup.runs]}
     (sup.out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2))

@@ -19,6 +19,9 @@ processes).
   still runs. A ``configure`` that fails stops what it started and leaves the state ``unconfigured`` (its
   reason is the reply and ``last_error``).
 
+A ``stop`` while ``configure`` runs (still ``unconfigured``) cancels it: what it started is stopped and the
+state stays ``unconfigured`` (pbvic/runtime/service/commands.py).
+
 ``status`` is answered in every state. A command that does not apply in the current state, an unknown
 command, and a command the processes refuse (``activate`` on a stale stream, ``start_task`` without an
 estimate, ``tare`` in contact) are refused with the reason and leave the state as it was.

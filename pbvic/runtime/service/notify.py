@@ -4,9 +4,12 @@
 (a path, or ``@name`` in the abstract namespace); without it every call is a no-op that returns False. It
 never raises: a send that fails is counted (``errors``), because the service must not stop over its
 manager's socket. ``WATCHDOG_USEC`` (with ``WATCHDOG_PID`` unset or this process's pid) enables the
-watchdog: :class:`Watchdog` sends ``WATCHDOG=1`` at half the interval, but only while the caller says the
-thing it watches is healthy — for ``pbvic run``, that fresh ``control/status`` keeps coming from the control
-loop (:class:`StatusFreshness`), so a stuck loop stops the pings and systemd's ``WatchdogSec`` fires.
+watchdog: :class:`Watchdog` sends ``WATCHDOG=1`` at a quarter of the interval (so no gap between two pings
+comes near half of it), but only while the caller says the thing it watches is healthy — for ``pbvic run``,
+that fresh ``control/status`` keeps coming from the control loop (:class:`StatusFreshness`), so a stuck loop
+stops the pings and systemd's ``WatchdogSec`` fires. :class:`WatchdogThread` ticks it from a thread of its
+own, so nothing the service's other threads do (stopping processes, answering commands) delays a ping; it
+holds the GIL only to ask the health and send one datagram.
 
 ``child_environment`` removes the variables from a child's environment: only the supervisor talks to
 systemd (``NotifyAccess=main``).
@@ -17,9 +20,11 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import threading
 import time
+from collections.abc import Callable
 
-__all__ = ["Notifier", "Watchdog", "StatusFreshness", "child_environment", "NOTIFY_VARIABLES"]
+__all__ = ["Notifier", "Watchdog", "WatchdogThread", "StatusFreshness", "child_environment", "NOTIFY_VARIABLES"]
 
 log = logging.getLogger("pbvic.notify")
 
@@ -150,12 +155,14 @@ class StatusFreshness:
 
 
 class Watchdog:
-    """``WATCHDOG=1`` at half of ``notifier.watchdog_s``, each only when :meth:`tick` is told the watched
-    loop is healthy: an unhealthy spell delays the next ping until health is back (no catch-up burst)."""
+    """``WATCHDOG=1`` at a quarter of ``notifier.watchdog_s``, each only when :meth:`tick` is told the
+    watched loop is healthy: an unhealthy spell delays the next ping until health is back (no catch-up
+    burst). ``gaps`` keeps the longest time between two pings (``max_gap_s``)."""
 
     def __init__(self, notifier: Notifier):
         self.notifier = notifier
-        self.interval_s = notifier.watchdog_s / 2.0 if notifier.watchdog_s else None
+        self.interval_s = notifier.watchdog_s / 4.0 if notifier.watchdog_s else None
+        self.max_gap_s = 0.0
         self.t_last: float | None = None
         self.pings = 0
         self.withheld = 0  # ticks on which a ping was due but the loop was not healthy
@@ -174,6 +181,41 @@ class Watchdog:
         if not healthy:
             self.withheld += 1
             return False
+        if self.t_last is not None:
+            self.max_gap_s = max(self.max_gap_s, now - self.t_last)
         self.t_last = now
         self.pings += 1
         return self.notifier.watchdog()
+
+
+class WatchdogThread:
+    """Ticks ``watchdog`` with ``healthy()`` from a daemon thread of its own, every ``period_s`` (default a
+    quarter of the ping interval); :meth:`stop` ends it. Without an enabled watchdog it starts nothing."""
+
+    def __init__(self, watchdog: Watchdog, healthy: Callable[[], bool], period_s: float | None = None):
+        self.watchdog, self.healthy = watchdog, healthy
+        self.period_s = period_s if period_s is not None else (watchdog.interval_s or 1.0) / 4.0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.errors = 0
+
+    def start(self) -> "WatchdogThread":
+        if self.watchdog.enabled and self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="watchdog", daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            try:
+                healthy = bool(self.healthy())
+            except Exception:  # noqa: BLE001 - a health question that fails is an unhealthy answer, not a crash
+                self.errors += 1
+                healthy = False
+            self.watchdog.tick(healthy)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None

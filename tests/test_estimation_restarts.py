@@ -1,0 +1,76 @@
+"""The estimation process restarted with a backoff, and the run ended with the reason after
+``[lifecycle] estimation_failures`` crashes within ``estimation_window_s`` (pbvic/runtime/processes/supervisor.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pbvic.wire.zenoh_config import free_tcp_port
+from conftest import sim_env
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def _deployment(tmp: Path, lifecycle: str) -> Path:
+    text = (ROOT / "deploy/config/sim-realtime-features.toml").read_text()
+    for old, new in (('scenario = "../../pbvic/scenarios/paper.toml"',
+                      f'scenario = "{ROOT / "pbvic/scenarios/paper.toml"}"'),
+                     ('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{free_tcp_port()}"]')):
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp / "deployment.toml"
+    path.write_text(text + lifecycle)
+    return path
+
+
+def _estimation_pid(out: Path, other_than: int | None, p: subprocess.Popen, log: Path, timeout_s: float) -> int:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            pid = json.loads((out / "processes.json").read_text()).get("estimation")
+        except (OSError, ValueError):
+            pid = None
+        if pid is not None and pid != other_than:
+            return pid
+        assert p.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+        time.sleep(0.05)
+
+
+def test_the_estimator_is_restarted_after_a_backoff_and_the_run_ends_after_n_failures(tmp_path):
+    backoff = 2.0
+    config = _deployment(tmp_path, f"\n[lifecycle]\nestimation_failures = 2\nestimation_window_s = 600\n"
+                                   f"estimation_backoff_s = {backoff}\n")
+    out = tmp_path / "out"
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:
+        p = subprocess.Popen([sys.executable, "-m", "pbvic.cli", "run", "--config", str(config), "--out", str(out),
+                              "--duration", "600"], stdout=subprocess.DEVNULL, stderr=stderr, text=True, cwd=ROOT,
+                             env=sim_env())
+    try:
+        first = _estimation_pid(out, None, p, log, 300.0)
+        t_kill = time.monotonic()
+        os.kill(first, signal.SIGKILL)
+        second = _estimation_pid(out, first, p, log, 120.0)
+        waited = time.monotonic() - t_kill
+        assert waited >= backoff, waited  # not at once: after the backoff
+        os.kill(second, signal.SIGKILL)  # the second failure within the window: the run ends
+        p.wait(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    err = log.read_text()
+    assert p.returncode == 1, err[-3000:]
+    assert "estimation process failed 2 times within 600 s" in err, err[-3000:]
+    assert "restart 1" in err and "restart 2" not in err and "Traceback" not in err, err[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["timing"]["estimation_restarts"] == 1, summary.get("timing")
