@@ -59,14 +59,21 @@ CASES = {
     "acl_unknown_flow": (ZENOH, USERS, _acl('flows: ["ingress"]', 'flows: ["inbound"]'), "flows"),
     "acl_empty_key_exprs": (ZENOH, USERS, _acl('key_exprs: ["pbvic/*/cmd/status"]', "key_exprs: []"), "key_exprs"),
     "acl_unknown_key": (ZENOH, USERS, _acl("enabled: true,", "enabled: true, defaults: 1,"), "defaults: unknown key"),
-    "acl_policy_unknown_rule": (ZENOH, USERS, _acl('rules: ["everything"]', 'rules: ["all"]'),
+    "acl_policy_unknown_rule": (ZENOH, USERS, _acl('rules: ["subscribe", "receive", "status", "status_reply"]',
+                                                   'rules: ["all"]'),
                                 "no rule has the id 'all'"),
     "acl_policy_unknown_subject": (ZENOH, USERS, _acl('subjects: ["monitor"] }', 'subjects: ["monitors"] }'),
                                    "no subject has the id 'monitors'"),
     "acl_duplicate_rule_id": (ZENOH, USERS, _acl('{ id: "receive"', '{ id: "subscribe"'), "given twice"),
     "acl_empty_subject_list": (ZENOH, USERS, _acl('usernames: ["monitor"]', "usernames: []"), "usernames"),
-    "acl_without_the_stack": (ZENOH, USERS, _acl('usernames: ["pbvic"]', 'usernames: ["stack"]'),
-                              "the stack's own processes would be denied"),
+    "users_reserved_stack_identity": (ZENOH, USERS + "pbvic-control:secret\n", SHIPPED_ACL,
+                                      "'pbvic-control' is reserved"),
+    "acl_names_the_stack": (ZENOH, USERS, _acl('{ id: "monitor", usernames: ["monitor"] },',
+                                               '{ id: "monitor", usernames: ["monitor"] },\n'
+                                               '    { id: "stack", usernames: ["pbvic-estimation"] },'),
+                            "'pbvic-estimation' is the stack's own: the supervisor adds its processes' rules"),
+    "acl_reserved_rule_id": (ZENOH, USERS, _acl('{ id: "receive"', '{ id: "pbvic-receive"'),
+                             "ids starting with 'pbvic-' are the stack's own"),
     "lifecycle_unknown_mode": (ZENOH + '[lifecycle]\nmode = "daemon"\n', USERS, SHIPPED_ACL, "lifecycle.mode"),
     "lifecycle_start_for_a_run": (ZENOH + '[lifecycle]\nstart = "active"\n', USERS, SHIPPED_ACL,
                                   "start: only for mode = 'service'"),
@@ -106,7 +113,7 @@ def test_a_good_access_config_loads_with_its_paths_resolved(tmp_path):
     assert dep.lifecycle.start_state == "inactive"
     assert read_users(dep.zenoh.users_file) == {"operator": "a secret with spaces", "monitor": "x"}
     acl = read_acl(dep.zenoh.acl_file)
-    assert acl["default_permission"] == "deny" and {s["id"] for s in acl["subjects"]} == {"stack", "operator", "monitor"}
+    assert acl["default_permission"] == "deny" and {s["id"] for s in acl["subjects"]} == {"operator", "monitor"}
     json.dumps(acl)  # what goes into the Zenoh config
 
 

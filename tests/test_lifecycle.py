@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from pbvic.config.access import read_acl
+from pbvic.config.access import STACK_IDENTITIES, STACK_PUBLISHES, read_acl, stack_acl
 from pbvic.wire.bus import BusError, MemoryBus, ZenohBus
 import pbvic.runtime.service.commands as commands_module
 from pbvic.config import ConfigError
@@ -21,6 +21,8 @@ from pbvic.runtime.processes.supervisor import RUNNING_MARKER, is_restart, start
 from pbvic.runtime.service.commands import MAX_PAYLOAD_BYTES, CommandServer, NotAccepted, send_command
 from pbvic.runtime.service.lifecycle import COMMANDS, STATES, Lifecycle
 from pbvic.wire.zenoh_config import free_tcp_port, message_size_limit
+
+from conftest import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -320,11 +322,13 @@ def test_nothing_answering_is_reported_as_not_accepted():
 # --- the shipped access control -----------------------------------------------------------------------------
 @pytest.fixture
 def secured(tmp_path):
-    """A router with the shipped ACL, the users operator/monitor/pbvic and the command server."""
+    """A router with the shipped ACL and the stack's rules, the users operator/monitor, the stack's identities
+    (password ``<user>-secret``) and the command server."""
     users = tmp_path / "users"
-    users.write_text("operator:op-secret\nmonitor:mon-secret\npbvic:stack-secret\n")
+    users.write_text("operator:op-secret\nmonitor:mon-secret\n"
+                     + "".join(f"{u}:{u}-secret\n" for u in STACK_IDENTITIES.values()))
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    acl = read_acl(ROOT / "deploy/zenoh/access-control.json5")
+    acl = stack_acl(read_acl(ROOT / "deploy/zenoh/access-control.json5"), "cell")
     sup = FakeSupervisor()
     router = ZenohBus("cell", listen=[ep], mode="router", dictionary_file=str(users), extra={"access_control": acl})
     server = sup.serve(router)
@@ -346,7 +350,7 @@ def test_the_monitor_reads_but_cannot_command(secured):
     sup, router, connect, _ = secured
     sup.life.to("active")
     monitor = connect("monitor", "mon-secret")
-    stack = connect("pbvic", "stack-secret")
+    stack = connect("pbvic-control", "pbvic-control-secret")
     assert send_command(monitor, "status")["state"] == "active"
     for command in ("stop", "start_task", "deactivate", "frobnicate"):
         with pytest.raises(NotAccepted, match="no answer: denied by access control"):
@@ -370,6 +374,57 @@ def test_the_monitor_reads_but_cannot_command(secured):
         time.sleep(0.02)
     time.sleep(0.3)
     assert all(k != "control/spoof" for k, _ in heard.drain())
+
+
+def _concrete(pattern: str) -> str:
+    return pattern.replace("**", "probe")
+
+
+@pytest.mark.parametrize("role", sorted(STACK_IDENTITIES))
+def test_each_stack_identity_publishes_its_own_keys_and_is_denied_the_others(secured, role):
+    """The supervisor's children each have an identity scoped to what they publish: the router drops what one
+    publishes on another's keys or on the command keys, its liveliness token under another's name, and never
+    hands it a command (only the supervisor answers cmd/**)."""
+    sup, router, connect, _ = secured
+    user = STACK_IDENTITIES[role]
+    child = connect(user, f"{user}-secret")
+    monitor = connect("monitor", "mon-secret")
+    own = [_concrete(k) for k in STACK_PUBLISHES[role]]
+    others = [_concrete(k) for r, keys in STACK_PUBLISHES.items() if r != role for k in keys] + ["cmd/status"]
+    seen = monitor.queue("**", 4096)
+    pubs = {k: child.publisher(k) for k in own + others}
+    got: set = set()
+    deadline = time.monotonic() + 10.0
+    while not set(own) <= got and time.monotonic() < deadline:
+        for k, pub in pubs.items():
+            pub.put(k.encode())
+        time.sleep(0.05)
+        got |= {k for k, _ in seen.drain()}
+    assert set(own) <= got, f"{user}: its own keys did not arrive: {sorted(set(own) - got)}"
+    time.sleep(0.3)
+    got |= {k for k, _ in seen.drain()}
+    assert not got & set(others), f"{user} published on keys not its own: {sorted(got & set(others))}"
+    # its own liveliness token, not another's
+    tokens: list = []
+    watch = monitor.on_alive("*", lambda name, up: tokens.append((name, up)))
+    other_role = next(r for r in sorted(STACK_IDENTITIES) if r != role)
+    mine, theirs = child.alive(role), child.alive(other_role)
+    assert wait_until(lambda: (role, True) in tokens, 5.0), tokens
+    time.sleep(0.3)
+    assert (other_role, True) not in tokens, tokens
+    # its query of the command keys is denied; a queryable it declares on them never sees the operator's
+    # commands (the query above first: its own session would answer it locally)
+    with pytest.raises(NotAccepted, match="no answer: denied by access control"):
+        send_command(child, "status", timeout_s=2.0)
+    asked: list = []
+    fake = child.queryable("cmd/**", lambda key, payload: asked.append(key) or b'{"accepted": true}')
+    operator = connect("operator", "op-secret")
+    time.sleep(0.3)
+    for _ in range(3):
+        assert send_command(operator, "status")["state"] == sup.life.state
+    assert asked == []
+    for h in (fake, mine, theirs, watch):
+        h.close()
 
 
 def test_the_operator_commands(secured):

@@ -3,13 +3,17 @@
 (RUNTIME.md §1: Zenoh accepts some wrong ACLs silently, e.g. a policy naming an unknown rule).
 
 Users file: one ``user:password`` per line, split at the first ``:``, both trimmed and non-empty; blank
-lines and lines starting with ``#`` are ignored. The user ``pbvic`` is reserved: the supervisor gives the
-stack's own processes that identity with a new password at each start. A password that still starts with
-``CHANGE-ME`` (the shipped example's placeholders) is refused when the session opens (:func:`placeholders`).
+lines and lines starting with ``#`` are ignored. The user ``pbvic`` and every ``pbvic-*`` are reserved: the
+supervisor gives each of the stack's own processes an identity of its own (:data:`STACK_IDENTITIES`) with a
+new password at each start. A password that still starts with ``CHANGE-ME`` (the shipped example's
+placeholders) is refused when the session opens (:func:`placeholders`).
 
 ACL file: the JSON5 object of Zenoh's ``access_control`` (``deploy/zenoh/access-control.json5``), checked
-here field by field; it must enable access control, and a subject must name the user ``pbvic``, or the
-stack's own processes would be denied.
+here field by field; it must enable access control and says what people's identities may do (operator,
+monitor, a remote estimator). The stack's own rules are not the operator's to write: :func:`stack_acl` adds
+them, each process scoped to what it publishes (:data:`STACK_PUBLISHES`), over loopback only, none
+answering queries (only the supervisor, the router itself, answers ``cmd/**`` and ``clock/now``). A file that
+names a reserved user or id is refused.
 
 A users file (like a password file, pbvic/config/deployment.py ``read_password``) is refused when group or
 others may read it: ``chmod 600`` (pbvic/config/secret_files.py).
@@ -27,10 +31,18 @@ from pydantic import Field, ValidationError, model_validator
 from .base import _Strict, format_validation_error
 from .secret_files import check_private_file
 
-__all__ = ["STACK_USER", "PLACEHOLDER", "MESSAGES", "read_users", "placeholders", "read_acl", "AccessControl"]
+__all__ = ["STACK_USER", "STACK_IDENTITIES", "STACK_PUBLISHES", "is_reserved_user", "stack_acl", "PLACEHOLDER", "MESSAGES", "read_users", "placeholders", "read_acl", "AccessControl"]
 
-#: the identity of the supervisor's own processes (control, estimation, a simulation's camera node)
+#: the stack's own name: the user ``pbvic`` and every ``pbvic-*`` are reserved for its processes
 STACK_USER = "pbvic"
+#: the identity of each of the supervisor's own processes (a simulation's cell runs the camera node)
+STACK_IDENTITIES = {"control": "pbvic-control", "estimation": "pbvic-estimation", "camera": "pbvic-camera"}
+#: what each publishes, under ``pbvic/<robot>/`` (and its liveliness token ``alive/<role>``); nothing else
+STACK_PUBLISHES = {
+    "control": ("arm/**", "ft/**", "control/**", "timing/control"),
+    "estimation": ("estimator/**", "timing/estimation"),
+    "camera": ("camera/**",),
+}
 #: how the shipped example's passwords start: a session never opens with one of them
 PLACEHOLDER = "CHANGE-ME"
 MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
@@ -65,15 +77,20 @@ def read_users(path: str | Path, *, private: bool = True) -> dict[str, str]:
             raise ValueError(f"{where}: the user and the password must both be non-empty")
         if any(c.isspace() for c in user):
             raise ValueError(f"{where}: user {user!r} contains white space")
-        if user == STACK_USER:
-            raise ValueError(f"{where}: user {STACK_USER!r} is reserved for the stack's own processes (the "
-                             "supervisor gives it a new password at each start)")
+        if is_reserved_user(user):
+            raise ValueError(f"{where}: user {user!r} is reserved for the stack's own processes (the "
+                             "supervisor gives them identities with new passwords at each start)")
         if user in users:
             raise ValueError(f"{where}: user {user!r} is given twice")
         users[user] = password
     if not users:
         raise ValueError(f"{path}: no user:password line (an empty dictionary would refuse everyone)")
     return users
+
+
+def is_reserved_user(name: str) -> bool:
+    """Whether ``name`` is one of the stack's own identities (``pbvic``, ``pbvic-*``)."""
+    return name == STACK_USER or name.startswith(STACK_USER + "-")
 
 
 def placeholders(users: dict[str, str]) -> list[str]:
@@ -117,6 +134,10 @@ class AccessControl(_Strict):
     def _consistent(self):
         if not self.enabled:
             raise ValueError("enabled: expected true (remove zenoh.acl_file to run without access control)")
+        for what, items in (("rules", self.rules), ("subjects", self.subjects), ("policies", self.policies)):
+            for i, x in enumerate(items):
+                if x.id is not None and x.id.startswith(_STACK_ID):
+                    raise ValueError(f"{what}[{i}].id: {x.id!r}: ids starting with {_STACK_ID!r} are the stack's own")
         for what, items in (("rules", self.rules), ("subjects", self.subjects)):
             ids = [x.id for x in items]
             dup = sorted({i for i in ids if ids.count(i) > 1})
@@ -130,11 +151,48 @@ class AccessControl(_Strict):
             for s in p.subjects:
                 if s not in subject_ids:
                     raise ValueError(f"policies[{i}].subjects: no subject has the id {s!r}")
-        stack = {s.id for s in self.subjects if s.usernames and STACK_USER in s.usernames}
-        if not any(set(p.subjects) & stack for p in self.policies):
-            raise ValueError(f"no policy covers a subject naming the user {STACK_USER!r}: the stack's own "
-                             "processes would be denied")
+        for i, subject in enumerate(self.subjects):
+            reserved = [u for u in subject.usernames or () if is_reserved_user(u)]
+            if reserved:
+                raise ValueError(f"subjects[{i}].usernames: {reserved[0]!r} is the stack's own: the supervisor adds "
+                                 "its processes' rules itself, each scoped to what it publishes (remove this "
+                                 "subject and its policy)")
         return self
+
+
+_STACK_ID = "pbvic-"
+
+
+def stack_acl(acl: dict, robot: str) -> dict:
+    """``acl`` (an operator's ``access_control``, as :func:`read_acl` returns it) with the rules of the stack's
+    own processes added: each identity of :data:`STACK_IDENTITIES`, from this host's loopback only, may put on
+    the keys of :data:`STACK_PUBLISHES` and declare its liveliness token, subscribe to and receive every key
+    of ``pbvic/<robot>/``, and query the supervisor's clock; nothing else (with the operator's
+    ``default_permission = "deny"``): no queryable (the supervisor alone answers ``cmd/**``), no command."""
+    base = f"pbvic/{robot}/"
+
+    def rule(name, messages, flows, keys):
+        return {"id": _STACK_ID + name, "messages": list(messages), "flows": list(flows), "permission": "allow",
+                "key_exprs": [base + k for k in keys]}
+
+    rules = [rule("read", ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"), ("ingress",),
+                  ("**",)),
+             # what the router sends it: samples, tokens, and the others' declarations (a publisher knows it is
+             # matched, a query where to go)
+             rule("receive", ("put", "delete", "liveliness_token", "declare_subscriber", "declare_queryable",
+                              "declare_liveliness_subscriber"), ("egress",), ("**",)),
+             rule("clock", ("query",), ("ingress",), ("clock/now",)),
+             rule("clock-reply", ("reply",), ("egress",), ("clock/now",))]
+    subjects, policies = [], []
+    for role, user in STACK_IDENTITIES.items():
+        rules.append(rule(f"{role}-publish", ("put", "delete"), ("ingress",), STACK_PUBLISHES[role]))
+        rules.append(rule(f"{role}-alive", ("liveliness_token",), ("ingress",), (f"alive/{role}",)))
+        subjects.append({"id": _STACK_ID + role, "usernames": [user], "interfaces": ["lo"]})
+        policies.append({"id": _STACK_ID + role, "subjects": [_STACK_ID + role],
+                         "rules": [_STACK_ID + r for r in ("read", "receive", "clock", "clock-reply", f"{role}-publish",
+                                                           f"{role}-alive")]})
+    return {**acl, "rules": [*acl["rules"], *rules], "subjects": [*acl["subjects"], *subjects],
+            "policies": [*acl["policies"], *policies]}
 
 
 _WRAP = "{plugins: {pbvic_acl: "

@@ -51,8 +51,10 @@ reactivate_after_restart = true``.
 
 **Access** (pbvic/config/access.py): with ``[zenoh] users_file`` the session accepts only authenticated
 sessions; the supervisor writes a private copy of the dictionary (``$RUNTIME_DIRECTORY`` or a temporary
-folder, mode 0600) adding the user ``pbvic`` with a new random password, and hands it to its children
-(``PBVIC_ZENOH_USER``, ``PBVIC_ZENOH_PASSWORD_FILE``); ``acl_file`` loads the access control.
+folder, mode 0600) adding an identity of its own for each child (``pbvic-control``, ``pbvic-estimation``,
+the simulated cell's ``pbvic-camera``) with a new random password, and hands each child its own
+(``PBVIC_ZENOH_USER``, ``PBVIC_ZENOH_PASSWORD_FILE``); ``acl_file`` loads the access control, to which
+:func:`pbvic.config.access.stack_acl` adds the children's rules: each may publish only its own keys.
 """
 
 from __future__ import annotations
@@ -74,7 +76,7 @@ from pathlib import Path
 
 from pbvic import SOURCE_ROOT
 from pbvic.config import ConfigError
-from pbvic.config.access import STACK_USER, placeholders, read_acl, read_users
+from pbvic.config.access import STACK_IDENTITIES, placeholders, read_acl, read_users, stack_acl
 from pbvic.config.deployment import Deployment, load_deployment, read_password
 from pbvic.config.secret_files import write_private
 from pbvic.runtime.service.lifecycle import Lifecycle
@@ -335,6 +337,7 @@ class Supervisor:
         self._runtime_dir: Path | None = None
         self._own_runtime_dir = False
         self._child_env: dict | None = None
+        self._child_envs: dict[str, dict] = {}  # per role, with its identity (open_bus)
         #: why the last configure failed, when it was a configuration error (a service's start-up exits 2)
         self.config_error: str | None = None
         #: a service started after a run that did not end cleanly; its arm was then left inactive
@@ -399,14 +402,16 @@ class Supervisor:
         kw: dict = {}
         env = dict(os.environ)
         users, acl, password = self._access
-        if users is not None:
-            dictionary, password_file = self._write_identity(users)
+        self._child_envs = {}
+        if users is not None:  # each child its own identity (the ACL scopes it to what it publishes)
+            dictionary, password_files = self._write_identities(users)
             kw["dictionary_file"] = str(dictionary)
-            env[USER_ENV], env[PASSWORD_FILE_ENV] = STACK_USER, str(password_file)
+            for role, user in STACK_IDENTITIES.items():
+                self._child_envs[role] = {**env, USER_ENV: user, PASSWORD_FILE_ENV: str(password_files[role])}
         # the largest message it takes: one batch, or the camera frames it routes to the estimator
         kw["extra"] = message_size_limit(image_pixels(self.dep))
         if acl is not None:
-            kw["extra"]["access_control"] = acl
+            kw["extra"]["access_control"] = stack_acl(acl, self.dep.robot)
         kw["extra"].update(z.tls_extra())  # the TLS keys (checked in _access_of)
         for warning in z.warnings():  # insecure = true, plain-text endpoints off this host: at every start
             log.warning("%s", warning)
@@ -428,22 +433,29 @@ class Supervisor:
             raise BusError(f"{key}: {exc}") from None
         self.endpoint = local[0] if local else z.connect[0]
 
-    def _write_identity(self, users: dict) -> tuple[Path, Path]:
-        """The private dictionary (the users and ``pbvic`` with a new password) and that password's file."""
+    def _env_for(self, role: str) -> dict:
+        """The environment of the child ``role`` (of STACK_IDENTITIES): its identity, where there are users."""
+        return self._child_envs.get(role, self._child_env)
+
+    def _write_identities(self, users: dict) -> tuple[Path, dict]:
+        """The private dictionary (the users, and each of the stack's identities with a new password) and the
+        password file of each role."""
         run_dir = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
         if run_dir and Path(run_dir).is_dir():
             self._runtime_dir = Path(run_dir)
         else:
             self._runtime_dir, self._own_runtime_dir = Path(tempfile.mkdtemp(prefix="pbvic-run-")), True
-        password = secrets.token_urlsafe(24)
+        passwords = {role: secrets.token_urlsafe(24) for role in STACK_IDENTITIES}
         dictionary = self._runtime_dir / "zenoh-users"
-        password_file = self._runtime_dir / "pbvic.password"
+        files = {role: self._runtime_dir / f"{user}.password" for role, user in STACK_IDENTITIES.items()}
+        stack = {user: passwords[role] for role, user in STACK_IDENTITIES.items()}
         try:  # new files only (O_EXCL | O_NOFOLLOW) in a directory checked to be the service's own
-            write_private(dictionary, "".join(f"{u}:{p}\n" for u, p in {**users, STACK_USER: password}.items()))
-            write_private(password_file, password + "\n")
+            write_private(dictionary, "".join(f"{u}:{p}\n" for u, p in {**users, **stack}.items()))
+            for role, path in files.items():
+                write_private(path, passwords[role] + "\n")
         except (ValueError, OSError) as exc:
             raise ConfigError(f"the runtime directory (RUNTIME_DIRECTORY): {exc}") from None
-        return dictionary, password_file
+        return dictionary, files
 
     def _remove_identity(self) -> None:
         if self._runtime_dir is None:
@@ -451,7 +463,7 @@ class Supervisor:
         if self._own_runtime_dir:
             shutil.rmtree(self._runtime_dir, ignore_errors=True)
         else:
-            for name in ("zenoh-users", "pbvic.password"):
+            for name in ("zenoh-users", *(f"{user}.password" for user in STACK_IDENTITIES.values())):
                 try:
                     (self._runtime_dir / name).unlink()
                 except OSError:
@@ -468,7 +480,7 @@ class Supervisor:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
         extra = ["--overrides", json.dumps(self.overrides)] if self.overrides.get("camera") else []
         self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.processes.estimation_process", *extra),
-                                       self.out / "estimation.log", env=self._child_env)
+                                       self.out / "estimation.log", env=self._env_for("estimation"))
 
     def start(self) -> None:
         """Start the processes: the control loop running (in a service holding, the task waiting); returns
@@ -487,7 +499,7 @@ class Supervisor:
         dur = [] if self.duration_s is None or self.service else ["--duration", str(self.duration_s)]
         extra = [*dur, "--out", str(self.out)] + (["--service"] if self.service else [])
         self.control = ChildProcess("control", self._child_args("pbvic.runtime.processes.control_process", *extra),
-                                    self.out / "control.log", env=self._child_env)
+                                    self.out / "control.log", env=self._env_for("control"))
         bound = self.control.wait_event("bound", 60.0, self._cancelled)
         overrides = self.overrides = {}
         if self.dep.simulation is not None:
@@ -577,7 +589,7 @@ class Supervisor:
             self.hardware = start_hardware_process(int(bound["arm_port"]), scenario=sim.scenario, seconds=seconds,
                                                    render=not features, robot=self.dep.robot,
                                                    rt_priority=sim.rt_priority, extra_args=tuple(extra),
-                                                   env=child_environment(self._child_env or dict(os.environ)),
+                                                   env=child_environment(self._env_for("camera") or dict(os.environ)),
                                                    arm=arm.kind, ft=ft.kind)
         except (TimeoutError, RuntimeError) as exc:
             raise SupervisorError(f"simulation hardware process: {exc}") from None
