@@ -109,7 +109,9 @@ def summarise(log: RunLog) -> dict:
     }
 
 
-#: the phase code of the retraction in RunLog.phase (pbvic.runtime.lockstep.PHASES)
+#: the phase codes of RunLog.phase (pbvic.runtime.lockstep.PHASES, pbvic.wire.messages.PHASES)
+PHASE_NAMES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
+HOLD_CODE = 5
 RETRACT_CODE = 6
 
 
@@ -133,6 +135,8 @@ def judge_stability(log: RunLog, force_range_N: float, hold_wait_max_s: float) -
     if log.extra.get("hold_timeout"):
         return False, (f"the press did not reach the target and settle within hold_wait_max_s = "
                        f"{hold_wait_max_s:g} s of the approach's nominal end")
+    if log.phase.size and not np.any(log.phase >= HOLD_CODE):  # the first cause, not "contact lost in the hold"
+        return False, never_held(log)
     t0, t1 = log.hold_window
     w = (log.t >= t0) & (log.t <= t1)
     if f_exp > 0 and np.any(w):
@@ -149,6 +153,23 @@ def judge_stability(log: RunLog, force_range_N: float, hold_wait_max_s: float) -
         if osc > 0.1 * f_exp:
             return False, f"force oscillates {osc:.1f} N p-p in the last second of the hold (> 10 % of expected)"
     return True, ""
+
+
+def never_held(log: RunLog) -> str:
+    """Why a run never reached its hold, by the first cause: no estimate ever (how many frames came, how many
+    first frames failed), else the phase it ended in."""
+    est = log.extra.get("estimator") or {}
+    if log.t_est.size == 0:
+        frames, fails = est.get("frames"), est.get("init_failures")
+        if fails:
+            return f"the estimator never produced an estimate: {fails} first frames failed to initialise it"
+        if frames == 0:
+            return "the estimator never produced an estimate: no camera frame reached it"
+        return "the estimator never produced an estimate"
+    code = int(log.phase[-1])
+    name = PHASE_NAMES[code] if 0 <= code < len(PHASE_NAMES) else str(code)
+    t_end = float(log.t[-1]) if log.t.size else 0.0
+    return f"the task did not reach the hold (phase {name} at the end, t = {t_end:.1f} s)"
 
 
 def contact_losses(fn: np.ndarray, f_exp: float) -> int:

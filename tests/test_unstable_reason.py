@@ -1,0 +1,45 @@
+"""A run that fails says why by its first cause, not by a consequence of it (lockstep, the features camera):
+an estimator that never produced an estimate is not "contact lost during the hold"; a run that ends before
+its hold is not stable."""
+
+from __future__ import annotations
+
+from pbvic.config import parse_scenario
+from pbvic.report import summarise
+from pbvic.runtime.lockstep import run_experiment
+
+TASK = {"start_height_m": 0.03, "depth_m": 0.03, "cruise_speed_m_per_s": 0.01, "acceleration_m_per_s2": 0.02,
+        "hold_s": 1.0, "retract": False, "settle_s": 0.3}
+
+
+def _scenario(**extra):
+    data = {"name": "reason", "seed": 11, "task": dict(TASK), "camera": {"render": False}}
+    data.update(extra)
+    return parse_scenario(data)
+
+
+def test_an_estimator_that_never_initialises_is_named_as_the_cause():
+    # every landmark hidden from the start: frames arrive, no first frame initialises the filter
+    scn = _scenario(duration_s=4.0, faults=[{"kind": "occlusion", "start_s": 0.0, "end_s": 100.0,
+                                             "landmarks": list(range(8))}])
+    log = run_experiment(scn)
+    s = summarise(log)
+    assert s["stable"] is False
+    reason = s["unstable_reason"]
+    assert reason.startswith("the estimator never produced an estimate: "), reason
+    fails = log.extra["estimator"]["init_failures"]
+    assert fails > 50 and f"{fails} first frames failed to initialise it" in reason, reason
+    assert "hold" not in reason
+
+
+def test_a_run_that_ends_before_its_hold_is_not_stable_and_says_where_it_was():
+    log = run_experiment(_scenario(duration_s=3.0))  # the hold starts at about 5.6 s
+    s = summarise(log)
+    assert s["stable"] is False
+    assert s["unstable_reason"].startswith("the task did not reach the hold (phase "), s["unstable_reason"]
+    assert "at the end, t = 3.0 s" in s["unstable_reason"], s["unstable_reason"]
+
+
+def test_a_run_that_holds_is_stable():
+    s = summarise(run_experiment(_scenario()))
+    assert s["stable"] is True, s["unstable_reason"]
