@@ -169,7 +169,10 @@ def never_held(log: RunLog) -> str:
     code = int(log.phase[-1])
     name = PHASE_NAMES[code] if 0 <= code < len(PHASE_NAMES) else str(code)
     t_end = float(log.t[-1]) if log.t.size else 0.0
-    return f"the task did not reach the hold (phase {name} at the end, t = {t_end:.1f} s)"
+    stale = int((log.extra.get("controller_holds") or {}).get("estimate_stale", 0))
+    why = (f": the controller held {stale} ticks for a stale estimate ({log.t_est.size} estimates reached it)"
+           if stale else "")
+    return f"the task did not reach the hold (phase {name} at the end, t = {t_end:.1f} s){why}"
 
 
 def contact_losses(fn: np.ndarray, f_exp: float) -> int:
