@@ -827,6 +827,9 @@ class CyclicEmulator:
         self._answered: dict = {}  # key -> True for answered (for duplicate replies)
         self._lat = array("q")
         self.late_keys: list = []
+        # when each late / missing reply's packet was sent (monotonic ns): a run splits them by its phases
+        self.late_sent_ns: list = []
+        self.missing_sent_ns: list = []
         self.truth_keys: list = []
         self.truth_q: list = []
         self._stop_flag = False
@@ -928,12 +931,15 @@ class CyclicEmulator:
             self.stats["late_replies"] += 1
             if len(self.late_keys) < 100000:
                 self.late_keys.append(key)
+                self.late_sent_ns.append(t_sent)
         self.on_reply(key, data, t_ns, lat)
 
     def _prune(self, now_ns: int, older_than_ns: int) -> None:
-        dead = [k for k, t in self._sent_t.items() if now_ns - t > older_than_ns]
-        for k in dead:
+        dead = [(k, t) for k, t in self._sent_t.items() if now_ns - t > older_than_ns]
+        for k, t in dead:
             del self._sent_t[k]
+            if len(self.missing_sent_ns) < 100000:
+                self.missing_sent_ns.append(t)
             self._answered[k] = True  # a reply after this is counted as a duplicate, not unknown
             self.stats["missing_replies"] += 1
         if len(self._answered) > 20000:
@@ -1037,6 +1043,8 @@ class CyclicEmulator:
                 "max": lat[-1] / 1e3,
             }
         out["late_keys"] = list(self.late_keys)
+        out["late_sent_ns"] = list(self.late_sent_ns)
+        out["missing_sent_ns"] = list(self.missing_sent_ns)
         out["truth_keys"] = self.truth_keys
         out["truth_q"] = self.truth_q
         return out

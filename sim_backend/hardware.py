@@ -611,6 +611,7 @@ class SimHardware:
         for key in ("truth_keys", "truth_q"):
             arm_res.pop(key, None)
         late_keys = arm_res.pop("late_keys", [])
+        late_sent, missing_sent = arm_res.pop("late_sent_ns", []), arm_res.pop("missing_sent_ns", [])
         cam = None
         snap, stat = self._cam_conn, self._cam_status
         self._cam_conn = None
@@ -660,6 +661,10 @@ class SimHardware:
             # sequence numbers of the packets answered late (= JointState.seq on the driver side; C4G: they
             # start at 13 after the handshake and wrap after 0x7FFF cycles; RSI: the IPOC)
             "late_reply_seqs": [int(x) for x in late_keys[:20000]],
+            # when the packets answered late / never were sent (monotonic ns, this host's clock): the run's
+            # report counts those of the task apart from before its activation and after its stop
+            "late_reply_sent_ns": [int(x) for x in late_sent],
+            "missing_reply_sent_ns": [int(x) for x in missing_sent],
             "netft": netft,
             "can_ft": can_ft,
             "camera": cam,

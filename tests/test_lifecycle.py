@@ -443,3 +443,25 @@ def test_without_valid_credentials_no_session_opens(secured, user, password):
     _, _, connect, ep = secured
     with pytest.raises(BusError, match=ep):
         connect(user, password)
+
+
+def test_active_windows_are_the_task_and_split_the_controllers_missed_replies():
+    from pbvic.runtime.processes.run_report import replies_by_phase
+
+    life = Lifecycle()
+    life.to("inactive")
+    assert life.active_windows == []
+    life.to("active")
+    life.to("active")  # no new stretch
+    life.to("inactive")
+    life.to("active")
+    life.end_active()  # the stop: the stretch ends although the state still says active
+    (a0, a1), (b0, b1) = life.active_windows
+    assert a0 < a1 <= b0 < b1 and life.state == "active"
+    hw = {"late_reply_sent_ns": [a0 - 5, a0, a1 - 1, a1, b0 + 1, b1 + 7],
+          "missing_reply_sent_ns": [b1 - 1]}
+    assert replies_by_phase(hw, life.active_windows) == {
+        "replies_late_during_task": 3, "replies_late_before_activation": 1, "replies_late_after": 2,
+        "replies_missing_during_task": 1, "replies_missing_before_activation": 0, "replies_missing_after": 0}
+    assert replies_by_phase({}, []) == {f"replies_{k}_{w}": 0 for k in ("late", "missing")
+                                        for w in ("during_task", "before_activation", "after")}

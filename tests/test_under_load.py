@@ -76,5 +76,7 @@ def test_pbvic_run_under_cpu_load_completes_or_stops_safely_without_a_command_st
     c, hw = s["timing"]["control"], s["timing"]["hardware"]
     print(f"\nFIGURES under load (stress-ng --cpu 0, 30 s of the 40 s run): {outcome}; control late "
           f"{c['late_pct']:.2f} %, lateness p99/max {c['lateness_us']['p99']}/{c['lateness_us']['max']:.0f} us; "
-          f"replies late/missing at the controller {hw.get('replies_late_at_controller')}/"
-          f"{hw.get('replies_missing')}; largest command step {steps.max():.5f} rad (limit {limit})")
+          f"replies late/missing at the controller during the task {hw['replies_late_during_task']}/"
+          f"{hw['replies_missing_during_task']} (before activation {hw['replies_late_before_activation']}/"
+          f"{hw['replies_missing_before_activation']}, after the stop {hw['replies_late_after']}/"
+          f"{hw['replies_missing_after']}); largest command step {steps.max():.5f} rad (limit {limit})")

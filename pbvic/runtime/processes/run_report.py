@@ -133,6 +133,23 @@ def _timing(finals: dict, sup) -> dict:
                                                   "rate_hz")}
         out["hardware"]["replies_late_at_controller"] = ctl.get("late_replies")
         out["hardware"]["replies_missing"] = ctl.get("missing_replies")
+        out["hardware"].update(replies_by_phase(hw, sup.life.active_windows))
+    return out
+
+
+def replies_by_phase(hw: dict, windows: list) -> dict:
+    """The simulated controller's late and missing replies split by when their packet was sent: while the
+    stack was ``active`` (the task), before its first activation, and after (its stop, or between stretches)."""
+    out = {}
+    for name, key in (("late", "late_reply_sent_ns"), ("missing", "missing_reply_sent_ns")):
+        t = np.asarray(hw.get(key) or [], dtype=np.int64)
+        during = np.zeros(t.size, dtype=bool)
+        for start, end in windows:
+            during |= (t >= start) & (t < (end if end is not None else np.iinfo(np.int64).max))
+        before = t < windows[0][0] if windows else np.ones(t.size, dtype=bool)
+        out[f"replies_{name}_during_task"] = int(during.sum())
+        out[f"replies_{name}_before_activation"] = int(before.sum())
+        out[f"replies_{name}_after"] = int((~during & ~before).sum())
     return out
 
 

@@ -614,6 +614,7 @@ class Supervisor:
     def _stop_processes(self) -> dict:
         """Stop whatever runs (control first: the arm held, open mode left); the processes' final reports."""
         self._loop_running = False
+        self.life.end_active()
         stop_s = self._control_stop_s()
         self._estimation_restart_at = None
         self._estimation_failures.clear()

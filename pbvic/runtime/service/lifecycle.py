@@ -83,6 +83,8 @@ class Lifecycle:
         self.transitions = 0
         #: (wall time, state, reason) of the latest transitions
         self.history: deque[tuple[float, str, str]] = deque([(time.time(), self.state, "")], maxlen=1000)
+        #: [start, end] (monotonic ns; end None while active) of every stretch in ``active``: the task's time
+        self.active_windows: list[list] = []
 
     @staticmethod
     def refusal(command: str, state: str) -> str | None:
@@ -108,6 +110,17 @@ class Lifecycle:
                 self.last_error = reason
             self.transitions += 1
             self.history.append((time.time(), state, self.reason))
+            open_window = bool(self.active_windows) and self.active_windows[-1][1] is None
+            if state == "active" and not open_window:
+                self.active_windows.append([time.monotonic_ns(), None])
+            elif state != "active" and open_window:
+                self.active_windows[-1][1] = time.monotonic_ns()
+
+    def end_active(self) -> None:
+        """The processes stop: the active stretch ends now (whatever the state says until they have)."""
+        with self._lock:
+            if self.active_windows and self.active_windows[-1][1] is None:
+                self.active_windows[-1][1] = time.monotonic_ns()
 
     def failed(self, reason: str) -> None:
         """A command failed without changing the state (e.g. a configure whose processes did not start)."""
