@@ -145,7 +145,7 @@ def test_tare_is_refused_in_contact_and_while_the_task_moves(capsys):
 
 def test_start_task_needs_an_active_arm_a_fresh_estimate_and_no_task_under_way(capsys):
     r = _Proc(capsys)
-    r.p.gate.task_allowed = False
+    r.ctl.wait_for_start()  # a service before its start_task: no task
     r.ctl.hold_request = "deactivated"
     assert r.ask("start_task") == (False, "the arm is held (inactive): activate first")
     r.ctl.hold_request = ""

@@ -79,7 +79,7 @@ def control_statuses(draw):
     return m.ControlStatus(draw(stamps), draw(seqs), draw(st.sampled_from(m.LIFECYCLES)),
                            draw(st.sampled_from(m.PHASES)), draw(st.booleans()), draw(st.sampled_from(m.HOLD_REASONS)),
                            draw(st.booleans()), draw(vec(3)), draw(vec(3)), draw(vec(3)), draw(vec(3)),
-                           draw(ages), draw(ages), draw(ages))
+                           draw(ages), draw(ages), draw(ages), draw(st.sampled_from(m.TASK_STATES)))
 
 
 @st.composite
@@ -365,6 +365,10 @@ CASES = [
     ("code", _patch(STATUS, 26, "<B", len(m.HOLD_REASONS))),
     ("code", _patch(STATUS, 26, "<B", 3)),  # a hold reason without the held flag
     ("code", _patch(STATUS, 27, "<B", 2)),  # held without a reason
+    ("code", _patch(STATUS, 28, "<B", len(m.TASK_STATES))),  # an unknown task state
+    ("reserved", _patch(STATUS, 29, "<B", 1)),
+    ("reserved", _patch(STATUS, 30, "<H", 1)),
+    ("version", _patch(STATUS, 4, "<H", 1)),  # the status is at version 2 (the task state)
     ("timestamp", _patch(ROWS, 32 + 64, "<q", 1)),  # row 1 not after row 0
     ("timestamp", _patch(ROWS, 32, "<q", -5)),
     ("nonfinite", _patch(EST, 40, "<d", NAN)),

@@ -304,3 +304,26 @@ def test_a_press_that_never_settles_times_out_and_retracts():
 def test_hold_params_validated(kw, name):
     with pytest.raises(ValueError, match=name):
         PlannerParams(**kw)
+
+
+def test_a_start_plans_on_the_newest_estimate_and_forget_drops_the_old_one():
+    """Issue 15: a new task (after a finished or aborted one) is planned on the estimate of then, not on
+    where the filter had got to; ``forget`` (an aborted task) drops the estimate and the start."""
+    pl = TaskPlanner(PlannerParams(tau_filter=0.3, goto=False))
+    pl.set_estimate([0.8, 0.0, 0.3], [1, 0, 0, 0])
+    pl.start(0.0)
+    for k in range(10):
+        pl.step(k * DT)
+    pl.set_estimate([0.85, 0.02, 0.3], [1, 0, 0, 0])  # the object moved: the filter lags behind
+    pl.step(0.011)
+    assert abs(pl.filt_p[0] - 0.85) > 0.04
+    pl.start(1.0)  # a new task: the filter starts at the newest estimate
+    assert pl.filt_p == [0.85, 0.02, 0.3] and pl.filt_q == (1.0, 0.0, 0.0, 0.0)
+    pl.forget()
+    assert not pl.has_estimate and not pl.started and pl.phase == "wait"
+    assert pl.step(1.1) == "wait"
+    with pytest.raises(ValueError, match="no object estimate"):
+        pl.start(1.2)
+    pl.set_estimate([0.7, -0.1, 0.25], [1, 0, 0, 0])
+    pl.start(1.2)
+    assert pl.filt_p == [0.7, -0.1, 0.25] and pl.started

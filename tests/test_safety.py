@@ -558,6 +558,10 @@ class Rows:
         return None
 
 
+def p_tip_of(q):
+    return KIN.tip_pose(q)[0]
+
+
 def _task(params):
     from pbvic.runtime.stack.session import ControlSession
 
@@ -603,11 +607,18 @@ def test_the_control_task_sends_what_the_supervisor_decides_and_recovers_from_a_
     ft.f_contact = np.zeros(3)
     run(1)
     held = task.supervisor.held_command
+    assert task.task_state == "aborted" and task.estimate is None  # the trip ended the task
     assert task.recover() == (True, "")
     assert sup.state == "guard" and sup.recoveries == 1
-    # the controller starts over from the held pose: the first commands continue from there, no jump
+    # recovered, the arm holds: the task does not start again by itself (issue 15)
+    outs = [run(1) for _ in range(200)]
+    np.testing.assert_array_equal(np.array(outs), np.array([held] * 200))
+    assert task.controller.status.phase == "wait" and task.task_state == "aborted"
+    # start_task: the controller starts over from the held pose on the next estimate, no jump
+    task.start_task()
+    task.estimate = (p_tip_of(Q0) - np.array([0.0, 0.0, 0.2]), np.array([1.0, 0.0, 0.0, 0.0]))
     outs = [run(1) for _ in range(50)]
-    assert sup.state == "active" and not sup.tripped
+    assert sup.state == "active" and not sup.tripped and task.task_state == "running"
     np.testing.assert_allclose(outs[0], held, atol=1e-5)  # one step of the goto from rest
     assert np.abs(np.diff(np.array([held] + outs), axis=0)).max() < 1e-4
     assert task.controller.status.phase == "goto"

@@ -97,11 +97,11 @@ def test_the_start_gate_holds_the_estimate_back_until_the_tare_and_the_settle_ti
     link.offered = est
     s.step(*_samples(k * MS, k))
     assert s.admitted and s.estimate is est
-    s.gate.task_allowed = False  # a service before its start_task: no estimate reaches the planner
+    s.wait_for_start()  # a service before its start_task: no estimate reaches the planner
     est2 = ObjectEstimate(k * MS, 2, Status.OK, est.p, est.q, est.P)
     link.offered = est2
     s.step(*_samples((k + 1) * MS, k + 1))
-    assert s.taken is est2 and not s.admitted and s.estimate is est
+    assert s.taken is est2 and not s.admitted and s.estimate is None
 
 
 def test_a_4ms_arm_gets_four_1ms_controller_steps_per_state_and_one_row():

@@ -20,6 +20,16 @@ the contact), so the safety supervisor keeps watching the force. It never raises
 Run-time gain changes (:meth:`Controller.set_impedance`) are ramped (bumpless); after a safety stop
 :meth:`Controller.restart_at` starts the task over from the held pose.
 
+Task state (``task_state``, :data:`TASK_STATES`): the planner starts only while the task is ``running``
+(:meth:`Controller.start_task`; a plain controller starts so, a service's waits ``idle``); the planner's end
+makes it ``done``; :meth:`Controller.abort_task` (a safety trip, through the control session) makes it
+``aborted`` and forgets the estimate and the plan, so nothing — no recovery, no activation — moves the arm
+toward the object again until the next ``start_task``, which plans on the estimate of then.
+
+Estimate age: an estimate is used while :func:`pbvic.control.freshness.is_fresh` (not older than
+``estimate_max_age``, not stamped more than 5 ms in the future), else the controller holds
+(``estimate_stale``).
+
 Operator hold: while ``hold_request`` names a reason (the service's ``deactivated``), every tick measures
 as usual (wrench, contact, the estimator's control stream, a tare) and holds the last command, integrating
 nothing, so the task pauses where it is and resumes without a jump when the request is cleared.
@@ -40,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.control.clik import Clik, ClikParams
+from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
 from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, impedance_step_unchecked
 from pbvic.control.planner import PlannerParams, TaskPlanner
@@ -47,7 +58,12 @@ from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
 from pbvic.kinematics import Kinematics
 from pbvic.types import JointState, Status, WrenchSample
 
-__all__ = ["ControllerConfig", "ControllerStatus", "Controller", "HOLD_REASONS"]
+__all__ = ["ControllerConfig", "ControllerStatus", "Controller", "HOLD_REASONS", "TASK_STATES"]
+
+#: the task's own state (``Controller.task_state``): ``idle`` (no task started: the arm holds), ``running``
+#: (started by :meth:`Controller.start_task`: the planner runs from the first estimate on), ``done`` (the
+#: planner finished), ``aborted`` (a safety trip ended it: the arm holds until the next ``start_task``)
+TASK_STATES = ("idle", "running", "done", "aborted")
 
 HOLD_REASONS = (
     "time_invalid",  # t is not a finite number
@@ -57,7 +73,8 @@ HOLD_REASONS = (
     "wrench_invalid",  # non-finite wrench (also counted by the pipeline)
     "estimate_invalid",  # object estimate with wrong shape or non-finite values
     "state_nonfinite",  # latched fault: the controller's own state went non-finite (status.fault says where)
-    "estimate_stale",  # the newest object estimate (its exposure stamp t_ns) is older than estimate_max_age
+    "estimate_stale",  # the newest object estimate (its exposure stamp t_ns) is not fresh: older than
+    # estimate_max_age or stamped in the future (pbvic.control.freshness.is_fresh)
     "deactivated",  # hold_request: the service's lifecycle holds the arm (inactive)
 )
 
@@ -206,6 +223,9 @@ class Controller:
         self._zero3 = (0.0, 0.0, 0.0)
         #: a hold reason (of HOLD_REASONS) set from outside the tick: measure, hold, integrate nothing
         self.hold_request = ""
+        #: the task's state (TASK_STATES): a plain controller's task is started (it begins with the first
+        #: estimate, as ``pbvic sim`` runs it); a service's waits (:meth:`wait_for_start`)
+        self.task_state = "running"
 
     # --- operator actions (outside the tick) ------------------------------------------------------------------
     def tare(self, samples: int = 1) -> None:
@@ -239,14 +259,41 @@ class Controller:
         return self._ramp is not None
 
     def restart_at(self, q) -> None:
-        """Start over from the joint position ``q`` (after a safety stop, once recovered): the CLIK state
-        is put there, the impedance at rest, the planner waits for its start again (the next tick with an
-        estimate starts the task from this pose, a goto first) and a latched fault is cleared."""
+        """Hold the joint position ``q`` (after a safety stop, once recovered): the CLIK state is put there,
+        the impedance at rest, the planner waits for its start again and a latched fault is cleared. The
+        task does not start by itself: a trip aborted it (:meth:`abort_task`), :meth:`start_task` starts
+        the next from this pose (a goto first)."""
         self.clik.reset(q)
         self.imp.reset()
         self.planner.started = False
         self.status.fault = ""
         self._last_cmd = self.clik.q_c.copy()
+
+    # --- the task's state -------------------------------------------------------------------------------------
+    def wait_for_start(self) -> None:
+        """No task until :meth:`start_task` (``idle``): a service's controller starts so."""
+        self._end_task("idle")
+
+    def start_task(self) -> None:
+        """Start a press (``running``): the next integrated tick with an estimate starts the planner from
+        the reference pose (a goto first), planned on that estimate. Refused (ValueError) while one runs."""
+        if self.task_state == "running":
+            raise ValueError("a task is already running")
+        self.planner.started = False
+        self.task_state = "running"
+
+    def abort_task(self) -> None:
+        """End the task (``aborted``; a safety trip calls it): the planner stops and forgets its estimate
+        and its plan, the controller the estimate it aged; the arm holds the command until the next
+        :meth:`start_task`, which plans again from the estimate of then."""
+        self._end_task("aborted")
+
+    def _end_task(self, state: str) -> None:
+        self.task_state = state
+        self.planner.forget()
+        self._last_est = None
+        self._est_t = None
+        self.status.phase = "wait" if self.status.initialised else "init"
 
     # --- the tick ---------------------------------------------------------------------------------------------
     def _hold(self, reason: str):
@@ -320,7 +367,7 @@ class Controller:
             else:
                 t_est = getattr(est, "t_ns", None)
                 self._est_t = None if t_est is None else t_est * 1e-9
-        stale = self._est_t is not None and t - self._est_t > self._est_max_age
+        stale = self._est_t is not None and not is_fresh(t - self._est_t, self._est_max_age)
         if stale:
             self._last_est = est  # taken (and aged): the next tick does not parse it again
             new_est = None
@@ -354,7 +401,7 @@ class Controller:
             self._last_est = est
             pl._set_estimate(*new_est)
         if not pl.started:
-            if not pl.has_estimate:
+            if not pl.has_estimate or self.task_state != "running":  # no estimate yet, or no task: hold
                 st.phase = "wait"
                 st.integrated += 1
                 self._last_cmd = cmd = self.clik.q_c.copy()
@@ -364,7 +411,9 @@ class Controller:
             pl.start(self.task_time, p0, rot_to_quat_floats(R0.tolist()))
             self.imp.reset()
         self.task_time += self.dt
-        st.phase = pl.step(self.task_time, wp.h_e)
+        st.phase = ph = pl.step(self.task_time, wp.h_e)
+        if ph == "done" and self.task_state == "running":
+            self.task_state = "done"
         imp = self.imp
         ramp = self._ramp
         if ramp is not None:

@@ -274,6 +274,15 @@ class TaskPlanner:
             self._mid_q = tuple(q)
             self.has_estimate = True
 
+    def forget(self) -> None:
+        """Drop the estimate and the task (an aborted task): ``wait`` until an estimate and a start come
+        again; the next estimate initialises the filter afresh, so nothing of the old plan survives."""
+        self.started = False
+        self.has_estimate = False
+        self.raw_p = self.raw_q = None
+        self._moving = False
+        self.phase = "wait"
+
     def filter_step(self) -> None:
         """One tick of the estimate low-pass (exact first-order discretisation, α = 1 − e^(−dt/τ)); the
         output's translation moves at most ``v_filter_max·dt`` per tick."""
@@ -320,6 +329,10 @@ class TaskPlanner:
         self.t0 = t0
         self.started = True
         self.t_goto = 0.0
+        # planned on the estimate of now: the filter starts at the newest raw estimate (a start after a
+        # finished or aborted task must not begin from where the filter had got to before)
+        self.filt_p[:] = self._mid_p[:] = self.raw_p
+        self.filt_q = self._mid_q = self.raw_q
         self._goto_prof = None
         P = self.params
         self._moving = False

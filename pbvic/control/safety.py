@@ -19,11 +19,13 @@ never raises out of the tick (an internal error is itself a trip).
   reason                    cause                                        action                  freeze pose
   ========================  ===========================================  ======================  ===========
   ``force``, ``moment``     ‖h_e‖ > force_limit, ‖m_sensor‖ > moment_…   ``force_action``        measured
+                            or a non-finite force or moment sample
   ``ft_error``              the F/T sample reports a device fault        ``force_action``        measured
   ``ft_stale``              no valid F/T sample for > ft_max_age         ``stale_action``        last sent
   ``arm_stale``             no valid arm state for > arm_max_age         hold                    last sent
   ``arm_error``             the arm reports a fault                      hold                    last sent
   ``estimate_stale``        the estimate in use older than estimate_…    ``stale_action``        last sent
+                            or stamped in the future (is_fresh)
   ``estimator_degraded``    verdict DEGRADED and estimator_action ≠ ride ``estimator_action``    last sent
   ``estimator_failed``      verdict FAILED                               hold, or the action     last sent
   ``joint_limit``           a limit broken with limit_action = hold      hold                    last sent
@@ -56,6 +58,10 @@ never raises out of the tick (an internal error is itself a trip).
   measurements still trusted (``DEGRADED``: the contact rows and the prediction) and holds on ``FAILED``;
   ``"hold"``/``"retract"`` stop on either.
 
+*Fail closed*: the estimate's age in the tick and every age :meth:`ready_to_activate` checks go through
+:func:`pbvic.control.freshness.is_fresh` (a stamp more than 5 ms in the future is not fresh); an F/T sample with a non-finite force or moment does not refresh the F/T
+watchdog and trips the force (or moment) limit — a limit that cannot be checked counts as broken.
+
 Watchdogs arm on their stream's first valid sample (before it, :meth:`ready_to_activate` is the gate);
 the estimate's from the start of the task (during the guard the arm is held anyway).
 
@@ -71,6 +77,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pbvic.control.freshness import age_text, is_fresh
 from pbvic.control.planner import TrapezoidProfile
 from pbvic.kinematics import Kinematics
 from pbvic.types import EstimatorVerdict, Status
@@ -255,6 +262,7 @@ class SafetySupervisor:
         self._v_prev = [0.0] * n  # velocity of the last sent step [rad/s]
         self._arm_ok_ns = None  # stamp of the newest valid sample per stream (None: none yet)
         self._ft_ok_ns = None
+        self._ft_nonfinite = False  # the newest OK-status F/T sample had a non-finite value
         self._hold_q: list | None = None  # tripped: the frozen pose
         self._hold_arr: np.ndarray | None = None
         self._retract = None  # (t0, profile, p0, R0, normal, last command) while retracting
@@ -301,8 +309,17 @@ class SafetySupervisor:
                 self._arm_ok_ns = js.t_ns
                 if self._guard_q is None:
                     self._guard_q = ql
+        ft_bad = ""  # a sample that says OK but carries a non-finite force or moment: it fails closed
         if ws.status is _OK:
-            self._ft_ok_ns = ws.t_ns
+            fl, tl = ws.force.tolist(), ws.torque.tolist()
+            if math.isfinite(fl[0] + fl[1] + fl[2]):
+                if math.isfinite(tl[0] + tl[1] + tl[2]):
+                    self._ft_ok_ns = ws.t_ns  # fresh only by a sample the controller accepts
+                else:
+                    ft_bad = "moment"
+            else:
+                ft_bad = "force"
+            self._ft_nonfinite = ft_bad != ""
         # --- force and moment (what the controller measured this tick) ----------------------------------
         if ctl.measured:
             h = ctl.h_e_raw
@@ -315,14 +332,21 @@ class SafetySupervisor:
                 st.peak_moment = math.sqrt(m2)
             self._last_f2, self._last_m2 = f2, m2
             if st.trip is None:
-                if f2 > self._flim2:
+                if not f2 <= self._flim2:  # NaN too
                     f = math.sqrt(f2)
-                    return self._trip(t, "force", f, self._flim, P.force_action, qm, (h[0] / f, h[1] / f, h[2] / f),
+                    ok = math.isfinite(f)
+                    return self._trip(t, "force", f, self._flim, P.force_action, qm,
+                                      (h[0] / f, h[1] / f, h[2] / f) if ok else self._contact_dir(ctl),
                                       f"‖h_e‖ = {f:.1f} N > force_limit {self._flim:g} N")
-                if m2 > self._mlim2:
+                if not m2 <= self._mlim2:
                     mm = math.sqrt(m2)
-                    return self._trip(t, "moment", mm, self._mlim, P.force_action, qm, self._force_dir(h),
+                    return self._trip(t, "moment", mm, self._mlim, P.force_action, qm,
+                                      self._force_dir(h) if math.isfinite(f2) else self._contact_dir(ctl),
                                       f"sensor moment {mm:.2f} N·m > moment_limit {self._mlim:g} N·m")
+        if ft_bad and st.trip is None:  # the controller refused the sample (it holds); the limit cannot be judged
+            reason, limit = ("force", self._flim) if ft_bad == "force" else ("moment", self._mlim)
+            return self._trip(t, reason, math.nan, limit, P.force_action, qm, self._contact_dir(ctl),
+                              f"the F/T sample's {ft_bad} is not finite (the {reason} limit cannot be checked)")
         if st.trip is not None:
             return self._tripped_command(t)
         # --- device faults and watchdogs -------------------------------------------------------------------
@@ -353,10 +377,11 @@ class SafetySupervisor:
         # --- the estimate ----------------------------------------------------------------------------------
         if est_t_ns is not None:
             age = (now_ns - est_t_ns) * 1e-9
-            if age > P.estimate_max_age:
+            if not is_fresh(age, P.estimate_max_age):
                 return self._trip(t, "estimate_stale", age, P.estimate_max_age, P.stale_action, None,
                                   self._contact_dir(ctl),
-                                  f"object estimate {age:.2f} s old > estimate_max_age {P.estimate_max_age:g} s")
+                                  f"object estimate {age_text(age)}: not within estimate_max_age "
+                                  f"{P.estimate_max_age:g} s")
         st.verdict = verdict
         if verdict:
             ride = P.estimator_action == "ride"
@@ -604,10 +629,12 @@ class SafetySupervisor:
             for name, t_ok, limit in (("arm", self._arm_ok_ns, P.arm_max_age), ("F/T", self._ft_ok_ns, P.ft_max_age)):
                 if t_ok is not None and (now_ns - t_ok) * 1e-9 > limit:
                     return False, f"the {name} stream is still stale ({(now_ns - t_ok) * 1e-9:.3f} s > {limit:g} s)"
+        if self._ft_nonfinite:
+            return False, "the F/T sensor still sends a non-finite force or moment"
         f2, m2 = self._last_f2, self._last_m2
-        if f2 > self._flim2:
+        if not f2 <= self._flim2:
             return False, f"the force is still {math.sqrt(f2):.1f} N > force_limit {self._flim:g} N"
-        if m2 > self._mlim2:
+        if not m2 <= self._mlim2:
             return False, f"the sensor moment is still {math.sqrt(m2):.2f} N·m > moment_limit {self._mlim:g} N·m"
         q = self._hold_q
         st.trip = None
@@ -633,12 +660,15 @@ class SafetySupervisor:
                 st = "none" if s is None else Status(s.status).name
                 return False, f"the {name} stream has no valid sample (status {st})"
             age = (now_ns - s.t_ns) * 1e-9
-            if not age <= limit:
-                return False, f"the {name} stream is stale: its newest sample is {age:.3f} s old (limit {limit:g} s)"
+            if not is_fresh(age, limit):
+                return False, f"the {name} stream is stale: its newest sample is {age_text(age)} (limit {limit:g} s)"
+        f, m = wrench_sample.force, wrench_sample.torque
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(m))):
+            return False, "the F/T stream has no valid sample (a non-finite force or moment)"
         if est_t_ns is not None:
             age = (now_ns - est_t_ns) * 1e-9
-            if not age <= P.estimate_max_age:
-                return False, (f"the object estimate is stale: {age:.2f} s old "
+            if not is_fresh(age, P.estimate_max_age):
+                return False, (f"the object estimate is stale: {age_text(age)} "
                                f"(limit {P.estimate_max_age:g} s)")
         if verdict >= EstimatorVerdict.FAILED:
             return False, "the estimator's health verdict is FAILED"

@@ -7,7 +7,7 @@ quaternions ``[w, x, y, z]``, ``t_ns`` monotonic-clock nanoseconds (>= 0)::
 
     off size field     type  meaning
       0   4  magic     4s    b"PBVM"
-      4   2  version   u16   layout version of this type (1 for every type here)
+      4   2  version   u16   layout version of this type (1, but 2 for Estimate and ControlStatus)
       6   2  type      u16   1 ArmState, 2 ControlRows, 3 Estimate, 4 ControlStatus, 5 Timing, 6 WrenchSample,
                              7 JointCommand, 8 Features, 9 SimTruth (append-only: a code's meaning never changes)
       8   8  seq       u64   publisher's message counter (monotonic per key; receivers count gaps as drops)
@@ -30,9 +30,10 @@ Bodies (offsets from the start of the message)::
      40 f64 p[3] [m]  64 f64 q[4] (unit within 1e-6)  96 f64 P[36] (6×6 row-major, [δp; δθ], symmetric within
      1e-9 relative, diagonal >= 0)        t_ns: the frame's exposure time; seq: the estimator's estimate number
 
-    ControlStatus (152 bytes): control telemetry (~50–100 Hz)
+    ControlStatus (152 bytes, version 2): control telemetry (~50–100 Hz)
      24 u8 lifecycle (LIFECYCLES)  25 u8 phase (PHASES)  26 u8 hold_reason (HOLD_REASONS, 0 = not held)
-     27 u8 flags (bit 0 in_contact, bit 1 held, bit 2 fault; held iff hold_reason != 0)  28 u32 0
+     27 u8 flags (bit 0 in_contact, bit 1 held, bit 2 fault; held iff hold_reason != 0)
+     28 u8 task (TASK_STATES; version 1 had a reserved word here)  29 u8 0  30 u16 0
      32 f64 p_d[3] [m]  56 p_r[3] [m]  80 h_e[3] [N]  104 m_e[3] [N·m]
      128 f64 age_arm_ms  136 age_ft_ms  144 age_estimate_ms (>= 0, or -1: nothing received yet)
 
@@ -58,7 +59,7 @@ Bodies (offsets from the start of the message)::
      24 f64 f_contact[3] [N] (environment on the tip, base frame)  48 f64 p_obj[3] [m]  72 f64 q_obj[4] (unit
      within 1e-6)                                                  t_ns: the simulated time of the sample
 
-The code tables (LIFECYCLES, PHASES, HOLD_REASONS) are append-only: a code's meaning never changes.
+The code tables (LIFECYCLES, PHASES, HOLD_REASONS, TASK_STATES) are append-only: a code's meaning never changes.
 
 Each message type is a frozen dataclass with ``encode() -> bytes`` (ValueError naming the field for a value
 the layout cannot carry: the sender's bug), ``decode(data, stats=None) -> Decoded`` (never raises; rejects
@@ -88,6 +89,7 @@ __all__ = [
     "LIFECYCLES",
     "PHASES",
     "HOLD_REASONS",
+    "TASK_STATES",
     "MAX_JOINTS",
     "MAX_ROWS",
     "MAX_POINTS",
@@ -150,6 +152,8 @@ PHASES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done
 #: why the command is held: "" (not held), the controller's HOLD_REASONS, then process-level reasons
 HOLD_REASONS = ("", "time_invalid", "joint_status", "joint_invalid", "wrench_status", "wrench_invalid",
                 "estimate_invalid", "state_nonfinite", "estimate_stale", "shutdown", "deactivated")
+#: the task's own state (pbvic.control.controller.TASK_STATES, ControlStatus.task)
+TASK_STATES = ("idle", "running", "done", "aborted")
 
 
 @dataclass(frozen=True, slots=True)
@@ -623,7 +627,7 @@ class Estimate(_Message):
                    np.asarray(d["P"], float), d["frame_seq"], d["points_used"], d["contact_rows"], d.get("verdict", 0))
 
 
-_STATUS = struct.Struct("<BBBBI15d")
+_STATUS = struct.Struct("<BBBBBBH15d")
 assert _STATUS.size == 128
 _F_CONTACT, _F_HELD, _F_FAULT = 1, 2, 4
 _VEC_FIELDS = ("p_d", "p_r", "h_e", "m_e")
@@ -640,9 +644,10 @@ def _age(x, name: str) -> float:
 @dataclass(frozen=True, slots=True, eq=False)
 class ControlStatus(_Message):
     """Control telemetry: lifecycle, planner phase, hold, contact, desired and compliant positions, wrench,
-    stream ages."""
+    stream ages, the task's state (version 2 carries it where version 1 had a reserved word)."""
 
     TYPE: ClassVar[int] = 4
+    VERSION: ClassVar[int] = 2
     _T_DOC: ClassVar[str] = "time of the control tick [ns, monotonic]"
     t_ns: int
     seq: int
@@ -658,6 +663,7 @@ class ControlStatus(_Message):
     age_arm_ms: float = -1.0  # age of the newest sample of each stream [ms]; None or -1: nothing received
     age_ft_ms: float = -1.0
     age_estimate_ms: float = -1.0
+    task: str = "idle"  # TASK_STATES
 
     @property
     def held(self) -> bool:
@@ -667,15 +673,16 @@ class ControlStatus(_Message):
         _code(self.lifecycle, LIFECYCLES, "lifecycle")
         _code(self.phase, PHASES, "phase")
         _code(self.hold_reason, HOLD_REASONS, "hold_reason")
+        _code(self.task, TASK_STATES, "task")
         vecs = [_ro(_vec(getattr(self, k), 3, k)) for k in _VEC_FIELDS]
         ages = [_age(getattr(self, k), k) for k in _AGE_FIELDS]
         return ControlStatus(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), self.lifecycle, self.phase,
-                             bool(self.in_contact), self.hold_reason, bool(self.fault), *vecs, *ages)
+                             bool(self.in_contact), self.hold_reason, bool(self.fault), *vecs, *ages, self.task)
 
     def _body(self) -> bytes:
         flags = (_F_CONTACT if self.in_contact else 0) | (_F_HELD if self.held else 0) | (_F_FAULT if self.fault else 0)
         return _STATUS.pack(LIFECYCLES.index(self.lifecycle), PHASES.index(self.phase),
-                            HOLD_REASONS.index(self.hold_reason), flags, 0,
+                            HOLD_REASONS.index(self.hold_reason), flags, TASK_STATES.index(self.task), 0, 0,
                             *self.p_d.tolist(), *self.p_r.tolist(), *self.h_e.tolist(), *self.m_e.tolist(),
                             self.age_arm_ms, self.age_ft_ms, self.age_estimate_ms)
 
@@ -683,15 +690,15 @@ class ControlStatus(_Message):
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlStatus":
         if len(buf) != HEADER_SIZE + _STATUS.size:
             raise _Reject("size", "body", "not the ControlStatus size")
-        life, phase, hold, flags, r0, *f = _STATUS.unpack_from(buf, HEADER_SIZE)
-        _reserved(flags & ~7, r0)
-        if life >= len(LIFECYCLES) or phase >= len(PHASES) or hold >= len(HOLD_REASONS):
-            raise _Reject("code", "codes", "unknown lifecycle, phase or hold-reason code")
+        life, phase, hold, flags, task, r0, r1, *f = _STATUS.unpack_from(buf, HEADER_SIZE)
+        _reserved(flags & ~7, r0, r1)
+        if life >= len(LIFECYCLES) or phase >= len(PHASES) or hold >= len(HOLD_REASONS) or task >= len(TASK_STATES):
+            raise _Reject("code", "codes", "unknown lifecycle, phase, hold-reason or task code")
         if bool(flags & _F_HELD) != (hold != 0):
             raise _Reject("code", "hold_reason", "held flag inconsistent with the hold reason")
         v = _f64(buf, HEADER_SIZE + 8, 15)
         return cls(t_ns, seq, LIFECYCLES[life], PHASES[phase], bool(flags & _F_CONTACT), HOLD_REASONS[hold],
-                   bool(flags & _F_FAULT), v[0:3], v[3:6], v[6:9], v[9:12], *f[12:15])
+                   bool(flags & _F_FAULT), v[0:3], v[3:6], v[6:9], v[9:12], *f[12:15], TASK_STATES[task])
 
     @classmethod
     def _props(cls) -> dict:
@@ -699,6 +706,7 @@ class ControlStatus(_Message):
                  "phase": {"type": "string", "enum": list(PHASES)},
                  "in_contact": {"type": "boolean"}, "held": {"type": "boolean"},
                  "hold_reason": {"type": "string", "enum": list(HOLD_REASONS)}, "fault": {"type": "boolean"},
+                 "task": {"type": "string", "enum": list(TASK_STATES)},
                  "p_d": _arr(3, "desired tip position, base frame [m]"),
                  "p_r": _arr(3, "compliant-frame position, base frame [m]"),
                  "h_e": _arr(3, "force of the environment on the robot [N]"),
@@ -709,7 +717,7 @@ class ControlStatus(_Message):
     def to_dict(self) -> dict:
         d = {"seq": int(self.seq), "t_ns": int(self.t_ns), "lifecycle": self.lifecycle, "phase": self.phase,
              "in_contact": bool(self.in_contact), "held": self.held, "hold_reason": self.hold_reason,
-             "fault": bool(self.fault)}
+             "fault": bool(self.fault), "task": self.task}
         d.update({k: np.asarray(getattr(self, k), float).tolist() for k in _VEC_FIELDS})
         d.update({k: float(getattr(self, k)) for k in _AGE_FIELDS})
         return d
@@ -717,7 +725,7 @@ class ControlStatus(_Message):
     @classmethod
     def from_dict(cls, d: dict) -> "ControlStatus":
         return cls(d["t_ns"], d["seq"], d["lifecycle"], d["phase"], d["in_contact"], d["hold_reason"], d["fault"],
-                   *(np.asarray(d[k], float) for k in _VEC_FIELDS), *(d[k] for k in _AGE_FIELDS))
+                   *(np.asarray(d[k], float) for k in _VEC_FIELDS), *(d[k] for k in _AGE_FIELDS), d.get("task", "idle"))
 
 
 _TIMING = struct.Struct("<16sQQQ7d")

@@ -21,8 +21,8 @@ The supervisor's lifecycle commands arrive as requests on stdin and are answered
 cycle's reply went out (:meth:`ControlProcess.serve_request`): ``hold`` (on: the controller holds its command,
 reason ``deactivated``; off: it commands again, refused while a stream is stale or a fault is latched),
 ``tare`` (refused in contact or while the task moves), ``start_task`` (refused without a fresh estimate or
-while a task runs; after a finished task it starts a new one) and ``recover`` (clears a latched controller
-fault, holding). A fault the controller latches is reported at once (a ``fault`` event). With ``--service``
+while a task runs; after a finished or aborted task it starts a new one: the only way a press starts) and
+``recover`` (clears a latched controller fault or a safety trip, holding; a trip has aborted the task). A fault the controller latches is reported at once (a ``fault`` event). With ``--service``
 the process starts holding, its task waits for ``start_task``, it does not end with the task, and it keeps
 no per-tick log (a service runs for days; ``pbvic replay`` is for runs).
 """
@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.config import ConfigError
+from pbvic.control.freshness import age_text, is_fresh
 from pbvic.config.deployment import Deployment
 from pbvic.interfaces import LifecycleState
 from pbvic.runtime.stack.builder import build_control_session
@@ -114,7 +115,7 @@ class ControlProcess:
         self.gate = self.control.gate
         if self.service:  # inactive until activated; the task waits for start_task
             self.control.controller.hold_request = "deactivated"
-            self.gate.task_allowed = False
+            self.control.wait_for_start()
         rt = self.dep.realtime
         self.realtime = apply_realtime(RealtimeSettings(priority=rt.control_priority,
                                                         cpus=frozenset(rt.control_cpus) if rt.control_cpus else None,
@@ -356,19 +357,18 @@ class ControlProcess:
             return False, "the arm is held (inactive): activate first"
         if c.status.fault:
             return False, f"the controller has a latched fault ({c.status.fault}): recover first"
-        if self._moving():
-            return False, f"a task is under way (phase {self._moving()})"
+        if self._moving() or c.task_state == "running":
+            return False, f"a task is under way (phase {self._moving() or c.status.phase})"
         est = state["estimate"]
         if est is None:
             return False, "no object estimate yet (is the estimation process running and the object in view?)"
         age = (time.monotonic_ns() - est.t_ns) * 1e-9
-        if age > self.stack.control.estimate_max_age_s:
-            return False, f"the newest object estimate is {age:.2f} s old (limit {self.stack.control.estimate_max_age_s:g} s)"
+        limit = self.stack.control.estimate_max_age_s
+        if not is_fresh(age, limit):
+            return False, f"the newest object estimate is {age_text(age)} (limit {limit:g} s)"
         if not self.gate.tared or c.wrench.tare_pending:
             return False, "the F/T tare is not done yet"
-        if c.planner.started:  # the last task is done: the next estimate starts a new one from here
-            c.planner.started = False
-        self.gate.task_allowed = True
+        c.start_task()  # idle, done or aborted -> running: the next estimate starts the press from here
         return True, "task started: the planner starts with the next object estimate"
 
     def _req_recover(self, req: dict, state: dict):
@@ -389,7 +389,8 @@ class ControlProcess:
             c.clear_fault()
         c.hold_request = "deactivated"
         state["fault_reported"] = False
-        return True, f"cleared {' and '.join(done)}; holding (inactive)"
+        again = "; the task was aborted: start_task presses again" if c.task_state == "aborted" else ""
+        return True, f"cleared {' and '.join(done)}; holding (inactive){again}"
 
     def _publish_raw(self, pubs, which: int, seqs: list) -> None:
         """One of the raw streams: the arm's state (0), the F/T sample (1), the joint command (2)."""
@@ -420,7 +421,8 @@ class ControlProcess:
                                 np.asarray(st.h_e, dtype=float), np.asarray(st.m_e, dtype=float),
                                 (now - js.t_ns) * 1e-6 if js is not None and js.t_ns >= 0 else -1.0,
                                 (now - ws.t_ns) * 1e-6 if ws is not None and ws.t_ns >= 0 else -1.0,
-                                (now - est.t_ns) * 1e-6 if est is not None else -1.0)
+                                (now - est.t_ns) * 1e-6 if est is not None else -1.0,
+                                self.control.controller.task_state)
             pub.put(msg.encode())
         except ValueError:  # a non-finite vector after a latched fault: the status of that tick is skipped
             state["status_failed"] += 1

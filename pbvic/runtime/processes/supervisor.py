@@ -857,7 +857,7 @@ class Supervisor:
         age = self.freshness.age()
         control = None
         if st is not None and self._loop_running:
-            control = {"phase": st.phase, "in_contact": st.in_contact, "hold_reason": st.hold_reason,
+            control = {"phase": st.phase, "task": st.task, "in_contact": st.in_contact, "hold_reason": st.hold_reason,
                        "fault": st.fault, "status_age_s": round(age, 3) if age is not None else None,
                        "force_N": [round(float(x), 3) for x in st.h_e]}
         procs = {name: (p is not None and p.proc.poll() is None) for name, p in

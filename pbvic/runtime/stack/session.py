@@ -5,7 +5,9 @@
   controller (``sub_steps`` times at the 1 ms control period: an arm whose cycle is a multiple of it, KUKA
   RSI's 4 ms, gets the 1 ms impedance sub-stepped on the cycle's state, the last sub-step's command sent),
   then the safety supervisor, and appends the control stream's row for the estimator. It never reads a
-  device nor writes the arm: the caller passes the samples and sends the command it returns.
+  device nor writes the arm: the caller passes the samples and sends the command it returns. A safety trip
+  aborts the task (the controller's ``task_state`` ``aborted``, its estimate forgotten): ``recover`` and
+  an activation hold the arm; only :meth:`ControlSession.start_task` starts the next press.
 * :class:`EstimationSession` — one camera frame: ``step(frame)`` pulls the control rows from its link,
   steps the :class:`~pbvic.runtime.stack.tasks.EstimationTask` and publishes the estimate with the EKF's step
   report and the health verdict; ``coast(t_ns)`` is the step without a frame (a frozen or lost camera).
@@ -52,6 +54,7 @@ class ControlSession:
         self.last_now_ns = -1  # the clock's time the supervisor judged the last step by (replay needs it)
         self.t_first_ns: int | None = None  # the first state's stamp: the run's time origin
         self._dt = controller.dt
+        self._trips_seen = 0  # the supervisor's trip count the task was last checked against
 
     def step(self, joint_state, wrench, t_s: float | None = None) -> JointCommand | None:
         """One arm cycle on ``joint_state`` and ``wrench``; returns the command to send (stamped with the
@@ -81,6 +84,10 @@ class ControlSession:
             self.last_proposal = q_cmd
             self.last_now_ns = now = self._now_ns()
             q_cmd = sup.step(now, js, wrench, q_cmd, c.status, getattr(est, "t_ns", None), self.estimator_verdict)
+            if sup.status.trips != self._trips_seen:  # a new trip: the task is over
+                self._trips_seen = sup.status.trips
+                if c.task_state == "running":
+                    self.abort_task()
         self.last_command = q_cmd
         st = c.status
         if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
@@ -89,6 +96,27 @@ class ControlSession:
         return JointCommand(js.t_ns, q_cmd) if q_cmd is not None else None
 
     # --- operator actions (outside the step) -----------------------------------------------------------------
+    @property
+    def task_state(self) -> str:
+        """The task's state (pbvic.control.controller.TASK_STATES)."""
+        return self.controller.task_state
+
+    def wait_for_start(self) -> None:
+        """No task until :meth:`start_task` (a service starts so)."""
+        self.controller.wait_for_start()
+        self.estimate = None
+
+    def start_task(self) -> None:
+        """Start a press: estimates go to the planner (once the start gate's tare and settle time are done)
+        and the next one starts it from the held pose. ValueError while a task runs."""
+        self.controller.start_task()
+
+    def abort_task(self) -> None:
+        """End the task where it is (a trip does): the arm holds, the estimate in use is dropped (the next
+        start plans on a new one)."""
+        self.controller.abort_task()
+        self.estimate = None
+
     def ready_to_activate(self) -> tuple[bool, str]:
         """Whether the streams are fresh enough to activate (the supervisor's check on the newest samples the
         session saw); ``(True, "")`` without a supervisor."""

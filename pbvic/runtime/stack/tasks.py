@@ -214,8 +214,9 @@ class StartGate:
     * tare the F/T in free space at rest — the wrench pipeline averages ``tare_samples`` readings from the
       first tick at least ``tare_after_s`` into the run with a valid wrench (DESIGN: auto-tare on activation);
     * hand object estimates to the planner only once the tare is done and ``settle_s`` has passed since the
-      run began (the estimator's filter has converged on the static scene), and while ``task_allowed``
-      (a service clears it until its ``start_task`` command: no estimate, no task).
+      run began (the estimator's filter has converged on the static scene), and once a task has been
+      started (the controller's ``task_state`` is not ``idle``: a service's waits for its ``start_task``;
+      only the controller's :meth:`~Controller.start_task` starts a press, whatever the gate admits).
 
     ``t`` is the run's time [s] from its first tick (simulated or from the first arm state)."""
 
@@ -225,7 +226,11 @@ class StartGate:
         self.tare_after_s = float(tare_after_s)
         self.tare_samples = int(tare_samples)
         self.tared = False
-        self.task_allowed = True
+
+    @property
+    def task_allowed(self) -> bool:
+        """Whether a task has been started (estimates go to the planner)."""
+        return self.controller.task_state != "idle"
 
     def after_tick(self, t: float) -> None:
         if not self.tared and t >= self.tare_after_s and self.controller.wrench.accepted > 0:
