@@ -166,6 +166,13 @@ def never_held(log: RunLog) -> str:
         if frames == 0:
             return "the estimator never produced an estimate: no camera frame reached it"
         return "the estimator never produced an estimate"
+    trip = (log.extra.get("safety") or {}).get("trip")
+    if trip:  # a trip first: it aborted the task
+        return f"the task did not reach the hold: safety trip ({trip.get('reason')}: {trip.get('detail')})"
+    if log.extra.get("task") == "idle":
+        return "the task did not reach the hold: it was never started (start_task)"
+    if log.extra.get("tared") is False:
+        return "the task did not reach the hold: the F/T was never tared (no valid F/T sample in free space)"
     code = int(log.phase[-1])
     name = PHASE_NAMES[code] if 0 <= code < len(PHASE_NAMES) else str(code)
     t_end = float(log.t[-1]) if log.t.size else 0.0
