@@ -100,7 +100,7 @@ def test_the_supervisor_refuses_a_runtime_directory_others_may_write(tmp_path, m
     sup = Supervisor.__new__(Supervisor)  # only its identity writer, on a directory another account may write
     sup._runtime_dir, sup._own_runtime_dir = None, False
     with pytest.raises(ConfigError, match="RUNTIME_DIRECTORY.*writable by group or others"):
-        sup._write_identity({"operator": "x"})
+        sup._write_identities({"operator": "x"})
     assert list(run.iterdir()) == []
 
 
