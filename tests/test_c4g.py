@@ -248,8 +248,9 @@ def test_a_backlog_behind_a_stalled_receive_thread_is_answered_at_once_and_drain
         emu.kill()
     assert fresh_after, "no fresh state after the stall"
     # ~60 datagrams queued behind the 60 ms stall; they are answered at once, so the states are fresh again
-    # a few cycles after the queue (with the old wait: ~300 cycles later)
-    assert fresh_after[0] < 301 + 60 + 40, fresh_after[0]
+    # a few cycles after the queue (43 on a machine 4 x slower than usual; with the old wait ~300 cycles
+    # later, and on that slow machine never)
+    assert fresh_after[0] < 301 + 60 + 100, fresh_after[0]
     assert res["missing_replies"] == 0 and res["validation_failures"] == 0, res["failures"]
 
 
