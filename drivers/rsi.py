@@ -30,8 +30,9 @@ start: constant within a stream). Then the start pose is latched again from its 
 reset to AK = 0 until the application writes again, and ``stream_epoch`` counts up.
 Responder (``responder=``): ``"thread"`` (default) - a receive thread answers each packet after waiting for the
 application's ``write()`` until ``app_wait_s`` after the packet arrived (``app_late`` otherwise); ``"inline"`` -
-no thread: the application calls ``serve(step, stop)`` and each reply carries ``step(state)``'s command, computed in the
-thread that received the state (as for the C4G driver, :class:`drivers.udp_cyclic.InlineResponderMixin`).
+no thread: the application calls ``serve(step, stop)`` and each reply carries ``step(state)``'s command,
+computed in the thread that received the state (as for the C4G driver,
+:class:`drivers.udp_cyclic.InlineResponderMixin`).
 Close: RSI has no exit message; the driver stops answering and the controller's RSI program is expected to
 end (RSI_OFF) or stop on its Timeout [UNVERIFIED: the recommended KRL side of a PC-initiated stop].
 """

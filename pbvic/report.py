@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbvic.spatial import quat_angle, quat_conj, quat_mul
+from pbvic.wire.messages import PHASES
 
 __all__ = ["RunLog", "summarise", "judge_stability", "contact_losses", "plot_force_moment", "plot_estimate_errors"]
 
@@ -109,10 +110,9 @@ def summarise(log: RunLog) -> dict:
     }
 
 
-#: the phase codes of RunLog.phase (pbvic.runtime.lockstep.PHASES, pbvic.wire.messages.PHASES)
-PHASE_NAMES = ("init", "wait", "goto", "approach", "settle", "hold", "retract", "done")
-HOLD_CODE = 5
-RETRACT_CODE = 6
+#: the phase codes of RunLog.phase: indices into pbvic.wire.messages.PHASES
+HOLD_CODE = PHASES.index("hold")
+RETRACT_CODE = PHASES.index("retract")
 
 
 def judge_stability(log: RunLog, force_range_N: float, hold_wait_max_s: float) -> tuple[bool, str]:
@@ -156,9 +156,13 @@ def judge_stability(log: RunLog, force_range_N: float, hold_wait_max_s: float) -
 
 
 def never_held(log: RunLog) -> str:
-    """Why a run never reached its hold, by the first cause: no estimate ever (how many frames came, how many
-    first frames failed), else the phase it ended in."""
+    """Why a run never reached its hold, by the first cause: a safety trip (unless it tripped on the estimate
+    that never came), no estimate ever (how many first frames failed, or that no frame came), a task never
+    started, an F/T never tared, else the phase it ended in (and the controller's holds for a stale estimate)."""
     est = log.extra.get("estimator") or {}
+    trip = (log.extra.get("safety") or {}).get("trip")
+    if trip and not (log.t_est.size == 0 and str(trip.get("reason", "")).startswith("estimat")):
+        return f"the task did not reach the hold: safety trip ({trip.get('reason')}: {trip.get('detail')})"
     if log.t_est.size == 0:
         frames, fails = est.get("frames"), est.get("init_failures")
         if fails:
@@ -166,15 +170,12 @@ def never_held(log: RunLog) -> str:
         if frames == 0:
             return "the estimator never produced an estimate: no camera frame reached it"
         return "the estimator never produced an estimate"
-    trip = (log.extra.get("safety") or {}).get("trip")
-    if trip:  # a trip first: it aborted the task
-        return f"the task did not reach the hold: safety trip ({trip.get('reason')}: {trip.get('detail')})"
     if log.extra.get("task") == "idle":
         return "the task did not reach the hold: it was never started (start_task)"
     if log.extra.get("tared") is False:
         return "the task did not reach the hold: the F/T was never tared (no valid F/T sample in free space)"
     code = int(log.phase[-1])
-    name = PHASE_NAMES[code] if 0 <= code < len(PHASE_NAMES) else str(code)
+    name = PHASES[code] if 0 <= code < len(PHASES) else str(code)
     t_end = float(log.t[-1]) if log.t.size else 0.0
     stale = int((log.extra.get("controller_holds") or {}).get("estimate_stale", 0))
     why = (f": the controller held {stale} ticks for a stale estimate ({log.t_est.size} estimates reached it)"

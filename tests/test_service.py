@@ -193,13 +193,6 @@ def test_a_run_answers_commands_and_ends_on_stop(tmp_path, capsys):
 
 
 USERS = "operator:op-secret-1\nmonitor:mon-secret-2\n"
-#: holds of a tick whose arm state or F/T sample came late (a loaded machine): the arm holds for that reason
-STREAM_HOLDS = ("joint_status", "wrench_status")
-
-
-def _held_by_the_operator(status) -> bool:
-    """The service holds the arm (inactive): every tick says so, or names the late stream it held for."""
-    return status.hold_reason == "deactivated" or status.hold_reason in STREAM_HOLDS
 
 
 @pytest.fixture
@@ -248,7 +241,7 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
 
         # inactive: the arm held, the task waiting
         held = _statuses(monitor, 0.5)  # the monitor subscribes
-        assert held and all(_held_by_the_operator(s) and s.phase in ("init", "wait") for s in held), held[-1:]
+        assert held and all(s.hold_reason == "deactivated" and s.phase in ("init", "wait") for s in held), held[-1:]
         # the monitor reads the status but its commands are denied: no effect, and ctl says so
         rc, out, _ = _ctl(capsys, endpoint, tmp, "status", "monitor")
         assert rc == 0 and out.startswith("sim: inactive")
@@ -274,7 +267,7 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
         assert rc == 0 and "taring" in out, err
         rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
         assert rc == 0 and "(state: active)" in out, err
-        assert all(s.hold_reason in ("", *STREAM_HOLDS) for s in _statuses(monitor, 0.3)[2:])
+        assert all(s.hold_reason == "" for s in _statuses(monitor, 0.3)[2:])
         rc, out, err = _ctl(capsys, endpoint, tmp, "start_task")
         assert rc == 0 and "task started" in out, err
         deadline = time.monotonic() + 30.0
@@ -288,7 +281,7 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
         rc, out, err = _ctl(capsys, endpoint, tmp, "deactivate")
         assert rc == 0 and "(state: inactive)" in out, err
         paused = _statuses(monitor, 1.0)[3:]
-        assert paused and all(_held_by_the_operator(s) for s in paused)
+        assert paused and all(s.hold_reason == "deactivated" for s in paused)
         assert max(abs(a - b) for s in paused for a, b in zip(s.p_d, paused[0].p_d)) == 0.0
         assert len({s.phase for s in paused}) == 1
         rc, out, err = _ctl(capsys, endpoint, tmp, "activate")

@@ -43,3 +43,26 @@ def test_a_run_that_ends_before_its_hold_is_not_stable_and_says_where_it_was():
 def test_a_run_that_holds_is_stable():
     s = summarise(run_experiment(_scenario()))
     assert s["stable"] is True, s["unstable_reason"]
+
+
+def test_a_trip_is_the_first_cause_unless_it_tripped_on_the_estimate_that_never_came():
+    import numpy as np
+
+    from pbvic.report import RunLog, never_held
+
+    # "wait" throughout
+    log = RunLog("r", "r", ["vision"], "constraint", 30.0, t=np.linspace(0.0, 4.0, 5), phase=np.ones(5, dtype=int))
+    arm = {"reason": "arm_stale", "detail": "no valid arm state for 0.053 s > arm_max_age 0.05 s"}
+    log.extra = {"safety": {"trip": arm}, "estimator": {"frames": 0, "init_failures": 0}}
+    assert never_held(log) == ("the task did not reach the hold: safety trip (arm_stale: no valid arm state for "
+                               "0.053 s > arm_max_age 0.05 s)")
+    log.extra["safety"]["trip"] = {"reason": "estimate_stale", "detail": "no estimate"}
+    assert never_held(log) == "the estimator never produced an estimate: no camera frame reached it"
+    log.extra = {"task": "idle"}
+    log.t_est = np.zeros(3)
+    assert never_held(log) == "the task did not reach the hold: it was never started (start_task)"
+    log.extra = {"tared": False}
+    assert "the F/T was never tared" in never_held(log)
+    log.extra = {"controller_holds": {"estimate_stale": 12}}
+    assert never_held(log) == ("the task did not reach the hold (phase wait at the end, t = 4.0 s): the controller "
+                               "held 12 ticks for a stale estimate (3 estimates reached it)")

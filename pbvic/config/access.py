@@ -31,7 +31,8 @@ from pydantic import Field, ValidationError, model_validator
 from .base import _Strict, format_validation_error
 from .secret_files import check_private_file
 
-__all__ = ["STACK_USER", "STACK_IDENTITIES", "STACK_PUBLISHES", "is_reserved_user", "stack_acl", "PLACEHOLDER", "MESSAGES", "read_users", "placeholders", "read_acl", "AccessControl"]
+__all__ = ["STACK_USER", "STACK_IDENTITIES", "STACK_PUBLISHES", "is_reserved_user", "stack_acl", "PLACEHOLDER",
+           "MESSAGES", "read_users", "placeholders", "read_acl", "AccessControl"]
 
 #: the stack's own name: the user ``pbvic`` and every ``pbvic-*`` are reserved for its processes
 STACK_USER = "pbvic"

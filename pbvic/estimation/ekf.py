@@ -143,10 +143,10 @@ def propagate_unchecked(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) ->
         )
 
 
-
 def chi2_quantile(p: float, dof: int) -> float:
     """The ``p`` quantile of the chi-square distribution with ``dof`` degrees of freedom (scipy.stats.chi2.ppf)."""
     return float(2.0 * gammaincinv(0.5 * dof, p))
+
 
 @dataclass
 class EKFConfig:

@@ -22,8 +22,9 @@ cycle's reply went out (:meth:`ControlProcess.serve_request`): ``hold`` (on: the
 reason ``deactivated``; off: it commands again, refused while a stream is stale or a fault is latched),
 ``tare`` (refused in contact or while the task moves), ``start_task`` (refused without a fresh estimate or
 while a task runs; after a finished or aborted task it starts a new one: the only way a press starts) and
-``recover`` (clears a latched controller fault or a safety trip, holding; a trip has aborted the task). A fault the controller latches is reported at once (a ``fault`` event). With ``--service``
-the process starts holding, its task waits for ``start_task``, it does not end with the task, and it keeps
+``recover`` (clears a latched controller fault or a safety trip, holding; a trip has aborted the task). A
+fault the controller latches is reported at once (a ``fault`` event). With ``--service`` the process starts
+holding, its task waits for ``start_task``, it does not end with the task, and it keeps
 no per-tick log (a service runs for days; ``pbvic replay`` is for runs).
 """
 

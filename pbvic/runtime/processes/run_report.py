@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pbvic.config import expected_press_force
-from pbvic.report import RunLog, judge_stability, plot_force_moment, summarise
+from pbvic.report import HOLD_CODE, RunLog, judge_stability, plot_force_moment, summarise
 from pbvic.runtime.processes.run_recording import read_run_steps
 
 __all__ = ["run_log", "write_run_report", "json_safe", "LONG_FIELDS"]
@@ -75,7 +75,7 @@ def run_log(sup, finals: dict) -> RunLog:
         log.n_true = n
         est_times = None
     _estimate_rows(log, sup.estimates, t0, world, shape, est_times, t_ns)
-    hold = np.nonzero(log.phase == 5)[0]  # PHASES.index("hold")
+    hold = np.nonzero(log.phase == HOLD_CODE)[0]
     if hold.size:
         log.hold_end_t = float(t[hold[-1]])
         log.hold_window = (max(float(t[hold[0]]), log.hold_end_t - 1.0), log.hold_end_t)

@@ -479,8 +479,8 @@ class Supervisor:
     def _start_estimation(self) -> None:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
         extra = ["--overrides", json.dumps(self.overrides)] if self.overrides.get("camera") else []
-        self.estimation = ChildProcess("estimation", self._child_args("pbvic.runtime.processes.estimation_process", *extra),
-                                       self.out / "estimation.log", env=self._env_for("estimation"))
+        args = self._child_args("pbvic.runtime.processes.estimation_process", *extra)
+        self.estimation = ChildProcess("estimation", args, self.out / "estimation.log", env=self._env_for("estimation"))
 
     def start(self) -> None:
         """Start the processes: the control loop running (in a service holding, the task waiting); returns
