@@ -161,20 +161,67 @@ def test_c4g_inline_with_the_scheduler_loop_faults_counted_duplicates_answered_w
     assert c["malformed"] == inj["malformed"] + inj["truncated"] and c["foreign"] == inj["steal"]
     assert c["missed"] == inj["drop"] and c["duplicates"] == inj["duplicate"] and c["reordered"] == inj["reorder"]
     assert res["duplicate_replies"] == inj["duplicate"] and res["missing_replies"] == 0
-    # a step per new state; duplicates and late (reordered) packets answered without one
-    assert n == c["steps"] == len(wave.states) == loop.k == loop.stats.cycles
-    assert len({seq for seq, _, _ in wave.states}) == n
+    # a step per new state (a state that waited past a period behind a slow one is skipped, counted);
+    # duplicates and late (reordered) packets answered without one
+    assert n == c["steps"] == loop.k + loop.stats.skipped and len(wave.states) == loop.k == loop.stats.cycles
+    assert len({seq for seq, _, _ in wave.states}) == loop.k
     # the loop counts the states its step never saw: the drops and the reordered ones (seen after a newer one)
     assert loop.stats.missed == inj["drop"] + inj["reorder"] and loop.restarts == 0
     snap = loop.stats.snapshot()
     assert snap["lateness_us"]["p50"] >= 0 and snap["compute_us"]["p50"] >= 0
     # after_reply: once per step, after that state's reply went out
-    assert sent_after.keys() == sent_at_step.keys() and len(sent_after) == n
-    assert all(sent_after[seq] == sent_at_step[seq] + 1 for seq in sent_after)
-    assert len(windows) >= 2 and sum(w["cycles"] for w in windows) <= snap["cycles"] == n
+    assert sent_at_step.keys() <= sent_after.keys() and len(sent_after) == n and len(sent_at_step) == loop.k
+    assert all(sent_after[seq] == sent_at_step[seq] + 1 for seq in sent_at_step)
+    assert len(windows) >= 2 and sum(w["cycles"] for w in windows) <= snap["cycles"] == loop.k
     # silence: on_timeout with the judged state, no step
     assert len(silent) == 3 and len({k for k, _ in silent}) == 1 and silent[0][0] == n
     assert all(status in (Status.STALE, Status.LOST) for _, status in silent)
+
+
+def _overloaded_run(skip_after_s):
+    """An inline C4G arm whose step costs 1.5 ms (a 1 ms cycle) for the states of the first second, then
+    0.1 ms: ``(ages at step [ms] by sequence, skipped, emulator result)``."""
+    arm = _c4g()
+    emu = EmulatorProcess(C4GEmulator, port=arm.port, seconds=2.5, seed=6)
+    wave, ages = Wave(), {}
+    t_slow_end = []
+
+    def step(k, s):
+        now = time.monotonic_ns()
+        ages[s.seq] = (now - s.t_ns) / 1e6
+        if not t_slow_end:
+            t_slow_end.append(now + 1_000_000_000)
+        busy_until = now + (1_500_000 if now < t_slow_end[0] else 100_000)
+        while time.monotonic_ns() < busy_until:  # CPU-bound, as the Python tick on a slow machine
+            pass
+        return wave(s)
+
+    try:
+        arm.activate()
+        loop = DevicePacedLoop(None, arm.period_s, seq_delta=arm.delta, skip_after_s=skip_after_s)
+        arm.serve(lambda s: loop.on_state(s, step), _after(3.0), timeout_s=0.05, on_timeout=lambda s: None)
+        res = emu.result()
+    finally:
+        arm.close()
+        emu.kill()
+    return ages, loop.stats.skipped, res
+
+
+def test_c4g_inline_a_step_slower_than_the_cycle_acts_on_fresh_states_and_the_backlog_never_grows():
+    """A step that costs more than the cycle (the Python tick on a machine 2 x slower than usual): states
+    queue in the socket. The paced loop skips a state that waited past a period (the newer one is queued
+    behind it; the driver answers it at once with the held command), so every state the step sees is at
+    most a period old and the loop is fresh again as soon as the step is fast again. The old policy (step
+    every state) acted on states that only grew older: 50 ms, the safety supervisor's arm_max_age, within
+    the first 100 slow cycles."""
+    ages, skipped, res = _overloaded_run(None)
+    assert res["missing_replies"] == 0 and res["validation_failures"] == 0, res["failures"]
+    assert skipped > 100  # about every other state while a step took 1.5 cycles
+    assert max(ages.values()) < 1.0 + 2.0  # the period, and the step's own start-up
+    late_fresh = [a for seq, a in sorted(ages.items())[-200:]]
+    assert max(late_fresh) < 1.0
+    ages_old, skipped_old, res_old = _overloaded_run(10.0)  # the old policy, for contrast
+    assert skipped_old == 0 and max(ages_old.values()) > 50.0
 
 
 def test_c4g_inline_step_exception_propagates_after_its_reply_serve_again_close_leaves_open_mode():

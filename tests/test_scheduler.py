@@ -512,6 +512,26 @@ def test_states_pushed_by_the_devices_thread_are_accounted_like_pulled_ones():
     assert loop.stats.cycles == 5 and loop.stats.missed == 2 and loop.restarts == 0 and loop.timeouts == 0
 
 
+def test_a_pushed_state_that_waited_past_a_period_is_skipped_not_stepped():
+    """The backlog rule of :meth:`DevicePacedLoop.on_state`: a state older than ``skip_after_s`` (default the
+    period) when its turn comes is counted skipped and not stepped; the next fresh one is step ``k`` + 1."""
+    loop = DevicePacedLoop(None, 0.01)
+    seen = []
+    t = time.monotonic_ns()
+    step = lambda k, st: seen.append((k, st.seq))  # noqa: E731
+    assert loop.on_state(State(t, 1), step) is None and seen == [(0, 1)]
+    assert loop.on_state(State(time.monotonic_ns() - 25 * MS, 2), step) is None  # 2.5 periods old
+    assert seen == [(0, 1)] and loop.stats.skipped == 1 and loop.stats.missed == 0
+    loop.on_state(State(time.monotonic_ns(), 3), step)
+    assert seen == [(0, 1), (1, 3)] and loop.stats.cycles == 2 and loop.stats.missed == 0
+    lenient = DevicePacedLoop(None, 0.01, skip_after_s=0.05)
+    lenient.on_state(State(time.monotonic_ns() - 25 * MS, 1), step)
+    assert seen[-1] == (0, 1) and lenient.stats.skipped == 0
+    for bad in (0, -1.0, math.inf, True, "1"):
+        with pytest.raises(ValueError, match="skip_after_s"):
+            DevicePacedLoop(None, 0.01, skip_after_s=bad)
+
+
 def test_device_paced_loop_on_the_c4g_driver_counts_the_dropped_cycles():
     from drivers.c4g import C4GArm
     from drivers.emulators.c4g_emulator import C4GEmulator, EmulatorProcess, FaultPlan

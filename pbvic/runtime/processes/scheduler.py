@@ -297,14 +297,20 @@ class DevicePacedLoop:
     (the device's sequence number, one per device cycle). A state is new when its stamp changed; lateness
     is ``start − state.t_ns``; a sequence gap of ``d`` counts ``d − 1`` missed cycles (states the loop never
     saw, lost on the wire or superseded while a step ran); ``seq_delta(seq, last)`` is the device's signed
-    distance (its wrap rule; default plain subtraction). The device paces the loop, so nothing is skipped
-    by policy. A sequence that goes back (the device restarted its stream) is counted in :attr:`restarts`,
-    not as missed cycles; a wait that gives no new state is counted in :attr:`timeouts`.
+    distance (its wrap rule; default plain subtraction). A sequence that goes back (the device restarted its
+    stream) is counted in :attr:`restarts`, not as missed cycles; a wait that gives no new state is counted in
+    :attr:`timeouts`.
+
+    A state pushed through :meth:`on_state` that waited longer than ``skip_after_s`` (default one period)
+    before its turn is not stepped (``stats.skipped``): a newer one is already queued behind it, and the
+    device answers it at once with the held command. After a stall (or while a step costs more than a
+    period) the loop so catches up on the newest state in one pass, instead of staying one backlog behind
+    for good and acting on states that only grow older (an ``arm_stale`` trip at 50 ms).
     """
 
     def __init__(self, wait: Callable[[float], object] | None, period_s: float, stats: LoopStats | None = None,
                  timeout_s: float = 0.1, seq_delta: Callable[[int, int], int] | None = None,
-                 clock_ns: Callable[[], int] = time.monotonic_ns):
+                 clock_ns: Callable[[], int] = time.monotonic_ns, skip_after_s: float | None = None):
         if wait is not None and not callable(wait):
             raise TypeError(f"wait: expected a callable wait(timeout_s) -> state or None (on_state only), got {wait!r}")
         self.wait = wait
@@ -316,6 +322,10 @@ class DevicePacedLoop:
         self.timeout_s = float(timeout_s)
         self.seq_delta = seq_delta or (lambda seq, last: seq - last)
         self.clock_ns = clock_ns  # the clock of the device's stamps
+        skip = period_s if skip_after_s is None else skip_after_s
+        if isinstance(skip, bool) or not isinstance(skip, (int, float)) or not 0 < skip < math.inf:
+            raise ValueError(f"skip_after_s: expected a positive number of seconds, got {skip_after_s!r}")
+        self.skip_after_ns = int(skip * 1e9)
         self.k = 0  # steps run
         self.timeouts = 0
         self.restarts = 0
@@ -347,10 +357,14 @@ class DevicePacedLoop:
         return True
 
     def on_state(self, state, step: Callable[[int, object], bool | None]) -> bool | None:
-        """One state handed over by the device's thread: ``step(k, state)`` if it is new (its result), else
-        nothing (``None``). Same accounting as :meth:`run`; do not mix the two on one loop at the same time."""
+        """One state handed over by the device's thread: ``step(k, state)`` if it is new and fresh (its
+        result), else nothing (``None``; a stale one is counted skipped). Same accounting as :meth:`run`; do
+        not mix the two on one loop at the same time."""
         start = self.clock_ns()
         if not self._accept(state):
+            return None
+        if start - state.t_ns > self.skip_after_ns:  # a backlog: the newer states are already queued
+            self.stats.add_skipped(1)
             return None
         result = step(self.k, state)
         self.stats.record(start - state.t_ns, self.clock_ns() - start)
