@@ -161,9 +161,11 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
     try:
         before = _statuses(endpoint, lambda st: st.in_contact and st.phase in ("settle", "hold"), 150.0)
         assert before and before[-1].in_contact, [s.phase for s in before[-3:]]
-        os.kill(_pids(out)["estimation"], signal.SIGKILL)
+        pids = _pids(out)
+        os.kill(pids["estimation"], signal.SIGKILL)
         t_kill = time.monotonic_ns()
         after = _statuses(endpoint, lambda st: False, 6.0)
+        pids_after = _pids(out)
         stderr = p.communicate(timeout=150)[1]
     finally:
         if p.poll() is None:
@@ -185,6 +187,11 @@ def test_the_estimator_killed_in_contact_is_restarted_and_the_contact_kept(tmp_p
     print(f"\nestimator killed: held from {(held[0].t_ns - t_kill) / 1e6:.0f} ms after the kill (estimate "
           f"{held[0].age_estimate_ms:.0f} ms old) for {(held[-1].t_ns - held[0].t_ns) / 1e6:.0f} ms, in contact "
           f"throughout; {len(resumed)} statuses after the restart")
+    # the spare in standby took over (no cold start: it was ready to go), and a new spare stands by
+    assert pids_after["estimation"] == pids["estimation_spare"], (pids, pids_after)
+    assert pids_after.get("estimation_spare") not in (None, pids["estimation_spare"]), pids_after
+    back = [st for st in after if st.t_ns > held[-1].t_ns and 0 <= st.age_estimate_ms < 500.0]
+    assert back and (back[0].t_ns - t_kill) / 1e9 < 2.0  # before estimate_max_age would trip and abort the task
     s = _summary(out)
     assert s["timing"]["estimation_restarts"] == 1, stderr[-2000:]
     (e,) = s["experiments"]

@@ -471,6 +471,9 @@ class LifecycleConfig(_Strict):
     estimation_failures: Annotated[int, Field(ge=1, le=1000)] = 5
     estimation_window_s: Annotated[float, Field(gt=0, le=86400)] = 60.0
     estimation_backoff_s: Annotated[float, Field(ge=0, le=60)] = 0.5
+    #: a second estimation process in standby (imported and configured, ~150 MB) takes over after a crash
+    #: within a frame or two instead of a cold start's seconds
+    estimation_spare: bool = True
 
     @model_validator(mode="after")
     def _start_for_service(self):

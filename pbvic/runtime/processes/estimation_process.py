@@ -29,7 +29,7 @@ from pbvic.config.deployment import Deployment
 from pbvic.runtime.stack.builder import build_estimation_session
 from pbvic.wire.bus import Bus
 from pbvic.runtime.stack.cell import Cell
-from pbvic.devices import build_device
+from pbvic.devices import build_device, driver_class
 from pbvic.runtime.processes.process_io import (CommandReader, emit, open_child_bus, scenario_of, stack_of, stop_on_signals,
                                       timing_message)
 from pbvic.runtime.processes.realtime import RealtimeSettings, apply_realtime
@@ -141,6 +141,18 @@ class EstimationProcess:
             log.warning("closing the camera: %s", exc)
 
 
+def warm_up(config: str, simulate: str | None, render_camera: bool) -> None:
+    """What a start spends before its session opens, done ahead for a spare: the configuration, the cell's
+    camera model (a simulation's imports the simulated world) and the camera driver's module."""
+    from pbvic.config.deployment import load_deployment
+
+    dep = load_deployment(config, simulate, render_camera)
+    scn = scenario_of(dep)
+    stack_of(dep, scn)
+    _ = Cell.of_deployment(dep, scn).camera  # a lazy property: built (and its imports done) now
+    driver_class("camera", dep.devices.camera.driver_key())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pbvic.runtime.processes.estimation_process")
     ap.add_argument("--config", required=True)
@@ -152,12 +164,26 @@ def main(argv=None) -> int:
                     help='device keys replacing the config\'s, e.g. {"camera": {"source": "http://127.0.0.1:8080/video.mjpg"}}')
     ap.add_argument("--standalone", action="store_true",
                     help="not a child of pbvic run (pbvic estimate on another host): stop on SIGINT/SIGTERM only")
+    ap.add_argument("--standby", action="store_true",
+                    help="the supervisor's spare: load everything, say 'standby', start on its 'go' (a restart "
+                         "after a crash then takes no import time)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="estimation: %(message)s")
-    stop = threading.Event() if a.standalone else CommandReader().stop
+    if a.standalone and a.standby:
+        ap.error("--standby: only as a child of pbvic run")
+    reader = None if a.standalone else CommandReader()
+    stop = threading.Event() if reader is None else reader.stop
     stop_on_signals(stop)
     proc = None
     try:
+        if a.standby:
+            warm_up(a.config, a.simulate, a.render_camera)
+            emit("standby")
+            while not (reader.go.is_set() or stop.is_set()):
+                reader.go.wait(0.2)
+            if not reader.go.is_set():  # stopped in standby
+                emit("final")
+                return 0
         dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate, a.render_camera)
         proc = EstimationProcess(dep, bus, a.overrides, frame_times_for(dep, standalone=a.standalone))
         proc.activate()

@@ -6,7 +6,10 @@ on loopback (sim_backend/hardware.py: C4G Open controller, Net F/T, Zenoh camera
 the ports the simulation reports, starts the estimation process, and then watches them:
 
 * a crashed estimation process is restarted after a backoff (``[lifecycle] estimation_backoff_s``, doubling
-  with each crash; the control process holds on the stale estimate meanwhile); ``estimation_failures``
+  with each crash; the control process holds on the stale estimate meanwhile); the restart is a spare
+  started beside it in standby (``estimation_spare``: its imports and configuration done, it starts on
+  ``go``), so that the estimate is back well within the safety supervisor's ``estimate_max_age`` (a cold
+  start took 3-10 s on 2 shared cores, past the 2 s after which a trip aborts the task); ``estimation_failures``
   crashes within ``estimation_window_s`` end a run (a service: ``error``) with that reason; nor is it
   restarted when it ended on a configuration error (the file changed since the start: a run ends with status 2, a
   service goes to ``error``); a child's configuration error at the start makes ``pbvic run`` exit 2 too;
@@ -324,6 +327,8 @@ class Supervisor:
         self.endpoint = None
         self._status_q = self._est_queue = None  # open() subscribes (open_bus alone: pbvic run --check)
         self.control = self.estimation = self.hardware = None
+        self.estimation_spare: ChildProcess | None = None  # standby, the next estimation process
+        self._spare_failures = 0
         #: the device overrides a simulation reports (ports, the camera's URL): the control process gets them with
         #: ``go``, the estimation process (also when restarted) as ``--overrides``
         self.overrides: dict = {}
@@ -476,11 +481,43 @@ class Supervisor:
         sim += ["--render-camera"] if self.render_camera else []
         return ["-m", module, "--config", self.config_path, *sim, "--connect", self.endpoint, *extra]
 
-    def _start_estimation(self) -> None:
+    def _start_estimation(self, standby: bool = False) -> ChildProcess:
         # a simulation's camera node connects to this process's router: the estimator needs no other endpoint
         extra = ["--overrides", json.dumps(self.overrides)] if self.overrides.get("camera") else []
-        args = self._child_args("pbvic.runtime.processes.estimation_process", *extra)
-        self.estimation = ChildProcess("estimation", args, self.out / "estimation.log", env=self._env_for("estimation"))
+        args = self._child_args("pbvic.runtime.processes.estimation_process", *extra, *(["--standby"] if standby else []))
+        child = ChildProcess("estimation", args, self.out / "estimation.log", env=self._env_for("estimation"))
+        if not standby:
+            self.estimation = child
+        return child
+
+    def _restart_estimation(self) -> None:
+        """The spare in standby becomes the estimation process (its ``go``), else a new one starts."""
+        spare, self.estimation_spare = self.estimation_spare, None
+        if spare is not None and spare.alive and "standby" in spare.events:
+            spare.send(cmd="go")
+            self.estimation = spare
+            log.warning("estimation process: the spare took over")
+            return
+        if spare is not None:
+            spare.stop(2.0)
+        self._start_estimation()
+
+    def _keep_spare(self) -> None:
+        """A spare beside a running estimation process (once it is ready, so that their start-ups do not
+        compete); a spare that ended by itself three times is not replaced (logged)."""
+        lc = self.dep.lifecycle
+        est, spare = self.estimation, self.estimation_spare
+        if not lc.estimation_spare or self._spare_failures >= 3 or est is None or "ready" not in est.events:
+            return
+        if spare is not None and not spare.alive:
+            self._spare_failures += 1
+            log.warning("estimation spare ended in standby (status %s)%s", spare.proc.returncode,
+                        "; no more spares" if self._spare_failures >= 3 else "")
+            spare.kill()
+            self.estimation_spare = spare = None
+        if spare is None and self._spare_failures < 3:
+            self.estimation_spare = self._start_estimation(standby=True)
+            self._write_pids()
 
     def start(self) -> None:
         """Start the processes: the control loop running (in a service holding, the task waiting); returns
@@ -526,6 +563,8 @@ class Supervisor:
         pids = {"supervisor": os.getpid(), "control": self.control.proc.pid}
         if self.estimation is not None:
             pids["estimation"] = self.estimation.proc.pid
+        if self.estimation_spare is not None:
+            pids["estimation_spare"] = self.estimation_spare.proc.pid
         if self.hardware is not None:
             pids["hardware"] = self.hardware.proc.pid
         tmp = self.out / "processes.json.tmp"
@@ -622,6 +661,9 @@ class Supervisor:
         if self.estimation is not None:
             finals["estimation"] = self.estimation.stop(15.0)
             self.estimation_finals.append(finals["estimation"])
+        if self.estimation_spare is not None:
+            self.estimation_spare.stop(5.0)
+            self.estimation_spare = None
         if self.hardware is not None:
             try:
                 finals["hardware"] = self.hardware.stop(30.0)
@@ -793,8 +835,9 @@ class Supervisor:
             self._estimation_restart_at = None
             self.estimation_restarts += 1
             log.warning("estimation process: restart %d", self.estimation_restarts)
-            self._start_estimation()
+            self._restart_estimation()
             self._write_pids()
+        self._keep_spare()
         return False
 
     def _estimation_crashed(self) -> bool:
@@ -861,7 +904,8 @@ class Supervisor:
                        "fault": st.fault, "status_age_s": round(age, 3) if age is not None else None,
                        "force_N": [round(float(x), 3) for x in st.h_e]}
         procs = {name: (p is not None and p.proc.poll() is None) for name, p in
-                 (("control", self.control), ("estimation", self.estimation), ("hardware", self.hardware))}
+                 (("control", self.control), ("estimation", self.estimation),
+                  ("estimation_spare", self.estimation_spare), ("hardware", self.hardware))}
         return {"robot": self.dep.robot, "mode": self.dep.lifecycle.mode, **self.life.snapshot(),
                 "busy": self.server.running if self.server is not None else None,
                 "control": control, "processes": procs, "estimation_restarts": self.estimation_restarts,
