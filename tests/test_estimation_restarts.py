@@ -45,10 +45,12 @@ def _estimation_pid(out: Path, other_than: int | None, p: subprocess.Popen, log:
         time.sleep(0.05)
 
 
-def test_the_estimator_is_restarted_after_a_backoff_and_the_run_ends_after_n_failures(tmp_path):
+@pytest.mark.parametrize("spare", [True, False])
+def test_the_estimator_is_restarted_after_a_backoff_and_the_run_ends_after_n_failures(tmp_path, spare):
+    """Also without the spare in standby (``estimation_spare = false``: a cold start)."""
     backoff = 2.0
     config = _deployment(tmp_path, f"\n[lifecycle]\nestimation_failures = 2\nestimation_window_s = 600\n"
-                                   f"estimation_backoff_s = {backoff}\n")
+                                   f"estimation_backoff_s = {backoff}\nestimation_spare = {str(spare).lower()}\n")
     out = tmp_path / "out"
     log = tmp_path / "stderr.txt"
     with open(log, "w") as stderr:
@@ -57,11 +59,25 @@ def test_the_estimator_is_restarted_after_a_backoff_and_the_run_ends_after_n_fai
                              env=sim_env())
     try:
         first = _estimation_pid(out, None, p, log, 300.0)
+        spare_pid = None
+        if spare:  # the spare stands by once the first is ready; the restart is the spare taking over
+            deadline = time.monotonic() + 120.0
+            while spare_pid is None and time.monotonic() < deadline and p.poll() is None:
+                time.sleep(0.1)
+                spare_pid = json.loads((out / "processes.json").read_text()).get("estimation_spare")
+            assert spare_pid is not None, log.read_text()[-3000:]
+            deadline = time.monotonic() + 120.0  # its standby: imported and configured
+            while "standby: a spare" not in (out / "estimation.log").read_text() and time.monotonic() < deadline:
+                time.sleep(0.1)
+        else:
+            time.sleep(5.0)
+            spare_pid = json.loads((out / "processes.json").read_text()).get("estimation_spare")
         t_kill = time.monotonic()
         os.kill(first, signal.SIGKILL)
         second = _estimation_pid(out, first, p, log, 120.0)
         waited = time.monotonic() - t_kill
         assert waited >= backoff, waited  # not at once: after the backoff
+        assert (second == spare_pid) if spare else spare_pid is None, (second, spare_pid)
         os.kill(second, signal.SIGKILL)  # the second failure within the window: the run ends
         p.wait(timeout=300)
     finally:

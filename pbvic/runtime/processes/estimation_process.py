@@ -179,6 +179,7 @@ def main(argv=None) -> int:
         if a.standby:
             warm_up(a.config, a.simulate, a.render_camera)
             emit("standby")
+            log.info("standby: a spare, ready to take over")
             while not (reader.go.is_set() or stop.is_set()):
                 reader.go.wait(0.2)
             if not reader.go.is_set():  # stopped in standby
