@@ -3,13 +3,19 @@ import math
 import numpy as np
 import pytest
 
-from pbvic.control.clik import Clik, ClikParams
+from pbvic.control.clik import Clik, ClikParams, CompiledClik
 from pbvic.spatial import rot_to_quat_floats
 from pbvic.kinematics import Kinematics
 from pbvic.spatial import quat_exp, quat_mul, rot_to_quat
 
 Z3 = [0.0, 0.0, 0.0]
 ELL = 0.3
+
+
+@pytest.fixture(params=[Clik, CompiledClik], ids=["reference", "compiled"])
+def clik_cls(request):
+    """Every behaviour of the CLIK holds for the Python reference and the compiled kernel alike."""
+    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +44,7 @@ def test_rot_to_quat_floats_matches_spatial():
         np.testing.assert_allclose(rot_to_quat_floats(R.tolist()), rot_to_quat(R), atol=1e-14)
 
 
-def test_converges_to_reachable_poses(kin):
+def test_converges_to_reachable_poses(clik_cls, kin):
     rng = np.random.default_rng(1)
     done = 0
     while done < 6:
@@ -49,7 +55,7 @@ def test_converges_to_reachable_poses(kin):
         p, qq = _pose(kin, q_t)
         if done % 2:
             qq = -qq  # the hemisphere choice must make the sign irrelevant
-        c = Clik(kin, q0=q0)
+        c = clik_cls(kin, q0=q0)
         for k in range(1500):
             c.step(p, qq, Z3, Z3)
             if np.linalg.norm(c.e_P) < 1e-7 and np.linalg.norm(c.e_O) < 1e-7:
@@ -79,18 +85,18 @@ def _dls_reference(kin, q, p_r, q_r, v_r, w_r, P: ClikParams):
 
 
 @pytest.mark.parametrize("q5", [0.8, 0.1, 0.02, 0.0])
-def test_step_matches_the_dls_formula(kin, q5):
+def test_step_matches_the_dls_formula(clik_cls, kin, q5):
     q = np.array([0.2, 0.4, -0.5, 0.3, q5, -0.2])
     P = ClikParams(dq_max=1e6)  # no rate clamp: compare the raw DLS solution
-    c = Clik(kin, P, q0=q)
+    c = clik_cls(kin, P, q0=q)
     p_r, qq = _pose(kin, q + [0.001, -0.002, 0.001, 0.003, 0.002, -0.001])
     v_r, w_r = [0.01, -0.02, 0.0], [0.05, 0.0, -0.03]
     expected, smin, lam2 = _dls_reference(kin, q, p_r, qq, v_r, w_r, P)
     c.step(p_r, qq, v_r, w_r)
     np.testing.assert_allclose(c.dq, expected, rtol=1e-8, atol=1e-10)
     assert c.lambda2 == pytest.approx(lam2, abs=1e-15)
-    if lam2 > 0:
-        assert c.sigma_min == pytest.approx(smin, rel=1e-8)
+    if lam2 > 0:  # σ² is what an eigen-solver resolves (to ~ε‖J_s J_sᵀ‖): at q5 = 0 σ itself is that noise's root
+        assert c.sigma_min ** 2 == pytest.approx(smin ** 2, rel=1e-8, abs=1e-15)
     np.testing.assert_allclose(c.q_c, q + 1e-3 * expected, atol=1e-12)
 
 
@@ -102,11 +108,11 @@ def _check_bounded(c, kin, qs, dqs):
     assert np.all(np.abs(np.diff(qs, axis=0)) <= 3.0e-3 * (1 + 1e-9))
 
 
-def test_through_the_wrist_singularity_stays_bounded(kin):
+def test_through_the_wrist_singularity_stays_bounded(clik_cls, kin):
     # a straight tip path whose orientation sweeps q5 through 0 (j4 and j6 aligned)
     qa = np.array([0.1, 0.4, -0.4, 0.5, 0.15, -0.3])
     qb = np.array([0.1, 0.4, -0.4, 0.5, -0.15, -0.3])
-    c = Clik(kin, q0=qa)
+    c = clik_cls(kin, q0=qa)
     pa, Qa = _pose(kin, qa)
     pb, Qb = _pose(kin, qb)
     qs, dqs, lam = [], [], []
@@ -139,9 +145,9 @@ def test_through_the_wrist_singularity_stays_bounded(kin):
     assert np.linalg.norm(c.e_P) < 1e-3 and np.linalg.norm(c.e_O) < 1e-3
 
 
-def test_out_of_reach_target_stays_bounded(kin):
+def test_out_of_reach_target_stays_bounded(clik_cls, kin):
     q0 = np.array([0.0, 0.3, -0.5, 0.0, -1.0, 0.0])
-    c = Clik(kin, q0=q0)
+    c = clik_cls(kin, q0=q0)
     _, Q = _pose(kin, q0)
     target = np.array([3.0, 0.5, 1.0])
     qs, dqs, lam = [], [], []
@@ -158,9 +164,9 @@ def test_out_of_reach_target_stays_bounded(kin):
     assert np.abs(np.array(qs[-1]) - np.array(qs[-200])).max() < 0.05
 
 
-def test_joint_limits_never_exceeded(kin):
+def test_joint_limits_never_exceeded(clik_cls, kin):
     q0 = np.array([2.6, 0.3, -0.5, 0.0, -1.0, 0.0])
-    c = Clik(kin, q0=q0)
+    c = clik_cls(kin, q0=q0)
     p0, Q0 = _pose(kin, q0)
     qs, dqs = [], []
     for k in range(2500):
@@ -175,7 +181,7 @@ def test_joint_limits_never_exceeded(kin):
     assert max(q[0] for q in qs) == pytest.approx(kin.q_max[0])
     assert c.pos_limited > 0
     # a margin keeps the set-point inside by that much
-    c2 = Clik(kin, ClikParams(limit_margin=0.1), q0=q0)
+    c2 = clik_cls(kin, ClikParams(limit_margin=0.1), q0=q0)
     for k in range(1500):
         a = 0.8 * k / 1000
         Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
@@ -183,12 +189,12 @@ def test_joint_limits_never_exceeded(kin):
         assert c2.q_c[0] <= kin.q_max[0] - 0.1 + 1e-12
 
 
-def test_params_and_inputs_validated(kin):
+def test_params_and_inputs_validated(clik_cls, kin):
     for kw, name in [(dict(K_P=2500.0), "K_P"), (dict(K_O=-1.0), "K_O"), (dict(eps_s=0.0), "eps_s"),
                      (dict(dq_max=[1.0, -1.0]), "dq_max"), (dict(lambda_max=float("nan")), "lambda_max")]:
         with pytest.raises(ValueError, match=name):
             ClikParams(**kw)
-    c = Clik(kin, q0=np.zeros(6))
+    c = clik_cls(kin, q0=np.zeros(6))
     with pytest.raises(ValueError, match="p_r"):
         c.step([0, 0, np.nan], [1, 0, 0, 0], Z3, Z3)
     with pytest.raises(ValueError, match="q_r"):

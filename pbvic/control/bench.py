@@ -29,7 +29,7 @@ __all__ = ["bench_control_step", "bench_safety_step"]
 _Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])
 
 
-def _setup():
+def _setup(compiled: bool | None = None):
     kin = Kinematics()
     p_tip, _ = kin.tip_pose(_Q0)
     # the tip is 5 cm above the approach end: a short approach, then a long hold in contact
@@ -40,6 +40,7 @@ def _setup():
         # a 1 mm approach (63 ms), 50 ms for the (constant) force to settle, then the hold for the rest of the run
         planner=PlannerParams(p_i_o=(0, 0, 0.0), p_f_o=(0, 0, -0.001), v_c=0.05, a_c=1.0, t_hold=1e6, goto=False,
                               settle_window=0.05),
+        compiled=compiled,
     )
     ctl = Controller(cfg, kinematics=kin)
     return ctl, kin, o, q_o
@@ -58,8 +59,15 @@ def python_ref_us(n: int = 20000) -> float:
 
 def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     """Percentiles [µs] of ``Controller.step``: ``{"p50", "p90", "p99", "max", "mean", "reps", "cpu_p50",
-    "cpu_p99", "python_ref_us", "phase", "in_contact"}`` (wall-clock figures from ``perf_counter_ns``)."""
-    return _bench(reps, warmup, safety=False)
+    "cpu_p99", "python_ref_us", "phase", "in_contact", "clik"}`` (wall-clock figures from ``perf_counter_ns``)
+    with the CLIK the tick uses (compiled where numba serves), and ``"reference"``: the same figures with the
+    Python reference CLIK, measured in the same run; ``"p50_per_python_ref"``: p50 / python_ref_us."""
+    out = _bench(reps, warmup, safety=False)
+    ref = _bench(reps, warmup, safety=False, compiled=False)
+    out["reference"] = {k: ref[k] for k in ("p50", "p90", "p99", "max", "clik")}
+    out["p50_per_python_ref"] = out["p50"] / out["python_ref_us"]
+    out["reference"]["p50_per_python_ref"] = ref["p50"] / ref["python_ref_us"]
+    return out
 
 
 def bench_safety_step(reps: int = 2000, warmup: int = 200) -> dict:
@@ -68,12 +76,12 @@ def bench_safety_step(reps: int = 2000, warmup: int = 200) -> dict:
     return _bench(reps, warmup, safety=True)
 
 
-def _bench(reps: int, warmup: int, safety: bool) -> dict:
+def _bench(reps: int, warmup: int, safety: bool, compiled: bool | None = None) -> dict:
     reps, warmup = int(reps), int(warmup)
     if reps < 1 or warmup < 0:
         raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
     ref_before = python_ref_us()
-    ctl, kin, o, q_o = _setup()
+    ctl, kin, o, q_o = _setup(compiled)
     sup = SafetySupervisor(kinematics=Kinematics(model=kin.model)) if safety else None
     sense = Kinematics(model=kin.model)
     est = (o, q_o)
@@ -141,6 +149,7 @@ def _bench(reps: int, warmup: int, safety: bool) -> dict:
         "python_ref_us": min(ref_before, python_ref_us()),
         "phase": ctl.status.phase,
         "in_contact": bool(ctl.status.in_contact),
+        "clik": type(ctl.clik).__name__,
         **extra,
     }
 

@@ -34,7 +34,7 @@ from scipy.linalg import lapack
 from pbvic.kinematics import Kinematics
 from pbvic.spatial import rot_to_quat_floats
 
-__all__ = ["ClikParams", "Clik"]
+__all__ = ["ClikParams", "Clik", "CompiledClik", "make_clik"]
 
 _dposv = lapack.dposv
 _dsyev = lapack.dsyev
@@ -111,21 +111,29 @@ class Clik:
         self._B = np.zeros((6, 7), order="F")
         self._B[:, 1:] = np.diag([1.0, 1.0, 1.0, 1.0 / ell, 1.0 / ell, 1.0 / ell])
         self._B0 = self._B[:, 0]
+        self._kp, self._ko, self._dt = P.K_P, P.K_O, P.dt
+        self._eps2 = P.eps_s * P.eps_s
+        self._lmax2 = P.lambda_max * P.lambda_max
+        self._init_state(n, dq)
+        if q0 is not None:
+            self.reset(q0)
+
+    def _init_state(self, n: int, dq: np.ndarray) -> None:
+        """The integrator's state and the last step's diagnostics (the compiled CLIK keeps them in its buffers)."""
         self.q_c = np.zeros(n)
         self._q_l = [0.0] * n  # float mirror of q_c for the per-joint clamping
         self.sigma_min = float("nan")
         self.lambda2 = 0.0
         self.e_P = (0.0, 0.0, 0.0)  # position error of the last step (tuple, rebound each step)
         self.e_O = (0.0, 0.0, 0.0)
-        self._kp, self._ko, self._dt = P.K_P, P.K_O, P.dt
         self.rate_limited = 0
         self.pos_limited = 0
         self.eig_evals = 0
         self.steps = 0
-        self._eps2 = P.eps_s * P.eps_s
-        self._lmax2 = P.lambda_max * P.lambda_max
-        if q0 is not None:
-            self.reset(q0)
+
+    def q_finite(self) -> bool:
+        """Whether the joint set-point is finite (after a step on non-finite input it is not)."""
+        return math.isfinite(sum(self._q_l))
 
     def reset(self, q0) -> None:
         q0 = self.kin.check_q(q0, "q0")
@@ -240,3 +248,86 @@ class Clik:
         self._dq_l = qd
         self.q_c[:] = q
         self.steps += 1
+
+
+class CompiledClik(Clik):
+    """:class:`Clik` whose step is the compiled kernel (pbvic/control/compiled.py: FK and Jacobian of the
+    chain, the same solve, limits and counters, tested against :class:`Clik` to 1e-12). ``q_c`` is a view into
+    the kernel's buffers; the diagnostics are read from them. The kernels are compiled (or loaded from their
+    cache) here, before any loop runs."""
+
+    def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None, *, chain=None):
+        from pbvic.control import compiled
+
+        self._compiled = compiled
+        self._chain = chain if chain is not None else compiled.chain_of(kin)
+        super().__init__(kin, params, q0)
+        compiled.warm_up(self._chain)
+
+    def _init_state(self, n: int, dq: np.ndarray) -> None:
+        P = self.params
+        b = self._buf = self._compiled.ClikBuffers(self._chain)
+        b.par[:] = (P.K_P, P.K_O, P.dt, self._eps2, self._lmax2, P.char_length,
+                    self._dq_uniform if self._dq_uniform is not None else -1.0, self._step_max)
+        b.dq_inv[:] = 1.0 / dq
+        b.lo[:], b.hi[:] = self.q_lo, self.q_hi
+        b.diag[0] = _NAN
+        self.q_c = b.q_c
+        self._kernel = self._compiled.clik_step_packed
+
+    def reset(self, q0) -> None:
+        super().reset(q0)
+        b = self._buf
+        b.ist[self._compiled.IST_SKIP] = 0
+        b.dq[:] = 0.0
+
+    def _step(self, p_r, q_r, v_r, w_r) -> None:
+        b = self._buf
+        if not self._kernel(b.geo, b.st, b.ist, _vec(p_r), _vec(q_r), _vec(v_r), _vec(w_r)):
+            return  # the damped system failed: no move (as the reference)
+
+    def q_finite(self) -> bool:
+        return math.isfinite(self.q_c.sum())
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self._buf.dq.copy()
+
+    sigma_min = property(lambda self: float(self._buf.diag[0]))
+    lambda2 = property(lambda self: float(self._buf.diag[1]))
+    e_P = property(lambda self: tuple(self._buf.diag[2:5].tolist()))
+    e_O = property(lambda self: tuple(self._buf.diag[5:8].tolist()))
+    rate_limited = property(lambda self: int(self._buf.counts[0]))
+    pos_limited = property(lambda self: int(self._buf.counts[1]))
+    eig_evals = property(lambda self: int(self._buf.counts[2]))
+    steps = property(lambda self: int(self._buf.counts[3]))
+
+
+def _vec(x) -> np.ndarray:
+    """A float64 array for the kernel (the controller passes them; a list from :meth:`Clik.step` is converted)."""
+    return x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=np.float64)
+
+
+def make_clik(kin: Kinematics, params: ClikParams | None = None, q0=None, compiled: bool | None = None) -> Clik:
+    """The CLIK of the tick: compiled where numba is installed and the arm is a chain its kernels cover (the
+    reference otherwise); ``compiled`` True requires it, False asks for the reference. The environment
+    variable ``PBVIC_COMPILED=0`` asks for the reference too (a comparison, a machine without a compiler)."""
+    import os
+
+    if compiled is None and os.environ.get("PBVIC_COMPILED", "1") == "0":
+        compiled = False
+    if compiled is False:
+        return Clik(kin, params, q0)
+    from pbvic.control import compiled as comp
+
+    if not comp.AVAILABLE:
+        if compiled:
+            raise ValueError("compiled CLIK: numba is not installed")
+        return Clik(kin, params, q0)
+    try:
+        chain = comp.chain_of(kin)
+    except ValueError:
+        if compiled:
+            raise
+        return Clik(kin, params, q0)
+    return CompiledClik(kin, params, q0, chain=chain)

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.control.clik import Clik, ClikParams
+from pbvic.control.clik import ClikParams, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
 from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, impedance_step_unchecked
@@ -97,6 +97,8 @@ class ControllerConfig:
     #: frame's exposure; estimates without a stamp are not aged): the planner never acts on an old pose
     estimate_max_age: float = 0.5
     model_path: str | None = None  # MJCF/URDF; the shipped arm6.xml when None
+    #: the CLIK's compiled kernel (pbvic/control/compiled.py): None where numba serves, False the Python reference
+    compiled: bool | None = None
 
     def __post_init__(self):
         dt = float(self.dt)
@@ -209,7 +211,7 @@ class Controller:
         self.planner = TaskPlanner(cfg.planner)
         self.wrench = WrenchPipeline(cfg.wrench)
         self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
-        self.clik = Clik(self.kin, cfg.clik)
+        self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
         self.status = st = ControllerStatus(self)
         st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
         st.p_r, st.q_r = self.imp.p_r, self.imp.q_r
@@ -426,7 +428,7 @@ class Controller:
             return self._latch_fault("impedance: the compliant frame went non-finite")
         clik = self.clik
         clik._step(pr, qr, imp.v_r, imp.w_r)
-        if not math.isfinite(sum(clik._q_l)):
+        if not clik.q_finite():
             return self._latch_fault("CLIK: the joint set-point went non-finite")
         st.integrated += 1
         self._last_cmd = cmd = clik.q_c.copy()

@@ -1,0 +1,359 @@
+"""Compiled kernels of the 1 ms tick (numba): the arm's chain kinematics and the CLIK step over preallocated
+state, the Python reference (:mod:`pbvic.control.clik` on Pinocchio) being what they are tested against.
+
+The tick is Python calling numpy and Pinocchio on 3×3 and 6×6 arrays: the interpreter's overhead, not the
+arithmetic, is its cost (``control_step_us`` ~45 × ``python_ref_us``). A numba call costs ~0.3 µs, so a kernel
+here is a whole step (FK, Jacobian, orientation error, the LU solve with its σ bound, the damped fallback, the
+rate and position limits), never a tiny helper.
+
+:class:`Chain` is the arm as a serial chain of single-axis revolute joints read from the Pinocchio model:
+per joint its placement in the parent joint's frame and its axis (x, y or z), and the tip frame's placement in
+the last joint's frame. ``oMi = oMparent · placement_i · rot(axis_i, q_i)`` (Pinocchio's convention), the
+Jacobian ``[v; ω]`` LOCAL_WORLD_ALIGNED: column i is ``[ω_i × (p_tip − p_i); ω_i]``.
+
+``AVAILABLE`` is False where numba cannot be imported (the reference then runs); the kernels compile on first
+call and are cached on disk (``cache=True``): :func:`warm_up` compiles them before a real-time loop starts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # numba is a dependency; a machine without its compiler runs the Python reference
+    import numba
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - numba is installed where the suite runs
+    numba = None
+    AVAILABLE = False
+
+__all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "warm_up"]
+
+_AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
+
+
+def _njit(fn):
+    # the GIL is kept: released for a few µs, another thread of the control process could take it and the
+    # loop then wait up to the interpreter's switch interval (5 ms) to get it back
+    return numba.njit(cache=True, nogil=False, fastmath=False)(fn) if AVAILABLE else fn
+
+
+class Chain:
+    """The serial chain of a 6-joint arm: ``R_pl`` (n,3,3), ``p_pl`` (n,3), ``axis`` (n,) int, ``R_tip``,
+    ``p_tip`` (the tip frame in the last joint's frame)."""
+
+    def __init__(self, R_pl, p_pl, axis, R_tip, p_tip):
+        self.R_pl = np.ascontiguousarray(R_pl, dtype=np.float64)
+        self.p_pl = np.ascontiguousarray(p_pl, dtype=np.float64)
+        self.axis = np.ascontiguousarray(axis, dtype=np.int64)
+        self.R_tip = np.ascontiguousarray(R_tip, dtype=np.float64)
+        self.p_tip = np.ascontiguousarray(p_tip, dtype=np.float64)
+        self.n = len(self.axis)
+
+
+def chain_of(kin, frame: str | None = None) -> Chain:
+    """The chain of :class:`pbvic.kinematics.Kinematics` ``kin`` up to ``frame`` (its tip by default).
+    ValueError for a model the kernels do not cover (not a serial chain of RX/RY/RZ joints ending at the
+    frame's joint)."""
+    m = kin.model
+    fid = kin.frame_id(kin.tip_frame if frame is None else frame)
+    f = m.frames[fid]
+    R_pl, p_pl, axis = [], [], []
+    for i in range(1, m.njoints):
+        kind = m.joints[i].shortname()
+        if kind not in _AXES or m.parents[i] != i - 1:
+            raise ValueError(f"compiled kinematics: joint {m.names[i]!r} ({kind}, parent {m.parents[i]}): only a "
+                             "serial chain of single-axis revolute joints (RX, RY, RZ)")
+        M = m.jointPlacements[i]
+        R_pl.append(np.array(M.rotation))
+        p_pl.append(np.array(M.translation))
+        axis.append(_AXES[kind])
+    if f.parentJoint != m.njoints - 1:
+        raise ValueError(f"compiled kinematics: frame {f.name!r} is not on the last joint")
+    return Chain(R_pl, p_pl, axis, np.array(f.placement.rotation), np.array(f.placement.translation))
+
+
+@_njit
+def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
+    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``."""
+    n = q.shape[0]
+    R = np.eye(3)
+    p = np.zeros(3)
+    Rj = np.empty((3, 3))
+    W = np.empty((3, n))
+    P = np.empty((3, n))
+    for i in range(n):
+        # p_i = p + R p_pl ; R_j = R R_pl (the joint's frame before its own rotation)
+        for r in range(3):
+            P[r, i] = p[r] + R[r, 0] * p_pl[i, 0] + R[r, 1] * p_pl[i, 1] + R[r, 2] * p_pl[i, 2]
+            for c in range(3):
+                Rj[r, c] = R[r, 0] * R_pl[i, 0, c] + R[r, 1] * R_pl[i, 1, c] + R[r, 2] * R_pl[i, 2, c]
+        a = axis[i]
+        for r in range(3):
+            W[r, i] = Rj[r, a]
+        c, s = np.cos(q[i]), np.sin(q[i])
+        # R = R_j rot(a, q): the two columns other than a turn
+        b, d = (a + 1) % 3, (a + 2) % 3
+        for r in range(3):
+            R[r, a] = Rj[r, a]
+            R[r, b] = c * Rj[r, b] + s * Rj[r, d]
+            R[r, d] = -s * Rj[r, b] + c * Rj[r, d]
+            p[r] = P[r, i]
+    for r in range(3):
+        p_out[r] = p[r] + R[r, 0] * p_tf[0] + R[r, 1] * p_tf[1] + R[r, 2] * p_tf[2]
+        for c in range(3):
+            R_out[r, c] = R[r, 0] * R_tf[0, c] + R[r, 1] * R_tf[1, c] + R[r, 2] * R_tf[2, c]
+    for i in range(n):
+        dx, dy, dz = p_out[0] - P[0, i], p_out[1] - P[1, i], p_out[2] - P[2, i]
+        wx, wy, wz = W[0, i], W[1, i], W[2, i]
+        J[0, i] = wy * dz - wz * dy
+        J[1, i] = wz * dx - wx * dz
+        J[2, i] = wx * dy - wy * dx
+        J[3, i] = wx
+        J[4, i] = wy
+        J[5, i] = wz
+
+
+@_njit
+def _rot_to_quat(R, out):
+    """Unit quaternion [w, x, y, z] (w ≥ 0) of ``R``: pbvic.spatial.rot_to_quat_floats, operation for operation."""
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    tr = r00 + r11 + r22
+    if tr > r00 and tr > r11 and tr > r22:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * np.sqrt(max(1.0 + r00 - r11 - r22, 1e-300))
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 >= r22:
+        s = 2.0 * np.sqrt(max(1.0 + r11 - r00 - r22, 1e-300))
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * np.sqrt(max(1.0 + r22 - r00 - r11, 1e-300))
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = 1.0 / np.sqrt(w * w + x * x + y * y + z * z)
+    out[0], out[1], out[2], out[3] = w * n, x * n, y * n, z * n
+
+
+@_njit
+def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
+              counts, work):
+    """One CLIK step (pbvic.control.clik.Clik._step) on ``q_c`` in place.
+
+    ``ref``: p_r (3), q_r (4), v_r (3), w_r (3). ``par``: K_P, K_O, dt, eps_s², λ²_max, ℓ, the uniform rate
+    limit (≤ 0: per joint, ``dq_max_inv``), the largest joint move of a step. ``skip`` (1,): steps before the
+    next joint-limit check. Out: ``p_e, R_e, J`` (FK at the old q_c), ``dq``, ``diag`` = σ_min (NaN: not
+    computed), λ², e_P (3), e_O (3); ``counts`` += rate_limited, pos_limited, eig_evals, steps; ``work``: a
+    6×13 scratch array. Returns False when the damped system failed (q_c unchanged)."""
+    n = q_c.shape[0]
+    fk_jacobian(q_c, R_pl, p_pl, axis, R_tf, p_tf, p_e, R_e, J)
+    qe = np.empty(4)
+    _rot_to_quat(R_e, qe)
+    ew, ex, ey, ez = qe[0], qe[1], qe[2], qe[3]
+    rw, rx, ry, rz = ref[3], ref[4], ref[5], ref[6]
+    if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
+        rw, rx, ry, rz = -rw, -rx, -ry, -rz
+    eo0 = ew * rx - rw * ex - (ry * ez - rz * ey)
+    eo1 = ew * ry - rw * ey - (rz * ex - rx * ez)
+    eo2 = ew * rz - rw * ez - (rx * ey - ry * ex)
+    ep0, ep1, ep2 = ref[0] - p_e[0], ref[1] - p_e[1], ref[2] - p_e[2]
+    kp, ko, dt, eps2, lmax2, ell = par[0], par[1], par[2], par[3], par[4], par[5]
+    v = np.empty(6)
+    v[0] = ref[7] + kp * ep0
+    v[1] = ref[8] + kp * ep1
+    v[2] = ref[9] + kp * ep2
+    v[3] = ref[10] + ko * eo0
+    v[4] = ref[11] + ko * eo1
+    v[5] = ref[12] + ko * eo2
+    diag[2], diag[3], diag[4], diag[5], diag[6], diag[7] = ep0, ep1, ep2, eo0, eo1, eo2
+    # J X = [v | S⁻¹]: column 0 is q̇, the others J_s⁻¹ (σ_min² ≥ 1/‖J_s⁻¹‖_F²); one LU with partial pivoting
+    # (LAPACK dgesv's algorithm) on the work array [J | B], singular on an exact zero pivot as dgesv's info
+    M = work
+    for r in range(6):
+        for c in range(6):
+            M[r, c] = J[r, c]
+        for c in range(7):
+            M[r, 6 + c] = 0.0
+        M[r, 6] = v[r]
+        M[r, 7 + r] = 1.0 if r < 3 else 1.0 / ell
+    lam2 = 0.0
+    diag[0] = np.nan
+    singular = False
+    for k in range(6):
+        piv, amax = k, abs(M[k, k])
+        for r in range(k + 1, 6):
+            a = abs(M[r, k])
+            if a > amax:
+                piv, amax = r, a
+        if amax == 0.0:
+            singular = True
+            break
+        if piv != k:
+            for c in range(13):
+                M[k, c], M[piv, c] = M[piv, c], M[k, c]
+        inv = 1.0 / M[k, k]
+        for r in range(k + 1, 6):
+            f = M[r, k] * inv
+            if f != 0.0:
+                for c in range(k + 1, 13):
+                    M[r, c] -= f * M[k, c]
+    qd = np.empty(n)
+    if singular:
+        need_eig = True
+    else:
+        for k in range(5, -1, -1):
+            d = M[k, k]
+            for c in range(6, 13):
+                acc = M[k, c]
+                for j in range(k + 1, 6):
+                    acc -= M[k, j] * M[j, c]
+                M[k, c] = acc / d
+        fro = 0.0
+        for r in range(6):
+            qd[r] = M[r, 6]
+            for c in range(7, 13):
+                fro += M[r, c] * M[r, c]
+        need_eig = fro * eps2 > 1.0
+    if need_eig:
+        counts[2] += 1
+        Js = np.empty((6, n))
+        for r in range(6):
+            sc = 1.0 if r < 3 else ell
+            for c in range(n):
+                Js[r, c] = J[r, c] * sc
+        A = Js @ Js.T
+        mu = max(np.linalg.eigvalsh(A)[0], 0.0)
+        diag[0] = np.sqrt(mu)
+        if mu < eps2 or singular:
+            lam2 = max((1.0 - mu / eps2) * lmax2, 1e-12)
+            for r in range(6):
+                A[r, r] += lam2
+            vs = v.copy()
+            for r in range(3, 6):
+                vs[r] *= ell
+            try:
+                L = np.linalg.cholesky(A)
+            except Exception:  # noqa: BLE001 - not PD: do not move
+                diag[1] = lam2
+                return False
+            y = np.linalg.solve(L.T, np.linalg.solve(L, vs))
+            qd = Js.T @ y
+    diag[1] = lam2
+    dqu = par[6]
+    r_ = 0.0
+    if dqu > 0.0:
+        hi_, lo_ = qd.max(), -qd.min()
+        r_ = (hi_ if hi_ > lo_ else lo_) / dqu
+    else:
+        for i in range(n):
+            t = abs(qd[i]) * dq_max_inv[i]
+            if t > r_:
+                r_ = t
+    if r_ > 1.0:
+        k = 1.0 / r_
+        for i in range(n):
+            qd[i] = k * qd[i]
+        counts[0] += 1
+    qn = np.empty(n)
+    for i in range(n):
+        qn[i] = q_c[i] + dt * qd[i]
+    skip[0] -= 1
+    if skip[0] <= 0:
+        slack = np.inf
+        for i in range(n):
+            a = qn[i] - q_lo[i]
+            b = q_hi[i] - qn[i]
+            if a < slack:
+                slack = a
+            if b < slack:
+                slack = b
+        if slack < 0.0:
+            for i in range(n):
+                if qn[i] < q_lo[i]:
+                    qn[i] = q_lo[i]
+                elif qn[i] > q_hi[i]:
+                    qn[i] = q_hi[i]
+            counts[1] += 1
+            slack = 0.0
+        skip[0] = int(slack / par[7])
+    for i in range(n):
+        q_c[i] = qn[i]
+        dq[i] = qd[i]
+    counts[3] += 1
+    return True
+
+
+#: the packed state of :func:`clik_step_packed` (float64 ``st``): name -> (offset, shape)
+ST_LAYOUT = {"q_c": (0, (6,)), "ref": (6, (13,)), "par": (19, (8,)), "dq_inv": (27, (6,)), "lo": (33, (6,)),
+             "hi": (39, (6,)), "p_e": (45, (3,)), "R_e": (48, (3, 3)), "J": (57, (6, 6)), "dq": (93, (6,)),
+             "diag": (99, (8,)), "work": (107, (6, 13))}
+ST_SIZE = 185
+#: int64 ``ist``: the axes (6), the limit check's countdown, the counters (rate, position, eig, steps)
+IST_SKIP, IST_COUNTS = 6, 7
+GEO_SIZE = 84  # R_pl (6×9), p_pl (6×3), R_tip (9), p_tip (3)
+
+
+class ClikBuffers:
+    """The packed arrays of one compiled CLIK (``geo``, ``st``, ``ist``) and named views into them: three
+    arguments per call, since a numba call's cost grows with the arrays it unboxes."""
+
+    def __init__(self, chain: Chain):
+        if chain.n != 6:
+            raise ValueError(f"compiled CLIK: needs a 6-joint chain, got {chain.n}")
+        self.geo = np.concatenate([chain.R_pl.ravel(), chain.p_pl.ravel(), chain.R_tip.ravel(), chain.p_tip.ravel()])
+        self.st = np.zeros(ST_SIZE)
+        self.ist = np.zeros(IST_COUNTS + 4, dtype=np.int64)
+        self.ist[:6] = chain.axis
+        for name, (off, shape) in ST_LAYOUT.items():
+            size = int(np.prod(shape))
+            setattr(self, name, self.st[off:off + size].reshape(shape))
+        self.counts = self.ist[IST_COUNTS:]
+
+
+@_njit
+def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
+    """:func:`clik_step` on the packed arrays of :class:`ClikBuffers` toward ``p_r, q_r`` with ``v_r, w_r``."""
+    for i in range(3):
+        st[6 + i] = p_r[i]
+        st[13 + i] = v_r[i]
+        st[16 + i] = w_r[i]
+    for i in range(4):
+        st[9 + i] = q_r[i]
+    return clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
+                     geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
+                     st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107],
+                     ist[7:11], st[107:185].reshape((6, 13)))
+
+
+def warm_up(chain: Chain) -> None:
+    """Compile (or load from the cache) the kernels for ``chain``'s array types before a loop needs them."""
+    n = chain.n
+    q = np.zeros(n)
+    p, R, J = np.zeros(3), np.eye(3), np.zeros((6, n))
+    fk_jacobian(q, chain.R_pl, chain.p_pl, chain.axis, chain.R_tip, chain.p_tip, p, R, J)
+    ref = np.zeros(13)
+    ref[3] = 1.0
+    par = np.array([500.0, 1000.0, 0.001, 0.0025, 0.0025, 0.3, 3.0, 0.003])
+    clik_step(q, ref, chain.R_pl, chain.p_pl, chain.axis, chain.R_tip, chain.p_tip, par, np.ones(n) / 3.0,
+              -np.ones(n) * 3.0, np.ones(n) * 3.0, np.zeros(1, dtype=np.int64), p, R, J, np.zeros(n), np.zeros(8),
+              np.zeros(4, dtype=np.int64), np.zeros((6, 13)))
+    b = ClikBuffers(chain)
+    b.ref[3] = 1.0
+    b.par[:] = par
+    clik_step_packed(b.geo, b.st, b.ist, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3))
+
+
+if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernels for the shipped arm
+    import time
+
+    from pbvic.kinematics import Kinematics
+
+    t0 = time.perf_counter()
+    if AVAILABLE:
+        warm_up(chain_of(Kinematics()))
+    print(f"pbvic.control.compiled: kernels {'ready' if AVAILABLE else 'not available (no numba)'} "
+          f"in {time.perf_counter() - t0:.1f} s")
