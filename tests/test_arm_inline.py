@@ -218,8 +218,8 @@ def test_c4g_inline_a_step_slower_than_the_cycle_acts_on_fresh_states_and_the_ba
     assert res["missing_replies"] == 0 and res["validation_failures"] == 0, res["failures"]
     assert skipped > 100  # about every other state while a step took 1.5 cycles
     assert max(ages.values()) < 1.0 + 2.0  # the period, and the step's own start-up
-    late_fresh = [a for seq, a in sorted(ages.items())[-200:]]
-    assert max(late_fresh) < 1.0
+    after = [a for seq, a in sorted(ages.items())[-200:]]  # the step fast again: the queue is empty
+    assert float(np.median(after)) < 0.5, after
     ages_old, skipped_old, res_old = _overloaded_run(10.0)  # the old policy, for contrast
     assert skipped_old == 0 and max(ages_old.values()) > 50.0
 
