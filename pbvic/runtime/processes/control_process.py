@@ -122,6 +122,9 @@ class ControlProcess:
                                                         cpus=frozenset(rt.control_cpus) if rt.control_cpus else None,
                                                         lock_memory=rt.lock_memory, freeze_gc=rt.freeze_gc),
                                        thread="control")
+        # the F/T records queued while the stack was built (the kernels' load, the GC freeze: ~1 s, a thousand
+        # Net F/T records) are read now: the loop's first read paid 40-80 ms for them and the arm went stale
+        self.ft.read()
         if before_arm is not None:
             before_arm()
         self.arm.activate()

@@ -491,20 +491,22 @@ class Supervisor:
         return child
 
     def _restart_estimation(self) -> None:
-        """The spare in standby becomes the estimation process (its ``go``), else a new one starts."""
+        """The spare becomes the estimation process (its ``go``; one still warming up starts when it is done,
+        never later than a cold start would), else a new one starts."""
         spare, self.estimation_spare = self.estimation_spare, None
-        if spare is not None and spare.alive and "standby" in spare.events:
+        if spare is not None and spare.alive:
             spare.send(cmd="go")
             self.estimation = spare
-            log.warning("estimation process: the spare took over")
+            log.warning("estimation process: the spare took over%s",
+                        "" if "standby" in spare.events else " (still warming up)")
             return
         if spare is not None:
-            spare.stop(2.0)
+            spare.kill(timeout_s=1.0)
         self._start_estimation()
 
     def _keep_spare(self) -> None:
-        """A spare beside a running estimation process (once it is ready, so that their start-ups do not
-        compete); a spare that ended by itself three times is not replaced (logged)."""
+        """A new spare once the one that took over is ready (the first starts with the first estimation
+        process); a spare that ended by itself three times is not replaced (logged)."""
         lc = self.dep.lifecycle
         est, spare = self.estimation, self.estimation_spare
         if not lc.estimation_spare or self._spare_failures >= 3 or est is None or "ready" not in est.events:
@@ -545,6 +547,9 @@ class Supervisor:
             raise SupervisorError("stopped while starting the processes")
         if self.dep.processes.estimation == "local":  # else it runs on another host and joins the router
             self._start_estimation()
+            if self.dep.lifecycle.estimation_spare:  # warmed up beside the first, before the arm moves: on 2
+                # busy cores a spare started later was still importing when a crash in contact needed it
+                self.estimation_spare = self._start_estimation(standby=True)
         t_go = time.monotonic_ns()
         self.control.send(cmd="go", overrides=overrides)
         if self.hardware is not None and self.dep.devices.arm.kind == "rsi":
