@@ -7,7 +7,7 @@ the ports the simulation reports, starts the estimation process, and then watche
 
 * a crashed estimation process is restarted after a backoff (``[lifecycle] estimation_backoff_s``, doubling
   with each crash; the control process holds on the stale estimate meanwhile); the restart is a spare
-  started beside it in standby (``estimation_spare``: its imports and configuration done, it starts on
+  started with it and kept in standby (``estimation_spare``: its imports and configuration done, it starts on
   ``go``), so that the estimate is back well within the safety supervisor's ``estimate_max_age`` (a cold
   start took 3-10 s on 2 shared cores, past the 2 s after which a trip aborts the task); ``estimation_failures``
   crashes within ``estimation_window_s`` end a run (a service: ``error``) with that reason; nor is it
