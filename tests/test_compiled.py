@@ -64,6 +64,26 @@ def test_jacobian_against_finite_differences(kin, chain):
             assert np.abs(w - J[3:, i]).max() < 1e-8
 
 
+def test_the_kernels_quaternion_is_spatials_on_every_branch():
+    """The kernel's copy of pbvic.spatial.rot_to_quat_floats (numba cannot call it: it takes nested lists),
+    on rotations that take each of Shepperd's four branches, and near 180° turns."""
+    from pbvic.spatial import quat_to_rot, rot_to_quat_floats
+
+    rng = np.random.default_rng(5)
+    qs = [rng.normal(size=4) for _ in range(400)]
+    qs += [np.array(v, float) for v in ([1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1],
+                                        [1e-9, 1, 1e-9, 0], [0, 1e-9, 1, 1e-9], [1e-9, 0, 1e-9, 1])]
+    branches = set()
+    for q in qs:
+        R = np.ascontiguousarray(quat_to_rot(q / np.linalg.norm(q)))
+        out = np.empty(4)
+        compiled._rot_to_quat(R, out)
+        assert np.abs(out - np.array(rot_to_quat_floats(R.tolist()))).max() < 1e-15
+        tr = np.trace(R)
+        branches.add(0 if tr > R.diagonal().max() else int(np.argmax(R.diagonal())) + 1)
+    assert branches == {0, 1, 2, 3}
+
+
 def test_a_model_that_is_not_a_chain_of_revolute_joints_is_refused(kin):
     m = pin.Model()
     j = m.addJoint(0, pin.JointModelPX(), pin.SE3.Identity(), "slide")

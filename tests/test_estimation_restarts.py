@@ -90,3 +90,25 @@ def test_the_estimator_is_restarted_after_a_backoff_and_the_run_ends_after_n_fai
     assert "restart 1" in err and "restart 2" not in err and "Traceback" not in err, err[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["timing"]["estimation_restarts"] == 1, summary.get("timing")
+
+
+def test_standby_is_only_for_a_child_of_pbvic_run_and_a_spare_stopped_in_standby_ends_cleanly(tmp_path):
+    """``--standby`` with ``--standalone`` (pbvic estimate on another host) is a usage error; a spare told to
+    stop while it stands by says ``final`` and exits 0 without opening a session."""
+    config = _deployment(tmp_path, "")
+    cmd = [sys.executable, "-m", "pbvic.runtime.processes.estimation_process", "--config", str(config),
+           "--connect", "tcp/127.0.0.1:1"]
+    r = subprocess.run(cmd + ["--standby", "--standalone"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 2 and "--standby" in r.stderr
+    p = subprocess.Popen(cmd + ["--standby"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=ROOT, env=sim_env())
+    try:
+        assert json.loads(p.stdout.readline())["event"] == "standby"
+        p.stdin.write(json.dumps({"cmd": "stop"}) + "\n")
+        p.stdin.flush()
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err[-2000:]
+    assert json.loads(out.strip().splitlines()[-1])["event"] == "final"

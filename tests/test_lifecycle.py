@@ -299,6 +299,7 @@ def test_a_crash_restart_does_not_reactivate_the_arm_unless_the_config_says_so(t
     ('estimation_window_s = 0', "estimation_window_s"),
     ('estimation_backoff_s = -1', "estimation_backoff_s"),
     ('reactivate_after_restart = "maybe"', "reactivate_after_restart"),
+    ('estimation_spare = "yes"', "estimation_spare"),
     ('mode = "run"\nreactivate_after_restart = true', "reactivate_after_restart"),
 ])
 def test_lifecycle_keys_are_validated_by_name(tmp_path, lines, key):

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, StrictBool, ValidationError, field_validator, model_validator
 
 from .base import (ConfigError, FiniteFloat, NonNegFloat, PositiveFloat, Vec3, _Strict, format_validation_error,
                    read_toml)
@@ -473,7 +473,7 @@ class LifecycleConfig(_Strict):
     estimation_backoff_s: Annotated[float, Field(ge=0, le=60)] = 0.5
     #: a second estimation process in standby (imported and configured, ~150 MB) takes over after a crash
     #: within a frame or two instead of a cold start's seconds
-    estimation_spare: bool = True
+    estimation_spare: StrictBool = True
 
     @model_validator(mode="after")
     def _start_for_service(self):

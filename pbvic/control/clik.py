@@ -282,9 +282,8 @@ class CompiledClik(Clik):
         b.dq[:] = 0.0
 
     def _step(self, p_r, q_r, v_r, w_r) -> None:
-        b = self._buf
-        if not self._kernel(b.geo, b.st, b.ist, _vec(p_r), _vec(q_r), _vec(v_r), _vec(w_r)):
-            return  # the damped system failed: no move (as the reference)
+        b = self._buf  # a failed damped system leaves q_c where it was, as the reference does
+        self._kernel(b.geo, b.st, b.ist, _vec(p_r), _vec(q_r), _vec(v_r), _vec(w_r))
 
     def q_finite(self) -> bool:
         return math.isfinite(self.q_c.sum())

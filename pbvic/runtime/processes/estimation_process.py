@@ -182,7 +182,7 @@ def main(argv=None) -> int:
             log.info("standby: a spare, ready to take over")
             while not (reader.go.is_set() or stop.is_set()):
                 reader.go.wait(0.2)
-            if not reader.go.is_set():  # stopped in standby
+            if stop.is_set():  # stopped in standby (the reader sets go too at a stop: it wakes every waiter)
                 emit("final")
                 return 0
         dep, bus, alive = open_child_bus(a.config, a.connect, "estimation", a.simulate, a.render_camera)
