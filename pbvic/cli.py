@@ -374,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     from pbvic.calibration.cli import add_parser as add_calibrate
 
     add_calibrate(sub)
+    from pbvic.sweep.cli import add_parser as add_sweep
+
+    add_sweep(sub)
     return p
 
 

@@ -122,9 +122,24 @@ class FaultConfig(_Strict):
 
     kind: Literal["occlusion", "camera_dropout", "ft_dropout", "ft_packet_loss"]
     start_s: NonNegFloat
-    end_s: PositiveFloat
+    end_s: PositiveFloat  # or ``duration_s`` in the file: the end is then start_s + duration_s
     landmarks: list[Annotated[int, Field(ge=0, le=7)]] = []
     probability: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _duration(cls, data):
+        # a fault given by its length (a sweep draws its start and keeps its length)
+        if isinstance(data, dict) and "duration_s" in data:
+            if "end_s" in data:
+                raise ValueError("end_s and duration_s both give the fault's end: keep one")
+            data = dict(data)
+            d, s0 = data.pop("duration_s"), data.get("start_s")
+            if not isinstance(d, (int, float)) or isinstance(d, bool) or not d > 0:
+                raise ValueError(f"duration_s: expected a positive number of seconds (got {d!r})")
+            if isinstance(s0, (int, float)) and not isinstance(s0, bool):
+                data["end_s"] = s0 + d
+        return data
 
     @model_validator(mode="after")
     def _ordered(self):
