@@ -212,11 +212,11 @@ def test_the_report_counts_rates_and_finds_the_parameter_that_matters(tmp_path):
         a, b = float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1))
         err = 2.0 * a + 0.01 * rng.normal()  # only a matters
         ok = abs(err) <= 1.0
-        results[i] = {"index": i, "seed": i, "values": {"a": a, "v": [b, 0.5]}, "status": "ok", "success": ok,
+        results[i] = {"index": i, "seed": i, "values": {"a": a, "v": [b, 0.5], "mode": "x" if i % 2 else "y"}, "status": "ok", "success": ok,
                       "stable": True, "force_error_N": err, "offset_error_mm": 0.1, "normal_error_deg": 0.2,
                       "hold_start_s": 10.0, "wall_time_s": 5.0,
                       "reason": "" if ok else "force error beyond the bound (|error| > 1 N)"}
-    results[100] = {"index": 100, "seed": 100, "values": {"a": 0.0, "v": [0.0, 0.5]}, "status": "ok",
+    results[100] = {"index": 100, "seed": 100, "values": {"a": 0.0, "v": [0.0, 0.5], "mode": "y"}, "status": "ok",
                     "success": False, "stable": False, "force_error_N": float("nan"),
                     "reason": "safety trip at t = 12.345 s: force 131.2 N beyond 130 N (stop)"}
     doc = {"spec": {"name": "s", "force_error_bound_N": 1.0, "render": False}, "source": "s.toml", "hash": "h"}
@@ -228,12 +228,15 @@ def test_the_report_counts_rates_and_finds_the_parameter_that_matters(tmp_path):
     centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     assert lo == pytest.approx(centre - half, abs=1e-9) and hi == pytest.approx(centre + half, abs=1e-9)
     assert rep["failures"] == {"force error beyond the bound (|error| > # N)": 101 - k - 1,
-                               "safety trip : force # N beyond # N (stop)": 1}
+                               "safety trip: force # N beyond # N (stop)": 1}
     top = rep["sensitivity"][0]
     assert top["parameter"] == "a" and top["spearman_force_error"] > 0.99
     assert [s["parameter"] for s in rep["sensitivity"]] == ["a", "v[0]"]  # v[1] does not vary: not a parameter
     assert rep["worst"][0]["index"] == 100 and rep["worst"][0]["replay"] == f"pbvic sweep --replay {tmp_path} 100"
-    assert failure_kind(results[100]) == "safety trip : force # N beyond # N (stop)"
+    assert failure_kind(results[100]) == "safety trip: force # N beyond # N (stop)"
+    succ = {m: sum(r["success"] for r in results.values() if r["values"]["mode"] == m) for m in "xy"}
+    assert rep["by_value"] == {"mode": [{"value": "x", "runs": 50, "successes": succ["x"]},
+                                        {"value": "y", "runs": 51, "successes": succ["y"]}]}
 
 
 # --- whole campaigns --------------------------------------------------------------------------------------------
@@ -309,3 +312,18 @@ def test_a_sweep_with_runs_that_cannot_run_goes_on_and_counts_them(tmp_path):
     (kind,) = rep["failures"]
     assert kind.startswith("invalid scenario: camera.calibration_error.focal_pct"), kind
     assert "1 × invalid scenario" in r.stdout
+
+
+@pytest.mark.parametrize("fault,needle", [
+    ({"kind": "camera_dropout", "start_s": 1.0, "duration_s": 0.5, "end_s": 2.0}, "end_s and duration_s both"),
+    ({"kind": "camera_dropout", "start_s": 1.0, "duration_s": -0.5}, "duration_s: expected a positive number"),
+    ({"kind": "camera_dropout", "start_s": 1.0, "duration_s": "long"}, "duration_s: expected a positive number"),
+])
+def test_a_fault_given_by_its_length_is_refused_when_ambiguous_or_not_a_length(fault, needle):
+    from pbvic.config import parse_scenario
+
+    with pytest.raises(ConfigError) as err:
+        parse_scenario({"faults": [fault]}, "f.toml")
+    assert "faults.0" in str(err.value) and needle in str(err.value), str(err.value)
+    ok = parse_scenario({"faults": [{"kind": "camera_dropout", "start_s": 1.0, "duration_s": 0.5}]})
+    assert ok.faults[0].end_s == 1.5

@@ -32,7 +32,7 @@ def failure_kind(r: dict) -> str | None:
     reason = reason.split("\n")[0]
     if reason.startswith("invalid scenario: "):
         reason = "invalid scenario: " + reason.split(": ", 2)[-1]
-    reason = re.sub(r"at t = [-+0-9.e]+ s", "", reason)
+    reason = re.sub(r"\s*at t = [-+0-9.e]+ s", "", reason)
     reason = re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", reason)
     return re.sub(r"\s+", " ", reason).strip(" :")
 
@@ -51,6 +51,22 @@ def scalar_columns(results: list[dict]) -> dict[str, np.ndarray]:
                     cols.setdefault(f"{key}[{i}]", []).append(float(x))
     n = len(results)
     return {k: np.asarray(v) for k, v in cols.items() if len(v) == n and np.ptp(v) > 0}
+
+
+def categorical_outcomes(results: list[dict]) -> dict[str, list[dict]]:
+    """For each swept value that is not a number (a choice of fault, of measurement set): runs and successes
+    per value, the table a rank correlation cannot give."""
+    out: dict[str, dict[str, list[int]]] = {}
+    for r in results:
+        for key, v in r.get("values", {}).items():
+            if isinstance(v, (int, float)) or (isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v)):
+                continue
+            label = json.dumps(v, sort_keys=True)
+            cell = out.setdefault(key, {}).setdefault(label, [0, 0])
+            cell[0] += 1
+            cell[1] += bool(r.get("success"))
+    return {k: [{"value": json.loads(lbl), "runs": n, "successes": ok} for lbl, (n, ok) in sorted(v.items())]
+            for k, v in out.items()}
 
 
 def _dist(x: np.ndarray) -> dict:
@@ -97,6 +113,7 @@ def build_report(sweep_doc: dict, results: dict[int, dict], out: Path, wall_time
         "hold_start_s": _dist(np.array([_num(r.get("hold_start_s")) for r in rs])),
         "run_wall_time_s": _dist(np.array([_num(r.get("wall_time_s")) for r in rs])),
         "sensitivity": sens,
+        "by_value": categorical_outcomes(rs),
         "worst": [{"index": r["index"], "seed": r["seed"], "success": bool(r.get("success")),
                    "reason": r.get("reason"), "force_error_N": _num(r.get("force_error_N")),
                    "values": r.get("values"), "replay": f"pbvic sweep --replay {out} {r['index']}",
@@ -156,6 +173,9 @@ def _markdown(rep: dict, figures: list[str]) -> str:
     for s in rep["sensitivity"]:
         lines.append(f"| `{s['parameter']}` | {s['spearman_force_error']:+.2f} | {s['p_value']:.2g} | "
                      f"{s['spearman_abs_force_error']:+.2f} | {s['p_value_abs']:.2g} |")
+    for key, rows in rep["by_value"].items():
+        lines += ["", f"## Success by `{key}`", "", "| value | runs | successes |", "|---|---|---|"]
+        lines += [f"| `{json.dumps(r['value'])}` | {r['runs']} | {r['successes']} |" for r in rows]
     lines += ["", "## Worst runs", "", "| run | seed | success | force error [N] | reason | replay |",
               "|---|---|---|---|---|---|"]
     for w in rep["worst"]:
