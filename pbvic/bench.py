@@ -28,6 +28,7 @@ BENCHMARKS = [
     (None, "pbvic.wire.bench_bus", "bench_estimate_latency", {}, {"quick": True}),
     (None, "pbvic.runtime.processes.bench_scheduler", "bench_loop_lateness", {"cycles": 5000}, {"cycles": 1000}),
     (None, "pbvic.runtime.processes.bench_run", "bench_exposure_to_command", {}, {"quick": True}),
+    (None, "pbvic.runtime.processes.bench_first_cycles", "bench_first_cycles", {"cycles": 1000}, {"cycles": 1000}),
 ]
 
 
