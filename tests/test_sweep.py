@@ -192,7 +192,7 @@ def test_a_run_that_crashes_or_cannot_run_comes_back_with_its_error_and_seed(mon
     r = run_job(job_for(draw_run(sw, 3), sw))  # a focal error beyond the schema's 50 %
     assert r["status"] == "invalid" and not r["success"] and r["seed"] == draw_run(sw, 3).seed
     assert "camera.calibration_error.focal_pct" in r["reason"]
-    import pbvic.runtime.lockstep as lockstep
+    from pbvic.runtime import lockstep
 
     def boom(*a, **k):
         raise RuntimeError("solver diverged")
@@ -212,7 +212,8 @@ def test_the_report_counts_rates_and_finds_the_parameter_that_matters(tmp_path):
         a, b = float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1))
         err = 2.0 * a + 0.01 * rng.normal()  # only a matters
         ok = abs(err) <= 1.0
-        results[i] = {"index": i, "seed": i, "values": {"a": a, "v": [b, 0.5], "mode": "x" if i % 2 else "y"}, "status": "ok", "success": ok,
+        results[i] = {"index": i, "seed": i, "values": {"a": a, "v": [b, 0.5], "mode": "x" if i % 2 else "y"},
+                      "status": "ok", "success": ok,
                       "stable": True, "force_error_N": err, "offset_error_mm": 0.1, "normal_error_deg": 0.2,
                       "hold_start_s": 10.0, "wall_time_s": 5.0,
                       "reason": "" if ok else "force error beyond the bound (|error| > 1 N)"}
@@ -225,7 +226,8 @@ def test_the_report_counts_rates_and_finds_the_parameter_that_matters(tmp_path):
     assert rep["runs"] == 101 and rep["successes"] == k
     lo, hi = rep["success_rate_ci95"]
     p, z, n = k / 101, 1.959963984540054, 101  # Wilson's interval by hand
-    centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     assert lo == pytest.approx(centre - half, abs=1e-9) and hi == pytest.approx(centre + half, abs=1e-9)
     assert rep["failures"] == {"force error beyond the bound (|error| > # N)": 101 - k - 1,
                                "safety trip: force # N beyond # N (stop)": 1}

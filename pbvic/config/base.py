@@ -16,7 +16,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
-__all__ = ["ConfigError", "format_validation_error", "read_toml", "library_default", "PositiveFloat",
+__all__ = ["ConfigError", "StrictModel", "format_validation_error", "read_toml", "library_default", "PositiveFloat",
            "NonNegFloat", "FiniteFloat", "Vec3", "Gain", "spd_matrix"]
 
 
@@ -42,6 +42,10 @@ Gain = float | list[float] | list[list[float]]
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+#: the strict model for configuration files defined outside this package (the sweep file)
+StrictModel = _Strict
 
 
 def library_default(cls, name: str):

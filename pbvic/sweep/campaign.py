@@ -21,7 +21,7 @@ from pbvic.config import ConfigError
 from .runner import job_for, run_job
 from .spec import Sweep, draw_run
 
-__all__ = ["run_sweep", "read_results", "SweepDir"]
+__all__ = ["SweepDir", "read_results", "run_sweep"]
 
 
 class SweepDir:
@@ -120,9 +120,9 @@ def _local(jobs: list[dict], workers: int, on_result) -> None:
 
 
 def _died(job: dict) -> dict:
-    from .runner import _empty
+    from .runner import empty_result
 
-    return {"index": job["index"], "seed": job["seed"], "values": job["values"], **_empty("crashed"),
+    return {"index": job["index"], "seed": job["seed"], "values": job["values"], **empty_result("crashed"),
             "reason": "crashed: the worker process died (twice)", "wall_time_s": float("nan")}
 
 
@@ -152,7 +152,7 @@ def run_sweep(sweep: Sweep, out: str | Path, runs: int | None = None, workers: i
 
         t0 = time.perf_counter()
         if jobs and ray_address is not None:
-            from .ray_pool import run_on_ray  # raises RayUnavailable (the CLI: exit 1) if nothing answers
+            from .ray_pool import run_on_ray  # RayUnavailable (the CLI: exit 1) if nothing answers
 
             run_on_ray(ray_address, run_job, jobs, on_result)
         elif jobs:

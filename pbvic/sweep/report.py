@@ -19,7 +19,7 @@ import numpy as np
 
 from pbvic.stats import percentiles
 
-__all__ = ["build_report", "write_report", "failure_kind", "scalar_columns"]
+__all__ = ["build_report", "failure_kind", "scalar_columns", "write_report"]
 
 WORST_SHOWN = 8
 
@@ -59,7 +59,9 @@ def categorical_outcomes(results: list[dict]) -> dict[str, list[dict]]:
     out: dict[str, dict[str, list[int]]] = {}
     for r in results:
         for key, v in r.get("values", {}).items():
-            if isinstance(v, (int, float)) or (isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v)):
+            numeric = isinstance(v, (int, float)) or (isinstance(v, list) and v and
+                                                      all(isinstance(x, (int, float)) for x in v))
+            if numeric:
                 continue
             label = json.dumps(v, sort_keys=True)
             cell = out.setdefault(key, {}).setdefault(label, [0, 0])
@@ -149,7 +151,6 @@ def _json_default(o):
 
 def _markdown(rep: dict, figures: list[str]) -> str:
     lo, hi = rep["success_rate_ci95"] or (float("nan"), float("nan"))
-    fe = rep["force_error_N"]
     lines = [f"# Sweep `{rep['sweep']}` ({rep['source']})", "",
              f"- runs: {rep['runs']} ({'rendered' if rep['render'] else 'feature-level camera'}), "
              f"status {rep['status']}",

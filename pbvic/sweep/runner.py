@@ -11,7 +11,7 @@ import os
 import time
 import traceback
 
-__all__ = ["run_job", "job_for", "outcome_fields", "OUTCOME_KEYS"]
+__all__ = ["OUTCOME_KEYS", "empty_result", "job_for", "outcome_fields", "run_job"]
 
 #: the result keys a replay must reproduce exactly (wall-clock figures excluded)
 OUTCOME_KEYS = ("status", "success", "stable", "reason", "force_N", "force_expected_N", "force_error_N",
@@ -39,7 +39,7 @@ def run_job(job: dict) -> dict:
 
         check_scenario(scn, f"run {job['index']}")
     except ConfigError as exc:  # the draw made a scenario that cannot run (out of reach, out of view, a bad value)
-        result.update(_empty("invalid"), reason=f"invalid scenario: {exc}")
+        result.update(empty_result("invalid"), reason=f"invalid scenario: {exc}")
         result["wall_time_s"] = time.perf_counter() - wall0
         return result
     try:
@@ -48,7 +48,7 @@ def run_job(job: dict) -> dict:
         log = run_experiment(scn, name=scn.name, render=job["render"])
         result.update(outcome_fields(summarise(log), job["force_error_bound_N"]))
     except Exception as exc:  # noqa: BLE001 - kept with the run's seed; the sweep goes on
-        result.update(_empty("crashed"), reason=f"crashed: {type(exc).__name__}: {exc}",
+        result.update(empty_result("crashed"), reason=f"crashed: {type(exc).__name__}: {exc}",
                       error=traceback.format_exc(limit=20))
     result["wall_time_s"] = time.perf_counter() - wall0
     return result
@@ -77,7 +77,7 @@ def outcome_fields(entry: dict, bound_N: float) -> dict:
     }
 
 
-def _empty(status: str) -> dict:
+def empty_result(status: str) -> dict:
     nan = float("nan")
     out = {k: nan for k in OUTCOME_KEYS}
     out.update(status=status, success=False, stable=False, hold_start_s=None, init_failures=0, safety_trips=0)

@@ -25,15 +25,14 @@ import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
 from pbvic.config import ConfigError, Scenario, load_scenario, parse_scenario, scenario_dir
-from pbvic.config.base import FiniteFloat, PositiveFloat, _Strict, format_validation_error, read_toml
+from pbvic.config.base import FiniteFloat, PositiveFloat, StrictModel, format_validation_error, read_toml
 
-__all__ = ["SweepSpec", "Sweep", "load_sweep", "sweep_from_dict", "draw_run", "Draw"]
+__all__ = ["Draw", "Sweep", "SweepSpec", "draw_run", "load_sweep", "sweep_from_dict"]
 
-Number = FiniteFloat
 NumberOrList = Union[FiniteFloat, list[FiniteFloat]]
 
 
-class _Param(_Strict):
+class _Param(StrictModel):
     key: str
 
 
@@ -95,10 +94,10 @@ class Grid(_Param):
 
 
 DISTRIBUTIONS = ("uniform", "normal", "ball", "choice", "grid")
-ParamSpec = Annotated[Union[Uniform, Normal, Ball, Choice, Grid], Field(discriminator="dist")]
+ParamSpec = Annotated[Uniform | Normal | Ball | Choice | Grid, Field(discriminator="dist")]
 
 
-class SweepSpec(_Strict):
+class SweepSpec(StrictModel):
     """A sweep file's keys (see the module docstring and the README's ``pbvic sweep``)."""
 
     name: str = "sweep"
@@ -167,7 +166,7 @@ class Sweep:
         return {"source": self.source, "hash": self.hash, "spec": self.spec.model_dump(mode="json"), "base": self.base}
 
     @classmethod
-    def from_dict(cls, doc: dict) -> "Sweep":
+    def from_dict(cls, doc: dict) -> Sweep:
         return cls(SweepSpec.model_validate(doc["spec"]), doc["base"], doc.get("source", "<sweep>"))
 
     def n_grid(self) -> int:
