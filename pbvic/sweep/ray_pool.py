@@ -7,6 +7,7 @@ off: nothing leaves the machine but the traffic to the cluster named.
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import time
@@ -39,18 +40,18 @@ def run_on_ray(address: str, fn, jobs: list[dict], on_result, connect_timeout_s:
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     try:
         import ray
-        from ray.exceptions import AuthenticationError
     except ImportError:
         raise RayUnavailable("--ray needs the 'ray' package: pip install 'pbvic[ray]'") from None
+    # Ray 2.61 starts clusters with token authentication (a driver without the token is refused); older have none
+    auth_error = getattr(ray.exceptions, "AuthenticationError", ())
 
     gcs = _resolve(address)
     _probe(address, gcs, connect_timeout_s)
-    import logging
-
     try:
-        # the resolved address, never "auto" or None: ray.init must not start a cluster of its own
+        # the resolved address, never "auto" or None: ray.init must not start a cluster of its own; the workers'
+        # output stays in the cluster's logs (the sweep's progress bar owns this terminal)
         ray.init(address=gcs, log_to_driver=False, logging_level=logging.WARNING)
-    except AuthenticationError as exc:  # Ray >= 2.5x defaults to token authentication
+    except auth_error as exc:
         raise RayUnavailable(f"--ray {address}: the cluster refused this driver: {exc}") from None
     except (ConnectionError, RuntimeError) as exc:
         raise RayUnavailable(f"--ray {address}: could not connect to the Ray cluster at {gcs}: {exc}") from None
@@ -88,7 +89,7 @@ def _resolve(address: str) -> str:
                                  f"or give its HOST:PORT)")
         return gcs
     host, _, port = address.rpartition(":")
-    if not host or not port.isdigit():
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise RayUnavailable(f"--ray {address}: expected 'auto' or HOST:PORT of a Ray cluster's GCS")
     if canonicalize_bootstrap_address is None:
         return address
@@ -116,7 +117,11 @@ def _probe(address: str, gcs: str, timeout_s: float) -> None:
     host, _, port = gcs.rpartition(":")
     host = host.strip("[]")  # an IPv6 address as Ray writes it
     shown = address if gcs == address else f"{address} ({gcs})"
-    dead = f"--ray {shown}: no Ray cluster answers there within {timeout_s:g} s ({_START_HINT})"
+
+    def dead(why: str = "") -> RayUnavailable:
+        return RayUnavailable(f"--ray {shown}: no Ray cluster answers there within {timeout_s:g} s "
+                              f"({why + '; ' if why else ''}{_START_HINT})")
+
     deadline = time.monotonic() + timeout_s
     try:
         with socket.create_connection((host, int(port)), timeout=timeout_s) as s:
@@ -131,10 +136,10 @@ def _probe(address: str, gcs: str, timeout_s: float) -> None:
                     raise RayUnavailable(f"--ray {shown}: something listens there but closed the connection: "
                                          f"not a Ray cluster's GCS?")
                 head += chunk
-    except TimeoutError:
-        raise RayUnavailable(dead) from None
+    except TimeoutError:  # socket.timeout too
+        raise dead() from None
     except OSError as exc:  # refused, unreachable, a name that does not resolve
-        raise RayUnavailable(f"{dead}: {exc.strerror or exc}") from None
+        raise dead(str(exc.strerror or exc).lower()) from None
     if head[3] != _H2_SETTINGS:
         raise RayUnavailable(f"--ray {shown}: something listens there but does not speak gRPC: "
                              f"not a Ray cluster's GCS?")
