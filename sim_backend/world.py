@@ -844,9 +844,9 @@ class SimWorld:
 
         def res(q):
             p, R = self.tip_pose(q)
-            E = R_tip.T @ R
-            rot = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-            return np.concatenate([p - p_tip, 0.3 * rot])
+            # R_tip^T R - I: zero only at the target orientation. The skew part alone (sin of the error
+            # angle) is zero at a half turn too, and plates turned by more than 90° converged there.
+            return np.concatenate([p - p_tip, 0.3 * (R_tip.T @ R - np.eye(3)).ravel()])
 
         lo, hi = self.q_lower + 1e-6, self.q_upper - 1e-6
         x0 = np.clip(np.asarray(q_seed, dtype=float), lo, hi)

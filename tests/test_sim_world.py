@@ -240,3 +240,18 @@ def test_set_object_pose_moves_the_object_and_its_ground_truth():
     np.testing.assert_allclose(w.d.mocap_pos[0], p, atol=1e-12)
     with pytest.raises(ValueError, match="set_object_pose"):
         w.set_object_pose((0.9, 0.0), rpy)
+
+
+@pytest.mark.parametrize("yaw_deg", [-170.0, -135.0, -90.0, 0.0, 60.0, 104.07, 118.0, 146.0, 180.0])
+def test_the_arm_starts_at_the_task_start_pose_over_plates_turned_any_angle(yaw_deg):
+    """The IK's orientation residual is zero at the target only (found by a calibration sweep: plates turned
+    by more than 90° started the arm a half turn off the start pose about a horizontal axis, and the planner's
+    goto then spent 11 s turning it back)."""
+    from pbvic.config import parse_scenario
+    from sim_backend.scenario import build_world, start_pose
+
+    scn = parse_scenario({"object": {"position_m": [0.866, -0.022, 0.30], "rpy_deg": [0.0, 0.0, yaw_deg]}})
+    world, q = build_world(scn, render=False)
+    p, R = start_pose(world, scn)
+    p_tip, R_tip = world.tip_pose(q)
+    assert np.abs(R_tip - R).max() < 1e-8 and np.abs(p_tip - p).max() < 1e-8
