@@ -9,6 +9,7 @@
 * ``run_figures``: the one line of a ``pbvic run`` summary that the README's tables quote (``pytest -s``).
 * ``CELL_WITHOUT_ZENOH`` (the smallest valid deployment of a real cell, the base the configuration tests
   vary) and ``press_scenario`` (the shortened paper press of the closed-loop, session and ``pbvic run`` tests).
+* ``SMALL_SWEEP`` on ``SWEEP_BASE`` (``write_small_sweep``): the sweep of the ``pbvic sweep`` tests.
 
 Test modules import these with ``from conftest import ...`` (pytest puts ``tests/`` on ``sys.path``);
 ``tests/live_keyspace.py`` stays a program of its own, run as a child process.
@@ -190,3 +191,34 @@ translation_mm = [0.0, 0.0, -12.0]
 rotation_deg = [0.3, 0.0, 0.0]
 focal_pct = 1.0
 """
+
+
+# --- sweeps ---------------------------------------------------------------------------------------------------
+#: the base of the sweep tests: a short press (2 cm, held 1 s), a run is a few seconds of one core
+SWEEP_BASE = press_scenario("sweep_base").replace("start_height_m = 0.03", "start_height_m = 0.02").replace(
+    "depth_m = 0.03", "depth_m = 0.02").replace("hold_s = 2.0", "hold_s = 1.0")
+
+SMALL_SWEEP = """name = "small"
+base = "press.toml"
+seed = 5
+runs = 3
+
+[[param]]
+key = "camera.calibration_error.translation_mm"
+dist = "ball"
+radius = 10.0
+
+[[param]]
+key = "camera.calibration_error.focal_pct"
+dist = "uniform"
+low = -1.0
+high = 1.0
+"""
+
+
+def write_small_sweep(folder: Path) -> Path:
+    """``SMALL_SWEEP`` and its base scenario in ``folder``; the sweep file's path."""
+    (folder / "press.toml").write_text(SWEEP_BASE)
+    p = folder / "small.toml"
+    p.write_text(SMALL_SWEEP)
+    return p

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, press_scenario, sim_env, wait_until
+from conftest import ROOT, SMALL_SWEEP, SWEEP_BASE, sim_env, wait_until, write_small_sweep
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -23,34 +23,9 @@ from pbvic.sweep.report import build_report, failure_kind
 from pbvic.sweep.runner import run_job
 from pbvic.sweep.spec import draw_run, load_sweep, sweep_from_dict
 
-#: a short press (2 cm, held 1 s): a run is a few seconds of one core
-BASE = press_scenario("sweep_base").replace("start_height_m = 0.03", "start_height_m = 0.02").replace(
-    "depth_m = 0.03", "depth_m = 0.02").replace("hold_s = 2.0", "hold_s = 1.0")
-
-SWEEP = """name = "small"
-base = "press.toml"
-seed = 5
-runs = 3
-
-[[param]]
-key = "camera.calibration_error.translation_mm"
-dist = "ball"
-radius = 10.0
-
-[[param]]
-key = "camera.calibration_error.focal_pct"
-dist = "uniform"
-low = -1.0
-high = 1.0
-"""
-
-
 @pytest.fixture
 def sweep_file(tmp_path) -> Path:
-    (tmp_path / "press.toml").write_text(BASE)
-    p = tmp_path / "small.toml"
-    p.write_text(SWEEP)
-    return p
+    return write_small_sweep(tmp_path)
 
 
 def _doc(**extra) -> dict:
@@ -264,7 +239,7 @@ def test_a_sweep_on_the_process_pool_streams_resumes_and_replays_exactly(sweep_f
     for f in ("report.md", "distributions.png", "force_error_vs_parameters.png", "failure_map.png"):
         assert (out / f).stat().st_size > 1000, f
     # a different sweep in the same folder is not a resume
-    sweep_file.write_text(SWEEP.replace("radius = 10.0", "radius = 11.0"))
+    sweep_file.write_text(SMALL_SWEEP.replace("radius = 10.0", "radius = 11.0"))
     r = _pbvic("sweep", str(sweep_file), "--out", str(out), "--resume", cwd=tmp_path)
     assert r.returncode == 2 and "holds a different sweep" in r.stderr
     # the worst run replays bit for bit, and pbvic sim on its written scenario gives its force exactly
@@ -303,7 +278,7 @@ def test_a_killed_sweep_loses_no_finished_run(sweep_file, tmp_path):
 
 
 def test_a_sweep_with_runs_that_cannot_run_goes_on_and_counts_them(tmp_path):
-    (tmp_path / "press.toml").write_text(BASE)
+    (tmp_path / "press.toml").write_text(SWEEP_BASE)
     (tmp_path / "s.toml").write_text(
         'name = "mixed"\nbase = "press.toml"\nseed = 3\nruns = 2\n'
         '[[param]]\nkey = "camera.calibration_error.focal_pct"\ndist = "grid"\nvalues = [0.5, 80.0]\n')

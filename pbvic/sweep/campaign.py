@@ -18,7 +18,7 @@ from pathlib import Path
 
 from pbvic.config import ConfigError
 
-from .runner import job_for, run_job
+from .runner import empty_result, job_for, run_job
 from .spec import Sweep, draw_run
 
 __all__ = ["SweepDir", "read_results", "run_sweep"]
@@ -120,8 +120,6 @@ def _local(jobs: list[dict], workers: int, on_result) -> None:
 
 
 def _died(job: dict) -> dict:
-    from .runner import empty_result
-
     return {"index": job["index"], "seed": job["seed"], "values": job["values"], **empty_result("crashed"),
             "reason": "crashed: the worker process died (twice)", "wall_time_s": float("nan")}
 
@@ -154,7 +152,16 @@ def run_sweep(sweep: Sweep, out: str | Path, runs: int | None = None, workers: i
         if jobs and ray_address is not None:
             from .ray_pool import run_on_ray  # RayUnavailable (the CLI: exit 1) if nothing answers
 
-            run_on_ray(ray_address, run_job, jobs, on_result)
+            by_index = {j["index"]: j for j in jobs}
+
+            def on_ray_result(r: dict) -> None:
+                if "status" not in r:  # the task failed in Ray itself (its worker died twice)
+                    job = by_index[r["index"]]
+                    r = {"index": job["index"], "seed": job["seed"], "values": job["values"],
+                         **empty_result("crashed"), "reason": f"crashed: {r.get('error')}", "wall_time_s": float("nan")}
+                on_result(r)
+
+            run_on_ray(ray_address, run_job, jobs, on_ray_result)
         elif jobs:
             _local(jobs, max(1, int(workers or os.cpu_count() or 1)), on_result)
         if bar is not None:
