@@ -304,3 +304,22 @@ def test_a_fault_given_by_its_length_is_refused_when_ambiguous_or_not_a_length(f
     assert "faults.0" in str(err.value) and needle in str(err.value), str(err.value)
     ok = parse_scenario({"faults": [{"kind": "camera_dropout", "start_s": 1.0, "duration_s": 0.5}]})
     assert ok.faults[0].end_s == 1.5
+
+
+def test_a_rendered_sweep_runs_on_rendered_images_and_writes_scenarios_that_render(tmp_path):
+    sweep = write_small_sweep(tmp_path)
+    sweep.write_text(SMALL_SWEEP.replace('runs = 3', 'runs = 1\nrender = true'))
+    r = _pbvic("sweep", str(sweep), "--out", "o", "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert rep["render"] is True and rep["successes"] == 1, rep
+    import tomllib
+
+    assert tomllib.loads((tmp_path / "o" / "runs" / "0000.toml").read_text())["camera"]["render"] is True
+    (res,) = map(json.loads, (tmp_path / "o" / "results.jsonl").read_text().splitlines())
+    assert abs(res["force_error_N"]) < 1.0 and res["init_failures"] == 0
+    # the same draw with the feature-level camera: another estimate (the images' own detection noise)
+    sweep.write_text(SMALL_SWEEP.replace('runs = 3', 'runs = 1'))
+    assert _pbvic("sweep", str(sweep), "--out", "f", "--no-progress", cwd=tmp_path).returncode == 0
+    (feat,) = map(json.loads, (tmp_path / "f" / "results.jsonl").read_text().splitlines())
+    assert feat["seed"] == res["seed"] and feat["offset_error_mm"] != res["offset_error_mm"]
