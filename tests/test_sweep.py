@@ -323,3 +323,18 @@ def test_a_rendered_sweep_runs_on_rendered_images_and_writes_scenarios_that_rend
     assert _pbvic("sweep", str(sweep), "--out", "f", "--no-progress", cwd=tmp_path).returncode == 0
     (feat,) = map(json.loads, (tmp_path / "f" / "results.jsonl").read_text().splitlines())
     assert feat["seed"] == res["seed"] and feat["offset_error_mm"] != res["offset_error_mm"]
+
+
+def test_a_worker_that_dies_is_replaced_and_only_its_run_is_recorded_as_crashed():
+    import sweep_jobs
+
+    from pbvic.sweep.campaign import run_local
+
+    jobs = [{"index": i, "seed": 100 + i, "values": {"k": i}} for i in range(6)]
+    got = []
+    run_local(sweep_jobs.die_on_index_1, jobs, 2, got.append)
+    by_index = {r["index"]: r for r in got}
+    assert len(got) == 6 and sorted(by_index) == list(range(6))  # one result per run, none lost or doubled
+    assert by_index[1]["status"] == "crashed" and by_index[1]["seed"] == 101
+    assert by_index[1]["reason"] == "crashed: the worker process died (twice)"
+    assert all(by_index[i]["status"] == "ok" for i in (0, 2, 3, 4, 5))

@@ -39,8 +39,8 @@ def test_a_sweep_on_ray_gives_each_run_the_result_of_the_process_pool(tmp_path):
         assert {k: a[i][k] for k in OUTCOME_KEYS} == {k: b[i][k] for k in OUTCOME_KEYS}, i
         assert a[i]["status"] == "ok"
     assert json.loads((tmp_path / "ray" / "last_invocation.json").read_text())["backend"] == f"ray {address}"
-    rep = json.loads((tmp_path / "ray" / "report.json").read_text())
-    assert rep["runs"] == 3 and rep["successes"] == json.loads((tmp_path / "local" / "report.json").read_text())["successes"]
+    rep, rep_local = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("ray", "local"))
+    assert rep["runs"] == 3 and rep["successes"] == rep_local["successes"]
 
 
 def test_a_ray_address_where_nothing_answers_is_named_within_10_s(tmp_path):

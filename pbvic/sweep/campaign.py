@@ -21,7 +21,7 @@ from pbvic.config import ConfigError
 from .runner import empty_result, job_for, run_job
 from .spec import Sweep, draw_run
 
-__all__ = ["SweepDir", "read_results", "run_sweep"]
+__all__ = ["SweepDir", "read_results", "run_local", "run_sweep"]
 
 
 class SweepDir:
@@ -85,38 +85,59 @@ def _write_scenario(d: SweepDir, index: int, scenario: dict) -> None:
                                       + tomli_w.dumps(scenario), encoding="utf-8")
 
 
-def _worker_init() -> None:
+_STARTED = None  # in a worker: the queue on which it says which run it starts
+
+
+def _worker_init(started) -> None:
+    global _STARTED
+    _STARTED = started
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def _local(jobs: list[dict], workers: int, on_result) -> None:
-    """The jobs on a pool of ``workers`` processes. A worker that dies (a crash below Python) breaks the pool:
-    it is rebuilt, the runs in flight are tried once more and, if a pool breaks under them again, recorded as
-    crashed."""
+def _tracked(fn, job: dict) -> dict:
+    _STARTED.put(job["index"])
+    return fn(job)
+
+
+def run_local(fn, jobs: list[dict], workers: int, on_result) -> None:
+    """``fn(job)`` for the jobs on a pool of ``workers`` processes. A worker that dies (a crash below Python)
+    breaks the pool: it is rebuilt and the runs that had started and not finished (each worker says which run
+    it starts) are tried once more; a run under which a pool breaks twice is recorded as crashed. The runs
+    still queued at a break are simply submitted again."""
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: no forked MuJoCo/EGL or thread state
+    started_q = ctx.SimpleQueue()  # a put is written before it returns: a worker dying later loses nothing
     pending = list(jobs)
-    tries: dict[int, int] = {}
+    breaks: dict[int, int] = {}
     while pending:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
-            futures = {pool.submit(run_job, j): j for j in pending}
-            pending = []
-            broken = False
+        started, finished = set(), set()
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(started_q,)) as pool:
+            futures = {pool.submit(_tracked, fn, j): j for j in pending}
+            pending, orphans = [], []
             while futures:
-                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for f in finished:
+                done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for f in done:
                     job = futures.pop(f)
                     try:
-                        on_result(f.result())
+                        result = f.result()
                     except BrokenProcessPool:
-                        broken = True
-                        tries[job["index"]] = tries.get(job["index"], 0) + 1
-                        if tries[job["index"]] >= 2:
-                            on_result(_died(job))
-                        else:
-                            pending.append(job)
-            if broken:
-                print("pbvic sweep: a worker process died; the pool is rebuilt and its runs tried again",
-                      file=sys.stderr)
+                        orphans.append(job)
+                        continue
+                    finished.add(job["index"])
+                    on_result(result)
+        while not started_q.empty():
+            started.add(started_q.get())
+        for job in orphans:
+            i = job["index"]
+            if i in started and i not in finished:  # it was running when the worker died: a suspect
+                breaks[i] = breaks.get(i, 0) + 1
+                if breaks[i] >= 2:
+                    on_result(_died(job))
+                    continue
+            pending.append(job)
+        if orphans:
+            print("pbvic sweep: a worker process died; the pool is rebuilt and the runs it had in hand tried again",
+                  file=sys.stderr)
 
 
 def _died(job: dict) -> dict:
@@ -163,7 +184,7 @@ def run_sweep(sweep: Sweep, out: str | Path, runs: int | None = None, workers: i
 
             run_on_ray(ray_address, run_job, jobs, on_ray_result)
         elif jobs:
-            _local(jobs, max(1, int(workers or os.cpu_count() or 1)), on_result)
+            run_local(run_job, jobs, max(1, int(workers or os.cpu_count() or 1)), on_result)
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
