@@ -217,3 +217,17 @@ def test_the_closed_loop_press_with_the_compiled_clik_equals_the_reference():
     assert comp["sigs"] == 1, comp
     assert abs(comp["force"] - ref["force"]) < 1e-9, (comp, ref)
     assert abs(comp["force"] - 29.76) < 0.5  # the press itself (expected 29.94 N)
+
+
+def test_the_steps_return_whether_the_set_point_is_finite(kin):
+    """The tick's finiteness check is the step's return value, the reference's and the compiled one's alike."""
+    from pbvic.control.clik import CompiledClik
+
+    q0 = np.array([0.1, -0.6, 1.2, 0.2, 0.9, -0.3])
+    p0, _ = kin.tip_pose(q0)
+    for clik in (Clik(kin, q0=q0), CompiledClik(kin, q0=q0)):
+        z = np.zeros(3)
+        assert clik._step(p0.copy(), np.array([1.0, 0.0, 0.0, 0.0]), z, z)
+        assert clik.q_finite()
+        assert not clik._step(np.array([np.nan, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), z, z)
+        assert not clik.q_finite()

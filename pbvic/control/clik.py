@@ -163,7 +163,8 @@ class Clik:
         """Joint rate of the last step (after the rate limit)."""
         return np.array(self._dq_l)
 
-    def _step(self, p_r, q_r, v_r, w_r) -> None:
+    def _step(self, p_r, q_r, v_r, w_r) -> bool:
+        """The unchecked step; returns :meth:`q_finite` (the tick's check, without a call of its own)."""
         kin = self.kin
         J = kin.update_tip_jacobian(self.q_c)
         pe0, pe1, pe2 = kin.p_tip.tolist()
@@ -216,7 +217,7 @@ class Clik:
                 _, y, info2 = _dposv(A, vs)
                 if info2 != 0:  # A + λ²I is PD for finite input; anything else: do not move
                     self.lambda2 = lam2
-                    return
+                    return self.q_finite()
                 qd = np.dot(Js.T, y).tolist()
         self.lambda2 = lam2
         # joint-rate limit by uniform scaling (keeps the Cartesian direction), then the position limits
@@ -248,6 +249,7 @@ class Clik:
         self._dq_l = qd
         self.q_c[:] = q
         self.steps += 1
+        return math.isfinite(sum(q))
 
 
 class CompiledClik(Clik):
@@ -281,9 +283,9 @@ class CompiledClik(Clik):
         b.ist[self._compiled.IST_SKIP] = 0
         b.dq[:] = 0.0
 
-    def _step(self, p_r, q_r, v_r, w_r) -> None:
+    def _step(self, p_r, q_r, v_r, w_r) -> bool:
         b = self._buf  # a failed damped system leaves q_c where it was, as the reference does
-        self._kernel(b.geo, b.st, b.ist, _vec(p_r), _vec(q_r), _vec(v_r), _vec(w_r))
+        return self._kernel(b.geo, b.st, b.ist, _vec(p_r), _vec(q_r), _vec(v_r), _vec(w_r))
 
     def q_finite(self) -> bool:
         return math.isfinite(self.q_c.sum())

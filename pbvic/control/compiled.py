@@ -316,17 +316,22 @@ class ClikBuffers:
 
 @_njit
 def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
-    """:func:`clik_step` on the packed arrays of :class:`ClikBuffers` toward ``p_r, q_r`` with ``v_r, w_r``."""
+    """:func:`clik_step` on the packed arrays of :class:`ClikBuffers` toward ``p_r, q_r`` with ``v_r, w_r``;
+    returns whether ``q_c`` is finite (the controller's check, here for free)."""
     for i in range(3):
         st[6 + i] = p_r[i]
         st[13 + i] = v_r[i]
         st[16 + i] = w_r[i]
     for i in range(4):
         st[9 + i] = q_r[i]
-    return clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
-                     geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
-                     st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107],
-                     ist[7:11], st[107:185].reshape((6, 13)))
+    clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
+              geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
+              st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107], ist[7:11],
+              st[107:185].reshape((6, 13)))
+    total = 0.0
+    for i in range(6):
+        total += st[i]
+    return np.isfinite(total)
 
 
 def warm_up(chain: Chain) -> None:

@@ -427,8 +427,7 @@ class Controller:
         if not math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3]):
             return self._latch_fault("impedance: the compliant frame went non-finite")
         clik = self.clik
-        clik._step(pr, qr, imp.v_r, imp.w_r)
-        if not clik.q_finite():
+        if not clik._step(pr, qr, imp.v_r, imp.w_r):
             return self._latch_fault("CLIK: the joint set-point went non-finite")
         st.integrated += 1
         self._last_cmd = cmd = clik.q_c.copy()
