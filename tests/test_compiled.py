@@ -182,7 +182,7 @@ def test_clik_step_equals_the_reference_near_the_wrist_singularity_and_under_the
 def _press(compiled_env: str):
     """The shortened press in lockstep (feature-level camera) with the CLIK compiled or the reference, in a
     process of its own (``PBVIC_COMPILED``): its force in the hold, the CLIK's class and its kernel's
-    signatures after the run (1: no compilation in the loop)."""
+    signatures after the run, per kernel of the tick (1: no compilation in the loop)."""
     import json
     import os
     import subprocess
@@ -200,7 +200,7 @@ def _press(compiled_env: str):
         "scn = parse_scenario(tomllib.loads(press_scenario('compiled')))\n"
         "s = summarise(run_experiment(scn, render=False))\n"
         "clik = type(build_experiment(scn, False).control.controller.clik).__name__\n"
-        "sigs = len(compiled.clik_step_packed.signatures) if compiled.AVAILABLE else 0\n"
+        "sigs = {k.__name__: len(k.signatures) for k in compiled.TICK_KERNELS} if compiled.AVAILABLE else {}\n"
         "print(json.dumps({'force': s['steady_state']['force_normal_N'], 'clik': clik, 'sigs': sigs}))\n")
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PBVIC_COMPILED": compiled_env, "MUJOCO_GL": "egl"}
@@ -211,10 +211,10 @@ def _press(compiled_env: str):
 
 def test_the_closed_loop_press_with_the_compiled_clik_equals_the_reference():
     """The controller uses the compiled CLIK by default; the paper's shortened press in lockstep gives the
-    reference's force to 1e-9 N, and the loop never compiled anything (one signature: warm_up's)."""
+    reference's force to 1e-9 N, and the loop never compiled anything (one signature per kernel: warm_up's)."""
     comp, ref = _press("1"), _press("0")
     assert comp["clik"] == "CompiledClik" and ref["clik"] == "Clik"
-    assert comp["sigs"] == 1, comp
+    assert comp["sigs"] and set(comp["sigs"].values()) == {1}, comp
     assert abs(comp["force"] - ref["force"]) < 1e-9, (comp, ref)
     assert abs(comp["force"] - 29.76) < 0.5  # the press itself (expected 29.94 N)
 
@@ -231,3 +231,48 @@ def test_the_steps_return_whether_the_set_point_is_finite(kin):
         assert clik.q_finite()
         assert not clik._step(np.array([np.nan, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), z, z)
         assert not clik.q_finite()
+
+
+def _impedance_pair(params, steps, rng, ramp_to=None):
+    """The reference impedance step and the compiled one on the same inputs, their states compared each step."""
+    from pbvic.control.impedance import (GainRamp, ImpedanceState, PackedImpedanceState,
+                                         impedance_step_unchecked)
+
+    g = dict(params._g)
+    ref, packed = ImpedanceState(), PackedImpedanceState()
+    packed.load_gains(g, 0.001)
+    ramp = GainRamp(g, params.matrices(), ramp_to, steps // 2) if ramp_to is not None else None
+    worst = 0.0
+    for k in range(steps):
+        if ramp is not None and not ramp.done:
+            ramp.step()
+            packed.load_gains(g, 0.001)
+        q = rng.normal(size=4)
+        x = [rng.normal(size=3).tolist(), (q / np.linalg.norm(q)).tolist(), rng.normal(size=3).tolist(),
+             rng.normal(size=3).tolist(), (50.0 * rng.normal(size=3)).tolist(), rng.normal(size=3).tolist()]
+        if k % 7 == 0:  # a rest tick: Δω stays tiny, the small-angle branch of Exp
+            x[4], x[5] = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        impedance_step_unchecked(ref, g, 0.001, *x)
+        packed.step_unchecked(*x)
+        for name in ("e", "de", "Q_rd", "dw", "p_r", "q_r", "v_r", "w_r"):
+            a, b = np.array(getattr(ref, name)), getattr(packed, name)
+            worst = max(worst, float(np.abs(a - b).max()))
+    return worst
+
+
+def test_the_compiled_impedance_step_equals_the_reference():
+    """Isotropic (the paper's scalar path) and full SPD gains (the matrix path), a gain ramp between them, and
+    rest ticks that take the small-angle branch: the packed state equals the reference's to 1e-12."""
+    from pbvic.control.impedance import ImpedanceParams
+
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(3, 3))
+    spd = A @ A.T + 3.0 * np.eye(3)
+    iso = ImpedanceParams()
+    full = ImpedanceParams(M_p=spd, D_p=np.diag([900.0, 1000.0, 1100.0]), K_p=800.0 * spd / 3.0, M_o=[10.0, 15.0, 20.0],
+                           D_o=spd * 5.0, K_o=[2.0, 3.0, 4.0])
+    assert iso._g["iso"] and not full._g["iso"]
+    assert _impedance_pair(iso, 600, rng) < 1e-12
+    assert _impedance_pair(full, 600, rng) < 1e-12
+    assert _impedance_pair(iso, 600, rng, ramp_to=full) < 1e-12
+    assert _impedance_pair(full, 600, rng, ramp_to=ImpedanceParams(K_p=2000.0)) < 1e-12

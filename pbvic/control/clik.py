@@ -145,16 +145,7 @@ class Clik:
     # --- validated entry ------------------------------------------------------------------------------------
     def step(self, p_r, q_r, v_r, w_r) -> np.ndarray:
         """One CLIK step toward ``p_r, q_r`` ([w,x,y,z]) with feed-forward ``v_r, w_r``; returns a copy of q_c."""
-        vals = []
-        for x, n, name in ((p_r, 3, "p_r"), (q_r, 4, "q_r"), (v_r, 3, "v_r"), (w_r, 3, "w_r")):
-            a = np.asarray(x, dtype=float)
-            if a.shape != (n,) or not np.all(np.isfinite(a)):
-                raise ValueError(f"{name}: expected a finite vector of shape ({n},), got {x!r}")
-            vals.append(a.tolist())
-        nq = math.sqrt(sum(c * c for c in vals[1]))
-        if abs(nq - 1.0) > 1e-6:
-            raise ValueError(f"q_r: expected a unit quaternion, got norm {nq}")
-        self._step(*vals)
+        self._step(*(a.tolist() for a in _checked_reference(p_r, q_r, v_r, w_r)))
         return self.q_c.copy()
 
     # --- kernel ---------------------------------------------------------------------------------------------
@@ -283,9 +274,15 @@ class CompiledClik(Clik):
         b.ist[self._compiled.IST_SKIP] = 0
         b.dq[:] = 0.0
 
+    def step(self, p_r, q_r, v_r, w_r) -> np.ndarray:
+        self._step(*_checked_reference(p_r, q_r, v_r, w_r))
+        return self.q_c.copy()
+
     def _step(self, p_r, q_r, v_r, w_r) -> bool:
+        """The kernel on C-contiguous writeable float64 arrays (the compiled impedance's outputs): no conversion
+        here, and another array type would compile another signature."""
         b = self._buf  # a failed damped system leaves q_c where it was, as the reference does
-        return self._kernel(b.geo, b.st, b.ist, _vec(p_r), _vec(q_r), _vec(v_r), _vec(w_r))
+        return self._kernel(b.geo, b.st, b.ist, p_r, q_r, v_r, w_r)
 
     def q_finite(self) -> bool:
         return math.isfinite(self.q_c.sum())
@@ -304,26 +301,27 @@ class CompiledClik(Clik):
     steps = property(lambda self: int(self._buf.counts[3]))
 
 
-def _vec(x) -> np.ndarray:
-    """A float64 array for the kernel (the controller passes them; a list from :meth:`Clik.step` is converted)."""
-    return x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=np.float64)
+def _checked_reference(p_r, q_r, v_r, w_r) -> list:
+    """The validated step's arguments as new float64 arrays (finite, the right shapes, ``q_r`` unit)."""
+    vals = []
+    for x, n, name in ((p_r, 3, "p_r"), (q_r, 4, "q_r"), (v_r, 3, "v_r"), (w_r, 3, "w_r")):
+        a = np.array(x, dtype=np.float64)
+        if a.shape != (n,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: expected a finite vector of shape ({n},), got {x!r}")
+        vals.append(a)
+    nq = math.sqrt(sum(c * c for c in vals[1].tolist()))
+    if abs(nq - 1.0) > 1e-6:
+        raise ValueError(f"q_r: expected a unit quaternion, got norm {nq}")
+    return vals
 
 
 def make_clik(kin: Kinematics, params: ClikParams | None = None, q0=None, compiled: bool | None = None) -> Clik:
     """The CLIK of the tick: compiled where numba is installed and the arm is a chain its kernels cover (the
     reference otherwise); ``compiled`` True requires it, False asks for the reference. The environment
     variable ``PBVIC_COMPILED=0`` asks for the reference too (a comparison, a machine without a compiler)."""
-    import os
-
-    if compiled is None and os.environ.get("PBVIC_COMPILED", "1") == "0":
-        compiled = False
-    if compiled is False:
-        return Clik(kin, params, q0)
     from pbvic.control import compiled as comp
 
-    if not comp.AVAILABLE:
-        if compiled:
-            raise ValueError("compiled CLIK: numba is not installed")
+    if not comp.wanted(compiled):
         return Clik(kin, params, q0)
     try:
         chain = comp.chain_of(kin)

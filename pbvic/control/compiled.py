@@ -27,7 +27,8 @@ except ImportError:  # pragma: no cover - numba is installed where the suite run
     numba = None
     AVAILABLE = False
 
-__all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "warm_up"]
+__all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "wanted",
+           "impedance_step_packed", "pack_impedance_gains", "warm_up", "warm_up_tick"]
 
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
@@ -334,6 +335,144 @@ def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
     return np.isfinite(total)
 
 
+
+def wanted(compiled: bool | None) -> bool:
+    """Whether the tick runs its compiled kernels: ``compiled`` True requires numba (ValueError without it),
+    False asks for the Python reference, None takes them where numba serves unless ``PBVIC_COMPILED=0``."""
+    import os
+
+    if compiled is None and os.environ.get("PBVIC_COMPILED", "1") == "0":
+        return False
+    if compiled is False:
+        return False
+    if not AVAILABLE and compiled:
+        raise ValueError("compiled kernels: numba is not installed")
+    return AVAILABLE
+
+
+#: the packed impedance state (float64, :func:`impedance_step_packed`): e, ė, Q_rd, Δω, then the outputs
+#: p_r, q_r, v_r, w_r (the CLIK's reference, in its order)
+IMP_LAYOUT = {"e": (0, 3), "de": (3, 3), "Q_rd": (6, 4), "dw": (10, 3), "p_r": (13, 3), "q_r": (16, 4),
+              "v_r": (20, 3), "w_r": (23, 3)}
+IMP_SIZE = 26
+#: the packed gains: dt, iso (1.0/0.0), the six scalar gains of the isotropic path, then the six row-major 3×3
+IMP_GAINS = ("mpi", "mpid", "mpik", "moi", "moid", "ko")
+IMP_MATS = ("Mpi", "MpiD", "MpiK", "Moi", "MoiD", "Ko")
+IMP_GAINS_SIZE = 2 + 6 + 6 * 9
+
+
+def pack_impedance_gains(g: dict, dt: float, out: np.ndarray) -> None:
+    """The gain dict of :func:`pbvic.control.impedance.impedance_step_unchecked` and ``dt`` into ``out``."""
+    out[0] = dt
+    out[1] = 1.0 if g["iso"] else 0.0
+    out[2:8] = [g[n] for n in IMP_GAINS]
+    for i, n in enumerate(IMP_MATS):
+        out[8 + 9 * i:17 + 9 * i] = g[n]
+
+
+@_njit
+def _mv(A, off, x0, x1, x2):
+    """Row-major 3×3 ``A[off:off+9]`` times x (impedance._mv, operation for operation)."""
+    return (A[off] * x0 + A[off + 1] * x1 + A[off + 2] * x2,
+            A[off + 3] * x0 + A[off + 4] * x1 + A[off + 5] * x2,
+            A[off + 6] * x0 + A[off + 7] * x1 + A[off + 8] * x2)
+
+
+@_njit
+def impedance_step_packed(g, s, x) -> bool:
+    """pbvic.control.impedance.impedance_step_unchecked, operation for operation, on the packed state ``s``
+    (:data:`IMP_LAYOUT`) with the gains ``g`` (:func:`pack_impedance_gains`); ``x``: the 19 floats p_d, q_d,
+    v_d, w_d, h_e, m_e (a tuple: cheaper to pass than an array to fill). Returns whether p_r, q_r are finite
+    (the controller's check)."""
+    dt = g[0]
+    iso = g[1] != 0.0
+    # --- translation: velocity first, then position with the new velocity
+    e0, e1, e2 = s[0], s[1], s[2]
+    d0, d1, d2 = s[3], s[4], s[5]
+    h0, h1, h2 = x[13], x[14], x[15]
+    if iso:
+        mpi, mpid, mpik = g[2], g[3], g[4]
+        d0 += dt * (-mpi * h0 - mpid * d0 - mpik * e0)
+        d1 += dt * (-mpi * h1 - mpid * d1 - mpik * e1)
+        d2 += dt * (-mpi * h2 - mpid * d2 - mpik * e2)
+    else:
+        a0, a1, a2 = _mv(g, 8, -h0, -h1, -h2)
+        b0, b1, b2 = _mv(g, 17, d0, d1, d2)
+        c0, c1, c2 = _mv(g, 26, e0, e1, e2)
+        d0 += dt * (a0 - b0 - c0)
+        d1 += dt * (a1 - b1 - c1)
+        d2 += dt * (a2 - b2 - c2)
+    e0 += dt * d0
+    e1 += dt * d1
+    e2 += dt * d2
+    s[0], s[1], s[2] = e0, e1, e2
+    s[3], s[4], s[5] = d0, d1, d2
+    s[13], s[14], s[15] = x[0] - e0, x[1] - e1, x[2] - e2
+    s[20], s[21], s[22] = x[7] - d0, x[8] - d1, x[9] - d2
+    # --- rotation
+    n, qx_, qy_, qz_ = s[6], s[7], s[8], s[9]
+    dw0, dw1, dw2 = s[10], s[11], s[12]
+    qw, qx, qy, qz = x[3], x[4], x[5], x[6]
+    rw = qw * n + qx * qx_ + qy * qy_ + qz * qz_
+    rx = -qw * qx_ + qx * n - qy * qz_ + qz * qy_
+    ry = -qw * qy_ + qx * qz_ + qy * n - qz * qx_
+    rz = -qw * qz_ - qx * qy_ + qy * qx_ + qz * n
+    mx, my, mz = -x[16], -x[17], -x[18]
+    ux, uy, uz = -rx, -ry, -rz
+    tx = 2.0 * (uy * mz - uz * my)
+    ty = 2.0 * (uz * mx - ux * mz)
+    tz = 2.0 * (ux * my - uy * mx)
+    rm0 = mx + rw * tx + (uy * tz - uz * ty)
+    rm1 = my + rw * ty + (uz * tx - ux * tz)
+    rm2 = mz + rw * tz + (ux * ty - uy * tx)
+    if iso:
+        k2n = 2.0 * g[7] * n
+        moi, moid = g[5], g[6]
+        dw0 += dt * (moi * (rm0 - k2n * qx_) - moid * dw0)
+        dw1 += dt * (moi * (rm1 - k2n * qy_) - moid * dw1)
+        dw2 += dt * (moi * (rm2 - k2n * qz_) - moid * dw2)
+    else:
+        k0, k1, k2 = _mv(g, 53, qx_, qy_, qz_)
+        s0 = 2.0 * (n * k0 + (qy_ * k2 - qz_ * k1))
+        s1 = 2.0 * (n * k1 + (qz_ * k0 - qx_ * k2))
+        s2 = 2.0 * (n * k2 + (qx_ * k1 - qy_ * k0))
+        a0, a1, a2 = _mv(g, 35, rm0 - s0, rm1 - s1, rm2 - s2)
+        b0, b1, b2 = _mv(g, 44, dw0, dw1, dw2)
+        dw0 += dt * (a0 - b0)
+        dw1 += dt * (a1 - b1)
+        dw2 += dt * (a2 - b2)
+    s[10], s[11], s[12] = dw0, dw1, dw2
+    px, py, pz = dt * dw0, dt * dw1, dt * dw2
+    th = np.sqrt(px * px + py * py + pz * pz)
+    if th < 1e-8:
+        ew, sc = 1.0 - th * th / 8.0, 0.5
+    else:
+        ew, sc = np.cos(0.5 * th), np.sin(0.5 * th) / th
+    ex, ey, ez = sc * px, sc * py, sc * pz
+    n2 = ew * n - ex * qx_ - ey * qy_ - ez * qz_
+    x2 = ew * qx_ + ex * n + ey * qz_ - ez * qy_
+    y2 = ew * qy_ - ex * qz_ + ey * n + ez * qx_
+    z2 = ew * qz_ + ex * qy_ - ey * qx_ + ez * n
+    inv = 1.0 / np.sqrt(n2 * n2 + x2 * x2 + y2 * y2 + z2 * z2)
+    n, qx_, qy_, qz_ = n2 * inv, x2 * inv, y2 * inv, z2 * inv
+    s[6], s[7], s[8], s[9] = n, qx_, qy_, qz_
+    rw = qw * n + qx * qx_ + qy * qy_ + qz * qz_
+    rx = -qw * qx_ + qx * n - qy * qz_ + qz * qy_
+    ry = -qw * qy_ + qx * qz_ + qy * n - qz * qx_
+    rz = -qw * qz_ - qx * qy_ + qy * qx_ + qz * n
+    s[16], s[17], s[18], s[19] = rw, rx, ry, rz
+    tx = 2.0 * (ry * dw2 - rz * dw1)
+    ty = 2.0 * (rz * dw0 - rx * dw2)
+    tz = 2.0 * (rx * dw1 - ry * dw0)
+    s[23] = x[10] - (dw0 + rw * tx + (ry * tz - rz * ty))
+    s[24] = x[11] - (dw1 + rw * ty + (rz * tx - rx * tz))
+    s[25] = x[12] - (dw2 + rw * tz + (rx * ty - ry * tx))
+    return np.isfinite(s[13] + s[14] + s[15] + rw + rx + ry + rz)
+
+#: the kernels the controller's tick calls (each compiled once, by :func:`warm_up`)
+TICK_KERNELS = (clik_step_packed, impedance_step_packed) if AVAILABLE else ()
+
+
 def warm_up(chain: Chain) -> None:
     """Compile (or load from the cache) the kernels for ``chain``'s array types before a loop needs them."""
     n = chain.n
@@ -350,6 +489,16 @@ def warm_up(chain: Chain) -> None:
     b.ref[3] = 1.0
     b.par[:] = par
     clik_step_packed(b.geo, b.st, b.ist, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3))
+    warm_up_tick()
+
+
+def warm_up_tick() -> None:
+    """Compile (or load) the tick's kernels that do not depend on the arm: the impedance step."""
+    s = np.zeros(IMP_SIZE)
+    s[6] = s[16] = 1.0
+    g = np.zeros(IMP_GAINS_SIZE)
+    g[0] = 0.001
+    impedance_step_packed(g, s, (0.0, 0.0, 0.0, 1.0) + (0.0,) * 15)
 
 
 if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernels for the shipped arm

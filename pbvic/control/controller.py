@@ -52,7 +52,9 @@ import numpy as np
 from pbvic.control.clik import ClikParams, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
-from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, impedance_step_unchecked
+from pbvic.control import compiled as _compiled
+from pbvic.control.impedance import (GainRamp, ImpedanceParams, ImpedanceState, PackedImpedanceState,
+                                     impedance_step_unchecked)
 from pbvic.control.planner import PlannerParams, TaskPlanner
 from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
 from pbvic.kinematics import Kinematics
@@ -97,7 +99,8 @@ class ControllerConfig:
     #: frame's exposure; estimates without a stamp are not aged): the planner never acts on an old pose
     estimate_max_age: float = 0.5
     model_path: str | None = None  # MJCF/URDF; the shipped arm6.xml when None
-    #: the CLIK's compiled kernel (pbvic/control/compiled.py): None where numba serves, False the Python reference
+    #: the tick's compiled kernels (pbvic/control/compiled.py: CLIK, impedance): None where numba serves, False
+    #: the Python reference
     compiled: bool | None = None
 
     def __post_init__(self):
@@ -115,13 +118,15 @@ class ControllerConfig:
 
 
 class ControllerStatus:
-    """Diagnostic record of the last tick. The vector fields are the controller's own live lists
-    (no copy per tick): copy them (or call :meth:`snapshot`) to keep values."""
+    """Diagnostic record of the last tick. The vector fields are the controller's own live lists (no copy per
+    tick): copy them (or call :meth:`snapshot`) to keep values. ``p_r, q_r`` are read from the impedance state
+    on access (the compiled one's lists are refreshed from its buffer then)."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "fault", "measured", "_ctl")
+                 "p_d", "q_d", "h_e", "m_e", "initialised", "fault", "measured", "_ctl")
     # read from the components on access (not copied every tick)
-    _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited", "h_e_raw", "m_sensor")
+    _PULLED = ("p_r", "q_r", "wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited", "h_e_raw",
+               "m_sensor")
 
     def __init__(self, ctl=None):
         self._ctl = ctl
@@ -136,6 +141,15 @@ class ControllerStatus:
         self.initialised = False
         self.fault = ""  # latched: where the state went non-finite (empty: no fault)
         self.measured = False  # this tick measured the tip pose and the wrench (h_e, in_contact are new)
+
+    @property
+    def p_r(self) -> list:
+        """The compliant frame's position (impedance output, base frame)."""
+        return self._ctl.imp.p_r
+
+    @property
+    def q_r(self) -> list:
+        return self._ctl.imp.q_r
 
     @property
     def wrench_rejected(self) -> int:
@@ -207,14 +221,17 @@ class Controller:
         # the kernel's gains: a copy, which a ramp (set_impedance) rewrites in place
         self._g = dict(cfg.impedance._g)
         self._ramp: GainRamp | None = None
-        self.imp = ImpedanceState()
+        #: the impedance's compiled step (its state packed in an array) or the reference on float lists
+        self._packed = _compiled.wanted(cfg.compiled)
+        self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
+        if self._packed:
+            self.imp.load_gains(self._g, self.dt)
         self.planner = TaskPlanner(cfg.planner)
         self.wrench = WrenchPipeline(cfg.wrench)
         self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
         self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
         self.status = st = ControllerStatus(self)
         st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
-        st.p_r, st.q_r = self.imp.p_r, self.imp.q_r
         st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
         self.task_time = 0.0
         self._last_est = None
@@ -420,14 +437,22 @@ class Controller:
         ramp = self._ramp
         if ramp is not None:
             ramp.step()
+            if self._packed:
+                imp.load_gains(self._g, self.dt)
             if ramp.done:
                 self._ramp = None
-        impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
-        pr, qr = imp.p_r, imp.q_r
-        if not math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3]):
+        if self._packed:
+            finite = imp.step_unchecked(pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+            ref = imp.outputs
+        else:
+            impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+            pr, qr = imp.p_r, imp.q_r
+            finite = math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3])
+            ref = pr, qr, imp.v_r, imp.w_r
+        if not finite:
             return self._latch_fault("impedance: the compliant frame went non-finite")
         clik = self.clik
-        if not clik._step(pr, qr, imp.v_r, imp.w_r):
+        if not clik._step(*ref):
             return self._latch_fault("CLIK: the joint set-point went non-finite")
         st.integrated += 1
         self._last_cmd = cmd = clik.q_c.copy()

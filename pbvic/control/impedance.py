@@ -32,6 +32,7 @@ __all__ = [
     "ImpedanceParams",
     "PAPER_IMPEDANCE",
     "ImpedanceState",
+    "PackedImpedanceState",
     "GainRamp",
     "impedance_step",
     "translational_energy",
@@ -212,6 +213,66 @@ class ImpedanceState:
 
     def R_r(self) -> np.ndarray:
         return quat_to_rot_unchecked(np.array(self.q_r))
+
+
+class BufferList(list):
+    """A float list mirroring a view of a compiled kernel's buffer: refreshed when its owner hands it out,
+    written through to the buffer on item assignment (``st.e[:] = ...`` reaches the kernel's state)."""
+
+    __slots__ = ("_view",)
+
+    def __init__(self, view: np.ndarray):
+        super().__init__(view.tolist())
+        self._view = view
+
+    def refresh(self) -> "BufferList":
+        list.__setitem__(self, slice(None), self._view.tolist())
+        return self
+
+    def __setitem__(self, i, v) -> None:
+        list.__setitem__(self, i, v)
+        self._view[:] = self
+
+
+class PackedImpedanceState(ImpedanceState):
+    """:class:`ImpedanceState` in one float64 array ``buf`` for the compiled step (pbvic/control/compiled.py,
+    tested against :func:`impedance_step_unchecked` to 1e-12). The vectors read as float lists as the
+    reference's do (:class:`BufferList`, off the tick's path); ``outputs`` are the array views of ``p_r, q_r,
+    v_r, w_r`` the compiled CLIK takes. ``gains``: the packed gains, loaded by :meth:`load_gains` whenever the
+    gain dict changes."""
+
+    __slots__ = ("buf", "gains", "outputs", "_lists", "_kernel")
+
+    def __init__(self):
+        from pbvic.control import compiled
+
+        self.buf = np.zeros(compiled.IMP_SIZE)
+        self.buf[compiled.IMP_LAYOUT["Q_rd"][0]] = self.buf[compiled.IMP_LAYOUT["q_r"][0]] = 1.0
+        views = {name: self.buf[off:off + size] for name, (off, size) in compiled.IMP_LAYOUT.items()}
+        self._lists = {name: BufferList(v) for name, v in views.items()}
+        self.outputs = (views["p_r"], views["q_r"], views["v_r"], views["w_r"])
+        self.gains = np.zeros(compiled.IMP_GAINS_SIZE)
+        self._kernel = compiled.impedance_step_packed
+        compiled.warm_up_tick()  # compiled (or loaded from the cache) here, before any loop runs
+
+    e = property(lambda self: self._lists["e"].refresh())
+    de = property(lambda self: self._lists["de"].refresh())
+    Q_rd = property(lambda self: self._lists["Q_rd"].refresh())
+    dw = property(lambda self: self._lists["dw"].refresh())
+    p_r = property(lambda self: self._lists["p_r"].refresh())
+    q_r = property(lambda self: self._lists["q_r"].refresh())
+    v_r = property(lambda self: self._lists["v_r"].refresh())
+    w_r = property(lambda self: self._lists["w_r"].refresh())
+
+    def load_gains(self, g: dict, dt: float) -> None:
+        from pbvic.control.compiled import pack_impedance_gains
+
+        pack_impedance_gains(g, dt, self.gains)
+
+    def step_unchecked(self, p_d, q_d, v_d, w_d, h_e, m_e) -> bool:
+        """:func:`impedance_step_unchecked` with the loaded gains (the vectors: indexables of floats); returns
+        whether the compliant frame ``p_r, q_r`` is finite."""
+        return self._kernel(self.gains, self.buf, (*p_d, *q_d, *v_d, *w_d, *h_e, *m_e))
 
 
 def _mv(A: tuple, x0: float, x1: float, x2: float) -> tuple[float, float, float]:
