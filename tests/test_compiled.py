@@ -276,3 +276,47 @@ def test_the_compiled_impedance_step_equals_the_reference():
     assert _impedance_pair(full, 600, rng) < 1e-12
     assert _impedance_pair(iso, 600, rng, ramp_to=full) < 1e-12
     assert _impedance_pair(full, 600, rng, ramp_to=ImpedanceParams(K_p=2000.0)) < 1e-12
+
+
+@pytest.mark.parametrize("params", [dict(), dict(cutoff_hz=0.0, sensor_sign=-1.0, deadband_force=0.0),
+                                    dict(deadband_force=40.0, deadband_moment=3.0, tool_mass=0.0)])
+def test_the_compiled_wrench_pipeline_equals_the_reference(params):
+    """Sample by sample, bit for bit: the outputs, the compensated reading, the filter and the counters, with
+    a single-reading tare, an averaged one completing mid-run, a bias set, a filter reset and non-finite samples
+    (rejected, the state kept)."""
+    from pbvic.control.wrench import CompiledWrenchPipeline, WrenchParams, WrenchPipeline
+    from pbvic.spatial import rot_exp
+
+    P = WrenchParams(bias_force=(0.5, -0.2, 0.1), bias_torque=(0.01, 0.0, -0.02), **params)
+    ref, comp = WrenchPipeline(P), CompiledWrenchPipeline(P)
+    rng = np.random.default_rng(12)
+    names = ("h_e", "m_e", "h_e_unfiltered", "m_e_unfiltered", "f_s_comp", "m_s_comp", "bias_force", "bias_torque")
+    for k in range(400):
+        if k == 50:
+            for p in (ref, comp):
+                p.tare()
+        elif k == 120:
+            for p in (ref, comp):
+                p.tare(25)
+        elif k == 200:
+            for p in (ref, comp):
+                p.set_bias([1.0, 2.0, 3.0], [0.1, 0.2, 0.3])
+        elif k == 260:
+            for p in (ref, comp):
+                p.reset_filter()
+        R = np.asfortranarray(rot_exp(rng.normal(size=3)))
+        f, t = (30.0 * rng.normal(size=3)).tolist(), rng.normal(size=3).tolist()
+        ps, pt = rng.normal(size=3), rng.normal(size=3)
+        if k % 37 == 5:
+            f[k % 3] = (np.nan, np.inf, -np.inf)[k % 3]
+        a = ref._step(f, t, R.tolist(), ps.tolist(), pt.tolist())
+        b = comp._step(f, t, R, ps, pt)
+        assert a == b
+        for n in names:
+            assert getattr(ref, n) == getattr(comp, n), (k, n)
+        assert (ref.accepted, ref.rejected_nonfinite, ref.tare_pending, ref._primed) == \
+            (comp.accepted, comp.rejected_nonfinite, comp.tare_pending, comp._primed)
+    assert comp.rejected_nonfinite > 0 and comp.accepted > 0
+    # the validated entry takes any rotation's layout through the one compiled signature
+    assert comp.step(f, t, np.eye(3), ps, pt) == ref.step(f, t, np.eye(3), ps, pt)
+    assert len(compiled.wrench_step_packed.signatures) == 1

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbvic.control.layouts import IMP_SIZE, WRENCH_PAR_SIZE, WRENCH_SIZE
+
 try:  # numba is a dependency; a machine without its compiler runs the Python reference
     import numba
 
@@ -28,7 +30,8 @@ except ImportError:  # pragma: no cover - numba is installed where the suite run
     AVAILABLE = False
 
 __all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "wanted",
-           "impedance_step_packed", "pack_impedance_gains", "warm_up", "warm_up_tick"]
+           "impedance_step_packed", "pack_impedance_gains", "wrench_step_packed", "TICK_KERNELS", "warm_up",
+           "warm_up_tick"]
 
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
@@ -350,11 +353,6 @@ def wanted(compiled: bool | None) -> bool:
     return AVAILABLE
 
 
-#: the packed impedance state (float64, :func:`impedance_step_packed`): e, ė, Q_rd, Δω, then the outputs
-#: p_r, q_r, v_r, w_r (the CLIK's reference, in its order)
-IMP_LAYOUT = {"e": (0, 3), "de": (3, 3), "Q_rd": (6, 4), "dw": (10, 3), "p_r": (13, 3), "q_r": (16, 4),
-              "v_r": (20, 3), "w_r": (23, 3)}
-IMP_SIZE = 26
 #: the packed gains: dt, iso (1.0/0.0), the six scalar gains of the isotropic path, then the six row-major 3×3
 IMP_GAINS = ("mpi", "mpid", "mpik", "moi", "moid", "ko")
 IMP_MATS = ("Mpi", "MpiD", "MpiK", "Moi", "MoiD", "Ko")
@@ -381,7 +379,7 @@ def _mv(A, off, x0, x1, x2):
 @_njit
 def impedance_step_packed(g, s, x) -> bool:
     """pbvic.control.impedance.impedance_step_unchecked, operation for operation, on the packed state ``s``
-    (:data:`IMP_LAYOUT`) with the gains ``g`` (:func:`pack_impedance_gains`); ``x``: the 19 floats p_d, q_d,
+    (``layouts.IMP_LAYOUT``) with the gains ``g`` (:func:`pack_impedance_gains`); ``x``: the 19 floats p_d, q_d,
     v_d, w_d, h_e, m_e (a tuple: cheaper to pass than an array to fill). Returns whether p_r, q_r are finite
     (the controller's check)."""
     dt = g[0]
@@ -469,8 +467,89 @@ def impedance_step_packed(g, s, x) -> bool:
     s[25] = x[12] - (dw2 + rw * tz + (rx * ty - ry * tx))
     return np.isfinite(s[13] + s[14] + s[15] + rw + rx + ry + rz)
 
+
+
+@_njit
+def wrench_step_packed(par, w, x, R, ps, pt) -> bool:
+    """pbvic.control.wrench.WrenchPipeline._step, operation for operation, on the packed state ``w``
+    (``layouts.WRENCH_LAYOUT``) with the parameters ``par``; ``x``: force and torque (6 floats, a tuple), ``R``,
+    ``ps``, ``pt``: the sensor's rotation and position, the tip's position (arrays)."""
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    if not np.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5] + r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21
+                       + r22 + ps[0] + ps[1] + ps[2] + pt[0] + pt[1] + pt[2]):
+        w[40] += 1.0
+        return False
+    s, m = par[0], par[1]
+    c0, c1, c2 = par[2], par[3], par[4]
+    g0, g1, g2 = par[5], par[6], par[7]
+    fg0 = m * (r00 * g0 + r10 * g1 + r20 * g2)
+    fg1 = m * (r01 * g0 + r11 * g1 + r21 * g2)
+    fg2 = m * (r02 * g0 + r12 * g1 + r22 * g2)
+    while True:  # twice when a pending tare completes: this sample again, with the new bias
+        fs0 = s * x[0] - w[0] - fg0
+        fs1 = s * x[1] - w[1] - fg1
+        fs2 = s * x[2] - w[2] - fg2
+        ms0 = s * x[3] - w[3] - (c1 * fg2 - c2 * fg1)
+        ms1 = s * x[4] - w[4] - (c2 * fg0 - c0 * fg2)
+        ms2 = s * x[5] - w[5] - (c0 * fg1 - c1 * fg0)
+        w[6], w[7], w[8] = fs0, fs1, fs2
+        w[9], w[10], w[11] = ms0, ms1, ms2
+        if w[37] == 0.0:
+            break
+        w[30] += fs0
+        w[31] += fs1
+        w[32] += fs2
+        w[33] += ms0
+        w[34] += ms1
+        w[35] += ms2
+        w[37] -= 1.0
+        if w[37] != 0.0:
+            break
+        n = w[38]
+        for i in range(6):  # WrenchPipeline._apply_tare with the mean
+            w[i] += w[30 + i] / n
+        for i in range(6, 12):
+            w[i] = 0.0
+        w[36] = 0.0
+    h0 = r00 * fs0 + r01 * fs1 + r02 * fs2
+    h1 = r10 * fs0 + r11 * fs1 + r12 * fs2
+    h2 = r20 * fs0 + r21 * fs1 + r22 * fs2
+    a0 = r00 * ms0 + r01 * ms1 + r02 * ms2
+    a1 = r10 * ms0 + r11 * ms1 + r12 * ms2
+    a2 = r20 * ms0 + r21 * ms1 + r22 * ms2
+    d0, d1, d2 = ps[0] - pt[0], ps[1] - pt[1], ps[2] - pt[2]
+    a0 += d1 * h2 - d2 * h1
+    a1 += d2 * h0 - d0 * h2
+    a2 += d0 * h1 - d1 * h0
+    w[12], w[13], w[14] = h0, h1, h2
+    w[15], w[16], w[17] = a0, a1, a2
+    if w[36] != 0.0:
+        al = par[8]
+        w[18] += al * (h0 - w[18])
+        w[19] += al * (h1 - w[19])
+        w[20] += al * (h2 - w[20])
+        w[21] += al * (a0 - w[21])
+        w[22] += al * (a1 - w[22])
+        w[23] += al * (a2 - w[23])
+    else:
+        w[18], w[19], w[20], w[21], w[22], w[23] = h0, h1, h2, a0, a1, a2
+        w[36] = 1.0
+    if w[18] * w[18] + w[19] * w[19] + w[20] * w[20] < par[9]:
+        w[24] = w[25] = w[26] = 0.0
+    else:
+        w[24], w[25], w[26] = w[18], w[19], w[20]
+    if w[21] * w[21] + w[22] * w[22] + w[23] * w[23] < par[10]:
+        w[27] = w[28] = w[29] = 0.0
+    else:
+        w[27], w[28], w[29] = w[21], w[22], w[23]
+    w[39] += 1.0
+    return True
+
+
 #: the kernels the controller's tick calls (each compiled once, by :func:`warm_up`)
-TICK_KERNELS = (clik_step_packed, impedance_step_packed) if AVAILABLE else ()
+TICK_KERNELS = (clik_step_packed, impedance_step_packed, wrench_step_packed) if AVAILABLE else ()
 
 
 def warm_up(chain: Chain) -> None:
@@ -493,12 +572,15 @@ def warm_up(chain: Chain) -> None:
 
 
 def warm_up_tick() -> None:
-    """Compile (or load) the tick's kernels that do not depend on the arm: the impedance step."""
+    """Compile (or load) the tick's kernels that do not depend on the arm: the impedance and the wrench steps
+    (the rotation column-major, as Pinocchio's)."""
     s = np.zeros(IMP_SIZE)
     s[6] = s[16] = 1.0
     g = np.zeros(IMP_GAINS_SIZE)
     g[0] = 0.001
     impedance_step_packed(g, s, (0.0, 0.0, 0.0, 1.0) + (0.0,) * 15)
+    wrench_step_packed(np.zeros(WRENCH_PAR_SIZE), np.zeros(WRENCH_SIZE), (0.0,) * 6, np.asfortranarray(np.eye(3)),
+                       np.zeros(3), np.zeros(3))
 
 
 if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernels for the shipped arm

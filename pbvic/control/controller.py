@@ -52,11 +52,10 @@ import numpy as np
 from pbvic.control.clik import ClikParams, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
-from pbvic.control import compiled as _compiled
 from pbvic.control.impedance import (GainRamp, ImpedanceParams, ImpedanceState, PackedImpedanceState,
                                      impedance_step_unchecked)
 from pbvic.control.planner import PlannerParams, TaskPlanner
-from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
+from pbvic.control.wrench import CompiledWrenchPipeline, ContactDetector, WrenchParams, WrenchPipeline
 from pbvic.kinematics import Kinematics
 from pbvic.types import JointState, Status, WrenchSample
 
@@ -119,14 +118,14 @@ class ControllerConfig:
 
 class ControllerStatus:
     """Diagnostic record of the last tick. The vector fields are the controller's own live lists (no copy per
-    tick): copy them (or call :meth:`snapshot`) to keep values. ``p_r, q_r`` are read from the impedance state
-    on access (the compiled one's lists are refreshed from its buffer then)."""
+    tick): copy them (or call :meth:`snapshot`) to keep values. ``p_r, q_r, h_e, m_e`` are read from the
+    impedance and the wrench pipeline on access (the compiled ones' lists are refreshed from their buffers)."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "h_e", "m_e", "initialised", "fault", "measured", "_ctl")
+                 "p_d", "q_d", "initialised", "fault", "measured", "_ctl")
     # read from the components on access (not copied every tick)
-    _PULLED = ("p_r", "q_r", "wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited", "h_e_raw",
-               "m_sensor")
+    _PULLED = ("p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited",
+               "h_e_raw", "m_sensor")
 
     def __init__(self, ctl=None):
         self._ctl = ctl
@@ -150,6 +149,15 @@ class ControllerStatus:
     @property
     def q_r(self) -> list:
         return self._ctl.imp.q_r
+
+    @property
+    def h_e(self) -> list:
+        """The wrench pipeline's ``h_e`` (filtered, deadband, base axes)."""
+        return self._ctl.wrench.h_e
+
+    @property
+    def m_e(self) -> list:
+        return self._ctl.wrench.m_e
 
     @property
     def wrench_rejected(self) -> int:
@@ -221,18 +229,19 @@ class Controller:
         # the kernel's gains: a copy, which a ramp (set_impedance) rewrites in place
         self._g = dict(cfg.impedance._g)
         self._ramp: GainRamp | None = None
-        #: the impedance's compiled step (its state packed in an array) or the reference on float lists
-        self._packed = _compiled.wanted(cfg.compiled)
+        from pbvic.control.compiled import wanted
+
+        #: the compiled impedance and wrench steps (their states packed in arrays), or the references
+        self._packed = wanted(cfg.compiled)
         self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
         if self._packed:
             self.imp.load_gains(self._g, self.dt)
         self.planner = TaskPlanner(cfg.planner)
-        self.wrench = WrenchPipeline(cfg.wrench)
+        self.wrench = CompiledWrenchPipeline(cfg.wrench) if self._packed else WrenchPipeline(cfg.wrench)
         self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
         self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
         self.status = st = ControllerStatus(self)
         st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
-        st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
         self.task_time = 0.0
         self._last_est = None
         self._last_cmd = None  # the last command returned from an integrated tick: the safe one to hold
@@ -361,9 +370,10 @@ class Controller:
         else:
             fa, ta = wrench_sample
         try:
-            if type(fa) is not np.ndarray:
+            # float64: the compiled pipeline's kernel takes their floats (ints would compile another signature)
+            if type(fa) is not np.ndarray or fa.dtype is not _F64:
                 fa = np.asarray(fa, dtype=float)
-            if type(ta) is not np.ndarray:
+            if type(ta) is not np.ndarray or ta.dtype is not _F64:
                 ta = np.asarray(ta, dtype=float)
         except (TypeError, ValueError):
             return self._hold("wrench_invalid")
@@ -409,7 +419,7 @@ class Controller:
         if not st.initialised:  # hold the measured pose until the first reference
             self.clik.reset(q)
             st.initialised = True
-        self._measure(t, q, ql, fl, tl)
+        h_e = self._measure(t, q, ql, fl, tl)
         wp = self.wrench
         if self.hold_request:  # measured, nothing integrated: the task pauses
             return self._hold(self.hold_request)
@@ -430,7 +440,7 @@ class Controller:
             pl.start(self.task_time, p0, rot_to_quat_floats(R0.tolist()))
             self.imp.reset()
         self.task_time += self.dt
-        st.phase = ph = pl.step(self.task_time, wp.h_e)
+        st.phase = ph = pl.step(self.task_time, h_e)
         if ph == "done" and self.task_state == "running":
             self.task_state = "done"
         imp = self.imp
@@ -442,10 +452,10 @@ class Controller:
             if ramp.done:
                 self._ramp = None
         if self._packed:
-            finite = imp.step_unchecked(pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+            finite = imp.step_unchecked(pl.p_d, pl.q_d, pl.v_d, pl.w_d, h_e, wp.m_e)
             ref = imp.outputs
         else:
-            impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
+            impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, h_e, wp.m_e)
             pr, qr = imp.p_r, imp.q_r
             finite = math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3])
             ref = pr, qr, imp.v_r, imp.w_r
@@ -458,8 +468,9 @@ class Controller:
         self._last_cmd = cmd = clik.q_c.copy()
         return cmd
 
-    def _measure(self, t, q, ql, fl, tl) -> None:
-        """FK at the measured joints, the wrench pipeline and the contact detector (no integrator)."""
+    def _measure(self, t, q, ql, fl, tl) -> list:
+        """FK at the measured joints, the wrench pipeline and the contact detector (no integrator); returns
+        ``h_e`` (read once: the compiled pipeline's list is refreshed on each read)."""
         st = self.status
         km = self.kin_meas
         if q.flags.c_contiguous:
@@ -468,9 +479,14 @@ class Controller:
             self._q_meas[:] = ql
             km.update_poses(self._q_meas)
         wp = self.wrench
-        wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
-        st.in_contact = self.contact.update(t, wp.h_e)
+        if self._packed:
+            wp._step(fl, tl, km.R_sensor, km.p_sensor, km.p_tip)
+        else:
+            wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
+        h_e = wp.h_e
+        st.in_contact = self.contact.update(t, h_e)
         st.measured = True
+        return h_e
 
     def _latch_fault(self, where: str):
         """Latch the fault, put the CLIK state back on the last safe command and hold it."""

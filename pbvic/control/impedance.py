@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pbvic.control.layouts import IMP_LAYOUT, IMP_SIZE, BufferList
 from pbvic.spatial import quat_to_rot_unchecked, rot_to_quat_unchecked
 
 __all__ = [
@@ -215,40 +216,21 @@ class ImpedanceState:
         return quat_to_rot_unchecked(np.array(self.q_r))
 
 
-class BufferList(list):
-    """A float list mirroring a view of a compiled kernel's buffer: refreshed when its owner hands it out,
-    written through to the buffer on item assignment (``st.e[:] = ...`` reaches the kernel's state)."""
-
-    __slots__ = ("_view",)
-
-    def __init__(self, view: np.ndarray):
-        super().__init__(view.tolist())
-        self._view = view
-
-    def refresh(self) -> "BufferList":
-        list.__setitem__(self, slice(None), self._view.tolist())
-        return self
-
-    def __setitem__(self, i, v) -> None:
-        list.__setitem__(self, i, v)
-        self._view[:] = self
-
-
 class PackedImpedanceState(ImpedanceState):
     """:class:`ImpedanceState` in one float64 array ``buf`` for the compiled step (pbvic/control/compiled.py,
     tested against :func:`impedance_step_unchecked` to 1e-12). The vectors read as float lists as the
-    reference's do (:class:`BufferList`, off the tick's path); ``outputs`` are the array views of ``p_r, q_r,
-    v_r, w_r`` the compiled CLIK takes. ``gains``: the packed gains, loaded by :meth:`load_gains` whenever the
-    gain dict changes."""
+    reference's do (:class:`~pbvic.control.layouts.BufferList`, off the tick's path); ``outputs`` are the
+    array views of ``p_r, q_r, v_r, w_r`` the compiled CLIK takes. ``gains``: the packed gains, loaded by
+    :meth:`load_gains` whenever the gain dict changes."""
 
     __slots__ = ("buf", "gains", "outputs", "_lists", "_kernel")
 
     def __init__(self):
         from pbvic.control import compiled
 
-        self.buf = np.zeros(compiled.IMP_SIZE)
-        self.buf[compiled.IMP_LAYOUT["Q_rd"][0]] = self.buf[compiled.IMP_LAYOUT["q_r"][0]] = 1.0
-        views = {name: self.buf[off:off + size] for name, (off, size) in compiled.IMP_LAYOUT.items()}
+        self.buf = np.zeros(IMP_SIZE)
+        self.buf[IMP_LAYOUT["Q_rd"][0]] = self.buf[IMP_LAYOUT["q_r"][0]] = 1.0
+        views = {name: self.buf[off:off + size] for name, (off, size) in IMP_LAYOUT.items()}
         self._lists = {name: BufferList(v) for name, v in views.items()}
         self.outputs = (views["p_r"], views["q_r"], views["v_r"], views["w_r"])
         self.gains = np.zeros(compiled.IMP_GAINS_SIZE)

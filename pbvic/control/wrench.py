@@ -26,7 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["WrenchParams", "WrenchPipeline", "ContactDetector"]
+from pbvic.control.layouts import WRENCH_LAYOUT, WRENCH_SCALARS, WRENCH_SIZE, BufferList
+
+__all__ = ["WrenchParams", "WrenchPipeline", "CompiledWrenchPipeline", "ContactDetector"]
 
 
 def _num(x, name, *, positive=False, nonneg=False) -> float:
@@ -236,6 +238,66 @@ class WrenchPipeline:
             me[0], me[1], me[2] = y[3], y[4], y[5]
         self.accepted += 1
         return True
+
+
+def _buffer_vector(name: str, off: int, size: int) -> property:
+    """A vector of the packed pipeline: read as its float list (refreshed), assigned into the buffer."""
+
+    def get(self):
+        return self._lists[name].refresh()
+
+    def set_(self, value):
+        self._w[off:off + size] = value
+
+    return property(get, set_)
+
+
+def _buffer_scalar(off: int, kind) -> property:
+    def set_(self, value):
+        self._w[off] = value
+
+    return property(lambda self: kind(self._w[off]), set_)
+
+
+class CompiledWrenchPipeline(WrenchPipeline):
+    """:class:`WrenchPipeline` whose per-sample step is the compiled kernel (pbvic/control/compiled.py, tested
+    against the reference bit for bit): its state and outputs live in one float64 array; the vectors read as
+    float lists as the reference's do (refreshed on access), the tare and bias code is the reference's. The
+    kernel is compiled (or loaded from its cache) here, before any loop runs."""
+
+    def __init__(self, params: WrenchParams | None = None):
+        from pbvic.control import compiled
+
+        self._w = np.zeros(WRENCH_SIZE)
+        self._lists = {name: BufferList(self._w[off:off + size]) for name, (off, size) in WRENCH_LAYOUT.items()}
+        super().__init__(params)
+        self._par = np.array([self._sign, self._m, *self._c, *self._g, self._alpha, self._db_f2, self._db_m2])
+        self._kernel = compiled.wrench_step_packed
+        compiled.warm_up_tick()
+
+    def step(self, force_s, torque_s, R_base_sensor, p_base_sensor, p_base_tip) -> bool:
+        f = np.asarray(force_s, dtype=float)
+        t = np.asarray(torque_s, dtype=float)
+        # the kernel's argument types: Pinocchio's rotation is column-major, every other array C
+        R = np.asfortranarray(R_base_sensor, dtype=np.float64)
+        ps = np.array(p_base_sensor, dtype=np.float64)
+        pt = np.array(p_base_tip, dtype=np.float64)
+        for a, shape, name in ((f, (3,), "force_s"), (t, (3,), "torque_s"), (R, (3, 3), "R_base_sensor"),
+                               (ps, (3,), "p_base_sensor"), (pt, (3,), "p_base_tip")):
+            if a.shape != shape:
+                raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+        return self._step(f.tolist(), t.tolist(), R, ps, pt)
+
+    def _step(self, f, t, R, ps, pt) -> bool:
+        """Kernel: ``f, t`` 3 floats, ``R`` the column-major 3×3 float64 array (Pinocchio's), ``ps, pt`` float64
+        arrays."""
+        return self._kernel(self._par, self._w, (*f, *t), R, ps, pt)
+
+
+for _name, (_off, _size) in WRENCH_LAYOUT.items():
+    setattr(CompiledWrenchPipeline, _name, _buffer_vector(_name, _off, _size))
+for _name, (_off, _kind) in WRENCH_SCALARS.items():
+    setattr(CompiledWrenchPipeline, _name, _buffer_scalar(_off, _kind))
 
 
 class ContactDetector:
