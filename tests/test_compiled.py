@@ -320,3 +320,22 @@ def test_the_compiled_wrench_pipeline_equals_the_reference(params):
     # the validated entry takes any rotation's layout through the one compiled signature
     assert comp.step(f, t, np.eye(3), ps, pt) == ref.step(f, t, np.eye(3), ps, pt)
     assert len(compiled.wrench_step_packed.signatures) == 1
+
+
+def _pipeline_tests():
+    import test_wrench
+
+    # the averaged-tare test feeds _step lists (the reference's kernel arguments): the tare is compared above
+    return [n for n in dir(test_wrench) if n.startswith("test_") and "contact" not in n and "averaged" not in n]
+
+
+@pytest.mark.parametrize("name", _pipeline_tests())
+def test_every_pipeline_behaviour_holds_with_the_compiled_pipeline(name, monkeypatch):
+    """tests/test_wrench.py's pipeline tests again, their WrenchPipeline the compiled one (through its validated
+    step and the reference's tare, bias and filter code over the packed state)."""
+    import test_wrench
+
+    from pbvic.control.wrench import CompiledWrenchPipeline
+
+    monkeypatch.setattr(test_wrench, "WrenchPipeline", CompiledWrenchPipeline)
+    getattr(test_wrench, name)()

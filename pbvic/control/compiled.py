@@ -1,10 +1,14 @@
-"""Compiled kernels of the 1 ms tick (numba): the arm's chain kinematics and the CLIK step over preallocated
-state, the Python reference (:mod:`pbvic.control.clik` on Pinocchio) being what they are tested against.
+"""Compiled kernels of the 1 ms tick (numba): the arm's chain kinematics and the CLIK step, the impedance step
+and the wrench pipeline's step, each over preallocated packed state (offsets in :mod:`pbvic.control.layouts`).
+The Python references (:mod:`pbvic.control.clik` on Pinocchio, :func:`pbvic.control.impedance.
+impedance_step_unchecked`, :meth:`pbvic.control.wrench.WrenchPipeline._step`) are what they are tested against.
 
 The tick is Python calling numpy and Pinocchio on 3×3 and 6×6 arrays: the interpreter's overhead, not the
-arithmetic, is its cost (``control_step_us`` ~45 × ``python_ref_us``). A numba call costs ~0.3 µs, so a kernel
-here is a whole step (FK, Jacobian, orientation error, the LU solve with its σ bound, the damped fallback, the
-rate and position limits), never a tiny helper.
+arithmetic, is its cost. A numba call costs ~0.3 µs plus its arguments' unboxing (~0.3 µs an array on this
+machine), so a kernel here is a whole step (FK, Jacobian, orientation error, the LU solve with its σ bound, the
+damped fallback, the rate and position limits; the whole impedance; the whole pipeline), never a tiny helper,
+and takes few arguments: packed arrays, and the floats read from Python lists as one tuple (cheaper to pass
+than an array to fill).
 
 :class:`Chain` is the arm as a serial chain of single-axis revolute joints read from the Pinocchio model:
 per joint its placement in the parent joint's frame and its axis (x, y or z), and the tip frame's placement in
@@ -12,7 +16,8 @@ the last joint's frame. ``oMi = oMparent · placement_i · rot(axis_i, q_i)`` (P
 Jacobian ``[v; ω]`` LOCAL_WORLD_ALIGNED: column i is ``[ω_i × (p_tip − p_i); ω_i]``.
 
 ``AVAILABLE`` is False where numba cannot be imported (the reference then runs); the kernels compile on first
-call and are cached on disk (``cache=True``): :func:`warm_up` compiles them before a real-time loop starts.
+call and are cached on disk (``cache=True``): :func:`warm_up` compiles them before a real-time loop starts, for
+the argument types of the tick (:data:`TICK_KERNELS`: one signature each).
 """
 
 from __future__ import annotations

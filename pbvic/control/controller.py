@@ -98,8 +98,8 @@ class ControllerConfig:
     #: frame's exposure; estimates without a stamp are not aged): the planner never acts on an old pose
     estimate_max_age: float = 0.5
     model_path: str | None = None  # MJCF/URDF; the shipped arm6.xml when None
-    #: the tick's compiled kernels (pbvic/control/compiled.py: CLIK, impedance): None where numba serves, False
-    #: the Python reference
+    #: the tick's compiled kernels (pbvic/control/compiled.py: CLIK, impedance, wrench pipeline): None where
+    #: numba serves, False the Python references
     compiled: bool | None = None
 
     def __post_init__(self):
