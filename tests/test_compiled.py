@@ -182,7 +182,7 @@ def test_clik_step_equals_the_reference_near_the_wrist_singularity_and_under_the
 def _press(compiled_env: str):
     """The shortened press in lockstep (feature-level camera) with the CLIK compiled or the reference, in a
     process of its own (``PBVIC_COMPILED``): its force in the hold, the CLIK's class and its kernel's
-    signatures after the run (1: no compilation in the loop)."""
+    signatures after the run, per kernel of the tick (1: no compilation in the loop)."""
     import json
     import os
     import subprocess
@@ -200,7 +200,7 @@ def _press(compiled_env: str):
         "scn = parse_scenario(tomllib.loads(press_scenario('compiled')))\n"
         "s = summarise(run_experiment(scn, render=False))\n"
         "clik = type(build_experiment(scn, False).control.controller.clik).__name__\n"
-        "sigs = len(compiled.clik_step_packed.signatures) if compiled.AVAILABLE else 0\n"
+        "sigs = {k.__name__: len(k.signatures) for k in compiled.TICK_KERNELS} if compiled.AVAILABLE else {}\n"
         "print(json.dumps({'force': s['steady_state']['force_normal_N'], 'clik': clik, 'sigs': sigs}))\n")
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PBVIC_COMPILED": compiled_env, "MUJOCO_GL": "egl"}
@@ -211,9 +211,131 @@ def _press(compiled_env: str):
 
 def test_the_closed_loop_press_with_the_compiled_clik_equals_the_reference():
     """The controller uses the compiled CLIK by default; the paper's shortened press in lockstep gives the
-    reference's force to 1e-9 N, and the loop never compiled anything (one signature: warm_up's)."""
+    reference's force to 1e-9 N, and the loop never compiled anything (one signature per kernel: warm_up's)."""
     comp, ref = _press("1"), _press("0")
     assert comp["clik"] == "CompiledClik" and ref["clik"] == "Clik"
-    assert comp["sigs"] == 1, comp
+    assert comp["sigs"] and set(comp["sigs"].values()) == {1}, comp
     assert abs(comp["force"] - ref["force"]) < 1e-9, (comp, ref)
     assert abs(comp["force"] - 29.76) < 0.5  # the press itself (expected 29.94 N)
+
+
+def test_the_steps_return_whether_the_set_point_is_finite(kin):
+    """The tick's finiteness check is the step's return value, the reference's and the compiled one's alike."""
+    from pbvic.control.clik import CompiledClik
+
+    q0 = np.array([0.1, -0.6, 1.2, 0.2, 0.9, -0.3])
+    p0, _ = kin.tip_pose(q0)
+    for clik in (Clik(kin, q0=q0), CompiledClik(kin, q0=q0)):
+        z = np.zeros(3)
+        assert clik._step(p0.copy(), np.array([1.0, 0.0, 0.0, 0.0]), z, z)
+        assert clik.q_finite()
+        assert not clik._step(np.array([np.nan, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), z, z)
+        assert not clik.q_finite()
+
+
+def _impedance_pair(params, steps, rng, ramp_to=None):
+    """The reference impedance step and the compiled one on the same inputs, their states compared each step."""
+    from pbvic.control.impedance import (GainRamp, ImpedanceState, PackedImpedanceState,
+                                         impedance_step_unchecked)
+
+    g = dict(params._g)
+    ref, packed = ImpedanceState(), PackedImpedanceState()
+    packed.load_gains(g, 0.001)
+    ramp = GainRamp(g, params.matrices(), ramp_to, steps // 2) if ramp_to is not None else None
+    worst = 0.0
+    for k in range(steps):
+        if ramp is not None and not ramp.done:
+            ramp.step()
+            packed.load_gains(g, 0.001)
+        q = rng.normal(size=4)
+        x = [rng.normal(size=3).tolist(), (q / np.linalg.norm(q)).tolist(), rng.normal(size=3).tolist(),
+             rng.normal(size=3).tolist(), (50.0 * rng.normal(size=3)).tolist(), rng.normal(size=3).tolist()]
+        if k % 7 == 0:  # a rest tick: Δω stays tiny, the small-angle branch of Exp
+            x[4], x[5] = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        impedance_step_unchecked(ref, g, 0.001, *x)
+        packed.step_unchecked(*x)
+        for name in ("e", "de", "Q_rd", "dw", "p_r", "q_r", "v_r", "w_r"):
+            a, b = np.array(getattr(ref, name)), getattr(packed, name)
+            worst = max(worst, float(np.abs(a - b).max()))
+    return worst
+
+
+def test_the_compiled_impedance_step_equals_the_reference():
+    """Isotropic (the paper's scalar path) and full SPD gains (the matrix path), a gain ramp between them, and
+    rest ticks that take the small-angle branch: the packed state equals the reference's to 1e-12."""
+    from pbvic.control.impedance import ImpedanceParams
+
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(3, 3))
+    spd = A @ A.T + 3.0 * np.eye(3)
+    iso = ImpedanceParams()
+    full = ImpedanceParams(M_p=spd, D_p=np.diag([900.0, 1000.0, 1100.0]), K_p=800.0 * spd / 3.0, M_o=[10.0, 15.0, 20.0],
+                           D_o=spd * 5.0, K_o=[2.0, 3.0, 4.0])
+    assert iso._g["iso"] and not full._g["iso"]
+    assert _impedance_pair(iso, 600, rng) < 1e-12
+    assert _impedance_pair(full, 600, rng) < 1e-12
+    assert _impedance_pair(iso, 600, rng, ramp_to=full) < 1e-12
+    assert _impedance_pair(full, 600, rng, ramp_to=ImpedanceParams(K_p=2000.0)) < 1e-12
+
+
+@pytest.mark.parametrize("params", [dict(), dict(cutoff_hz=0.0, sensor_sign=-1.0, deadband_force=0.0),
+                                    dict(deadband_force=40.0, deadband_moment=3.0, tool_mass=0.0)])
+def test_the_compiled_wrench_pipeline_equals_the_reference(params):
+    """Sample by sample, bit for bit: the outputs, the compensated reading, the filter and the counters, with
+    a single-reading tare, an averaged one completing mid-run, a bias set, a filter reset and non-finite samples
+    (rejected, the state kept)."""
+    from pbvic.control.wrench import CompiledWrenchPipeline, WrenchParams, WrenchPipeline
+    from pbvic.spatial import rot_exp
+
+    P = WrenchParams(bias_force=(0.5, -0.2, 0.1), bias_torque=(0.01, 0.0, -0.02), **params)
+    ref, comp = WrenchPipeline(P), CompiledWrenchPipeline(P)
+    rng = np.random.default_rng(12)
+    names = ("h_e", "m_e", "h_e_unfiltered", "m_e_unfiltered", "f_s_comp", "m_s_comp", "bias_force", "bias_torque")
+    for k in range(400):
+        if k == 50:
+            for p in (ref, comp):
+                p.tare()
+        elif k == 120:
+            for p in (ref, comp):
+                p.tare(25)
+        elif k == 200:
+            for p in (ref, comp):
+                p.set_bias([1.0, 2.0, 3.0], [0.1, 0.2, 0.3])
+        elif k == 260:
+            for p in (ref, comp):
+                p.reset_filter()
+        R = np.asfortranarray(rot_exp(rng.normal(size=3)))
+        f, t = (30.0 * rng.normal(size=3)).tolist(), rng.normal(size=3).tolist()
+        ps, pt = rng.normal(size=3), rng.normal(size=3)
+        if k % 37 == 5:
+            f[k % 3] = (np.nan, np.inf, -np.inf)[k % 3]
+        a = ref._step(f, t, R.tolist(), ps.tolist(), pt.tolist())
+        b = comp._step(f, t, R, ps, pt)
+        assert a == b
+        for n in names:
+            assert getattr(ref, n) == getattr(comp, n), (k, n)
+        assert (ref.accepted, ref.rejected_nonfinite, ref.tare_pending, ref._primed) == \
+            (comp.accepted, comp.rejected_nonfinite, comp.tare_pending, comp._primed)
+    assert comp.rejected_nonfinite > 0 and comp.accepted > 0
+    # the validated entry takes any rotation's layout through the one compiled signature
+    assert comp.step(f, t, np.eye(3), ps, pt) == ref.step(f, t, np.eye(3), ps, pt)
+    assert len(compiled.wrench_step_packed.signatures) == 1
+
+
+def _pipeline_tests():
+    import test_wrench
+
+    # the averaged-tare test feeds _step lists (the reference's kernel arguments): the tare is compared above
+    return [n for n in dir(test_wrench) if n.startswith("test_") and "contact" not in n and "averaged" not in n]
+
+
+@pytest.mark.parametrize("name", _pipeline_tests())
+def test_every_pipeline_behaviour_holds_with_the_compiled_pipeline(name, monkeypatch):
+    """tests/test_wrench.py's pipeline tests again, their WrenchPipeline the compiled one (through its validated
+    step and the reference's tare, bias and filter code over the packed state)."""
+    import test_wrench
+
+    from pbvic.control.wrench import CompiledWrenchPipeline
+
+    monkeypatch.setattr(test_wrench, "WrenchPipeline", CompiledWrenchPipeline)
+    getattr(test_wrench, name)()

@@ -1,10 +1,14 @@
-"""Compiled kernels of the 1 ms tick (numba): the arm's chain kinematics and the CLIK step over preallocated
-state, the Python reference (:mod:`pbvic.control.clik` on Pinocchio) being what they are tested against.
+"""Compiled kernels of the 1 ms tick (numba): the arm's chain kinematics and the CLIK step, the impedance step
+and the wrench pipeline's step, each over preallocated packed state (offsets in :mod:`pbvic.control.layouts`).
+The Python references (:mod:`pbvic.control.clik` on Pinocchio, :func:`pbvic.control.impedance.
+impedance_step_unchecked`, :meth:`pbvic.control.wrench.WrenchPipeline._step`) are what they are tested against.
 
 The tick is Python calling numpy and Pinocchio on 3×3 and 6×6 arrays: the interpreter's overhead, not the
-arithmetic, is its cost (``control_step_us`` ~45 × ``python_ref_us``). A numba call costs ~0.3 µs, so a kernel
-here is a whole step (FK, Jacobian, orientation error, the LU solve with its σ bound, the damped fallback, the
-rate and position limits), never a tiny helper.
+arithmetic, is its cost. A numba call costs ~0.3 µs plus its arguments' unboxing (~0.3 µs an array on this
+machine), so a kernel here is a whole step (FK, Jacobian, orientation error, the LU solve with its σ bound, the
+damped fallback, the rate and position limits; the whole impedance; the whole pipeline), never a tiny helper,
+and takes few arguments: packed arrays, and the floats read from Python lists as one tuple (cheaper to pass
+than an array to fill).
 
 :class:`Chain` is the arm as a serial chain of single-axis revolute joints read from the Pinocchio model:
 per joint its placement in the parent joint's frame and its axis (x, y or z), and the tip frame's placement in
@@ -12,12 +16,15 @@ the last joint's frame. ``oMi = oMparent · placement_i · rot(axis_i, q_i)`` (P
 Jacobian ``[v; ω]`` LOCAL_WORLD_ALIGNED: column i is ``[ω_i × (p_tip − p_i); ω_i]``.
 
 ``AVAILABLE`` is False where numba cannot be imported (the reference then runs); the kernels compile on first
-call and are cached on disk (``cache=True``): :func:`warm_up` compiles them before a real-time loop starts.
+call and are cached on disk (``cache=True``): :func:`warm_up` compiles them before a real-time loop starts, for
+the argument types of the tick (:data:`TICK_KERNELS`: one signature each).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from pbvic.control.layouts import IMP_SIZE, WRENCH_PAR_SIZE, WRENCH_SIZE
 
 try:  # numba is a dependency; a machine without its compiler runs the Python reference
     import numba
@@ -27,7 +34,9 @@ except ImportError:  # pragma: no cover - numba is installed where the suite run
     numba = None
     AVAILABLE = False
 
-__all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "warm_up"]
+__all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "wanted",
+           "impedance_step_packed", "pack_impedance_gains", "wrench_step_packed", "TICK_KERNELS", "warm_up",
+           "warm_up_tick"]
 
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
@@ -316,17 +325,236 @@ class ClikBuffers:
 
 @_njit
 def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
-    """:func:`clik_step` on the packed arrays of :class:`ClikBuffers` toward ``p_r, q_r`` with ``v_r, w_r``."""
+    """:func:`clik_step` on the packed arrays of :class:`ClikBuffers` toward ``p_r, q_r`` with ``v_r, w_r``;
+    returns whether ``q_c`` is finite (the controller's check, here for free)."""
     for i in range(3):
         st[6 + i] = p_r[i]
         st[13 + i] = v_r[i]
         st[16 + i] = w_r[i]
     for i in range(4):
         st[9 + i] = q_r[i]
-    return clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
-                     geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
-                     st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107],
-                     ist[7:11], st[107:185].reshape((6, 13)))
+    clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
+              geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
+              st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107], ist[7:11],
+              st[107:185].reshape((6, 13)))
+    total = 0.0
+    for i in range(6):
+        total += st[i]
+    return np.isfinite(total)
+
+
+
+def wanted(compiled: bool | None) -> bool:
+    """Whether the tick runs its compiled kernels: ``compiled`` True requires numba (ValueError without it),
+    False asks for the Python reference, None takes them where numba serves unless ``PBVIC_COMPILED=0``."""
+    import os
+
+    if compiled is None and os.environ.get("PBVIC_COMPILED", "1") == "0":
+        return False
+    if compiled is False:
+        return False
+    if not AVAILABLE and compiled:
+        raise ValueError("compiled kernels: numba is not installed")
+    return AVAILABLE
+
+
+#: the packed gains: dt, iso (1.0/0.0), the six scalar gains of the isotropic path, then the six row-major 3×3
+IMP_GAINS = ("mpi", "mpid", "mpik", "moi", "moid", "ko")
+IMP_MATS = ("Mpi", "MpiD", "MpiK", "Moi", "MoiD", "Ko")
+IMP_GAINS_SIZE = 2 + 6 + 6 * 9
+
+
+def pack_impedance_gains(g: dict, dt: float, out: np.ndarray) -> None:
+    """The gain dict of :func:`pbvic.control.impedance.impedance_step_unchecked` and ``dt`` into ``out``."""
+    out[0] = dt
+    out[1] = 1.0 if g["iso"] else 0.0
+    out[2:8] = [g[n] for n in IMP_GAINS]
+    for i, n in enumerate(IMP_MATS):
+        out[8 + 9 * i:17 + 9 * i] = g[n]
+
+
+@_njit
+def _mv(A, off, x0, x1, x2):
+    """Row-major 3×3 ``A[off:off+9]`` times x (impedance._mv, operation for operation)."""
+    return (A[off] * x0 + A[off + 1] * x1 + A[off + 2] * x2,
+            A[off + 3] * x0 + A[off + 4] * x1 + A[off + 5] * x2,
+            A[off + 6] * x0 + A[off + 7] * x1 + A[off + 8] * x2)
+
+
+@_njit
+def impedance_step_packed(g, s, x) -> bool:
+    """pbvic.control.impedance.impedance_step_unchecked, operation for operation, on the packed state ``s``
+    (``layouts.IMP_LAYOUT``) with the gains ``g`` (:func:`pack_impedance_gains`); ``x``: the 19 floats p_d, q_d,
+    v_d, w_d, h_e, m_e (a tuple: cheaper to pass than an array to fill). Returns whether p_r, q_r are finite
+    (the controller's check)."""
+    dt = g[0]
+    iso = g[1] != 0.0
+    # --- translation: velocity first, then position with the new velocity
+    e0, e1, e2 = s[0], s[1], s[2]
+    d0, d1, d2 = s[3], s[4], s[5]
+    h0, h1, h2 = x[13], x[14], x[15]
+    if iso:
+        mpi, mpid, mpik = g[2], g[3], g[4]
+        d0 += dt * (-mpi * h0 - mpid * d0 - mpik * e0)
+        d1 += dt * (-mpi * h1 - mpid * d1 - mpik * e1)
+        d2 += dt * (-mpi * h2 - mpid * d2 - mpik * e2)
+    else:
+        a0, a1, a2 = _mv(g, 8, -h0, -h1, -h2)
+        b0, b1, b2 = _mv(g, 17, d0, d1, d2)
+        c0, c1, c2 = _mv(g, 26, e0, e1, e2)
+        d0 += dt * (a0 - b0 - c0)
+        d1 += dt * (a1 - b1 - c1)
+        d2 += dt * (a2 - b2 - c2)
+    e0 += dt * d0
+    e1 += dt * d1
+    e2 += dt * d2
+    s[0], s[1], s[2] = e0, e1, e2
+    s[3], s[4], s[5] = d0, d1, d2
+    s[13], s[14], s[15] = x[0] - e0, x[1] - e1, x[2] - e2
+    s[20], s[21], s[22] = x[7] - d0, x[8] - d1, x[9] - d2
+    # --- rotation
+    n, qx_, qy_, qz_ = s[6], s[7], s[8], s[9]
+    dw0, dw1, dw2 = s[10], s[11], s[12]
+    qw, qx, qy, qz = x[3], x[4], x[5], x[6]
+    rw = qw * n + qx * qx_ + qy * qy_ + qz * qz_
+    rx = -qw * qx_ + qx * n - qy * qz_ + qz * qy_
+    ry = -qw * qy_ + qx * qz_ + qy * n - qz * qx_
+    rz = -qw * qz_ - qx * qy_ + qy * qx_ + qz * n
+    mx, my, mz = -x[16], -x[17], -x[18]
+    ux, uy, uz = -rx, -ry, -rz
+    tx = 2.0 * (uy * mz - uz * my)
+    ty = 2.0 * (uz * mx - ux * mz)
+    tz = 2.0 * (ux * my - uy * mx)
+    rm0 = mx + rw * tx + (uy * tz - uz * ty)
+    rm1 = my + rw * ty + (uz * tx - ux * tz)
+    rm2 = mz + rw * tz + (ux * ty - uy * tx)
+    if iso:
+        k2n = 2.0 * g[7] * n
+        moi, moid = g[5], g[6]
+        dw0 += dt * (moi * (rm0 - k2n * qx_) - moid * dw0)
+        dw1 += dt * (moi * (rm1 - k2n * qy_) - moid * dw1)
+        dw2 += dt * (moi * (rm2 - k2n * qz_) - moid * dw2)
+    else:
+        k0, k1, k2 = _mv(g, 53, qx_, qy_, qz_)
+        s0 = 2.0 * (n * k0 + (qy_ * k2 - qz_ * k1))
+        s1 = 2.0 * (n * k1 + (qz_ * k0 - qx_ * k2))
+        s2 = 2.0 * (n * k2 + (qx_ * k1 - qy_ * k0))
+        a0, a1, a2 = _mv(g, 35, rm0 - s0, rm1 - s1, rm2 - s2)
+        b0, b1, b2 = _mv(g, 44, dw0, dw1, dw2)
+        dw0 += dt * (a0 - b0)
+        dw1 += dt * (a1 - b1)
+        dw2 += dt * (a2 - b2)
+    s[10], s[11], s[12] = dw0, dw1, dw2
+    px, py, pz = dt * dw0, dt * dw1, dt * dw2
+    th = np.sqrt(px * px + py * py + pz * pz)
+    if th < 1e-8:
+        ew, sc = 1.0 - th * th / 8.0, 0.5
+    else:
+        ew, sc = np.cos(0.5 * th), np.sin(0.5 * th) / th
+    ex, ey, ez = sc * px, sc * py, sc * pz
+    n2 = ew * n - ex * qx_ - ey * qy_ - ez * qz_
+    x2 = ew * qx_ + ex * n + ey * qz_ - ez * qy_
+    y2 = ew * qy_ - ex * qz_ + ey * n + ez * qx_
+    z2 = ew * qz_ + ex * qy_ - ey * qx_ + ez * n
+    inv = 1.0 / np.sqrt(n2 * n2 + x2 * x2 + y2 * y2 + z2 * z2)
+    n, qx_, qy_, qz_ = n2 * inv, x2 * inv, y2 * inv, z2 * inv
+    s[6], s[7], s[8], s[9] = n, qx_, qy_, qz_
+    rw = qw * n + qx * qx_ + qy * qy_ + qz * qz_
+    rx = -qw * qx_ + qx * n - qy * qz_ + qz * qy_
+    ry = -qw * qy_ + qx * qz_ + qy * n - qz * qx_
+    rz = -qw * qz_ - qx * qy_ + qy * qx_ + qz * n
+    s[16], s[17], s[18], s[19] = rw, rx, ry, rz
+    tx = 2.0 * (ry * dw2 - rz * dw1)
+    ty = 2.0 * (rz * dw0 - rx * dw2)
+    tz = 2.0 * (rx * dw1 - ry * dw0)
+    s[23] = x[10] - (dw0 + rw * tx + (ry * tz - rz * ty))
+    s[24] = x[11] - (dw1 + rw * ty + (rz * tx - rx * tz))
+    s[25] = x[12] - (dw2 + rw * tz + (rx * ty - ry * tx))
+    return np.isfinite(s[13] + s[14] + s[15] + rw + rx + ry + rz)
+
+
+
+@_njit
+def wrench_step_packed(par, w, x, R, ps, pt) -> bool:
+    """pbvic.control.wrench.WrenchPipeline._step, operation for operation, on the packed state ``w``
+    (``layouts.WRENCH_LAYOUT``) with the parameters ``par``; ``x``: force and torque (6 floats, a tuple), ``R``,
+    ``ps``, ``pt``: the sensor's rotation and position, the tip's position (arrays)."""
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    if not np.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5] + r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21
+                       + r22 + ps[0] + ps[1] + ps[2] + pt[0] + pt[1] + pt[2]):
+        w[40] += 1.0
+        return False
+    s, m = par[0], par[1]
+    c0, c1, c2 = par[2], par[3], par[4]
+    g0, g1, g2 = par[5], par[6], par[7]
+    fg0 = m * (r00 * g0 + r10 * g1 + r20 * g2)
+    fg1 = m * (r01 * g0 + r11 * g1 + r21 * g2)
+    fg2 = m * (r02 * g0 + r12 * g1 + r22 * g2)
+    while True:  # twice when a pending tare completes: this sample again, with the new bias
+        fs0 = s * x[0] - w[0] - fg0
+        fs1 = s * x[1] - w[1] - fg1
+        fs2 = s * x[2] - w[2] - fg2
+        ms0 = s * x[3] - w[3] - (c1 * fg2 - c2 * fg1)
+        ms1 = s * x[4] - w[4] - (c2 * fg0 - c0 * fg2)
+        ms2 = s * x[5] - w[5] - (c0 * fg1 - c1 * fg0)
+        w[6], w[7], w[8] = fs0, fs1, fs2
+        w[9], w[10], w[11] = ms0, ms1, ms2
+        if w[37] == 0.0:
+            break
+        w[30] += fs0
+        w[31] += fs1
+        w[32] += fs2
+        w[33] += ms0
+        w[34] += ms1
+        w[35] += ms2
+        w[37] -= 1.0
+        if w[37] != 0.0:
+            break
+        n = w[38]
+        for i in range(6):  # WrenchPipeline._apply_tare with the mean
+            w[i] += w[30 + i] / n
+        for i in range(6, 12):
+            w[i] = 0.0
+        w[36] = 0.0
+    h0 = r00 * fs0 + r01 * fs1 + r02 * fs2
+    h1 = r10 * fs0 + r11 * fs1 + r12 * fs2
+    h2 = r20 * fs0 + r21 * fs1 + r22 * fs2
+    a0 = r00 * ms0 + r01 * ms1 + r02 * ms2
+    a1 = r10 * ms0 + r11 * ms1 + r12 * ms2
+    a2 = r20 * ms0 + r21 * ms1 + r22 * ms2
+    d0, d1, d2 = ps[0] - pt[0], ps[1] - pt[1], ps[2] - pt[2]
+    a0 += d1 * h2 - d2 * h1
+    a1 += d2 * h0 - d0 * h2
+    a2 += d0 * h1 - d1 * h0
+    w[12], w[13], w[14] = h0, h1, h2
+    w[15], w[16], w[17] = a0, a1, a2
+    if w[36] != 0.0:
+        al = par[8]
+        w[18] += al * (h0 - w[18])
+        w[19] += al * (h1 - w[19])
+        w[20] += al * (h2 - w[20])
+        w[21] += al * (a0 - w[21])
+        w[22] += al * (a1 - w[22])
+        w[23] += al * (a2 - w[23])
+    else:
+        w[18], w[19], w[20], w[21], w[22], w[23] = h0, h1, h2, a0, a1, a2
+        w[36] = 1.0
+    if w[18] * w[18] + w[19] * w[19] + w[20] * w[20] < par[9]:
+        w[24] = w[25] = w[26] = 0.0
+    else:
+        w[24], w[25], w[26] = w[18], w[19], w[20]
+    if w[21] * w[21] + w[22] * w[22] + w[23] * w[23] < par[10]:
+        w[27] = w[28] = w[29] = 0.0
+    else:
+        w[27], w[28], w[29] = w[21], w[22], w[23]
+    w[39] += 1.0
+    return True
+
+
+#: the kernels the controller's tick calls (each compiled once, by :func:`warm_up`)
+TICK_KERNELS = (clik_step_packed, impedance_step_packed, wrench_step_packed) if AVAILABLE else ()
 
 
 def warm_up(chain: Chain) -> None:
@@ -345,6 +573,19 @@ def warm_up(chain: Chain) -> None:
     b.ref[3] = 1.0
     b.par[:] = par
     clik_step_packed(b.geo, b.st, b.ist, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3))
+    warm_up_tick()
+
+
+def warm_up_tick() -> None:
+    """Compile (or load) the tick's kernels that do not depend on the arm: the impedance and the wrench steps
+    (the rotation column-major, as Pinocchio's)."""
+    s = np.zeros(IMP_SIZE)
+    s[6] = s[16] = 1.0
+    g = np.zeros(IMP_GAINS_SIZE)
+    g[0] = 0.001
+    impedance_step_packed(g, s, (0.0, 0.0, 0.0, 1.0) + (0.0,) * 15)
+    wrench_step_packed(np.zeros(WRENCH_PAR_SIZE), np.zeros(WRENCH_SIZE), (0.0,) * 6, np.asfortranarray(np.eye(3)),
+                       np.zeros(3), np.zeros(3))
 
 
 if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernels for the shipped arm

@@ -52,9 +52,10 @@ import numpy as np
 from pbvic.control.clik import ClikParams, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
-from pbvic.control.impedance import GainRamp, ImpedanceParams, ImpedanceState, impedance_step_unchecked
+from pbvic.control.impedance import (GainRamp, ImpedanceParams, ImpedanceState, PackedImpedanceState,
+                                     impedance_step_unchecked)
 from pbvic.control.planner import PlannerParams, TaskPlanner
-from pbvic.control.wrench import ContactDetector, WrenchParams, WrenchPipeline
+from pbvic.control.wrench import CompiledWrenchPipeline, ContactDetector, WrenchParams, WrenchPipeline
 from pbvic.kinematics import Kinematics
 from pbvic.types import JointState, Status, WrenchSample
 
@@ -97,7 +98,8 @@ class ControllerConfig:
     #: frame's exposure; estimates without a stamp are not aged): the planner never acts on an old pose
     estimate_max_age: float = 0.5
     model_path: str | None = None  # MJCF/URDF; the shipped arm6.xml when None
-    #: the CLIK's compiled kernel (pbvic/control/compiled.py): None where numba serves, False the Python reference
+    #: the tick's compiled kernels (pbvic/control/compiled.py: CLIK, impedance, wrench pipeline): None where
+    #: numba serves, False the Python references
     compiled: bool | None = None
 
     def __post_init__(self):
@@ -115,13 +117,15 @@ class ControllerConfig:
 
 
 class ControllerStatus:
-    """Diagnostic record of the last tick. The vector fields are the controller's own live lists
-    (no copy per tick): copy them (or call :meth:`snapshot`) to keep values."""
+    """Diagnostic record of the last tick. The vector fields are the controller's own live lists (no copy per
+    tick): copy them (or call :meth:`snapshot`) to keep values. ``p_r, q_r, h_e, m_e`` are read from the
+    impedance and the wrench pipeline on access (the compiled ones' lists are refreshed from their buffers)."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "initialised", "fault", "measured", "_ctl")
+                 "p_d", "q_d", "initialised", "fault", "measured", "_ctl")
     # read from the components on access (not copied every tick)
-    _PULLED = ("wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited", "h_e_raw", "m_sensor")
+    _PULLED = ("p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited",
+               "h_e_raw", "m_sensor")
 
     def __init__(self, ctl=None):
         self._ctl = ctl
@@ -136,6 +140,24 @@ class ControllerStatus:
         self.initialised = False
         self.fault = ""  # latched: where the state went non-finite (empty: no fault)
         self.measured = False  # this tick measured the tip pose and the wrench (h_e, in_contact are new)
+
+    @property
+    def p_r(self) -> list:
+        """The compliant frame's position (impedance output, base frame)."""
+        return self._ctl.imp.p_r
+
+    @property
+    def q_r(self) -> list:
+        return self._ctl.imp.q_r
+
+    @property
+    def h_e(self) -> list:
+        """The wrench pipeline's ``h_e`` (filtered, deadband, base axes)."""
+        return self._ctl.wrench.h_e
+
+    @property
+    def m_e(self) -> list:
+        return self._ctl.wrench.m_e
 
     @property
     def wrench_rejected(self) -> int:
@@ -207,15 +229,19 @@ class Controller:
         # the kernel's gains: a copy, which a ramp (set_impedance) rewrites in place
         self._g = dict(cfg.impedance._g)
         self._ramp: GainRamp | None = None
-        self.imp = ImpedanceState()
+        from pbvic.control.compiled import wanted
+
+        #: the compiled impedance and wrench steps (their states packed in arrays), or the references
+        self._packed = wanted(cfg.compiled)
+        self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
+        if self._packed:
+            self.imp.load_gains(self._g, self.dt)
         self.planner = TaskPlanner(cfg.planner)
-        self.wrench = WrenchPipeline(cfg.wrench)
+        self.wrench = CompiledWrenchPipeline(cfg.wrench) if self._packed else WrenchPipeline(cfg.wrench)
         self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
         self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
         self.status = st = ControllerStatus(self)
         st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
-        st.p_r, st.q_r = self.imp.p_r, self.imp.q_r
-        st.h_e, st.m_e = self.wrench.h_e, self.wrench.m_e
         self.task_time = 0.0
         self._last_est = None
         self._last_cmd = None  # the last command returned from an integrated tick: the safe one to hold
@@ -344,9 +370,10 @@ class Controller:
         else:
             fa, ta = wrench_sample
         try:
-            if type(fa) is not np.ndarray:
+            # float64: the compiled pipeline's kernel takes their floats (ints would compile another signature)
+            if type(fa) is not np.ndarray or fa.dtype is not _F64:
                 fa = np.asarray(fa, dtype=float)
-            if type(ta) is not np.ndarray:
+            if type(ta) is not np.ndarray or ta.dtype is not _F64:
                 ta = np.asarray(ta, dtype=float)
         except (TypeError, ValueError):
             return self._hold("wrench_invalid")
@@ -392,7 +419,7 @@ class Controller:
         if not st.initialised:  # hold the measured pose until the first reference
             self.clik.reset(q)
             st.initialised = True
-        self._measure(t, q, ql, fl, tl)
+        h_e = self._measure(t, q, ql, fl, tl)
         wp = self.wrench
         if self.hold_request:  # measured, nothing integrated: the task pauses
             return self._hold(self.hold_request)
@@ -413,29 +440,37 @@ class Controller:
             pl.start(self.task_time, p0, rot_to_quat_floats(R0.tolist()))
             self.imp.reset()
         self.task_time += self.dt
-        st.phase = ph = pl.step(self.task_time, wp.h_e)
+        st.phase = ph = pl.step(self.task_time, h_e)
         if ph == "done" and self.task_state == "running":
             self.task_state = "done"
         imp = self.imp
         ramp = self._ramp
         if ramp is not None:
             ramp.step()
+            if self._packed:
+                imp.load_gains(self._g, self.dt)
             if ramp.done:
                 self._ramp = None
-        impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, wp.h_e, wp.m_e)
-        pr, qr = imp.p_r, imp.q_r
-        if not math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3]):
+        if self._packed:
+            finite = imp.step_unchecked(pl.p_d, pl.q_d, pl.v_d, pl.w_d, h_e, wp.m_e)
+            ref = imp.outputs
+        else:
+            impedance_step_unchecked(imp, self._g, self.dt, pl.p_d, pl.q_d, pl.v_d, pl.w_d, h_e, wp.m_e)
+            pr, qr = imp.p_r, imp.q_r
+            finite = math.isfinite(pr[0] + pr[1] + pr[2] + qr[0] + qr[1] + qr[2] + qr[3])
+            ref = pr, qr, imp.v_r, imp.w_r
+        if not finite:
             return self._latch_fault("impedance: the compliant frame went non-finite")
         clik = self.clik
-        clik._step(pr, qr, imp.v_r, imp.w_r)
-        if not clik.q_finite():
+        if not clik._step(*ref):
             return self._latch_fault("CLIK: the joint set-point went non-finite")
         st.integrated += 1
         self._last_cmd = cmd = clik.q_c.copy()
         return cmd
 
-    def _measure(self, t, q, ql, fl, tl) -> None:
-        """FK at the measured joints, the wrench pipeline and the contact detector (no integrator)."""
+    def _measure(self, t, q, ql, fl, tl) -> list:
+        """FK at the measured joints, the wrench pipeline and the contact detector (no integrator); returns
+        ``h_e`` (read once: the compiled pipeline's list is refreshed on each read)."""
         st = self.status
         km = self.kin_meas
         if q.flags.c_contiguous:
@@ -444,9 +479,14 @@ class Controller:
             self._q_meas[:] = ql
             km.update_poses(self._q_meas)
         wp = self.wrench
-        wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
-        st.in_contact = self.contact.update(t, wp.h_e)
+        if self._packed:
+            wp._step(fl, tl, km.R_sensor, km.p_sensor, km.p_tip)
+        else:
+            wp._step(fl, tl, km.R_sensor.tolist(), km.p_sensor.tolist(), km.p_tip.tolist())
+        h_e = wp.h_e
+        st.in_contact = self.contact.update(t, h_e)
         st.measured = True
+        return h_e
 
     def _latch_fault(self, where: str):
         """Latch the fault, put the CLIK state back on the last safe command and hold it."""
