@@ -95,6 +95,9 @@ def table(doc: dict) -> str:
     def walk(prefix, value):
         if isinstance(value, dict) and "p50" in value:
             rows.append(f"{prefix:<40} p50 {value['p50']:>10.2f}   p99 {value['p99']:>10.2f}")
+            for k, v in value.items():  # a figure measured beside it (the reference of a compiled step)
+                if isinstance(v, dict) and "p50" in v:
+                    walk(f"{prefix}.{k}", v)
         elif isinstance(value, dict):
             for k, v in value.items():
                 walk(f"{prefix}.{k}" if prefix else k, v)

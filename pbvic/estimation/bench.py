@@ -5,8 +5,9 @@ first), the force direction n_h (tangent-plane rows) and the contact constraint 
 per-item gates, joint update. The baseline does the same arithmetic with the same model kernels and the
 same gates, but lets ``filterpy.kalman.ExtendedKalmanFilter`` do ``predict`` and ``update(z, HJacobian, Hx, R)``
 on the 12-dimensional error state (x reset to 0 before, injected into the nominal state after).
-Both run in the same process on the same measurement sequence, with the garbage collector disabled in the
-timed loops.
+Ours is the step the stack runs (the compiled kernel of pbvic/estimation/compiled.py where numba serves),
+timed beside the Python reference step. All run in the same process on the same measurement sequence, taking
+turns by blocks of steps, with the garbage collector disabled in the timed loops.
 """
 
 from __future__ import annotations
@@ -102,64 +103,78 @@ class _FilterpyStep:
         x[3:7] = q / np.linalg.norm(q)
 
 
-def time_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
-    """Time both steps on the same sequence; returns (ours µs, filterpy µs, final states, final Ps)."""
-    n = reps + warmup
-    cam, uv0, uv, nh, pq = _measurements(n, seed)
-    ekf = ObjectPoseEKF(cam, Plane(), PAPER_LANDMARKS_O, EKFConfig())
-    ekf.initialize(O_TRUE + np.array([0.004, -0.003, 0.006]), rot_to_quat(R_TRUE))
-    base = _FilterpyStep(ekf)
-    dt = ekf.cfg.dt
-    out = {}
+def _timed(steps: dict, reps: int, warmup: int, block: int = 100) -> dict:
+    """µs per call of each ``steps[name](k)`` (k: the measurement index), taking turns by ``block`` calls so that a
+    change of the shared machine's load falls on all of them alike; the garbage collector off while timed."""
+    clock = time.perf_counter_ns
+    ts = {name: np.empty(reps) for name in steps}
     gc_was = gc.isenabled()
     try:
-        for name, fn in (("ours", lambda k: ekf.step(uv[k], n_h=nh[k], p_q=pq[k], dt=dt)),
-                         ("filterpy", lambda k: base.step(uv[k], nh[k], pq[k], dt))):
+        for fn in steps.values():
             for k in range(warmup):
                 fn(k)
-            ts = np.empty(reps)
-            gc.collect()
-            gc.disable()
-            clock = time.perf_counter_ns
-            for i in range(reps):
-                t0 = clock()
-                fn(warmup + i)
-                ts[i] = clock() - t0
-            gc.enable()
-            out[name] = ts * 1e-3
+        gc.collect()
+        gc.disable()
+        for start in range(0, reps, block):
+            for name, fn in steps.items():
+                t = ts[name]
+                for i in range(start, min(start + block, reps)):
+                    t0 = clock()
+                    fn(warmup + i)
+                    t[i] = clock() - t0
     finally:
         if gc_was:
             gc.enable()
+    return {name: t * 1e-3 for name, t in ts.items()}
+
+
+def _filter(cam, camera_bias: str = "none", compiled: bool | None = None) -> ObjectPoseEKF:
+    ekf = ObjectPoseEKF(cam, Plane(), PAPER_LANDMARKS_O, EKFConfig(camera_bias=camera_bias), compiled=compiled)
+    ekf.initialize(O_TRUE + np.array([0.004, -0.003, 0.006]), rot_to_quat(R_TRUE))
+    return ekf
+
+
+def _step_of(ekf, uv, nh, pq):
+    dt = ekf.cfg.dt
+    return lambda k: ekf.step(uv[k], n_h=nh[k], p_q=pq[k], dt=dt)
+
+
+def time_both(reps: int = 2000, warmup: int = 200, seed: int = 0):
+    """Time both steps on the same sequence; returns (ours µs, filterpy µs, final states, final Ps). Ours is
+    the step the stack runs (compiled where numba serves)."""
+    cam, _, uv, nh, pq = _measurements(reps + warmup, seed)
+    ekf = _filter(cam)
+    base = _FilterpyStep(ekf)
+    dt = ekf.cfg.dt
+    out = _timed({"ours": _step_of(ekf, uv, nh, pq), "filterpy": lambda k: base.step(uv[k], nh[k], pq[k], dt)},
+                 reps, warmup)
     return out["ours"], out["filterpy"], (ekf.x.copy(), base.x.copy()), (ekf.P.copy(), base.kf.P.copy())
 
 
 def bench_ekf_step(reps: int = 2000, warmup: int = 200) -> dict:
-    """``{"ekf_step_us": {"p50","p99"}, "ekf_step_filterpy_us": {"p50","p99"}}`` (plus ``n``)."""
-    ours, fp, _, _ = time_both(int(reps), int(warmup))
-    return {"ekf_step_us": percentiles(ours), "ekf_step_filterpy_us": percentiles(fp),
-            "ekf_step_camera_bias_us": percentiles(_time_camera_bias(int(reps), int(warmup)))}
+    """``{"ekf_step_us": {"p50","p99","n"}, "ekf_step_filterpy_us": …, "ekf_step_camera_bias_us": …}``: the step
+    the stack runs (compiled where numba serves, ``"compiled"`` says which), the filterpy baseline, the 18-state
+    step; beside each of ours its ``"reference"`` (the Python step) in the same interleaved run, and
+    ``"vs_filterpy"``: filterpy's p50 over its p50. ``python_ref_us``: the interpreter's speed right now."""
+    from pbvic.control.bench import python_ref_us
 
-
-def _time_camera_bias(reps: int, warmup: int) -> np.ndarray:
-    """The same step with the 6 camera-bias states (18 error states), as the simulation runs it."""
+    reps, warmup = int(reps), int(warmup)
+    cam, _, uv, nh, pq = _measurements(reps + warmup, 0)
+    ours = _filter(cam)
+    base = _FilterpyStep(ours)
+    dt = ours.cfg.dt
+    t = _timed({"ours": _step_of(ours, uv, nh, pq), "reference": _step_of(_filter(cam, compiled=False), uv, nh, pq),
+                "filterpy": lambda k: base.step(uv[k], nh[k], pq[k], dt)}, reps, warmup)
+    fp = percentiles(t["filterpy"])
+    step, ref = percentiles(t["ours"]), percentiles(t["reference"])
+    step.update(compiled=ours.compiled, vs_filterpy=fp["p50"] / step["p50"], python_ref_us=python_ref_us(),
+                reference={**ref, "vs_filterpy": fp["p50"] / ref["p50"]})
+    # the same step with the 6 camera-bias states (18 error states), as the simulation runs it
     cam, _, uv, nh, pq = _measurements(reps + warmup, 1)
-    ekf = ObjectPoseEKF(cam, Plane(), PAPER_LANDMARKS_O, EKFConfig(camera_bias="pose"))
-    ekf.initialize(O_TRUE + np.array([0.004, -0.003, 0.006]), rot_to_quat(R_TRUE))
-    dt = ekf.cfg.dt
-    for k in range(warmup):
-        ekf.step(uv[k], n_h=nh[k], p_q=pq[k], dt=dt)
-    ts = np.empty(reps)
-    gc.collect()
-    gc.disable()
-    try:
-        clock = time.perf_counter_ns
-        for i in range(reps):
-            t0 = clock()
-            ekf.step(uv[warmup + i], n_h=nh[warmup + i], p_q=pq[warmup + i], dt=dt)
-            ts[i] = clock() - t0
-    finally:
-        gc.enable()
-    return ts * 1e-3
+    tb = _timed({"ours": _step_of(_filter(cam, "pose"), uv, nh, pq),
+                 "reference": _step_of(_filter(cam, "pose", compiled=False), uv, nh, pq)}, reps, warmup)
+    bias = {**percentiles(tb["ours"]), "reference": percentiles(tb["reference"])}
+    return {"ekf_step_us": step, "ekf_step_filterpy_us": fp, "ekf_step_camera_bias_us": bias}
 
 
 if __name__ == "__main__":  # pragma: no cover

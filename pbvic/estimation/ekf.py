@@ -58,12 +58,16 @@ Typical use in the 38 ms estimation task::
 
 Implementation notes: the stacked rows are whitened (divided by their noise σ) so that R = I; the gain comes
 from a Cholesky solve of S against [H P, ν] (no explicit inverse); small 3-vector work is done in Python
-floats because a numpy call costs more than the arithmetic at that size.
+floats because a numpy call costs more than the arithmetic at that size. Where numba is installed,
+:meth:`ObjectPoseEKF.step` and :meth:`ObjectPoseEKF.update` run the same step as one compiled kernel
+(:mod:`pbvic.estimation.compiled`, tested against this Python step, which stays the reference:
+``ObjectPoseEKF(..., compiled=False)`` or ``PBVIC_COMPILED=0``).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import cv2
@@ -141,6 +145,13 @@ def propagate_unchecked(x: np.ndarray, dt: float, F: np.ndarray, iv: int = 6) ->
             (dt * (c2 * ty * tx + c1 * tz), dt * (d0 + c2 * ty * ty), dt * (c2 * ty * tz - c1 * tx)),
             (dt * (c2 * tz * tx - c1 * ty), dt * (c2 * tz * ty + c1 * tx), dt * (d0 + c2 * tz * tz)),
         )
+
+
+def _kernel_array(a: np.ndarray) -> np.ndarray:
+    """``a`` as a writeable C array: the one kind the compiled step is compiled for (a read-only array, e.g. one
+    decoded from a message buffer, or a strided view would compile another signature in the loop)."""
+    f = a.flags
+    return a if f.c_contiguous and f.writeable else np.array(a, order="C")
 
 
 def chi2_quantile(p: float, dof: int) -> float:
@@ -247,10 +258,13 @@ class ObjectPoseEKF:
 
     State: ``o`` (3), ``q`` (4, [w,x,y,z]), ``v`` (3), ``w`` (3) in the base frame, ``P`` (12×12) over
     ``[δo, δθ, δv, δω]``; with ``camera_bias`` the camera's position error ``b_t`` and rotation error
-    ``R_b`` join it, and ``P`` is over ``[δo, δθ, δb, δv, δω]``."""
+    ``R_b`` join it, and ``P`` is over ``[δo, δθ, δb, δv, δω]``.
+
+    ``compiled``: run :meth:`step` and :meth:`update` as the compiled kernel (None: where numba is installed, the
+    kernel covers the configuration and ``PBVIC_COMPILED`` is not 0; True: required; False: the reference)."""
 
     def __init__(self, camera: CameraModel, surface: Surface, landmarks_o=PAPER_LANDMARKS_O,
-                 config: EKFConfig | None = None):
+                 config: EKFConfig | None = None, compiled: bool | None = None):
         if not isinstance(camera, CameraModel):
             raise ValueError("ObjectPoseEKF camera: expected a CameraModel")
         if not isinstance(surface, Surface):
@@ -302,6 +316,37 @@ class ObjectPoseEKF:
         self._contact_reject_run = 0
         self.n_h_reversed = 0  # n_h rejected for pointing against the predicted normal (since construction)
         self._cos_normal_max = math.cos(self.cfg.normal_max_angle)
+        self._item_names = [*self._pt_names, "n_h", "contact"]
+        self._kernel = self._compiled_kernel(compiled)
+
+    def _compiled_kernel(self, compiled: bool | None):
+        """The compiled step (pbvic/estimation/compiled.py) where numba is installed and it covers this filter,
+        None for the reference; ``compiled`` True requires it, False asks for the reference, and so does the
+        environment variable ``PBVIC_COMPILED=0`` (the rule of pbvic.control.clik.make_clik)."""
+        if compiled is None and os.environ.get("PBVIC_COMPILED", "1") == "0":
+            compiled = False
+        if compiled is False:
+            return None
+        from . import compiled as comp
+
+        why = comp.unsupported(self) if comp.AVAILABLE else "numba is not installed"
+        if why:
+            if compiled:
+                raise ValueError(f"compiled EKF: {why}")
+            return None
+        self._geo = comp.geometry(self)
+        self._ist = np.zeros(self.n_landmarks + 6, dtype=np.int64)
+        self._d2 = np.zeros(self.n_landmarks + 3)
+        self._no_points = np.zeros((self.n_landmarks, 2))
+        self._no_vec = np.zeros(3)
+        self._comp = comp
+        comp.warm_up(self)
+        return comp.ekf_step
+
+    @property
+    def compiled(self) -> bool:
+        """True if :meth:`step` and :meth:`update` run the compiled kernel (False: the Python reference)."""
+        return self._kernel is not None
 
     # --- state access -----------------------------------------------------------------------------------
     @property
@@ -502,6 +547,11 @@ class ObjectPoseEKF:
         """One estimation step: :meth:`predict` (``dt`` s, default ``cfg.dt``) then :meth:`update`."""
         if not self.initialized:
             raise ValueError("step: the filter is not initialised (call initialize or initialize_from_points)")
+        if self._kernel is not None:
+            dt = self.cfg.dt if dt is None else float(dt)
+            if not (math.isfinite(dt) and dt >= 0.0):
+                raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
+            return self._compiled_step(points_uv, n_h, p_q, points_undistorted, dt)
         self.predict(dt)
         return self.update(points_uv, n_h, p_q, points_undistorted)
 
@@ -515,6 +565,8 @@ class ObjectPoseEKF:
         Non-finite measurement values are dropped (reported as ``invalid``), wrong shapes raise ValueError."""
         if not self.initialized:
             raise ValueError("update: the filter is not initialised (call initialize or initialize_from_points)")
+        if self._kernel is not None:
+            return self._compiled_step(points_uv, n_h, p_q, points_undistorted, -1.0)
         cfg = self.cfg
         rep = StepReport(contact_model=cfg.contact_model)
         dropped = rep.dropped
@@ -736,6 +788,50 @@ class ObjectPoseEKF:
         rep.contact_enabled = self._contact_enabled
         if m:
             self._joint_update(m, rep)
+        return rep
+
+    def _compiled_step(self, points_uv, n_h, p_q, points_undistorted: bool, dt: float) -> StepReport:
+        """:meth:`step` (``dt`` ≥ 0) or :meth:`update` (``dt`` < 0) through the kernel, the same checks."""
+        comp = self._comp
+        mask = 0
+        uv, nh, pq = self._no_points, self._no_vec, self._no_vec
+        if points_uv is not None:
+            uv = _kernel_array(self._check_points(points_uv))
+            mask = comp.HAS_POINTS | (comp.UNDISTORTED if points_undistorted else 0)
+        if n_h is not None:
+            nh = _kernel_array(np.asarray(n_h, dtype=float))
+            if nh.shape != (3,):
+                raise ValueError(f"n_h: expected shape (3,), got {nh.shape}")
+            mask |= comp.HAS_NH
+        if p_q is not None:
+            pq = _kernel_array(np.asarray(p_q, dtype=float))
+            if pq.shape != (3,):
+                raise ValueError(f"p_q: expected shape (3,), got {pq.shape}")
+            mask |= comp.HAS_PQ
+        nl, ist, d2 = self.n_landmarks, self._ist, self._d2
+        ist[nl + 3] = self._contact_enabled
+        ist[nl + 4] = self._contact_reject_run
+        Pn = np.empty(self.P.shape)  # a new P, as the reference's: a caller may hold the old one
+        self._kernel(self.x, _kernel_array(self.P), Pn, self.b_t, self.R_b, uv, nh, pq, dt, mask, self._geo, ist, d2)
+        self.P = Pn
+        codes, vals = ist.tolist(), d2.tolist()
+        rep = StepReport(contact_model=self.cfg.contact_model, contact_enabled=codes[nl + 3] == 1,
+                         n_h_reversed=codes[nl + 5] == 1)
+        self._contact_enabled = rep.contact_enabled
+        self._contact_reject_run = codes[nl + 4]
+        self.n_h_reversed += codes[nl + 5]
+        for name, c, v in zip(self._item_names, codes, vals):
+            if c == 1:  # compiled.USED, REJECTED, else a reason to drop
+                rep.used.append(name)
+                rep.d2[name] = v
+            elif c == 2:
+                rep.rejected.append(name)
+                rep.d2[name] = v
+            elif c:
+                rep.dropped[name] = comp.REASONS[c]
+        if codes[nl + 2]:
+            rep.dof = codes[nl + 2]
+            rep.nis = vals[nl + 2]
         return rep
 
     def _joint_update(self, m: int, rep: StepReport) -> None:
