@@ -166,6 +166,14 @@ def test_intervals_updates_alone_and_undistorted_points():
         _same(comp, ref, comp.step(), ref.step())  # a prediction alone
     far = _truth_uv(cam) + 1e4  # every landmark out of view
     _same(comp, ref, comp.step(far), ref.step(far))
+    # arrays of another kind (a Fortran-ordered P, read-only or strided measurements) are copied, not compiled for
+    for f in (comp, ref):
+        f.P = np.asfortranarray(f.P)
+    uv = np.asfortranarray(_truth_uv(cam))
+    uv.flags.writeable = False
+    n_h = np.array([[R_TRUE[0, 2], 0.0], [R_TRUE[1, 2], 0.0], [R_TRUE[2, 2], 0.0]])[:, 0]
+    _same(comp, ref, comp.step(uv, n_h=n_h, p_q=O_TRUE), ref.step(uv, n_h=n_h, p_q=O_TRUE))
+    assert len(compiled.ekf_step.signatures) == 1
 
 
 @pytest.mark.parametrize("bias", ["none", "pose"])
@@ -206,6 +214,11 @@ def test_which_filters_the_kernel_covers(monkeypatch):
     monkeypatch.setenv("PBVIC_COMPILED", "0")
     assert not make().compiled
     assert make(compiled=True).compiled
+    monkeypatch.delenv("PBVIC_COMPILED")
+    monkeypatch.setattr(compiled, "AVAILABLE", False)  # a machine without numba runs the reference
+    assert not make().compiled
+    with pytest.raises(ValueError, match="numba is not installed"):
+        make(compiled=True)
 
 
 def _press(compiled_env: str):

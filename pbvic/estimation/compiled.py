@@ -243,7 +243,7 @@ def _points(x, Pc, b_t, R_b, uv, undistorted, nb, geo, H, nu, ist, d2):
         for i in range(3):
             oe[i] = oc[i] + E[i, 0] * d[0] + E[i, 1] * d[1] + E[i, 2] * d[2]
     else:
-        E = R
+        E = R  # not read without bias states (numba wants it bound on both branches)
         Re = R
         oe[:] = x[0:3]
     # camera-frame position of the object origin and the rotation object → camera
