@@ -21,6 +21,7 @@ PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[dev]'
-# compile the tick's kernels once (numba caches them beside their source): no process compiles them later,
-# least of all the control process before the arm's handshake
+# compile the kernels of the tick and of the estimator once (numba caches them beside their source): no process
+# compiles them later, least of all the control process before the arm's handshake
 .venv/bin/python -m pbvic.control.compiled
+.venv/bin/python -m pbvic.estimation.compiled
