@@ -74,6 +74,8 @@ __all__ = [
 ]
 
 ARM_JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
+#: the IK's default seed: the arm above the table in front of the base, the wrist bent down
+IK_SEED = (0.0, 0.3, -0.3, 0.0, 1.5, 0.0)
 
 #: solimp giving a constant impedance d = 0.95 (DESIGN.md recipe)
 CONTACT_SOLIMP = (0.95, 0.95, 0.001, 0.5, 2.0)
@@ -840,7 +842,7 @@ class SimWorld:
         p_tip = np.asarray(p_tip, dtype=float)
         R_tip = np.asarray(R_tip, dtype=float)
         if q_seed is None:
-            q_seed = np.array([0.0, 0.3, -0.3, 0.0, 1.5, 0.0])
+            q_seed = IK_SEED
 
         def res(q):
             p, R = self.tip_pose(q)
@@ -867,10 +869,16 @@ class SimWorld:
         """Joint configuration with the tool sphere's surface ``height_m`` above the object surface at the
         object origin (negative: below, i.e. a commanded penetration), stick along −z_o."""
         p, R = self.tip_target(height_m)
-        q, r = self.ik(p, R, q_seed=q_seed)
-        if r > 1e-7:
-            raise ValueError(f"home configuration: tip pose {p} not reachable (IK residual {r:.3g})")
-        return q
+        seed = np.array(IK_SEED if q_seed is None else q_seed, dtype=float)
+        best = None
+        # from one seed the solver may stop at a local minimum a half turn of the wrist away (a plate turned by
+        # ~180°): the wrist's other branches as seeds too
+        for d4, d6 in ((0.0, 0.0), (math.pi, 0.0), (-math.pi, 0.0), (0.0, math.pi), (0.0, -math.pi)):
+            q, r = self.ik(p, R, q_seed=seed + np.array([0.0, 0.0, 0.0, d4, 0.0, d6]))
+            if r <= 1e-7:
+                return q
+            best = r if best is None else min(best, r)
+        raise ValueError(f"home configuration: tip pose {p} not reachable (IK residual {best:.3g})")
 
     def grav_torque(self) -> np.ndarray:
         """Gravity torque the servo feeds forward at the current state [N·m]."""

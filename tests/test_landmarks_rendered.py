@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pbvic.config import parse_scenario
+from pbvic.config import ConfigError, parse_scenario
 from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
-from pbvic.runtime.lockstep import build_experiment
+from pbvic.runtime.lockstep import build_experiment, check_scenario
 from sim_backend.scenario import start_pose
 from sim_backend.scenario import landmarks_hidden
 from pbvic.vision.landmarks import DetectorParams, LandmarkDetector, order_two_rectangles
@@ -225,7 +225,7 @@ def test_landmark_partly_hidden_by_the_tool_is_a_normal_first_frame(multisamples
         sc.close()
 
 
-@pytest.mark.parametrize("rpy_deg", [[0, 0, 90], [0, 0, 180], [0, 0, 270], [0, 0, 300], [15, -10, 135], [-12, 8, 225],
+@pytest.mark.parametrize("rpy_deg", [[0, 0, 90], [0, 0, 180], [0, 0, 270], [0, 0, 300], [15, -10, 135], [-12, 8, 135],
                                      [20, 0, 200]])
 def test_the_estimator_starts_on_a_plate_the_configuration_turns(rpy_deg):
     # the shipped wiring (lockstep.build_experiment): the orientation prior comes from the scenario's
@@ -247,16 +247,17 @@ def test_the_estimator_starts_on_a_plate_the_configuration_turns(rpy_deg):
 
 @pytest.mark.parametrize("yaw", [180.0, 270.0])
 def test_the_start_pose_leaves_the_pattern_in_sight_and_the_ray_test_agrees_with_the_image(yaw):
-    # a plate turned about its normal turns the wrist with it: from the home seed the arm covers two
-    # landmarks there (the estimator needs seven); the start pose is the wrist branch that covers at most one
+    # a plate turned about its normal turns the wrist with it: the arm starts at the task's start pose itself
+    # (not a half turn off it, as an IK that took the sine of the error for its residual did) and covers at most
+    # one landmark there, as the rays say and the rendered image shows
     scn = parse_scenario({"name": "turned", "object": {"rpy_deg": [0, 0, yaw]}})
     ex = build_experiment(scn, render=True)  # the world at its start pose, the camera and detector as shipped
     world, (arm, ft, cam) = ex.world, ex.devices
     try:
         q = np.array(world.d.qpos[world.qpos_adr])  # the start configuration build_world chose
         p, R = start_pose(world, scn)
-        q_first, _ = world.ik(p, R, world.home_q)
-        assert landmarks_hidden(world, q_first).sum() >= 2  # the case this guards against
+        p_q, R_q = world.tip_pose(q)
+        assert np.abs(R_q - R).max() < 1e-8 and np.abs(p_q - p).max() < 1e-8
         hidden = landmarks_hidden(world, q)  # (and the world back at q)
         assert hidden.sum() <= 1
         g = world.landmark_geoms[0]
@@ -269,6 +270,17 @@ def test_the_start_pose_leaves_the_pattern_in_sight_and_the_ray_test_agrees_with
     finally:
         for dev in (arm, ft, cam):
             dev.close()
+
+
+def test_a_plate_whose_start_pose_puts_the_arm_over_the_pattern_is_refused_before_the_run():
+    # turned by 225° and tilted, the plate lies under the forearm at the start pose: two dots hidden in every
+    # wrist branch, so the estimator could never start (and the arm never moves before it has)
+    scn = parse_scenario({"name": "covered", "object": {"rpy_deg": [-12, 8, 225]}})
+    with pytest.raises(ConfigError) as err:
+        check_scenario(scn, "covered.toml")
+    msg = str(err.value)
+    assert "covered.toml: object.position_m / object.rpy_deg: at the task's start pose the arm hides landmarks" in msg
+    assert "[0, 2]" in msg and "7 of 8" in msg
 
 
 def test_orientation_choice_uses_the_prior_and_refuses_what_no_rigid_pose_explains():

@@ -48,14 +48,14 @@ def task_duration(scn: Scenario) -> tuple[float, float]:
 
 def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
     """What the schema cannot know, checked in the simulated cell before anything runs: the arm reaches the
-    task's start and contact poses over the run (the object may move), and the camera sees every landmark
-    of the plate from its front, large enough to measure. Raises :class:`ConfigError` naming the keys."""
-    from sim_backend.scenario import world_config
-    from sim_backend.world import SimWorld
+    task's start and contact poses over the run (the object may move), the camera sees every landmark
+    of the plate from its front, large enough to measure, and the arm at the start pose covers at most one.
+    Raises :class:`ConfigError` naming the keys."""
+    from sim_backend.scenario import build_world, landmarks_hidden
 
     keys = "object.position_m / object.rpy_deg"
     try:
-        world = SimWorld(world_config(scn, render=False))
+        world, q_start = build_world(scn, render=False)
     except ValueError as exc:  # the home pose (the task's start) is out of reach
         raise ConfigError(f"{source}: {keys}: the arm cannot reach the task's start pose "
                           f"{scn.task.start_height_m:g} m above the object ({exc}); move the object") from None
@@ -94,6 +94,12 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
             problems.append(f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
                             f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
                             f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
+    if not problems:
+        hidden = np.flatnonzero(landmarks_hidden(world, q_start))
+        if hidden.size > 1:  # the arm does not move before the estimator has started: it never would
+            problems.append(f"{keys}: at the task's start pose the arm hides landmarks {hidden.tolist()} from the "
+                            f"camera in every wrist configuration (the estimator's first frame needs 7 of 8); "
+                            f"turn or move the object, or raise task.start_height_m")
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
 
