@@ -29,7 +29,7 @@ except ImportError:  # pragma: no cover - numba is installed where the suite run
     numba = None
     AVAILABLE = False
 
-__all__ = ["AVAILABLE", "REASONS", "geometry", "unsupported", "ekf_step", "warm_up"]
+__all__ = ["AVAILABLE", "REASONS", "geometry", "unsupported", "ekf_step", "warm_up", "load_kernel"]
 
 #: item codes of the kernel's report (``ist[:N + 2]``: the points, n_h, the contact row) → StepReport
 USED, REJECTED = 1, 2
@@ -691,17 +691,23 @@ def warm_up(ekf) -> None:
              np.zeros(3), np.zeros(3), -1.0, 0, ekf._geo, ekf._ist.copy(), ekf._d2.copy())
 
 
-if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernel
-    import time
-
+def load_kernel(compiled: bool | None = None) -> None:
+    """Compile the kernel (or load it from numba's cache) through a filter of the study set-up, as a filter's
+    construction would: for a process that must not pay it later (the estimation spare before its ``go``)."""
     from pbvic.objects import PAPER_LANDMARKS_O
 
     from .ekf import EKFConfig, ObjectPoseEKF
     from .study import study_camera
     from .surfaces import Plane
 
+    ObjectPoseEKF(study_camera(), Plane(), PAPER_LANDMARKS_O, EKFConfig(camera_bias="pose"), compiled=compiled)
+
+
+if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernel
+    import time
+
     t0 = time.perf_counter()
     if AVAILABLE:
-        ObjectPoseEKF(study_camera(), Plane(), PAPER_LANDMARKS_O, EKFConfig(camera_bias="pose"), compiled=True)
+        load_kernel(compiled=True)
     print(f"pbvic.estimation.compiled: kernel {'ready' if AVAILABLE else 'not available (no numba)'} "
           f"in {time.perf_counter() - t0:.1f} s")

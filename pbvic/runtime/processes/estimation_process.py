@@ -143,14 +143,17 @@ class EstimationProcess:
 
 def warm_up(config: str, simulate: str | None, render_camera: bool) -> None:
     """What a start spends before its session opens, done ahead for a spare: the configuration, the cell's
-    camera model (a simulation's imports the simulated world) and the camera driver's module."""
+    camera model (a simulation's imports the simulated world), the camera driver's module and the filter's
+    compiled kernel (numba's import and the cache's load: seconds on a loaded machine)."""
     from pbvic.config.deployment import load_deployment
+    from pbvic.estimation.compiled import load_kernel
 
     dep = load_deployment(config, simulate, render_camera)
     scn = scenario_of(dep)
     stack_of(dep, scn)
     _ = Cell.of_deployment(dep, scn).camera  # a lazy property: built (and its imports done) now
     driver_class("camera", dep.devices.camera.driver_key())
+    load_kernel()  # None: compiled where numba is (and PBVIC_COMPILED is not 0), as the session's filter
 
 
 def main(argv=None) -> int:
