@@ -180,9 +180,9 @@ def test_clik_step_equals_the_reference_near_the_wrist_singularity_and_under_the
 
 
 def _press(compiled_env: str):
-    """The shortened press in lockstep (feature-level camera) with the CLIK compiled or the reference, in a
-    process of its own (``PBVIC_COMPILED``): its force in the hold, the CLIK's class and its kernel's
-    signatures after the run, per kernel of the tick (1: no compilation in the loop)."""
+    """The shortened press in lockstep (feature-level camera) with every kernel compiled or every reference, in
+    a process of its own (``PBVIC_COMPILED``): its force in the hold, the CLIK's class, and the signatures after
+    the run of each kernel of the tick and of the filter's (1: no compilation in the loop)."""
     import json
     import os
     import subprocess
@@ -197,11 +197,14 @@ def _press(compiled_env: str):
         "from pbvic.runtime.lockstep import build_experiment, run_experiment\n"
         "from pbvic.report import summarise\n"
         "from pbvic.control import compiled\n"
+        "from pbvic.estimation import compiled as ekf_compiled\n"
         "scn = parse_scenario(tomllib.loads(press_scenario('compiled')))\n"
         "s = summarise(run_experiment(scn, render=False))\n"
         "clik = type(build_experiment(scn, False).control.controller.clik).__name__\n"
         "sigs = {k.__name__: len(k.signatures) for k in compiled.TICK_KERNELS} if compiled.AVAILABLE else {}\n"
-        "print(json.dumps({'force': s['steady_state']['force_normal_N'], 'clik': clik, 'sigs': sigs}))\n")
+        "ekf_sigs = len(ekf_compiled.ekf_step.signatures) if ekf_compiled.AVAILABLE else 0\n"
+        "print(json.dumps({'force': s['steady_state']['force_normal_N'], 'clik': clik, 'sigs': sigs, "
+        "'ekf_sigs': ekf_sigs}))\n")
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PBVIC_COMPILED": compiled_env, "MUJOCO_GL": "egl"}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, env=env, timeout=600)
@@ -209,12 +212,14 @@ def _press(compiled_env: str):
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def test_the_closed_loop_press_with_the_compiled_clik_equals_the_reference():
-    """The controller uses the compiled CLIK by default; the paper's shortened press in lockstep gives the
-    reference's force to 1e-9 N, and the loop never compiled anything (one signature per kernel: warm_up's)."""
+def test_the_closed_loop_press_with_the_compiled_kernels_equals_the_reference():
+    """The controller and the estimator use their compiled kernels by default; the paper's shortened press in
+    lockstep gives the references' force to 1e-9 N, and the loop never compiled anything (one signature per
+    kernel: warm_up's; none of the filter's with the reference)."""
     comp, ref = _press("1"), _press("0")
     assert comp["clik"] == "CompiledClik" and ref["clik"] == "Clik"
     assert comp["sigs"] and set(comp["sigs"].values()) == {1}, comp
+    assert comp["ekf_sigs"] == 1 and ref["ekf_sigs"] == 0, (comp, ref)
     assert abs(comp["force"] - ref["force"]) < 1e-9, (comp, ref)
     assert abs(comp["force"] - 29.76) < 0.5  # the press itself (expected 29.94 N)
 

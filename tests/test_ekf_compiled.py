@@ -2,15 +2,10 @@
 pbvic/estimation/ekf.py: the same state, covariance and step report (items used, rejected and dropped, d², NIS,
 rows, the contact rows' state) to 1e-12 over sequences of steps — vision alone, with force and contact (plane,
 sphere, both contact models), with the camera-bias states, with a gated-out landmark, with landmarks missing
-or invalid, after initialisation from points; which configurations it covers; and the closed-loop press in
-lockstep with PBVIC_COMPILED on and off."""
+or invalid, after initialisation from points; which configurations it covers. The closed-loop press in lockstep
+with PBVIC_COMPILED on and off, for every kernel at once, is in tests/test_compiled.py."""
 
-import json
 import math
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -219,33 +214,3 @@ def test_which_filters_the_kernel_covers(monkeypatch):
     assert not make().compiled
     with pytest.raises(ValueError, match="numba is not installed"):
         make(compiled=True)
-
-
-def _press(compiled_env: str):
-    """The shortened press in lockstep (feature-level camera) in a process of its own with ``PBVIC_COMPILED``:
-    its force in the hold, whether the filter ran compiled, the kernel's signatures after the run."""
-    code = (
-        "import json, sys, tomllib\n"
-        "sys.path.insert(0, 'tests')\n"
-        "from conftest import press_scenario\n"
-        "from pbvic.config import parse_scenario\n"
-        "from pbvic.runtime.lockstep import run_experiment\n"
-        "from pbvic.report import summarise\n"
-        "from pbvic.estimation import compiled\n"
-        "scn = parse_scenario(tomllib.loads(press_scenario('ekf_compiled')))\n"
-        "s = summarise(run_experiment(scn, render=False))\n"
-        "sigs = len(compiled.ekf_step.signatures) if compiled.AVAILABLE else 0\n"
-        "print(json.dumps({'force': s['steady_state']['force_normal_N'], 'sigs': sigs}))\n")
-    root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, "PBVIC_COMPILED": compiled_env, "MUJOCO_GL": "egl"}
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, env=env, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-def test_the_closed_loop_press_with_the_compiled_filter_equals_the_reference():
-    """The estimator runs the compiled step by default; the shortened press in lockstep gives the reference's
-    force to 1e-9 N, and the loop compiled nothing (one signature: warm_up's)."""
-    comp, ref = _press("1"), _press("0")
-    assert comp["sigs"] == 1 and ref["sigs"] == 0, (comp, ref)
-    assert abs(comp["force"] - ref["force"]) < 1e-9, (comp, ref)
