@@ -49,6 +49,7 @@ def main(args) -> int:
     if args.ray is not None and args.workers is not None:
         raise ConfigError("--workers is for the local pool; a Ray cluster runs as many runs as it has CPUs")
     from .campaign import run_sweep
+    from .ray_pool import RayUnavailable  # imports without ray
     from .report import write_report
     from .spec import load_sweep
 
@@ -57,7 +58,7 @@ def main(args) -> int:
     try:
         results = run_sweep(sweep, out, runs=args.runs, workers=args.workers, ray_address=args.ray,
                             resume=args.resume, progress=not args.no_progress)
-    except _ray_unavailable() as exc:
+    except RayUnavailable as exc:
         print(f"pbvic sweep: {exc}", file=sys.stderr)
         return 1
     wall = json.loads((out / "last_invocation.json").read_text())["wall_time_s"]
@@ -74,14 +75,6 @@ def main(args) -> int:
 
 def _f(v) -> str:
     return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:+.3f}"
-
-
-def _ray_unavailable():
-    try:
-        from .ray_pool import RayUnavailable
-    except ImportError:  # the module itself needs no ray; only if it is missing from the tree
-        return ()
-    return RayUnavailable
 
 
 def _replay(d: Path, run: str) -> int:

@@ -284,14 +284,14 @@ def _drop_none(data):
     return data
 
 
-def _base_scenario(spec: SweepSpec, sweep_path: Path | None) -> tuple[Scenario, str]:
+def _base_scenario(spec: SweepSpec, sweep_path: Path | None) -> Scenario:
     candidates = []
     if sweep_path is not None:
         candidates.append(sweep_path.parent / spec.base)
     candidates += [Path(spec.base), scenario_dir() / spec.base, scenario_dir() / f"{spec.base}.toml"]
     for c in candidates:
         if c.is_file():
-            return load_scenario(c), str(c)
+            return load_scenario(c)
     raise ConfigError(f"base: no scenario file {spec.base!r} (relative to the sweep file, or a shipped scenario: "
                       f"{', '.join(sorted(p.stem for p in scenario_dir().glob('*.toml')))})")
 
@@ -306,7 +306,7 @@ def sweep_from_dict(doc: dict, source: str = "<sweep>", sweep_path: Path | None 
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source, tagged=_tagged(doc))) from None
     try:
-        scn, _ = _base_scenario(spec, sweep_path)
+        scn = _base_scenario(spec, sweep_path)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     runs = dict(scn.experiment_list())
