@@ -249,17 +249,19 @@ class CompiledClik(Clik):
     the kernel's buffers; the diagnostics are read from them. The kernels are compiled (or loaded from their
     cache) here, before any loop runs."""
 
-    def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None, *, chain=None):
+    def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None, *, chain=None, st=None, geo=None):
+        """``st, geo``: the float64 views its buffers live in (the fused tick's arena; new arrays by default)."""
         from pbvic.control import compiled
 
         self._compiled = compiled
         self._chain = chain if chain is not None else compiled.chain_of(kin)
+        self._views = st, geo
         super().__init__(kin, params, q0)
         compiled.warm_up(self._chain)
 
     def _init_state(self, n: int, dq: np.ndarray) -> None:
         P = self.params
-        b = self._buf = self._compiled.ClikBuffers(self._chain)
+        b = self._buf = self._compiled.ClikBuffers(self._chain, *self._views)
         b.par[:] = (P.K_P, P.K_O, P.dt, self._eps2, self._lmax2, P.char_length,
                     self._dq_uniform if self._dq_uniform is not None else -1.0, self._step_max)
         b.dq_inv[:] = 1.0 / dq

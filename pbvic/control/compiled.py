@@ -310,11 +310,14 @@ class ClikBuffers:
     """The packed arrays of one compiled CLIK (``geo``, ``st``, ``ist``) and named views into them: three
     arguments per call, since a numba call's cost grows with the arrays it unboxes."""
 
-    def __init__(self, chain: Chain):
+    def __init__(self, chain: Chain, st: np.ndarray | None = None, geo: np.ndarray | None = None):
+        """``st, geo``: float64 views to live in (the fused tick's arena), new arrays by default."""
         if chain.n != 6:
             raise ValueError(f"compiled CLIK: needs a 6-joint chain, got {chain.n}")
-        self.geo = np.concatenate([chain.R_pl.ravel(), chain.p_pl.ravel(), chain.R_tip.ravel(), chain.p_tip.ravel()])
-        self.st = np.zeros(ST_SIZE)
+        self.geo = np.zeros(GEO_SIZE) if geo is None else geo
+        self.geo[:] = np.concatenate([chain.R_pl.ravel(), chain.p_pl.ravel(), chain.R_tip.ravel(), chain.p_tip.ravel()])
+        self.st = np.zeros(ST_SIZE) if st is None else st
+        self.st[:] = 0.0
         self.ist = np.zeros(IST_COUNTS + 4, dtype=np.int64)
         self.ist[:6] = chain.axis
         for name, (off, shape) in ST_LAYOUT.items():

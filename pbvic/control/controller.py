@@ -49,13 +49,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.control.clik import ClikParams, make_clik
+from pbvic.control.clik import ClikParams, CompiledClik, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
 from pbvic.control.impedance import (GainRamp, ImpedanceParams, ImpedanceState, PackedImpedanceState,
                                      impedance_step_unchecked)
-from pbvic.control.planner import PlannerParams, TaskPlanner
-from pbvic.control.wrench import CompiledWrenchPipeline, ContactDetector, WrenchParams, WrenchPipeline
+from pbvic.control.planner import PHASES as _PHASES
+from pbvic.control.planner import CompiledTaskPlanner, PlannerParams, TaskPlanner
+from pbvic.control.wrench import (CompiledContactDetector, CompiledWrenchPipeline, ContactDetector, WrenchParams,
+                                  WrenchPipeline)
 from pbvic.kinematics import Kinematics
 from pbvic.types import JointState, Status, WrenchSample
 
@@ -80,6 +82,8 @@ HOLD_REASONS = (
 )
 
 _OK = Status.OK
+# compiled_tick's results (importable without numba here)
+_JOINT_INVALID, _WRENCH_NONFINITE, _IMP_NONFINITE, _WRENCH_INVALID = 1, 2, 3, 5
 _F64 = np.dtype(np.float64)
 _IGNORE = object()
 
@@ -122,10 +126,10 @@ class ControllerStatus:
     impedance and the wrench pipeline on access (the compiled ones' lists are refreshed from their buffers)."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "p_d", "q_d", "initialised", "fault", "measured", "_ctl")
+                 "initialised", "fault", "measured", "_ctl")
     # read from the components on access (not copied every tick)
-    _PULLED = ("p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2", "rate_limited", "pos_limited",
-               "h_e_raw", "m_sensor")
+    _PULLED = ("p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2", "rate_limited",
+               "pos_limited", "h_e_raw", "m_sensor")
 
     def __init__(self, ctl=None):
         self._ctl = ctl
@@ -140,6 +144,15 @@ class ControllerStatus:
         self.initialised = False
         self.fault = ""  # latched: where the state went non-finite (empty: no fault)
         self.measured = False  # this tick measured the tip pose and the wrench (h_e, in_contact are new)
+
+    @property
+    def p_d(self) -> list:
+        """The planner's desired pose (base frame): its live list (the compiled planner's, refreshed)."""
+        return self._ctl.planner.p_d
+
+    @property
+    def q_d(self) -> list:
+        return self._ctl.planner.q_d
 
     @property
     def p_r(self) -> list:
@@ -221,7 +234,8 @@ class Controller:
         self.config = cfg = config if config is not None else ControllerConfig()
         self.dt = float(cfg.dt)
         self.kin = kinematics if kinematics is not None else Kinematics(cfg.model_path)
-        # second Data on the same model: the measured joints (sensor pose) vs the CLIK state q_c
+        # second Data on the same model: the measured joints (sensor pose) vs the CLIK state q_c (the fused
+        # tick's compiled FK replaces it)
         self.kin_meas = Kinematics(model=self.kin.model, tip_frame=self.kin.tip_frame,
                                    sensor_frame=self.kin.sensor_frame)
         self.n = self.kin.nq
@@ -233,15 +247,33 @@ class Controller:
 
         #: the compiled impedance and wrench steps (their states packed in arrays), or the references
         self._packed = wanted(cfg.compiled)
-        self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
+        #: the fused tick's memory (pbvic/control/compiled_tick.py) where every component compiles, else None
+        self._arena = a = self._tick_arena(cfg)
+        if a is not None:
+            self.imp = PackedImpedanceState(a.imp, a.imp_gains)
+            self.planner = CompiledTaskPlanner(cfg.planner, a.plan, a.plan_par)
+            self.wrench = CompiledWrenchPipeline(cfg.wrench, a.wrench, a.wrench_par)
+            self.contact = CompiledContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on, a.contact)
+            self.clik = CompiledClik(self.kin, cfg.clik, chain=self._chains[0], st=a.clik_st, geo=a.clik_geo)
+            from pbvic.control import compiled_tick
+
+            # the measured poses by the compiled FK, into the arena (the session reads p_tip)
+            self.kin_meas = compiled_tick.MeasuredFrames(a, *self._chains, self.kin.tip_frame, self.kin.sensor_frame)
+            compiled_tick.warm_up(self.clik._buf)
+            self._tick, self._tick_f, self._tick_ist = compiled_tick.tick_packed, a.f, self.clik._buf.ist
+        else:
+            self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
+            self.planner = (CompiledTaskPlanner if self._packed else TaskPlanner)(cfg.planner)
+            self.wrench = CompiledWrenchPipeline(cfg.wrench) if self._packed else WrenchPipeline(cfg.wrench)
+            self.contact = (CompiledContactDetector if self._packed else ContactDetector)(
+                cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
+            self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
+            self._tick = None
         if self._packed:
             self.imp.load_gains(self._g, self.dt)
-        self.planner = TaskPlanner(cfg.planner)
-        self.wrench = CompiledWrenchPipeline(cfg.wrench) if self._packed else WrenchPipeline(cfg.wrench)
-        self.contact = ContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
-        self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
-        self.status = st = ControllerStatus(self)
-        st.p_d, st.q_d = self.planner.p_d, self.planner.q_d
+        #: the planner's packed state: its ``started`` flag at [68], read without a call
+        self._plan_pb = getattr(self.planner, "_pb", None)
+        self.status = ControllerStatus(self)
         self.task_time = 0.0
         self._last_est = None
         self._last_cmd = None  # the last command returned from an integrated tick: the safe one to hold
@@ -254,6 +286,22 @@ class Controller:
         #: the task's state (TASK_STATES): a plain controller's task is started (it begins with the first
         #: estimate, as ``pbvic sim`` runs it); a service's waits (:meth:`wait_for_start`)
         self.task_state = "running"
+
+    def _tick_arena(self, cfg):
+        """The fused tick's arena when every component compiles (a 6-joint chain of single-axis revolute joints
+        whose tip and sensor frames sit on its last joint), else None (``self._chains``: the tip's and the
+        sensor's chains)."""
+        if not self._packed or self.n != 6:
+            return None
+        from pbvic.control import compiled
+        from pbvic.control.compiled_tick import TickArena
+        from pbvic.control.planner import plan_state_size
+
+        try:
+            self._chains = compiled.chain_of(self.kin), compiled.chain_of(self.kin, self.kin.sensor_frame)
+        except ValueError:
+            return None
+        return TickArena(plan_state_size(cfg.planner))
 
     # --- operator actions (outside the tick) ------------------------------------------------------------------
     def tare(self, samples: int = 1) -> None:
@@ -334,6 +382,43 @@ class Controller:
 
     def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
         st = self.status
+        if (self._tick is not None and type(joint_state) is JointState and type(wrench_sample) is WrenchSample
+                and (object_pose_estimate is None or object_pose_estimate is self._last_est)
+                and self._plan_pb[68] != 0.0 and st.initialised and not st.fault and not self.hold_request
+                and self._ramp is None and type(t) is float and t - t == 0.0 and joint_state.status is _OK
+                and wrench_sample.status is _OK
+                and (self._est_t is None or is_fresh(t - self._est_t, self._est_max_age))):
+            # the integrating steady state (a started task, its estimate fresh and not new, no ramp, no hold, no
+            # fault) in one kernel call, inline (a call costs ~0.5 µs of a ~10 µs tick): the reference sequence
+            # below (the input checks, _integrate), operation for operation
+            tt = self.task_time + self.dt
+            try:
+                r = self._tick(self._tick_f, self._tick_ist, joint_state.q, wrench_sample.force, wrench_sample.torque,
+                               t, tt)
+            except TypeError:  # samples of a type the kernel was not compiled for: the reference takes them
+                r = -1
+            except (ArithmeticError, ValueError, IndexError) as exc:
+                st.ticks += 1
+                st.t = t
+                self.task_time = tt
+                return self._latch_fault(f"{type(exc).__name__} in the tick: {exc}")
+            if r >= 0:
+                st.ticks += 1
+                st.t = t
+                code = r & 7
+                if code == 0:
+                    self.task_time = tt
+                    st.held = False
+                    st.hold_reason = ""
+                    st.measured = True
+                    st.in_contact = (r & 8) != 0
+                    st.phase = ph = _PHASES[r >> 4]
+                    if ph == "done" and self.task_state == "running":
+                        self.task_state = "done"
+                    st.integrated += 1
+                    self._last_cmd = cmd = self.clik.q_c.copy()
+                    return cmd
+                return self._fused_exception(code, r, tt)
         st.ticks += 1
         st.measured = False
         try:
@@ -411,6 +496,26 @@ class Controller:
             return self._integrate(t, q, ql, fl, tl, est, new_est, stale)
         except (ArithmeticError, ValueError, IndexError) as exc:  # never out of the tick: latch and hold
             return self._latch_fault(f"{type(exc).__name__} in the tick: {exc}")
+
+    def _fused_exception(self, code: int, r: int, tt: float):
+        """The fused tick's result other than OK: an input the reference's checks hold on (nothing done), or a
+        non-finite state the reference latches (the tick measured and stepped the planner)."""
+        st = self.status
+        st.measured = False
+        if code == _JOINT_INVALID:
+            return self._hold("joint_invalid")
+        if code == _WRENCH_INVALID or code == _WRENCH_NONFINITE:
+            return self._hold("wrench_invalid")
+        self.task_time = tt
+        st.held = False
+        st.hold_reason = ""
+        st.measured = True
+        st.in_contact = (r & 8) != 0
+        st.phase = ph = _PHASES[r >> 4]
+        if ph == "done" and self.task_state == "running":
+            self.task_state = "done"
+        return self._latch_fault("impedance: the compliant frame went non-finite" if code == _IMP_NONFINITE
+                                 else "CLIK: the joint set-point went non-finite")
 
     def _integrate(self, t, q, ql, fl, tl, est, new_est, stale):
         st = self.status

@@ -225,15 +225,17 @@ class PackedImpedanceState(ImpedanceState):
 
     __slots__ = ("buf", "gains", "outputs", "_lists", "_kernel")
 
-    def __init__(self):
+    def __init__(self, buf: np.ndarray | None = None, gains: np.ndarray | None = None):
+        """``buf, gains``: float64 views to live in (the fused tick's arena), new arrays by default."""
         from pbvic.control import compiled
 
-        self.buf = np.zeros(IMP_SIZE)
+        self.buf = np.zeros(IMP_SIZE) if buf is None else buf
+        self.buf[:] = 0.0
         self.buf[IMP_LAYOUT["Q_rd"][0]] = self.buf[IMP_LAYOUT["q_r"][0]] = 1.0
         views = {name: self.buf[off:off + size] for name, (off, size) in IMP_LAYOUT.items()}
         self._lists = {name: BufferList(v) for name, v in views.items()}
         self.outputs = (views["p_r"], views["q_r"], views["v_r"], views["w_r"])
-        self.gains = np.zeros(compiled.IMP_GAINS_SIZE)
+        self.gains = np.zeros(compiled.IMP_GAINS_SIZE) if gains is None else gains
         self._kernel = compiled.impedance_step_packed
         compiled.warm_up_tick()  # compiled (or loaded from the cache) here, before any loop runs
 

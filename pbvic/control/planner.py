@@ -36,9 +36,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pbvic.control.layouts import BufferList
 from pbvic.spatial import quat_slerp_floats, rot_to_quat_unchecked
 
-__all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "PHASES"]
+__all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "CompiledTaskPlanner", "PHASES"]
 
 PHASES = ("wait", "goto", "approach", "settle", "hold", "retract", "done")
 
@@ -159,6 +160,18 @@ class PlannerParams:
         object.__setattr__(self, "_q_o_d", tuple(rot_to_quat_unchecked(R).tolist()))
 
 
+def settle_blocks(P: PlannerParams) -> int:
+    """Blocks of the settle window's ring (~50 ticks each)."""
+    return max(1, int(round(P.settle_window / (50.0 * P.dt))))
+
+
+def plan_state_size(P: PlannerParams) -> int:
+    """Floats of :class:`CompiledTaskPlanner`'s packed state for ``P``."""
+    from pbvic.control.layouts import PLAN_RING
+
+    return PLAN_RING + 2 * settle_blocks(P)
+
+
 def _qmul(a, b):
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -254,7 +267,7 @@ class TaskPlanner:
         self.t_hold_start = None  # task time at which the hold began
         self.hold_timeout = False  # the press did not settle within t_wait_max
         # ‖h_e‖'s min and max per block of ~50 ticks over the settle window (a ring of blocks)
-        n_blk = max(1, int(round(P.settle_window / (50.0 * P.dt))))
+        n_blk = settle_blocks(P)
         self._blk_n = max(1, int(round(P.settle_window / P.dt / n_blk)))
         self._blk_min = [math.inf] * n_blk
         self._blk_max = [-math.inf] * n_blk
@@ -532,3 +545,140 @@ class TaskPlanner:
             if dist == 0.0:
                 ph = "done"
         self.phase = ph
+
+
+def _plan_vector(name: str, off: int, size: int, as_tuple: bool) -> property:
+    """A vector of the packed planner: read as the reference's list (a write-through BufferList) or tuple
+    (None where unset: NaN), assigned into the buffer (None: NaN)."""
+
+    def get(self):
+        if as_tuple:
+            v = self._pb[off:off + size].tolist()
+            return None if v[0] != v[0] else tuple(v)
+        return self._lists[name].refresh()
+
+    def set_(self, value):
+        self._pb[off:off + size] = math.nan if value is None else value
+
+    return property(get, set_)
+
+
+def _plan_scalar(off: int, kind) -> property:
+    def get(self):
+        v = self._pb[off]
+        if kind is float:
+            return None if v != v else float(v)
+        return kind(v)
+
+    def set_(self, value):
+        self._pb[off] = math.nan if value is None else value
+
+    return property(get, set_)
+
+
+class CompiledTaskPlanner(TaskPlanner):
+    """:class:`TaskPlanner` whose :meth:`step` is the compiled kernel (pbvic/control/compiled_tick.py, tested
+    against the reference bit for bit): its state lives in one float64 array (``layouts.PLAN_VECTORS``,
+    ``PLAN_SCALARS``), read and written through properties of the reference's names, so that the reference's
+    own ``start``, ``forget`` and estimate code run on it unchanged. The kernels are compiled (or loaded from
+    their cache) here, before any loop runs."""
+
+    def __init__(self, params: PlannerParams | None = None, state: np.ndarray | None = None,
+                 par: np.ndarray | None = None):
+        """``state, par``: float64 views to live in (the fused tick's arena; :func:`plan_state_size` floats and
+        ``layouts.PLAN_PAR_SIZE``), new arrays by default."""
+        from pbvic.control import compiled_tick
+        from pbvic.control.layouts import PLAN_PAR_SIZE, PLAN_RING, PLAN_VECTORS
+
+        P = params if params is not None else PlannerParams()
+        n_blk = settle_blocks(P)
+        self._pb = np.zeros(plan_state_size(P)) if state is None else state
+        self._pb[:] = 0.0
+        self._lists = {n: BufferList(self._pb[o:o + s]) for n, (o, s) in PLAN_VECTORS.items()}
+        self._ring = (BufferList(self._pb[PLAN_RING:PLAN_RING + n_blk]),
+                      BufferList(self._pb[PLAN_RING + n_blk:PLAN_RING + 2 * n_blk]))
+        super().__init__(P)
+        self._pp = np.zeros(PLAN_PAR_SIZE) if par is None else par
+        self._pp[:] = (self._alpha, 1.0 if self._two_stage else 0.0, self._step_max, P.dt, P.a_c, P.v_c,
+                       P.target_tol, P.settle_pp, P.t_hold, P.t_wait_max, self.profile.t_f, *P.p_i_o, *P.p_f_o,
+                       *self._u, *P._q_o_d, self._blk_n, n_blk)
+        self._kernel = compiled_tick.planner_step_packed
+        compiled_tick.warm_up()
+
+    # the settle ring's blocks: the reference's lists, in the buffer
+    _blk_min = property(lambda self: self._ring[0].refresh(), lambda self, v: self._ring[0].__setitem__(slice(None), v))
+    _blk_max = property(lambda self: self._ring[1].refresh(), lambda self, v: self._ring[1].__setitem__(slice(None), v))
+
+    @property
+    def phase(self) -> str:
+        return PHASES[int(self._pb[57])]
+
+    @phase.setter
+    def phase(self, value: str) -> None:
+        self._pb[57] = PHASES.index(value)
+
+    @property
+    def filt_q(self):
+        return tuple(self._pb[17:21].tolist())
+
+    @filt_q.setter
+    def filt_q(self, value) -> None:  # the reference rebinds its tuple: the path's anchor no longer holds
+        from pbvic.control.layouts import PLAN_QVER
+
+        self._pb[17:21] = value
+        self._pb[PLAN_QVER] += 1.0
+
+    @property
+    def _anchor_q(self):
+        return None  # the kernel keeps the anchor as filt_q's version
+
+    @_anchor_q.setter
+    def _anchor_q(self, value) -> None:
+        from pbvic.control.layouts import PLAN_ANCHOR_QVER
+
+        if value is None:
+            self._pb[PLAN_ANCHOR_QVER] = -1.0
+
+    @property
+    def _goto_prof(self):
+        return self._goto_obj
+
+    @_goto_prof.setter
+    def _goto_prof(self, prof) -> None:
+        from pbvic.control.layouts import PLAN_GOTO
+
+        g = PLAN_GOTO
+        self._goto_obj = prof  # the kernel's copy: what TrapezoidProfile._eval reads
+        if prof is None:
+            self._pb[g] = 0.0
+        else:
+            self._pb[g:g + 6] = (1.0, prof.a_c, prof.t_c, prof.t_f, prof.v_peak, prof.L)
+
+    def step(self, t: float, h_e=None) -> str:
+        if h_e is None:
+            code = self._kernel(self._pp, self._pb, t, 0.0, 0.0, 0.0, False)
+        else:
+            code = self._kernel(self._pp, self._pb, t, h_e[0], h_e[1], h_e[2], True)
+        return PHASES[code]
+
+    def filter_step(self) -> None:
+        from pbvic.control.compiled_tick import filter_step_packed
+
+        filter_step_packed(self._pp, self._pb)
+
+
+_TUPLE_VECTORS = ("raw_p", "raw_q", "_mid_q", "_target", "_p0", "_q0", "_goto_phi")
+
+
+def _install_plan_properties() -> None:
+    from pbvic.control.layouts import PLAN_SCALARS, PLAN_VECTORS
+
+    for name, (off, size) in PLAN_VECTORS.items():
+        if name != "filt_q":
+            setattr(CompiledTaskPlanner, name, _plan_vector(name, off, size, name in _TUPLE_VECTORS))
+    for name, (off, kind) in PLAN_SCALARS.items():
+        if name != "_phase":
+            setattr(CompiledTaskPlanner, name, _plan_scalar(off, kind))
+
+
+_install_plan_properties()

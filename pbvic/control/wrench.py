@@ -26,9 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pbvic.control.layouts import WRENCH_LAYOUT, WRENCH_SCALARS, WRENCH_SIZE, BufferList
+from pbvic.control.layouts import (CONTACT_SCALARS, CONTACT_SIZE, WRENCH_LAYOUT, WRENCH_PAR_SIZE, WRENCH_SCALARS,
+                                   WRENCH_SIZE, BufferList)
 
-__all__ = ["WrenchParams", "WrenchPipeline", "CompiledWrenchPipeline", "ContactDetector"]
+__all__ = ["WrenchParams", "WrenchPipeline", "CompiledWrenchPipeline", "ContactDetector", "CompiledContactDetector"]
 
 
 def _num(x, name, *, positive=False, nonneg=False) -> float:
@@ -265,13 +266,17 @@ class CompiledWrenchPipeline(WrenchPipeline):
     float lists as the reference's do (refreshed on access), the tare and bias code is the reference's. The
     kernel is compiled (or loaded from its cache) here, before any loop runs."""
 
-    def __init__(self, params: WrenchParams | None = None):
+    def __init__(self, params: WrenchParams | None = None, state: np.ndarray | None = None,
+                 par: np.ndarray | None = None):
+        """``state, par``: float64 views to live in (the fused tick's arena), new arrays by default."""
         from pbvic.control import compiled
 
-        self._w = np.zeros(WRENCH_SIZE)
+        self._w = np.zeros(WRENCH_SIZE) if state is None else state
+        self._w[:] = 0.0
         self._lists = {name: BufferList(self._w[off:off + size]) for name, (off, size) in WRENCH_LAYOUT.items()}
         super().__init__(params)
-        self._par = np.array([self._sign, self._m, *self._c, *self._g, self._alpha, self._db_f2, self._db_m2])
+        self._par = np.zeros(WRENCH_PAR_SIZE) if par is None else par
+        self._par[:] = (self._sign, self._m, *self._c, *self._g, self._alpha, self._db_f2, self._db_m2)
         self._kernel = compiled.wrench_step_packed
         compiled.warm_up_tick()
 
@@ -344,3 +349,40 @@ class ContactDetector:
         else:
             self._t_above = None
         return self.in_contact
+
+
+class CompiledContactDetector(ContactDetector):
+    """:class:`ContactDetector` whose update is the compiled kernel (pbvic/control/compiled_tick.py, tested
+    against the reference bit for bit): its state in one float64 array (``layouts.CONTACT_SCALARS``, then
+    f_on², f_off², t_on), read and written through the reference's names."""
+
+    def __init__(self, f_on: float = 10.0, f_off: float = 5.0, t_on: float = 0.05, state: np.ndarray | None = None):
+        """``state``: a float64 view to live in (the fused tick's arena), a new array by default."""
+        from pbvic.control import compiled_tick
+
+        self._cb = np.zeros(CONTACT_SIZE) if state is None else state
+        self._cb[:] = 0.0
+        super().__init__(f_on, f_off, t_on)
+        self._cb[5:8] = self._f_on2, self._f_off2, self.t_on
+        self._kernel = compiled_tick.contact_update_packed
+        compiled_tick.warm_up()
+
+    def update(self, t: float, h_e) -> bool:
+        return self._kernel(self._cb, t, h_e[0], h_e[1], h_e[2])
+
+
+def _contact_scalar(off: int, kind) -> property:
+    def get(self):
+        v = self._cb[off]
+        if kind is float:
+            return None if v != v else float(v)
+        return kind(v)
+
+    def set_(self, value):
+        self._cb[off] = math.nan if value is None else value
+
+    return property(get, set_)
+
+
+for _name, (_off, _kind) in CONTACT_SCALARS.items():
+    setattr(CompiledContactDetector, _name, _contact_scalar(_off, _kind))
