@@ -24,4 +24,5 @@ PY=${PYTHON:-python3}
 # compile the kernels of the tick and of the estimator once (numba caches them beside their source): no process
 # compiles them later, least of all the control process before the arm's handshake
 .venv/bin/python -m pbvic.control.compiled
+.venv/bin/python -m pbvic.control.compiled_tick
 .venv/bin/python -m pbvic.estimation.compiled

@@ -201,7 +201,9 @@ def _press(compiled_env: str):
         "scn = parse_scenario(tomllib.loads(press_scenario('compiled')))\n"
         "s = summarise(run_experiment(scn, render=False))\n"
         "clik = type(build_experiment(scn, False).control.controller.clik).__name__\n"
-        "sigs = {k.__name__: len(k.signatures) for k in compiled.TICK_KERNELS} if compiled.AVAILABLE else {}\n"
+        "from pbvic.control import compiled_tick as ct\n"
+        "kernels = compiled.TICK_KERNELS + (ct.tick_packed, ct.planner_step_packed, ct.contact_update_packed)\n"
+        "sigs = {k.__name__: len(k.signatures) for k in kernels} if compiled.AVAILABLE else {}\n"
         "ekf_sigs = len(ekf_compiled.ekf_step.signatures) if ekf_compiled.AVAILABLE else 0\n"
         "print(json.dumps({'force': s['steady_state']['force_normal_N'], 'clik': clik, 'sigs': sigs, "
         "'ekf_sigs': ekf_sigs}))\n")
@@ -218,7 +220,7 @@ def test_the_closed_loop_press_with_the_compiled_kernels_equals_the_reference():
     kernel: warm_up's; none of the filter's with the reference)."""
     comp, ref = _press("1"), _press("0")
     assert comp["clik"] == "CompiledClik" and ref["clik"] == "Clik"
-    assert comp["sigs"] and set(comp["sigs"].values()) == {1}, comp
+    assert len(comp["sigs"]) == 6 and set(comp["sigs"].values()) == {1}, comp
     assert comp["ekf_sigs"] == 1 and ref["ekf_sigs"] == 0, (comp, ref)
     assert abs(comp["force"] - ref["force"]) < 1e-9, (comp, ref)
     assert abs(comp["force"] - 29.76) < 0.5  # the press itself (expected 29.94 N)
