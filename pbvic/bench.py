@@ -46,14 +46,32 @@ def bench_sim(quick: bool = False) -> dict:
     _, scn = load_scenario(default_scenario_path()).experiment_list()[1]
     seconds, runs = (4.0, 1) if quick else (12.0, 3)
     out = {}
-    for key, render in (("sim_rtf_render", True), ("sim_rtf_features", False)):
-        rtf = [run_experiment(scn, render=render, duration_s=seconds).real_time_factor_measured for _ in range(runs)]
-        out[key] = float(np.median(rtf))
+    rtf = [run_experiment(scn, render=True, duration_s=seconds).real_time_factor_measured for _ in range(runs)]
+    out["sim_rtf_render"] = float(np.median(rtf))
+    # the feature-level run compiled and on the Python references (the tick's and the filter's), interleaved:
+    # the two side by side in one run
+    compiled_rtf, reference_rtf = [], []
+    saved = os.environ.get("PBVIC_COMPILED")
+    try:
+        for _ in range(runs):
+            for value, into in (("1", compiled_rtf), ("0", reference_rtf)):
+                os.environ["PBVIC_COMPILED"] = value
+                into.append(run_experiment(scn, render=False, duration_s=seconds).real_time_factor_measured)
+    finally:
+        if saved is None:
+            os.environ.pop("PBVIC_COMPILED", None)
+        else:
+            os.environ["PBVIC_COMPILED"] = saved
     from pbvic.control.bench import python_ref_us
 
-    # the interpreter's speed right now (see control_step_us): RTF figures of two machines compare through it
+    ref_us = python_ref_us()
+    # the interpreter's speed right now (see control_step_us): RTF figures of two machines compare through it;
+    # at_python_ref_0_63: the compiled figure scaled to the speed the target is stated at
+    out["sim_rtf_features"] = float(np.median(compiled_rtf))
+    out["sim_rtf_features_reference"] = float(np.median(reference_rtf))
     out["sim_rtf_info"] = {"scenario": "paper/experiment2_fusion", "simulated_s": seconds, "runs": runs,
-                           "python_ref_us": python_ref_us()}
+                           "python_ref_us": ref_us,
+                           "features_at_python_ref_0_63": out["sim_rtf_features"] * ref_us / 0.63}
     return out
 
 

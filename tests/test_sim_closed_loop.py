@@ -219,6 +219,8 @@ def test_cli_bench_reports_the_simulation_real_time_factors():
     assert doc["errors"] == {}
     # rendering costs: the feature-level camera must be the faster of the two
     assert 0.0 < doc["sim_rtf_render"] < doc["sim_rtf_features"]
+    # the compiled tick and filter beside their references, the same run
+    assert 0.0 < doc["sim_rtf_features_reference"] < doc["sim_rtf_features"]
     info = doc["sim_rtf_info"]
     assert info["scenario"] == "paper/experiment2_fusion" and info["runs"] == 1 and info["python_ref_us"] > 0.0
     assert "sim_rtf_features" in r.stderr  # the table
