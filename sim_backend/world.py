@@ -57,7 +57,7 @@ from pbvic.objects import (
     PAPER_LANDMARKS_O,
     dome_center_o,
 )
-from pbvic.spatial import rot_to_quat, rpy_to_rot
+from pbvic.spatial import quat_exp, quat_mul, quat_to_rot, rot_to_quat, rpy_to_rot
 from sim_backend.servo import JointServo, ServoConfig
 
 _RENDERED_GROUPS = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # what MuJoCo's renderer draws by default
@@ -233,6 +233,12 @@ class WorldConfig:
     #: ends outside that window (a push into the tool during the hold, for the safety tests)
     motion_start_s: float = 0.0
     motion_end_s: float | None = None
+    #: rotation within the same law and window: constant_velocity turns at ``angular_velocity_rps`` [rad/s],
+    #: sinusoid by the rotation vector ``rotation_amplitude_rad · sin(2π f τ)`` (base axes), both about the point
+    #: ``rotation_center_m`` of the object's frame (None: its origin), which moves with the translation
+    angular_velocity_rps: tuple = (0.0, 0.0, 0.0)
+    rotation_amplitude_rad: tuple = (0.0, 0.0, 0.0)
+    rotation_center_m: tuple | None = None
     timestep_s: float = 0.001
     home_height_m: float = 0.05  # home: tip this far above the object origin along z_o, stick along −z_o
     plate_half_size_m: tuple = (0.30, 0.20)
@@ -249,7 +255,8 @@ class WorldConfig:
     def validate(self) -> None:
         if self.object_kind not in ("plane", "sphere"):
             raise ValueError(f"object_kind: expected 'plane' or 'sphere', got {self.object_kind!r}")
-        for key in ("position_m", "rpy", "velocity_mps", "amplitude_m"):
+        for key in ("position_m", "rpy", "velocity_mps", "amplitude_m", "angular_velocity_rps",
+                    "rotation_amplitude_rad") + (("rotation_center_m",) if self.rotation_center_m is not None else ()):
             v = np.asarray(getattr(self, key), dtype=float)
             if v.shape != (3,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"{key}: expected 3 finite numbers, got {getattr(self, key)!r}")
@@ -327,7 +334,8 @@ class SimWorld:
         self._R0 = rpy_to_rot(cfg.rpy)
         self._q0 = rot_to_quat(self._R0)
         self.set_object_motion(cfg.motion, cfg.velocity_mps, cfg.amplitude_m, cfg.frequency_hz,
-                               cfg.motion_start_s, cfg.motion_end_s)
+                               cfg.motion_start_s, cfg.motion_end_s, cfg.angular_velocity_rps,
+                               cfg.rotation_amplitude_rad, cfg.rotation_center_m)
         self.d.mocap_pos[self._mocap] = self._p0
         self.d.mocap_quat[self._mocap] = self._q0
         self.home_q = self.home_configuration(cfg.home_height_m)
@@ -653,9 +661,14 @@ class SimWorld:
 
     # ------------------------------------------------------------------ object motion / ground truth
     def set_object_motion(self, kind: str = "static", velocity_mps=(0.0, 0.0, 0.0), amplitude_m=(0.0, 0.0, 0.0),
-                          frequency_hz: float = 0.0, start_s: float = 0.0, end_s: float | None = None) -> None:
-        """Object translation ``p(t)`` (orientation fixed): static; ``p0 + v τ``; ``p0 + A sin(2π f τ)``, with
-        ``τ = clamp(t − start_s, 0, end_s − start_s)`` (``τ = t`` by default)."""
+                          frequency_hz: float = 0.0, start_s: float = 0.0, end_s: float | None = None,
+                          angular_velocity_rps=(0.0, 0.0, 0.0), rotation_amplitude_rad=(0.0, 0.0, 0.0),
+                          rotation_center_m=None) -> None:
+        """Object motion with ``τ = clamp(t − start_s, 0, end_s − start_s)`` (``τ = t`` by default): static;
+        ``constant_velocity`` translates by ``v τ`` and turns by the rotation vector ``ω τ``; ``sinusoid`` by
+        ``A sin(2π f τ)`` and ``A_φ sin(2π f τ)`` (base axes). The rotation is about the point
+        ``rotation_center_m`` of the object's frame (its origin by default), which moves with the translation:
+        ``R(τ) = exp(φ(τ)) R0``, ``p(τ) = c(τ) − R(τ) c_o`` with ``c(τ) = p0 + R0 c_o + translation(τ)``."""
         if kind not in ("static", "constant_velocity", "sinusoid"):
             raise ValueError(f"motion: expected static|constant_velocity|sinusoid, got {kind!r}")
         end = math.inf if end_s is None else float(end_s)
@@ -668,6 +681,12 @@ class SimWorld:
         self._vel = np.asarray(velocity_mps, dtype=float).copy()
         self._amp = np.asarray(amplitude_m, dtype=float).copy()
         self._freq = float(frequency_hz)
+        self._omega = np.asarray(angular_velocity_rps, dtype=float).copy()
+        self._amp_rot = np.asarray(rotation_amplitude_rad, dtype=float).copy()
+        self._c_o = np.zeros(3) if rotation_center_m is None else np.asarray(rotation_center_m, dtype=float).copy()
+        # a law without rotation keeps the orientation and the translation's floats exactly as they were
+        rot = self._omega if kind == "constant_velocity" else self._amp_rot if kind == "sinusoid" else np.zeros(3)
+        self._rotating = bool(np.any(rot != 0.0))
         self._moving = kind != "static"
         self._pbuf = np.zeros(3)
 
@@ -698,10 +717,26 @@ class SimWorld:
             return self._p0 + self._amp * math.sin(2.0 * math.pi * self._freq * t)
         return self._p0.copy()
 
+    @property
+    def rotates(self) -> bool:
+        """Whether the motion law turns the object (its orientation is then ``object_pose(t)``'s, not fixed)."""
+        return self._rotating
+
+    def _rotation(self, tau: float) -> np.ndarray:
+        """The rotation vector ``φ(τ)`` of the law (base axes)."""
+        if self._motion == "constant_velocity":
+            return self._omega * tau
+        return self._amp_rot * math.sin(2.0 * math.pi * self._freq * tau)
+
     def object_pose(self, t: float | None = None):
         """Ground-truth object pose at time ``t`` (default: now): ``(p [m], quat [w,x,y,z], R)`` in base."""
         t = self.time if t is None else float(t)
-        return self.object_position(t), self._q0.copy(), self._R0.copy()
+        if not self._rotating:
+            return self.object_position(t), self._q0.copy(), self._R0.copy()
+        q = quat_mul(quat_exp(self._rotation(self._motion_time(t))), self._q0)
+        R = quat_to_rot(q)
+        c = self.object_position(t) + self._R0 @ self._c_o
+        return c - R @ self._c_o, q, R
 
     def object_T(self, t: float | None = None) -> np.ndarray:
         p, _, R = self.object_pose(t)
@@ -737,6 +772,11 @@ class SimWorld:
         return T
 
     def _update_object(self, t: float) -> None:
+        if self._rotating:
+            p, q, _ = self.object_pose(t)
+            self.d.mocap_pos[self._mocap] = p
+            self.d.mocap_quat[self._mocap] = q
+            return
         t = self._motion_time(t)
         mp = self.d.mocap_pos[self._mocap]
         if self._motion == "constant_velocity":

@@ -172,6 +172,48 @@ def test_object_motion_ground_truth_follows_the_configured_law():
         WorldConfig(object_kind="sphere", sphere_radius_m=0.5).validate()
 
 
+def test_object_rotation_follows_the_configured_law_about_its_centre():
+    """A constant turn and a sinusoidal tilt, alone and with a translation, about the object's origin or another
+    point of its frame: the ground truth is exp(φ(τ)) R0 with the centre where the translation puts it, and
+    MuJoCo's body is there (the rendered and the feature-level camera see the body)."""
+    from pbvic.spatial import quat_exp, quat_to_rot, rpy_to_rot
+
+    rpy = (0.1, -0.2, 0.3)
+    R0 = rpy_to_rot(rpy)
+    omega = np.radians([0.0, 0.0, 4.0])  # 4°/s about the base z
+    v = np.array([0.001, 0.0, 0.0])
+    c_o = np.array([0.05, -0.02, 0.0])  # a point of the plate away from its origin
+    w = SimWorld(WorldConfig(rpy=rpy, motion="constant_velocity", velocity_mps=tuple(v), angular_velocity_rps=tuple(omega),
+                             rotation_center_m=tuple(c_o)))
+    assert w.rotates
+    w.step(500)  # τ = 0.5 s
+    p, q, R = w.object_pose()
+    R_exp = quat_to_rot(quat_exp(omega * 0.5)) @ R0
+    np.testing.assert_allclose(R, R_exp, atol=1e-12)
+    c = np.array([0.86, 0.0, 0.30]) + R0 @ c_o + v * 0.5  # the centre moved with the translation only
+    np.testing.assert_allclose(p + R @ c_o, c, atol=1e-12)
+    np.testing.assert_allclose(w.d.xpos[w.object_body], p, atol=1e-12)
+    np.testing.assert_allclose(w.d.xmat[w.object_body].reshape(3, 3), R, atol=1e-12)
+    # a sinusoidal tilt about the plate's origin: back to R0 after a period, the origin fixed throughout
+    amp = np.radians([3.0, 0.0, 0.0])
+    w.set_object_motion("sinusoid", frequency_hz=1.0, rotation_amplitude_rad=tuple(amp), start_s=w.time)
+    t0 = w.time
+    w.step(250)  # a quarter period: φ = amp
+    p, _, R = w.object_pose()
+    np.testing.assert_allclose(R, quat_to_rot(quat_exp(amp)) @ R0, atol=1e-12)
+    np.testing.assert_allclose(p, w.object_position(w.time), atol=1e-12)
+    w.step(750)
+    np.testing.assert_allclose(w.object_pose()[2], R0, atol=1e-12)
+    assert w.time == pytest.approx(t0 + 1.0)
+    # without a rotation the law's floats are the translation's alone, bit for bit
+    w.set_object_motion("constant_velocity", velocity_mps=(0.002, 0.0, 0.0))
+    assert not w.rotates
+    p, q, R = w.object_pose(1.25)
+    assert np.array_equal(p, w._p0 + w._vel * 1.25) and np.array_equal(R, R0)
+    with pytest.raises(ValueError, match="angular_velocity_rps"):
+        WorldConfig(angular_velocity_rps=(0.0, math.nan, 0.0)).validate()
+
+
 def test_sphere_object_has_a_dome_on_the_plate():
     w = SimWorld(WorldConfig(object_kind="sphere", sphere_radius_m=0.08))
     m = w.m

@@ -26,11 +26,19 @@ __all__ = ["MotionConfig", "ObjectConfig", "CalibrationErrorConfig", "CameraConf
 class MotionConfig(_Strict):
     """How the object moves: ``static``, ``constant_velocity`` or ``sinusoid`` (about its start pose), from
     ``start_s`` to ``end_s`` (default: the whole run); it rests outside that window, e.g. a push of
-    ``velocity_m_per_s · (end_s − start_s)`` into the tool during the hold."""
+    ``velocity_m_per_s · (end_s − start_s)`` into the tool during the hold.
+
+    Rotation, in the same law and window (base axes): ``constant_velocity`` turns at
+    ``angular_velocity_deg_per_s`` (a rotation vector per second), ``sinusoid`` by the rotation vector
+    ``rotation_amplitude_deg · sin(2π f τ)``; both about the point ``rotation_center_m`` of the object's frame
+    (default its origin: the plate's centre, the sphere's centre), which moves with the translation."""
 
     kind: Literal["static", "constant_velocity", "sinusoid"] = "static"
     velocity_m_per_s: Vec3 = (0.0, 0.0, 0.0)
     amplitude_m: Vec3 = (0.0, 0.0, 0.0)
+    angular_velocity_deg_per_s: Vec3 = (0.0, 0.0, 0.0)
+    rotation_amplitude_deg: Vec3 = (0.0, 0.0, 0.0)
+    rotation_center_m: Vec3 = (0.0, 0.0, 0.0)
     frequency_hz: PositiveFloat = 0.1
     start_s: NonNegFloat = 0.0
     end_s: PositiveFloat | None = None

@@ -106,11 +106,18 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
 
 # --- ground truth of a run ------------------------------------------------------------------------------
 def true_normals(world, surface, t: np.ndarray, p_tip: np.ndarray) -> np.ndarray:
-    """True outward normal at the surface point under the tip, per row (objects translate, never rotate);
-    ``t`` simulated times [s], ``p_tip`` the tip positions then."""
+    """True outward normal at the surface point under the tip, per row; ``t`` simulated times [s], ``p_tip``
+    the tip positions then."""
     from pbvic.estimation.surfaces import Plane, Sphere
 
-    R = world.object_T(0.0)[:3, :3]
+    if world.rotates:  # the object's frame at each row's time
+        rows = []
+        for ti, p in zip(t.tolist(), p_tip):
+            T = world.object_T(ti)
+            R, o = T[:3, :3], T[:3, 3]
+            rows.append(R @ surface.normal(surface.project(R.T @ (p - o))))
+        return np.array(rows) if rows else np.zeros((0, 3))
+    R = world.object_T(0.0)[:3, :3]  # a fixed orientation: one rotation for every row
     o = np.array([world.object_position(float(ti)) for ti in t]) if t.size else np.zeros((0, 3))
     p_o = (p_tip - o) @ R  # rows of Rᵀ(p − o)
     if isinstance(surface, Plane):
