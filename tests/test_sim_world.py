@@ -183,8 +183,8 @@ def test_object_rotation_follows_the_configured_law_about_its_centre():
     omega = np.radians([0.0, 0.0, 4.0])  # 4°/s about the base z
     v = np.array([0.001, 0.0, 0.0])
     c_o = np.array([0.05, -0.02, 0.0])  # a point of the plate away from its origin
-    w = SimWorld(WorldConfig(rpy=rpy, motion="constant_velocity", velocity_mps=tuple(v), angular_velocity_rps=tuple(omega),
-                             rotation_center_m=tuple(c_o)))
+    w = SimWorld(WorldConfig(rpy=rpy, motion="constant_velocity", velocity_mps=tuple(v),
+                             angular_velocity_rps=tuple(omega), rotation_center_m=tuple(c_o)))
     assert w.rotates
     w.step(500)  # τ = 0.5 s
     p, q, R = w.object_pose()
