@@ -166,7 +166,9 @@ def never_held(log: RunLog) -> str:
     if log.t_est.size == 0:
         frames, fails = est.get("frames"), est.get("init_failures")
         if fails:
-            return f"the estimator never produced an estimate: {fails} first frames failed to initialise it"
+            why = est.get("init_failure_reason")
+            return (f"the estimator never produced an estimate: {fails} first frames failed to initialise it"
+                    + (f" (the last: {why})" if why else ""))
         if frames == 0:
             return "the estimator never produced an estimate: no camera frame reached it"
         return "the estimator never produced an estimate"

@@ -29,7 +29,25 @@ def test_an_estimator_that_never_initialises_is_named_as_the_cause():
     assert reason.startswith("the estimator never produced an estimate: "), reason
     fails = log.extra["estimator"]["init_failures"]
     assert fails > 50 and f"{fails} first frames failed to initialise it" in reason, reason
+    # and why the last one failed
+    assert reason.endswith("(the last: 0 landmarks in view (4 needed))"), reason
+    assert log.extra["estimator"]["init_failure_reason"] == "0 landmarks in view (4 needed)"
     assert "hold" not in reason
+
+
+def test_why_a_rendered_first_frame_failed_is_kept():
+    """On images: a frame without the pattern (every dot occluded) names the blobs it found."""
+    import numpy as np
+
+    from pbvic.runtime.lockstep import build_experiment
+    from pbvic.types import CameraFrame, Status
+
+    scn = _scenario(duration_s=1.0, camera={"render": True})
+    task = build_experiment(scn, True).estimation
+    blank = np.full((scn.camera.height, scn.camera.width), 200, dtype=np.uint8)
+    assert task.step(CameraFrame(1, 1, Status.OK, blank)) is None
+    assert task.init_failures == 1 and task.init_failure_reason.startswith("0 blobs found in the image"), (
+        task.init_failure_reason)
 
 
 def test_a_run_that_ends_before_its_hold_is_not_stable_and_says_where_it_was():

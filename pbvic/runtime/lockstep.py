@@ -242,6 +242,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             "frames": int(estimation.seq),
             "frames_skipped": int(estimation.frames_skipped),
             "init_failures": int(estimation.init_failures),
+            "init_failure_reason": estimation.init_failure_reason,
             "steps_without_image": int(estimation.steps_without_image),
             "health": estimation.health.snapshot(),
         },

@@ -127,6 +127,7 @@ class EstimationProcess:
             "timing": {**stats.snapshot(), "max_consecutive_frames_without_estimate": max_without},
             "realtime": self.realtime,
             "frames": frames, "estimates": estimates, "init_failures": int(task.init_failures),
+            "init_failure_reason": task.init_failure_reason,
             "frames_skipped": int(task.frames_skipped), "rows_waited_out": waited_out,
             "rows_batches_dropped": link.rows_dropped, "rows_decode_rejected": link.stats.total_rejected,
             "time_base": self.times.report(),

@@ -85,7 +85,8 @@ def run_log(sup, finals: dict) -> RunLog:
     log.extra = {"hold_start_s": float(t[hold[0]]) if hold.size else None, "hold_timeout": bool(c.get("hold_timeout")),
                  "controller_fault": c.get("fault", ""), "controller_holds": c.get("holds", {}),
                  "task": c.get("task"), "tared": c.get("tared"), "safety": c.get("safety"),
-                 "estimator": {k: finals.get("estimation", {}).get(k) for k in ("frames", "estimates", "init_failures")}}
+                 "estimator": {k: finals.get("estimation", {}).get(k) for k in ("frames", "estimates", "init_failures",
+                                                                                  "init_failure_reason")}}
     log.stable, log.unstable_reason = judge_stability(log, _force_range(dep), stack.task.hold_wait_max_s)
     if log.stable and not hold.size:
         log.stable, log.unstable_reason = False, f"the task did not reach the hold ({c.get('end_reason', '?')})"

@@ -64,6 +64,8 @@ class EstimationTask:
         self.seq = 0
         self.frames_skipped = 0
         self.init_failures = 0
+        #: why the last first frame failed to initialise the filter ("" before any failure)
+        self.init_failure_reason = ""
         # known contact stiffness K_e [N/m]: the tip sinks ‖h‖/K_e into the surface, so the contact row is
         # given the tip point moved back out by that much (0: treat the object as rigid, as the paper does)
         if not (math.isfinite(environment_stiffness) and environment_stiffness >= 0.0):
@@ -90,6 +92,7 @@ class EstimationTask:
         if frame.points is not None:
             return np.asarray(frame.points, dtype=float)
         if frame.image is None:
+            self._init_failed("the frame carried neither an image nor landmark points")
             return None
         if self.ekf.initialized:
             return self.detector.track(frame.image, self._predicted_pixels()).points
@@ -105,12 +108,23 @@ class EstimationTask:
         eight could wait forever; the missing landmark is tracked as soon as it shows."""
         blobs = self.detector.detect_blobs(image)
         if len(blobs) < 4:
+            self._init_failed(f"{len(blobs)} blobs found in the image (the pattern's association needs 7 of 8)")
             return None
         try:
             order = order_two_rectangles(self.ekf.camera.undistort_points(blobs.points))
-        except ValueError:  # too few or too many blobs, or no consistent assignment
+        except ValueError as exc:  # too few or too many blobs, or no consistent assignment
+            self._init_failed(f"the {len(blobs)} blobs found do not form the pattern ({exc})")
             return None
-        return self._choose_orientation(_rows(blobs.points, order.index), _rows(blobs.points, order.alternative_index))
+        best = self._choose_orientation(_rows(blobs.points, order.index), _rows(blobs.points, order.alternative_index))
+        if best is None:
+            self._init_failed(f"no rigid pose explains the associated points (PnP failed or its residual is above "
+                              f"max_init_rms_px = {self.max_init_rms_px:g} px)")
+        return best
+
+    def _init_failed(self, reason: str) -> None:
+        """Keep why a first frame did not initialise the filter (counted by :meth:`step`)."""
+        if not self.ekf.initialized:
+            self.init_failure_reason = reason
 
     def _choose_orientation(self, *candidates: np.ndarray) -> np.ndarray | None:
         """Of the pattern's two 180°-symmetric orderings, the one whose PnP pose is nearer the prior.
@@ -148,11 +162,14 @@ class EstimationTask:
         self.last_points = points
         if not ekf.initialized:
             if points is None or np.isfinite(points).all(axis=1).sum() < 4:
+                if points is not None:
+                    self._init_failed(f"{int(np.isfinite(points).all(axis=1).sum())} landmarks in view (4 needed)")
                 self.init_failures += 1
                 return None
             try:
                 ekf.initialize_from_points(points)
-            except ValueError:
+            except ValueError as exc:
+                self._init_failed(f"PnP on the first frame failed: {exc}")
                 self.init_failures += 1
                 return None
             self.last_t_ns = self.t_measured_ns = frame.t_ns
