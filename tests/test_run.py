@@ -115,6 +115,10 @@ def test_pbvic_run_presses_over_the_wire(tmp_path, record_property):
             assert k in t[task], (task, k)
     assert t["estimation"]["max_consecutive_frames_without_estimate"] <= 1
     assert t["control"]["cycles"] > 5000 and e["estimator"]["init_failures"] == 0
+    # the loop's timing per phase (a plain run commands from its first cycle: no time before activation)
+    phases = t["control"]["phases"]
+    assert phases["during_task"]["cycles"] > 5000 and "lateness_us" in phases["during_task"], phases.keys()
+    assert sum(p["cycles"] for p in phases.values()) == t["control"]["cycles"]
     assert s["processes"]["hardware"]["c4g"]["exit_reason"] == "exit"  # the driver left open mode cleanly
     assert (out / "force_moment.png").stat().st_size > 10_000
     # the same scenario in lockstep (feature-level camera, as the smart camera): the same press

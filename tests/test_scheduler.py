@@ -621,3 +621,32 @@ def test_the_loops_keep_no_object_per_cycle_so_the_collector_has_nothing_to_do()
     for make in (periodic, paced):
         few, many = _tracked_allocations(make(100)), _tracked_allocations(make(2100))
         assert many - few < 20, (make.__name__, few, many)  # the set-up's objects, not 2000 cycles' worth
+
+
+def test_phases_keep_their_own_figures_and_the_run_all_of_them():
+    """Before activation (a slow start), during the task and after the stop: each phase its own percentiles,
+    maxima and counters, windows taken across the boundaries, the run's figures unchanged by the split."""
+    s, whole = LoopStats(0.001), LoopStats(0.001)
+    for phase, lats in (("before_activation", [5_000_000, 20_000]), ("during_task", [10_000, 30_000, 50_000]),
+                        ("after", [900_000])):
+        s.set_phase(phase)
+        for i, v in enumerate(lats):
+            s.record(v, 1_000)
+            whole.record(v, 1_000)
+            if phase == "during_task" and i == 0:
+                s.take_window()  # a published window in the middle of a phase
+                s.add_skipped(2)
+                whole.add_skipped(2)
+    snap = s.snapshot()
+    ph = snap.pop("phases")
+    assert snap == whole.snapshot()
+    assert list(ph) == ["before_activation", "during_task", "after"]
+    task = ph["during_task"]
+    assert task["cycles"] == 3 and task["lateness_us"]["max"] == 50.0 and task["lateness_us"]["p50"] == 30.0
+    assert task["skipped"] == 2 and task["late_pct"] == 0.0
+    assert ph["before_activation"]["cycles"] == 2 and ph["before_activation"]["lateness_us"]["max"] == 5000.0
+    assert ph["before_activation"]["late_pct"] == 50.0 and ph["after"]["cycles"] == 1
+    s.set_phase("after")  # the same phase again: nothing changes
+    assert s.snapshot()["phases"] == ph
+    json.dumps(ph, allow_nan=False)
+    assert "phases" not in LoopStats(0.001).snapshot()

@@ -153,7 +153,7 @@ class ControlProcess:
                 pass
 
         state = {"t_end": None, "status_seq": 0, "timing_seq": 0, "status_failed": 0,
-                 "estimate": None, "fault_reported": False}
+                 "estimate": None, "fault_reported": False, "task_seen": False}
         service = self.service
         exposure_to_command = self.exposure_to_command_ns
         t_wall_end = time.monotonic_ns() + int(self.duration_s * 1e9) if self.duration_s else None
@@ -180,6 +180,14 @@ class ControlProcess:
 
         def after(t_ns: int) -> bool:
             """What may wait until the reply is out: telemetry, timing, the end of the run."""
+            # the run's timing per phase: before the first task, during a task (running and commanded), after
+            if controller.task_state == "running" and not controller.hold_request:
+                state["task_seen"] = True
+                phase = "during_task"
+            else:
+                phase = "after" if state["task_seen"] else "before_activation"
+            if phase != stats.phase:
+                stats.set_phase(phase)
             if every_status.due(t_ns):
                 self._publish_status(status_pub, t_ns, state)
             else:

@@ -193,8 +193,12 @@ def _print_table(e: dict, timing: dict) -> None:
     ss = e["steady_state"]
     c = timing.get("control", {})
     lat = c.get("lateness_us", {}) or {}
+    task = (c.get("phases") or {}).get("during_task") or {}
+    tl = task.get("lateness_us") or {}
+    during = (f"; during the task p50/p99/max {tl.get('p50')}/{tl.get('p99')}/{tl.get('max')} µs, late "
+              f"{task.get('late_pct')} %, skipped {task.get('skipped')}" if task else "")
     print(f"{e['scenario']}: stable={e['stable']} force {ss['force_normal_N']:.2f} N (expected "
           f"{ss['force_expected_N']:.2f}, error {ss['force_error_N']:+.2f}, p-p {ss['force_ripple_pp_N']:.2f}); "
           f"control lateness p50/p99/max {lat.get('p50')}/{lat.get('p99')}/{lat.get('max')} µs, late "
           f"{c.get('late_pct')} %, skipped {c.get('skipped')} (states that waited past a period behind a slow "
-          f"step); {e['unstable_reason']}", file=sys.stderr)
+          f"step){during}; {e['unstable_reason']}", file=sys.stderr)

@@ -89,6 +89,7 @@ class LoopStats:
         self._run_lat = np.zeros(_NBINS, dtype=np.int64)  # the run's totals of the windows taken
         self._run_cmp = np.zeros(_NBINS, dtype=np.int64)
         self._n = 0
+        self.phase = ""  # the run's phase the current window counts in ("": none, see set_phase)
         self.reset()
         _percentiles(self._run_lat, 1, 0, ("p50",))  # numpy's first call is slow: not in the loop's first window
 
@@ -98,6 +99,7 @@ class LoopStats:
         self._run_lat[:] = 0
         self._run_cmp[:] = 0
         self._run = [0, 0, 0, 0, _NO_MAX, _NO_MAX]  # cycles, late, missed, skipped, max lateness, max compute
+        self._phases = {}  # phase -> [lateness histogram, compute histogram, counters as _run]
 
     def _clear_window(self) -> None:
         if self._n:  # no sample lies above each maximum's bin: clear only those
@@ -146,25 +148,60 @@ class LoopStats:
 
     # --- reports (outside the timed section) ---------------------------------------------------------------
     def take_window(self) -> dict:
-        """:meth:`snapshot` of the cycles since the last window (or reset); they stay in the run's totals."""
+        """:meth:`snapshot` of the cycles since the last window (or reset, or phase change); they stay in the run's
+        totals and in their phase's."""
         snap = self._snap(self._lat_np, self._cmp_np, self._n, self._late, self._missed, self._skipped,
                           self._lat_max, self._cmp_max)
+        self._fold()
+        return snap
+
+    def set_phase(self, name: str) -> None:
+        """From now on the cycles count in phase ``name`` as well as in the run (:meth:`snapshot`'s ``phases``:
+        e.g. before the arm's activation, the task, after its stop). The current window closes: its cycles
+        stay in the run's totals and in the phase they ran in (outside the timed section: a few µs)."""
+        if name != self.phase:
+            self._fold()
+            self.phase = name
+
+    def _fold(self) -> None:
+        """The current window into the run's totals and its phase's, then a new window."""
+        hl, hc = _bin_of_ns(self._lat_max) + 1, _bin_of_ns(self._cmp_max) + 1
         if self._n:
-            hl, hc = _bin_of_ns(self._lat_max) + 1, _bin_of_ns(self._cmp_max) + 1
             self._run_lat[:hl] += self._lat_np[:hl]
             self._run_cmp[:hc] += self._cmp_np[:hc]
-        r = self._run
-        self._run = [r[0] + self._n, r[1] + self._late, r[2] + self._missed, r[3] + self._skipped,
-                     max(r[4], self._lat_max), max(r[5], self._cmp_max)]
+        if self.phase and (self._n or self._missed or self._skipped):
+            ph = self._phases.get(self.phase)
+            if ph is None:
+                ph = self._phases[self.phase] = [np.zeros(_NBINS, dtype=np.int64), np.zeros(_NBINS, dtype=np.int64),
+                                                 [0, 0, 0, 0, _NO_MAX, _NO_MAX]]
+            if self._n:
+                ph[0][:hl] += self._lat_np[:hl]
+                ph[1][:hc] += self._cmp_np[:hc]
+            ph[2] = self._add(ph[2])
+        self._run = self._add(self._run)
         self._clear_window()
-        return snap
+
+    def _add(self, r: list) -> list:
+        """Counters ``r`` (as ``_run``) plus the current window's."""
+        return [r[0] + self._n, r[1] + self._late, r[2] + self._missed, r[3] + self._skipped,
+                max(r[4], self._lat_max), max(r[5], self._cmp_max)]
 
     def snapshot(self) -> dict:
         """The whole run: ``{"cycles", "period_us", "lateness_us": {p50, p99, p999, max}, "late_pct",
-        "missed", "skipped", "compute_us": {p50, p99}}``; percentiles in µs, ``None`` before any cycle."""
+        "missed", "skipped", "compute_us": {p50, p99}}``; percentiles in µs, ``None`` before any cycle; with
+        ``"phases"``: the same figures per phase (:meth:`set_phase`) once a phase was set."""
         r = self._run
-        return self._snap(self._run_lat + self._lat_np, self._run_cmp + self._cmp_np, self.cycles, self.late,
-                          self.missed, self.skipped, max(r[4], self._lat_max), max(r[5], self._cmp_max))
+        out = self._snap(self._run_lat + self._lat_np, self._run_cmp + self._cmp_np, self.cycles, self.late,
+                         self.missed, self.skipped, max(r[4], self._lat_max), max(r[5], self._cmp_max))
+        if self._phases or self.phase:
+            phases = {}
+            for name in list(self._phases) + ([self.phase] if self.phase not in self._phases and self.phase else []):
+                lat, cmp, c = self._phases.get(name, (0, 0, [0, 0, 0, 0, _NO_MAX, _NO_MAX]))
+                if name == self.phase:  # with the current window
+                    lat, cmp, c = lat + self._lat_np, cmp + self._cmp_np, self._add(c)
+                phases[name] = self._snap(lat, cmp, c[0], c[1], c[2], c[3], c[4], c[5])
+            out["phases"] = phases
+        return out
 
     def _snap(self, lat, cmp, n, late, missed, skipped, lat_max, cmp_max) -> dict:
         if n:
