@@ -84,3 +84,31 @@ def test_a_trip_is_the_first_cause_unless_it_tripped_on_the_estimate_that_never_
     log.extra = {"controller_holds": {"estimate_stale": 12}}
     assert never_held(log) == ("the task did not reach the hold (phase wait at the end, t = 4.0 s): the controller "
                                "held 12 ticks for a stale estimate (3 estimates reached it)")
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("kind,radius,rpy", [("plane", 0.1, [10, 0, 0]), ("sphere", 0.05, [10, 0, 0]),
+                                             ("sphere", 0.05, [-30, 0, 0]), ("sphere", 0.02, [21, -21, 0]),
+                                             ("sphere", 0.05, [0, 30, 0])])
+def test_tilted_plates_and_small_spheres_initialise_from_rendered_images(kind, radius, rpy):
+    """Issue 17: a 5 cm sphere tilted 10° never initialised (every first frame failed): the planar PnP (IPPE) of
+    OpenCV 5.1 returns NaN for that view of the pattern, and the first frame now falls back to SQPnP. Rendered
+    images, the detector and the association as a run uses them; the first estimate within a second, near the
+    truth."""
+    import math
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    scn = _scenario(duration_s=1.2, camera={"render": True},
+                    object={"kind": kind, "radius_m": radius, "rpy_deg": rpy})
+    log = run_experiment(scn, render=True)
+    assert log.t_est.size and log.t_est[0] <= 1.0, log.extra["estimator"]
+    assert log.extra["estimator"]["init_failures"] <= 2
+    assert np.linalg.norm(log.o_est[0] - log.o_true[0]) < 0.03
+    rot = Rotation.from_quat(log.q_est[0][[1, 2, 3, 0]]).inv() * Rotation.from_quat(log.q_true[0][[1, 2, 3, 0]])
+    # tilted 30° away from the camera the first pose is the weakest (measured 5.6 mm, 3.1°); the filter then
+    # corrects it frame by frame
+    assert math.degrees(rot.magnitude()) < 4.0

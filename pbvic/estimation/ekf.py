@@ -456,7 +456,8 @@ class ObjectPoseEKF:
         self.reset_contact()
 
     def initialize_from_points(self, points_uv, P0=None, pose_cov_from_pnp: bool = False):
-        """Initialise the pose from one image by planar PnP (``cv2.solvePnP``, ``SOLVEPNP_IPPE``) on the
+        """Initialise the pose from one image by planar PnP (``cv2.solvePnP``, ``SOLVEPNP_IPPE``; SQPnP where IPPE
+        fails or the landmarks are not coplanar) on the
         (undistorted) points in the object's landmark order; NaN rows are ignored, ≥ 4 points needed.
         Velocities 0, ``P0`` per MATH §5.7 (or the given ``P0``). Returns the RMS reprojection error [px].
 
@@ -475,8 +476,20 @@ class ObjectPoseEKF:
         obj = np.ascontiguousarray(self.landmarks_o[ok])
         K = cam.K
         planar = np.ptp(obj[:, 2]) < 1e-12 and abs(obj[0, 2]) < 1e-12
-        flags = cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_ITERATIVE
-        good, rvec, tvec = cv2.solvePnP(obj, np.ascontiguousarray(und).reshape(-1, 1, 2), K, np.zeros(5), flags=flags)
+        img = np.ascontiguousarray(und).reshape(-1, 1, 2)
+        good = False
+        if planar:
+            good, rvec, tvec = cv2.solvePnP(obj, img, K, np.zeros(5), flags=cv2.SOLVEPNP_IPPE)
+            # IPPE returns NaN for some views of a plane (OpenCV 5.1: the pattern seen 140° about its x axis,
+            # a plate tilted by 10° under the shipped camera): SQPnP then
+            good = bool(good) and bool(np.isfinite(rvec).all() and np.isfinite(tvec).all())
+        if not good:
+            # SQPnP is globally optimal for any layout (the iterative solver's own DLT start lands in the wrong
+            # one of a near-planar pose's two minima); Levenberg–Marquardt refines it
+            good, rvec, tvec = cv2.solvePnP(obj, img, K, np.zeros(5), flags=cv2.SOLVEPNP_SQPNP)
+            if good:
+                rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, np.zeros(5), rvec, tvec)
+                good = bool(np.isfinite(rvec).all() and np.isfinite(tvec).all())
         if not good:
             raise ValueError("initialize_from_points: solvePnP found no solution")
         cam_R_obj, _ = cv2.Rodrigues(rvec)
