@@ -777,19 +777,45 @@ class SimWorld:
     def true_contact_force(self, out: np.ndarray) -> np.ndarray:
         """The force part of :meth:`true_contact_wrench`, written into ``out`` (3,): the per-step ground
         truth of the lockstep runner, without the torque's cross products."""
-        out[:] = 0.0
-        d = self.d
-        if d.ncon == 0:
-            return out
-        tip = self.tip_geom
-        for i, c in self._tip_contacts():
-            mujoco.mj_contactForce(self.m, d, i, self._f6)
-            fw = self._f6[:3] @ c.frame.reshape(3, 3)  # = frameᵀ f, the force geom1 exerts on geom2
-            if c.geom1 == tip:
-                out -= fw
-            else:
-                out += fw
+        out[:] = self.true_contact_force_xyz()
         return out
+
+    def true_contact_force_xyz(self) -> tuple[float, float, float]:
+        """:meth:`true_contact_force` as three floats (the lockstep runner logs them in a list)."""
+        d = self.d
+        ncon = d.ncon
+        if ncon == 0:
+            return 0.0, 0.0, 0.0
+        tip = self.tip_geom
+        # the contact list's columns once: each d.contact[i] and each of its fields builds new objects
+        con = d.contact
+        geoms = con.geom.tolist()
+        frames = None
+        f6 = self._f6
+        o0 = o1 = o2 = 0.0
+        for i in range(ncon):
+            g1, g2 = geoms[i]
+            if g1 != tip and g2 != tip:
+                continue
+            if frames is None:
+                frames = con.frame.tolist()
+            mujoco.mj_contactForce(self.m, d, i, f6)
+            a, b, c = f6.tolist()[:3]
+            F = frames[i]  # rows: the contact axes in world
+            # fw = frameᵀ f, the force geom1 exerts on geom2, summed in the order numpy's f @ frame sums
+            # (bit-identical to it; float math on a 3×3 is several times cheaper than the ufunc call)
+            w0 = a * F[0] + b * F[3] + c * F[6]
+            w1 = a * F[1] + b * F[4] + c * F[7]
+            w2 = a * F[2] + b * F[5] + c * F[8]
+            if g1 == tip:
+                o0 -= w0
+                o1 -= w1
+                o2 -= w2
+            else:
+                o0 += w0
+                o1 += w1
+                o2 += w2
+        return o0, o1, o2
 
     def contact_depth(self) -> float:
         """Penetration of the tool sphere into the object [m] from the geometry (≥ 0 inside, < 0 gap)."""

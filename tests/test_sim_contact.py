@@ -3,8 +3,7 @@ force with the environment-on-robot sign, impact at the task speed without bounc
 
 from __future__ import annotations
 
-
-
+import mujoco
 import numpy as np
 import pytest
 
@@ -128,3 +127,36 @@ def test_true_contact_force_equals_the_force_of_the_wrench():
     f, _ = w.true_contact_wrench()
     assert np.linalg.norm(f) > 10.0
     assert np.allclose(w.true_contact_force(out), f, atol=1e-9)
+
+
+def _true_contact_force_numpy(w) -> np.ndarray:
+    """The per-step ground truth as it was computed with numpy (the reference of the float version)."""
+    out = np.zeros(3)
+    f6 = np.zeros(6)
+    for i in range(w.d.ncon):
+        c = w.d.contact[i]
+        if c.geom1 != w.tip_geom and c.geom2 != w.tip_geom:
+            continue
+        mujoco.mj_contactForce(w.m, w.d, i, f6)
+        fw = f6[:3] @ c.frame.reshape(3, 3)
+        if c.geom1 == w.tip_geom:
+            out -= fw
+        else:
+            out += fw
+    return out
+
+
+def test_true_contact_force_is_bit_identical_to_the_numpy_reference():
+    """true_contact_force_xyz sums frameᵀ f in Python floats: the same bits as numpy's f @ frame, at every
+    step of a press into a tilted plate (contact frames with no zero entries)."""
+    w = SimWorld(WorldConfig(rpy=(0.20, -0.15, 0.30), home_height_m=0.002))
+    w.servo.set_target(w.home_configuration(-0.004, q_seed=w.home_q))
+    out = np.zeros(3)
+    n_contact = 0
+    for _ in range(400):
+        w.step()
+        ref = _true_contact_force_numpy(w)
+        assert w.true_contact_force_xyz() == tuple(ref.tolist())
+        assert w.true_contact_force(out).tolist() == ref.tolist()
+        n_contact += w.d.ncon > 0
+    assert n_contact > 100
