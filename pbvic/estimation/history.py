@@ -52,6 +52,21 @@ class ControlHistory:
         self._c[i] = in_contact
         self._n += 1
 
+    def extend(self, t_ns, p_tip, h_e, in_contact) -> None:
+        """Rows in order (``t_ns`` (n,), ``p_tip``/``h_e`` (n, 3), ``in_contact`` (n,)): the ring as ``append``
+        of each leaves it, in at most two slice copies per column instead of n row copies."""
+        n = len(t_ns)
+        cap = self.capacity
+        skip = n - cap if n > cap else 0  # rows this call itself overwrites
+        m = n - skip
+        i0 = (self._n + skip) % cap
+        first = min(m, cap - i0)
+        for dst, src in ((self._t, t_ns), (self._p, p_tip), (self._h, h_e), (self._c, in_contact)):
+            dst[i0:i0 + first] = src[skip:skip + first]
+            if m > first:
+                dst[:m - first] = src[skip + first:]
+        self._n += n
+
     def __len__(self) -> int:
         return min(self._n, self.capacity)
 

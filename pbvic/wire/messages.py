@@ -499,6 +499,10 @@ class ControlRows(_Message):
     def append_to(self, history) -> None:
         """Append every row to a :class:`pbvic.estimation.history.ControlHistory`."""
         t, p, h, c = self.rows_t_ns, self.p_tip, self.h_e, self.in_contact
+        extend = getattr(history, "extend", None)
+        if extend is not None:  # the whole batch at once (ControlHistory.extend)
+            extend(t, p, h, c)
+            return
         for i in range(len(self)):
             history.append(int(t[i]), p[i], h[i], bool(c[i]))
 
