@@ -312,6 +312,8 @@ class _MemLatest(Latest):
         self._value = data
 
     def take(self) -> bytes | None:
+        if self._value is None:  # nothing to take (checked every 1 ms tick): no lock; a put racing it is
+            return None  # taken on the next call, as if it had come a moment later
         with self._bus._lock:
             v, self._value = self._value, None
         return v
@@ -351,6 +353,7 @@ class MemoryBus(Bus):
         super().__init__(robot)
         self._lock = threading.RLock()
         self._subs: list[_MemSub] = []
+        self._matches: dict[tuple[str, str], bool] = {}  # key_matches(pattern, key) of the puts so far
         self._tokens: dict[str, int] = {}
         self._watches: list[tuple[str, Callable]] = []
         self._queryables: list[tuple[str, Callable]] = []
@@ -371,8 +374,16 @@ class MemoryBus(Bus):
 
     def _deliver(self, rel: str, data: bytes) -> None:
         with self._lock:
+            # key_matches is a pure function of two strings; the few (pattern, key) pairs of a bus repeat
+            # on every put (the control rows every 10 ms), so each is matched once
+            seen = self._matches
             for s in self._subs:
-                if key_matches(s.pattern, rel):
+                hit = seen.get((s.pattern, rel))
+                if hit is None:
+                    if len(seen) >= 4096:  # a bus of ever new keys: bounded
+                        seen.clear()
+                    hit = seen[(s.pattern, rel)] = key_matches(s.pattern, rel)
+                if hit:
                     s.push(rel, data)
 
     def publisher(self, key: str, *, realtime: bool = False, express: bool = False) -> Publisher:
