@@ -10,7 +10,7 @@ handed to several consumers cannot be changed by one of them.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -23,6 +23,7 @@ __all__ = [
     "EstimatorVerdict",
     "ObjectEstimate",
     "frozen_array",
+    "slot_constructor",
 ]
 
 
@@ -55,6 +56,24 @@ def frozen_array(x, dtype=float) -> np.ndarray:
 
 
 _EMPTY = frozen_array(np.zeros(0))
+
+
+def slot_constructor(cls):
+    """``make(*values)``: a new ``cls`` with every field given, positionally, in field order, set through
+    the class's slot descriptors — the object the dataclass ``__init__`` builds, for about half its cost
+    (a frozen dataclass's ``__init__`` goes through ``object.__setattr__`` per field). For the samples and
+    commands the 1 kHz loops build every tick; only for slotted dataclasses without ``__post_init__``."""
+    if hasattr(cls, "__post_init__") or "__slots__" not in cls.__dict__:
+        raise TypeError(f"{cls.__name__}: slot_constructor needs a slotted dataclass without __post_init__")
+    names = [f.name for f in fields(cls)]
+    ns = {"_new": object.__new__, "_cls": cls}
+    lines = []
+    for i, n in enumerate(names):
+        ns[f"_set{i}"] = cls.__dict__[n].__set__
+        lines.append(f"    _set{i}(o, {n})")
+    src = f"def make({', '.join(names)}):\n    o = _new(_cls)\n" + "\n".join(lines) + "\n    return o\n"
+    exec(src, ns)  # noqa: S102 - built from the field names, as dataclasses builds __init__
+    return ns["make"]
 
 
 @dataclass(frozen=True, slots=True)

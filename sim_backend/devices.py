@@ -19,11 +19,18 @@ import numpy as np
 
 from pbvic.interfaces import Arm, Clock, ForceTorqueSensor, FrameGrabber, LifecycleState
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.types import CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array
+from pbvic.types import (CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array,
+                         slot_constructor)
 from sim_backend.camera import TrueCamera
 from sim_backend.world import SURFACE_RGBA, CameraConfig, FTConfig, SimWorld
 
 __all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera", "make_devices", "in_intervals"]
+
+
+_OK, _ERROR = Status.OK, Status.ERROR
+_F64 = np.dtype(np.float64)
+_joint_state = slot_constructor(JointState)  # one sample per 1 ms tick: no dataclass __init__
+_wrench_sample = slot_constructor(WrenchSample)
 
 
 def in_intervals(t_s: float, intervals) -> bool:
@@ -65,6 +72,10 @@ class SimArm(Arm):
         self.counters.extra.update(rejected_inactive=0, accepted=0)
         self._lo_l = world.q_lower.tolist()
         self._hi_l = world.q_upper.tolist()
+        # the arm's joints in MjData, as views bound once (MjData's buffers live as long as the world; an
+        # attribute access of the bindings builds a new array object each time)
+        self._qpos = world.d.qpos[world.qpos_slice]
+        self._qvel = world.d.qvel[world.dof_slice]
 
     def on_activate(self) -> None:
         # hold the current position: no jump on activation
@@ -75,14 +86,15 @@ class SimArm(Arm):
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
-        if self._last is not None and self._last.seq == w.steps:
-            return self._last
-        d = w.d
-        q = d.qpos[w.qpos_slice].copy()
-        q.setflags(write=False)
-        dq = d.qvel[w.dof_slice].copy()
-        dq.setflags(write=False)
-        st = JointState(w.time_ns, w.steps, Status.OK, q, dq)
+        steps = w.steps
+        last = self._last
+        if last is not None and last.seq == steps:
+            return last
+        q = self._qpos.copy()
+        q.setflags(False)  # positional: half the cost of write=False
+        dq = self._qvel.copy()
+        dq.setflags(False)
+        st = _joint_state(steps * w.dt_ns, steps, _OK, q, dq)  # t_ns = world.time_ns
         self._last = st
         self.counters.received += 1
         return st
@@ -93,7 +105,7 @@ class SimArm(Arm):
                 self.counters.extra["rejected_inactive"] += 1
                 return False
             q = cmd.q
-            if type(q) is not np.ndarray or q.dtype != np.float64:
+            if type(q) is not np.ndarray or q.dtype is not _F64:  # (an equal dtype: asarray returns q itself)
                 q = np.asarray(q, dtype=float)
             if q.shape != (6,):
                 self.counters.dropped_malformed += 1
@@ -161,6 +173,7 @@ class SimForceTorque(ForceTorqueSensor):
         self._loss_rng = np.random.default_rng(cfg.seed + 1_000_003)
         if self._ta != self._fa + 3:
             raise ValueError("F/T sensor pair: torque data must follow the force data")
+        self._raw = world.d.sensordata[self._fa:self._fa + 6]  # a view bound once (see SimArm)
         self._sig = np.concatenate([self._sf, self._st])
         self._noisy = bool(np.any(self._sig > 0))
         self._range_l = self._range.tolist()
@@ -202,7 +215,8 @@ class SimForceTorque(ForceTorqueSensor):
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
-        now = w.time_ns
+        steps = w.steps
+        now = steps * w.dt_ns  # = w.time_ns
         if self._dropouts and in_intervals(now * 1e-9, self._dropouts):
             self.counters.extra["dropout_reads"] += 1
             self.counters.stale_reads += 1
@@ -213,11 +227,11 @@ class SimForceTorque(ForceTorqueSensor):
                 last = WrenchSample(last.t_ns, last.seq, Status.STALE, last.force, last.torque)
                 self._last = last
             return last
-        if self._last is not None and self._last_seq_step == w.steps:
+        if self._last_seq_step == steps and self._last is not None:
             return self._last
         if self._losses and self._lost_now(now):
             return self._last_or_stale(now)
-        x = np.subtract(self._offset, w.d.sensordata[self._fa:self._fa + 6])  # = −raw + bias − tare
+        x = np.subtract(self._offset, self._raw)  # = −raw + bias − tare
         if self._noisy:
             i = self._noise_i
             if i == self._NOISE_BLOCK:
@@ -227,7 +241,7 @@ class SimForceTorque(ForceTorqueSensor):
                 i = 0
             x += self._noise[i]
             self._noise_i = i + 1
-        status = Status.OK
+        status = _OK
         xl = x.tolist()
         r0, r1, r2, r3, r4, r5 = self._range_l
         a0, a1, a2, a3, a4, a5 = xl
@@ -236,17 +250,17 @@ class SimForceTorque(ForceTorqueSensor):
                 or a3 > r3 or a3 < -r3 or a4 > r4 or a4 < -r4 or a5 > r5 or a5 < -r5):
             np.greater(np.abs(x), self._range, out=self.saturated)
             np.clip(x, -self._range, self._range, out=x)
-            status = Status.ERROR
+            status = _ERROR
             self.counters.extra["saturated"] += 1
             self._any_saturated = True
         elif self._any_saturated:
             self.saturated[:] = False
             self._any_saturated = False
-        x.setflags(write=False)
+        x.setflags(False)
         self._seq += 1
-        s = WrenchSample(now, self._seq, status, x[:3], x[3:])
+        s = _wrench_sample(now, self._seq, status, x[:3], x[3:])
         self._last = s
-        self._last_seq_step = w.steps
+        self._last_seq_step = steps
         self.counters.received += 1
         return s
 
