@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,18 +143,22 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     bar = _progress(progress, n_ticks)
     wall0 = time.perf_counter()
     stable, reason = True, ""
-    # per-tick logging into Python lists (an append is far cheaper than a numpy row assignment); the
-    # arrays are filled from them once after the loop
-    phase_rows, fs_rows, ms_rows, ptip_rows, q_rows = [], [], [], [], []
-    log_phase, log_fs, log_ms, log_ptip, log_q = (phase_rows.append, fs_rows.append, ms_rows.append,
-                                                  ptip_rows.append, q_rows.append)
+    # per-tick logging into growing typed arrays (an append is far cheaper than a numpy row assignment, and
+    # unlike a list per row it allocates no object the garbage collector tracks); the numpy logs are filled
+    # from them once after the loop. MuJoCo's rows are copied as raw doubles through byte views bound once
+    # (they read the live MjData memory at each call)
+    phase_rows, fs_rows, ms_rows, ftrue_rows, ptip_rows, q_rows = (array("b"), array("d"), array("d"), array("d"),
+                                                                   array("d"), array("d"))
+    log_phase, log_fs, log_ms, log_ftrue, log_ptip, log_q = (phase_rows.append, fs_rows.extend, ms_rows.extend,
+                                                             ftrue_rows.extend, ptip_rows.frombytes, q_rows.frombytes)
+    tip_bytes, q_bytes = memoryview(tip_xpos).cast("B"), memoryview(qpos).cast("B")
     # the raw inputs of every tick and frame and the outputs, for the recording (pbvic replay runs them again)
     io_rows, frame_rows, est_out = ([], [], []) if recorder is not None else (None, None, None)
     cam_read, est_step, step, wstep = cam.read, est_session.step, control.step, world.step
     coast_due, est_coast = est_session.coast_due, est_session.coast
     arm_read, ft_read, arm_write = arm.read, ft.read, arm.write
     n_sub = control.sub_steps  # world ticks per arm cycle
-    true_force = world.true_contact_force
+    true_force = world.true_contact_force_xyz
     st = controller.status
     for k in range(n_ticks):
         t = k * dt
@@ -188,12 +193,13 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             hold_end = t
         elif phase in end_phases and not fixed_duration and t_stop == math.inf:
             t_stop = t + 0.5
-        log_fs(wp.f_s_comp.copy())  # the pipeline's lists are updated in place: copy
-        log_ms(wp.m_s_comp.copy())
-        fl = true_force(f_true[k]).tolist()
-        log_ptip(tip_xpos.tolist())
-        log_q(qpos.tolist())
-        if not math.isfinite(fl[0] + fl[1] + fl[2]) or abs(fl[0]) + abs(fl[1]) + abs(fl[2]) > f_bound:
+        log_fs(wp.f_s_comp)  # the pipeline's compensated wrench: its values are copied
+        log_ms(wp.m_s_comp)
+        f0, f1, f2 = true_force()
+        log_ftrue((f0, f1, f2))
+        log_ptip(tip_bytes)
+        log_q(q_bytes)
+        if not math.isfinite(f0 + f1 + f2) or abs(f0) + abs(f1) + abs(f2) > f_bound:
             stable, reason = False, f"contact force out of bounds at t = {t:.3f} s"
             n_ticks = k + 1
             break
@@ -202,14 +208,15 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         if t >= t_stop:
             n_ticks = k + 1
             break
-    n_done = len(fs_rows)
+    tip_bytes.release()
+    q_bytes.release()
+    n_done = len(phase_rows)
     t_log[:n_done] = np.arange(n_done) * dt  # the same products k·dt as in the loop
     if n_done:
-        phase_log[:n_done] = phase_rows
-        f_s[:n_done] = fs_rows
-        m_s[:n_done] = ms_rows
-        p_tip_log[:n_done] = ptip_rows
-        q_log[:n_done] = q_rows
+        phase_log[:n_done] = np.frombuffer(phase_rows, dtype=np.int8)
+        for log_arr, rows in ((f_s, fs_rows), (m_s, ms_rows), (f_true, ftrue_rows), (p_tip_log, ptip_rows),
+                              (q_log, q_rows)):
+            log_arr[:n_done] = np.frombuffer(rows, dtype=np.float64).reshape(n_done, -1)
     wall = time.perf_counter() - wall0  # including the fill: the logging's whole cost
     if bar is not None:
         bar.close()
