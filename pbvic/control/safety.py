@@ -440,16 +440,18 @@ class SafetySupervisor:
         step_max = self._step_max
         vmax, amax, lo, hi = self._vmax, self._amax, self._lo, self._hi
         vp = self._v_prev
-        # the common case in one pass: every limit holds, the proposal goes through untouched
+        # the common case in one pass: every limit holds, the proposal goes through untouched (zip over the
+        # per-joint lists: no indexing; prev, like qc, has n values)
         inv = 1.0 / dtc
         v_new = []
-        for i in range(self.n):
-            x = qc[i]
-            vi = (x - prev[i]) * inv
-            if (vi > vmax[i] or -vi > vmax[i] or abs(vi - vp[i]) > amax[i] * dtc or x < lo[i] or x > hi[i]
-                    or abs(x - prev[i]) > step_max):
+        keep = v_new.append
+        for x, p, vm, am, v0, lo_i, hi_i in zip(qc, prev, vmax, amax, vp, lo, hi):
+            dx = x - p
+            vi = dx * inv
+            if (vi > vm or -vi > vm or abs(vi - v0) > am * dtc or x < lo_i or x > hi_i
+                    or abs(dx) > step_max):
                 break
-            v_new.append(vi)
+            keep(vi)
         else:
             self._v_prev = v_new
             self._sent, self._sent_arr, self._t_sent = qc, q_cmd, t
