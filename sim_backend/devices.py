@@ -179,6 +179,7 @@ class SimForceTorque(ForceTorqueSensor):
         self._range_l = self._range.tolist()
         self._tare = np.zeros(6)
         self._offset = self._bias.copy()
+        self._offset_l = self._offset.tolist()  # what read() uses: kept with _offset
         self._last: WrenchSample | None = None
         self._last_seq_step = -1
         self._loss_step = -1  # the step whose loss draw _loss_now holds
@@ -191,6 +192,7 @@ class SimForceTorque(ForceTorqueSensor):
         # the values k calls of standard_normal(6) would give (same sequence per seed), for one call per k.
         self._noise = np.empty((self._NOISE_BLOCK, 6))
         self._noise_i = self._NOISE_BLOCK
+        self._noise_l: list = []  # the block as lists of floats
         self.counters.extra.update(saturated=0, dropout_reads=0, packets_lost=0)
 
     _NOISE_BLOCK = 1000
@@ -208,6 +210,7 @@ class SimForceTorque(ForceTorqueSensor):
         """Software tare: subtract the current noise-free reading from now on (like a sensor's bias command)."""
         self._tare[:] = self.true_wrench_s()
         self._offset = self._bias - self._tare
+        self._offset_l = self._offset.tolist()
         return True
 
     def read(self) -> WrenchSample:
@@ -231,20 +234,27 @@ class SimForceTorque(ForceTorqueSensor):
             return self._last
         if self._losses and self._lost_now(now):
             return self._last_or_stale(now)
-        x = np.subtract(self._offset, self._raw)  # = −raw + bias − tare
+        # x = −raw + bias − tare (+ noise) in Python floats: the same IEEE operations, in the same order, as
+        # the numpy expression (offset − raw) + noise, without two ufunc calls on 6-vectors
+        o0, o1, o2, o3, o4, o5 = self._offset_l
+        b0, b1, b2, b3, b4, b5 = self._raw.tolist()
         if self._noisy:
             i = self._noise_i
             if i == self._NOISE_BLOCK:
                 nb = self._noise
                 self._rng.standard_normal(out=nb)
                 nb *= self._sig  # row-wise, the same products as standard_normal(6) * sig
+                self._noise_l = nb.tolist()
                 i = 0
-            x += self._noise[i]
+            n0, n1, n2, n3, n4, n5 = self._noise_l[i]
             self._noise_i = i + 1
+            a0, a1, a2, a3, a4, a5 = (o0 - b0 + n0, o1 - b1 + n1, o2 - b2 + n2, o3 - b3 + n3, o4 - b4 + n4,
+                                      o5 - b5 + n5)
+        else:
+            a0, a1, a2, a3, a4, a5 = o0 - b0, o1 - b1, o2 - b2, o3 - b3, o4 - b4, o5 - b5
+        x = np.array((a0, a1, a2, a3, a4, a5))
         status = _OK
-        xl = x.tolist()
         r0, r1, r2, r3, r4, r5 = self._range_l
-        a0, a1, a2, a3, a4, a5 = xl
         # NaN compares false, as in the per-axis test
         if (a0 > r0 or a0 < -r0 or a1 > r1 or a1 < -r1 or a2 > r2 or a2 < -r2
                 or a3 > r3 or a3 < -r3 or a4 > r4 or a4 < -r4 or a5 > r5 or a5 < -r5):
@@ -483,7 +493,11 @@ class SimCamera(FrameGrabber):
         if self._missed:
             self.counters.stale_reads += 1
             return CameraFrame(f.t_ns, f.seq, Status.STALE, f.image, f.points)
-        st = self.age_status(f.t_ns)
+        t = f.t_ns
+        # age_status's OK case inline (active, stamped, fresh): the lockstep loop reads the camera every tick
+        if t >= 0 and self.clock.now_ns() - t <= int(self.stale_after_s * 1e9):
+            return f
+        st = self.age_status(t)
         if st is not Status.OK:
             self.counters.stale_reads += 1
             return CameraFrame(f.t_ns, f.seq, st, f.image, f.points)
