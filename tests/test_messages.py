@@ -565,3 +565,85 @@ def test_nan_payload_bits_are_rejected_not_normalised():
     bits = struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000001))[0]
     assert math.isnan(bits)
     assert m.decode_any(_patch(EST, 48, "<d", bits)).reason == "nonfinite"
+
+
+def _rows_two_step(buf: bytes):
+    """ControlRows' reference decode after the header: _parse (structured dtype) then _validated."""
+    from pbvic.wire.messages import HEADER, ControlRows, _Reject
+
+    _, _, _, seq, t_ns = HEADER.unpack_from(buf, 0)
+    try:
+        return ControlRows._parse(buf, seq, t_ns)._validated()
+    except _Reject as r:
+        return (r.reason, r.field, r.detail)
+
+
+def _rows_one_pass(buf: bytes):
+    from pbvic.wire.messages import HEADER, ControlRows, _Reject
+
+    _, _, _, seq, t_ns = HEADER.unpack_from(buf, 0)
+    try:
+        return ControlRows._decoded(buf, seq, t_ns)
+    except _Reject as r:
+        return (r.reason, r.field, r.detail)
+
+
+def _same_rows(a, b) -> None:
+    assert type(a) is type(b)
+    if isinstance(a, tuple):
+        assert a == b
+        return
+    assert (a.t_ns, a.seq) == (b.t_ns, b.seq)
+    for x, y in ((a.rows_t_ns, b.rows_t_ns), (a.p_tip, b.p_tip), (a.h_e, b.h_e), (a.in_contact, b.in_contact)):
+        assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+        assert not x.flags.writeable and not y.flags.writeable
+
+
+def _row_batch(n: int, rng) -> bytearray:
+    b = m.RowBatch(256)
+    for i in range(n):
+        b.append(1000 + 7 * i, rng.standard_normal(3).tolist(), rng.standard_normal(3).tolist(), bool(i % 3))
+    return bytearray(b.take(5000))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(1, 40), edits=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=4),
+       cut=st.integers(0, 3), seed=st.integers(0, 2**31))
+def test_control_rows_one_pass_decode_equals_the_two_step_decode(n, edits, cut, seed):
+    """ControlRows._decoded (the decode of every batch) against _parse + _validated: the same value or the
+    same reject (reason, field, detail), on valid batches and on batches with bytes changed or cut."""
+    from pbvic.wire.messages import HEADER_SIZE
+
+    buf = _row_batch(n, np.random.default_rng(seed))
+    for pos, val in edits:
+        i = HEADER_SIZE + pos % (len(buf) - HEADER_SIZE)  # the header's own checks come before either
+        buf[i] = val
+    data = bytes(buf[: len(buf) - cut])
+    _same_rows(_rows_two_step(data), _rows_one_pass(data))
+
+
+@pytest.mark.parametrize("field, value, reason", [
+    ("t", -5, "timestamp"), ("t_dup", None, "timestamp"), ("p", math.nan, "nonfinite"), ("h", math.inf, "nonfinite"),
+    ("flag", 2, "reserved"), ("pad", 1, "reserved"),
+])
+def test_control_rows_one_pass_decode_rejects_as_the_two_step_decode(field, value, reason):
+    from pbvic.wire.messages import HEADER_SIZE, ROW_SIZE
+
+    buf = _row_batch(5, np.random.default_rng(1))
+    row = HEADER_SIZE + 8 + ROW_SIZE * 2  # the third row
+    if field == "t":
+        struct.pack_into("<q", buf, row, value)
+    elif field == "t_dup":
+        buf[row:row + 8] = buf[row - ROW_SIZE:row - ROW_SIZE + 8]
+    elif field == "p":
+        struct.pack_into("<d", buf, row + 16, value)
+    elif field == "h":
+        struct.pack_into("<d", buf, row + 40, value)
+    elif field == "flag":
+        buf[row + 56] = value
+    else:
+        buf[row + 60] = value
+    data = bytes(buf)
+    ref = _rows_two_step(data)
+    assert isinstance(ref, tuple) and ref[0] == reason
+    _same_rows(ref, _rows_one_pass(data))

@@ -300,6 +300,12 @@ class _Message:
         return stats.record(d) if stats is not None else d
 
     @classmethod
+    def _decoded(cls, buf: bytes, seq: int, t_ns: int) -> "_Message":
+        """The checked value of a buffer whose header was checked: ``_parse`` then ``_validated`` (a type
+        whose decode is hot does both in one pass)."""
+        return cls._parse(buf, seq, t_ns)._validated()
+
+    @classmethod
     def json_schema(cls) -> dict:
         props = {"seq": {"type": "integer", "minimum": 0, "description": "publisher's message counter"},
                  "t_ns": {"type": "integer", "minimum": 0, "description": cls._T_DOC}}
@@ -329,7 +335,7 @@ def _decode(data, want: type | None) -> Decoded:
         if t_ns < 0:
             return Decoded(False, "timestamp")
         try:
-            value = cls._parse(buf, seq, t_ns)._validated()
+            value = cls._decoded(buf, seq, t_ns)
         except _Reject as r:
             return Decoded(False, r.reason)
         return Decoded(True, None, value)
@@ -483,6 +489,7 @@ class ControlRows(_Message):
 
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlRows":
+        # the two-step decode's first step (then _validated): the reference _decoded is tested against
         if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
             raise _Reject("size", "body", "shorter than the ControlRows head")
         n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
@@ -495,6 +502,39 @@ class ControlRows(_Message):
         if rows["pad"].any() or (rows["in_contact"] > 1).any():
             raise _Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
         return cls(t_ns, seq, rows["t_ns"], rows["p_tip"], rows["h_e"], rows["in_contact"].astype(bool))
+
+    @classmethod
+    def _decoded(cls, buf: bytes, seq: int, t_ns: int) -> "ControlRows":
+        """``_parse`` then ``_validated`` in one pass (every batch of the 1 kHz stream is decoded): the same
+        checks in the same order, the same rejects, equal arrays; the rows read as 8 little-endian words each
+        (t_ns, p_tip, h_e, then in_contact and the 7 pad bytes as one word: 0 or 1 when both are valid)
+        instead of through the structured dtype's field views. tests/test_messages.py checks it against the
+        two-step decode."""
+        if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
+            raise _Reject("size", "body", "shorter than the ControlRows head")
+        n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
+        if not 1 <= n <= MAX_ROWS:
+            raise _Reject("count", "n_rows", f"{n}")
+        if len(buf) != HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n:
+            raise _Reject("size", "body", "length does not match n_rows")
+        _reserved(r0, r1)
+        words = np.frombuffer(buf, dtype="<u8", count=8 * n, offset=HEADER_SIZE + _ROWS_HEAD.size).reshape(n, 8)
+        # count_nonzero: the cheapest reduction of a small mask (any/all and np.diff go through Python wrappers)
+        cnz = np.count_nonzero
+        flag = words[:, 7]
+        if cnz(flag > 1):
+            raise _Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
+        t = words[:, 0].view("<i8")
+        if t[0] < 0 or (n > 1 and cnz(t[1:] <= t[:-1])):
+            raise _Reject("timestamp", "rows_t_ns", "row times must be >= 0 and strictly increasing")
+        f = words.view("<f8")
+        p, h = f[:, 1:4], f[:, 4:7]
+        if cnz(np.isfinite(f[:, 1:7])) != 6 * n:  # which one, in _validated's order
+            raise _Reject("nonfinite", "p_tip" if cnz(np.isfinite(p)) != 3 * n else "h_e", "non-finite value")
+        c = flag != 0
+        c.setflags(write=False)
+        # the header's t_ns (>= 0, checked) and seq (u64) are in range: _validated's _stamp and _int pass them
+        return cls(t_ns, seq, t, p, h, c)
 
     def append_to(self, history) -> None:
         """Append every row to a :class:`pbvic.estimation.history.ControlHistory`."""
