@@ -1171,6 +1171,11 @@ class RowBatch:
             self.overflow += 1
             return False
         try:
+            # a 1-D array as floats: unpacking and packing Python floats is ~3× cheaper than numpy scalars
+            if type(p_tip) is np.ndarray and p_tip.ndim == 1:
+                p_tip = p_tip.tolist()
+            if type(h_e) is np.ndarray and h_e.ndim == 1:
+                h_e = h_e.tolist()
             p0, p1, p2 = p_tip
             h0, h1, h2 = h_e
             fin = math.isfinite
