@@ -29,6 +29,7 @@ __all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera", "make_devices", 
 
 _OK, _ERROR = Status.OK, Status.ERROR
 _F64 = np.dtype(np.float64)
+_ACTIVE = LifecycleState.ACTIVE  # a module global: an Enum member lookup per read costs more (1 kHz)
 _joint_state = slot_constructor(JointState)  # one sample per 1 ms tick: no dataclass __init__
 _wrench_sample = slot_constructor(WrenchSample)
 
@@ -82,7 +83,7 @@ class SimArm(Arm):
         self.world.servo.set_target(self.world.q())
 
     def read(self) -> JointState:
-        if self.state is not LifecycleState.ACTIVE:
+        if self.state is not _ACTIVE:
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
@@ -101,7 +102,7 @@ class SimArm(Arm):
 
     def write(self, cmd: JointCommand) -> bool:
         try:
-            if self.state is not LifecycleState.ACTIVE:
+            if self.state is not _ACTIVE:
                 self.counters.extra["rejected_inactive"] += 1
                 return False
             q = cmd.q
@@ -214,7 +215,7 @@ class SimForceTorque(ForceTorqueSensor):
         return True
 
     def read(self) -> WrenchSample:
-        if self.state is not LifecycleState.ACTIVE:
+        if self.state is not _ACTIVE:
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
@@ -374,7 +375,7 @@ class SimCamera(FrameGrabber):
         now = world.steps * world.dt_ns
         if self._pending and self._pending[0][0] <= now:
             self._deliver(now)
-        if now >= self._next_ns and self.state is LifecycleState.ACTIVE:
+        if now >= self._next_ns and self.state is _ACTIVE:
             self._capture(now)
 
     def _deliver(self, now: int) -> None:
@@ -486,7 +487,7 @@ class SimCamera(FrameGrabber):
 
     # --- read ----------------------------------------------------------------------------------------
     def read(self) -> CameraFrame:
-        if self.state is not LifecycleState.ACTIVE or self._last is None:
+        if self.state is not _ACTIVE or self._last is None:
             self.counters.stale_reads += 1
             return CameraFrame(-1, -1, Status.LOST)
         f = self._last
