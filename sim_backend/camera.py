@@ -56,8 +56,13 @@ class TrueCamera:
         """Pixel coordinates (N×2, OpenCV pixel-index convention) of base-frame points; NaN rows for
         points at or behind the camera plane. (Visibility inside the image is not checked here.)"""
         Pc = self.to_camera(points_base)
-        uv = np.full((Pc.shape[0], 2), np.nan)
         ok = Pc[:, 2] > 1e-9
+        if np.count_nonzero(ok) == len(ok):  # every point in front (the usual case): no boolean indexing
+            uv = np.empty((Pc.shape[0], 2))
+            uv[:, 0] = self.fx * Pc[:, 0] / Pc[:, 2] + self.cx
+            uv[:, 1] = self.fy * Pc[:, 1] / Pc[:, 2] + self.cy
+            return uv
+        uv = np.full((Pc.shape[0], 2), np.nan)
         uv[ok, 0] = self.fx * Pc[ok, 0] / Pc[ok, 2] + self.cx
         uv[ok, 1] = self.fy * Pc[ok, 1] / Pc[ok, 2] + self.cy
         return uv

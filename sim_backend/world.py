@@ -916,9 +916,10 @@ class SimWorld:
         eye = np.asarray(eye, dtype=float)
         geom = np.zeros(1, dtype=np.int32)
         out = np.zeros(len(points), dtype=bool)
-        for i, p in enumerate(points):
-            v = p - eye
-            dist = float(np.linalg.norm(v))
+        V = np.asarray(points, dtype=float) - eye  # the rays, row by row as p − eye
+        for i in range(len(V)):
+            v = V[i]
+            dist = math.sqrt(v.dot(v))  # = np.linalg.norm(v) (its sqrt(x·x), without its checks)
             x = mujoco.mj_ray(self.m, self.d, eye, v / dist, _RENDERED_GROUPS, 1, self.object_body, geom)
             out[i] = 0.0 <= x < dist - 1e-4
         return out
