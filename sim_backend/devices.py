@@ -19,11 +19,19 @@ import numpy as np
 
 from pbvic.interfaces import Arm, Clock, ForceTorqueSensor, FrameGrabber, LifecycleState
 from pbvic.objects import PAPER_LANDMARKS_O
-from pbvic.types import CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array
+from pbvic.types import (CameraFrame, JointCommand, JointState, Status, WrenchSample, frozen_array,
+                         slot_constructor)
 from sim_backend.camera import TrueCamera
 from sim_backend.world import SURFACE_RGBA, CameraConfig, FTConfig, SimWorld
 
 __all__ = ["SimClock", "SimArm", "SimForceTorque", "SimCamera", "make_devices", "in_intervals"]
+
+
+_OK, _ERROR = Status.OK, Status.ERROR
+_F64 = np.dtype(np.float64)
+_ACTIVE = LifecycleState.ACTIVE  # a module global: an Enum member lookup per read costs more (1 kHz)
+_joint_state = slot_constructor(JointState)  # one sample per 1 ms tick: no dataclass __init__
+_wrench_sample = slot_constructor(WrenchSample)
 
 
 def in_intervals(t_s: float, intervals) -> bool:
@@ -65,35 +73,40 @@ class SimArm(Arm):
         self.counters.extra.update(rejected_inactive=0, accepted=0)
         self._lo_l = world.q_lower.tolist()
         self._hi_l = world.q_upper.tolist()
+        # the arm's joints in MjData, as views bound once (MjData's buffers live as long as the world; an
+        # attribute access of the bindings builds a new array object each time)
+        self._qpos = world.d.qpos[world.qpos_slice]
+        self._qvel = world.d.qvel[world.dof_slice]
 
     def on_activate(self) -> None:
         # hold the current position: no jump on activation
         self.world.servo.set_target(self.world.q())
 
     def read(self) -> JointState:
-        if self.state is not LifecycleState.ACTIVE:
+        if self.state is not _ACTIVE:
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
-        if self._last is not None and self._last.seq == w.steps:
-            return self._last
-        d = w.d
-        q = d.qpos[w.qpos_slice].copy()
-        q.setflags(write=False)
-        dq = d.qvel[w.dof_slice].copy()
-        dq.setflags(write=False)
-        st = JointState(w.time_ns, w.steps, Status.OK, q, dq)
+        steps = w.steps
+        last = self._last
+        if last is not None and last.seq == steps:
+            return last
+        q = self._qpos.copy()
+        q.setflags(False)  # positional: half the cost of write=False
+        dq = self._qvel.copy()
+        dq.setflags(False)
+        st = _joint_state(steps * w.dt_ns, steps, _OK, q, dq)  # t_ns = world.time_ns
         self._last = st
         self.counters.received += 1
         return st
 
     def write(self, cmd: JointCommand) -> bool:
         try:
-            if self.state is not LifecycleState.ACTIVE:
+            if self.state is not _ACTIVE:
                 self.counters.extra["rejected_inactive"] += 1
                 return False
             q = cmd.q
-            if type(q) is not np.ndarray or q.dtype != np.float64:
+            if type(q) is not np.ndarray or q.dtype is not _F64:  # (an equal dtype: asarray returns q itself)
                 q = np.asarray(q, dtype=float)
             if q.shape != (6,):
                 self.counters.dropped_malformed += 1
@@ -161,11 +174,13 @@ class SimForceTorque(ForceTorqueSensor):
         self._loss_rng = np.random.default_rng(cfg.seed + 1_000_003)
         if self._ta != self._fa + 3:
             raise ValueError("F/T sensor pair: torque data must follow the force data")
+        self._raw = world.d.sensordata[self._fa:self._fa + 6]  # a view bound once (see SimArm)
         self._sig = np.concatenate([self._sf, self._st])
         self._noisy = bool(np.any(self._sig > 0))
         self._range_l = self._range.tolist()
         self._tare = np.zeros(6)
         self._offset = self._bias.copy()
+        self._offset_l = self._offset.tolist()  # what read() uses: kept with _offset
         self._last: WrenchSample | None = None
         self._last_seq_step = -1
         self._loss_step = -1  # the step whose loss draw _loss_now holds
@@ -178,6 +193,7 @@ class SimForceTorque(ForceTorqueSensor):
         # the values k calls of standard_normal(6) would give (same sequence per seed), for one call per k.
         self._noise = np.empty((self._NOISE_BLOCK, 6))
         self._noise_i = self._NOISE_BLOCK
+        self._noise_l: list = []  # the block as lists of floats
         self.counters.extra.update(saturated=0, dropout_reads=0, packets_lost=0)
 
     _NOISE_BLOCK = 1000
@@ -195,14 +211,16 @@ class SimForceTorque(ForceTorqueSensor):
         """Software tare: subtract the current noise-free reading from now on (like a sensor's bias command)."""
         self._tare[:] = self.true_wrench_s()
         self._offset = self._bias - self._tare
+        self._offset_l = self._offset.tolist()
         return True
 
     def read(self) -> WrenchSample:
-        if self.state is not LifecycleState.ACTIVE:
+        if self.state is not _ACTIVE:
             self.counters.stale_reads += 1
             return self._lost
         w = self.world
-        now = w.time_ns
+        steps = w.steps
+        now = steps * w.dt_ns  # = w.time_ns
         if self._dropouts and in_intervals(now * 1e-9, self._dropouts):
             self.counters.extra["dropout_reads"] += 1
             self.counters.stale_reads += 1
@@ -213,40 +231,47 @@ class SimForceTorque(ForceTorqueSensor):
                 last = WrenchSample(last.t_ns, last.seq, Status.STALE, last.force, last.torque)
                 self._last = last
             return last
-        if self._last is not None and self._last_seq_step == w.steps:
+        if self._last_seq_step == steps and self._last is not None:
             return self._last
         if self._losses and self._lost_now(now):
             return self._last_or_stale(now)
-        x = np.subtract(self._offset, w.d.sensordata[self._fa:self._fa + 6])  # = −raw + bias − tare
+        # x = −raw + bias − tare (+ noise) in Python floats: the same IEEE operations, in the same order, as
+        # the numpy expression (offset − raw) + noise, without two ufunc calls on 6-vectors
+        o0, o1, o2, o3, o4, o5 = self._offset_l
+        b0, b1, b2, b3, b4, b5 = self._raw.tolist()
         if self._noisy:
             i = self._noise_i
             if i == self._NOISE_BLOCK:
                 nb = self._noise
                 self._rng.standard_normal(out=nb)
                 nb *= self._sig  # row-wise, the same products as standard_normal(6) * sig
+                self._noise_l = nb.tolist()
                 i = 0
-            x += self._noise[i]
+            n0, n1, n2, n3, n4, n5 = self._noise_l[i]
             self._noise_i = i + 1
-        status = Status.OK
-        xl = x.tolist()
+            a0, a1, a2, a3, a4, a5 = (o0 - b0 + n0, o1 - b1 + n1, o2 - b2 + n2, o3 - b3 + n3, o4 - b4 + n4,
+                                      o5 - b5 + n5)
+        else:
+            a0, a1, a2, a3, a4, a5 = o0 - b0, o1 - b1, o2 - b2, o3 - b3, o4 - b4, o5 - b5
+        x = np.array((a0, a1, a2, a3, a4, a5))
+        status = _OK
         r0, r1, r2, r3, r4, r5 = self._range_l
-        a0, a1, a2, a3, a4, a5 = xl
         # NaN compares false, as in the per-axis test
         if (a0 > r0 or a0 < -r0 or a1 > r1 or a1 < -r1 or a2 > r2 or a2 < -r2
                 or a3 > r3 or a3 < -r3 or a4 > r4 or a4 < -r4 or a5 > r5 or a5 < -r5):
             np.greater(np.abs(x), self._range, out=self.saturated)
             np.clip(x, -self._range, self._range, out=x)
-            status = Status.ERROR
+            status = _ERROR
             self.counters.extra["saturated"] += 1
             self._any_saturated = True
         elif self._any_saturated:
             self.saturated[:] = False
             self._any_saturated = False
-        x.setflags(write=False)
+        x.setflags(False)
         self._seq += 1
-        s = WrenchSample(now, self._seq, status, x[:3], x[3:])
+        s = _wrench_sample(now, self._seq, status, x[:3], x[3:])
         self._last = s
-        self._last_seq_step = w.steps
+        self._last_seq_step = steps
         self.counters.received += 1
         return s
 
@@ -350,7 +375,7 @@ class SimCamera(FrameGrabber):
         now = world.steps * world.dt_ns
         if self._pending and self._pending[0][0] <= now:
             self._deliver(now)
-        if now >= self._next_ns and self.state is LifecycleState.ACTIVE:
+        if now >= self._next_ns and self.state is _ACTIVE:
             self._capture(now)
 
     def _deliver(self, now: int) -> None:
@@ -462,14 +487,18 @@ class SimCamera(FrameGrabber):
 
     # --- read ----------------------------------------------------------------------------------------
     def read(self) -> CameraFrame:
-        if self.state is not LifecycleState.ACTIVE or self._last is None:
+        if self.state is not _ACTIVE or self._last is None:
             self.counters.stale_reads += 1
             return CameraFrame(-1, -1, Status.LOST)
         f = self._last
         if self._missed:
             self.counters.stale_reads += 1
             return CameraFrame(f.t_ns, f.seq, Status.STALE, f.image, f.points)
-        st = self.age_status(f.t_ns)
+        t = f.t_ns
+        # age_status's OK case inline (active, stamped, fresh): the lockstep loop reads the camera every tick
+        if t >= 0 and self.clock.now_ns() - t <= int(self.stale_after_s * 1e9):
+            return f
+        st = self.age_status(t)
         if st is not Status.OK:
             self.counters.stale_reads += 1
             return CameraFrame(f.t_ns, f.seq, st, f.image, f.points)
