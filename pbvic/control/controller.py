@@ -406,19 +406,23 @@ class Controller:
                 st.ticks += 1
                 st.t = t
                 code = r & 7
-                if code == 0:
-                    self.task_time = tt
-                    st.held = False
-                    st.hold_reason = ""
-                    st.measured = True
-                    st.in_contact = (r & 8) != 0
-                    st.phase = ph = _PHASES[r >> 4]
-                    if ph == "done" and self.task_state == "running":
-                        self.task_state = "done"
-                    st.integrated += 1
-                    self._last_cmd = cmd = self.clik.q_c.copy()
-                    return cmd
-                return self._fused_exception(code, r, tt)
+                if code == _JOINT_INVALID or code == _WRENCH_INVALID or code == _WRENCH_NONFINITE:
+                    st.measured = False  # nothing done, as the input checks hold
+                    return self._hold("joint_invalid" if code == _JOINT_INVALID else "wrench_invalid")
+                self.task_time = tt
+                st.held = False
+                st.hold_reason = ""
+                st.measured = True
+                st.in_contact = (r & 8) != 0
+                st.phase = ph = _PHASES[r >> 4]
+                if ph == "done" and self.task_state == "running":
+                    self.task_state = "done"
+                if code:  # measured and planned: the reference latches its fault there
+                    return self._latch_fault("impedance: the compliant frame went non-finite"
+                                             if code == _IMP_NONFINITE else "CLIK: the joint set-point went non-finite")
+                st.integrated += 1
+                self._last_cmd = cmd = self.clik.q_c.copy()
+                return cmd
         st.ticks += 1
         st.measured = False
         try:
@@ -496,26 +500,6 @@ class Controller:
             return self._integrate(t, q, ql, fl, tl, est, new_est, stale)
         except (ArithmeticError, ValueError, IndexError) as exc:  # never out of the tick: latch and hold
             return self._latch_fault(f"{type(exc).__name__} in the tick: {exc}")
-
-    def _fused_exception(self, code: int, r: int, tt: float):
-        """The fused tick's result other than OK: an input the reference's checks hold on (nothing done), or a
-        non-finite state the reference latches (the tick measured and stepped the planner)."""
-        st = self.status
-        st.measured = False
-        if code == _JOINT_INVALID:
-            return self._hold("joint_invalid")
-        if code == _WRENCH_INVALID or code == _WRENCH_NONFINITE:
-            return self._hold("wrench_invalid")
-        self.task_time = tt
-        st.held = False
-        st.hold_reason = ""
-        st.measured = True
-        st.in_contact = (r & 8) != 0
-        st.phase = ph = _PHASES[r >> 4]
-        if ph == "done" and self.task_state == "running":
-            self.task_state = "done"
-        return self._latch_fault("impedance: the compliant frame went non-finite" if code == _IMP_NONFINITE
-                                 else "CLIK: the joint set-point went non-finite")
 
     def _integrate(self, t, q, ql, fl, tl, est, new_est, stale):
         st = self.status

@@ -22,6 +22,22 @@ WRENCH_SIZE = 41
 WRENCH_PAR_SIZE = 11
 
 
+def buffer_scalar(buffer: str, off: int, kind) -> property:
+    """A scalar at ``off`` of the float64 array attribute ``buffer`` as a property of ``kind`` (bool, int, float;
+    a float's NaN reads as None, and None is stored as NaN: "not set" in a packed state)."""
+
+    def get(self):
+        v = getattr(self, buffer)[off]
+        if kind is float:
+            return None if v != v else float(v)
+        return kind(v)
+
+    def set_(self, value):
+        getattr(self, buffer)[off] = np.nan if value is None else value
+
+    return property(get, set_)
+
+
 class BufferList(list):
     """A float list mirroring a view of a compiled kernel's buffer: refreshed when its owner hands it out,
     written through to the buffer on item assignment (``st.e[:] = ...`` reaches the kernel's state)."""

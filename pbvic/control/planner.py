@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.control.layouts import BufferList
+from pbvic.control.layouts import BufferList, buffer_scalar
 from pbvic.spatial import quat_slerp_floats, rot_to_quat_unchecked
 
 __all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "CompiledTaskPlanner", "PHASES"]
@@ -563,19 +563,6 @@ def _plan_vector(name: str, off: int, size: int, as_tuple: bool) -> property:
     return property(get, set_)
 
 
-def _plan_scalar(off: int, kind) -> property:
-    def get(self):
-        v = self._pb[off]
-        if kind is float:
-            return None if v != v else float(v)
-        return kind(v)
-
-    def set_(self, value):
-        self._pb[off] = math.nan if value is None else value
-
-    return property(get, set_)
-
-
 class CompiledTaskPlanner(TaskPlanner):
     """:class:`TaskPlanner` whose :meth:`step` is the compiled kernel (pbvic/control/compiled_tick.py, tested
     against the reference bit for bit): its state lives in one float64 array (``layouts.PLAN_VECTORS``,
@@ -678,7 +665,7 @@ def _install_plan_properties() -> None:
             setattr(CompiledTaskPlanner, name, _plan_vector(name, off, size, name in _TUPLE_VECTORS))
     for name, (off, kind) in PLAN_SCALARS.items():
         if name != "_phase":
-            setattr(CompiledTaskPlanner, name, _plan_scalar(off, kind))
+            setattr(CompiledTaskPlanner, name, buffer_scalar("_pb", off, kind))
 
 
 _install_plan_properties()

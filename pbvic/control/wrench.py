@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbvic.control.layouts import (CONTACT_SCALARS, CONTACT_SIZE, WRENCH_LAYOUT, WRENCH_PAR_SIZE, WRENCH_SCALARS,
-                                   WRENCH_SIZE, BufferList)
+                                   WRENCH_SIZE, BufferList, buffer_scalar)
 
 __all__ = ["WrenchParams", "WrenchPipeline", "CompiledWrenchPipeline", "ContactDetector", "CompiledContactDetector"]
 
@@ -371,18 +371,5 @@ class CompiledContactDetector(ContactDetector):
         return self._kernel(self._cb, t, h_e[0], h_e[1], h_e[2])
 
 
-def _contact_scalar(off: int, kind) -> property:
-    def get(self):
-        v = self._cb[off]
-        if kind is float:
-            return None if v != v else float(v)
-        return kind(v)
-
-    def set_(self, value):
-        self._cb[off] = math.nan if value is None else value
-
-    return property(get, set_)
-
-
 for _name, (_off, _kind) in CONTACT_SCALARS.items():
-    setattr(CompiledContactDetector, _name, _contact_scalar(_off, _kind))
+    setattr(CompiledContactDetector, _name, buffer_scalar("_cb", _off, _kind))
