@@ -55,7 +55,8 @@ def frozen_array(x, dtype=float) -> np.ndarray:
     return a
 
 
-_EMPTY = frozen_array(np.zeros(0))
+#: the empty read-only array: the dq of a sample that gives none (one shared object)
+EMPTY = frozen_array(np.zeros(0))
 
 
 def slot_constructor(cls):
@@ -84,7 +85,7 @@ class JointState:
     seq: int
     status: Status
     q: np.ndarray
-    dq: np.ndarray = field(default_factory=lambda: _EMPTY)
+    dq: np.ndarray = field(default_factory=lambda: EMPTY)
 
     @property
     def ok(self) -> bool:
@@ -97,7 +98,7 @@ class JointCommand:
 
     t_ns: int
     q: np.ndarray
-    dq: np.ndarray = field(default_factory=lambda: _EMPTY)
+    dq: np.ndarray = field(default_factory=lambda: EMPTY)
 
 
 @dataclass(frozen=True, slots=True)

@@ -569,22 +569,22 @@ def test_nan_payload_bits_are_rejected_not_normalised():
 
 def _rows_two_step(buf: bytes):
     """ControlRows' reference decode after the header: _parse (structured dtype) then _validated."""
-    from pbvic.wire.messages import HEADER, ControlRows, _Reject
+    from pbvic.wire.messages import HEADER, ControlRows, Reject
 
     _, _, _, seq, t_ns = HEADER.unpack_from(buf, 0)
     try:
         return ControlRows._parse(buf, seq, t_ns)._validated()
-    except _Reject as r:
+    except Reject as r:
         return (r.reason, r.field, r.detail)
 
 
 def _rows_one_pass(buf: bytes):
-    from pbvic.wire.messages import HEADER, ControlRows, _Reject
+    from pbvic.wire.messages import HEADER, ControlRows, Reject
 
     _, _, _, seq, t_ns = HEADER.unpack_from(buf, 0)
     try:
         return ControlRows._decoded(buf, seq, t_ns)
-    except _Reject as r:
+    except Reject as r:
         return (r.reason, r.field, r.detail)
 
 

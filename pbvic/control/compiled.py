@@ -41,7 +41,7 @@ __all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_s
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
 
-def _njit(fn):
+def njit_kernel(fn):
     # the GIL is kept: released for a few µs, another thread of the control process could take it and the
     # loop then wait up to the interpreter's switch interval (5 ms) to get it back
     return numba.njit(cache=True, nogil=False, fastmath=False)(fn) if AVAILABLE else fn
@@ -82,7 +82,7 @@ def chain_of(kin, frame: str | None = None) -> Chain:
     return Chain(R_pl, p_pl, axis, np.array(f.placement.rotation), np.array(f.placement.translation))
 
 
-@_njit
+@njit_kernel
 def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
     """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``."""
     n = q.shape[0]
@@ -123,7 +123,7 @@ def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
         J[5, i] = wz
 
 
-@_njit
+@njit_kernel
 def _rot_to_quat(R, out):
     """Unit quaternion [w, x, y, z] (w ≥ 0) of ``R``: pbvic.spatial.rot_to_quat_floats, operation for operation."""
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
@@ -148,7 +148,7 @@ def _rot_to_quat(R, out):
     out[0], out[1], out[2], out[3] = w * n, x * n, y * n, z * n
 
 
-@_njit
+@njit_kernel
 def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
               counts, work):
     """One CLIK step (pbvic.control.clik.Clik._step) on ``q_c`` in place.
@@ -326,7 +326,7 @@ class ClikBuffers:
         self.counts = self.ist[IST_COUNTS:]
 
 
-@_njit
+@njit_kernel
 def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
     """:func:`clik_step` on the packed arrays of :class:`ClikBuffers` toward ``p_r, q_r`` with ``v_r, w_r``;
     returns whether ``q_c`` is finite (the controller's check, here for free)."""
@@ -376,7 +376,7 @@ def pack_impedance_gains(g: dict, dt: float, out: np.ndarray) -> None:
         out[8 + 9 * i:17 + 9 * i] = g[n]
 
 
-@_njit
+@njit_kernel
 def _mv(A, off, x0, x1, x2):
     """Row-major 3×3 ``A[off:off+9]`` times x (impedance._mv, operation for operation)."""
     return (A[off] * x0 + A[off + 1] * x1 + A[off + 2] * x2,
@@ -384,7 +384,7 @@ def _mv(A, off, x0, x1, x2):
             A[off + 6] * x0 + A[off + 7] * x1 + A[off + 8] * x2)
 
 
-@_njit
+@njit_kernel
 def impedance_step_packed(g, s, x) -> bool:
     """pbvic.control.impedance.impedance_step_unchecked, operation for operation, on the packed state ``s``
     (``layouts.IMP_LAYOUT``) with the gains ``g`` (:func:`pack_impedance_gains`); ``x``: the 19 floats p_d, q_d,
@@ -477,7 +477,7 @@ def impedance_step_packed(g, s, x) -> bool:
 
 
 
-@_njit
+@njit_kernel
 def wrench_step_packed(par, w, x, R, ps, pt) -> bool:
     """pbvic.control.wrench.WrenchPipeline._step, operation for operation, on the packed state ``w``
     (``layouts.WRENCH_LAYOUT``) with the parameters ``par``; ``x``: force and torque (6 floats, a tuple), ``R``,

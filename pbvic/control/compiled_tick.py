@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from pbvic.control import compiled
-from pbvic.control.compiled import _njit, clik_step_packed, impedance_step_packed, wrench_step_packed
+from pbvic.control.compiled import clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_packed
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 
@@ -41,7 +41,7 @@ _WAIT, _GOTO, _APPROACH, _SETTLE, _HOLD, _RETRACT, _DONE = range(7)
 OK, IMPEDANCE_NONFINITE, CLIK_NONFINITE = 0, 3, 4
 
 
-@_njit
+@njit_kernel
 def _slerp(w0, x0, y0, z0, w1, x1, y1, z1, t):
     """pbvic.spatial.quat_slerp_floats, operation for operation."""
     d = w0 * w1 + x0 * x1 + y0 * y1 + z0 * z1
@@ -58,7 +58,7 @@ def _slerp(w0, x0, y0, z0, w1, x1, y1, z1, t):
     return w * n, x * n, y * n, z * n
 
 
-@_njit
+@njit_kernel
 def _qmul(aw, ax, ay, az, bw, bx, by, bz):
     return (aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
@@ -66,7 +66,7 @@ def _qmul(aw, ax, ay, az, bw, bx, by, bz):
             aw * bz + ax * by - ay * bx + az * bw)
 
 
-@_njit
+@njit_kernel
 def _reset_settle(pb, n_blk):
     for k in range(n_blk):
         pb[PLAN_RING + k] = np.inf
@@ -74,7 +74,7 @@ def _reset_settle(pb, n_blk):
     pb[64] = pb[65] = pb[66] = 0.0
 
 
-@_njit
+@njit_kernel
 def _force_settled(pp, pb, h0, h1, h2, has_h):
     """TaskPlanner._force_settled on the packed ring."""
     if not has_h:
@@ -104,7 +104,7 @@ def _force_settled(pp, pb, h0, h1, h2, has_h):
     return mx - mn <= pp[7]
 
 
-@_njit
+@njit_kernel
 def _track(pp, pb):
     """TaskPlanner._track toward the packed target; returns the distance left."""
     e0, e1, e2 = pb[27] - pb[21], pb[28] - pb[22], pb[29] - pb[23]
@@ -129,7 +129,7 @@ def _track(pp, pb):
     return d - step
 
 
-@_njit
+@njit_kernel
 def _advance_phase(pp, pb, tau, dist, h0, h1, h2, has_h):
     """TaskPlanner._advance_phase."""
     ph = int(pb[57])
@@ -165,7 +165,7 @@ def _advance_phase(pp, pb, tau, dist, h0, h1, h2, has_h):
     pb[57] = float(ph)
 
 
-@_njit
+@njit_kernel
 def filter_step_packed(pp, pb):
     """TaskPlanner.filter_step; a slerp of filt_q bumps its version (the reference rebinds the tuple)."""
     if pb[67] == 0.0:
@@ -196,7 +196,7 @@ def filter_step_packed(pp, pb):
         pb[PLAN_QVER] += 1.0
 
 
-@_njit
+@njit_kernel
 def _goto(pp, pb, tau):
     """TaskPlanner._goto (its profile is TrapezoidProfile._eval of the packed goto profile)."""
     pb[57] = float(_GOTO)
@@ -237,7 +237,7 @@ def _goto(pp, pb, tau):
     pb[56] = sig
 
 
-@_njit
+@njit_kernel
 def planner_step_packed(pp, pb, t, h0, h1, h2, has_h):
     """pbvic.control.planner.TaskPlanner.step, operation for operation, on the packed state ``pb``
     (``layouts.PLAN_VECTORS``, ``PLAN_SCALARS``) with the parameters ``pp``; ``h0..h2``: the contact force
@@ -292,7 +292,7 @@ def planner_step_packed(pp, pb, t, h0, h1, h2, has_h):
     return int(pb[57])
 
 
-@_njit
+@njit_kernel
 def contact_update_packed(cb, t, h0, h1, h2):
     """pbvic.control.wrench.ContactDetector.update on the packed state ``cb`` (``layouts.CONTACT_SCALARS``, then
     f_on², f_off², t_on); returns in_contact."""
@@ -318,7 +318,7 @@ def contact_update_packed(cb, t, h0, h1, h2):
     return cb[0] != 0.0
 
 
-@_njit
+@njit_kernel
 def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
     """FK of two frames on the chain's last joint at the joint values ``q`` (a tuple): the tip (``mgeo[0:12]``:
     its rotation and position in the last joint's frame) into ``p_t, R_t`` and the sensor (``mgeo[12:24]``) into
@@ -395,7 +395,7 @@ _WP, _W, _CB = ARENA["wrench_par"][0], ARENA["wrench"][0], ARENA["contact"][0]
 _IG, _IB, _PP = ARENA["imp_gains"][0], ARENA["imp"][0], ARENA["plan_par"][0]
 
 
-@_njit
+@njit_kernel
 def tick_packed(f, ist, q, fs, ts, t, task_time):
     """One integrating tick on the arena ``f`` (:class:`TickArena`) and the CLIK's int array ``ist``: ``q`` the
     measured joints, ``fs, ts`` the raw force and torque (float64 arrays, read-only as the samples' are).

@@ -211,8 +211,9 @@ class DecodeStats:
         return f"DecodeStats(accepted={self.accepted}, rejected={dict(self.rejected)})"
 
 
-class _Reject(Exception):
-    """Internal: a decode or encode check failed (``reason``, ``field``, human ``detail``)."""
+class Reject(Exception):
+    """A decode or encode check failed (``reason``, ``field``, human ``detail``): raised by the codecs' checks and
+    caught inside the codecs (public for the tests that compare two decoders' rejections)."""
 
     def __init__(self, reason: str, field_name: str, detail: str):
         super().__init__(detail)
@@ -230,11 +231,11 @@ def _vec(x, n: int, name: str) -> np.ndarray:
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError):
-        raise _Reject("size", name, f"expected {n} numbers, got {x!r}") from None
+        raise Reject("size", name, f"expected {n} numbers, got {x!r}") from None
     if a.shape != (n,):
-        raise _Reject("size", name, f"expected shape ({n},), got {a.shape}")
+        raise Reject("size", name, f"expected shape ({n},), got {a.shape}")
     if not all(map(math.isfinite, a.tolist())):  # faster than np.isfinite for a few values
-        raise _Reject("nonfinite", name, f"non-finite value in {a.tolist()}")
+        raise Reject("nonfinite", name, f"non-finite value in {a.tolist()}")
     return a
 
 
@@ -242,18 +243,18 @@ def _finite(x, name: str) -> float:
     try:
         v = float(x)
     except (TypeError, ValueError):
-        raise _Reject("range", name, f"expected a number, got {x!r}") from None
+        raise Reject("range", name, f"expected a number, got {x!r}") from None
     if not math.isfinite(v):
-        raise _Reject("nonfinite", name, f"expected a finite number, got {v}")
+        raise Reject("nonfinite", name, f"expected a finite number, got {v}")
     return v
 
 
 def _int(x, lo: int, hi: int, name: str, reason: str = "range") -> int:
     if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
-        raise _Reject(reason, name, f"expected an integer, got {x!r}")
+        raise Reject(reason, name, f"expected an integer, got {x!r}")
     v = int(x)
     if not lo <= v <= hi:
-        raise _Reject(reason, name, f"expected {lo}..{hi}, got {v}")
+        raise Reject(reason, name, f"expected {lo}..{hi}, got {v}")
     return v
 
 
@@ -261,14 +262,14 @@ def _code(value, table: tuple, name: str) -> int:
     try:
         return table.index(value)
     except ValueError:
-        raise _Reject("code", name, f"expected one of {table}, got {value!r}") from None
+        raise Reject("code", name, f"expected one of {table}, got {value!r}") from None
 
 
 def _status(x, name: str = "status") -> Status:
     try:
         return Status(x) if not isinstance(x, str) else Status[x]
     except (ValueError, KeyError):
-        raise _Reject("code", name, f"expected a pbvic.types.Status, got {x!r}") from None
+        raise Reject("code", name, f"expected a pbvic.types.Status, got {x!r}") from None
 
 
 def _stamp(t_ns, name: str = "t_ns") -> int:
@@ -289,7 +290,7 @@ class _Message:
         """The wire bytes. ValueError (naming the field) for a value the layout cannot carry."""
         try:
             v = self._validated()
-        except _Reject as r:
+        except Reject as r:
             raise ValueError(f"{type(self).__name__}.{r.field}: {r.detail}") from None
         return HEADER.pack(MAGIC, self.VERSION, self.TYPE, v.seq, v.t_ns) + v._body()
 
@@ -336,7 +337,7 @@ def _decode(data, want: type | None) -> Decoded:
             return Decoded(False, "timestamp")
         try:
             value = cls._decoded(buf, seq, t_ns)
-        except _Reject as r:
+        except Reject as r:
             return Decoded(False, r.reason)
         return Decoded(True, None, value)
     except Exception:  # noqa: BLE001 - last line of defence: a decoder never raises into a loop
@@ -345,7 +346,7 @@ def _decode(data, want: type | None) -> Decoded:
 
 def _reserved(*values) -> None:
     if any(values):
-        raise _Reject("reserved", "reserved", "reserved field not 0")
+        raise Reject("reserved", "reserved", "reserved field not 0")
 
 
 def _f64(buf: bytes, offset: int, n: int) -> np.ndarray:
@@ -365,10 +366,10 @@ def _joint_vectors(q, dq) -> tuple[np.ndarray, np.ndarray]:
     try:
         q = np.asarray(q, dtype=np.float64)
     except (TypeError, ValueError):
-        raise _Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {q!r}") from None
+        raise Reject("size", "q", f"expected 1..{MAX_JOINTS} numbers, got {q!r}") from None
     n = q.shape[0] if q.ndim == 1 else -1
     if not 1 <= n <= MAX_JOINTS:
-        raise _Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
+        raise Reject("count", "q", f"expected 1..{MAX_JOINTS} joints, got shape {q.shape}")
     dq = np.zeros(0) if dq is None else dq
     dq = _ro(_vec(dq, n, "dq")) if np.size(dq) else _ro(np.zeros(0))
     return _ro(_vec(q, n, "q")), dq
@@ -402,17 +403,17 @@ class ArmState(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ArmState":
         if len(buf) < HEADER_SIZE + _ARM_HEAD.size:
-            raise _Reject("size", "body", "shorter than the ArmState head")
+            raise Reject("size", "body", "shorter than the ArmState head")
         status, n, flags, r0, r1 = _ARM_HEAD.unpack_from(buf, HEADER_SIZE)
         if not 1 <= n <= MAX_JOINTS:
-            raise _Reject("count", "n_joints", f"{n}")
+            raise Reject("count", "n_joints", f"{n}")
         if len(buf) != HEADER_SIZE + _ARM_HEAD.size + 16 * n:
-            raise _Reject("size", "body", "length does not match n_joints")
+            raise Reject("size", "body", "length does not match n_joints")
         _reserved(flags & ~1, r0, r1)
         off = HEADER_SIZE + _ARM_HEAD.size
         dq = _f64(buf, off + 8 * n, n) if flags & 1 else np.zeros(0)
         if not flags & 1 and _f64(buf, off + 8 * n, n).any():
-            raise _Reject("reserved", "dq", "dq marked not valid but not zero")
+            raise Reject("reserved", "dq", "dq marked not valid but not zero")
         return cls(t_ns, seq, _status(status), _f64(buf, off, n), dq)
 
     @classmethod
@@ -460,23 +461,23 @@ class ControlRows(_Message):
         t = np.asarray(self.rows_t_ns)
         n = t.shape[0] if t.ndim == 1 else -1
         if not 1 <= n <= MAX_ROWS:
-            raise _Reject("count", "rows_t_ns", f"expected 1..{MAX_ROWS} rows, got shape {t.shape}")
+            raise Reject("count", "rows_t_ns", f"expected 1..{MAX_ROWS} rows, got shape {t.shape}")
         if t.dtype.kind not in "iu":
-            raise _Reject("timestamp", "rows_t_ns", f"expected integer nanoseconds, got dtype {t.dtype}")
+            raise Reject("timestamp", "rows_t_ns", f"expected integer nanoseconds, got dtype {t.dtype}")
         if t.dtype.kind == "u" and (t > _I64_MAX).any():
-            raise _Reject("timestamp", "rows_t_ns", "a row time exceeds i64")
+            raise Reject("timestamp", "rows_t_ns", "a row time exceeds i64")
         t = t.astype(np.int64, copy=False)
         if t[0] < 0 or (n > 1 and (np.diff(t) <= 0).any()):
-            raise _Reject("timestamp", "rows_t_ns", "row times must be >= 0 and strictly increasing")
+            raise Reject("timestamp", "rows_t_ns", "row times must be >= 0 and strictly increasing")
         p, h = np.asarray(self.p_tip, dtype=np.float64), np.asarray(self.h_e, dtype=np.float64)
         for name, a in (("p_tip", p), ("h_e", h)):
             if a.shape != (n, 3):
-                raise _Reject("size", name, f"expected shape ({n}, 3), got {a.shape}")
+                raise Reject("size", name, f"expected shape ({n}, 3), got {a.shape}")
             if not np.isfinite(a).all():
-                raise _Reject("nonfinite", name, "non-finite value")
+                raise Reject("nonfinite", name, "non-finite value")
         c = np.asarray(self.in_contact)
         if c.shape != (n,):
-            raise _Reject("size", "in_contact", f"expected shape ({n},), got {c.shape}")
+            raise Reject("size", "in_contact", f"expected shape ({n},), got {c.shape}")
         return ControlRows(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _ro(t), _ro(p), _ro(h),
                            _ro(c.astype(bool, copy=False)))
 
@@ -491,16 +492,16 @@ class ControlRows(_Message):
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlRows":
         # the two-step decode's first step (then _validated): the reference _decoded is tested against
         if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
-            raise _Reject("size", "body", "shorter than the ControlRows head")
+            raise Reject("size", "body", "shorter than the ControlRows head")
         n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
         if not 1 <= n <= MAX_ROWS:
-            raise _Reject("count", "n_rows", f"{n}")
+            raise Reject("count", "n_rows", f"{n}")
         if len(buf) != HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n:
-            raise _Reject("size", "body", "length does not match n_rows")
+            raise Reject("size", "body", "length does not match n_rows")
         _reserved(r0, r1)
         rows = np.frombuffer(buf, dtype=_ROW_DTYPE, count=n, offset=HEADER_SIZE + _ROWS_HEAD.size)
         if rows["pad"].any() or (rows["in_contact"] > 1).any():
-            raise _Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
+            raise Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
         return cls(t_ns, seq, rows["t_ns"], rows["p_tip"], rows["h_e"], rows["in_contact"].astype(bool))
 
     @classmethod
@@ -511,26 +512,26 @@ class ControlRows(_Message):
         instead of through the structured dtype's field views. tests/test_messages.py checks it against the
         two-step decode."""
         if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
-            raise _Reject("size", "body", "shorter than the ControlRows head")
+            raise Reject("size", "body", "shorter than the ControlRows head")
         n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
         if not 1 <= n <= MAX_ROWS:
-            raise _Reject("count", "n_rows", f"{n}")
+            raise Reject("count", "n_rows", f"{n}")
         if len(buf) != HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n:
-            raise _Reject("size", "body", "length does not match n_rows")
+            raise Reject("size", "body", "length does not match n_rows")
         _reserved(r0, r1)
         words = np.frombuffer(buf, dtype="<u8", count=8 * n, offset=HEADER_SIZE + _ROWS_HEAD.size).reshape(n, 8)
         # count_nonzero: the cheapest reduction of a small mask (any/all and np.diff go through Python wrappers)
         cnz = np.count_nonzero
         flag = words[:, 7]
         if cnz(flag > 1):
-            raise _Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
+            raise Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
         t = words[:, 0].view("<i8")
         if t[0] < 0 or (n > 1 and cnz(t[1:] <= t[:-1])):
-            raise _Reject("timestamp", "rows_t_ns", "row times must be >= 0 and strictly increasing")
+            raise Reject("timestamp", "rows_t_ns", "row times must be >= 0 and strictly increasing")
         f = words.view("<f8")
         p, h = f[:, 1:4], f[:, 4:7]
         if cnz(np.isfinite(f[:, 1:7])) != 6 * n:  # which one, in _validated's order
-            raise _Reject("nonfinite", "p_tip" if cnz(np.isfinite(p)) != 3 * n else "h_e", "non-finite value")
+            raise Reject("nonfinite", "p_tip" if cnz(np.isfinite(p)) != 3 * n else "h_e", "non-finite value")
         c = flag != 0
         c.setflags(write=False)
         # the header's t_ns (>= 0, checked) and seq (u64) are in range: _validated's _stamp and _int pass them
@@ -598,22 +599,22 @@ class Estimate(_Message):
         w, x, y, z = q.tolist()
         norm = math.sqrt(w * w + x * x + y * y + z * z)
         if abs(norm - 1.0) > QUAT_TOL:
-            raise _Reject("quaternion", "q", f"expected a unit quaternion, |q| = {norm!r}")
+            raise Reject("quaternion", "q", f"expected a unit quaternion, |q| = {norm!r}")
         try:
             P = np.asarray(self.P, dtype=np.float64)
         except (TypeError, ValueError):
-            raise _Reject("size", "P", "expected a 6×6 matrix") from None
+            raise Reject("size", "P", "expected a 6×6 matrix") from None
         if P.shape == (36,):
             P = P.reshape(6, 6)
         if P.shape != (6, 6):
-            raise _Reject("size", "P", f"expected shape (6, 6), got {P.shape}")
+            raise Reject("size", "P", f"expected shape (6, 6), got {P.shape}")
         f = P.ravel().tolist()  # plain floats: cheaper than numpy for 36 values
         if not all(map(math.isfinite, f)):
-            raise _Reject("nonfinite", "P", "non-finite value")
+            raise Reject("nonfinite", "P", "non-finite value")
         tol = COV_SYM_TOL * (1.0 + max(map(abs, f)))
         if any(f[7 * i] < 0.0 for i in range(6)) or any(
                 abs(f[6 * i + j] - f[6 * j + i]) > tol for i in range(6) for j in range(i + 1, 6)):
-            raise _Reject("covariance", "P", "expected a symmetric matrix with a non-negative diagonal")
+            raise Reject("covariance", "P", "expected a symmetric matrix with a non-negative diagonal")
         return Estimate(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
                         _ro(_vec(self.p, 3, "p")), _ro(q), _ro(P), _int(self.frame_seq, 0, _U64_MAX, "frame_seq"),
                         _int(self.points_used, 0, 255, "points_used"),
@@ -626,11 +627,11 @@ class Estimate(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Estimate":
         if len(buf) != HEADER_SIZE + _EST.size:
-            raise _Reject("size", "body", "not the Estimate size")
+            raise Reject("size", "body", "not the Estimate size")
         status, points, rows, word, frame_seq = struct.unpack_from("<BBHIQ", buf, HEADER_SIZE)
         _reserved(word >> 8)  # the verdict is the word's low byte, the rest reserved
         if (word & 0xFF) > 2:
-            raise _Reject("range", "verdict", f"expected 0..2, got {word & 0xFF}")
+            raise Reject("range", "verdict", f"expected 0..2, got {word & 0xFF}")
         f = _f64(buf, HEADER_SIZE + 16, 43)
         return cls(t_ns, seq, _status(status), f[0:3], f[3:7], f[7:43].reshape(6, 6), frame_seq, points, rows,
                    word & 0xFF)
@@ -681,7 +682,7 @@ _AGE_FIELDS = ("age_arm_ms", "age_ft_ms", "age_estimate_ms")
 def _age(x, name: str) -> float:
     v = -1.0 if x is None else _finite(x, name)
     if v < 0.0 and v != -1.0:
-        raise _Reject("range", name, f"expected an age >= 0 [ms] or -1 (nothing received), got {v}")
+        raise Reject("range", name, f"expected an age >= 0 [ms] or -1 (nothing received), got {v}")
     return v
 
 
@@ -733,13 +734,13 @@ class ControlStatus(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlStatus":
         if len(buf) != HEADER_SIZE + _STATUS.size:
-            raise _Reject("size", "body", "not the ControlStatus size")
+            raise Reject("size", "body", "not the ControlStatus size")
         life, phase, hold, flags, task, r0, r1, *f = _STATUS.unpack_from(buf, HEADER_SIZE)
         _reserved(flags & ~7, r0, r1)
         if life >= len(LIFECYCLES) or phase >= len(PHASES) or hold >= len(HOLD_REASONS) or task >= len(TASK_STATES):
-            raise _Reject("code", "codes", "unknown lifecycle, phase, hold-reason or task code")
+            raise Reject("code", "codes", "unknown lifecycle, phase, hold-reason or task code")
         if bool(flags & _F_HELD) != (hold != 0):
-            raise _Reject("code", "hold_reason", "held flag inconsistent with the hold reason")
+            raise Reject("code", "hold_reason", "held flag inconsistent with the hold reason")
         v = _f64(buf, HEADER_SIZE + 8, 15)
         return cls(t_ns, seq, LIFECYCLES[life], PHASES[phase], bool(flags & _F_CONTACT), HOLD_REASONS[hold],
                    bool(flags & _F_FAULT), v[0:3], v[3:6], v[6:9], v[9:12], *f[12:15], TASK_STATES[task])
@@ -782,7 +783,7 @@ _TIMING_FLOATS = _LAT_FIELDS + ("late_pct", "compute_p50_us", "compute_p99_us")
 def _task_name(name) -> str:
     raw = name.encode("ascii", "replace") if isinstance(name, str) else b""
     if not 1 <= len(raw) <= 16 or not set(raw) <= _TASK_CHARS:
-        raise _Reject("range", "task", f"expected 1..16 characters of [A-Za-z0-9_.-], got {name!r}")
+        raise Reject("range", "task", f"expected 1..16 characters of [A-Za-z0-9_.-], got {name!r}")
     return raw.decode("ascii")
 
 
@@ -809,11 +810,11 @@ class Timing(_Message):
     def _validated(self) -> "Timing":
         f = [_finite(getattr(self, k), k) for k in _TIMING_FLOATS]
         if not f[0] <= f[1] <= f[2] <= f[3]:
-            raise _Reject("range", "lateness", f"expected p50 <= p99 <= p999 <= max, got {f[:4]}")
+            raise Reject("range", "lateness", f"expected p50 <= p99 <= p999 <= max, got {f[:4]}")
         if not 0.0 <= f[4] <= 100.0:
-            raise _Reject("range", "late_pct", f"expected 0..100, got {f[4]}")
+            raise Reject("range", "late_pct", f"expected 0..100, got {f[4]}")
         if not 0.0 <= f[5] <= f[6]:
-            raise _Reject("range", "compute", f"expected 0 <= p50 <= p99, got {f[5:]}")
+            raise Reject("range", "compute", f"expected 0 <= p50 <= p99, got {f[5:]}")
         counts = [_int(getattr(self, k), 0, _U64_MAX, k) for k in ("cycles", "missed", "skipped")]
         return Timing(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _task_name(self.task), *counts, *f)
 
@@ -824,11 +825,11 @@ class Timing(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Timing":
         if len(buf) != HEADER_SIZE + _TIMING.size:
-            raise _Reject("size", "body", "not the Timing size")
+            raise Reject("size", "body", "not the Timing size")
         raw, cycles, missed, skipped, *f = _TIMING.unpack_from(buf, HEADER_SIZE)
         name = raw.rstrip(b"\0")
         if b"\0" in name or not name or not set(name) <= _TASK_CHARS:
-            raise _Reject("range", "task", "not a NUL-padded task name")
+            raise Reject("range", "task", "not a NUL-padded task name")
         return cls(t_ns, seq, name.decode("ascii"), cycles, missed, skipped, *f)
 
     @classmethod
@@ -879,7 +880,7 @@ class WrenchSample(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "WrenchSample":
         if len(buf) != HEADER_SIZE + _WRENCH.size:
-            raise _Reject("size", "body", "not the WrenchSample size")
+            raise Reject("size", "body", "not the WrenchSample size")
         status = buf[HEADER_SIZE]
         _reserved(*buf[HEADER_SIZE + 1: HEADER_SIZE + 8])
         f = _f64(buf, HEADER_SIZE + 8, 6)
@@ -938,18 +939,18 @@ class JointCommand(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "JointCommand":
         if len(buf) < HEADER_SIZE + _CMD_HEAD.size:
-            raise _Reject("size", "body", "shorter than the JointCommand head")
+            raise Reject("size", "body", "shorter than the JointCommand head")
         n, flags = _CMD_HEAD.unpack_from(buf, HEADER_SIZE)
         if not 1 <= n <= MAX_JOINTS:
-            raise _Reject("count", "n_joints", f"{n}")
+            raise Reject("count", "n_joints", f"{n}")
         if len(buf) != HEADER_SIZE + _CMD_HEAD.size + 16 * n:
-            raise _Reject("size", "body", "length does not match n_joints")
+            raise Reject("size", "body", "length does not match n_joints")
         _reserved(flags & ~1, *buf[HEADER_SIZE + 2: HEADER_SIZE + 8])
         off = HEADER_SIZE + _CMD_HEAD.size
         dq = _f64(buf, off + 8 * n, n)
         if not flags & 1:
             if dq.any():
-                raise _Reject("reserved", "dq", "dq marked not sent but not zero")
+                raise Reject("reserved", "dq", "dq marked not sent but not zero")
             dq = np.zeros(0)
         return cls(t_ns, seq, _f64(buf, off, n), dq)
 
@@ -1011,15 +1012,15 @@ class Features(_Message):
         try:
             pts = np.array(self.points, dtype=np.float64)  # a copy: not-seen rows are normalised below
         except (TypeError, ValueError):
-            raise _Reject("size", "points", f"expected an n×2 array, got {self.points!r}") from None
+            raise Reject("size", "points", f"expected an n×2 array, got {self.points!r}") from None
         if pts.ndim != 2 or pts.shape[1] != 2:
-            raise _Reject("size", "points", f"expected shape (n, 2), got {pts.shape}")
+            raise Reject("size", "points", f"expected shape (n, 2), got {pts.shape}")
         n = pts.shape[0]
         if not 1 <= n <= MAX_POINTS:
-            raise _Reject("count", "points", f"expected 1..{MAX_POINTS} points, got {n}")
+            raise Reject("count", "points", f"expected 1..{MAX_POINTS} points, got {n}")
         nan = np.isnan(pts)
         if (nan[:, 0] != nan[:, 1]).any() or np.isinf(pts).any():
-            raise _Reject("nonfinite", "points", "a row is two finite numbers, or two NaN (not seen)")
+            raise Reject("nonfinite", "points", "a row is two finite numbers, or two NaN (not seen)")
         pts[nan[:, 0]] = NOT_SEEN
         return Features(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status), _ro(pts))
 
@@ -1029,19 +1030,19 @@ class Features(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Features":
         if len(buf) < HEADER_SIZE + _FEAT_HEAD.size:
-            raise _Reject("size", "body", "shorter than the Features head")
+            raise Reject("size", "body", "shorter than the Features head")
         status, n = _FEAT_HEAD.unpack_from(buf, HEADER_SIZE)
         if not 1 <= n <= MAX_POINTS:
-            raise _Reject("count", "n_points", f"{n}")
+            raise Reject("count", "n_points", f"{n}")
         if len(buf) != HEADER_SIZE + _FEAT_HEAD.size + 16 * n:
-            raise _Reject("size", "body", "length does not match n_points")
+            raise Reject("size", "body", "length does not match n_points")
         _reserved(*buf[HEADER_SIZE + 2: HEADER_SIZE + 8])
         off = HEADER_SIZE + _FEAT_HEAD.size
         bits = np.frombuffer(buf, dtype="<u8", count=2 * n, offset=off)
         pts = _f64(buf, off, 2 * n)
         nan = np.isnan(pts)
         if (nan & (bits != _NOT_SEEN_BITS)).any():
-            raise _Reject("nonfinite", "points", "a NaN that is not the canonical not-seen NaN")
+            raise Reject("nonfinite", "points", "a NaN that is not the canonical not-seen NaN")
         return cls(t_ns, seq, _status(status), pts.reshape(n, 2))
 
     @classmethod
@@ -1092,7 +1093,7 @@ class SimTruth(_Message):
         q = _vec(self.q_obj, 4, "q_obj")
         norm = math.sqrt(sum(x * x for x in q.tolist()))
         if abs(norm - 1.0) > QUAT_TOL:
-            raise _Reject("quaternion", "q_obj", f"expected a unit quaternion, |q| = {norm!r}")
+            raise Reject("quaternion", "q_obj", f"expected a unit quaternion, |q| = {norm!r}")
         return SimTruth(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"),
                         _ro(_vec(self.f_contact, 3, "f_contact")), _ro(_vec(self.p_obj, 3, "p_obj")), _ro(q))
 
@@ -1102,7 +1103,7 @@ class SimTruth(_Message):
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "SimTruth":
         if len(buf) != HEADER_SIZE + _TRUTH.size:
-            raise _Reject("size", "body", "not the SimTruth size")
+            raise Reject("size", "body", "not the SimTruth size")
         f = _f64(buf, HEADER_SIZE, 10)
         return cls(t_ns, seq, f[0:3], f[3:6], f[6:10])
 

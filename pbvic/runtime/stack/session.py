@@ -22,7 +22,7 @@ from pbvic.control.controller import Controller
 from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.safety import SafetySupervisor
 from pbvic.runtime.stack.tasks import EstimationTask, StartGate
-from pbvic.types import _EMPTY, EstimatorVerdict, JointCommand, ObjectEstimate, slot_constructor
+from pbvic.types import EMPTY, EstimatorVerdict, JointCommand, ObjectEstimate, slot_constructor
 
 __all__ = ["ControlSession", "EstimationSession"]
 
@@ -95,7 +95,7 @@ class ControlSession:
         if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
             link.append(js.t_ns, c.kin_meas.p_tip, st.h_e, st.in_contact)
         gate.after_tick(t)
-        return _joint_command(js.t_ns, q_cmd, _EMPTY) if q_cmd is not None else None  # dq: the default
+        return _joint_command(js.t_ns, q_cmd, EMPTY) if q_cmd is not None else None  # dq: the default
 
     # --- operator actions (outside the step) -----------------------------------------------------------------
     @property
