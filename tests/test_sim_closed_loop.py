@@ -179,6 +179,17 @@ def test_shipped_scenarios_are_stable_with_fusion(name):
     assert abs(s["steady_state"]["force_error_N"]) <= 2.0, s["steady_state"]
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["turning_plate", "tilting_plate"])
+def test_the_turning_plates_are_stable_rendered(name):
+    """The default path of `pbvic sim` (rendered images): a plate turning about its normal at 1°/s (at 3°/s the
+    rendered press never settles, README) and one tilting ±2°, pressed within 0.5 N."""
+    scn = load_scenario(scenario_dir() / f"{name}.toml")
+    s = summarise(run_experiment(scn, render=True))
+    assert s["stable"], s["unstable_reason"]
+    assert abs(s["steady_state"]["force_error_N"]) <= 0.5, s["steady_state"]
+
+
 def test_cli_sim_writes_the_summary_contract(tmp_path):
     scn = tmp_path / "short.toml"
     scn.write_text(
