@@ -321,9 +321,10 @@ def test_stopped_stream_is_stale_within_one_cycle_budget_then_lost():
         last = arm._state
         assert arm.stale_after_s == pytest.approx(0.003)  # one cycle + the 2 ms reply deadline
         budget = int(arm.stale_after_s * 1e9)
-        # freeze "now" relative to the last arrival: OK up to the budget, STALE after it, LOST after lost_after
-        for age, want in ((budget - 10_000, Status.OK), (budget + 10_000, Status.STALE),
-                          (int(0.08e9) - 10_000, Status.STALE), (int(0.08e9) + 10_000, Status.LOST)):
+        # freeze "now" relative to the last arrival: OK up to the budget, STALE after it, LOST after lost_after;
+        # the checks before a bound leave 0.5 ms for the read itself (a 10 µs margin failed once in the suite)
+        for age, want in ((budget - 500_000, Status.OK), (budget + 10_000, Status.STALE),
+                          (int(0.08e9) - 500_000, Status.STALE), (int(0.08e9) + 10_000, Status.LOST)):
             clock.offset_ns = last.t_ns + age - time.monotonic_ns()
             st = arm.read()
             assert st.status is want, (age, st.status)

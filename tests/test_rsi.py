@@ -226,7 +226,9 @@ def test_stopped_stream_is_stale_within_one_cycle_budget_then_lost():
         last = arm._state
         assert arm.stale_after_s == pytest.approx(0.008)  # one 4 ms cycle + the one-cycle reply deadline
         b = int(arm.stale_after_s * 1e9)
-        for age, want in ((b - 10_000, Status.OK), (b + 10_000, Status.STALE), (int(0.1e9) + 10_000, Status.LOST)):
+        # OK 0.5 ms before the bound (the read itself takes time after the clock is set: a 10 µs margin failed once
+        # in the full suite), STALE just after it, LOST after lost_after_s
+        for age, want in ((b - 500_000, Status.OK), (b + 10_000, Status.STALE), (int(0.1e9) + 10_000, Status.LOST)):
             clock.offset_ns = last.t_ns + age - time.monotonic_ns()
             st = arm.read()
             assert st.status is want and st.seq == last.seq
