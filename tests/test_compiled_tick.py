@@ -29,15 +29,6 @@ PLANNER_STATE = ("p_d", "q_d", "v_d", "w_d", "filt_p", "filt_q", "_mid_p", "_mid
                  "_blk_max", "_blk_i", "_blk_count", "_blk_filled", "has_estimate", "started", "t_goto")
 
 
-def test_the_phase_codes_and_results_are_the_controllers():
-    from pbvic.control import controller as ctl_mod
-
-    assert compiled_tick.PHASE_CODES == PHASES
-    assert (ctl_mod._JOINT_INVALID, ctl_mod._WRENCH_NONFINITE, ctl_mod._IMP_NONFINITE, ctl_mod._WRENCH_INVALID) == (
-        compiled_tick.JOINT_INVALID, compiled_tick.WRENCH_NONFINITE, compiled_tick.IMPEDANCE_NONFINITE,
-        compiled_tick.WRENCH_INVALID)
-
-
 def _planner_pair(P, ticks, rng, h_none_every=0, t_nan_at=(), moving=True, quiet_after=None):
     """Drive a reference and a compiled planner with the same noisy 26 Hz estimates (none after
     ``quiet_after`` ticks: the filter converges, the retract can end) and forces; every state field equal after

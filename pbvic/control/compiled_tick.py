@@ -24,6 +24,13 @@ from pbvic.control import compiled
 from pbvic.control.compiled import clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_packed
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
+from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
+from pbvic.control.layouts import TICK_IMPEDANCE_NONFINITE as IMPEDANCE_NONFINITE
+from pbvic.control.layouts import TICK_JOINT_INVALID as JOINT_INVALID
+from pbvic.control.layouts import TICK_OK as OK
+from pbvic.control.layouts import TICK_WRENCH_INVALID as WRENCH_INVALID
+from pbvic.control.layouts import TICK_WRENCH_NONFINITE as WRENCH_NONFINITE
+from pbvic.control.planner import PHASES as PHASE_CODES
 
 assert compiled.ST_SIZE == 185 and compiled.GEO_SIZE == 84 and compiled.IMP_GAINS_SIZE == 62  # ARENA's offsets
 
@@ -34,11 +41,10 @@ __all__ = ["AVAILABLE", "planner_step_packed", "filter_step_packed", "contact_up
            "WRENCH_INVALID", "WRENCH_NONFINITE", "IMPEDANCE_NONFINITE", "CLIK_NONFINITE", "warm_up"]
 
 #: the planner's phases by code (pbvic.control.planner.PHASES, in its order)
-PHASE_CODES = ("wait", "goto", "approach", "settle", "hold", "retract", "done")
-_WAIT, _GOTO, _APPROACH, _SETTLE, _HOLD, _RETRACT, _DONE = range(7)
+_WAIT, _GOTO, _APPROACH, _SETTLE, _HOLD, _RETRACT, _DONE = (PHASE_CODES.index(p) for p in (
+    "wait", "goto", "approach", "settle", "hold", "retract", "done"))
 
 #: :func:`tick_packed`'s results
-OK, IMPEDANCE_NONFINITE, CLIK_NONFINITE = 0, 3, 4
 
 
 @njit_kernel
@@ -387,8 +393,6 @@ class MeasuredFrames:
         fk_frames(tuple(q.tolist()), a.clik_geo, a.mgeo, a.p_tip, a.R_tip, a.p_sensor, a.R_sensor)
 
 
-#: :func:`tick_packed`'s results (bits 0–2)
-JOINT_INVALID, WRENCH_INVALID, WRENCH_NONFINITE = 1, 5, 2
 _ST, _GEO, _MG = ARENA["clik_st"][0], ARENA["clik_geo"][0], ARENA["mgeo"][0]
 _PT, _RT, _PS, _RS = ARENA["p_tip"][0], ARENA["R_tip"][0], ARENA["p_sensor"][0], ARENA["R_sensor"][0]
 _WP, _W, _CB = ARENA["wrench_par"][0], ARENA["wrench"][0], ARENA["contact"][0]
@@ -435,18 +439,21 @@ def tick_packed(f, ist, q, fs, ts, t, task_time):
     return flags + OK
 
 
-def warm_up(buffers=None) -> None:
+_warmed = False
+
+
+def warm_up() -> None:
     """Compile (or load from the cache) the planner's, the detector's, the FK's and the tick's kernels for the
-    argument types the controller passes (on a scratch arena of the shipped arm, or of ``buffers``' chain: a
-    CLIK's :class:`~pbvic.control.compiled.ClikBuffers`)."""
+    argument types the controller passes, once per process (on a scratch arena of the shipped arm: the types,
+    not the values, make a signature)."""
+    global _warmed
+    if _warmed or not AVAILABLE:
+        return
     from pbvic.kinematics import Kinematics
 
     n_blk = 6
     arena = TickArena(PLAN_RING + 2 * n_blk)
     b = compiled.ClikBuffers(compiled.chain_of(Kinematics()), arena.clik_st, arena.clik_geo)
-    if buffers is not None:
-        arena.clik_geo[:] = buffers.geo
-        b.ist[:] = buffers.ist
     b.par[:] = (500.0, 1000.0, 0.001, 0.0025, 0.0025, 0.3, 3.0, 0.003)
     b.dq_inv[:] = 1.0 / 3.0
     b.lo[:], b.hi[:] = -3.0, 3.0
@@ -458,24 +465,21 @@ def warm_up(buffers=None) -> None:
     planner_step_packed(arena.plan_par, arena.plan, 0.0, 0.0, 0.0, 0.0, True)
     filter_step_packed(arena.plan_par, arena.plan)
     contact_update_packed(arena.contact, 0.0, 0.0, 0.0, 0.0)
-    frames = MeasuredFrames.__new__(MeasuredFrames)
-    frames._arena = arena
-    frames.update_poses(np.zeros(6))
+    fk_frames((0.0,) * 6, arena.clik_geo, arena.mgeo, arena.p_tip, arena.R_tip, arena.p_sensor, arena.R_sensor)
     ro = np.zeros(6)
     ro.setflags(write=False)
     tick_packed(arena.f, b.ist, ro, ro[:3], ro[3:], 0.0, 0.0)
-    if AVAILABLE:
-        # one signature, read-only samples (the types' frozen arrays): a writeable array converts to it, any
-        # other type is refused (TypeError; the controller then runs the reference sequence) instead of
-        # compiling in a running loop
-        tick_packed.disable_compile()
+    # one signature, read-only samples (the types' frozen arrays): a writeable array converts to it, any other
+    # type is refused (TypeError; the controller then runs the reference sequence) instead of compiling in a
+    # running loop
+    tick_packed.disable_compile()
+    _warmed = True
 
 
 if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernels
     import time
 
     t0 = time.perf_counter()
-    if AVAILABLE:
-        warm_up()
+    warm_up()
     print(f"pbvic.control.compiled_tick: kernels {'ready' if AVAILABLE else 'not available (no numba)'} "
           f"in {time.perf_counter() - t0:.1f} s")

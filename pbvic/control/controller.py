@@ -52,6 +52,8 @@ import numpy as np
 from pbvic.control.clik import ClikParams, CompiledClik, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
+from pbvic.control.layouts import PLAN_SCALARS, TICK_IMPEDANCE_NONFINITE, TICK_JOINT_INVALID, TICK_WRENCH_INVALID
+from pbvic.control.layouts import TICK_WRENCH_NONFINITE
 from pbvic.control.impedance import (GainRamp, ImpedanceParams, ImpedanceState, PackedImpedanceState,
                                      impedance_step_unchecked)
 from pbvic.control.planner import PHASES as _PHASES
@@ -82,8 +84,7 @@ HOLD_REASONS = (
 )
 
 _OK = Status.OK
-# compiled_tick's results (importable without numba here)
-_JOINT_INVALID, _WRENCH_NONFINITE, _IMP_NONFINITE, _WRENCH_INVALID = 1, 2, 3, 5
+_STARTED = PLAN_SCALARS["started"][0]  # the packed planner's flag, read on the hot path without a property
 _F64 = np.dtype(np.float64)
 _IGNORE = object()
 
@@ -234,10 +235,6 @@ class Controller:
         self.config = cfg = config if config is not None else ControllerConfig()
         self.dt = float(cfg.dt)
         self.kin = kinematics if kinematics is not None else Kinematics(cfg.model_path)
-        # second Data on the same model: the measured joints (sensor pose) vs the CLIK state q_c (the fused
-        # tick's compiled FK replaces it)
-        self.kin_meas = Kinematics(model=self.kin.model, tip_frame=self.kin.tip_frame,
-                                   sensor_frame=self.kin.sensor_frame)
         self.n = self.kin.nq
         self.imp_params = cfg.impedance
         # the kernel's gains: a copy, which a ramp (set_impedance) rewrites in place
@@ -259,7 +256,7 @@ class Controller:
 
             # the measured poses by the compiled FK, into the arena (the session reads p_tip)
             self.kin_meas = compiled_tick.MeasuredFrames(a, *self._chains, self.kin.tip_frame, self.kin.sensor_frame)
-            compiled_tick.warm_up(self.clik._buf)
+            compiled_tick.warm_up()
             self._tick, self._tick_f, self._tick_ist = compiled_tick.tick_packed, a.f, self.clik._buf.ist
         else:
             self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
@@ -268,10 +265,13 @@ class Controller:
             self.contact = (CompiledContactDetector if self._packed else ContactDetector)(
                 cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on)
             self.clik = make_clik(self.kin, cfg.clik, compiled=cfg.compiled)
+            # second Data on the same model: the measured joints (sensor pose) vs the CLIK state q_c
+            self.kin_meas = Kinematics(model=self.kin.model, tip_frame=self.kin.tip_frame,
+                                       sensor_frame=self.kin.sensor_frame)
             self._tick = None
         if self._packed:
             self.imp.load_gains(self._g, self.dt)
-        #: the planner's packed state: its ``started`` flag at [68], read without a call
+        #: the planner's packed state (its ``started`` flag read without a property call)
         self._plan_pb = getattr(self.planner, "_pb", None)
         self.status = ControllerStatus(self)
         self.task_time = 0.0
@@ -384,7 +384,7 @@ class Controller:
         st = self.status
         if (self._tick is not None and type(joint_state) is JointState and type(wrench_sample) is WrenchSample
                 and (object_pose_estimate is None or object_pose_estimate is self._last_est)
-                and self._plan_pb[68] != 0.0 and st.initialised and not st.fault and not self.hold_request
+                and self._plan_pb[_STARTED] != 0.0 and st.initialised and not st.fault and not self.hold_request
                 and self._ramp is None and type(t) is float and t - t == 0.0 and joint_state.status is _OK
                 and wrench_sample.status is _OK
                 and (self._est_t is None or is_fresh(t - self._est_t, self._est_max_age))):
@@ -406,9 +406,9 @@ class Controller:
                 st.ticks += 1
                 st.t = t
                 code = r & 7
-                if code == _JOINT_INVALID or code == _WRENCH_INVALID or code == _WRENCH_NONFINITE:
+                if code == TICK_JOINT_INVALID or code == TICK_WRENCH_INVALID or code == TICK_WRENCH_NONFINITE:
                     st.measured = False  # nothing done, as the input checks hold
-                    return self._hold("joint_invalid" if code == _JOINT_INVALID else "wrench_invalid")
+                    return self._hold("joint_invalid" if code == TICK_JOINT_INVALID else "wrench_invalid")
                 self.task_time = tt
                 st.held = False
                 st.hold_reason = ""
@@ -418,8 +418,9 @@ class Controller:
                 if ph == "done" and self.task_state == "running":
                     self.task_state = "done"
                 if code:  # measured and planned: the reference latches its fault there
-                    return self._latch_fault("impedance: the compliant frame went non-finite"
-                                             if code == _IMP_NONFINITE else "CLIK: the joint set-point went non-finite")
+                    return self._latch_fault(
+                        "impedance: the compliant frame went non-finite" if code == TICK_IMPEDANCE_NONFINITE
+                        else "CLIK: the joint set-point went non-finite")
                 st.integrated += 1
                 self._last_cmd = cmd = self.clik.q_c.copy()
                 return cmd

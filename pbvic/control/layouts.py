@@ -83,3 +83,9 @@ PLAN_PAR_SIZE = 26
 CONTACT_SCALARS = {"in_contact": (0, bool), "_t_above": (1, float), "transitions": (2, int), "t_changed": (3, float),
                    "rejected": (4, int)}
 CONTACT_SIZE = 8
+
+#: ``compiled_tick.tick_packed``'s results (bits 0–2 of the int it returns; bit 3 in contact, from bit 4 the
+#: planner's phase): OK; nothing done (joints or wrench of the wrong length or not finite, as the reference's
+#: input checks hold); the compliant frame or the set-point went non-finite (the reference latches its fault)
+TICK_OK, TICK_JOINT_INVALID, TICK_WRENCH_NONFINITE = 0, 1, 2
+TICK_IMPEDANCE_NONFINITE, TICK_CLIK_NONFINITE, TICK_WRENCH_INVALID = 3, 4, 5
