@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbvic.control.layouts import BufferList, buffer_scalar
+from pbvic.control.layouts import (PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER, PLAN_RING, PLAN_SCALARS,
+                                   PLAN_VECTORS, BufferList, buffer_scalar)
 from pbvic.spatial import quat_slerp_floats, rot_to_quat_unchecked
 
 __all__ = ["TrapezoidProfile", "PlannerParams", "TaskPlanner", "CompiledTaskPlanner", "PHASES"]
@@ -167,8 +168,6 @@ def settle_blocks(P: PlannerParams) -> int:
 
 def plan_state_size(P: PlannerParams) -> int:
     """Floats of :class:`CompiledTaskPlanner`'s packed state for ``P``."""
-    from pbvic.control.layouts import PLAN_RING
-
     return PLAN_RING + 2 * settle_blocks(P)
 
 
@@ -575,7 +574,6 @@ class CompiledTaskPlanner(TaskPlanner):
         """``state, par``: float64 views to live in (the fused tick's arena; :func:`plan_state_size` floats and
         ``layouts.PLAN_PAR_SIZE``), new arrays by default."""
         from pbvic.control import compiled_tick
-        from pbvic.control.layouts import PLAN_PAR_SIZE, PLAN_RING, PLAN_VECTORS
 
         P = params if params is not None else PlannerParams()
         n_blk = settle_blocks(P)
@@ -598,11 +596,11 @@ class CompiledTaskPlanner(TaskPlanner):
 
     @property
     def phase(self) -> str:
-        return PHASES[int(self._pb[57])]
+        return PHASES[int(self._pb[_PHASE])]
 
     @phase.setter
     def phase(self, value: str) -> None:
-        self._pb[57] = PHASES.index(value)
+        self._pb[_PHASE] = PHASES.index(value)
 
     @property
     def filt_q(self):
@@ -610,8 +608,6 @@ class CompiledTaskPlanner(TaskPlanner):
 
     @filt_q.setter
     def filt_q(self, value) -> None:  # the reference rebinds its tuple: the path's anchor no longer holds
-        from pbvic.control.layouts import PLAN_QVER
-
         self._pb[17:21] = value
         self._pb[PLAN_QVER] += 1.0
 
@@ -621,8 +617,6 @@ class CompiledTaskPlanner(TaskPlanner):
 
     @_anchor_q.setter
     def _anchor_q(self, value) -> None:
-        from pbvic.control.layouts import PLAN_ANCHOR_QVER
-
         if value is None:
             self._pb[PLAN_ANCHOR_QVER] = -1.0
 
@@ -632,8 +626,6 @@ class CompiledTaskPlanner(TaskPlanner):
 
     @_goto_prof.setter
     def _goto_prof(self, prof) -> None:
-        from pbvic.control.layouts import PLAN_GOTO
-
         g = PLAN_GOTO
         self._goto_obj = prof  # the kernel's copy: what TrapezoidProfile._eval reads
         if prof is None:
@@ -654,12 +646,11 @@ class CompiledTaskPlanner(TaskPlanner):
         filter_step_packed(self._pp, self._pb)
 
 
+_PHASE = PLAN_SCALARS["_phase"][0]
 _TUPLE_VECTORS = ("raw_p", "raw_q", "_mid_q", "_target", "_p0", "_q0", "_goto_phi")
 
 
 def _install_plan_properties() -> None:
-    from pbvic.control.layouts import PLAN_SCALARS, PLAN_VECTORS
-
     for name, (off, size) in PLAN_VECTORS.items():
         if name != "filt_q":
             setattr(CompiledTaskPlanner, name, _plan_vector(name, off, size, name in _TUPLE_VECTORS))
