@@ -710,6 +710,13 @@ class SimWorld:
         return min(max(t - self._t_start, 0.0), self._t_span)
 
     def object_position(self, t: float) -> np.ndarray:
+        """Ground truth: the object's origin in the base at time ``t`` [m]."""
+        if self._rotating:
+            return self.object_pose(t)[0]
+        return self._translated(t)
+
+    def _translated(self, t: float) -> np.ndarray:
+        """The origin moved by the law's translation alone (its rotation left out)."""
         t = self._motion_time(t)
         if self._motion == "constant_velocity":
             return self._p0 + self._vel * t
@@ -732,10 +739,10 @@ class SimWorld:
         """Ground-truth object pose at time ``t`` (default: now): ``(p [m], quat [w,x,y,z], R)`` in base."""
         t = self.time if t is None else float(t)
         if not self._rotating:
-            return self.object_position(t), self._q0.copy(), self._R0.copy()
+            return self._translated(t), self._q0.copy(), self._R0.copy()
         q = quat_mul(quat_exp(self._rotation(self._motion_time(t))), self._q0)
         R = quat_to_rot(q)
-        c = self.object_position(t) + self._R0 @ self._c_o
+        c = self._translated(t) + self._R0 @ self._c_o
         return c - R @ self._c_o, q, R
 
     def object_T(self, t: float | None = None) -> np.ndarray:

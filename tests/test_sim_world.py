@@ -192,6 +192,7 @@ def test_object_rotation_follows_the_configured_law_about_its_centre():
     np.testing.assert_allclose(R, R_exp, atol=1e-12)
     c = np.array([0.86, 0.0, 0.30]) + R0 @ c_o + v * 0.5  # the centre moved with the translation only
     np.testing.assert_allclose(p + R @ c_o, c, atol=1e-12)
+    np.testing.assert_array_equal(w.object_position(w.time), p)  # the origin, which the off-centre turn moves
     np.testing.assert_allclose(w.d.xpos[w.object_body], p, atol=1e-12)
     np.testing.assert_allclose(w.d.xmat[w.object_body].reshape(3, 3), R, atol=1e-12)
     # a sinusoidal tilt about the plate's origin: back to R0 after a period, the origin fixed throughout
@@ -201,7 +202,8 @@ def test_object_rotation_follows_the_configured_law_about_its_centre():
     w.step(250)  # a quarter period: φ = amp
     p, _, R = w.object_pose()
     np.testing.assert_allclose(R, quat_to_rot(quat_exp(amp)) @ R0, atol=1e-12)
-    np.testing.assert_allclose(p, w.object_position(w.time), atol=1e-12)
+    np.testing.assert_allclose(p, w._p0, atol=1e-12)  # a turn about the origin leaves it where it is
+    np.testing.assert_array_equal(w.object_position(w.time), p)
     w.step(750)
     np.testing.assert_allclose(w.object_pose()[2], R0, atol=1e-12)
     assert w.time == pytest.approx(t0 + 1.0)
