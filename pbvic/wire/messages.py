@@ -488,9 +488,9 @@ class ControlRows(_Message):
         rows["in_contact"] = self.in_contact
         return _ROWS_HEAD.pack(n, 0, 0) + rows.tobytes()
 
-    @classmethod
-    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlRows":
-        # the two-step decode's first step (then _validated): the reference _decoded is tested against
+    @staticmethod
+    def _row_count(buf: bytes) -> int:
+        """The batch head's checks (size, row count, reserved words), shared by both decodes; the row count."""
         if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
             raise Reject("size", "body", "shorter than the ControlRows head")
         n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
@@ -499,6 +499,12 @@ class ControlRows(_Message):
         if len(buf) != HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n:
             raise Reject("size", "body", "length does not match n_rows")
         _reserved(r0, r1)
+        return n
+
+    @classmethod
+    def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "ControlRows":
+        # the two-step decode's first step (then _validated): the reference _decoded is tested against
+        n = cls._row_count(buf)
         rows = np.frombuffer(buf, dtype=_ROW_DTYPE, count=n, offset=HEADER_SIZE + _ROWS_HEAD.size)
         if rows["pad"].any() or (rows["in_contact"] > 1).any():
             raise Reject("reserved", "rows", "padding not 0 or in_contact not 0/1")
@@ -511,14 +517,7 @@ class ControlRows(_Message):
         (t_ns, p_tip, h_e, then in_contact and the 7 pad bytes as one word: 0 or 1 when both are valid)
         instead of through the structured dtype's field views. tests/test_messages.py checks it against the
         two-step decode."""
-        if len(buf) < HEADER_SIZE + _ROWS_HEAD.size:
-            raise Reject("size", "body", "shorter than the ControlRows head")
-        n, r0, r1 = _ROWS_HEAD.unpack_from(buf, HEADER_SIZE)
-        if not 1 <= n <= MAX_ROWS:
-            raise Reject("count", "n_rows", f"{n}")
-        if len(buf) != HEADER_SIZE + _ROWS_HEAD.size + ROW_SIZE * n:
-            raise Reject("size", "body", "length does not match n_rows")
-        _reserved(r0, r1)
+        n = cls._row_count(buf)
         words = np.frombuffer(buf, dtype="<u8", count=8 * n, offset=HEADER_SIZE + _ROWS_HEAD.size).reshape(n, 8)
         # count_nonzero: the cheapest reduction of a small mask (any/all and np.diff go through Python wrappers)
         cnz = np.count_nonzero
