@@ -53,6 +53,15 @@ CASES = {
                                  "faults.0: 'probability'"),
     "loss_probability_above_one": ('[[faults]]\nkind = "ft_packet_loss"\nstart_s = 1\nend_s = 2\nprobability = 2\n',
                                    "faults.0.probability"),
+    "short_angular_velocity": ('[object.motion]\nkind = "constant_velocity"\nangular_velocity_deg_per_s = [0, 3]\n',
+                               "object.motion.angular_velocity_deg_per_s"),
+    "nan_rotation_amplitude": ('[object.motion]\nkind = "sinusoid"\nrotation_amplitude_deg = [nan, 0, 0]\n',
+                               "object.motion.rotation_amplitude_deg.0"),
+    "rotation_centre_not_a_vector": ('[object.motion]\nrotation_center_m = "middle"\n',
+                                     "object.motion.rotation_center_m"),
+    "object_turns_out_of_reach": ('[object.motion]\nkind = "constant_velocity"\n'
+                                  'angular_velocity_deg_per_s = [0, 0, 10]\nrotation_center_m = [1.0, 0, 0]\n',
+                                  "cannot reach the contact pose at t ="),
     "motion_window_reversed": ('[object.motion]\nkind = "constant_velocity"\nstart_s = 3\nend_s = 2\n',
                                "object.motion: end_s (2.0) must be after start_s (3.0)"),
 }
