@@ -193,6 +193,17 @@ def test_a_run_answers_commands_and_ends_on_stop(tmp_path, capsys):
 
 
 USERS = "operator:op-secret-1\nmonitor:mon-secret-2\n"
+#: a tick whose arm state or F/T sample came late holds for that reason first: on a shared 2-core machine a
+#: stall of the simulated cell's process does that now and then (seen once in CI while inactive); a few such
+#: ticks are the loaded machine, most of them (or any other reason) a fault of the service
+STREAM_HOLDS = ("joint_status", "wrench_status")
+
+
+def _holds_only_for(statuses, reason: str) -> bool:
+    """Every status says ``reason`` ("" for none) or names a late stream, and the late streams are at most a
+    quarter of them."""
+    return (all(s.hold_reason == reason or s.hold_reason in STREAM_HOLDS for s in statuses)
+            and 4 * sum(s.hold_reason in STREAM_HOLDS for s in statuses) <= len(statuses))
 
 
 @pytest.fixture
@@ -241,7 +252,8 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
 
         # inactive: the arm held, the task waiting
         held = _statuses(monitor, 0.5)  # the monitor subscribes
-        assert held and all(s.hold_reason == "deactivated" and s.phase in ("init", "wait") for s in held), held[-1:]
+        assert held and _holds_only_for(held, "deactivated") and all(s.phase in ("init", "wait") for s in held), \
+            [(s.seq, s.phase, s.hold_reason) for s in held]
         # the monitor reads the status but its commands are denied: no effect, and ctl says so
         rc, out, _ = _ctl(capsys, endpoint, tmp, "status", "monitor")
         assert rc == 0 and out.startswith("sim: inactive")
@@ -267,7 +279,8 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
         assert rc == 0 and "taring" in out, err
         rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
         assert rc == 0 and "(state: active)" in out, err
-        assert all(s.hold_reason == "" for s in _statuses(monitor, 0.3)[2:])
+        active = _statuses(monitor, 0.3)[2:]
+        assert active and _holds_only_for(active, ""), [(s.seq, s.phase, s.hold_reason) for s in active]
         rc, out, err = _ctl(capsys, endpoint, tmp, "start_task")
         assert rc == 0 and "task started" in out, err
         deadline = time.monotonic() + 30.0
@@ -281,7 +294,7 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
         rc, out, err = _ctl(capsys, endpoint, tmp, "deactivate")
         assert rc == 0 and "(state: inactive)" in out, err
         paused = _statuses(monitor, 1.0)[3:]
-        assert paused and all(s.hold_reason == "deactivated" for s in paused)
+        assert paused and _holds_only_for(paused, "deactivated"), [(s.seq, s.phase, s.hold_reason) for s in paused]
         assert max(abs(a - b) for s in paused for a, b in zip(s.p_d, paused[0].p_d)) == 0.0
         assert len({s.phase for s in paused}) == 1
         rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
