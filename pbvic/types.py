@@ -140,7 +140,8 @@ class CameraFrame:
 
 @dataclass(frozen=True)
 class ObjectEstimate:
-    """What the estimator publishes: pose of the object in the base frame and its covariance."""
+    """What the estimator publishes: pose of the object in the base frame and its covariance, and the object's
+    velocity (``v`` of its origin, ``w`` angular, base frame) at the same time (zeros: not estimated)."""
 
     t_ns: int
     seq: int
@@ -148,3 +149,5 @@ class ObjectEstimate:
     p: np.ndarray
     q: np.ndarray
     P: np.ndarray = field(repr=False)
+    v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    w: np.ndarray = field(default_factory=lambda: np.zeros(3))

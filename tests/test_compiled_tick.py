@@ -26,13 +26,15 @@ pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is a depen
 Q0 = np.array([0.0, 0.3, -0.2, 0.0, 1.47, math.pi])
 PLANNER_STATE = ("p_d", "q_d", "v_d", "w_d", "filt_p", "filt_q", "_mid_p", "_mid_q", "_a", "_va", "_target", "s",
                  "phase", "t_target", "t_hold_start", "hold_timeout", "filter_limited", "rejected", "_blk_min",
-                 "_blk_max", "_blk_i", "_blk_count", "_blk_filled", "has_estimate", "started", "t_goto")
+                 "_blk_max", "_blk_i", "_blk_count", "_blk_filled", "has_estimate", "started", "t_goto",
+                 "raw_p", "raw_q", "_ff_on", "_ff_v", "_ff_w", "_ff_dp", "_ff_dq")
 
 
-def _planner_pair(P, ticks, rng, h_none_every=0, t_nan_at=(), moving=True, quiet_after=None):
+def _planner_pair(P, ticks, rng, h_none_every=0, t_nan_at=(), moving=True, quiet_after=None, twist=False):
     """Drive a reference and a compiled planner with the same noisy 26 Hz estimates (none after
     ``quiet_after`` ticks: the filter converges, the retract can end) and forces; every state field equal after
-    every tick (bit for bit). Returns the phases seen."""
+    every tick (bit for bit). ``twist``: the estimates carry a noisy velocity (translating and turning), an age
+    and their interval. Returns the phases seen."""
     ref, comp = TaskPlanner(P), CompiledTaskPlanner(P)
     o = np.array([0.6, 0.1, 0.3])
     q = quat_exp([0.1, -0.05, 0.2])
@@ -46,8 +48,15 @@ def _planner_pair(P, ticks, rng, h_none_every=0, t_nan_at=(), moving=True, quiet
             drift = np.array([0.0, 0.0, 2e-6 * k]) if moving else 0.0
             o2 = tuple((o + rng.normal(0.0, 2e-4, 3) + drift).tolist())
             q2 = tuple(quat_exp(rng.normal(0.0, 2e-3, 3) + [0.1, -0.05, 0.2]).tolist())
-            ref._set_estimate(o2, q2)
-            comp._set_estimate(o2, q2)
+            if twist:
+                v = tuple((np.array([0.0, 0.0, 2e-3]) + rng.normal(0.0, 2e-4, 3)).tolist())
+                w = tuple((np.array([0.0, 0.0, 0.03]) + rng.normal(0.0, 5e-3, 3)).tolist())
+                age, interval = float(rng.uniform(0.0, 0.06)), 0.038
+                ref._set_estimate(o2, q2, v, w, age, interval)
+                comp._set_estimate(o2, q2, v, w, age, interval)
+            else:
+                ref._set_estimate(o2, q2)
+                comp._set_estimate(o2, q2)
         h = None if h_none_every and k % h_none_every == 0 else (0.3, -0.2, 20.0 + rng.normal(0.0, 0.4))
         assert ref.step(t, h) == comp.step(t, h)
         seen.add(ref.phase)
@@ -65,6 +74,18 @@ def test_the_planner_kernel_equals_the_reference_bit_for_bit_through_every_phase
     P = PlannerParams(p_i_o=(0.0, 0.0, 0.02), p_f_o=(0.001, 0.0, -0.003), v_c=0.02, a_c=0.2, t_hold=0.3,
                       settle_window=0.1, settle_pp=2.0, v_filter_max=0.004, filter_order=order, tau_filter=0.2)
     seen = _planner_pair(P, 9000, rng, h_none_every=97, t_nan_at={500, 2001}, quiet_after=3500)
+    assert seen == set(PHASES) - {"wait"}
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_the_planner_kernel_equals_the_reference_on_a_moving_object(order):
+    """Estimates with a twist: the filter's stages and the path carried by it, v_d and w_d with the surface's
+    own velocity, the twist's low-pass and clip; bit for bit through every phase."""
+    rng = np.random.default_rng(10 + order)
+    P = PlannerParams(p_i_o=(0.0, 0.0, 0.02), p_f_o=(0.001, 0.0, -0.003), v_c=0.02, a_c=0.2, t_hold=0.3,
+                      settle_window=0.1, settle_pp=2.0, v_filter_max=0.004, filter_order=order, tau_filter=0.2,
+                      w_object_max=0.031)
+    seen = _planner_pair(P, 9000, rng, h_none_every=97, t_nan_at={500, 2001}, quiet_after=3500, twist=True)
     assert seen == set(PHASES) - {"wait"}
 
 

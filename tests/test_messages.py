@@ -68,7 +68,7 @@ def control_rows(draw):
 def estimates(draw):
     return m.Estimate(draw(stamps), draw(seqs), draw(statuses), draw(vec(3)), draw(quaternions()),
                       draw(covariances()), draw(seqs), draw(st.integers(0, 255)), draw(st.integers(0, 65535)),
-                      draw(st.integers(0, 2)))
+                      draw(st.integers(0, 2)), draw(vec(3)), draw(vec(3)))
 
 
 ages = st.one_of(st.just(-1.0), st.floats(0, 1e9))
@@ -168,7 +168,7 @@ def test_roundtrip_exact_and_canonical(msg):
 
 def test_sizes_and_layout():
     est = m.Estimate(1, 2, Status.OK, [0, 0, 0], [1, 0, 0, 0], np.eye(6))
-    assert len(est.encode()) == 384
+    assert len(est.encode()) == 432
     st_ = m.ControlStatus(1, 2, "running", "hold", True, "", False, *([np.zeros(3)] * 4))
     assert len(st_.encode()) == 152
     assert len(m.Timing(1, 2, "control", 1, 0, 0, 0, 0, 0, 0, 0, 0, 0).encode()) == 120
@@ -183,12 +183,18 @@ def test_sizes_and_layout():
     assert struct.unpack_from("<H", t, 6) == (9,) and struct.unpack_from("<10d", t, 24) == (1, 2, 3, 4, 5, 6, 0, 1, 0, 0)
     c = m.JointCommand(5, 6, [0.5, 1.5], [1.0, 2.0]).encode()
     assert struct.unpack_from("<H", c, 6) == (7,) and struct.unpack_from("<BB6x4d", c, 24) == (2, 1, 0.5, 1.5, 1.0, 2.0)
-    b = m.Estimate(123, 7, Status.STALE, [1, 2, 3], [1, 0, 0, 0], np.eye(6), frame_seq=99, verdict=1).encode()
-    assert b[:4] == b"PBVM" and struct.unpack_from("<HHQq", b, 4) == (2, 3, 7, 123)  # version 2: the verdict
+    b = m.Estimate(123, 7, Status.STALE, [1, 2, 3], [1, 0, 0, 0], np.eye(6), frame_seq=99, verdict=1,
+                   v=[0.5, -0.25, 2.0], w=[0.125, 0.0, -1.0]).encode()
+    assert b[:4] == b"PBVM" and struct.unpack_from("<HHQq", b, 4) == (3, 3, 7, 123)  # version 3: the velocity
     assert struct.unpack_from("<BBHIQ3d", b, 24) == (1, 0, 0, 1, 99, 1.0, 2.0, 3.0)
-    v1 = bytearray(b)
-    struct.pack_into("<H", v1, 4, 1)
-    assert m.Estimate.decode(bytes(v1)).reason == "version"  # an estimator of the older layout is refused
+    assert struct.unpack_from("<6d", b, 384) == (0.5, -0.25, 2.0, 0.125, 0.0, -1.0)
+    d = m.Estimate.decode(b).value
+    assert d.v.tolist() == [0.5, -0.25, 2.0] and d.w.tolist() == [0.125, 0.0, -1.0]
+    assert d.to_object_estimate().w.tolist() == [0.125, 0.0, -1.0]
+    for old in (1, 2):  # an estimator of an older layout is refused
+        v1 = bytearray(b)
+        struct.pack_into("<H", v1, 4, old)
+        assert m.Estimate.decode(bytes(v1)).reason == "version"
 
 
 def test_schemas_are_valid_json_schema():
@@ -340,7 +346,7 @@ CASES = [
     ("type", "not bytes"),
     ("short", EST[:23]),
     ("magic", b"PBVF" + EST[4:]),
-    ("version", _patch(EST, 4, "<H", 1)),  # the estimate is at version 2
+    ("version", _patch(EST, 4, "<H", 2)),  # the estimate is at version 3
     ("msgtype", _patch(EST, 6, "<H", 77)),
     ("timestamp", _patch(EST, 16, "<q", -1)),
     ("size", EST + b"\0"),
@@ -354,6 +360,8 @@ CASES = [
     ("reserved", _patch(ARM, 26, "<B", 2)),
     ("reserved", _patch(m.ArmState(10, 1, Status.OK, np.zeros(6)).encode(), 32 + 48, "<d", 1.0)),  # dq not valid, not 0
     ("reserved", _patch(EST, 28, "<I", 0x100)),  # the verdict is the low byte; the rest is reserved
+    ("nonfinite", _patch(EST, 384 + 8, "<d", NAN)),  # the velocity
+    ("nonfinite", _patch(EST, 408 + 16, "<d", INF)),  # the angular velocity
     ("range", _patch(EST, 28, "<I", 3)),  # a verdict beyond FAILED
     ("reserved", _patch(ROWS, 32 + 57, "<B", 1)),  # row padding
     ("reserved", _patch(ROWS, 32 + 56, "<B", 2)),  # in_contact not 0/1
@@ -449,6 +457,8 @@ def test_quaternion_tolerance():
 @pytest.mark.parametrize("make,field", [
     (lambda: _est(p=[0, NAN, 0]), "Estimate.p"),
     (lambda: _est(p=[0, 0]), "Estimate.p"),
+    (lambda: _est(v=[0, 0]), "Estimate.v"),
+    (lambda: _est(w=[0, NAN, 0]), "Estimate.w"),
     (lambda: _est(P=np.ones((6, 5))), "Estimate.P"),
     (lambda: _est(P=np.triu(np.ones((6, 6)))), "Estimate.P"),
     (lambda: _est(t_ns=-1), "Estimate.t_ns"),

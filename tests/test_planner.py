@@ -327,3 +327,85 @@ def test_a_start_plans_on_the_newest_estimate_and_forget_drops_the_old_one():
     pl.set_estimate([0.7, -0.1, 0.25], [1, 0, 0, 0])
     pl.start(1.2)
     assert pl.filt_p == [0.7, -0.1, 0.25] and pl.started
+
+
+# --- a moving object: the estimate's twist carries the filter and the path (MATH §6.5 ṗ_d) -----------------------
+def _press_on_a_moving_object(v, w, ff: bool, center=(0.0, 0.0, 0.0), t_end=20.0):
+    """The paper's press on a surface moving by ``v`` and turning by ``w`` (base frame, about ``center`` of the
+    object frame), estimated exactly at 26 Hz and received 40 ms after its exposure. Returns per tick: time,
+    phase, p_d, the true desired point (the target fixed to the true surface), w_d and v_d."""
+    P = PlannerParams(velocity_feedforward=ff, goto=False, t_hold=30.0)
+    pl = TaskPlanner(P)
+    v, w, c = np.asarray(v, float), np.asarray(w, float), np.asarray(center, float)
+    o0 = np.array([0.8, 0.0, 0.3])
+
+    def truth(t):
+        q = quat_exp(w * t)
+        R = quat_to_rot(q)
+        return o0 + v * t + c - R @ c, q  # the origin turns about o0 + c
+
+    out = []
+    t_est = None
+    for k in range(int(t_end / DT)):
+        t = k * DT
+        if k % 38 == 0 and t >= 0.04:
+            t_est = t - 0.04
+            o, q = truth(t_est)
+            w_o = w
+            v_o = v + np.cross(w, o - (o0 + v * t_est + c))  # the origin's velocity about the turning point
+            if not pl.has_estimate:
+                pl.set_estimate(o, q, v_o, w_o, 0.04)
+                pl.start(t)
+            else:
+                pl.set_estimate(o, q, v_o, w_o, 0.04)
+        if not pl.has_estimate:
+            continue
+        ph = pl.step(t)
+        o, q = truth(t)
+        out.append((t, ph, list(pl.p_d), o + quat_to_rot(q) @ np.array(P.p_f_o), list(pl.w_d), list(pl.v_d)))
+    return out
+
+
+@pytest.mark.parametrize("v", [(0.0, 0.0, 0.002), (0.0, 0.0, -0.004), (0.003, 0.0, 0.0)])
+def test_the_hold_follows_a_moving_surface_without_the_filters_lag(v):
+    """Carried by the estimate's velocity the reference sits on the moving target (the filter's lag v·τ and the
+    path's tracking error are gone); without it, it lags by about v·τ (0.6 mm at 2 mm/s) and the online path
+    never lands on the target."""
+    on = _press_on_a_moving_object(v, (0.0, 0.0, 0.0), True)
+    off = _press_on_a_moving_object(v, (0.0, 0.0, 0.0), False)
+    err = lambda out: np.array([np.linalg.norm(np.subtract(r[2], r[3])) for r in out if r[0] > 15.0])
+    assert err(on).max() < 2e-6, err(on).max()
+    assert err(off).min() > 0.5 * np.linalg.norm(v) * 0.3
+    assert {r[1] for r in on if r[0] > 15.0} == {"hold"}
+    np.testing.assert_allclose(on[-1][5], v, atol=1e-9)  # v_d: the surface's velocity
+
+
+def test_the_hold_follows_a_turning_surface_and_w_d_is_its_turn():
+    """A plate turning at 3°/s about its normal through a point 5 cm from the pressed one: the reference stays
+    on the turning target and turns with it."""
+    w = (0.0, 0.0, math.radians(3.0))
+    on = _press_on_a_moving_object((0.0, 0.0, 0.0), w, True, center=(0.05, 0.0, 0.0))
+    off = _press_on_a_moving_object((0.0, 0.0, 0.0), w, False, center=(0.05, 0.0, 0.0))
+    err = lambda out: max(np.linalg.norm(np.subtract(r[2], r[3])) for r in out if r[0] > 15.0)
+    assert err(on) < 5e-6 < 1e-4 < err(off), (err(on), err(off))
+    np.testing.assert_allclose(on[-1][4], w, atol=1e-12)
+    assert off[-1][4] == [0.0, 0.0, 0.0]
+
+
+def test_the_twist_is_clipped_smoothed_and_validated():
+    P = PlannerParams(v_object_max=0.01, w_object_max=0.1, tau_velocity=0.5)
+    pl = TaskPlanner(P)
+    pl.set_estimate([0, 0, 0], [1, 0, 0, 0], [0.0, 0.03, 0.04], [0.0, 0.0, 1.0], 0.0)
+    assert pl._ff_v == pytest.approx([0.0, 0.006, 0.008]) and pl._ff_w == pytest.approx([0.0, 0.0, 0.1])
+    pl._set_estimate((0, 0, 0), (1, 0, 0, 0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, 0.5)  # one τ later
+    assert pl._ff_v == pytest.approx([0.0, 0.006 * math.exp(-1), 0.008 * math.exp(-1)])
+    pl.set_estimate([0, 0, 0], [1, 0, 0, 0])  # no velocity: the static-scene planner
+    assert not pl._ff_on and pl._ff_v == [0.0, 0.0, 0.0]
+    pl.set_estimate([0, 0, 0], [1, 0, 0, 0], [0.001, 0, 0], [0, 0, 0], 0.1)
+    assert pl.raw_p == pytest.approx((0.99e-4, 0.0, 0.0))  # carried from its exposure to the last tick
+    for kw, match in ((dict(v=[0, 0, 0]), "both"), (dict(v=[0, np.nan, 0], w=[0, 0, 0]), "velocity"),
+                      (dict(v=[0, 0, 0], w=[0, 0]), "angular velocity"), (dict(age=-1.0), "age")):
+        with pytest.raises(ValueError, match=match):
+            pl.set_estimate([0, 0, 0], [1, 0, 0, 0], **kw)
+    with pytest.raises(ValueError, match="tau_velocity"):
+        PlannerParams(tau_velocity=-1.0)

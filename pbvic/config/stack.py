@@ -42,6 +42,12 @@ class EstimatorConfig(_Strict):
     #: extra speed limit [m/s] on the estimate the planner uses; 0: none (the planner re-plans its path when
     #: the estimate moves, so the first contact's correction neither lifts the tool nor drags the press)
     planner_filter_max_speed_m_per_s: NonNegFloat = library_default(_P, "v_filter_max")
+    #: the estimate's velocity carries the planner's filter and path (a moving object: no lag of v·τ), up to
+    #: these bounds on the object's speed and turn rate; false: the static-scene planner
+    planner_velocity_feedforward: bool = library_default(_P, "velocity_feedforward")
+    planner_object_max_speed_m_per_s: NonNegFloat = library_default(_P, "v_object_max")
+    planner_object_max_turn_deg_per_s: NonNegFloat = math.degrees(library_default(_P, "w_object_max"))
+    planner_velocity_tau_s: NonNegFloat = library_default(_P, "tau_velocity")
     pixel_variance_px2: PositiveFloat = library_default(_E, "pixel_var")
     normal_variance: PositiveFloat = library_default(_E, "normal_var")
     contact_variance_m2: PositiveFloat = library_default(_E, "contact_var")

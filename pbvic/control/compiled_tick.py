@@ -177,6 +177,21 @@ def filter_step_packed(pp, pb):
     if pb[67] == 0.0:
         return
     a = pp[0]
+    if pb[79] != 0.0:  # carried by the estimate's twist: raw, the first stage, the output
+        dp0, dp1, dp2 = pb[86], pb[87], pb[88]
+        dw, dx, dy, dz = pb[89], pb[90], pb[91], pb[92]
+        pb[0], pb[1], pb[2] = pb[0] + dp0, pb[1] + dp1, pb[2] + dp2
+        pb[3], pb[4], pb[5], pb[6] = _qmul(dw, dx, dy, dz, pb[3], pb[4], pb[5], pb[6])
+        if pp[1] != 0.0:
+            pb[7] += dp0
+            pb[8] += dp1
+            pb[9] += dp2
+            pb[10], pb[11], pb[12], pb[13] = _qmul(dw, dx, dy, dz, pb[10], pb[11], pb[12], pb[13])
+        pb[14] += dp0
+        pb[15] += dp1
+        pb[16] += dp2
+        pb[17], pb[18], pb[19], pb[20] = _qmul(dw, dx, dy, dz, pb[17], pb[18], pb[19], pb[20])
+        pb[PLAN_QVER] += 1.0
     r0, r1, r2 = pb[0], pb[1], pb[2]
     rw, rx, ry, rz = pb[3], pb[4], pb[5], pb[6]
     if pp[1] != 0.0:
@@ -277,7 +292,17 @@ def planner_step_packed(pp, pb, t, h0, h1, h2, has_h):
         dist = np.inf
     else:
         if pb[PLAN_QVER] != pb[PLAN_ANCHOR_QVER] or o0 != pb[30] or o1 != pb[31] or o2 != pb[32]:
-            d0, d1, d2 = pb[33] - o0, pb[34] - o1, pb[35] - o2
+            if pb[79] != 0.0:  # the reference carried with the object by its twist
+                a0, a1, a2 = pb[30], pb[31], pb[32]
+                v0, v1, v2 = pb[33] - a0, pb[34] - a1, pb[35] - a2
+                w, x, y, z = pb[89], pb[90], pb[91], pb[92]
+                tx = 2.0 * (y * v2 - z * v1)
+                ty = 2.0 * (z * v0 - x * v2)
+                tz = 2.0 * (x * v1 - y * v0)
+                c0, c1, c2 = v0 + w * tx + (y * tz - z * ty), v1 + w * ty + (z * tx - x * tz), v2 + w * tz + (x * ty - y * tx)
+                d0, d1, d2 = a0 + pb[86] + c0 - o0, a1 + pb[87] + c1 - o1, a2 + pb[88] + c2 - o2
+            else:
+                d0, d1, d2 = pb[33] - o0, pb[34] - o1, pb[35] - o2
             pb[21] = r00 * d0 + r10 * d1 + r20 * d2
             pb[22] = r01 * d0 + r11 * d1 + r21 * d2
             pb[23] = r02 * d0 + r12 * d1 + r22 * d2
@@ -294,6 +319,13 @@ def planner_step_packed(pp, pb, t, h0, h1, h2, has_h):
     pb[40] = r00 * v0 + r01 * v1 + r02 * v2
     pb[41] = r10 * v0 + r11 * v1 + r12 * v2
     pb[42] = r20 * v0 + r21 * v1 + r22 * v2
+    if pb[79] != 0.0:  # the surface point's own velocity
+        w0, w1, w2 = pb[83], pb[84], pb[85]
+        e0, e1, e2 = pb[33] - o0, pb[34] - o1, pb[35] - o2
+        pb[40] += pb[80] + (w1 * e2 - w2 * e1)
+        pb[41] += pb[81] + (w2 * e0 - w0 * e2)
+        pb[42] += pb[82] + (w0 * e1 - w1 * e0)
+        pb[43], pb[44], pb[45] = w0, w1, w2
     pb[36], pb[37], pb[38], pb[39] = _qmul(qw, qx, qy, qz, pp[20], pp[21], pp[22], pp[23])
     return int(pb[57])
 

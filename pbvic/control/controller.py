@@ -278,6 +278,7 @@ class Controller:
         self._last_est = None
         self._last_cmd = None  # the last command returned from an integrated tick: the safe one to hold
         self._est_t = None  # exposure time [s] of the newest estimate taken (None: none, or not stamped)
+        self._est_dt = 0.0  # between the exposures of the two newest estimates [s] (the twist's low-pass step)
         self._est_max_age = float(cfg.estimate_max_age)
         self._q_meas = np.zeros(self.n)
         self._zero3 = (0.0, 0.0, 0.0)
@@ -485,6 +486,7 @@ class Controller:
                 new_est = None
             else:
                 t_est = getattr(est, "t_ns", None)
+                self._est_dt = 0.0 if t_est is None or self._est_t is None else max(t_est * 1e-9 - self._est_t, 0.0)
                 self._est_t = None if t_est is None else t_est * 1e-9
         stale = self._est_t is not None and not is_fresh(t - self._est_t, self._est_max_age)
         if stale:
@@ -518,7 +520,8 @@ class Controller:
         pl = self.planner
         if new_est is not None:
             self._last_est = est
-            pl._set_estimate(*new_est)
+            # carried from its exposure to now by its velocity (the age is within the max age: not stale)
+            pl._set_estimate(*new_est, 0.0 if self._est_t is None else max(t - self._est_t, 0.0), self._est_dt)
         if not pl.started:
             if not pl.has_estimate or self.task_state != "running":  # no estimate yet, or no task: hold
                 st.phase = "wait"
@@ -598,7 +601,8 @@ class Controller:
 
     @staticmethod
     def _parse_estimate(est):
-        """``(p, q)`` float tuples of a valid estimate, or ``None`` (never raises)."""
+        """``(p, q, v, w)`` float tuples of a valid estimate (``v, w`` None where it has no velocity), or ``None``
+        (never raises)."""
         try:
             if getattr(est, "status", _OK) is not _OK:
                 return _IGNORE
@@ -616,6 +620,16 @@ class Controller:
             nq = math.sqrt(sum(c * c for c in qlist))
             if not 0.5 < nq < 1.5:
                 return None
-            return tuple(pl), tuple(c / nq for c in qlist)
+            v, w = getattr(est, "v", None), getattr(est, "w", None)
+            if v is not None and w is not None:  # the object's velocity (an estimator's that has it)
+                v, w = np.asarray(v, dtype=float), np.asarray(w, dtype=float)
+                if v.shape != (3,) or w.shape != (3,):
+                    return None
+                v, w = tuple(v.tolist()), tuple(w.tolist())
+                if not math.isfinite(sum(v) + sum(w)):
+                    return None
+            else:
+                v = w = None
+            return tuple(pl), tuple(c / nq for c in qlist), v, w
         except (TypeError, ValueError):
             return None

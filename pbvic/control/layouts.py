@@ -63,17 +63,18 @@ class BufferList(list):
 PLAN_VECTORS = {"raw_p": (0, 3), "raw_q": (3, 4), "_mid_p": (7, 3), "_mid_q": (10, 4), "filt_p": (14, 3),
                 "filt_q": (17, 4), "_a": (21, 3), "_va": (24, 3), "_target": (27, 3), "_anchor_o": (30, 3),
                 "p_d": (33, 3), "q_d": (36, 4), "v_d": (40, 3), "w_d": (43, 3), "_p0": (46, 3), "_q0": (49, 4),
-                "_goto_phi": (53, 3)}
+                "_goto_phi": (53, 3), "_ff_v": (80, 3), "_ff_w": (83, 3), "_ff_dp": (86, 3), "_ff_dq": (89, 4)}
 PLAN_SCALARS = {"s": (56, float), "_phase": (57, int), "_moving": (58, bool), "t_target": (59, float),
                 "t_hold_start": (60, float), "hold_timeout": (61, bool), "filter_limited": (62, int),
                 "rejected": (63, int), "_blk_i": (64, int), "_blk_count": (65, int), "_blk_filled": (66, int),
-                "has_estimate": (67, bool), "started": (68, bool), "t0": (69, float), "t_goto": (70, float)}
+                "has_estimate": (67, bool), "started": (68, bool), "t0": (69, float), "t_goto": (70, float),
+                "_ff_on": (79, bool)}
 #: filt_q's version (bumped whenever the reference rebinds its tuple) and the one the path's anchor was taken
 #: at: the reference re-expresses its path point when ``filt_q is not _anchor_q``
 PLAN_QVER, PLAN_ANCHOR_QVER = 71, 72
 #: the goto profile (``TrapezoidProfile``): present, a_c, t_c, t_f, v_peak, L
 PLAN_GOTO = 73
-PLAN_RING = 80
+PLAN_RING = 93
 #: the planner's parameters: α, two-stage, the filter's step limit, dt, a_c, v_c, target_tol, settle_pp,
 #: t_hold, t_wait_max, the approach profile's t_f, p_i_o (3), p_f_o (3), u (3), q_o_d (4), blocks' ticks, blocks
 PLAN_PAR_SIZE = 26

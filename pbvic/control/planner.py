@@ -26,6 +26,14 @@ An optional ``goto`` phase first moves the desired pose from where the arm is (t
 :meth:`TaskPlanner.start`) to the start of the approach, so that the first reference is not a jump.
 Before :meth:`TaskPlanner.start` and before the first object estimate the phase is ``wait``.
 
+**A moving object** (MATH §6.5's ``ṗ_d``): an estimate that carries the object's velocity ``v, ω`` (base
+frame, the EKF's twist) is dead-reckoned from its exposure time to each tick, every stage of the low-pass is
+carried by the same twist before it is corrected (a first-order low-pass of a ramp lags by ``v·τ``: 0.6 mm at
+2 mm/s, a 0.6 N force error in the hold; carried, it lags by nothing), and the path point is carried with the
+object: only the estimate's *correction* is re-planned, its motion moves the reference rigidly with the
+surface, and ``v_d, w_d`` include it. The twist is clipped to ``v_object_max, w_object_max`` (an estimate's
+velocity is trusted only that far); ``velocity_feedforward=False`` is the static-scene planner.
+
 All float math on 3-vectors and quaternions is inline (the planner runs in the 1 kHz tick).
 """
 
@@ -143,6 +151,14 @@ class PlannerParams:
     v_goto: float = 0.05  # [m/s]
     w_goto: float = 0.3  # [rad/s]
     t_ramp_goto: float = 0.5  # acceleration time of the goto profile [s]
+    # the estimate's velocity carries the filter and the path (a moving object); its bounds [m/s], [rad/s]
+    velocity_feedforward: bool = True
+    v_object_max: float = 0.02
+    w_object_max: float = 0.2
+    # time constant [s] of the low-pass on the estimate's twist (per estimate, over the time between their
+    # exposures): the EKF's velocity jitters by ~0.2 mm/s in contact, which carried unfiltered doubles the
+    # hold's force ripple; 0: none
+    tau_velocity: float = 0.5
     _q_o_d: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -152,7 +168,8 @@ class PlannerParams:
             object.__setattr__(self, n, _pos(getattr(self, n), n))
         if self.filter_order not in (1, 2):
             raise ValueError(f"filter_order: expected 1 or 2, got {self.filter_order!r}")
-        for n in ("t_hold", "tau_filter", "v_filter_max", "t_wait_max"):
+        for n in ("t_hold", "tau_filter", "v_filter_max", "t_wait_max", "v_object_max", "w_object_max",
+                  "tau_velocity"):
             object.__setattr__(self, n, _pos(getattr(self, n), n, allow_zero=True))
         R = np.asarray(self.R_o_d, dtype=float)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
@@ -201,6 +218,25 @@ def _qlog(q):
     return (k * x, k * y, k * z)
 
 
+def _qexp(r0, r1, r2):
+    """Unit quaternion of the rotation vector ``r``."""
+    th = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if th < 1e-12:
+        return (1.0, 0.5 * r0, 0.5 * r1, 0.5 * r2)
+    k = math.sin(0.5 * th) / th
+    return (math.cos(0.5 * th), k * r0, k * r1, k * r2)
+
+
+def _clip3(x, limit: float):
+    """``x`` as a float tuple, scaled to a norm of at most ``limit``."""
+    x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
+    n = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    if n > limit:
+        k = limit / n
+        return (k * x0, k * x1, k * x2)
+    return (x0, x1, x2)
+
+
 def _unit_quat(q, name):
     a = np.asarray(q, dtype=float)
     if a.shape != (4,) or not np.all(np.isfinite(a)):
@@ -238,6 +274,12 @@ class TaskPlanner:
         self.filt_p = [0.0, 0.0, 0.0]
         self.filt_q = (1.0, 0.0, 0.0, 0.0)
         self.has_estimate = False
+        # the estimate's twist (clipped) and its step per tick: v·dt, Exp(ω·dt) (unit quaternion, base frame)
+        self._ff_on = False
+        self._ff_v = [0.0, 0.0, 0.0]
+        self._ff_w = [0.0, 0.0, 0.0]
+        self._ff_dp = [0.0, 0.0, 0.0]
+        self._ff_dq = (1.0, 0.0, 0.0, 0.0)
         self.started = False
         self.t0 = 0.0
         self.t_goto = 0.0
@@ -273,11 +315,46 @@ class TaskPlanner:
         self._blk_i = self._blk_count = self._blk_filled = 0
 
     # --- object estimate ------------------------------------------------------------------------------------
-    def set_estimate(self, p, q) -> None:
-        """Validated raw estimate (base frame): position ``p`` and unit quaternion ``q`` [w,x,y,z]."""
-        self._set_estimate(_vec3(p, "object position"), _unit_quat(q, "object quaternion"))
+    def set_estimate(self, p, q, v=None, w=None, age: float = 0.0) -> None:
+        """Validated raw estimate (base frame): position ``p`` and unit quaternion ``q`` [w,x,y,z]; optionally
+        the object's velocity ``v`` [m/s] and angular velocity ``w`` [rad/s] and the estimate's ``age`` [s]."""
+        if (v is None) != (w is None):
+            raise ValueError("object velocity: expected both v and w, or neither")
+        if v is not None:
+            v, w = _vec3(v, "object velocity"), _vec3(w, "object angular velocity")
+        age = float(age)
+        if not 0.0 <= age < math.inf:
+            raise ValueError(f"estimate age: expected a finite time >= 0, got {age!r}")
+        self._set_estimate(_vec3(p, "object position"), _unit_quat(q, "object quaternion"), v, w, age)
 
-    def _set_estimate(self, p, q) -> None:
+    def _set_estimate(self, p, q, v=None, w=None, age: float = 0.0, interval: float = 0.0) -> None:
+        """``p, q`` valid; ``v, w`` the object's velocity (finite float 3-sequences; None: not known), ``age``
+        [s] since the estimate's exposure at the coming step (it is carried to that step), ``interval`` [s] since the
+        previous estimate's exposure (the twist's low-pass step; 0: the twist is taken as it is)."""
+        P = self.params
+        on = P.velocity_feedforward and v is not None and w is not None
+        if on:
+            v, w = _clip3(v, P.v_object_max), _clip3(w, P.w_object_max)
+            if self._ff_on and interval > 0.0 and P.tau_velocity > 0.0:
+                b = 1.0 - math.exp(-interval / P.tau_velocity)
+                fv, fw = self._ff_v, self._ff_w
+                v = (fv[0] + b * (v[0] - fv[0]), fv[1] + b * (v[1] - fv[1]), fv[2] + b * (v[2] - fv[2]))
+                w = (fw[0] + b * (w[0] - fw[0]), fw[1] + b * (w[1] - fw[1]), fw[2] + b * (w[2] - fw[2]))
+            on = v[0] != 0.0 or v[1] != 0.0 or v[2] != 0.0 or w[0] != 0.0 or w[1] != 0.0 or w[2] != 0.0
+        self._ff_on = on
+        if on:
+            dt = P.dt
+            self._ff_v[:] = v
+            self._ff_w[:] = w
+            self._ff_dp[:] = (v[0] * dt, v[1] * dt, v[2] * dt)
+            self._ff_dq = _qexp(w[0] * dt, w[1] * dt, w[2] * dt)
+            if age > 0.0:  # to the last tick: the next step's filter tick carries it to its own time
+                c = age - dt
+                p = (p[0] + v[0] * c, p[1] + v[1] * c, p[2] + v[2] * c)
+                q = _qmul(_qexp(w[0] * c, w[1] * c, w[2] * c), q)
+        else:
+            self._ff_v[:] = self._ff_w[:] = self._ff_dp[:] = (0.0, 0.0, 0.0)
+            self._ff_dq = (1.0, 0.0, 0.0, 0.0)
         self.raw_p, self.raw_q = tuple(p), tuple(q)
         if not self.has_estimate:  # the first estimate initialises the filter
             self.filt_p[:] = p
@@ -292,6 +369,7 @@ class TaskPlanner:
         self.started = False
         self.has_estimate = False
         self.raw_p = self.raw_q = None
+        self._ff_on = False
         self._moving = False
         self.phase = "wait"
 
@@ -300,7 +378,23 @@ class TaskPlanner:
         output's translation moves at most ``v_filter_max·dt`` per tick."""
         if not self.has_estimate:
             return
-        a, p, r, rq = self._alpha, self.filt_p, self.raw_p, self.raw_q
+        a, p = self._alpha, self.filt_p
+        if self._ff_on:  # every stage carried by the twist, then corrected
+            dp, dq = self._ff_dp, self._ff_dq
+            r = self.raw_p
+            self.raw_p = (r[0] + dp[0], r[1] + dp[1], r[2] + dp[2])
+            self.raw_q = _qmul(dq, self.raw_q)
+            if self._two_stage:
+                m = self._mid_p
+                m[0] += dp[0]
+                m[1] += dp[1]
+                m[2] += dp[2]
+                self._mid_q = _qmul(dq, self._mid_q)
+            p[0] += dp[0]
+            p[1] += dp[1]
+            p[2] += dp[2]
+            self.filt_q = _qmul(dq, self.filt_q)
+        r, rq = self.raw_p, self.raw_q
         if self._two_stage:
             m = self._mid_p
             m[0] += a * (r[0] - m[0])
@@ -416,9 +510,15 @@ class TaskPlanner:
             dist = math.inf
         else:
             if qo is not self._anchor_q or o != self._anchor_o:
-                # the estimate moved: keep the base-frame reference, re-express it in the moved estimate
+                # the estimate moved: keep the base-frame reference (carried with the object by its twist),
+                # re-express it in the moved estimate
                 pd = self.p_d
-                d0, d1, d2 = pd[0] - o[0], pd[1] - o[1], pd[2] - o[2]
+                if self._ff_on:
+                    ao, dp = self._anchor_o, self._ff_dp
+                    c0, c1, c2 = _qrot(self._ff_dq, pd[0] - ao[0], pd[1] - ao[1], pd[2] - ao[2])
+                    d0, d1, d2 = ao[0] + dp[0] + c0 - o[0], ao[1] + dp[1] + c1 - o[1], ao[2] + dp[2] + c2 - o[2]
+                else:
+                    d0, d1, d2 = pd[0] - o[0], pd[1] - o[1], pd[2] - o[2]
                 a[0] = r00 * d0 + r10 * d1 + r20 * d2
                 a[1] = r01 * d0 + r11 * d1 + r21 * d2
                 a[2] = r02 * d0 + r12 * d1 + r22 * d2
@@ -436,6 +536,13 @@ class TaskPlanner:
         vd[0] = r00 * va[0] + r01 * va[1] + r02 * va[2]
         vd[1] = r10 * va[0] + r11 * va[1] + r12 * va[2]
         vd[2] = r20 * va[0] + r21 * va[1] + r22 * va[2]
+        if self._ff_on:  # the surface point's own velocity: v + ω × (p_d − o)
+            v, wo = self._ff_v, self._ff_w
+            e0, e1, e2 = pd[0] - o[0], pd[1] - o[1], pd[2] - o[2]
+            vd[0] += v[0] + (wo[1] * e2 - wo[2] * e1)
+            vd[1] += v[1] + (wo[2] * e0 - wo[0] * e2)
+            vd[2] += v[2] + (wo[0] * e1 - wo[1] * e0)
+            w[0], w[1], w[2] = wo
         self.q_d[:] = self._qd_rot
         return self.phase
 
@@ -647,7 +754,7 @@ class CompiledTaskPlanner(TaskPlanner):
 
 
 _PHASE = PLAN_SCALARS["_phase"][0]
-_TUPLE_VECTORS = ("raw_p", "raw_q", "_mid_q", "_target", "_p0", "_q0", "_goto_phi")
+_TUPLE_VECTORS = ("raw_p", "raw_q", "_mid_q", "_target", "_p0", "_q0", "_goto_phi", "_ff_dq")
 
 
 def _install_plan_properties() -> None:

@@ -7,7 +7,7 @@ quaternions ``[w, x, y, z]``, ``t_ns`` monotonic-clock nanoseconds (>= 0)::
 
     off size field     type  meaning
       0   4  magic     4s    b"PBVM"
-      4   2  version   u16   layout version of this type (1, but 2 for Estimate and ControlStatus)
+      4   2  version   u16   layout version of this type (1, but 3 for Estimate and 2 for ControlStatus)
       6   2  type      u16   1 ArmState, 2 ControlRows, 3 Estimate, 4 ControlStatus, 5 Timing, 6 WrenchSample,
                              7 JointCommand, 8 Features, 9 SimTruth (append-only: a code's meaning never changes)
       8   8  seq       u64   publisher's message counter (monotonic per key; receivers count gaps as drops)
@@ -25,10 +25,11 @@ Bodies (offsets from the start of the message)::
      32 + 64 i: i64 t_ns  f64 p_tip[3] [m]  f64 h_e[3] [N]  u8 in_contact (0/1)  7 bytes 0
      row times strictly increasing                                               t_ns: when the batch was sent
 
-    Estimate (384 bytes): the object pose the estimator publishes (pbvic.types.ObjectEstimate)
-     24 u8 status  25 u8 points_used  26 u16 contact_rows  28 u32 0  32 u64 frame_seq
+    Estimate (432 bytes, version 3): the object pose the estimator publishes (pbvic.types.ObjectEstimate)
+     24 u8 status  25 u8 points_used  26 u16 contact_rows  28 u8 verdict  29 3 bytes 0  32 u64 frame_seq
      40 f64 p[3] [m]  64 f64 q[4] (unit within 1e-6)  96 f64 P[36] (6×6 row-major, [δp; δθ], symmetric within
-     1e-9 relative, diagonal >= 0)        t_ns: the frame's exposure time; seq: the estimator's estimate number
+     1e-9 relative, diagonal >= 0)  384 f64 v[3] [m/s]  408 f64 w[3] [rad/s] (the object's velocity, base
+     frame; version 2 ended before them)  t_ns: the frame's exposure time; seq: the estimator's estimate number
 
     ControlStatus (152 bytes, version 2): control telemetry (~50–100 Hz)
      24 u8 lifecycle (LIFECYCLES)  25 u8 phase (PHASES)  26 u8 hold_reason (HOLD_REASONS, 0 = not held)
@@ -569,18 +570,18 @@ class ControlRows(_Message):
                    np.array([r["in_contact"] for r in rows], bool))
 
 
-_EST = struct.Struct("<BBHIQ3d4d36d")
-assert _EST.size == 360
+_EST = struct.Struct("<BBHIQ3d4d36d3d3d")
+assert _EST.size == 408
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Estimate(_Message):
     """Object pose in the base frame and its covariance, as the estimator publishes it, with the estimator's
     health verdict (pbvic.types.EstimatorVerdict: 0 OK, 1 DEGRADED, 2 FAILED; version 2 carries it where
-    version 1 had a reserved word)."""
+    version 1 had a reserved word) and the object's velocity (version 3)."""
 
     TYPE: ClassVar[int] = 3
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     _T_DOC: ClassVar[str] = "exposure time of the frame the estimate is for [ns, monotonic]"
     t_ns: int
     seq: int
@@ -592,6 +593,8 @@ class Estimate(_Message):
     points_used: int = 0  # landmark points in the update
     contact_rows: int = 0  # control rows in the contact window (0: no contact measurement)
     verdict: int = 0  # the estimator's health (EstimatorVerdict)
+    v: np.ndarray = (0.0, 0.0, 0.0)  # (3,) the object origin's velocity [m/s], base frame
+    w: np.ndarray = (0.0, 0.0, 0.0)  # (3,) the object's angular velocity [rad/s], base frame
 
     def _validated(self) -> "Estimate":
         q = _vec(self.q, 4, "q")
@@ -617,11 +620,13 @@ class Estimate(_Message):
         return Estimate(_stamp(self.t_ns), _int(self.seq, 0, _U64_MAX, "seq"), _status(self.status),
                         _ro(_vec(self.p, 3, "p")), _ro(q), _ro(P), _int(self.frame_seq, 0, _U64_MAX, "frame_seq"),
                         _int(self.points_used, 0, 255, "points_used"),
-                        _int(self.contact_rows, 0, 65535, "contact_rows"), _int(self.verdict, 0, 2, "verdict"))
+                        _int(self.contact_rows, 0, 65535, "contact_rows"), _int(self.verdict, 0, 2, "verdict"),
+                        _ro(_vec(self.v, 3, "v")), _ro(_vec(self.w, 3, "w")))
 
     def _body(self) -> bytes:
         return _EST.pack(int(self.status), self.points_used, self.contact_rows, int(self.verdict), self.frame_seq,
-                         *self.p.tolist(), *self.q.tolist(), *self.P.ravel().tolist())
+                         *self.p.tolist(), *self.q.tolist(), *self.P.ravel().tolist(), *self.v.tolist(),
+                         *self.w.tolist())
 
     @classmethod
     def _parse(cls, buf: bytes, seq: int, t_ns: int) -> "Estimate":
@@ -631,19 +636,20 @@ class Estimate(_Message):
         _reserved(word >> 8)  # the verdict is the word's low byte, the rest reserved
         if (word & 0xFF) > 2:
             raise Reject("range", "verdict", f"expected 0..2, got {word & 0xFF}")
-        f = _f64(buf, HEADER_SIZE + 16, 43)
+        f = _f64(buf, HEADER_SIZE + 16, 49)
         return cls(t_ns, seq, _status(status), f[0:3], f[3:7], f[7:43].reshape(6, 6), frame_seq, points, rows,
-                   word & 0xFF)
+                   word & 0xFF, f[43:46], f[46:49])
 
     @classmethod
     def from_object_estimate(cls, e, *, frame_seq: int = 0, points_used: int = 0, contact_rows: int = 0,
                              verdict: int = 0) -> "Estimate":
         """From a :class:`pbvic.types.ObjectEstimate` (its ``seq`` becomes the message's)."""
-        return cls(e.t_ns, e.seq, e.status, e.p, e.q, e.P, frame_seq, points_used, contact_rows, int(verdict))
+        return cls(e.t_ns, e.seq, e.status, e.p, e.q, e.P, frame_seq, points_used, contact_rows, int(verdict),
+                   e.v, e.w)
 
     def to_object_estimate(self):
         """The :class:`pbvic.types.ObjectEstimate` the controller consumes."""
-        return ObjectEstimate(self.t_ns, self.seq, self.status, self.p, self.q, self.P)
+        return ObjectEstimate(self.t_ns, self.seq, self.status, self.p, self.q, self.P, self.v, self.w)
 
     @classmethod
     def _props(cls) -> dict:
@@ -656,19 +662,23 @@ class Estimate(_Message):
                 "points_used": {"type": "integer", "minimum": 0},
                 "contact_rows": {"type": "integer", "minimum": 0},
                 "verdict": {"type": "integer", "minimum": 0, "maximum": 2,
-                            "description": "estimator health: 0 OK, 1 DEGRADED, 2 FAILED"}}
+                            "description": "estimator health: 0 OK, 1 DEGRADED, 2 FAILED"},
+                "v": _arr(3, "object origin's velocity in the base frame [m/s]"),
+                "w": _arr(3, "object's angular velocity in the base frame [rad/s]")}
 
     def to_dict(self) -> dict:
         return {"seq": int(self.seq), "t_ns": int(self.t_ns), "status": Status(self.status).name,
                 "p": np.asarray(self.p, float).tolist(), "q": np.asarray(self.q, float).tolist(),
                 "P": np.asarray(self.P, float).tolist(), "frame_seq": int(self.frame_seq),
                 "points_used": int(self.points_used), "contact_rows": int(self.contact_rows),
-                "verdict": int(self.verdict)}
+                "verdict": int(self.verdict), "v": np.asarray(self.v, float).tolist(),
+                "w": np.asarray(self.w, float).tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Estimate":
         return cls(d["t_ns"], d["seq"], Status[d["status"]], np.asarray(d["p"], float), np.asarray(d["q"], float),
-                   np.asarray(d["P"], float), d["frame_seq"], d["points_used"], d["contact_rows"], d.get("verdict", 0))
+                   np.asarray(d["P"], float), d["frame_seq"], d["points_used"], d["contact_rows"], d.get("verdict", 0),
+                   np.asarray(d.get("v", (0.0, 0.0, 0.0)), float), np.asarray(d.get("w", (0.0, 0.0, 0.0)), float))
 
 
 _STATUS = struct.Struct("<BBBBBBH15d")

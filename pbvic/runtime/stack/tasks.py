@@ -222,7 +222,8 @@ class EstimationTask:
     def _publish(self, t_ns: int) -> ObjectEstimate:
         self.seq += 1
         e = self.ekf
-        return ObjectEstimate(t_ns, self.seq, Status.OK, e.o.copy(), e.q.copy(), e.pose_covariance)
+        return ObjectEstimate(t_ns, self.seq, Status.OK, e.o.copy(), e.q.copy(), e.pose_covariance, e.v.copy(),
+                              e.w.copy())
 
 
 class StartGate:
