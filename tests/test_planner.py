@@ -366,6 +366,11 @@ def _press_on_a_moving_object(v, w, ff: bool, center=(0.0, 0.0, 0.0), t_end=20.0
     return out
 
 
+def _hold_error(out) -> np.ndarray:
+    """‖p_d − the true target‖ after 15 s (in the hold)."""
+    return np.array([np.linalg.norm(np.subtract(r[2], r[3])) for r in out if r[0] > 15.0])
+
+
 @pytest.mark.parametrize("v", [(0.0, 0.0, 0.002), (0.0, 0.0, -0.004), (0.003, 0.0, 0.0)])
 def test_the_hold_follows_a_moving_surface_without_the_filters_lag(v):
     """Carried by the estimate's velocity the reference sits on the moving target (the filter's lag v·τ and the
@@ -373,9 +378,8 @@ def test_the_hold_follows_a_moving_surface_without_the_filters_lag(v):
     never lands on the target."""
     on = _press_on_a_moving_object(v, (0.0, 0.0, 0.0), True)
     off = _press_on_a_moving_object(v, (0.0, 0.0, 0.0), False)
-    err = lambda out: np.array([np.linalg.norm(np.subtract(r[2], r[3])) for r in out if r[0] > 15.0])
-    assert err(on).max() < 2e-6, err(on).max()
-    assert err(off).min() > 0.5 * np.linalg.norm(v) * 0.3
+    assert _hold_error(on).max() < 2e-6, _hold_error(on).max()
+    assert _hold_error(off).min() > 0.5 * np.linalg.norm(v) * 0.3
     assert {r[1] for r in on if r[0] > 15.0} == {"hold"}
     np.testing.assert_allclose(on[-1][5], v, atol=1e-9)  # v_d: the surface's velocity
 
@@ -386,8 +390,7 @@ def test_the_hold_follows_a_turning_surface_and_w_d_is_its_turn():
     w = (0.0, 0.0, math.radians(3.0))
     on = _press_on_a_moving_object((0.0, 0.0, 0.0), w, True, center=(0.05, 0.0, 0.0))
     off = _press_on_a_moving_object((0.0, 0.0, 0.0), w, False, center=(0.05, 0.0, 0.0))
-    err = lambda out: max(np.linalg.norm(np.subtract(r[2], r[3])) for r in out if r[0] > 15.0)
-    assert err(on) < 5e-6 < 1e-4 < err(off), (err(on), err(off))
+    assert _hold_error(on).max() < 5e-6 < 1e-4 < _hold_error(off).max(), (_hold_error(on).max(), _hold_error(off).max())
     np.testing.assert_allclose(on[-1][4], w, atol=1e-12)
     assert off[-1][4] == [0.0, 0.0, 0.0]
 

@@ -299,7 +299,9 @@ def planner_step_packed(pp, pb, t, h0, h1, h2, has_h):
                 tx = 2.0 * (y * v2 - z * v1)
                 ty = 2.0 * (z * v0 - x * v2)
                 tz = 2.0 * (x * v1 - y * v0)
-                c0, c1, c2 = v0 + w * tx + (y * tz - z * ty), v1 + w * ty + (z * tx - x * tz), v2 + w * tz + (x * ty - y * tx)
+                c0 = v0 + w * tx + (y * tz - z * ty)
+                c1 = v1 + w * ty + (z * tx - x * tz)
+                c2 = v2 + w * tz + (x * ty - y * tx)
                 d0, d1, d2 = a0 + pb[86] + c0 - o0, a1 + pb[87] + c1 - o1, a2 + pb[88] + c2 - o2
             else:
                 d0, d1, d2 = pb[33] - o0, pb[34] - o1, pb[35] - o2
