@@ -41,6 +41,8 @@ class RunLog:
     q_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     offset_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # estimated surface along true normal [m]
     normal_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # angle [rad]
+    vel_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ‖v − v_true‖ [m/s]
+    ang_vel_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ‖ω − ω_true‖ [rad/s]
     # timing and outcome
     hold_window: tuple[float, float] = (0.0, 0.0)  # [s] the last second of the hold
     hold_end_t: float = 0.0
@@ -59,6 +61,10 @@ def _at(t: np.ndarray, values: np.ndarray, t_query: float):
     """Row of ``values`` at the last time ≤ ``t_query``."""
     i = int(np.searchsorted(t, t_query, side="right")) - 1
     return values[max(i, 0)]
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def summarise(log: RunLog) -> dict:
@@ -86,6 +92,10 @@ def summarise(log: RunLog) -> dict:
         }
     else:
         estimate = {k_: float("nan") for k_ in ("surface_offset_error_mm", "normal_error_deg", "position_error_mm", "rotation_error_deg")}
+    # the velocity's errors: RMS over the estimates of the hold window (one estimate's is mostly its noise)
+    kv = (log.t_est >= t0) & (log.t_est <= t1) if log.vel_err.size == log.t_est.size else np.zeros(0, bool)
+    estimate["velocity_error_mm_per_s"] = 1e3 * _rms(log.vel_err[kv]) if np.any(kv) else nan
+    estimate["angular_velocity_error_deg_per_s"] = math.degrees(_rms(log.ang_vel_err[kv])) if np.any(kv) else nan
     peak = float(np.max(np.einsum("ij,ij->i", log.f_contact_true, log.n_true))) if log.t.size else 0.0
     return {
         "name": log.name,

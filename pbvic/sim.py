@@ -7,6 +7,7 @@ scenario and writes ``fig4_vision_only.png`` and ``fig5_fusion.png`` like the pa
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -71,7 +72,8 @@ def main(args) -> int:
 
 def _table(entries: list[dict]) -> str:
     head = (f"{'experiment':<34}{'measurements':<22}{'stable':>7}{'F_n [N]':>9}{'F_exp':>8}{'err':>7}{'p-p':>6}"
-            f"{'|m| [Nm]':>10}{'offset [mm]':>12}{'normal [°]':>11}{'hold at [s]':>12}{'RTF':>6}")
+            f"{'|m| [Nm]':>10}{'offset [mm]':>12}{'normal [°]':>11}{'v [mm/s]':>9}{'ω [°/s]':>8}{'hold at [s]':>12}"
+            f"{'RTF':>6}")
     rows = [head, "-" * len(head)]
     for e in entries:
         ss, est = e["steady_state"], e["estimate"]
@@ -79,7 +81,8 @@ def _table(entries: list[dict]) -> str:
             f"{e['scenario'] + '/' + e['name']:<34}{'+'.join(e['measurements']):<22}{str(e['stable']):>7}"
             f"{ss['force_normal_N']:>9.2f}{ss['force_expected_N']:>8.2f}{ss['force_error_N']:>7.2f}"
             f"{ss['force_ripple_pp_N']:>6.2f}{ss['moment_norm_Nm']:>10.4f}{est['surface_offset_error_mm']:>12.2f}"
-            f"{est['normal_error_deg']:>11.3f}{_hold_at(e):>12}{e['real_time_factor']:>6.1f}"
+            f"{est['normal_error_deg']:>11.3f}{est.get('velocity_error_mm_per_s', math.nan):>9.2f}"
+            f"{est.get('angular_velocity_error_deg_per_s', math.nan):>8.3f}{_hold_at(e):>12}{e['real_time_factor']:>6.1f}"
         )
     for e in entries:  # what the safety supervisor did, where it did anything
         sf = e.get("safety") or {}

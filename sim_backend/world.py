@@ -745,6 +745,25 @@ class SimWorld:
         c = self._translated(t) + self._R0 @ self._c_o
         return c - R @ self._c_o, q, R
 
+    def object_twist(self, t: float | None = None):
+        """Ground-truth velocity of the object at time ``t`` (default: now): ``(v [m/s] of its origin, ω
+        [rad/s])`` in base (zero outside the motion's window: it rests there)."""
+        t = self.time if t is None else float(t)
+        zero = np.zeros(3)
+        if self._windowed and not self._t_start < t < self._t_start + self._t_span:
+            return zero, zero.copy()
+        if self._motion == "constant_velocity":
+            v, w = self._vel.copy(), self._omega.copy()
+        elif self._motion == "sinusoid":
+            k = 2.0 * math.pi * self._freq * math.cos(2.0 * math.pi * self._freq * self._motion_time(t))
+            v, w = self._amp * k, self._amp_rot * k
+        else:
+            return zero, zero.copy()
+        if not self._rotating:
+            return v, zero
+        # the origin turns about the rotation centre (φ keeps its axis: ω = φ̇)
+        return v - np.cross(w, self.object_pose(t)[2] @ self._c_o), w
+
     def object_T(self, t: float | None = None) -> np.ndarray:
         p, _, R = self.object_pose(t)
         T = np.eye(4)

@@ -207,8 +207,9 @@ def test_the_fused_controller_equals_the_reference_on_the_same_inputs():
         if k == 702:
             status = Status.STALE  # joint_status
         if k % 38 == 0 and not 1200 <= k < 1500:  # 26 Hz estimates, none for 0.3 s: stale, held
-            est = ObjectEstimate(t_ns, k // 38, Status.OK, frozen_array(world.o), frozen_array(world.q_o),
-                                 frozen_array(np.eye(6)))
+            est = ObjectEstimate(t_ns - 20_000_000, k // 38, Status.OK, frozen_array(world.o),
+                                 frozen_array(world.q_o), frozen_array(np.eye(6)),
+                                 frozen_array([0.0, 0.0, 1e-4 * (k % 3)]), frozen_array([0.0, 2e-3 * (k % 2), 0.0]))
         js = JointState(t_ns, seq, status, frozen_array(q) if k % 5 else q)  # writeable arrays convert
         if k == 2200:
             js = JointState(t_ns, seq, status, np.repeat(q, 2)[::2])  # not contiguous: the reference takes it

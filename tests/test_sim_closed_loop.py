@@ -144,7 +144,8 @@ def test_a_controller_fault_in_the_loop_holds_and_is_reported():
 
 def test_shipped_scenarios_parse():
     names = sorted(p.stem for p in scenario_dir().glob("*.toml"))
-    shipped = {"paper", "tilted_plane", "sphere", "moving_plane", "occlusion", "turning_plate", "tilting_plate"}
+    shipped = {"paper", "tilted_plane", "sphere", "moving_plane", "occlusion", "turning_plate", "tilting_plate",
+               "pushing_plate"}
     assert shipped <= set(names)
     for p in scenario_dir().glob("*.toml"):
         load_scenario(p)
@@ -170,7 +171,7 @@ def test_shipped_scenarios_start_from_rendered_images_within_a_second(path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["tilted_plane", "sphere", "moving_plane", "occlusion", "paper_damping",
-                                  "turning_plate", "tilting_plate"])
+                                  "turning_plate", "tilting_plate", "pushing_plate"])
 def test_shipped_scenarios_are_stable_with_fusion(name):
     scn = load_scenario(scenario_dir() / f"{name}.toml")
     log = run_experiment(scn, render=False)
@@ -180,14 +181,17 @@ def test_shipped_scenarios_are_stable_with_fusion(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["turning_plate", "tilting_plate"])
-def test_the_turning_plates_are_stable_rendered(name):
-    """The default path of `pbvic sim` (rendered images): a plate turning about its normal at 1°/s (at 3°/s the
-    rendered press never settles, README) and one tilting ±2°, pressed within 0.5 N."""
+@pytest.mark.parametrize("name", ["turning_plate", "tilting_plate", "pushing_plate"])
+def test_the_moving_plates_are_stable_rendered(name):
+    """The default path of `pbvic sim` (rendered images): a plate turning about its normal at 1°/s, one tilting
+    ±2° and one pushed along its normal at 2 mm/s through the hold, pressed within 0.5 N; the estimate's twist
+    is the object's within what the README states."""
     scn = load_scenario(scenario_dir() / f"{name}.toml")
     s = summarise(run_experiment(scn, render=True))
     assert s["stable"], s["unstable_reason"]
     assert abs(s["steady_state"]["force_error_N"]) <= 0.5, s["steady_state"]
+    assert s["estimate"]["velocity_error_mm_per_s"] < 0.5, s["estimate"]
+    assert s["estimate"]["angular_velocity_error_deg_per_s"] < 0.3, s["estimate"]
 
 
 def test_cli_sim_writes_the_summary_contract(tmp_path):
@@ -207,7 +211,8 @@ def test_cli_sim_writes_the_summary_contract(tmp_path):
         assert key in e
     for key in ("force_normal_N", "force_expected_N", "force_error_N", "moment_norm_Nm"):
         assert math.isfinite(e["steady_state"][key])
-    for key in ("surface_offset_error_mm", "normal_error_deg", "position_error_mm", "rotation_error_deg"):
+    for key in ("surface_offset_error_mm", "normal_error_deg", "position_error_mm", "rotation_error_deg",
+                "velocity_error_mm_per_s", "angular_velocity_error_deg_per_s"):
         assert math.isfinite(e["estimate"][key])
     assert (out / e["figure"]).stat().st_size > 10_000
     assert (out / "estimate_error.png").exists() and (out / "recording.mcap").stat().st_size > 1000

@@ -299,3 +299,24 @@ def test_the_arm_starts_at_the_task_start_pose_over_plates_turned_any_angle(yaw_
     p, R = start_pose(world, scn)
     p_tip, R_tip = world.tip_pose(q)
     assert np.abs(R_tip - R).max() < 1e-8 and np.abs(p_tip - p).max() < 1e-8
+
+
+@pytest.mark.parametrize("law", ["constant_velocity", "sinusoid", "static"])
+def test_the_object_twist_is_the_derivative_of_its_pose(law):
+    """object_twist against central differences of object_pose, for a turn about an off-origin point with a
+    translation, inside the window, and zero outside it (the object rests there)."""
+    from pbvic.spatial import rot_log
+
+    kw = dict(velocity_mps=(0.001, -0.002, 0.003), angular_velocity_rps=(0.02, 0.0, 0.05)) \
+        if law == "constant_velocity" else dict(amplitude_m=(0.002, 0.0, 0.001), rotation_amplitude_rad=(0.0, 0.04, 0.03),
+                                                frequency_hz=0.3) if law == "sinusoid" else {}
+    w = SimWorld(WorldConfig(rpy=(0.1, -0.2, 0.3), motion=law, rotation_center_m=(0.05, -0.02, 0.01), **kw))
+    w.set_object_motion(law, start_s=1.0, end_s=4.0, rotation_center_m=(0.05, -0.02, 0.01), **kw)
+    h = 1e-5
+    for t in (1.3, 2.2, 3.9):
+        (p0, _, R0), (p1, _, R1) = w.object_pose(t - h), w.object_pose(t + h)
+        v, om = w.object_twist(t)
+        np.testing.assert_allclose(v, (p1 - p0) / (2 * h), atol=1e-8)
+        np.testing.assert_allclose(om, rot_log(R1 @ R0.T) / (2 * h), atol=1e-8)
+    for t in (0.5, 4.5):
+        assert not np.any(np.concatenate(w.object_twist(t)))

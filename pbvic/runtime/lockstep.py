@@ -25,7 +25,8 @@ from pbvic.devices import build_device
 from pbvic.wire.links import ControlLink, EstimationLink
 from pbvic.runtime.stack.session import ControlSession, EstimationSession
 from pbvic.runtime.stack.tasks import EstimationTask
-from pbvic.runtime.stack.simulation import check_scenario, estimate_error, task_duration, true_normals
+from pbvic.runtime.stack.simulation import (check_scenario, estimate_error, task_duration, true_normals,
+                                          velocity_error)
 
 __all__ = ["run_experiment", "build_experiment", "Experiment", "sim_devices", "check_scenario", "PHASES"]
 
@@ -136,7 +137,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     qpos = world.d.qpos[world.qpos_slice]  # a view (the arm's joints are contiguous): read every tick
     f_exp = _expected_force(scn)
     f_bound = 10.0 * max(1.0, f_exp)
-    est_rows = []
+    est_rows, vel_rows = [], []
     phase_code = {p: i for i, p in enumerate(PHASES)}
     wp = controller.wrench
     hold_start = hold_end = None
@@ -178,6 +179,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
                     est_out.append(est)
             if est is not None:
                 est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
+                vel_rows.append(velocity_error(world, est, t))
         if k % n_sub == 0:  # an arm cycle: its state and F/T sample in, the session's command out
             js, ws = arm_read(), ft_read()
             cmd = step(js, ws, t)
@@ -231,6 +233,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     if est_rows:
         cols = list(zip(*est_rows))
         log.t_est, log.o_est, log.q_est, log.o_true, log.q_true, log.offset_err, log.normal_err = (np.array(c) for c in cols)
+        log.vel_err, log.ang_vel_err = (np.array(c) for c in zip(*vel_rows))
     hold_reached = hold_start
     if hold_end is None:
         hold_end = t_hold_end_nominal

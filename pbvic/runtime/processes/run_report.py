@@ -105,17 +105,19 @@ def _estimate_rows(log: RunLog, estimates, t0: int, world, shape, t_sim_of_ticks
         log.o_est = np.array([e.p for e in estimates])
         log.q_est = np.array([e.q for e in estimates])
         return
-    from pbvic.runtime.stack.simulation import estimate_error
+    from pbvic.runtime.stack.simulation import estimate_error, velocity_error
 
-    rows = []
+    rows, vel = [], []
     for e in estimates:
         t_sim = float(np.interp(e.t_ns, t_ns_ticks, t_sim_of_ticks)) if t_sim_of_ticks is not None else 0.0
         T = world.object_T(t_sim)
         p_tip = T[:3, 3] + T[:3, :3] @ shape.contact_o  # under the tool: the task's contact point
         r = estimate_error(world, shape.surface, e.p, e.q, t_sim, p_tip)
         rows.append(((e.t_ns - t0) * 1e-9, *r[1:]))
+        vel.append(velocity_error(world, e, t_sim))
     cols = list(zip(*rows))
     log.t_est, log.o_est, log.q_est, log.o_true, log.q_true, log.offset_err, log.normal_err = (np.array(c) for c in cols)
+    log.vel_err, log.ang_vel_err = (np.array(c) for c in zip(*vel))
 
 
 def _timing(finals: dict, sup) -> dict:

@@ -130,6 +130,15 @@ def true_normals(world, surface, t: np.ndarray, p_tip: np.ndarray) -> np.ndarray
     return n_o @ R.T
 
 
+def velocity_error(world, est, t: float) -> tuple[float, float]:
+    """The estimate's velocity against ground truth at simulated time ``t``: ``(‖v − v_true‖ [m/s],
+    ‖ω − ω_true‖ [rad/s])`` (``v`` of the object's origin, base frame; an estimate without one counts as 0)."""
+    v_t, w_t = world.object_twist(t)
+    v = np.asarray(getattr(est, "v", (0.0, 0.0, 0.0)), dtype=float)
+    w = np.asarray(getattr(est, "w", (0.0, 0.0, 0.0)), dtype=float)
+    return float(np.linalg.norm(v - v_t)), float(np.linalg.norm(w - w_t))
+
+
 def estimate_error(world, surface, p_est, q_est, t: float, p_tip) -> tuple:
     """An estimate against ground truth at simulated time ``t`` with the tip at ``p_tip``: offset of the
     estimated surface along the true normal at the true surface point under the tip, and the angle between
