@@ -789,6 +789,9 @@ class CyclicEmulator:
 
     period_s: float = 0.001
     deadline_s: float = 0.002
+    #: when the loop itself falls more than this many periods behind its schedule it resynchronises (the lost
+    #: time is skipped, ``overruns`` counts it); until then it catches up by sending the due packets back to back
+    resync_after_periods: float = 5.0
 
     def __init__(self, port: int, host: str = "127.0.0.1", seconds: float = 2.0, faults: FaultPlan | None = None,
                  seed: int = 0, stop_at: int | None = None, restart_after_s: float | None = None,
@@ -965,7 +968,7 @@ class CyclicEmulator:
                 due = t0 + kk * period_ns + int(fp.delay.get(k, 0.0) * 1e9)
                 self.pump(due)
                 now = time.monotonic_ns()
-                if now - due > 5 * period_ns:  # the emulator itself fell behind: resynchronise
+                if now - due > self.resync_after_periods * period_ns:  # the emulator itself fell behind
                     self.stats["overruns"] += 1
                     t0 = now - kk * period_ns
                 if self.stop_at is not None and k == self.stop_at:

@@ -13,8 +13,9 @@
   The schedule is the emulator's absolute-deadline loop; the wait before each send is ``select`` until
   ``spin_us`` before the deadline and a busy spin (non-blocking receive) for the rest. Lateness of every
   send against the absolute schedule is measured (``late_cycles``: > ``late_threshold_us``); when the loop
-  falls more than 5 cycles behind the emulator resynchronises (``skipped_cycles`` counts the lost time).
-  Simulated time advances one step per cycle sent, so it lags the wall clock by the skipped cycles only.
+  falls more than one cycle behind (this process stalled) it resynchronises (``skipped_cycles`` counts the
+  lost time) instead of stepping the missed cycles back to back. Simulated time advances one step per cycle
+  sent, so it pauses with a stall and lags the wall clock by the skipped cycles only.
 * **Arm = a KUKA RSI controller** (PROTOCOLS.md §3.2), the other choice (``--arm rsi``): :class:`WorldRSI`
   subclasses :class:`drivers.emulators.rsi_emulator.RSIEmulator` the same way (its ``<Rob>`` packets, IPOC,
   reply validation, AXISCORR clamping, late-packet counter and timeout are reused): every 4 ms the set-point
@@ -126,8 +127,17 @@ def build_world(scn, render: bool = True):
 # ------------------------------------------------------------------------------------------------ arms
 class _WorldSchedule:
     """What both simulated controllers add to their emulator: the wait before each send (``select`` until
-    ``spin_us`` before the deadline, then a busy spin on a non-blocking receive) and the lateness of every
-    send against the absolute schedule (``late_cycles``, ``skipped_cycles`` when the base resynchronised)."""
+    ``spin_us`` before the deadline, then a busy spin on a non-blocking receive), the lateness of every
+    send against the absolute schedule (``late_cycles``, ``skipped_cycles`` when the base resynchronised), and
+    a resynchronisation as soon as the loop is more than one cycle behind.
+
+    A stall of this process (the shared machine's load) is a simulation artefact: a real controller does not
+    stall. So simulated time pauses with it: the cycles it cost are skipped, never stepped back to back to
+    catch up with the wall clock. (A catch-up burst ran the world several cycles ahead of the driver, which can
+    answer a state only after it arrives: at contact onset a 20 ms stall made the F/T jump 13 N -> 134 N within
+    one cycle.) The emulator's default, resynchronising only beyond 5 cycles, is for its own fault plans."""
+
+    resync_after_periods = 1.0
 
     def _init_schedule(self, hardware: "SimHardware", spin_us: float, late_threshold_us: float) -> None:
         self.hw = hardware
@@ -160,12 +170,11 @@ class _WorldSchedule:
         st = self.stats
         if self._t0 is None:
             self._t0, self._k0 = now, k
-        elif st["overruns"] != self._overruns_seen:  # the base resynchronised its schedule
+        lateness = now - (self._t0 + (k - self._k0) * self.period_ns)  # against the schedule so far
+        if st["overruns"] != self._overruns_seen:  # the base resynchronised its schedule: this send is late
             self._overruns_seen = st["overruns"]
-            due = self._t0 + (k - self._k0) * self.period_ns
-            st["skipped_cycles"] += max(0, (now - due) // self.period_ns)
+            st["skipped_cycles"] += max(0, lateness // self.period_ns)
             self._t0, self._k0 = now, k
-        lateness = now - (self._t0 + (k - self._k0) * self.period_ns)
         if lateness > self.late_ns:
             st["late_cycles"] += 1
         if lateness > st["max_lateness_us"] * 1e3:

@@ -1,0 +1,95 @@
+"""A stall of the simulated cell's own loop (sim_backend/hardware.py: WorldRSI, WorldC4G) is a simulation
+artefact, not something a real controller does: simulated time must pause with it, never run ahead of the
+wall clock in a burst of back-to-back cycles.
+
+The failure this guards against (tests/test_run_kinds.py, RSI x Net F/T, once): the cell's process stalled
+~20 ms under load; on resuming it stepped the world through the missed 4 ms cycles back to back (the
+emulator's schedule only resynchronised beyond 5 cycles), so the controller, which can answer a state only
+after it arrives, got no chance to react while the world ran 20 ms ahead; at contact onset the raw F/T jumped
+13 N -> 134 N within one cycle and the safety supervisor tripped at 110 N.
+
+Here the real driver (RSIArm, C4GArm; thread responder) answers the cell in this process on loopback
+ephemeral ports; the cell's wait is stalled once, below the old 5-cycle limit, and every cycle's simulated time
+is compared with its wall-clock time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pbvic.config import parse_scenario
+from sim_backend.hardware import SimHardware
+
+#: stall of the cell's loop per arm kind: 4.5 and 4 cycles, below the emulator's own resynchronisation at 5
+STALL_S = {"rsi": 0.018, "c4g": 0.004}
+STALL_AT = {"rsi": 150, "c4g": 600}  # the cycle whose wait stalls (0.6 s into the stream)
+
+
+def _driver(arm: str):
+    if arm == "rsi":
+        from drivers.rsi import RSIArm
+
+        return RSIArm(port=0, connect_timeout_s=30.0)
+    from drivers.c4g import C4GArm
+
+    return C4GArm(port=0, handshake_timeout_s=30.0)
+
+
+@pytest.mark.parametrize("arm", ["rsi", "c4g"])
+def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_missed_cycles(arm):
+    drv = _driver(arm)
+    drv.configure()
+    hw = SimHardware(drv.port, scenario=parse_scenario({"name": "stall"}), seconds=10.0, render=False, arm=arm)
+    hw.start()
+    cell = hw.arm
+    period = cell.period_s
+    trace = []  # (wall ns, simulated time after the cycle's steps) of every cycle
+    step_world = hw.step_world
+
+    def traced(q_target, n_steps, t_ns):
+        step_world(q_target, n_steps, t_ns)
+        trace.append((time.monotonic_ns(), hw.world.time))
+
+    hw.step_world = traced
+    pump, calls = cell.pump, [0]
+
+    def stalling_pump(until_ns):
+        pump(until_ns)
+        calls[0] += 1
+        if calls[0] == STALL_AT[arm]:
+            time.sleep(STALL_S[arm])  # the process is not scheduled: the wait before this cycle's send overran
+
+    cell.pump = stalling_pump
+    res = {}
+    th = threading.Thread(target=lambda: res.update(hw.run()), daemon=True)
+    th.start()
+    try:
+        drv.activate()
+        deadline = time.monotonic() + 20.0
+        while len(trace) < STALL_AT[arm] + 200 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        hw.stop()
+        th.join(15.0)
+        drv.close()
+    assert not th.is_alive()
+    assert calls[0] > STALL_AT[arm] + 100, calls  # the stall happened inside the stream
+    wall = np.array([t for t, _ in trace], dtype=float) * 1e-9
+    sim = np.array([s for _, s in trace])
+    # how far simulated time ran ahead of the wall clock over any stretch of cycles: at most the one cycle of a
+    # send that came late (plus the loop's jitter: 2 ms), never the cycles a stall skipped
+    lead = sim - wall
+    ahead = float(np.max(lead - np.minimum.accumulate(lead)))
+    gaps = np.diff(wall)
+    print(f"\n{arm}: stall {STALL_S[arm] * 1e3:.1f} ms at cycle {STALL_AT[arm]}; simulated time ahead of the wall "
+          f"clock at most {ahead * 1e3:.2f} ms; cycles {len(trace)}, skipped {res.get('skipped_cycles')}, "
+          f"lateness {res.get('lateness_us')}, longest gap {gaps.max() * 1e3:.1f} ms")
+    assert ahead <= period + 2e-3, f"the cell ran {ahead * 1e3:.1f} ms of simulated time ahead of the wall clock"
+    # the stall shows in the counters: a gap in the stream as long as the stall, the cycles it cost skipped
+    assert gaps.max() >= 0.9 * STALL_S[arm]
+    assert res["skipped_cycles"] >= 2
+    assert res[arm]["max_lateness_us"] >= 0.9 * STALL_S[arm] * 1e6 - period * 1e6
