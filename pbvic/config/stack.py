@@ -49,6 +49,10 @@ class EstimatorConfig(_Strict):
     planner_object_max_turn_deg_per_s: NonNegFloat = math.degrees(library_default(_P, "w_object_max"))
     planner_velocity_tau_s: NonNegFloat = library_default(_P, "tau_velocity")
     pixel_variance_px2: PositiveFloat = library_default(_E, "pixel_var")
+    #: the EKF's process noise on the object's velocity and angular velocity per camera period (the paper's:
+    #: a nearly constant twist); an object that starts or stops moving within a press needs more (README)
+    velocity_process_noise_m2_per_s2: PositiveFloat = library_default(_E, "q_vel")
+    angular_velocity_process_noise_rad2_per_s2: PositiveFloat = library_default(_E, "q_omega")
     normal_variance: PositiveFloat = library_default(_E, "normal_var")
     contact_variance_m2: PositiveFloat = library_default(_E, "contact_var")
     gate_probability: Annotated[float, Field(gt=0.5, lt=1.0)] = library_default(_E, "gate_prob")

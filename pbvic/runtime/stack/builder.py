@@ -124,6 +124,7 @@ def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float) 
     fusion = bool(set(est.measurements) & {"force", "joint"})
     return EKFConfig(dt=camera_period_s, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
                      contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=tip_radius_m,
+                     q_vel=est.velocity_process_noise_m2_per_s2, q_omega=est.angular_velocity_process_noise_rad2_per_s2,
                      gate_prob=est.gate_probability, camera_bias=est.camera_bias if fusion else "none",
                      bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg))
 
