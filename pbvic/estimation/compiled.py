@@ -9,7 +9,8 @@ the whole step, and its constants (camera, noise, gates, surface, landmarks) are
 
 Covered (:func:`unsupported` says why not otherwise; the reference then runs): the plane and the sphere,
 the tangent-plane n_h rows, both contact models, raw points undistorted first (``cv2.undistortPoints``'
-iteration, bit for bit) or already undistorted, a camera without distortion.
+iteration, bit for bit) or already undistorted, a camera without distortion; one camera (several: the
+reference).
 
 ``AVAILABLE`` is False where numba cannot be imported; the kernel compiles on first call and is cached on disk
 (``cache=True``): :func:`warm_up` compiles or loads it before an estimation loop starts.
@@ -53,6 +54,8 @@ def unsupported(ekf) -> str | None:
     from .surfaces import Plane, Sphere
 
     cfg = ekf.cfg
+    if getattr(ekf, "n_cameras", 1) != 1:
+        return f"{ekf.n_cameras} cameras (the kernel has one)"
     if type(ekf.surface) not in (Plane, Sphere):
         return f"surface {type(ekf.surface).__name__} (the kernel has the plane and the sphere)"
     if cfg.normal_mode != "tangent":

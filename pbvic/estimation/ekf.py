@@ -225,10 +225,11 @@ class EKFConfig:
             raise ValueError(f"EKFConfig.max_contact_rejections: expected an int ≥ 0, got {self.max_contact_rejections!r}")
 
 
-def default_P0(cfg: EKFConfig) -> np.ndarray:
+def default_P0(cfg: EKFConfig, n_cameras: int = 1) -> np.ndarray:
     """``P0 = diag((10 mm)² I₃, (3°)² I₃, 10⁻⁶ I₃, 10⁻⁶ I₃)`` (MATH §5.7) with the config's values, and the
-    camera-bias priors between the pose and the velocity blocks when the config has bias states."""
-    bias = [np.full(3, cfg.bias_pos_std**2), np.full(3, cfg.bias_ang_std**2)][: cfg.n_bias // 3]
+    camera-bias priors between the pose and the velocity blocks when the config has bias states (one block
+    of ``cfg.n_bias`` per camera)."""
+    bias = [np.full(3, cfg.bias_pos_std**2), np.full(3, cfg.bias_ang_std**2)][: cfg.n_bias // 3] * n_cameras
     return np.diag(np.concatenate([np.full(3, cfg.p0_pos_std**2), np.full(3, cfg.p0_ang_std**2), *bias,
                                    np.full(3, cfg.p0_vel_var), np.full(3, cfg.p0_omega_var)]))
 
@@ -247,6 +248,7 @@ class StepReport:
     contact_model: str = "constraint"
     contact_enabled: bool = True  #: False once the contact rows are disabled (after this step)
     n_h_reversed: bool = False  #: n_h rejected: further than normal_max_angle from the predicted normal
+    camera: int = 0  #: the camera whose landmarks the step used (index into ObjectPoseEKF.cameras)
 
     @property
     def n_points(self) -> int:
@@ -260,13 +262,21 @@ class ObjectPoseEKF:
     ``[δo, δθ, δv, δω]``; with ``camera_bias`` the camera's position error ``b_t`` and rotation error
     ``R_b`` join it, and ``P`` is over ``[δo, δθ, δb, δv, δω]``.
 
+    Several cameras (``camera`` a list or tuple of CameraModel, each fixed in the base frame): each step
+    updates with one camera's landmarks (``step(..., camera=i)``); with ``camera_bias`` each camera has its own
+    bias states, ``P`` over ``[δo, δθ, δb_0, δb_1, …, δv, δω]`` (``b_ts[i]``, ``R_bs[i]``; ``b_t`` and ``R_b``
+    are camera 0's). One camera (a CameraModel, or a list of one) is the single-camera filter, bit for bit;
+    the compiled kernel covers one camera only, so several run the Python reference.
+
     ``compiled``: run :meth:`step` and :meth:`update` as the compiled kernel (None: where numba is installed, the
     kernel covers the configuration and ``PBVIC_COMPILED`` is not 0; True: required; False: the reference)."""
 
-    def __init__(self, camera: CameraModel, surface: Surface, landmarks_o=PAPER_LANDMARKS_O,
+    def __init__(self, camera: CameraModel | list | tuple, surface: Surface, landmarks_o=PAPER_LANDMARKS_O,
                  config: EKFConfig | None = None, compiled: bool | None = None):
-        if not isinstance(camera, CameraModel):
-            raise ValueError("ObjectPoseEKF camera: expected a CameraModel")
+        cameras = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+        if not cameras or not all(isinstance(c, CameraModel) for c in cameras):
+            raise ValueError("ObjectPoseEKF camera: expected a CameraModel or a non-empty list of CameraModel")
+        camera = cameras[0]
         if not isinstance(surface, Surface):
             raise ValueError("ObjectPoseEKF surface: expected a Surface")
         lm = np.array(landmarks_o, dtype=float)
@@ -274,14 +284,17 @@ class ObjectPoseEKF:
             raise ValueError(f"ObjectPoseEKF landmarks_o: expected a finite N×3 array with N ≥ 4, got shape {lm.shape}")
         self.cfg = config if config is not None else EKFConfig()
         self.cfg.validate()
-        self.camera = camera
+        self.cameras = cameras
+        self.n_cameras = nc = len(cameras)
+        self.camera = camera  # camera 0
         self.surface = surface
         self.landmarks_o = lm
         self.n_landmarks = lm.shape[0]
         self._pt_names = [f"pt{j}" for j in range(self.n_landmarks)]
         p = self.cfg.gate_prob
         self._thr1, self._thr2, self._thr3 = (chi2_quantile(p, k) for k in (1, 2, 3))
-        self.nb = nb = self.cfg.n_bias
+        self._nbc = nbc = self.cfg.n_bias  # bias states per camera
+        self.nb = nb = nbc * nc
         self._nm = nm = 6 + nb  # error states the measurements see (pose and camera bias)
         self._n = n = 12 + nb
         self._Qd = np.diag(np.r_[np.zeros(nm), np.full(3, self.cfg.q_vel), np.full(3, self.cfg.q_omega)])
@@ -298,19 +311,22 @@ class ObjectPoseEKF:
         self._I12_6 = np.ascontiguousarray(np.eye(n)[:, :nm])
         self._rhs = np.zeros((mmax, n + 1))
         self._G = np.eye(n)  # the covariance reset of the camera-bias filter (_chart_reset)
-        self._Rc, self._oc = camera.R_base_cam.copy(), camera.p_base_cam.copy()
+        self._Rcs = [c.R_base_cam.copy() for c in cameras]
+        self._ocs = [c.p_base_cam.copy() for c in cameras]
+        self._Rc, self._oc = self._Rcs[0], self._ocs[0]
         self._Sp = np.zeros((self.n_landmarks, 3, 3))
-        self.b_t = np.zeros(3)  # camera position error (base frame) [m]
-        self.R_b = np.eye(3)  # camera rotation error, R_cam,true = R_cam R_b
+        self.b_ts = [np.zeros(3) for _ in cameras]  # camera position errors (base frame) [m]
+        self.R_bs = [np.eye(3) for _ in cameras]  # camera rotation errors, R_cam,true = R_cam R_b
         mg = self.cfg.image_margin
         self._pixR = self.cfg.pixel_var * np.eye(2)
         self._flip = np.array([1.0, -1.0])
-        self._uv_lo = np.array([mg - 0.5, mg - 0.5])
-        self._uv_hi = np.array([camera.width - 0.5 - mg, camera.height - 0.5 - mg])
+        self._uv_bounds = [(np.array([mg - 0.5, mg - 0.5]), np.array([c.width - 0.5 - mg, c.height - 0.5 - mg]))
+                           for c in cameras]
+        self._uv_lo, self._uv_hi = self._uv_bounds[0]
         # nominal state [o (3), q (4), v (3), ω (3)] in one buffer
         self.x = np.zeros(13)
         self.x[3] = 1.0
-        self.P = default_P0(self.cfg)
+        self.P = default_P0(self.cfg, nc)
         self.initialized = False
         self._contact_enabled = True
         self._contact_reject_run = 0
@@ -350,6 +366,30 @@ class ObjectPoseEKF:
 
     # --- state access -----------------------------------------------------------------------------------
     @property
+    def b_t(self) -> np.ndarray:
+        """Camera 0's position error (base frame) [m] (``b_ts[i]`` for camera i)."""
+        return self.b_ts[0]
+
+    @b_t.setter
+    def b_t(self, value) -> None:
+        self.b_ts[0] = value
+
+    @property
+    def R_b(self) -> np.ndarray:
+        """Camera 0's rotation error, ``R_cam,true = R_cam R_b`` (``R_bs[i]`` for camera i)."""
+        return self.R_bs[0]
+
+    @R_b.setter
+    def R_b(self, value) -> None:
+        self.R_bs[0] = value
+
+    def _camera_index(self, camera) -> int:
+        if not (isinstance(camera, (int, np.integer)) and not isinstance(camera, bool)
+                and 0 <= camera < self.n_cameras):
+            raise ValueError(f"camera: expected an index 0…{self.n_cameras - 1}, got {camera!r}")
+        return int(camera)
+
+    @property
     def o(self) -> np.ndarray:
         """Estimated object position (base frame) [m]."""
         return self.x[0:3].copy()
@@ -387,43 +427,48 @@ class ObjectPoseEKF:
     def contact_enabled(self) -> bool:
         return self._contact_enabled
 
-    def predicted_points(self, distort: bool = True):
+    def predicted_points(self, distort: bool = True, camera: int = 0):
         """Predicted landmark pixels at the current estimate and their innovation covariances, for matching
         detections to landmarks (nearest neighbour inside the gate, MATH §2.1): ``(uv N×2, S N×2×2, visible N)``.
         ``distort=True`` gives raw-image pixels (compare with raw detections). Call after :meth:`predict`
-        to match the image of the coming update."""
+        to match the image of the coming update. ``camera``: which camera's image."""
+        c = self._camera_index(camera)
         R = quat_to_rot_unchecked(self.x[3:7].tolist())
-        uv, J, z = self._points_model(self.x[0:3], R, bool(distort))
+        uv, J, z = self._points_model(self.x[0:3], R, bool(distort), c)
         nm = self._nm
         S = J @ self.P[:nm, :nm] @ J.transpose(0, 2, 1) + self._pixR
-        vis = (z > self.cfg.z_min) & ((uv >= self._uv_lo) & (uv <= self._uv_hi)).all(axis=1)
+        lo, hi = self._uv_bounds[c]
+        vis = (z > self.cfg.z_min) & ((uv >= lo) & (uv <= hi)).all(axis=1)
         return uv, S, vis
 
-    def _points_model(self, o, R, distort: bool):
-        """uv, J (N×2×nm: pose and camera-bias columns) and depth of the landmarks, seen by the camera
-        corrected by the bias states: the model camera sees the equivalent object pose
-        ``o' = o_c + E(o − o_c − b_t)``, ``R' = E R`` with ``E = R_c R_bᵀ R_cᵀ``."""
-        cam = self.camera
+    def _points_model(self, o, R, distort: bool, camera: int = 0):
+        """uv, J (N×2×nm: pose and camera-bias columns) and depth of the landmarks, seen by camera ``camera``
+        corrected by its bias states: the model camera sees the equivalent object pose
+        ``o' = o_c + E(o − o_c − b_t)``, ``R' = E R`` with ``E = R_c R_bᵀ R_cᵀ``. The other cameras' bias
+        columns are zero."""
+        cam = self.cameras[camera]
         if not self.nb:
             return image_points_unchecked(o, R, self.landmarks_o, cam, distort)
         Rc, oc = cam.R_base_cam, cam.p_base_cam
-        E = Rc @ self.R_b.T @ Rc.T
-        o_eq = oc + E @ (o - oc - self.b_t)
+        b_t, R_b = self.b_ts[camera], self.R_bs[camera]
+        E = Rc @ R_b.T @ Rc.T
+        o_eq = oc + E @ (o - oc - b_t)
         R_eq = E @ R
         uv, Jq, z = image_points_unchecked(o_eq, R_eq, self.landmarks_o, cam, distort)
         n = Jq.shape[0]
-        J = np.empty((n, 2, self._nm))
+        ib = 6 + camera * self._nbc  # this camera's bias columns
+        J = np.empty((n, 2, self._nm)) if self.n_cameras == 1 else np.zeros((n, 2, self._nm))
         np.matmul(Jq[..., :3], E, out=J[..., :3])  # δo' = E δo, δθ' = E δθ
         np.matmul(Jq[..., 3:], E, out=J[..., 3:6])
-        J[..., 6:9] = -J[..., :3]  # the camera moved by δb_t moves the object by −δb_t relative to it
-        if self.nb == 6:
+        J[..., ib:ib + 3] = -J[..., :3]  # the camera moved by δb_t moves the object by −δb_t relative to it
+        if self._nbc == 6:
             # R_b ← R_b Exp(δφ): the camera-frame point changes by S(p_c) δφ, pixels by J_pix S(p_c) δφ
             p_c = (o_eq + self.landmarks_o @ R_eq.T - oc) @ Rc
             J_pix = Jq[..., :3] @ Rc
             Sp = self._Sp  # S(p_c) per landmark: rows m S(p) = m × p (a batched product beats np.cross here)
             Sp[:, 0, 1], Sp[:, 0, 2], Sp[:, 1, 2] = -p_c[:, 2], p_c[:, 1], -p_c[:, 0]
             Sp[:, 1, 0], Sp[:, 2, 0], Sp[:, 2, 1] = p_c[:, 2], -p_c[:, 1], p_c[:, 0]
-            np.matmul(J_pix, Sp, out=J[..., 9:12])
+            np.matmul(J_pix, Sp, out=J[..., ib + 3:ib + 6])
         return uv, J, z
 
     def reset_contact(self) -> None:
@@ -440,7 +485,7 @@ class ObjectPoseEKF:
         x[7:10] = as_vector(v, 3, "initialize v")
         x[10:13] = as_vector(w, 3, "initialize w")
         if P0 is None:
-            self.P = default_P0(self.cfg)
+            self.P = default_P0(self.cfg, self.n_cameras)
         else:
             P0 = np.array(P0, dtype=float)
             n = self._n
@@ -450,12 +495,12 @@ class ObjectPoseEKF:
                 raise ValueError("initialize P0: expected a positive definite matrix")
             self.P = P0
         self.x = x
-        self.b_t = np.zeros(3)
-        self.R_b = np.eye(3)
+        self.b_ts = [np.zeros(3) for _ in self.cameras]
+        self.R_bs = [np.eye(3) for _ in self.cameras]
         self.initialized = True
         self.reset_contact()
 
-    def initialize_from_points(self, points_uv, P0=None, pose_cov_from_pnp: bool = False):
+    def initialize_from_points(self, points_uv, P0=None, pose_cov_from_pnp: bool = False, camera: int = 0):
         """Initialise the pose from one image by planar PnP (``cv2.solvePnP``, ``SOLVEPNP_IPPE``; SQPnP where IPPE
         fails or the landmarks are not coplanar) on the
         (undistorted) points in the object's landmark order; NaN rows are ignored, ≥ 4 points needed.
@@ -466,12 +511,14 @@ class ObjectPoseEKF:
         PnP's own covariance ``(Jᵀ Π⁻¹ J)⁻¹`` (plus the §5.7 diagonal), which keeps the start consistent.
 
         With camera-bias states (and no ``P0`` given) that pose prior is one on the pose relative to the
-        camera: P starts with the pose correlated with the camera error (:meth:`_correlate_pose_with_bias`)."""
+        camera: P starts with the pose correlated with the camera error (:meth:`_correlate_pose_with_bias`).
+        ``camera``: the camera that took the image (its bias states are the ones correlated)."""
+        c = self._camera_index(camera)
         uv = self._check_points(points_uv)
         ok = np.isfinite(uv).all(axis=1)
         if ok.sum() < 4:
             raise ValueError(f"initialize_from_points: need at least 4 visible points, got {int(ok.sum())}")
-        cam = self.camera
+        cam = self.cameras[c]
         und = cam._undistort(uv[ok])
         obj = np.ascontiguousarray(self.landmarks_o[ok])
         K = cam.K
@@ -503,19 +550,21 @@ class ObjectPoseEKF:
             self.P[:6, :6] += np.linalg.inv(J2.T @ J2 / self.cfg.pixel_var)
             self.P = 0.5 * (self.P + self.P.T)
         if self.nb and P0 is None:
-            self._correlate_pose_with_bias()
+            self._correlate_pose_with_bias(c)
         proj, _ = cv2.projectPoints(obj, rvec, tvec, K, np.zeros(5))
         return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - und) ** 2, axis=1))))
 
-    def _correlate_pose_with_bias(self) -> None:
+    def _correlate_pose_with_bias(self, camera: int = 0) -> None:
         """Make the PnP prior what it is with camera-bias states: a prior on the pose *relative to the
         camera*. The PnP of the first image sees the object through the model camera, so its pose error is
         the relative-pose error ``δy`` (covariance: the pose block of P) minus what the camera's own error
         does: ``δx = δy − B δb`` with ``B = ∂y/∂b`` at ``b = 0``, ``δo' = −δb_t + S(o − o_c) R_c δb_θ``,
         ``δθ' = −R_c δb_θ``. Left block-diagonal, P would claim an absolute-pose prior that no
-        measurement gave, independent of the bias: the pose would come out overconfident by the bias's share."""
-        nb = self.nb
-        cam = self.camera
+        measurement gave, independent of the bias: the pose would come out overconfident by the bias's share.
+        With several cameras only the imaging camera's bias (``camera``) enters."""
+        nb = self._nbc
+        cam = self.cameras[camera]
+        ib = 6 + camera * nb
         B = np.zeros((6, nb))
         B[:3, :3] = -_I3
         if nb == 6:
@@ -523,7 +572,7 @@ class ObjectPoseEKF:
             B[:3, 3:] = skew_unchecked(self.x[0:3] - cam.p_base_cam) @ Rc
             B[3:, 3:] = -Rc
         T = np.eye(self._n)
-        T[:6, 6:6 + nb] = -B
+        T[:6, ib:ib + nb] = -B
         P = T @ self.P @ T.T
         self.P = 0.5 * (P + P.T)
 
@@ -556,32 +605,41 @@ class ObjectPoseEKF:
         return uv
 
     def step(self, points_uv=None, n_h=None, p_q=None, dt: float | None = None,
-             points_undistorted: bool = False) -> StepReport:
-        """One estimation step: :meth:`predict` (``dt`` s, default ``cfg.dt``) then :meth:`update`."""
+             points_undistorted: bool = False, camera: int = 0) -> StepReport:
+        """One estimation step: :meth:`predict` (``dt`` s, default ``cfg.dt``) then :meth:`update` (with
+        camera ``camera``'s landmarks)."""
         if not self.initialized:
             raise ValueError("step: the filter is not initialised (call initialize or initialize_from_points)")
         if self._kernel is not None:
+            if camera != 0:
+                self._camera_index(camera)  # the kernel has one camera: anything else is out of range
             dt = self.cfg.dt if dt is None else float(dt)
             if not (math.isfinite(dt) and dt >= 0.0):
                 raise ValueError(f"predict dt: expected a finite number ≥ 0, got {dt}")
             return self._compiled_step(points_uv, n_h, p_q, points_undistorted, dt)
+        c = self._camera_index(camera)  # checked before the prediction changes the state
         self.predict(dt)
-        return self.update(points_uv, n_h, p_q, points_undistorted)
+        return self.update(points_uv, n_h, p_q, points_undistorted, c)
 
-    def update(self, points_uv=None, n_h=None, p_q=None, points_undistorted: bool = False) -> StepReport:
+    def update(self, points_uv=None, n_h=None, p_q=None, points_undistorted: bool = False,
+               camera: int = 0) -> StepReport:
         """Gate every item against the prior, then one joint Joseph-form update with the accepted set.
 
         ``points_uv``: N×2 measured pixels in landmark order, NaN rows not seen; raw (distorted) pixels, or
         already undistorted ones with ``points_undistorted=True`` (then the pinhole model is used).
         ``n_h``: measured force direction ``h_e/‖h_e‖`` (3,), only in established contact.
         ``p_q``: tip point from the measured joints (3,), base frame; without it no contact row is used.
+        ``camera``: the index of the camera that took the points (several cameras; 0 with one).
         Non-finite measurement values are dropped (reported as ``invalid``), wrong shapes raise ValueError."""
         if not self.initialized:
             raise ValueError("update: the filter is not initialised (call initialize or initialize_from_points)")
         if self._kernel is not None:
+            if camera != 0:
+                self._camera_index(camera)  # the kernel has one camera: anything else is out of range
             return self._compiled_step(points_uv, n_h, p_q, points_undistorted, -1.0)
+        c = self._camera_index(camera)
         cfg = self.cfg
-        rep = StepReport(contact_model=cfg.contact_model)
+        rep = StepReport(contact_model=cfg.contact_model, camera=c)
         dropped = rep.dropped
         d2s = rep.d2
         used = rep.used
@@ -607,16 +665,16 @@ class ObjectPoseEKF:
 
         # --- image points: vectorised prediction, Jacobians and per-point gates ---
         if points_uv is not None:
-            cam = self.camera
+            cam = self.cameras[c]
             if points_undistorted:
                 meas = uv_meas
-                pred, J, z = self._points_model(o, R, False)
+                pred, J, z = self._points_model(o, R, False, c)
             elif cfg.undistort_first:
                 meas = cam._undistort(uv_meas)
-                pred, J, z = self._points_model(o, R, False)
+                pred, J, z = self._points_model(o, R, False, c)
             else:
                 meas = uv_meas
-                pred, J, z = self._points_model(o, R, True)
+                pred, J, z = self._points_model(o, R, True, c)
             nl = self.n_landmarks
             nm = self._nm
             nu_all = meas - pred  # NaN rows: not seen
@@ -625,8 +683,8 @@ class ObjectPoseEKF:
             sd = (JP * J2).sum(axis=1).tolist()  # [s00, s11] of each point's 2×2 S, interleaved
             s01 = (JP[0::2] * J2[1::2]).sum(axis=1).tolist()
             pv = cfg.pixel_var
-            lo_u, lo_v = self._uv_lo.tolist()
-            hi_u, hi_v = self._uv_hi.tolist()
+            lo_u, lo_v = self._uv_bounds[c][0].tolist()
+            hi_u, hi_v = self._uv_bounds[c][1].tolist()
             zmin = cfg.z_min
             names = self._pt_names
             thr = self._thr2
@@ -876,9 +934,12 @@ class ObjectPoseEKF:
         x = self.x
         if self.nb:
             Pn = self._chart_reset(Pn, dx)
-            self.b_t += dx[6:9]
-            if self.nb == 6:
-                self.R_b = self.R_b @ quat_to_rot_unchecked(quat_exp_unchecked(dx[9:12]))
+            nbc = self._nbc
+            for i in range(self.n_cameras):
+                ib = 6 + i * nbc
+                self.b_ts[i] += dx[ib:ib + 3]
+                if nbc == 6:
+                    self.R_bs[i] = self.R_bs[i] @ quat_to_rot_unchecked(quat_exp_unchecked(dx[ib + 3:ib + 6]))
         self.P = Pn
         x[0:3] += dx[0:3]
         x[7:13] += dx[nm:nm + 6]
@@ -891,25 +952,27 @@ class ObjectPoseEKF:
         (``o = ô + R̂ ζ_p``, ``R = R̂ Exp(ζ_θ)``); ``η``: error of the object relative to the camera, object
         frame (``y = (R_ctᵀ R, R_ctᵀ(o − c))``, ``p_y = p̂_y + R̂_y η_p``, ``R_y = R̂_y Exp(η_θ)``; translation
         bias: ``η_p`` only). Then ``δo = R̂ζ_p``, ``δθ = R̂ζ_θ``, ``δb = R̂(ζ_p − η_p) + S(ℓ) R̂(ζ_θ − η_θ)``,
-        ``δφ = R̂_y(ζ_θ − η_θ)`` with ``ℓ = ô − ĉ``."""
-        n, nb = self._n, self.nb
+        ``δφ = R̂_y(ζ_θ − η_θ)`` with ``ℓ = ô − ĉ``. Several cameras: one ``η_i`` per camera in place of its
+        ``[δb_i, δφ_i]``, each block as above with camera i's ``ĉ`` and ``R̂_y``."""
+        n, nb = self._n, self._nbc
         T = np.eye(n)
         if not nb:
             return T
         R = self.R
         T[0:3, 0:3] = R
         T[3:6, 3:6] = R
-        T[6:9, 0:3] = R
-        T[6:9, 6:9] = -R
-        if nb == 6:
-            cam = self.camera
-            ell = self.x[0:3] - cam.p_base_cam - self.b_t
-            SR = skew_unchecked(ell) @ R
-            Ry = (cam.R_base_cam @ self.R_b).T @ R
-            T[6:9, 3:6] = SR
-            T[6:9, 9:12] = -SR
-            T[9:12, 3:6] = Ry
-            T[9:12, 9:12] = -Ry
+        for i, cam in enumerate(self.cameras):
+            ib = 6 + i * nb
+            T[ib:ib + 3, 0:3] = R
+            T[ib:ib + 3, ib:ib + 3] = -R
+            if nb == 6:
+                ell = self.x[0:3] - cam.p_base_cam - self.b_ts[i]
+                SR = skew_unchecked(ell) @ R
+                Ry = (cam.R_base_cam @ self.R_bs[i]).T @ R
+                T[ib:ib + 3, 3:6] = SR
+                T[ib:ib + 3, ib + 3:ib + 6] = -SR
+                T[ib + 3:ib + 6, 3:6] = Ry
+                T[ib + 3:ib + 6, ib + 3:ib + 6] = -Ry
         return T
 
     def _chart_reset(self, P: np.ndarray, dx: np.ndarray) -> np.ndarray:
@@ -925,15 +988,20 @@ class ObjectPoseEKF:
         G = self._G
         G[0:3, 0:3] = dR
         G[3:6, 3:6] = dR
-        G[6:9, 6:9] = dR
-        if self.nb == 6:
-            Rct = self._Rc @ self.R_b
-            dRct = dR @ Rct
-            lx, ly, lz = (self.x[0:3] - self._oc - self.b_t).tolist()  # ℓ
-            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = dR.tolist()
-            # ℓ⁺ − ΔR ℓ with ℓ⁺ = ℓ + δo − δb
-            G[6:9, 9:12] = skew_unchecked((lx + d[0] - d[6] - (r00 * lx + r01 * ly + r02 * lz),
-                                  ly + d[1] - d[7] - (r10 * lx + r11 * ly + r12 * lz),
-                                  lz + d[2] - d[8] - (r20 * lx + r21 * ly + r22 * lz))) @ dRct
-            G[9:12, 9:12] = quat_to_rot_unchecked(_exp_quat(-d[9], -d[10], -d[11])) @ (Rct.T @ dRct)
+        nb = self._nbc
+        for i in range(self.n_cameras):  # each camera's block, with its own ℓ, R_ct and δb, δφ
+            b = 6 + i * nb
+            G[b:b + 3, b:b + 3] = dR
+            if nb == 6:
+                Rct = self._Rcs[i] @ self.R_bs[i]
+                dRct = dR @ Rct
+                lx, ly, lz = (self.x[0:3] - self._ocs[i] - self.b_ts[i]).tolist()  # ℓ
+                (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = dR.tolist()
+                # ℓ⁺ − ΔR ℓ with ℓ⁺ = ℓ + δo − δb
+                G[b:b + 3, b + 3:b + 6] = skew_unchecked((
+                    lx + d[0] - d[b] - (r00 * lx + r01 * ly + r02 * lz),
+                    ly + d[1] - d[b + 1] - (r10 * lx + r11 * ly + r12 * lz),
+                    lz + d[2] - d[b + 2] - (r20 * lx + r21 * ly + r22 * lz))) @ dRct
+                G[b + 3:b + 6, b + 3:b + 6] = (quat_to_rot_unchecked(_exp_quat(-d[b + 3], -d[b + 4], -d[b + 5]))
+                                               @ (Rct.T @ dRct))
         return G @ P @ G.T
