@@ -301,7 +301,7 @@ class SimForceTorque(ForceTorqueSensor):
 
 
 class SimCamera(FrameGrabber):
-    """The fixed camera: exposures at ``k·period`` of simulated time (26 Hz), captured in a world step hook.
+    """The fixed camera: exposures at ``phase + k·period`` of simulated time (26 Hz), captured in a world step hook.
 
     ``mode="rendered"``: offscreen MuJoCo rendering at W×H, grey uint8, top row first (``image``).
     ``mode="features"``: the TRUE landmark centres projected by the true camera plus N(0, σ²) pixel noise
@@ -323,6 +323,9 @@ class SimCamera(FrameGrabber):
         self.width = int(world.cfg.camera.width)
         self.height = int(world.cfg.camera.height)
         self.period_ns = int(round(cfg.period_s * 1e9))
+        self.phase_ns = int(round(cfg.phase_s * 1e9))
+        if not 0 <= self.phase_ns < self.period_ns:
+            raise ValueError(f"camera phase_s: expected 0 ≤ phase < period_s, got {cfg.phase_s}")
         self.rate_hz = 1.0 / cfg.period_s
         self.stale_after_s = 1.5 * cfg.period_s
         self.camera: TrueCamera = world.true_camera()
@@ -357,8 +360,8 @@ class SimCamera(FrameGrabber):
 
     def on_activate(self) -> None:
         now = self.world.time_ns
-        k = -(-now // self.period_ns)  # ceil
-        self._next_ns = k * self.period_ns
+        k = -(-(now - self.phase_ns) // self.period_ns)  # ceil
+        self._next_ns = self.phase_ns + k * self.period_ns
         if now == self._next_ns:
             self._capture(now)
 

@@ -45,7 +45,7 @@ def world_config(scn: Scenario, render: bool):
         rotation_amplitude_rad=tuple(math.radians(a) for a in m.rotation_amplitude_deg),
         rotation_center_m=tuple(m.rotation_center_m),
         home_height_m=scn.task.start_height_m,
-        camera=CameraPlacement(width=scn.camera.width, height=scn.camera.height),
+        camera=_placement(scn.camera),
         servo=ServoConfig(position_gain=2.0 * math.pi * s.position_loop_hz,
                           velocity_bandwidth=2.0 * math.pi * s.velocity_loop_hz,
                           command_delay_steps=s.delay_cycles, velocity_integral_time_s=s.velocity_integral_time_s),
@@ -55,9 +55,16 @@ def world_config(scn: Scenario, render: bool):
                     packet_loss=ft_loss,
                     seed=scn.seed * 7 + 1),
         cam=CameraConfig(mode="rendered" if render else "features", period_s=scn.camera.period_ms * 1e-3,
-                         pixel_noise_px=scn.camera.pixel_noise_px, occlusions=occl, dropouts=cam_drop,
-                         seed=scn.seed * 7 + 2),
+                         phase_s=scn.camera.phase_ms * 1e-3, pixel_noise_px=scn.camera.pixel_noise_px,
+                         occlusions=occl, dropouts=cam_drop, seed=scn.seed * 7 + 2),
     )
+
+
+def _placement(c) -> CameraPlacement:
+    """The world's placement of the scenario camera ``c`` (its pose in the base frame, its image)."""
+    return CameraPlacement(target_m=None if c.target_m is None else tuple(c.target_m), distance_m=c.distance_m,
+                           elevation=math.radians(c.elevation_deg), azimuth=math.radians(c.azimuth_deg),
+                           fovy=math.radians(c.fovy_deg), width=c.width, height=c.height)
 
 
 def start_pose(world, scn: Scenario) -> tuple[np.ndarray, np.ndarray]:

@@ -135,6 +135,7 @@ class CameraConfig:
 
     mode: str = "rendered"  # "rendered" | "features"
     period_s: float = 0.038  # 26 Hz of simulated time
+    phase_s: float = 0.0  # exposures at phase_s + k·period_s
     pixel_noise_px: float = 0.0  # feature mode: Gaussian σ per coordinate
     occlusions: tuple = ()  # ((t0_s, t1_s, (landmark indices...)), ...)
     dropouts: tuple = ()  # ((t0_s, t1_s), ...): no new frame in [t0, t1)

@@ -81,15 +81,32 @@ class CalibrationErrorConfig(_Strict):
 class CameraConfig(_Strict):
     """The camera the world renders with (its true model is the world's) and the model the estimator is
     handed: the true one with ``calibration_error``, or ``calibrated``, a deployment-style ``[camera]``
-    section as ``pbvic calibrate`` writes it (its ``period_ms`` is not used: this section's is)."""
+    section as ``pbvic calibrate`` writes it (its ``period_ms`` is not used: this section's is).
+
+    Its pose in the base frame: fixed in the cell, looking at ``target_m`` (default: the object's initial
+    position) from ``distance_m``, ``elevation_deg`` above the horizontal and ``azimuth_deg`` about the
+    vertical (−90°: from −y, beside the arm), with a vertical field of view ``fovy_deg``. Exposures at
+    ``phase_ms + k · period_ms`` of simulated time (several cameras, ``[[cameras]]``, each its own)."""
 
     width: Annotated[int, Field(ge=64, le=4096)] = 640
     height: Annotated[int, Field(ge=48, le=4096)] = 480
     render: bool = True
     pixel_noise_px: NonNegFloat = math.sqrt(2.5)  # feature-level mode; the paper's Π_f = 2.5 px²
     period_ms: Annotated[int, Field(ge=5, le=1000)] = 38
+    phase_ms: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    distance_m: Annotated[float, Field(gt=0.1, le=10.0, allow_inf_nan=False)] = 1.2
+    elevation_deg: Annotated[float, Field(ge=-89.0, le=89.0, allow_inf_nan=False)] = 40.0
+    azimuth_deg: Annotated[float, Field(ge=-360.0, le=360.0, allow_inf_nan=False)] = -90.0
+    target_m: Vec3 | None = None
+    fovy_deg: Annotated[float, Field(gt=5.0, lt=170.0, allow_inf_nan=False)] = 45.0
     calibration_error: CalibrationErrorConfig = CalibrationErrorConfig()
     calibrated: CameraCalibrationConfig | None = None
+
+    @model_validator(mode="after")
+    def _phase_within_period(self):
+        if self.phase_ms >= self.period_ms:
+            raise ValueError(f"phase_ms ({self.phase_ms:g}) must be below period_ms ({self.period_ms})")
+        return self
 
     @model_validator(mode="after")
     def _one_estimator_camera(self):
@@ -175,10 +192,36 @@ class Scenario(StackConfig):
     duration_s: PositiveFloat | None = None  # default: the task's length plus 1 s
     object: ObjectConfig = ObjectConfig()
     camera: CameraConfig = CameraConfig()
+    #: several cameras (``[[cameras]]``, each a ``[camera]`` section); ``camera`` is then the first of them
+    cameras: list[CameraConfig] = []
     servo: ServoConfig = ServoConfig()
     ft: ForceTorqueConfig = ForceTorqueConfig()
     faults: list[FaultConfig] = []
     experiments: list[ExperimentConfig] = []
+
+    @model_validator(mode="before")
+    @classmethod
+    def _cameras_list(cls, data):
+        # [[cameras]] names every camera, [camera] the one camera of older files: the first of the list is
+        # `camera` (a [camera] equal to it, as a dumped scenario carries, is accepted)
+        if isinstance(data, dict) and isinstance(data.get("cameras"), list) and data["cameras"]:
+            if "camera" in data and data["camera"] != data["cameras"][0]:
+                raise ValueError("camera and cameras both describe the cameras: give every camera as a "
+                                 "[[cameras]] entry and no [camera] section")
+            data = {**data, "camera": data["cameras"][0]}
+        return data
+
+    @model_validator(mode="after")
+    def _cameras_render_alike(self):
+        for i, c in enumerate(self.cameras):
+            if c.render != self.cameras[0].render:
+                raise ValueError(f"cameras.{i}.render: every camera renders or none does (cameras.0.render is "
+                                 f"{self.cameras[0].render})")
+        return self
+
+    def camera_list(self) -> list[CameraConfig]:
+        """The scenario's cameras: its ``[[cameras]]``, or its one ``[camera]``."""
+        return list(self.cameras) if self.cameras else [self.camera]
 
     @model_validator(mode="before")
     @classmethod

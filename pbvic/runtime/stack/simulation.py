@@ -53,6 +53,11 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
     Raises :class:`ConfigError` naming the keys."""
     from sim_backend.scenario import build_world, landmarks_hidden
 
+    if len(scn.cameras) > 1:
+        # the EKF fuses several cameras (ObjectPoseEKF(cameras), step(camera=i)); the simulated cell does not
+        # render or stream more than its first yet: refuse rather than silently drop the others
+        raise ConfigError(f"{source}: cameras: {len(scn.cameras)} cameras given; the simulation runs one camera "
+                          "so far (keep one [[cameras]] entry)")
     keys = "object.position_m / object.rpy_deg"
     try:
         world, q_start = build_world(scn, render=False)
