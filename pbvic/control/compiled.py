@@ -36,7 +36,7 @@ except ImportError:  # pragma: no cover - numba is installed where the suite run
 
 __all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "wanted",
            "impedance_step_packed", "pack_impedance_gains", "wrench_step_packed", "TICK_KERNELS", "warm_up",
-           "warm_up_tick"]
+           "warm_up_tick", "quat_rotate"]
 
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
@@ -80,6 +80,16 @@ def chain_of(kin, frame: str | None = None) -> Chain:
     if f.parentJoint != m.njoints - 1:
         raise ValueError(f"compiled kinematics: frame {f.name!r} is not on the last joint")
     return Chain(R_pl, p_pl, axis, np.array(f.placement.rotation), np.array(f.placement.translation))
+
+
+@njit_kernel
+def quat_rotate(w, x, y, z, v0, v1, v2):
+    """``v`` rotated by the unit quaternion ``(w, x, y, z)`` (v + 2w(u×v) + 2u×(u×v)), in the Python
+    references' operation order (pbvic.control.planner._qrot)."""
+    tx = 2.0 * (y * v2 - z * v1)
+    ty = 2.0 * (z * v0 - x * v2)
+    tz = 2.0 * (x * v1 - y * v0)
+    return v0 + w * tx + (y * tz - z * ty), v1 + w * ty + (z * tx - x * tz), v2 + w * tz + (x * ty - y * tx)
 
 
 @njit_kernel
@@ -424,13 +434,7 @@ def impedance_step_packed(g, s, x) -> bool:
     ry = -qw * qy_ + qx * qz_ + qy * n - qz * qx_
     rz = -qw * qz_ - qx * qy_ + qy * qx_ + qz * n
     mx, my, mz = -x[16], -x[17], -x[18]
-    ux, uy, uz = -rx, -ry, -rz
-    tx = 2.0 * (uy * mz - uz * my)
-    ty = 2.0 * (uz * mx - ux * mz)
-    tz = 2.0 * (ux * my - uy * mx)
-    rm0 = mx + rw * tx + (uy * tz - uz * ty)
-    rm1 = my + rw * ty + (uz * tx - ux * tz)
-    rm2 = mz + rw * tz + (ux * ty - uy * tx)
+    rm0, rm1, rm2 = quat_rotate(rw, -rx, -ry, -rz, mx, my, mz)
     if iso:
         k2n = 2.0 * g[7] * n
         moi, moid = g[5], g[6]

@@ -21,7 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from pbvic.control import compiled
-from pbvic.control.compiled import clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_packed
+from pbvic.control.compiled import (clik_step_packed, impedance_step_packed, njit_kernel, quat_rotate,
+                                    wrench_step_packed)
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
@@ -236,13 +237,8 @@ def _goto(pp, pb, tau):
         sig, dsig = L - 0.5 * a * r * r, a * r
     # the approach start under the filtered estimate (TaskPlanner._target_start)
     w, x, y, z = pb[17], pb[18], pb[19], pb[20]
-    v0, v1, v2 = pp[11], pp[12], pp[13]
-    tx = 2.0 * (y * v2 - z * v1)
-    ty = 2.0 * (z * v0 - x * v2)
-    tz = 2.0 * (x * v1 - y * v0)
-    pt0 = pb[14] + (v0 + w * tx + (y * tz - z * ty))
-    pt1 = pb[15] + (v1 + w * ty + (z * tx - x * tz))
-    pt2 = pb[16] + (v2 + w * tz + (x * ty - y * tx))
+    rx, ry, rz = quat_rotate(w, x, y, z, pp[11], pp[12], pp[13])
+    pt0, pt1, pt2 = pb[14] + rx, pb[15] + ry, pb[16] + rz
     qw, qx, qy, qz = _qmul(w, x, y, z, pp[20], pp[21], pp[22], pp[23])
     d = pt0 - pb[46]
     pb[33] = pb[46] + sig * d
@@ -295,13 +291,7 @@ def planner_step_packed(pp, pb, t, h0, h1, h2, has_h):
             if pb[79] != 0.0:  # the reference carried with the object by its twist
                 a0, a1, a2 = pb[30], pb[31], pb[32]
                 v0, v1, v2 = pb[33] - a0, pb[34] - a1, pb[35] - a2
-                w, x, y, z = pb[89], pb[90], pb[91], pb[92]
-                tx = 2.0 * (y * v2 - z * v1)
-                ty = 2.0 * (z * v0 - x * v2)
-                tz = 2.0 * (x * v1 - y * v0)
-                c0 = v0 + w * tx + (y * tz - z * ty)
-                c1 = v1 + w * ty + (z * tx - x * tz)
-                c2 = v2 + w * tz + (x * ty - y * tx)
+                c0, c1, c2 = quat_rotate(pb[89], pb[90], pb[91], pb[92], v0, v1, v2)
                 d0, d1, d2 = a0 + pb[86] + c0 - o0, a1 + pb[87] + c1 - o1, a2 + pb[88] + c2 - o2
             else:
                 d0, d1, d2 = pb[33] - o0, pb[34] - o1, pb[35] - o2
