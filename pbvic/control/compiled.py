@@ -83,49 +83,82 @@ def chain_of(kin, frame: str | None = None) -> Chain:
 
 
 @njit_kernel
+def _turn(a, c, s, x0, x1, x2):
+    """A row ``x`` of the joint's frame ``R_j`` times ``rot(a, q)`` (``c, s``: cos q, sin q): column ``a`` kept,
+    the two others (``b = a+1``, ``d = a+2`` mod 3) turned, ``b ← c·x_b + s·x_d``, ``d ← −s·x_b + c·x_d``."""
+    if a == 0:
+        return x0, c * x1 + s * x2, -s * x1 + c * x2
+    if a == 1:
+        return -s * x2 + c * x0, x1, c * x2 + s * x0
+    return c * x0 + s * x1, -s * x0 + c * x1, x2
+
+
+@njit_kernel
 def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
-    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``."""
+    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``. The running
+    pose in locals (no scratch array: an allocation costs more than this arithmetic); each joint's origin ``p_i``
+    is kept in ``J[0:3, i]`` and its axis ``ω_i`` in ``J[3:6, i]`` until the tip is known."""
     n = q.shape[0]
-    R = np.eye(3)
-    p = np.zeros(3)
-    Rj = np.empty((3, 3))
-    W = np.empty((3, n))
-    P = np.empty((3, n))
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    p0 = p1 = p2 = 0.0
     for i in range(n):
         # p_i = p + R p_pl ; R_j = R R_pl (the joint's frame before its own rotation)
-        for r in range(3):
-            P[r, i] = p[r] + R[r, 0] * p_pl[i, 0] + R[r, 1] * p_pl[i, 1] + R[r, 2] * p_pl[i, 2]
-            for c in range(3):
-                Rj[r, c] = R[r, 0] * R_pl[i, 0, c] + R[r, 1] * R_pl[i, 1, c] + R[r, 2] * R_pl[i, 2, c]
+        g0, g1, g2 = p_pl[i, 0], p_pl[i, 1], p_pl[i, 2]
+        p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
+        p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
+        p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
+        a00, a01, a02 = R_pl[i, 0, 0], R_pl[i, 0, 1], R_pl[i, 0, 2]
+        a10, a11, a12 = R_pl[i, 1, 0], R_pl[i, 1, 1], R_pl[i, 1, 2]
+        a20, a21, a22 = R_pl[i, 2, 0], R_pl[i, 2, 1], R_pl[i, 2, 2]
+        j00 = r00 * a00 + r01 * a10 + r02 * a20
+        j01 = r00 * a01 + r01 * a11 + r02 * a21
+        j02 = r00 * a02 + r01 * a12 + r02 * a22
+        j10 = r10 * a00 + r11 * a10 + r12 * a20
+        j11 = r10 * a01 + r11 * a11 + r12 * a21
+        j12 = r10 * a02 + r11 * a12 + r12 * a22
+        j20 = r20 * a00 + r21 * a10 + r22 * a20
+        j21 = r20 * a01 + r21 * a11 + r22 * a21
+        j22 = r20 * a02 + r21 * a12 + r22 * a22
         a = axis[i]
-        for r in range(3):
-            W[r, i] = Rj[r, a]
+        J[0, i], J[1, i], J[2, i] = p0, p1, p2
+        if a == 0:
+            J[3, i], J[4, i], J[5, i] = j00, j10, j20
+        elif a == 1:
+            J[3, i], J[4, i], J[5, i] = j01, j11, j21
+        else:
+            J[3, i], J[4, i], J[5, i] = j02, j12, j22
         c, s = np.cos(q[i]), np.sin(q[i])
         # R = R_j rot(a, q): the two columns other than a turn
-        b, d = (a + 1) % 3, (a + 2) % 3
-        for r in range(3):
-            R[r, a] = Rj[r, a]
-            R[r, b] = c * Rj[r, b] + s * Rj[r, d]
-            R[r, d] = -s * Rj[r, b] + c * Rj[r, d]
-            p[r] = P[r, i]
-    for r in range(3):
-        p_out[r] = p[r] + R[r, 0] * p_tf[0] + R[r, 1] * p_tf[1] + R[r, 2] * p_tf[2]
-        for c in range(3):
-            R_out[r, c] = R[r, 0] * R_tf[0, c] + R[r, 1] * R_tf[1, c] + R[r, 2] * R_tf[2, c]
+        r00, r01, r02 = _turn(a, c, s, j00, j01, j02)
+        r10, r11, r12 = _turn(a, c, s, j10, j11, j12)
+        r20, r21, r22 = _turn(a, c, s, j20, j21, j22)
+    t0, t1, t2 = p_tf[0], p_tf[1], p_tf[2]
+    e0 = p0 + r00 * t0 + r01 * t1 + r02 * t2
+    e1 = p1 + r10 * t0 + r11 * t1 + r12 * t2
+    e2 = p2 + r20 * t0 + r21 * t1 + r22 * t2
+    p_out[0], p_out[1], p_out[2] = e0, e1, e2
+    for c in range(3):
+        b0, b1, b2 = R_tf[0, c], R_tf[1, c], R_tf[2, c]
+        R_out[0, c] = r00 * b0 + r01 * b1 + r02 * b2
+        R_out[1, c] = r10 * b0 + r11 * b1 + r12 * b2
+        R_out[2, c] = r20 * b0 + r21 * b1 + r22 * b2
     for i in range(n):
-        dx, dy, dz = p_out[0] - P[0, i], p_out[1] - P[1, i], p_out[2] - P[2, i]
-        wx, wy, wz = W[0, i], W[1, i], W[2, i]
+        dx, dy, dz = e0 - J[0, i], e1 - J[1, i], e2 - J[2, i]
+        wx, wy, wz = J[3, i], J[4, i], J[5, i]
         J[0, i] = wy * dz - wz * dy
         J[1, i] = wz * dx - wx * dz
         J[2, i] = wx * dy - wy * dx
-        J[3, i] = wx
-        J[4, i] = wy
-        J[5, i] = wz
 
 
 @njit_kernel
 def _rot_to_quat(R, out):
-    """Unit quaternion [w, x, y, z] (w ≥ 0) of ``R``: pbvic.spatial.rot_to_quat_floats, operation for operation."""
+    """Unit quaternion [w, x, y, z] (w ≥ 0) of ``R`` into ``out``: :func:`_quat_of`."""
+    out[0], out[1], out[2], out[3] = _quat_of(R)
+
+
+@njit_kernel
+def _quat_of(R):
+    """Unit quaternion (w, x, y, z) (w ≥ 0) of ``R``: pbvic.spatial.rot_to_quat_floats, operation for operation."""
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
@@ -145,7 +178,7 @@ def _rot_to_quat(R, out):
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     n = 1.0 / np.sqrt(w * w + x * x + y * y + z * z)
-    out[0], out[1], out[2], out[3] = w * n, x * n, y * n, z * n
+    return w * n, x * n, y * n, z * n
 
 
 @njit_kernel
@@ -160,9 +193,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
     6×13 scratch array. Returns False when the damped system failed (q_c unchanged)."""
     n = q_c.shape[0]
     fk_jacobian(q_c, R_pl, p_pl, axis, R_tf, p_tf, p_e, R_e, J)
-    qe = np.empty(4)
-    _rot_to_quat(R_e, qe)
-    ew, ex, ey, ez = qe[0], qe[1], qe[2], qe[3]
+    ew, ex, ey, ez = _quat_of(R_e)
     rw, rx, ry, rz = ref[3], ref[4], ref[5], ref[6]
     if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
         rw, rx, ry, rz = -rw, -rx, -ry, -rz
@@ -171,24 +202,25 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
     eo2 = ew * rz - rw * ez - (rx * ey - ry * ex)
     ep0, ep1, ep2 = ref[0] - p_e[0], ref[1] - p_e[1], ref[2] - p_e[2]
     kp, ko, dt, eps2, lmax2, ell = par[0], par[1], par[2], par[3], par[4], par[5]
-    v = np.empty(6)
-    v[0] = ref[7] + kp * ep0
-    v[1] = ref[8] + kp * ep1
-    v[2] = ref[9] + kp * ep2
-    v[3] = ref[10] + ko * eo0
-    v[4] = ref[11] + ko * eo1
-    v[5] = ref[12] + ko * eo2
+    v0 = ref[7] + kp * ep0
+    v1 = ref[8] + kp * ep1
+    v2 = ref[9] + kp * ep2
+    v3 = ref[10] + ko * eo0
+    v4 = ref[11] + ko * eo1
+    v5 = ref[12] + ko * eo2
     diag[2], diag[3], diag[4], diag[5], diag[6], diag[7] = ep0, ep1, ep2, eo0, eo1, eo2
     # J X = [v | S⁻¹]: column 0 is q̇, the others J_s⁻¹ (σ_min² ≥ 1/‖J_s⁻¹‖_F²); one LU with partial pivoting
-    # (LAPACK dgesv's algorithm) on the work array [J | B], singular on an exact zero pivot as dgesv's info
+    # (LAPACK dgesv's algorithm) on the work array [J | B], singular on an exact zero pivot as dgesv's info.
+    # No allocation on the way (each costs more than the arithmetic): q̇ is the work array's column 6 (the LU's
+    # solution; the damped solution is written there), the new joints its column 7 (free once ‖J_s⁻¹‖ is known)
     M = work
     for r in range(6):
         for c in range(6):
             M[r, c] = J[r, c]
         for c in range(7):
             M[r, 6 + c] = 0.0
-        M[r, 6] = v[r]
         M[r, 7 + r] = 1.0 if r < 3 else 1.0 / ell
+    M[0, 6], M[1, 6], M[2, 6], M[3, 6], M[4, 6], M[5, 6] = v0, v1, v2, v3, v4, v5
     lam2 = 0.0
     diag[0] = np.nan
     singular = False
@@ -210,7 +242,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
             if f != 0.0:
                 for c in range(k + 1, 13):
                     M[r, c] -= f * M[k, c]
-    qd = np.empty(n)
+    qd = M[:, 6]
     if singular:
         need_eig = True
     else:
@@ -223,7 +255,6 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
                 M[k, c] = acc / d
         fro = 0.0
         for r in range(6):
-            qd[r] = M[r, 6]
             for c in range(7, 13):
                 fro += M[r, c] * M[r, c]
         need_eig = fro * eps2 > 1.0
@@ -241,16 +272,17 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
             lam2 = max((1.0 - mu / eps2) * lmax2, 1e-12)
             for r in range(6):
                 A[r, r] += lam2
-            vs = v.copy()
-            for r in range(3, 6):
-                vs[r] *= ell
+            vs = np.empty(6)
+            vs[0], vs[1], vs[2], vs[3], vs[4], vs[5] = v0, v1, v2, v3 * ell, v4 * ell, v5 * ell
             try:
                 L = np.linalg.cholesky(A)
             except Exception:  # noqa: BLE001 - not PD: do not move
                 diag[1] = lam2
                 return False
             y = np.linalg.solve(L.T, np.linalg.solve(L, vs))
-            qd = Js.T @ y
+            qdd = Js.T @ y
+            for r in range(n):
+                qd[r] = qdd[r]
     diag[1] = lam2
     dqu = par[6]
     r_ = 0.0
@@ -267,7 +299,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
         for i in range(n):
             qd[i] = k * qd[i]
         counts[0] += 1
-    qn = np.empty(n)
+    qn = M[:, 7]
     for i in range(n):
         qn[i] = q_c[i] + dt * qd[i]
     skip[0] -= 1

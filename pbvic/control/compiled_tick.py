@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from pbvic.control import compiled
-from pbvic.control.compiled import clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_packed
+from pbvic.control.compiled import _turn, clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_packed
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
@@ -329,29 +329,48 @@ def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
     """FK of two frames on the chain's last joint at the joint values ``q`` (a tuple): the tip (``mgeo[0:12]``:
     its rotation and position in the last joint's frame) into ``p_t, R_t`` and the sensor (``mgeo[12:24]``) into
     ``p_s, R_s``; ``geo``: the chain of :class:`pbvic.control.compiled.ClikBuffers` (the same operations as
-    :func:`pbvic.control.compiled.fk_jacobian`)."""
-    R = np.eye(3)
-    p = np.zeros(3)
-    Rj = np.empty((3, 3))
+    :func:`pbvic.control.compiled.fk_jacobian`, the running pose in locals)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    p0 = p1 = p2 = 0.0
     for i in range(6):
-        o = 9 * i
-        for r in range(3):
-            p[r] = p[r] + R[r, 0] * geo[54 + 3 * i] + R[r, 1] * geo[55 + 3 * i] + R[r, 2] * geo[56 + 3 * i]
-            for c in range(3):
-                Rj[r, c] = R[r, 0] * geo[o + c] + R[r, 1] * geo[o + 3 + c] + R[r, 2] * geo[o + 6 + c]
+        o, u = 9 * i, 54 + 3 * i
+        g0, g1, g2 = geo[u], geo[u + 1], geo[u + 2]
+        p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
+        p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
+        p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
+        a00, a01, a02 = geo[o], geo[o + 1], geo[o + 2]
+        a10, a11, a12 = geo[o + 3], geo[o + 4], geo[o + 5]
+        a20, a21, a22 = geo[o + 6], geo[o + 7], geo[o + 8]
+        j00 = r00 * a00 + r01 * a10 + r02 * a20
+        j01 = r00 * a01 + r01 * a11 + r02 * a21
+        j02 = r00 * a02 + r01 * a12 + r02 * a22
+        j10 = r10 * a00 + r11 * a10 + r12 * a20
+        j11 = r10 * a01 + r11 * a11 + r12 * a21
+        j12 = r10 * a02 + r11 * a12 + r12 * a22
+        j20 = r20 * a00 + r21 * a10 + r22 * a20
+        j21 = r20 * a01 + r21 * a11 + r22 * a21
+        j22 = r20 * a02 + r21 * a12 + r22 * a22
         a = int(mgeo[24 + i])
         cq, sq = np.cos(q[i]), np.sin(q[i])
-        b, d = (a + 1) % 3, (a + 2) % 3
-        for r in range(3):
-            R[r, a] = Rj[r, a]
-            R[r, b] = cq * Rj[r, b] + sq * Rj[r, d]
-            R[r, d] = -sq * Rj[r, b] + cq * Rj[r, d]
-    for r in range(3):
-        p_t[r] = p[r] + R[r, 0] * mgeo[9] + R[r, 1] * mgeo[10] + R[r, 2] * mgeo[11]
-        p_s[r] = p[r] + R[r, 0] * mgeo[21] + R[r, 1] * mgeo[22] + R[r, 2] * mgeo[23]
-        for c in range(3):
-            R_t[r, c] = R[r, 0] * mgeo[c] + R[r, 1] * mgeo[3 + c] + R[r, 2] * mgeo[6 + c]
-            R_s[r, c] = R[r, 0] * mgeo[12 + c] + R[r, 1] * mgeo[15 + c] + R[r, 2] * mgeo[18 + c]
+        r00, r01, r02 = _turn(a, cq, sq, j00, j01, j02)
+        r10, r11, r12 = _turn(a, cq, sq, j10, j11, j12)
+        r20, r21, r22 = _turn(a, cq, sq, j20, j21, j22)
+    _frame_on_last(mgeo, 0, p_t, R_t, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22)
+    _frame_on_last(mgeo, 12, p_s, R_s, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22)
+
+
+@njit_kernel
+def _frame_on_last(mgeo, m, p, R, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """The frame placed at ``mgeo[m:m+12]`` (rotation, position) in the last joint's frame ``(p, R)``."""
+    t0, t1, t2 = mgeo[m + 9], mgeo[m + 10], mgeo[m + 11]
+    p[0] = p0 + r00 * t0 + r01 * t1 + r02 * t2
+    p[1] = p1 + r10 * t0 + r11 * t1 + r12 * t2
+    p[2] = p2 + r20 * t0 + r21 * t1 + r22 * t2
+    for c in range(3):
+        b0, b1, b2 = mgeo[m + c], mgeo[m + 3 + c], mgeo[m + 6 + c]
+        R[0, c] = r00 * b0 + r01 * b1 + r02 * b2
+        R[1, c] = r10 * b0 + r11 * b1 + r12 * b2
+        R[2, c] = r20 * b0 + r21 * b1 + r22 * b2
 
 
 #: the fused tick's arena (one float64 array): name -> (offset, size); the planner's state (its size depends on
