@@ -249,13 +249,15 @@ class CompiledClik(Clik):
     the kernel's buffers; the diagnostics are read from them. The kernels are compiled (or loaded from their
     cache) here, before any loop runs."""
 
-    def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None, *, chain=None, st=None, geo=None):
-        """``st, geo``: the float64 views its buffers live in (the fused tick's arena; new arrays by default)."""
+    def __init__(self, kin: Kinematics, params: ClikParams | None = None, q0=None, *, chain=None, st=None, geo=None,
+                 ist=None):
+        """``st, geo``: the float64 views its buffers live in, ``ist`` the int64 one (the fused tick's arena; new
+        arrays by default)."""
         from pbvic.control import compiled
 
         self._compiled = compiled
         self._chain = chain if chain is not None else compiled.chain_of(kin)
-        self._views = st, geo
+        self._views = st, geo, ist
         super().__init__(kin, params, q0)
         compiled.warm_up(self._chain)
 

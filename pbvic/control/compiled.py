@@ -335,6 +335,7 @@ ST_LAYOUT = {"q_c": (0, (6,)), "ref": (6, (13,)), "par": (19, (8,)), "dq_inv": (
 ST_SIZE = 185
 #: int64 ``ist``: the axes (6), the limit check's countdown, the counters (rate, position, eig, steps)
 IST_SKIP, IST_COUNTS = 6, 7
+IST_SIZE = IST_COUNTS + 4
 GEO_SIZE = 84  # R_pl (6×9), p_pl (6×3), R_tip (9), p_tip (3)
 
 
@@ -342,15 +343,20 @@ class ClikBuffers:
     """The packed arrays of one compiled CLIK (``geo``, ``st``, ``ist``) and named views into them: three
     arguments per call, since a numba call's cost grows with the arrays it unboxes."""
 
-    def __init__(self, chain: Chain, st: np.ndarray | None = None, geo: np.ndarray | None = None):
-        """``st, geo``: float64 views to live in (the fused tick's arena), new arrays by default."""
+    def __init__(self, chain: Chain, st: np.ndarray | None = None, geo: np.ndarray | None = None,
+                 ist: np.ndarray | None = None):
+        """``st, geo``: float64 views to live in (the fused tick's arena), ``ist`` an int64 one (the arena's
+        bytes viewed as int64), new arrays by default."""
         if chain.n != 6:
             raise ValueError(f"compiled CLIK: needs a 6-joint chain, got {chain.n}")
         self.geo = np.zeros(GEO_SIZE) if geo is None else geo
         self.geo[:] = np.concatenate([chain.R_pl.ravel(), chain.p_pl.ravel(), chain.R_tip.ravel(), chain.p_tip.ravel()])
         self.st = np.zeros(ST_SIZE) if st is None else st
         self.st[:] = 0.0
-        self.ist = np.zeros(IST_COUNTS + 4, dtype=np.int64)
+        self.ist = np.zeros(IST_SIZE, dtype=np.int64) if ist is None else ist
+        if self.ist.dtype != np.int64 or self.ist.shape != (IST_SIZE,):
+            raise ValueError(f"ist: expected an int64 array of shape ({IST_SIZE},)")
+        self.ist[:] = 0
         self.ist[:6] = chain.axis
         for name, (off, shape) in ST_LAYOUT.items():
             size = int(np.prod(shape))

@@ -26,7 +26,9 @@ from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLA
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
 from pbvic.control.layouts import TICK_IMPEDANCE_NONFINITE as IMPEDANCE_NONFINITE
+from pbvic.control.layouts import PLAN_SCALARS
 from pbvic.control.layouts import TICK_JOINT_INVALID as JOINT_INVALID
+from pbvic.control.layouts import TICK_NOT_STARTED as NOT_STARTED
 from pbvic.control.layouts import TICK_OK as OK
 from pbvic.control.layouts import TICK_WRENCH_INVALID as WRENCH_INVALID
 from pbvic.control.layouts import TICK_WRENCH_NONFINITE as WRENCH_NONFINITE
@@ -38,7 +40,7 @@ AVAILABLE = compiled.AVAILABLE
 
 __all__ = ["AVAILABLE", "planner_step_packed", "filter_step_packed", "contact_update_packed", "fk_frames",
            "tick_packed", "TickArena", "MeasuredFrames", "ARENA", "PHASE_CODES", "OK", "JOINT_INVALID",
-           "WRENCH_INVALID", "WRENCH_NONFINITE", "IMPEDANCE_NONFINITE", "CLIK_NONFINITE", "warm_up"]
+           "WRENCH_INVALID", "WRENCH_NONFINITE", "IMPEDANCE_NONFINITE", "CLIK_NONFINITE", "NOT_STARTED", "warm_up"]
 
 #: the planner's phases by code (pbvic.control.planner.PHASES, in its order)
 _WAIT, _GOTO, _APPROACH, _SETTLE, _HOLD, _RETRACT, _DONE = (PHASE_CODES.index(p) for p in (
@@ -378,20 +380,24 @@ def _frame_on_last(mgeo, m, p, R, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20,
 ARENA = {"clik_st": (0, compiled.ST_SIZE), "clik_geo": (185, compiled.GEO_SIZE), "mgeo": (269, 30),
          "p_tip": (299, 3), "R_tip": (302, 9), "p_sensor": (311, 3), "R_sensor": (314, 9),
          "wrench_par": (323, WRENCH_PAR_SIZE), "wrench": (334, WRENCH_SIZE), "contact": (375, CONTACT_SIZE),
-         "imp_gains": (383, compiled.IMP_GAINS_SIZE), "imp": (445, IMP_SIZE), "plan_par": (471, PLAN_PAR_SIZE)}
-ARENA_PLAN = 497
+         "imp_gains": (383, compiled.IMP_GAINS_SIZE), "imp": (445, IMP_SIZE), "plan_par": (471, PLAN_PAR_SIZE),
+         "clik_ist": (497, compiled.IST_SIZE)}
+ARENA_PLAN = 508
 
 
 class TickArena:
     """The memory of the fused tick: every compiled component's packed state as a view of one float64 array
     ``f`` (at :data:`ARENA`'s offsets), so that the tick's kernel takes two arrays (``f`` and the CLIK's int
     array) instead of fifteen: a numba call's cost grows with the arrays it unboxes. The rotations are
-    column-major views, as Pinocchio's."""
+    column-major views, as Pinocchio's; ``clik_ist``, the CLIK's int64 array, is the arena's bytes viewed as
+    int64 (the kernel views them so too), so that the tick takes one array of its own."""
 
     def __init__(self, plan_size: int):
         self.f = np.zeros(ARENA_PLAN + plan_size)
         for name, (off, size) in ARENA.items():
             v = self.f[off:off + size]
+            if name == "clik_ist":
+                v = v.view(np.int64)
             setattr(self, name, v.reshape((3, 3), order="F") if name.startswith("R_") else v)
         self.plan = self.f[ARENA_PLAN:]
 
@@ -416,20 +422,27 @@ _ST, _GEO, _MG = ARENA["clik_st"][0], ARENA["clik_geo"][0], ARENA["mgeo"][0]
 _PT, _RT, _PS, _RS = ARENA["p_tip"][0], ARENA["R_tip"][0], ARENA["p_sensor"][0], ARENA["R_sensor"][0]
 _WP, _W, _CB = ARENA["wrench_par"][0], ARENA["wrench"][0], ARENA["contact"][0]
 _IG, _IB, _PP = ARENA["imp_gains"][0], ARENA["imp"][0], ARENA["plan_par"][0]
+_IST = ARENA["clik_ist"][0]
+_STARTED = ARENA_PLAN + PLAN_SCALARS["started"][0]
 
 
 @njit_kernel
-def tick_packed(f, ist, q, fs, ts, t, task_time):
-    """One integrating tick on the arena ``f`` (:class:`TickArena`) and the CLIK's int array ``ist``: ``q`` the
+def tick_packed(f, q, fs, ts, t, task_time):
+    """One integrating tick on the arena ``f`` (:class:`TickArena`, the CLIK's int array within it): ``q`` the
     measured joints, ``fs, ts`` the raw force and torque (float64 arrays, read-only as the samples' are).
     Joints or a wrench of the wrong length or not finite change nothing (the wrench's rejection counted, as
     the reference's input check counts it); else FK of the tip and the sensor at the joints, the wrench
     pipeline, the contact detector at ``t``, the planner at ``task_time``, the impedance and the CLIK.
 
-    Returns one int (a call's cost grows with what it returns): bits 0–2 :data:`OK`,
+    Nothing is read or written but the planner's ``started`` flag while the planner has not started: returns
+    :data:`NOT_STARTED` (negative: the reference sequence starts it).
+
+    Else returns one int (a call's cost grows with what it returns): bits 0–2 :data:`OK`,
     :data:`JOINT_INVALID` / :data:`WRENCH_INVALID` / :data:`WRENCH_NONFINITE` (nothing done),
     :data:`IMPEDANCE_NONFINITE` / :data:`CLIK_NONFINITE` where the reference tick latches its fault (the CLIK
     not stepped after a non-finite compliant frame); bit 3 in contact; from bit 4 the planner's phase code."""
+    if f[_STARTED] == 0.0:
+        return NOT_STARTED
     if q.shape[0] != 6 or not np.isfinite(q[0] + q[1] + q[2] + q[3] + q[4] + q[5]):
         return JOINT_INVALID
     if fs.shape[0] != 3 or ts.shape[0] != 3:
@@ -439,6 +452,7 @@ def tick_packed(f, ist, q, fs, ts, t, task_time):
         f[_W + 40] += 1.0
         return WRENCH_NONFINITE
     geo = f[_GEO:_GEO + 84]
+    ist = f[_IST:_IST + compiled.IST_SIZE].view(np.int64)
     p_t, R_t = f[_PT:_PT + 3], f[_RT:_RT + 9].reshape((3, 3)).T
     p_s, R_s = f[_PS:_PS + 3], f[_RS:_RS + 9].reshape((3, 3)).T
     fk_frames(q, geo, f[_MG:_MG + 30], p_t, R_t, p_s, R_s)
@@ -472,7 +486,7 @@ def warm_up() -> None:
 
     n_blk = 6
     arena = TickArena(PLAN_RING + 2 * n_blk)
-    b = compiled.ClikBuffers(compiled.chain_of(Kinematics()), arena.clik_st, arena.clik_geo)
+    b = compiled.ClikBuffers(compiled.chain_of(Kinematics()), arena.clik_st, arena.clik_geo, arena.clik_ist)
     b.par[:] = (500.0, 1000.0, 0.001, 0.0025, 0.0025, 0.3, 3.0, 0.003)
     b.dq_inv[:] = 1.0 / 3.0
     b.lo[:], b.hi[:] = -3.0, 3.0
@@ -487,7 +501,7 @@ def warm_up() -> None:
     fk_frames((0.0,) * 6, arena.clik_geo, arena.mgeo, arena.p_tip, arena.R_tip, arena.p_sensor, arena.R_sensor)
     ro = np.zeros(6)
     ro.setflags(write=False)
-    tick_packed(arena.f, b.ist, ro, ro[:3], ro[3:], 0.0, 0.0)
+    tick_packed(arena.f, ro, ro[:3], ro[3:], 0.0, 0.0)
     # one signature, read-only samples (the types' frozen arrays): a writeable array converts to it, any other
     # type is refused (TypeError; the controller then runs the reference sequence) instead of compiling in a
     # running loop

@@ -52,7 +52,7 @@ import numpy as np
 from pbvic.control.clik import ClikParams, CompiledClik, make_clik
 from pbvic.control.freshness import is_fresh
 from pbvic.spatial import rot_to_quat_floats
-from pbvic.control.layouts import PLAN_SCALARS, TICK_IMPEDANCE_NONFINITE, TICK_JOINT_INVALID, TICK_WRENCH_INVALID
+from pbvic.control.layouts import TICK_IMPEDANCE_NONFINITE, TICK_JOINT_INVALID, TICK_WRENCH_INVALID
 from pbvic.control.layouts import TICK_WRENCH_NONFINITE
 from pbvic.control.impedance import (GainRamp, ImpedanceParams, ImpedanceState, PackedImpedanceState,
                                      impedance_step_unchecked)
@@ -84,7 +84,9 @@ HOLD_REASONS = (
 )
 
 _OK = Status.OK
-_STARTED = PLAN_SCALARS["started"][0]  # the packed planner's flag, read on the hot path without a property
+#: the fused tick's results from the planner's last phase (``done``) up: bits 4– of the int are the phase's code
+_DONE_R = _PHASES.index("done") << 4
+assert _DONE_R == (len(_PHASES) - 1) << 4  # the last phase: every result from it up is "done"
 _F64 = np.dtype(np.float64)
 _IGNORE = object()
 
@@ -127,7 +129,11 @@ class ControllerStatus:
     impedance and the wrench pipeline on access (the compiled ones' lists are refreshed from their buffers)."""
 
     __slots__ = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact",
-                 "initialised", "fault", "measured", "_ctl")
+                 "_initialised", "_fault", "measured", "_ctl")
+    #: the fields (snapshot's keys, in order): ``initialised`` and ``fault`` are properties, since the
+    #: controller's fast path is re-judged when they change
+    _FIELDS = ("t", "ticks", "integrated", "held", "hold_reason", "holds", "phase", "in_contact", "initialised",
+               "fault", "measured")
     # read from the components on access (not copied every tick)
     _PULLED = ("p_d", "q_d", "p_r", "q_r", "h_e", "m_e", "wrench_rejected", "sigma_min", "lambda2", "rate_limited",
                "pos_limited", "h_e_raw", "m_sensor")
@@ -142,9 +148,31 @@ class ControllerStatus:
         self.holds = {r: 0 for r in HOLD_REASONS}
         self.phase = "init"
         self.in_contact = False
-        self.initialised = False
-        self.fault = ""  # latched: where the state went non-finite (empty: no fault)
+        self._initialised = False
+        self._fault = ""  # latched: where the state went non-finite (empty: no fault)
         self.measured = False  # this tick measured the tip pose and the wrench (h_e, in_contact are new)
+
+    @property
+    def initialised(self) -> bool:
+        """A valid tick has happened: the controller has a command."""
+        return self._initialised
+
+    @initialised.setter
+    def initialised(self, value: bool) -> None:
+        self._initialised = value
+        if self._ctl is not None:
+            self._ctl._judge_fast()
+
+    @property
+    def fault(self) -> str:
+        """Latched: where the state went non-finite (empty: no fault)."""
+        return self._fault
+
+    @fault.setter
+    def fault(self, value: str) -> None:
+        self._fault = value
+        if self._ctl is not None:
+            self._ctl._judge_fast()
 
     @property
     def p_d(self) -> list:
@@ -210,7 +238,7 @@ class ControllerStatus:
     def snapshot(self) -> dict:
         """A copy of every field (for telemetry and logs; allocates)."""
         d = {}
-        for k in self.__slots__[:-1] + self._PULLED:
+        for k in self._FIELDS + self._PULLED:
             v = getattr(self, k, None)
             d[k] = list(v) if isinstance(v, (list, tuple)) else dict(v) if isinstance(v, dict) else v
         return d
@@ -251,13 +279,15 @@ class Controller:
             self.planner = CompiledTaskPlanner(cfg.planner, a.plan, a.plan_par)
             self.wrench = CompiledWrenchPipeline(cfg.wrench, a.wrench, a.wrench_par)
             self.contact = CompiledContactDetector(cfg.contact_f_on, cfg.contact_f_off, cfg.contact_t_on, a.contact)
-            self.clik = CompiledClik(self.kin, cfg.clik, chain=self._chains[0], st=a.clik_st, geo=a.clik_geo)
+            self.clik = CompiledClik(self.kin, cfg.clik, chain=self._chains[0], st=a.clik_st, geo=a.clik_geo,
+                                     ist=a.clik_ist)
             from pbvic.control import compiled_tick
 
             # the measured poses by the compiled FK, into the arena (the session reads p_tip)
             self.kin_meas = compiled_tick.MeasuredFrames(a, *self._chains, self.kin.tip_frame, self.kin.sensor_frame)
             compiled_tick.warm_up()
-            self._tick, self._tick_f, self._tick_ist = compiled_tick.tick_packed, a.f, self.clik._buf.ist
+            self._tick, self._tick_f = compiled_tick.tick_packed, a.f
+            self._tick_q_c = self.clik.q_c  # the arena's view (never rebound)
         else:
             self.imp = PackedImpedanceState() if self._packed else ImpedanceState()
             self.planner = (CompiledTaskPlanner if self._packed else TaskPlanner)(cfg.planner)
@@ -271,8 +301,7 @@ class Controller:
             self._tick = None
         if self._packed:
             self.imp.load_gains(self._g, self.dt)
-        #: the planner's packed state (its ``started`` flag read without a property call)
-        self._plan_pb = getattr(self.planner, "_pb", None)
+        self._fast = False  # see _judge_fast
         self.status = ControllerStatus(self)
         self.task_time = 0.0
         self._last_est = None
@@ -281,11 +310,30 @@ class Controller:
         self._est_max_age = float(cfg.estimate_max_age)
         self._q_meas = np.zeros(self.n)
         self._zero3 = (0.0, 0.0, 0.0)
-        #: a hold reason (of HOLD_REASONS) set from outside the tick: measure, hold, integrate nothing
-        self.hold_request = ""
+        self._hold_request = ""
         #: the task's state (TASK_STATES): a plain controller's task is started (it begins with the first
         #: estimate, as ``pbvic sim`` runs it); a service's waits (:meth:`wait_for_start`)
         self.task_state = "running"
+        self._judge_fast()
+
+    @property
+    def hold_request(self) -> str:
+        """A hold reason (of HOLD_REASONS) set from outside the tick: measure, hold, integrate nothing."""
+        return self._hold_request
+
+    @hold_request.setter
+    def hold_request(self, reason: str) -> None:
+        self._hold_request = reason
+        self._judge_fast()
+
+    def _judge_fast(self) -> None:
+        """``_fast``: whether the fused tick may run, as far as the state that changes outside it goes (a fused
+        tick, initialised, no latched fault, no hold request, no gain ramp); called wherever one of them
+        changes (``status.initialised``, ``status.fault`` and ``hold_request`` are properties that call it),
+        so that the tick tests one flag instead of five."""
+        st = getattr(self, "status", None)
+        self._fast = bool(self._tick is not None and st is not None and st._initialised and not st._fault
+                          and not getattr(self, "_hold_request", "") and self._ramp is None)
 
     def _tick_arena(self, cfg):
         """The fused tick's arena when every component compiles (a 6-joint chain of single-axis revolute joints
@@ -323,6 +371,7 @@ class Controller:
             raise ValueError(f"ramp_s: expected a time ≥ 0 [s], got {ramp_s!r}")
         start = self.impedance_matrices()
         self._ramp = GainRamp(self._g, start, params, max(1, int(round(ramp / self.dt))))
+        self._judge_fast()
         self.imp_params = params
 
     def impedance_matrices(self) -> dict:
@@ -381,32 +430,32 @@ class Controller:
         return self.clik.q_c.copy() if self.status.initialised else None
 
     def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
-        st = self.status
-        if (self._tick is not None and type(joint_state) is JointState and type(wrench_sample) is WrenchSample
+        if (self._fast and type(joint_state) is JointState and type(wrench_sample) is WrenchSample
                 and (object_pose_estimate is None or object_pose_estimate is self._last_est)
-                and self._plan_pb[_STARTED] != 0.0 and st.initialised and not st.fault and not self.hold_request
-                and self._ramp is None and type(t) is float and t - t == 0.0 and joint_state.status is _OK
-                and wrench_sample.status is _OK
+                and type(t) is float and t - t == 0.0 and joint_state.status is _OK and wrench_sample.status is _OK
                 and (self._est_t is None or is_fresh(t - self._est_t, self._est_max_age))):
-            # the integrating steady state (a started task, its estimate fresh and not new, no ramp, no hold, no
-            # fault) in one kernel call, inline (a call costs ~0.5 µs of a ~10 µs tick): the reference sequence
-            # below (the input checks, _integrate), operation for operation
+            # the integrating steady state (initialised, no fault, no hold request, no ramp: _fast; the estimate
+            # fresh and not new; the planner started: the kernel's first check) in one kernel call, inline (a
+            # call costs ~0.5 µs of a ~10 µs tick): the reference sequence below (the input checks, _integrate),
+            # operation for operation
             tt = self.task_time + self.dt
             try:
-                r = self._tick(self._tick_f, self._tick_ist, joint_state.q, wrench_sample.force, wrench_sample.torque,
-                               t, tt)
+                r = self._tick(self._tick_f, joint_state.q, wrench_sample.force, wrench_sample.torque, t, tt)
             except TypeError:  # samples of a type the kernel was not compiled for: the reference takes them
                 r = -1
             except (ArithmeticError, ValueError, IndexError) as exc:
+                st = self.status
                 st.ticks += 1
                 st.t = t
                 self.task_time = tt
                 return self._latch_fault(f"{type(exc).__name__} in the tick: {exc}")
-            if r >= 0:
+            if r >= 0:  # else not this path (the planner not started, a sample's type): the reference's
+                st = self.status
                 st.ticks += 1
                 st.t = t
                 code = r & 7
-                if code == TICK_JOINT_INVALID or code == TICK_WRENCH_INVALID or code == TICK_WRENCH_NONFINITE:
+                if code and (code == TICK_JOINT_INVALID or code == TICK_WRENCH_INVALID
+                             or code == TICK_WRENCH_NONFINITE):
                     st.measured = False  # nothing done, as the input checks hold
                     return self._hold("joint_invalid" if code == TICK_JOINT_INVALID else "wrench_invalid")
                 self.task_time = tt
@@ -414,16 +463,17 @@ class Controller:
                 st.hold_reason = ""
                 st.measured = True
                 st.in_contact = (r & 8) != 0
-                st.phase = ph = _PHASES[r >> 4]
-                if ph == "done" and self.task_state == "running":
+                st.phase = _PHASES[r >> 4]
+                if r >= _DONE_R and self.task_state == "running":
                     self.task_state = "done"
                 if code:  # measured and planned: the reference latches its fault there
                     return self._latch_fault(
                         "impedance: the compliant frame went non-finite" if code == TICK_IMPEDANCE_NONFINITE
                         else "CLIK: the joint set-point went non-finite")
                 st.integrated += 1
-                self._last_cmd = cmd = self.clik.q_c.copy()
+                self._last_cmd = cmd = self._tick_q_c.copy()
                 return cmd
+        st = self.status
         st.ticks += 1
         st.measured = False
         try:
@@ -541,6 +591,7 @@ class Controller:
                 imp.load_gains(self._g, self.dt)
             if ramp.done:
                 self._ramp = None
+                self._judge_fast()
         if self._packed:
             finite = imp.step_unchecked(pl.p_d, pl.q_d, pl.v_d, pl.w_d, h_e, wp.m_e)
             ref = imp.outputs

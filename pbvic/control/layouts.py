@@ -89,3 +89,6 @@ CONTACT_SIZE = 8
 #: input checks hold); the compliant frame or the set-point went non-finite (the reference latches its fault)
 TICK_OK, TICK_JOINT_INVALID, TICK_WRENCH_NONFINITE = 0, 1, 2
 TICK_IMPEDANCE_NONFINITE, TICK_CLIK_NONFINITE, TICK_WRENCH_INVALID = 3, 4, 5
+#: (negative: not this tick's path, nothing read or written) the planner has not started: the reference
+#: sequence starts it
+TICK_NOT_STARTED = -2
