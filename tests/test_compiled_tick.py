@@ -272,3 +272,72 @@ def dataclass_replace(cfg, **kw):
     import dataclasses
 
     return dataclasses.replace(cfg, **kw)
+
+
+def _sample(world, k):
+    seq, fs, ts = world.sense(k * 1e-3)
+    return (JointState(k * 1_000_000, seq, Status.OK, frozen_array(world.q)),
+            WrenchSample(k * 1_000_000, seq, Status.OK, frozen_array(fs), frozen_array(ts)))
+
+
+def test_the_kernel_reads_and_writes_nothing_before_the_planner_starts():
+    """The planner's started flag is the kernel's first check: before the start it returns NOT_STARTED with the
+    arena (the CLIK's int array within it) unchanged, and the controller runs the reference sequence."""
+    world = _Plane()
+    ctl = Controller(_config())
+    assert np.shares_memory(ctl.clik._buf.ist, ctl._tick_f) and ctl.clik._buf.ist.dtype == np.int64
+    ctl.wait_for_start()
+    for k in range(5):  # initialised, no task: the planner waits
+        world.q = ctl.step(k * 1e-3, *_sample(world, k), (world.o, world.q_o))
+    assert ctl._fast and not ctl.planner.started and ctl.status.phase == "wait"
+    before = ctl._tick_f.copy()
+    js, ws = _sample(world, 5)
+    assert ctl._tick(ctl._tick_f, js.q, ws.force, ws.torque, 0.005, ctl.task_time + ctl.dt) == \
+        compiled_tick.NOT_STARTED < 0
+    assert np.array_equal(ctl._tick_f, before, equal_nan=True)
+    ctl.start_task()
+    ticks = ctl.status.integrated
+    for k in range(5, 10):
+        world.q = ctl.step(k * 1e-3, *_sample(world, k), (world.o, world.q_o))
+    assert ctl.planner.started and ctl.status.integrated == ticks + 5 and ctl.status.phase == "goto"
+
+
+def test_the_fused_path_is_judged_again_wherever_its_conditions_change():
+    """``Controller._fast`` (initialised, no fault, no hold request, no ramp) follows every write of them, from
+    inside the controller and from outside (the service sets ``hold_request``, an operator clears a fault)."""
+    world = _Plane()
+    ctl = Controller(_config())
+    assert not ctl._fast  # not initialised
+    est = (world.o, world.q_o)
+    k = 0
+
+    def tick():
+        nonlocal k
+        world.q = ctl.step(k * 1e-3, *_sample(world, k), est)
+        k += 1
+
+    tick()
+    assert ctl.status.initialised and ctl._fast
+    ctl.hold_request = "deactivated"
+    assert not ctl._fast
+    tick()
+    assert ctl.status.hold_reason == "deactivated"
+    ctl.hold_request = ""
+    assert ctl._fast
+    ctl.status.fault = "CLIK: the joint set-point went non-finite"
+    assert not ctl._fast
+    tick()
+    assert ctl.status.hold_reason == "state_nonfinite"
+    ctl.clear_fault()
+    assert ctl._fast and ctl.status.fault == ""
+    ctl.set_impedance(ImpedanceParams(D_p=2000.0), ramp_s=0.003)
+    assert not ctl._fast
+    for _ in range(3):
+        tick()
+    assert ctl._ramp is None and ctl._fast
+    snap = ctl.status.snapshot()
+    assert "initialised" in snap and "fault" in snap and not any(key.startswith("_") for key in snap)
+    # a controller without the fused tick never takes it
+    ref = Controller(dataclass_replace(_config(), compiled=False))
+    ref.step(0.0, *_sample(world, 0), est)
+    assert ref.status.initialised and not ref._fast
