@@ -94,22 +94,22 @@ def _turn(a, c, s, x0, x1, x2):
 
 
 @njit_kernel
-def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
-    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``. The running
-    pose in locals (no scratch array: an allocation costs more than this arithmetic); each joint's origin ``p_i``
-    is kept in ``J[0:3, i]`` and its axis ``ω_i`` in ``J[3:6, i]`` until the tip is known."""
+def _fk_jacobian_flat(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
+    """:func:`fk_jacobian` on flat row-major arrays (``R_pl`` 9n, ``p_pl`` 3n, ``R_tf`` and ``R_out`` 9, ``J``
+    6n): views of the CLIK's packed buffers, taken without a reshape (a call of its own each)."""
     n = q.shape[0]
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
     p0 = p1 = p2 = 0.0
     for i in range(n):
         # p_i = p + R p_pl ; R_j = R R_pl (the joint's frame before its own rotation)
-        g0, g1, g2 = p_pl[i, 0], p_pl[i, 1], p_pl[i, 2]
+        o, u = 9 * i, 3 * i
+        g0, g1, g2 = p_pl[u], p_pl[u + 1], p_pl[u + 2]
         p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
         p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
         p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
-        a00, a01, a02 = R_pl[i, 0, 0], R_pl[i, 0, 1], R_pl[i, 0, 2]
-        a10, a11, a12 = R_pl[i, 1, 0], R_pl[i, 1, 1], R_pl[i, 1, 2]
-        a20, a21, a22 = R_pl[i, 2, 0], R_pl[i, 2, 1], R_pl[i, 2, 2]
+        a00, a01, a02 = R_pl[o], R_pl[o + 1], R_pl[o + 2]
+        a10, a11, a12 = R_pl[o + 3], R_pl[o + 4], R_pl[o + 5]
+        a20, a21, a22 = R_pl[o + 6], R_pl[o + 7], R_pl[o + 8]
         j00 = r00 * a00 + r01 * a10 + r02 * a20
         j01 = r00 * a01 + r01 * a11 + r02 * a21
         j02 = r00 * a02 + r01 * a12 + r02 * a22
@@ -120,13 +120,13 @@ def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
         j21 = r20 * a01 + r21 * a11 + r22 * a21
         j22 = r20 * a02 + r21 * a12 + r22 * a22
         a = axis[i]
-        J[0, i], J[1, i], J[2, i] = p0, p1, p2
+        J[i], J[1 * n + i], J[2 * n + i] = p0, p1, p2
         if a == 0:
-            J[3, i], J[4, i], J[5, i] = j00, j10, j20
+            J[3 * n + i], J[4 * n + i], J[5 * n + i] = j00, j10, j20
         elif a == 1:
-            J[3, i], J[4, i], J[5, i] = j01, j11, j21
+            J[3 * n + i], J[4 * n + i], J[5 * n + i] = j01, j11, j21
         else:
-            J[3, i], J[4, i], J[5, i] = j02, j12, j22
+            J[3 * n + i], J[4 * n + i], J[5 * n + i] = j02, j12, j22
         c, s = np.cos(q[i]), np.sin(q[i])
         # R = R_j rot(a, q): the two columns other than a turn
         r00, r01, r02 = _turn(a, c, s, j00, j01, j02)
@@ -138,30 +138,35 @@ def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
     e2 = p2 + r20 * t0 + r21 * t1 + r22 * t2
     p_out[0], p_out[1], p_out[2] = e0, e1, e2
     for c in range(3):
-        b0, b1, b2 = R_tf[0, c], R_tf[1, c], R_tf[2, c]
-        R_out[0, c] = r00 * b0 + r01 * b1 + r02 * b2
-        R_out[1, c] = r10 * b0 + r11 * b1 + r12 * b2
-        R_out[2, c] = r20 * b0 + r21 * b1 + r22 * b2
+        b0, b1, b2 = R_tf[c], R_tf[3 + c], R_tf[6 + c]
+        R_out[c] = r00 * b0 + r01 * b1 + r02 * b2
+        R_out[3 + c] = r10 * b0 + r11 * b1 + r12 * b2
+        R_out[6 + c] = r20 * b0 + r21 * b1 + r22 * b2
     for i in range(n):
-        dx, dy, dz = e0 - J[0, i], e1 - J[1, i], e2 - J[2, i]
-        wx, wy, wz = J[3, i], J[4, i], J[5, i]
-        J[0, i] = wy * dz - wz * dy
-        J[1, i] = wz * dx - wx * dz
-        J[2, i] = wx * dy - wy * dx
+        dx, dy, dz = e0 - J[i], e1 - J[1 * n + i], e2 - J[2 * n + i]
+        wx, wy, wz = J[3 * n + i], J[4 * n + i], J[5 * n + i]
+        J[i] = wy * dz - wz * dy
+        J[1 * n + i] = wz * dx - wx * dz
+        J[2 * n + i] = wx * dy - wy * dx
 
 
 @njit_kernel
-def _rot_to_quat(R, out):
-    """Unit quaternion [w, x, y, z] (w ≥ 0) of ``R`` into ``out``: :func:`_quat_of`."""
-    out[0], out[1], out[2], out[3] = _quat_of(R)
+def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
+    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``
+    (C-contiguous arrays): :func:`_fk_jacobian_flat`. The running pose is kept in locals (no scratch array:
+    an allocation costs more than this arithmetic); each joint's origin ``p_i`` in ``J[0:3, i]`` and its axis
+    ``ω_i`` in ``J[3:6, i]`` until the tip is known."""
+    _fk_jacobian_flat(q, R_pl.reshape(-1), p_pl.reshape(-1), axis, R_tf.reshape(-1), p_tf, p_out, R_out.reshape(-1),
+                      J.reshape(-1))
 
 
 @njit_kernel
 def _quat_of(R):
-    """Unit quaternion (w, x, y, z) (w ≥ 0) of ``R``: pbvic.spatial.rot_to_quat_floats, operation for operation."""
-    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
-    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
-    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    """Unit quaternion (w, x, y, z) (w ≥ 0) of ``R`` (9 floats, row-major): pbvic.spatial.rot_to_quat_floats,
+    operation for operation."""
+    r00, r01, r02 = R[0], R[1], R[2]
+    r10, r11, r12 = R[3], R[4], R[5]
+    r20, r21, r22 = R[6], R[7], R[8]
     tr = r00 + r11 + r22
     if tr > r00 and tr > r11 and tr > r22:
         s = 2.0 * np.sqrt(1.0 + tr)
@@ -182,17 +187,18 @@ def _quat_of(R):
 
 
 @njit_kernel
-def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
-              counts, work):
-    """One CLIK step (pbvic.control.clik.Clik._step) on ``q_c`` in place.
+def _rot_to_quat(R, out):
+    """Unit quaternion [w, x, y, z] (w ≥ 0) of the 3×3 ``R`` into ``out``: :func:`_quat_of`."""
+    out[0], out[1], out[2], out[3] = _quat_of(np.ascontiguousarray(R).reshape(-1))
 
-    ``ref``: p_r (3), q_r (4), v_r (3), w_r (3). ``par``: K_P, K_O, dt, eps_s², λ²_max, ℓ, the uniform rate
-    limit (≤ 0: per joint, ``dq_max_inv``), the largest joint move of a step. ``skip`` (1,): steps before the
-    next joint-limit check. Out: ``p_e, R_e, J`` (FK at the old q_c), ``dq``, ``diag`` = σ_min (NaN: not
-    computed), λ², e_P (3), e_O (3); ``counts`` += rate_limited, pos_limited, eig_evals, steps; ``work``: a
-    6×13 scratch array. Returns False when the damped system failed (q_c unchanged)."""
+
+@njit_kernel
+def _clik_step_flat(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
+                    counts, work):
+    """:func:`clik_step` on flat row-major arrays (``R_pl`` 9n, ``p_pl`` 3n, ``R_tf``, ``R_e`` 9, ``J`` 6n, ``work``
+    78): views of the CLIK's packed buffers, taken without a reshape (a call of its own each)."""
     n = q_c.shape[0]
-    fk_jacobian(q_c, R_pl, p_pl, axis, R_tf, p_tf, p_e, R_e, J)
+    _fk_jacobian_flat(q_c, R_pl, p_pl, axis, R_tf, p_tf, p_e, R_e, J)
     ew, ex, ey, ez = _quat_of(R_e)
     rw, rx, ry, rz = ref[3], ref[4], ref[5], ref[6]
     if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
@@ -216,18 +222,18 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
     M = work
     for r in range(6):
         for c in range(6):
-            M[r, c] = J[r, c]
+            M[13 * r + c] = J[n * r + c]
         for c in range(7):
-            M[r, 6 + c] = 0.0
-        M[r, 7 + r] = 1.0 if r < 3 else 1.0 / ell
-    M[0, 6], M[1, 6], M[2, 6], M[3, 6], M[4, 6], M[5, 6] = v0, v1, v2, v3, v4, v5
+            M[13 * r + 6 + c] = 0.0
+        M[13 * r + 7 + r] = 1.0 if r < 3 else 1.0 / ell
+    M[6], M[19], M[32], M[45], M[58], M[71] = v0, v1, v2, v3, v4, v5  # column 6
     lam2 = 0.0
     diag[0] = np.nan
     singular = False
     for k in range(6):
-        piv, amax = k, abs(M[k, k])
+        piv, amax = k, abs(M[13 * k + k])
         for r in range(k + 1, 6):
-            a = abs(M[r, k])
+            a = abs(M[13 * r + k])
             if a > amax:
                 piv, amax = r, a
         if amax == 0.0:
@@ -235,28 +241,28 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
             break
         if piv != k:
             for c in range(13):
-                M[k, c], M[piv, c] = M[piv, c], M[k, c]
-        inv = 1.0 / M[k, k]
+                M[13 * k + c], M[13 * piv + c] = M[13 * piv + c], M[13 * k + c]
+        inv = 1.0 / M[13 * k + k]
         for r in range(k + 1, 6):
-            f = M[r, k] * inv
+            f = M[13 * r + k] * inv
             if f != 0.0:
                 for c in range(k + 1, 13):
-                    M[r, c] -= f * M[k, c]
-    qd = M[:, 6]
+                    M[13 * r + c] -= f * M[13 * k + c]
+    qd = M[6::13]
     if singular:
         need_eig = True
     else:
         for k in range(5, -1, -1):
-            d = M[k, k]
+            d = M[13 * k + k]
             for c in range(6, 13):
-                acc = M[k, c]
+                acc = M[13 * k + c]
                 for j in range(k + 1, 6):
-                    acc -= M[k, j] * M[j, c]
-                M[k, c] = acc / d
+                    acc -= M[13 * k + j] * M[13 * j + c]
+                M[13 * k + c] = acc / d
         fro = 0.0
         for r in range(6):
             for c in range(7, 13):
-                fro += M[r, c] * M[r, c]
+                fro += M[13 * r + c] * M[13 * r + c]
         need_eig = fro * eps2 > 1.0
     if need_eig:
         counts[2] += 1
@@ -264,7 +270,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
         for r in range(6):
             sc = 1.0 if r < 3 else ell
             for c in range(n):
-                Js[r, c] = J[r, c] * sc
+                Js[r, c] = J[n * r + c] * sc
         A = Js @ Js.T
         mu = max(np.linalg.eigvalsh(A)[0], 0.0)
         diag[0] = np.sqrt(mu)
@@ -299,7 +305,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
         for i in range(n):
             qd[i] = k * qd[i]
         counts[0] += 1
-    qn = M[:, 7]
+    qn = M[7::13]
     for i in range(n):
         qn[i] = q_c[i] + dt * qd[i]
     skip[0] -= 1
@@ -326,6 +332,20 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
         dq[i] = qd[i]
     counts[3] += 1
     return True
+
+
+@njit_kernel
+def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
+              counts, work):
+    """One CLIK step (pbvic.control.clik.Clik._step) on ``q_c`` in place.
+
+    ``ref``: p_r (3), q_r (4), v_r (3), w_r (3). ``par``: K_P, K_O, dt, eps_s², λ²_max, ℓ, the uniform rate
+    limit (≤ 0: per joint, ``dq_max_inv``), the largest joint move of a step. ``skip`` (1,): steps before the
+    next joint-limit check. Out: ``p_e, R_e, J`` (FK at the old q_c), ``dq``, ``diag`` = σ_min (NaN: not
+    computed), λ², e_P (3), e_O (3); ``counts`` += rate_limited, pos_limited, eig_evals, steps; ``work``: a
+    6×13 scratch array. Returns False when the damped system failed (q_c unchanged)."""
+    return _clik_step_flat(q_c, ref, R_pl.reshape(-1), p_pl.reshape(-1), axis, R_tf.reshape(-1), p_tf, par, dq_max_inv,
+                           q_lo, q_hi, skip, p_e, R_e.reshape(-1), J.reshape(-1), dq, diag, counts, work.reshape(-1))
 
 
 #: the packed state of :func:`clik_step_packed` (float64 ``st``): name -> (offset, shape)
@@ -374,10 +394,9 @@ def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
         st[16 + i] = w_r[i]
     for i in range(4):
         st[9 + i] = q_r[i]
-    clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
-              geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
-              st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107], ist[7:11],
-              st[107:185].reshape((6, 13)))
+    _clik_step_flat(st[0:6], st[6:19], geo[0:54], geo[54:72], ist[0:6], geo[72:81], geo[81:84], st[19:27], st[27:33],
+                    st[33:39], st[39:45], ist[6:7], st[45:48], st[48:57], st[57:93], st[93:99], st[99:107], ist[7:11],
+                    st[107:185])
     total = 0.0
     for i in range(6):
         total += st[i]
