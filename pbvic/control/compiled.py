@@ -539,9 +539,14 @@ def wrench_step_packed(par, w, x, R, ps, pt) -> bool:
     """pbvic.control.wrench.WrenchPipeline._step, operation for operation, on the packed state ``w``
     (``layouts.WRENCH_LAYOUT``) with the parameters ``par``; ``x``: force and torque (6 floats, a tuple), ``R``,
     ``ps``, ``pt``: the sensor's rotation and position, the tip's position (arrays)."""
-    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
-    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
-    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    return wrench_step_rot(par, w, x, R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1],
+                           R[2, 2], ps, pt)
+
+
+@njit_kernel
+def wrench_step_rot(par, w, x, r00, r01, r02, r10, r11, r12, r20, r21, r22, ps, pt) -> bool:
+    """:func:`wrench_step_packed` with the sensor's rotation as its nine entries (the fused tick reads them
+    from its arena: no 2-D view to make)."""
     if not np.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5] + r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21
                        + r22 + ps[0] + ps[1] + ps[2] + pt[0] + pt[1] + pt[2]):
         w[40] += 1.0

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from pbvic.control import compiled
-from pbvic.control.compiled import _turn, clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_packed
+from pbvic.control.compiled import _turn, clik_step_packed, impedance_step_packed, njit_kernel, wrench_step_rot
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
@@ -330,8 +330,9 @@ def contact_update_packed(cb, t, h0, h1, h2):
 def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
     """FK of two frames on the chain's last joint at the joint values ``q`` (a tuple): the tip (``mgeo[0:12]``:
     its rotation and position in the last joint's frame) into ``p_t, R_t`` and the sensor (``mgeo[12:24]``) into
-    ``p_s, R_s``; ``geo``: the chain of :class:`pbvic.control.compiled.ClikBuffers` (the same operations as
-    :func:`pbvic.control.compiled.fk_jacobian`, the running pose in locals)."""
+    ``p_s, R_s`` (the rotations as 9 floats, column-major: Pinocchio's order, the arena's); ``geo``: the chain of
+    :class:`pbvic.control.compiled.ClikBuffers` (the same operations as :func:`pbvic.control.compiled.fk_jacobian`,
+    the running pose in locals)."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
     p0 = p1 = p2 = 0.0
     for i in range(6):
@@ -363,16 +364,17 @@ def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
 
 @njit_kernel
 def _frame_on_last(mgeo, m, p, R, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22):
-    """The frame placed at ``mgeo[m:m+12]`` (rotation, position) in the last joint's frame ``(p, R)``."""
+    """The frame placed at ``mgeo[m:m+12]`` (rotation, position) in the last joint's frame: ``p`` and ``R`` (9,
+    column-major)."""
     t0, t1, t2 = mgeo[m + 9], mgeo[m + 10], mgeo[m + 11]
     p[0] = p0 + r00 * t0 + r01 * t1 + r02 * t2
     p[1] = p1 + r10 * t0 + r11 * t1 + r12 * t2
     p[2] = p2 + r20 * t0 + r21 * t1 + r22 * t2
     for c in range(3):
         b0, b1, b2 = mgeo[m + c], mgeo[m + 3 + c], mgeo[m + 6 + c]
-        R[0, c] = r00 * b0 + r01 * b1 + r02 * b2
-        R[1, c] = r10 * b0 + r11 * b1 + r12 * b2
-        R[2, c] = r20 * b0 + r21 * b1 + r22 * b2
+        R[3 * c] = r00 * b0 + r01 * b1 + r02 * b2
+        R[3 * c + 1] = r10 * b0 + r11 * b1 + r12 * b2
+        R[3 * c + 2] = r20 * b0 + r21 * b1 + r22 * b2
 
 
 #: the fused tick's arena (one float64 array): name -> (offset, size); the planner's state (its size depends on
@@ -411,11 +413,13 @@ class MeasuredFrames:
         self.tip_frame, self.sensor_frame = tip_frame, sensor_frame
         arena.mgeo[:] = np.concatenate([tip.R_tip.ravel(), tip.p_tip, sensor.R_tip.ravel(), sensor.p_tip, tip.axis])
         self.p_tip, self.R_tip, self.p_sensor, self.R_sensor = arena.p_tip, arena.R_tip, arena.p_sensor, arena.R_sensor
+        f = arena.f
+        self._out = (f[_PT:_PT + 3], f[_RT:_RT + 9], f[_PS:_PS + 3], f[_RS:_RS + 9])  # the kernel's flat views
 
     def update_poses(self, q) -> None:
         """FK at ``q`` (a float64 array, unchecked), as :meth:`pbvic.kinematics.Kinematics.update_poses`."""
         a = self._arena
-        fk_frames(tuple(q.tolist()), a.clik_geo, a.mgeo, a.p_tip, a.R_tip, a.p_sensor, a.R_sensor)
+        fk_frames(tuple(q.tolist()), a.clik_geo, a.mgeo, *self._out)
 
 
 _ST, _GEO, _MG = ARENA["clik_st"][0], ARENA["clik_geo"][0], ARENA["mgeo"][0]
@@ -453,11 +457,12 @@ def tick_packed(f, q, fs, ts, t, task_time):
         return WRENCH_NONFINITE
     geo = f[_GEO:_GEO + 84]
     ist = f[_IST:_IST + compiled.IST_SIZE].view(np.int64)
-    p_t, R_t = f[_PT:_PT + 3], f[_RT:_RT + 9].reshape((3, 3)).T
-    p_s, R_s = f[_PS:_PS + 3], f[_RS:_RS + 9].reshape((3, 3)).T
-    fk_frames(q, geo, f[_MG:_MG + 30], p_t, R_t, p_s, R_s)
+    p_t, p_s = f[_PT:_PT + 3], f[_PS:_PS + 3]
+    fk_frames(q, geo, f[_MG:_MG + 30], p_t, f[_RT:_RT + 9], p_s, f[_RS:_RS + 9])
     w = f[_W:_W + WRENCH_SIZE]
-    wrench_step_packed(f[_WP:_WP + WRENCH_PAR_SIZE], w, x, R_s, p_s, p_t)
+    # the sensor's rotation, column-major in the arena
+    wrench_step_rot(f[_WP:_WP + WRENCH_PAR_SIZE], w, x, f[_RS], f[_RS + 3], f[_RS + 6], f[_RS + 1], f[_RS + 4],
+                    f[_RS + 7], f[_RS + 2], f[_RS + 5], f[_RS + 8], p_s, p_t)
     h0, h1, h2 = w[24], w[25], w[26]
     flags = 8 if contact_update_packed(f[_CB:_CB + CONTACT_SIZE], t, h0, h1, h2) else 0
     pb = f[ARENA_PLAN:]
@@ -498,7 +503,8 @@ def warm_up() -> None:
     planner_step_packed(arena.plan_par, arena.plan, 0.0, 0.0, 0.0, 0.0, True)
     filter_step_packed(arena.plan_par, arena.plan)
     contact_update_packed(arena.contact, 0.0, 0.0, 0.0, 0.0)
-    fk_frames((0.0,) * 6, arena.clik_geo, arena.mgeo, arena.p_tip, arena.R_tip, arena.p_sensor, arena.R_sensor)
+    f = arena.f
+    fk_frames((0.0,) * 6, arena.clik_geo, arena.mgeo, f[_PT:_PT + 3], f[_RT:_RT + 9], f[_PS:_PS + 3], f[_RS:_RS + 9])
     ro = np.zeros(6)
     ro.setflags(write=False)
     tick_packed(arena.f, ro, ro[:3], ro[3:], 0.0, 0.0)
