@@ -15,7 +15,7 @@ from pbvic.shapes import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from sim_backend.servo import ServoConfig
 from sim_backend.world import CameraConfig, CameraPlacement, FTConfig, SimWorld, WorldConfig
 
-__all__ = ["world_config", "start_pose", "build_world", "landmarks_hidden"]
+__all__ = ["world_config", "start_pose", "build_world", "landmarks_hidden", "camera_placement"]
 
 
 def world_config(scn: Scenario, render: bool):
@@ -45,7 +45,7 @@ def world_config(scn: Scenario, render: bool):
         rotation_amplitude_rad=tuple(math.radians(a) for a in m.rotation_amplitude_deg),
         rotation_center_m=tuple(m.rotation_center_m),
         home_height_m=scn.task.start_height_m,
-        camera=_placement(scn.camera),
+        camera=camera_placement(scn.camera),
         servo=ServoConfig(position_gain=2.0 * math.pi * s.position_loop_hz,
                           velocity_bandwidth=2.0 * math.pi * s.velocity_loop_hz,
                           command_delay_steps=s.delay_cycles, velocity_integral_time_s=s.velocity_integral_time_s),
@@ -60,7 +60,7 @@ def world_config(scn: Scenario, render: bool):
     )
 
 
-def _placement(c) -> CameraPlacement:
+def camera_placement(c) -> CameraPlacement:
     """The world's placement of the scenario camera ``c`` (its pose in the base frame, its image)."""
     return CameraPlacement(target_m=None if c.target_m is None else tuple(c.target_m), distance_m=c.distance_m,
                            elevation=math.radians(c.elevation_deg), azimuth=math.radians(c.azimuth_deg),

@@ -19,10 +19,10 @@ def test_old_scenarios_have_their_one_camera():
         scn = load_scenario(path)
         assert scn.cameras == [] and scn.camera_list() == [scn.camera], path.name
     # the default pose is the world's of before (sim_backend.world.CameraPlacement's defaults)
-    from sim_backend.scenario import _placement
+    from sim_backend.scenario import camera_placement
     from sim_backend.world import CameraPlacement
 
-    assert _placement(CameraConfig()) == CameraPlacement()
+    assert camera_placement(CameraConfig()) == CameraPlacement()
 
 
 def test_cameras_list_parses_and_survives_the_experiment_copies():

@@ -93,52 +93,90 @@ def quat_rotate(w, x, y, z, v0, v1, v2):
 
 
 @njit_kernel
-def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
-    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``."""
-    n = q.shape[0]
-    R = np.eye(3)
-    p = np.zeros(3)
-    Rj = np.empty((3, 3))
-    W = np.empty((3, n))
-    P = np.empty((3, n))
-    for i in range(n):
-        # p_i = p + R p_pl ; R_j = R R_pl (the joint's frame before its own rotation)
-        for r in range(3):
-            P[r, i] = p[r] + R[r, 0] * p_pl[i, 0] + R[r, 1] * p_pl[i, 1] + R[r, 2] * p_pl[i, 2]
-            for c in range(3):
-                Rj[r, c] = R[r, 0] * R_pl[i, 0, c] + R[r, 1] * R_pl[i, 1, c] + R[r, 2] * R_pl[i, 2, c]
-        a = axis[i]
-        for r in range(3):
-            W[r, i] = Rj[r, a]
-        c, s = np.cos(q[i]), np.sin(q[i])
-        # R = R_j rot(a, q): the two columns other than a turn
-        b, d = (a + 1) % 3, (a + 2) % 3
-        for r in range(3):
-            R[r, a] = Rj[r, a]
-            R[r, b] = c * Rj[r, b] + s * Rj[r, d]
-            R[r, d] = -s * Rj[r, b] + c * Rj[r, d]
-            p[r] = P[r, i]
-    for r in range(3):
-        p_out[r] = p[r] + R[r, 0] * p_tf[0] + R[r, 1] * p_tf[1] + R[r, 2] * p_tf[2]
-        for c in range(3):
-            R_out[r, c] = R[r, 0] * R_tf[0, c] + R[r, 1] * R_tf[1, c] + R[r, 2] * R_tf[2, c]
-    for i in range(n):
-        dx, dy, dz = p_out[0] - P[0, i], p_out[1] - P[1, i], p_out[2] - P[2, i]
-        wx, wy, wz = W[0, i], W[1, i], W[2, i]
-        J[0, i] = wy * dz - wz * dy
-        J[1, i] = wz * dx - wx * dz
-        J[2, i] = wx * dy - wy * dx
-        J[3, i] = wx
-        J[4, i] = wy
-        J[5, i] = wz
+def turn_row(a, c, s, x0, x1, x2):
+    """A row ``x`` of the joint's frame ``R_j`` times ``rot(a, q)`` (``c, s``: cos q, sin q): column ``a`` kept,
+    the two others (``b = a+1``, ``d = a+2`` mod 3) turned, ``b ← c·x_b + s·x_d``, ``d ← −s·x_b + c·x_d``."""
+    if a == 0:
+        return x0, c * x1 + s * x2, -s * x1 + c * x2
+    if a == 1:
+        return -s * x2 + c * x0, x1, c * x2 + s * x0
+    return c * x0 + s * x1, -s * x0 + c * x1, x2
 
 
 @njit_kernel
-def _rot_to_quat(R, out):
-    """Unit quaternion [w, x, y, z] (w ≥ 0) of ``R``: pbvic.spatial.rot_to_quat_floats, operation for operation."""
-    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
-    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
-    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+def _fk_jacobian_flat(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
+    """:func:`fk_jacobian` on flat row-major arrays (``R_pl`` 9n, ``p_pl`` 3n, ``R_tf`` and ``R_out`` 9, ``J``
+    6n): views of the CLIK's packed buffers, taken without a reshape (a call of its own each)."""
+    n = q.shape[0]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    p0 = p1 = p2 = 0.0
+    for i in range(n):
+        # p_i = p + R p_pl ; R_j = R R_pl (the joint's frame before its own rotation)
+        o, u = 9 * i, 3 * i
+        g0, g1, g2 = p_pl[u], p_pl[u + 1], p_pl[u + 2]
+        p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
+        p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
+        p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
+        a00, a01, a02 = R_pl[o], R_pl[o + 1], R_pl[o + 2]
+        a10, a11, a12 = R_pl[o + 3], R_pl[o + 4], R_pl[o + 5]
+        a20, a21, a22 = R_pl[o + 6], R_pl[o + 7], R_pl[o + 8]
+        j00 = r00 * a00 + r01 * a10 + r02 * a20
+        j01 = r00 * a01 + r01 * a11 + r02 * a21
+        j02 = r00 * a02 + r01 * a12 + r02 * a22
+        j10 = r10 * a00 + r11 * a10 + r12 * a20
+        j11 = r10 * a01 + r11 * a11 + r12 * a21
+        j12 = r10 * a02 + r11 * a12 + r12 * a22
+        j20 = r20 * a00 + r21 * a10 + r22 * a20
+        j21 = r20 * a01 + r21 * a11 + r22 * a21
+        j22 = r20 * a02 + r21 * a12 + r22 * a22
+        a = axis[i]
+        J[i], J[1 * n + i], J[2 * n + i] = p0, p1, p2
+        if a == 0:
+            J[3 * n + i], J[4 * n + i], J[5 * n + i] = j00, j10, j20
+        elif a == 1:
+            J[3 * n + i], J[4 * n + i], J[5 * n + i] = j01, j11, j21
+        else:
+            J[3 * n + i], J[4 * n + i], J[5 * n + i] = j02, j12, j22
+        c, s = np.cos(q[i]), np.sin(q[i])
+        # R = R_j rot(a, q): the two columns other than a turn
+        r00, r01, r02 = turn_row(a, c, s, j00, j01, j02)
+        r10, r11, r12 = turn_row(a, c, s, j10, j11, j12)
+        r20, r21, r22 = turn_row(a, c, s, j20, j21, j22)
+    t0, t1, t2 = p_tf[0], p_tf[1], p_tf[2]
+    e0 = p0 + r00 * t0 + r01 * t1 + r02 * t2
+    e1 = p1 + r10 * t0 + r11 * t1 + r12 * t2
+    e2 = p2 + r20 * t0 + r21 * t1 + r22 * t2
+    p_out[0], p_out[1], p_out[2] = e0, e1, e2
+    for c in range(3):
+        b0, b1, b2 = R_tf[c], R_tf[3 + c], R_tf[6 + c]
+        R_out[c] = r00 * b0 + r01 * b1 + r02 * b2
+        R_out[3 + c] = r10 * b0 + r11 * b1 + r12 * b2
+        R_out[6 + c] = r20 * b0 + r21 * b1 + r22 * b2
+    for i in range(n):
+        dx, dy, dz = e0 - J[i], e1 - J[1 * n + i], e2 - J[2 * n + i]
+        wx, wy, wz = J[3 * n + i], J[4 * n + i], J[5 * n + i]
+        J[i] = wy * dz - wz * dy
+        J[1 * n + i] = wz * dx - wx * dz
+        J[2 * n + i] = wx * dy - wy * dx
+
+
+@njit_kernel
+def fk_jacobian(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
+    """FK of the tip (``p_out``, ``R_out``) and its Jacobian ``J`` (6×n, LOCAL_WORLD_ALIGNED) at ``q``
+    (C-contiguous arrays): :func:`_fk_jacobian_flat`. The running pose is kept in locals (no scratch array:
+    an allocation costs more than this arithmetic); each joint's origin ``p_i`` in ``J[0:3, i]`` and its axis
+    ``ω_i`` in ``J[3:6, i]`` until the tip is known."""
+    _fk_jacobian_flat(q, R_pl.reshape(-1), p_pl.reshape(-1), axis, R_tf.reshape(-1), p_tf, p_out, R_out.reshape(-1),
+                      J.reshape(-1))
+
+
+@njit_kernel
+def _quat_of(R):
+    """Unit quaternion (w, x, y, z) (w ≥ 0) of ``R`` (9 floats, row-major): pbvic.spatial.rot_to_quat_floats,
+    operation for operation."""
+    r00, r01, r02 = R[0], R[1], R[2]
+    r10, r11, r12 = R[3], R[4], R[5]
+    r20, r21, r22 = R[6], R[7], R[8]
     tr = r00 + r11 + r22
     if tr > r00 and tr > r11 and tr > r22:
         s = 2.0 * np.sqrt(1.0 + tr)
@@ -155,24 +193,23 @@ def _rot_to_quat(R, out):
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     n = 1.0 / np.sqrt(w * w + x * x + y * y + z * z)
-    out[0], out[1], out[2], out[3] = w * n, x * n, y * n, z * n
+    return w * n, x * n, y * n, z * n
 
 
 @njit_kernel
-def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
-              counts, work):
-    """One CLIK step (pbvic.control.clik.Clik._step) on ``q_c`` in place.
+def _rot_to_quat(R, out):
+    """Unit quaternion [w, x, y, z] (w ≥ 0) of the 3×3 ``R`` into ``out``: :func:`_quat_of`."""
+    out[0], out[1], out[2], out[3] = _quat_of(np.ascontiguousarray(R).reshape(-1))
 
-    ``ref``: p_r (3), q_r (4), v_r (3), w_r (3). ``par``: K_P, K_O, dt, eps_s², λ²_max, ℓ, the uniform rate
-    limit (≤ 0: per joint, ``dq_max_inv``), the largest joint move of a step. ``skip`` (1,): steps before the
-    next joint-limit check. Out: ``p_e, R_e, J`` (FK at the old q_c), ``dq``, ``diag`` = σ_min (NaN: not
-    computed), λ², e_P (3), e_O (3); ``counts`` += rate_limited, pos_limited, eig_evals, steps; ``work``: a
-    6×13 scratch array. Returns False when the damped system failed (q_c unchanged)."""
+
+@njit_kernel
+def _clik_step_flat(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
+                    counts, work):
+    """:func:`clik_step` on flat row-major arrays (``R_pl`` 9n, ``p_pl`` 3n, ``R_tf``, ``R_e`` 9, ``J`` 6n, ``work``
+    78): views of the CLIK's packed buffers, taken without a reshape (a call of its own each)."""
     n = q_c.shape[0]
-    fk_jacobian(q_c, R_pl, p_pl, axis, R_tf, p_tf, p_e, R_e, J)
-    qe = np.empty(4)
-    _rot_to_quat(R_e, qe)
-    ew, ex, ey, ez = qe[0], qe[1], qe[2], qe[3]
+    _fk_jacobian_flat(q_c, R_pl, p_pl, axis, R_tf, p_tf, p_e, R_e, J)
+    ew, ex, ey, ez = _quat_of(R_e)
     rw, rx, ry, rz = ref[3], ref[4], ref[5], ref[6]
     if rw * ew + rx * ex + ry * ey + rz * ez < 0.0:
         rw, rx, ry, rz = -rw, -rx, -ry, -rz
@@ -181,31 +218,32 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
     eo2 = ew * rz - rw * ez - (rx * ey - ry * ex)
     ep0, ep1, ep2 = ref[0] - p_e[0], ref[1] - p_e[1], ref[2] - p_e[2]
     kp, ko, dt, eps2, lmax2, ell = par[0], par[1], par[2], par[3], par[4], par[5]
-    v = np.empty(6)
-    v[0] = ref[7] + kp * ep0
-    v[1] = ref[8] + kp * ep1
-    v[2] = ref[9] + kp * ep2
-    v[3] = ref[10] + ko * eo0
-    v[4] = ref[11] + ko * eo1
-    v[5] = ref[12] + ko * eo2
+    v0 = ref[7] + kp * ep0
+    v1 = ref[8] + kp * ep1
+    v2 = ref[9] + kp * ep2
+    v3 = ref[10] + ko * eo0
+    v4 = ref[11] + ko * eo1
+    v5 = ref[12] + ko * eo2
     diag[2], diag[3], diag[4], diag[5], diag[6], diag[7] = ep0, ep1, ep2, eo0, eo1, eo2
     # J X = [v | S⁻¹]: column 0 is q̇, the others J_s⁻¹ (σ_min² ≥ 1/‖J_s⁻¹‖_F²); one LU with partial pivoting
-    # (LAPACK dgesv's algorithm) on the work array [J | B], singular on an exact zero pivot as dgesv's info
+    # (LAPACK dgesv's algorithm) on the work array [J | B], singular on an exact zero pivot as dgesv's info.
+    # No allocation on the way (each costs more than the arithmetic): q̇ is the work array's column 6 (the LU's
+    # solution; the damped solution is written there), the new joints its column 7 (free once ‖J_s⁻¹‖ is known)
     M = work
     for r in range(6):
         for c in range(6):
-            M[r, c] = J[r, c]
+            M[13 * r + c] = J[n * r + c]
         for c in range(7):
-            M[r, 6 + c] = 0.0
-        M[r, 6] = v[r]
-        M[r, 7 + r] = 1.0 if r < 3 else 1.0 / ell
+            M[13 * r + 6 + c] = 0.0
+        M[13 * r + 7 + r] = 1.0 if r < 3 else 1.0 / ell
+    M[6], M[19], M[32], M[45], M[58], M[71] = v0, v1, v2, v3, v4, v5  # column 6
     lam2 = 0.0
     diag[0] = np.nan
     singular = False
     for k in range(6):
-        piv, amax = k, abs(M[k, k])
+        piv, amax = k, abs(M[13 * k + k])
         for r in range(k + 1, 6):
-            a = abs(M[r, k])
+            a = abs(M[13 * r + k])
             if a > amax:
                 piv, amax = r, a
         if amax == 0.0:
@@ -213,29 +251,28 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
             break
         if piv != k:
             for c in range(13):
-                M[k, c], M[piv, c] = M[piv, c], M[k, c]
-        inv = 1.0 / M[k, k]
+                M[13 * k + c], M[13 * piv + c] = M[13 * piv + c], M[13 * k + c]
+        inv = 1.0 / M[13 * k + k]
         for r in range(k + 1, 6):
-            f = M[r, k] * inv
+            f = M[13 * r + k] * inv
             if f != 0.0:
                 for c in range(k + 1, 13):
-                    M[r, c] -= f * M[k, c]
-    qd = np.empty(n)
+                    M[13 * r + c] -= f * M[13 * k + c]
+    qd = M[6::13]
     if singular:
         need_eig = True
     else:
         for k in range(5, -1, -1):
-            d = M[k, k]
+            d = M[13 * k + k]
             for c in range(6, 13):
-                acc = M[k, c]
+                acc = M[13 * k + c]
                 for j in range(k + 1, 6):
-                    acc -= M[k, j] * M[j, c]
-                M[k, c] = acc / d
+                    acc -= M[13 * k + j] * M[13 * j + c]
+                M[13 * k + c] = acc / d
         fro = 0.0
         for r in range(6):
-            qd[r] = M[r, 6]
             for c in range(7, 13):
-                fro += M[r, c] * M[r, c]
+                fro += M[13 * r + c] * M[13 * r + c]
         need_eig = fro * eps2 > 1.0
     if need_eig:
         counts[2] += 1
@@ -243,7 +280,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
         for r in range(6):
             sc = 1.0 if r < 3 else ell
             for c in range(n):
-                Js[r, c] = J[r, c] * sc
+                Js[r, c] = J[n * r + c] * sc
         A = Js @ Js.T
         mu = max(np.linalg.eigvalsh(A)[0], 0.0)
         diag[0] = np.sqrt(mu)
@@ -251,16 +288,17 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
             lam2 = max((1.0 - mu / eps2) * lmax2, 1e-12)
             for r in range(6):
                 A[r, r] += lam2
-            vs = v.copy()
-            for r in range(3, 6):
-                vs[r] *= ell
+            vs = np.empty(6)
+            vs[0], vs[1], vs[2], vs[3], vs[4], vs[5] = v0, v1, v2, v3 * ell, v4 * ell, v5 * ell
             try:
                 L = np.linalg.cholesky(A)
             except Exception:  # noqa: BLE001 - not PD: do not move
                 diag[1] = lam2
                 return False
             y = np.linalg.solve(L.T, np.linalg.solve(L, vs))
-            qd = Js.T @ y
+            qdd = Js.T @ y
+            for r in range(n):
+                qd[r] = qdd[r]
     diag[1] = lam2
     dqu = par[6]
     r_ = 0.0
@@ -277,7 +315,7 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
         for i in range(n):
             qd[i] = k * qd[i]
         counts[0] += 1
-    qn = np.empty(n)
+    qn = M[7::13]
     for i in range(n):
         qn[i] = q_c[i] + dt * qd[i]
     skip[0] -= 1
@@ -306,6 +344,20 @@ def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_h
     return True
 
 
+@njit_kernel
+def clik_step(q_c, ref, R_pl, p_pl, axis, R_tf, p_tf, par, dq_max_inv, q_lo, q_hi, skip, p_e, R_e, J, dq, diag,
+              counts, work):
+    """One CLIK step (pbvic.control.clik.Clik._step) on ``q_c`` in place.
+
+    ``ref``: p_r (3), q_r (4), v_r (3), w_r (3). ``par``: K_P, K_O, dt, eps_s², λ²_max, ℓ, the uniform rate
+    limit (≤ 0: per joint, ``dq_max_inv``), the largest joint move of a step. ``skip`` (1,): steps before the
+    next joint-limit check. Out: ``p_e, R_e, J`` (FK at the old q_c), ``dq``, ``diag`` = σ_min (NaN: not
+    computed), λ², e_P (3), e_O (3); ``counts`` += rate_limited, pos_limited, eig_evals, steps; ``work``: a
+    6×13 scratch array. Returns False when the damped system failed (q_c unchanged)."""
+    return _clik_step_flat(q_c, ref, R_pl.reshape(-1), p_pl.reshape(-1), axis, R_tf.reshape(-1), p_tf, par, dq_max_inv,
+                           q_lo, q_hi, skip, p_e, R_e.reshape(-1), J.reshape(-1), dq, diag, counts, work.reshape(-1))
+
+
 #: the packed state of :func:`clik_step_packed` (float64 ``st``): name -> (offset, shape)
 ST_LAYOUT = {"q_c": (0, (6,)), "ref": (6, (13,)), "par": (19, (8,)), "dq_inv": (27, (6,)), "lo": (33, (6,)),
              "hi": (39, (6,)), "p_e": (45, (3,)), "R_e": (48, (3, 3)), "J": (57, (6, 6)), "dq": (93, (6,)),
@@ -313,6 +365,7 @@ ST_LAYOUT = {"q_c": (0, (6,)), "ref": (6, (13,)), "par": (19, (8,)), "dq_inv": (
 ST_SIZE = 185
 #: int64 ``ist``: the axes (6), the limit check's countdown, the counters (rate, position, eig, steps)
 IST_SKIP, IST_COUNTS = 6, 7
+IST_SIZE = IST_COUNTS + 4
 GEO_SIZE = 84  # R_pl (6×9), p_pl (6×3), R_tip (9), p_tip (3)
 
 
@@ -320,15 +373,20 @@ class ClikBuffers:
     """The packed arrays of one compiled CLIK (``geo``, ``st``, ``ist``) and named views into them: three
     arguments per call, since a numba call's cost grows with the arrays it unboxes."""
 
-    def __init__(self, chain: Chain, st: np.ndarray | None = None, geo: np.ndarray | None = None):
-        """``st, geo``: float64 views to live in (the fused tick's arena), new arrays by default."""
+    def __init__(self, chain: Chain, st: np.ndarray | None = None, geo: np.ndarray | None = None,
+                 ist: np.ndarray | None = None):
+        """``st, geo``: float64 views to live in (the fused tick's arena), ``ist`` an int64 one (the arena's
+        bytes viewed as int64), new arrays by default."""
         if chain.n != 6:
             raise ValueError(f"compiled CLIK: needs a 6-joint chain, got {chain.n}")
         self.geo = np.zeros(GEO_SIZE) if geo is None else geo
         self.geo[:] = np.concatenate([chain.R_pl.ravel(), chain.p_pl.ravel(), chain.R_tip.ravel(), chain.p_tip.ravel()])
         self.st = np.zeros(ST_SIZE) if st is None else st
         self.st[:] = 0.0
-        self.ist = np.zeros(IST_COUNTS + 4, dtype=np.int64)
+        self.ist = np.zeros(IST_SIZE, dtype=np.int64) if ist is None else ist
+        if self.ist.dtype != np.int64 or self.ist.shape != (IST_SIZE,):
+            raise ValueError(f"ist: expected an int64 array of shape ({IST_SIZE},)")
+        self.ist[:] = 0
         self.ist[:6] = chain.axis
         for name, (off, shape) in ST_LAYOUT.items():
             size = int(np.prod(shape))
@@ -346,10 +404,9 @@ def clik_step_packed(geo, st, ist, p_r, q_r, v_r, w_r) -> bool:
         st[16 + i] = w_r[i]
     for i in range(4):
         st[9 + i] = q_r[i]
-    clik_step(st[0:6], st[6:19], geo[0:54].reshape((6, 3, 3)), geo[54:72].reshape((6, 3)), ist[0:6],
-              geo[72:81].reshape((3, 3)), geo[81:84], st[19:27], st[27:33], st[33:39], st[39:45], ist[6:7],
-              st[45:48], st[48:57].reshape((3, 3)), st[57:93].reshape((6, 6)), st[93:99], st[99:107], ist[7:11],
-              st[107:185].reshape((6, 13)))
+    _clik_step_flat(st[0:6], st[6:19], geo[0:54], geo[54:72], ist[0:6], geo[72:81], geo[81:84], st[19:27], st[27:33],
+                    st[33:39], st[39:45], ist[6:7], st[45:48], st[48:57], st[57:93], st[93:99], st[99:107], ist[7:11],
+                    st[107:185])
     total = 0.0
     for i in range(6):
         total += st[i]
@@ -486,9 +543,14 @@ def wrench_step_packed(par, w, x, R, ps, pt) -> bool:
     """pbvic.control.wrench.WrenchPipeline._step, operation for operation, on the packed state ``w``
     (``layouts.WRENCH_LAYOUT``) with the parameters ``par``; ``x``: force and torque (6 floats, a tuple), ``R``,
     ``ps``, ``pt``: the sensor's rotation and position, the tip's position (arrays)."""
-    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
-    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
-    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    return wrench_step_rot(par, w, x, R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1],
+                           R[2, 2], ps, pt)
+
+
+@njit_kernel
+def wrench_step_rot(par, w, x, r00, r01, r02, r10, r11, r12, r20, r21, r22, ps, pt) -> bool:
+    """:func:`wrench_step_packed` with the sensor's rotation as its nine entries (the fused tick reads them
+    from its arena: no 2-D view to make)."""
     if not np.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5] + r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21
                        + r22 + ps[0] + ps[1] + ps[2] + pt[0] + pt[1] + pt[2]):
         w[40] += 1.0

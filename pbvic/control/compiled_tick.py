@@ -22,12 +22,14 @@ import numpy as np
 
 from pbvic.control import compiled
 from pbvic.control.compiled import (clik_step_packed, impedance_step_packed, njit_kernel, quat_rotate,
-                                    wrench_step_packed)
+                                    turn_row, wrench_step_rot)
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
 from pbvic.control.layouts import TICK_IMPEDANCE_NONFINITE as IMPEDANCE_NONFINITE
+from pbvic.control.layouts import PLAN_SCALARS
 from pbvic.control.layouts import TICK_JOINT_INVALID as JOINT_INVALID
+from pbvic.control.layouts import TICK_NOT_STARTED as NOT_STARTED
 from pbvic.control.layouts import TICK_OK as OK
 from pbvic.control.layouts import TICK_WRENCH_INVALID as WRENCH_INVALID
 from pbvic.control.layouts import TICK_WRENCH_NONFINITE as WRENCH_NONFINITE
@@ -39,7 +41,7 @@ AVAILABLE = compiled.AVAILABLE
 
 __all__ = ["AVAILABLE", "planner_step_packed", "filter_step_packed", "contact_update_packed", "fk_frames",
            "tick_packed", "TickArena", "MeasuredFrames", "ARENA", "PHASE_CODES", "OK", "JOINT_INVALID",
-           "WRENCH_INVALID", "WRENCH_NONFINITE", "IMPEDANCE_NONFINITE", "CLIK_NONFINITE", "warm_up"]
+           "WRENCH_INVALID", "WRENCH_NONFINITE", "IMPEDANCE_NONFINITE", "CLIK_NONFINITE", "NOT_STARTED", "warm_up"]
 
 #: the planner's phases by code (pbvic.control.planner.PHASES, in its order)
 _WAIT, _GOTO, _APPROACH, _SETTLE, _HOLD, _RETRACT, _DONE = (PHASE_CODES.index(p) for p in (
@@ -352,30 +354,51 @@ def contact_update_packed(cb, t, h0, h1, h2):
 def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
     """FK of two frames on the chain's last joint at the joint values ``q`` (a tuple): the tip (``mgeo[0:12]``:
     its rotation and position in the last joint's frame) into ``p_t, R_t`` and the sensor (``mgeo[12:24]``) into
-    ``p_s, R_s``; ``geo``: the chain of :class:`pbvic.control.compiled.ClikBuffers` (the same operations as
-    :func:`pbvic.control.compiled.fk_jacobian`)."""
-    R = np.eye(3)
-    p = np.zeros(3)
-    Rj = np.empty((3, 3))
+    ``p_s, R_s`` (the rotations as 9 floats, column-major: Pinocchio's order, the arena's); ``geo``: the chain of
+    :class:`pbvic.control.compiled.ClikBuffers` (the same operations as :func:`pbvic.control.compiled.fk_jacobian`,
+    the running pose in locals)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    p0 = p1 = p2 = 0.0
     for i in range(6):
-        o = 9 * i
-        for r in range(3):
-            p[r] = p[r] + R[r, 0] * geo[54 + 3 * i] + R[r, 1] * geo[55 + 3 * i] + R[r, 2] * geo[56 + 3 * i]
-            for c in range(3):
-                Rj[r, c] = R[r, 0] * geo[o + c] + R[r, 1] * geo[o + 3 + c] + R[r, 2] * geo[o + 6 + c]
+        o, u = 9 * i, 54 + 3 * i
+        g0, g1, g2 = geo[u], geo[u + 1], geo[u + 2]
+        p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
+        p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
+        p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
+        a00, a01, a02 = geo[o], geo[o + 1], geo[o + 2]
+        a10, a11, a12 = geo[o + 3], geo[o + 4], geo[o + 5]
+        a20, a21, a22 = geo[o + 6], geo[o + 7], geo[o + 8]
+        j00 = r00 * a00 + r01 * a10 + r02 * a20
+        j01 = r00 * a01 + r01 * a11 + r02 * a21
+        j02 = r00 * a02 + r01 * a12 + r02 * a22
+        j10 = r10 * a00 + r11 * a10 + r12 * a20
+        j11 = r10 * a01 + r11 * a11 + r12 * a21
+        j12 = r10 * a02 + r11 * a12 + r12 * a22
+        j20 = r20 * a00 + r21 * a10 + r22 * a20
+        j21 = r20 * a01 + r21 * a11 + r22 * a21
+        j22 = r20 * a02 + r21 * a12 + r22 * a22
         a = int(mgeo[24 + i])
         cq, sq = np.cos(q[i]), np.sin(q[i])
-        b, d = (a + 1) % 3, (a + 2) % 3
-        for r in range(3):
-            R[r, a] = Rj[r, a]
-            R[r, b] = cq * Rj[r, b] + sq * Rj[r, d]
-            R[r, d] = -sq * Rj[r, b] + cq * Rj[r, d]
-    for r in range(3):
-        p_t[r] = p[r] + R[r, 0] * mgeo[9] + R[r, 1] * mgeo[10] + R[r, 2] * mgeo[11]
-        p_s[r] = p[r] + R[r, 0] * mgeo[21] + R[r, 1] * mgeo[22] + R[r, 2] * mgeo[23]
-        for c in range(3):
-            R_t[r, c] = R[r, 0] * mgeo[c] + R[r, 1] * mgeo[3 + c] + R[r, 2] * mgeo[6 + c]
-            R_s[r, c] = R[r, 0] * mgeo[12 + c] + R[r, 1] * mgeo[15 + c] + R[r, 2] * mgeo[18 + c]
+        r00, r01, r02 = turn_row(a, cq, sq, j00, j01, j02)
+        r10, r11, r12 = turn_row(a, cq, sq, j10, j11, j12)
+        r20, r21, r22 = turn_row(a, cq, sq, j20, j21, j22)
+    _frame_on_last(mgeo, 0, p_t, R_t, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22)
+    _frame_on_last(mgeo, 12, p_s, R_s, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22)
+
+
+@njit_kernel
+def _frame_on_last(mgeo, m, p, R, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """The frame placed at ``mgeo[m:m+12]`` (rotation, position) in the last joint's frame: ``p`` and ``R`` (9,
+    column-major)."""
+    t0, t1, t2 = mgeo[m + 9], mgeo[m + 10], mgeo[m + 11]
+    p[0] = p0 + r00 * t0 + r01 * t1 + r02 * t2
+    p[1] = p1 + r10 * t0 + r11 * t1 + r12 * t2
+    p[2] = p2 + r20 * t0 + r21 * t1 + r22 * t2
+    for c in range(3):
+        b0, b1, b2 = mgeo[m + c], mgeo[m + 3 + c], mgeo[m + 6 + c]
+        R[3 * c] = r00 * b0 + r01 * b1 + r02 * b2
+        R[3 * c + 1] = r10 * b0 + r11 * b1 + r12 * b2
+        R[3 * c + 2] = r20 * b0 + r21 * b1 + r22 * b2
 
 
 #: the fused tick's arena (one float64 array): name -> (offset, size); the planner's state (its size depends on
@@ -383,20 +406,24 @@ def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
 ARENA = {"clik_st": (0, compiled.ST_SIZE), "clik_geo": (185, compiled.GEO_SIZE), "mgeo": (269, 30),
          "p_tip": (299, 3), "R_tip": (302, 9), "p_sensor": (311, 3), "R_sensor": (314, 9),
          "wrench_par": (323, WRENCH_PAR_SIZE), "wrench": (334, WRENCH_SIZE), "contact": (375, CONTACT_SIZE),
-         "imp_gains": (383, compiled.IMP_GAINS_SIZE), "imp": (445, IMP_SIZE), "plan_par": (471, PLAN_PAR_SIZE)}
-ARENA_PLAN = 497
+         "imp_gains": (383, compiled.IMP_GAINS_SIZE), "imp": (445, IMP_SIZE), "plan_par": (471, PLAN_PAR_SIZE),
+         "clik_ist": (497, compiled.IST_SIZE)}
+ARENA_PLAN = 508
 
 
 class TickArena:
     """The memory of the fused tick: every compiled component's packed state as a view of one float64 array
     ``f`` (at :data:`ARENA`'s offsets), so that the tick's kernel takes two arrays (``f`` and the CLIK's int
     array) instead of fifteen: a numba call's cost grows with the arrays it unboxes. The rotations are
-    column-major views, as Pinocchio's."""
+    column-major views, as Pinocchio's; ``clik_ist``, the CLIK's int64 array, is the arena's bytes viewed as
+    int64 (the kernel views them so too), so that the tick takes one array of its own."""
 
     def __init__(self, plan_size: int):
         self.f = np.zeros(ARENA_PLAN + plan_size)
         for name, (off, size) in ARENA.items():
             v = self.f[off:off + size]
+            if name == "clik_ist":
+                v = v.view(np.int64)
             setattr(self, name, v.reshape((3, 3), order="F") if name.startswith("R_") else v)
         self.plan = self.f[ARENA_PLAN:]
 
@@ -410,31 +437,40 @@ class MeasuredFrames:
         self.tip_frame, self.sensor_frame = tip_frame, sensor_frame
         arena.mgeo[:] = np.concatenate([tip.R_tip.ravel(), tip.p_tip, sensor.R_tip.ravel(), sensor.p_tip, tip.axis])
         self.p_tip, self.R_tip, self.p_sensor, self.R_sensor = arena.p_tip, arena.R_tip, arena.p_sensor, arena.R_sensor
+        f = arena.f
+        self._out = (f[_PT:_PT + 3], f[_RT:_RT + 9], f[_PS:_PS + 3], f[_RS:_RS + 9])  # the kernel's flat views
 
     def update_poses(self, q) -> None:
         """FK at ``q`` (a float64 array, unchecked), as :meth:`pbvic.kinematics.Kinematics.update_poses`."""
         a = self._arena
-        fk_frames(tuple(q.tolist()), a.clik_geo, a.mgeo, a.p_tip, a.R_tip, a.p_sensor, a.R_sensor)
+        fk_frames(tuple(q.tolist()), a.clik_geo, a.mgeo, *self._out)
 
 
 _ST, _GEO, _MG = ARENA["clik_st"][0], ARENA["clik_geo"][0], ARENA["mgeo"][0]
 _PT, _RT, _PS, _RS = ARENA["p_tip"][0], ARENA["R_tip"][0], ARENA["p_sensor"][0], ARENA["R_sensor"][0]
 _WP, _W, _CB = ARENA["wrench_par"][0], ARENA["wrench"][0], ARENA["contact"][0]
 _IG, _IB, _PP = ARENA["imp_gains"][0], ARENA["imp"][0], ARENA["plan_par"][0]
+_IST = ARENA["clik_ist"][0]
+_STARTED = ARENA_PLAN + PLAN_SCALARS["started"][0]
 
 
 @njit_kernel
-def tick_packed(f, ist, q, fs, ts, t, task_time):
-    """One integrating tick on the arena ``f`` (:class:`TickArena`) and the CLIK's int array ``ist``: ``q`` the
+def tick_packed(f, q, fs, ts, t, task_time):
+    """One integrating tick on the arena ``f`` (:class:`TickArena`, the CLIK's int array within it): ``q`` the
     measured joints, ``fs, ts`` the raw force and torque (float64 arrays, read-only as the samples' are).
     Joints or a wrench of the wrong length or not finite change nothing (the wrench's rejection counted, as
     the reference's input check counts it); else FK of the tip and the sensor at the joints, the wrench
     pipeline, the contact detector at ``t``, the planner at ``task_time``, the impedance and the CLIK.
 
-    Returns one int (a call's cost grows with what it returns): bits 0–2 :data:`OK`,
+    Nothing is read or written but the planner's ``started`` flag while the planner has not started: returns
+    :data:`NOT_STARTED` (negative: the reference sequence starts it).
+
+    Else returns one int (a call's cost grows with what it returns): bits 0–2 :data:`OK`,
     :data:`JOINT_INVALID` / :data:`WRENCH_INVALID` / :data:`WRENCH_NONFINITE` (nothing done),
     :data:`IMPEDANCE_NONFINITE` / :data:`CLIK_NONFINITE` where the reference tick latches its fault (the CLIK
     not stepped after a non-finite compliant frame); bit 3 in contact; from bit 4 the planner's phase code."""
+    if f[_STARTED] == 0.0:
+        return NOT_STARTED
     if q.shape[0] != 6 or not np.isfinite(q[0] + q[1] + q[2] + q[3] + q[4] + q[5]):
         return JOINT_INVALID
     if fs.shape[0] != 3 or ts.shape[0] != 3:
@@ -444,11 +480,13 @@ def tick_packed(f, ist, q, fs, ts, t, task_time):
         f[_W + 40] += 1.0
         return WRENCH_NONFINITE
     geo = f[_GEO:_GEO + 84]
-    p_t, R_t = f[_PT:_PT + 3], f[_RT:_RT + 9].reshape((3, 3)).T
-    p_s, R_s = f[_PS:_PS + 3], f[_RS:_RS + 9].reshape((3, 3)).T
-    fk_frames(q, geo, f[_MG:_MG + 30], p_t, R_t, p_s, R_s)
+    ist = f[_IST:_IST + compiled.IST_SIZE].view(np.int64)
+    p_t, p_s = f[_PT:_PT + 3], f[_PS:_PS + 3]
+    fk_frames(q, geo, f[_MG:_MG + 30], p_t, f[_RT:_RT + 9], p_s, f[_RS:_RS + 9])
     w = f[_W:_W + WRENCH_SIZE]
-    wrench_step_packed(f[_WP:_WP + WRENCH_PAR_SIZE], w, x, R_s, p_s, p_t)
+    # the sensor's rotation, column-major in the arena
+    wrench_step_rot(f[_WP:_WP + WRENCH_PAR_SIZE], w, x, f[_RS], f[_RS + 3], f[_RS + 6], f[_RS + 1], f[_RS + 4],
+                    f[_RS + 7], f[_RS + 2], f[_RS + 5], f[_RS + 8], p_s, p_t)
     h0, h1, h2 = w[24], w[25], w[26]
     flags = 8 if contact_update_packed(f[_CB:_CB + CONTACT_SIZE], t, h0, h1, h2) else 0
     pb = f[ARENA_PLAN:]
@@ -477,7 +515,7 @@ def warm_up() -> None:
 
     n_blk = 6
     arena = TickArena(PLAN_RING + 2 * n_blk)
-    b = compiled.ClikBuffers(compiled.chain_of(Kinematics()), arena.clik_st, arena.clik_geo)
+    b = compiled.ClikBuffers(compiled.chain_of(Kinematics()), arena.clik_st, arena.clik_geo, arena.clik_ist)
     b.par[:] = (500.0, 1000.0, 0.001, 0.0025, 0.0025, 0.3, 3.0, 0.003)
     b.dq_inv[:] = 1.0 / 3.0
     b.lo[:], b.hi[:] = -3.0, 3.0
@@ -489,10 +527,11 @@ def warm_up() -> None:
     planner_step_packed(arena.plan_par, arena.plan, 0.0, 0.0, 0.0, 0.0, True)
     filter_step_packed(arena.plan_par, arena.plan)
     contact_update_packed(arena.contact, 0.0, 0.0, 0.0, 0.0)
-    fk_frames((0.0,) * 6, arena.clik_geo, arena.mgeo, arena.p_tip, arena.R_tip, arena.p_sensor, arena.R_sensor)
+    f = arena.f
+    fk_frames((0.0,) * 6, arena.clik_geo, arena.mgeo, f[_PT:_PT + 3], f[_RT:_RT + 9], f[_PS:_PS + 3], f[_RS:_RS + 9])
     ro = np.zeros(6)
     ro.setflags(write=False)
-    tick_packed(arena.f, b.ist, ro, ro[:3], ro[3:], 0.0, 0.0)
+    tick_packed(arena.f, ro, ro[:3], ro[3:], 0.0, 0.0)
     # one signature, read-only samples (the types' frozen arrays): a writeable array converts to it, any other
     # type is refused (TypeError; the controller then runs the reference sequence) instead of compiling in a
     # running loop
