@@ -541,7 +541,12 @@ def warm_up() -> None:
 
 if __name__ == "__main__":  # deploy/setup.sh: compile and cache the kernels
     import time
+    from pathlib import Path
 
+    # numba keys this file's cache on its own source only, and these kernels inline compiled.py's: a set-up
+    # always compiles them afresh so that an edit there never leaves a stale tick in the cache
+    for stale in (Path(__file__).parent / "__pycache__").glob("compiled_tick.*.nb[ic]"):
+        stale.unlink(missing_ok=True)
     t0 = time.perf_counter()
     warm_up()
     print(f"pbvic.control.compiled_tick: kernels {'ready' if AVAILABLE else 'not available (no numba)'} "
