@@ -9,7 +9,7 @@ from pbvic.control.impedance import ImpedanceParams
 from pbvic.control.planner import PlannerParams
 from pbvic.kinematics import Kinematics
 from pbvic.spatial import quat_exp, quat_to_rot
-from pbvic.types import JointState, Status, WrenchSample, frozen_array
+from pbvic.types import JointState, ObjectEstimate, Status, WrenchSample, frozen_array
 
 DT = 1e-3
 K_E = 46000.0
@@ -139,6 +139,46 @@ def test_holds_the_measured_pose_until_the_first_estimate():
     assert ctl.step(0.05, Q0, (z, z), None)[0] == q_first[0]
 
 
+@pytest.mark.parametrize("speed", [0.002, -0.004])
+def test_the_press_follows_a_plane_moving_along_its_normal(speed):
+    """A plane moving along its normal at a few mm/s (toward the tool and away), estimated exactly at 26 Hz
+    with its velocity and a 40 ms latency: with the estimate's velocity the hold's force stays within 0.5 N of
+    the static press's and the press settles while the plane moves; without it, the reference lags by v·τ and
+    the force is off by about K·v·τ."""
+    expected = 0.05 * 1020.0 * K_E / (1020.0 + K_E)
+
+    def press(ff: bool):
+        o0, q_o = _object_below_tip()
+        world = PlaneWorld(o0, q_o)
+        n = world.R_o[:, 2]
+        ctl = Controller(_config(velocity_feedforward=ff, tau_filter=0.3, t_hold=3.0))
+        est, forces, phases = None, [], []
+        for k in range(9000):
+            t = k * DT
+            world.o = o0 + speed * t * n
+            if k % 38 == 0 and t >= 0.04:
+                t_e = t - 0.04
+                est = ObjectEstimate(int(round(t_e * 1e9)), k, Status.OK, frozen_array(o0 + speed * t_e * n),
+                                     frozen_array(q_o), frozen_array(np.eye(6) * 1e-6), frozen_array(speed * n),
+                                     frozen_array(np.zeros(3)))
+            js, ws = world.sense(t)
+            q_cmd = ctl.step(t, js, ws, est)
+            if q_cmd is not None:
+                world.q = q_cmd
+            forces.append(np.linalg.norm(world.f_contact))
+            phases.append(ctl.status.phase)
+        assert sum(ctl.status.holds.values()) == 0
+        hold = [i for i, p in enumerate(phases) if p == "hold"]
+        return (np.mean(np.array(forces)[hold[-1000:]]) if hold else math.nan), len(hold)
+
+    f_on, n_on = press(True)
+    f_off, _ = press(False)
+    assert n_on > 1500, "the press did not settle while the plane moved"
+    assert abs(f_on - expected) < 0.5, f_on
+    lag = 1020.0 * K_E / (1020.0 + K_E) * abs(speed) * 0.3  # K·v·τ
+    assert math.isnan(f_off) or abs(f_off - expected) > 0.5 * lag, f_off
+
+
 def test_nothing_commanded_before_a_valid_tick():
     ctl = Controller(_config())
     z = np.zeros(3)
@@ -147,7 +187,7 @@ def test_nothing_commanded_before_a_valid_tick():
 
 
 @pytest.mark.parametrize("fault", ["joint_stale", "joint_error", "joint_nan", "joint_shape", "wrench_lost",
-                                   "wrench_none", "wrench_nan", "estimate_nan"])
+                                   "wrench_none", "wrench_nan", "estimate_nan", "estimate_velocity_nan"])
 def test_safety_hold_on_bad_input(fault):
     o, q_o = _object_below_tip()
     world = PlaneWorld(o, q_o)
@@ -185,8 +225,12 @@ def test_safety_hold_on_bad_input(fault):
     elif fault == "wrench_nan":
         ws = WrenchSample(ws.t_ns, ws.seq, Status.OK, frozen_array([0, np.inf, 0]), ws.torque)
         reason = "wrench_invalid"
-    else:
+    elif fault == "estimate_nan":
         est = (o, [np.nan, 0, 0, 1.0])
+        reason = "estimate_invalid"
+    else:  # a pose that is fine with a velocity that is not
+        est = ObjectEstimate(300_000_000, 9, Status.OK, frozen_array(o), frozen_array(q_o), frozen_array(np.eye(6)),
+                             frozen_array([0.0, np.nan, 0.0]), frozen_array(np.zeros(3)))
         reason = "estimate_invalid"
     for _ in range(3):
         out = ctl.step(0.3, js, ws, est)
