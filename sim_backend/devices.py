@@ -310,25 +310,30 @@ class SimCamera(FrameGrabber):
     Faults: ``occlusions`` ((t0, t1, indices), ...) hide landmarks (rendered mode: the disks take the
     surface colour); ``dropouts`` ((t0, t1), ...) skip exposures: ``read`` then returns the last frame as
     ``STALE`` (``LOST`` if there is none). ``last_true_points`` holds the noise-free projection (N×2) of the
-    latest frame for ground-truth logging.
+    latest frame for ground-truth logging. ``index``: which of the world's cameras (0: its first, ``true_cam``).
     """
 
     def __init__(self, world: SimWorld, cfg: CameraConfig | None = None, clock: Clock | None = None,
-                 name: str = "sim_camera"):
+                 name: str = "sim_camera", index: int = 0):
         super().__init__(name, clock if clock is not None else SimClock(world))
         self.world = world
         self.cfg = cfg = cfg if cfg is not None else CameraConfig()
         if cfg.mode not in ("rendered", "features"):
             raise ValueError(f"camera mode: expected 'rendered' or 'features', got {cfg.mode!r}")
-        self.width = int(world.cfg.camera.width)
-        self.height = int(world.cfg.camera.height)
+        if not (isinstance(index, int) and 0 <= index < world.n_cameras):
+            raise ValueError(f"camera index: expected 0 … {world.n_cameras - 1} (the world's cameras), got {index!r}")
+        self.index = index
+        self.camera_id = world.camera_ids[index]
+        placement = world.cfg.placement(index)
+        self.width = int(placement.width)
+        self.height = int(placement.height)
         self.period_ns = int(round(cfg.period_s * 1e9))
         self.phase_ns = int(round(cfg.phase_s * 1e9))
         if not 0 <= self.phase_ns < self.period_ns:
             raise ValueError(f"camera phase_s: expected 0 ≤ phase < period_s, got {cfg.phase_s}")
         self.rate_hz = 1.0 / cfg.period_s
         self.stale_after_s = 1.5 * cfg.period_s
-        self.camera: TrueCamera = world.true_camera()
+        self.camera: TrueCamera = world.true_camera(index)
         self._rng = np.random.default_rng(cfg.seed)
         self._renderer = None
         self._rgb = None
@@ -468,7 +473,7 @@ class SimCamera(FrameGrabber):
             saved = (ids, w.m.geom_rgba[ids].copy())
             w.m.geom_rgba[ids] = SURFACE_RGBA
         r = self._renderer
-        r.update_scene(w.d, camera=w.camera_id)
+        r.update_scene(w.d, camera=self.camera_id)
         r.render(out=self._rgb)
         if saved is not None:
             w.m.geom_rgba[saved[0]] = saved[1]

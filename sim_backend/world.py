@@ -248,12 +248,31 @@ class WorldConfig:
     servo: ServoConfig = field(default_factory=ServoConfig)
     ft: FTConfig = field(default_factory=FTConfig)
     cam: CameraConfig = field(default_factory=CameraConfig)
+    #: more cameras (camera 1, 2, …): their placements and their simulated cameras' configs, one each
+    #: (``camera`` and ``cam`` are camera 0's; the MuJoCo cameras are ``true_cam``, ``true_cam_1``, …)
+    extra_cameras: tuple = ()
+    extra_cams: tuple = ()
     target: CalibrationTarget | None = None
     #: the tool's load on the F/T sensor (None: the shipped stick's, 0.6 kg at (0, 0, 0.07) m in the sensor frame)
     tool_mass_kg: float | None = None
     tool_com_m: tuple | None = None
 
+    @property
+    def n_cameras(self) -> int:
+        return 1 + len(self.extra_cameras)
+
+    def placement(self, i: int = 0) -> CameraPlacement:
+        """Camera ``i``'s placement (0: ``camera``)."""
+        return self.camera if i == 0 else self.extra_cameras[i - 1]
+
+    def cam_config(self, i: int = 0) -> CameraConfig:
+        """Camera ``i``'s simulated camera (0: ``cam``)."""
+        return self.cam if i == 0 else self.extra_cams[i - 1]
+
     def validate(self) -> None:
+        if len(self.extra_cams) != len(self.extra_cameras):
+            raise ValueError(f"extra_cams: expected one CameraConfig per extra camera ({len(self.extra_cameras)}), "
+                             f"got {len(self.extra_cams)}")
         if self.object_kind not in ("plane", "sphere"):
             raise ValueError(f"object_kind: expected 'plane' or 'sphere', got {self.object_kind!r}")
         for key in ("position_m", "rpy", "velocity_mps", "amplitude_m", "angular_velocity_rps",
@@ -352,8 +371,8 @@ class SimWorld:
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
         spec.visual.quality.offsamples = int(cfg.camera.multisamples)
         spec.visual.quality.shadowsize = 0
-        spec.visual.global_.offwidth = max(640, int(cfg.camera.width))
-        spec.visual.global_.offheight = max(480, int(cfg.camera.height))
+        spec.visual.global_.offwidth = max([640] + [int(cfg.placement(i).width) for i in range(cfg.n_cameras)])
+        spec.visual.global_.offheight = max([480] + [int(cfg.placement(i).height) for i in range(cfg.n_cameras)])
         spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
         spec.visual.headlight.diffuse = [0.25, 0.25, 0.25]
         spec.visual.headlight.specular = [0.0, 0.0, 0.0]
@@ -453,19 +472,22 @@ class SimWorld:
             pr.gap = 0.0
             self._pair_names.append(pr.name)
 
-        # light and camera
+        # light and cameras
         cp = cfg.camera
         target = np.asarray(cp.target_m if cp.target_m is not None else cfg.position_m, dtype=float)
-        el, az = cp.elevation, cp.azimuth
-        cam_pos = target + cp.distance_m * np.array(
-            [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
-        )
-        R_cam = _look_at(cam_pos, target)
-        cam = wb.add_camera()
-        cam.name = "true_cam"
-        cam.pos = list(cam_pos)
-        cam.quat = list(rot_to_quat(R_cam))
-        cam.fovy = math.degrees(cp.fovy)
+        for i in range(cfg.n_cameras):
+            pl = cfg.placement(i)
+            tgt = np.asarray(pl.target_m if pl.target_m is not None else cfg.position_m, dtype=float)
+            el, az = pl.elevation, pl.azimuth
+            cam_pos = tgt + pl.distance_m * np.array(
+                [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+            )
+            R_cam = _look_at(cam_pos, tgt)
+            cam = wb.add_camera()
+            cam.name = "true_cam" if i == 0 else f"true_cam_{i}"
+            cam.pos = list(cam_pos)
+            cam.quat = list(rot_to_quat(R_cam))
+            cam.fovy = math.degrees(pl.fovy)
         light = wb.add_light()
         light.name = "key_light"
         light.pos = list(target + np.array([0.0, -0.6, 1.5]))
@@ -584,7 +606,10 @@ class SimWorld:
         self.landmark_geoms = [
             mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"landmark_{i}") for i in range(len(PAPER_LANDMARKS_O))
         ]
-        self.camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "true_cam")
+        #: the MuJoCo camera of each camera (camera 0 first)
+        self.camera_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "true_cam" if i == 0 else f"true_cam_{i}")
+                           for i in range(self.cfg.n_cameras)]
+        self.camera_id = self.camera_ids[0]
         self.target_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "calibration_target")
         tb = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "calibration_target")
         self._target_mocap = int(m.body_mocapid[tb]) if tb >= 0 else -1
@@ -991,12 +1016,17 @@ class SimWorld:
             out[i] = 0.0 <= x < dist - 1e-4
         return out
 
-    def true_camera(self):
-        """The true camera (OpenCV convention), see sim_backend.camera.TrueCamera."""
+    @property
+    def n_cameras(self) -> int:
+        return len(self.camera_ids)
+
+    def true_camera(self, i: int = 0):
+        """Camera ``i``'s true camera (OpenCV convention), see sim_backend.camera.TrueCamera."""
         from sim_backend.camera import true_camera
 
         mujoco.mj_forward(self.m, self._scratch_cam())
-        return true_camera(self.m, self._dcam, self.camera_id, self.cfg.camera.width, self.cfg.camera.height)
+        pl = self.cfg.placement(i)
+        return true_camera(self.m, self._dcam, self.camera_ids[i], pl.width, pl.height)
 
     def _scratch_cam(self) -> mujoco.MjData:
         if not hasattr(self, "_dcam"):
