@@ -15,7 +15,7 @@ from pbvic.shapes import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from sim_backend.servo import ServoConfig
 from sim_backend.world import CameraConfig, CameraPlacement, FTConfig, SimWorld, WorldConfig
 
-__all__ = ["world_config", "start_pose", "build_world", "landmarks_hidden", "camera_placement"]
+__all__ = ["world_config", "sim_camera_config", "start_pose", "build_world", "landmarks_hidden", "camera_placement"]
 
 
 def world_config(scn: Scenario, render: bool):
@@ -23,8 +23,7 @@ def world_config(scn: Scenario, render: bool):
     o = scn.object
     m = o.motion
     faults = scn.faults
-    occl = tuple((f.start_s, f.end_s, tuple(f.landmarks)) for f in faults if f.kind == "occlusion")
-    cam_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "camera_dropout")
+    cams = scn.camera_list()
     ft_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "ft_dropout")
     ft_loss = tuple((f.start_s, f.end_s, f.probability) for f in faults if f.kind == "ft_packet_loss")
     ft, s = scn.ft, scn.servo
@@ -45,7 +44,9 @@ def world_config(scn: Scenario, render: bool):
         rotation_amplitude_rad=tuple(math.radians(a) for a in m.rotation_amplitude_deg),
         rotation_center_m=tuple(m.rotation_center_m),
         home_height_m=scn.task.start_height_m,
-        camera=camera_placement(scn.camera),
+        camera=camera_placement(cams[0]),
+        extra_cameras=tuple(camera_placement(c) for c in cams[1:]),
+        extra_cams=tuple(sim_camera_config(scn, i, render) for i in range(1, len(cams))),
         servo=ServoConfig(position_gain=2.0 * math.pi * s.position_loop_hz,
                           velocity_bandwidth=2.0 * math.pi * s.velocity_loop_hz,
                           command_delay_steps=s.delay_cycles, velocity_integral_time_s=s.velocity_integral_time_s),
@@ -54,10 +55,20 @@ def world_config(scn: Scenario, render: bool):
                     force_range=ft.range_force_N, torque_range=ft.range_torque_Nm, dropouts=ft_drop,
                     packet_loss=ft_loss,
                     seed=scn.seed * 7 + 1),
-        cam=CameraConfig(mode="rendered" if render else "features", period_s=scn.camera.period_ms * 1e-3,
-                         phase_s=scn.camera.phase_ms * 1e-3, pixel_noise_px=scn.camera.pixel_noise_px,
-                         occlusions=occl, dropouts=cam_drop, seed=scn.seed * 7 + 2),
+        cam=sim_camera_config(scn, 0, render),
     )
+
+
+def sim_camera_config(scn: Scenario, i: int, render: bool) -> CameraConfig:
+    """The simulated camera ``i`` of ``scn`` (its period, phase, pixel noise, the faults that hit it, its
+    noise seed; camera 0's seed is the single camera's)."""
+    c = scn.camera_list()[i]
+    faults = [f for f in scn.faults if f.hits_camera(i)]
+    occl = tuple((f.start_s, f.end_s, tuple(f.landmarks)) for f in faults if f.kind == "occlusion")
+    cam_drop = tuple((f.start_s, f.end_s) for f in faults if f.kind == "camera_dropout")
+    return CameraConfig(mode="rendered" if render else "features", period_s=c.period_ms * 1e-3,
+                        phase_s=c.phase_ms * 1e-3, pixel_noise_px=c.pixel_noise_px,
+                        occlusions=occl, dropouts=cam_drop, seed=scn.seed * 7 + 2 + 1000 * i)
 
 
 def camera_placement(c) -> CameraPlacement:
@@ -97,7 +108,7 @@ def _start_configuration(world, p: np.ndarray, R: np.ndarray) -> np.ndarray:
     The arm does not move before the estimator has started, so a start pose covering the pattern would never
     start (a plate turned about its normal turns the wrist with it); and which branch the solver falls into
     from one seed differs between library versions, the visibility does not."""
-    first = best = None
+    first = best = good = None
     best_hidden = math.inf
     for d4, d6 in _WRIST_TURNS:
         seed = np.array(world.home_q, dtype=float)
@@ -107,16 +118,24 @@ def _start_configuration(world, p: np.ndarray, R: np.ndarray) -> np.ndarray:
         first = q if first is None else first  # the home seed's solution, reachable or not (as before)
         if residual > 1e-7:
             continue
-        n_hidden = int(landmarks_hidden(world, q).sum())
-        if n_hidden <= 1:
+        # several cameras: the estimator starts from whichever camera sees 7 of 8 (the fewest hidden counts);
+        # a branch every camera sees so is taken at once
+        hidden = [int(landmarks_hidden(world, q, camera=i).sum()) for i in range(world.n_cameras)]
+        n_hidden = min(hidden)
+        if max(hidden) <= 1:
             return q
+        if n_hidden <= 1 and good is None:
+            good = q
         if n_hidden < best_hidden:
             best, best_hidden = q, n_hidden
+    if good is not None:
+        return good
     return best if best is not None else first
 
 
-def landmarks_hidden(world, q: np.ndarray, clearance: float = 0.5) -> np.ndarray:
-    """(n,) bool: which landmarks the arm at ``q`` (object at its t = 0 pose) hides from the true camera, in
+def landmarks_hidden(world, q: np.ndarray, clearance: float = 0.5, camera: int = 0) -> np.ndarray:
+    """(n,) bool: which landmarks the arm at ``q`` (object at its t = 0 pose) hides from the true camera
+    ``camera`` (its own position), in
     part or within ``clearance`` dot diameters of the dot's edge (a dot touching the arm's silhouette merges
     with it in the image): rays to the dot's centre and to 8 points around it. Leaves the world reset to ``q``."""
     world.reset(q)
@@ -126,4 +145,4 @@ def landmarks_hidden(world, q: np.ndarray, clearance: float = 0.5) -> np.ndarray
     ring = np.vstack([np.zeros(3), r * (np.cos(a)[:, None] * R_o[:, 0] + np.sin(a)[:, None] * R_o[:, 1])])
     centres = np.array(world.d.geom_xpos[world.landmark_geoms])
     points = (centres[:, None, :] + ring[None, :, :]).reshape(-1, 3)
-    return world.occluded(world.d.cam_xpos[world.camera_id], points).reshape(len(centres), -1).any(axis=1)
+    return world.occluded(world.d.cam_xpos[world.camera_ids[camera]], points).reshape(len(centres), -1).any(axis=1)

@@ -143,13 +143,20 @@ class ForceTorqueConfig(_Strict):
 
 class FaultConfig(_Strict):
     """A scheduled fault: ``occlusion`` (hide ``landmarks`` by index), ``camera_dropout`` (no new frame),
-    ``ft_dropout`` (no new F/T sample), ``ft_packet_loss`` (each F/T sample lost with ``probability``)."""
+    ``ft_dropout`` (no new F/T sample), ``ft_packet_loss`` (each F/T sample lost with ``probability``).
+    ``camera``: the index of the one camera an occlusion or a camera dropout hits (several cameras,
+    ``[[cameras]]``); without it every camera."""
 
     kind: Literal["occlusion", "camera_dropout", "ft_dropout", "ft_packet_loss"]
     start_s: NonNegFloat
     end_s: PositiveFloat  # or ``duration_s`` in the file: the end is then start_s + duration_s
     landmarks: list[Annotated[int, Field(ge=0, le=7)]] = []
     probability: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = None
+    camera: Annotated[int, Field(ge=0)] | None = None
+
+    def hits_camera(self, i: int) -> bool:
+        """Whether this fault hits camera ``i`` (a camera fault without ``camera`` hits every camera)."""
+        return self.camera is None or self.camera == i
 
     @model_validator(mode="before")
     @classmethod
@@ -175,6 +182,9 @@ class FaultConfig(_Strict):
         if (self.kind == "ft_packet_loss") != (self.probability is not None):
             raise ValueError("'probability' (the share of F/T samples lost, 0 < p ≤ 1) goes with kind = "
                              "\"ft_packet_loss\" and only with it")
+        if self.camera is not None and self.kind not in ("occlusion", "camera_dropout"):
+            raise ValueError(f"'camera' (the camera a fault hits) goes with an occlusion or a camera_dropout, "
+                             f"not with kind = \"{self.kind}\"")
         return self
 
 
@@ -217,6 +227,15 @@ class Scenario(StackConfig):
             if c.render != self.cameras[0].render:
                 raise ValueError(f"cameras.{i}.render: every camera renders or none does (cameras.0.render is "
                                  f"{self.cameras[0].render})")
+        return self
+
+    @model_validator(mode="after")
+    def _fault_cameras_exist(self):
+        n = len(self.camera_list())
+        for i, f in enumerate(self.faults):
+            if f.camera is not None and f.camera >= n:
+                raise ValueError(f"faults.{i}.camera: camera {f.camera} does not exist (the scenario has {n} "
+                                 f"camera{'s' if n > 1 else ''}, indices 0 … {n - 1})")
         return self
 
     def camera_list(self) -> list[CameraConfig]:
