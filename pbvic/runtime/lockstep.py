@@ -42,11 +42,12 @@ class Experiment:
     bus with the links they talk through (as the real-time processes do over Zenoh)."""
 
     world: object
-    devices: tuple  # arm, ft, camera
+    devices: tuple  # arm, ft, camera (camera 0)
     cell: Cell
     control: ControlSession
     estimation_session: EstimationSession
     bus: MemoryBus
+    cameras: tuple = ()  # every camera device, camera 0 first (several cameras: ``[[cameras]]``)
 
     @property
     def estimation(self) -> EstimationTask:
@@ -93,12 +94,16 @@ def build_experiment(scn: Scenario, render: bool, robot: str = "sim", arm_period
     arm = build_device("arm", cell.devices.arm, world=world, clock=clock)
     ft = build_device("ft", cell.devices.ft, world=world, cfg=world.cfg.ft, clock=clock)
     cam = build_device("camera", cell.devices.camera, world=world, cfg=world.cfg.cam, clock=clock)
-    for dev in (arm, ft, cam):
+    # several cameras: one device each, on the world's camera i with its own exposures, noise and faults
+    more = tuple(build_device("camera", cell.devices.camera, world=world, cfg=world.cfg.cam_config(i), clock=clock,
+                              index=i, name=f"sim_camera_{i}") for i in range(1, world.n_cameras))
+    for dev in (arm, ft, cam) + more:
         dev.configure()
         dev.activate()
     bus = MemoryBus(robot)
     control = build_control_session(cell, scn, ControlLink(bus, clock=clock), clock.now_ns, arm_period_s)
-    return Experiment(world, (arm, ft, cam), cell, control, build_estimation_session(cell, scn, bus), bus)
+    return Experiment(world, (arm, ft, cam), cell, control, build_estimation_session(cell, scn, bus), bus,
+                      cameras=(cam,) + more)
 
 
 def run_experiment(scn: Scenario, name: str | None = None, render: bool | None = None, duration_s: float | None = None,
@@ -108,6 +113,9 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     the simulated arm's cycle — a state read and a command sent every ``round(arm_period_s / 1 ms)`` ticks of
     the world (as a 4 ms KUKA RSI controller does), the controller sub-stepped at 1 ms within it."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
+    if recorder is not None and len(scn.camera_list()) > 1:
+        raise ValueError("recording a run of several cameras: not supported yet (its frames would replay as one "
+                         "camera's); run it without a recording")
     ex = build_experiment(scn, render, arm_period_s=arm_period_s)
     world, (arm, ft, cam), control, surface = ex.world, ex.devices, ex.control, ex.surface
     est_session = ex.estimation_session
@@ -161,25 +169,31 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     n_sub = control.sub_steps  # world ticks per arm cycle
     true_force = world.true_contact_force_xyz
     st = controller.status
+    several = len(ex.cameras) > 1
+    if several:
+        step_cameras = _camera_stepper(ex, world, surface, tip_xpos, est_rows, vel_rows)
     for k in range(n_ticks):
         t = k * dt
-        # camera: a new frame is processed at its exposure tick; the estimate reaches the planner next tick
-        frame = cam_read()
-        new_frame = frame.seq != estimation.last_frame_seq
-        if new_frame or coast_due(world.time_ns):
-            # over the bus, as between the real-time processes: the rows up to the frame, then the estimate;
-            # without a new frame for 1.5 periods (a frozen camera) a step on the control stream alone
-            t_ns = frame.t_ns if new_frame else world.time_ns
-            control_link.flush(t_ns)
-            est = est_step(frame) if new_frame else est_coast(t_ns)
-            if frame_rows is not None:
-                if new_frame:
-                    frame_rows.append(frame)
+        if several:  # every camera's new frames, in the order of their exposures, or the coast step
+            step_cameras(t)
+        else:
+            # camera: a new frame is processed at its exposure tick; the estimate reaches the planner next tick
+            frame = cam_read()
+            new_frame = frame.seq != estimation.last_frame_seq
+            if new_frame or coast_due(world.time_ns):
+                # over the bus, as between the real-time processes: the rows up to the frame, then the estimate;
+                # without a new frame for 1.5 periods (a frozen camera) a step on the control stream alone
+                t_ns = frame.t_ns if new_frame else world.time_ns
+                control_link.flush(t_ns)
+                est = est_step(frame) if new_frame else est_coast(t_ns)
+                if frame_rows is not None:
+                    if new_frame:
+                        frame_rows.append(frame)
+                    if est is not None:
+                        est_out.append(est)
                 if est is not None:
-                    est_out.append(est)
-            if est is not None:
-                est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
-                vel_rows.append(velocity_error(world, est, t))
+                    est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
+                    vel_rows.append(velocity_error(world, est, t))
         if k % n_sub == 0:  # an arm cycle: its state and F/T sample in, the session's command out
             js, ws = arm_read(), ft_read()
             cmd = step(js, ws, t)
@@ -272,6 +286,34 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
         _record(recorder, topic_prefix, log, q_log[sl])
         _record_io(recorder, topic_prefix, scn, io_rows, frame_rows, est_out)
     return log
+
+
+def _camera_stepper(ex: Experiment, world, surface, tip_xpos, est_rows: list, vel_rows: list):
+    """The estimation step of a tick with several cameras: every camera's new frames stepped in the order of
+    their exposures (the lower camera index first at the same instant), each after the control rows up to
+    it; without a new frame of any camera for 1.5 camera-0 periods, the step on the control stream alone."""
+    reads = [c.read for c in ex.cameras]
+    est_session, link, estimation = ex.estimation_session, ex.control.link, ex.estimation
+    seqs = estimation.last_frame_seqs
+
+    def log(est, t):
+        if est is not None:
+            est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
+            vel_rows.append(velocity_error(world, est, t))
+
+    def step(t: float) -> None:
+        frames = [(f.t_ns, i, f) for i, f in enumerate(r() for r in reads) if f.seq != seqs[i]]
+        if frames:
+            frames.sort(key=lambda e: (e[0], e[1]))
+            for t_ns, i, frame in frames:
+                link.flush(t_ns)
+                log(est_session.step(frame, camera=i), t)
+        elif est_session.coast_due(world.time_ns):
+            t_ns = world.time_ns
+            link.flush(t_ns)
+            log(est_session.coast(t_ns), t)
+
+    return step
 
 
 def _expected_force(scn: Scenario) -> float:

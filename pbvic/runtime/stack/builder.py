@@ -108,8 +108,10 @@ def build_estimation_session(cell, stack: StackConfig, bus) -> EstimationSession
     from pbvic.wire.links import EstimationLink
 
     history = history_for(cell.camera_period_s)
-    task = build_estimation(stack, cell.camera, cell.shape, history, cell.camera_period_s, cell.tool,
-                            prior_R_base_obj=cell.prior_R, object_distance_m=cell.object_distance_m)
+    several = len(cell.cameras) > 1
+    task = build_estimation(stack, cell.cameras if several else cell.camera, cell.shape, history,
+                            cell.camera_period_s, cell.tool, prior_R_base_obj=cell.prior_R,
+                            object_distance_m=cell.object_distances_m if several else cell.object_distance_m)
     return EstimationSession(task, EstimationLink(bus, history))
 
 
@@ -118,7 +120,7 @@ def history_for(camera_period_s: float) -> ControlHistory:
     return ControlHistory(capacity=int(round(4 * camera_period_s * 1e3)) + 64)
 
 
-def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float) -> EKFConfig:
+def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float, n_cameras: int = 1) -> EKFConfig:
     est = stack.estimator
     # the bias states are unobservable without contact rows: a vision-only filter goes without
     fusion = bool(set(est.measurements) & {"force", "joint"})
@@ -129,16 +131,34 @@ def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float) 
                      bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg))
 
 
-def build_estimation(stack: StackConfig, camera: CameraModel, shape: ObjectShape, history: ControlHistory,
+def build_estimation(stack: StackConfig, camera: CameraModel | list, shape: ObjectShape, history: ControlHistory,
                      camera_period_s: float, tool: ToolSpec, prior_R_base_obj=None,
-                     object_distance_m: float | None = None) -> EstimationTask:
+                     object_distance_m: float | list | None = None) -> EstimationTask:
     """The camera-rate task: EKF on ``camera`` (the calibrated model), the landmark detector sized for the
     landmarks at ``object_distance_m`` from the camera, the rows of ``history``. ``prior_R_base_obj``: the
-    cell's nominal object orientation (resolves the pattern's 180° symmetry at start-up)."""
+    cell's nominal object orientation (resolves the pattern's 180° symmetry at start-up). Several cameras:
+    ``camera`` a list of models and ``object_distance_m`` a list of distances (or None), one detector each."""
     est = stack.estimator
+    if isinstance(camera, (list, tuple)) and len(camera) > 1:
+        cams = list(camera)
+        dists = list(object_distance_m) if object_distance_m is not None else [None] * len(cams)
+        ekf = ObjectPoseEKF(cams, shape.surface, PAPER_LANDMARKS_O,
+                            ekf_config(stack, camera_period_s, tool.tip_radius_m, n_cameras=len(cams)))
+        detector = [_detector(c, d) for c, d in zip(cams, dists)]
+        return EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R_base_obj,
+                              environment_stiffness=est.environment_stiffness_N_per_m,
+                              health=EstimatorHealth(stack.safety.health_params()))
+    if isinstance(camera, (list, tuple)):
+        camera = camera[0]
+        object_distance_m = object_distance_m[0] if isinstance(object_distance_m, (list, tuple)) else object_distance_m
     ekf = ObjectPoseEKF(camera, shape.surface, PAPER_LANDMARKS_O, ekf_config(stack, camera_period_s, tool.tip_radius_m))
-    dot = DetectorParams().dot_diameter_px if object_distance_m is None else camera.fx * LANDMARK_DIAMETER_M / object_distance_m
-    detector = LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O), dot_diameter_px=dot))
+    detector = _detector(camera, object_distance_m)
     return EstimationTask(ekf, history, est.measurements, detector, prior_R_base_obj=prior_R_base_obj,
                           environment_stiffness=est.environment_stiffness_N_per_m,
                           health=EstimatorHealth(stack.safety.health_params()))
+
+
+def _detector(camera: CameraModel, object_distance_m: float | None) -> LandmarkDetector:
+    """The landmark detector of ``camera``, sized for the landmarks at ``object_distance_m`` from it."""
+    dot = DetectorParams().dot_diameter_px if object_distance_m is None else camera.fx * LANDMARK_DIAMETER_M / object_distance_m
+    return LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O), dot_diameter_px=dot))

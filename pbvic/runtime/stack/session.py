@@ -156,11 +156,11 @@ class EstimationSession:
         self.task, self.link = task, link
         self.estimates = 0
 
-    def step(self, frame) -> ObjectEstimate | None:
-        """The rows that arrived, one EKF step on ``frame`` (if it is new and valid), the estimate published;
-        returns it (``None``: no estimate from this frame)."""
+    def step(self, frame, camera: int = 0) -> ObjectEstimate | None:
+        """The rows that arrived, one EKF step on ``frame`` of camera ``camera`` (if it is new and valid), the
+        estimate published; returns it (``None``: no estimate from this frame)."""
         self.link.pull_rows()
-        return self._publish(self.task.step(frame))
+        return self._publish(self.task.step(frame) if camera == 0 else self.task.step(frame, camera=camera))
 
     def coast_due(self, t_ns: int) -> bool:
         """No frame for ``coast_after`` camera periods: time for :meth:`coast`."""

@@ -14,23 +14,29 @@ from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
 from pbvic.shapes import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from pbvic.vision.camera import CameraModel
 
-__all__ = ["estimator_camera", "task_duration", "check_scenario", "true_normals", "estimate_error", "MIN_DOT_WIDTH_PX"]
+__all__ = ["estimator_camera", "estimator_cameras", "task_duration", "check_scenario", "true_normals", "estimate_error", "MIN_DOT_WIDTH_PX"]
 
 #: smallest apparent width of a landmark dot that the detector can measure [px]
 MIN_DOT_WIDTH_PX = 3.0
 
 
-def estimator_camera(world, scn: Scenario) -> CameraModel:
-    """The camera model the estimator is handed: the scenario's ``[camera.calibrated]`` section if it has
-    one, else the world's true camera with the scenario's calibration errors (the world renders with the
-    true one)."""
-    if scn.camera.calibrated is not None:
-        return scn.camera.calibrated.camera_model()
-    true_cam = world.true_camera()
-    cal = scn.camera.calibration_error
+def estimator_camera(world, scn: Scenario, i: int = 0) -> CameraModel:
+    """The camera model the estimator is handed for camera ``i`` of the scenario (0: its one camera): the
+    camera's ``calibrated`` section if it has one, else the world's true camera ``i`` with that camera's own
+    calibration errors (the world renders with the true one)."""
+    c = scn.camera_list()[i]
+    if c.calibrated is not None:
+        return c.calibrated.camera_model()
+    true_cam = world.true_camera(i)
+    cal = c.calibration_error
     exact = CameraModel(true_cam.fx, true_cam.fy, true_cam.cx, true_cam.cy, true_cam.width, true_cam.height,
                         np.array(true_cam.base_T_cam))
     return exact.perturbed(np.array(cal.translation_mm) * 1e-3, np.radians(cal.rotation_deg), cal.focal_pct)
+
+
+def estimator_cameras(world, scn: Scenario) -> list[CameraModel]:
+    """The estimator's camera models, one per camera of the scenario (:func:`estimator_camera`)."""
+    return [estimator_camera(world, scn, i) for i in range(len(scn.camera_list()))]
 
 
 def task_duration(scn: Scenario) -> tuple[float, float]:
@@ -53,11 +59,6 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
     Raises :class:`ConfigError` naming the keys."""
     from sim_backend.scenario import build_world, landmarks_hidden
 
-    if len(scn.cameras) > 1:
-        # the EKF fuses several cameras (ObjectPoseEKF(cameras), step(camera=i)); the simulated cell does not
-        # render or stream more than its first yet: refuse rather than silently drop the others
-        raise ConfigError(f"{source}: cameras: {len(scn.cameras)} cameras given; the simulation runs one camera "
-                          "so far (keep one [[cameras]] entry)")
     keys = "object.position_m / object.rpy_deg"
     try:
         world, q_start = build_world(scn, render=False)
@@ -77,36 +78,54 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
             problems.append(f"{keys}: the arm cannot reach the contact pose at t = {t:.1f} s (IK residual "
                             f"{residual * 1e3:.1f} mm); move the object or its motion")
             break
-    cam = world.true_camera()
     T0 = world.object_T(0.0)
+    n_cams = len(scn.camera_list())
+    views = [_view_problem(world.true_camera(i), T0, keys) for i in range(n_cams)]
+    if all(v is not None for v in views):  # one camera that sees the pattern is enough to start and track
+        if n_cams == 1:
+            problems.append(views[0])
+        else:
+            problems.extend(f"cameras.{i}: {v}" for i, v in enumerate(views))
+    if not problems:
+        seeing = [i for i, v in enumerate(views) if v is None]
+        hidden = [np.flatnonzero(landmarks_hidden(world, q_start, camera=i)) for i in seeing]
+        if all(h.size > 1 for h in hidden):  # the arm does not move before the estimator has started: it never would
+            if n_cams == 1:
+                problems.append(f"{keys}: at the task's start pose the arm hides landmarks {hidden[0].tolist()} from "
+                                f"the camera in every wrist configuration (the estimator's first frame needs 7 of "
+                                f"8); turn or move the object, or raise task.start_height_m")
+            else:
+                which = ", ".join(f"{h.tolist()} from camera {i}" for i, h in zip(seeing, hidden))
+                problems.append(f"{keys}: at the task's start pose the arm hides landmarks {which} in every wrist "
+                                f"configuration (the estimator's first frame needs 7 of 8 in one camera); turn or "
+                                f"move the object, or raise task.start_height_m")
+    if problems:
+        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+
+
+def _view_problem(cam, T0, keys: str) -> str | None:
+    """Why the true camera ``cam`` cannot measure the plate at its start pose ``T0`` (None: it can): the plate
+    faces away, a landmark lies outside the image, or the dots appear too small."""
     R_o, o = T0[:3, :3], T0[:3, 3]
     to_cam = cam.p_base_cam - o
     cos_view = float(R_o[:, 2] @ to_cam) / float(np.linalg.norm(to_cam))
     if cos_view <= 0.0:
-        problems.append(f"object.rpy_deg: the landmark plate faces away from the camera (seen "
-                        f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal); turn it toward the camera")
-    else:
-        lm = o + PAPER_LANDMARKS_O @ R_o.T
-        uv = cam.project_true(lm)
-        depth = cam.to_camera(lm)[:, 2]
-        margin = LANDMARK_DIAMETER_M * cam.fx / float(depth.min()) if np.all(depth > 0) else 0.0
-        inside = np.all(np.isfinite(uv)) and np.all((uv >= margin) & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
-        width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
-        if not inside:
-            problems.append(f"{keys}: not every landmark lies inside the camera image at the start; move the object "
-                            "into the camera's view")
-        elif width < MIN_DOT_WIDTH_PX:
-            problems.append(f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
-                            f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
-                            f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
-    if not problems:
-        hidden = np.flatnonzero(landmarks_hidden(world, q_start))
-        if hidden.size > 1:  # the arm does not move before the estimator has started: it never would
-            problems.append(f"{keys}: at the task's start pose the arm hides landmarks {hidden.tolist()} from the "
-                            f"camera in every wrist configuration (the estimator's first frame needs 7 of 8); "
-                            f"turn or move the object, or raise task.start_height_m")
-    if problems:
-        raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+        return (f"object.rpy_deg: the landmark plate faces away from the camera (seen "
+                f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal); turn it toward the camera")
+    lm = o + PAPER_LANDMARKS_O @ R_o.T
+    uv = cam.project_true(lm)
+    depth = cam.to_camera(lm)[:, 2]
+    margin = LANDMARK_DIAMETER_M * cam.fx / float(depth.min()) if np.all(depth > 0) else 0.0
+    inside = np.all(np.isfinite(uv)) and np.all((uv >= margin) & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
+    width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
+    if not inside:
+        return (f"{keys}: not every landmark lies inside the camera image at the start; move the object "
+                "into the camera's view")
+    if width < MIN_DOT_WIDTH_PX:
+        return (f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
+                f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
+                f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
+    return None
 
 
 # --- ground truth of a run ------------------------------------------------------------------------------

@@ -43,7 +43,12 @@ class EstimationTask:
     and the joints keep the surface estimate fresh; out of contact it is the prediction, and the estimate
     keeps the stamp of its newest measurement, so it ages (and the controller holds) as without the step.
     Every step feeds ``health`` (:class:`~pbvic.estimation.health.EstimatorHealth`), whose ``verdict``
-    goes to the safety supervisor."""
+    goes to the safety supervisor.
+
+    Several cameras (an EKF on several): :meth:`step` takes each camera's frames with ``camera=i``, in the
+    order of their exposures; each camera has its own detector (``detector`` a list, one per camera, or one
+    shared), its own last frame, its own first-frame association (the filter starts from the first camera's
+    frame that initialises it); every step predicts from the previous step, whichever camera took it."""
 
     def __init__(self, ekf: ObjectPoseEKF, history: ControlHistory, measurements, detector: LandmarkDetector | None = None,
                  prior_R_base_obj: np.ndarray | None = None, environment_stiffness: float = 0.0,
@@ -51,7 +56,14 @@ class EstimationTask:
         self.ekf = ekf
         self.history = history
         self.measurements = set(measurements)
-        self.detector = detector if detector is not None else LandmarkDetector()
+        n_cams = getattr(ekf, "n_cameras", 1)
+        if isinstance(detector, (list, tuple)):
+            if len(detector) != n_cams:
+                raise ValueError(f"detector: expected one detector per camera ({n_cams}), got {len(detector)}")
+            self.detectors = list(detector)
+        else:
+            self.detectors = [detector if detector is not None else LandmarkDetector()] * n_cams
+        self.detector = self.detectors[0]
         # the cell layout's nominal object orientation: resolves the pattern's 180° ambiguity at start-up
         self.prior_R = np.eye(3) if prior_R_base_obj is None else np.asarray(prior_R_base_obj, dtype=float)
         # PnP reprojection rms above which a first-frame association is refused (a correct one fits to a
@@ -59,7 +71,7 @@ class EstimationTask:
         if not (math.isfinite(max_init_rms_px) and max_init_rms_px > 0.0):
             raise ValueError(f"max_init_rms_px: expected a positive number [px], got {max_init_rms_px}")
         self.max_init_rms_px = float(max_init_rms_px)
-        self.last_frame_seq = -1
+        self.last_frame_seqs = [-1] * n_cams  # each camera's last frame
         self.last_t_ns = None
         self.seq = 0
         self.frames_skipped = 0
@@ -82,23 +94,32 @@ class EstimationTask:
         self.t_measured_ns = None  # stamp of the newest measurement in the estimate (the published t_ns)
         self.steps_without_image = 0
 
+    @property
+    def last_frame_seq(self) -> int:
+        """Camera 0's last frame (``last_frame_seqs[i]`` for camera i)."""
+        return self.last_frame_seqs[0]
+
+    @last_frame_seq.setter
+    def last_frame_seq(self, seq: int) -> None:
+        self.last_frame_seqs[0] = seq
+
     # --- landmarks ----------------------------------------------------------------------------------------
-    def _predicted_pixels(self) -> np.ndarray:
+    def _predicted_pixels(self, camera: int = 0) -> np.ndarray:
         ekf = self.ekf
         lm_base = ekf.o + ekf.landmarks_o @ ekf.R.T
-        return ekf.camera.project(lm_base)
+        return (ekf.camera if camera == 0 else ekf.cameras[camera]).project(lm_base)
 
-    def _points(self, frame: CameraFrame) -> np.ndarray | None:
+    def _points(self, frame: CameraFrame, camera: int = 0) -> np.ndarray | None:
         if frame.points is not None:
             return np.asarray(frame.points, dtype=float)
         if frame.image is None:
             self._init_failed("the frame carried neither an image nor landmark points")
             return None
         if self.ekf.initialized:
-            return self.detector.track(frame.image, self._predicted_pixels()).points
-        return self._first_frame_points(frame.image)
+            return self.detectors[camera].track(frame.image, self._predicted_pixels(camera)).points
+        return self._first_frame_points(frame.image, camera)
 
-    def _first_frame_points(self, image) -> np.ndarray | None:
+    def _first_frame_points(self, image, camera: int = 0) -> np.ndarray | None:
         """The landmarks of a frame without a prediction, or None (try the next frame).
 
         All blobs of the frame, the pattern's association on their undistorted positions (a homography
@@ -106,16 +127,18 @@ class EstimationTask:
         may be missing (``order_two_rectangles``' default): the arm or the tool often hides one at
         start-up, and the arm does not move before the estimator has initialised, so waiting for all
         eight could wait forever; the missing landmark is tracked as soon as it shows."""
-        blobs = self.detector.detect_blobs(image)
+        blobs = self.detectors[camera].detect_blobs(image)
         if len(blobs) < 4:
             self._init_failed(f"{len(blobs)} blobs found in the image (the pattern's association needs 7 of 8)")
             return None
         try:
-            order = order_two_rectangles(self.ekf.camera.undistort_points(blobs.points))
+            cam = self.ekf.camera if camera == 0 else self.ekf.cameras[camera]
+            order = order_two_rectangles(cam.undistort_points(blobs.points))
         except ValueError as exc:  # too few or too many blobs, or no consistent assignment
             self._init_failed(f"the {len(blobs)} blobs found do not form the pattern ({exc})")
             return None
-        best = self._choose_orientation(_rows(blobs.points, order.index), _rows(blobs.points, order.alternative_index))
+        best = self._choose_orientation(_rows(blobs.points, order.index), _rows(blobs.points, order.alternative_index),
+                                        camera=camera)
         if best is None:
             self._init_failed(f"no rigid pose explains the associated points (PnP failed or its residual is above "
                               f"max_init_rms_px = {self.max_init_rms_px:g} px)")
@@ -126,7 +149,7 @@ class EstimationTask:
         if not self.ekf.initialized:
             self.init_failure_reason = reason
 
-    def _choose_orientation(self, *candidates: np.ndarray) -> np.ndarray | None:
+    def _choose_orientation(self, *candidates: np.ndarray, camera: int = 0) -> np.ndarray | None:
         """Of the pattern's two 180°-symmetric orderings, the one whose PnP pose is nearer the prior.
 
         Nearer, never "near enough": the prior is the cell's nominal layout (in the simulation the
@@ -137,7 +160,8 @@ class EstimationTask:
         best, best_angle = None, math.inf
         for pts in candidates:
             try:
-                rms = self.ekf.initialize_from_points(pts)
+                rms = (self.ekf.initialize_from_points(pts) if camera == 0
+                       else self.ekf.initialize_from_points(pts, camera=camera))
             except ValueError:
                 continue
             if not rms <= self.max_init_rms_px:
@@ -150,15 +174,20 @@ class EstimationTask:
         return best
 
     # --- one frame ------------------------------------------------------------------------------------------
-    def step(self, frame: CameraFrame) -> ObjectEstimate | None:
-        """Process ``frame`` if it is new and valid; return the new estimate or ``None``."""
-        if frame.status is not Status.OK or frame.seq == self.last_frame_seq:
+    def step(self, frame: CameraFrame, camera: int = 0) -> ObjectEstimate | None:
+        """Process ``frame`` of camera ``camera`` if it is new and valid; return the new estimate or ``None``.
+        (A frame exposed before the filter's last step, from another camera, is skipped: steps go forward.)"""
+        seqs = self.last_frame_seqs
+        if frame.status is not Status.OK or frame.seq == seqs[camera]:
             if frame.status is not Status.OK:
                 self.frames_skipped += 1
             return None
-        self.last_frame_seq = frame.seq
+        seqs[camera] = frame.seq
+        if len(seqs) > 1 and self.last_t_ns is not None and frame.t_ns < self.last_t_ns:
+            self.frames_skipped += 1
+            return None
         ekf = self.ekf
-        points = self._points(frame)
+        points = self._points(frame, camera)
         self.last_points = points
         if not ekf.initialized:
             if points is None or np.isfinite(points).all(axis=1).sum() < 4:
@@ -167,7 +196,10 @@ class EstimationTask:
                 self.init_failures += 1
                 return None
             try:
-                ekf.initialize_from_points(points)
+                if camera == 0:
+                    ekf.initialize_from_points(points)
+                else:
+                    ekf.initialize_from_points(points, camera=camera)
             except ValueError as exc:
                 self._init_failed(f"PnP on the first frame failed: {exc}")
                 self.init_failures += 1
@@ -175,7 +207,7 @@ class EstimationTask:
             self.last_t_ns = self.t_measured_ns = frame.t_ns
             self.health.reset()
             return self._publish(frame.t_ns)
-        return self._update(frame.t_ns, points, True)
+        return self._update(frame.t_ns, points, True, camera)
 
     def coast_due(self, t_ns: int) -> bool:
         """No frame (or step) for ``coast_after`` camera periods: time for :meth:`step_without_image`."""
@@ -190,15 +222,19 @@ class EstimationTask:
         self.steps_without_image += 1
         return self._update(t_ns, None, False)
 
-    def _update(self, t_ns: int, points, from_image: bool) -> ObjectEstimate:
+    def _update(self, t_ns: int, points, from_image: bool, camera: int = 0) -> ObjectEstimate:
         ekf = self.ekf
         dt = (t_ns - self.last_t_ns) * 1e-9
-        window = self.history.window(self.last_t_ns, t_ns)
+        # another camera's exposure at the same instant as the last step: no control row since, whose contact
+        # rows that step has used; the contact state stays
+        same_time = t_ns == self.last_t_ns
+        window = self.history.window(self.last_t_ns, t_ns) if not same_time else None
         self.last_t_ns = t_ns
         n_h = p_q = None
         contact = window is not None and window.in_contact
-        self.contact_onsets += contact and not self.in_contact
-        self.in_contact = contact
+        if not same_time:
+            self.contact_onsets += contact and not self.in_contact
+            self.in_contact = contact
         if contact:
             h = window.h_e
             nh = float(np.linalg.norm(h))
@@ -210,8 +246,10 @@ class EstimationTask:
                     p_q = p_q + (self.inv_stiffness * nh) * (h / nh)
         if ekf.cfg.contact_model == "paper" and n_h is None:
             p_q = None  # δ_hq = n_hᵀ p_q needs the measured normal
-        rep = self.last_report = ekf.step(points if "vision" in self.measurements else None, n_h, p_q, dt=dt)
-        if window is None or not window.in_contact:
+        pts = points if "vision" in self.measurements else None
+        rep = self.last_report = (ekf.step(pts, n_h, p_q, dt=dt) if camera == 0
+                                  else ekf.step(pts, n_h, p_q, dt=dt, camera=camera))
+        if not same_time and (window is None or not window.in_contact):
             if not ekf.contact_enabled:
                 ekf.reset_contact()  # a new contact starts with the contact rows enabled again
         if from_image or rep.dof > 0:  # a prediction alone measures nothing: the stamp stays
