@@ -425,6 +425,11 @@ class SimHardware:
             self.rsi_kw.update(rsi_on=self.rsi_on, strict=bool(strict))
         self.host = host
         self.scn = _load_scenario(scenario)
+        if len(self.scn.camera_list()) > 1:
+            # the lockstep simulation (pbvic sim) runs several cameras; this cell streams one camera node
+            raise ValueError(f"scenario {self.scn.name!r}: {len(self.scn.camera_list())} cameras; the simulated "
+                             "cell's hardware process streams one camera so far (run it with pbvic sim, or keep "
+                             "one [[cameras]] entry)")
         self.render = bool(render and self.scn.camera.render) and not camera_features
         #: the camera node sends the feature-level camera's landmark points instead of images (a smart camera)
         self.camera_features = bool(camera_features)

@@ -16,6 +16,8 @@ TWO = {"cameras": [{"calibration_error": {"translation_mm": [0, 0, -12]}},
 
 def test_old_scenarios_have_their_one_camera():
     for path in sorted(scenario_dir().glob("*.toml")):
+        if path.stem == "two_cameras":  # the shipped scenario of several cameras (tests/test_sim_cameras.py)
+            continue
         scn = load_scenario(path)
         assert scn.cameras == [] and scn.camera_list() == [scn.camera], path.name
     # the default pose is the world's of before (sim_backend.world.CameraPlacement's defaults)
@@ -50,13 +52,15 @@ def test_bad_cameras_name_the_key(data, key):
     assert key in str(e.value), str(e.value)
 
 
-def test_the_simulation_refuses_several_cameras_it_cannot_run_yet(tmp_path, capsys):
-    # the EKF fuses several cameras; the simulated cell runs one so far: an error naming the key, exit 2
+def test_the_simulation_refuses_a_fault_on_a_camera_it_does_not_have(tmp_path, capsys):
+    # (the simulation runs several cameras: tests/test_sim_cameras.py); a fault naming a camera the scenario
+    # does not have is an error naming the key, exit 2
     path = tmp_path / "two.toml"
-    path.write_text("[[cameras]]\n\n[[cameras]]\nazimuth_deg = -30\n")
+    path.write_text("[[cameras]]\n\n[[cameras]]\nazimuth_deg = -30\n\n[[faults]]\nkind = \"camera_dropout\"\n"
+                    "camera = 2\nstart_s = 1.0\nend_s = 2.0\n")
     rc = main(["sim", str(path), "--no-render", "--no-progress", "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
-    assert rc == 2 and "cameras: 2 cameras given" in err and "Traceback" not in err, err
+    assert rc == 2 and "faults.0.camera: camera 2 does not exist" in err and "Traceback" not in err, err
 
 
 def test_one_listed_camera_with_its_pose_and_phase_drives_the_world():

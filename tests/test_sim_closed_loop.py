@@ -145,7 +145,7 @@ def test_a_controller_fault_in_the_loop_holds_and_is_reported():
 def test_shipped_scenarios_parse():
     names = sorted(p.stem for p in scenario_dir().glob("*.toml"))
     shipped = {"paper", "tilted_plane", "sphere", "moving_plane", "occlusion", "turning_plate", "tilting_plate",
-               "pushing_plate"}
+               "pushing_plate", "two_cameras"}
     assert shipped <= set(names)
     for p in scenario_dir().glob("*.toml"):
         load_scenario(p)
@@ -171,7 +171,7 @@ def test_shipped_scenarios_start_from_rendered_images_within_a_second(path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["tilted_plane", "sphere", "moving_plane", "occlusion", "paper_damping",
-                                  "turning_plate", "tilting_plate", "pushing_plate"])
+                                  "turning_plate", "tilting_plate", "pushing_plate", "two_cameras"])
 def test_shipped_scenarios_are_stable_with_fusion(name):
     scn = load_scenario(scenario_dir() / f"{name}.toml")
     log = run_experiment(scn, render=False)

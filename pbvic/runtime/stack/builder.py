@@ -122,12 +122,18 @@ def history_for(camera_period_s: float) -> ControlHistory:
 
 def ekf_config(stack: StackConfig, camera_period_s: float, tip_radius_m: float, n_cameras: int = 1) -> EKFConfig:
     est = stack.estimator
-    # the bias states are unobservable without contact rows: a vision-only filter goes without
+    # the bias states are unobservable without contact rows: a vision-only filter of one camera goes without.
+    # Several cameras keep them in vision alone: their views of the one rigid object disagree by the
+    # cameras' errors, which the bias states absorb (the cameras' relative error is seen). Without them the
+    # filter settles on one camera's view and its gate rejects the other's points: in 6 of 20 seeds of the
+    # paper's vision-only experiment with two cameras over half of the items were rejected, the health
+    # verdict FAILED and the supervisor held the arm; with them none (README, tests/test_sim_cameras.py)
     fusion = bool(set(est.measurements) & {"force", "joint"})
+    keep_bias = fusion or n_cameras > 1
     return EKFConfig(dt=camera_period_s, pixel_var=est.pixel_variance_px2, normal_var=est.normal_variance,
                      contact_var=est.contact_variance_m2, contact_model=est.contact_model, tip_radius=tip_radius_m,
                      q_vel=est.velocity_process_noise_m2_per_s2, q_omega=est.angular_velocity_process_noise_rad2_per_s2,
-                     gate_prob=est.gate_probability, camera_bias=est.camera_bias if fusion else "none",
+                     gate_prob=est.gate_probability, camera_bias=est.camera_bias if keep_bias else "none",
                      bias_pos_std=est.calibration_std_mm * 1e-3, bias_ang_std=math.radians(est.calibration_std_deg))
 
 
