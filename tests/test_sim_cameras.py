@@ -125,3 +125,108 @@ def test_one_listed_camera_runs_exactly_as_the_one_camera_section():
                        render=False, duration_s=2.0)
     np.testing.assert_array_equal(a.o_est, b.o_est)
     np.testing.assert_array_equal(a.f_contact_true, b.f_contact_true)
+
+
+# --- two cameras against one ------------------------------------------------------------------------------
+def _random_calibration(rng) -> dict:
+    """A calibration error of the paper's size (12 mm, 0.3°, 1 % focal length) in a random direction."""
+    t = rng.standard_normal(3)
+    r = rng.standard_normal(3)
+    return {"translation_mm": (12.0 * t / np.linalg.norm(t)).tolist(),
+            "rotation_deg": (0.3 * r / np.linalg.norm(r)).tolist(), "focal_pct": float(rng.choice([-1.0, 1.0]))}
+
+
+def _paper_with(seed: int, n_cams: int, measurements, **estimator):
+    """The paper's experiment with its camera (camera 0) and, for two, camera 1 across the object, each with
+    its own calibration error of the paper's size; camera 0's error is the same in the one-camera run."""
+    rng = np.random.default_rng(1000 + seed)
+    cal0, cal1 = _random_calibration(rng), _random_calibration(rng)
+    cams = [{"calibration_error": cal0}, {**CAM1, "calibration_error": cal1}][:n_cams]
+    return parse_scenario({"name": "paper", "seed": seed, "cameras": cams,
+                           "estimator": {"measurements": list(measurements), **estimator}})
+
+
+@pytest.mark.slow
+def test_two_cameras_beat_one_from_vision_alone():
+    """Six seeds of the paper's experiment 1 (vision alone; 20 seeds in the README): with a second camera,
+    its calibration error independent of the first's, the surface offset and the press's force error come
+    out smaller on average; the normal's error stays about what one camera gives (each camera's 0.3° of
+    rotation error still reaches it)."""
+    res = {1: [], 2: []}
+    for seed in range(6):
+        for n in (1, 2):
+            s = summarise(run_experiment(_paper_with(seed, n, ["vision"]), render=False))
+            assert s["stable"], (seed, n, s["unstable_reason"])
+            res[n].append((abs(s["estimate"]["surface_offset_error_mm"]), s["estimate"]["normal_error_deg"],
+                           abs(s["steady_state"]["force_error_N"])))
+    one, two = np.mean(res[1], axis=0), np.mean(res[2], axis=0)
+    assert two[0] < 0.85 * one[0], (one, two)  # offset [mm]: 20 seeds 10.4 -> 6.0
+    assert two[2] < 0.85 * one[2], (one, two)  # |force error| [N]: 20 seeds 10.5 -> 5.9
+    assert two[1] < 1.3 * one[1], (one, two)  # normal [deg]: 20 seeds 0.23 -> 0.24
+
+
+@pytest.mark.slow
+def test_two_cameras_in_vision_alone_need_their_bias_states():
+    """Without camera-bias states the filter settles on one camera's view and its gate rejects the other's
+    points: the health verdict fails and the supervisor holds the arm before the press (seed 1 of the
+    20; 6 of them so); with them (the default for several cameras) the same run presses."""
+    s = summarise(run_experiment(_paper_with(1, 2, ["vision"], camera_bias="none"), render=False))
+    assert not s["stable"] and "health verdict is FAILED" in s["unstable_reason"], s["unstable_reason"]
+    assert s["estimator"]["health"]["rejected_share"] > 0.3
+    s = summarise(run_experiment(_paper_with(1, 2, ["vision"]), render=False))
+    assert s["stable"], s["unstable_reason"]
+    assert s["estimator"]["health"]["worst"] == "OK" and s["estimator"]["health"]["rejected_share"] < 0.05
+
+
+@pytest.mark.slow
+def test_with_fusion_two_cameras_press_as_well_as_one():
+    # the contact rows already pin the surface: two cameras neither help nor hurt (20 seeds: offset 0.05 vs
+    # 0.08 mm, normal 0.042 vs 0.038°, force error 0.21 vs 0.23 N)
+    for seed in (0, 1):
+        s = summarise(run_experiment(_paper_with(seed, 2, ["vision", "force", "joint"]), render=False))
+        assert s["stable"], s["unstable_reason"]
+        assert abs(s["steady_state"]["force_error_N"]) < 0.6, s["steady_state"]
+        assert abs(s["estimate"]["surface_offset_error_mm"]) < 0.3 and s["estimate"]["normal_error_deg"] < 0.1
+
+
+# --- one camera blocked -----------------------------------------------------------------------------------
+def _two_cameras_with(faults):
+    data = load_scenario(scenario_dir() / "two_cameras.toml").model_dump(mode="json")
+    data["faults"] = faults
+    return parse_scenario(data)
+
+
+@pytest.mark.slow
+def test_the_other_camera_keeps_the_estimate_while_one_is_blocked():
+    """Every landmark hidden from camera 1 through the contact and the hold (as the arm or a hand would): camera
+    0's frames keep the estimator healthy and the press within its force; the same fault on both cameras
+    is noticed (no landmarks for a second: DEGRADED). A dropout of camera 1 halves the estimates' rate."""
+    occl = {"kind": "occlusion", "landmarks": list(range(8)), "start_s": 5.0, "end_s": 14.0}
+    log = run_experiment(_two_cameras_with([{**occl, "camera": 1}]), render=False)
+    s = summarise(log)
+    assert s["stable"], s["unstable_reason"]
+    assert abs(s["steady_state"]["force_error_N"]) < 1.0, s["steady_state"]
+    assert s["estimator"]["health"]["worst"] == "OK", s["estimator"]["health"]
+    w = (log.t_est > 6.0) & (log.t_est < 13.0)
+    assert w.sum() >= 0.95 * 7.0 / 0.019  # an estimate from each camera's frame (camera 1's: no points)
+    both = summarise(run_experiment(_two_cameras_with([occl]), render=False))
+    assert both["estimator"]["health"]["worst"] == "DEGRADED", both["estimator"]["health"]
+    drop = run_experiment(_two_cameras_with([{"kind": "camera_dropout", "camera": 1, "start_s": 5.0, "end_s": 14.0}]),
+                          render=False)
+    assert drop.stable, drop.unstable_reason
+    n = int(((drop.t_est > 6.0) & (drop.t_est < 13.0)).sum())
+    assert abs(n - 7.0 / 0.038) <= 2, n  # camera 0's frames alone
+
+
+@pytest.mark.slow
+def test_two_rendered_cameras_press_stably():
+    """The default path of `pbvic sim two_cameras.toml`: both cameras rendered, their landmarks detected and
+    tracked in each image, fused with the force and the joints."""
+    scn = load_scenario(scenario_dir() / "two_cameras.toml")
+    ex_log = run_experiment(scn, render=True)
+    s = summarise(ex_log)
+    assert s["stable"], s["unstable_reason"]
+    assert abs(s["steady_state"]["force_error_N"]) <= 0.5, s["steady_state"]
+    assert s["estimator"]["health"]["worst"] == "OK", s["estimator"]["health"]
+    assert s["estimator"]["frames"] >= 1.9 * s["sim_time_s"] / 0.038  # both cameras' frames
+
