@@ -166,5 +166,6 @@ def build_estimation(stack: StackConfig, camera: CameraModel | list, shape: Obje
 
 def _detector(camera: CameraModel, object_distance_m: float | None) -> LandmarkDetector:
     """The landmark detector of ``camera``, sized for the landmarks at ``object_distance_m`` from it."""
-    dot = DetectorParams().dot_diameter_px if object_distance_m is None else camera.fx * LANDMARK_DIAMETER_M / object_distance_m
+    dot = (DetectorParams().dot_diameter_px if object_distance_m is None
+           else camera.fx * LANDMARK_DIAMETER_M / object_distance_m)
     return LandmarkDetector(DetectorParams(n_landmarks=len(PAPER_LANDMARKS_O), dot_diameter_px=dot))

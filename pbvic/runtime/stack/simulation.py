@@ -14,7 +14,8 @@ from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
 from pbvic.shapes import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from pbvic.vision.camera import CameraModel
 
-__all__ = ["estimator_camera", "estimator_cameras", "task_duration", "check_scenario", "true_normals", "estimate_error", "MIN_DOT_WIDTH_PX"]
+__all__ = ["estimator_camera", "estimator_cameras", "task_duration", "check_scenario", "true_normals", "estimate_error",
+           "MIN_DOT_WIDTH_PX"]
 
 #: smallest apparent width of a landmark dot that the detector can measure [px]
 MIN_DOT_WIDTH_PX = 3.0
@@ -116,7 +117,8 @@ def _view_problem(cam, T0, keys: str) -> str | None:
     uv = cam.project_true(lm)
     depth = cam.to_camera(lm)[:, 2]
     margin = LANDMARK_DIAMETER_M * cam.fx / float(depth.min()) if np.all(depth > 0) else 0.0
-    inside = np.all(np.isfinite(uv)) and np.all((uv >= margin) & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
+    inside = np.all(np.isfinite(uv)) and np.all((uv >= margin)
+                                                & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
     width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
     if not inside:
         return (f"{keys}: not every landmark lies inside the camera image at the start; move the object "
