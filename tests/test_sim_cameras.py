@@ -230,3 +230,17 @@ def test_two_rendered_cameras_press_stably():
     assert s["estimator"]["health"]["worst"] == "OK", s["estimator"]["health"]
     assert s["estimator"]["frames"] >= 1.9 * s["sim_time_s"] / 0.038  # both cameras' frames
 
+
+
+def test_pbvic_sim_runs_two_cameras_and_records_their_time_series(tmp_path, capsys):
+    import json
+
+    from pbvic.cli import main
+
+    rc = main(["sim", str(scenario_dir() / "two_cameras.toml"), "--no-render", "--no-progress", "--duration", "1.0",
+               "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc in (0, 1) and "Traceback" not in err, err  # (1: too short to hold)
+    (e,) = json.loads((tmp_path / "summary.json").read_text())["experiments"]
+    assert e["estimator"]["frames"] >= 50  # both cameras' frames in 1 s
+    assert (tmp_path / "recording.mcap").stat().st_size > 0

@@ -113,9 +113,6 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     the simulated arm's cycle — a state read and a command sent every ``round(arm_period_s / 1 ms)`` ticks of
     the world (as a 4 ms KUKA RSI controller does), the controller sub-stepped at 1 ms within it."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
-    if recorder is not None and len(scn.camera_list()) > 1:
-        raise ValueError("recording a run of several cameras: not supported yet (its frames would replay as one "
-                         "camera's); run it without a recording")
     ex = build_experiment(scn, render, arm_period_s=arm_period_s)
     world, (arm, ft, cam), control, surface = ex.world, ex.devices, ex.control, ex.surface
     est_session = ex.estimation_session
@@ -162,7 +159,9 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
                                                              ftrue_rows.extend, ptip_rows.frombytes, q_rows.frombytes)
     tip_bytes, q_bytes = memoryview(tip_xpos).cast("B"), memoryview(qpos).cast("B")
     # the raw inputs of every tick and frame and the outputs, for the recording (pbvic replay runs them again)
-    io_rows, frame_rows, est_out = ([], [], []) if recorder is not None else (None, None, None)
+    # (several cameras: the time series only, not yet the inputs — pbvic replay steps one camera's frames)
+    replayable = recorder is not None and len(ex.cameras) == 1
+    io_rows, frame_rows, est_out = ([], [], []) if replayable else (None, None, None)
     cam_read, est_step, step, wstep = cam.read, est_session.step, control.step, world.step
     coast_due, est_coast = est_session.coast_due, est_session.coast
     arm_read, ft_read, arm_write = arm.read, ft.read, arm.write
@@ -284,7 +283,8 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     log.stable, log.unstable_reason = stable, reason
     if recorder is not None:
         _record(recorder, topic_prefix, log, q_log[sl])
-        _record_io(recorder, topic_prefix, scn, io_rows, frame_rows, est_out)
+        if replayable:
+            _record_io(recorder, topic_prefix, scn, io_rows, frame_rows, est_out)
     return log
 
 
