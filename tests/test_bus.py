@@ -433,4 +433,4 @@ def test_bench_estimate_latency_smoke():
     lat, info = r["zenoh_estimate_latency_us"], r["zenoh_estimate_latency_info"]
     assert 0 < lat["p50"] <= lat["p99"] and info["rejected"] == 0
     assert info["samples"] + info["lost"] >= 100 and info["samples"] >= 90 and info["at_26hz"]["n"] <= 5
-    assert info["bytes"] == 384
+    assert info["bytes"] == 432

@@ -259,6 +259,7 @@ class ControlProcess:
             # the reply computed in the thread that received the state, the telemetry after it went out
             loop = DevicePacedLoop(None, arm.period_s, timeout_s=0.1, seq_delta=getattr(arm, "delta", None))
             stats = loop.stats
+            stats.set_phase("before_activation")  # from the first cycle: after() sets it once that ran
             done = threading.Event()
 
             def paced_tick(_k, s):
@@ -283,6 +284,7 @@ class ControlProcess:
         elif getattr(arm, "clocked", False):
             loop = DevicePacedLoop.for_arm(arm, timeout_s=0.1)
             stats = loop.stats
+            stats.set_phase("before_activation")  # from the first cycle: after() sets it once that ran
 
             def paced(k, s):
                 tick_and_send(arm_read())
@@ -293,6 +295,7 @@ class ControlProcess:
         else:
             loop = PeriodicLoop(arm.period_s)
             stats = loop.stats
+            stats.set_phase("before_activation")  # from the first cycle: after() sets it once that ran
 
             def periodic(k, t_dl):
                 tick_and_send(arm_read())
