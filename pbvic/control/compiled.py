@@ -36,7 +36,7 @@ except ImportError:  # pragma: no cover - numba is installed where the suite run
 
 __all__ = ["AVAILABLE", "Chain", "chain_of", "fk_jacobian", "clik_step", "clik_step_packed", "ClikBuffers", "wanted",
            "impedance_step_packed", "pack_impedance_gains", "wrench_step_packed", "TICK_KERNELS", "warm_up",
-           "warm_up_tick", "quat_rotate"]
+           "warm_up_tick", "quat_rotate", "joint_frame", "turn_row"]
 
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
@@ -104,6 +104,23 @@ def turn_row(a, c, s, x0, x1, x2):
 
 
 @njit_kernel
+def joint_frame(Rs, o, ps, u, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """One joint's frame before its own rotation: its position ``p + R p_pl`` and rotation ``R R_pl`` from the
+    running pose (``p``, ``R`` row-major) and the joint's placement (``Rs[o:o+9]`` row-major, ``ps[u:u+3]``)."""
+    g0, g1, g2 = ps[u], ps[u + 1], ps[u + 2]
+    p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
+    p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
+    p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
+    a00, a01, a02 = Rs[o], Rs[o + 1], Rs[o + 2]
+    a10, a11, a12 = Rs[o + 3], Rs[o + 4], Rs[o + 5]
+    a20, a21, a22 = Rs[o + 6], Rs[o + 7], Rs[o + 8]
+    return (p0, p1, p2,
+            r00 * a00 + r01 * a10 + r02 * a20, r00 * a01 + r01 * a11 + r02 * a21, r00 * a02 + r01 * a12 + r02 * a22,
+            r10 * a00 + r11 * a10 + r12 * a20, r10 * a01 + r11 * a11 + r12 * a21, r10 * a02 + r11 * a12 + r12 * a22,
+            r20 * a00 + r21 * a10 + r22 * a20, r20 * a01 + r21 * a11 + r22 * a21, r20 * a02 + r21 * a12 + r22 * a22)
+
+
+@njit_kernel
 def _fk_jacobian_flat(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
     """:func:`fk_jacobian` on flat row-major arrays (``R_pl`` 9n, ``p_pl`` 3n, ``R_tf`` and ``R_out`` 9, ``J``
     6n): views of the CLIK's packed buffers, taken without a reshape (a call of its own each)."""
@@ -113,22 +130,8 @@ def _fk_jacobian_flat(q, R_pl, p_pl, axis, R_tf, p_tf, p_out, R_out, J):
     for i in range(n):
         # p_i = p + R p_pl ; R_j = R R_pl (the joint's frame before its own rotation)
         o, u = 9 * i, 3 * i
-        g0, g1, g2 = p_pl[u], p_pl[u + 1], p_pl[u + 2]
-        p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
-        p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
-        p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
-        a00, a01, a02 = R_pl[o], R_pl[o + 1], R_pl[o + 2]
-        a10, a11, a12 = R_pl[o + 3], R_pl[o + 4], R_pl[o + 5]
-        a20, a21, a22 = R_pl[o + 6], R_pl[o + 7], R_pl[o + 8]
-        j00 = r00 * a00 + r01 * a10 + r02 * a20
-        j01 = r00 * a01 + r01 * a11 + r02 * a21
-        j02 = r00 * a02 + r01 * a12 + r02 * a22
-        j10 = r10 * a00 + r11 * a10 + r12 * a20
-        j11 = r10 * a01 + r11 * a11 + r12 * a21
-        j12 = r10 * a02 + r11 * a12 + r12 * a22
-        j20 = r20 * a00 + r21 * a10 + r22 * a20
-        j21 = r20 * a01 + r21 * a11 + r22 * a21
-        j22 = r20 * a02 + r21 * a12 + r22 * a22
+        p0, p1, p2, j00, j01, j02, j10, j11, j12, j20, j21, j22 = joint_frame(
+            R_pl, o, p_pl, u, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22)
         a = axis[i]
         J[i], J[1 * n + i], J[2 * n + i] = p0, p1, p2
         if a == 0:

@@ -21,8 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from pbvic.control import compiled
-from pbvic.control.compiled import (clik_step_packed, impedance_step_packed, njit_kernel, quat_rotate,
-                                    turn_row, wrench_step_rot)
+from pbvic.control.compiled import (clik_step_packed, impedance_step_packed, joint_frame, njit_kernel,
+                                    quat_rotate, turn_row, wrench_step_rot)
 from pbvic.control.layouts import (CONTACT_SIZE, IMP_SIZE, PLAN_ANCHOR_QVER, PLAN_GOTO, PLAN_PAR_SIZE, PLAN_QVER,
                                    PLAN_RING, WRENCH_PAR_SIZE, WRENCH_SIZE)
 from pbvic.control.layouts import TICK_CLIK_NONFINITE as CLIK_NONFINITE
@@ -361,22 +361,8 @@ def fk_frames(q, geo, mgeo, p_t, R_t, p_s, R_s):
     p0 = p1 = p2 = 0.0
     for i in range(6):
         o, u = 9 * i, 54 + 3 * i
-        g0, g1, g2 = geo[u], geo[u + 1], geo[u + 2]
-        p0 = p0 + r00 * g0 + r01 * g1 + r02 * g2
-        p1 = p1 + r10 * g0 + r11 * g1 + r12 * g2
-        p2 = p2 + r20 * g0 + r21 * g1 + r22 * g2
-        a00, a01, a02 = geo[o], geo[o + 1], geo[o + 2]
-        a10, a11, a12 = geo[o + 3], geo[o + 4], geo[o + 5]
-        a20, a21, a22 = geo[o + 6], geo[o + 7], geo[o + 8]
-        j00 = r00 * a00 + r01 * a10 + r02 * a20
-        j01 = r00 * a01 + r01 * a11 + r02 * a21
-        j02 = r00 * a02 + r01 * a12 + r02 * a22
-        j10 = r10 * a00 + r11 * a10 + r12 * a20
-        j11 = r10 * a01 + r11 * a11 + r12 * a21
-        j12 = r10 * a02 + r11 * a12 + r12 * a22
-        j20 = r20 * a00 + r21 * a10 + r22 * a20
-        j21 = r20 * a01 + r21 * a11 + r22 * a21
-        j22 = r20 * a02 + r21 * a12 + r22 * a22
+        p0, p1, p2, j00, j01, j02, j10, j11, j12, j20, j21, j22 = joint_frame(
+            geo, o, geo, u, p0, p1, p2, r00, r01, r02, r10, r11, r12, r20, r21, r22)
         a = int(mgeo[24 + i])
         cq, sq = np.cos(q[i]), np.sin(q[i])
         r00, r01, r02 = turn_row(a, cq, sq, j00, j01, j02)
