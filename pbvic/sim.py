@@ -82,7 +82,8 @@ def _table(entries: list[dict]) -> str:
             f"{ss['force_normal_N']:>9.2f}{ss['force_expected_N']:>8.2f}{ss['force_error_N']:>7.2f}"
             f"{ss['force_ripple_pp_N']:>6.2f}{ss['moment_norm_Nm']:>10.4f}{est['surface_offset_error_mm']:>12.2f}"
             f"{est['normal_error_deg']:>11.3f}{est.get('velocity_error_mm_per_s', math.nan):>9.2f}"
-            f"{est.get('angular_velocity_error_deg_per_s', math.nan):>8.3f}{_hold_at(e):>12}{e['real_time_factor']:>6.1f}"
+            f"{est.get('angular_velocity_error_deg_per_s', math.nan):>8.3f}{_hold_at(e):>12}"
+            f"{e['real_time_factor']:>6.1f}"
         )
     for e in entries:  # what the safety supervisor did, where it did anything
         sf = e.get("safety") or {}
