@@ -123,6 +123,20 @@ class ControllerConfig:
             raise ValueError("impedance: expected an ImpedanceParams")
 
 
+def _judged(slot: str, doc: str) -> property:
+    """A status field whose write re-judges the controller's fast-path flag (``Controller._judge_fast``)."""
+
+    def get(self):
+        return getattr(self, slot)
+
+    def set_(self, value) -> None:
+        setattr(self, slot, value)
+        if self._ctl is not None:
+            self._ctl._judge_fast()
+
+    return property(get, set_, doc=doc)
+
+
 class ControllerStatus:
     """Diagnostic record of the last tick. The vector fields are the controller's own live lists (no copy per
     tick): copy them (or call :meth:`snapshot`) to keep values. ``p_r, q_r, h_e, m_e`` are read from the
@@ -152,27 +166,9 @@ class ControllerStatus:
         self._fault = ""  # latched: where the state went non-finite (empty: no fault)
         self.measured = False  # this tick measured the tip pose and the wrench (h_e, in_contact are new)
 
-    @property
-    def initialised(self) -> bool:
-        """A valid tick has happened: the controller has a command."""
-        return self._initialised
-
-    @initialised.setter
-    def initialised(self, value: bool) -> None:
-        self._initialised = value
-        if self._ctl is not None:
-            self._ctl._judge_fast()
-
-    @property
-    def fault(self) -> str:
-        """Latched: where the state went non-finite (empty: no fault)."""
-        return self._fault
-
-    @fault.setter
-    def fault(self, value: str) -> None:
-        self._fault = value
-        if self._ctl is not None:
-            self._ctl._judge_fast()
+    # both decide whether the fused tick may run: a write re-judges the controller's fast-path flag
+    initialised = _judged("_initialised", "A valid tick has happened: the controller has a command.")
+    fault = _judged("_fault", "Latched: where the state went non-finite (empty: no fault).")
 
     @property
     def p_d(self) -> list:
