@@ -13,8 +13,8 @@
   The schedule is the emulator's absolute-deadline loop; the wait before each send is ``select`` until
   ``spin_us`` before the deadline and a busy spin (non-blocking receive) for the rest. Lateness of every
   send against the absolute schedule is measured (``late_cycles``: > ``late_threshold_us``); when the loop
-  falls more than one cycle behind (this process stalled) it resynchronises (``skipped_cycles`` counts the
-  lost time) instead of stepping the missed cycles back to back. Simulated time advances one step per cycle
+  falls more than 2 ms (and at least one cycle) behind (this process stalled) it resynchronises
+  (``skipped_cycles`` counts the lost time) instead of stepping the missed cycles back to back. Simulated time advances one step per cycle
   sent, so it pauses with a stall and lags the wall clock by the skipped cycles only.
 * **Arm = a KUKA RSI controller** (PROTOCOLS.md §3.2), the other choice (``--arm rsi``): :class:`WorldRSI`
   subclasses :class:`drivers.emulators.rsi_emulator.RSIEmulator` the same way (its ``<Rob>`` packets, IPOC,
@@ -129,15 +129,23 @@ class _WorldSchedule:
     """What both simulated controllers add to their emulator: the wait before each send (``select`` until
     ``spin_us`` before the deadline, then a busy spin on a non-blocking receive), the lateness of every
     send against the absolute schedule (``late_cycles``, ``skipped_cycles`` when the base resynchronised), and
-    a resynchronisation as soon as the loop is more than one cycle behind.
+    a resynchronisation as soon as the loop is more than ``CATCH_UP_S`` (at least one cycle) behind.
 
     A stall of this process (the shared machine's load) is a simulation artefact: a real controller does not
     stall. So simulated time pauses with it: the cycles it cost are skipped, never stepped back to back to
     catch up with the wall clock. (A catch-up burst ran the world several cycles ahead of the driver, which can
     answer a state only after it arrives: at contact onset a 20 ms stall made the F/T jump 13 N -> 134 N within
-    one cycle.) The emulator's default, resynchronising only beyond 5 cycles, is for its own fault plans."""
+    one cycle.) Lateness within ``CATCH_UP_S`` is the loop's jitter, not a stall: it is caught up, so the
+    stream keeps its rate. (Resynchronising on any lateness over one 1 ms cycle halved the C4G cell's rate on a
+    loaded machine: 523 Hz in CI.) The emulator's default, resynchronising only beyond 5 cycles, is for its own
+    fault plans."""
 
-    resync_after_periods = 1.0
+    #: the most simulated time a catch-up may step back to back (C4G: 2 cycles; RSI: its one 4 ms cycle)
+    CATCH_UP_S = 0.002
+
+    @property
+    def resync_after_periods(self) -> float:
+        return max(1.0, self.CATCH_UP_S / self.period_s)
 
     def _init_schedule(self, hardware: "SimHardware", spin_us: float, late_threshold_us: float) -> None:
         self.hw = hardware

@@ -198,7 +198,8 @@ def test_a_robot_config_dry_run_with_simulate_as_a_service(tmp_path, capsys, nam
         deadline = time.monotonic() + 120.0  # the operator starts the task once the object is in view
         while True:
             rc, out_, err = _ctl(capsys, endpoint, tmp_path, robot, "start_task")
-            if rc == 0 or "object estimate" not in err or time.monotonic() > deadline:
+            # refusals that pass: no estimate yet, the start's F/T tare (300 readings: 1.2 s at RSI's 4 ms) not done
+            if rc == 0 or not ("object estimate" in err or "tare is not done" in err) or time.monotonic() > deadline:
                 break
             time.sleep(2.0)
         assert rc == 0 and "task started" in out_, (err, send_command(operator, "status")["status"].get("last_error"))

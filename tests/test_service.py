@@ -93,6 +93,12 @@ class NotifySocket:
             pass
 
 
+#: a loaded CI host stalls a process by up to ~70 ms (a CI run: the arm's stream 51 and 68 ms old); these tests
+#: are about the service's lifecycle, so the arm's watchdog here is the F/T's 0.25 s instead of the default
+#: 50 ms (the watchdogs themselves: tests/test_safety.py, test_sim_safety.py, test_fail_closed.py)
+TOLERANT_ARM_WATCHDOG = "\n[safety]\narm_max_age_s = 0.25\n"
+
+
 def _deployment(tmp: Path, extra_zenoh: str = "", lifecycle: str = "") -> tuple[Path, str]:
     (tmp / "scenario.toml").write_text(SCENARIO)
     port = free_tcp_port()
@@ -102,7 +108,7 @@ def _deployment(tmp: Path, extra_zenoh: str = "", lifecycle: str = "") -> tuple[
         assert old in text, old
         text = text.replace(old, new)
     path = tmp / "deployment.toml"
-    path.write_text(text + lifecycle)
+    path.write_text(text + lifecycle + TOLERANT_ARM_WATCHDOG)
     return path, f"tcp/127.0.0.1:{port}"
 
 
@@ -233,6 +239,17 @@ def _ctl(capsys, endpoint, tmp, command, who="operator", pw=None):
     return rc, out, err
 
 
+def _activate(capsys, endpoint, tmp):
+    """``ctl activate``, asked again (up to 3 times) while it is refused because a stream is momentarily stale:
+    the service checks the streams' age at that instant (20 ms), and a loaded host can stall them longer."""
+    for _ in range(3):
+        rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
+        if rc == 0 or "a stream is stale" not in err:
+            break
+        time.sleep(0.3)
+    return rc, out, err
+
+
 def _statuses(bus, seconds: float) -> list:
     q = bus.queue("control/status", 1024)
     time.sleep(seconds)
@@ -277,7 +294,7 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
         # the operator's commands work
         rc, out, err = _ctl(capsys, endpoint, tmp, "tare")
         assert rc == 0 and "taring" in out, err
-        rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
+        rc, out, err = _activate(capsys, endpoint, tmp)
         assert rc == 0 and "(state: active)" in out, err
         active = _statuses(monitor, 0.3)[2:]
         assert active and _holds_only_for(active, ""), [(s.seq, s.phase, s.hold_reason) for s in active]
@@ -297,7 +314,7 @@ def test_a_secured_service_through_its_lifecycle(secured_service, capsys):
         assert paused and _holds_only_for(paused, "deactivated"), [(s.seq, s.phase, s.hold_reason) for s in paused]
         assert max(abs(a - b) for s in paused for a, b in zip(s.p_d, paused[0].p_d)) == 0.0
         assert len({s.phase for s in paused}) == 1
-        rc, out, err = _ctl(capsys, endpoint, tmp, "activate")
+        rc, out, err = _activate(capsys, endpoint, tmp)
         assert rc == 0, err
         # stop: the processes end, the service stays up and answers
         rc, out, err = _ctl(capsys, endpoint, tmp, "stop")
@@ -423,7 +440,9 @@ def test_no_command_delays_the_watchdog_and_every_shutdown_keeps_pinging(secured
         assert not result["accepted"] and "cancelled" in result["reason"], result
         st = send_command(operator, "status")["status"]
         assert st["state"] == "unconfigured" and not any(st["processes"].values()), st
-        measured["stop_max_gap_s"] = round(max(_gaps([t_stop] + notify.times("WATCHDOG=1", t_stop))), 3)
+        # up to now: a stop quicker than one ping interval has no ping after t_stop yet (max() of nothing)
+        measured["stop_max_gap_s"] = round(max(_gaps([t_stop] + notify.times("WATCHDOG=1", t_stop)
+                                                     + [time.monotonic()])), 3)
 
         # --- the arm's stream lost: error with the reason, the others stopped, the pings on ---
         assert send_command(operator, "configure", timeout_s=240.0)["state"] == "inactive"
@@ -440,7 +459,8 @@ def test_no_command_delays_the_watchdog_and_every_shutdown_keeps_pinging(secured
             st = send_command(operator, "status")["status"]
         assert not any(st["processes"].values()), st
         time.sleep(2.0)
-        measured["arm_lost_max_gap_s"] = round(max(_gaps([t_lost] + notify.times("WATCHDOG=1", t_lost))), 3)
+        measured["arm_lost_max_gap_s"] = round(max(_gaps([t_lost] + notify.times("WATCHDOG=1", t_lost)
+                                                         + [time.monotonic()])), 3)
         assert send_command(operator, "recover", timeout_s=120.0)["state"] == "unconfigured"
         assert send_command(operator, "configure", timeout_s=240.0)["state"] == "inactive"
     finally:

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from pbvic.config import parse_scenario
-from sim_backend.hardware import SimHardware
+from sim_backend.hardware import SimHardware, set_fifo
 
 #: stall of the cell's loop per arm kind: 4.5 and 4 cycles, below the emulator's own resynchronisation at 5
 STALL_S = {"rsi": 0.018, "c4g": 0.004}
@@ -65,7 +65,12 @@ def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_mi
 
     cell.pump = stalling_pump
     res = {}
-    th = threading.Thread(target=lambda: res.update(hw.run()), daemon=True)
+
+    def run():  # at SCHED_FIFO where permitted (as hardware processes run it): only the stall made here stalls it
+        res["fifo"] = set_fifo(20)
+        res.update(hw.run())
+
+    th = threading.Thread(target=run, daemon=True)
     th.start()
     try:
         drv.activate()
@@ -93,3 +98,61 @@ def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_mi
     assert gaps.max() >= 0.9 * STALL_S[arm]
     assert res["skipped_cycles"] >= 2
     assert res[arm]["max_lateness_us"] >= 0.9 * STALL_S[arm] * 1e6 - period * 1e6
+
+
+def test_the_cell_catches_up_its_own_jitter_and_keeps_its_rate():
+    """Lateness within 2 ms is the loop's jitter on a loaded machine, not a stall: the C4G cell catches it up
+    (at most 2 ms of simulated time back to back) and keeps 1 kHz. (Resynchronising on any lateness beyond
+    one 1 ms cycle made the rate follow the machine's load: 523 Hz in a loaded CI run.)"""
+    drv = _driver("c4g")
+    drv.configure()
+    hw = SimHardware(drv.port, scenario=parse_scenario({"name": "jitter"}), seconds=10.0, render=False, arm="c4g")
+    hw.start()
+    cell = hw.arm
+    trace = []
+    step_world = hw.step_world
+
+    def traced(q_target, n_steps, t_ns):
+        step_world(q_target, n_steps, t_ns)
+        trace.append((time.monotonic_ns(), hw.world.time))
+
+    hw.step_world = traced
+    pump, calls = cell.pump, [0]
+
+    def jittery_pump(until_ns):
+        pump(until_ns)
+        calls[0] += 1
+        if calls[0] > 200 and calls[0] % 3 == 0:  # every third wait overruns by 1.2 ms (a spin: a sleep's
+            t_end = time.monotonic_ns() + 1_200_000  # slack under load would make it a stall of its own)
+            while time.monotonic_ns() < t_end:
+                pass
+
+    cell.pump = jittery_pump
+    res = {}
+
+    def run():  # at SCHED_FIFO where permitted: the machine's load would stall it beyond the catch-up
+        res["fifo"] = set_fifo(20)
+        res.update(hw.run())
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    try:
+        drv.activate()
+        deadline = time.monotonic() + 20.0
+        while len(trace) < 1400 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        hw.stop()
+        th.join(15.0)
+        drv.close()
+    assert not th.is_alive()
+    wall = np.array([t for t, _ in trace[300:1300]], dtype=float) * 1e-9
+    sim = np.array([s for _, s in trace[300:1300]])
+    ratio = (sim[-1] - sim[0]) / (wall[-1] - wall[0])
+    lead = sim - wall
+    ahead = float(np.max(lead - np.minimum.accumulate(lead)))
+    print(f"\nc4g with 1.2 ms jitter every third cycle: simulated/wall time {ratio:.3f}, ahead at most "
+          f"{ahead * 1e3:.2f} ms, skipped {res.get('skipped_cycles')}, lateness {res.get('lateness_us')}, "
+          f"scheduling {res['fifo']}")
+    assert ratio > 0.93, ratio  # the rate is kept (without the catch-up: about 0.7)
+    assert ahead <= 0.001 + 2e-3 + 1e-3, ahead  # within the catch-up budget plus the loop's jitter
