@@ -25,4 +25,5 @@ PY=${PYTHON:-python3}
 # compiles them later, least of all the control process before the arm's handshake
 .venv/bin/python -m pbvic.control.compiled
 .venv/bin/python -m pbvic.control.compiled_tick
+.venv/bin/python -m pbvic.control.compiled_safety
 .venv/bin/python -m pbvic.estimation.compiled

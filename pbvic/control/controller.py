@@ -231,6 +231,12 @@ class ControllerStatus:
         torque range bounds."""
         return self._ctl.wrench.m_s_comp
 
+    @property
+    def wrench_buffer(self):
+        """The compiled wrench pipeline's packed state (live; ``h_e_raw`` and ``m_sensor`` are in it), or None
+        for the reference pipeline: what the compiled safety tick reads instead of the two lists."""
+        return getattr(self._ctl.wrench, "buffer", None) if self._ctl is not None else None
+
     def snapshot(self) -> dict:
         """A copy of every field (for telemetry and logs; allocates)."""
         d = {}

@@ -77,7 +77,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pbvic.control.freshness import age_text, is_fresh
+from pbvic.control.freshness import FUTURE_TOLERANCE_S, age_text, is_fresh
 from pbvic.control.planner import TrapezoidProfile
 from pbvic.kinematics import Kinematics
 from pbvic.types import EstimatorVerdict, Status
@@ -183,8 +183,7 @@ class SafetyStatus:
     """The supervisor's record (the summary prints :meth:`snapshot`)."""
 
     __slots__ = ("state", "trip", "trips", "last_trip", "clamps", "ticks", "guard_ticks", "tripped_ticks",
-                 "peak_force", "peak_moment", "retracted", "retract_done", "verdict", "degraded_ticks",
-                 "failed_ticks", "recoveries")
+                 "_peaks", "retracted", "retract_done", "verdict", "degraded_ticks", "failed_ticks", "recoveries")
 
     def __init__(self):
         self.state = "guard"
@@ -196,8 +195,9 @@ class SafetyStatus:
         self.ticks = 0
         self.guard_ticks = 0
         self.tripped_ticks = 0
-        self.peak_force = 0.0  # the largest ‖h_e‖ and sensor moment measured [N, N·m]
-        self.peak_moment = 0.0
+        # the largest ‖h_e‖ and sensor moment measured [N, N·m] (a view of the compiled tick's state where the
+        # supervisor has one: both paths update them)
+        self._peaks = np.zeros(2)
         self.retracted = 0.0  # distance moved by the retract so far [m]
         self.retract_done = False
         self.verdict = EstimatorVerdict.OK
@@ -207,6 +207,22 @@ class SafetyStatus:
     @property
     def tripped(self) -> bool:
         return self.trip is not None
+
+    @property
+    def peak_force(self) -> float:
+        return float(self._peaks[0])
+
+    @peak_force.setter
+    def peak_force(self, v: float) -> None:
+        self._peaks[0] = v
+
+    @property
+    def peak_moment(self) -> float:
+        return float(self._peaks[1])
+
+    @peak_moment.setter
+    def peak_moment(self, v: float) -> None:
+        self._peaks[1] = v
 
     def snapshot(self) -> dict:
         t = self.last_trip
@@ -234,9 +250,12 @@ def _per_joint(v, n: int, name: str) -> list:
 
 
 class SafetySupervisor:
-    """See the module docstring. ``kinematics`` gives the joint limits and the retract's Jacobian."""
+    """See the module docstring. ``kinematics`` gives the joint limits and the retract's Jacobian; ``compiled``
+    (None: where numba serves, unless ``PBVIC_COMPILED=0``) runs the common tick as a compiled kernel
+    (pbvic/control/compiled_safety.py; every other tick, and every tick without it, is the Python reference)."""
 
-    def __init__(self, params: SafetyParams | None = None, kinematics: Kinematics | None = None):
+    def __init__(self, params: SafetyParams | None = None, kinematics: Kinematics | None = None,
+                 compiled: bool | None = None):
         self.params = P = params if params is not None else SafetyParams()
         self.kin = kinematics if kinematics is not None else Kinematics()
         n = self.n = self.kin.nq
@@ -251,10 +270,61 @@ class SafetySupervisor:
         self._flim, self._mlim = P.force_limit, P.moment_limit
         self._flim2, self._mlim2 = P.force_limit ** 2, P.moment_limit ** 2
         self.status = SafetyStatus()
+        self._kernel = None
+        self._in_kernel = False  # whether the kernel's arrays (not the lists) hold the state now
+        self._ctl_seen = None  # the controller status whose wrench buffer _wbuf is
+        self._wbuf = None
+        from pbvic.control.compiled import wanted
+
+        if wanted(compiled) and n == 6:
+            from pbvic.control import compiled_safety as cs
+
+            cs.warm_up()
+            self._S = S = np.zeros(cs.S_SIZE)
+            self._I = np.zeros(cs.I_SIZE, dtype=np.int64)
+            for off, v in ((cs.LO, lo), (cs.HI, hi), (cs.VMAX, self._vmax), (cs.AMAX, self._amax)):
+                S[off:off + n] = v
+            S[[cs.STEP_MAX, cs.FLIM2, cs.MLIM2, cs.ARM_MAX_AGE, cs.FT_MAX_AGE, cs.EST_MAX_AGE, cs.DT,
+               cs.FUTURE_TOL]] = (self._step_max, self._flim2, self._mlim2, P.arm_max_age, P.ft_max_age,
+                                  P.estimate_max_age, P.dt, FUTURE_TOLERANCE_S)
+            self.status._peaks = S[cs.PEAK_F:cs.PEAK_M + 1]
+            self._kernel = cs.safety_step_packed
         self._reset_motion_state()
+
+    # --- the compiled common tick's state: the kernel's arrays or the lists, moved when the path changes ----
+    def _push(self) -> None:
+        """The lists' state into the kernel's arrays (before a compiled tick after reference ones)."""
+        from pbvic.control import compiled_safety as cs
+
+        S, I = self._S, self._I
+        S[cs.T_SENT] = math.nan if self._t_sent is None else self._t_sent
+        S[cs.F2], S[cs.M2] = self._last_f2, self._last_m2
+        I[cs.HAS_SENT] = self._sent is not None
+        if self._sent is not None:
+            S[cs.SENT:cs.SENT + 6] = self._sent
+        S[cs.V_PREV:cs.V_PREV + 6] = self._v_prev
+        for off, stamp in ((cs.ARM_OK_NS, self._arm_ok_ns), (cs.FT_OK_NS, self._ft_ok_ns)):
+            I[off] = 0 if stamp is None else stamp
+            I[off + 1] = stamp is not None
+        self._in_kernel = True
+
+    def _pull(self) -> None:
+        """The kernel's arrays back into the lists (before a reference tick or any other use of the state)."""
+        from pbvic.control import compiled_safety as cs
+
+        S, I = self._S, self._I
+        t_sent = float(S[cs.T_SENT])
+        self._t_sent = None if t_sent != t_sent else t_sent
+        self._last_f2, self._last_m2 = float(S[cs.F2]), float(S[cs.M2])
+        self._sent = S[cs.SENT:cs.SENT + 6].tolist() if I[cs.HAS_SENT] else None
+        self._v_prev = S[cs.V_PREV:cs.V_PREV + 6].tolist()
+        self._arm_ok_ns = int(I[cs.ARM_OK_NS]) if I[cs.ARM_OK_SET] else None
+        self._ft_ok_ns = int(I[cs.FT_OK_NS]) if I[cs.FT_OK_SET] else None
+        self._in_kernel = False
 
     def _reset_motion_state(self) -> None:
         n = self.n
+        self._in_kernel = False  # the lists below are the state
         self._guard_q: list | None = None  # the pose the guard holds
         self._sent: list | None = None  # the last command sent
         self._sent_arr: np.ndarray | None = None
@@ -281,6 +351,33 @@ class SafetySupervisor:
         :class:`~pbvic.types.EstimatorVerdict`."""
         st = self.status
         st.ticks += 1
+        kernel = self._kernel
+        if (kernel is not None and st.trip is None and not verdict and st.state == "active"
+                and type(q_cmd) is np.ndarray and joint_state.status is _OK and wrench_sample.status is _OK
+                and not ctl.fault and type(now_ns) is int and type(joint_state.t_ns) is int
+                and type(wrench_sample.t_ns) is int and (est_t_ns is None or type(est_t_ns) is int)):
+            # (integer stamps only: the kernel would truncate a float one where the reference computes with it)
+            # the common tick compiled (the reference's operations in its order): it passes the proposal or
+            # leaves everything to the reference below
+            if ctl is not self._ctl_seen:
+                self._ctl_seen, self._wbuf = ctl, getattr(ctl, "wrench_buffer", None)
+            wbuf = self._wbuf
+            if wbuf is not None:
+                if not self._in_kernel:
+                    self._push()
+                try:
+                    r = kernel(self._S, self._I, joint_state.q, wrench_sample.force, wrench_sample.torque, wbuf,
+                               q_cmd, now_ns, joint_state.t_ns, wrench_sample.t_ns,
+                               0 if est_t_ns is None else est_t_ns, ctl.measured | (est_t_ns is not None) << 1)
+                except TypeError:  # a type the kernel was not compiled for (a stamp that is no int): the reference
+                    r = 1
+                if r == 0:
+                    st.verdict = verdict
+                    self._ft_nonfinite = False
+                    self._sent_arr = q_cmd
+                    return q_cmd
+        if self._in_kernel:
+            self._pull()
         try:
             return self._step(now_ns, joint_state, wrench_sample, q_cmd, ctl, est_t_ns, verdict)
         except Exception as exc:  # noqa: BLE001 - never out of the tick: an error of our own stops the arm
@@ -624,6 +721,8 @@ class SafetySupervisor:
         st = self.status
         if st.trip is None:
             return True, "not tripped"
+        if self._in_kernel:  # (a trip runs the reference: not while tripped, but the state's owner is checked)
+            self._pull()
         if self._retract is not None:
             return False, "the retract is still moving"
         if now_ns is not None:

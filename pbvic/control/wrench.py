@@ -280,6 +280,11 @@ class CompiledWrenchPipeline(WrenchPipeline):
         self._kernel = compiled.wrench_step_packed
         compiled.warm_up_tick()
 
+    @property
+    def buffer(self) -> np.ndarray:
+        """The packed state (offsets: pbvic.control.layouts.WRENCH_LAYOUT), live: what compiled readers take."""
+        return self._w
+
     def step(self, force_s, torque_s, R_base_sensor, p_base_sensor, p_base_tip) -> bool:
         f = np.asarray(force_s, dtype=float)
         t = np.asarray(torque_s, dtype=float)

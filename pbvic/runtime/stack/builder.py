@@ -78,7 +78,8 @@ def build_supervisor(stack: StackConfig, controller: Controller, period_s: float
     one command per ``period_s`` (the arm's cycle; default the controller's tick)."""
     k = controller.kin
     kin = Kinematics(model=k.model, tip_frame=k.tip_frame, sensor_frame=k.sensor_frame, flange_frame=k.flange_frame)
-    return SafetySupervisor(stack.safety.params(controller.dt if period_s is None else period_s), kin)
+    return SafetySupervisor(stack.safety.params(controller.dt if period_s is None else period_s), kin,
+                            compiled=controller.config.compiled)
 
 
 def sub_steps_for(arm_period_s: float, control_period_s: float = CONTROL_PERIOD_S) -> int:
