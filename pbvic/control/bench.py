@@ -72,8 +72,15 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
 
 def bench_safety_step(reps: int = 2000, warmup: int = 200) -> dict:
     """The same figures for ``SafetySupervisor.step`` after each ``Controller.step`` of the same run (all
-    its checks on the controller's proposal, which it passes through), plus its ``clamps`` and ``state``."""
-    return _bench(reps, warmup, safety=True)
+    its checks on the controller's proposal, which it passes through), plus its ``clamps``, ``state`` and
+    ``compiled`` (the common tick's kernel in use), and ``"reference"``: the Python supervisor (and tick) in the
+    same run; ``"p50_per_python_ref"`` as for the tick."""
+    out = _bench(reps, warmup, safety=True)
+    ref = _bench(reps, warmup, safety=True, compiled=False)
+    out["reference"] = {k: ref[k] for k in ("p50", "p90", "p99", "max", "compiled")}
+    out["p50_per_python_ref"] = out["p50"] / out["python_ref_us"]
+    out["reference"]["p50_per_python_ref"] = ref["p50"] / ref["python_ref_us"]
+    return out
 
 
 def _bench(reps: int, warmup: int, safety: bool, compiled: bool | None = None) -> dict:
@@ -82,7 +89,7 @@ def _bench(reps: int, warmup: int, safety: bool, compiled: bool | None = None) -
         raise ValueError(f"reps, warmup: expected reps ≥ 1 and warmup ≥ 0, got {reps}, {warmup}")
     ref_before = python_ref_us()
     ctl, kin, o, q_o = _setup(compiled)
-    sup = SafetySupervisor(kinematics=Kinematics(model=kin.model)) if safety else None
+    sup = SafetySupervisor(kinematics=Kinematics(model=kin.model), compiled=compiled) if safety else None
     sense = Kinematics(model=kin.model)
     est = (o, q_o)
     g = np.array([0.0, 0.0, -9.81])
@@ -137,7 +144,7 @@ def _bench(reps: int, warmup: int, safety: bool, compiled: bool | None = None) -
         raise RuntimeError(f"bench: the supervisor did not pass the commands through ({sup.status.snapshot()})")
     us = times / 1000.0
     cpu_us = cpu / 1000.0
-    extra = {} if sup is None else {"state": sup.status.state, "clamps": clamps}
+    extra = {} if sup is None else {"state": sup.status.state, "clamps": clamps, "compiled": sup.compiled}
     return {
         **percentiles(us, (50, 90, 99), with_max=True, with_n=False),
         "mean": float(us.mean()),

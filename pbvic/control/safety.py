@@ -291,6 +291,11 @@ class SafetySupervisor:
             self._kernel = cs.safety_step_packed
         self._reset_motion_state()
 
+    @property
+    def compiled(self) -> bool:
+        """Whether the common tick runs compiled (pbvic/control/compiled_safety.py)."""
+        return self._kernel is not None
+
     # --- the compiled common tick's state: the kernel's arrays or the lists, moved when the path changes ----
     def _push(self) -> None:
         """The lists' state into the kernel's arrays (before a compiled tick after reference ones)."""
