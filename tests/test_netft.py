@@ -507,3 +507,26 @@ def test_bench_ft_drivers_smoke():
     for k in ("netft", "can_ft"):
         assert r[k]["n"] > 100
         assert 0 < r[k]["p50"] <= r[k]["p99"]
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_the_emulator_process_stops_on_a_signal_even_started_with_sigint_ignored(sig):
+    """A process a non-interactive shell starts in the background inherits SIGINT ignored (Python then installs
+    no handler of its own): the emulator's own handlers still end it at once (the bench waited out its whole
+    --seconds there, and timed out)."""
+    import signal
+
+    p = subprocess.Popen([sys.executable, "-m", "drivers.emulators.netft_emulator", "--seconds", "30"],
+                         stdout=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        assert json.loads(p.stdout.readline())["rdt_port"] > 0
+        t0 = time.monotonic()
+        p.send_signal(getattr(signal, sig))
+        out, _ = p.communicate(timeout=10)
+        assert p.returncode == 0 and time.monotonic() - t0 < 5.0
+        assert "sent" in json.loads(out.strip().splitlines()[-1])  # it stopped cleanly: its counters printed
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()

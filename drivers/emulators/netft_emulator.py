@@ -33,6 +33,7 @@ import random
 import socket
 import struct
 import sys
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -410,12 +411,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     emu = NetFTEmulator(rate_hz=a.rate, seed=a.seed, counts_per_force=a.cpf, counts_per_torque=a.cpt,
                         host=a.host, log_sends=10_000_000 if a.log_sends else 0)
+    # SIGINT or SIGTERM ends the stream early (explicitly: a process started in the background by a
+    # non-interactive shell inherits SIGINT ignored, and Python then installs no handler of its own; the bench
+    # waited out the whole --seconds there)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     emu.start()
     print(json.dumps({"host": a.host, "rdt_port": emu.rdt_port, "http_port": emu.http_port}), flush=True)
-    try:
-        time.sleep(a.seconds)
-    except KeyboardInterrupt:
-        pass
+    stop.wait(a.seconds)
     emu.stop()
     if a.log_sends:
         with open(a.log_sends, "w") as fh:
