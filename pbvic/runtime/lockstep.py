@@ -15,6 +15,7 @@ import numpy as np
 
 from pbvic.config import CONTROL_PERIOD_S as CONTROL_DT_S
 from pbvic.config import Scenario, expected_press_force
+from pbvic.control.layouts import WRENCH_LAYOUT
 from pbvic.objects import PAPER_LANDMARKS_O
 from pbvic.report import RETRACT_CODE, RunLog, judge_stability
 from pbvic.shapes import SHIPPED_TOOL
@@ -153,11 +154,18 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     # unlike a list per row it allocates no object the garbage collector tracks); the numpy logs are filled
     # from them once after the loop. MuJoCo's rows are copied as raw doubles through byte views bound once
     # (they read the live MjData memory at each call)
-    phase_rows, fs_rows, ms_rows, ftrue_rows, ptip_rows, q_rows = (array("b"), array("d"), array("d"), array("d"),
-                                                                   array("d"), array("d"))
-    log_phase, log_fs, log_ms, log_ftrue, log_ptip, log_q = (phase_rows.append, fs_rows.extend, ms_rows.extend,
-                                                             ftrue_rows.extend, ptip_rows.frombytes, q_rows.frombytes)
+    phase_rows, wrench_rows, ftrue_rows, ptip_rows, q_rows = (array("b"), array("d"), array("d"), array("d"),
+                                                              array("d"))
+    log_phase, log_wrench, log_ftrue, log_ptip, log_q = (phase_rows.append, wrench_rows.extend, ftrue_rows.extend,
+                                                         ptip_rows.frombytes, q_rows.frombytes)
     tip_bytes, q_bytes = memoryview(tip_xpos).cast("B"), memoryview(qpos).cast("B")
+    # the compensated force and moment (6 a tick): from the compiled pipeline's buffer, where f_s_comp and
+    # m_s_comp lie side by side (layouts.WRENCH_LAYOUT), without refreshing its two lists; else the lists
+    wbuf = getattr(wp, "buffer", None)
+    fs_off = WRENCH_LAYOUT["f_s_comp"][0]
+    wrench_bytes = (memoryview(wbuf[fs_off:fs_off + 6]).cast("B")
+                    if wbuf is not None and WRENCH_LAYOUT["m_s_comp"][0] == fs_off + 3 else None)
+    log_wrench_bytes = wrench_rows.frombytes
     # the raw inputs of every tick and frame and the outputs, for the recording (pbvic replay runs them again)
     # (several cameras: the time series only, not yet the inputs — pbvic replay steps one camera's frames)
     replayable = recorder is not None and len(ex.cameras) == 1
@@ -208,8 +216,11 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             hold_end = t
         elif phase in end_phases and not fixed_duration and t_stop == math.inf:
             t_stop = t + 0.5
-        log_fs(wp.f_s_comp)  # the pipeline's compensated wrench: its values are copied
-        log_ms(wp.m_s_comp)
+        if wrench_bytes is not None:  # the pipeline's compensated wrench: its values are copied
+            log_wrench_bytes(wrench_bytes)
+        else:
+            log_wrench(wp.f_s_comp)
+            log_wrench(wp.m_s_comp)
         f0, f1, f2 = true_force()
         log_ftrue((f0, f1, f2))
         log_ptip(tip_bytes)
@@ -225,12 +236,15 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
             break
     tip_bytes.release()
     q_bytes.release()
+    if wrench_bytes is not None:
+        wrench_bytes.release()
     n_done = len(phase_rows)
     t_log[:n_done] = np.arange(n_done) * dt  # the same products k·dt as in the loop
     if n_done:
         phase_log[:n_done] = np.frombuffer(phase_rows, dtype=np.int8)
-        for log_arr, rows in ((f_s, fs_rows), (m_s, ms_rows), (f_true, ftrue_rows), (p_tip_log, ptip_rows),
-                              (q_log, q_rows)):
+        wr = np.frombuffer(wrench_rows, dtype=np.float64).reshape(n_done, 6)
+        f_s[:n_done], m_s[:n_done] = wr[:, :3], wr[:, 3:]
+        for log_arr, rows in ((f_true, ftrue_rows), (p_tip_log, ptip_rows), (q_log, q_rows)):
             log_arr[:n_done] = np.frombuffer(rows, dtype=np.float64).reshape(n_done, -1)
     wall = time.perf_counter() - wall0  # including the fill: the logging's whole cost
     if bar is not None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from pbvic.control.controller import Controller
 from pbvic.control.impedance import ImpedanceParams
+from pbvic.control.layouts import WRENCH_LAYOUT
 from pbvic.control.safety import SafetySupervisor
 from pbvic.runtime.stack.tasks import EstimationTask, StartGate
 from pbvic.types import EMPTY, EstimatorVerdict, JointCommand, ObjectEstimate, slot_constructor
@@ -57,6 +58,11 @@ class ControlSession:
         self.t_first_ns: int | None = None  # the first state's stamp: the run's time origin
         self._dt = controller.dt
         self._trips_seen = 0  # the supervisor's trip count the task was last checked against
+        # the rows' h_e: a view of the compiled pipeline's buffer (the row codec reads an array as floats),
+        # else the status's list
+        wbuf = getattr(controller.wrench, "buffer", None)
+        off = WRENCH_LAYOUT["h_e"][0]
+        self._h_e_view = wbuf[off:off + 3] if wbuf is not None else None
 
     def step(self, joint_state, wrench, t_s: float | None = None) -> JointCommand | None:
         """One arm cycle on ``joint_state`` and ``wrench``; returns the command to send (stamped with the
@@ -93,7 +99,8 @@ class ControlSession:
         self.last_command = q_cmd
         st = c.status
         if st.measured:  # also on a hold for a stale estimate: the estimator needs the stream to recover
-            link.append(js.t_ns, c.kin_meas.p_tip, st.h_e, st.in_contact)
+            h_e = self._h_e_view
+            link.append(js.t_ns, c.kin_meas.p_tip, st.h_e if h_e is None else h_e, st.in_contact)
         gate.after_tick(t)
         return _joint_command(js.t_ns, q_cmd, EMPTY) if q_cmd is not None else None  # dq: the default
 
