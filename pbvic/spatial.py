@@ -168,7 +168,8 @@ def quat_normalize(q) -> np.ndarray:
 
 
 def quat_to_rot_unchecked(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
+    # an array's components as Python floats: the same IEEE products as numpy's scalars, several times cheaper
+    w, x, y, z = q.tolist() if type(q) is np.ndarray else q
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z

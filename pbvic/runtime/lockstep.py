@@ -71,6 +71,10 @@ class Experiment:
         return self.cell.contact_o
 
 
+#: control rows per message in lockstep: more than a camera period (or a coast step's 1.5) of 1 ms ticks
+LOCKSTEP_BATCH_ROWS = 64
+
+
 def sim_devices(scn: Scenario):
     """The device sections of the lockstep simulation (kind ``sim``, built through the device registry)."""
     from pbvic.config.deployment import DevicesConfig
@@ -102,7 +106,11 @@ def build_experiment(scn: Scenario, render: bool, robot: str = "sim", arm_period
         dev.configure()
         dev.activate()
     bus = MemoryBus(robot)
-    control = build_control_session(cell, scn, ControlLink(bus, clock=clock), clock.now_ns, arm_period_s)
+    # the rows go over the bus through their codec as between the processes; the loop flushes them before every
+    # estimation step, so the batch size only sets how many messages carry them: one per frame here (the
+    # processes' 10 rows bound their latency; the estimator gets the same rows either way)
+    link = ControlLink(bus, batch_rows=LOCKSTEP_BATCH_ROWS, clock=clock)
+    control = build_control_session(cell, scn, link, clock.now_ns, arm_period_s)
     return Experiment(world, (arm, ft, cam), cell, control, build_estimation_session(cell, scn, bus), bus,
                       cameras=(cam,) + more)
 
