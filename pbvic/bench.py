@@ -49,29 +49,35 @@ def bench_sim(quick: bool = False) -> dict:
     rtf = [run_experiment(scn, render=True, duration_s=seconds).real_time_factor_measured for _ in range(runs)]
     out["sim_rtf_render"] = float(np.median(rtf))
     # the feature-level run compiled and on the Python references (the tick's and the filter's), interleaved:
-    # the two side by side in one run
-    compiled_rtf, reference_rtf = [], []
+    # the two side by side in one run. Each run is scaled by the interpreter's speed measured just before and
+    # just after it (the machine's speed drifts over the minute the runs take; one figure at the end missed that)
+    from pbvic.control.bench import python_ref_us
+
+    compiled_rtf, reference_rtf, refs, scaled = [], [], [], []
     saved = os.environ.get("PBVIC_COMPILED")
     try:
         for _ in range(runs):
             for value, into in (("1", compiled_rtf), ("0", reference_rtf)):
                 os.environ["PBVIC_COMPILED"] = value
+                r0 = python_ref_us()
                 into.append(run_experiment(scn, render=False, duration_s=seconds).real_time_factor_measured)
+                if value == "1":
+                    ref_run = 0.5 * (r0 + python_ref_us())
+                    refs.append(ref_run)
+                    scaled.append(into[-1] * ref_run / 0.63)
     finally:
         if saved is None:
             os.environ.pop("PBVIC_COMPILED", None)
         else:
             os.environ["PBVIC_COMPILED"] = saved
-    from pbvic.control.bench import python_ref_us
-
-    ref_us = python_ref_us()
-    # the interpreter's speed right now (see control_step_us): RTF figures of two machines compare through it;
-    # at_python_ref_0_63: the compiled figure scaled to the speed the target is stated at
+    # the interpreter's speed (see control_step_us): RTF figures of two machines compare through it;
+    # at_python_ref_0_63: the compiled runs scaled to the speed the target is stated at (median)
     out["sim_rtf_features"] = float(np.median(compiled_rtf))
     out["sim_rtf_features_reference"] = float(np.median(reference_rtf))
     out["sim_rtf_info"] = {"scenario": "paper/experiment2_fusion", "simulated_s": seconds, "runs": runs,
-                           "python_ref_us": ref_us,
-                           "features_at_python_ref_0_63": out["sim_rtf_features"] * ref_us / 0.63}
+                           "python_ref_us": float(np.median(refs)),
+                           "features_at_python_ref_0_63": float(np.median(scaled)),
+                           "features_at_python_ref_0_63_runs": [round(x, 2) for x in scaled]}
     return out
 
 

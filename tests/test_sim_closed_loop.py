@@ -241,4 +241,7 @@ def test_cli_bench_reports_the_simulation_real_time_factors():
     assert 0.0 < doc["sim_rtf_features_reference"] < doc["sim_rtf_features"]
     info = doc["sim_rtf_info"]
     assert info["scenario"] == "paper/experiment2_fusion" and info["runs"] == 1 and info["python_ref_us"] > 0.0
+    # each compiled run scaled by the interpreter's speed around it, the median reported
+    assert len(info["features_at_python_ref_0_63_runs"]) == 1
+    assert info["features_at_python_ref_0_63"] == pytest.approx(info["features_at_python_ref_0_63_runs"][0], abs=0.01)
     assert "sim_rtf_features" in r.stderr  # the table
