@@ -348,7 +348,9 @@ def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
     def broken(*_):
         raise ZeroDivisionError("float division by zero")
 
-    monkeypatch.setattr(ctl.clik, "_step", broken)
+    monkeypatch.setattr(ctl.clik, "_step", broken)  # the reference sequence's CLIK step
+    if getattr(ctl, "_tick", None) is not None:  # and the fused kernel, which takes a new estimate too
+        monkeypatch.setattr(ctl, "_tick", broken)
     before = ctl.q_cmd
     out = ctl.step(50 * DT, *world.sense(50 * DT), (o, q_o))
     np.testing.assert_array_equal(out, before)
