@@ -76,3 +76,46 @@ def test_bad_paths_are_clear_errors(tmp_path, capsys):
     assert "not a readable MCAP recording" in capsys.readouterr().err
     assert main(["replay", str(tmp_path)]) == 2  # a folder without a run
     assert "not a pbvic run folder" in capsys.readouterr().err
+
+
+TWO_CAMERAS = """name = "two"
+seed = 5
+[task]
+start_height_m = 0.02
+depth_m = 0.02
+cruise_speed_m_per_s = 0.02
+acceleration_m_per_s2 = 0.05
+hold_s = 1.0
+retract = false
+settle_s = 0.3
+[[cameras]]
+azimuth_deg = -90.0
+[cameras.calibration_error]
+translation_mm = [0.0, 0.0, -12.0]
+rotation_deg = [0.3, 0.0, 0.0]
+[[cameras]]
+azimuth_deg = 90.0
+phase_ms = PHASE
+[cameras.calibration_error]
+translation_mm = [6.0, 8.0, -6.9]
+[[experiments]]
+name = "fusion"
+measurements = ["vision", "force", "joint"]
+"""
+
+
+@pytest.mark.parametrize("phase_ms", [19.0, 0.0])  # interleaved exposures, and both at the same instants
+def test_a_two_camera_recording_replays_bit_exact(tmp_path, phase_ms):
+    """Each camera's frames are recorded on their own topic (camera 0 on input/frame, camera i on
+    input/frame/i) and replayed in lockstep's order: by exposure, the lower index first at the same instant."""
+    (tmp_path / "two.toml").write_text(TWO_CAMERAS.replace("PHASE", str(phase_ms)))
+    assert main(["sim", str(tmp_path / "two.toml"), "--no-render", "--no-progress", "--out", str(tmp_path / "out")]) == 0
+    from pbvic.telemetry.recording import read_messages
+
+    path = tmp_path / "out" / "recording.mcap"
+    topics = {t for t, *_ in read_messages(path) if "/input/frame" in t}
+    assert topics == {"two/fusion/input/frame", "two/fusion/input/frame/1"}, topics
+    [r] = replay_recording(path)
+    assert r.estimator_replayed and r.estimates_compared > 200  # both cameras' frames: ~52 estimates a second
+    assert r.max_command_diff_rad == 0.0 and r.max_estimate_diff_m == 0.0 and r.max_estimate_diff_quat == 0.0
+    assert r.exact and not r.notes, r.notes

@@ -174,9 +174,9 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     wrench_bytes = (memoryview(wbuf[fs_off:fs_off + 6]).cast("B")
                     if wbuf is not None and WRENCH_LAYOUT["m_s_comp"][0] == fs_off + 3 else None)
     log_wrench_bytes = wrench_rows.frombytes
-    # the raw inputs of every tick and frame and the outputs, for the recording (pbvic replay runs them again)
-    # (several cameras: the time series only, not yet the inputs — pbvic replay steps one camera's frames)
-    replayable = recorder is not None and len(ex.cameras) == 1
+    # the raw inputs of every tick and frame (with its camera's index) and the outputs, for the recording
+    # (pbvic replay runs them again)
+    replayable = recorder is not None
     io_rows, frame_rows, est_out = ([], [], []) if replayable else (None, None, None)
     cam_read, est_step, step, wstep = cam.read, est_session.step, control.step, world.step
     coast_due, est_coast = est_session.coast_due, est_session.coast
@@ -186,7 +186,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     st = controller.status
     several = len(ex.cameras) > 1
     if several:
-        step_cameras = _camera_stepper(ex, world, surface, tip_xpos, est_rows, vel_rows)
+        step_cameras = _camera_stepper(ex, world, surface, tip_xpos, est_rows, vel_rows, frame_rows, est_out)
     for k in range(n_ticks):
         t = k * dt
         if several:  # every camera's new frames, in the order of their exposures, or the coast step
@@ -203,7 +203,7 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
                 est = est_step(frame) if new_frame else est_coast(t_ns)
                 if frame_rows is not None:
                     if new_frame:
-                        frame_rows.append(frame)
+                        frame_rows.append((0, frame))
                     if est is not None:
                         est_out.append(est)
                 if est is not None:
@@ -310,10 +310,12 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     return log
 
 
-def _camera_stepper(ex: Experiment, world, surface, tip_xpos, est_rows: list, vel_rows: list):
+def _camera_stepper(ex: Experiment, world, surface, tip_xpos, est_rows: list, vel_rows: list,
+                    frame_rows: list | None = None, est_out: list | None = None):
     """The estimation step of a tick with several cameras: every camera's new frames stepped in the order of
     their exposures (the lower camera index first at the same instant), each after the control rows up to
-    it; without a new frame of any camera for 1.5 camera-0 periods, the step on the control stream alone."""
+    it; without a new frame of any camera for 1.5 camera-0 periods, the step on the control stream alone.
+    ``frame_rows``/``est_out`` (a recording's): every frame taken, as ``(camera, frame)``, and every estimate."""
     reads = [c.read for c in ex.cameras]
     est_session, link, estimation = ex.estimation_session, ex.control.link, ex.estimation
     seqs = estimation.last_frame_seqs
@@ -322,6 +324,8 @@ def _camera_stepper(ex: Experiment, world, surface, tip_xpos, est_rows: list, ve
         if est is not None:
             est_rows.append(estimate_error(world, surface, est.p, est.q, t, tip_xpos))
             vel_rows.append(velocity_error(world, est, t))
+            if est_out is not None:
+                est_out.append(est)
 
     def step(t: float) -> None:
         frames = [(f.t_ns, i, f) for i, f in enumerate(r() for r in reads) if f.seq != seqs[i]]
@@ -329,6 +333,8 @@ def _camera_stepper(ex: Experiment, world, surface, tip_xpos, est_rows: list, ve
             frames.sort(key=lambda e: (e[0], e[1]))
             for t_ns, i, frame in frames:
                 link.flush(t_ns)
+                if frame_rows is not None:
+                    frame_rows.append((i, frame))
                 log(est_session.step(frame, camera=i), t)
         elif est_session.coast_due(world.time_ns):
             t_ns = world.time_ns
@@ -379,16 +385,17 @@ def _record(rec, prefix: str, log: RunLog, q: np.ndarray) -> None:
 def _record_io(rec, prefix: str, scn: Scenario, io_rows, frames, estimates) -> None:
     """What ``pbvic replay`` needs to run the experiment again: its scenario, every tick's raw joint state,
     F/T sample and joint command, every frame's landmark points (feature-level camera; a rendered run's
-    images are not kept: its estimator replays from the estimates) and the estimates, as the bus's typed
-    messages under ``<prefix>/input/…`` and ``<prefix>/output/…``."""
+    images are not kept: its estimator replays from the estimates; ``frames`` as ``(camera, frame)``) and
+    the estimates, as the bus's typed messages under ``<prefix>/input/…`` and ``<prefix>/output/…``."""
     from pbvic.wire import messages as m
 
     p = prefix.rstrip("/") + "/" if prefix else ""
-    images = any(fr.image is not None for fr in frames)
+    images = any(fr.image is not None for _, fr in frames)
     from pbvic.runtime.processes.run_recording import IO_FORMAT
 
     rec.add_metadata(p + "replay", {"format": IO_FORMAT, "runner": "sim", "scenario": scn.model_dump(mode="json"),
-                                    "dt_s": CONTROL_DT_S, "frames_have_images": images})
+                                    "dt_s": CONTROL_DT_S, "frames_have_images": images,
+                                    "cameras": len(scn.camera_list())})
     schema = {cls: cls.json_schema() for cls in (m.ArmState, m.WrenchSample, m.JointCommand, m.Features, m.Estimate)}
     sj, sw, sc = schema[m.ArmState], schema[m.WrenchSample], schema[m.JointCommand]
     for k, (js, ws, q_cmd) in enumerate(io_rows):
@@ -398,9 +405,10 @@ def _record_io(rec, prefix: str, scn: Scenario, io_rows, frames, estimates) -> N
         if q_cmd is not None:
             rec.write(p + "output/command", js.t_ns, m.JointCommand(js.t_ns, k, q_cmd).to_dict(), schema=sc)
     sf, se = schema[m.Features], schema[m.Estimate]
-    for fr in frames:  # a rendered frame's points are not seen (its image is not kept)
+    for i, fr in frames:  # a rendered frame's points are not seen (its image is not kept)
         pts = fr.points if fr.points is not None else np.full((len(PAPER_LANDMARKS_O), 2), np.nan)
-        rec.write(p + "input/frame", max(fr.t_ns, 0), m.Features(max(fr.t_ns, 0), max(fr.seq, 0), fr.status, pts).to_dict(),
-                  schema=sf)
+        # camera 0's frames on input/frame (as before several cameras), camera i's on input/frame/i
+        rec.write(p + ("input/frame" if i == 0 else f"input/frame/{i}"), max(fr.t_ns, 0),
+                  m.Features(max(fr.t_ns, 0), max(fr.seq, 0), fr.status, pts).to_dict(), schema=sf)
     for e in estimates:
         rec.write(p + "output/estimate", e.t_ns, m.Estimate.from_object_estimate(e, frame_seq=e.seq).to_dict(), schema=se)

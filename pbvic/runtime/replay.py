@@ -74,9 +74,13 @@ def _read(path: Path):
     data = {p: {"joint": [], "wrench": [], "frame": [], "command": [], "estimate": []} for p in prefixes}
     for topic, _t, _pub, msg in read_messages(path):
         for p in prefixes:
-            if topic.startswith(p) and topic[len(p):] in ("input/joint", "input/wrench", "input/frame",
-                                                         "output/command", "output/estimate"):
-                data[p][topic[len(p):].split("/", 1)[1]].append(msg)
+            if not topic.startswith(p):
+                continue
+            name = topic[len(p):]
+            if name in ("input/joint", "input/wrench", "output/command", "output/estimate"):
+                data[p][name.split("/", 1)[1]].append(msg)
+            elif name == "input/frame" or name.startswith("input/frame/") and name[12:].isdigit():
+                data[p]["frame"].append((int(name[12:]) if name != "input/frame" else 0, msg))  # (camera, frame)
     return meta, data
 
 
@@ -108,6 +112,7 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     from pbvic.runtime.stack.builder import build_control_session, build_estimation_session
     from pbvic.wire.bus import MemoryBus
     from pbvic.runtime.stack.cell import Cell
+    from pbvic.runtime.lockstep import LOCKSTEP_BATCH_ROWS
     from pbvic.wire.links import ControlLink
     from sim_backend.scenario import build_world
     from pbvic.types import JointState
@@ -122,31 +127,37 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     cell = Cell.of_scenario(scn, world)
     clock = _ReplayClock()
     bus = MemoryBus("replay")
-    control = build_control_session(cell, scn, ControlLink(bus), clock.now_ns)
+    control = build_control_session(cell, scn, ControlLink(bus, batch_rows=LOCKSTEP_BATCH_ROWS), clock.now_ns)
     estimation = build_estimation_session(cell, scn, bus)
-    frames = {f["t_ns"]: m.Features.from_dict(f).to_frame() for f in d["frame"]}
-    recorded_est = {e["t_ns"]: m.Estimate.from_dict(e) for e in d["estimate"]}
+    frames = {}  # exposure time -> [(camera, frame)], in camera order (lockstep's order at the same instant)
+    for i, f in sorted(d["frame"], key=lambda e: e[0]):
+        frames.setdefault(f["t_ns"], []).append((i, m.Features.from_dict(f).to_frame()))
+    recorded = [m.Estimate.from_dict(e) for e in d["estimate"]]  # in the run's order
+    recorded_est = {}  # stamp -> the estimates of that instant (several cameras: one per frame)
+    for e in recorded:
+        recorded_est.setdefault(e.t_ns, []).append(e)
     new_est, new_cmd = [], []
     control_link, step = control.link, control.step
     for k, js in enumerate(joint):
         clock.t_ns = js.t_ns  # lockstep's clock: the world's time, the samples' stamp
         t = k * dt
-        frame = frames.get(js.t_ns)
-        if frame is None and not images and estimation.coast_due(js.t_ns):
+        now = frames.get(js.t_ns)
+        if now is None and not images and estimation.coast_due(js.t_ns):
             control_link.flush(js.t_ns)
             est_obj = estimation.coast(js.t_ns)
             if est_obj is not None:
                 new_est.append(est_obj)
-        elif frame is not None:
-            control_link.flush(frame.t_ns)
+        elif now is not None:
             if images:  # the recorded estimate, with its verdict
-                est = recorded_est.get(frame.t_ns)
-                if est is not None:
+                control_link.flush(js.t_ns)
+                for est in recorded_est.get(js.t_ns, ()):
                     estimation.link.publish(est.to_object_estimate(), None, est.verdict)
             else:
-                est_obj = estimation.step(frame)
-                if est_obj is not None:
-                    new_est.append(est_obj)
+                for i, frame in now:
+                    control_link.flush(frame.t_ns)
+                    est_obj = estimation.step(frame, camera=i)
+                    if est_obj is not None:
+                        new_est.append(est_obj)
         cmd = step(js, samples[k], t)
         if cmd is not None:
             new_cmd.append(cmd.q)
@@ -161,7 +172,7 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     if images:
         res.notes = notes + ["rendered frames: the estimator is not replayed (images are not recorded)"]
         return res
-    rec_e = [recorded_est[t] for t in sorted(recorded_est)]
+    rec_e = sorted(recorded, key=lambda e: e.t_ns)  # (a stable sort: one instant's estimates in their order)
     ne = min(len(rec_e), len(new_est))
     res.estimator_replayed = True
     res.estimates_compared = ne
