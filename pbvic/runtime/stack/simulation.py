@@ -14,7 +14,8 @@ from pbvic.objects import LANDMARK_DIAMETER_M, PAPER_LANDMARKS_O
 from pbvic.shapes import R_OBJ_TIP, SHIPPED_TOOL, object_shape
 from pbvic.vision.camera import CameraModel
 
-__all__ = ["estimator_camera", "estimator_cameras", "task_duration", "check_scenario", "true_normals", "estimate_error",
+__all__ = ["estimator_camera", "estimator_cameras", "task_duration", "check_scenario", "view_warnings", "true_normals",
+           "estimate_error",
            "MIN_DOT_WIDTH_PX"]
 
 #: smallest apparent width of a landmark dot that the detector can measure [px]
@@ -104,15 +105,47 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
 
 
-def _view_problem(cam, T0, keys: str) -> str | None:
+def view_warnings(scn: Scenario, step_s: float = 0.25) -> list[str]:
+    """Where a moving object leaves the cameras' view during the run (``check_scenario`` judges the start): the
+    first time no camera sees its whole pattern (sampled every ``step_s``), why, and when one sees it again.
+    Not an error: from then on the estimate rests on the force and the joints (or coasts), which a scenario may
+    mean to show. Empty for a static object or one that stays in view."""
+    from sim_backend.scenario import build_world
+
+    if scn.object.motion.kind == "static":
+        return []
+    world, _ = build_world(scn, render=False)
+    _, t_end = task_duration(scn)
+    t_end = scn.duration_s if scn.duration_s is not None else t_end
+    keys = "object.motion"
+    cams = [world.true_camera(i) for i in range(len(scn.camera_list()))]
+    out, lost = [], None
+    for t in np.arange(0.0, t_end + 1e-9, step_s):
+        T = world.object_T(float(t))
+        why = [_view_problem(c, T, keys, later=True) for c in cams]
+        if lost is None and all(w is not None for w in why):
+            lost = (float(t), why[0] if len(cams) == 1 else "; ".join(f"camera {i}: {w}" for i, w in enumerate(why)))
+        elif lost is not None and not all(w is not None for w in why):
+            out.append(f"{keys}: the object leaves the cameras' view at t ≈ {lost[0]:.2f} s ({lost[1]}) until "
+                       f"t ≈ {t:.2f} s: the estimate rests on the force and the joints meanwhile")
+            lost = None
+    if lost is not None:
+        out.append(f"{keys}: the object leaves the cameras' view at t ≈ {lost[0]:.2f} s ({lost[1]}) and does not "
+                   f"come back before the run ends ({t_end:.1f} s): the estimate rests on the force and the joints")
+    return out
+
+
+def _view_problem(cam, T0, keys: str, later: bool = False) -> str | None:
     """Why the true camera ``cam`` cannot measure the plate at its start pose ``T0`` (None: it can): the plate
-    faces away, a landmark lies outside the image, or the dots appear too small."""
+    faces away, a landmark lies outside the image, or the dots appear too small. ``later``: the plate's pose
+    later in the run (the cause alone, without the start's advice)."""
     R_o, o = T0[:3, :3], T0[:3, 3]
     to_cam = cam.p_base_cam - o
     cos_view = float(R_o[:, 2] @ to_cam) / float(np.linalg.norm(to_cam))
     if cos_view <= 0.0:
-        return (f"object.rpy_deg: the landmark plate faces away from the camera (seen "
-                f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal); turn it toward the camera")
+        return (f"{'' if later else 'object.rpy_deg: '}the landmark plate faces away from the camera (seen "
+                f"{math.degrees(math.acos(max(-1.0, cos_view))):.0f}° from its normal)"
+                + ("" if later else "; turn it toward the camera"))
     lm = o + PAPER_LANDMARKS_O @ R_o.T
     uv = cam.project_true(lm)
     depth = cam.to_camera(lm)[:, 2]
@@ -121,12 +154,14 @@ def _view_problem(cam, T0, keys: str) -> str | None:
                                                 & (uv <= [cam.width - 1 - margin, cam.height - 1 - margin]))
     width = LANDMARK_DIAMETER_M * cam.fx * cos_view / float(depth.max()) if np.all(depth > 0) else 0.0
     if not inside:
+        if later:
+            return "not every landmark lies inside the camera image"
         return (f"{keys}: not every landmark lies inside the camera image at the start; move the object "
                 "into the camera's view")
     if width < MIN_DOT_WIDTH_PX:
-        return (f"object.rpy_deg: the plate is seen too obliquely ({math.degrees(math.acos(cos_view)):.0f}° "
-                f"from its normal): the landmark dots appear {width:.1f} px wide, the detector needs "
-                f"{MIN_DOT_WIDTH_PX:g}; turn it toward the camera")
+        return (f"{'' if later else 'object.rpy_deg: '}the plate is seen too obliquely "
+                f"({math.degrees(math.acos(cos_view)):.0f}° from its normal): the landmark dots appear {width:.1f} "
+                f"px wide, the detector needs {MIN_DOT_WIDTH_PX:g}" + ("" if later else "; turn it toward the camera"))
     return None
 
 
