@@ -14,8 +14,8 @@
   ``spin_us`` before the deadline and a busy spin (non-blocking receive) for the rest. Lateness of every
   send against the absolute schedule is measured (``late_cycles``: > ``late_threshold_us``); when the loop
   falls more than 2 ms (and at least one cycle) behind (this process stalled) it resynchronises
-  (``skipped_cycles`` counts the lost time) instead of stepping the missed cycles back to back. Simulated time advances one step per cycle
-  sent, so it pauses with a stall and lags the wall clock by the skipped cycles only.
+  (``skipped_cycles`` counts the lost time) instead of stepping the missed cycles back to back. Simulated time
+  advances one step per cycle sent, so it pauses with a stall and lags the wall clock by the skipped cycles only.
 * **Arm = a KUKA RSI controller** (PROTOCOLS.md §3.2), the other choice (``--arm rsi``): :class:`WorldRSI`
   subclasses :class:`drivers.emulators.rsi_emulator.RSIEmulator` the same way (its ``<Rob>`` packets, IPOC,
   reply validation, AXISCORR clamping, late-packet counter and timeout are reused): every 4 ms the set-point

@@ -109,7 +109,8 @@ def test_a_two_camera_recording_replays_bit_exact(tmp_path, phase_ms):
     """Each camera's frames are recorded on their own topic (camera 0 on input/frame, camera i on
     input/frame/i) and replayed in lockstep's order: by exposure, the lower index first at the same instant."""
     (tmp_path / "two.toml").write_text(TWO_CAMERAS.replace("PHASE", str(phase_ms)))
-    assert main(["sim", str(tmp_path / "two.toml"), "--no-render", "--no-progress", "--out", str(tmp_path / "out")]) == 0
+    args = ["sim", str(tmp_path / "two.toml"), "--no-render", "--no-progress", "--out", str(tmp_path / "out")]
+    assert main(args) == 0
     from pbvic.telemetry.recording import read_messages
 
     path = tmp_path / "out" / "recording.mcap"

@@ -186,7 +186,7 @@ def test_a_supervisor_without_the_compiled_pipeline_runs_the_reference():
     ctl = Plain()
     for k in range(20):
         z = frozen_array(np.zeros(3))
-        out = sup.step(k * MS, JointState(k * MS, k, Status.OK, frozen_array(Q0)), WrenchSample(k * MS, k, Status.OK, z, z),
-                       Q0.copy(), ctl)
+        js = JointState(k * MS, k, Status.OK, frozen_array(Q0))
+        out = sup.step(k * MS, js, WrenchSample(k * MS, k, Status.OK, z, z), Q0.copy(), ctl)
         np.testing.assert_array_equal(out, Q0)
     assert sup.status.state == "active" and calls[0] == 0
