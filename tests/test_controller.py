@@ -357,6 +357,24 @@ def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
     assert "ZeroDivisionError" in ctl.status.fault and ctl.status.hold_reason == "state_nonfinite"
 
 
+def test_an_exception_in_the_planners_intake_of_a_new_estimate_is_a_fault_not_a_crash(monkeypatch):
+    """A new estimate on a steady-state tick goes to the planner on the fused path too: its error latches."""
+    o, q_o = _object_below_tip()
+    world = PlaneWorld(o, q_o)
+    ctl = Controller(_config())
+    for k in range(50):
+        ctl.step(k * DT, *world.sense(k * DT), (o, q_o))
+
+    def broken(*_):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(ctl.planner, "_set_estimate", broken)
+    before = ctl.q_cmd
+    out = ctl.step(50 * DT, *world.sense(50 * DT), (o, q_o))  # a new tuple: a new estimate
+    np.testing.assert_array_equal(out, before)
+    assert "ZeroDivisionError" in ctl.status.fault and ctl.status.hold_reason == "state_nonfinite"
+
+
 def test_a_stale_estimate_makes_the_controller_hold():
     """The planner never acts on an old pose: an estimate (stamped with its exposure) older than
     estimate_max_age holds the controller until a fresh one comes."""

@@ -190,3 +190,21 @@ def test_a_supervisor_without_the_compiled_pipeline_runs_the_reference():
         out = sup.step(k * MS, js, WrenchSample(k * MS, k, Status.OK, z, z), Q0.copy(), ctl)
         np.testing.assert_array_equal(out, Q0)
     assert sup.status.state == "active" and calls[0] == 0
+
+
+def test_samples_the_kernel_cannot_take_go_to_the_reference_never_out_of_the_tick():
+    """Stamps beyond int64, a joint array of ints, a status whose `measured` is not a bool: the same command as
+    the reference's, no exception out of the tick."""
+    fast, ref = SafetySupervisor(SafetyParams(), KIN, compiled=True), SafetySupervisor(SafetyParams(), KIN,
+                                                                                        compiled=False)
+    ctl = BufCtl()
+    ctl.phase = "goto"
+    z = frozen_array(np.zeros(3))
+    for k in range(30):
+        now = k * MS if k < 20 else 2 ** 64 + k * MS  # from tick 20 beyond int64
+        q = frozen_array(Q0) if k % 7 else frozen_array(np.round(Q0).astype(np.int64))
+        ctl.measured = True if k % 5 else 1
+        outs = [s.step(now, JointState(now, k, Status.OK, q), WrenchSample(now, k, Status.OK, z, z), Q0.copy(), ctl)
+                for s in (fast, ref)]
+        assert _same(*outs), (k, outs)
+        assert _text(fast.status.snapshot()) == _text(ref.status.snapshot()), k

@@ -432,49 +432,55 @@ class Controller:
         # q_c is the last command: nothing below integrates it on a hold
         return self.clik.q_c.copy() if self.status.initialised else None
 
-    def _take_new_estimate(self, est, t: float, joint_state, wrench_sample) -> bool:
-        """A new estimate on a tick the fused kernel may run: take it as the reference sequence would (parse,
-        its stamp and interval, the planner's ``_set_estimate``) and return True; False (nothing changed) where
+    def _new_estimate_intake(self, est, t: float, joint_state, wrench_sample):
+        """A new estimate on a tick the fused kernel may run: what taking it as the reference sequence does
+        needs (its parse, stamp and interval), nothing changed yet (:meth:`_take_intake` commits it); None where
         the reference must run the tick: the planner not started, an estimate that is invalid, flagged or stale,
         or samples the reference's input checks would hold on before they take any estimate. The planner's
         intake reads nothing the tick's measurement writes, so taking it before the kernel's measurement is the
         reference's order in effect."""
-        pl = self.planner
-        if not pl.started:
-            return False
+        if not self.planner.started:
+            return None
         try:  # the input checks' verdict first: they hold before an estimate is looked at
             ql, fl, tl = joint_state.q.tolist(), wrench_sample.force.tolist(), wrench_sample.torque.tolist()
             if (len(ql) != self.n or len(fl) != 3 or len(tl) != 3
                     or not math.isfinite(sum(ql) + fl[0] + fl[1] + fl[2] + tl[0] + tl[1] + tl[2])):
                 return False
         except (AttributeError, TypeError):
-            return False
+            return None
         new_est = self._parse_estimate(est)
         if new_est is None or new_est is _IGNORE:
-            return False
+            return None
         t_est = getattr(est, "t_ns", None)
         est_t = None if t_est is None else t_est * 1e-9
         if est_t is not None and not is_fresh(t - est_t, self._est_max_age):
-            return False
-        self._est_dt = 0.0 if t_est is None or self._est_t is None else max(t_est * 1e-9 - self._est_t, 0.0)
-        self._est_t = est_t
+            return None
+        return new_est, est_t, 0.0 if t_est is None or self._est_t is None else max(t_est * 1e-9 - self._est_t, 0.0)
+
+    def _take_intake(self, est, t: float, intake) -> None:
+        """Commit :meth:`_new_estimate_intake`'s result: the reference's stamp, interval and planner intake."""
+        new_est, self._est_t, self._est_dt = intake
         self._last_est = est
-        pl._set_estimate(*new_est, 0.0 if est_t is None else max(t - est_t, 0.0), self._est_dt)
-        return True
+        self.planner._set_estimate(*new_est, 0.0 if self._est_t is None else max(t - self._est_t, 0.0),
+                                   self._est_dt)
 
     def step(self, t: float, joint_state, wrench_sample, object_pose_estimate=None):
+        intake = None
         if (self._fast and type(joint_state) is JointState and type(wrench_sample) is WrenchSample
                 and type(t) is float and t - t == 0.0 and joint_state.status is _OK and wrench_sample.status is _OK
                 and ((object_pose_estimate is None or object_pose_estimate is self._last_est)
                      and (self._est_t is None or is_fresh(t - self._est_t, self._est_max_age))
                      or object_pose_estimate is not None and object_pose_estimate is not self._last_est
-                     and self._take_new_estimate(object_pose_estimate, t, joint_state, wrench_sample))):
+                     and (intake := self._new_estimate_intake(object_pose_estimate, t, joint_state,
+                                                              wrench_sample)) is not None)):
             # the integrating steady state (initialised, no fault, no hold request, no ramp: _fast; the estimate
             # fresh, or a new one taken; the planner started: the kernel's first check) in one kernel call,
             # inline (a call costs ~0.5 µs of a ~10 µs tick): the reference sequence below (the input checks,
             # _integrate), operation for operation
             tt = self.task_time + self.dt
             try:
+                if intake is not None:  # a new estimate: the planner takes it first (see _new_estimate_intake)
+                    self._take_intake(object_pose_estimate, t, intake)
                 r = self._tick(self._tick_f, joint_state.q, wrench_sample.force, wrench_sample.torque, t, tt)
             except TypeError:  # samples of a type the kernel was not compiled for: the reference takes them
                 r = -1

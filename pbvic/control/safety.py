@@ -368,14 +368,14 @@ class SafetySupervisor:
                 self._ctl_seen, self._wbuf = ctl, getattr(ctl, "wrench_buffer", None)
             wbuf = self._wbuf
             if wbuf is not None:
-                if not self._in_kernel:
-                    self._push()
                 try:
+                    if not self._in_kernel:
+                        self._push()
                     r = kernel(self._S, self._I, joint_state.q, wrench_sample.force, wrench_sample.torque, wbuf,
                                q_cmd, now_ns, joint_state.t_ns, wrench_sample.t_ns,
                                0 if est_t_ns is None else est_t_ns, ctl.measured | (est_t_ns is not None) << 1)
-                except TypeError:  # a type the kernel was not compiled for (a stamp that is no int): the reference
-                    r = 1
+                except (TypeError, ValueError, OverflowError):  # a type the kernel was not compiled for, a stamp
+                    r = 1  # beyond int64: the reference judges it (nothing was written)
                 if r == 0:
                     st.verdict = verdict
                     self._ft_nonfinite = False
