@@ -338,16 +338,23 @@ def test_a_nonfinite_state_latches_a_fault_and_holds_the_last_safe_command():
     assert not ctl.status.fault and ctl.imp.e == [0.0, 0.0, 0.0] and ctl.imp.de == [0.0, 0.0, 0.0]
 
 
-def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
+def _steady_controller():
+    """A controller 50 ticks into its press on a plane (a new estimate tuple every tick), and its world."""
     o, q_o = _object_below_tip()
     world = PlaneWorld(o, q_o)
     ctl = Controller(_config())
     for k in range(50):
         ctl.step(k * DT, *world.sense(k * DT), (o, q_o))
+    return ctl, world, (o, q_o)
 
-    def broken(*_):
-        raise ZeroDivisionError("float division by zero")
 
+def _broken(*_):
+    raise ZeroDivisionError("float division by zero")
+
+
+def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
+    ctl, world, (o, q_o) = _steady_controller()
+    broken = _broken
     monkeypatch.setattr(ctl.clik, "_step", broken)  # the reference sequence's CLIK step
     if getattr(ctl, "_tick", None) is not None:  # and the fused kernel, which takes a new estimate too
         monkeypatch.setattr(ctl, "_tick", broken)
@@ -359,16 +366,8 @@ def test_an_exception_inside_the_tick_is_a_fault_not_a_crash(monkeypatch):
 
 def test_an_exception_in_the_planners_intake_of_a_new_estimate_is_a_fault_not_a_crash(monkeypatch):
     """A new estimate on a steady-state tick goes to the planner on the fused path too: its error latches."""
-    o, q_o = _object_below_tip()
-    world = PlaneWorld(o, q_o)
-    ctl = Controller(_config())
-    for k in range(50):
-        ctl.step(k * DT, *world.sense(k * DT), (o, q_o))
-
-    def broken(*_):
-        raise ZeroDivisionError("float division by zero")
-
-    monkeypatch.setattr(ctl.planner, "_set_estimate", broken)
+    ctl, world, (o, q_o) = _steady_controller()
+    monkeypatch.setattr(ctl.planner, "_set_estimate", _broken)
     before = ctl.q_cmd
     out = ctl.step(50 * DT, *world.sense(50 * DT), (o, q_o))  # a new tuple: a new estimate
     np.testing.assert_array_equal(out, before)

@@ -78,17 +78,8 @@ def test_bad_paths_are_clear_errors(tmp_path, capsys):
     assert "not a pbvic run folder" in capsys.readouterr().err
 
 
-TWO_CAMERAS = """name = "two"
-seed = 5
-[task]
-start_height_m = 0.02
-depth_m = 0.02
-cruise_speed_m_per_s = 0.02
-acceleration_m_per_s2 = 0.05
-hold_s = 1.0
-retract = false
-settle_s = 0.3
-[[cameras]]
+TASK = SCENARIO[SCENARIO.index("[task]"):SCENARIO.index("[camera.")]  # the short press
+TWO_CAMERAS = 'name = "two"\nseed = 5\n' + TASK + """[[cameras]]
 azimuth_deg = -90.0
 [cameras.calibration_error]
 translation_mm = [0.0, 0.0, -12.0]

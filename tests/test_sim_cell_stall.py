@@ -39,15 +39,18 @@ def _driver(arm: str):
     return C4GArm(port=0, handshake_timeout_s=30.0)
 
 
-@pytest.mark.parametrize("arm", ["rsi", "c4g"])
-def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_missed_cycles(arm):
+def _run_cell(arm: str, name: str, after_wait, cycles: int):
+    """The simulated cell of ``arm`` against its real driver, ``after_wait(call)`` run after each of the cell's
+    waits (the stall or jitter under test), until ``cycles`` cycles; the cell's loop at SCHED_FIFO where
+    permitted, as hardware processes run it, so that only what the hook does stalls it. Returns ``(trace, res,
+    calls, period)``: (wall ns, simulated time after the cycle's steps) of every cycle, the cell's result, the
+    waits, the cell's cycle [s]."""
     drv = _driver(arm)
     drv.configure()
-    hw = SimHardware(drv.port, scenario=parse_scenario({"name": "stall"}), seconds=10.0, render=False, arm=arm)
+    hw = SimHardware(drv.port, scenario=parse_scenario({"name": name}), seconds=10.0, render=False, arm=arm)
     hw.start()
     cell = hw.arm
-    period = cell.period_s
-    trace = []  # (wall ns, simulated time after the cycle's steps) of every cycle
+    trace = []
     step_world = hw.step_world
 
     def traced(q_target, n_steps, t_ns):
@@ -57,16 +60,15 @@ def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_mi
     hw.step_world = traced
     pump, calls = cell.pump, [0]
 
-    def stalling_pump(until_ns):
+    def hooked_pump(until_ns):
         pump(until_ns)
         calls[0] += 1
-        if calls[0] == STALL_AT[arm]:
-            time.sleep(STALL_S[arm])  # the process is not scheduled: the wait before this cycle's send overran
+        after_wait(calls[0])
 
-    cell.pump = stalling_pump
+    cell.pump = hooked_pump
     res = {}
 
-    def run():  # at SCHED_FIFO where permitted (as hardware processes run it): only the stall made here stalls it
+    def run():
         res["fifo"] = set_fifo(20)
         res.update(hw.run())
 
@@ -75,14 +77,24 @@ def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_mi
     try:
         drv.activate()
         deadline = time.monotonic() + 20.0
-        while len(trace) < STALL_AT[arm] + 200 and time.monotonic() < deadline:
+        while len(trace) < cycles and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
         hw.stop()
         th.join(15.0)
         drv.close()
     assert not th.is_alive()
-    assert calls[0] > STALL_AT[arm] + 100, calls  # the stall happened inside the stream
+    return trace, res, calls[0], cell.period_s
+
+
+@pytest.mark.parametrize("arm", ["rsi", "c4g"])
+def test_a_stalled_cell_pauses_simulated_time_instead_of_bursting_through_the_missed_cycles(arm):
+    def stall(call):
+        if call == STALL_AT[arm]:
+            time.sleep(STALL_S[arm])  # the process is not scheduled: the wait before this cycle's send overran
+
+    trace, res, calls, period = _run_cell(arm, "stall", stall, STALL_AT[arm] + 200)
+    assert calls > STALL_AT[arm] + 100, calls  # the stall happened inside the stream
     wall = np.array([t for t, _ in trace], dtype=float) * 1e-9
     sim = np.array([s for _, s in trace])
     # how far simulated time ran ahead of the wall clock over any stretch of cycles: at most the one cycle of a
@@ -104,48 +116,14 @@ def test_the_cell_catches_up_its_own_jitter_and_keeps_its_rate():
     """Lateness within 2 ms is the loop's jitter on a loaded machine, not a stall: the C4G cell catches it up
     (at most 2 ms of simulated time back to back) and keeps 1 kHz. (Resynchronising on any lateness beyond
     one 1 ms cycle made the rate follow the machine's load: 523 Hz in a loaded CI run.)"""
-    drv = _driver("c4g")
-    drv.configure()
-    hw = SimHardware(drv.port, scenario=parse_scenario({"name": "jitter"}), seconds=10.0, render=False, arm="c4g")
-    hw.start()
-    cell = hw.arm
-    trace = []
-    step_world = hw.step_world
 
-    def traced(q_target, n_steps, t_ns):
-        step_world(q_target, n_steps, t_ns)
-        trace.append((time.monotonic_ns(), hw.world.time))
-
-    hw.step_world = traced
-    pump, calls = cell.pump, [0]
-
-    def jittery_pump(until_ns):
-        pump(until_ns)
-        calls[0] += 1
-        if calls[0] > 200 and calls[0] % 3 == 0:  # every third wait overruns by 1.2 ms (a spin: a sleep's
-            t_end = time.monotonic_ns() + 1_200_000  # slack under load would make it a stall of its own)
+    def jitter(call):
+        if call > 200 and call % 3 == 0:  # every third wait overruns by 1.2 ms (a spin: a sleep's slack under
+            t_end = time.monotonic_ns() + 1_200_000  # load would make it a stall of its own)
             while time.monotonic_ns() < t_end:
                 pass
 
-    cell.pump = jittery_pump
-    res = {}
-
-    def run():  # at SCHED_FIFO where permitted: the machine's load would stall it beyond the catch-up
-        res["fifo"] = set_fifo(20)
-        res.update(hw.run())
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
-    try:
-        drv.activate()
-        deadline = time.monotonic() + 20.0
-        while len(trace) < 1400 and time.monotonic() < deadline:
-            time.sleep(0.05)
-    finally:
-        hw.stop()
-        th.join(15.0)
-        drv.close()
-    assert not th.is_alive()
+    trace, res, _, _ = _run_cell("c4g", "jitter", jitter, 1400)
     wall = np.array([t for t, _ in trace[300:1300]], dtype=float) * 1e-9
     sim = np.array([s for _, s in trace[300:1300]])
     ratio = (sim[-1] - sim[0]) / (wall[-1] - wall[0])

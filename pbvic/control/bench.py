@@ -62,9 +62,14 @@ def bench_control_step(reps: int = 2000, warmup: int = 200) -> dict:
     "cpu_p99", "python_ref_us", "phase", "in_contact", "clik"}`` (wall-clock figures from ``perf_counter_ns``)
     with the CLIK the tick uses (compiled where numba serves), and ``"reference"``: the same figures with the
     Python reference CLIK, measured in the same run; ``"p50_per_python_ref"``: p50 / python_ref_us."""
-    out = _bench(reps, warmup, safety=False)
-    ref = _bench(reps, warmup, safety=False, compiled=False)
-    out["reference"] = {k: ref[k] for k in ("p50", "p90", "p99", "max", "clik")}
+    return _beside_reference(reps, warmup, safety=False, extra="clik")
+
+
+def _beside_reference(reps: int, warmup: int, safety: bool, extra: str) -> dict:
+    """The compiled figures with ``"reference"`` (the Python path's, the same run) and both p50 ratios."""
+    out = _bench(reps, warmup, safety=safety)
+    ref = _bench(reps, warmup, safety=safety, compiled=False)
+    out["reference"] = {k: ref[k] for k in ("p50", "p90", "p99", "max", extra)}
     out["p50_per_python_ref"] = out["p50"] / out["python_ref_us"]
     out["reference"]["p50_per_python_ref"] = ref["p50"] / ref["python_ref_us"]
     return out
@@ -75,12 +80,7 @@ def bench_safety_step(reps: int = 2000, warmup: int = 200) -> dict:
     its checks on the controller's proposal, which it passes through), plus its ``clamps``, ``state`` and
     ``compiled`` (the common tick's kernel in use), and ``"reference"``: the Python supervisor (and tick) in the
     same run; ``"p50_per_python_ref"`` as for the tick."""
-    out = _bench(reps, warmup, safety=True)
-    ref = _bench(reps, warmup, safety=True, compiled=False)
-    out["reference"] = {k: ref[k] for k in ("p50", "p90", "p99", "max", "compiled")}
-    out["p50_per_python_ref"] = out["p50"] / out["python_ref_us"]
-    out["reference"]["p50_per_python_ref"] = ref["p50"] / ref["python_ref_us"]
-    return out
+    return _beside_reference(reps, warmup, safety=True, extra="compiled")
 
 
 def _bench(reps: int, warmup: int, safety: bool, compiled: bool | None = None) -> dict:

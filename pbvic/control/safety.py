@@ -179,6 +179,18 @@ class Trip:
                 "action": self.action, "pose": self.pose, "detail": self.detail}
 
 
+def _peak(i: int, doc: str) -> property:
+    """A float of the status's ``_peaks`` array (the compiled common tick updates it in place)."""
+
+    def get(self) -> float:
+        return float(self._peaks[i])
+
+    def set_(self, v: float) -> None:
+        self._peaks[i] = v
+
+    return property(get, set_, doc=doc)
+
+
 class SafetyStatus:
     """The supervisor's record (the summary prints :meth:`snapshot`)."""
 
@@ -208,21 +220,8 @@ class SafetyStatus:
     def tripped(self) -> bool:
         return self.trip is not None
 
-    @property
-    def peak_force(self) -> float:
-        return float(self._peaks[0])
-
-    @peak_force.setter
-    def peak_force(self, v: float) -> None:
-        self._peaks[0] = v
-
-    @property
-    def peak_moment(self) -> float:
-        return float(self._peaks[1])
-
-    @peak_moment.setter
-    def peak_moment(self, v: float) -> None:
-        self._peaks[1] = v
+    peak_force = _peak(0, "The largest ‖h_e‖ measured [N].")
+    peak_moment = _peak(1, "The largest sensor moment measured [N·m].")
 
     def snapshot(self) -> dict:
         t = self.last_trip
