@@ -244,3 +244,22 @@ def test_pbvic_sim_runs_two_cameras_and_records_their_time_series(tmp_path, caps
     (e,) = json.loads((tmp_path / "summary.json").read_text())["experiments"]
     assert e["estimator"]["frames"] >= 50  # both cameras' frames in 1 s
     assert (tmp_path / "recording.mcap").stat().st_size > 0
+
+
+def test_a_rendered_run_closes_every_cameras_renderer(monkeypatch):
+    """run_experiment closes its devices: each rendered camera's offscreen GL context is freed there, not left
+    to the garbage collector (which may run in another thread, where EGL cannot make it current: the suite once
+    printed EGL_BAD_ACCESS from a Renderer's __del__)."""
+    from sim_backend.devices import SimCamera
+
+    closed = []
+    on_close = SimCamera.on_close
+
+    def spy(self):
+        closed.append(self._renderer is not None)
+        on_close(self)
+        assert self._renderer is None
+
+    monkeypatch.setattr(SimCamera, "on_close", spy)
+    run_experiment(_scn(), render=True, duration_s=0.1)
+    assert closed == [True, True]  # both cameras, each with its renderer

@@ -70,6 +70,13 @@ class Experiment:
     def contact_o(self) -> np.ndarray:
         return self.cell.contact_o
 
+    def close(self) -> None:
+        """Close the devices (a rendered camera's offscreen GL context with them: left to the garbage collector,
+        it may be freed in another thread, where EGL cannot make it current)."""
+        arm, ft, _ = self.devices
+        for dev in (arm, ft, *self.cameras):
+            dev.close()
+
 
 #: control rows per message in lockstep: more than a camera period (or a coast step's 1.5) of 1 ms ticks
 LOCKSTEP_BATCH_ROWS = 64
@@ -123,6 +130,13 @@ def run_experiment(scn: Scenario, name: str | None = None, render: bool | None =
     the world (as a 4 ms KUKA RSI controller does), the controller sub-stepped at 1 ms within it."""
     render = scn.camera.render if render is None else bool(render and scn.camera.render)
     ex = build_experiment(scn, render, arm_period_s=arm_period_s)
+    try:
+        return _run(ex, scn, name, duration_s, recorder, topic_prefix, progress)
+    finally:
+        ex.close()
+
+
+def _run(ex: Experiment, scn: Scenario, name, duration_s, recorder, topic_prefix: str, progress) -> RunLog:
     world, (arm, ft, cam), control, surface = ex.world, ex.devices, ex.control, ex.surface
     est_session = ex.estimation_session
     estimation = est_session.task
