@@ -31,12 +31,10 @@ def main(args) -> int:
 
     from pbvic.report import plot_estimate_errors, plot_force_moment, summarise
     from pbvic.runtime.lockstep import check_scenario, run_experiment  # imports MuJoCo: after the configs are valid
-    from pbvic.runtime.stack.simulation import view_warnings
     from pbvic.telemetry.recording import Recorder
 
     for p, s in zip(paths, scenarios):  # reach and view in the simulated cell, also before the first run
-        check_scenario(s, str(p))
-        for warning in view_warnings(s):  # a moving object out of view later in the run: said, not refused
+        for warning in check_scenario(s, str(p)):  # a moving object out of view later in the run: said, not refused
             print(f"{p}: warning: {warning}", file=sys.stderr)
 
     out = Path(args.out)

@@ -8,7 +8,7 @@ import pytest
 
 from pbvic.cli import main
 from pbvic.config import load_scenario, parse_scenario
-from pbvic.runtime.stack.simulation import view_warnings
+from pbvic.runtime.stack.simulation import check_scenario, view_warnings
 
 BASE = {"name": "leaving", "task": {"hold_s": 1.0, "retract": False}, "duration_s": 12.0}
 
@@ -47,3 +47,11 @@ def test_pbvic_sim_prints_the_warning_and_runs(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "leaving.toml: warning: object.motion: the object leaves the cameras' view" in err, err
     assert (tmp_path / "out" / "summary.json").is_file()  # it ran
+
+
+def test_check_scenario_returns_the_warnings_of_a_run_it_accepts():
+    """The same world checks the start (refused if bad) and the run's view (said): one build, both answers."""
+    scn = _scn({"kind": "constant_velocity", "angular_velocity_deg_per_s": [-12.0, 0.0, 0.0], "start_s": 2.0})
+    [w] = check_scenario(scn, "tilting_away.toml")
+    assert w == view_warnings(scn)[0] and "seen too obliquely" in w, w
+    assert check_scenario(parse_scenario({"name": "static"})) == []

@@ -30,10 +30,10 @@ import argparse
 import json
 import math
 import random
+import signal
 import socket
 import struct
 import sys
-import signal
 import threading
 import time
 from dataclasses import dataclass, field

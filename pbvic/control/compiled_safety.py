@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from pbvic.control.compiled import AVAILABLE, njit_kernel
+from pbvic.control.layouts import WRENCH_LAYOUT
 
 __all__ = ["AVAILABLE", "N", "S_SIZE", "I_SIZE", "PASSED", "FALLBACK", "safety_step_packed", "warm_up",
            "T_SENT", "F2", "M2", "PEAK_F", "PEAK_M", "SENT", "V_PREV", "LO", "HI", "VMAX", "AMAX", "STEP_MAX",
@@ -34,8 +35,8 @@ S_SIZE = 49
 #: I (int64): the newest valid arm and F/T stamps (and whether there is one), whether a command was sent
 ARM_OK_NS, ARM_OK_SET, FT_OK_NS, FT_OK_SET, HAS_SENT = 0, 1, 2, 3, 4
 I_SIZE = 5
-#: the wrench pipeline's buffer (pbvic.control.layouts.WRENCH_LAYOUT): m_s_comp, then h_e_unfiltered
-_M_S, _H_RAW = 9, 12
+#: where the wrench pipeline's buffer holds the sensor moment and the raw h_e (the status's m_sensor, h_e_raw)
+_M_S, _H_RAW = WRENCH_LAYOUT["m_s_comp"][0], WRENCH_LAYOUT["h_e_unfiltered"][0]
 
 PASSED, FALLBACK = 0, 1
 

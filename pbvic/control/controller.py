@@ -235,7 +235,7 @@ class ControllerStatus:
     def wrench_buffer(self):
         """The compiled wrench pipeline's packed state (live; ``h_e_raw`` and ``m_sensor`` are in it), or None
         for the reference pipeline: what the compiled safety tick reads instead of the two lists."""
-        return getattr(self._ctl.wrench, "buffer", None) if self._ctl is not None else None
+        return self._ctl.wrench.buffer if self._ctl is not None else None
 
     def snapshot(self) -> dict:
         """A copy of every field (for telemetry and logs; allocates)."""
@@ -445,7 +445,7 @@ class Controller:
             ql, fl, tl = joint_state.q.tolist(), wrench_sample.force.tolist(), wrench_sample.torque.tolist()
             if (len(ql) != self.n or len(fl) != 3 or len(tl) != 3
                     or not math.isfinite(sum(ql) + fl[0] + fl[1] + fl[2] + tl[0] + tl[1] + tl[2])):
-                return False
+                return None
         except (AttributeError, TypeError):
             return None
         new_est = self._parse_estimate(est)

@@ -87,6 +87,9 @@ class WrenchPipeline:
     ``h_e_unfiltered``, ``m_e_unfiltered``; ``f_s_comp``, ``m_s_comp`` (compensated, sensor frame).
     Counters: ``accepted``, ``rejected_nonfinite``."""
 
+    #: the packed state compiled readers take (the compiled pipeline's; the reference keeps lists, no buffer)
+    buffer = None
+
     def __init__(self, params: WrenchParams | None = None):
         self.params = params if params is not None else WrenchParams()
         P = self.params

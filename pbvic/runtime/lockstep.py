@@ -183,7 +183,7 @@ def _run(ex: Experiment, scn: Scenario, name, duration_s, recorder, topic_prefix
     tip_bytes, q_bytes = memoryview(tip_xpos).cast("B"), memoryview(qpos).cast("B")
     # the compensated force and moment (6 a tick): from the compiled pipeline's buffer, where f_s_comp and
     # m_s_comp lie side by side (layouts.WRENCH_LAYOUT), without refreshing its two lists; else the lists
-    wbuf = getattr(wp, "buffer", None)
+    wbuf = wp.buffer
     fs_off = WRENCH_LAYOUT["f_s_comp"][0]
     wrench_bytes = (memoryview(wbuf[fs_off:fs_off + 6]).cast("B")
                     if wbuf is not None and WRENCH_LAYOUT["m_s_comp"][0] == fs_off + 3 else None)

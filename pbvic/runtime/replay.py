@@ -62,6 +62,10 @@ class ReplayResult:
                 "estimator_replayed": self.estimator_replayed, "bit_exact": self.exact, "notes": self.notes}
 
 
+#: camera i's frames (i ≥ 1) in a lockstep recording: input/frame/<i> (camera 0's: input/frame)
+_FRAME_I = "input/frame/"
+
+
 def _read(path: Path):
     from pbvic.telemetry.recording import read_messages, recording_metadata
 
@@ -79,8 +83,10 @@ def _read(path: Path):
             name = topic[len(p):]
             if name in ("input/joint", "input/wrench", "output/command", "output/estimate"):
                 data[p][name.split("/", 1)[1]].append(msg)
-            elif name == "input/frame" or name.startswith("input/frame/") and name[12:].isdigit():
-                data[p]["frame"].append((int(name[12:]) if name != "input/frame" else 0, msg))  # (camera, frame)
+            elif name == "input/frame":
+                data[p]["frame"].append((0, msg))  # (camera, frame)
+            elif name.startswith(_FRAME_I) and name[len(_FRAME_I):].isdigit():
+                data[p]["frame"].append((int(name[len(_FRAME_I):]), msg))
     return meta, data
 
 

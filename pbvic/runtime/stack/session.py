@@ -60,7 +60,7 @@ class ControlSession:
         self._trips_seen = 0  # the supervisor's trip count the task was last checked against
         # the rows' h_e: a view of the compiled pipeline's buffer (the row codec reads an array as floats),
         # else the status's list
-        wbuf = getattr(controller.wrench, "buffer", None)
+        wbuf = controller.wrench.buffer
         off = WRENCH_LAYOUT["h_e"][0]
         self._h_e_view = wbuf[off:off + 3] if wbuf is not None else None
 

@@ -54,11 +54,12 @@ def task_duration(scn: Scenario) -> tuple[float, float]:
     return t_hold_end, t_end
 
 
-def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
+def check_scenario(scn: Scenario, source: str = "<scenario>") -> list[str]:
     """What the schema cannot know, checked in the simulated cell before anything runs: the arm reaches the
     task's start and contact poses over the run (the object may move), the camera sees every landmark
     of the plate from its front, large enough to measure, and the arm at the start pose covers at most one.
-    Raises :class:`ConfigError` naming the keys."""
+    Raises :class:`ConfigError` naming the keys; returns the warnings (:func:`view_warnings`, on the same
+    world)."""
     from sim_backend.scenario import build_world, landmarks_hidden
 
     keys = "object.position_m / object.rpy_deg"
@@ -103,18 +104,20 @@ def check_scenario(scn: Scenario, source: str = "<scenario>") -> None:
                                 f"move the object, or raise task.start_height_m")
     if problems:
         raise ConfigError("\n".join(f"{source}: {p}" for p in problems))
+    return view_warnings(scn, world)
 
 
-def view_warnings(scn: Scenario, step_s: float = 0.25) -> list[str]:
+def view_warnings(scn: Scenario, world=None, step_s: float = 0.25) -> list[str]:
     """Where a moving object leaves the cameras' view during the run (``check_scenario`` judges the start): the
     first time no camera sees its whole pattern (sampled every ``step_s``), why, and when one sees it again.
     Not an error: from then on the estimate rests on the force and the joints (or coasts), which a scenario may
-    mean to show. Empty for a static object or one that stays in view."""
-    from sim_backend.scenario import build_world
-
+    mean to show. Empty for a static object or one that stays in view. ``world``: the scenario's, if built."""
     if scn.object.motion.kind == "static":
         return []
-    world, _ = build_world(scn, render=False)
+    if world is None:
+        from sim_backend.scenario import build_world
+
+        world, _ = build_world(scn, render=False)
     _, t_end = task_duration(scn)
     t_end = scn.duration_s if scn.duration_s is not None else t_end
     keys = "object.motion"
