@@ -93,12 +93,6 @@ class NotifySocket:
             pass
 
 
-#: a loaded CI host stalls a process by up to ~70 ms (a CI run: the arm's stream 51 and 68 ms old); these tests
-#: are about the service's lifecycle, so the arm's watchdog here is the F/T's 0.25 s instead of the default
-#: 50 ms (the watchdogs themselves: tests/test_safety.py, test_sim_safety.py, test_fail_closed.py)
-TOLERANT_ARM_WATCHDOG = "\n[safety]\narm_max_age_s = 0.25\n"
-
-
 def _deployment(tmp: Path, extra_zenoh: str = "", lifecycle: str = "") -> tuple[Path, str]:
     (tmp / "scenario.toml").write_text(SCENARIO)
     port = free_tcp_port()
@@ -108,7 +102,7 @@ def _deployment(tmp: Path, extra_zenoh: str = "", lifecycle: str = "") -> tuple[
         assert old in text, old
         text = text.replace(old, new)
     path = tmp / "deployment.toml"
-    path.write_text(text + lifecycle + TOLERANT_ARM_WATCHDOG)
+    path.write_text(text + lifecycle)
     return path, f"tcp/127.0.0.1:{port}"
 
 
