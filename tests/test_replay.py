@@ -111,3 +111,25 @@ def test_a_two_camera_recording_replays_bit_exact(tmp_path, phase_ms):
     assert r.estimator_replayed and r.estimates_compared > 200  # both cameras' frames: ~52 estimates a second
     assert r.max_command_diff_rad == 0.0 and r.max_estimate_diff_m == 0.0 and r.max_estimate_diff_quat == 0.0
     assert r.exact and not r.notes, r.notes
+
+
+def test_frames_of_a_camera_the_scenario_does_not_have_are_a_clear_error(tmp_path, capsys):
+    """A recording whose frame topics name a camera beyond its scenario's (edited, or two recordings mixed):
+    refused, naming the topic, exit 2 — not a traceback from the filter."""
+    from pbvic.telemetry.recording import Recorder, read_messages, recording_metadata
+
+    (tmp_path / "two.toml").write_text(TWO_CAMERAS.replace("PHASE", "19.0"))
+    args = ["sim", str(tmp_path / "two.toml"), "--no-render", "--no-progress", "--duration", "2",
+            "--out", str(tmp_path / "out")]
+    main(args)  # 2 s: recorded, though it ends before its hold (exit 1)
+    src = tmp_path / "out" / "recording.mcap"
+    bad = tmp_path / "bad.mcap"
+    with Recorder(bad) as rec:  # the same recording with camera 1's frames renamed camera 5's
+        for name, meta in recording_metadata(src).items():
+            rec.add_metadata(name, meta)
+        for topic, t, _pub, msg in read_messages(src):
+            rec.write(topic.replace("input/frame/1", "input/frame/5"), t, msg)
+    with pytest.raises(ConfigError, match=r"two/fusion/input/frame/5: frames of camera 5, but the recorded scenario has 2"):
+        replay_recording(bad)
+    assert main(["replay", str(bad)]) == 2
+    assert "input/frame/5" in capsys.readouterr().err

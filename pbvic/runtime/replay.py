@@ -135,6 +135,11 @@ def _replay_experiment(prefix: str, meta: dict, d: dict) -> ReplayResult:
     bus = MemoryBus("replay")
     control = build_control_session(cell, scn, ControlLink(bus, batch_rows=LOCKSTEP_BATCH_ROWS), clock.now_ns)
     estimation = build_estimation_session(cell, scn, bus)
+    n_cams = len(scn.camera_list())
+    beyond = sorted({i for i, _ in d["frame"] if i >= n_cams})
+    if beyond:  # a recording whose frames name a camera its scenario does not have (edited or mixed up)
+        raise ConfigError(f"{prefix}{_FRAME_I}{beyond[0]}: frames of camera {beyond[0]}, but the recorded scenario "
+                          f"has {n_cams} camera{'s' if n_cams != 1 else ''}")
     frames = {}  # exposure time -> [(camera, frame)], in camera order (lockstep's order at the same instant)
     for i, f in sorted(d["frame"], key=lambda e: e[0]):
         frames.setdefault(f["t_ns"], []).append((i, m.Features.from_dict(f).to_frame()))
