@@ -129,7 +129,7 @@ def test_frames_of_a_camera_the_scenario_does_not_have_are_a_clear_error(tmp_pat
             rec.add_metadata(name, meta)
         for topic, t, _pub, msg in read_messages(src):
             rec.write(topic.replace("input/frame/1", "input/frame/5"), t, msg)
-    with pytest.raises(ConfigError, match=r"two/fusion/input/frame/5: frames of camera 5, but the recorded scenario has 2"):
+    with pytest.raises(ConfigError, match=r"input/frame/5: frames of camera 5, but the recorded scenario has 2"):
         replay_recording(bad)
     assert main(["replay", str(bad)]) == 2
     assert "input/frame/5" in capsys.readouterr().err
